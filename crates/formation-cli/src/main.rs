@@ -1,0 +1,459 @@
+//! `formation`: run, inspect and distribute neuro-adaptive formation control.
+//!
+//! Thin by design: every command parses its flags, loads the scenario and calls
+//! into `formation-core` (math) or `formation-runtime` (processes, files).
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use formation_core::engine::Engine;
+use formation_core::rigidity;
+use formation_core::scenario::Scenario;
+use formation_runtime::output::{self, Performance, RunRecorder, SummaryFile};
+use std::path::{Path, PathBuf};
+use formation_runtime::keys::RunId;
+use formation_runtime::node::{self, NodeOptions};
+use formation_runtime::session::ZenohOptions;
+use std::time::{Duration, Instant};
+
+
+
+#[derive(Parser, Debug)]
+#[command(name = "formation", version, about = "Neuro-adaptive distance-based formation control with state delay, in one process or over Zenoh")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run a scenario in one process; write timeseries.csv and summary.json.
+    Sim {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+        /// Output directory.
+        #[arg(long, default_value = "results")]
+        out: PathBuf,
+        /// Override the horizon in seconds.
+        #[arg(long)]
+        horizon: Option<f64>,
+    },
+    /// Validate a scenario and print what it describes.
+    Check {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+    },
+    /// Rigidity report of the scenario's graph at the desired shape.
+    Rigidity {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The main job: plant, leader and N agents as separate processes over Zenoh;
+    /// writes the same files as `sim`.
+    Launch {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+        /// Output directory.
+        #[arg(long, default_value = "results")]
+        out: PathBuf,
+        /// Override the horizon in seconds.
+        #[arg(long)]
+        horizon: Option<f64>,
+        #[command(flatten)]
+        net: NetArgs,
+    },
+    /// The plant process: owns simulated time, integrates eq. (1), records the run.
+    Plant {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+        /// Output directory.
+        #[arg(long, default_value = "results")]
+        out: PathBuf,
+        /// Override the horizon in seconds.
+        #[arg(long)]
+        horizon: Option<f64>,
+        #[command(flatten)]
+        net: NetArgs,
+    },
+    /// The leader process: publishes the Assumption 5 broadcast (e_r, e_r', v_r).
+    Leader {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+        /// Override the horizon in seconds.
+        #[arg(long)]
+        horizon: Option<f64>,
+        #[command(flatten)]
+        net: NetArgs,
+    },
+    /// One agent process: agent I's controller and NN weight tuner.
+    Agent {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+        /// Agent id, 1-based.
+        #[arg(long)]
+        id: u32,
+        /// Override the horizon in seconds.
+        #[arg(long)]
+        horizon: Option<f64>,
+        #[command(flatten)]
+        net: NetArgs,
+    },
+    /// Print every message under KEYEXPR decoded, one JSON object a line.
+    Tap {
+        /// Key expression to subscribe to.
+        #[arg(default_value = "formation/**")]
+        keyexpr: String,
+        /// Print per-key message rates each second instead of messages.
+        #[arg(long)]
+        hz: bool,
+        /// Stop after this many messages (0 = never).
+        #[arg(long, default_value_t = 0)]
+        count: u64,
+        /// Stop after this many seconds (0 = never).
+        #[arg(long, default_value_t = 0.0)]
+        duration: f64,
+        #[command(flatten)]
+        net: TapNetArgs,
+    },
+    /// List live processes (liveliness tokens) and the keys seen for a while.
+    Topics {
+        /// How long to listen, seconds.
+        #[arg(long, default_value_t = 1.0)]
+        listen: f64,
+        #[command(flatten)]
+        net: TapNetArgs,
+    },
+}
+
+/// How a process of a run reaches the others.
+#[derive(clap::Args, Debug, Clone)]
+struct NetArgs {
+    /// Run id (default: the scenario's `run`, else its `name`).
+    #[arg(long)]
+    run: Option<String>,
+    /// The run's rendezvous endpoint: the plant listens here, the others connect
+    /// here (peer mode). `launch` picks a free loopback port when not given.
+    #[arg(long)]
+    endpoint: Option<String>,
+    /// Further endpoints to connect to (a zenohd router in client mode).
+    #[arg(long)]
+    connect: Vec<String>,
+    /// Endpoints this process listens on (peers other than the plant default to tcp/127.0.0.1:0).
+    #[arg(long)]
+    listen: Vec<String>,
+    /// Zenoh mode: peer (default, no router) or client (through zenohd).
+    #[arg(long, default_value = "peer")]
+    mode: Mode,
+    /// Seconds the startup barrier waits for the other processes.
+    #[arg(long, default_value_t = 30.0)]
+    startup_timeout: f64,
+    /// Seconds the plant waits for one step's messages.
+    #[arg(long, default_value_t = 10.0)]
+    step_timeout: f64,
+    /// Exit when stdin closes (set by `launch` on its children).
+    #[arg(long, hide = true)]
+    exit_with_parent: bool,
+}
+
+/// Connection flags of the inspection commands.
+#[derive(clap::Args, Debug, Clone)]
+struct TapNetArgs {
+    /// Endpoint to connect to (the plant's, or a router).
+    #[arg(long, default_value = DEFAULT_ENDPOINT)]
+    connect: Vec<String>,
+    /// Zenoh mode.
+    #[arg(long, default_value = "peer")]
+    mode: Mode,
+}
+
+const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Mode {
+    Peer,
+    Client,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Role {
+    Plant,
+    Other,
+}
+
+impl NetArgs {
+    fn endpoint(&self) -> String {
+        self.endpoint.clone().unwrap_or_else(|| DEFAULT_ENDPOINT.to_string())
+    }
+
+    fn zenoh(&self, role: Role) -> ZenohOptions {
+        match self.mode {
+            Mode::Client => {
+                let mut connect = self.connect.clone();
+                if connect.is_empty() {
+                    connect.push(self.endpoint());
+                }
+                ZenohOptions::client(connect)
+            }
+            Mode::Peer => {
+                let (mut listen, mut connect) = (self.listen.clone(), self.connect.clone());
+                match role {
+                    Role::Plant => {
+                        if listen.is_empty() {
+                            listen.push(self.endpoint());
+                        }
+                    }
+                    Role::Other => {
+                        if listen.is_empty() {
+                            listen.push("tcp/127.0.0.1:0".to_string());
+                        }
+                        connect.insert(0, self.endpoint());
+                    }
+                }
+                ZenohOptions::peer(listen, connect)
+            }
+        }
+    }
+
+    fn node(&self, scenario: &Scenario, role: Role) -> Result<NodeOptions> {
+        if self.exit_with_parent {
+            formation_runtime::launch::exit_with_parent();
+        }
+        let run = self.run.clone().unwrap_or_else(|| scenario.run.clone());
+        Ok(NodeOptions {
+            zenoh: self.zenoh(role),
+            run: RunId::new(run).context("--run")?,
+            startup_timeout: Duration::from_secs_f64(self.startup_timeout),
+            step_timeout: Duration::from_secs_f64(self.step_timeout),
+        })
+    }
+}
+
+impl TapNetArgs {
+    fn zenoh(&self) -> ZenohOptions {
+        match self.mode {
+            Mode::Client => ZenohOptions::client(self.connect.clone()),
+            Mode::Peer => ZenohOptions::peer(Vec::new(), self.connect.clone()),
+        }
+    }
+}
+
+/// Reads and validates a scenario, optionally overriding its horizon.
+fn load(path: &Path, horizon: Option<f64>) -> Result<Scenario> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read scenario", path.display()))?;
+    let file = path.display().to_string();
+    let mut raw = Scenario::from_toml(&text, &file)?.raw;
+    if let Some(h) = horizon {
+        raw.time.horizon = h;
+    }
+    Ok(Scenario::from_raw(raw, &file)?)
+}
+
+fn progress_bar(total: u64) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(total);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} steps ({per_sec}, eta {eta})")
+            .expect("static template"),
+    );
+    bar
+}
+
+fn sim(path: &Path, out: &Path, horizon: Option<f64>) -> Result<()> {
+    let scenario = load(path, horizon)?;
+    tracing::info!(scenario = %scenario.raw.name, agents = scenario.agent_count(), steps = scenario.steps, "sim: starting in-process run");
+    let mut engine = Engine::new(&scenario)?;
+    let mut recorder = RunRecorder::create(&scenario, out)?;
+    let bar = progress_bar(scenario.steps);
+    let start = Instant::now();
+    let result = engine.run(&mut recorder, &mut |k, _| {
+        if k % 256 == 0 {
+            bar.set_position(k);
+        }
+    });
+    let wall = start.elapsed().as_secs_f64();
+    bar.finish_and_clear();
+    let failure = result.as_ref().err().map(|e| e.to_string());
+    let rows = recorder.rows();
+    let summary = recorder.finish()?;
+    let steps = summary.steps;
+    output::write_summary(
+        out,
+        &SummaryFile {
+            scenario: &scenario.raw.name,
+            run: &scenario.run,
+            agents: scenario.agent_count(),
+            edges: scenario.graph.edge_count(),
+            control_period: scenario.control_period(),
+            metrics: &summary,
+            performance: Performance { wall_seconds: wall, steps_per_second: steps as f64 / wall.max(1e-12), engine: "sim".into() },
+            failure: failure.clone(),
+            dropped_messages: None,
+        },
+    )?;
+    println!(
+        "{}: {} steps in {:.3} s ({:.0} steps/s), {} rows -> {}",
+        scenario.raw.name,
+        steps,
+        wall,
+        steps as f64 / wall.max(1e-12),
+        rows,
+        out.join(output::TIMESERIES_FILE).display()
+    );
+    println!(
+        "final ADE {:.3e}, final |e_r| {:.3e}, sigma_min {:.4} (sigma* {}), mean ADE after {} s {:.3e}, max {:.3e}",
+        summary.final_ade,
+        summary.final_e_r,
+        summary.final_sigma_min,
+        scenario.sigma_star.map_or("n/a".into(), |s| format!("{s:.4}")),
+        summary.transient,
+        summary.mean_ade_after_transient,
+        summary.max_ade_after_transient
+    );
+    if let Some(f) = failure {
+        anyhow::bail!("run stopped early: {f}");
+    }
+    Ok(())
+}
+
+fn check(path: &Path) -> Result<()> {
+    let s = load(path, None)?;
+    println!(
+        "{}: ok: {} agents in {}-D, {} edges, {} steps of {} s ({} s), run id {:?}",
+        path.display(),
+        s.agent_count(),
+        s.dim(),
+        s.graph.edge_count(),
+        s.steps,
+        s.control_period(),
+        s.raw.time.horizon,
+        s.run
+    );
+    Ok(())
+}
+
+fn rigidity_cmd(path: &Path, json: bool) -> Result<()> {
+    let s = load(path, None)?;
+    let Some(shape) = &s.shape else {
+        anyhow::bail!("{}: formation.shape: a rigidity report needs the desired shape", path.display());
+    };
+    let report = rigidity::rigidity_report(&s.graph, shape, s.dim())?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    let edges: Vec<String> = s.graph.edges().iter().map(|&(i, j)| format!("({},{})", i + 1, j + 1)).collect();
+    println!("graph: {} agents, {} edges {}", report.n, report.edge_count, edges.join(" "));
+    if let Some(r) = report.generically_rigid {
+        println!("rigid (pebble game, generic 2-D):   {r}");
+    }
+    if let Some(m) = report.minimally_rigid {
+        println!("minimally rigid (|E| = 2N - 3):     {m}");
+    }
+    println!("infinitesimally rigid at the shape: {} (rank {} of {})", report.infinitesimally_rigid, report.rank, report.expected_rank);
+    println!("sigma_min(R̄) = {:.6}  <= Theorem 1 bound sqrt 2 = {:.6}", report.sigma_min, report.theorem1_bound);
+    println!("sigma_max(R̄) = {:.6}  <= Gershgorin bound sqrt(2N - 2) = {:.6}", report.sigma_max, report.gershgorin_bound);
+    Ok(())
+}
+
+/// Picks a free loopback port for the run's rendezvous (tests bind only to 127.0.0.1).
+fn free_loopback_endpoint() -> Result<String> {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").context("binding a loopback port")?;
+    Ok(format!("tcp/127.0.0.1:{}", listener.local_addr()?.port()))
+}
+
+fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArgs) -> Result<()> {
+    let scenario = load(path, horizon)?;
+    let endpoint = match (&net.endpoint, net.mode) {
+        (Some(e), _) => e.clone(),
+        (None, Mode::Peer) => free_loopback_endpoint()?,
+        (None, Mode::Client) => DEFAULT_ENDPOINT.to_string(),
+    };
+    let run = net.run.clone().unwrap_or_else(|| scenario.run.clone());
+    println!("launch: run {run:?} on {endpoint}: plant, leader and {} agents", scenario.agent_count());
+    let mut common = vec![
+        path.display().to_string(),
+        "--run".into(),
+        run.clone(),
+        "--endpoint".into(),
+        endpoint,
+        "--mode".into(),
+        match net.mode {
+            Mode::Peer => "peer".into(),
+            Mode::Client => "client".into(),
+        },
+        "--startup-timeout".into(),
+        net.startup_timeout.to_string(),
+        "--step-timeout".into(),
+        net.step_timeout.to_string(),
+    ];
+    for c in &net.connect {
+        common.extend(["--connect".into(), c.clone()]);
+    }
+    if let Some(h) = horizon {
+        common.extend(["--horizon".into(), h.to_string()]);
+    }
+    let plan = formation_runtime::launch::LaunchPlan {
+        exe: std::env::current_exe().context("locating this binary")?,
+        common_args: common,
+        plant_args: vec!["--out".into(), out.display().to_string()],
+        agents: scenario.agent_count() as u32,
+        grace: Duration::from_secs(3),
+    };
+    let start = Instant::now();
+    let summary_path = out.join(output::SUMMARY_FILE);
+    formation_runtime::launch::launch(&plan, &|| {
+        let text = std::fs::read_to_string(&summary_path).ok()?;
+        let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+        v.get("failure")?.as_str().map(str::to_string)
+    })?;
+    println!(
+        "launch: {} done in {:.2} s -> {}",
+        scenario.raw.name,
+        start.elapsed().as_secs_f64(),
+        out.join(output::TIMESERIES_FILE).display()
+    );
+    Ok(())
+}
+
+fn main() -> std::process::ExitCode {
+    use std::io::IsTerminal;
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()))
+        .init();
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Sim { scenario, out, horizon } => sim(scenario, out, *horizon),
+        Command::Check { scenario } => check(scenario),
+        Command::Rigidity { scenario, json } => rigidity_cmd(scenario, *json),
+        Command::Launch { scenario, out, horizon, net } => launch(scenario, out, *horizon, net),
+        Command::Plant { scenario, out, horizon, net } => {
+            load(scenario, *horizon).and_then(|s| {
+                node::run_plant(&s, &net.node(&s, Role::Plant)?, out)?;
+                Ok(())
+            })
+        }
+        Command::Leader { scenario, horizon, net } => load(scenario, *horizon).and_then(|s| {
+            node::run_leader(&s, &net.node(&s, Role::Other)?)?;
+            Ok(())
+        }),
+        Command::Agent { scenario, id, horizon, net } => load(scenario, *horizon).and_then(|s| {
+            let config = s
+                .agent_config(*id)
+                .with_context(|| format!("--id {id}: the scenario has agents 1..={}", s.agent_count()))?;
+            node::run_agent(config, s.steps, &net.node(&s, Role::Other)?)?;
+            Ok(())
+        }),
+        Command::Tap { keyexpr, hz, count, duration, net } => formation_runtime::inspect::tap(&net.zenoh(), keyexpr, *hz, *count, *duration).map_err(Into::into),
+        Command::Topics { listen, net } => formation_runtime::inspect::topics(&net.zenoh(), *listen).map_err(Into::into),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,516 @@
+//! The local controller of one agent: eqs. (10), (15-1), (15_26), (C) and the
+//! RBF tuner (15_27), with the dead zone Ω_φ.
+//!
+//! An [`AgentController`] is built from an [`AgentConfig`], which holds only
+//! what agent i may know: its gains, `g_lower`, the known bound Υ_i, τ_M, its
+//! neighbours and desired distances, and its NN settings. It cannot carry the
+//! plant's model (f, g, h, w) or the true delays: those live in
+//! [`crate::plant`]. Each step takes the agent's own state, its neighbours'
+//! states and the leader's broadcast, and nothing else.
+
+use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
+use crate::rbf::{RbfBasis, RbfSpec, RbfWeights};
+use serde::{Deserialize, Serialize};
+
+/// Which formation law the agent runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ControllerKind {
+    /// Method 1, the paper's distance-based law on a rigid graph.
+    #[default]
+    Distance,
+    /// Method 2, the displacement-based comparison (READING-NOTES item 13).
+    ///
+    /// Same backstepping design with the distance term
+    /// `σ_i = Σ_j (p_ij/‖p_ij‖) e_ij` replaced by the Laplacian displacement term
+    /// `σ_i = Σ_j (p_ij − p*_ij)`, `p*_ij = p*_i − p*_j` fixed offsets of the same
+    /// shape on the same edges. Then `ν_i = −k_v σ_i + v_r + k_r e_r` and its
+    /// derivative `σ̇_i = Σ_j v_ij`, so γ_i becomes `−k_v Σ_j v_ij − b sgn(s_i) + k_r ė_r`.
+    Displacement,
+}
+
+/// Which printed form of eq. (15_26) to apply (READING-NOTES item 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ControlLaw {
+    /// The form the proof substitutes (eq. 48_1):
+    /// `u = −c s − Ŵᵀφ/g + (−σ + γ)/g − s⁻¹ Υ²/(2g)`.
+    #[default]
+    Proof,
+    /// The form printed in eq. (15_26):
+    /// `u = −c s − (Ŵᵀφ − σ + γ)/g − s⁻¹ Υ²/(2g)`.
+    Printed,
+}
+
+/// Gains and switches of the local law, shared by all agents of a scenario
+/// unless a scenario overrides them per agent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlGains {
+    /// Distance/displacement gain k_v of u_s (eq. 10).
+    pub k_v: f64,
+    /// Tracking gain k_r (eq. 10).
+    pub k_r: f64,
+    /// Robust gain b ≥ √(2N) ‖v̇_r‖_∞ (eq. 15-1).
+    pub b: f64,
+    /// Γ_i of eq. (C).
+    pub gamma: f64,
+    /// k_c of eq. (C).
+    pub k_c: f64,
+    /// Lower bound g_lower of g_i's eigenvalues (Assumption 1; READING-NOTES item 3).
+    pub g_lower: f64,
+    /// Radius o_i of the dead zone Ω_φ where u_i = 0 (READING-NOTES item 7).
+    pub dead_zone: f64,
+    /// Boundary layer ε of `tanh(s/ε)`; 0 means the exact `sgn` (READING-NOTES item 11).
+    pub sign_eps: f64,
+    /// Printed or proof form of eq. (15_26).
+    pub law: ControlLaw,
+    /// Keep the Υ_i terms of eqs. (15_26) and (C) (off only for ablations).
+    pub delay_compensation: bool,
+}
+
+/// NN settings of one agent: basis, tuning gains, and the no-NN ablation switch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NnSettings {
+    /// Basis shape.
+    #[serde(flatten)]
+    pub basis: RbfSpec,
+    /// κ_i of eq. (15_27).
+    pub kappa: f64,
+    /// Π_i, with F_i = Π_i I (eq. 15_27).
+    pub gain: f64,
+    /// When false, Ŵ stays at 0 (ablation "no NN").
+    pub enabled: bool,
+}
+
+/// One neighbour of agent i in the formation graph.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Neighbor {
+    /// 1-based id of agent j.
+    pub id: u32,
+    /// Desired distance d_ij (eq. 15_2).
+    pub distance: f64,
+    /// Desired displacement p*_i − p*_j (Method 2 only).
+    pub offset: Vec<f64>,
+}
+
+/// Everything agent i may know, and nothing about the plant it controls.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentConfig {
+    /// 1-based agent id.
+    pub id: u32,
+    /// Space dimension d.
+    pub dim: usize,
+    /// Control period Δ (the sampling period of this digital controller).
+    pub control_period: f64,
+    /// Known delay bound τ_M (Assumption 4).
+    pub tau_max: f64,
+    /// Weights of the known bound Υ_i(x) = ‖diag(w) p_i‖ (Assumption 2).
+    pub upsilon_weights: Vec<f64>,
+    /// Neighbours N_i with their desired distances.
+    pub neighbors: Vec<Neighbor>,
+    /// Formation law.
+    pub kind: ControllerKind,
+    /// Gains.
+    pub gains: ControlGains,
+    /// NN settings.
+    pub nn: NnSettings,
+}
+
+/// Why a controller step was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ControllerError {
+    /// The own state is for another agent.
+    #[error("agent {agent}: got the state of agent {got} as its own")]
+    WrongAgent {
+        /// This agent.
+        agent: u32,
+        /// The id in the message.
+        got: u32,
+    },
+    /// A neighbour's state is missing or out of order.
+    #[error("agent {agent}: neighbour {index} should be agent {want}, got agent {got}")]
+    WrongNeighbor {
+        /// This agent.
+        agent: u32,
+        /// Position in the neighbour list.
+        index: usize,
+        /// Expected id.
+        want: u32,
+        /// Received id.
+        got: u32,
+    },
+    /// Inputs from different steps were mixed.
+    #[error("agent {agent}: inputs for step {want} mixed with step {got}")]
+    StepMismatch {
+        /// This agent.
+        agent: u32,
+        /// The own state's step.
+        want: u64,
+        /// The offending step.
+        got: u64,
+    },
+    /// Wrong vector length in an input.
+    #[error("agent {agent}: a {what} vector has length {got}, expected {want}")]
+    Dimension {
+        /// This agent.
+        agent: u32,
+        /// Which input.
+        what: &'static str,
+        /// Received length.
+        got: usize,
+        /// Expected length.
+        want: usize,
+    },
+    /// Two neighbours coincide, so p_ij/‖p_ij‖ is undefined.
+    #[error("agent {agent}: coincides with neighbour {neighbor} at step {step}")]
+    Coincident {
+        /// This agent.
+        agent: u32,
+        /// The neighbour.
+        neighbor: u32,
+        /// Step.
+        step: u64,
+    },
+}
+
+/// Sliding window of Υ_i² samples giving `∫_{t−τ_M}^t Υ_i²(x_i(z)) dz` (eq. C;
+/// READING-NOTES item 10) by the trapezoid rule on the control grid.
+///
+/// History before t = 0 is the initial state (so Υ² is constant there).
+/// A running sum keeps each update O(1).
+#[derive(Debug, Clone)]
+struct UpsilonWindow {
+    samples: Vec<f64>,
+    head: usize,
+    /// Full intervals in the window and the fraction of one more.
+    full: usize,
+    frac: f64,
+    dt: f64,
+    /// Sum of the newest `full + 1` samples.
+    sum: f64,
+    started: bool,
+}
+
+impl UpsilonWindow {
+    fn new(tau_max: f64, dt: f64) -> Self {
+        let ratio = tau_max / dt;
+        let mut full = (ratio + 1e-9).floor() as usize;
+        let mut frac = ratio - full as f64;
+        if frac < 1e-9 {
+            frac = 0.0;
+        }
+        if full == 0 && frac == 0.0 {
+            full = 0;
+        }
+        Self {
+            samples: vec![0.0; full + 2],
+            head: 0,
+            full,
+            frac,
+            dt,
+            sum: 0.0,
+            started: false,
+        }
+    }
+
+    /// Sample `back` steps before the newest.
+    fn back(&self, back: usize) -> f64 {
+        let n = self.samples.len();
+        self.samples[(self.head + n - back) % n]
+    }
+
+    fn push(&mut self, value: f64) -> f64 {
+        let n = self.samples.len();
+        if !self.started {
+            self.samples.iter_mut().for_each(|s| *s = value);
+            self.sum = value * (self.full + 1) as f64;
+            self.started = true;
+        } else {
+            let leaving = self.back(self.full);
+            self.head = (self.head + 1) % n;
+            self.samples[self.head] = value;
+            self.sum += value - leaving;
+        }
+        self.integral()
+    }
+
+    fn integral(&self) -> f64 {
+        let newest = self.back(0);
+        let oldest_full = self.back(self.full);
+        // Trapezoid over `full` intervals: Δ (Σ − (first + last)/2).
+        let mut total = if self.full > 0 {
+            self.dt * (self.sum - 0.5 * (newest + oldest_full))
+        } else {
+            0.0
+        };
+        if self.frac > 0.0 {
+            let older = self.back(self.full + 1);
+            let at_edge = oldest_full + self.frac * (older - oldest_full);
+            total += 0.5 * self.frac * self.dt * (oldest_full + at_edge);
+        }
+        total
+    }
+}
+
+/// Agent i's controller and NN weight tuner.
+#[derive(Debug, Clone)]
+pub struct AgentController {
+    config: AgentConfig,
+    basis: RbfBasis,
+    weights: RbfWeights,
+    window: UpsilonWindow,
+    // Scratch, so a step allocates only its returned message.
+    z: Vec<f64>,
+    phi: Vec<f64>,
+    nn_out: Vec<f64>,
+    sigma: Vec<f64>,
+    sigma_dot: Vec<f64>,
+}
+
+/// Exact sign (ε = 0) or boundary layer tanh(x/ε).
+fn sign(x: f64, eps: f64) -> f64 {
+    if eps > 0.0 {
+        (x / eps).tanh()
+    } else if x > 0.0 {
+        1.0
+    } else if x < 0.0 {
+        -1.0
+    } else {
+        0.0
+    }
+}
+
+impl AgentController {
+    /// A controller with Ŵ_i(0) = 0 and an empty Υ window.
+    pub fn new(config: AgentConfig) -> Self {
+        let d = config.dim;
+        let basis = RbfBasis::new(&config.nn.basis, 3 * d);
+        let weights = RbfWeights::zeros(basis.len(), d);
+        let window = UpsilonWindow::new(config.tau_max, config.control_period);
+        Self {
+            basis,
+            weights,
+            window,
+            z: vec![0.0; 3 * d],
+            phi: vec![0.0; config.nn.basis.neurons],
+            nn_out: vec![0.0; d],
+            sigma: vec![0.0; d],
+            sigma_dot: vec![0.0; d],
+            config,
+        }
+    }
+
+    /// The configuration this controller runs.
+    pub fn config(&self) -> &AgentConfig {
+        &self.config
+    }
+
+    /// Current RBF weights Ŵ_i.
+    pub fn weights(&self) -> &RbfWeights {
+        &self.weights
+    }
+
+    fn check_len(&self, what: &'static str, v: &[f64]) -> Result<(), ControllerError> {
+        if v.len() == self.config.dim {
+            Ok(())
+        } else {
+            Err(ControllerError::Dimension {
+                agent: self.config.id,
+                what,
+                got: v.len(),
+                want: self.config.dim,
+            })
+        }
+    }
+
+    fn check_inputs(
+        &self,
+        own: &AgentState,
+        neighbors: &[&AgentState],
+        broadcast: &LeaderBroadcast,
+    ) -> Result<(), ControllerError> {
+        let id = self.config.id;
+        if own.agent != id {
+            return Err(ControllerError::WrongAgent { agent: id, got: own.agent });
+        }
+        self.check_len("position", &own.p)?;
+        self.check_len("velocity", &own.v)?;
+        if broadcast.step != own.step {
+            return Err(ControllerError::StepMismatch { agent: id, want: own.step, got: broadcast.step });
+        }
+        self.check_len("e_r", &broadcast.e_r)?;
+        self.check_len("e_r_dot", &broadcast.e_r_dot)?;
+        self.check_len("v_r", &broadcast.v_r)?;
+        if neighbors.len() != self.config.neighbors.len() {
+            let index = neighbors.len().min(self.config.neighbors.len());
+            let want = self.config.neighbors.get(index).map_or(0, |n| n.id);
+            let got = neighbors.get(index).map_or(0, |n| n.agent);
+            return Err(ControllerError::WrongNeighbor { agent: id, index, want, got });
+        }
+        for (index, (spec, st)) in self.config.neighbors.iter().zip(neighbors).enumerate() {
+            if st.agent != spec.id {
+                return Err(ControllerError::WrongNeighbor { agent: id, index, want: spec.id, got: st.agent });
+            }
+            if st.step != own.step {
+                return Err(ControllerError::StepMismatch { agent: id, want: own.step, got: st.step });
+            }
+            self.check_len("neighbour position", &st.p)?;
+            self.check_len("neighbour velocity", &st.v)?;
+        }
+        Ok(())
+    }
+
+    /// One control step at t_k: returns u_i (held by the plant over
+    /// `[t_k, t_{k+1})`) and diagnostics, and advances Ŵ_i by eq. (15_27).
+    ///
+    /// `neighbors` must list the states of N_i in the order of
+    /// [`AgentConfig::neighbors`], all for the same step as `own` and `broadcast`.
+    pub fn step(
+        &mut self,
+        own: &AgentState,
+        neighbors: &[&AgentState],
+        broadcast: &LeaderBroadcast,
+    ) -> Result<AgentControl, ControllerError> {
+        self.check_inputs(own, neighbors, broadcast)?;
+        let d = self.config.dim;
+        let g = &self.config.gains;
+        let (p, v) = (&own.p, &own.v);
+
+        // σ_i and its derivative σ̇_i (the bracket of eq. 15-1).
+        self.sigma.iter_mut().for_each(|x| *x = 0.0);
+        self.sigma_dot.iter_mut().for_each(|x| *x = 0.0);
+        for (spec, nb) in self.config.neighbors.iter().zip(neighbors) {
+            match self.config.kind {
+                ControllerKind::Distance => {
+                    let mut norm_sq = 0.0;
+                    let mut pv = 0.0;
+                    for l in 0..d {
+                        let pij = p[l] - nb.p[l];
+                        norm_sq += pij * pij;
+                        pv += pij * (v[l] - nb.v[l]);
+                    }
+                    let norm = norm_sq.sqrt();
+                    if norm == 0.0 {
+                        return Err(ControllerError::Coincident { agent: self.config.id, neighbor: spec.id, step: own.step });
+                    }
+                    let e = norm - spec.distance; // e_ij (Section III)
+                    let e_dot = pv / norm; // eq. (4)
+                    let norm_cubed = norm_sq * norm;
+                    for l in 0..d {
+                        let pij = p[l] - nb.p[l];
+                        let vij = v[l] - nb.v[l];
+                        self.sigma[l] += pij / norm * e;
+                        self.sigma_dot[l] += ((vij * e + e_dot * pij) * norm_sq - pv * pij * e) / norm_cubed;
+                    }
+                }
+                ControllerKind::Displacement => {
+                    for l in 0..d {
+                        self.sigma[l] += (p[l] - nb.p[l]) - spec.offset[l];
+                        self.sigma_dot[l] += v[l] - nb.v[l];
+                    }
+                }
+            }
+        }
+
+        // s_i = v_i + k_v σ_i − (v_r + k_r e_r)  (eq. 10)
+        let mut s = vec![0.0; d];
+        let mut s_norm_sq = 0.0;
+        for l in 0..d {
+            s[l] = v[l] + g.k_v * self.sigma[l] - (broadcast.v_r[l] + g.k_r * broadcast.e_r[l]);
+            s_norm_sq += s[l] * s[l];
+        }
+        let s_norm = s_norm_sq.sqrt();
+
+        // Υ_i² now, and its window integral over [t − τ_M, t].
+        let upsilon_sq: f64 = self
+            .config
+            .upsilon_weights
+            .iter()
+            .zip(p)
+            .map(|(w, x)| (w * x) * (w * x))
+            .sum();
+        let window_integral = self.window.push(upsilon_sq);
+
+        // φ_i(z), z = [p_i, v_i, s_i] (READING-NOTES item 5).
+        self.z[..d].copy_from_slice(p);
+        self.z[d..2 * d].copy_from_slice(v);
+        self.z[2 * d..].copy_from_slice(&s);
+        self.basis.eval(&self.z, &mut self.phi);
+        self.weights.output(&self.phi, &mut self.nn_out);
+
+        let mut u = vec![0.0; d];
+        let mut c = 0.0;
+        if s_norm >= g.dead_zone && s_norm > 0.0 {
+            let inv_g = 1.0 / g.g_lower;
+            let delay_term = if g.delay_compensation { window_integral / (2.0 * s_norm_sq) } else { 0.0 };
+            // eq. (C)
+            c = g.gamma * inv_g * (delay_term + 1.0 + g.k_c / (2.0 * g.gamma));
+            let upsilon_gain = if g.delay_compensation { 0.5 * inv_g * upsilon_sq / s_norm_sq } else { 0.0 };
+            for l in 0..d {
+                // γ_i (eq. 15-1), with v̇_r replaced by the robust term −b sgn(s_i).
+                let gamma_i = -g.k_v * self.sigma_dot[l] - g.b * sign(s[l], g.sign_eps) + g.k_r * broadcast.e_r_dot[l];
+                let formation = match g.law {
+                    ControlLaw::Proof => inv_g * (-self.sigma[l] + gamma_i),
+                    ControlLaw::Printed => -inv_g * (-self.sigma[l] + gamma_i),
+                };
+                // eq. (15_26); s⁻¹ = s/‖s‖².
+                u[l] = -c * s[l] - inv_g * self.nn_out[l] + formation - upsilon_gain * s[l];
+            }
+        }
+
+        if self.config.nn.enabled {
+            let nn = &self.config.nn;
+            self.weights.tune(&self.phi, &s, nn.gain, nn.kappa, self.config.control_period);
+        }
+
+        Ok(AgentControl {
+            step: own.step,
+            agent: self.config.id,
+            u,
+            s,
+            c,
+            w_norm: self.weights.frobenius_norm(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn window(tau: f64, dt: f64) -> UpsilonWindow {
+        UpsilonWindow::new(tau, dt)
+    }
+
+    #[test]
+    fn window_integrates_constant_history() {
+        let mut w = window(0.2, 0.001);
+        let got = w.push(3.0);
+        assert!((got - 0.6).abs() < 1e-12, "{got}");
+    }
+
+    #[test]
+    fn window_integrates_a_ramp_exactly() {
+        // Υ² = t on a grid with Δ = 0.01 and τ_M = 0.155 (not a multiple of Δ):
+        // after t ≥ τ_M, ∫_{t−τ}^t z dz = τ t − τ²/2.
+        let (tau, dt) = (0.155, 0.01);
+        let mut w = window(tau, dt);
+        let mut got = 0.0;
+        for k in 0..=100 {
+            got = w.push(k as f64 * dt);
+        }
+        let t = 1.0;
+        let want = tau * t - tau * tau / 2.0;
+        assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+    }
+
+    #[test]
+    fn sign_is_exact_at_eps_zero_and_smooth_otherwise() {
+        assert_eq!(sign(0.3, 0.0), 1.0);
+        assert_eq!(sign(-1e-300, 0.0), -1.0);
+        assert_eq!(sign(0.0, 0.0), 0.0);
+        assert!((sign(0.01, 0.01) - 1f64.tanh()).abs() < 1e-15);
+    }
+}

@@ -1,0 +1,20 @@
+//! Pure math of neuro-adaptive, distance-based formation control of nonlinear
+//! multi-agent systems with state time-delay (Aryankia & Selmic, IEEE L-CSS 2020).
+//!
+//! No I/O, no clock reads, no networking: every function here is a function of
+//! its arguments, so the in-process engine and the distributed runtime give the
+//! same bytes.
+#![warn(missing_docs)]
+
+pub mod messages;
+pub mod rigidity;
+pub mod shapes;
+pub mod dde;
+pub mod dynamics;
+pub mod plant;
+pub mod controller;
+pub mod engine;
+pub mod leader;
+pub mod metrics;
+pub mod rbf;
+pub mod scenario;

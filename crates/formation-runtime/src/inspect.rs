@@ -1,0 +1,138 @@
+//! `formation tap` and `formation topics`: look at a live run from outside,
+//! as `ros2 topic echo` / `ros2 topic list` do.
+
+use crate::codec;
+use crate::keys::{self, Topic};
+use crate::session::ZenohOptions;
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+/// Why inspection failed.
+#[derive(Debug, thiserror::Error)]
+pub enum InspectError {
+    /// Session problems.
+    #[error(transparent)]
+    Session(#[from] crate::session::SessionError),
+    /// A Zenoh call failed.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    /// stdout closed.
+    #[error("writing to stdout: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+fn zerr(e: impl std::fmt::Display) -> InspectError {
+    InspectError::Zenoh(e.to_string())
+}
+
+/// One line of `tap` output for a sample on `key`.
+pub fn tap_line(key: &str, encoding: &str, payload: &[u8]) -> serde_json::Value {
+    match keys::parse(key) {
+        Some((run, topic)) => match codec::decode_to_json(&topic, payload) {
+            Ok(msg) => serde_json::json!({ "key": key, "run": run.as_str(), "encoding": encoding, "message": msg }),
+            Err(e) => serde_json::json!({ "key": key, "encoding": encoding, "error": e.to_string(), "bytes": payload.len() }),
+        },
+        None => serde_json::json!({ "key": key, "encoding": encoding, "error": "not a formation key", "bytes": payload.len() }),
+    }
+}
+
+/// Subscribes to `keyexpr` and prints each message decoded (one JSON object a
+/// line), or with `hz` the per-key rates every second. Stops after `count`
+/// messages or `duration` seconds when those are non-zero.
+pub fn tap(opts: &ZenohOptions, keyexpr: &str, hz: bool, count: u64, duration: f64) -> Result<(), InspectError> {
+    let session = opts.open()?;
+    let (tx, rx) = mpsc::channel();
+    let sub = session
+        .declare_subscriber(keyexpr)
+        .callback(move |s| {
+            let _ = tx.send((s.key_expr().as_str().to_string(), s.encoding().to_string(), s.payload().to_bytes().into_owned()));
+        })
+        .wait()
+        .map_err(zerr)?;
+    tracing::info!(keyexpr, "tap: listening");
+    let start = Instant::now();
+    let end = (duration > 0.0).then(|| start + Duration::from_secs_f64(duration));
+    let mut seen = 0u64;
+    let mut rates: BTreeMap<String, u64> = BTreeMap::new();
+    let mut window = Instant::now();
+    let stdout = std::io::stdout();
+    let result = loop {
+        if end.is_some_and(|e| Instant::now() >= e) || (count > 0 && seen >= count) {
+            break Ok(());
+        }
+        let wait = Duration::from_millis(100);
+        match rx.recv_timeout(wait) {
+            Ok((key, encoding, payload)) => {
+                seen += 1;
+                if hz {
+                    *rates.entry(key).or_default() += 1;
+                } else {
+                    let line = tap_line(&key, &encoding, &payload);
+                    let mut out = stdout.lock();
+                    if let Err(e) = writeln!(out, "{line}").and_then(|()| out.flush()) {
+                        break Err(e.into());
+                    }
+                }
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => break Ok(()),
+        }
+        if hz && window.elapsed() >= Duration::from_secs(1) {
+            let secs = window.elapsed().as_secs_f64();
+            let obj: serde_json::Map<String, serde_json::Value> =
+                rates.iter().map(|(k, n)| (k.clone(), serde_json::json!((*n as f64 / secs * 10.0).round() / 10.0))).collect();
+            println!("{}", serde_json::json!({ "hz": obj }));
+            rates.clear();
+            window = Instant::now();
+        }
+    };
+    drop(sub);
+    let _ = session.close().wait();
+    result
+}
+
+/// Lists live processes (liveliness tokens under `formation/**`) and the keys
+/// that carried data during `listen` seconds, with message counts.
+pub fn topics(opts: &ZenohOptions, listen: f64) -> Result<(), InspectError> {
+    let session = opts.open()?;
+    let (tx, rx) = mpsc::channel();
+    let sub = session
+        .declare_subscriber(keys::everything())
+        .callback(move |s| {
+            let _ = tx.send(s.key_expr().as_str().to_string());
+        })
+        .wait()
+        .map_err(zerr)?;
+    let deadline = Instant::now() + Duration::from_secs_f64(listen.max(0.0));
+    let mut counts: BTreeMap<String, u64> = BTreeMap::new();
+    while let Ok(key) = rx.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
+        *counts.entry(key).or_default() += 1;
+    }
+    let replies = session.liveliness().get(keys::everything()).timeout(Duration::from_secs(2)).wait().map_err(zerr)?;
+    let mut alive = Vec::new();
+    while let Ok(reply) = replies.recv() {
+        if let Ok(sample) = reply.result() {
+            let key = sample.key_expr().as_str().to_string();
+            let who = match keys::parse(&key) {
+                Some((run, Topic::Alive(p))) => format!("{run}: {p}"),
+                _ => key.clone(),
+            };
+            alive.push(who);
+        }
+    }
+    alive.sort();
+    println!("live processes ({}):", alive.len());
+    for a in &alive {
+        println!("  {a}");
+    }
+    println!("keys seen in {listen} s ({}):", counts.len());
+    for (k, n) in &counts {
+        println!("  {k}  ({n} messages)");
+    }
+    drop(sub);
+    let _ = session.close().wait();
+    Ok(())
+}

@@ -1,0 +1,481 @@
+//! The one place that builds and parses Zenoh key expressions.
+//!
+//! Every process names its publishers, subscribers and liveliness tokens through
+//! this module, so the key space below is the whole contract (see `docs/wire.md`):
+//!
+//! | key                                   | topic                          |
+//! |---------------------------------------|--------------------------------|
+//! | `formation/<run>/agent/<i>/state`     | [`Topic::State`]`(i)`          |
+//! | `formation/<run>/agent/<i>/control`   | [`Topic::Control`]`(i)`        |
+//! | `formation/<run>/leader/broadcast`    | [`Topic::Broadcast`]           |
+//! | `formation/<run>/plant/status`        | [`Topic::Status`]              |
+//! | `formation/<run>/alive/plant`         | [`Topic::Alive`]`(Plant)`      |
+//! | `formation/<run>/alive/leader`        | [`Topic::Alive`]`(Leader)`     |
+//! | `formation/<run>/alive/agent/<i>`     | [`Topic::Alive`]`(Agent(i))`   |
+//!
+//! Agent ids `i` are 1-based and written in canonical decimal (no sign, no
+//! leading zeros). Liveliness tokens live in their own `alive/` subtree, apart
+//! from data keys, so a data wildcard such as [`all_states`] never matches them.
+//!
+//! Run ids are validated once, by [`RunId::new`]; every builder takes a
+//! [`RunId`], so no unvalidated string can reach a key expression.
+
+use std::fmt;
+use std::str::FromStr;
+
+/// First chunk of every key of the project.
+pub const ROOT: &str = "formation";
+
+/// A validated run id: the second chunk of every key.
+///
+/// Non-empty, only ASCII letters, digits, `_`, `.` and `-`, and not `.` or
+/// `..` (run ids also name result directories). In particular it cannot start
+/// with `@` (Zenoh's reserved chunks, which `**` does not cross) and cannot
+/// contain `/`, `*`, `$`, `?` or `#`, so it is always exactly one literal chunk.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct RunId(String);
+
+/// Why a string is not a valid [`RunId`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum KeyError {
+    /// The run id is the empty string.
+    #[error("invalid run id \"\": a run id must not be empty")]
+    EmptyRunId,
+    /// The run id starts with `@`, which Zenoh reserves.
+    #[error("invalid run id {run:?}: it must not start with '@' (Zenoh reserves '@' chunks)")]
+    ReservedRunId {
+        /// The rejected run id.
+        run: String,
+    },
+    /// The run id contains a character outside `[A-Za-z0-9_.-]`.
+    #[error(
+        "invalid run id {run:?}: character {ch:?} is not allowed (use only A-Z a-z 0-9 _ . -)"
+    )]
+    InvalidRunIdChar {
+        /// The rejected run id.
+        run: String,
+        /// The first offending character.
+        ch: char,
+    },
+    /// The run id is `.` or `..`.
+    #[error("invalid run id {run:?}: '.' and '..' are not run ids")]
+    DotRunId {
+        /// The rejected run id.
+        run: String,
+    },
+}
+
+impl RunId {
+    /// Validates `run` as a run id.
+    pub fn new(run: impl Into<String>) -> Result<Self, KeyError> {
+        let run = run.into();
+        validate_run_id(&run)?;
+        Ok(Self(run))
+    }
+
+    /// The run id as a string slice.
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+fn validate_run_id(run: &str) -> Result<(), KeyError> {
+    if run.is_empty() {
+        return Err(KeyError::EmptyRunId);
+    }
+    if run.starts_with('@') {
+        return Err(KeyError::ReservedRunId { run: run.into() });
+    }
+    if let Some(ch) = run
+        .chars()
+        .find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '_' | '.' | '-')))
+    {
+        return Err(KeyError::InvalidRunIdChar {
+            run: run.into(),
+            ch,
+        });
+    }
+    if run == "." || run == ".." {
+        return Err(KeyError::DotRunId { run: run.into() });
+    }
+    Ok(())
+}
+
+impl fmt::Display for RunId {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl FromStr for RunId {
+    type Err = KeyError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::new(s)
+    }
+}
+
+impl AsRef<str> for RunId {
+    fn as_ref(&self) -> &str {
+        &self.0
+    }
+}
+
+impl TryFrom<String> for RunId {
+    type Error = KeyError;
+
+    fn try_from(s: String) -> Result<Self, Self::Error> {
+        Self::new(s)
+    }
+}
+
+impl TryFrom<&str> for RunId {
+    type Error = KeyError;
+
+    fn try_from(s: &str) -> Result<Self, Self::Error> {
+        Self::new(s)
+    }
+}
+
+/// A process of a run, as named by its liveliness token.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Process {
+    /// The plant (simulated dynamics, startup barrier, results).
+    Plant,
+    /// The leader (target generator).
+    Leader,
+    /// Agent `i` (1-based).
+    Agent(u32),
+}
+
+impl fmt::Display for Process {
+    /// `plant`, `leader`, `agent 3`.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Process::Plant => f.write_str("plant"),
+            Process::Leader => f.write_str("leader"),
+            Process::Agent(i) => write!(f, "agent {i}"),
+        }
+    }
+}
+
+/// What a key of a run carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Topic {
+    /// `agent/<i>/state`: plant → agent i, its neighbours and the leader ([`formation_core::messages::AgentState`]).
+    State(u32),
+    /// `agent/<i>/control`: agent i → plant ([`formation_core::messages::AgentControl`]).
+    Control(u32),
+    /// `leader/broadcast`: leader → agents ([`formation_core::messages::LeaderBroadcast`]).
+    Broadcast,
+    /// `plant/status`: plant → watchers ([`formation_core::messages::PlantStatus`]).
+    Status,
+    /// `alive/...`: liveliness token of a process (no payload).
+    Alive(Process),
+}
+
+impl Topic {
+    /// The full key expression of this topic in `run`.
+    ///
+    /// Agent ids are 1-based; `0` is a caller bug (debug builds panic) and
+    /// gives a key that [`parse`] rejects.
+    pub fn key(&self, run: &RunId) -> String {
+        match *self {
+            Topic::State(i) => {
+                debug_assert!(i >= 1, "agent ids are 1-based");
+                format!("{ROOT}/{run}/agent/{i}/state")
+            }
+            Topic::Control(i) => {
+                debug_assert!(i >= 1, "agent ids are 1-based");
+                format!("{ROOT}/{run}/agent/{i}/control")
+            }
+            Topic::Broadcast => format!("{ROOT}/{run}/leader/broadcast"),
+            Topic::Status => format!("{ROOT}/{run}/plant/status"),
+            Topic::Alive(Process::Plant) => format!("{ROOT}/{run}/alive/plant"),
+            Topic::Alive(Process::Leader) => format!("{ROOT}/{run}/alive/leader"),
+            Topic::Alive(Process::Agent(i)) => {
+                debug_assert!(i >= 1, "agent ids are 1-based");
+                format!("{ROOT}/{run}/alive/agent/{i}")
+            }
+        }
+    }
+
+    /// The agent this topic belongs to, if any.
+    pub fn agent(&self) -> Option<u32> {
+        match *self {
+            Topic::State(i) | Topic::Control(i) | Topic::Alive(Process::Agent(i)) => Some(i),
+            _ => None,
+        }
+    }
+}
+
+/// `formation/<run>/agent/<i>/state`.
+pub fn agent_state(run: &RunId, agent: u32) -> String {
+    Topic::State(agent).key(run)
+}
+
+/// `formation/<run>/agent/<i>/control`.
+pub fn agent_control(run: &RunId, agent: u32) -> String {
+    Topic::Control(agent).key(run)
+}
+
+/// `formation/<run>/leader/broadcast`.
+pub fn leader_broadcast(run: &RunId) -> String {
+    Topic::Broadcast.key(run)
+}
+
+/// `formation/<run>/plant/status`.
+pub fn plant_status(run: &RunId) -> String {
+    Topic::Status.key(run)
+}
+
+/// The liveliness token key of `process`: `formation/<run>/alive/{plant,leader,agent/<i>}`.
+pub fn alive(run: &RunId, process: Process) -> String {
+    Topic::Alive(process).key(run)
+}
+
+/// `formation/<run>/**`: every key of a run, data and liveliness.
+pub fn run_all(run: &RunId) -> String {
+    format!("{ROOT}/{run}/**")
+}
+
+/// `formation/<run>/agent/*/state`: the states of all agents.
+pub fn all_states(run: &RunId) -> String {
+    format!("{ROOT}/{run}/agent/*/state")
+}
+
+/// `formation/<run>/agent/*/control`: the controls of all agents.
+pub fn all_controls(run: &RunId) -> String {
+    format!("{ROOT}/{run}/agent/*/control")
+}
+
+/// `formation/<run>/alive/**`: every liveliness token of a run.
+pub fn alive_all(run: &RunId) -> String {
+    format!("{ROOT}/{run}/alive/**")
+}
+
+/// `formation/**`: every key of every run.
+pub fn everything() -> String {
+    format!("{ROOT}/**")
+}
+
+/// Parses a concrete key (no wildcards) into its run and topic.
+///
+/// Returns `None` for any key this module would not build: foreign roots,
+/// invalid run ids, unknown paths, wildcards, agent ids that are zero, signed,
+/// zero-padded or out of `u32` range.
+pub fn parse(key: &str) -> Option<(RunId, Topic)> {
+    let mut chunks = key.split('/');
+    if chunks.next()? != ROOT {
+        return None;
+    }
+    let run = RunId::new(chunks.next()?).ok()?;
+    let rest: Vec<&str> = chunks.collect();
+    let topic = match rest.as_slice() {
+        ["agent", i, "state"] => Topic::State(parse_agent(i)?),
+        ["agent", i, "control"] => Topic::Control(parse_agent(i)?),
+        ["leader", "broadcast"] => Topic::Broadcast,
+        ["plant", "status"] => Topic::Status,
+        ["alive", "plant"] => Topic::Alive(Process::Plant),
+        ["alive", "leader"] => Topic::Alive(Process::Leader),
+        ["alive", "agent", i] => Topic::Alive(Process::Agent(parse_agent(i)?)),
+        _ => return None,
+    };
+    Some((run, topic))
+}
+
+/// Canonical 1-based decimal: digits only, no leading zero, fits u32, not 0.
+fn parse_agent(s: &str) -> Option<u32> {
+    if s.is_empty() || s.starts_with('0') || !s.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    s.parse().ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run() -> RunId {
+        RunId::new("run-1_a.b").unwrap()
+    }
+
+    fn all_topics() -> Vec<Topic> {
+        let mut v = vec![
+            Topic::Broadcast,
+            Topic::Status,
+            Topic::Alive(Process::Plant),
+            Topic::Alive(Process::Leader),
+        ];
+        for i in [1, 2, 9, 10, 123, u32::MAX] {
+            v.push(Topic::State(i));
+            v.push(Topic::Control(i));
+            v.push(Topic::Alive(Process::Agent(i)));
+        }
+        v
+    }
+
+    #[test]
+    fn exact_keys() {
+        let r = RunId::new("r7").unwrap();
+        assert_eq!(agent_state(&r, 3), "formation/r7/agent/3/state");
+        assert_eq!(agent_control(&r, 3), "formation/r7/agent/3/control");
+        assert_eq!(leader_broadcast(&r), "formation/r7/leader/broadcast");
+        assert_eq!(plant_status(&r), "formation/r7/plant/status");
+        assert_eq!(alive(&r, Process::Plant), "formation/r7/alive/plant");
+        assert_eq!(alive(&r, Process::Leader), "formation/r7/alive/leader");
+        assert_eq!(alive(&r, Process::Agent(12)), "formation/r7/alive/agent/12");
+        assert_eq!(run_all(&r), "formation/r7/**");
+        assert_eq!(all_states(&r), "formation/r7/agent/*/state");
+        assert_eq!(all_controls(&r), "formation/r7/agent/*/control");
+        assert_eq!(alive_all(&r), "formation/r7/alive/**");
+        assert_eq!(everything(), "formation/**");
+    }
+
+    #[test]
+    fn round_trip_every_key() {
+        let r = run();
+        for topic in all_topics() {
+            let key = topic.key(&r);
+            assert_eq!(parse(&key), Some((r.clone(), topic)), "{key}");
+        }
+    }
+
+    #[test]
+    fn keys_are_valid_zenoh_key_expressions() {
+        let r = run();
+        let mut keys: Vec<String> = all_topics().iter().map(|t| t.key(&r)).collect();
+        keys.extend([
+            run_all(&r),
+            all_states(&r),
+            all_controls(&r),
+            alive_all(&r),
+            everything(),
+        ]);
+        for key in keys {
+            let ke = zenoh::key_expr::KeyExpr::try_from(key.clone())
+                .unwrap_or_else(|e| panic!("{key}: {e}"));
+            // Already canonical: Zenoh would not rewrite it.
+            assert_eq!(ke.as_str(), key);
+        }
+    }
+
+    #[test]
+    fn wildcards_match_what_they_should() {
+        use zenoh::key_expr::KeyExpr;
+        let r = run();
+        let ke = |s: String| KeyExpr::try_from(s).unwrap();
+        let states = ke(all_states(&r));
+        let controls = ke(all_controls(&r));
+        let alive_ke = ke(alive_all(&r));
+        let all = ke(run_all(&r));
+        let every = ke(everything());
+        for topic in all_topics() {
+            let key = ke(topic.key(&r));
+            assert_eq!(states.intersects(&key), matches!(topic, Topic::State(_)));
+            assert_eq!(controls.intersects(&key), matches!(topic, Topic::Control(_)));
+            assert_eq!(alive_ke.intersects(&key), matches!(topic, Topic::Alive(_)));
+            assert!(all.includes(&key));
+            assert!(every.includes(&key));
+        }
+        let other = RunId::new("other").unwrap();
+        assert!(!all.intersects(&ke(agent_state(&other, 1))));
+    }
+
+    #[test]
+    fn rejects_bad_run_ids() {
+        assert_eq!(RunId::new(""), Err(KeyError::EmptyRunId));
+        assert!(matches!(
+            RunId::new("@admin"),
+            Err(KeyError::ReservedRunId { run }) if run == "@admin"
+        ));
+        for (bad, ch) in [
+            ("a/b", '/'),
+            ("a*", '*'),
+            ("**", '*'),
+            ("a$b", '$'),
+            ("a?", '?'),
+            ("a#b", '#'),
+            ("a b", ' '),
+            ("x@y", '@'),
+            ("é", 'é'),
+            ("tab\t", '\t'),
+        ] {
+            match RunId::new(bad) {
+                Err(KeyError::InvalidRunIdChar { run, ch: got }) => {
+                    assert_eq!(run, bad);
+                    assert_eq!(got, ch);
+                }
+                other => panic!("{bad:?}: {other:?}"),
+            }
+        }
+        assert!(matches!(RunId::new("."), Err(KeyError::DotRunId { .. })));
+        assert!(matches!(RunId::new(".."), Err(KeyError::DotRunId { .. })));
+        for good in ["a", "run-1", "2025.01.02_x", "...", "-", "A_Z-0.9"] {
+            assert_eq!(RunId::new(good).unwrap().as_str(), good);
+        }
+        // The error names the run id.
+        let msg = RunId::new("my run").unwrap_err().to_string();
+        assert!(msg.contains("\"my run\""), "{msg}");
+        let msg = "@x".parse::<RunId>().unwrap_err().to_string();
+        assert!(msg.contains("\"@x\""), "{msg}");
+    }
+
+    #[test]
+    fn parse_foreign_keys_is_none() {
+        for key in [
+            "",
+            "formation",
+            "formation/",
+            "formation/r",
+            "formation/r/",
+            "formation/**",
+            "formation/r/**",
+            "formation/r/agent/*/state",
+            "formation/r/agent/1",
+            "formation/r/agent/0/state",
+            "formation/r/agent/01/state",
+            "formation/r/agent/+1/state",
+            "formation/r/agent/-1/state",
+            "formation/r/agent/4294967296/state",
+            "formation/r/agent/1/state/extra",
+            "formation/r/agent/1/velocity",
+            "formation/r/leader",
+            "formation/r/leader/status",
+            "formation/r/plant/broadcast",
+            "formation/r/alive",
+            "formation/r/alive/agent",
+            "formation/r/alive/agent/0",
+            "formation/r/alive/agent/1/x",
+            "formation/r/alive/router",
+            "formation/@r/plant/status",
+            "formation/a b/plant/status",
+            "formation//plant/status",
+            "Formation/r/plant/status",
+            "other/r/plant/status",
+            "/formation/r/plant/status",
+            "formation/r/plant/status/",
+            "@/session/xyz",
+            "demo/example/zenoh-rs-pub",
+        ] {
+            assert_eq!(parse(key), None, "{key:?}");
+        }
+    }
+
+    #[test]
+    fn process_display() {
+        assert_eq!(Process::Plant.to_string(), "plant");
+        assert_eq!(Process::Leader.to_string(), "leader");
+        assert_eq!(Process::Agent(3).to_string(), "agent 3");
+    }
+
+    #[test]
+    fn topic_agent() {
+        assert_eq!(Topic::State(2).agent(), Some(2));
+        assert_eq!(Topic::Control(5).agent(), Some(5));
+        assert_eq!(Topic::Alive(Process::Agent(7)).agent(), Some(7));
+        assert_eq!(Topic::Alive(Process::Plant).agent(), None);
+        assert_eq!(Topic::Broadcast.agent(), None);
+        assert_eq!(Topic::Status.agent(), None);
+    }
+}

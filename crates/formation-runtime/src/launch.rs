@@ -1,0 +1,204 @@
+//! `formation launch`: spawns the plant, the leader and N agents as child
+//! processes of this binary, forwards their logs with a prefix, and makes sure
+//! none outlives the launch.
+//!
+//! No orphans: on Ctrl-C, SIGTERM or any child's failure every child is killed;
+//! and each child watches its stdin, a pipe from this process, and exits when
+//! it closes, so even a `kill -9` of the launcher ends the run.
+
+use std::io::{BufRead, BufReader, Read};
+use std::path::PathBuf;
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// What to launch.
+#[derive(Debug, Clone)]
+pub struct LaunchPlan {
+    /// This binary.
+    pub exe: PathBuf,
+    /// Arguments common to every child after the subcommand: scenario, run,
+    /// endpoint, timeouts, horizon…
+    pub common_args: Vec<String>,
+    /// Arguments for the plant only (e.g. `--out DIR`).
+    pub plant_args: Vec<String>,
+    /// Number of agents.
+    pub agents: u32,
+    /// How long the others may take to exit after the plant did.
+    pub grace: Duration,
+}
+
+/// Why a launch failed.
+#[derive(Debug, thiserror::Error)]
+pub enum LaunchError {
+    /// A child could not be started.
+    #[error("cannot start {name}: {source}")]
+    Spawn {
+        /// Which child.
+        name: String,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// Some child failed.
+    #[error("{0}")]
+    Failed(String),
+    /// Interrupted by a signal.
+    #[error("interrupted; all children stopped")]
+    Interrupted,
+}
+
+struct Kid {
+    name: String,
+    child: Child,
+    status: Option<ExitStatus>,
+}
+
+fn describe(status: &ExitStatus) -> String {
+    #[cfg(unix)]
+    {
+        use std::os::unix::process::ExitStatusExt;
+        if let Some(sig) = status.signal() {
+            return format!("was killed by signal {sig}");
+        }
+    }
+    match status.code() {
+        Some(c) => format!("exited with status {c}"),
+        None => "exited abnormally".to_string(),
+    }
+}
+
+fn forward(name: String, stream: impl Read + Send + 'static) {
+    std::thread::spawn(move || {
+        for line in BufReader::new(stream).lines() {
+            match line {
+                Ok(l) => eprintln!("[{name}] {l}"),
+                Err(_) => break,
+            }
+        }
+    });
+}
+
+fn spawn(plan: &LaunchPlan, name: &str, sub: &[String], extra: &[String]) -> Result<Kid, LaunchError> {
+    let mut cmd = Command::new(&plan.exe);
+    cmd.args(sub)
+        .args(&plan.common_args)
+        .args(extra)
+        .arg("--exit-with-parent")
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    let mut child = cmd.spawn().map_err(|source| LaunchError::Spawn { name: name.to_string(), source })?;
+    if let Some(out) = child.stdout.take() {
+        forward(name.to_string(), out);
+    }
+    if let Some(err) = child.stderr.take() {
+        forward(name.to_string(), err);
+    }
+    tracing::info!(pid = child.id(), "launch: started {name}");
+    Ok(Kid { name: name.to_string(), child, status: None })
+}
+
+fn kill_all(kids: &mut [Kid]) {
+    for k in kids.iter_mut().filter(|k| k.status.is_none()) {
+        let _ = k.child.kill();
+        k.status = k.child.wait().ok();
+    }
+}
+
+/// Runs the plan to completion. `plant_failure` reads the plant's own account
+/// of a failure (from its summary.json) to name the culprit and the step.
+pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> Result<(), LaunchError> {
+    let interrupted = Arc::new(AtomicBool::new(false));
+    {
+        let flag = interrupted.clone();
+        if let Err(e) = ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)) {
+            tracing::warn!("cannot install the Ctrl-C handler: {e}");
+        }
+    }
+    let mut kids = Vec::new();
+    let start = |kids: &mut Vec<Kid>, name: &str, sub: Vec<String>, extra: &[String]| -> Result<(), LaunchError> {
+        match spawn(plan, name, &sub, extra) {
+            Ok(k) => {
+                kids.push(k);
+                Ok(())
+            }
+            Err(e) => {
+                kill_all(kids);
+                Err(e)
+            }
+        }
+    };
+    start(&mut kids, "plant", vec!["plant".into()], &plan.plant_args)?;
+    start(&mut kids, "leader", vec!["leader".into()], &[])?;
+    for i in 1..=plan.agents {
+        start(&mut kids, &format!("agent {i}"), vec!["agent".into()], &["--id".into(), i.to_string()])?;
+    }
+
+    let mut first_failure: Option<String> = None;
+    let mut plant_done_at: Option<Instant> = None;
+    let mut failure_seen_at: Option<Instant> = None;
+    loop {
+        if interrupted.load(Ordering::SeqCst) {
+            kill_all(&mut kids);
+            return Err(LaunchError::Interrupted);
+        }
+        for k in kids.iter_mut().filter(|k| k.status.is_none()) {
+            if let Ok(Some(status)) = k.child.try_wait() {
+                k.status = Some(status);
+                if status.success() {
+                    tracing::info!("launch: {} finished", k.name);
+                } else {
+                    let what = format!("{} {}", k.name, describe(&status));
+                    tracing::error!("launch: {what}");
+                    first_failure.get_or_insert(what);
+                    failure_seen_at.get_or_insert_with(Instant::now);
+                }
+                if k.name == "plant" {
+                    plant_done_at = Some(Instant::now());
+                }
+            }
+        }
+        if kids.iter().all(|k| k.status.is_some()) {
+            break;
+        }
+        // Once the plant is gone, or a failure is known, the rest must follow
+        // within the grace period (they watch the plant's liveliness token).
+        let since = [plant_done_at, failure_seen_at].into_iter().flatten().min();
+        if let Some(t0) = since {
+            let grace = if plant_done_at.is_some() { plan.grace } else { plan.grace * 2 };
+            if t0.elapsed() > grace {
+                let stuck: Vec<String> = kids.iter().filter(|k| k.status.is_none()).map(|k| k.name.clone()).collect();
+                tracing::warn!("launch: stopping {} after the grace period", stuck.join(", "));
+                first_failure.get_or_insert_with(|| format!("{} did not exit after the plant", stuck.join(", ")));
+                kill_all(&mut kids);
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    match first_failure {
+        None => Ok(()),
+        Some(what) => {
+            let detail = plant_failure().map(|p| format!("; plant: {p}")).unwrap_or_default();
+            Err(LaunchError::Failed(format!("{what}{detail}")))
+        }
+    }
+}
+
+/// For children of a launch: exit as soon as stdin (a pipe from the launcher) closes.
+pub fn exit_with_parent() {
+    std::thread::spawn(|| {
+        let mut sink = [0u8; 64];
+        let mut stdin = std::io::stdin();
+        loop {
+            match stdin.read(&mut sink) {
+                Ok(0) | Err(_) => {
+                    eprintln!("launcher went away; exiting");
+                    std::process::exit(70);
+                }
+                Ok(_) => {}
+            }
+        }
+    });
+}

@@ -1,0 +1,226 @@
+//! Result files of a run: `timeseries.csv` and `summary.json`.
+//!
+//! `formation sim` and the plant process of `formation launch` both record
+//! through [`RunRecorder`], so the two write the same bytes. Floats are
+//! printed with Rust's shortest round-trip formatting, so a row is a pure
+//! function of the step's values.
+
+use formation_core::engine::{Sink, SinkError};
+use formation_core::metrics::{MetricsCalculator, Sample, Summary, SummaryBuilder};
+use formation_core::scenario::Scenario;
+use serde::Serialize;
+use std::fmt::Write as _;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+/// File name of the per-step table.
+pub const TIMESERIES_FILE: &str = "timeseries.csv";
+/// File name of the summary.
+pub const SUMMARY_FILE: &str = "summary.json";
+
+const AXES: [&str; 3] = ["x", "y", "z"];
+
+/// Errors writing results.
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    /// Could not create or write a file.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Cause.
+        source: std::io::Error,
+    },
+}
+
+/// The CSV header for a scenario: `step,t`, every `p<i>_<axis>`, `v<i>_<axis>`,
+/// `u<i>_<axis>`, one `e_<i>_<j>` per edge, `e_r_<axis>`, `e_r_dot_<axis>`,
+/// `ade`, `sigma_min`, then `c<i>` and `w<i>` (‖Ŵ_i‖_F) per agent. Ids are 1-based.
+pub fn csv_header(scenario: &Scenario) -> String {
+    let n = scenario.agent_count();
+    let axes = &AXES[..scenario.dim()];
+    let mut h = String::from("step,t");
+    for prefix in ["p", "v", "u"] {
+        for i in 1..=n {
+            for a in axes {
+                let _ = write!(h, ",{prefix}{i}_{a}");
+            }
+        }
+    }
+    for &(i, j) in scenario.graph.edges() {
+        let _ = write!(h, ",e_{}_{}", i + 1, j + 1);
+    }
+    for prefix in ["e_r", "e_r_dot"] {
+        for a in axes {
+            let _ = write!(h, ",{prefix}_{a}");
+        }
+    }
+    h.push_str(",ade,sigma_min");
+    for i in 1..=n {
+        let _ = write!(h, ",c{i}");
+    }
+    for i in 1..=n {
+        let _ = write!(h, ",w{i}");
+    }
+    h.push('\n');
+    h
+}
+
+/// Records every step: metrics and summary always, a CSV row every
+/// `record_every` steps and at the last step.
+#[derive(Debug)]
+pub struct RunRecorder {
+    calc: MetricsCalculator,
+    summary: SummaryBuilder,
+    out: BufWriter<File>,
+    path: PathBuf,
+    record_every: u64,
+    last_step: u64,
+    line: String,
+    rows: u64,
+}
+
+impl RunRecorder {
+    /// Creates `dir` (if needed) and `dir/timeseries.csv` with its header.
+    pub fn create(scenario: &Scenario, dir: &Path) -> Result<Self, OutputError> {
+        std::fs::create_dir_all(dir).map_err(|source| OutputError::Io { path: dir.to_path_buf(), source })?;
+        let path = dir.join(TIMESERIES_FILE);
+        let file = File::create(&path).map_err(|source| OutputError::Io { path: path.clone(), source })?;
+        let mut out = BufWriter::with_capacity(1 << 16, file);
+        out.write_all(csv_header(scenario).as_bytes())
+            .map_err(|source| OutputError::Io { path: path.clone(), source })?;
+        let o = &scenario.raw.output;
+        Ok(Self {
+            calc: MetricsCalculator::new(scenario.graph.clone(), scenario.distances.clone(), scenario.dim(), o.sigma_min),
+            summary: SummaryBuilder::new(scenario.control_period(), o.transient, scenario.sigma_star),
+            out,
+            path,
+            record_every: o.record_every,
+            last_step: scenario.steps,
+            line: String::with_capacity(4096),
+            rows: 0,
+        })
+    }
+
+    /// CSV rows written so far.
+    pub fn rows(&self) -> u64 {
+        self.rows
+    }
+
+    /// Flushes the CSV (every complete row reaches the file) and returns the summary.
+    pub fn finish(mut self) -> Result<Summary, OutputError> {
+        self.out.flush().map_err(|source| OutputError::Io { path: self.path.clone(), source })?;
+        Ok(self.summary.finish())
+    }
+}
+
+impl Sink for RunRecorder {
+    fn record(&mut self, sample: &Sample<'_>) -> Result<(), SinkError> {
+        let m = self.calc.eval(sample);
+        self.summary.add(sample, &m);
+        if sample.step % self.record_every != 0 && sample.step != self.last_step {
+            return Ok(());
+        }
+        let l = &mut self.line;
+        l.clear();
+        let _ = write!(l, "{},{}", sample.step, sample.t);
+        for st in sample.states {
+            for x in &st.p {
+                let _ = write!(l, ",{x}");
+            }
+        }
+        for st in sample.states {
+            for x in &st.v {
+                let _ = write!(l, ",{x}");
+            }
+        }
+        for c in sample.controls {
+            for x in &c.u {
+                let _ = write!(l, ",{x}");
+            }
+        }
+        for e in &m.edge_errors {
+            let _ = write!(l, ",{e}");
+        }
+        for x in sample.broadcast.e_r.iter().chain(&sample.broadcast.e_r_dot) {
+            let _ = write!(l, ",{x}");
+        }
+        let _ = write!(l, ",{},{}", m.ade, m.sigma_min);
+        for c in sample.controls {
+            let _ = write!(l, ",{}", c.c);
+        }
+        for c in sample.controls {
+            let _ = write!(l, ",{}", c.w_norm);
+        }
+        l.push('\n');
+        self.out
+            .write_all(l.as_bytes())
+            .map_err(|e| SinkError(format!("{}: {e}", self.path.display())))?;
+        self.rows += 1;
+        Ok(())
+    }
+}
+
+/// Wall-clock figures of a run; not part of the deterministic results.
+#[derive(Debug, Clone, Serialize)]
+pub struct Performance {
+    /// Wall time of the stepping loop, seconds.
+    pub wall_seconds: f64,
+    /// Control steps per wall second.
+    pub steps_per_second: f64,
+    /// How the run was executed: "sim" (in-process) or "launch" (processes over Zenoh).
+    pub engine: String,
+}
+
+/// Counts of dropped wire messages (the plant reports its own in `summary.json`).
+#[derive(Debug, Clone, Default, Serialize, PartialEq, Eq)]
+pub struct DropCounters {
+    /// Payloads that did not decode, or whose encoding or dimension was wrong.
+    pub malformed: u64,
+    /// Messages for a step other than the one being assembled.
+    pub wrong_step: u64,
+    /// A second message for the same step and sender.
+    pub duplicate: u64,
+    /// Messages whose id field disagrees with their key.
+    pub mismatched_id: u64,
+}
+
+impl DropCounters {
+    /// Total dropped.
+    pub fn total(&self) -> u64 {
+        self.malformed + self.wrong_step + self.duplicate + self.mismatched_id
+    }
+}
+
+/// `summary.json`: the run's scenario, metrics and performance.
+#[derive(Debug, Clone, Serialize)]
+pub struct SummaryFile<'a> {
+    /// Scenario name.
+    pub scenario: &'a str,
+    /// Run id.
+    pub run: &'a str,
+    /// Agents.
+    pub agents: usize,
+    /// Edges.
+    pub edges: usize,
+    /// Control period, s.
+    pub control_period: f64,
+    /// Metrics.
+    pub metrics: &'a Summary,
+    /// Wall-clock figures.
+    pub performance: Performance,
+    /// Present when the run stopped early: what happened.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub failure: Option<String>,
+    /// Wire messages the plant dropped (distributed runs only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dropped_messages: Option<DropCounters>,
+}
+
+/// Writes `dir/summary.json`.
+pub fn write_summary(dir: &Path, summary: &SummaryFile<'_>) -> Result<(), OutputError> {
+    let path = dir.join(SUMMARY_FILE);
+    let text = serde_json::to_string_pretty(summary).expect("summary is plain data");
+    std::fs::write(&path, text + "\n").map_err(|source| OutputError::Io { path, source })
+}
