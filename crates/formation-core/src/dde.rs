@@ -672,35 +672,65 @@ mod tests {
         }
     }
 
+    /// Error at (the grid time nearest) t = 10 of y' = −y(t − π/2), history
+    /// and exact solution sin t.
+    fn sin_problem_error(h: f64, method: Method) -> f64 {
+        let mut s = DdeSolver::new(1, h, FRAC_PI_2, method, SinHistory).unwrap();
+        let mut rhs = |_t: f64, _x: &[f64], xd: &[f64], dx: &mut [f64]| dx[0] = -xd[0];
+        integrate_to(&mut s, 10.0, &mut rhs);
+        assert!((s.time() - 10.0).abs() <= h / 2.0);
+        (s.state()[0] - s.time().sin()).abs()
+    }
+
+    /// RK4 + cubic Hermite history is 4th order. Steps h = τ/79, τ/158,
+    /// τ/316 (≈ 0.02, 0.01, 0.005) put `t − τ` on the grid at stages 1 and 4
+    /// and at mid-interval at stages 2, 3, so the interpolation error constant
+    /// is the same for every h and the error ratios are the clean 2⁴.
     #[test]
     fn dde_rk4_is_fourth_order_with_interpolated_delay() {
-        let errs: Vec<f64> = [0.02, 0.01, 0.005]
+        let errs: Vec<f64> = [79.0, 158.0, 316.0]
             .iter()
-            .map(|&h| {
-                let mut s = DdeSolver::new(1, h, FRAC_PI_2, Method::Rk4, SinHistory).unwrap();
-                assert!(s.delay_steps().fract() != 0.0, "delay must be off-grid");
-                let mut rhs = |_t: f64, _x: &[f64], xd: &[f64], dx: &mut [f64]| dx[0] = -xd[0];
-                integrate_to(&mut s, 10.0, &mut rhs);
-                (s.state()[0] - 10f64.sin()).abs()
-            })
+            .map(|&m| sin_problem_error(FRAC_PI_2 / m, Method::Rk4))
             .collect();
         for w in errs.windows(2) {
             let ratio = w[0] / w[1];
             assert!((12.0..=20.0).contains(&ratio), "errors {errs:?}, ratio {ratio}");
         }
-        assert!(errs[2] < 1e-8, "errors {errs:?}");
+        assert!(errs[2] < 1e-11, "errors {errs:?}");
+    }
+
+    /// With h = 0.02, 0.01, 0.005 exactly, `τ/h` = 78.54, 157.08, 314.16 is
+    /// off the grid and the fractional position θ of `t − τ` in its interval
+    /// changes with h. The cubic Hermite error ∝ θ²(1 − θ)² h⁴ then dominates
+    /// RK4's own truncation error for this problem (about 10× at h = 0.02) and
+    /// its constant changes with θ, so successive ratios are not 16 (measured
+    /// ≈ 6.1 and 16.9); the error is still O(h⁴): bounded by C h⁴ with one C,
+    /// and the least-squares slope of log error vs log h over h = 0.04 ..
+    /// 0.0025 is 4.
+    #[test]
+    fn dde_rk4_off_grid_delay_error_is_o_h4() {
+        let hs = [0.04, 0.02, 0.01, 0.005, 0.0025];
+        let errs: Vec<f64> = hs.iter().map(|&h| sin_problem_error(h, Method::Rk4)).collect();
+        let scaled: Vec<f64> = errs.iter().zip(&hs).map(|(e, h)| e / h.powi(4)).collect();
+        let (lo, hi) = scaled
+            .iter()
+            .fold((f64::INFINITY, 0.0_f64), |(lo, hi), &c| (lo.min(c), hi.max(c)));
+        assert!(hi < 0.02 && hi / lo < 5.0, "errors {errs:?}, e/h^4 {scaled:?}");
+        let (lx, ly): (Vec<f64>, Vec<f64>) =
+            hs.iter().zip(&errs).map(|(h, e)| (h.ln(), e.ln())).unzip();
+        let n = lx.len() as f64;
+        let (mx, my) = (lx.iter().sum::<f64>() / n, ly.iter().sum::<f64>() / n);
+        let sxy: f64 = lx.iter().zip(&ly).map(|(x, y)| (x - mx) * (y - my)).sum();
+        let sxx: f64 = lx.iter().map(|x| (x - mx) * (x - mx)).sum();
+        let slope = sxy / sxx;
+        assert!((3.7..=4.4).contains(&slope), "slope {slope}, errors {errs:?}");
     }
 
     #[test]
     fn dde_euler_is_first_order() {
         let errs: Vec<f64> = [0.02, 0.01, 0.005]
             .iter()
-            .map(|&h| {
-                let mut s = DdeSolver::new(1, h, FRAC_PI_2, Method::Euler, SinHistory).unwrap();
-                let mut rhs = |_t: f64, _x: &[f64], xd: &[f64], dx: &mut [f64]| dx[0] = -xd[0];
-                integrate_to(&mut s, 10.0, &mut rhs);
-                (s.state()[0] - 10f64.sin()).abs()
-            })
+            .map(|&h| sin_problem_error(h, Method::Euler))
             .collect();
         for w in errs.windows(2) {
             let ratio = w[0] / w[1];
@@ -885,42 +915,5 @@ mod tests {
         assert!(toml::from_str::<W>("m = \"RK4\"").is_err());
         assert_eq!(toml::to_string(&W { m: Method::Rk4 }).unwrap().trim(), "m = \"rk4\"");
         assert_eq!(Method::default(), Method::Rk4);
-    }
-}
-#[cfg(test)]
-mod explore {
-    use super::*;
-    #[derive(Debug)]
-    struct SinHistory;
-    impl InitialHistory for SinHistory {
-        fn eval(&self, t: f64, x: &mut [f64], dx: &mut [f64]) {
-            x[0] = t.sin();
-            dx[0] = t.cos();
-        }
-    }
-    #[test]
-    fn explore_orders() {
-        let tau = std::f64::consts::FRAC_PI_2;
-        for m in [Method::Rk4, Method::Euler] {
-            for hs in [vec![0.02, 0.01, 0.005], vec![tau / 79.0, tau / 158.0, tau / 316.0], vec![tau/78.5, tau/157.0, tau/314.0]] {
-                let mut v = vec![];
-                let mut vmax = vec![];
-                for &h in &hs {
-                    let mut s = DdeSolver::new(1, h, tau, m, SinHistory).unwrap();
-                    let mut rhs = |_t: f64, _x: &[f64], xd: &[f64], dx: &mut [f64]| dx[0] = -xd[0];
-                    let steps = (10.0 / h).round() as u64;
-                    let mut emax: f64 = 0.0;
-                    while s.step_index() < steps {
-                        s.step(&mut rhs);
-                        emax = emax.max((s.state()[0] - s.time().sin()).abs());
-                    }
-                    v.push((s.state()[0] - s.time().sin()).abs());
-                    vmax.push(emax);
-                }
-                let ratios: Vec<f64> = v.windows(2).map(|w| w[0] / w[1]).collect();
-                let rmax: Vec<f64> = vmax.windows(2).map(|w| w[0] / w[1]).collect();
-                println!("{m:?} {hs:?}: {v:?}\n ratios {ratios:?} max-ratios {rmax:?}");
-            }
-        }
     }
 }

@@ -136,3 +136,93 @@ impl Engine {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::metrics::{MetricsCalculator, StepMetrics};
+
+    const PAPER: &str = include_str!("../../../scenarios/paper-example2.toml");
+    const HEXAGON: &str = include_str!("../../../scenarios/hexagon-double-integrator.toml");
+
+    /// Keeps (t, metrics, every state finite) of each step.
+    struct Collect {
+        calc: MetricsCalculator,
+        rows: Vec<(f64, StepMetrics, bool)>,
+    }
+
+    impl Sink for Collect {
+        fn record(&mut self, s: &Sample<'_>) -> Result<(), SinkError> {
+            let m = self.calc.eval(s);
+            let finite = s.states.iter().all(|x| x.p.iter().chain(&x.v).all(|v| v.is_finite()))
+                && s.controls.iter().all(|c| c.u.iter().all(|v| v.is_finite()) && c.c.is_finite());
+            self.rows.push((s.t, m, finite));
+            Ok(())
+        }
+    }
+
+    fn run(scenario: &Scenario) -> Vec<(f64, StepMetrics, bool)> {
+        let mut sink = Collect {
+            calc: MetricsCalculator::new(scenario.graph.clone(), scenario.distances.clone(), scenario.dim(), true),
+            rows: Vec::new(),
+        };
+        Engine::new(scenario).unwrap().run(&mut sink, &mut |_, _| {}).unwrap();
+        sink.rows
+    }
+
+    fn worst(rows: &[(f64, StepMetrics, bool)], from: f64, to: f64, f: impl Fn(&StepMetrics) -> f64) -> f64 {
+        rows.iter().filter(|r| r.0 >= from && r.0 <= to).map(|r| f(&r.1)).fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn paper_example2_meets_the_acceptance_bounds() {
+        let scenario = Scenario::from_toml(PAPER, "paper-example2.toml").unwrap();
+        let rows = run(&scenario);
+        assert_eq!(rows.len(), 10_001);
+        assert!(rows.iter().all(|r| r.2 && r.1.ade.is_finite() && r.1.sigma_min.is_finite()), "every value finite");
+        let sigma_star = (2.0 - 2f64.sqrt()).sqrt();
+        let ade_2_5 = worst(&rows, 2.0, 5.0, |m| m.ade);
+        let sigma_2_5 = worst(&rows, 2.0, 5.0, |m| (m.sigma_min - sigma_star).abs());
+        let e_r_2_5 = worst(&rows, 2.0, 5.0, |m| m.e_r_norm);
+        let ade_5_10 = worst(&rows, 5.0, 10.0, |m| m.ade);
+        assert!(ade_2_5 <= 5e-3, "ADE on [2,5] s: {ade_2_5}");
+        assert!(sigma_2_5 <= 0.01, "|σ_min − σ*| on [2,5] s: {sigma_2_5}");
+        assert!(e_r_2_5 <= 0.03, "‖e_r‖ on [2,5] s: {e_r_2_5}");
+        assert!(ade_5_10 <= 0.05, "ADE on [5,10] s: {ade_5_10}");
+        // Theorem 1 holds along the whole run, not only at the shape.
+        assert!(rows.iter().all(|r| r.1.sigma_min <= 2f64.sqrt() + 1e-12));
+    }
+
+    #[test]
+    fn hexagon_of_double_integrators_forms() {
+        let scenario = Scenario::from_toml(HEXAGON, "hexagon.toml").unwrap();
+        let rows = run(&scenario);
+        assert!(rows.iter().all(|r| r.2));
+        let ade = worst(&rows, 3.0, 10.0, |m| m.ade);
+        assert!(ade <= 0.01, "hexagon ADE after 3 s: {ade}");
+    }
+
+    #[test]
+    fn runs_are_deterministic_and_variants_differ() {
+        let scenario = Scenario::from_toml(PAPER, "paper.toml").unwrap();
+        let mut raw = scenario.raw.clone();
+        raw.time.horizon = 1.0;
+        let short = Scenario::from_raw(raw.clone(), "paper.toml").unwrap();
+        let a = run(&short);
+        let b = run(&short);
+        assert_eq!(a, b, "same scenario, same numbers");
+        for variant in ["printed", "displacement", "tanh", "no-nn", "no-delay-comp"] {
+            let mut r = raw.clone();
+            match variant {
+                "printed" => r.controller.law = crate::controller::ControlLaw::Printed,
+                "displacement" => r.controller.kind = crate::controller::ControllerKind::Displacement,
+                "tanh" => r.controller.sign_eps = 0.05,
+                "no-nn" => r.nn.enabled = false,
+                _ => r.controller.delay_compensation = false,
+            }
+            let v = run(&Scenario::from_raw(r, "paper.toml").unwrap());
+            assert!(v.iter().all(|x| x.2), "{variant}: finite");
+            assert_ne!(v, a, "{variant} changes the run");
+        }
+    }
+}

@@ -773,30 +773,39 @@ mod tests {
     #[ignore]
     fn plant_timing_paper_model_n1000() {
         let n = 1000;
-        for (method, substeps) in [(Method::Rk4, 1), (Method::Euler, 1), (Method::Rk4, 2)] {
-            let agents: Vec<PlantAgent> = (0..n)
+        let make_agents = || -> Vec<PlantAgent> {
+            (0..n)
                 .map(|i| {
                     let base = paper_agents().swap_remove(i % 4);
                     PlantAgent {
-                        p0: vec![base.p0[0] + 0.01 * i as f64, base.p0[1]],
+                        p0: vec![base.p0[0] + 0.001 * i as f64, base.p0[1]],
                         ..base
                     }
                 })
-                .collect();
-            let mut plant = Plant::new(agents, 0.001, substeps, method).unwrap();
-            let mut controls: Vec<_> = (1..=n as u32).map(|a| control(0, a, vec![0.01, -0.01])).collect();
-            let steps = 2000u64;
-            let start = std::time::Instant::now();
-            for k in 0..steps {
-                for c in &mut controls {
-                    c.step = k;
+                .collect()
+        };
+        for (method, substeps) in [(Method::Rk4, 1), (Method::Euler, 1), (Method::Rk4, 2)] {
+            // Uncontrolled, the model leaves any bounded set within ~1 s:
+            // time several 0.5 s runs from fresh plants.
+            let mut controls: Vec<_> =
+                (1..=n as u32).map(|a| control(0, a, vec![0.01, -0.01])).collect();
+            let (runs, steps) = (4, 500u64);
+            let mut el = std::time::Duration::ZERO;
+            for _ in 0..runs {
+                let mut plant = Plant::new(make_agents(), 0.001, substeps, method).unwrap();
+                let start = std::time::Instant::now();
+                for k in 0..steps {
+                    for c in &mut controls {
+                        c.step = k;
+                    }
+                    plant.advance(&controls).unwrap();
                 }
-                plant.advance(&controls).unwrap();
+                el += start.elapsed();
             }
-            let el = start.elapsed();
             println!(
-                "{method:?} x{substeps}: {:.1} ns per agent-step (N = {n}, {steps} steps)",
-                el.as_secs_f64() * 1e9 / (n as f64 * steps as f64)
+                "{method:?} x{substeps}: {:.1} ns per agent-step (N = {n}, {} steps)",
+                el.as_secs_f64() * 1e9 / (n as f64 * (runs * steps) as f64),
+                runs * steps
             );
         }
     }

@@ -731,3 +731,96 @@ fn build_shape(file: &str, spec: &ShapeSpec, d: usize, n: usize) -> Result<Vec<f
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const PAPER: &str = include_str!("../../../scenarios/paper-example2.toml");
+
+    fn edit(from: &str, to: &str) -> String {
+        assert!(PAPER.contains(from), "fixture text {from:?} not found");
+        PAPER.replacen(from, to, 1)
+    }
+
+    fn error(text: &str) -> ScenarioError {
+        Scenario::from_toml(text, "bad.toml").expect_err("scenario should be rejected")
+    }
+
+    fn assert_names(text: &str, field: &str, words: &str) {
+        let e = error(text);
+        assert_eq!(e.file, "bad.toml");
+        assert_eq!(e.field, field, "{e}");
+        assert!(e.message.contains(words), "message {:?} should say {words:?}", e.message);
+        assert!(e.to_string().starts_with(&format!("bad.toml: {field}: ")));
+    }
+
+    #[test]
+    fn shipped_scenario_is_valid_and_complete() {
+        let s = Scenario::from_toml(PAPER, "paper.toml").unwrap();
+        assert_eq!(s.agent_count(), 4);
+        assert_eq!(s.steps, 10_000);
+        assert_eq!(s.graph.edges(), &[(0, 1), (1, 2), (2, 3), (3, 0), (0, 2)]);
+        assert!((s.sigma_star.unwrap() - (2.0 - 2f64.sqrt()).sqrt()).abs() < 1e-12);
+        let d = &s.distances;
+        assert!((d[0] - 1.0).abs() < 1e-12 && (d[4] - 2f64.sqrt()).abs() < 1e-12);
+        let a3 = s.agent_config(3).unwrap();
+        assert_eq!(a3.neighbors.iter().map(|n| n.id).collect::<Vec<_>>(), vec![2, 4, 1]);
+        assert_eq!(a3.upsilon_weights, vec![-0.4, 1.3]);
+    }
+
+    #[test]
+    fn unknown_keys_are_named() {
+        let e = error(&edit("k_v = 15.0", "k_v = 15.0\nk_vv = 1.0"));
+        assert!(e.field.starts_with("controller"), "{e}");
+        assert!(e.message.contains("k_vv"), "{e}");
+    }
+
+    #[test]
+    fn non_positive_gains_are_named() {
+        assert_names(&edit("k_v = 15.0", "k_v = -1.0"), "controller.k_v", "positive");
+        assert_names(&edit("g_lower = 0.5", "g_lower = 0.0"), "controller.g_lower", "positive");
+        assert_names(&edit("kappa = 2.5", "kappa = 0.0"), "nn.kappa", "positive");
+        assert_names(&edit("control_period = 0.001", "control_period = -0.001"), "time.control_period", "positive");
+    }
+
+    #[test]
+    fn nan_is_named() {
+        assert_names(&edit("k_r = 3.0", "k_r = nan"), "controller.k_r", "finite");
+        assert_names(&edit("p0 = [0.3, 0.5]", "p0 = [0.3, nan]"), "agents[3].p0[1]", "finite");
+    }
+
+    #[test]
+    fn delay_above_tau_max_is_named() {
+        assert_names(&edit("delay = 0.18", "delay = 0.25"), "agents[1].delay", "tau_max");
+    }
+
+    #[test]
+    fn agent_count_mismatch_is_named() {
+        let idx = PAPER.rfind("[[agents]]").unwrap();
+        assert_names(&PAPER[..idx], "formation.shape", "3 agents");
+    }
+
+    #[test]
+    fn non_rigid_graph_is_named() {
+        let text = edit("edges = [[1, 2], [2, 3], [3, 4], [4, 1], [1, 3]]", "edges = [[1, 2], [2, 3], [3, 4], [4, 1]]");
+        assert_names(&text, "formation.edges", "flexible");
+        let text = edit("edges = [[1, 2], [2, 3], [3, 4], [4, 1], [1, 3]]", "edges = [[1, 2], [2, 3], [3, 4], [4, 1], [1, 5]]");
+        assert_names(&text, "formation.edges[4]", "agent 5");
+    }
+
+    #[test]
+    fn coincident_neighbours_are_named() {
+        assert_names(&edit("p0 = [-0.2, 0.0]", "p0 = [0.0, 1.0]"), "agents[1].p0", "same position");
+    }
+
+    #[test]
+    fn horizon_must_be_whole_periods() {
+        assert_names(&edit("horizon = 10.0", "horizon = 10.0005"), "time.horizon", "whole number");
+    }
+
+    #[test]
+    fn wrong_dimension_is_named() {
+        assert_names(&edit("v0 = [1.0, -1.0]", "v0 = [1.0, -1.0, 0.0]"), "agents[2].v0", "3 components");
+    }
+}

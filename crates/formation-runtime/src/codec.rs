@@ -457,7 +457,12 @@ mod tests {
 
     #[test]
     fn truncated_payloads_are_errors() {
-        for golden in [GOLDEN_STATE, GOLDEN_CONTROL, GOLDEN_BROADCAST, GOLDEN_STATUS] {
+        for golden in [
+            GOLDEN_STATE,
+            GOLDEN_CONTROL,
+            GOLDEN_BROADCAST,
+            GOLDEN_STATUS,
+        ] {
             let bytes = unhex(golden);
             for n in 0..bytes.len() {
                 let cut = &bytes[..n];
@@ -510,7 +515,10 @@ mod tests {
             bytes[20..28].copy_from_slice(&len.to_le_bytes());
             let err = decode::<AgentState>(&bytes).unwrap_err();
             assert!(
-                matches!(err, CodecError::Truncated { .. } | CodecError::Malformed { .. }),
+                matches!(
+                    err,
+                    CodecError::Truncated { .. } | CodecError::Malformed { .. }
+                ),
                 "{len}: {err:?}"
             );
         }
@@ -532,7 +540,10 @@ mod tests {
             let mut bytes = unhex(GOLDEN_STATUS);
             bytes[32..36].copy_from_slice(&tag.to_le_bytes());
             let err = decode::<PlantStatus>(&bytes).unwrap_err();
-            assert!(matches!(err, CodecError::Malformed { .. }), "{tag}: {err:?}");
+            assert!(
+                matches!(err, CodecError::Malformed { .. }),
+                "{tag}: {err:?}"
+            );
         }
     }
 
@@ -595,7 +606,9 @@ mod tests {
             match self.next() % 8 {
                 // Any bit pattern: NaNs with payloads, infinities, subnormals.
                 0 => f64::from_bits(self.next()),
-                1 => [0.0, -0.0, f64::MIN_POSITIVE, f64::MAX, f64::EPSILON][self.next() as usize % 5],
+                1 => {
+                    [0.0, -0.0, f64::MIN_POSITIVE, f64::MAX, f64::EPSILON][self.next() as usize % 5]
+                }
                 _ => (self.next() as i64 as f64) / (1u64 << (self.next() % 64)) as f64,
             }
         }
@@ -631,7 +644,10 @@ mod tests {
             let b = round_trip(&s);
             assert!(b.step == s.step && b.agent == s.agent);
             assert!(same_bits(&[b.t], &[s.t]) && same_bits(&b.p, &s.p) && same_bits(&b.v, &s.v));
-            assert_eq!(encode(&s).len(), 8 + 8 + 4 + 8 + 8 * s.p.len() + 8 + 8 * s.v.len());
+            assert_eq!(
+                encode(&s).len(),
+                8 + 8 + 4 + 8 + 8 * s.p.len() + 8 + 8 * s.v.len()
+            );
 
             let c = AgentControl {
                 step: r.next(),
@@ -656,8 +672,8 @@ mod tests {
             assert!(same_bits(&b.e_r, &l.e_r) && same_bits(&b.e_r_dot, &l.e_r_dot));
             assert!(same_bits(&b.v_r, &l.v_r) && b.step == l.step);
 
-            let phase = [Phase::Waiting, Phase::Running, Phase::Done, Phase::Failed]
-                [r.next() as usize % 4];
+            let phase =
+                [Phase::Waiting, Phase::Running, Phase::Done, Phase::Failed][r.next() as usize % 4];
             let p = PlantStatus {
                 step: r.next(),
                 t: r.f64(),

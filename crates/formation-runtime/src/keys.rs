@@ -373,7 +373,10 @@ mod tests {
         for topic in all_topics() {
             let key = ke(topic.key(&r));
             assert_eq!(states.intersects(&key), matches!(topic, Topic::State(_)));
-            assert_eq!(controls.intersects(&key), matches!(topic, Topic::Control(_)));
+            assert_eq!(
+                controls.intersects(&key),
+                matches!(topic, Topic::Control(_))
+            );
             assert_eq!(alive_ke.intersects(&key), matches!(topic, Topic::Alive(_)));
             assert!(all.includes(&key));
             assert!(every.includes(&key));

@@ -347,7 +347,13 @@ mod tests {
                 .to_config()
                 .unwrap_err();
             assert!(
-                matches!(err, SessionError::Config { key: "listen/endpoints", .. }),
+                matches!(
+                    err,
+                    SessionError::Config {
+                        key: "listen/endpoints",
+                        ..
+                    }
+                ),
                 "{bad:?}: {err:?}"
             );
         }

@@ -1,0 +1,123 @@
+//! One-process commands: `sim`, `check`, `rigidity`, and `launch`'s scenario
+//! validation (which must fail before any child process starts).
+
+use crate::args;
+use crate::support::{self, edited_copy, replace_once, run};
+use std::path::Path;
+use std::time::Duration;
+
+const T: Duration = Duration::from_secs(60);
+
+#[test]
+fn sim_writes_full_timeseries_and_summary() {
+    let dir = support::tempdir();
+    let out = dir.path().join("out");
+    let o = run(args!["sim", &support::scenario("paper-example2"), "--out", &out], dir.path(), T);
+    o.assert_success("formation sim");
+
+    let csv = support::read_csv(&out.join("timeseries.csv"));
+    assert!(csv.text.starts_with("step,t,p1_x"), "header: {:?}", csv.header);
+    assert!(csv.text.ends_with('\n'));
+    // Horizon 10 s at 1 ms, steps 0..=10000, record_every = 1.
+    assert_eq!(csv.rows.len(), 10_001, "data rows");
+    for (i, row) in csv.rows.iter().enumerate() {
+        assert_eq!(row.len(), csv.header.len(), "row {i} has {} fields, header {}", row.len(), csv.header.len());
+    }
+    assert_eq!(csv.rows[0][0], "0");
+    assert_eq!(csv.rows[10_000][0], "10000");
+    assert_eq!(csv.rows[10_000][1], "10");
+
+    let summary = support::read_json(&out.join("summary.json"));
+    assert_eq!(summary["metrics"]["all_finite"], serde_json::Value::Bool(true), "{summary:#}");
+    assert_eq!(summary["metrics"]["steps"], 10_001, "{summary:#}");
+    assert_eq!(summary["performance"]["engine"], "sim");
+    assert!(summary.get("failure").is_none(), "{summary:#}");
+}
+
+#[test]
+fn check_accepts_shipped_scenarios() {
+    let dir = support::tempdir();
+    for name in ["paper-example2", "hexagon-double-integrator"] {
+        let path = support::scenario(name);
+        let o = run(args!["check", &path], dir.path(), T);
+        o.assert_success(&format!("formation check {name}"));
+        assert!(o.stdout.contains("ok"), "{name}: {}", o.stdout);
+    }
+}
+
+/// A broken copy of the paper scenario, and what `check` must say about it.
+struct Bad {
+    file: &'static str,
+    edit: fn(&str) -> String,
+    field: &'static str,
+}
+
+const BAD: &[Bad] = &[
+    Bad { file: "neg-kv.toml", edit: |t| replace_once(t, "\nk_v = 15.0", "\nk_v = -1.0"), field: "controller.k_v" },
+    Bad { file: "unknown-key.toml", edit: |t| replace_once(t, "\nk_v = 15.0", "\nk_v = 15.0\nfoo = 1"), field: "controller.foo" },
+    // Agent 2 is agents[1]; tau_max is 0.2.
+    Bad { file: "long-delay.toml", edit: |t| replace_once(t, "\ndelay = 0.18", "\ndelay = 0.5"), field: "agents[1].delay" },
+];
+
+fn assert_names_file_and_field(o: &support::Output, path: &Path, field: &str) {
+    o.assert_failure(&format!("{field} in {}", path.display()));
+    let err = &o.stderr;
+    assert!(err.contains(&path.display().to_string()), "stderr must name the file {}:\n{err}", path.display());
+    assert!(err.contains(field), "stderr must name the field {field}:\n{err}");
+    assert!(!err.contains("panicked"), "a bad scenario must not panic:\n{err}");
+}
+
+#[test]
+fn check_rejects_bad_scenarios_naming_file_and_field() {
+    let dir = support::tempdir();
+    let src = support::scenario("paper-example2");
+    for bad in BAD {
+        let path = edited_copy(&src, dir.path(), bad.file, bad.edit);
+        let o = run(args!["check", &path], dir.path(), T);
+        assert_names_file_and_field(&o, &path, bad.field);
+    }
+}
+
+#[test]
+fn launch_rejects_bad_scenario_before_starting_processes() {
+    let dir = support::tempdir();
+    let src = support::scenario("paper-example2");
+    let bad = &BAD[0];
+    let path = edited_copy(&src, dir.path(), bad.file, bad.edit);
+    let out = dir.path().join("out");
+    let endpoint = support::free_endpoint();
+    let run_id = support::unique_run("badlaunch");
+    let o = run(
+        args!["launch", &path, "--out", &out, "--endpoint", &endpoint, "--run", &run_id],
+        dir.path(),
+        Duration::from_secs(20),
+    );
+    assert_names_file_and_field(&o, &path, bad.field);
+    assert!(o.elapsed < Duration::from_secs(5), "a bad scenario must fail fast, took {:?}", o.elapsed);
+    assert!(!o.stderr.contains("launch: started"), "no child may be started:\n{}", o.stderr);
+    assert!(!o.stdout.contains("launch: run"), "no run may be announced:\n{}", o.stdout);
+    assert!(!out.join("timeseries.csv").exists(), "no results may be written");
+}
+
+#[test]
+fn rigidity_reports_paper_square() {
+    let dir = support::tempdir();
+    let o = run(args!["rigidity", &support::scenario("paper-example2")], dir.path(), T);
+    o.assert_success("formation rigidity");
+    let expected = (2.0 - 2f64.sqrt()).sqrt();
+    assert_eq!(format!("{expected:.6}"), "0.765367");
+    let line = o.stdout.lines().find(|l| l.starts_with("sigma_min")).unwrap_or_else(|| panic!("no sigma_min line:\n{}", o.stdout));
+    assert!(line.contains("0.765367"), "{line}");
+    let rigid = o.stdout.lines().find(|l| l.starts_with("rigid")).unwrap_or_else(|| panic!("no rigid line:\n{}", o.stdout));
+    assert!(rigid.trim_end().ends_with("true"), "{rigid}");
+    let inf = o.stdout.lines().find(|l| l.starts_with("infinitesimally rigid")).unwrap_or_else(|| panic!("no infinitesimal line:\n{}", o.stdout));
+    assert!(inf.contains(": true"), "{inf}");
+
+    // The JSON report carries the same number.
+    let o = run(args!["rigidity", &support::scenario("paper-example2"), "--json"], dir.path(), T);
+    o.assert_success("formation rigidity --json");
+    let v: serde_json::Value = serde_json::from_str(&o.stdout).unwrap_or_else(|e| panic!("{e}: {}", o.stdout));
+    let sigma = v["sigma_min"].as_f64().expect("sigma_min");
+    assert!((sigma - expected).abs() < 1e-9, "sigma_min {sigma} vs {expected}");
+    assert_eq!(v["infinitesimally_rigid"], true);
+}
