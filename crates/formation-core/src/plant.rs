@@ -810,3 +810,56 @@ mod tests {
         }
     }
 }
+#[cfg(test)]
+mod explore_timing {
+    use crate::dde::*;
+    use crate::dynamics::*;
+    use std::hint::black_box;
+    use std::time::Instant;
+    #[test]
+    #[ignore]
+    fn explore_components() {
+        let m = table_i(1).unwrap();
+        let n = 2_000_000;
+        let mut out = [0.0; 2];
+        let mut acc = 0.0;
+        let st = Instant::now();
+        for i in 0..n {
+            let x = i as f64 * 1e-6;
+            m.acceleration(x, &[x, 1.0], &[1.0 + x, 0.5], &[x, 0.9], &[1.0, 0.4 - x], &[0.1, 0.2], &mut out);
+            acc += out[0] + out[1];
+        }
+        black_box(acc);
+        println!("model eval: {:.1} ns", st.elapsed().as_secs_f64() * 1e9 / n as f64);
+        let st = Instant::now();
+        let mut acc = 0.0;
+        for i in 0..n {
+            let x = black_box(i as f64 * 1e-6);
+            acc += x.sin();
+        }
+        black_box(acc);
+        println!("sin: {:.1} ns", st.elapsed().as_secs_f64() * 1e9 / n as f64);
+        // solver with trivial rhs
+        let mut s = DdeSolver::with_constant_history(&[0.0, 1.0, 1.0, 1.5], 0.001, 0.1, Method::Rk4).unwrap();
+        let mut rhs = |_t: f64, x: &[f64], xd: &[f64], dx: &mut [f64]| {
+            dx[0] = x[2];
+            dx[1] = x[3];
+            dx[2] = -xd[0];
+            dx[3] = -xd[1];
+        };
+        let st = Instant::now();
+        for _ in 0..n {
+            s.step(&mut rhs);
+        }
+        println!("solver step trivial rhs (1 agent): {:.1} ns", st.elapsed().as_secs_f64() * 1e9 / n as f64);
+        // many solvers, trivial rhs
+        let mut ss: Vec<_> = (0..1000).map(|_| DdeSolver::with_constant_history(&[0.0, 1.0, 1.0, 1.5], 0.001, 0.1, Method::Rk4).unwrap()).collect();
+        let st = Instant::now();
+        for _ in 0..2000 {
+            for s in &mut ss {
+                s.step(&mut rhs);
+            }
+        }
+        println!("solver step trivial rhs (1000 agents): {:.1} ns", st.elapsed().as_secs_f64() * 1e9 / 2e6);
+    }
+}
