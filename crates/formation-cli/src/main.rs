@@ -117,6 +117,27 @@ enum Command {
         #[command(flatten)]
         net: TapNetArgs,
     },
+    /// Lockstep step time of distributed runs next to a Zenoh ping-pong round trip.
+    Bench {
+        /// Agent counts to measure.
+        #[arg(long, value_delimiter = ',', default_value = "4,16")]
+        agents: Vec<usize>,
+        /// Control steps per lockstep run.
+        #[arg(long, default_value_t = 2000)]
+        steps: u64,
+        /// Ping-pong round trips to time (after 200 warm-up ones).
+        #[arg(long, default_value_t = 2000)]
+        iterations: usize,
+        /// Write the results as JSON here too.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Echo side of the ping-pong benchmark (started by `bench`).
+    #[command(hide = true)]
+    BenchPong {
+        #[command(flatten)]
+        net: NetArgs,
+    },
     /// List live processes (liveliness tokens) and the keys seen for a while.
     Topics {
         /// How long to listen, seconds.
@@ -416,6 +437,65 @@ fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArgs) -> Resul
     Ok(())
 }
 
+fn bench_pong(net: &NetArgs) -> Result<()> {
+    if net.exit_with_parent {
+        formation_runtime::launch::exit_with_parent();
+    }
+    let run = RunId::new(net.run.clone().unwrap_or_else(|| "bench".into())).context("--run")?;
+    formation_runtime::bench::pong(&net.zenoh(Role::Other), &run, Duration::from_secs(5))?;
+    Ok(())
+}
+
+fn bench(agents: &[usize], steps: u64, iterations: usize, json: Option<&Path>) -> Result<()> {
+    use formation_runtime::bench;
+    let exe = std::env::current_exe().context("locating this binary")?;
+    let endpoint = free_loopback_endpoint()?;
+    let run = format!("bench-{}", std::process::id());
+    // Ping-pong between this process (listening) and a child (connecting), same settings as a run.
+    let mut child = std::process::Command::new(&exe)
+        .args(["bench-pong", "--run", &run, "--endpoint", &endpoint, "--exit-with-parent"])
+        .stdin(std::process::Stdio::piped())
+        .spawn()
+        .context("starting the pong process")?;
+    let rtt = bench::ping(&ZenohOptions::peer(vec![endpoint.clone()], Vec::new()), &RunId::new(run.clone())?, 64, 200, iterations);
+    let _ = child.kill();
+    let _ = child.wait();
+    let rtt = rtt?;
+    println!("zenoh ping-pong, 64 B, 2 processes: p50 {:.1} us, p99 {:.1} us, mean {:.1} us ({} samples)", rtt.p50_us, rtt.p99_us, rtt.mean_us, rtt.samples);
+    let dir = std::env::temp_dir().join(format!("formation-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let mut results = Vec::new();
+    for &n in agents {
+        let path = dir.join(format!("polygon-{n}.toml"));
+        std::fs::write(&path, bench::polygon_scenario(n, steps as f64 * 0.001)).with_context(|| format!("{}: cannot write", path.display()))?;
+        let out = dir.join(format!("run-{n}"));
+        let status = std::process::Command::new(&exe)
+            .args(["launch", &path.display().to_string(), "--out", &out.display().to_string(), "--run", &format!("{run}-{n}")])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .status()
+            .context("running launch")?;
+        anyhow::ensure!(status.success(), "bench: launch with {n} agents failed ({status})");
+        let text = std::fs::read_to_string(out.join(output::SUMMARY_FILE))?;
+        let v: serde_json::Value = serde_json::from_str(&text)?;
+        let sps = v["performance"]["steps_per_second"].as_f64().context("summary.json: performance.steps_per_second")?;
+        let step_us = 1e6 / sps;
+        println!(
+            "lockstep N = {n:>3}: {step_us:8.1} us per step = {:.2} round trips ({} steps, {} agents + plant + leader)",
+            step_us / rtt.p50_us,
+            steps + 1,
+            n
+        );
+        results.push(serde_json::json!({ "agents": n, "step_us": step_us, "round_trips": step_us / rtt.p50_us }));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    if let Some(path) = json {
+        let doc = serde_json::json!({ "ping_pong": rtt, "lockstep": results });
+        std::fs::write(path, serde_json::to_string_pretty(&doc)? + "\n").with_context(|| format!("{}: cannot write", path.display()))?;
+    }
+    Ok(())
+}
+
 fn main() -> std::process::ExitCode {
     use std::io::IsTerminal;
     tracing_subscriber::fmt()
@@ -447,6 +527,8 @@ fn main() -> std::process::ExitCode {
             Ok(())
         }),
         Command::Tap { keyexpr, hz, count, duration, net } => formation_runtime::inspect::tap(&net.zenoh(), keyexpr, *hz, *count, *duration).map_err(Into::into),
+        Command::Bench { agents, steps, iterations, json } => bench(agents, *steps, *iterations, json.as_deref()),
+        Command::BenchPong { net } => bench_pong(net),
         Command::Topics { listen, net } => formation_runtime::inspect::topics(&net.zenoh(), *listen).map_err(Into::into),
     };
     match result {

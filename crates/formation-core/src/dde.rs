@@ -152,9 +152,11 @@ impl InitialHistory for ConstantHistory {
 /// `τ >= 0` (`τ = 0` or `τ >= h`), Runge–Kutta 4 or Euler, and a bounded,
 /// Hermite-interpolated history.
 ///
-/// Memory is `(ceil(τ/h) + 2) · 4 · dim` values for the history plus a few
-/// scratch vectors, all allocated in [`DdeSolver::new`]; [`DdeSolver::step`]
-/// does not allocate.
+/// Memory is `(ceil(τ/h) + 2) · 4 · dim` values for the history plus
+/// `10 · dim` of state and scratch, all allocated in [`DdeSolver::new`];
+/// [`DdeSolver::step`] does not allocate. State dimensions 2, 4 and 6 (an
+/// agent `[p; v]` in 1-D, 2-D, 3-D) run a code path specialized at compile
+/// time; other dimensions a generic one.
 #[derive(Debug, Clone)]
 pub struct DdeSolver<H: InitialHistory = ConstantHistory> {
     dim: usize,
@@ -166,23 +168,19 @@ pub struct DdeSolver<H: InitialHistory = ConstantHistory> {
     history: H,
     /// Step index n of the current state (t = n h).
     n: u64,
-    x: Vec<f64>,
+    /// `[x | tmp | k1 | k2 | k3 | k4 | xd0 | xd_mid | xd1 | hist_dx]`, each
+    /// `dim` long: one allocation, so one agent's working set is contiguous.
+    buf: Vec<f64>,
     /// Ring of `cap` intervals, each `[x_start, x_end, d_start, d_end]`.
     ring: Vec<f64>,
     cap: usize,
     /// Slot the current step's interval will be written to (`n mod cap`).
     write_slot: usize,
-    /// Whether `xd1` holds `x(t_n − τ)` computed on the previous step.
-    xd_cached: bool,
-    k1: Vec<f64>,
-    k2: Vec<f64>,
-    k3: Vec<f64>,
-    k4: Vec<f64>,
-    tmp: Vec<f64>,
-    xd0: Vec<f64>,
-    xd_mid: Vec<f64>,
-    xd1: Vec<f64>,
-    hist_dx: Vec<f64>,
+    /// Whether `xd0` already holds `x(t_n − τ)` (from the previous step's
+    /// end value).
+    xd0_ready: bool,
+    /// Whether `xd0, xd_mid, xd1` hold the delayed values of step `n`.
+    prepared: bool,
 }
 
 /// Cubic Hermite basis on `[0, 1]`: weights of `x0, h·d0, x1, h·d1`.
@@ -211,7 +209,7 @@ fn hermite_basis_deriv(theta: f64) -> [f64; 4] {
 }
 
 /// Read-only view of the stored history used to evaluate delayed values
-/// while the solver's scratch vectors are borrowed mutably.
+/// while the solver's scratch is borrowed mutably.
 struct HistoryView<'a, H> {
     dim: usize,
     h: f64,
@@ -225,7 +223,7 @@ struct HistoryView<'a, H> {
 impl<'a, H: InitialHistory> HistoryView<'a, H> {
     /// The interval `j` (`n − cap <= j < n`) as `[x_start, x_end, d_start, d_end]`.
     #[inline]
-    fn interval(&self, j: u64) -> &'a [f64] {
+    fn interval(&self, j: u64, d: usize) -> &'a [f64] {
         // back in 1..=cap, guaranteed by the callers.
         let back = (self.n - j) as usize;
         let slot = if self.write_slot >= back {
@@ -233,19 +231,23 @@ impl<'a, H: InitialHistory> HistoryView<'a, H> {
         } else {
             self.write_slot + self.cap - back
         };
-        &self.ring[slot * 4 * self.dim..(slot + 1) * 4 * self.dim]
+        &self.ring[slot * 4 * d..(slot + 1) * 4 * d]
     }
 
     /// `x` at grid position `s` (time `s · h`), `s <= n`, for the solver's
     /// own delayed reads: history for `s <= 0`, else Hermite interpolation.
     /// `s` never lies before the oldest stored interval (ensured by `cap`).
-    #[inline]
-    fn value_at_grid(&self, s: f64, out: &mut [f64], scratch_dx: &mut [f64]) {
+    /// `D` is the dimension when known at compile time, else 0.
+    #[inline(always)]
+    fn value_at_grid<const D: usize>(&self, s: f64, out: &mut [f64], scratch_dx: &mut [f64]) {
+        let d = if D == 0 { self.dim } else { D };
+        let out = &mut out[..d];
         if s <= 0.0 {
-            self.history.eval(s * self.h, out, scratch_dx);
+            self.history.eval(s * self.h, out, &mut scratch_dx[..d]);
             return;
         }
-        let mut jj = s.floor() as u64;
+        // s > 0: truncation is floor.
+        let mut jj = s as u64;
         if jj >= self.n {
             // s == n exactly (τ == h at the end of a step): end of the last interval.
             jj = self.n - 1;
@@ -257,8 +259,7 @@ impl<'a, H: InitialHistory> HistoryView<'a, H> {
             jj = oldest;
             theta = 0.0;
         }
-        let iv = self.interval(jj);
-        let d = self.dim;
+        let iv = self.interval(jj, d);
         let [b0, b1, b2, b3] = hermite_basis(theta);
         let (b1, b3) = (b1 * self.h, b3 * self.h);
         let (x0, rest) = iv.split_at(d);
@@ -269,6 +270,49 @@ impl<'a, H: InitialHistory> HistoryView<'a, H> {
         }
     }
 }
+
+/// Disjoint views of [`DdeSolver`]'s `buf`.
+struct Work<'a> {
+    x: &'a mut [f64],
+    tmp: &'a mut [f64],
+    k1: &'a mut [f64],
+    k2: &'a mut [f64],
+    k3: &'a mut [f64],
+    k4: &'a mut [f64],
+    xd0: &'a mut [f64],
+    xd_mid: &'a mut [f64],
+    xd1: &'a mut [f64],
+    hist_dx: &'a mut [f64],
+}
+
+#[inline(always)]
+fn split_work(buf: &mut [f64], d: usize) -> Work<'_> {
+    let (x, r) = buf.split_at_mut(d);
+    let (tmp, r) = r.split_at_mut(d);
+    let (k1, r) = r.split_at_mut(d);
+    let (k2, r) = r.split_at_mut(d);
+    let (k3, r) = r.split_at_mut(d);
+    let (k4, r) = r.split_at_mut(d);
+    let (xd0, r) = r.split_at_mut(d);
+    let (xd_mid, r) = r.split_at_mut(d);
+    let (xd1, r) = r.split_at_mut(d);
+    let hist_dx = &mut r[..d];
+    Work {
+        x,
+        tmp,
+        k1,
+        k2,
+        k3,
+        k4,
+        xd0,
+        xd_mid,
+        xd1,
+        hist_dx,
+    }
+}
+
+/// Number of `dim`-long vectors in [`DdeSolver`]'s `buf`.
+const WORK_VECTORS: usize = 10;
 
 impl DdeSolver<ConstantHistory> {
     /// Solver with the constant history `x(t) = x0` for `t <= 0`.
@@ -323,7 +367,8 @@ impl<H: InitialHistory> DdeSolver<H> {
             0
         } else {
             let intervals = r.ceil() + 2.0;
-            if !(intervals * 4.0 * dim as f64 <= MAX_HISTORY_VALUES as f64) {
+            let values = intervals * 4.0 * dim as f64;
+            if values.is_nan() || values > MAX_HISTORY_VALUES as f64 {
                 return Err(DdeError::HistoryTooLarge {
                     tau,
                     step,
@@ -332,9 +377,11 @@ impl<H: InitialHistory> DdeSolver<H> {
             }
             intervals as usize
         };
-        let mut x = vec![0.0; dim];
-        let mut hist_dx = vec![0.0; dim];
-        history.eval(0.0, &mut x, &mut hist_dx);
+        let mut buf = vec![0.0; WORK_VECTORS * dim];
+        {
+            let w = split_work(&mut buf, dim);
+            history.eval(0.0, w.x, w.hist_dx);
+        }
         Ok(Self {
             dim,
             h: step,
@@ -343,20 +390,12 @@ impl<H: InitialHistory> DdeSolver<H> {
             method,
             history,
             n: 0,
-            x,
+            buf,
             ring: vec![0.0; cap * 4 * dim],
             cap,
             write_slot: 0,
-            xd_cached: false,
-            k1: vec![0.0; dim],
-            k2: vec![0.0; dim],
-            k3: vec![0.0; dim],
-            k4: vec![0.0; dim],
-            tmp: vec![0.0; dim],
-            xd0: vec![0.0; dim],
-            xd_mid: vec![0.0; dim],
-            xd1: vec![0.0; dim],
-            hist_dx,
+            xd0_ready: false,
+            prepared: false,
         })
     }
 
@@ -403,8 +442,9 @@ impl<H: InitialHistory> DdeSolver<H> {
     }
 
     /// Current state `x(t_n)`.
+    #[inline]
     pub fn state(&self) -> &[f64] {
-        &self.x
+        &self.buf[..self.dim]
     }
 
     /// The initial history.
@@ -412,16 +452,46 @@ impl<H: InitialHistory> DdeSolver<H> {
         &self.history
     }
 
-    fn view(&self) -> HistoryView<'_, H> {
-        HistoryView {
-            dim: self.dim,
+    /// Reads the delayed values `x(t − τ)` the next [`DdeSolver::step`] needs
+    /// (they depend only on the stored history, not on its right-hand side).
+    /// Optional: `step` does it when it was not done. Calling it for many
+    /// solvers first and then stepping them lets the processor overlap the
+    /// cache misses of their history reads. Idempotent until the next step.
+    #[inline]
+    pub fn prepare_delayed(&mut self) {
+        match self.dim {
+            2 => self.prepare_d::<2>(),
+            4 => self.prepare_d::<4>(),
+            6 => self.prepare_d::<6>(),
+            _ => self.prepare_d::<0>(),
+        }
+    }
+
+    #[inline(always)]
+    fn prepare_d<const D: usize>(&mut self) {
+        if self.prepared || self.tau == 0.0 {
+            return;
+        }
+        let d = if D == 0 { self.dim } else { D };
+        let view = HistoryView {
+            dim: d,
             h: self.h,
             n: self.n,
             ring: &self.ring,
             cap: self.cap,
             write_slot: self.write_slot,
             history: &self.history,
+        };
+        let w = split_work(&mut self.buf, d);
+        let nf = self.n as f64;
+        if !self.xd0_ready {
+            view.value_at_grid::<D>(nf - self.r, w.xd0, w.hist_dx);
         }
+        if self.method == Method::Rk4 {
+            view.value_at_grid::<D>(nf + 0.5 - self.r, w.xd_mid, w.hist_dx);
+        }
+        view.value_at_grid::<D>(nf + 1.0 - self.r, w.xd1, w.hist_dx);
+        self.prepared = true;
     }
 
     /// Advances one step from `t_n` to `t_{n+1}` with the right-hand side
@@ -435,92 +505,85 @@ impl<H: InitialHistory> DdeSolver<H> {
     /// once more at `(t_{n+1}, x_{n+1})` for the left derivative at the end
     /// of the interval, which the history needs for exact interpolation
     /// across input switches. No allocation.
+    #[inline]
     pub fn step<F>(&mut self, rhs: &mut F)
     where
         F: FnMut(f64, &[f64], &[f64], &mut [f64]),
     {
+        match self.dim {
+            2 => self.step_d::<2, F>(rhs),
+            4 => self.step_d::<4, F>(rhs),
+            6 => self.step_d::<6, F>(rhs),
+            _ => self.step_d::<0, F>(rhs),
+        }
+    }
+
+    /// [`DdeSolver::step`] with the dimension `D` known at compile time
+    /// (`D = 0`: use `self.dim`).
+    #[inline(always)]
+    fn step_d<const D: usize, F>(&mut self, rhs: &mut F)
+    where
+        F: FnMut(f64, &[f64], &[f64], &mut [f64]),
+    {
+        self.prepare_d::<D>();
+        let d = if D == 0 { self.dim } else { D };
         let n = self.n;
         let h = self.h;
         let nf = n as f64;
         let t0 = nf * h;
         let t1 = (nf + 1.0) * h;
         let delayed = self.tau > 0.0;
-
-        if delayed {
-            let view = HistoryView {
-                dim: self.dim,
-                h,
-                n,
-                ring: &self.ring,
-                cap: self.cap,
-                write_slot: self.write_slot,
-                history: &self.history,
-            };
-            if self.xd_cached {
-                // x(t_n − τ) was computed as the end value of the previous step.
-                std::mem::swap(&mut self.xd0, &mut self.xd1);
-            } else {
-                view.value_at_grid(nf - self.r, &mut self.xd0, &mut self.hist_dx);
-            }
-            if self.method == Method::Rk4 {
-                view.value_at_grid(nf + 0.5 - self.r, &mut self.xd_mid, &mut self.hist_dx);
-            }
-            view.value_at_grid(nf + 1.0 - self.r, &mut self.xd1, &mut self.hist_dx);
-        }
+        let w = split_work(&mut self.buf, d);
 
         match self.method {
             Method::Rk4 => {
                 let tm = (nf + 0.5) * h;
                 let hh = 0.5 * h;
-                let xd0: &[f64] = if delayed { &self.xd0 } else { &self.x };
-                rhs(t0, &self.x, xd0, &mut self.k1);
-                for ((y, x), k) in self.tmp.iter_mut().zip(&self.x).zip(&self.k1) {
-                    *y = x + hh * k;
+                rhs(t0, &*w.x, if delayed { &*w.xd0 } else { &*w.x }, w.k1);
+                for i in 0..d {
+                    w.tmp[i] = w.x[i] + hh * w.k1[i];
                 }
-                let xd: &[f64] = if delayed { &self.xd_mid } else { &self.tmp };
-                rhs(tm, &self.tmp, xd, &mut self.k2);
-                for ((y, x), k) in self.tmp.iter_mut().zip(&self.x).zip(&self.k2) {
-                    *y = x + hh * k;
+                rhs(tm, &*w.tmp, if delayed { &*w.xd_mid } else { &*w.tmp }, w.k2);
+                for i in 0..d {
+                    w.tmp[i] = w.x[i] + hh * w.k2[i];
                 }
-                let xd: &[f64] = if delayed { &self.xd_mid } else { &self.tmp };
-                rhs(tm, &self.tmp, xd, &mut self.k3);
-                for ((y, x), k) in self.tmp.iter_mut().zip(&self.x).zip(&self.k3) {
-                    *y = x + h * k;
+                rhs(tm, &*w.tmp, if delayed { &*w.xd_mid } else { &*w.tmp }, w.k3);
+                for i in 0..d {
+                    w.tmp[i] = w.x[i] + h * w.k3[i];
                 }
-                let xd: &[f64] = if delayed { &self.xd1 } else { &self.tmp };
-                rhs(t1, &self.tmp, xd, &mut self.k4);
+                rhs(t1, &*w.tmp, if delayed { &*w.xd1 } else { &*w.tmp }, w.k4);
                 let h6 = h / 6.0;
-                for i in 0..self.dim {
-                    self.tmp[i] = self.x[i]
-                        + h6 * (self.k1[i] + 2.0 * (self.k2[i] + self.k3[i]) + self.k4[i]);
+                for i in 0..d {
+                    w.tmp[i] = w.x[i] + h6 * (w.k1[i] + 2.0 * (w.k2[i] + w.k3[i]) + w.k4[i]);
                 }
             }
             Method::Euler => {
-                let xd0: &[f64] = if delayed { &self.xd0 } else { &self.x };
-                rhs(t0, &self.x, xd0, &mut self.k1);
-                for ((y, x), k) in self.tmp.iter_mut().zip(&self.x).zip(&self.k1) {
-                    *y = x + h * k;
+                rhs(t0, &*w.x, if delayed { &*w.xd0 } else { &*w.x }, w.k1);
+                for i in 0..d {
+                    w.tmp[i] = w.x[i] + h * w.k1[i];
                 }
             }
         }
 
         if delayed {
             // Left derivative at t_{n+1} with the same held right-hand side.
-            rhs(t1, &self.tmp, &self.xd1, &mut self.k2);
-            let d = self.dim;
+            rhs(t1, &*w.tmp, &*w.xd1, w.k2);
             let base = self.write_slot * 4 * d;
             let iv = &mut self.ring[base..base + 4 * d];
-            iv[..d].copy_from_slice(&self.x);
-            iv[d..2 * d].copy_from_slice(&self.tmp);
-            iv[2 * d..3 * d].copy_from_slice(&self.k1);
-            iv[3 * d..].copy_from_slice(&self.k2);
+            iv[..d].copy_from_slice(w.x);
+            iv[d..2 * d].copy_from_slice(w.tmp);
+            iv[2 * d..3 * d].copy_from_slice(w.k1);
+            iv[3 * d..4 * d].copy_from_slice(w.k2);
             self.write_slot += 1;
             if self.write_slot == self.cap {
                 self.write_slot = 0;
             }
-            self.xd_cached = true;
+            // x(t_{n+1} − τ) is the first delayed value of the next step.
+            w.xd0.copy_from_slice(w.xd1);
+            self.xd0_ready = true;
+            self.prepared = false;
         }
-        std::mem::swap(&mut self.x, &mut self.tmp);
+        w.x.copy_from_slice(w.tmp);
         self.n = n + 1;
     }
 
@@ -560,7 +623,16 @@ impl<H: InitialHistory> DdeSolver<H> {
             j = self.n - 1;
         }
         let theta = s - j as f64;
-        let iv = self.view().interval(j);
+        let view = HistoryView {
+            dim: d,
+            h: self.h,
+            n: self.n,
+            ring: &self.ring,
+            cap: self.cap,
+            write_slot: self.write_slot,
+            history: &self.history,
+        };
+        let iv = view.interval(j, d);
         let b = hermite_basis(theta);
         let db = hermite_basis_deriv(theta);
         let (x0, rest) = iv.split_at(d);

@@ -431,24 +431,29 @@ impl Plant {
         }
 
         let d = self.dim;
-        let mut first_bad = None;
-        for (i, (a, &ci)) in self.agents.iter_mut().zip(&self.slot).enumerate() {
-            let u: &[f64] = &controls[ci].u;
-            let model: &dyn AgentModel = &*a.model;
-            let mut rhs = |t: f64, x: &[f64], xd: &[f64], dx: &mut [f64]| {
-                let (p, v) = x.split_at(d);
-                let (pd, vd) = xd.split_at(d);
-                let (dp, dv) = dx.split_at_mut(d);
-                dp.copy_from_slice(v);
-                model.acceleration(t, p, v, pd, vd, u, dv);
-            };
-            for _ in 0..self.substeps {
+        for _ in 0..self.substeps {
+            // Read every agent's delayed values first: independent loads from
+            // the history rings, so their cache misses overlap.
+            for a in &mut self.agents {
+                a.solver.prepare_delayed();
+            }
+            for (a, &ci) in self.agents.iter_mut().zip(&self.slot) {
+                let u: &[f64] = &controls[ci].u;
+                let model: &dyn AgentModel = &*a.model;
+                let mut rhs = |t: f64, x: &[f64], xd: &[f64], dx: &mut [f64]| {
+                    let (p, v) = x.split_at(d);
+                    let (pd, vd) = xd.split_at(d);
+                    let (dp, dv) = dx.split_at_mut(d);
+                    dp.copy_from_slice(v);
+                    model.acceleration(t, p, v, pd, vd, u, dv);
+                };
                 a.solver.step(&mut rhs);
             }
-            if first_bad.is_none() && !a.solver.state().iter().all(|x| x.is_finite()) {
-                first_bad = Some(i);
-            }
         }
+        let first_bad = self
+            .agents
+            .iter()
+            .position(|a| !a.solver.state().iter().all(|x| x.is_finite()));
         self.step = step + 1;
         match first_bad {
             Some(i) => Err(PlantError::NonFiniteState {
@@ -786,30 +791,34 @@ mod tests {
         };
         for (method, substeps) in [(Method::Rk4, 1), (Method::Euler, 1), (Method::Rk4, 2)] {
             // Uncontrolled, the model leaves any bounded set within ~1 s:
-            // time several 0.5 s runs from fresh plants.
+            // time several 0.5 s runs from fresh plants. Report the median
+            // and the 10th percentile of single steps (robust to other load
+            // on the machine).
             let mut controls: Vec<_> =
                 (1..=n as u32).map(|a| control(0, a, vec![0.01, -0.01])).collect();
             let (runs, steps) = (4, 500u64);
-            let mut el = std::time::Duration::ZERO;
+            let mut samples = Vec::with_capacity(runs * steps as usize);
             for _ in 0..runs {
                 let mut plant = Plant::new(make_agents(), 0.001, substeps, method).unwrap();
-                let start = std::time::Instant::now();
                 for k in 0..steps {
                     for c in &mut controls {
                         c.step = k;
                     }
+                    let start = std::time::Instant::now();
                     plant.advance(&controls).unwrap();
+                    samples.push(start.elapsed().as_secs_f64() * 1e9 / n as f64);
                 }
-                el += start.elapsed();
             }
+            samples.sort_by(f64::total_cmp);
             println!(
-                "{method:?} x{substeps}: {:.1} ns per agent-step (N = {n}, {} steps)",
-                el.as_secs_f64() * 1e9 / (n as f64 * (runs * steps) as f64),
-                runs * steps
+                "{method:?} x{substeps}: median {:.0} ns, p10 {:.0} ns per agent-step (N = {n})",
+                samples[samples.len() / 2],
+                samples[samples.len() / 10]
             );
         }
     }
 }
+
 #[cfg(test)]
 mod explore_timing {
     use crate::dde::*;

@@ -209,6 +209,21 @@ impl Topic {
     }
 }
 
+/// `formation/<run>/bench/ping`: ping direction of `formation bench`'s round trip.
+pub fn bench_ping(run: &RunId) -> String {
+    format!("{ROOT}/{run}/bench/ping")
+}
+
+/// `formation/<run>/bench/pong`: pong direction of `formation bench`'s round trip.
+pub fn bench_pong(run: &RunId) -> String {
+    format!("{ROOT}/{run}/bench/pong")
+}
+
+/// `formation/<run>/alive/bench`: liveliness token of the bench's echo process.
+pub fn bench_alive(run: &RunId) -> String {
+    format!("{ROOT}/{run}/alive/bench")
+}
+
 /// `formation/<run>/agent/<i>/state`.
 pub fn agent_state(run: &RunId, agent: u32) -> String {
     Topic::State(agent).key(run)

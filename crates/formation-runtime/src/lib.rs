@@ -9,3 +9,4 @@ pub mod node;
 pub mod output;
 pub mod launch;
 pub mod inspect;
+pub mod bench;

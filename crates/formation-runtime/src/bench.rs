@@ -1,0 +1,174 @@
+//! `formation bench`: the lockstep step time of a distributed run next to a
+//! plain Zenoh ping-pong round trip measured with the same transport settings
+//! (reliable, `CongestionControl::Block`, express) between two processes.
+//!
+//! A lockstep step is three hops (plant → leader → agents → plant), so 1.5
+//! round trips is the floor.
+
+use crate::keys::{self, RunId};
+use crate::session::ZenohOptions;
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+use zenoh::qos::CongestionControl;
+use zenoh::Wait;
+
+/// Errors of the benchmark.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    /// Session problems.
+    #[error(transparent)]
+    Session(#[from] crate::session::SessionError),
+    /// A Zenoh call failed.
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    /// The echo side never answered.
+    #[error("ping-pong: no pong within {0:?}")]
+    NoPong(Duration),
+}
+
+fn zerr(e: impl std::fmt::Display) -> BenchError {
+    BenchError::Zenoh(e.to_string())
+}
+
+/// Round-trip statistics in microseconds.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RoundTrip {
+    /// Samples.
+    pub samples: usize,
+    /// Median.
+    pub p50_us: f64,
+    /// 99th percentile.
+    pub p99_us: f64,
+    /// Mean.
+    pub mean_us: f64,
+}
+
+/// The echo side: republishes every ping as a pong until `pings` were echoed
+/// or `idle` passes without one.
+pub fn pong(opts: &ZenohOptions, run: &RunId, idle: Duration) -> Result<u64, BenchError> {
+    let session = opts.open()?;
+    let publisher = session
+        .declare_publisher(keys::bench_pong(run))
+        .congestion_control(CongestionControl::Block)
+        .express(true)
+        .wait()
+        .map_err(zerr)?;
+    let (tx, rx) = mpsc::channel::<Vec<u8>>();
+    let _sub = session
+        .declare_subscriber(keys::bench_ping(run))
+        .callback(move |s| {
+            let _ = tx.send(s.payload().to_bytes().into_owned());
+        })
+        .wait()
+        .map_err(zerr)?;
+    let _token = session.liveliness().declare_token(keys::bench_alive(run)).wait().map_err(zerr)?;
+    let mut echoed = 0;
+    while let Ok(p) = rx.recv_timeout(idle) {
+        publisher.put(p).wait().map_err(zerr)?;
+        echoed += 1;
+    }
+    drop(_sub);
+    let _ = session.close().wait();
+    Ok(echoed)
+}
+
+/// The ping side: waits for the echo process's token, then measures
+/// `iterations` round trips of a `size`-byte payload after `warmup` ones.
+pub fn ping(opts: &ZenohOptions, run: &RunId, size: usize, warmup: usize, iterations: usize) -> Result<RoundTrip, BenchError> {
+    let session = opts.open()?;
+    let publisher = session
+        .declare_publisher(keys::bench_ping(run))
+        .congestion_control(CongestionControl::Block)
+        .express(true)
+        .wait()
+        .map_err(zerr)?;
+    let (tx, rx) = mpsc::channel::<()>();
+    let _sub = session
+        .declare_subscriber(keys::bench_pong(run))
+        .callback(move |_| {
+            let _ = tx.send(());
+        })
+        .wait()
+        .map_err(zerr)?;
+    // The echo side's token comes after its subscriber: once seen, pings arrive.
+    let (ltx, lrx) = mpsc::channel::<()>();
+    let _alive = session
+        .liveliness()
+        .declare_subscriber(keys::bench_alive(run))
+        .history(true)
+        .callback(move |_| {
+            let _ = ltx.send(());
+        })
+        .wait()
+        .map_err(zerr)?;
+    let wait = Duration::from_secs(20);
+    lrx.recv_timeout(wait).map_err(|_| BenchError::NoPong(wait))?;
+    let payload = vec![0xA5u8; size];
+    let timeout = Duration::from_secs(5);
+    let mut samples = Vec::with_capacity(iterations);
+    for i in 0..warmup + iterations {
+        let start = Instant::now();
+        publisher.put(payload.clone()).wait().map_err(zerr)?;
+        rx.recv_timeout(timeout).map_err(|_| BenchError::NoPong(timeout))?;
+        if i >= warmup {
+            samples.push(start.elapsed().as_secs_f64() * 1e6);
+        }
+    }
+    drop(_sub);
+    let _ = session.close().wait();
+    samples.sort_by(f64::total_cmp);
+    let pick = |q: f64| samples[((samples.len() - 1) as f64 * q).round() as usize];
+    Ok(RoundTrip {
+        samples: samples.len(),
+        p50_us: pick(0.5),
+        p99_us: pick(0.99),
+        mean_us: samples.iter().sum::<f64>() / samples.len() as f64,
+    })
+}
+
+/// Scenario text of `n` double integrators on a regular polygon (Henneberg
+/// graph), leader on a line: the lockstep benchmark's workload.
+pub fn polygon_scenario(n: usize, horizon: f64) -> String {
+    let mut toml = format!(
+        r#"name = "bench-polygon-{n}"
+dim = 2
+[time]
+control_period = 0.001
+horizon = {horizon}
+[formation]
+shape = {{ kind = "polygon", n = {n}, side = 1.0 }}
+[controller]
+k_v = 15.0
+k_r = 3.0
+b = 0.5
+gamma = 2.0
+k_c = 200.0
+g_lower = 0.5
+dead_zone = 0.01
+tau_max = 0.2
+[nn]
+neurons = 9
+center_min = -2.0
+center_max = 2.0
+width = 2.0
+kappa = 2.5
+gain = 10.0
+[target]
+kind = "line"
+start = [0.0, 0.0]
+velocity = [0.2, 0.0]
+[output]
+sigma_min = false
+"#
+    );
+    let radius = 0.5 / (std::f64::consts::PI / n as f64).sin();
+    for i in 0..n {
+        let th = 2.0 * std::f64::consts::PI * i as f64 / n as f64;
+        toml.push_str(&format!(
+            "[[agents]]\np0 = [{}, {}]\nv0 = [0.0, 0.0]\ndelay = 0.1\nupsilon = [0.5, 0.5]\nmodel = {{ kind = \"double_integrator\" }}\n",
+            radius * th.cos() + 0.03 * (i as f64).sin(),
+            radius * th.sin()
+        ));
+    }
+    toml
+}

@@ -1,0 +1,318 @@
+//! `formation launch`: plant, leader and agents as processes over Zenoh on
+//! 127.0.0.1, compared with the in-process `formation sim`; plus garbage on
+//! the wire, a `kill -9` mid-run, and `formation tap` watching a run.
+//!
+//! Every test has its own endpoint (a free loopback port) and its own run id.
+
+use crate::args;
+use crate::support::{self, alive, assert_same_bytes, Proc};
+use formation_core::messages::{AgentControl, AgentState, LeaderBroadcast};
+use formation_runtime::codec::{self, WireMessage};
+use formation_runtime::keys::{self, Process, RunId};
+use formation_runtime::session::ZenohOptions;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+/// Starts `formation launch SCEN --out OUT --horizon H --endpoint EP --run RUN` in `cwd`.
+fn spawn_launch(scenario: &Path, out: &Path, horizon: &str, endpoint: &str, run: &str, cwd: &Path) -> Proc {
+    Proc::spawn(args!["launch", scenario, "--out", out, "--horizon", horizon, "--endpoint", endpoint, "--run", run], cwd)
+}
+
+/// `formation sim SCEN --out OUT --horizon H`, which must succeed.
+fn sim(scenario: &Path, out: &Path, horizon: &str, cwd: &Path) {
+    support::run(args!["sim", scenario, "--out", out, "--horizon", horizon], cwd, Duration::from_secs(60)).assert_success("formation sim");
+}
+
+fn launch_matches_sim(name: &str) {
+    let dir = support::tempdir();
+    let scen = support::scenario(name);
+    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
+    let endpoint = support::free_endpoint();
+    let run = support::unique_run(name);
+    let launch = spawn_launch(&scen, &d1, "2", &endpoint, &run, dir.path());
+    sim(&scen, &d2, "2", dir.path());
+    let o = launch.finish(Duration::from_secs(60));
+    o.assert_success("formation launch");
+    assert!(o.stdout.contains(&format!("launch: run {run:?} on {endpoint}")), "{}", o.stdout);
+    assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
+    // Same horizon: 2 s at 1 ms is steps 0..=2000.
+    assert_eq!(support::read_csv(&d1.join("timeseries.csv")).rows.len(), 2001);
+    let summary = support::read_json(&d1.join("summary.json"));
+    assert_eq!(summary["performance"]["engine"], "launch", "{summary:#}");
+    assert!(summary.get("failure").is_none(), "{summary:#}");
+    let drops = &summary["dropped_messages"];
+    for field in ["malformed", "wrong_step", "duplicate", "mismatched_id"] {
+        assert_eq!(drops[field], 0, "a clean run drops nothing: {summary:#}");
+    }
+}
+
+#[test]
+fn launch_matches_sim_paper_example2() {
+    launch_matches_sim("paper-example2");
+}
+
+#[test]
+fn launch_matches_sim_hexagon_double_integrator() {
+    launch_matches_sim("hexagon-double-integrator");
+}
+
+/// Small deterministic PRNG for garbage bytes.
+struct XorShift(u64);
+
+impl XorShift {
+    fn next(&mut self) -> u64 {
+        let mut x = self.0;
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        self.0 = x;
+        x
+    }
+
+    /// Random bytes whose length is 3 mod 8: no valid message has such a
+    /// length (every layout is a multiple of 8 plus 0 or 4 bytes), so these
+    /// can never decode, whatever the bytes.
+    fn garbage(&mut self) -> Vec<u8> {
+        let len = 3 + 8 * (self.next() % 14) as usize;
+        (0..len).map(|_| self.next() as u8).collect()
+    }
+}
+
+/// One injection target: a data key of the run, with a truncated valid
+/// payload and a well-formed message for a step that never comes.
+struct Target {
+    key: String,
+    encoding: zenoh::bytes::Encoding,
+    truncated: Vec<u8>,
+    future: Vec<u8>,
+}
+
+fn target<M: WireMessage>(key: String, valid: M, future: M) -> Target {
+    let mut truncated = codec::encode(&valid);
+    truncated.truncate(truncated.len() - 5);
+    assert!(codec::decode::<M>(&truncated).is_err());
+    Target { key, encoding: codec::zenoh_encoding::<M>(), truncated, future: codec::encode(&future) }
+}
+
+fn targets(run: &RunId, agents: u32) -> Vec<Target> {
+    const FAR: u64 = 1_000_000_000;
+    let mut v = Vec::new();
+    for i in 1..=agents {
+        let state = |step| AgentState { step, t: 0.0, agent: i, p: vec![0.5, -0.5], v: vec![0.0, 0.0] };
+        v.push(target(keys::agent_state(run, i), state(1), state(FAR)));
+        let control = |step| AgentControl { step, agent: i, u: vec![1.0, 2.0], s: vec![0.0, 0.0], c: 200.0, w_norm: 0.0 };
+        v.push(target(keys::agent_control(run, i), control(1), control(FAR)));
+    }
+    let broadcast = |step| LeaderBroadcast { step, t: 0.0, e_r: vec![0.0, 1.0], e_r_dot: vec![0.0, 0.0], v_r: vec![0.2, 0.5] };
+    v.push(target(keys::leader_broadcast(run), broadcast(1), broadcast(FAR)));
+    v
+}
+
+/// Garbage, truncated payloads and messages for step 10^9 on every data key
+/// while a run is going: the run completes and its results do not change.
+#[test]
+fn garbage_on_every_data_key_changes_nothing() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
+    let endpoint = support::free_endpoint();
+    let run = support::unique_run("garbage");
+    let run_id = RunId::new(run.clone()).unwrap();
+    let mut launch = spawn_launch(&scen, &d1, "3", &endpoint, &run, dir.path());
+    launch.wait_stdout(Duration::from_secs(30), |l| l.starts_with("launch: run")).unwrap_or_else(|| panic!("launch did not start:\n{}", launch.stderr()));
+
+    let session = ZenohOptions::peer(vec![], vec![endpoint.clone()]).open().expect("opening the injecting zenoh session");
+    let plant_alive = session
+        .liveliness()
+        .declare_subscriber(keys::alive(&run_id, Process::Plant))
+        .history(true)
+        .wait()
+        .expect("liveliness subscriber");
+    match plant_alive.recv_timeout(Duration::from_secs(30)) {
+        Ok(Some(_)) => {}
+        other => panic!("no plant token within 30 s ({other:?}):\n{}", launch.stderr()),
+    }
+
+    let targets = targets(&run_id, 4);
+    let mut rng = XorShift(0x9E37_79B9_7F4A_7C15);
+    let mut rounds = 0u64;
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let status = loop {
+        if let Some(s) = launch.try_wait() {
+            break s;
+        }
+        assert!(Instant::now() < deadline, "launch still running after 60 s of injection:\n{}", support::tail(&launch.stderr(), 8000));
+        for t in &targets {
+            for payload in [rng.garbage(), t.truncated.clone(), t.future.clone()] {
+                session.put(&t.key, payload).encoding(t.encoding.clone()).wait().expect("put");
+            }
+        }
+        rounds += 1;
+        // Pace the flood (27 puts a round) so it does not starve a 2-core machine.
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    drop(plant_alive);
+    session.close().wait().expect("closing the session");
+    let o = launch.finish(Duration::from_secs(10));
+    assert!(status.success(), "the run must survive the garbage ({status}, {rounds} rounds):\n{}", support::tail(&o.stderr, 8000));
+
+    sim(&scen, &d2, "3", dir.path());
+    assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
+
+    let summary = support::read_json(&d1.join("summary.json"));
+    let drops = &summary["dropped_messages"];
+    let count = |f: &str| drops[f].as_u64().unwrap_or_else(|| panic!("dropped_messages.{f} missing: {summary:#}"));
+    assert!(count("malformed") > 0, "plant counted no malformed message ({rounds} rounds): {summary:#}");
+    assert!(count("wrong_step") > 0, "plant counted no wrong-step message ({rounds} rounds): {summary:#}");
+    assert_eq!(count("mismatched_id"), 0, "{summary:#}");
+    // The agents and the leader (who hear the state keys) dropped theirs too.
+    for who in ["[leader]", "[agent 1]", "[agent 4]"] {
+        assert!(
+            o.stderr.lines().any(|l| l.starts_with(who) && l.contains("dropped messages")),
+            "{who} reported no dropped messages:\n{}",
+            support::tail(&o.stderr, 8000)
+        );
+    }
+}
+
+/// `launch: started agent 3 pid=123` (after the log prefix) → ("agent 3", 123).
+fn started(line: &str) -> Option<(String, u32)> {
+    let rest = &line[line.find("launch: started ")? + "launch: started ".len()..];
+    let (name, pid) = rest.rsplit_once(" pid=")?;
+    Some((name.to_string(), pid.trim().parse().ok()?))
+}
+
+/// `kill -9` of agent 3 mid-run: launch stops everything within 2 s, names
+/// the agent and the step, and keeps every complete row.
+#[test]
+fn kill_9_of_an_agent_stops_the_run_cleanly() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let out = dir.path().join("launch");
+    let endpoint = support::free_endpoint();
+    let run = support::unique_run("kill");
+    let mut launch = spawn_launch(&scen, &out, "30", &endpoint, &run, dir.path());
+
+    launch
+        .wait_stderr(Duration::from_secs(30), |l| started(l).is_some_and(|(n, _)| n == "agent 4"))
+        .unwrap_or_else(|| panic!("agent 4 was not started:\n{}", launch.stderr()));
+    let pids: BTreeMap<String, u32> = launch.stderr_lines().iter().filter_map(|l| started(l)).collect();
+    let names: BTreeSet<&str> = pids.keys().map(String::as_str).collect();
+    assert_eq!(names, BTreeSet::from(["plant", "leader", "agent 1", "agent 2", "agent 3", "agent 4"]), "{pids:?}");
+
+    launch
+        .wait_stderr(Duration::from_secs(60), |l| l.starts_with("[plant]") && l.contains("plant: progress step=1000 "))
+        .unwrap_or_else(|| panic!("the plant never reached step 1000:\n{}", support::tail(&launch.stderr(), 8000)));
+    assert!(launch.try_wait().is_none(), "launch ended before the kill:\n{}", launch.stderr());
+
+    let victim = pids["agent 3"];
+    let killed_at = Instant::now();
+    assert!(support::signal(victim as i32, "KILL"), "kill -9 {victim} failed");
+    let status = launch.wait_timeout(Duration::from_secs(10));
+    let took = killed_at.elapsed();
+    let status = status.unwrap_or_else(|| panic!("launch still running 10 s after kill -9 of agent 3:\n{}", support::tail(&launch.stderr(), 8000)));
+    let o = launch.finish(Duration::from_secs(5));
+    assert!(!status.success(), "launch must fail when an agent dies:\n{}", support::tail(&o.stderr, 8000));
+    assert!(took <= Duration::from_secs(2), "launch took {took:?} (> 2 s) to exit after the kill:\n{}", support::tail(&o.stderr, 8000));
+
+    let error = o.stderr.lines().rev().find(|l| l.starts_with("error:")).unwrap_or_else(|| panic!("no error line:\n{}", support::tail(&o.stderr, 8000)));
+    assert!(error.contains("agent 3") && error.contains("step "), "the error must name agent 3 and the step: {error}");
+
+    // Only complete rows, a prefix of the same run in one process.
+    let ts = out.join("timeseries.csv");
+    let csv = support::read_csv(&ts);
+    assert!(csv.text.ends_with('\n'), "the partial timeseries ends mid-row");
+    assert!(csv.rows.len() > 1, "only {} data rows", csv.rows.len());
+    for (i, row) in csv.rows.iter().enumerate() {
+        assert_eq!(row.len(), csv.header.len(), "row {i} is incomplete: {}", row.join(","));
+        assert_eq!(row[0], i.to_string(), "rows must be the consecutive steps");
+    }
+    let full = dir.path().join("sim");
+    sim(&scen, &full, "30", dir.path());
+    let reference = std::fs::read_to_string(full.join("timeseries.csv")).unwrap();
+    assert!(reference.starts_with(&csv.text), "the partial timeseries ({} rows) is not a prefix of the in-process run", csv.rows.len());
+
+    let summary = support::read_json(&out.join("summary.json"));
+    let failure = summary["failure"].as_str().unwrap_or_else(|| panic!("summary.json has no failure: {summary:#}"));
+    assert!(failure.contains("agent 3"), "failure must name agent 3: {failure}");
+
+    // No process of the run outlives the launch (allow 1 s for reaping).
+    let deadline = Instant::now() + Duration::from_secs(1);
+    loop {
+        let left: Vec<(&String, &u32)> = pids.iter().filter(|(_, &p)| alive(p)).collect();
+        if left.is_empty() {
+            break;
+        }
+        assert!(Instant::now() < deadline, "still alive after launch exited: {left:?}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Fields of each message type in `formation tap` output (docs/wire.md), sorted.
+fn documented_fields(ty: &str) -> &'static [&'static str] {
+    match ty {
+        "AgentState" => &["agent", "p", "step", "t", "type", "v"],
+        "AgentControl" => &["agent", "c", "s", "step", "type", "u", "w_norm"],
+        "LeaderBroadcast" => &["e_r", "e_r_dot", "step", "t", "type", "v_r"],
+        "PlantStatus" => &["ade", "phase", "sigma_min", "step", "t", "type"],
+        other => panic!("unexpected message type {other:?}"),
+    }
+}
+
+/// `formation tap` on a live run prints one JSON object per message, with
+/// the documented fields and the values the run records.
+#[test]
+fn tap_prints_decoded_messages_of_a_live_run() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let out = dir.path().join("launch");
+    let endpoint = support::free_endpoint();
+    let run = support::unique_run("tap");
+    let mut launch = spawn_launch(&scen, &out, "5", &endpoint, &run, dir.path());
+    launch.wait_stdout(Duration::from_secs(30), |l| l.starts_with("launch: run")).unwrap_or_else(|| panic!("launch did not start:\n{}", launch.stderr()));
+    let tap = Proc::spawn(args!["tap", format!("formation/{run}/**"), "--connect", &endpoint, "--count", "200", "--duration", "30"], dir.path());
+    let t = tap.finish(Duration::from_secs(45));
+    t.assert_success("formation tap");
+    let o = launch.finish(Duration::from_secs(60));
+    o.assert_success("formation launch");
+
+    let csv = support::read_csv(&out.join("timeseries.csv"));
+    let col = |name: &str| csv.header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name}"));
+    let lines: Vec<&str> = t.stdout.lines().collect();
+    assert_eq!(lines.len(), 200, "--count 200 prints 200 lines:\n{}", t.stdout);
+    let mut seen: BTreeMap<String, usize> = BTreeMap::new();
+    for line in &lines {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap_or_else(|e| panic!("not JSON ({e}): {line}"));
+        let obj = v.as_object().unwrap_or_else(|| panic!("not an object: {line}"));
+        assert_eq!(obj["run"], run.as_str(), "{line}");
+        let key = obj["key"].as_str().unwrap_or_else(|| panic!("no key: {line}"));
+        let msg = obj["message"].as_object().unwrap_or_else(|| panic!("no message: {line}"));
+        let ty = msg["type"].as_str().unwrap_or_else(|| panic!("no type: {line}"));
+        let mut fields: Vec<&str> = msg.keys().map(String::as_str).collect();
+        fields.sort_unstable();
+        assert_eq!(fields, documented_fields(ty), "{line}");
+        let (_, topic) = keys::parse(key).unwrap_or_else(|| panic!("not a formation key: {line}"));
+        assert_eq!(obj["encoding"].as_str(), codec::encoding_for(&topic), "{line}");
+        if let Some(i) = topic.agent() {
+            assert_eq!(msg["agent"], i, "{line}");
+        }
+        if ty == "AgentState" {
+            // The very state the plant recorded at that step.
+            let step = msg["step"].as_u64().unwrap() as usize;
+            let i = msg["agent"].as_u64().unwrap();
+            let row = &csv.rows[step];
+            for (field, prefix) in [("p", "p"), ("v", "v")] {
+                let got: Vec<f64> = msg[field].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+                let want: Vec<f64> = ["x", "y"].iter().map(|a| row[col(&format!("{prefix}{i}_{a}"))].parse().unwrap()).collect();
+                assert_eq!(got, want, "{line}");
+            }
+            assert_eq!(msg["t"].as_f64().unwrap(), row[1].parse::<f64>().unwrap(), "{line}");
+        }
+        *seen.entry(ty.to_string()).or_default() += 1;
+    }
+    for ty in ["AgentState", "AgentControl", "LeaderBroadcast"] {
+        assert!(seen.contains_key(ty), "no {ty} among 200 tapped messages: {seen:?}");
+    }
+}
