@@ -1,7 +1,6 @@
 //! One-process commands: `sim`, `check`, `rigidity`, and `launch`'s scenario
 //! validation (which must fail before any child process starts).
 
-use crate::args;
 use crate::support::{self, edited_copy, replace_once, run};
 use std::path::Path;
 use std::time::Duration;

@@ -4,7 +4,6 @@
 //!
 //! Every test has its own endpoint (a free loopback port) and its own run id.
 
-use crate::args;
 use crate::support::{self, alive, assert_same_bytes, Proc};
 use formation_core::messages::{AgentControl, AgentState, LeaderBroadcast};
 use formation_runtime::codec::{self, WireMessage};
@@ -214,6 +213,7 @@ fn kill_9_of_an_agent_stops_the_run_cleanly() {
     let took = killed_at.elapsed();
     let status = status.unwrap_or_else(|| panic!("launch still running 10 s after kill -9 of agent 3:\n{}", support::tail(&launch.stderr(), 8000)));
     let o = launch.finish(Duration::from_secs(5));
+    eprintln!("kill -9 of agent 3 (pid {victim}): launch exited ({status}) {took:?} later");
     assert!(!status.success(), "launch must fail when an agent dies:\n{}", support::tail(&o.stderr, 8000));
     assert!(took <= Duration::from_secs(2), "launch took {took:?} (> 2 s) to exit after the kill:\n{}", support::tail(&o.stderr, 8000));
 
@@ -261,6 +261,24 @@ fn documented_fields(ty: &str) -> &'static [&'static str] {
     }
 }
 
+/// The text of `"field":VALUE` in a tap line (inside the brackets for an
+/// array). Numbers are compared from their text: serde_json's default float
+/// parser (no `float_roundtrip` feature) can be one ulp off, so
+/// `Value::as_f64` cannot be compared exactly with the CSV.
+fn raw_value<'a>(line: &'a str, field: &str) -> &'a str {
+    let tag = format!("\"{field}\":");
+    assert_eq!(line.matches(&tag).count(), 1, "{tag} in {line}");
+    let rest = &line[line.find(&tag).unwrap() + tag.len()..];
+    match rest.strip_prefix('[') {
+        Some(arr) => &arr[..arr.find(']').expect("closing bracket")],
+        None => &rest[..rest.find([',', '}']).expect("end of value")],
+    }
+}
+
+fn parse_f64(s: &str) -> f64 {
+    s.trim().parse().unwrap_or_else(|e| panic!("{s:?}: {e}"))
+}
+
 /// `formation tap` on a live run prints one JSON object per message, with
 /// the documented fields and the values the run records.
 #[test]
@@ -270,7 +288,7 @@ fn tap_prints_decoded_messages_of_a_live_run() {
     let out = dir.path().join("launch");
     let endpoint = support::free_endpoint();
     let run = support::unique_run("tap");
-    let mut launch = spawn_launch(&scen, &out, "5", &endpoint, &run, dir.path());
+    let launch = spawn_launch(&scen, &out, "5", &endpoint, &run, dir.path());
     launch.wait_stdout(Duration::from_secs(30), |l| l.starts_with("launch: run")).unwrap_or_else(|| panic!("launch did not start:\n{}", launch.stderr()));
     let tap = Proc::spawn(args!["tap", format!("formation/{run}/**"), "--connect", &endpoint, "--count", "200", "--duration", "30"], dir.path());
     let t = tap.finish(Duration::from_secs(45));
@@ -303,12 +321,12 @@ fn tap_prints_decoded_messages_of_a_live_run() {
             let step = msg["step"].as_u64().unwrap() as usize;
             let i = msg["agent"].as_u64().unwrap();
             let row = &csv.rows[step];
-            for (field, prefix) in [("p", "p"), ("v", "v")] {
-                let got: Vec<f64> = msg[field].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-                let want: Vec<f64> = ["x", "y"].iter().map(|a| row[col(&format!("{prefix}{i}_{a}"))].parse().unwrap()).collect();
-                assert_eq!(got, want, "{line}");
+            for field in ["p", "v"] {
+                let got: Vec<f64> = raw_value(line, field).split(',').map(parse_f64).collect();
+                let want: Vec<f64> = ["x", "y"].iter().map(|a| parse_f64(&row[col(&format!("{field}{i}_{a}"))])).collect();
+                assert_eq!(got, want, "{field} of {line}");
             }
-            assert_eq!(msg["t"].as_f64().unwrap(), row[1].parse::<f64>().unwrap(), "{line}");
+            assert_eq!(parse_f64(raw_value(line, "t")), parse_f64(&row[1]), "t of {line}");
         }
         *seen.entry(ty.to_string()).or_default() += 1;
     }

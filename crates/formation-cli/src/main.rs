@@ -239,7 +239,8 @@ impl NetArgs {
 
     fn node(&self, scenario: &Scenario, role: Role) -> Result<NodeOptions> {
         if self.exit_with_parent {
-            formation_runtime::launch::exit_with_parent();
+            let grace = if role == Role::Plant { Duration::from_secs(5) } else { Duration::ZERO };
+            formation_runtime::launch::exit_with_parent(grace);
         }
         let run = self.run.clone().unwrap_or_else(|| scenario.run.clone());
         Ok(NodeOptions {
@@ -391,6 +392,12 @@ fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArgs) -> Resul
         (None, Mode::Client) => DEFAULT_ENDPOINT.to_string(),
     };
     let run = net.run.clone().unwrap_or_else(|| scenario.run.clone());
+    // Fail here, not in six children, on a bad run id or endpoint.
+    RunId::new(run.clone()).context("--run")?;
+    let probe = NetArgs { endpoint: Some(endpoint.clone()), ..net.clone() };
+    for role in [Role::Plant, Role::Other] {
+        probe.zenoh(role).to_config().context("--endpoint/--connect/--listen")?;
+    }
     println!("launch: run {run:?} on {endpoint}: plant, leader and {} agents", scenario.agent_count());
     let mut common = vec![
         path.display().to_string(),
@@ -439,7 +446,7 @@ fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArgs) -> Resul
 
 fn bench_pong(net: &NetArgs) -> Result<()> {
     if net.exit_with_parent {
-        formation_runtime::launch::exit_with_parent();
+        formation_runtime::launch::exit_with_parent(Duration::ZERO);
     }
     let run = RunId::new(net.run.clone().unwrap_or_else(|| "bench".into())).context("--run")?;
     formation_runtime::bench::pong(&net.zenoh(Role::Other), &run, Duration::from_secs(5))?;

@@ -201,7 +201,7 @@ impl SummaryBuilder {
                 }
             }
         }
-        if !(m.ade <= 0.01) {
+        if m.ade.is_nan() || m.ade > 0.01 {
             self.last_above = Some(sample.t);
         }
         self.energy += m.effort * self.dt;

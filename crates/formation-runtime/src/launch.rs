@@ -186,15 +186,18 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
     }
 }
 
-/// For children of a launch: exit as soon as stdin (a pipe from the launcher) closes.
-pub fn exit_with_parent() {
-    std::thread::spawn(|| {
+/// For children of a launch: exit once stdin (a pipe from the launcher) closes,
+/// after `grace`. The plant gets a grace period so that it can notice the other
+/// processes leaving, flush every complete row and write its summary first.
+pub fn exit_with_parent(grace: Duration) {
+    std::thread::spawn(move || {
         let mut sink = [0u8; 64];
         let mut stdin = std::io::stdin();
         loop {
             match stdin.read(&mut sink) {
                 Ok(0) | Err(_) => {
-                    eprintln!("launcher went away; exiting");
+                    tracing::error!("the launcher went away; exiting in {grace:?}");
+                    std::thread::sleep(grace);
                     std::process::exit(70);
                 }
                 Ok(_) => {}
