@@ -334,3 +334,36 @@ fn tap_prints_decoded_messages_of_a_live_run() {
         assert!(seen.contains_key(ty), "no {ty} among 200 tapped messages: {seen:?}");
     }
 }
+
+/// `kill -9` of the launcher itself: its children see their stdin pipe close,
+/// the agents and the leader leave, the plant records why and keeps every
+/// complete row, and nothing of the run keeps running.
+#[test]
+fn kill_9_of_the_launcher_leaves_no_orphans_and_keeps_the_rows() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let out = dir.path().join("launch");
+    let endpoint = support::free_endpoint();
+    let run = support::unique_run("orphans");
+    let mut launch = spawn_launch(&scen, &out, "30", &endpoint, &run, dir.path());
+    launch
+        .wait_stderr(Duration::from_secs(60), |l| l.starts_with("[plant]") && l.contains("plant: progress step=1000 "))
+        .unwrap_or_else(|| panic!("the plant never reached step 1000:\n{}", support::tail(&launch.stderr(), 8000)));
+    let pids: BTreeMap<String, u32> = launch.stderr_lines().iter().filter_map(|l| started(l)).collect();
+    assert_eq!(pids.len(), 6, "{pids:?}");
+    assert!(support::signal(launch.pid() as i32, "KILL"), "kill -9 of the launcher failed");
+    assert!(launch.wait_timeout(Duration::from_secs(5)).is_some(), "the launcher survived kill -9");
+
+    // The plant waits up to 5 s for the others to leave; give it 8 s in all.
+    let deadline = Instant::now() + Duration::from_secs(8);
+    while pids.values().any(|&p| support::running(p)) {
+        assert!(Instant::now() < deadline, "orphans still running: {:?}", pids.iter().filter(|(_, &p)| support::running(p)).collect::<Vec<_>>());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let summary = support::read_json(&out.join("summary.json"));
+    let failure = summary["failure"].as_str().unwrap_or_else(|| panic!("summary.json has no failure: {summary:#}"));
+    assert!(failure.contains("went away"), "{failure}");
+    let csv = support::read_csv(&out.join("timeseries.csv"));
+    assert!(csv.text.ends_with('\n') && csv.rows.len() > 1000, "{} rows", csv.rows.len());
+    assert!(csv.rows.iter().all(|r| r.len() == csv.header.len()), "incomplete row");
+}

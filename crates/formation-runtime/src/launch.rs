@@ -6,7 +6,7 @@
 //! and each child watches its stdin, a pipe from this process, and exits when
 //! it closes, so even a `kill -9` of the launcher ends the run.
 
-use std::io::{BufRead, BufReader, Read};
+use std::io::{BufRead, BufReader, Read, Write};
 use std::path::PathBuf;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -72,7 +72,10 @@ fn forward(name: String, stream: impl Read + Send + 'static) {
     std::thread::spawn(move || {
         for line in BufReader::new(stream).lines() {
             match line {
-                Ok(l) => eprintln!("[{name}] {l}"),
+                // A closed stderr (e.g. `| head`) must not kill the forwarder.
+                Ok(l) => {
+                    let _ = writeln!(std::io::stderr(), "[{name}] {l}");
+                }
                 Err(_) => break,
             }
         }

@@ -456,3 +456,12 @@ macro_rules! args {
         vec![$(::std::ffi::OsString::from($a)),*]
     };
 }
+
+/// True while `pid` runs: exists and is not a zombie (orphans are re-parented
+/// to a PID 1 that may never reap them, so `kill -0` alone is not enough).
+pub fn running(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Ok(stat) => stat.rsplit_once(") ").is_some_and(|(_, rest)| !rest.starts_with('Z') && !rest.starts_with('X')),
+        Err(_) => false,
+    }
+}
