@@ -2,9 +2,8 @@
 //! one loop, exchanging the plain messages of [`crate::messages`].
 //!
 //! The pieces are separate values that share no mutable state; the loop only
-//! routes messages between them, exactly as the Zenoh runtime routes them
-//! between processes. [`route_neighbors`] is that routing for one agent, used
-//! by both.
+//! routes messages between them, as the Zenoh runtime routes them between
+//! processes (there each agent subscribes to exactly its neighbours' keys).
 
 use crate::controller::{AgentController, ControllerError};
 use crate::leader::{Leader, LeaderError};
@@ -51,8 +50,8 @@ impl Sink for NullSink {
     }
 }
 
-/// Picks agent `config`'s neighbours' states out of all states, in the
-/// controller's neighbour order (what the network delivers to that agent).
+/// Picks `controller`'s neighbours' states out of all states, in its
+/// neighbour order: what the network delivers to that agent.
 pub fn route_neighbors<'a>(controller: &AgentController, states: &'a [AgentState], out: &mut Vec<&'a AgentState>) {
     out.clear();
     out.extend(controller.config().neighbors.iter().map(|n| &states[n.id as usize - 1]));
