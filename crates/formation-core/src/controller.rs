@@ -272,7 +272,7 @@ pub struct AgentController {
 /// Exact sign (ε = 0) or boundary layer tanh(x/ε).
 fn sign(x: f64, eps: f64) -> f64 {
     if eps > 0.0 {
-        (x / eps).tanh()
+        libm::tanh(x / eps)
     } else if x > 0.0 {
         1.0
     } else if x < 0.0 {

@@ -68,7 +68,9 @@ pub enum DdeError {
     },
     /// `0 < τ < h` is not supported: the Runge–Kutta stages would need
     /// delayed values inside the step being computed.
-    #[error("delay {tau} is positive but shorter than the step {step}; use tau = 0 or tau >= step")]
+    #[error(
+        "delay {tau} is positive but shorter than the step {step}; use tau = 0 or tau >= step"
+    )]
     DelayShorterThanStep {
         /// The delay.
         tau: f64,
@@ -322,7 +324,13 @@ impl DdeSolver<ConstantHistory> {
         tau: f64,
         method: Method,
     ) -> Result<Self, DdeError> {
-        Self::new(x0.len(), step, tau, method, ConstantHistory::new(x0.to_vec()))
+        Self::new(
+            x0.len(),
+            step,
+            tau,
+            method,
+            ConstantHistory::new(x0.to_vec()),
+        )
     }
 }
 
@@ -543,11 +551,21 @@ impl<H: InitialHistory> DdeSolver<H> {
                 for i in 0..d {
                     w.tmp[i] = w.x[i] + hh * w.k1[i];
                 }
-                rhs(tm, &*w.tmp, if delayed { &*w.xd_mid } else { &*w.tmp }, w.k2);
+                rhs(
+                    tm,
+                    &*w.tmp,
+                    if delayed { &*w.xd_mid } else { &*w.tmp },
+                    w.k2,
+                );
                 for i in 0..d {
                     w.tmp[i] = w.x[i] + hh * w.k2[i];
                 }
-                rhs(tm, &*w.tmp, if delayed { &*w.xd_mid } else { &*w.tmp }, w.k3);
+                rhs(
+                    tm,
+                    &*w.tmp,
+                    if delayed { &*w.xd_mid } else { &*w.tmp },
+                    w.k3,
+                );
                 for i in 0..d {
                     w.tmp[i] = w.x[i] + h * w.k3[i];
                 }
@@ -691,10 +709,10 @@ mod tests {
             for (m, &a) in q.iter().enumerate() {
                 // a (s − 1)^m
                 let mut binom = 1.0;
-                for l in 0..=m {
+                for (l, coef) in shifted.iter_mut().enumerate().take(m + 1) {
                     // coefficient of s^l in (s − 1)^m: C(m,l) (−1)^(m−l)
                     let sign = if (m - l) % 2 == 0 { 1.0 } else { -1.0 };
-                    shifted[l] += a * binom * sign;
+                    *coef += a * binom * sign;
                     binom = binom * (m - l) as f64 / (l + 1) as f64;
                 }
             }
@@ -717,7 +735,12 @@ mod tests {
         assert!((method_of_steps_exact(0.5) - 0.5).abs() < 1e-15);
         let t = 1.7;
         assert!((method_of_steps_exact(t) - (t * t / 2.0 - 2.0 * t + 1.5)).abs() < 1e-14);
-        let expected = [(2.0, -0.5), (3.0, -1.0 / 6.0), (4.0, 5.0 / 24.0), (5.0, 19.0 / 120.0)];
+        let expected = [
+            (2.0, -0.5),
+            (3.0, -1.0 / 6.0),
+            (4.0, 5.0 / 24.0),
+            (5.0, 19.0 / 120.0),
+        ];
         for (t, y) in expected {
             assert!((method_of_steps_exact(t) - y).abs() < 1e-14, "t = {t}");
         }
@@ -729,12 +752,21 @@ mod tests {
         assert_eq!(solver.delay_steps(), 100.0);
         assert_eq!(solver.history_capacity(), 102);
         let mut rhs = |_t: f64, _x: &[f64], xd: &[f64], dx: &mut [f64]| dx[0] = -xd[0];
-        let expected = [(2.0, -0.5), (3.0, -1.0 / 6.0), (4.0, 5.0 / 24.0), (5.0, 19.0 / 120.0)];
+        let expected = [
+            (2.0, -0.5),
+            (3.0, -1.0 / 6.0),
+            (4.0, 5.0 / 24.0),
+            (5.0, 19.0 / 120.0),
+        ];
         for (t, y) in expected {
             integrate_to(&mut solver, t, &mut rhs);
             assert_eq!(solver.step_index(), (t * 100.0) as u64);
             let err = (solver.state()[0] - y).abs();
-            assert!(err <= 1e-9, "y({t}) = {} expected {y}, err {err:e}", solver.state()[0]);
+            assert!(
+                err <= 1e-9,
+                "y({t}) = {} expected {y}, err {err:e}",
+                solver.state()[0]
+            );
         }
         // Dense output inside the window also matches the exact solution.
         let (mut x, mut dx) = ([0.0], [0.0]);
@@ -766,7 +798,10 @@ mod tests {
             .collect();
         for w in errs.windows(2) {
             let ratio = w[0] / w[1];
-            assert!((12.0..=20.0).contains(&ratio), "errors {errs:?}, ratio {ratio}");
+            assert!(
+                (12.0..=20.0).contains(&ratio),
+                "errors {errs:?}, ratio {ratio}"
+            );
         }
         assert!(errs[2] < 1e-11, "errors {errs:?}");
     }
@@ -782,12 +817,20 @@ mod tests {
     #[test]
     fn dde_rk4_off_grid_delay_error_is_o_h4() {
         let hs = [0.04, 0.02, 0.01, 0.005, 0.0025];
-        let errs: Vec<f64> = hs.iter().map(|&h| sin_problem_error(h, Method::Rk4)).collect();
+        let errs: Vec<f64> = hs
+            .iter()
+            .map(|&h| sin_problem_error(h, Method::Rk4))
+            .collect();
         let scaled: Vec<f64> = errs.iter().zip(&hs).map(|(e, h)| e / h.powi(4)).collect();
         let (lo, hi) = scaled
             .iter()
-            .fold((f64::INFINITY, 0.0_f64), |(lo, hi), &c| (lo.min(c), hi.max(c)));
-        assert!(hi < 0.02 && hi / lo < 5.0, "errors {errs:?}, e/h^4 {scaled:?}");
+            .fold((f64::INFINITY, 0.0_f64), |(lo, hi), &c| {
+                (lo.min(c), hi.max(c))
+            });
+        assert!(
+            hi < 0.02 && hi / lo < 5.0,
+            "errors {errs:?}, e/h^4 {scaled:?}"
+        );
         let (lx, ly): (Vec<f64>, Vec<f64>) =
             hs.iter().zip(&errs).map(|(h, e)| (h.ln(), e.ln())).unzip();
         let n = lx.len() as f64;
@@ -795,7 +838,10 @@ mod tests {
         let sxy: f64 = lx.iter().zip(&ly).map(|(x, y)| (x - mx) * (y - my)).sum();
         let sxx: f64 = lx.iter().map(|x| (x - mx) * (x - mx)).sum();
         let slope = sxy / sxx;
-        assert!((3.7..=4.4).contains(&slope), "slope {slope}, errors {errs:?}");
+        assert!(
+            (3.7..=4.4).contains(&slope),
+            "slope {slope}, errors {errs:?}"
+        );
     }
 
     #[test]
@@ -806,7 +852,10 @@ mod tests {
             .collect();
         for w in errs.windows(2) {
             let ratio = w[0] / w[1];
-            assert!((1.7..=2.3).contains(&ratio), "errors {errs:?}, ratio {ratio}");
+            assert!(
+                (1.7..=2.3).contains(&ratio),
+                "errors {errs:?}, ratio {ratio}"
+            );
         }
     }
 
@@ -946,15 +995,30 @@ mod tests {
     fn dde_rejects_bad_parameters() {
         let c = |x: &[f64], h, tau| DdeSolver::with_constant_history(x, h, tau, Method::Rk4);
         assert!(matches!(c(&[], 0.1, 0.0), Err(DdeError::ZeroDimension)));
-        assert!(matches!(c(&[1.0], 0.0, 0.0), Err(DdeError::InvalidStep { .. })));
-        assert!(matches!(c(&[1.0], f64::NAN, 0.0), Err(DdeError::InvalidStep { .. })));
-        assert!(matches!(c(&[1.0], 0.1, -1.0), Err(DdeError::InvalidDelay { .. })));
-        assert!(matches!(c(&[1.0], 0.1, f64::INFINITY), Err(DdeError::InvalidDelay { .. })));
+        assert!(matches!(
+            c(&[1.0], 0.0, 0.0),
+            Err(DdeError::InvalidStep { .. })
+        ));
+        assert!(matches!(
+            c(&[1.0], f64::NAN, 0.0),
+            Err(DdeError::InvalidStep { .. })
+        ));
+        assert!(matches!(
+            c(&[1.0], 0.1, -1.0),
+            Err(DdeError::InvalidDelay { .. })
+        ));
+        assert!(matches!(
+            c(&[1.0], 0.1, f64::INFINITY),
+            Err(DdeError::InvalidDelay { .. })
+        ));
         assert!(matches!(
             c(&[1.0], 0.1, 0.05),
             Err(DdeError::DelayShorterThanStep { .. })
         ));
-        assert!(matches!(c(&[1.0], 1e-12, 1e6), Err(DdeError::HistoryTooLarge { .. })));
+        assert!(matches!(
+            c(&[1.0], 1e-12, 1e6),
+            Err(DdeError::HistoryTooLarge { .. })
+        ));
         // τ = h up to rounding is accepted.
         assert!(c(&[1.0], 0.1, 0.3 - 0.2).is_ok());
         let r = DdeSolver::new(2, 0.1, 0.0, Method::Rk4, ConstantHistory::new(vec![1.0]));
@@ -985,7 +1049,10 @@ mod tests {
         let w: W = toml::from_str("m = \"rk4\"").unwrap();
         assert_eq!(w.m, Method::Rk4);
         assert!(toml::from_str::<W>("m = \"RK4\"").is_err());
-        assert_eq!(toml::to_string(&W { m: Method::Rk4 }).unwrap().trim(), "m = \"rk4\"");
+        assert_eq!(
+            toml::to_string(&W { m: Method::Rk4 }).unwrap().trim(),
+            "m = \"rk4\""
+        );
         assert_eq!(Method::default(), Method::Rk4);
     }
 }

@@ -100,19 +100,21 @@ pub const TABLE_I: [PaperExample2Model; 4] = [
 /// The Example 2 model of agent `agent` (1-based, 1..=4) from Table I
 /// ([`TABLE_I`]); `None` for any other id.
 pub fn table_i(agent: usize) -> Option<PaperExample2Model> {
-    agent
-        .checked_sub(1)
-        .and_then(|i| TABLE_I.get(i))
-        .copied()
+    agent.checked_sub(1).and_then(|i| TABLE_I.get(i)).copied()
 }
+
+// sin and cos come from the pure-Rust `libm` crate rather than the platform's
+// C library, so a run gives the same bits on every host (READING: determinism
+// across processes spread over machines with different libc versions).
+use libm::{cos, sin};
 
 impl PaperExample2Model {
     /// Drift `f(x)` of Example 2.
     #[inline]
     pub fn f(&self, p: &[f64], v: &[f64]) -> [f64; 2] {
         [
-            self.a1 * v[1] * v[0] + (self.a1 * p[0]).sin(),
-            self.b1 * p[1] * v[1] + (self.b1 * p[1]).cos(),
+            self.a1 * v[1] * v[0] + sin(self.a1 * p[0]),
+            self.b1 * p[1] * v[1] + cos(self.b1 * p[1]),
         ]
     }
 
@@ -121,8 +123,8 @@ impl PaperExample2Model {
     #[inline]
     pub fn g_diag(&self, v: &[f64]) -> [f64; 2] {
         [
-            1.0 + v[1].cos() * (v[0] * v[0]).sin(),
-            1.0 + v[0].cos() * (v[1] * v[1]).sin(),
+            1.0 + cos(v[1]) * sin(v[0] * v[0]),
+            1.0 + cos(v[0]) * sin(v[1] * v[1]),
         ]
     }
 
@@ -130,8 +132,8 @@ impl PaperExample2Model {
     #[inline]
     pub fn h(&self, p_delayed: &[f64], v_delayed: &[f64]) -> [f64; 2] {
         [
-            self.c1 * p_delayed[0] * v_delayed[0].cos(),
-            self.c2 * p_delayed[1] * v_delayed[1].sin(),
+            self.c1 * p_delayed[0] * cos(v_delayed[0]),
+            self.c2 * p_delayed[1] * sin(v_delayed[1]),
         ]
     }
 
@@ -139,8 +141,8 @@ impl PaperExample2Model {
     #[inline]
     pub fn w(&self, t: f64, p: &[f64], v: &[f64]) -> [f64; 2] {
         [
-            self.d1 * v[1] * p[0] * p[0] * (1.5 * t).cos(),
-            self.d2 * (v[0] + p[1]) * t.sin(),
+            self.d1 * v[1] * p[0] * p[0] * cos(1.5 * t),
+            self.d2 * (v[0] + p[1]) * sin(t),
         ]
     }
 
@@ -168,10 +170,12 @@ impl AgentModel for PaperExample2Model {
         u: &[f64],
         out: &mut [f64],
     ) {
-        let f = self.f(p, v);
-        let g = self.g_diag(v);
-        let h = self.h(p_delayed, v_delayed);
-        let w = self.w(t, p, v);
+        let (p1, p2, v1, v2) = (p[0], p[1], v[0], v[1]);
+        let (pd1, pd2, vd1, vd2) = (p_delayed[0], p_delayed[1], v_delayed[0], v_delayed[1]);
+        let f = [self.a1 * v2 * v1 + sin(self.a1 * p1), self.b1 * p2 * v2 + cos(self.b1 * p2)];
+        let g = [1.0 + cos(v2) * sin(v1 * v1), 1.0 + cos(v1) * sin(v2 * v2)];
+        let h = [self.c1 * pd1 * cos(vd1), self.c2 * pd2 * sin(vd2)];
+        let w = [self.d1 * v2 * p1 * p1 * cos(1.5 * t), self.d2 * (v1 + p2) * sin(t)];
         out[0] = f[0] + g[0] * u[0] + h[0] + w[0];
         out[1] = f[1] + g[1] * u[1] + h[1] + w[1];
     }
@@ -247,7 +251,15 @@ mod tests {
         // f = [0, cos 0], g = I, h = 0, w = 0 at x = 0, t = 0.
         let m = table_i(1).unwrap();
         let mut out = [0.0; 2];
-        m.acceleration(0.0, &[0.0; 2], &[0.0; 2], &[0.0; 2], &[0.0; 2], &[1.0, 2.0], &mut out);
+        m.acceleration(
+            0.0,
+            &[0.0; 2],
+            &[0.0; 2],
+            &[0.0; 2],
+            &[0.0; 2],
+            &[1.0, 2.0],
+            &mut out,
+        );
         assert_eq!(out, [1.0, 3.0]);
         assert_eq!(m.dim(), 2);
     }
@@ -277,9 +289,22 @@ mod tests {
                     + c2 * pd2 * vd2.sin()
                     + d2 * (v1 + p2) * t.sin();
                 let mut out = [0.0; 2];
-                m.acceleration(t, &[p1, p2], &[v1, v2], &[pd1, pd2], &[vd1, vd2], &[u1, u2], &mut out);
+                m.acceleration(
+                    t,
+                    &[p1, p2],
+                    &[v1, v2],
+                    &[pd1, pd2],
+                    &[vd1, vd2],
+                    &[u1, u2],
+                    &mut out,
+                );
                 assert!((out[0] - e1).abs() <= 1e-12 * (1.0 + e1.abs()));
                 assert!((out[1] - e2).abs() <= 1e-12 * (1.0 + e2.abs()));
+                // ... and equals f + g u + h + w from the component methods, bit for bit.
+                let (p, v, pd, vd) = ([p1, p2], [v1, v2], [pd1, pd2], [vd1, vd2]);
+                let (f, g, h, w) = (m.f(&p, &v), m.g_diag(&v), m.h(&pd, &vd), m.w(t, &p, &v));
+                assert_eq!(out[0], f[0] + g[0] * u1 + h[0] + w[0]);
+                assert_eq!(out[1], f[1] + g[1] * u2 + h[1] + w[1]);
             }
         }
     }

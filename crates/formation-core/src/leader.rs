@@ -4,6 +4,9 @@
 //! `e_r = p_r − p_1`, `ė_r = v_r − v_1` and `v_r` to all followers. The target's
 //! acceleration v̇_r is *not* broadcast: followers cover it with `b sgn(s_i)`
 //! (eq. 15-1, READING-NOTES item 9).
+//!
+//! Transcendental functions come from the pure-Rust `libm` crate throughout the
+//! core, so results do not depend on the host's C library.
 
 use crate::messages::{AgentState, LeaderBroadcast};
 use serde::{Deserialize, Serialize};
@@ -71,15 +74,15 @@ impl Target {
         match self {
             Target::Paper => {
                 p[0] = 0.2 * t;
-                p[1] = 0.25 * (2.0 * t).sin();
+                p[1] = 0.25 * libm::sin(2.0 * t);
                 v[0] = 0.2;
-                v[1] = 0.5 * (2.0 * t).cos();
-                a[1] = -(2.0 * t).sin();
+                v[1] = 0.5 * libm::cos(2.0 * t);
+                a[1] = -libm::sin(2.0 * t);
             }
             Target::Circle { center, radius, omega, phase } => {
                 p.copy_from_slice(center);
                 let th = omega * t + phase;
-                let (s, c) = th.sin_cos();
+                let (s, c) = (libm::sin(th), libm::cos(th));
                 p[0] += radius * c;
                 p[1] += radius * s;
                 v[0] = -radius * omega * s;

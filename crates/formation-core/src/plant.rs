@@ -51,7 +51,9 @@ pub enum PlantError {
         expected: usize,
     },
     /// `p0` or `v0` does not have the model's dimension.
-    #[error("agent {agent}: initial state has |p0| = {p_len}, |v0| = {v_len}, expected {expected}")]
+    #[error(
+        "agent {agent}: initial state has |p0| = {p_len}, |v0| = {v_len}, expected {expected}"
+    )]
     InitialStateDimension {
         /// 1-based agent id.
         agent: u32,
@@ -430,25 +432,12 @@ impl Plant {
             });
         }
 
-        let d = self.dim;
-        for _ in 0..self.substeps {
-            // Read every agent's delayed values first: independent loads from
-            // the history rings, so their cache misses overlap.
-            for a in &mut self.agents {
-                a.solver.prepare_delayed();
-            }
-            for (a, &ci) in self.agents.iter_mut().zip(&self.slot) {
-                let u: &[f64] = &controls[ci].u;
-                let model: &dyn AgentModel = &*a.model;
-                let mut rhs = |t: f64, x: &[f64], xd: &[f64], dx: &mut [f64]| {
-                    let (p, v) = x.split_at(d);
-                    let (pd, vd) = xd.split_at(d);
-                    let (dp, dv) = dx.split_at_mut(d);
-                    dp.copy_from_slice(v);
-                    model.acceleration(t, p, v, pd, vd, u, dv);
-                };
-                a.solver.step(&mut rhs);
-            }
+        // Specialize the per-agent right-hand side on the space dimension,
+        // so its slicing and copies have constant lengths.
+        match self.dim {
+            2 => integrate_period::<2>(&mut self.agents, &self.slot, controls, 2, self.substeps),
+            3 => integrate_period::<3>(&mut self.agents, &self.slot, controls, 3, self.substeps),
+            d => integrate_period::<0>(&mut self.agents, &self.slot, controls, d, self.substeps),
         }
         let first_bad = self
             .agents
@@ -462,6 +451,39 @@ impl Plant {
                 from: step,
             }),
             None => Ok(()),
+        }
+    }
+}
+
+/// Integrates every agent over one control period with its held control
+/// `controls[slot[i]].u`. `D` is the space dimension when known at compile
+/// time, else 0 (then `dim` is used).
+#[inline(always)]
+fn integrate_period<const D: usize>(
+    agents: &mut [AgentSim],
+    slot: &[usize],
+    controls: &[AgentControl],
+    dim: usize,
+    substeps: u32,
+) {
+    let d = if D == 0 { dim } else { D };
+    for _ in 0..substeps {
+        // Read every agent's delayed values first: independent loads from
+        // the history rings, so their cache misses overlap.
+        for a in agents.iter_mut() {
+            a.solver.prepare_delayed();
+        }
+        for (a, &ci) in agents.iter_mut().zip(slot) {
+            let u: &[f64] = &controls[ci].u[..d];
+            let model: &dyn AgentModel = &*a.model;
+            let mut rhs = |t: f64, x: &[f64], xd: &[f64], dx: &mut [f64]| {
+                let (p, v) = x[..2 * d].split_at(d);
+                let (pd, vd) = xd[..2 * d].split_at(d);
+                let (dp, dv) = dx[..2 * d].split_at_mut(d);
+                dp.copy_from_slice(v);
+                model.acceleration(t, p, v, pd, vd, u, dv);
+            };
+            a.solver.step(&mut rhs);
         }
     }
 }
@@ -488,7 +510,14 @@ mod tests {
         let p0 = [[0.0, 1.0], [-0.2, 0.0], [0.2, -1.0], [0.3, 0.5]];
         let v0 = [[1.0, 1.5], [-1.0, 1.0], [1.0, -1.0], [0.5, 0.5]];
         (0..4)
-            .map(|i| PlantAgent::new(table_i(i + 1).unwrap(), taus[i], p0[i].to_vec(), v0[i].to_vec()))
+            .map(|i| {
+                PlantAgent::new(
+                    table_i(i + 1).unwrap(),
+                    taus[i],
+                    p0[i].to_vec(),
+                    v0[i].to_vec(),
+                )
+            })
             .collect()
     }
 
@@ -503,7 +532,8 @@ mod tests {
         let (p0, v0, u) = ([1.0, -2.0, 0.5], [0.3, 0.1, -0.7], [0.2, -0.05, 0.01]);
         for method in [Method::Rk4, Method::Euler] {
             for tau in [0.0, 0.05] {
-                let agent = PlantAgent::new(DoubleIntegrator { dim: 3 }, tau, p0.to_vec(), v0.to_vec());
+                let agent =
+                    PlantAgent::new(DoubleIntegrator { dim: 3 }, tau, p0.to_vec(), v0.to_vec());
                 let mut plant = Plant::new(vec![agent], 0.01, 1, method).unwrap();
                 for k in 0..1000u64 {
                     plant.advance(&[control(k, 1, u.to_vec())]).unwrap();
@@ -515,7 +545,10 @@ mod tests {
                     let p = p0[j] + v0[j] * t + 0.5 * u[j] * t * t;
                     let v = v0[j] + u[j] * t;
                     if method == Method::Rk4 {
-                        assert!((plant.position(0)[j] - p).abs() < 1e-12, "{method:?} tau {tau}");
+                        assert!(
+                            (plant.position(0)[j] - p).abs() < 1e-12,
+                            "{method:?} tau {tau}"
+                        );
                         assert!((plant.velocity(0)[j] - v).abs() < 1e-12);
                     } else {
                         // Euler is exact for v only.
@@ -531,7 +564,12 @@ mod tests {
         // u changes every step: over each period p gains v Δ + u Δ²/2 exactly.
         let dt = 0.02;
         for substeps in [1, 3] {
-            let agent = PlantAgent::new(DoubleIntegrator { dim: 2 }, 0.07, vec![0.0, 1.0], vec![1.0, 0.0]);
+            let agent = PlantAgent::new(
+                DoubleIntegrator { dim: 2 },
+                0.07,
+                vec![0.0, 1.0],
+                vec![1.0, 0.0],
+            );
             let mut plant = Plant::new(vec![agent], dt, substeps, Method::Rk4).unwrap();
             let (mut p, mut v) = ([0.0, 1.0], [1.0, 0.0]);
             for k in 0..500u64 {
@@ -586,11 +624,14 @@ mod tests {
         let e1 = max_diff(&run_paper_u0(dt, 1, Method::Rk4, t_end), &reference);
         let e2 = max_diff(&run_paper_u0(dt, 2, Method::Rk4, t_end), &reference);
         assert!(e1 < 1e-5, "e1 = {e1:e}");
-        assert!(e1 / e2 > 6.0, "e1 = {e1:e}, e2 = {e2:e}");
+        assert!(e1 / e2 > 10.0, "e1 = {e1:e}, e2 = {e2:e}");
         let eu1 = max_diff(&run_paper_u0(dt, 1, Method::Euler, t_end), &reference);
         let eu2 = max_diff(&run_paper_u0(dt, 2, Method::Euler, t_end), &reference);
         assert!(eu1 > 100.0 * e1);
-        assert!((1.6..2.4).contains(&(eu1 / eu2)), "eu1 = {eu1:e}, eu2 = {eu2:e}");
+        assert!(
+            (1.6..2.4).contains(&(eu1 / eu2)),
+            "eu1 = {eu1:e}, eu2 = {eu2:e}"
+        );
         // The delay matters: the same run without delay is clearly different.
         let no_delay: Vec<PlantAgent> = paper_agents()
             .into_iter()
@@ -613,10 +654,22 @@ mod tests {
         // agent's first step with a hand-built ODE using that constant.
         let m = table_i(2).unwrap();
         let (p0, v0) = (vec![-0.2, 0.0], vec![-1.0, 1.0]);
-        let mut plant = Plant::new(vec![PlantAgent::new(m, 0.18, p0.clone(), v0.clone())], 0.01, 1, Method::Rk4).unwrap();
+        let mut plant = Plant::new(
+            vec![PlantAgent::new(m, 0.18, p0.clone(), v0.clone())],
+            0.01,
+            1,
+            Method::Rk4,
+        )
+        .unwrap();
         plant.advance(&[control(0, 1, vec![0.5, -0.5])]).unwrap();
         let hx0 = m.h(&p0, &v0);
-        let mut ode = DdeSolver::with_constant_history(&[p0.clone(), v0.clone()].concat(), 0.01, 0.0, Method::Rk4).unwrap();
+        let mut ode = DdeSolver::with_constant_history(
+            &[p0.clone(), v0.clone()].concat(),
+            0.01,
+            0.0,
+            Method::Rk4,
+        )
+        .unwrap();
         ode.step(&mut |t: f64, x: &[f64], _xd: &[f64], dx: &mut [f64]| {
             let (p, v) = x.split_at(2);
             dx[..2].copy_from_slice(v);
@@ -660,7 +713,9 @@ mod tests {
     fn plant_controls_may_come_in_any_order() {
         let mut a = Plant::new(paper_agents(), 0.01, 1, Method::Rk4).unwrap();
         let mut b = Plant::new(paper_agents(), 0.01, 1, Method::Rk4).unwrap();
-        let cs: Vec<_> = (1..=4).map(|i| control(0, i, vec![i as f64, -(i as f64)])).collect();
+        let cs: Vec<_> = (1..=4)
+            .map(|i| control(0, i, vec![i as f64, -(i as f64)]))
+            .collect();
         let rev: Vec<_> = cs.iter().rev().cloned().collect();
         a.advance(&cs).unwrap();
         b.advance(&rev).unwrap();
@@ -679,31 +734,59 @@ mod tests {
         cs[2].step = 0;
         assert_eq!(
             plant.advance(&cs),
-            Err(PlantError::WrongStep { agent: 3, step: 1, got: 0 })
+            Err(PlantError::WrongStep {
+                agent: 3,
+                step: 1,
+                got: 0
+            })
         );
         let cs = vec![good[0].clone(), good[1].clone(), good[3].clone()];
-        assert_eq!(plant.advance(&cs), Err(PlantError::MissingControl { agent: 3, step: 1 }));
+        assert_eq!(
+            plant.advance(&cs),
+            Err(PlantError::MissingControl { agent: 3, step: 1 })
+        );
         let mut cs = good.clone();
         cs[1].u = vec![0.0; 3];
         assert_eq!(
             plant.advance(&cs),
-            Err(PlantError::ControlDimension { agent: 2, step: 1, expected: 2, got: 3 })
+            Err(PlantError::ControlDimension {
+                agent: 2,
+                step: 1,
+                expected: 2,
+                got: 3
+            })
         );
         let mut cs = good.clone();
         cs.push(good[3].clone());
-        assert_eq!(plant.advance(&cs), Err(PlantError::DuplicateControl { agent: 4, step: 1 }));
+        assert_eq!(
+            plant.advance(&cs),
+            Err(PlantError::DuplicateControl { agent: 4, step: 1 })
+        );
         let mut cs = good.clone();
         cs[0].agent = 5;
         assert_eq!(
             plant.advance(&cs),
-            Err(PlantError::UnknownAgent { agent: 5, step: 1, count: 4 })
+            Err(PlantError::UnknownAgent {
+                agent: 5,
+                step: 1,
+                count: 4
+            })
         );
         cs[0].agent = 0;
-        assert!(matches!(plant.advance(&cs), Err(PlantError::UnknownAgent { agent: 0, .. })));
+        assert!(matches!(
+            plant.advance(&cs),
+            Err(PlantError::UnknownAgent { agent: 0, .. })
+        ));
         let mut cs = good.clone();
         cs[3].u[1] = f64::NAN;
-        assert_eq!(plant.advance(&cs), Err(PlantError::NonFiniteControl { agent: 4, step: 1 }));
-        assert_eq!(plant.advance(&[]), Err(PlantError::MissingControl { agent: 1, step: 1 }));
+        assert_eq!(
+            plant.advance(&cs),
+            Err(PlantError::NonFiniteControl { agent: 4, step: 1 })
+        );
+        assert_eq!(
+            plant.advance(&[]),
+            Err(PlantError::MissingControl { agent: 1, step: 1 })
+        );
         // Rejected controls leave the plant untouched.
         assert_eq!(plant.states(), before);
         let msg = PlantError::MissingControl { agent: 3, step: 1 }.to_string();
@@ -719,27 +802,54 @@ mod tests {
             PlantAgent::new(DoubleIntegrator { dim: 2 }, 0.0, vec![0.0; 2], vec![0.0; 2]),
         ];
         let mut plant = Plant::new(agents, 0.1, 1, Method::Rk4).unwrap();
-        let cs = vec![control(0, 1, vec![1.0, 1.0]), control(0, 2, vec![f64::MAX, 0.0])];
+        let cs = vec![
+            control(0, 1, vec![1.0, 1.0]),
+            control(0, 2, vec![f64::MAX, 0.0]),
+        ];
         assert_eq!(
             plant.advance(&cs),
-            Err(PlantError::NonFiniteState { agent: 2, step: 1, from: 0 })
+            Err(PlantError::NonFiniteState {
+                agent: 2,
+                step: 1,
+                from: 0
+            })
         );
         assert_eq!(plant.step(), 1);
         assert!(plant.position(0).iter().all(|x| x.is_finite()));
         // A blow-up of the paper model is caught the same way.
-        let m = PaperExample2Model { a1: 0.0, b1: 50.0, c1: 0.0, c2: 0.0, d1: 0.0, d2: 0.0 };
-        let mut plant = Plant::new(vec![PlantAgent::new(m, 0.1, vec![0.0, 1.0], vec![0.0, 1.0])], 0.01, 1, Method::Rk4).unwrap();
+        let m = PaperExample2Model {
+            a1: 0.0,
+            b1: 50.0,
+            c1: 0.0,
+            c2: 0.0,
+            d1: 0.0,
+            d2: 0.0,
+        };
+        let mut plant = Plant::new(
+            vec![PlantAgent::new(m, 0.1, vec![0.0, 1.0], vec![0.0, 1.0])],
+            0.01,
+            1,
+            Method::Rk4,
+        )
+        .unwrap();
         let err = (0..10_000u64)
             .find_map(|k| plant.advance(&[control(k, 1, vec![0.0, 0.0])]).err())
             .unwrap();
-        assert!(matches!(err, PlantError::NonFiniteState { agent: 1, .. }), "{err}");
+        assert!(
+            matches!(err, PlantError::NonFiniteState { agent: 1, .. }),
+            "{err}"
+        );
     }
 
     #[test]
     fn plant_rejects_bad_configuration() {
-        let di = |tau, p: Vec<f64>| PlantAgent::new(DoubleIntegrator { dim: 2 }, tau, p, vec![0.0; 2]);
+        let di =
+            |tau, p: Vec<f64>| PlantAgent::new(DoubleIntegrator { dim: 2 }, tau, p, vec![0.0; 2]);
         let ok = || vec![di(0.1, vec![0.0; 2]), di(0.1, vec![0.0; 2])];
-        assert!(matches!(Plant::new(vec![], 0.01, 1, Method::Rk4), Err(PlantError::NoAgents)));
+        assert!(matches!(
+            Plant::new(vec![], 0.01, 1, Method::Rk4),
+            Err(PlantError::NoAgents)
+        ));
         assert!(matches!(
             Plant::new(ok(), 0.0, 1, Method::Rk4),
             Err(PlantError::InvalidControlPeriod { .. })
@@ -748,28 +858,87 @@ mod tests {
             Plant::new(ok(), f64::NAN, 1, Method::Rk4),
             Err(PlantError::InvalidControlPeriod { .. })
         ));
-        assert!(matches!(Plant::new(ok(), 0.01, 0, Method::Rk4), Err(PlantError::ZeroSubsteps)));
-        let r = Plant::new(vec![di(0.1, vec![0.0; 2]), di(0.1, vec![0.0; 3])], 0.01, 1, Method::Rk4);
-        assert!(matches!(r, Err(PlantError::InitialStateDimension { agent: 2, expected: 2, p_len: 3, v_len: 2 })));
-        let r = Plant::new(vec![di(0.1, vec![0.0; 2]), di(0.1, vec![f64::NAN, 0.0])], 0.01, 1, Method::Rk4);
-        assert!(matches!(r, Err(PlantError::NonFiniteInitialState { agent: 2 })));
-        let mixed = vec![di(0.1, vec![0.0; 2]), PlantAgent::new(DoubleIntegrator { dim: 3 }, 0.1, vec![0.0; 3], vec![0.0; 3])];
         assert!(matches!(
-            Plant::new(mixed, 0.01, 1, Method::Rk4),
-            Err(PlantError::MixedDimensions { agent: 2, dim: 3, expected: 2 })
+            Plant::new(ok(), 0.01, 0, Method::Rk4),
+            Err(PlantError::ZeroSubsteps)
         ));
-        let zero = vec![PlantAgent::new(DoubleIntegrator { dim: 0 }, 0.1, vec![], vec![])];
-        assert!(matches!(Plant::new(zero, 0.01, 1, Method::Rk4), Err(PlantError::ZeroDimension { agent: 1 })));
-        // τ = 0.1 is fine with h = 0.01 but not with h = 0.2.
-        let r = Plant::new(vec![di(0.3, vec![0.0; 2]), di(0.1, vec![0.0; 2])], 0.2, 1, Method::Rk4);
+        let r = Plant::new(
+            vec![di(0.1, vec![0.0; 2]), di(0.1, vec![0.0; 3])],
+            0.01,
+            1,
+            Method::Rk4,
+        );
         assert!(matches!(
             r,
-            Err(PlantError::Delay { agent: 2, source: DdeError::DelayShorterThanStep { .. } })
+            Err(PlantError::InitialStateDimension {
+                agent: 2,
+                expected: 2,
+                p_len: 3,
+                v_len: 2
+            })
+        ));
+        let r = Plant::new(
+            vec![di(0.1, vec![0.0; 2]), di(0.1, vec![f64::NAN, 0.0])],
+            0.01,
+            1,
+            Method::Rk4,
+        );
+        assert!(matches!(
+            r,
+            Err(PlantError::NonFiniteInitialState { agent: 2 })
+        ));
+        let mixed = vec![
+            di(0.1, vec![0.0; 2]),
+            PlantAgent::new(DoubleIntegrator { dim: 3 }, 0.1, vec![0.0; 3], vec![0.0; 3]),
+        ];
+        assert!(matches!(
+            Plant::new(mixed, 0.01, 1, Method::Rk4),
+            Err(PlantError::MixedDimensions {
+                agent: 2,
+                dim: 3,
+                expected: 2
+            })
+        ));
+        let zero = vec![PlantAgent::new(
+            DoubleIntegrator { dim: 0 },
+            0.1,
+            vec![],
+            vec![],
+        )];
+        assert!(matches!(
+            Plant::new(zero, 0.01, 1, Method::Rk4),
+            Err(PlantError::ZeroDimension { agent: 1 })
+        ));
+        // τ = 0.1 is fine with h = 0.01 but not with h = 0.2.
+        let r = Plant::new(
+            vec![di(0.3, vec![0.0; 2]), di(0.1, vec![0.0; 2])],
+            0.2,
+            1,
+            Method::Rk4,
+        );
+        assert!(matches!(
+            r,
+            Err(PlantError::Delay {
+                agent: 2,
+                source: DdeError::DelayShorterThanStep { .. }
+            })
         ));
         // ...unless the period is split into substeps.
-        assert!(Plant::new(vec![di(0.3, vec![0.0; 2]), di(0.1, vec![0.0; 2])], 0.2, 2, Method::Rk4).is_ok());
+        assert!(Plant::new(
+            vec![di(0.3, vec![0.0; 2]), di(0.1, vec![0.0; 2])],
+            0.2,
+            2,
+            Method::Rk4
+        )
+        .is_ok());
         let r = Plant::new(vec![di(-1.0, vec![0.0; 2])], 0.01, 1, Method::Rk4);
-        assert!(matches!(r, Err(PlantError::Delay { agent: 1, source: DdeError::InvalidDelay { .. } })));
+        assert!(matches!(
+            r,
+            Err(PlantError::Delay {
+                agent: 1,
+                source: DdeError::InvalidDelay { .. }
+            })
+        ));
     }
 
     /// Rough cost of `Plant::advance` per agent-step for the paper model;
@@ -794,8 +963,9 @@ mod tests {
             // time several 0.5 s runs from fresh plants. Report the median
             // and the 10th percentile of single steps (robust to other load
             // on the machine).
-            let mut controls: Vec<_> =
-                (1..=n as u32).map(|a| control(0, a, vec![0.01, -0.01])).collect();
+            let mut controls: Vec<_> = (1..=n as u32)
+                .map(|a| control(0, a, vec![0.01, -0.01]))
+                .collect();
             let (runs, steps) = (4, 500u64);
             let mut samples = Vec::with_capacity(runs * steps as usize);
             for _ in 0..runs {
@@ -816,59 +986,5 @@ mod tests {
                 samples[samples.len() / 10]
             );
         }
-    }
-}
-
-#[cfg(test)]
-mod explore_timing {
-    use crate::dde::*;
-    use crate::dynamics::*;
-    use std::hint::black_box;
-    use std::time::Instant;
-    #[test]
-    #[ignore]
-    fn explore_components() {
-        let m = table_i(1).unwrap();
-        let n = 2_000_000;
-        let mut out = [0.0; 2];
-        let mut acc = 0.0;
-        let st = Instant::now();
-        for i in 0..n {
-            let x = i as f64 * 1e-6;
-            m.acceleration(x, &[x, 1.0], &[1.0 + x, 0.5], &[x, 0.9], &[1.0, 0.4 - x], &[0.1, 0.2], &mut out);
-            acc += out[0] + out[1];
-        }
-        black_box(acc);
-        println!("model eval: {:.1} ns", st.elapsed().as_secs_f64() * 1e9 / n as f64);
-        let st = Instant::now();
-        let mut acc = 0.0;
-        for i in 0..n {
-            let x = black_box(i as f64 * 1e-6);
-            acc += x.sin();
-        }
-        black_box(acc);
-        println!("sin: {:.1} ns", st.elapsed().as_secs_f64() * 1e9 / n as f64);
-        // solver with trivial rhs
-        let mut s = DdeSolver::with_constant_history(&[0.0, 1.0, 1.0, 1.5], 0.001, 0.1, Method::Rk4).unwrap();
-        let mut rhs = |_t: f64, x: &[f64], xd: &[f64], dx: &mut [f64]| {
-            dx[0] = x[2];
-            dx[1] = x[3];
-            dx[2] = -xd[0];
-            dx[3] = -xd[1];
-        };
-        let st = Instant::now();
-        for _ in 0..n {
-            s.step(&mut rhs);
-        }
-        println!("solver step trivial rhs (1 agent): {:.1} ns", st.elapsed().as_secs_f64() * 1e9 / n as f64);
-        // many solvers, trivial rhs
-        let mut ss: Vec<_> = (0..1000).map(|_| DdeSolver::with_constant_history(&[0.0, 1.0, 1.0, 1.5], 0.001, 0.1, Method::Rk4).unwrap()).collect();
-        let st = Instant::now();
-        for _ in 0..2000 {
-            for s in &mut ss {
-                s.step(&mut rhs);
-            }
-        }
-        println!("solver step trivial rhs (1000 agents): {:.1} ns", st.elapsed().as_secs_f64() * 1e9 / 2e6);
     }
 }

@@ -75,7 +75,7 @@ impl RbfBasis {
         let m = self.input_dim as f64;
         for (o, &c) in out.iter_mut().zip(&self.offsets) {
             let dist_sq = (sq - 2.0 * c * sum + c * c * m).max(0.0);
-            *o = (-dist_sq * self.inv_width_sq).exp();
+            *o = libm::exp(-dist_sq * self.inv_width_sq);
         }
     }
 }
