@@ -15,6 +15,8 @@ use formation_runtime::node::{self, NodeOptions};
 use formation_runtime::session::ZenohOptions;
 use std::time::{Duration, Instant};
 
+mod report;
+
 
 
 #[derive(Parser, Debug)]
@@ -117,6 +119,12 @@ enum Command {
         #[command(flatten)]
         net: TapNetArgs,
     },
+    /// Draw fig2.png, fig3.png and fig4.png of a run directory (sim, launch or compare).
+    Plot(report::PlotArgs),
+    /// Method 1 against Method 2 and ablations of Method 1: comparison.csv/.md, a run dir per row, figures.
+    Compare(report::CompareArgs),
+    /// Seeded robustness sweep over initial conditions, delays and model parameters: sweep.csv, sweep.png.
+    Sweep(report::SweepArgs),
     /// Lockstep step time of distributed runs next to a Zenoh ping-pong round trip.
     Bench {
         /// Agent counts to measure.
@@ -304,6 +312,7 @@ fn sim(path: &Path, out: &Path, horizon: Option<f64>) -> Result<()> {
         &SummaryFile {
             scenario: &scenario.raw.name,
             run: &scenario.run,
+            leader: scenario.leader_agent(),
             agents: scenario.agent_count(),
             edges: scenario.graph.edge_count(),
             control_period: scenario.control_period(),
@@ -536,6 +545,9 @@ fn main() -> std::process::ExitCode {
             Ok(())
         }),
         Command::Tap { keyexpr, hz, count, duration, net } => formation_runtime::inspect::tap(&net.zenoh(), keyexpr, *hz, *count, *duration).map_err(Into::into),
+        Command::Plot(a) => report::plot(a),
+        Command::Compare(a) => report::compare(a),
+        Command::Sweep(a) => report::sweep(a),
         Command::Bench { agents, steps, iterations, json } => bench(agents, *steps, *iterations, json.as_deref()),
         Command::BenchPong { net } => bench_pong(net),
         Command::Topics { listen, net } => formation_runtime::inspect::topics(&net.zenoh(), *listen).map_err(Into::into),

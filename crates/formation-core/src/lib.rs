@@ -18,3 +18,4 @@ pub mod leader;
 pub mod metrics;
 pub mod rbf;
 pub mod scenario;
+pub mod table;

@@ -305,6 +305,7 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
         &SummaryFile {
             scenario: &scenario.raw.name,
             run: &scenario.run,
+            leader: scenario.leader_agent(),
             agents: n,
             edges: scenario.graph.edge_count(),
             control_period: scenario.control_period(),

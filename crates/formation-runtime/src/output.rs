@@ -8,8 +8,8 @@
 use formation_core::engine::{Sink, SinkError};
 use formation_core::metrics::{MetricsCalculator, Sample, Summary, SummaryBuilder};
 use formation_core::scenario::Scenario;
+use formation_core::table;
 use serde::Serialize;
-use std::fmt::Write as _;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -18,8 +18,6 @@ use std::path::{Path, PathBuf};
 pub const TIMESERIES_FILE: &str = "timeseries.csv";
 /// File name of the summary.
 pub const SUMMARY_FILE: &str = "summary.json";
-
-const AXES: [&str; 3] = ["x", "y", "z"];
 
 /// Errors writing results.
 #[derive(Debug, thiserror::Error)]
@@ -34,38 +32,8 @@ pub enum OutputError {
     },
 }
 
-/// The CSV header for a scenario: `step,t`, every `p<i>_<axis>`, `v<i>_<axis>`,
-/// `u<i>_<axis>`, one `e_<i>_<j>` per edge, `e_r_<axis>`, `e_r_dot_<axis>`,
-/// `ade`, `sigma_min`, then `c<i>` and `w<i>` (‖Ŵ_i‖_F) per agent. Ids are 1-based.
-pub fn csv_header(scenario: &Scenario) -> String {
-    let n = scenario.agent_count();
-    let axes = &AXES[..scenario.dim()];
-    let mut h = String::from("step,t");
-    for prefix in ["p", "v", "u"] {
-        for i in 1..=n {
-            for a in axes {
-                let _ = write!(h, ",{prefix}{i}_{a}");
-            }
-        }
-    }
-    for &(i, j) in scenario.graph.edges() {
-        let _ = write!(h, ",e_{}_{}", i + 1, j + 1);
-    }
-    for prefix in ["e_r", "e_r_dot"] {
-        for a in axes {
-            let _ = write!(h, ",{prefix}_{a}");
-        }
-    }
-    h.push_str(",ade,sigma_min");
-    for i in 1..=n {
-        let _ = write!(h, ",c{i}");
-    }
-    for i in 1..=n {
-        let _ = write!(h, ",w{i}");
-    }
-    h.push('\n');
-    h
-}
+/// The CSV header for a scenario (see [`formation_core::table::csv_header`]).
+pub use formation_core::table::csv_header;
 
 /// Records every step: metrics and summary always, a CSV row every
 /// `record_every` steps and at the last step.
@@ -119,41 +87,11 @@ impl Sink for RunRecorder {
     fn record(&mut self, sample: &Sample<'_>) -> Result<(), SinkError> {
         let m = self.calc.eval(sample);
         self.summary.add(sample, &m);
-        if sample.step % self.record_every != 0 && sample.step != self.last_step {
+        if !table::is_recorded(sample.step, self.record_every, self.last_step) {
             return Ok(());
         }
-        let l = &mut self.line;
-        l.clear();
-        let _ = write!(l, "{},{}", sample.step, sample.t);
-        for st in sample.states {
-            for x in &st.p {
-                let _ = write!(l, ",{x}");
-            }
-        }
-        for st in sample.states {
-            for x in &st.v {
-                let _ = write!(l, ",{x}");
-            }
-        }
-        for c in sample.controls {
-            for x in &c.u {
-                let _ = write!(l, ",{x}");
-            }
-        }
-        for e in &m.edge_errors {
-            let _ = write!(l, ",{e}");
-        }
-        for x in sample.broadcast.e_r.iter().chain(&sample.broadcast.e_r_dot) {
-            let _ = write!(l, ",{x}");
-        }
-        let _ = write!(l, ",{},{}", m.ade, m.sigma_min);
-        for c in sample.controls {
-            let _ = write!(l, ",{}", c.c);
-        }
-        for c in sample.controls {
-            let _ = write!(l, ",{}", c.w_norm);
-        }
-        l.push('\n');
+        table::format_row(&mut self.line, sample, &m);
+        let l = &self.line;
         self.out
             .write_all(l.as_bytes())
             .map_err(|e| SinkError(format!("{}: {e}", self.path.display())))?;
@@ -200,6 +138,8 @@ pub struct SummaryFile<'a> {
     pub scenario: &'a str,
     /// Run id.
     pub run: &'a str,
+    /// 1-based id of the agent that tracks the target (p_r = p_leader + e_r).
+    pub leader: u32,
     /// Agents.
     pub agents: usize,
     /// Edges.

@@ -1,0 +1,79 @@
+//! The columns and the text of `timeseries.csv`, as pure string building.
+//!
+//! `formation sim`, the plant process of `formation launch` and the report
+//! crate's `compare` all format rows here, so they write the same bytes. Floats
+//! use Rust's shortest round-trip formatting: a row is a pure function of the
+//! step's values.
+
+use crate::metrics::{Sample, StepMetrics};
+use crate::scenario::Scenario;
+use std::fmt::Write as _;
+
+const AXES: [&str; 3] = ["x", "y", "z"];
+
+/// The header line (with `\n`): `step,t`, every `p<i>_<axis>`, `v<i>_<axis>`,
+/// `u<i>_<axis>`, one `e_<i>_<j>` per edge, `e_r_<axis>`, `e_r_dot_<axis>`,
+/// `ade`, `sigma_min`, then `c<i>` and `w<i>` (‖Ŵ_i‖_F) per agent. Ids are 1-based.
+pub fn csv_header(scenario: &Scenario) -> String {
+    let n = scenario.agent_count();
+    let axes = &AXES[..scenario.dim()];
+    let mut h = String::from("step,t");
+    for prefix in ["p", "v", "u"] {
+        for i in 1..=n {
+            for a in axes {
+                let _ = write!(h, ",{prefix}{i}_{a}");
+            }
+        }
+    }
+    for &(i, j) in scenario.graph.edges() {
+        let _ = write!(h, ",e_{}_{}", i + 1, j + 1);
+    }
+    for prefix in ["e_r", "e_r_dot"] {
+        for a in axes {
+            let _ = write!(h, ",{prefix}_{a}");
+        }
+    }
+    h.push_str(",ade,sigma_min");
+    for i in 1..=n {
+        let _ = write!(h, ",c{i}");
+    }
+    for i in 1..=n {
+        let _ = write!(h, ",w{i}");
+    }
+    h.push('\n');
+    h
+}
+
+/// Whether step `step` gets a row: every `record_every`-th step and the last.
+pub fn is_recorded(step: u64, record_every: u64, last_step: u64) -> bool {
+    step % record_every == 0 || step == last_step
+}
+
+/// Replaces `line` with the row (with `\n`) of one step, in [`csv_header`]'s column order.
+pub fn format_row(line: &mut String, sample: &Sample<'_>, m: &StepMetrics) {
+    line.clear();
+    let _ = write!(line, "{},{}", sample.step, sample.t);
+    for x in sample.states.iter().flat_map(|s| &s.p) {
+        let _ = write!(line, ",{x}");
+    }
+    for x in sample.states.iter().flat_map(|s| &s.v) {
+        let _ = write!(line, ",{x}");
+    }
+    for x in sample.controls.iter().flat_map(|c| &c.u) {
+        let _ = write!(line, ",{x}");
+    }
+    for e in &m.edge_errors {
+        let _ = write!(line, ",{e}");
+    }
+    for x in sample.broadcast.e_r.iter().chain(&sample.broadcast.e_r_dot) {
+        let _ = write!(line, ",{x}");
+    }
+    let _ = write!(line, ",{},{}", m.ade, m.sigma_min);
+    for c in sample.controls {
+        let _ = write!(line, ",{}", c.c);
+    }
+    for c in sample.controls {
+        let _ = write!(line, ",{}", c.w_norm);
+    }
+    line.push('\n');
+}
