@@ -373,6 +373,20 @@ impl AgentController {
         neighbors: &[&AgentState],
         broadcast: &LeaderBroadcast,
     ) -> Result<AgentControl, ControllerError> {
+        let mut out = AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0 };
+        self.step_into(own, neighbors, broadcast, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`AgentController::step`] writing into `out`, reusing its vectors (the
+    /// engine's hot path allocates nothing per step).
+    pub fn step_into(
+        &mut self,
+        own: &AgentState,
+        neighbors: &[&AgentState],
+        broadcast: &LeaderBroadcast,
+        out: &mut AgentControl,
+    ) -> Result<(), ControllerError> {
         self.check_inputs(own, neighbors, broadcast)?;
         let d = self.config.dim;
         let g = &self.config.gains;
@@ -415,7 +429,9 @@ impl AgentController {
         }
 
         // s_i = v_i + k_v σ_i − (v_r + k_r e_r)  (eq. 10)
-        let mut s = vec![0.0; d];
+        let s = &mut out.s;
+        s.clear();
+        s.resize(d, 0.0);
         let mut s_norm_sq = 0.0;
         for l in 0..d {
             s[l] = v[l] + g.k_v * self.sigma[l] - (broadcast.v_r[l] + g.k_r * broadcast.e_r[l]);
@@ -436,11 +452,13 @@ impl AgentController {
         // φ_i(z), z = [p_i, v_i, s_i] (READING-NOTES item 5).
         self.z[..d].copy_from_slice(p);
         self.z[d..2 * d].copy_from_slice(v);
-        self.z[2 * d..].copy_from_slice(&s);
+        self.z[2 * d..].copy_from_slice(s);
         self.basis.eval(&self.z, &mut self.phi);
         self.weights.output(&self.phi, &mut self.nn_out);
 
-        let mut u = vec![0.0; d];
+        let u = &mut out.u;
+        u.clear();
+        u.resize(d, 0.0);
         let mut c = 0.0;
         if s_norm >= g.dead_zone && s_norm > 0.0 {
             let inv_g = 1.0 / g.g_lower;
@@ -462,17 +480,13 @@ impl AgentController {
 
         if self.config.nn.enabled {
             let nn = &self.config.nn;
-            self.weights.tune(&self.phi, &s, nn.gain, nn.kappa, self.config.control_period);
+            self.weights.tune(&self.phi, &out.s, nn.gain, nn.kappa, self.config.control_period);
         }
-
-        Ok(AgentControl {
-            step: own.step,
-            agent: self.config.id,
-            u,
-            s,
-            c,
-            w_norm: self.weights.frobenius_norm(),
-        })
+        out.step = own.step;
+        out.agent = self.config.id;
+        out.c = c;
+        out.w_norm = self.weights.frobenius_norm();
+        Ok(())
     }
 }
 

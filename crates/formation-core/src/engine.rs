@@ -109,11 +109,12 @@ impl Engine {
         let k = self.plant.step();
         self.plant.write_states(&mut self.states);
         let broadcast = self.leader.broadcast(&self.states[self.leader_index])?;
-        self.controls.clear();
+        let blank = || AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0 };
+        self.controls.resize_with(self.agents.len(), blank);
         let mut neighbors = Vec::new();
-        for (i, agent) in self.agents.iter_mut().enumerate() {
+        for ((agent, state), control) in self.agents.iter_mut().zip(&self.states).zip(&mut self.controls) {
             route_neighbors(agent, &self.states, &mut neighbors);
-            self.controls.push(agent.step(&self.states[i], &neighbors, &broadcast)?);
+            agent.step_into(state, &neighbors, &broadcast, control)?;
         }
         let t = self.states.first().map_or(0.0, |s| s.t);
         sink.record(&Sample { step: k, t, states: &self.states, broadcast: &broadcast, controls: &self.controls })?;
