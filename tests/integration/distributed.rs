@@ -52,6 +52,21 @@ fn launch_matches_sim_paper_example2() {
     launch_matches_sim("paper-example2");
 }
 
+/// `formation plot` draws the figures of a directory written by `formation launch`.
+#[test]
+fn plot_works_on_a_launch_directory() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let out = dir.path().join("launch");
+    let launch = spawn_launch(&scen, &out, "1", &support::free_endpoint(), &support::unique_run("plot"), dir.path());
+    launch.finish(Duration::from_secs(60)).assert_success("formation launch");
+    support::run(args!["plot", &out], dir.path(), Duration::from_secs(60)).assert_success("formation plot");
+    for fig in ["fig2.png", "fig3.png", "fig4.png"] {
+        let bytes = std::fs::read(out.join(fig)).unwrap_or_else(|e| panic!("{fig}: {e}"));
+        assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n") && bytes.len() > 10_000, "{fig} is not a drawn PNG ({} bytes)", bytes.len());
+    }
+}
+
 #[test]
 fn launch_matches_sim_hexagon_double_integrator() {
     launch_matches_sim("hexagon-double-integrator");
