@@ -53,9 +53,17 @@ struct Bad {
 
 const BAD: &[Bad] = &[
     Bad { file: "neg-kv.toml", edit: |t| replace_once(t, "\nk_v = 15.0", "\nk_v = -1.0"), field: "controller.k_v" },
-    Bad { file: "unknown-key.toml", edit: |t| replace_once(t, "\nk_v = 15.0", "\nk_v = 15.0\nfoo = 1"), field: "controller.foo" },
+    Bad {
+        file: "unknown-key.toml",
+        edit: |t| replace_once(t, "\nk_v = 15.0", "\nk_v = 15.0\nfoo = 1"),
+        field: "controller.foo",
+    },
     // Agent 2 is agents[1]; tau_max is 0.2.
-    Bad { file: "long-delay.toml", edit: |t| replace_once(t, "\ndelay = 0.18", "\ndelay = 0.5"), field: "agents[1].delay" },
+    Bad {
+        file: "long-delay.toml",
+        edit: |t| replace_once(t, "\ndelay = 0.18", "\ndelay = 0.5"),
+        field: "agents[1].delay",
+    },
 ];
 
 fn assert_names_file_and_field(o: &support::Output, path: &Path, field: &str) {
@@ -105,11 +113,20 @@ fn rigidity_reports_paper_square() {
     o.assert_success("formation rigidity");
     let expected = (2.0 - 2f64.sqrt()).sqrt();
     assert_eq!(format!("{expected:.6}"), "0.765367");
-    let line = o.stdout.lines().find(|l| l.starts_with("sigma_min")).unwrap_or_else(|| panic!("no sigma_min line:\n{}", o.stdout));
+    let line = o
+        .stdout
+        .lines()
+        .find(|l| l.starts_with("sigma_min"))
+        .unwrap_or_else(|| panic!("no sigma_min line:\n{}", o.stdout));
     assert!(line.contains("0.765367"), "{line}");
-    let rigid = o.stdout.lines().find(|l| l.starts_with("rigid")).unwrap_or_else(|| panic!("no rigid line:\n{}", o.stdout));
+    let rigid =
+        o.stdout.lines().find(|l| l.starts_with("rigid")).unwrap_or_else(|| panic!("no rigid line:\n{}", o.stdout));
     assert!(rigid.trim_end().ends_with("true"), "{rigid}");
-    let inf = o.stdout.lines().find(|l| l.starts_with("infinitesimally rigid")).unwrap_or_else(|| panic!("no infinitesimal line:\n{}", o.stdout));
+    let inf = o
+        .stdout
+        .lines()
+        .find(|l| l.starts_with("infinitesimally rigid"))
+        .unwrap_or_else(|| panic!("no infinitesimal line:\n{}", o.stdout));
     assert!(inf.contains(": true"), "{inf}");
 
     // The JSON report carries the same number.

@@ -16,12 +16,16 @@ use zenoh::Wait;
 
 /// Starts `formation launch SCEN --out OUT --horizon H --endpoint EP --run RUN` in `cwd`.
 fn spawn_launch(scenario: &Path, out: &Path, horizon: &str, endpoint: &str, run: &str, cwd: &Path) -> Proc {
-    Proc::spawn(args!["launch", scenario, "--out", out, "--horizon", horizon, "--endpoint", endpoint, "--run", run], cwd)
+    Proc::spawn(
+        args!["launch", scenario, "--out", out, "--horizon", horizon, "--endpoint", endpoint, "--run", run],
+        cwd,
+    )
 }
 
 /// `formation sim SCEN --out OUT --horizon H`, which must succeed.
 fn sim(scenario: &Path, out: &Path, horizon: &str, cwd: &Path) {
-    support::run(args!["sim", scenario, "--out", out, "--horizon", horizon], cwd, Duration::from_secs(60)).assert_success("formation sim");
+    support::run(args!["sim", scenario, "--out", out, "--horizon", horizon], cwd, Duration::from_secs(60))
+        .assert_success("formation sim");
 }
 
 fn launch_matches_sim(name: &str) {
@@ -63,7 +67,11 @@ fn plot_works_on_a_launch_directory() {
     support::run(args!["plot", &out], dir.path(), Duration::from_secs(60)).assert_success("formation plot");
     for fig in ["fig2.png", "fig3.png", "fig4.png"] {
         let bytes = std::fs::read(out.join(fig)).unwrap_or_else(|e| panic!("{fig}: {e}"));
-        assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n") && bytes.len() > 10_000, "{fig} is not a drawn PNG ({} bytes)", bytes.len());
+        assert!(
+            bytes.starts_with(b"\x89PNG\r\n\x1a\n") && bytes.len() > 10_000,
+            "{fig} is not a drawn PNG ({} bytes)",
+            bytes.len()
+        );
     }
 }
 
@@ -116,10 +124,12 @@ fn targets(run: &RunId, agents: u32) -> Vec<Target> {
     for i in 1..=agents {
         let state = |step| AgentState { step, t: 0.0, agent: i, p: vec![0.5, -0.5], v: vec![0.0, 0.0] };
         v.push(target(keys::agent_state(run, i), state(1), state(FAR)));
-        let control = |step| AgentControl { step, agent: i, u: vec![1.0, 2.0], s: vec![0.0, 0.0], c: 200.0, w_norm: 0.0 };
+        let control =
+            |step| AgentControl { step, agent: i, u: vec![1.0, 2.0], s: vec![0.0, 0.0], c: 200.0, w_norm: 0.0 };
         v.push(target(keys::agent_control(run, i), control(1), control(FAR)));
     }
-    let broadcast = |step| LeaderBroadcast { step, t: 0.0, e_r: vec![0.0, 1.0], e_r_dot: vec![0.0, 0.0], v_r: vec![0.2, 0.5] };
+    let broadcast =
+        |step| LeaderBroadcast { step, t: 0.0, e_r: vec![0.0, 1.0], e_r_dot: vec![0.0, 0.0], v_r: vec![0.2, 0.5] };
     v.push(target(keys::leader_broadcast(run), broadcast(1), broadcast(FAR)));
     v
 }
@@ -135,9 +145,12 @@ fn garbage_on_every_data_key_changes_nothing() {
     let run = support::unique_run("garbage");
     let run_id = RunId::new(run.clone()).unwrap();
     let mut launch = spawn_launch(&scen, &d1, "3", &endpoint, &run, dir.path());
-    launch.wait_stdout(Duration::from_secs(30), |l| l.starts_with("launch: run")).unwrap_or_else(|| panic!("launch did not start:\n{}", launch.stderr()));
+    launch
+        .wait_stdout(Duration::from_secs(30), |l| l.starts_with("launch: run"))
+        .unwrap_or_else(|| panic!("launch did not start:\n{}", launch.stderr()));
 
-    let session = ZenohOptions::peer(vec![], vec![endpoint.clone()]).open().expect("opening the injecting zenoh session");
+    let session =
+        ZenohOptions::peer(vec![], vec![endpoint.clone()]).open().expect("opening the injecting zenoh session");
     let plant_alive = session
         .liveliness()
         .declare_subscriber(keys::alive(&run_id, Process::Plant))
@@ -157,7 +170,11 @@ fn garbage_on_every_data_key_changes_nothing() {
         if let Some(s) = launch.try_wait() {
             break s;
         }
-        assert!(Instant::now() < deadline, "launch still running after 60 s of injection:\n{}", support::tail(&launch.stderr(), 8000));
+        assert!(
+            Instant::now() < deadline,
+            "launch still running after 60 s of injection:\n{}",
+            support::tail(&launch.stderr(), 8000)
+        );
         for t in &targets {
             for payload in [rng.garbage(), t.truncated.clone(), t.future.clone()] {
                 session.put(&t.key, payload).encoding(t.encoding.clone()).wait().expect("put");
@@ -170,7 +187,11 @@ fn garbage_on_every_data_key_changes_nothing() {
     drop(plant_alive);
     session.close().wait().expect("closing the session");
     let o = launch.finish(Duration::from_secs(10));
-    assert!(status.success(), "the run must survive the garbage ({status}, {rounds} rounds):\n{}", support::tail(&o.stderr, 8000));
+    assert!(
+        status.success(),
+        "the run must survive the garbage ({status}, {rounds} rounds):\n{}",
+        support::tail(&o.stderr, 8000)
+    );
 
     sim(&scen, &d2, "3", dir.path());
     assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
@@ -226,13 +247,24 @@ fn kill_9_of_an_agent_stops_the_run_cleanly() {
     assert!(support::signal(victim as i32, "KILL"), "kill -9 {victim} failed");
     let status = launch.wait_timeout(Duration::from_secs(10));
     let took = killed_at.elapsed();
-    let status = status.unwrap_or_else(|| panic!("launch still running 10 s after kill -9 of agent 3:\n{}", support::tail(&launch.stderr(), 8000)));
+    let status = status.unwrap_or_else(|| {
+        panic!("launch still running 10 s after kill -9 of agent 3:\n{}", support::tail(&launch.stderr(), 8000))
+    });
     let o = launch.finish(Duration::from_secs(5));
     eprintln!("kill -9 of agent 3 (pid {victim}): launch exited ({status}) {took:?} later");
     assert!(!status.success(), "launch must fail when an agent dies:\n{}", support::tail(&o.stderr, 8000));
-    assert!(took <= Duration::from_secs(2), "launch took {took:?} (> 2 s) to exit after the kill:\n{}", support::tail(&o.stderr, 8000));
+    assert!(
+        took <= Duration::from_secs(2),
+        "launch took {took:?} (> 2 s) to exit after the kill:\n{}",
+        support::tail(&o.stderr, 8000)
+    );
 
-    let error = o.stderr.lines().rev().find(|l| l.starts_with("error:")).unwrap_or_else(|| panic!("no error line:\n{}", support::tail(&o.stderr, 8000)));
+    let error = o
+        .stderr
+        .lines()
+        .rev()
+        .find(|l| l.starts_with("error:"))
+        .unwrap_or_else(|| panic!("no error line:\n{}", support::tail(&o.stderr, 8000)));
     assert!(error.contains("agent 3") && error.contains("step "), "the error must name agent 3 and the step: {error}");
 
     // Only complete rows, a prefix of the same run in one process.
@@ -247,7 +279,11 @@ fn kill_9_of_an_agent_stops_the_run_cleanly() {
     let full = dir.path().join("sim");
     sim(&scen, &full, "30", dir.path());
     let reference = std::fs::read_to_string(full.join("timeseries.csv")).unwrap();
-    assert!(reference.starts_with(&csv.text), "the partial timeseries ({} rows) is not a prefix of the in-process run", csv.rows.len());
+    assert!(
+        reference.starts_with(&csv.text),
+        "the partial timeseries ({} rows) is not a prefix of the in-process run",
+        csv.rows.len()
+    );
 
     let summary = support::read_json(&out.join("summary.json"));
     let failure = summary["failure"].as_str().unwrap_or_else(|| panic!("summary.json has no failure: {summary:#}"));
@@ -304,8 +340,13 @@ fn tap_prints_decoded_messages_of_a_live_run() {
     let endpoint = support::free_endpoint();
     let run = support::unique_run("tap");
     let launch = spawn_launch(&scen, &out, "5", &endpoint, &run, dir.path());
-    launch.wait_stdout(Duration::from_secs(30), |l| l.starts_with("launch: run")).unwrap_or_else(|| panic!("launch did not start:\n{}", launch.stderr()));
-    let tap = Proc::spawn(args!["tap", format!("formation/{run}/**"), "--connect", &endpoint, "--count", "200", "--duration", "30"], dir.path());
+    launch
+        .wait_stdout(Duration::from_secs(30), |l| l.starts_with("launch: run"))
+        .unwrap_or_else(|| panic!("launch did not start:\n{}", launch.stderr()));
+    let tap = Proc::spawn(
+        args!["tap", format!("formation/{run}/**"), "--connect", &endpoint, "--count", "200", "--duration", "30"],
+        dir.path(),
+    );
     let t = tap.finish(Duration::from_secs(45));
     t.assert_success("formation tap");
     let o = launch.finish(Duration::from_secs(60));
@@ -338,7 +379,8 @@ fn tap_prints_decoded_messages_of_a_live_run() {
             let row = &csv.rows[step];
             for field in ["p", "v"] {
                 let got: Vec<f64> = raw_value(line, field).split(',').map(parse_f64).collect();
-                let want: Vec<f64> = ["x", "y"].iter().map(|a| parse_f64(&row[col(&format!("{field}{i}_{a}"))])).collect();
+                let want: Vec<f64> =
+                    ["x", "y"].iter().map(|a| parse_f64(&row[col(&format!("{field}{i}_{a}"))])).collect();
                 assert_eq!(got, want, "{field} of {line}");
             }
             assert_eq!(parse_f64(raw_value(line, "t")), parse_f64(&row[1]), "t of {line}");
@@ -372,7 +414,11 @@ fn kill_9_of_the_launcher_leaves_no_orphans_and_keeps_the_rows() {
     // The plant waits up to 5 s for the others to leave; give it 8 s in all.
     let deadline = Instant::now() + Duration::from_secs(8);
     while pids.values().any(|&p| support::running(p)) {
-        assert!(Instant::now() < deadline, "orphans still running: {:?}", pids.iter().filter(|(_, &p)| support::running(p)).collect::<Vec<_>>());
+        assert!(
+            Instant::now() < deadline,
+            "orphans still running: {:?}",
+            pids.iter().filter(|(_, &p)| support::running(p)).collect::<Vec<_>>()
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
     let summary = support::read_json(&out.join("summary.json"));

@@ -24,7 +24,20 @@ fn launch_in_client_mode_through_a_router_matches_sim() {
     let (d1, d2) = (dir.path().join("client"), dir.path().join("sim"));
     let run = support::unique_run("router");
     let launch = Proc::spawn(
-        args!["launch", &scen, "--out", &d1, "--horizon", "1", "--mode", "client", "--connect", &endpoint, "--run", &run],
+        args![
+            "launch",
+            &scen,
+            "--out",
+            &d1,
+            "--horizon",
+            "1",
+            "--mode",
+            "client",
+            "--connect",
+            &endpoint,
+            "--run",
+            &run
+        ],
         dir.path(),
     );
     support::run(args!["sim", &scen, "--out", &d2, "--horizon", "1"], dir.path(), Duration::from_secs(60))

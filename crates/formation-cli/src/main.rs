@@ -8,19 +8,21 @@ use clap::{Parser, Subcommand};
 use formation_core::engine::Engine;
 use formation_core::rigidity;
 use formation_core::scenario::Scenario;
-use formation_runtime::output::{self, Performance, RunRecorder, SummaryFile};
-use std::path::{Path, PathBuf};
 use formation_runtime::keys::RunId;
 use formation_runtime::node::{self, NodeOptions};
+use formation_runtime::output::{self, Performance, RunRecorder, SummaryFile};
 use formation_runtime::session::ZenohOptions;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 mod report;
 
-
-
 #[derive(Parser, Debug)]
-#[command(name = "formation", version, about = "Neuro-adaptive distance-based formation control with state delay, in one process or over Zenoh")]
+#[command(
+    name = "formation",
+    version,
+    about = "Neuro-adaptive distance-based formation control with state delay, in one process or over Zenoh"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -283,8 +285,10 @@ fn load(path: &Path, horizon: Option<f64>) -> Result<Scenario> {
 fn progress_bar(total: u64) -> indicatif::ProgressBar {
     let bar = indicatif::ProgressBar::new(total);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} steps ({per_sec}, eta {eta})")
-            .expect("static template"),
+        indicatif::ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} steps ({per_sec}, eta {eta})",
+        )
+        .expect("static template"),
     );
     bar
 }
@@ -317,7 +321,11 @@ fn sim(path: &Path, out: &Path, horizon: Option<f64>) -> Result<()> {
             edges: scenario.graph.edge_count(),
             control_period: scenario.control_period(),
             metrics: &summary,
-            performance: Performance { wall_seconds: wall, steps_per_second: steps as f64 / wall.max(1e-12), engine: "sim".into() },
+            performance: Performance {
+                wall_seconds: wall,
+                steps_per_second: steps as f64 / wall.max(1e-12),
+                engine: "sim".into(),
+            },
             failure: failure.clone(),
             dropped_messages: None,
         },
@@ -381,9 +389,15 @@ fn rigidity_cmd(path: &Path, json: bool) -> Result<()> {
     if let Some(m) = report.minimally_rigid {
         println!("minimally rigid (|E| = 2N - 3):     {m}");
     }
-    println!("infinitesimally rigid at the shape: {} (rank {} of {})", report.infinitesimally_rigid, report.rank, report.expected_rank);
+    println!(
+        "infinitesimally rigid at the shape: {} (rank {} of {})",
+        report.infinitesimally_rigid, report.rank, report.expected_rank
+    );
     println!("sigma_min(R̄) = {:.6}  <= Theorem 1 bound sqrt 2 = {:.6}", report.sigma_min, report.theorem1_bound);
-    println!("sigma_max(R̄) = {:.6}  <= Gershgorin bound sqrt(2N - 2) = {:.6}", report.sigma_max, report.gershgorin_bound);
+    println!(
+        "sigma_max(R̄) = {:.6}  <= Gershgorin bound sqrt(2N - 2) = {:.6}",
+        report.sigma_max, report.gershgorin_bound
+    );
     Ok(())
 }
 
@@ -473,20 +487,37 @@ fn bench(agents: &[usize], steps: u64, iterations: usize, json: Option<&Path>) -
         .stdin(std::process::Stdio::piped())
         .spawn()
         .context("starting the pong process")?;
-    let rtt = bench::ping(&ZenohOptions::peer(vec![endpoint.clone()], Vec::new()), &RunId::new(run.clone())?, 64, 200, iterations);
+    let rtt = bench::ping(
+        &ZenohOptions::peer(vec![endpoint.clone()], Vec::new()),
+        &RunId::new(run.clone())?,
+        64,
+        200,
+        iterations,
+    );
     let _ = child.kill();
     let _ = child.wait();
     let rtt = rtt?;
-    println!("zenoh ping-pong, 64 B, 2 processes: p50 {:.1} us, p99 {:.1} us, mean {:.1} us ({} samples)", rtt.p50_us, rtt.p99_us, rtt.mean_us, rtt.samples);
+    println!(
+        "zenoh ping-pong, 64 B, 2 processes: p50 {:.1} us, p99 {:.1} us, mean {:.1} us ({} samples)",
+        rtt.p50_us, rtt.p99_us, rtt.mean_us, rtt.samples
+    );
     let dir = std::env::temp_dir().join(format!("formation-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
     let mut results = Vec::new();
     for &n in agents {
         let path = dir.join(format!("polygon-{n}.toml"));
-        std::fs::write(&path, bench::polygon_scenario(n, steps as f64 * 0.001)).with_context(|| format!("{}: cannot write", path.display()))?;
+        std::fs::write(&path, bench::polygon_scenario(n, steps as f64 * 0.001))
+            .with_context(|| format!("{}: cannot write", path.display()))?;
         let out = dir.join(format!("run-{n}"));
         let status = std::process::Command::new(&exe)
-            .args(["launch", &path.display().to_string(), "--out", &out.display().to_string(), "--run", &format!("{run}-{n}")])
+            .args([
+                "launch",
+                &path.display().to_string(),
+                "--out",
+                &out.display().to_string(),
+                "--run",
+                &format!("{run}-{n}"),
+            ])
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
             .status()
@@ -494,7 +525,8 @@ fn bench(agents: &[usize], steps: u64, iterations: usize, json: Option<&Path>) -
         anyhow::ensure!(status.success(), "bench: launch with {n} agents failed ({status})");
         let text = std::fs::read_to_string(out.join(output::SUMMARY_FILE))?;
         let v: serde_json::Value = serde_json::from_str(&text)?;
-        let sps = v["performance"]["steps_per_second"].as_f64().context("summary.json: performance.steps_per_second")?;
+        let sps =
+            v["performance"]["steps_per_second"].as_f64().context("summary.json: performance.steps_per_second")?;
         let step_us = 1e6 / sps;
         println!(
             "lockstep N = {n:>3}: {step_us:8.1} us per step = {:.2} round trips ({} steps, {} agents + plant + leader)",
@@ -507,7 +539,8 @@ fn bench(agents: &[usize], steps: u64, iterations: usize, json: Option<&Path>) -
     let _ = std::fs::remove_dir_all(&dir);
     if let Some(path) = json {
         let doc = serde_json::json!({ "ping_pong": rtt, "lockstep": results });
-        std::fs::write(path, serde_json::to_string_pretty(&doc)? + "\n").with_context(|| format!("{}: cannot write", path.display()))?;
+        std::fs::write(path, serde_json::to_string_pretty(&doc)? + "\n")
+            .with_context(|| format!("{}: cannot write", path.display()))?;
     }
     Ok(())
 }
@@ -519,7 +552,9 @@ fn main() -> std::process::ExitCode {
         .with_ansi(std::io::stderr().is_terminal())
         // A broken stderr (the launcher died) must not panic the process.
         .log_internal_errors(false)
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
         .init();
     let cli = Cli::parse();
     let result = match &cli.command {
@@ -527,12 +562,10 @@ fn main() -> std::process::ExitCode {
         Command::Check { scenario } => check(scenario),
         Command::Rigidity { scenario, json } => rigidity_cmd(scenario, *json),
         Command::Launch { scenario, out, horizon, net } => launch(scenario, out, *horizon, net),
-        Command::Plant { scenario, out, horizon, net } => {
-            load(scenario, *horizon).and_then(|s| {
-                node::run_plant(&s, &net.node(&s, Role::Plant)?, out)?;
-                Ok(())
-            })
-        }
+        Command::Plant { scenario, out, horizon, net } => load(scenario, *horizon).and_then(|s| {
+            node::run_plant(&s, &net.node(&s, Role::Plant)?, out)?;
+            Ok(())
+        }),
         Command::Leader { scenario, horizon, net } => load(scenario, *horizon).and_then(|s| {
             node::run_leader(&s, &net.node(&s, Role::Other)?)?;
             Ok(())
@@ -544,13 +577,17 @@ fn main() -> std::process::ExitCode {
             node::run_agent(config, s.steps, &net.node(&s, Role::Other)?)?;
             Ok(())
         }),
-        Command::Tap { keyexpr, hz, count, duration, net } => formation_runtime::inspect::tap(&net.zenoh(), keyexpr, *hz, *count, *duration).map_err(Into::into),
+        Command::Tap { keyexpr, hz, count, duration, net } => {
+            formation_runtime::inspect::tap(&net.zenoh(), keyexpr, *hz, *count, *duration).map_err(Into::into)
+        }
         Command::Plot(a) => report::plot(a),
         Command::Compare(a) => report::compare(a),
         Command::Sweep(a) => report::sweep(a),
         Command::Bench { agents, steps, iterations, json } => bench(agents, *steps, *iterations, json.as_deref()),
         Command::BenchPong { net } => bench_pong(net),
-        Command::Topics { listen, net } => formation_runtime::inspect::topics(&net.zenoh(), *listen).map_err(Into::into),
+        Command::Topics { listen, net } => {
+            formation_runtime::inspect::topics(&net.zenoh(), *listen).map_err(Into::into)
+        }
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

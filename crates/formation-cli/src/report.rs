@@ -89,8 +89,7 @@ pub struct SweepArgs {
 
 /// Reads and validates a scenario, optionally overriding its horizon.
 fn load(path: &Path, horizon: Option<f64>) -> Result<Scenario> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("{}: cannot read scenario", path.display()))?;
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read scenario", path.display()))?;
     let file = path.display().to_string();
     let mut raw = Scenario::from_toml(&text, &file)?.raw;
     if let Some(h) = horizon {
@@ -101,11 +100,7 @@ fn load(path: &Path, horizon: Option<f64>) -> Result<Scenario> {
 
 /// `formation plot`.
 pub fn plot(args: &PlotArgs) -> Result<()> {
-    let opts = PlotOptions {
-        width: args.width,
-        height: args.height,
-        max_points: args.max_points,
-    };
+    let opts = PlotOptions { width: args.width, height: args.height, max_points: args.max_points };
     let files = formation_report::plot_run_with(&args.run_dir, args.compare.as_deref(), &opts)?;
     if args.compare.is_none() {
         println!("plot: no --compare run given: fig4.png shows this run only");
@@ -124,27 +119,15 @@ pub fn compare(args: &CompareArgs) -> Result<()> {
         scenario.raw.name,
         args.scenario.display(),
         scenario.raw.time.horizon,
-        if args.ablate.is_empty() {
-            ""
-        } else {
-            ", ablations "
-        },
-        args.ablate
-            .iter()
-            .map(ToString::to_string)
-            .collect::<Vec<_>>()
-            .join(", ")
+        if args.ablate.is_empty() { "" } else { ", ablations " },
+        args.ablate.iter().map(ToString::to_string).collect::<Vec<_>>().join(", ")
     );
     let table = formation_report::compare(&scenario, &args.out, &args.ablate)?;
     print!("{}", table.to_markdown());
     println!(
         "-> {}, {}",
-        args.out
-            .join(formation_report::compare::COMPARISON_MD)
-            .display(),
-        args.out
-            .join(formation_report::compare::COMPARISON_CSV)
-            .display()
+        args.out.join(formation_report::compare::COMPARISON_MD).display(),
+        args.out.join(formation_report::compare::COMPARISON_CSV).display()
     );
     if !args.no_plot {
         let m1 = args.out.join(METHOD1);
@@ -180,42 +163,25 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         opts.seed,
         args.pos_range,
         args.vel_range,
-        if args.keep_delays {
-            "the scenario's delays".to_string()
-        } else {
-            format!("tau_i in [0, {delay_max}] s")
-        },
+        if args.keep_delays { "the scenario's delays".to_string() } else { format!("tau_i in [0, {delay_max}] s") },
         100.0 * args.param_range
     );
     let bar = indicatif::ProgressBar::new(opts.runs as u64);
     bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} runs (eta {eta})",
-        )
-        .expect("static template"),
+        indicatif::ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} runs (eta {eta})")
+            .expect("static template"),
     );
-    let report = formation_report::sweep(&scenario, &opts, &args.out, &|done, _| {
-        bar.set_position(done as u64)
-    });
+    let report = formation_report::sweep(&scenario, &opts, &args.out, &|done, _| bar.set_position(done as u64));
     bar.finish_and_clear();
     let report = report?;
-    let failed: Vec<String> = report
-        .rows
-        .iter()
-        .filter(|r| !r.success)
-        .map(|r| r.run.to_string())
-        .collect();
+    let failed: Vec<String> = report.rows.iter().filter(|r| !r.success).map(|r| r.run.to_string()).collect();
     println!(
         "sweep: {} of {} runs succeeded ({:.1} %; final ADE <= {} m){}",
         report.successes(),
         report.rows.len(),
         100.0 * report.success_rate(),
         report.success_ade,
-        if failed.is_empty() {
-            String::new()
-        } else {
-            format!("; failed runs: {}", failed.join(" "))
-        }
+        if failed.is_empty() { String::new() } else { format!("; failed runs: {}", failed.join(" ")) }
     );
     println!("-> {}, {}", report.csv.display(), report.png.display());
     Ok(())

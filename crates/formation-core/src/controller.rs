@@ -204,15 +204,7 @@ impl UpsilonWindow {
         if full == 0 && frac == 0.0 {
             full = 0;
         }
-        Self {
-            samples: vec![0.0; full + 2],
-            head: 0,
-            full,
-            frac,
-            dt,
-            sum: 0.0,
-            started: false,
-        }
+        Self { samples: vec![0.0; full + 2], head: 0, full, frac, dt, sum: 0.0, started: false }
     }
 
     /// Sample `back` steps before the newest.
@@ -240,11 +232,7 @@ impl UpsilonWindow {
         let newest = self.back(0);
         let oldest_full = self.back(self.full);
         // Trapezoid over `full` intervals: Δ (Σ − (first + last)/2).
-        let mut total = if self.full > 0 {
-            self.dt * (self.sum - 0.5 * (newest + oldest_full))
-        } else {
-            0.0
-        };
+        let mut total = if self.full > 0 { self.dt * (self.sum - 0.5 * (newest + oldest_full)) } else { 0.0 };
         if self.frac > 0.0 {
             let older = self.back(self.full + 1);
             let at_edge = oldest_full + self.frac * (older - oldest_full);
@@ -316,12 +304,7 @@ impl AgentController {
         if v.len() == self.config.dim {
             Ok(())
         } else {
-            Err(ControllerError::Dimension {
-                agent: self.config.id,
-                what,
-                got: v.len(),
-                want: self.config.dim,
-            })
+            Err(ControllerError::Dimension { agent: self.config.id, what, got: v.len(), want: self.config.dim })
         }
     }
 
@@ -407,7 +390,11 @@ impl AgentController {
                     }
                     let norm = norm_sq.sqrt();
                     if norm == 0.0 {
-                        return Err(ControllerError::Coincident { agent: self.config.id, neighbor: spec.id, step: own.step });
+                        return Err(ControllerError::Coincident {
+                            agent: self.config.id,
+                            neighbor: spec.id,
+                            step: own.step,
+                        });
                     }
                     let e = norm - spec.distance; // e_ij (Section III)
                     let e_dot = pv / norm; // eq. (4)
@@ -440,13 +427,7 @@ impl AgentController {
         let s_norm = s_norm_sq.sqrt();
 
         // Υ_i² now, and its window integral over [t − τ_M, t].
-        let upsilon_sq: f64 = self
-            .config
-            .upsilon_weights
-            .iter()
-            .zip(p)
-            .map(|(w, x)| (w * x) * (w * x))
-            .sum();
+        let upsilon_sq: f64 = self.config.upsilon_weights.iter().zip(p).map(|(w, x)| (w * x) * (w * x)).sum();
         let window_integral = self.window.push(upsilon_sq);
 
         // φ_i(z), z = [p_i, v_i, s_i] (READING-NOTES item 5).

@@ -68,9 +68,7 @@ pub enum DdeError {
     },
     /// `0 < τ < h` is not supported: the Runge–Kutta stages would need
     /// delayed values inside the step being computed.
-    #[error(
-        "delay {tau} is positive but shorter than the step {step}; use tau = 0 or tau >= step"
-    )]
+    #[error("delay {tau} is positive but shorter than the step {step}; use tau = 0 or tau >= step")]
     DelayShorterThanStep {
         /// The delay.
         tau: f64,
@@ -190,24 +188,14 @@ pub struct DdeSolver<H: InitialHistory = ConstantHistory> {
 fn hermite_basis(theta: f64) -> [f64; 4] {
     let t2 = theta * theta;
     let t3 = t2 * theta;
-    [
-        2.0 * t3 - 3.0 * t2 + 1.0,
-        t3 - 2.0 * t2 + theta,
-        -2.0 * t3 + 3.0 * t2,
-        t3 - t2,
-    ]
+    [2.0 * t3 - 3.0 * t2 + 1.0, t3 - 2.0 * t2 + theta, -2.0 * t3 + 3.0 * t2, t3 - t2]
 }
 
 /// Derivatives of [`hermite_basis`] with respect to `theta`.
 #[inline]
 fn hermite_basis_deriv(theta: f64) -> [f64; 4] {
     let t2 = theta * theta;
-    [
-        6.0 * t2 - 6.0 * theta,
-        3.0 * t2 - 4.0 * theta + 1.0,
-        -6.0 * t2 + 6.0 * theta,
-        3.0 * t2 - 2.0 * theta,
-    ]
+    [6.0 * t2 - 6.0 * theta, 3.0 * t2 - 4.0 * theta + 1.0, -6.0 * t2 + 6.0 * theta, 3.0 * t2 - 2.0 * theta]
 }
 
 /// Read-only view of the stored history used to evaluate delayed values
@@ -228,11 +216,7 @@ impl<'a, H: InitialHistory> HistoryView<'a, H> {
     fn interval(&self, j: u64, d: usize) -> &'a [f64] {
         // back in 1..=cap, guaranteed by the callers.
         let back = (self.n - j) as usize;
-        let slot = if self.write_slot >= back {
-            self.write_slot - back
-        } else {
-            self.write_slot + self.cap - back
-        };
+        let slot = if self.write_slot >= back { self.write_slot - back } else { self.write_slot + self.cap - back };
         &self.ring[slot * 4 * d..(slot + 1) * 4 * d]
     }
 
@@ -299,18 +283,7 @@ fn split_work(buf: &mut [f64], d: usize) -> Work<'_> {
     let (xd_mid, r) = r.split_at_mut(d);
     let (xd1, r) = r.split_at_mut(d);
     let hist_dx = &mut r[..d];
-    Work {
-        x,
-        tmp,
-        k1,
-        k2,
-        k3,
-        k4,
-        xd0,
-        xd_mid,
-        xd1,
-        hist_dx,
-    }
+    Work { x, tmp, k1, k2, k3, k4, xd0, xd_mid, xd1, hist_dx }
 }
 
 /// Number of `dim`-long vectors in [`DdeSolver`]'s `buf`.
@@ -318,19 +291,8 @@ const WORK_VECTORS: usize = 10;
 
 impl DdeSolver<ConstantHistory> {
     /// Solver with the constant history `x(t) = x0` for `t <= 0`.
-    pub fn with_constant_history(
-        x0: &[f64],
-        step: f64,
-        tau: f64,
-        method: Method,
-    ) -> Result<Self, DdeError> {
-        Self::new(
-            x0.len(),
-            step,
-            tau,
-            method,
-            ConstantHistory::new(x0.to_vec()),
-        )
+    pub fn with_constant_history(x0: &[f64], step: f64, tau: f64, method: Method) -> Result<Self, DdeError> {
+        Self::new(x0.len(), step, tau, method, ConstantHistory::new(x0.to_vec()))
     }
 }
 
@@ -342,13 +304,7 @@ impl<H: InitialHistory> DdeSolver<H> {
     /// Errors: `dim == 0`, non-finite or non-positive step, negative or
     /// non-finite delay, `0 < τ < h` ([`DdeError::DelayShorterThanStep`]), a
     /// history of another dimension, or a history buffer too large.
-    pub fn new(
-        dim: usize,
-        step: f64,
-        tau: f64,
-        method: Method,
-        history: H,
-    ) -> Result<Self, DdeError> {
+    pub fn new(dim: usize, step: f64, tau: f64, method: Method, history: H) -> Result<Self, DdeError> {
         if dim == 0 {
             return Err(DdeError::ZeroDimension);
         }
@@ -377,11 +333,7 @@ impl<H: InitialHistory> DdeSolver<H> {
             let intervals = r.ceil() + 2.0;
             let values = intervals * 4.0 * dim as f64;
             if values.is_nan() || values > MAX_HISTORY_VALUES as f64 {
-                return Err(DdeError::HistoryTooLarge {
-                    tau,
-                    step,
-                    intervals,
-                });
+                return Err(DdeError::HistoryTooLarge { tau, step, intervals });
             }
             intervals as usize
         };
@@ -551,21 +503,11 @@ impl<H: InitialHistory> DdeSolver<H> {
                 for i in 0..d {
                     w.tmp[i] = w.x[i] + hh * w.k1[i];
                 }
-                rhs(
-                    tm,
-                    &*w.tmp,
-                    if delayed { &*w.xd_mid } else { &*w.tmp },
-                    w.k2,
-                );
+                rhs(tm, &*w.tmp, if delayed { &*w.xd_mid } else { &*w.tmp }, w.k2);
                 for i in 0..d {
                     w.tmp[i] = w.x[i] + hh * w.k2[i];
                 }
-                rhs(
-                    tm,
-                    &*w.tmp,
-                    if delayed { &*w.xd_mid } else { &*w.tmp },
-                    w.k3,
-                );
+                rhs(tm, &*w.tmp, if delayed { &*w.xd_mid } else { &*w.tmp }, w.k3);
                 for i in 0..d {
                     w.tmp[i] = w.x[i] + h * w.k3[i];
                 }
@@ -614,10 +556,7 @@ impl<H: InitialHistory> DdeSolver<H> {
         let d = self.dim;
         for len in [x.len(), dx.len()] {
             if len != d {
-                return Err(DdeError::BufferLength {
-                    expected: d,
-                    got: len,
-                });
+                return Err(DdeError::BufferLength { expected: d, got: len });
             }
         }
         if t <= 0.0 {
@@ -735,12 +674,7 @@ mod tests {
         assert!((method_of_steps_exact(0.5) - 0.5).abs() < 1e-15);
         let t = 1.7;
         assert!((method_of_steps_exact(t) - (t * t / 2.0 - 2.0 * t + 1.5)).abs() < 1e-14);
-        let expected = [
-            (2.0, -0.5),
-            (3.0, -1.0 / 6.0),
-            (4.0, 5.0 / 24.0),
-            (5.0, 19.0 / 120.0),
-        ];
+        let expected = [(2.0, -0.5), (3.0, -1.0 / 6.0), (4.0, 5.0 / 24.0), (5.0, 19.0 / 120.0)];
         for (t, y) in expected {
             assert!((method_of_steps_exact(t) - y).abs() < 1e-14, "t = {t}");
         }
@@ -752,21 +686,12 @@ mod tests {
         assert_eq!(solver.delay_steps(), 100.0);
         assert_eq!(solver.history_capacity(), 102);
         let mut rhs = |_t: f64, _x: &[f64], xd: &[f64], dx: &mut [f64]| dx[0] = -xd[0];
-        let expected = [
-            (2.0, -0.5),
-            (3.0, -1.0 / 6.0),
-            (4.0, 5.0 / 24.0),
-            (5.0, 19.0 / 120.0),
-        ];
+        let expected = [(2.0, -0.5), (3.0, -1.0 / 6.0), (4.0, 5.0 / 24.0), (5.0, 19.0 / 120.0)];
         for (t, y) in expected {
             integrate_to(&mut solver, t, &mut rhs);
             assert_eq!(solver.step_index(), (t * 100.0) as u64);
             let err = (solver.state()[0] - y).abs();
-            assert!(
-                err <= 1e-9,
-                "y({t}) = {} expected {y}, err {err:e}",
-                solver.state()[0]
-            );
+            assert!(err <= 1e-9, "y({t}) = {} expected {y}, err {err:e}", solver.state()[0]);
         }
         // Dense output inside the window also matches the exact solution.
         let (mut x, mut dx) = ([0.0], [0.0]);
@@ -792,16 +717,11 @@ mod tests {
     /// is the same for every h and the error ratios are the clean 2⁴.
     #[test]
     fn dde_rk4_is_fourth_order_with_interpolated_delay() {
-        let errs: Vec<f64> = [79.0, 158.0, 316.0]
-            .iter()
-            .map(|&m| sin_problem_error(FRAC_PI_2 / m, Method::Rk4))
-            .collect();
+        let errs: Vec<f64> =
+            [79.0, 158.0, 316.0].iter().map(|&m| sin_problem_error(FRAC_PI_2 / m, Method::Rk4)).collect();
         for w in errs.windows(2) {
             let ratio = w[0] / w[1];
-            assert!(
-                (12.0..=20.0).contains(&ratio),
-                "errors {errs:?}, ratio {ratio}"
-            );
+            assert!((12.0..=20.0).contains(&ratio), "errors {errs:?}, ratio {ratio}");
         }
         assert!(errs[2] < 1e-11, "errors {errs:?}");
     }
@@ -817,45 +737,25 @@ mod tests {
     #[test]
     fn dde_rk4_off_grid_delay_error_is_o_h4() {
         let hs = [0.04, 0.02, 0.01, 0.005, 0.0025];
-        let errs: Vec<f64> = hs
-            .iter()
-            .map(|&h| sin_problem_error(h, Method::Rk4))
-            .collect();
+        let errs: Vec<f64> = hs.iter().map(|&h| sin_problem_error(h, Method::Rk4)).collect();
         let scaled: Vec<f64> = errs.iter().zip(&hs).map(|(e, h)| e / h.powi(4)).collect();
-        let (lo, hi) = scaled
-            .iter()
-            .fold((f64::INFINITY, 0.0_f64), |(lo, hi), &c| {
-                (lo.min(c), hi.max(c))
-            });
-        assert!(
-            hi < 0.02 && hi / lo < 5.0,
-            "errors {errs:?}, e/h^4 {scaled:?}"
-        );
-        let (lx, ly): (Vec<f64>, Vec<f64>) =
-            hs.iter().zip(&errs).map(|(h, e)| (h.ln(), e.ln())).unzip();
+        let (lo, hi) = scaled.iter().fold((f64::INFINITY, 0.0_f64), |(lo, hi), &c| (lo.min(c), hi.max(c)));
+        assert!(hi < 0.02 && hi / lo < 5.0, "errors {errs:?}, e/h^4 {scaled:?}");
+        let (lx, ly): (Vec<f64>, Vec<f64>) = hs.iter().zip(&errs).map(|(h, e)| (h.ln(), e.ln())).unzip();
         let n = lx.len() as f64;
         let (mx, my) = (lx.iter().sum::<f64>() / n, ly.iter().sum::<f64>() / n);
         let sxy: f64 = lx.iter().zip(&ly).map(|(x, y)| (x - mx) * (y - my)).sum();
         let sxx: f64 = lx.iter().map(|x| (x - mx) * (x - mx)).sum();
         let slope = sxy / sxx;
-        assert!(
-            (3.7..=4.4).contains(&slope),
-            "slope {slope}, errors {errs:?}"
-        );
+        assert!((3.7..=4.4).contains(&slope), "slope {slope}, errors {errs:?}");
     }
 
     #[test]
     fn dde_euler_is_first_order() {
-        let errs: Vec<f64> = [0.02, 0.01, 0.005]
-            .iter()
-            .map(|&h| sin_problem_error(h, Method::Euler))
-            .collect();
+        let errs: Vec<f64> = [0.02, 0.01, 0.005].iter().map(|&h| sin_problem_error(h, Method::Euler)).collect();
         for w in errs.windows(2) {
             let ratio = w[0] / w[1];
-            assert!(
-                (1.7..=2.3).contains(&ratio),
-                "errors {errs:?}, ratio {ratio}"
-            );
+            assert!((1.7..=2.3).contains(&ratio), "errors {errs:?}, ratio {ratio}");
         }
     }
 
@@ -971,61 +871,28 @@ mod tests {
         let (mut x, mut dx) = ([0.0], [0.0]);
         assert!(s.interpolate(0.94, &mut x, &mut dx).is_ok());
         assert!(s.interpolate(1.0, &mut x, &mut dx).is_ok());
-        assert!(matches!(
-            s.interpolate(0.92, &mut x, &mut dx),
-            Err(DdeError::OutOfHistory { .. })
-        ));
-        assert!(matches!(
-            s.interpolate(1.01, &mut x, &mut dx),
-            Err(DdeError::OutOfHistory { .. })
-        ));
+        assert!(matches!(s.interpolate(0.92, &mut x, &mut dx), Err(DdeError::OutOfHistory { .. })));
+        assert!(matches!(s.interpolate(1.01, &mut x, &mut dx), Err(DdeError::OutOfHistory { .. })));
         assert!(s.interpolate(-3.0, &mut x, &mut dx).is_ok());
         assert_eq!((x[0], dx[0]), (1.0, 0.0));
         let mut long = [0.0; 2];
-        assert!(matches!(
-            s.interpolate(0.95, &mut long, &mut dx),
-            Err(DdeError::BufferLength {
-                expected: 1,
-                got: 2
-            })
-        ));
+        assert!(matches!(s.interpolate(0.95, &mut long, &mut dx), Err(DdeError::BufferLength { expected: 1, got: 2 })));
     }
 
     #[test]
     fn dde_rejects_bad_parameters() {
         let c = |x: &[f64], h, tau| DdeSolver::with_constant_history(x, h, tau, Method::Rk4);
         assert!(matches!(c(&[], 0.1, 0.0), Err(DdeError::ZeroDimension)));
-        assert!(matches!(
-            c(&[1.0], 0.0, 0.0),
-            Err(DdeError::InvalidStep { .. })
-        ));
-        assert!(matches!(
-            c(&[1.0], f64::NAN, 0.0),
-            Err(DdeError::InvalidStep { .. })
-        ));
-        assert!(matches!(
-            c(&[1.0], 0.1, -1.0),
-            Err(DdeError::InvalidDelay { .. })
-        ));
-        assert!(matches!(
-            c(&[1.0], 0.1, f64::INFINITY),
-            Err(DdeError::InvalidDelay { .. })
-        ));
-        assert!(matches!(
-            c(&[1.0], 0.1, 0.05),
-            Err(DdeError::DelayShorterThanStep { .. })
-        ));
-        assert!(matches!(
-            c(&[1.0], 1e-12, 1e6),
-            Err(DdeError::HistoryTooLarge { .. })
-        ));
+        assert!(matches!(c(&[1.0], 0.0, 0.0), Err(DdeError::InvalidStep { .. })));
+        assert!(matches!(c(&[1.0], f64::NAN, 0.0), Err(DdeError::InvalidStep { .. })));
+        assert!(matches!(c(&[1.0], 0.1, -1.0), Err(DdeError::InvalidDelay { .. })));
+        assert!(matches!(c(&[1.0], 0.1, f64::INFINITY), Err(DdeError::InvalidDelay { .. })));
+        assert!(matches!(c(&[1.0], 0.1, 0.05), Err(DdeError::DelayShorterThanStep { .. })));
+        assert!(matches!(c(&[1.0], 1e-12, 1e6), Err(DdeError::HistoryTooLarge { .. })));
         // τ = h up to rounding is accepted.
         assert!(c(&[1.0], 0.1, 0.3 - 0.2).is_ok());
         let r = DdeSolver::new(2, 0.1, 0.0, Method::Rk4, ConstantHistory::new(vec![1.0]));
-        assert!(matches!(
-            r,
-            Err(DdeError::HistoryDimension { dim: 2, history: 1 })
-        ));
+        assert!(matches!(r, Err(DdeError::HistoryDimension { dim: 2, history: 1 })));
     }
 
     #[test]
@@ -1049,10 +916,7 @@ mod tests {
         let w: W = toml::from_str("m = \"rk4\"").unwrap();
         assert_eq!(w.m, Method::Rk4);
         assert!(toml::from_str::<W>("m = \"RK4\"").is_err());
-        assert_eq!(
-            toml::to_string(&W { m: Method::Rk4 }).unwrap().trim(),
-            "m = \"rk4\""
-        );
+        assert_eq!(toml::to_string(&W { m: Method::Rk4 }).unwrap().trim(), "m = \"rk4\"");
         assert_eq!(Method::default(), Method::Rk4);
     }
 }

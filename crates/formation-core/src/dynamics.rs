@@ -60,41 +60,13 @@ pub struct PaperExample2Model {
 /// `d1 :=` the `a_i2` column, `d2 :=` the `b_i2` column. Index 0 is agent 1.
 pub const TABLE_I: [PaperExample2Model; 4] = [
     // i: a_i1, a_i2, b_i1, b_i2, c_i1, c_i2 = 1: 0.3, 1, 1, -1, -2.4, 2.1
-    PaperExample2Model {
-        a1: 0.3,
-        b1: 1.0,
-        c1: -2.4,
-        c2: 2.1,
-        d1: 1.0,
-        d2: -1.0,
-    },
+    PaperExample2Model { a1: 0.3, b1: 1.0, c1: -2.4, c2: 2.1, d1: 1.0, d2: -1.0 },
     // 2: 0.7, -0.2, -1.2, -2.2, 1.8, -1.5
-    PaperExample2Model {
-        a1: 0.7,
-        b1: -1.2,
-        c1: 1.8,
-        c2: -1.5,
-        d1: -0.2,
-        d2: -2.2,
-    },
+    PaperExample2Model { a1: 0.7, b1: -1.2, c1: 1.8, c2: -1.5, d1: -0.2, d2: -2.2 },
     // 3: -0.7, -0.8, 2.1, 1.2, -0.4, 1.3
-    PaperExample2Model {
-        a1: -0.7,
-        b1: 2.1,
-        c1: -0.4,
-        c2: 1.3,
-        d1: -0.8,
-        d2: 1.2,
-    },
+    PaperExample2Model { a1: -0.7, b1: 2.1, c1: -0.4, c2: 1.3, d1: -0.8, d2: 1.2 },
     // 4: -0.6, 0.4, -0.5, -0.7, 0.6, 0.8
-    PaperExample2Model {
-        a1: -0.6,
-        b1: -0.5,
-        c1: 0.6,
-        c2: 0.8,
-        d1: 0.4,
-        d2: -0.7,
-    },
+    PaperExample2Model { a1: -0.6, b1: -0.5, c1: 0.6, c2: 0.8, d1: 0.4, d2: -0.7 },
 ];
 
 /// The Example 2 model of agent `agent` (1-based, 1..=4) from Table I
@@ -112,38 +84,26 @@ impl PaperExample2Model {
     /// Drift `f(x)` of Example 2.
     #[inline]
     pub fn f(&self, p: &[f64], v: &[f64]) -> [f64; 2] {
-        [
-            self.a1 * v[1] * v[0] + sin(self.a1 * p[0]),
-            self.b1 * p[1] * v[1] + cos(self.b1 * p[1]),
-        ]
+        [self.a1 * v[1] * v[0] + sin(self.a1 * p[0]), self.b1 * p[1] * v[1] + cos(self.b1 * p[1])]
     }
 
     /// Diagonal of the input gain `g(x)` of Example 2 (the paper's
     /// `v_i3, v_i4` are `x_i3 = v1`, `x_i4 = v2`); each entry lies in `[0, 2]`.
     #[inline]
     pub fn g_diag(&self, v: &[f64]) -> [f64; 2] {
-        [
-            1.0 + cos(v[1]) * sin(v[0] * v[0]),
-            1.0 + cos(v[0]) * sin(v[1] * v[1]),
-        ]
+        [1.0 + cos(v[1]) * sin(v[0] * v[0]), 1.0 + cos(v[0]) * sin(v[1] * v[1])]
     }
 
     /// Delayed term `h(x(t − τ))` of Example 2, from the delayed position and velocity.
     #[inline]
     pub fn h(&self, p_delayed: &[f64], v_delayed: &[f64]) -> [f64; 2] {
-        [
-            self.c1 * p_delayed[0] * cos(v_delayed[0]),
-            self.c2 * p_delayed[1] * sin(v_delayed[1]),
-        ]
+        [self.c1 * p_delayed[0] * cos(v_delayed[0]), self.c2 * p_delayed[1] * sin(v_delayed[1])]
     }
 
     /// Disturbance `w(x, t)` of Example 2.
     #[inline]
     pub fn w(&self, t: f64, p: &[f64], v: &[f64]) -> [f64; 2] {
-        [
-            self.d1 * v[1] * p[0] * p[0] * cos(1.5 * t),
-            self.d2 * (v[0] + p[1]) * sin(t),
-        ]
+        [self.d1 * v[1] * p[0] * p[0] * cos(1.5 * t), self.d2 * (v[0] + p[1]) * sin(t)]
     }
 
     /// `Υ(x) = sqrt((c1 p1)² + (c2 p2)²)`, the bound `‖h(x)‖ <= Υ(x)` the
@@ -229,14 +189,7 @@ mod tests {
             let m = table_i(i + 1).unwrap();
             assert_eq!(
                 m,
-                PaperExample2Model {
-                    a1: r[0],
-                    b1: r[2],
-                    c1: r[4],
-                    c2: r[5],
-                    d1: r[1],
-                    d2: r[3],
-                },
+                PaperExample2Model { a1: r[0], b1: r[2], c1: r[4], c2: r[5], d1: r[1], d2: r[3] },
                 "agent {}",
                 i + 1
             );
@@ -251,15 +204,7 @@ mod tests {
         // f = [0, cos 0], g = I, h = 0, w = 0 at x = 0, t = 0.
         let m = table_i(1).unwrap();
         let mut out = [0.0; 2];
-        m.acceleration(
-            0.0,
-            &[0.0; 2],
-            &[0.0; 2],
-            &[0.0; 2],
-            &[0.0; 2],
-            &[1.0, 2.0],
-            &mut out,
-        );
+        m.acceleration(0.0, &[0.0; 2], &[0.0; 2], &[0.0; 2], &[0.0; 2], &[1.0, 2.0], &mut out);
         assert_eq!(out, [1.0, 3.0]);
         assert_eq!(m.dim(), 2);
     }
@@ -289,15 +234,7 @@ mod tests {
                     + c2 * pd2 * vd2.sin()
                     + d2 * (v1 + p2) * t.sin();
                 let mut out = [0.0; 2];
-                m.acceleration(
-                    t,
-                    &[p1, p2],
-                    &[v1, v2],
-                    &[pd1, pd2],
-                    &[vd1, vd2],
-                    &[u1, u2],
-                    &mut out,
-                );
+                m.acceleration(t, &[p1, p2], &[v1, v2], &[pd1, pd2], &[vd1, vd2], &[u1, u2], &mut out);
                 assert!((out[0] - e1).abs() <= 1e-12 * (1.0 + e1.abs()));
                 assert!((out[1] - e2).abs() <= 1e-12 * (1.0 + e2.abs()));
                 // ... and equals f + g u + h + w from the component methods, bit for bit.
@@ -337,8 +274,7 @@ mod tests {
 
     #[test]
     fn dynamics_models_are_object_safe_and_deserialize() {
-        let models: Vec<Box<dyn AgentModel>> =
-            vec![Box::new(TABLE_I[0]), Box::new(DoubleIntegrator { dim: 2 })];
+        let models: Vec<Box<dyn AgentModel>> = vec![Box::new(TABLE_I[0]), Box::new(DoubleIntegrator { dim: 2 })];
         assert!(models.iter().all(|m| m.dim() == 2));
         let m: PaperExample2Model =
             toml::from_str("a1 = 0.3\nb1 = 1.0\nc1 = -2.4\nc2 = 2.1\nd1 = 1.0\nd2 = -1.0").unwrap();

@@ -194,7 +194,10 @@ mod tests {
     #[test]
     fn targets_have_consistent_derivatives() {
         finite_difference_check(&Target::Paper, 2);
-        finite_difference_check(&Target::Circle { center: vec![1.0, -1.0, 0.5], radius: 2.0, omega: 0.7, phase: 0.3 }, 3);
+        finite_difference_check(
+            &Target::Circle { center: vec![1.0, -1.0, 0.5], radius: 2.0, omega: 0.7, phase: 0.3 },
+            3,
+        );
         finite_difference_check(&Target::Line { start: vec![1.0, 2.0], velocity: vec![0.3, -0.1] }, 2);
         finite_difference_check(&Target::Fixed { position: vec![1.0, 2.0] }, 2);
     }

@@ -6,16 +6,16 @@
 //! same bytes.
 #![warn(missing_docs)]
 
-pub mod messages;
-pub mod rigidity;
-pub mod shapes;
+pub mod controller;
 pub mod dde;
 pub mod dynamics;
-pub mod plant;
-pub mod controller;
 pub mod engine;
 pub mod leader;
+pub mod messages;
 pub mod metrics;
+pub mod plant;
 pub mod rbf;
+pub mod rigidity;
 pub mod scenario;
+pub mod shapes;
 pub mod table;

@@ -51,9 +51,7 @@ pub enum PlantError {
         expected: usize,
     },
     /// `p0` or `v0` does not have the model's dimension.
-    #[error(
-        "agent {agent}: initial state has |p0| = {p_len}, |v0| = {v_len}, expected {expected}"
-    )]
+    #[error("agent {agent}: initial state has |p0| = {p_len}, |v0| = {v_len}, expected {expected}")]
     InitialStateDimension {
         /// 1-based agent id.
         agent: u32,
@@ -163,12 +161,7 @@ pub struct PlantAgent {
 impl PlantAgent {
     /// Convenience constructor boxing `model`.
     pub fn new(model: impl AgentModel + 'static, tau: f64, p0: Vec<f64>, v0: Vec<f64>) -> Self {
-        Self {
-            model: Box::new(model),
-            tau,
-            p0,
-            v0,
-        }
+        Self { model: Box::new(model), tau, p0, v0 }
     }
 }
 
@@ -215,14 +208,10 @@ impl Plant {
             return Err(PlantError::NoAgents);
         }
         if u32::try_from(agents.len()).is_err() {
-            return Err(PlantError::TooManyAgents {
-                count: agents.len(),
-            });
+            return Err(PlantError::TooManyAgents { count: agents.len() });
         }
         if !(control_period.is_finite() && control_period > 0.0) {
-            return Err(PlantError::InvalidControlPeriod {
-                period: control_period,
-            });
+            return Err(PlantError::InvalidControlPeriod { period: control_period });
         }
         if substeps == 0 {
             return Err(PlantError::ZeroSubsteps);
@@ -238,11 +227,7 @@ impl Plant {
                 return Err(PlantError::ZeroDimension { agent });
             }
             if d != dim {
-                return Err(PlantError::MixedDimensions {
-                    agent,
-                    dim: d,
-                    expected: dim,
-                });
+                return Err(PlantError::MixedDimensions { agent, dim: d, expected: dim });
             }
             if a.p0.len() != d || a.v0.len() != d {
                 return Err(PlantError::InitialStateDimension {
@@ -259,21 +244,9 @@ impl Plant {
             x0.extend_from_slice(&a.v0);
             let solver = DdeSolver::new(2 * d, h, a.tau, method, ConstantHistory::new(x0))
                 .map_err(|source| PlantError::Delay { agent, source })?;
-            sims.push(AgentSim {
-                model: a.model,
-                tau: a.tau,
-                solver,
-            });
+            sims.push(AgentSim { model: a.model, tau: a.tau, solver });
         }
-        Ok(Self {
-            agents: sims,
-            dim,
-            control_period,
-            substeps,
-            method,
-            step: 0,
-            slot: vec![usize::MAX; n],
-        })
+        Ok(Self { agents: sims, dim, control_period, substeps, method, step: 0, slot: vec![usize::MAX; n] })
     }
 
     /// Number of agents `N`.
@@ -368,13 +341,7 @@ impl Plant {
                 s.v.clear();
                 s.v.extend_from_slice(v);
             } else {
-                out.push(AgentState {
-                    step: self.step,
-                    t,
-                    agent: i as u32 + 1,
-                    p: p.to_vec(),
-                    v: v.to_vec(),
-                });
+                out.push(AgentState { step: self.step, t, agent: i as u32 + 1, p: p.to_vec(), v: v.to_vec() });
             }
         }
     }
@@ -396,29 +363,16 @@ impl Plant {
             let agent = c.agent;
             let idx = (agent as usize).wrapping_sub(1);
             if idx >= n {
-                return Err(PlantError::UnknownAgent {
-                    agent,
-                    step,
-                    count: n,
-                });
+                return Err(PlantError::UnknownAgent { agent, step, count: n });
             }
             if c.step != step {
-                return Err(PlantError::WrongStep {
-                    agent,
-                    step,
-                    got: c.step,
-                });
+                return Err(PlantError::WrongStep { agent, step, got: c.step });
             }
             if self.slot[idx] != usize::MAX {
                 return Err(PlantError::DuplicateControl { agent, step });
             }
             if c.u.len() != self.dim {
-                return Err(PlantError::ControlDimension {
-                    agent,
-                    step,
-                    expected: self.dim,
-                    got: c.u.len(),
-                });
+                return Err(PlantError::ControlDimension { agent, step, expected: self.dim, got: c.u.len() });
             }
             if !c.u.iter().all(|x| x.is_finite()) {
                 return Err(PlantError::NonFiniteControl { agent, step });
@@ -426,10 +380,7 @@ impl Plant {
             self.slot[idx] = ci;
         }
         if let Some(i) = self.slot.iter().position(|&s| s == usize::MAX) {
-            return Err(PlantError::MissingControl {
-                agent: i as u32 + 1,
-                step,
-            });
+            return Err(PlantError::MissingControl { agent: i as u32 + 1, step });
         }
 
         // Specialize the per-agent right-hand side on the space dimension,
@@ -439,17 +390,10 @@ impl Plant {
             3 => integrate_period::<3>(&mut self.agents, &self.slot, controls, 3, self.substeps),
             d => integrate_period::<0>(&mut self.agents, &self.slot, controls, d, self.substeps),
         }
-        let first_bad = self
-            .agents
-            .iter()
-            .position(|a| !a.solver.state().iter().all(|x| x.is_finite()));
+        let first_bad = self.agents.iter().position(|a| !a.solver.state().iter().all(|x| x.is_finite()));
         self.step = step + 1;
         match first_bad {
-            Some(i) => Err(PlantError::NonFiniteState {
-                agent: i as u32 + 1,
-                step: self.step,
-                from: step,
-            }),
+            Some(i) => Err(PlantError::NonFiniteState { agent: i as u32 + 1, step: self.step, from: step }),
             None => Ok(()),
         }
     }
@@ -495,36 +439,18 @@ mod tests {
 
     fn control(step: u64, agent: u32, u: Vec<f64>) -> AgentControl {
         let d = u.len();
-        AgentControl {
-            step,
-            agent,
-            u,
-            s: vec![0.0; d],
-            c: 0.0,
-            w_norm: 0.0,
-        }
+        AgentControl { step, agent, u, s: vec![0.0; d], c: 0.0, w_norm: 0.0 }
     }
 
     fn paper_agents() -> Vec<PlantAgent> {
         let taus = [0.10, 0.18, 0.13, 0.12];
         let p0 = [[0.0, 1.0], [-0.2, 0.0], [0.2, -1.0], [0.3, 0.5]];
         let v0 = [[1.0, 1.5], [-1.0, 1.0], [1.0, -1.0], [0.5, 0.5]];
-        (0..4)
-            .map(|i| {
-                PlantAgent::new(
-                    table_i(i + 1).unwrap(),
-                    taus[i],
-                    p0[i].to_vec(),
-                    v0[i].to_vec(),
-                )
-            })
-            .collect()
+        (0..4).map(|i| PlantAgent::new(table_i(i + 1).unwrap(), taus[i], p0[i].to_vec(), v0[i].to_vec())).collect()
     }
 
     fn zero_controls(plant: &Plant) -> Vec<AgentControl> {
-        (0..plant.n_agents())
-            .map(|i| control(plant.step(), i as u32 + 1, vec![0.0; plant.dim()]))
-            .collect()
+        (0..plant.n_agents()).map(|i| control(plant.step(), i as u32 + 1, vec![0.0; plant.dim()])).collect()
     }
 
     #[test]
@@ -532,8 +458,7 @@ mod tests {
         let (p0, v0, u) = ([1.0, -2.0, 0.5], [0.3, 0.1, -0.7], [0.2, -0.05, 0.01]);
         for method in [Method::Rk4, Method::Euler] {
             for tau in [0.0, 0.05] {
-                let agent =
-                    PlantAgent::new(DoubleIntegrator { dim: 3 }, tau, p0.to_vec(), v0.to_vec());
+                let agent = PlantAgent::new(DoubleIntegrator { dim: 3 }, tau, p0.to_vec(), v0.to_vec());
                 let mut plant = Plant::new(vec![agent], 0.01, 1, method).unwrap();
                 for k in 0..1000u64 {
                     plant.advance(&[control(k, 1, u.to_vec())]).unwrap();
@@ -545,10 +470,7 @@ mod tests {
                     let p = p0[j] + v0[j] * t + 0.5 * u[j] * t * t;
                     let v = v0[j] + u[j] * t;
                     if method == Method::Rk4 {
-                        assert!(
-                            (plant.position(0)[j] - p).abs() < 1e-12,
-                            "{method:?} tau {tau}"
-                        );
+                        assert!((plant.position(0)[j] - p).abs() < 1e-12, "{method:?} tau {tau}");
                         assert!((plant.velocity(0)[j] - v).abs() < 1e-12);
                     } else {
                         // Euler is exact for v only.
@@ -564,12 +486,7 @@ mod tests {
         // u changes every step: over each period p gains v Δ + u Δ²/2 exactly.
         let dt = 0.02;
         for substeps in [1, 3] {
-            let agent = PlantAgent::new(
-                DoubleIntegrator { dim: 2 },
-                0.07,
-                vec![0.0, 1.0],
-                vec![1.0, 0.0],
-            );
+            let agent = PlantAgent::new(DoubleIntegrator { dim: 2 }, 0.07, vec![0.0, 1.0], vec![1.0, 0.0]);
             let mut plant = Plant::new(vec![agent], dt, substeps, Method::Rk4).unwrap();
             let (mut p, mut v) = ([0.0, 1.0], [1.0, 0.0]);
             for k in 0..500u64 {
@@ -600,17 +517,11 @@ mod tests {
             }
             plant.advance(&controls).unwrap();
         }
-        (0..4)
-            .map(|i| [plant.position(i), plant.velocity(i)].concat())
-            .collect()
+        (0..4).map(|i| [plant.position(i), plant.velocity(i)].concat()).collect()
     }
 
     fn max_diff(a: &[Vec<f64>], b: &[Vec<f64>]) -> f64 {
-        a.iter()
-            .flatten()
-            .zip(b.iter().flatten())
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0, f64::max)
+        a.iter().flatten().zip(b.iter().flatten()).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
     }
 
     #[test]
@@ -628,23 +539,15 @@ mod tests {
         let eu1 = max_diff(&run_paper_u0(dt, 1, Method::Euler, t_end), &reference);
         let eu2 = max_diff(&run_paper_u0(dt, 2, Method::Euler, t_end), &reference);
         assert!(eu1 > 100.0 * e1);
-        assert!(
-            (1.6..2.4).contains(&(eu1 / eu2)),
-            "eu1 = {eu1:e}, eu2 = {eu2:e}"
-        );
+        assert!((1.6..2.4).contains(&(eu1 / eu2)), "eu1 = {eu1:e}, eu2 = {eu2:e}");
         // The delay matters: the same run without delay is clearly different.
-        let no_delay: Vec<PlantAgent> = paper_agents()
-            .into_iter()
-            .map(|a| PlantAgent { tau: 0.0, ..a })
-            .collect();
+        let no_delay: Vec<PlantAgent> = paper_agents().into_iter().map(|a| PlantAgent { tau: 0.0, ..a }).collect();
         let mut plant = Plant::new(no_delay, dt, 1, Method::Rk4).unwrap();
         for k in 0..50u64 {
             let cs: Vec<_> = (1..=4).map(|a| control(k, a, vec![0.0; 2])).collect();
             plant.advance(&cs).unwrap();
         }
-        let nd: Vec<Vec<f64>> = (0..4)
-            .map(|i| [plant.position(i), plant.velocity(i)].concat())
-            .collect();
+        let nd: Vec<Vec<f64>> = (0..4).map(|i| [plant.position(i), plant.velocity(i)].concat()).collect();
         assert!(max_diff(&nd, &reference) > 1e-3);
     }
 
@@ -654,22 +557,12 @@ mod tests {
         // agent's first step with a hand-built ODE using that constant.
         let m = table_i(2).unwrap();
         let (p0, v0) = (vec![-0.2, 0.0], vec![-1.0, 1.0]);
-        let mut plant = Plant::new(
-            vec![PlantAgent::new(m, 0.18, p0.clone(), v0.clone())],
-            0.01,
-            1,
-            Method::Rk4,
-        )
-        .unwrap();
+        let mut plant =
+            Plant::new(vec![PlantAgent::new(m, 0.18, p0.clone(), v0.clone())], 0.01, 1, Method::Rk4).unwrap();
         plant.advance(&[control(0, 1, vec![0.5, -0.5])]).unwrap();
         let hx0 = m.h(&p0, &v0);
-        let mut ode = DdeSolver::with_constant_history(
-            &[p0.clone(), v0.clone()].concat(),
-            0.01,
-            0.0,
-            Method::Rk4,
-        )
-        .unwrap();
+        let mut ode =
+            DdeSolver::with_constant_history(&[p0.clone(), v0.clone()].concat(), 0.01, 0.0, Method::Rk4).unwrap();
         ode.step(&mut |t: f64, x: &[f64], _xd: &[f64], dx: &mut [f64]| {
             let (p, v) = x.split_at(2);
             dx[..2].copy_from_slice(v);
@@ -713,9 +606,7 @@ mod tests {
     fn plant_controls_may_come_in_any_order() {
         let mut a = Plant::new(paper_agents(), 0.01, 1, Method::Rk4).unwrap();
         let mut b = Plant::new(paper_agents(), 0.01, 1, Method::Rk4).unwrap();
-        let cs: Vec<_> = (1..=4)
-            .map(|i| control(0, i, vec![i as f64, -(i as f64)]))
-            .collect();
+        let cs: Vec<_> = (1..=4).map(|i| control(0, i, vec![i as f64, -(i as f64)])).collect();
         let rev: Vec<_> = cs.iter().rev().cloned().collect();
         a.advance(&cs).unwrap();
         b.advance(&rev).unwrap();
@@ -732,61 +623,24 @@ mod tests {
 
         let mut cs = good.clone();
         cs[2].step = 0;
-        assert_eq!(
-            plant.advance(&cs),
-            Err(PlantError::WrongStep {
-                agent: 3,
-                step: 1,
-                got: 0
-            })
-        );
+        assert_eq!(plant.advance(&cs), Err(PlantError::WrongStep { agent: 3, step: 1, got: 0 }));
         let cs = vec![good[0].clone(), good[1].clone(), good[3].clone()];
-        assert_eq!(
-            plant.advance(&cs),
-            Err(PlantError::MissingControl { agent: 3, step: 1 })
-        );
+        assert_eq!(plant.advance(&cs), Err(PlantError::MissingControl { agent: 3, step: 1 }));
         let mut cs = good.clone();
         cs[1].u = vec![0.0; 3];
-        assert_eq!(
-            plant.advance(&cs),
-            Err(PlantError::ControlDimension {
-                agent: 2,
-                step: 1,
-                expected: 2,
-                got: 3
-            })
-        );
+        assert_eq!(plant.advance(&cs), Err(PlantError::ControlDimension { agent: 2, step: 1, expected: 2, got: 3 }));
         let mut cs = good.clone();
         cs.push(good[3].clone());
-        assert_eq!(
-            plant.advance(&cs),
-            Err(PlantError::DuplicateControl { agent: 4, step: 1 })
-        );
+        assert_eq!(plant.advance(&cs), Err(PlantError::DuplicateControl { agent: 4, step: 1 }));
         let mut cs = good.clone();
         cs[0].agent = 5;
-        assert_eq!(
-            plant.advance(&cs),
-            Err(PlantError::UnknownAgent {
-                agent: 5,
-                step: 1,
-                count: 4
-            })
-        );
+        assert_eq!(plant.advance(&cs), Err(PlantError::UnknownAgent { agent: 5, step: 1, count: 4 }));
         cs[0].agent = 0;
-        assert!(matches!(
-            plant.advance(&cs),
-            Err(PlantError::UnknownAgent { agent: 0, .. })
-        ));
+        assert!(matches!(plant.advance(&cs), Err(PlantError::UnknownAgent { agent: 0, .. })));
         let mut cs = good.clone();
         cs[3].u[1] = f64::NAN;
-        assert_eq!(
-            plant.advance(&cs),
-            Err(PlantError::NonFiniteControl { agent: 4, step: 1 })
-        );
-        assert_eq!(
-            plant.advance(&[]),
-            Err(PlantError::MissingControl { agent: 1, step: 1 })
-        );
+        assert_eq!(plant.advance(&cs), Err(PlantError::NonFiniteControl { agent: 4, step: 1 }));
+        assert_eq!(plant.advance(&[]), Err(PlantError::MissingControl { agent: 1, step: 1 }));
         // Rejected controls leave the plant untouched.
         assert_eq!(plant.states(), before);
         let msg = PlantError::MissingControl { agent: 3, step: 1 }.to_string();
@@ -802,143 +656,45 @@ mod tests {
             PlantAgent::new(DoubleIntegrator { dim: 2 }, 0.0, vec![0.0; 2], vec![0.0; 2]),
         ];
         let mut plant = Plant::new(agents, 0.1, 1, Method::Rk4).unwrap();
-        let cs = vec![
-            control(0, 1, vec![1.0, 1.0]),
-            control(0, 2, vec![f64::MAX, 0.0]),
-        ];
-        assert_eq!(
-            plant.advance(&cs),
-            Err(PlantError::NonFiniteState {
-                agent: 2,
-                step: 1,
-                from: 0
-            })
-        );
+        let cs = vec![control(0, 1, vec![1.0, 1.0]), control(0, 2, vec![f64::MAX, 0.0])];
+        assert_eq!(plant.advance(&cs), Err(PlantError::NonFiniteState { agent: 2, step: 1, from: 0 }));
         assert_eq!(plant.step(), 1);
         assert!(plant.position(0).iter().all(|x| x.is_finite()));
         // A blow-up of the paper model is caught the same way.
-        let m = PaperExample2Model {
-            a1: 0.0,
-            b1: 50.0,
-            c1: 0.0,
-            c2: 0.0,
-            d1: 0.0,
-            d2: 0.0,
-        };
-        let mut plant = Plant::new(
-            vec![PlantAgent::new(m, 0.1, vec![0.0, 1.0], vec![0.0, 1.0])],
-            0.01,
-            1,
-            Method::Rk4,
-        )
-        .unwrap();
-        let err = (0..10_000u64)
-            .find_map(|k| plant.advance(&[control(k, 1, vec![0.0, 0.0])]).err())
-            .unwrap();
-        assert!(
-            matches!(err, PlantError::NonFiniteState { agent: 1, .. }),
-            "{err}"
-        );
+        let m = PaperExample2Model { a1: 0.0, b1: 50.0, c1: 0.0, c2: 0.0, d1: 0.0, d2: 0.0 };
+        let mut plant =
+            Plant::new(vec![PlantAgent::new(m, 0.1, vec![0.0, 1.0], vec![0.0, 1.0])], 0.01, 1, Method::Rk4).unwrap();
+        let err = (0..10_000u64).find_map(|k| plant.advance(&[control(k, 1, vec![0.0, 0.0])]).err()).unwrap();
+        assert!(matches!(err, PlantError::NonFiniteState { agent: 1, .. }), "{err}");
     }
 
     #[test]
     fn plant_rejects_bad_configuration() {
-        let di =
-            |tau, p: Vec<f64>| PlantAgent::new(DoubleIntegrator { dim: 2 }, tau, p, vec![0.0; 2]);
+        let di = |tau, p: Vec<f64>| PlantAgent::new(DoubleIntegrator { dim: 2 }, tau, p, vec![0.0; 2]);
         let ok = || vec![di(0.1, vec![0.0; 2]), di(0.1, vec![0.0; 2])];
-        assert!(matches!(
-            Plant::new(vec![], 0.01, 1, Method::Rk4),
-            Err(PlantError::NoAgents)
-        ));
-        assert!(matches!(
-            Plant::new(ok(), 0.0, 1, Method::Rk4),
-            Err(PlantError::InvalidControlPeriod { .. })
-        ));
-        assert!(matches!(
-            Plant::new(ok(), f64::NAN, 1, Method::Rk4),
-            Err(PlantError::InvalidControlPeriod { .. })
-        ));
-        assert!(matches!(
-            Plant::new(ok(), 0.01, 0, Method::Rk4),
-            Err(PlantError::ZeroSubsteps)
-        ));
-        let r = Plant::new(
-            vec![di(0.1, vec![0.0; 2]), di(0.1, vec![0.0; 3])],
-            0.01,
-            1,
-            Method::Rk4,
-        );
-        assert!(matches!(
-            r,
-            Err(PlantError::InitialStateDimension {
-                agent: 2,
-                expected: 2,
-                p_len: 3,
-                v_len: 2
-            })
-        ));
-        let r = Plant::new(
-            vec![di(0.1, vec![0.0; 2]), di(0.1, vec![f64::NAN, 0.0])],
-            0.01,
-            1,
-            Method::Rk4,
-        );
-        assert!(matches!(
-            r,
-            Err(PlantError::NonFiniteInitialState { agent: 2 })
-        ));
-        let mixed = vec![
-            di(0.1, vec![0.0; 2]),
-            PlantAgent::new(DoubleIntegrator { dim: 3 }, 0.1, vec![0.0; 3], vec![0.0; 3]),
-        ];
+        assert!(matches!(Plant::new(vec![], 0.01, 1, Method::Rk4), Err(PlantError::NoAgents)));
+        assert!(matches!(Plant::new(ok(), 0.0, 1, Method::Rk4), Err(PlantError::InvalidControlPeriod { .. })));
+        assert!(matches!(Plant::new(ok(), f64::NAN, 1, Method::Rk4), Err(PlantError::InvalidControlPeriod { .. })));
+        assert!(matches!(Plant::new(ok(), 0.01, 0, Method::Rk4), Err(PlantError::ZeroSubsteps)));
+        let r = Plant::new(vec![di(0.1, vec![0.0; 2]), di(0.1, vec![0.0; 3])], 0.01, 1, Method::Rk4);
+        assert!(matches!(r, Err(PlantError::InitialStateDimension { agent: 2, expected: 2, p_len: 3, v_len: 2 })));
+        let r = Plant::new(vec![di(0.1, vec![0.0; 2]), di(0.1, vec![f64::NAN, 0.0])], 0.01, 1, Method::Rk4);
+        assert!(matches!(r, Err(PlantError::NonFiniteInitialState { agent: 2 })));
+        let mixed =
+            vec![di(0.1, vec![0.0; 2]), PlantAgent::new(DoubleIntegrator { dim: 3 }, 0.1, vec![0.0; 3], vec![0.0; 3])];
         assert!(matches!(
             Plant::new(mixed, 0.01, 1, Method::Rk4),
-            Err(PlantError::MixedDimensions {
-                agent: 2,
-                dim: 3,
-                expected: 2
-            })
+            Err(PlantError::MixedDimensions { agent: 2, dim: 3, expected: 2 })
         ));
-        let zero = vec![PlantAgent::new(
-            DoubleIntegrator { dim: 0 },
-            0.1,
-            vec![],
-            vec![],
-        )];
-        assert!(matches!(
-            Plant::new(zero, 0.01, 1, Method::Rk4),
-            Err(PlantError::ZeroDimension { agent: 1 })
-        ));
+        let zero = vec![PlantAgent::new(DoubleIntegrator { dim: 0 }, 0.1, vec![], vec![])];
+        assert!(matches!(Plant::new(zero, 0.01, 1, Method::Rk4), Err(PlantError::ZeroDimension { agent: 1 })));
         // τ = 0.1 is fine with h = 0.01 but not with h = 0.2.
-        let r = Plant::new(
-            vec![di(0.3, vec![0.0; 2]), di(0.1, vec![0.0; 2])],
-            0.2,
-            1,
-            Method::Rk4,
-        );
-        assert!(matches!(
-            r,
-            Err(PlantError::Delay {
-                agent: 2,
-                source: DdeError::DelayShorterThanStep { .. }
-            })
-        ));
+        let r = Plant::new(vec![di(0.3, vec![0.0; 2]), di(0.1, vec![0.0; 2])], 0.2, 1, Method::Rk4);
+        assert!(matches!(r, Err(PlantError::Delay { agent: 2, source: DdeError::DelayShorterThanStep { .. } })));
         // ...unless the period is split into substeps.
-        assert!(Plant::new(
-            vec![di(0.3, vec![0.0; 2]), di(0.1, vec![0.0; 2])],
-            0.2,
-            2,
-            Method::Rk4
-        )
-        .is_ok());
+        assert!(Plant::new(vec![di(0.3, vec![0.0; 2]), di(0.1, vec![0.0; 2])], 0.2, 2, Method::Rk4).is_ok());
         let r = Plant::new(vec![di(-1.0, vec![0.0; 2])], 0.01, 1, Method::Rk4);
-        assert!(matches!(
-            r,
-            Err(PlantError::Delay {
-                agent: 1,
-                source: DdeError::InvalidDelay { .. }
-            })
-        ));
+        assert!(matches!(r, Err(PlantError::Delay { agent: 1, source: DdeError::InvalidDelay { .. } })));
     }
 
     /// Rough cost of `Plant::advance` per agent-step for the paper model;
@@ -951,10 +707,7 @@ mod tests {
             (0..n)
                 .map(|i| {
                     let base = paper_agents().swap_remove(i % 4);
-                    PlantAgent {
-                        p0: vec![base.p0[0] + 0.001 * i as f64, base.p0[1]],
-                        ..base
-                    }
+                    PlantAgent { p0: vec![base.p0[0] + 0.001 * i as f64, base.p0[1]], ..base }
                 })
                 .collect()
         };
@@ -963,9 +716,7 @@ mod tests {
             // time several 0.5 s runs from fresh plants. Report the median
             // and the 10th percentile of single steps (robust to other load
             // on the machine).
-            let mut controls: Vec<_> = (1..=n as u32)
-                .map(|a| control(0, a, vec![0.01, -0.01]))
-                .collect();
+            let mut controls: Vec<_> = (1..=n as u32).map(|a| control(0, a, vec![0.01, -0.01])).collect();
             let (runs, steps) = (4, 500u64);
             let mut samples = Vec::with_capacity(runs * steps as usize);
             for _ in 0..runs {

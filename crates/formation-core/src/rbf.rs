@@ -37,16 +37,10 @@ impl RbfBasis {
             0 => Vec::new(),
             1 => vec![0.5 * (spec.center_min + spec.center_max)],
             n => (0..n)
-                .map(|k| {
-                    spec.center_min + (spec.center_max - spec.center_min) * k as f64 / (n - 1) as f64
-                })
+                .map(|k| spec.center_min + (spec.center_max - spec.center_min) * k as f64 / (n - 1) as f64)
                 .collect(),
         };
-        Self {
-            offsets,
-            input_dim,
-            inv_width_sq: 1.0 / (spec.width * spec.width),
-        }
+        Self { offsets, input_dim, inv_width_sq: 1.0 / (spec.width * spec.width) }
     }
 
     /// Number of neurons η.
@@ -90,10 +84,7 @@ pub struct RbfWeights {
 impl RbfWeights {
     /// Ŵ_i(0) = 0 (READING-NOTES item 5).
     pub fn zeros(neurons: usize, outputs: usize) -> Self {
-        Self {
-            w: vec![0.0; neurons * outputs],
-            outputs,
-        }
+        Self { w: vec![0.0; neurons * outputs], outputs }
     }
 
     /// Writes Ŵᵀ φ into `out` (length d): the network's estimate T̂_i.
@@ -132,12 +123,7 @@ mod tests {
     use super::*;
 
     fn paper_spec() -> RbfSpec {
-        RbfSpec {
-            neurons: 9,
-            center_min: -2.0,
-            center_max: 2.0,
-            width: 2.0,
-        }
+        RbfSpec { neurons: 9, center_min: -2.0, center_max: 2.0, width: 2.0 }
     }
 
     #[test]

@@ -203,44 +203,23 @@ impl Graph {
         for (index, &(i, j)) in edges.iter().enumerate() {
             if i >= n || j >= n {
                 let vertex = if i >= n { i } else { j };
-                return Err(GraphError::VertexOutOfRange {
-                    index,
-                    i,
-                    j,
-                    vertex,
-                    n,
-                });
+                return Err(GraphError::VertexOutOfRange { index, i, j, vertex, n });
             }
             if i == j {
                 return Err(GraphError::SelfLoop { index, i });
             }
             // Scan the shorter adjacency list for an earlier copy.
-            let (a, b) = if neighbors[i].len() <= neighbors[j].len() {
-                (i, j)
-            } else {
-                (j, i)
-            };
+            let (a, b) = if neighbors[i].len() <= neighbors[j].len() { (i, j) } else { (j, i) };
             if let Some(pos) = neighbors[a].iter().position(|&x| x == b) {
                 let first_index = incident[a][pos];
-                return Err(GraphError::DuplicateEdge {
-                    index,
-                    i,
-                    j,
-                    first_index,
-                    first: edges[first_index],
-                });
+                return Err(GraphError::DuplicateEdge { index, i, j, first_index, first: edges[first_index] });
             }
             neighbors[i].push(j);
             neighbors[j].push(i);
             incident[i].push(index);
             incident[j].push(index);
         }
-        Ok(Graph {
-            n,
-            edges,
-            neighbors,
-            incident,
-        })
+        Ok(Graph { n, edges, neighbors, incident })
     }
 
     /// Number of vertices (agents) `N`.
@@ -297,12 +276,7 @@ fn check_positions(n: usize, positions: &[f64], dim: usize) -> Result<(), Rigidi
     }
     let expected = n.saturating_mul(dim);
     if positions.len() != expected {
-        return Err(RigidityError::PositionLength {
-            n,
-            dim,
-            expected,
-            got: positions.len(),
-        });
+        return Err(RigidityError::PositionLength { n, dim, expected, got: positions.len() });
     }
     if let Some(k) = positions.iter().position(|x| !x.is_finite()) {
         return Err(RigidityError::NonFinitePosition { agent: k / dim });
@@ -316,10 +290,7 @@ fn agents_in(positions: &[f64], dim: usize) -> Result<usize, RigidityError> {
         return Err(RigidityError::UnsupportedDimension { dim });
     }
     if positions.len() % dim != 0 {
-        return Err(RigidityError::RaggedPositions {
-            dim,
-            got: positions.len(),
-        });
+        return Err(RigidityError::RaggedPositions { dim, got: positions.len() });
     }
     let n = positions.len() / dim;
     check_positions(n, positions, dim)?;
@@ -333,11 +304,7 @@ fn point(positions: &[f64], dim: usize, i: usize) -> &[f64] {
 /// The rigidity matrix `R(p)` (`|E| × dN`): the row of edge `(i, j)` holds
 /// `(p_i − p_j)^T` in block `i` and `−(p_i − p_j)^T` in block `j`, so that
 /// `R(p) ṗ = 0` exactly for the first-order motions preserving all edge lengths.
-pub fn rigidity_matrix(
-    graph: &Graph,
-    positions: &[f64],
-    dim: usize,
-) -> Result<DMatrix<f64>, RigidityError> {
+pub fn rigidity_matrix(graph: &Graph, positions: &[f64], dim: usize) -> Result<DMatrix<f64>, RigidityError> {
     check_positions(graph.n(), positions, dim)?;
     let mut r = DMatrix::zeros(graph.edge_count(), graph.n() * dim);
     for (row, &(i, j)) in graph.edges().iter().enumerate() {
@@ -359,20 +326,11 @@ pub fn rigidity_matrix(
 /// divide by `‖p_i − p_j‖`, which leaves rows of norm `√2`; that is what is
 /// computed here. Errors with [`RigidityError::CoincidentEndpoints`] when an
 /// edge's endpoints coincide.
-pub fn normalized_rigidity_matrix(
-    graph: &Graph,
-    positions: &[f64],
-    dim: usize,
-) -> Result<DMatrix<f64>, RigidityError> {
+pub fn normalized_rigidity_matrix(graph: &Graph, positions: &[f64], dim: usize) -> Result<DMatrix<f64>, RigidityError> {
     let mut r = rigidity_matrix(graph, positions, dim)?;
     for (row, &(i, j)) in graph.edges().iter().enumerate() {
         let (pi, pj) = (point(positions, dim, i), point(positions, dim, j));
-        let len = pi
-            .iter()
-            .zip(pj)
-            .map(|(a, b)| (a - b) * (a - b))
-            .sum::<f64>()
-            .sqrt();
+        let len = pi.iter().zip(pj).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
         if len == 0.0 {
             return Err(RigidityError::CoincidentEndpoints { i, j });
         }
@@ -393,10 +351,7 @@ pub fn singular_values(m: &DMatrix<f64>) -> Vec<f64> {
         return vec![f64::NAN; count];
     }
     let max_niter = SVD_ITER_PER_VALUE.saturating_mul(count);
-    match m
-        .clone()
-        .try_svd(false, false, f64::EPSILON * 5.0, max_niter)
-    {
+    match m.clone().try_svd(false, false, f64::EPSILON * 5.0, max_niter) {
         Some(svd) => {
             let mut s: Vec<f64> = svd.singular_values.iter().copied().collect();
             s.sort_by(|a, b| b.total_cmp(a));
@@ -430,11 +385,7 @@ fn rank_of(sv: &[f64], rel_tol: f64) -> usize {
 /// `|E| − r` values are zero whatever the shape and are skipped. `σ_min` drops
 /// to (numerically) zero when the framework loses infinitesimal rigidity.
 /// Both are 0 for a graph without edges.
-pub fn sigma_min_max(
-    graph: &Graph,
-    positions: &[f64],
-    dim: usize,
-) -> Result<(f64, f64), RigidityError> {
+pub fn sigma_min_max(graph: &Graph, positions: &[f64], dim: usize) -> Result<(f64, f64), RigidityError> {
     let sv = singular_values(&normalized_rigidity_matrix(graph, positions, dim)?);
     Ok(sigma_pair(&sv, graph, dim))
 }
@@ -599,11 +550,7 @@ fn norm(a: &[f64; 3]) -> f64 {
 }
 
 fn cross(a: &[f64; 3], b: &[f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 }
 
 fn dot(a: &[f64; 3], b: &[f64; 3]) -> f64 {
@@ -677,15 +624,15 @@ pub fn henneberg_minimally_rigid(positions: &[f64], dim: usize) -> Result<Graph,
     let mut placed: Vec<usize> = Vec::with_capacity(n);
     let mut deferred: Vec<usize> = Vec::new();
     let mut cand: Vec<(f64, usize)> = Vec::with_capacity(n);
-    let mut place = |k: usize, placed: &mut Vec<usize>, edges: &mut Vec<(usize, usize)>| {
-        match henneberg_anchors(positions, dim, k, placed, &mut cand) {
-            Ok(anchors) => {
-                edges.extend(anchors.iter().map(|&a| (a, k)));
-                placed.push(k);
-                true
-            }
-            Err(_) => false,
+    let mut place = |k: usize, placed: &mut Vec<usize>, edges: &mut Vec<(usize, usize)>| match henneberg_anchors(
+        positions, dim, k, placed, &mut cand,
+    ) {
+        Ok(anchors) => {
+            edges.extend(anchors.iter().map(|&a| (a, k)));
+            placed.push(k);
+            true
         }
+        Err(_) => false,
     };
     for k in 0..n {
         if !place(k, &mut placed, &mut edges) {
@@ -710,12 +657,10 @@ pub fn henneberg_minimally_rigid(positions: &[f64], dim: usize) -> Result<Graph,
     }
     if let Some(&v) = deferred.first() {
         let mut cand = Vec::new();
-        return Err(
-            match henneberg_anchors(positions, dim, v, &placed, &mut cand) {
-                Err(e) => e,
-                Ok(_) => RigidityError::Collinear { vertex: v, dim },
-            },
-        );
+        return Err(match henneberg_anchors(positions, dim, v, &placed, &mut cand) {
+            Err(e) => e,
+            Ok(_) => RigidityError::Collinear { vertex: v, dim },
+        });
     }
     Ok(Graph::new(n, edges)?)
 }
@@ -733,11 +678,7 @@ fn henneberg_anchors(
     let need = placed.len().min(dim);
     let pk = point(positions, dim, k);
     cand.clear();
-    cand.extend(
-        placed
-            .iter()
-            .map(|&i| (norm(&sub(point(positions, dim, i), pk)), i)),
-    );
+    cand.extend(placed.iter().map(|&i| (norm(&sub(point(positions, dim, i), pk)), i)));
     cand.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
     let mut dirs: Vec<[f64; 3]> = Vec::with_capacity(dim);
     let mut anchors: Vec<usize> = Vec::with_capacity(dim);
@@ -890,17 +831,11 @@ impl RigidityReport {
             _ => format!("N(N−1)/2 with N = {}", self.n),
         };
         let list = |edges: &[(usize, usize)]| {
-            edges
-                .iter()
-                .map(|(i, j)| format!("({}, {})", i + 1, j + 1))
-                .collect::<Vec<_>>()
-                .join(", ")
+            edges.iter().map(|(i, j)| format!("({}, {})", i + 1, j + 1)).collect::<Vec<_>>().join(", ")
         };
         match (self.generically_rigid, self.independent_edges) {
-            (Some(false), Some(ind)) => out.push(format!(
-                "graph is flexible: {ind} independent edges, needs {} ({formula})",
-                self.expected_rank
-            )),
+            (Some(false), Some(ind)) => out
+                .push(format!("graph is flexible: {ind} independent edges, needs {} ({formula})", self.expected_rank)),
             (Some(true), _) if !self.infinitesimally_rigid => out.push(format!(
                 "graph is generically rigid but the desired shape is degenerate for it: \
                  rank R(p) = {}, needs {} ({formula}); move agents off lines through their neighbours",
@@ -917,11 +852,7 @@ impl RigidityReport {
             out.push(format!(
                 "graph is not minimally rigid: {} redundant edge{}: {}",
                 self.redundant_edges.len(),
-                if self.redundant_edges.len() == 1 {
-                    ""
-                } else {
-                    "s"
-                },
+                if self.redundant_edges.len() == 1 { "" } else { "s" },
                 list(&self.redundant_edges)
             ));
         } else if self.minimally_rigid == Some(false) && self.edge_count != self.expected_rank {
@@ -941,11 +872,7 @@ impl RigidityReport {
 }
 
 /// Full rigidity check of `graph` at the desired shape `positions`.
-pub fn rigidity_report(
-    graph: &Graph,
-    positions: &[f64],
-    dim: usize,
-) -> Result<RigidityReport, RigidityError> {
+pub fn rigidity_report(graph: &Graph, positions: &[f64], dim: usize) -> Result<RigidityReport, RigidityError> {
     let n = graph.n();
     let rbar = normalized_rigidity_matrix(graph, positions, dim)?;
     let sv = singular_values(&rbar);
@@ -956,20 +883,10 @@ pub fn rigidity_report(
     let (generically_rigid, minimally_rigid, independent_edges, redundant_edges) = if dim == 2 {
         let pebble = pebble_game_2d(graph);
         let minimal = pebble.rigid && pebble.independent && graph.edge_count() == expected;
-        (
-            Some(pebble.rigid),
-            Some(minimal),
-            Some(pebble.independent_edges),
-            pebble.redundant_edges,
-        )
+        (Some(pebble.rigid), Some(minimal), Some(pebble.independent_edges), pebble.redundant_edges)
     } else {
         let minimal = infinitesimally_rigid.then_some(graph.edge_count() == expected);
-        (
-            None,
-            minimal,
-            None,
-            numerically_redundant_edges(graph, &rbar),
-        )
+        (None, minimal, None, numerically_redundant_edges(graph, &rbar))
     };
     Ok(RigidityReport {
         n,
@@ -1001,9 +918,7 @@ mod tests {
     }
 
     fn complete(n: usize) -> Graph {
-        let edges = (0..n)
-            .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
-            .collect();
+        let edges = (0..n).flat_map(|i| (i + 1..n).map(move |j| (i, j))).collect();
         Graph::new(n, edges).unwrap()
     }
 
@@ -1021,52 +936,24 @@ mod tests {
     #[test]
     fn rigidity_graph_new_rejects_out_of_range_naming_edge() {
         let err = Graph::new(3, vec![(0, 1), (1, 3)]).unwrap_err();
-        assert_eq!(
-            err,
-            GraphError::VertexOutOfRange {
-                index: 1,
-                i: 1,
-                j: 3,
-                vertex: 3,
-                n: 3
-            }
-        );
+        assert_eq!(err, GraphError::VertexOutOfRange { index: 1, i: 1, j: 3, vertex: 3, n: 3 });
         let msg = err.to_string();
         assert!(msg.contains("edge #2 = (2, 4)"), "{msg}");
         assert!(msg.contains("agent 4"), "{msg}");
         assert!(msg.contains("only 3 agents"), "{msg}");
         // The first endpoint out of range is the one named.
         let msg = Graph::new(3, vec![(7, 1)]).unwrap_err().to_string();
-        assert!(
-            msg.contains("edge #1 = (8, 2)") && msg.contains("agent 8"),
-            "{msg}"
-        );
+        assert!(msg.contains("edge #1 = (8, 2)") && msg.contains("agent 8"), "{msg}");
     }
 
     #[test]
     fn rigidity_graph_new_rejects_duplicates_in_either_orientation() {
         let err = Graph::new(4, vec![(0, 1), (1, 2), (2, 0), (1, 0)]).unwrap_err();
-        assert_eq!(
-            err,
-            GraphError::DuplicateEdge {
-                index: 3,
-                i: 1,
-                j: 0,
-                first_index: 0,
-                first: (0, 1)
-            }
-        );
+        assert_eq!(err, GraphError::DuplicateEdge { index: 3, i: 1, j: 0, first_index: 0, first: (0, 1) });
         let msg = err.to_string();
-        assert!(
-            msg.contains("edge #4 = (2, 1) duplicates edge #1 = (1, 2)"),
-            "{msg}"
-        );
+        assert!(msg.contains("edge #4 = (2, 1) duplicates edge #1 = (1, 2)"), "{msg}");
         let err = Graph::new(4, vec![(0, 1), (2, 3), (2, 3)]).unwrap_err();
-        assert!(
-            err.to_string()
-                .contains("edge #3 = (3, 4) duplicates edge #2 = (3, 4)"),
-            "{err}"
-        );
+        assert!(err.to_string().contains("edge #3 = (3, 4) duplicates edge #2 = (3, 4)"), "{err}");
     }
 
     #[test]
@@ -1100,13 +987,7 @@ mod tests {
         let g = Graph::new(3, vec![(0, 1), (2, 1)]).unwrap();
         let p = [0.0, 0.0, 1.0, 2.0, 4.0, 8.0];
         let r = rigidity_matrix(&g, &p, 2).unwrap();
-        let want = DMatrix::from_row_slice(
-            2,
-            6,
-            &[
-                -1.0, -2.0, 1.0, 2.0, 0.0, 0.0, 0.0, 0.0, -3.0, -6.0, 3.0, 6.0,
-            ],
-        );
+        let want = DMatrix::from_row_slice(2, 6, &[-1.0, -2.0, 1.0, 2.0, 0.0, 0.0, 0.0, 0.0, -3.0, -6.0, 3.0, 6.0]);
         assert_eq!(r, want);
         // Translations are in the kernel (R(p)(1 ⊗ v) = 0).
         let t = DMatrix::from_row_slice(6, 1, &[0.3, -0.7, 0.3, -0.7, 0.3, -0.7]);
@@ -1136,23 +1017,12 @@ mod tests {
         let p = square(1.0).unwrap();
         assert_eq!(
             rigidity_matrix(&g, &p[..6], 2).unwrap_err(),
-            RigidityError::PositionLength {
-                n: 4,
-                dim: 2,
-                expected: 8,
-                got: 6
-            }
+            RigidityError::PositionLength { n: 4, dim: 2, expected: 8, got: 6 }
         );
-        assert_eq!(
-            rigidity_matrix(&g, &p, 4).unwrap_err(),
-            RigidityError::UnsupportedDimension { dim: 4 }
-        );
+        assert_eq!(rigidity_matrix(&g, &p, 4).unwrap_err(), RigidityError::UnsupportedDimension { dim: 4 });
         let mut bad = p.clone();
         bad[5] = f64::NAN;
-        assert_eq!(
-            rigidity_matrix(&g, &bad, 2).unwrap_err(),
-            RigidityError::NonFinitePosition { agent: 2 }
-        );
+        assert_eq!(rigidity_matrix(&g, &bad, 2).unwrap_err(), RigidityError::NonFinitePosition { agent: 2 });
         let mut same = p.clone();
         same[4] = 0.0;
         same[5] = 0.0; // agent 3 on top of agent 1: edge (1,3) degenerates
@@ -1191,10 +1061,7 @@ mod tests {
         // A single edge is infinitesimally rigid in 2-D and 3-D; a path of 3 in 3-D is not.
         let g = Graph::new(2, vec![(0, 1)]).unwrap();
         assert!(is_infinitesimally_rigid(&g, &[0.0, 0.0, 1.0, 0.0], 2, DEFAULT_RANK_TOL).unwrap());
-        assert!(
-            is_infinitesimally_rigid(&g, &[0.0, 0.0, 0.0, 1.0, 2.0, 3.0], 3, DEFAULT_RANK_TOL)
-                .unwrap()
-        );
+        assert!(is_infinitesimally_rigid(&g, &[0.0, 0.0, 0.0, 1.0, 2.0, 3.0], 3, DEFAULT_RANK_TOL).unwrap());
         let path = Graph::new(3, vec![(0, 1), (1, 2)]).unwrap();
         let tri = Graph::new(3, vec![(0, 1), (1, 2), (0, 2)]).unwrap();
         let p3 = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0];
@@ -1224,15 +1091,8 @@ mod tests {
         }
         // The same at any scale, rotation and translation.
         let (c, s) = (0.3f64.cos(), 0.3f64.sin());
-        let q: Vec<f64> = p
-            .chunks(2)
-            .flat_map(|v| {
-                [
-                    5.0 * (c * v[0] - s * v[1]) + 2.0,
-                    5.0 * (s * v[0] + c * v[1]) - 1.0,
-                ]
-            })
-            .collect();
+        let q: Vec<f64> =
+            p.chunks(2).flat_map(|v| [5.0 * (c * v[0] - s * v[1]) + 2.0, 5.0 * (s * v[0] + c * v[1]) - 1.0]).collect();
         let (smin2, _) = sigma_min_max(&g, &q, 2).unwrap();
         assert!((smin2 - want).abs() < 1e-12);
         let report = rigidity_report(&g, &p, 2).unwrap();
@@ -1297,11 +1157,7 @@ mod tests {
         assert!(k4.rigid && !k4.independent);
         assert_eq!(k4.redundant_edges, vec![(2, 3)]);
         // K_{3,3}: Laman, minimally rigid.
-        let k33 = Graph::new(
-            6,
-            (0..3).flat_map(|i| (3..6).map(move |j| (i, j))).collect(),
-        )
-        .unwrap();
+        let k33 = Graph::new(6, (0..3).flat_map(|i| (3..6).map(move |j| (i, j))).collect()).unwrap();
         assert!(is_minimally_rigid_2d(&k33));
         // Two triangles sharing a vertex: flexible (6 edges, needs 7).
         let bowtie = Graph::new(5, vec![(0, 1), (1, 2), (0, 2), (2, 3), (3, 4), (2, 4)]).unwrap();
@@ -1340,11 +1196,7 @@ mod tests {
                 edges.extend(g.edges().iter().copied().filter(|_| rng.gen_bool(0.93)));
                 for _ in 0..rng.gen_range(0..3) {
                     let (i, j) = (rng.gen_range(0..n), rng.gen_range(0..n));
-                    if i != j
-                        && !edges
-                            .iter()
-                            .any(|&(a, b)| (a, b) == (i, j) || (a, b) == (j, i))
-                    {
+                    if i != j && !edges.iter().any(|&(a, b)| (a, b) == (i, j) || (a, b) == (j, i)) {
                         edges.push((i, j));
                     }
                 }
@@ -1365,34 +1217,14 @@ mod tests {
             let p = random_positions(&mut rng, n, 2);
             let pebble = pebble_game_2d(&g);
             let rank = matrix_rank(&rigidity_matrix(&g, &p, 2).unwrap(), DEFAULT_RANK_TOL);
-            assert_eq!(
-                pebble.independent_edges,
-                rank,
-                "trial {trial}: {:?}",
-                g.edges()
-            );
-            assert_eq!(
-                pebble.rigid,
-                is_infinitesimally_rigid(&g, &p, 2, DEFAULT_RANK_TOL).unwrap(),
-                "trial {trial}"
-            );
+            assert_eq!(pebble.independent_edges, rank, "trial {trial}: {:?}", g.edges());
+            assert_eq!(pebble.rigid, is_infinitesimally_rigid(&g, &p, 2, DEFAULT_RANK_TOL).unwrap(), "trial {trial}");
             assert_eq!(pebble.independent, rank == g.edge_count(), "trial {trial}");
-            assert_eq!(
-                pebble.independent_edges + pebble.redundant_edges.len(),
-                g.edge_count()
-            );
+            assert_eq!(pebble.independent_edges + pebble.redundant_edges.len(), g.edge_count());
             // Dropping the redundant edges leaves an independent set of the same rank.
-            let kept: Vec<_> = g
-                .edges()
-                .iter()
-                .copied()
-                .filter(|e| !pebble.redundant_edges.contains(e))
-                .collect();
+            let kept: Vec<_> = g.edges().iter().copied().filter(|e| !pebble.redundant_edges.contains(e)).collect();
             let gk = Graph::new(n, kept).unwrap();
-            assert_eq!(
-                matrix_rank(&rigidity_matrix(&gk, &p, 2).unwrap(), DEFAULT_RANK_TOL),
-                rank
-            );
+            assert_eq!(matrix_rank(&rigidity_matrix(&gk, &p, 2).unwrap(), DEFAULT_RANK_TOL), rank);
             rigid += usize::from(pebble.rigid);
             flexible += usize::from(!pebble.rigid);
             redundant += usize::from(!pebble.independent);
@@ -1520,10 +1352,7 @@ mod tests {
         assert_eq!(henneberg_minimally_rigid(&p, 2).unwrap(), g);
         // Ties by index: agent 3 equidistant from agents 1 and 2.
         let p = [0.0, 0.0, 2.0, 0.0, 1.0, 1.0];
-        assert_eq!(
-            henneberg_minimally_rigid(&p, 2).unwrap().edges(),
-            &[(0, 1), (0, 2), (1, 2)]
-        );
+        assert_eq!(henneberg_minimally_rigid(&p, 2).unwrap().edges(), &[(0, 1), (0, 2), (1, 2)]);
         // Agent 4 collinear with its two nearest (agents 2, 3): falls back to agent 1.
         let p = [0.0, 5.0, 0.0, 0.0, 1.0, 0.0, 2.0, 0.0];
         let g = henneberg_minimally_rigid(&p, 2).unwrap();
@@ -1537,11 +1366,7 @@ mod tests {
         let p = [0.0, 0.0, 1.0, 0.0, 2.0, 0.0, 3.0, 0.0];
         let err = henneberg_minimally_rigid(&p, 2).unwrap_err();
         assert_eq!(err, RigidityError::Collinear { vertex: 2, dim: 2 });
-        assert!(
-            err.to_string()
-                .contains("all agents lie on one line: agent 3 cannot"),
-            "{err}"
-        );
+        assert!(err.to_string().contains("all agents lie on one line: agent 3 cannot"), "{err}");
         // Coincident agents.
         let p = [0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 1.0, 0.0];
         let err = henneberg_minimally_rigid(&p, 2).unwrap_err();
@@ -1551,26 +1376,16 @@ mod tests {
         let p = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0, 1.0, 0.0];
         let err = henneberg_minimally_rigid(&p, 3).unwrap_err();
         assert_eq!(err, RigidityError::Coplanar { vertex: 3 });
-        assert!(
-            err.to_string()
-                .contains("all agents lie in one plane: agent 4 cannot"),
-            "{err}"
-        );
+        assert!(err.to_string().contains("all agents lie in one plane: agent 4 cannot"), "{err}");
         // 3-D, all collinear: the first agent that cannot join the first edge.
         let p = [0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 2.0, 2.0, 2.0];
-        assert_eq!(
-            henneberg_minimally_rigid(&p, 3).unwrap_err(),
-            RigidityError::Collinear { vertex: 2, dim: 3 }
-        );
+        assert_eq!(henneberg_minimally_rigid(&p, 3).unwrap_err(), RigidityError::Collinear { vertex: 2, dim: 3 });
         // Bad inputs.
         assert_eq!(
             henneberg_minimally_rigid(&[0.0; 5], 2).unwrap_err(),
             RigidityError::RaggedPositions { dim: 2, got: 5 }
         );
-        assert!(matches!(
-            henneberg_minimally_rigid(&[], 2).unwrap_err(),
-            RigidityError::Graph(GraphError::NoVertices)
-        ));
+        assert!(matches!(henneberg_minimally_rigid(&[], 2).unwrap_err(), RigidityError::Graph(GraphError::NoVertices)));
         assert!(henneberg_minimally_rigid(&[0.0, f64::INFINITY], 2).is_err());
         assert!(henneberg_random(5, 1, &mut |_| 0).is_err());
     }
@@ -1593,10 +1408,7 @@ mod tests {
         let r = rigidity_report(&ring, &p, 2).unwrap();
         assert!(!r.is_ok() && !r.infinitesimally_rigid);
         let text = r.diagnosis().unwrap();
-        assert!(
-            text.contains("graph is flexible: 4 independent edges, needs 5 (2N−3 with N = 4)"),
-            "{text}"
-        );
+        assert!(text.contains("graph is flexible: 4 independent edges, needs 5 (2N−3 with N = 4)"), "{text}");
 
         let k4 = complete(4);
         let r = rigidity_report(&k4, &p, 2).unwrap();
@@ -1611,10 +1423,7 @@ mod tests {
         assert!(!r.infinitesimally_rigid);
         assert!(r.sigma_min < 1e-9, "{}", r.sigma_min);
         let text = r.diagnosis().unwrap();
-        assert!(
-            text.contains("generically rigid but the desired shape is degenerate"),
-            "{text}"
-        );
+        assert!(text.contains("generically rigid but the desired shape is degenerate"), "{text}");
 
         // 3-D: a tetrahedron is fine; with a missing edge it is not.
         let tet = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
@@ -1622,14 +1431,8 @@ mod tests {
         assert!(r.is_ok(), "{:?}", r.problems());
         assert_eq!((r.generically_rigid, r.minimally_rigid), (None, Some(true)));
         let five = Graph::new(4, complete(4).edges()[..5].to_vec()).unwrap();
-        let text = rigidity_report(&five, &tet, 3)
-            .unwrap()
-            .diagnosis()
-            .unwrap();
-        assert!(
-            text.contains("rank R(p) = 5, needs 6 (3N−6 with N = 4)"),
-            "{text}"
-        );
+        let text = rigidity_report(&five, &tet, 3).unwrap().diagnosis().unwrap();
+        assert!(text.contains("rank R(p) = 5, needs 6 (3N−6 with N = 4)"), "{text}");
         // 3-D redundancy at the shape: K5 on generic points has 10 edges, needs 9.
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let p5 = random_positions(&mut rng, 5, 3);
@@ -1644,13 +1447,7 @@ mod tests {
         // serde::Serialize is derived; check the field names through the toml serializer.
         let r = rigidity_report(&square_graph(), &square(1.0).unwrap(), 2).unwrap();
         let text = toml::to_string(&r).unwrap();
-        for key in [
-            "expected_rank = 5",
-            "rank = 5",
-            "infinitesimally_rigid = true",
-            "sigma_min",
-            "gershgorin_bound",
-        ] {
+        for key in ["expected_rank = 5", "rank = 5", "infinitesimally_rigid = true", "sigma_min", "gershgorin_bound"] {
             assert!(text.contains(key), "{text}");
         }
     }

@@ -344,7 +344,9 @@ impl Scenario {
         ] {
             positive(f, name, v)?;
         }
-        for (name, v) in [("controller.b", c.b), ("controller.dead_zone", c.dead_zone), ("controller.sign_eps", c.sign_eps)] {
+        for (name, v) in
+            [("controller.b", c.b), ("controller.dead_zone", c.dead_zone), ("controller.sign_eps", c.sign_eps)]
+        {
             non_negative(f, name, v)?;
         }
 
@@ -392,7 +394,10 @@ impl Scenario {
                 return Err(err(
                     f,
                     at("delay"),
-                    format!("delay {} s is shorter than the plant step {} s; use 0 or at least one step", a.delay, plant_step),
+                    format!(
+                        "delay {} s is shorter than the plant step {} s; use 0 or at least one step",
+                        a.delay, plant_step
+                    ),
                 ));
             }
             if let Some(w) = &a.upsilon {
@@ -401,7 +406,11 @@ impl Scenario {
             match &a.model {
                 ModelSpec::Paper { a1, b1, c1, c2, d1, d2 } => {
                     if d != 2 {
-                        return Err(err(f, at("model.kind"), "the paper model is 2-D; set dim = 2 or use double_integrator"));
+                        return Err(err(
+                            f,
+                            at("model.kind"),
+                            "the paper model is 2-D; set dim = 2 or use double_integrator",
+                        ));
                     }
                     for (name, v) in [("a1", a1), ("b1", b1), ("c1", c1), ("c2", c2), ("d1", d1), ("d2", d2)] {
                         finite(f, &at(&format!("model.{name}")), *v)?;
@@ -452,7 +461,8 @@ impl Scenario {
         let mut sigma_star = None;
         match &shape {
             Some(pos) => {
-                let report = rigidity::rigidity_report(&graph, pos, d).map_err(|e| err(f, "formation.shape", e.to_string()))?;
+                let report =
+                    rigidity::rigidity_report(&graph, pos, d).map_err(|e| err(f, "formation.shape", e.to_string()))?;
                 if !report.infinitesimally_rigid {
                     let why = report.diagnosis().unwrap_or_else(|| "not infinitesimally rigid".into());
                     return Err(err(f, "formation.edges", why));
@@ -490,11 +500,17 @@ impl Scenario {
                 }
                 ds.clone()
             }
-            (None, Some(pos)) => shapes::distances_for(&graph, pos, d).map_err(|e| err(f, "formation.shape", e.to_string()))?,
+            (None, Some(pos)) => {
+                shapes::distances_for(&graph, pos, d).map_err(|e| err(f, "formation.shape", e.to_string()))?
+            }
             (None, None) => return Err(err(f, "formation.distances", "needed when no shape is given")),
         };
         if c.kind == ControllerKind::Displacement && shape.is_none() {
-            return Err(err(f, "formation.shape", "Method 2 (controller.kind = \"displacement\") needs a desired shape"));
+            return Err(err(
+                f,
+                "formation.shape",
+                "Method 2 (controller.kind = \"displacement\") needs a desired shape",
+            ));
         }
 
         // Neighbours must not start on top of each other: p_ij/‖p_ij‖ is undefined there.
@@ -579,7 +595,12 @@ impl Scenario {
             kind: self.raw.controller.kind,
             gains: self.gains(),
             nn: NnSettings {
-                basis: RbfSpec { neurons: nn.neurons, center_min: nn.center_min, center_max: nn.center_max, width: nn.width },
+                basis: RbfSpec {
+                    neurons: nn.neurons,
+                    center_min: nn.center_min,
+                    center_max: nn.center_max,
+                    width: nn.width,
+                },
                 kappa: nn.kappa,
                 gain: nn.gain,
                 enabled: nn.enabled,
@@ -599,14 +620,9 @@ impl Scenario {
             .iter()
             .map(|a| {
                 let model: Box<dyn AgentModel> = match &a.model {
-                    ModelSpec::Paper { a1, b1, c1, c2, d1, d2 } => Box::new(PaperExample2Model {
-                        a1: *a1,
-                        b1: *b1,
-                        c1: *c1,
-                        c2: *c2,
-                        d1: *d1,
-                        d2: *d2,
-                    }),
+                    ModelSpec::Paper { a1, b1, c1, c2, d1, d2 } => {
+                        Box::new(PaperExample2Model { a1: *a1, b1: *b1, c1: *c1, c2: *c2, d1: *d1, d2: *d2 })
+                    }
                     ModelSpec::DoubleIntegrator => Box::new(DoubleIntegrator { dim: self.dim() }),
                 };
                 PlantAgent { model, tau: a.delay, p0: a.p0.clone(), v0: a.v0.clone() }
@@ -805,7 +821,10 @@ mod tests {
     fn non_rigid_graph_is_named() {
         let text = edit("edges = [[1, 2], [2, 3], [3, 4], [4, 1], [1, 3]]", "edges = [[1, 2], [2, 3], [3, 4], [4, 1]]");
         assert_names(&text, "formation.edges", "flexible");
-        let text = edit("edges = [[1, 2], [2, 3], [3, 4], [4, 1], [1, 3]]", "edges = [[1, 2], [2, 3], [3, 4], [4, 1], [1, 5]]");
+        let text = edit(
+            "edges = [[1, 2], [2, 3], [3, 4], [4, 1], [1, 3]]",
+            "edges = [[1, 2], [2, 3], [3, 4], [4, 1], [1, 5]]",
+        );
         assert_names(&text, "formation.edges[4]", "agent 5");
     }
 

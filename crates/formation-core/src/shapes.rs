@@ -55,11 +55,7 @@ fn check_length(what: &'static str, value: f64) -> Result<(), ShapeError> {
 /// above the x axis. `regular_polygon(4, d)` is [`square`]`(d)` up to rounding.
 pub fn regular_polygon(n: usize, side: f64) -> Result<Vec<f64>, ShapeError> {
     if n < 3 {
-        return Err(ShapeError::TooFewAgents {
-            shape: "regular polygon",
-            min: 3,
-            n,
-        });
+        return Err(ShapeError::TooFewAgents { shape: "regular polygon", min: 3, n });
     }
     check_length("polygon side", side)?;
     let half = std::f64::consts::PI / n as f64;
@@ -102,16 +98,10 @@ pub fn square_graph() -> Graph {
 /// Rectangular grid (2-D) of `rows × cols` agents spaced `spacing` apart:
 /// agent `r·cols + c` (0-based, row-major) at `(c·spacing, r·spacing)`.
 pub fn grid(rows: usize, cols: usize, spacing: f64) -> Result<Vec<f64>, ShapeError> {
-    let n = rows
-        .checked_mul(cols)
-        .filter(|n| n.checked_mul(2).is_some());
+    let n = rows.checked_mul(cols).filter(|n| n.checked_mul(2).is_some());
     let n = n.ok_or(ShapeError::TooLarge { rows, cols })?;
     if n < 1 {
-        return Err(ShapeError::TooFewAgents {
-            shape: "grid",
-            min: 1,
-            n,
-        });
+        return Err(ShapeError::TooFewAgents { shape: "grid", min: 1, n });
     }
     check_length("grid spacing", spacing)?;
     let mut out = Vec::with_capacity(2 * n);
@@ -126,22 +116,13 @@ pub fn grid(rows: usize, cols: usize, spacing: f64) -> Result<Vec<f64>, ShapeErr
 
 /// Desired distances `d_ij = ‖p*_i − p*_j‖` of the shape `positions`, one
 /// per edge of `graph`, in edge order.
-pub fn distances_for(
-    graph: &Graph,
-    positions: &[f64],
-    dim: usize,
-) -> Result<Vec<f64>, RigidityError> {
+pub fn distances_for(graph: &Graph, positions: &[f64], dim: usize) -> Result<Vec<f64>, RigidityError> {
     if dim != 2 && dim != 3 {
         return Err(RigidityError::UnsupportedDimension { dim });
     }
     let expected = graph.n().saturating_mul(dim);
     if positions.len() != expected {
-        return Err(RigidityError::PositionLength {
-            n: graph.n(),
-            dim,
-            expected,
-            got: positions.len(),
-        });
+        return Err(RigidityError::PositionLength { n: graph.n(), dim, expected, got: positions.len() });
     }
     if let Some(k) = positions.iter().position(|x| !x.is_finite()) {
         return Err(RigidityError::NonFinitePosition { agent: k / dim });
@@ -150,15 +131,8 @@ pub fn distances_for(
         .edges()
         .iter()
         .map(|&(i, j)| {
-            let (a, b) = (
-                &positions[i * dim..(i + 1) * dim],
-                &positions[j * dim..(j + 1) * dim],
-            );
-            a.iter()
-                .zip(b)
-                .map(|(x, y)| (x - y) * (x - y))
-                .sum::<f64>()
-                .sqrt()
+            let (a, b) = (&positions[i * dim..(i + 1) * dim], &positions[j * dim..(j + 1) * dim]);
+            a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt()
         })
         .collect())
 }
@@ -167,8 +141,7 @@ pub fn distances_for(
 mod tests {
     use super::*;
     use crate::rigidity::{
-        henneberg_minimally_rigid, is_infinitesimally_rigid, is_minimally_rigid_2d,
-        DEFAULT_RANK_TOL,
+        henneberg_minimally_rigid, is_infinitesimally_rigid, is_minimally_rigid_2d, DEFAULT_RANK_TOL,
     };
 
     fn dist(p: &[f64], i: usize, j: usize) -> f64 {
@@ -199,10 +172,7 @@ mod tests {
             assert_eq!(p.len(), 2 * n);
             assert_eq!(&p[..4], &[0.0, 0.0, side, 0.0]);
             for k in 0..n {
-                assert!(
-                    (dist(&p, k, (k + 1) % n) - side).abs() < 1e-12,
-                    "n={n} k={k}"
-                );
+                assert!((dist(&p, k, (k + 1) % n) - side).abs() < 1e-12, "n={n} k={k}");
                 // Counter-clockwise: every vertex but the first two above the x axis.
                 if k >= 2 {
                     assert!(p[2 * k + 1] > 0.0, "n={n} k={k}");
@@ -210,10 +180,7 @@ mod tests {
             }
             // All on the circumcircle.
             let r = side / (2.0 * (std::f64::consts::PI / n as f64).sin());
-            let (cx, cy) = (
-                side / 2.0,
-                side / (2.0 * (std::f64::consts::PI / n as f64).tan()),
-            );
+            let (cx, cy) = (side / 2.0, side / (2.0 * (std::f64::consts::PI / n as f64).tan()));
             for k in 0..n {
                 let rk = ((p[2 * k] - cx).powi(2) + (p[2 * k + 1] - cy).powi(2)).sqrt();
                 assert!((rk - r).abs() < 1e-12);
@@ -241,29 +208,16 @@ mod tests {
     fn shapes_reject_bad_input() {
         assert_eq!(
             regular_polygon(2, 1.0).unwrap_err(),
-            ShapeError::TooFewAgents {
-                shape: "regular polygon",
-                min: 3,
-                n: 2
-            }
+            ShapeError::TooFewAgents { shape: "regular polygon", min: 3, n: 2 }
         );
         for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
             assert!(regular_polygon(5, bad).is_err());
             assert!(square(bad).is_err());
             assert!(grid(2, 2, bad).is_err());
         }
-        assert!(square(-1.0)
-            .unwrap_err()
-            .to_string()
-            .contains("square side must be a positive finite number"));
+        assert!(square(-1.0).unwrap_err().to_string().contains("square side must be a positive finite number"));
         assert!(grid(0, 3, 1.0).is_err());
-        assert_eq!(
-            grid(usize::MAX, 2, 1.0).unwrap_err(),
-            ShapeError::TooLarge {
-                rows: usize::MAX,
-                cols: 2
-            }
-        );
+        assert_eq!(grid(usize::MAX, 2, 1.0).unwrap_err(), ShapeError::TooLarge { rows: usize::MAX, cols: 2 });
     }
 
     #[test]
@@ -272,19 +226,10 @@ mod tests {
         let p = [0.0, 0.0, 0.0, 1.0, 2.0, 2.0, 0.0, 0.0, -4.0];
         let d = distances_for(&g, &p, 3).unwrap();
         assert_eq!(d, vec![3.0, 4.0]);
-        assert!(matches!(
-            distances_for(&g, &p, 2),
-            Err(RigidityError::PositionLength { .. })
-        ));
-        assert!(matches!(
-            distances_for(&g, &p, 1),
-            Err(RigidityError::UnsupportedDimension { dim: 1 })
-        ));
+        assert!(matches!(distances_for(&g, &p, 2), Err(RigidityError::PositionLength { .. })));
+        assert!(matches!(distances_for(&g, &p, 1), Err(RigidityError::UnsupportedDimension { dim: 1 })));
         let mut q = p;
         q[8] = f64::NAN;
-        assert_eq!(
-            distances_for(&g, &q, 3).unwrap_err(),
-            RigidityError::NonFinitePosition { agent: 2 }
-        );
+        assert_eq!(distances_for(&g, &q, 3).unwrap_err(), RigidityError::NonFinitePosition { agent: 2 });
     }
 }

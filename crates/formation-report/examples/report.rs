@@ -39,22 +39,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
         }
         Some("compare") => {
-            let s = load(
-                arg(1).ok_or("compare SCENARIO OUT")?,
-                arg(3).map(str::parse).transpose()?,
-            )?;
+            let s = load(arg(1).ok_or("compare SCENARIO OUT")?, arg(3).map(str::parse).transpose()?)?;
             let t = formation_report::compare(&s, Path::new(arg(2).ok_or("OUT")?), &Ablation::ALL)?;
             print!("{}", t.to_markdown());
         }
         Some("sweep") => {
-            let s = load(
-                arg(1).ok_or("sweep SCENARIO OUT RUNS SEED")?,
-                arg(6).map(str::parse).transpose()?,
-            )?;
-            let mut o = SweepOptions::new(
-                arg(3).ok_or("RUNS")?.parse()?,
-                arg(4).ok_or("SEED")?.parse()?,
-            );
+            let s = load(arg(1).ok_or("sweep SCENARIO OUT RUNS SEED")?, arg(6).map(str::parse).transpose()?)?;
+            let mut o = SweepOptions::new(arg(3).ok_or("RUNS")?.parse()?, arg(4).ok_or("SEED")?.parse()?);
             o.threads = arg(5).map(str::parse).transpose()?;
             // Ranges from the environment: SWEEP_POS, SWEEP_VEL, SWEEP_DELAY_MAX, SWEEP_PARAM, SWEEP_KEEP_DELAYS=1.
             let env = |k: &str| std::env::var(k).ok();
@@ -72,12 +63,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
             o.ranges.keep_delays = env("SWEEP_KEEP_DELAYS").is_some_and(|v| v == "1");
             let r = formation_report::sweep(&s, &o, Path::new(arg(2).ok_or("OUT")?), &|_, _| {})?;
-            println!(
-                "{} of {} runs succeeded -> {}",
-                r.successes(),
-                r.rows.len(),
-                r.csv.display()
-            );
+            println!("{} of {} runs succeeded -> {}", r.successes(), r.rows.len(), r.csv.display());
         }
         _ => return Err("usage: report plot|compare|sweep ...".into()),
     }

@@ -40,14 +40,8 @@ pub enum Ablation {
 
 impl Ablation {
     /// Every ablation, `tanh` with the default ε.
-    pub const ALL: [Ablation; 4] = [
-        Ablation::NoNn,
-        Ablation::NoDelayComp,
-        Ablation::PrintedSign,
-        Ablation::Tanh {
-            eps: DEFAULT_TANH_EPS,
-        },
-    ];
+    pub const ALL: [Ablation; 4] =
+        [Ablation::NoNn, Ablation::NoDelayComp, Ablation::PrintedSign, Ablation::Tanh { eps: DEFAULT_TANH_EPS }];
 
     /// Row name, e.g. `m1-no-nn`, `m1-tanh-0.01`.
     pub fn name(&self) -> String {
@@ -106,7 +100,11 @@ impl FromStr for Ablation {
                     Ok(eps) if eps.is_finite() && eps > 0.0 => Ok(Ablation::Tanh { eps }),
                     _ => Err(invalid("--ablate", s, "tanh=EPS needs a positive, finite ε")),
                 },
-                None => Err(invalid("--ablate", s, "unknown ablation; expected no-nn, no-delay-comp, printed-sign, tanh or tanh=EPS")),
+                None => Err(invalid(
+                    "--ablate",
+                    s,
+                    "unknown ablation; expected no-nn, no-delay-comp, printed-sign, tanh or tanh=EPS",
+                )),
             },
         }
     }
@@ -213,8 +211,7 @@ impl ComparisonTable {
                 r.description,
                 sci(m.mean_ade_after_transient),
                 sci(m.max_ade_after_transient),
-                m.time_to_ade_0_01
-                    .map_or_else(|| "never".to_string(), |t| format!("{t:.3}")),
+                m.time_to_ade_0_01.map_or_else(|| "never".to_string(), |t| format!("{t:.3}")),
                 sci_opt(m.final_sigma_error, "n/a"),
                 sci(m.control_energy),
                 sci(m.peak_u),
@@ -241,15 +238,9 @@ fn variant(
 ) -> Result<Variant> {
     let mut raw = base.clone();
     edit(&mut raw);
-    let scenario = Scenario::from_raw(raw, file).map_err(|cause| ReportError::Scenario {
-        context: name.clone(),
-        cause,
-    })?;
-    Ok(Variant {
-        name,
-        description,
-        scenario,
-    })
+    let scenario =
+        Scenario::from_raw(raw, file).map_err(|cause| ReportError::Scenario { context: name.clone(), cause })?;
+    Ok(Variant { name, description, scenario })
 }
 
 /// Runs Method 1 (`controller.kind = "distance"`), Method 2 (`"displacement"`)
@@ -259,11 +250,7 @@ fn variant(
 ///
 /// Everything else (gains, horizon, `sign_eps`, …) is the scenario's. A run that
 /// stops early (engine error) is a row with its failure, not an error.
-pub fn compare(
-    scenario: &Scenario,
-    out_dir: &Path,
-    ablations: &[Ablation],
-) -> Result<ComparisonTable> {
+pub fn compare(scenario: &Scenario, out_dir: &Path, ablations: &[Ablation]) -> Result<ComparisonTable> {
     let mut seen = Vec::new();
     for a in ablations {
         if seen.contains(&a.name()) {
@@ -279,15 +266,9 @@ pub fn compare(
         "exact sgn".to_string()
     };
     let mut variants = vec![
-        variant(
-            base,
-            &file,
-            METHOD1.into(),
-            format!("controller.kind = \"distance\" (this paper), {sgn}"),
-            |r| {
-                r.controller.kind = ControllerKind::Distance;
-            },
-        )?,
+        variant(base, &file, METHOD1.into(), format!("controller.kind = \"distance\" (this paper), {sgn}"), |r| {
+            r.controller.kind = ControllerKind::Distance;
+        })?,
         variant(
             base,
             &file,

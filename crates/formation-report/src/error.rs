@@ -87,14 +87,6 @@ pub(crate) fn io(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> Rep
     move |cause| ReportError::Io { path, cause }
 }
 
-pub(crate) fn invalid(
-    option: &str,
-    value: impl std::fmt::Display,
-    message: impl Into<String>,
-) -> ReportError {
-    ReportError::InvalidOption {
-        option: option.to_string(),
-        value: value.to_string(),
-        message: message.into(),
-    }
+pub(crate) fn invalid(option: &str, value: impl std::fmt::Display, message: impl Into<String>) -> ReportError {
+    ReportError::InvalidOption { option: option.to_string(), value: value.to_string(), message: message.into() }
 }

@@ -19,9 +19,7 @@ const FONT: &str = "sans-serif";
 
 /// Registers the embedded font with plotters (once per process).
 pub fn ensure_font() -> Result<()> {
-    let ok = *FONT_OK.get_or_init(|| {
-        plotters::style::register_font(FONT, FontStyle::Normal, FONT_BYTES).is_ok()
-    });
+    let ok = *FONT_OK.get_or_init(|| plotters::style::register_font(FONT, FontStyle::Normal, FONT_BYTES).is_ok());
     if ok {
         Ok(())
     } else {
@@ -49,11 +47,7 @@ pub struct PlotOptions {
 
 impl Default for PlotOptions {
     fn default() -> Self {
-        Self {
-            width: 1600,
-            height: 1000,
-            max_points: 4000,
-        }
+        Self { width: 1600, height: 1000, max_points: 4000 }
     }
 }
 
@@ -66,11 +60,7 @@ impl PlotOptions {
             }
         }
         if self.max_points < 16 {
-            return Err(invalid(
-                "--max-points",
-                self.max_points,
-                "must be at least 16",
-            ));
+            return Err(invalid("--max-points", self.max_points, "must be at least 16"));
         }
         Ok(())
     }
@@ -199,13 +189,7 @@ struct Curve {
 
 impl Curve {
     fn new(label: impl Into<String>, color: RGBColor, width: u32, points: Vec<(f64, f64)>) -> Self {
-        Self {
-            label: Some(label.into()),
-            color,
-            width,
-            dashed: false,
-            points,
-        }
+        Self { label: Some(label.into()), color, width, dashed: false, points }
     }
     fn dashed(mut self) -> Self {
         self.dashed = true;
@@ -234,11 +218,7 @@ struct Panel {
 }
 
 impl Panel {
-    fn new(
-        title: impl Into<String>,
-        x_label: impl Into<String>,
-        y_label: impl Into<String>,
-    ) -> Self {
+    fn new(title: impl Into<String>, x_label: impl Into<String>, y_label: impl Into<String>) -> Self {
         Self {
             title: title.into(),
             x_label: x_label.into(),
@@ -265,11 +245,7 @@ fn padded(lo: f64, hi: f64, frac: f64) -> (f64, f64) {
 }
 
 fn finite_range(values: impl Iterator<Item = f64>) -> (f64, f64) {
-    values
-        .filter(|v| v.is_finite())
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
-            (a.min(v), b.max(v))
-        })
+    values.filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)))
 }
 
 /// Splits points into runs of finite points (lines break at NaN and ±inf).
@@ -318,13 +294,7 @@ fn chart<'a, 'b: 'a>(
         .map_err(de)
 }
 
-fn mesh(
-    c: &mut Chart<'_, '_>,
-    st: Style,
-    x_label: &str,
-    y_label: &str,
-    log_y: bool,
-) -> Result<(), String> {
+fn mesh(c: &mut Chart<'_, '_>, st: Style, x_label: &str, y_label: &str, log_y: bool) -> Result<(), String> {
     let (xr, yr) = (c.x_range(), c.y_range());
     let (xs, ys) = ((xr.end - xr.start).abs(), (yr.end - yr.start).abs());
     let fmt_log = |v: &f64| {
@@ -360,11 +330,7 @@ fn mesh(
         .light_line_style(RGBColor(238, 238, 238))
         .bold_line_style(RGBColor(215, 215, 215))
         .x_labels(8)
-        .y_labels(if log_y {
-            (ys.ceil() as usize + 1).clamp(3, 12)
-        } else {
-            8
-        })
+        .y_labels(if log_y { (ys.ceil() as usize + 1).clamp(3, 12) } else { 8 })
         .x_label_formatter(&fmt_x);
     if log_y {
         m.y_label_formatter(&fmt_log);
@@ -375,11 +341,7 @@ fn mesh(
 }
 
 fn draw_curve<'a, 'b: 'a>(c: &mut Chart<'a, 'b>, curve: &Curve, st: Style) -> Result<(), String> {
-    let style = ShapeStyle {
-        color: curve.color.to_rgba(),
-        filled: false,
-        stroke_width: curve.width,
-    };
+    let style = ShapeStyle { color: curve.color.to_rgba(), filled: false, stroke_width: curve.width };
     let segs = segments(&curve.points);
     let dash = (st.px(9.0, 6.0), st.px(6.0, 4.0));
     let mut labelled = false;
@@ -387,22 +349,12 @@ fn draw_curve<'a, 'b: 'a>(c: &mut Chart<'a, 'b>, curve: &Curve, st: Style) -> Re
     let segs: &[Vec<(f64, f64)>] = if segs.is_empty() { &empty } else { &segs };
     for seg in segs {
         let anno = if curve.dashed {
-            c.draw_series(DashedLineSeries::new(
-                seg.iter().copied(),
-                dash.0,
-                dash.1,
-                style,
-            ))
-            .map_err(de)?
+            c.draw_series(DashedLineSeries::new(seg.iter().copied(), dash.0, dash.1, style)).map_err(de)?
         } else {
             // Thick polylines are filled polygons with mitred joins in plotters,
             // which spike at the sharp turns of chattering signals: draw each
             // segment on its own instead (no joins).
-            c.draw_series(
-                seg.windows(2)
-                    .map(|w| PathElement::new(vec![w[0], w[1]], style)),
-            )
-            .map_err(de)?
+            c.draw_series(seg.windows(2).map(|w| PathElement::new(vec![w[0], w[1]], style))).map_err(de)?
         };
         if let (Some(label), false) = (&curve.label, labelled) {
             let len = st.px(26.0, 18.0) as i32;
@@ -426,11 +378,7 @@ fn draw_curve<'a, 'b: 'a>(c: &mut Chart<'a, 'b>, curve: &Curve, st: Style) -> Re
     Ok(())
 }
 
-fn legend<'a, 'b: 'a>(
-    c: &mut Chart<'a, 'b>,
-    st: Style,
-    pos: SeriesLabelPosition,
-) -> Result<(), String> {
+fn legend<'a, 'b: 'a>(c: &mut Chart<'a, 'b>, st: Style, pos: SeriesLabelPosition) -> Result<(), String> {
     c.configure_series_labels()
         .position(pos)
         .margin(st.px(8.0, 5.0))
@@ -457,10 +405,7 @@ fn draw_panel(area: &Area<'_>, st: Style, panel: &Panel) -> Result<(), String> {
     let curves: Vec<Curve> = panel
         .curves
         .iter()
-        .map(|c| Curve {
-            points: c.points.iter().map(|&(x, y)| (x, to_y(y))).collect(),
-            ..c.clone()
-        })
+        .map(|c| Curve { points: c.points.iter().map(|&(x, y)| (x, to_y(y))).collect(), ..c.clone() })
         .collect();
     let x = panel.x_range.unwrap_or_else(|| {
         let (a, b) = finite_range(curves.iter().flat_map(|c| c.points.iter().map(|p| p.0)));
@@ -481,25 +426,12 @@ fn draw_panel(area: &Area<'_>, st: Style, panel: &Panel) -> Result<(), String> {
     let mut c = chart(area, st, &panel.title, x, y)?;
     mesh(&mut c, st, &panel.x_label, &panel.y_label, panel.log_y)?;
     for h in &panel.hlines {
-        let curve = Curve::new(
-            h.label.clone(),
-            h.color,
-            st.line(),
-            vec![(x.0, to_y(h.y)), (x.1, to_y(h.y))],
-        )
-        .dashed();
+        let curve = Curve::new(h.label.clone(), h.color, st.line(), vec![(x.0, to_y(h.y)), (x.1, to_y(h.y))]).dashed();
         draw_curve(&mut c, &curve, st)?;
     }
     for curve in &curves {
         let pts: Vec<(f64, f64)> = curve.points.iter().copied().filter(|p| in_x(p.0)).collect();
-        draw_curve(
-            &mut c,
-            &Curve {
-                points: pts,
-                ..curve.clone()
-            },
-            st,
-        )?;
+        draw_curve(&mut c, &Curve { points: pts, ..curve.clone() }, st)?;
     }
     if let Some(pos) = panel.legend.clone() {
         legend(&mut c, st, pos)?;
@@ -508,10 +440,7 @@ fn draw_panel(area: &Area<'_>, st: Style, panel: &Panel) -> Result<(), String> {
 }
 
 fn dir_name(dir: &Path) -> String {
-    dir.file_name().map_or_else(
-        || dir.display().to_string(),
-        |n| n.to_string_lossy().into_owned(),
-    )
+    dir.file_name().map_or_else(|| dir.display().to_string(), |n| n.to_string_lossy().into_owned())
 }
 
 /// Renders one figure file: `draw` gets the area below the figure title.
@@ -523,19 +452,13 @@ fn render(
 ) -> Result<()> {
     ensure_font()?;
     let st = Style { s: opts.scale() };
-    let plot_err = |message: String| ReportError::Plot {
-        path: path.to_path_buf(),
-        message,
-    };
+    let plot_err = |message: String| ReportError::Plot { path: path.to_path_buf(), message };
     let (w, h) = (opts.width, opts.height);
     let mut buf = vec![0u8; w as usize * h as usize * 3];
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
         root.fill(&WHITE).map_err(de).map_err(plot_err)?;
-        let body = root
-            .titled(title, (FONT, st.title()))
-            .map_err(de)
-            .map_err(plot_err)?;
+        let body = root.titled(title, (FONT, st.title())).map_err(de).map_err(plot_err)?;
         draw(&body, st).map_err(plot_err)?;
         root.present().map_err(de).map_err(plot_err)?;
     }
@@ -551,10 +474,8 @@ fn write_png(path: &Path, w: u32, h: u32, rgb: &[u8]) -> Result<()> {
     enc.set_depth(png::BitDepth::Eight);
     enc.set_compression(png::Compression::Best);
     enc.set_adaptive_filter(png::AdaptiveFilterType::Adaptive);
-    let png_err = |e: png::EncodingError| ReportError::Plot {
-        path: path.to_path_buf(),
-        message: format!("PNG encoding: {e}"),
-    };
+    let png_err =
+        |e: png::EncodingError| ReportError::Plot { path: path.to_path_buf(), message: format!("PNG encoding: {e}") };
     let mut writer = enc.write_header().map_err(png_err)?;
     writer.write_image_data(rgb).map_err(png_err)?;
     writer.finish().map_err(png_err)?;
@@ -576,11 +497,7 @@ impl Run {
                 cause: std::io::Error::new(std::io::ErrorKind::NotFound, "no such run directory"),
             });
         }
-        Ok(Self {
-            dir: dir.to_path_buf(),
-            ts: TimeSeries::read_dir(dir)?,
-            meta: RunMeta::read(dir)?,
-        })
+        Ok(Self { dir: dir.to_path_buf(), ts: TimeSeries::read_dir(dir)?, meta: RunMeta::read(dir)? })
     }
 
     fn leader(&self) -> u32 {
@@ -628,11 +545,7 @@ pub fn plot_run(run_dir: &Path, compare_dir: Option<&Path>) -> Result<Vec<PathBu
 }
 
 /// [`plot_run`] with a size and decimation of your choice.
-pub fn plot_run_with(
-    run_dir: &Path,
-    compare_dir: Option<&Path>,
-    opts: &PlotOptions,
-) -> Result<Vec<PathBuf>> {
+pub fn plot_run_with(run_dir: &Path, compare_dir: Option<&Path>, opts: &PlotOptions) -> Result<Vec<PathBuf>> {
     opts.validate()?;
     let run = Run::read(run_dir)?;
     run.check_agents()?;
@@ -665,60 +578,33 @@ fn fig2(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
         p.push(pi);
         v.push(vi);
     }
-    let lead = (l as usize)
-        .checked_sub(1)
-        .filter(|&k| k < n)
-        .ok_or_else(|| ReportError::MissingColumn {
-            path: run.ts.path().to_path_buf(),
-            column: format!("p{l}_x"),
-            why: "the leader agent named in summary.json".into(),
-        })?;
+    let lead = (l as usize).checked_sub(1).filter(|&k| k < n).ok_or_else(|| ReportError::MissingColumn {
+        path: run.ts.path().to_path_buf(),
+        column: format!("p{l}_x"),
+        why: "the leader agent named in summary.json".into(),
+    })?;
     let mut target_p = Vec::new();
     let mut target_v = Vec::new();
     for (k, a) in AXIS[..dim].iter().enumerate() {
         let e = run.col(&format!("e_r_{a}"), &why_target)?;
-        let ed = run.col(
-            &format!("e_r_dot_{a}"),
-            "the target velocity v_r = v_leader + ė_r",
-        )?;
-        target_p.push(
-            p[lead][k]
-                .iter()
-                .zip(e)
-                .map(|(x, y)| x + y)
-                .collect::<Vec<f64>>(),
-        );
-        target_v.push(
-            v[lead][k]
-                .iter()
-                .zip(ed)
-                .map(|(x, y)| x + y)
-                .collect::<Vec<f64>>(),
-        );
+        let ed = run.col(&format!("e_r_dot_{a}"), "the target velocity v_r = v_leader + ė_r")?;
+        target_p.push(p[lead][k].iter().zip(e).map(|(x, y)| x + y).collect::<Vec<f64>>());
+        target_v.push(v[lead][k].iter().zip(ed).map(|(x, y)| x + y).collect::<Vec<f64>>());
     }
     let edges = run.ts.edges();
     let t_end = t.last().copied().unwrap_or(0.0);
     let proj = if dim == 3 { " (x–y projection)" } else { "" };
     let title = format!(
         "Fig. 2 — formation and target tracking, {}{}",
-        run.meta
-            .scenario
-            .clone()
-            .unwrap_or_else(|| dir_name(&run.dir)),
+        run.meta.scenario.clone().unwrap_or_else(|| dir_name(&run.dir)),
         proj
     );
     render(path, opts, &title, |area, st| {
         let (left, right) = area.split_horizontally((f64::from(opts.width) * 0.42) as u32);
         // (a) paths, equal axis scale.
         {
-            let xs = p
-                .iter()
-                .flat_map(|pi| pi[0].iter().copied())
-                .chain(target_p[0].iter().copied());
-            let ys = p
-                .iter()
-                .flat_map(|pi| pi[1].iter().copied())
-                .chain(target_p[1].iter().copied());
+            let xs = p.iter().flat_map(|pi| pi[0].iter().copied()).chain(target_p[0].iter().copied());
+            let ys = p.iter().flat_map(|pi| pi[1].iter().copied()).chain(target_p[1].iter().copied());
             let (x0, x1) = padded_pair(finite_range(xs));
             let (y0, y1) = padded_pair(finite_range(ys));
             let (w, h) = left.dim_in_pixel();
@@ -736,75 +622,46 @@ fn fig2(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
             mesh(&mut c, st, "x (m)", "y (m)", false)?;
             // Final formation edges.
             let last = |s: &[f64]| s.last().copied().unwrap_or(f64::NAN);
-            let edge_style = ShapeStyle {
-                color: RGBColor(60, 60, 60).to_rgba(),
-                filled: false,
-                stroke_width: st.line() + 1,
-            };
+            let edge_style =
+                ShapeStyle { color: RGBColor(60, 60, 60).to_rgba(), filled: false, stroke_width: st.line() + 1 };
             let mut first = true;
             for &(i, j) in &edges {
                 let (i, j) = (i as usize, j as usize);
                 if i == 0 || j == 0 || i > n || j > n {
                     continue;
                 }
-                let seg = vec![
-                    (last(p[i - 1][0]), last(p[i - 1][1])),
-                    (last(p[j - 1][0]), last(p[j - 1][1])),
-                ];
+                let seg = vec![(last(p[i - 1][0]), last(p[i - 1][1])), (last(p[j - 1][0]), last(p[j - 1][1]))];
                 if seg.iter().any(|q| !(q.0.is_finite() && q.1.is_finite())) {
                     continue;
                 }
-                let anno = c
-                    .draw_series(LineSeries::new(seg, edge_style))
-                    .map_err(de)?;
+                let anno = c.draw_series(LineSeries::new(seg, edge_style)).map_err(de)?;
                 if first {
                     let len = st.px(26.0, 18.0) as i32;
-                    anno.label(format!(
-                        "final formation at t = {t_end:.3} s ({} edges)",
-                        edges.len()
-                    ))
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + len, y)], edge_style));
+                    anno.label(format!("final formation at t = {t_end:.3} s ({} edges)", edges.len()))
+                        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + len, y)], edge_style));
                     first = false;
                 }
             }
-            let target = Curve::new(
-                "target p_r",
-                TARGET,
-                st.line(),
-                decimate_path(&target_p[0], &target_p[1], mp),
-            )
-            .dashed();
+            let target =
+                Curve::new("target p_r", TARGET, st.line(), decimate_path(&target_p[0], &target_p[1], mp)).dashed();
             draw_curve(&mut c, &target, st)?;
             let r = st.px(6.0, 4.0);
             for (i, pi) in p.iter().enumerate() {
                 let col = color(i);
-                let curve = Curve::new(
-                    format!("agent {}", i + 1),
-                    col,
-                    st.line(),
-                    decimate_path(pi[0], pi[1], mp),
-                );
+                let curve = Curve::new(format!("agent {}", i + 1), col, st.line(), decimate_path(pi[0], pi[1], mp));
                 draw_curve(&mut c, &curve, st)?;
-                let start = (
-                    pi[0].first().copied().unwrap_or(f64::NAN),
-                    pi[1].first().copied().unwrap_or(f64::NAN),
-                );
+                let start = (pi[0].first().copied().unwrap_or(f64::NAN), pi[1].first().copied().unwrap_or(f64::NAN));
                 let end = (last(pi[0]), last(pi[1]));
                 if start.0.is_finite() && start.1.is_finite() {
                     c.draw_series(std::iter::once(Circle::new(
                         start,
                         r,
-                        ShapeStyle {
-                            color: col.to_rgba(),
-                            filled: false,
-                            stroke_width: 2,
-                        },
+                        ShapeStyle { color: col.to_rgba(), filled: false, stroke_width: 2 },
                     )))
                     .map_err(de)?;
                 }
                 if end.0.is_finite() && end.1.is_finite() {
-                    c.draw_series(std::iter::once(Circle::new(end, r, col.filled())))
-                        .map_err(de)?;
+                    c.draw_series(std::iter::once(Circle::new(end, r, col.filled()))).map_err(de)?;
                 }
             }
             let tend = (last(&target_p[0]), last(&target_p[1]));
@@ -812,11 +669,7 @@ fn fig2(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
                 c.draw_series(std::iter::once(Cross::new(
                     tend,
                     r + 2,
-                    ShapeStyle {
-                        color: TARGET.to_rgba(),
-                        filled: false,
-                        stroke_width: 2,
-                    },
+                    ShapeStyle { color: TARGET.to_rgba(), filled: false, stroke_width: 2 },
                 )))
                 .map_err(de)?;
             }
@@ -845,25 +698,14 @@ fn fig2(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
                 (true, _) => "v_y",
             };
             let mut panel = Panel::new(name, "t (s)", format!("{sym} ({unit})"));
-            panel.legend = if k == 0 && !vel {
-                Some(SeriesLabelPosition::UpperLeft)
-            } else {
-                None
-            };
+            panel.legend = if k == 0 && !vel { Some(SeriesLabelPosition::UpperLeft) } else { None };
             for i in 0..n {
                 let s = if vel { v[i][k] } else { p[i][k] };
-                panel.curves.push(Curve::new(
-                    format!("agent {}", i + 1),
-                    color(i),
-                    st.line(),
-                    decimate(t, s, mp),
-                ));
+                panel.curves.push(Curve::new(format!("agent {}", i + 1), color(i), st.line(), decimate(t, s, mp)));
             }
             let s = if vel { &target_v[k] } else { &target_p[k] };
             let tname = if vel { "target v_r" } else { "target p_r" };
-            panel
-                .curves
-                .push(Curve::new(tname, TARGET, st.line(), decimate(t, s, mp)).dashed());
+            panel.curves.push(Curve::new(tname, TARGET, st.line(), decimate(t, s, mp)).dashed());
             draw_panel(cell, st, &panel)?;
         }
         Ok(())
@@ -904,10 +746,7 @@ fn fig3(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
     let leader = run.leader();
     let title = format!(
         "Fig. 3 — distance errors and tracking error, {}",
-        run.meta
-            .scenario
-            .clone()
-            .unwrap_or_else(|| dir_name(&run.dir))
+        run.meta.scenario.clone().unwrap_or_else(|| dir_name(&run.dir))
     );
     render(path, opts, &title, |area, st| {
         let (top, bottom) = area.split_vertically(area.dim_in_pixel().1 / 2);
@@ -916,10 +755,7 @@ fn fig3(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
             let title = if zoom {
                 format!("(a) e_ij(t) after the transient, t ≥ {transient} s")
             } else {
-                format!(
-                    "(a) distance errors e_ij = ‖p_ij‖ − d_ij ({} edges)",
-                    edges.len()
-                )
+                format!("(a) distance errors e_ij = ‖p_ij‖ − d_ij ({} edges)", edges.len())
             };
             let mut panel = Panel::new(title, "t (s)", "e_ij (m)");
             if zoom {
@@ -927,30 +763,16 @@ fn fig3(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
             }
             for (k, (i, j, s)) in e.iter().enumerate() {
                 let (pts_t, pts_s) = if zoom { tail(t, s, transient) } else { (t, *s) };
-                panel.curves.push(Curve::new(
-                    format!("e_{i}{j}"),
-                    color(k),
-                    st.line(),
-                    decimate(pts_t, pts_s, mp),
-                ));
+                panel.curves.push(Curve::new(format!("e_{i}{j}"), color(k), st.line(), decimate(pts_t, pts_s, mp)));
             }
             draw_panel(cell, st, &panel)?;
         }
         let cells = bottom.split_evenly((1, 3));
         for (k, cell) in cells.iter().enumerate() {
             let (title, y_label) = match k {
-                0 => (
-                    format!("(b) tracking error e_r = p_r − p_{leader}"),
-                    "e_r (m)",
-                ),
-                1 => (
-                    format!("(b) e_r after the transient, t ≥ {transient} s"),
-                    "e_r (m)",
-                ),
-                _ => (
-                    format!("(b) its derivative ė_r = v_r − v_{leader}"),
-                    "ė_r (m/s)",
-                ),
+                0 => (format!("(b) tracking error e_r = p_r − p_{leader}"), "e_r (m)"),
+                1 => (format!("(b) e_r after the transient, t ≥ {transient} s"), "e_r (m)"),
+                _ => (format!("(b) its derivative ė_r = v_r − v_{leader}"), "ė_r (m/s)"),
             };
             let mut panel = Panel::new(title, "t (s)", y_label);
             if k == 1 {
@@ -962,14 +784,8 @@ fn fig3(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
                     1 => tail(t, s, transient),
                     _ => (t, *sd),
                 };
-                let name = if k == 2 {
-                    format!("ė_r,{a}")
-                } else {
-                    format!("e_r,{a}")
-                };
-                panel
-                    .curves
-                    .push(Curve::new(name, color(c), st.line(), decimate(tt, ss, mp)));
+                let name = if k == 2 { format!("ė_r,{a}") } else { format!("e_r,{a}") };
+                panel.curves.push(Curve::new(name, color(c), st.line(), decimate(tt, ss, mp)));
             }
             draw_panel(cell, st, &panel)?;
         }
@@ -990,96 +806,47 @@ fn fig4(run: &Run, other: Option<&Run>, path: &Path, opts: &PlotOptions) -> Resu
     let sig = run.col("sigma_min", "Fig. 4b")?;
     let own = run.name("Method 1 (this run)");
     let theirs = match other {
-        Some(o) => Some((
-            o.name("Method 2 (--compare)"),
-            o.ts.t(),
-            o.col("ade", "Fig. 4a")?,
-            o.col("sigma_min", "Fig. 4b")?,
-        )),
+        Some(o) => {
+            Some((o.name("Method 2 (--compare)"), o.ts.t(), o.col("ade", "Fig. 4a")?, o.col("sigma_min", "Fig. 4b")?))
+        }
         None => None,
     };
     let (sigma_star, star_label) = match run.meta.sigma_star {
         Some(s) => (s, format!("σ* = σ_min at the desired shape = {s:.4}")),
         None => {
             let s = (2.0 - 2f64.sqrt()).sqrt();
-            (
-                s,
-                format!("√(2 − √2) = {s:.4} (unit square; no summary.json)"),
-            )
+            (s, format!("√(2 − √2) = {s:.4} (unit square; no summary.json)"))
         }
     };
     let title = format!(
         "Fig. 4 — Method 1 against Method 2, {}",
-        run.meta
-            .scenario
-            .clone()
-            .unwrap_or_else(|| dir_name(&run.dir))
+        run.meta.scenario.clone().unwrap_or_else(|| dir_name(&run.dir))
     );
     render(path, opts, &title, |area, st| {
         let (top, bottom) = area.split_vertically(area.dim_in_pixel().1 / 2);
         let missing = "Method 2: not given (plot with --compare DIR)";
-        let mut a = Panel::new(
-            "(a) average distance error ζ(t) = (1/|E|) Σ |e_ij|  (log scale)",
-            "t (s)",
-            "ADE ζ (m)",
-        );
+        let mut a = Panel::new("(a) average distance error ζ(t) = (1/|E|) Σ |e_ij|  (log scale)", "t (s)", "ADE ζ (m)");
         a.log_y = true;
-        a.curves.push(Curve::new(
-            own.clone(),
-            color(0),
-            st.line(),
-            decimate(t, ade, mp),
-        ));
+        a.curves.push(Curve::new(own.clone(), color(0), st.line(), decimate(t, ade, mp)));
         match &theirs {
-            Some((name, tt, ad, _)) => a.curves.push(Curve::new(
-                name.clone(),
-                color(3),
-                st.line(),
-                decimate(tt, ad, mp),
-            )),
-            None => a
-                .curves
-                .push(Curve::new(missing, color(3), st.line(), Vec::new())),
+            Some((name, tt, ad, _)) => {
+                a.curves.push(Curve::new(name.clone(), color(3), st.line(), decimate(tt, ad, mp)))
+            }
+            None => a.curves.push(Curve::new(missing, color(3), st.line(), Vec::new())),
         }
-        a.hlines.push(HLine {
-            y: 0.01,
-            label: "ζ = 0.01 m".into(),
-            color: RGBColor(120, 120, 120),
-        });
+        a.hlines.push(HLine { y: 0.01, label: "ζ = 0.01 m".into(), color: RGBColor(120, 120, 120) });
         draw_panel(&top, st, &a)?;
-        let mut b = Panel::new(
-            "(b) σ_min of the normalized rigidity matrix at p(t)",
-            "t (s)",
-            "σ_min (1)",
-        );
+        let mut b = Panel::new("(b) σ_min of the normalized rigidity matrix at p(t)", "t (s)", "σ_min (1)");
         b.legend = Some(SeriesLabelPosition::LowerRight);
-        b.curves.push(Curve::new(
-            own.clone(),
-            color(0),
-            st.line(),
-            decimate(t, sig, mp),
-        ));
+        b.curves.push(Curve::new(own.clone(), color(0), st.line(), decimate(t, sig, mp)));
         match &theirs {
-            Some((name, tt, _, sg)) => b.curves.push(Curve::new(
-                name.clone(),
-                color(3),
-                st.line(),
-                decimate(tt, sg, mp),
-            )),
-            None => b
-                .curves
-                .push(Curve::new(missing, color(3), st.line(), Vec::new())),
+            Some((name, tt, _, sg)) => {
+                b.curves.push(Curve::new(name.clone(), color(3), st.line(), decimate(tt, sg, mp)))
+            }
+            None => b.curves.push(Curve::new(missing, color(3), st.line(), Vec::new())),
         }
-        b.hlines.push(HLine {
-            y: sigma_star,
-            label: star_label.clone(),
-            color: RGBColor(44, 160, 44),
-        });
-        b.hlines.push(HLine {
-            y: 2f64.sqrt(),
-            label: "Theorem 1 bound √2".into(),
-            color: RGBColor(120, 120, 120),
-        });
+        b.hlines.push(HLine { y: sigma_star, label: star_label.clone(), color: RGBColor(44, 160, 44) });
+        b.hlines.push(HLine { y: 2f64.sqrt(), label: "Theorem 1 bound √2".into(), color: RGBColor(120, 120, 120) });
         draw_panel(&bottom, st, &b)?;
         Ok(())
     })
@@ -1106,12 +873,8 @@ pub fn plot_sweep(
     opts: &PlotOptions,
 ) -> Result<()> {
     opts.validate()?;
-    let finite: Vec<f64> = points
-        .iter()
-        .map(|p| p.final_ade)
-        .filter(|a| a.is_finite() && *a > 0.0)
-        .map(f64::log10)
-        .collect();
+    let finite: Vec<f64> =
+        points.iter().map(|p| p.final_ade).filter(|a| a.is_finite() && *a > 0.0).map(f64::log10).collect();
     let not_shown = points.len() - finite.len();
     let successes = points.iter().filter(|p| p.success).count();
     let title = format!(
@@ -1122,17 +885,9 @@ pub fn plot_sweep(
     render(path, opts, &title, |area, st| {
         let (left, right) = area.split_horizontally(area.dim_in_pixel().0 / 2);
         // (a) histogram of log10 final ADE, 4 bins per decade.
-        let (lo, hi) = finite_range(
-            finite
-                .iter()
-                .copied()
-                .chain(std::iter::once(threshold.log10())),
-        );
-        let (lo, hi) = if lo.is_finite() {
-            ((lo * 4.0).floor() / 4.0, (hi * 4.0).floor() / 4.0 + 0.25)
-        } else {
-            (-3.0, 0.0)
-        };
+        let (lo, hi) = finite_range(finite.iter().copied().chain(std::iter::once(threshold.log10())));
+        let (lo, hi) =
+            if lo.is_finite() { ((lo * 4.0).floor() / 4.0, (hi * 4.0).floor() / 4.0 + 0.25) } else { (-3.0, 0.0) };
         let bins = (((hi - lo) * 4.0).round() as usize).max(1);
         let mut counts = vec![0usize; bins];
         for &a in &finite {
@@ -1140,18 +895,8 @@ pub fn plot_sweep(
             counts[k] += 1;
         }
         let ymax = counts.iter().copied().max().unwrap_or(0).max(1) as f64 * 1.15;
-        let note = if not_shown > 0 {
-            format!(" — {not_shown} non-finite or zero not shown")
-        } else {
-            String::new()
-        };
-        let mut c = chart(
-            &left,
-            st,
-            &format!("(a) final ADE, histogram{note}"),
-            (lo, hi),
-            (0.0, ymax),
-        )?;
+        let note = if not_shown > 0 { format!(" — {not_shown} non-finite or zero not shown") } else { String::new() };
+        let mut c = chart(&left, st, &format!("(a) final ADE, histogram{note}"), (lo, hi), (0.0, ymax))?;
         let fmt_log = |v: &f64| format!("{:.1e}", 10f64.powf(*v));
         c.configure_mesh()
             .x_desc("final ADE ζ(t_end) (m, log scale)")
@@ -1164,16 +909,10 @@ pub fn plot_sweep(
             .draw()
             .map_err(de)?;
         let bar = color(0).mix(0.75).filled();
-        c.draw_series(
-            counts
-                .iter()
-                .enumerate()
-                .filter(|(_, &n)| n > 0)
-                .map(|(k, &n)| {
-                    let x0 = lo + k as f64 / 4.0;
-                    Rectangle::new([(x0 + 0.01, 0.0), (x0 + 0.24, n as f64)], bar)
-                }),
-        )
+        c.draw_series(counts.iter().enumerate().filter(|(_, &n)| n > 0).map(|(k, &n)| {
+            let x0 = lo + k as f64 / 4.0;
+            Rectangle::new([(x0 + 0.01, 0.0), (x0 + 0.24, n as f64)], bar)
+        }))
         .map_err(de)?;
         let thr = Curve::new(
             format!("success threshold {threshold} m"),
@@ -1186,30 +925,16 @@ pub fn plot_sweep(
         legend(&mut c, st, SeriesLabelPosition::UpperRight)?;
         // (b) success rate against the largest delay.
         let nb = points.len().clamp(1, 8);
-        let width = if delay_max > 0.0 {
-            delay_max / nb as f64
-        } else {
-            1.0
-        };
+        let width = if delay_max > 0.0 { delay_max / nb as f64 } else { 1.0 };
         let mut tot = vec![0usize; nb];
         let mut ok = vec![0usize; nb];
         for p in points {
-            let k = if delay_max > 0.0 {
-                ((p.largest_delay / width).floor() as usize).min(nb - 1)
-            } else {
-                0
-            };
+            let k = if delay_max > 0.0 { ((p.largest_delay / width).floor() as usize).min(nb - 1) } else { 0 };
             tot[k] += 1;
             ok[k] += usize::from(p.success);
         }
         let xr = (0.0, width * nb as f64);
-        let mut c = chart(
-            &right,
-            st,
-            "(b) success rate against the largest delay max_i τ_i",
-            xr,
-            (0.0, 1.12),
-        )?;
+        let mut c = chart(&right, st, "(b) success rate against the largest delay max_i τ_i", xr, (0.0, 1.12))?;
         c.configure_mesh()
             .x_desc("largest delay max_i τ_i (s), binned")
             .y_desc("success rate (1)")
@@ -1226,11 +951,7 @@ pub fn plot_sweep(
                 continue;
             }
             let rate = ok[k] as f64 / tot[k] as f64;
-            c.draw_series(std::iter::once(Rectangle::new(
-                [(x0, 0.0), (x1, rate)],
-                bar,
-            )))
-            .map_err(de)?;
+            c.draw_series(std::iter::once(Rectangle::new([(x0, 0.0), (x1, rate)], bar))).map_err(de)?;
             c.draw_series(std::iter::once(Text::new(
                 format!("{}/{}", ok[k], tot[k]),
                 (x0, rate + 0.05),

@@ -43,9 +43,7 @@ pub struct Recorder {
 
 impl std::fmt::Debug for Recorder {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Recorder")
-            .field("csv", &self.csv.as_ref().map(|c| &c.path))
-            .finish_non_exhaustive()
+        f.debug_struct("Recorder").field("csv", &self.csv.as_ref().map(|c| &c.path)).finish_non_exhaustive()
     }
 }
 
@@ -60,11 +58,7 @@ impl Recorder {
                 scenario.dim(),
                 o.sigma_min,
             ),
-            summary: SummaryBuilder::new(
-                scenario.control_period(),
-                o.transient,
-                scenario.sigma_star,
-            ),
+            summary: SummaryBuilder::new(scenario.control_period(), o.transient, scenario.sigma_star),
             csv: None,
         }
     }
@@ -75,8 +69,7 @@ impl Recorder {
         let path = dir.join(TIMESERIES_FILE);
         let file = File::create(&path).map_err(io(&path))?;
         let mut out = BufWriter::with_capacity(1 << 16, file);
-        out.write_all(csv_header(scenario).as_bytes())
-            .map_err(io(&path))?;
+        out.write_all(csv_header(scenario).as_bytes()).map_err(io(&path))?;
         let mut rec = Self::summary_only(scenario);
         rec.csv = Some(CsvOut {
             out,
@@ -109,9 +102,7 @@ impl Sink for Recorder {
         }
         formation_core::table::format_row(&mut c.line, sample, &m);
         let l = &c.line;
-        c.out
-            .write_all(l.as_bytes())
-            .map_err(|e| SinkError(format!("{}: {e}", c.path.display())))
+        c.out.write_all(l.as_bytes()).map_err(|e| SinkError(format!("{}: {e}", c.path.display())))
     }
 }
 
@@ -191,10 +182,8 @@ pub struct RunSummaryFile<'a> {
 /// Writes `dir/summary.json`.
 pub fn write_summary(dir: &Path, summary: &RunSummaryFile<'_>) -> Result<()> {
     let path = dir.join(SUMMARY_FILE);
-    let text = serde_json::to_string_pretty(summary).map_err(|e| ReportError::Csv {
-        path: path.clone(),
-        message: e.to_string(),
-    })?;
+    let text = serde_json::to_string_pretty(summary)
+        .map_err(|e| ReportError::Csv { path: path.clone(), message: e.to_string() })?;
     std::fs::write(&path, text + "\n").map_err(io(&path))
 }
 
@@ -212,18 +201,13 @@ pub struct RunOutcome {
 /// An engine error during the run is reported in [`RunOutcome::failure`];
 /// an error building the engine or writing files is an `Err`.
 pub fn run_scenario(scenario: &Scenario, label: &str, dir: Option<&Path>) -> Result<RunOutcome> {
-    let mut engine = Engine::new(scenario).map_err(|e| ReportError::Engine {
-        run: label.to_string(),
-        message: e.to_string(),
-    })?;
+    let mut engine =
+        Engine::new(scenario).map_err(|e| ReportError::Engine { run: label.to_string(), message: e.to_string() })?;
     let mut rec = match dir {
         Some(d) => Recorder::to_dir(scenario, d)?,
         None => Recorder::summary_only(scenario),
     };
-    let failure = engine
-        .run(&mut rec, &mut |_, _| {})
-        .err()
-        .map(|e| e.to_string());
+    let failure = engine.run(&mut rec, &mut |_, _| {}).err().map(|e| e.to_string());
     let summary = rec.finish()?;
     if let Some(d) = dir {
         write_summary(

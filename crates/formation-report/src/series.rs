@@ -43,25 +43,16 @@ impl RunMeta {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Self::default()),
             Err(e) => return Err(ReportError::Io { path, cause: e }),
         };
-        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| ReportError::Csv {
-            path: path.clone(),
-            message: format!("not JSON: {e}"),
-        })?;
+        let v: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| ReportError::Csv { path: path.clone(), message: format!("not JSON: {e}") })?;
         let s = |v: Option<&serde_json::Value>| v.and_then(|x| x.as_str()).map(str::to_string);
         let metrics = v.get("metrics");
         Ok(Self {
             label: s(v.get("label")),
             kind: s(v.get("controller").and_then(|c| c.get("kind"))),
-            leader: v
-                .get("leader")
-                .and_then(|x| x.as_u64())
-                .and_then(|x| u32::try_from(x).ok()),
-            sigma_star: metrics
-                .and_then(|m| m.get("sigma_star"))
-                .and_then(|x| x.as_f64()),
-            transient: metrics
-                .and_then(|m| m.get("transient"))
-                .and_then(|x| x.as_f64()),
+            leader: v.get("leader").and_then(|x| x.as_u64()).and_then(|x| u32::try_from(x).ok()),
+            sigma_star: metrics.and_then(|m| m.get("sigma_star")).and_then(|x| x.as_f64()),
+            transient: metrics.and_then(|m| m.get("transient")).and_then(|x| x.as_f64()),
             scenario: s(v.get("scenario")),
         })
     }
@@ -77,25 +68,12 @@ impl TimeSeries {
     /// (`NaN` and `inf` included); rows must have as many fields as the header.
     pub fn read(path: &Path) -> Result<Self> {
         let file = std::fs::File::open(path).map_err(io(path))?;
-        let mut reader = csv::ReaderBuilder::new()
-            .has_headers(true)
-            .flexible(false)
-            .from_reader(std::io::BufReader::new(file));
-        let csv_err = |e: csv::Error| ReportError::Csv {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        };
-        let names: Vec<String> = reader
-            .headers()
-            .map_err(csv_err)?
-            .iter()
-            .map(|h| h.trim().to_string())
-            .collect();
+        let mut reader =
+            csv::ReaderBuilder::new().has_headers(true).flexible(false).from_reader(std::io::BufReader::new(file));
+        let csv_err = |e: csv::Error| ReportError::Csv { path: path.to_path_buf(), message: e.to_string() };
+        let names: Vec<String> = reader.headers().map_err(csv_err)?.iter().map(|h| h.trim().to_string()).collect();
         if names.is_empty() || names.iter().all(String::is_empty) {
-            return Err(ReportError::Csv {
-                path: path.to_path_buf(),
-                message: "empty header".into(),
-            });
+            return Err(ReportError::Csv { path: path.to_path_buf(), message: "empty header".into() });
         }
         let mut index = HashMap::with_capacity(names.len());
         for (k, n) in names.iter().enumerate() {
@@ -113,20 +91,12 @@ impl TimeSeries {
             for (k, field) in record.iter().enumerate() {
                 let v: f64 = field.trim().parse().map_err(|_| ReportError::Csv {
                     path: path.to_path_buf(),
-                    message: format!(
-                        "line {line}, column {}: {field:?} is not a number",
-                        names[k]
-                    ),
+                    message: format!("line {line}, column {}: {field:?} is not a number", names[k]),
                 })?;
                 columns[k].push(v);
             }
         }
-        let ts = Self {
-            path: path.to_path_buf(),
-            names,
-            index,
-            columns,
-        };
+        let ts = Self { path: path.to_path_buf(), names, index, columns };
         ts.column("t", "the time axis")?;
         Ok(ts)
     }
@@ -167,17 +137,12 @@ impl TimeSeries {
 
     /// Number of agents: the `p<i>_x` columns present, counted from 1.
     pub fn agent_count(&self) -> usize {
-        (1..)
-            .take_while(|i| self.index.contains_key(&format!("p{i}_x")))
-            .count()
+        (1..).take_while(|i| self.index.contains_key(&format!("p{i}_x"))).count()
     }
 
     /// Space dimension from the `p1_<axis>` columns (2 or 3; 0 if no agents).
     pub fn dim(&self) -> usize {
-        ["x", "y", "z"]
-            .iter()
-            .take_while(|a| self.index.contains_key(&format!("p1_{a}")))
-            .count()
+        ["x", "y", "z"].iter().take_while(|a| self.index.contains_key(&format!("p1_{a}"))).count()
     }
 
     /// Edges (1-based pairs) from the `e_<i>_<j>` column names, in header order.

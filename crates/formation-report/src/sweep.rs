@@ -45,13 +45,7 @@ pub struct SweepRanges {
 
 impl Default for SweepRanges {
     fn default() -> Self {
-        Self {
-            pos_range: 0.2,
-            vel_range: 0.2,
-            delay_max: None,
-            param_range: 0.1,
-            keep_delays: false,
-        }
+        Self { pos_range: 0.2, vel_range: 0.2, delay_max: None, param_range: 0.1, keep_delays: false }
     }
 }
 
@@ -74,13 +68,7 @@ pub struct SweepOptions {
 impl SweepOptions {
     /// Default ranges, success threshold 0.05 m, all cores.
     pub fn new(runs: usize, seed: u64) -> Self {
-        Self {
-            runs,
-            seed,
-            threads: None,
-            ranges: SweepRanges::default(),
-            success_ade: 0.05,
-        }
+        Self { runs, seed, threads: None, ranges: SweepRanges::default(), success_ade: 0.05 }
     }
 
     /// Checks every option against the scenario; returns the effective delay bound D
@@ -93,11 +81,8 @@ impl SweepOptions {
             return Err(invalid("--threads", 0, "must be at least 1"));
         }
         let r = &self.ranges;
-        for (name, v) in [
-            ("--pos-range", r.pos_range),
-            ("--vel-range", r.vel_range),
-            ("--param-range", r.param_range),
-        ] {
+        for (name, v) in [("--pos-range", r.pos_range), ("--vel-range", r.vel_range), ("--param-range", r.param_range)]
+        {
             non_negative(name, v)?;
         }
         if r.param_range > 1.0 {
@@ -108,25 +93,12 @@ impl SweepOptions {
             ));
         }
         if !(self.success_ade.is_finite() && self.success_ade > 0.0) {
-            return Err(invalid(
-                "--success-ade",
-                self.success_ade,
-                "must be a positive, finite ADE in m",
-            ));
+            return Err(invalid("--success-ade", self.success_ade, "must be a positive, finite ADE in m"));
         }
         let tau_max = scenario.raw.controller.tau_max;
         match (r.keep_delays, r.delay_max) {
-            (true, Some(d)) => Err(invalid(
-                "--delay-max",
-                d,
-                "cannot be combined with --keep-delays",
-            )),
-            (true, None) => Ok(scenario
-                .raw
-                .agents
-                .iter()
-                .map(|a| a.delay)
-                .fold(0.0, f64::max)),
+            (true, Some(d)) => Err(invalid("--delay-max", d, "cannot be combined with --keep-delays")),
+            (true, None) => Ok(scenario.raw.agents.iter().map(|a| a.delay).fold(0.0, f64::max)),
             (false, None) => Ok(tau_max),
             (false, Some(d)) => {
                 non_negative("--delay-max", d)?;
@@ -247,11 +219,7 @@ fn perturb(
         }
         let mut tau = 0.5 * (sym(delay_max) + delay_max);
         if tau > 0.0 && tau < plant_step {
-            tau = if tau < 0.5 * plant_step {
-                0.0
-            } else {
-                plant_step
-            };
+            tau = if tau < 0.5 * plant_step { 0.0 } else { plant_step };
         }
         if !r.keep_delays {
             agent.delay = tau.min(delay_max);
@@ -262,14 +230,7 @@ fn perturb(
             *x = 1.0 + sym(r.param_range);
         }
         match &mut agent.model {
-            ModelSpec::Paper {
-                a1,
-                b1,
-                c1,
-                c2,
-                d1,
-                d2,
-            } => {
+            ModelSpec::Paper { a1, b1, c1, c2, d1, d2 } => {
                 for (p, s) in [a1, b1, c1, c2, d1, d2].into_iter().zip(f) {
                     *p *= s;
                 }
@@ -283,14 +244,7 @@ fn perturb(
 
 fn run_one(scenario: &Scenario, opts: &SweepOptions, delay_max: f64, k: usize) -> Result<SweepRow> {
     let plant_step = scenario.control_period() / f64::from(scenario.raw.time.substeps);
-    let (raw, mut row) = perturb(
-        &scenario.raw,
-        opts.seed,
-        k,
-        &opts.ranges,
-        delay_max,
-        plant_step,
-    );
+    let (raw, mut row) = perturb(&scenario.raw, opts.seed, k, &opts.ranges, delay_max, plant_step);
     let file = format!("{} (sweep run {k})", scenario.raw.name);
     match Scenario::from_raw(raw, &file) {
         Err(e) => row.failure = Some(e.to_string()),
@@ -337,10 +291,7 @@ pub fn sweep(
         Some(t) => rayon::ThreadPoolBuilder::new()
             .num_threads(t)
             .build()
-            .map_err(|e| ReportError::ThreadPool {
-                threads: t,
-                message: e.to_string(),
-            })?
+            .map_err(|e| ReportError::ThreadPool { threads: t, message: e.to_string() })?
             .install(work),
     };
     let rows = results.into_iter().collect::<Result<Vec<_>>>()?;
@@ -361,19 +312,9 @@ pub fn sweep(
         opts.success_ade,
         delay_max,
         &png,
-        &PlotOptions {
-            width: 1600,
-            height: 700,
-            max_points: 4000,
-        },
+        &PlotOptions { width: 1600, height: 700, max_points: 4000 },
     )?;
-    Ok(SweepReport {
-        rows,
-        delay_max,
-        success_ade: opts.success_ade,
-        csv,
-        png,
-    })
+    Ok(SweepReport { rows, delay_max, success_ade: opts.success_ade, csv, png })
 }
 
 fn to_csv(scenario: &Scenario, rows: &[SweepRow]) -> String {
@@ -404,12 +345,7 @@ fn to_csv(scenario: &Scenario, rows: &[SweepRow]) -> String {
     let o = |v: Option<f64>| v.map_or_else(String::new, |x| x.to_string());
     for r in rows {
         let _ = write!(s, "{}", r.run);
-        for x in r
-            .delays
-            .iter()
-            .chain(std::iter::once(&r.largest_delay()))
-            .chain(&r.pos_offsets)
-            .chain(&r.vel_offsets)
+        for x in r.delays.iter().chain(std::iter::once(&r.largest_delay())).chain(&r.pos_offsets).chain(&r.vel_offsets)
         {
             let _ = write!(s, ",{x}");
         }

@@ -74,7 +74,13 @@ pub fn pong(opts: &ZenohOptions, run: &RunId, idle: Duration) -> Result<u64, Ben
 
 /// The ping side: waits for the echo process's token, then measures
 /// `iterations` round trips of a `size`-byte payload after `warmup` ones.
-pub fn ping(opts: &ZenohOptions, run: &RunId, size: usize, warmup: usize, iterations: usize) -> Result<RoundTrip, BenchError> {
+pub fn ping(
+    opts: &ZenohOptions,
+    run: &RunId,
+    size: usize,
+    warmup: usize,
+    iterations: usize,
+) -> Result<RoundTrip, BenchError> {
     let session = opts.open()?;
     let publisher = session
         .declare_publisher(keys::bench_ping(run))

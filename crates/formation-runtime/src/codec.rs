@@ -139,35 +139,21 @@ pub fn encode<M: WireMessage>(msg: &M) -> Vec<u8> {
 pub fn decode<M: WireMessage>(bytes: &[u8]) -> Result<M, CodecError> {
     let type_name = M::TYPE_NAME;
     if bytes.len() > MAX_PAYLOAD {
-        return Err(CodecError::TooLarge {
-            type_name,
-            len: bytes.len(),
-            limit: MAX_PAYLOAD,
-        });
+        return Err(CodecError::TooLarge { type_name, len: bytes.len(), limit: MAX_PAYLOAD });
     }
     // A forged `Vec` length does not make this allocate: bincode's serde path
     // reads elements one by one and serde pre-allocates at most 1 MiB, so the
     // decode fails with UnexpectedEnd once the slice runs out.
     match bincode::serde::decode_from_slice::<M, _>(bytes, DECODE_CONFIG) {
         Ok((msg, used)) if used == bytes.len() => Ok(msg),
-        Ok((_, used)) => Err(CodecError::TrailingBytes {
-            type_name,
-            used,
-            trailing: bytes.len() - used,
-        }),
-        Err(bincode::error::DecodeError::UnexpectedEnd { .. }) => Err(CodecError::Truncated {
-            type_name,
-            len: bytes.len(),
-        }),
-        Err(bincode::error::DecodeError::LimitExceeded) => Err(CodecError::TooLarge {
-            type_name,
-            len: bytes.len(),
-            limit: MAX_PAYLOAD,
-        }),
-        Err(e) => Err(CodecError::Malformed {
-            type_name,
-            reason: e.to_string(),
-        }),
+        Ok((_, used)) => Err(CodecError::TrailingBytes { type_name, used, trailing: bytes.len() - used }),
+        Err(bincode::error::DecodeError::UnexpectedEnd { .. }) => {
+            Err(CodecError::Truncated { type_name, len: bytes.len() })
+        }
+        Err(bincode::error::DecodeError::LimitExceeded) => {
+            Err(CodecError::TooLarge { type_name, len: bytes.len(), limit: MAX_PAYLOAD })
+        }
+        Err(e) => Err(CodecError::Malformed { type_name, reason: e.to_string() }),
     }
 }
 
@@ -175,10 +161,7 @@ pub fn decode<M: WireMessage>(bytes: &[u8]) -> Result<M, CodecError> {
 /// `M::ENCODING`, then [`decode`]s.
 pub fn decode_checked<M: WireMessage>(encoding: &str, bytes: &[u8]) -> Result<M, CodecError> {
     if encoding != M::ENCODING {
-        return Err(CodecError::WrongEncoding {
-            expected: M::ENCODING,
-            got: encoding.to_owned(),
-        });
+        return Err(CodecError::WrongEncoding { expected: M::ENCODING, got: encoding.to_owned() });
     }
     decode(bytes)
 }
@@ -211,10 +194,8 @@ pub fn encoding_for(topic: &Topic) -> Option<&'static str> {
 pub fn decode_to_json(topic: &Topic, bytes: &[u8]) -> Result<serde_json::Value, CodecError> {
     fn obj<M: WireMessage>(bytes: &[u8]) -> Result<serde_json::Value, CodecError> {
         let msg: M = decode(bytes)?;
-        let mut value = serde_json::to_value(&msg).map_err(|e| CodecError::Malformed {
-            type_name: M::TYPE_NAME,
-            reason: e.to_string(),
-        })?;
+        let mut value = serde_json::to_value(&msg)
+            .map_err(|e| CodecError::Malformed { type_name: M::TYPE_NAME, reason: e.to_string() })?;
         if let serde_json::Value::Object(map) = &mut value {
             map.insert("type".into(), M::TYPE_NAME.into());
         }
@@ -227,11 +208,7 @@ pub fn decode_to_json(topic: &Topic, bytes: &[u8]) -> Result<serde_json::Value, 
         Topic::Status => obj::<PlantStatus>(bytes),
         Topic::Alive(process) => {
             if !bytes.is_empty() {
-                return Err(CodecError::TrailingBytes {
-                    type_name: "Alive",
-                    used: 0,
-                    trailing: bytes.len(),
-                });
+                return Err(CodecError::TrailingBytes { type_name: "Alive", used: 0, trailing: bytes.len() });
             }
             Ok(serde_json::json!({ "type": "Alive", "process": process.to_string() }))
         }
@@ -250,21 +227,12 @@ mod tests {
 
     fn unhex(s: &str) -> Vec<u8> {
         assert!(s.len() % 2 == 0);
-        (0..s.len())
-            .step_by(2)
-            .map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap())
-            .collect()
+        (0..s.len()).step_by(2).map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap()).collect()
     }
 
     // Golden values; the same bytes are worked through in docs/wire.md.
     fn golden_state() -> AgentState {
-        AgentState {
-            step: 42,
-            t: 0.5,
-            agent: 3,
-            p: vec![1.0, -2.0],
-            v: vec![0.25, 0.0],
-        }
+        AgentState { step: 42, t: 0.5, agent: 3, p: vec![1.0, -2.0], v: vec![0.25, 0.0] }
     }
     const GOLDEN_STATE: &str = concat!(
         "2a00000000000000",
@@ -279,14 +247,7 @@ mod tests {
     );
 
     fn golden_control() -> AgentControl {
-        AgentControl {
-            step: 42,
-            agent: 3,
-            u: vec![-0.5, 1.5],
-            s: vec![0.125, -0.0625],
-            c: 2.0,
-            w_norm: 0.75,
-        }
+        AgentControl { step: 42, agent: 3, u: vec![-0.5, 1.5], s: vec![0.125, -0.0625], c: 2.0, w_norm: 0.75 }
     }
     const GOLDEN_CONTROL: &str = concat!(
         "2a00000000000000",
@@ -328,21 +289,10 @@ mod tests {
     );
 
     fn golden_status() -> PlantStatus {
-        PlantStatus {
-            step: 1000,
-            t: 10.0,
-            ade: 0.015625,
-            sigma_min: 0.5,
-            phase: Phase::Running,
-        }
+        PlantStatus { step: 1000, t: 10.0, ade: 0.015625, sigma_min: 0.5, phase: Phase::Running }
     }
-    const GOLDEN_STATUS: &str = concat!(
-        "e803000000000000",
-        "0000000000002440",
-        "000000000000903f",
-        "000000000000e03f",
-        "01000000",
-    );
+    const GOLDEN_STATUS: &str =
+        concat!("e803000000000000", "0000000000002440", "000000000000903f", "000000000000e03f", "01000000",);
 
     fn check_golden<M: WireMessage + PartialEq + std::fmt::Debug>(value: M, golden: &str) {
         let bytes = encode(&value);
@@ -374,30 +324,15 @@ mod tests {
 
     #[test]
     fn phase_tags_and_nan() {
-        for (phase, tag) in [
-            (Phase::Waiting, 0u32),
-            (Phase::Running, 1),
-            (Phase::Done, 2),
-            (Phase::Failed, 3),
-        ] {
-            let msg = PlantStatus {
-                phase,
-                ..golden_status()
-            };
+        for (phase, tag) in [(Phase::Waiting, 0u32), (Phase::Running, 1), (Phase::Done, 2), (Phase::Failed, 3)] {
+            let msg = PlantStatus { phase, ..golden_status() };
             let bytes = encode(&msg);
             assert_eq!(bytes[32..], tag.to_le_bytes());
             assert_eq!(decode::<PlantStatus>(&bytes).unwrap(), msg);
         }
-        let msg = PlantStatus {
-            sigma_min: f64::NAN,
-            phase: Phase::Done,
-            ..golden_status()
-        };
+        let msg = PlantStatus { sigma_min: f64::NAN, phase: Phase::Done, ..golden_status() };
         let bytes = encode(&msg);
-        assert_eq!(
-            hex(&bytes),
-            "e8030000000000000000000000002440000000000000903f000000000000f87f02000000"
-        );
+        assert_eq!(hex(&bytes), "e8030000000000000000000000002440000000000000903f000000000000f87f02000000");
         let back = decode::<PlantStatus>(&bytes).unwrap();
         assert!(back.sigma_min.is_nan());
         assert_eq!(back.phase, Phase::Done);
@@ -409,28 +344,14 @@ mod tests {
         assert_eq!(AgentControl::ENCODING, "formation/AgentControl;v1");
         assert_eq!(LeaderBroadcast::ENCODING, "formation/LeaderBroadcast;v1");
         assert_eq!(PlantStatus::ENCODING, "formation/PlantStatus;v1");
-        for enc in [
-            AGENT_STATE_ENCODING,
-            AGENT_CONTROL_ENCODING,
-            LEADER_BROADCAST_ENCODING,
-            PLANT_STATUS_ENCODING,
-        ] {
+        for enc in [AGENT_STATE_ENCODING, AGENT_CONTROL_ENCODING, LEADER_BROADCAST_ENCODING, PLANT_STATUS_ENCODING] {
             // Zenoh keeps a custom encoding string verbatim.
             assert_eq!(zenoh::bytes::Encoding::from(enc).to_string(), enc);
         }
-        assert_eq!(
-            zenoh_encoding::<AgentState>().to_string(),
-            AGENT_STATE_ENCODING
-        );
+        assert_eq!(zenoh_encoding::<AgentState>().to_string(), AGENT_STATE_ENCODING);
         assert_eq!(encoding_for(&Topic::State(1)), Some(AGENT_STATE_ENCODING));
-        assert_eq!(
-            encoding_for(&Topic::Control(1)),
-            Some(AGENT_CONTROL_ENCODING)
-        );
-        assert_eq!(
-            encoding_for(&Topic::Broadcast),
-            Some(LEADER_BROADCAST_ENCODING)
-        );
+        assert_eq!(encoding_for(&Topic::Control(1)), Some(AGENT_CONTROL_ENCODING));
+        assert_eq!(encoding_for(&Topic::Broadcast), Some(LEADER_BROADCAST_ENCODING));
         assert_eq!(encoding_for(&Topic::Status), Some(PLANT_STATUS_ENCODING));
         assert_eq!(encoding_for(&Topic::Alive(Process::Plant)), None);
     }
@@ -438,16 +359,10 @@ mod tests {
     #[test]
     fn decode_checked_rejects_wrong_encoding() {
         let bytes = encode(&golden_state());
-        assert_eq!(
-            decode_checked::<AgentState>(AGENT_STATE_ENCODING, &bytes).unwrap(),
-            golden_state()
-        );
+        assert_eq!(decode_checked::<AgentState>(AGENT_STATE_ENCODING, &bytes).unwrap(), golden_state());
         assert_eq!(
             decode_checked::<AgentState>("formation/AgentState;v2", &bytes),
-            Err(CodecError::WrongEncoding {
-                expected: AGENT_STATE_ENCODING,
-                got: "formation/AgentState;v2".into()
-            })
+            Err(CodecError::WrongEncoding { expected: AGENT_STATE_ENCODING, got: "formation/AgentState;v2".into() })
         );
         assert!(matches!(
             decode_checked::<AgentControl>(AGENT_STATE_ENCODING, &bytes),
@@ -457,12 +372,7 @@ mod tests {
 
     #[test]
     fn truncated_payloads_are_errors() {
-        for golden in [
-            GOLDEN_STATE,
-            GOLDEN_CONTROL,
-            GOLDEN_BROADCAST,
-            GOLDEN_STATUS,
-        ] {
+        for golden in [GOLDEN_STATE, GOLDEN_CONTROL, GOLDEN_BROADCAST, GOLDEN_STATUS] {
             let bytes = unhex(golden);
             for n in 0..bytes.len() {
                 let cut = &bytes[..n];
@@ -494,18 +404,11 @@ mod tests {
         bytes.push(0);
         assert_eq!(
             decode::<AgentState>(&bytes),
-            Err(CodecError::TrailingBytes {
-                type_name: "AgentState",
-                used: 68,
-                trailing: 1
-            })
+            Err(CodecError::TrailingBytes { type_name: "AgentState", used: 68, trailing: 1 })
         );
         let mut bytes = unhex(GOLDEN_STATUS);
         bytes.extend([1, 2, 3]);
-        assert!(matches!(
-            decode::<PlantStatus>(&bytes),
-            Err(CodecError::TrailingBytes { trailing: 3, .. })
-        ));
+        assert!(matches!(decode::<PlantStatus>(&bytes), Err(CodecError::TrailingBytes { trailing: 3, .. })));
     }
 
     #[test]
@@ -514,13 +417,7 @@ mod tests {
             let mut bytes = unhex(GOLDEN_STATE);
             bytes[20..28].copy_from_slice(&len.to_le_bytes());
             let err = decode::<AgentState>(&bytes).unwrap_err();
-            assert!(
-                matches!(
-                    err,
-                    CodecError::Truncated { .. } | CodecError::Malformed { .. }
-                ),
-                "{len}: {err:?}"
-            );
+            assert!(matches!(err, CodecError::Truncated { .. } | CodecError::Malformed { .. }), "{len}: {err:?}");
         }
         // Length prefix of the last vector claims u64::MAX elements.
         let mut bytes = unhex(GOLDEN_BROADCAST);
@@ -540,10 +437,7 @@ mod tests {
             let mut bytes = unhex(GOLDEN_STATUS);
             bytes[32..36].copy_from_slice(&tag.to_le_bytes());
             let err = decode::<PlantStatus>(&bytes).unwrap_err();
-            assert!(
-                matches!(err, CodecError::Malformed { .. }),
-                "{tag}: {err:?}"
-            );
+            assert!(matches!(err, CodecError::Malformed { .. }), "{tag}: {err:?}");
         }
     }
 
@@ -569,25 +463,16 @@ mod tests {
             serde_json::to_string(&v).unwrap(),
             r#"{"ade":0.015625,"phase":"Running","sigma_min":0.5,"step":1000,"t":10.0,"type":"PlantStatus"}"#
         );
-        let nan = PlantStatus {
-            sigma_min: f64::NAN,
-            ..golden_status()
-        };
+        let nan = PlantStatus { sigma_min: f64::NAN, ..golden_status() };
         let v = decode_to_json(&Topic::Status, &encode(&nan)).unwrap();
         assert_eq!(v["sigma_min"], serde_json::Value::Null);
         let v = decode_to_json(&Topic::Alive(Process::Agent(3)), &[]).unwrap();
-        assert_eq!(
-            serde_json::to_string(&v).unwrap(),
-            r#"{"process":"agent 3","type":"Alive"}"#
-        );
+        assert_eq!(serde_json::to_string(&v).unwrap(), r#"{"process":"agent 3","type":"Alive"}"#);
         assert!(decode_to_json(&Topic::Alive(Process::Plant), &[0]).is_err());
         // Payload of the wrong type for the key.
         assert!(decode_to_json(&Topic::Status, &unhex(GOLDEN_STATE)).is_err());
         // Non-shortest floats print as serde_json does (shortest round trip).
-        let s = AgentState {
-            t: 0.1 + 0.2,
-            ..golden_state()
-        };
+        let s = AgentState { t: 0.1 + 0.2, ..golden_state() };
         let v = decode_to_json(&Topic::State(3), &encode(&s)).unwrap();
         assert_eq!(v["t"].to_string(), "0.30000000000000004");
     }
@@ -606,9 +491,7 @@ mod tests {
             match self.next() % 8 {
                 // Any bit pattern: NaNs with payloads, infinities, subnormals.
                 0 => f64::from_bits(self.next()),
-                1 => {
-                    [0.0, -0.0, f64::MIN_POSITIVE, f64::MAX, f64::EPSILON][self.next() as usize % 5]
-                }
+                1 => [0.0, -0.0, f64::MIN_POSITIVE, f64::MAX, f64::EPSILON][self.next() as usize % 5],
                 _ => (self.next() as i64 as f64) / (1u64 << (self.next() % 64)) as f64,
             }
         }
@@ -634,20 +517,11 @@ mod tests {
     fn random_values_round_trip() {
         let mut r = Mix(0x5eed_f0f0_1234_5678);
         for _ in 0..2000 {
-            let s = AgentState {
-                step: r.next(),
-                t: r.f64(),
-                agent: r.next() as u32,
-                p: r.vec(),
-                v: r.vec(),
-            };
+            let s = AgentState { step: r.next(), t: r.f64(), agent: r.next() as u32, p: r.vec(), v: r.vec() };
             let b = round_trip(&s);
             assert!(b.step == s.step && b.agent == s.agent);
             assert!(same_bits(&[b.t], &[s.t]) && same_bits(&b.p, &s.p) && same_bits(&b.v, &s.v));
-            assert_eq!(
-                encode(&s).len(),
-                8 + 8 + 4 + 8 + 8 * s.p.len() + 8 + 8 * s.v.len()
-            );
+            assert_eq!(encode(&s).len(), 8 + 8 + 4 + 8 + 8 * s.p.len() + 8 + 8 * s.v.len());
 
             let c = AgentControl {
                 step: r.next(),
@@ -661,26 +535,13 @@ mod tests {
             assert!(same_bits(&b.u, &c.u) && same_bits(&b.s, &c.s));
             assert!(same_bits(&[b.c, b.w_norm], &[c.c, c.w_norm]));
 
-            let l = LeaderBroadcast {
-                step: r.next(),
-                t: r.f64(),
-                e_r: r.vec(),
-                e_r_dot: r.vec(),
-                v_r: r.vec(),
-            };
+            let l = LeaderBroadcast { step: r.next(), t: r.f64(), e_r: r.vec(), e_r_dot: r.vec(), v_r: r.vec() };
             let b = round_trip(&l);
             assert!(same_bits(&b.e_r, &l.e_r) && same_bits(&b.e_r_dot, &l.e_r_dot));
             assert!(same_bits(&b.v_r, &l.v_r) && b.step == l.step);
 
-            let phase =
-                [Phase::Waiting, Phase::Running, Phase::Done, Phase::Failed][r.next() as usize % 4];
-            let p = PlantStatus {
-                step: r.next(),
-                t: r.f64(),
-                ade: r.f64(),
-                sigma_min: r.f64(),
-                phase,
-            };
+            let phase = [Phase::Waiting, Phase::Running, Phase::Done, Phase::Failed][r.next() as usize % 4];
+            let p = PlantStatus { step: r.next(), t: r.f64(), ade: r.f64(), sigma_min: r.f64(), phase };
             let b = round_trip(&p);
             assert_eq!(b.phase, p.phase);
             assert_eq!(encode(&p).len(), 36);
@@ -695,13 +556,8 @@ mod tests {
     #[test]
     fn random_bytes_never_panic() {
         let mut r = Mix(42);
-        let topics = [
-            Topic::State(1),
-            Topic::Control(1),
-            Topic::Broadcast,
-            Topic::Status,
-            Topic::Alive(Process::Leader),
-        ];
+        let topics =
+            [Topic::State(1), Topic::Control(1), Topic::Broadcast, Topic::Status, Topic::Alive(Process::Leader)];
         for _ in 0..5000 {
             let n = (r.next() % 160) as usize;
             let mut bytes: Vec<u8> = (0..n).map(|_| r.next() as u8).collect();

@@ -33,9 +33,13 @@ pub fn tap_line(key: &str, encoding: &str, payload: &[u8]) -> serde_json::Value 
     match keys::parse(key) {
         Some((run, topic)) => match codec::decode_to_json(&topic, payload) {
             Ok(msg) => serde_json::json!({ "key": key, "run": run.as_str(), "encoding": encoding, "message": msg }),
-            Err(e) => serde_json::json!({ "key": key, "encoding": encoding, "error": e.to_string(), "bytes": payload.len() }),
+            Err(e) => {
+                serde_json::json!({ "key": key, "encoding": encoding, "error": e.to_string(), "bytes": payload.len() })
+            }
         },
-        None => serde_json::json!({ "key": key, "encoding": encoding, "error": "not a formation key", "bytes": payload.len() }),
+        None => {
+            serde_json::json!({ "key": key, "encoding": encoding, "error": "not a formation key", "bytes": payload.len() })
+        }
     }
 }
 
@@ -48,7 +52,11 @@ pub fn tap(opts: &ZenohOptions, keyexpr: &str, hz: bool, count: u64, duration: f
     let sub = session
         .declare_subscriber(keyexpr)
         .callback(move |s| {
-            let _ = tx.send((s.key_expr().as_str().to_string(), s.encoding().to_string(), s.payload().to_bytes().into_owned()));
+            let _ = tx.send((
+                s.key_expr().as_str().to_string(),
+                s.encoding().to_string(),
+                s.payload().to_bytes().into_owned(),
+            ));
         })
         .wait()
         .map_err(zerr)?;
@@ -82,8 +90,10 @@ pub fn tap(opts: &ZenohOptions, keyexpr: &str, hz: bool, count: u64, duration: f
         }
         if hz && window.elapsed() >= Duration::from_secs(1) {
             let secs = window.elapsed().as_secs_f64();
-            let obj: serde_json::Map<String, serde_json::Value> =
-                rates.iter().map(|(k, n)| (k.clone(), serde_json::json!((*n as f64 / secs * 10.0).round() / 10.0))).collect();
+            let obj: serde_json::Map<String, serde_json::Value> = rates
+                .iter()
+                .map(|(k, n)| (k.clone(), serde_json::json!((*n as f64 / secs * 10.0).round() / 10.0)))
+                .collect();
             println!("{}", serde_json::json!({ "hz": obj }));
             rates.clear();
             window = Instant::now();

@@ -48,9 +48,7 @@ pub enum KeyError {
         run: String,
     },
     /// The run id contains a character outside `[A-Za-z0-9_.-]`.
-    #[error(
-        "invalid run id {run:?}: character {ch:?} is not allowed (use only A-Z a-z 0-9 _ . -)"
-    )]
+    #[error("invalid run id {run:?}: character {ch:?} is not allowed (use only A-Z a-z 0-9 _ . -)")]
     InvalidRunIdChar {
         /// The rejected run id.
         run: String,
@@ -86,14 +84,8 @@ fn validate_run_id(run: &str) -> Result<(), KeyError> {
     if run.starts_with('@') {
         return Err(KeyError::ReservedRunId { run: run.into() });
     }
-    if let Some(ch) = run
-        .chars()
-        .find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '_' | '.' | '-')))
-    {
-        return Err(KeyError::InvalidRunIdChar {
-            run: run.into(),
-            ch,
-        });
+    if let Some(ch) = run.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '_' | '.' | '-'))) {
+        return Err(KeyError::InvalidRunIdChar { run: run.into(), ch });
     }
     if run == "." || run == ".." {
         return Err(KeyError::DotRunId { run: run.into() });
@@ -316,12 +308,7 @@ mod tests {
     }
 
     fn all_topics() -> Vec<Topic> {
-        let mut v = vec![
-            Topic::Broadcast,
-            Topic::Status,
-            Topic::Alive(Process::Plant),
-            Topic::Alive(Process::Leader),
-        ];
+        let mut v = vec![Topic::Broadcast, Topic::Status, Topic::Alive(Process::Plant), Topic::Alive(Process::Leader)];
         for i in [1, 2, 9, 10, 123, u32::MAX] {
             v.push(Topic::State(i));
             v.push(Topic::Control(i));
@@ -360,16 +347,9 @@ mod tests {
     fn keys_are_valid_zenoh_key_expressions() {
         let r = run();
         let mut keys: Vec<String> = all_topics().iter().map(|t| t.key(&r)).collect();
-        keys.extend([
-            run_all(&r),
-            all_states(&r),
-            all_controls(&r),
-            alive_all(&r),
-            everything(),
-        ]);
+        keys.extend([run_all(&r), all_states(&r), all_controls(&r), alive_all(&r), everything()]);
         for key in keys {
-            let ke = zenoh::key_expr::KeyExpr::try_from(key.clone())
-                .unwrap_or_else(|e| panic!("{key}: {e}"));
+            let ke = zenoh::key_expr::KeyExpr::try_from(key.clone()).unwrap_or_else(|e| panic!("{key}: {e}"));
             // Already canonical: Zenoh would not rewrite it.
             assert_eq!(ke.as_str(), key);
         }
@@ -388,10 +368,7 @@ mod tests {
         for topic in all_topics() {
             let key = ke(topic.key(&r));
             assert_eq!(states.intersects(&key), matches!(topic, Topic::State(_)));
-            assert_eq!(
-                controls.intersects(&key),
-                matches!(topic, Topic::Control(_))
-            );
+            assert_eq!(controls.intersects(&key), matches!(topic, Topic::Control(_)));
             assert_eq!(alive_ke.intersects(&key), matches!(topic, Topic::Alive(_)));
             assert!(all.includes(&key));
             assert!(every.includes(&key));

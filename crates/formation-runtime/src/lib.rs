@@ -2,11 +2,11 @@
 //! configuration for the plant, leader and agent processes.
 #![warn(missing_docs)]
 
+pub mod bench;
 pub mod codec;
+pub mod inspect;
 pub mod keys;
-pub mod session;
+pub mod launch;
 pub mod node;
 pub mod output;
-pub mod launch;
-pub mod inspect;
-pub mod bench;
+pub mod session;

@@ -291,7 +291,8 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
     tracing::info!(steps = scenario.steps, "plant: everyone is here, stepping");
 
     let t = &scenario.raw.time;
-    let mut plant = Plant::new(scenario.plant_agents(), t.control_period, t.substeps, t.method).map_err(EngineError::from)?;
+    let mut plant =
+        Plant::new(scenario.plant_agents(), t.control_period, t.substeps, t.method).map_err(EngineError::from)?;
     let mut recorder = RunRecorder::create(scenario, out)?;
     let mut drops = DropCounters::default();
     let start = Instant::now();
@@ -310,7 +311,11 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
             edges: scenario.graph.edge_count(),
             control_period: scenario.control_period(),
             metrics: &summary,
-            performance: Performance { wall_seconds: wall, steps_per_second: summary.steps as f64 / wall.max(1e-12), engine: "launch".into() },
+            performance: Performance {
+                wall_seconds: wall,
+                steps_per_second: summary.steps as f64 / wall.max(1e-12),
+                engine: "launch".into(),
+            },
             failure: failure.clone(),
             dropped_messages: Some(drops.clone()),
         },
@@ -344,7 +349,12 @@ fn plant_loop(
     let mut sink = StatusSink {
         recorder,
         last: None,
-        calc: formation_core::metrics::MetricsCalculator::new(scenario.graph.clone(), scenario.distances.clone(), dim, scenario.raw.output.sigma_min),
+        calc: formation_core::metrics::MetricsCalculator::new(
+            scenario.graph.clone(),
+            scenario.distances.clone(),
+            dim,
+            scenario.raw.output.sigma_min,
+        ),
     };
     loop {
         let k = plant.step();
@@ -397,7 +407,9 @@ fn plant_loop(
                     }
                 }
                 Event::Data { topic: Topic::Broadcast, key, encoding, payload } => {
-                    let Some(b) = decode_or_count::<LeaderBroadcast>(&key, &encoding, &payload, drops) else { continue };
+                    let Some(b) = decode_or_count::<LeaderBroadcast>(&key, &encoding, &payload, drops) else {
+                        continue;
+                    };
                     if b.step != k {
                         drops.wrong_step += 1;
                         tracing::warn!(key, got = b.step, want = k, "dropped broadcast for another step");
@@ -471,7 +483,11 @@ pub fn run_leader(scenario: &Scenario, opts: &NodeOptions) -> Result<DropCounter
         };
         match event {
             Event::Alive { process: Process::Plant, present: false } => {
-                break if next > scenario.steps { Ok(()) } else { Err(NodeError::ProcessDied { process: Process::Plant, step: next }) };
+                break if next > scenario.steps {
+                    Ok(())
+                } else {
+                    Err(NodeError::ProcessDied { process: Process::Plant, step: next })
+                };
             }
             Event::Alive { .. } => {}
             Event::Data { key, encoding, payload, .. } => {
@@ -538,12 +554,20 @@ pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<
         };
         match event {
             Event::Alive { process: Process::Plant, present: false } => {
-                break if k > steps { Ok(()) } else { Err(NodeError::ProcessDied { process: Process::Plant, step: k }) };
+                break if k > steps {
+                    Ok(())
+                } else {
+                    Err(NodeError::ProcessDied { process: Process::Plant, step: k })
+                };
             }
             Event::Alive { .. } => {}
             Event::Data { topic: Topic::State(j), key, encoding, payload } => {
                 let Some(st) = decode_or_count::<AgentState>(&key, &encoding, &payload, &mut drops) else { continue };
-                let slot = if j == id { Some(&mut inbox.own) } else { neighbor_ids.iter().position(|&n| n == j).map(|p| &mut inbox.neighbors[p]) };
+                let slot = if j == id {
+                    Some(&mut inbox.own)
+                } else {
+                    neighbor_ids.iter().position(|&n| n == j).map(|p| &mut inbox.neighbors[p])
+                };
                 let Some(slot) = slot else { continue };
                 if st.agent != j {
                     drops.mismatched_id += 1;
@@ -561,7 +585,9 @@ pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<
                 }
             }
             Event::Data { topic: Topic::Broadcast, key, encoding, payload } => {
-                let Some(b) = decode_or_count::<LeaderBroadcast>(&key, &encoding, &payload, &mut drops) else { continue };
+                let Some(b) = decode_or_count::<LeaderBroadcast>(&key, &encoding, &payload, &mut drops) else {
+                    continue;
+                };
                 if b.step != k {
                     drops.wrong_step += 1;
                     tracing::warn!(key, got = b.step, want = k, "agent: dropped broadcast for another step");

@@ -60,7 +60,12 @@ impl RunRecorder {
             .map_err(|source| OutputError::Io { path: path.clone(), source })?;
         let o = &scenario.raw.output;
         Ok(Self {
-            calc: MetricsCalculator::new(scenario.graph.clone(), scenario.distances.clone(), scenario.dim(), o.sigma_min),
+            calc: MetricsCalculator::new(
+                scenario.graph.clone(),
+                scenario.distances.clone(),
+                scenario.dim(),
+                o.sigma_min,
+            ),
             summary: SummaryBuilder::new(scenario.control_period(), o.transient, scenario.sigma_star),
             out,
             path,
@@ -92,9 +97,7 @@ impl Sink for RunRecorder {
         }
         table::format_row(&mut self.line, sample, &m);
         let l = &self.line;
-        self.out
-            .write_all(l.as_bytes())
-            .map_err(|e| SinkError(format!("{}: {e}", self.path.display())))?;
+        self.out.write_all(l.as_bytes()).map_err(|e| SinkError(format!("{}: {e}", self.path.display())))?;
         self.rows += 1;
         Ok(())
     }

@@ -15,8 +15,7 @@ pub const CLIENT_CONNECT_TIMEOUT_MS: u64 = 5_000;
 /// The `connect/retry` object set for every session: first retry after
 /// 100 ms, doubling up to 500 ms (Zenoh's default starts at 1 s, which made a
 /// mesh form ~4 s after a late seed instead of ~0.2 s).
-pub const CONNECT_RETRY_JSON5: &str =
-    "{period_init_ms:100,period_max_ms:500,period_increase_factor:2}";
+pub const CONNECT_RETRY_JSON5: &str = "{period_init_ms:100,period_max_ms:500,period_increase_factor:2}";
 
 /// Zenoh session mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -123,20 +122,12 @@ pub fn loopback_endpoint(port: u16) -> String {
 impl ZenohOptions {
     /// A peer listening on `listen` and connecting to `connect`.
     pub fn peer(listen: Vec<String>, connect: Vec<String>) -> Self {
-        Self {
-            mode: Mode::Peer,
-            listen,
-            connect,
-        }
+        Self { mode: Mode::Peer, listen, connect }
     }
 
     /// A client of the router(s) at `connect`.
     pub fn client(connect: Vec<String>) -> Self {
-        Self {
-            mode: Mode::Client,
-            listen: Vec::new(),
-            connect,
-        }
+        Self { mode: Mode::Client, listen: Vec::new(), connect }
     }
 
     /// The Zenoh configuration for these options.
@@ -148,15 +139,9 @@ impl ZenohOptions {
     /// router is not up yet). Endpoints are validated by Zenoh here.
     pub fn to_config(&self) -> Result<zenoh::Config, SessionError> {
         match self.mode {
-            Mode::Peer if self.listen.is_empty() && self.connect.is_empty() => {
-                return Err(SessionError::NoEndpoints)
-            }
-            Mode::Client if self.connect.is_empty() => {
-                return Err(SessionError::ClientWithoutConnect)
-            }
-            Mode::Client if !self.listen.is_empty() => {
-                return Err(SessionError::ClientListen(self.listen.clone()))
-            }
+            Mode::Peer if self.listen.is_empty() && self.connect.is_empty() => return Err(SessionError::NoEndpoints),
+            Mode::Client if self.connect.is_empty() => return Err(SessionError::ClientWithoutConnect),
+            Mode::Client if !self.listen.is_empty() => return Err(SessionError::ClientListen(self.listen.clone())),
             _ => {}
         }
         let mut config = zenoh::Config::default();
@@ -173,13 +158,7 @@ impl ZenohOptions {
             }
         }
         let mut insert = |key: &'static str, value: String| {
-            config
-                .insert_json5(key, &value)
-                .map_err(|e| SessionError::Config {
-                    key,
-                    reason: e.to_string(),
-                    value,
-                })
+            config.insert_json5(key, &value).map_err(|e| SessionError::Config { key, reason: e.to_string(), value })
         };
         insert("mode", json_string(self.mode.as_str()))?;
         insert("listen/endpoints", json_strings(&self.listen))?;
@@ -201,9 +180,7 @@ impl ZenohOptions {
     pub fn open(&self) -> Result<zenoh::Session, SessionError> {
         use zenoh::Wait;
         let config = self.to_config()?;
-        zenoh::open(config)
-            .wait()
-            .map_err(|e| SessionError::Open(e.to_string()))
+        zenoh::open(config).wait().map_err(|e| SessionError::Open(e.to_string()))
     }
 }
 
@@ -237,9 +214,7 @@ mod tests {
         match rx.recv_timeout(limit) {
             Ok(()) => handle.join().unwrap(),
             // The closure panicked: re-raise its panic.
-            Err(mpsc::RecvTimeoutError::Disconnected) => {
-                std::panic::resume_unwind(handle.join().unwrap_err())
-            }
+            Err(mpsc::RecvTimeoutError::Disconnected) => std::panic::resume_unwind(handle.join().unwrap_err()),
             Err(mpsc::RecvTimeoutError::Timeout) => panic!("test exceeded {limit:?}"),
         }
     }
@@ -268,103 +243,59 @@ mod tests {
 
     #[test]
     fn peer_config_values() {
-        let opts = ZenohOptions::peer(
-            vec![loopback_endpoint(7501)],
-            vec![loopback_endpoint(7502), loopback_endpoint(7503)],
-        );
+        let opts =
+            ZenohOptions::peer(vec![loopback_endpoint(7501)], vec![loopback_endpoint(7502), loopback_endpoint(7503)]);
         let c = opts.to_config().unwrap();
         assert_eq!(c.get_json("mode").unwrap(), r#""peer""#);
-        assert_eq!(
-            c.get_json("listen/endpoints").unwrap(),
-            r#"["tcp/127.0.0.1:7501"]"#
-        );
-        assert_eq!(
-            c.get_json("connect/endpoints").unwrap(),
-            r#"["tcp/127.0.0.1:7502","tcp/127.0.0.1:7503"]"#
-        );
+        assert_eq!(c.get_json("listen/endpoints").unwrap(), r#"["tcp/127.0.0.1:7501"]"#);
+        assert_eq!(c.get_json("connect/endpoints").unwrap(), r#"["tcp/127.0.0.1:7502","tcp/127.0.0.1:7503"]"#);
         assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
-        let retry: serde_json::Value =
-            serde_json::from_str(&c.get_json("connect/retry").unwrap()).unwrap();
+        let retry: serde_json::Value = serde_json::from_str(&c.get_json("connect/retry").unwrap()).unwrap();
         assert_eq!(retry["period_init_ms"], 100);
         assert_eq!(retry["period_max_ms"], 500);
         assert_eq!(retry["period_increase_factor"], 2.0);
         // Peers keep Zenoh's connect timeout (background retry).
         assert_eq!(c.get_json("connect/timeout_ms").unwrap(), "null");
         // A non-seed peer with only a connect endpoint has no listener at all.
-        let c = ZenohOptions::peer(vec![], vec![loopback_endpoint(7502)])
-            .to_config()
-            .unwrap();
+        let c = ZenohOptions::peer(vec![], vec![loopback_endpoint(7502)]).to_config().unwrap();
         assert_eq!(c.get_json("listen/endpoints").unwrap(), "[]");
     }
 
     #[test]
     fn client_config_values() {
-        let c = ZenohOptions::client(vec![loopback_endpoint(7447)])
-            .to_config()
-            .unwrap();
+        let c = ZenohOptions::client(vec![loopback_endpoint(7447)]).to_config().unwrap();
         assert_eq!(c.get_json("mode").unwrap(), r#""client""#);
-        assert_eq!(
-            c.get_json("connect/endpoints").unwrap(),
-            r#"["tcp/127.0.0.1:7447"]"#
-        );
-        assert_eq!(
-            c.get_json("connect/timeout_ms").unwrap(),
-            CLIENT_CONNECT_TIMEOUT_MS.to_string()
-        );
+        assert_eq!(c.get_json("connect/endpoints").unwrap(), r#"["tcp/127.0.0.1:7447"]"#);
+        assert_eq!(c.get_json("connect/timeout_ms").unwrap(), CLIENT_CONNECT_TIMEOUT_MS.to_string());
         assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "false");
     }
 
     #[test]
     fn invalid_options_are_errors() {
-        assert_eq!(
-            ZenohOptions::peer(vec![], vec![]).to_config().err(),
-            Some(SessionError::NoEndpoints)
-        );
-        assert_eq!(
-            ZenohOptions::client(vec![]).to_config().err(),
-            Some(SessionError::ClientWithoutConnect)
-        );
+        assert_eq!(ZenohOptions::peer(vec![], vec![]).to_config().err(), Some(SessionError::NoEndpoints));
+        assert_eq!(ZenohOptions::client(vec![]).to_config().err(), Some(SessionError::ClientWithoutConnect));
         let opts = ZenohOptions {
             mode: Mode::Client,
             listen: vec![loopback_endpoint(1)],
             connect: vec![loopback_endpoint(2)],
         };
-        assert!(matches!(
-            opts.to_config(),
-            Err(SessionError::ClientListen(_))
-        ));
+        assert!(matches!(opts.to_config(), Err(SessionError::ClientListen(_))));
         for bad in ["udp/127.0.0.1:1", "quic/127.0.0.1:1", "tls/127.0.0.1:1"] {
-            let err = ZenohOptions::peer(vec![], vec![bad.into()])
-                .to_config()
-                .unwrap_err();
+            let err = ZenohOptions::peer(vec![], vec![bad.into()]).to_config().unwrap_err();
             assert!(
                 matches!(&err, SessionError::UnsupportedProtocol { endpoint, .. } if endpoint == bad),
                 "{bad:?}: {err:?}"
             );
         }
         for bad in ["127.0.0.1:7447", "/127.0.0.1:1", "", "tcp", "tcp/"] {
-            let err = ZenohOptions::peer(vec![bad.into()], vec![])
-                .to_config()
-                .unwrap_err();
-            assert!(
-                matches!(
-                    err,
-                    SessionError::Config {
-                        key: "listen/endpoints",
-                        ..
-                    }
-                ),
-                "{bad:?}: {err:?}"
-            );
+            let err = ZenohOptions::peer(vec![bad.into()], vec![]).to_config().unwrap_err();
+            assert!(matches!(err, SessionError::Config { key: "listen/endpoints", .. }), "{bad:?}: {err:?}");
         }
         // Quotes in endpoints are escaped, not injected into the JSON5.
         // (Zenoh checks only the endpoint syntax here; the address fails at open.)
         let tricky = r#"tcp/x"],"y"#;
-        let c = ZenohOptions::peer(vec![], vec![tricky.into()])
-            .to_config()
-            .unwrap();
-        let got: Vec<String> =
-            serde_json::from_str(&c.get_json("connect/endpoints").unwrap()).unwrap();
+        let c = ZenohOptions::peer(vec![], vec![tricky.into()]).to_config().unwrap();
+        let got: Vec<String> = serde_json::from_str(&c.get_json("connect/endpoints").unwrap()).unwrap();
         assert_eq!(got, [tricky]);
     }
 
@@ -373,9 +304,7 @@ mod tests {
         with_deadline(Duration::from_secs(30), || {
             let port = free_loopback_port();
             let start = Instant::now();
-            let err = ZenohOptions::client(vec![loopback_endpoint(port)])
-                .open()
-                .unwrap_err();
+            let err = ZenohOptions::client(vec![loopback_endpoint(port)]).open().unwrap_err();
             assert!(matches!(err, SessionError::Open(_)), "{err:?}");
             // It waited for the router (retrying) rather than failing at once.
             assert!(start.elapsed() >= Duration::from_millis(1_000), "{err}");
@@ -387,29 +316,16 @@ mod tests {
         with_deadline(Duration::from_secs(60), || {
             let run = RunId::new("session-test").unwrap();
             let port = free_loopback_port();
-            let seed = ZenohOptions::peer(vec![loopback_endpoint(port)], vec![])
-                .open()
-                .unwrap();
-            let other = ZenohOptions::peer(vec![], vec![loopback_endpoint(port)])
-                .open()
-                .unwrap();
+            let seed = ZenohOptions::peer(vec![loopback_endpoint(port)], vec![]).open().unwrap();
+            let other = ZenohOptions::peer(vec![], vec![loopback_endpoint(port)]).open().unwrap();
 
             // Agent 2 (on `seed`): subscriber first, then its liveliness token.
             let state_key = keys::agent_state(&run, 2);
             let sub = seed.declare_subscriber(&state_key).wait().unwrap();
-            let token = seed
-                .liveliness()
-                .declare_token(keys::alive(&run, Process::Agent(2)))
-                .wait()
-                .unwrap();
+            let token = seed.liveliness().declare_token(keys::alive(&run, Process::Agent(2))).wait().unwrap();
 
             // Plant (on `other`): wait for agent 2's token before publishing.
-            let alive_sub = other
-                .liveliness()
-                .declare_subscriber(keys::alive_all(&run))
-                .history(true)
-                .wait()
-                .unwrap();
+            let alive_sub = other.liveliness().declare_subscriber(keys::alive_all(&run)).history(true).wait().unwrap();
             let deadline = Instant::now() + Duration::from_secs(20);
             loop {
                 let sample = alive_sub
@@ -417,9 +333,7 @@ mod tests {
                     .unwrap()
                     .expect("agent 2's liveliness token did not arrive in 20 s");
                 let parsed = keys::parse(sample.key_expr().as_str());
-                if sample.kind() == SampleKind::Put
-                    && parsed == Some((run.clone(), Topic::Alive(Process::Agent(2))))
-                {
+                if sample.kind() == SampleKind::Put && parsed == Some((run.clone(), Topic::Alive(Process::Agent(2)))) {
                     break;
                 }
             }
@@ -431,39 +345,25 @@ mod tests {
                 .express(true)
                 .wait()
                 .unwrap();
-            let msg = AgentState {
-                step: 7,
-                t: 0.07,
-                agent: 2,
-                p: vec![1.0, 2.0],
-                v: vec![-0.5, 0.25],
-            };
+            let msg = AgentState { step: 7, t: 0.07, agent: 2, p: vec![1.0, 2.0], v: vec![-0.5, 0.25] };
             publisher.put(codec::encode(&msg)).wait().unwrap();
 
-            let sample = sub
-                .recv_timeout(Duration::from_secs(10))
-                .unwrap()
-                .expect("the AgentState did not arrive in 10 s");
+            let sample =
+                sub.recv_timeout(Duration::from_secs(10)).unwrap().expect("the AgentState did not arrive in 10 s");
             assert_eq!(sample.key_expr().as_str(), state_key);
             let encoding = sample.encoding().to_string();
             assert_eq!(encoding, AgentState::ENCODING);
-            let got: AgentState =
-                codec::decode_checked(&encoding, &sample.payload().to_bytes()).unwrap();
+            let got: AgentState = codec::decode_checked(&encoding, &sample.payload().to_bytes()).unwrap();
             assert_eq!(got, msg);
 
             // Dropping agent 2's token is seen as a Delete by the plant.
             token.undeclare().wait().unwrap();
             let deadline = Instant::now() + Duration::from_secs(10);
             loop {
-                let sample = alive_sub
-                    .recv_deadline(deadline)
-                    .unwrap()
-                    .expect("agent 2's token Delete did not arrive in 10 s");
+                let sample =
+                    alive_sub.recv_deadline(deadline).unwrap().expect("agent 2's token Delete did not arrive in 10 s");
                 if sample.kind() == SampleKind::Delete {
-                    assert_eq!(
-                        sample.key_expr().as_str(),
-                        keys::alive(&run, Process::Agent(2))
-                    );
+                    assert_eq!(sample.key_expr().as_str(), keys::alive(&run, Process::Agent(2)));
                     break;
                 }
             }

@@ -168,13 +168,25 @@ pub struct Output {
 impl Output {
     /// Panics with the captured output unless the child exited 0.
     pub fn assert_success(&self, what: &str) -> &Self {
-        assert!(self.status.success(), "{what}: {}\n--- stdout ---\n{}\n--- stderr ---\n{}", self.status, self.stdout, tail(&self.stderr, 8000));
+        assert!(
+            self.status.success(),
+            "{what}: {}\n--- stdout ---\n{}\n--- stderr ---\n{}",
+            self.status,
+            self.stdout,
+            tail(&self.stderr, 8000)
+        );
         self
     }
 
     /// Panics with the captured output if the child exited 0.
     pub fn assert_failure(&self, what: &str) -> &Self {
-        assert!(!self.status.success(), "{what}: expected failure, got {}\n--- stdout ---\n{}\n--- stderr ---\n{}", self.status, self.stdout, tail(&self.stderr, 8000));
+        assert!(
+            !self.status.success(),
+            "{what}: expected failure, got {}\n--- stdout ---\n{}\n--- stderr ---\n{}",
+            self.status,
+            self.stdout,
+            tail(&self.stderr, 8000)
+        );
         self
     }
 }
@@ -264,8 +276,10 @@ impl Proc {
         match self.wait_timeout(timeout) {
             Some(status) => {
                 // The pipes close once the child (and any grandchild holding them) is gone.
-                let closed = self.stdout.wait_closed(Duration::from_secs(5)) & self.stderr.wait_closed(Duration::from_secs(5));
-                let out = Output { status, stdout: self.stdout(), stderr: self.stderr(), elapsed: self.started.elapsed() };
+                let closed =
+                    self.stdout.wait_closed(Duration::from_secs(5)) & self.stderr.wait_closed(Duration::from_secs(5));
+                let out =
+                    Output { status, stdout: self.stdout(), stderr: self.stderr(), elapsed: self.started.elapsed() };
                 assert!(closed, "{}: exited ({status}) but its output pipes stayed open 5 s (a process it started is still alive?)\n--- stderr ---\n{}", self.what, tail(&out.stderr, 8000));
                 out
             }
@@ -384,7 +398,8 @@ pub struct Csv {
 pub fn read_csv(path: &Path) -> Csv {
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let mut lines = text.lines();
-    let header = lines.next().unwrap_or_else(|| panic!("{}: empty", path.display())).split(',').map(str::to_string).collect();
+    let header =
+        lines.next().unwrap_or_else(|| panic!("{}: empty", path.display())).split(',').map(str::to_string).collect();
     let rows = lines.map(|l| l.split(',').map(str::to_string).collect()).collect();
     Csv { text, header, rows }
 }
