@@ -149,10 +149,9 @@ mod tests {
         for _ in 0..20_000 {
             w.tune(&phi, &s, 10.0, 2.5, 1e-3);
         }
-        for k in 0..3 {
-            for l in 0..2 {
-                let want = phi[k] * s[l] / 2.5;
-                assert!((w.as_slice()[k * 2 + l] - want).abs() < 1e-9);
+        for (row, p) in w.as_slice().chunks_exact(2).zip(phi) {
+            for (got, sl) in row.iter().zip(s) {
+                assert!((got - p * sl / 2.5).abs() < 1e-9);
             }
         }
         let mut out = [0.0; 2];
