@@ -547,12 +547,27 @@ pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<
     let mut drops = DropCounters::default();
     let mut k: u64 = 0;
     let mut inbox = Inbox { own: None, neighbors: vec![None; neighbor_ids.len()], broadcast: None };
+    // Until the plant shows up, wait at most the startup timeout: an agent
+    // started without a plant must not wait forever. Once the plant is here,
+    // its own barrier and step timeouts bound every wait (it leaves on failure).
+    let started = Instant::now();
+    let mut plant_seen = false;
     let result = loop {
-        let event = match node.events.recv() {
-            Ok(e) => e,
-            Err(_) => break Ok(()),
+        let event = if plant_seen {
+            match node.events.recv() {
+                Ok(e) => e,
+                Err(_) => break Ok(()),
+            }
+        } else {
+            match node.events.recv_timeout(opts.startup_timeout.saturating_sub(started.elapsed())) {
+                Ok(e) => e,
+                Err(_) => {
+                    break Err(NodeError::Startup { missing: Process::Plant.to_string(), waited: opts.startup_timeout })
+                }
+            }
         };
         match event {
+            Event::Alive { process: Process::Plant, present: true } => plant_seen = true,
             Event::Alive { process: Process::Plant, present: false } => {
                 break if k > steps {
                     Ok(())
