@@ -129,9 +129,10 @@ fn color(i: usize) -> RGBColor {
 
 const TARGET: RGBColor = RGBColor(0, 0, 0);
 
-/// Keeps at most `max_points` of the rows `(t[k], y[k])`: per bucket of
-/// consecutive rows, the first non-finite row (so lines break there) and the
-/// rows of the minimum and maximum, in row order. Every point is a recorded row.
+/// Keeps about `max_points` of the rows `(t[k], y[k])` (at most two more): per
+/// bucket of consecutive rows, the first non-finite row (so lines break there)
+/// and the rows of the minimum and maximum, plus the very first and last rows,
+/// in row order. Every point is a recorded row.
 pub fn decimate(t: &[f64], y: &[f64], max_points: usize) -> Vec<(f64, f64)> {
     let n = t.len().min(y.len());
     if n <= max_points {
@@ -158,7 +159,9 @@ pub fn decimate(t: &[f64], y: &[f64], max_points: usize) -> Vec<(f64, f64)> {
                 kmax = Some(k);
             }
         }
-        let mut ks: Vec<usize> = [kmin, kmax, knan].into_iter().flatten().collect();
+        // The first and last recorded rows always stay, so a curve spans the whole run.
+        let ends = [(b == 0).then_some(lo), (b + 1 == buckets).then_some(hi - 1)];
+        let mut ks: Vec<usize> = [kmin, kmax, knan].into_iter().chain(ends).flatten().collect();
         ks.sort_unstable();
         ks.dedup();
         out.extend(ks.into_iter().map(|k| (t[k], y[k])));
