@@ -272,7 +272,7 @@ impl TapNetArgs {
 }
 
 /// Reads and validates a scenario, optionally overriding its horizon.
-fn load(path: &Path, horizon: Option<f64>) -> Result<Scenario> {
+pub(crate) fn load(path: &Path, horizon: Option<f64>) -> Result<Scenario> {
     let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read scenario", path.display()))?;
     let file = path.display().to_string();
     let mut raw = Scenario::from_toml(&text, &file)?.raw;

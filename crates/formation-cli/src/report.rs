@@ -3,11 +3,11 @@
 //! robustness sweeps). The work is in the library; this file parses flags,
 //! loads the scenario, draws the progress bar and prints a short report.
 
-use anyhow::{Context, Result};
-use formation_core::scenario::Scenario;
+use crate::load;
+use anyhow::Result;
 use formation_report::compare::{METHOD1, METHOD2};
 use formation_report::{Ablation, PlotOptions, SweepOptions, SweepRanges};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// `formation plot <run-dir> [--compare <dir>]`.
 #[derive(clap::Args, Debug, Clone)]
@@ -85,17 +85,6 @@ pub struct SweepArgs {
     /// Override the horizon in seconds.
     #[arg(long, allow_negative_numbers = true)]
     pub horizon: Option<f64>,
-}
-
-/// Reads and validates a scenario, optionally overriding its horizon.
-fn load(path: &Path, horizon: Option<f64>) -> Result<Scenario> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read scenario", path.display()))?;
-    let file = path.display().to_string();
-    let mut raw = Scenario::from_toml(&text, &file)?.raw;
-    if let Some(h) = horizon {
-        raw.time.horizon = h;
-    }
-    Ok(Scenario::from_raw(raw, &file)?)
 }
 
 /// `formation plot`.
