@@ -6,55 +6,21 @@
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use formation_core::engine::{Engine, NullSink};
 use formation_core::scenario::Scenario;
+use formation_core::synthetic;
 
 const PAPER: &str = include_str!("../../../scenarios/paper-example2.toml");
 
 /// A rows × cols grid of double integrators (Henneberg graph), each agent
 /// starting 5 cm off its grid point, leader tracking a line.
 fn grid_scenario(rows: usize, cols: usize, horizon: f64) -> Scenario {
-    let mut toml = format!(
-        r#"name = "grid-{rows}x{cols}"
-dim = 2
-[time]
-control_period = 0.001
-horizon = {horizon}
-[formation]
-shape = {{ kind = "grid", rows = {rows}, cols = {cols}, spacing = 1.0 }}
-[controller]
-k_v = 15.0
-k_r = 3.0
-b = 0.5
-gamma = 2.0
-k_c = 200.0
-g_lower = 0.5
-dead_zone = 0.01
-tau_max = 0.2
-[nn]
-neurons = 9
-center_min = -2.0
-center_max = 2.0
-width = 2.0
-kappa = 2.5
-gain = 10.0
-[target]
-kind = "line"
-start = [0.0, 0.0]
-velocity = [0.2, 0.0]
-[output]
-sigma_min = false
-"#
-    );
-    for r in 0..rows {
-        for c in 0..cols {
-            let k = (r * cols + c) as f64;
-            let (dx, dy) = (0.05 * (k * 0.7).sin(), 0.05 * (k * 1.3).cos());
-            toml.push_str(&format!(
-                "[[agents]]\np0 = [{}, {}]\nv0 = [0.0, 0.0]\ndelay = 0.1\nupsilon = [0.5, 0.5]\nmodel = {{ kind = \"double_integrator\" }}\n",
-                c as f64 + dx,
-                r as f64 + dy
-            ));
-        }
-    }
+    let starts: Vec<[f64; 2]> = (0..rows * cols)
+        .map(|k| {
+            let (r, c, kf) = (k / cols, k % cols, k as f64);
+            [c as f64 + 0.05 * (kf * 0.7).sin(), r as f64 + 0.05 * (kf * 1.3).cos()]
+        })
+        .collect();
+    let shape = format!("{{ kind = \"grid\", rows = {rows}, cols = {cols}, spacing = 1.0 }}");
+    let toml = synthetic::double_integrators(&format!("grid-{rows}x{cols}"), &shape, &starts, horizon);
     Scenario::from_toml(&toml, "bench").expect("bench scenario is valid")
 }
 

@@ -18,4 +18,5 @@ pub mod rbf;
 pub mod rigidity;
 pub mod scenario;
 pub mod shapes;
+pub mod synthetic;
 pub mod table;

@@ -135,46 +135,13 @@ pub fn ping(
 /// Scenario text of `n` double integrators on a regular polygon (Henneberg
 /// graph), leader on a line: the lockstep benchmark's workload.
 pub fn polygon_scenario(n: usize, horizon: f64) -> String {
-    let mut toml = format!(
-        r#"name = "bench-polygon-{n}"
-dim = 2
-[time]
-control_period = 0.001
-horizon = {horizon}
-[formation]
-shape = {{ kind = "polygon", n = {n}, side = 1.0 }}
-[controller]
-k_v = 15.0
-k_r = 3.0
-b = 0.5
-gamma = 2.0
-k_c = 200.0
-g_lower = 0.5
-dead_zone = 0.01
-tau_max = 0.2
-[nn]
-neurons = 9
-center_min = -2.0
-center_max = 2.0
-width = 2.0
-kappa = 2.5
-gain = 10.0
-[target]
-kind = "line"
-start = [0.0, 0.0]
-velocity = [0.2, 0.0]
-[output]
-sigma_min = false
-"#
-    );
     let radius = 0.5 / (std::f64::consts::PI / n as f64).sin();
-    for i in 0..n {
-        let th = 2.0 * std::f64::consts::PI * i as f64 / n as f64;
-        toml.push_str(&format!(
-            "[[agents]]\np0 = [{}, {}]\nv0 = [0.0, 0.0]\ndelay = 0.1\nupsilon = [0.5, 0.5]\nmodel = {{ kind = \"double_integrator\" }}\n",
-            radius * th.cos() + 0.03 * (i as f64).sin(),
-            radius * th.sin()
-        ));
-    }
-    toml
+    let starts: Vec<[f64; 2]> = (0..n)
+        .map(|i| {
+            let th = 2.0 * std::f64::consts::PI * i as f64 / n as f64;
+            [radius * th.cos() + 0.03 * (i as f64).sin(), radius * th.sin()]
+        })
+        .collect();
+    let shape = format!("{{ kind = \"polygon\", n = {n}, side = 1.0 }}");
+    formation_core::synthetic::double_integrators(&format!("bench-polygon-{n}"), &shape, &starts, horizon)
 }
