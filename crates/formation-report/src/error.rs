@@ -6,6 +6,9 @@ use std::path::PathBuf;
 /// Why a report could not be made.
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
+    /// Writing a run directory failed (the message names the file).
+    #[error("{0}")]
+    Output(String),
     /// A file or directory could not be read, created or written.
     #[error("{path}: {cause}")]
     Io {

@@ -9,102 +9,19 @@
 
 use crate::error::{io, ReportError, Result};
 use formation_core::controller::{ControlLaw, ControllerKind};
-use formation_core::engine::{Engine, Sink, SinkError};
-use formation_core::metrics::{MetricsCalculator, Sample, Summary, SummaryBuilder};
+use formation_core::engine::Engine;
+use formation_core::metrics::Summary;
 use formation_core::scenario::Scenario;
 use serde::Serialize;
-use std::fs::File;
-use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-/// File name of the per-step table (as `formation sim` writes it).
-pub const TIMESERIES_FILE: &str = "timeseries.csv";
-/// File name of the run summary beside it.
-pub const SUMMARY_FILE: &str = "summary.json";
+pub use formation_output::{SUMMARY_FILE, TIMESERIES_FILE};
 
 /// The `timeseries.csv` header of a scenario, the same as `formation sim`'s.
 pub use formation_core::table::csv_header;
 
-struct CsvOut {
-    out: BufWriter<File>,
-    path: PathBuf,
-    record_every: u64,
-    last_step: u64,
-    line: String,
-}
-
-/// A [`Sink`] that accumulates the [`Summary`] and, when given a directory,
-/// writes `timeseries.csv` like `formation sim`.
-pub struct Recorder {
-    calc: MetricsCalculator,
-    summary: SummaryBuilder,
-    csv: Option<CsvOut>,
-}
-
-impl std::fmt::Debug for Recorder {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Recorder").field("csv", &self.csv.as_ref().map(|c| &c.path)).finish_non_exhaustive()
-    }
-}
-
-impl Recorder {
-    /// A recorder that keeps only the summary (sweeps).
-    pub fn summary_only(scenario: &Scenario) -> Self {
-        let o = &scenario.raw.output;
-        Self {
-            calc: MetricsCalculator::new(
-                scenario.graph.clone(),
-                scenario.distances.clone(),
-                scenario.dim(),
-                o.sigma_min,
-            ),
-            summary: SummaryBuilder::new(scenario.control_period(), o.transient, scenario.sigma_star),
-            csv: None,
-        }
-    }
-
-    /// A recorder that also creates `dir` and writes `dir/timeseries.csv`.
-    pub fn to_dir(scenario: &Scenario, dir: &Path) -> Result<Self> {
-        std::fs::create_dir_all(dir).map_err(io(dir))?;
-        let path = dir.join(TIMESERIES_FILE);
-        let file = File::create(&path).map_err(io(&path))?;
-        let mut out = BufWriter::with_capacity(1 << 16, file);
-        out.write_all(csv_header(scenario).as_bytes()).map_err(io(&path))?;
-        let mut rec = Self::summary_only(scenario);
-        rec.csv = Some(CsvOut {
-            out,
-            path,
-            record_every: scenario.raw.output.record_every,
-            last_step: scenario.steps,
-            line: String::with_capacity(4096),
-        });
-        Ok(rec)
-    }
-
-    /// Flushes the CSV (if any) and returns the summary.
-    pub fn finish(self) -> Result<Summary> {
-        if let Some(mut c) = self.csv {
-            c.out.flush().map_err(io(&c.path))?;
-        }
-        Ok(self.summary.finish())
-    }
-}
-
-impl Sink for Recorder {
-    fn record(&mut self, sample: &Sample<'_>) -> Result<(), SinkError> {
-        let m = self.calc.eval(sample);
-        self.summary.add(sample, &m);
-        let Some(c) = &mut self.csv else {
-            return Ok(());
-        };
-        if !formation_core::table::is_recorded(sample.step, c.record_every, c.last_step) {
-            return Ok(());
-        }
-        formation_core::table::format_row(&mut c.line, sample, &m);
-        let l = &c.line;
-        c.out.write_all(l.as_bytes()).map_err(|e| SinkError(format!("{}: {e}", c.path.display())))
-    }
-}
+/// The recorder of `formation sim`, shared (see `formation-output`).
+pub use formation_output::RunRecorder as Recorder;
 
 /// The settings of a run that `plot` and readers of `summary.json` need.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -204,11 +121,11 @@ pub fn run_scenario(scenario: &Scenario, label: &str, dir: Option<&Path>) -> Res
     let mut engine =
         Engine::new(scenario).map_err(|e| ReportError::Engine { run: label.to_string(), message: e.to_string() })?;
     let mut rec = match dir {
-        Some(d) => Recorder::to_dir(scenario, d)?,
+        Some(d) => Recorder::create(scenario, d).map_err(|e| ReportError::Output(e.to_string()))?,
         None => Recorder::summary_only(scenario),
     };
     let failure = engine.run(&mut rec, &mut |_, _| {}).err().map(|e| e.to_string());
-    let summary = rec.finish()?;
+    let summary = rec.finish().map_err(|e| ReportError::Output(e.to_string()))?;
     if let Some(d) = dir {
         write_summary(
             d,

@@ -8,5 +8,6 @@ pub mod inspect;
 pub mod keys;
 pub mod launch;
 pub mod node;
-pub mod output;
+/// Result files (re-exported from `formation-output`).
+pub use formation_output as output;
 pub mod session;

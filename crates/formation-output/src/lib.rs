@@ -1,7 +1,9 @@
+#![warn(missing_docs)]
 //! Result files of a run: `timeseries.csv` and `summary.json`.
 //!
-//! `formation sim` and the plant process of `formation launch` both record
-//! through [`RunRecorder`], so the two write the same bytes. Floats are
+//! `formation sim`, the plant process of `formation launch` and the report
+//! crate's `compare` and `sweep` all record through [`RunRecorder`], so they
+//! write the same bytes. Floats are
 //! printed with Rust's shortest round-trip formatting, so a row is a pure
 //! function of the step's values.
 
@@ -35,31 +37,31 @@ pub enum OutputError {
 /// The CSV header for a scenario (see [`formation_core::table::csv_header`]).
 pub use formation_core::table::csv_header;
 
-/// Records every step: metrics and summary always, a CSV row every
-/// `record_every` steps and at the last step.
+/// The open `timeseries.csv` of a recorder.
 #[derive(Debug)]
-pub struct RunRecorder {
-    calc: MetricsCalculator,
-    summary: SummaryBuilder,
+struct CsvFile {
     out: BufWriter<File>,
     path: PathBuf,
-    record_every: u64,
-    last_step: u64,
     line: String,
     rows: u64,
 }
 
+/// Records every step: metrics and summary always; with a directory, a CSV
+/// row every `record_every` steps and at the last step.
+#[derive(Debug)]
+pub struct RunRecorder {
+    calc: MetricsCalculator,
+    summary: SummaryBuilder,
+    csv: Option<CsvFile>,
+    record_every: u64,
+    last_step: u64,
+}
+
 impl RunRecorder {
-    /// Creates `dir` (if needed) and `dir/timeseries.csv` with its header.
-    pub fn create(scenario: &Scenario, dir: &Path) -> Result<Self, OutputError> {
-        std::fs::create_dir_all(dir).map_err(|source| OutputError::Io { path: dir.to_path_buf(), source })?;
-        let path = dir.join(TIMESERIES_FILE);
-        let file = File::create(&path).map_err(|source| OutputError::Io { path: path.clone(), source })?;
-        let mut out = BufWriter::with_capacity(1 << 16, file);
-        out.write_all(csv_header(scenario).as_bytes())
-            .map_err(|source| OutputError::Io { path: path.clone(), source })?;
+    /// A recorder that keeps only the summary (sweeps).
+    pub fn summary_only(scenario: &Scenario) -> Self {
         let o = &scenario.raw.output;
-        Ok(Self {
+        Self {
             calc: MetricsCalculator::new(
                 scenario.graph.clone(),
                 scenario.distances.clone(),
@@ -67,23 +69,35 @@ impl RunRecorder {
                 o.sigma_min,
             ),
             summary: SummaryBuilder::new(scenario.control_period(), o.transient, scenario.sigma_star),
-            out,
-            path,
+            csv: None,
             record_every: o.record_every,
             last_step: scenario.steps,
-            line: String::with_capacity(4096),
-            rows: 0,
-        })
+        }
+    }
+
+    /// Creates `dir` (if needed) and `dir/timeseries.csv` with its header.
+    pub fn create(scenario: &Scenario, dir: &Path) -> Result<Self, OutputError> {
+        std::fs::create_dir_all(dir).map_err(|source| OutputError::Io { path: dir.to_path_buf(), source })?;
+        let path = dir.join(TIMESERIES_FILE);
+        let file = File::create(&path).map_err(|source| OutputError::Io { path: path.clone(), source })?;
+        let mut out = BufWriter::with_capacity(1 << 16, file);
+        out.write_all(table::csv_header(scenario).as_bytes())
+            .map_err(|source| OutputError::Io { path: path.clone(), source })?;
+        let mut rec = Self::summary_only(scenario);
+        rec.csv = Some(CsvFile { out, path, line: String::with_capacity(4096), rows: 0 });
+        Ok(rec)
     }
 
     /// CSV rows written so far.
     pub fn rows(&self) -> u64 {
-        self.rows
+        self.csv.as_ref().map_or(0, |c| c.rows)
     }
 
     /// Flushes the CSV (every complete row reaches the file) and returns the summary.
-    pub fn finish(mut self) -> Result<Summary, OutputError> {
-        self.out.flush().map_err(|source| OutputError::Io { path: self.path.clone(), source })?;
+    pub fn finish(self) -> Result<Summary, OutputError> {
+        if let Some(mut c) = self.csv {
+            c.out.flush().map_err(|source| OutputError::Io { path: c.path.clone(), source })?;
+        }
         Ok(self.summary.finish())
     }
 }
@@ -92,13 +106,15 @@ impl Sink for RunRecorder {
     fn record(&mut self, sample: &Sample<'_>) -> Result<(), SinkError> {
         let m = self.calc.eval(sample);
         self.summary.add(sample, &m);
+        let Some(c) = &mut self.csv else {
+            return Ok(());
+        };
         if !table::is_recorded(sample.step, self.record_every, self.last_step) {
             return Ok(());
         }
-        table::format_row(&mut self.line, sample, &m);
-        let l = &self.line;
-        self.out.write_all(l.as_bytes()).map_err(|e| SinkError(format!("{}: {e}", self.path.display())))?;
-        self.rows += 1;
+        table::format_row(&mut c.line, sample, &m);
+        c.out.write_all(c.line.as_bytes()).map_err(|e| SinkError(format!("{}: {e}", c.path.display())))?;
+        c.rows += 1;
         Ok(())
     }
 }
