@@ -10,7 +10,7 @@ use formation_core::rigidity;
 use formation_core::scenario::Scenario;
 use formation_runtime::keys::RunId;
 use formation_runtime::node::{self, NodeOptions};
-use formation_runtime::output::{self, Performance, RunRecorder, SummaryFile};
+use formation_runtime::output::{self, RunRecorder, SummaryFile};
 use formation_runtime::session::ZenohOptions;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -313,22 +313,7 @@ fn sim(path: &Path, out: &Path, horizon: Option<f64>) -> Result<()> {
     let steps = summary.steps;
     output::write_summary(
         out,
-        &SummaryFile {
-            scenario: &scenario.raw.name,
-            run: &scenario.run,
-            leader: scenario.leader_agent(),
-            agents: scenario.agent_count(),
-            edges: scenario.graph.edge_count(),
-            control_period: scenario.control_period(),
-            metrics: &summary,
-            performance: Performance {
-                wall_seconds: wall,
-                steps_per_second: steps as f64 / wall.max(1e-12),
-                engine: "sim".into(),
-            },
-            failure: failure.clone(),
-            dropped_messages: None,
-        },
+        &SummaryFile { failure: failure.clone(), ..SummaryFile::new(&scenario, &summary, "sim", wall) },
     )?;
     println!(
         "{}: {} steps in {:.3} s ({:.0} steps/s), {} rows -> {}",

@@ -150,13 +150,53 @@ impl DropCounters {
     }
 }
 
-/// `summary.json`: the run's scenario, metrics and performance.
+/// The controller settings of a run, as spelled in the scenario file.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RunSettings {
+    /// `distance` (Method 1) or `displacement` (Method 2).
+    pub kind: &'static str,
+    /// `proof` or `printed`.
+    pub law: &'static str,
+    /// ε of tanh(s/ε); 0 = exact sgn.
+    pub sign_eps: f64,
+    /// Υ_i delay-compensation terms on.
+    pub delay_compensation: bool,
+    /// RBF tuning on.
+    pub nn_enabled: bool,
+}
+
+impl RunSettings {
+    /// The settings of `scenario`.
+    pub fn of(scenario: &Scenario) -> Self {
+        use formation_core::controller::{ControlLaw, ControllerKind};
+        let c = &scenario.raw.controller;
+        Self {
+            kind: match c.kind {
+                ControllerKind::Distance => "distance",
+                ControllerKind::Displacement => "displacement",
+            },
+            law: match c.law {
+                ControlLaw::Proof => "proof",
+                ControlLaw::Printed => "printed",
+            },
+            sign_eps: c.sign_eps,
+            delay_compensation: c.delay_compensation,
+            nn_enabled: scenario.raw.nn.enabled,
+        }
+    }
+}
+
+/// `summary.json`, the same shape for `sim`, `launch`, `compare` and `sweep`
+/// run directories.
 #[derive(Debug, Clone, Serialize)]
 pub struct SummaryFile<'a> {
     /// Scenario name.
     pub scenario: &'a str,
     /// Run id.
     pub run: &'a str,
+    /// Name of the variant (e.g. `method-1-distance` in `compare`), the legend label of `plot`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub label: Option<&'a str>,
     /// 1-based id of the agent that tracks the target (p_r = p_leader + e_r).
     pub leader: u32,
     /// Agents.
@@ -165,6 +205,8 @@ pub struct SummaryFile<'a> {
     pub edges: usize,
     /// Control period, s.
     pub control_period: f64,
+    /// Controller settings.
+    pub controller: RunSettings,
     /// Metrics.
     pub metrics: &'a Summary,
     /// Wall-clock figures.
@@ -175,6 +217,31 @@ pub struct SummaryFile<'a> {
     /// Wire messages the plant dropped (distributed runs only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub dropped_messages: Option<DropCounters>,
+}
+
+impl<'a> SummaryFile<'a> {
+    /// The summary of a run of `scenario` executed by `engine` ("sim", "launch",
+    /// "compare") that took `wall_seconds`.
+    pub fn new(scenario: &'a Scenario, metrics: &'a Summary, engine: &str, wall_seconds: f64) -> Self {
+        Self {
+            scenario: &scenario.raw.name,
+            run: &scenario.run,
+            label: None,
+            leader: scenario.leader_agent(),
+            agents: scenario.agent_count(),
+            edges: scenario.graph.edge_count(),
+            control_period: scenario.control_period(),
+            controller: RunSettings::of(scenario),
+            metrics,
+            performance: Performance {
+                wall_seconds,
+                steps_per_second: metrics.steps as f64 / wall_seconds.max(1e-12),
+                engine: engine.to_string(),
+            },
+            failure: None,
+            dropped_messages: None,
+        }
+    }
 }
 
 /// Writes `dir/summary.json`.

@@ -21,7 +21,7 @@
 
 use crate::codec::{self, WireMessage};
 use crate::keys::{self, Process, RunId, Topic};
-use crate::output::{self, DropCounters, Performance, RunRecorder, SummaryFile};
+use crate::output::{self, DropCounters, RunRecorder, SummaryFile};
 use crate::session::{SessionError, ZenohOptions};
 use formation_core::controller::{AgentConfig, AgentController};
 use formation_core::engine::{EngineError, Sink};
@@ -304,20 +304,9 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
     output::write_summary(
         out,
         &SummaryFile {
-            scenario: &scenario.raw.name,
-            run: &scenario.run,
-            leader: scenario.leader_agent(),
-            agents: n,
-            edges: scenario.graph.edge_count(),
-            control_period: scenario.control_period(),
-            metrics: &summary,
-            performance: Performance {
-                wall_seconds: wall,
-                steps_per_second: summary.steps as f64 / wall.max(1e-12),
-                engine: "launch".into(),
-            },
             failure: failure.clone(),
             dropped_messages: Some(drops.clone()),
+            ..SummaryFile::new(scenario, &summary, "launch", wall)
         },
     )?;
     let phase = if failure.is_some() { Phase::Failed } else { Phase::Done };
