@@ -55,6 +55,7 @@ pub struct RunRecorder {
     csv: Option<CsvFile>,
     record_every: u64,
     last_step: u64,
+    last: Option<(f64, f64)>,
 }
 
 impl RunRecorder {
@@ -72,6 +73,7 @@ impl RunRecorder {
             csv: None,
             record_every: o.record_every,
             last_step: scenario.steps,
+            last: None,
         }
     }
 
@@ -86,6 +88,11 @@ impl RunRecorder {
         let mut rec = Self::summary_only(scenario);
         rec.csv = Some(CsvFile { out, path, line: String::with_capacity(4096), rows: 0 });
         Ok(rec)
+    }
+
+    /// ADE and σ_min of the last recorded step (for progress reports).
+    pub fn last_ade_sigma(&self) -> Option<(f64, f64)> {
+        self.last
     }
 
     /// CSV rows written so far.
@@ -106,6 +113,7 @@ impl Sink for RunRecorder {
     fn record(&mut self, sample: &Sample<'_>) -> Result<(), SinkError> {
         let m = self.calc.eval(sample);
         self.summary.add(sample, &m);
+        self.last = Some((m.ade, m.sigma_min));
         let Some(c) = &mut self.csv else {
             return Ok(());
         };

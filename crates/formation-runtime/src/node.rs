@@ -254,24 +254,6 @@ fn status(publisher: &Publisher<'_>, step: u64, t: f64, ade: f64, sigma_min: f64
     }
 }
 
-/// Records into the run's files and remembers the last metrics for status messages.
-struct StatusSink<'a> {
-    recorder: &'a mut RunRecorder,
-    last: Option<(f64, f64)>,
-    calc: formation_core::metrics::MetricsCalculator,
-}
-
-impl Sink for StatusSink<'_> {
-    fn record(&mut self, sample: &Sample<'_>) -> Result<(), formation_core::engine::SinkError> {
-        self.recorder.record(sample)?;
-        if sample.step % 100 == 0 {
-            let m = self.calc.eval(sample);
-            self.last = Some((m.ade, m.sigma_min));
-        }
-        Ok(())
-    }
-}
-
 /// The plant process: owns simulated time, integrates eq. (1) for every agent,
 /// records `timeseries.csv` and `summary.json` in `out`.
 pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<PlantOutcome, NodeError> {
@@ -335,16 +317,6 @@ fn plant_loop(
     let dim = scenario.dim();
     let mut states = Vec::with_capacity(n);
     let mut controls: Vec<Option<AgentControl>> = vec![None; n];
-    let mut sink = StatusSink {
-        recorder,
-        last: None,
-        calc: formation_core::metrics::MetricsCalculator::new(
-            scenario.graph.clone(),
-            scenario.distances.clone(),
-            dim,
-            scenario.raw.output.sigma_min,
-        ),
-    };
     loop {
         let k = plant.step();
         plant.write_states(&mut states);
@@ -419,10 +391,11 @@ fn plant_loop(
         let controls_now: Vec<AgentControl> = controls.iter_mut().map(|c| c.take().expect("all present")).collect();
         let broadcast = broadcast.expect("present");
         let t = states[0].t;
-        sink.record(&Sample { step: k, t, states: &states, broadcast: &broadcast, controls: &controls_now })
+        recorder
+            .record(&Sample { step: k, t, states: &states, broadcast: &broadcast, controls: &controls_now })
             .map_err(EngineError::from)?;
         if k % 100 == 0 {
-            let (ade, sigma) = sink.last.unwrap_or((f64::NAN, f64::NAN));
+            let (ade, sigma) = recorder.last_ade_sigma().unwrap_or((f64::NAN, f64::NAN));
             status(status_pub, k, t, ade, sigma, Phase::Running);
             tracing::debug!(step = k, t, ade, "plant: progress");
         }
