@@ -428,3 +428,28 @@ fn kill_9_of_the_launcher_leaves_no_orphans_and_keeps_the_rows() {
     assert!(csv.text.ends_with('\n') && csv.rows.len() > 1000, "{} rows", csv.rows.len());
     assert!(csv.rows.iter().all(|r| r.len() == csv.header.len()), "incomplete row");
 }
+
+/// Ctrl-C (SIGINT) to the launcher: it stops the children in order, the plant
+/// records why and keeps every complete row, and launch exits non-zero.
+#[test]
+fn ctrl_c_stops_every_child_and_keeps_the_rows() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let out = dir.path().join("launch");
+    let run = support::unique_run("sigint");
+    let mut launch = spawn_launch(&scen, &out, "30", &support::free_endpoint(), &run, dir.path());
+    launch
+        .wait_stderr(Duration::from_secs(60), |l| l.starts_with("[plant]") && l.contains("plant: progress step=1000 "))
+        .unwrap_or_else(|| panic!("the plant never reached step 1000:\n{}", support::tail(&launch.stderr(), 8000)));
+    let pids: BTreeMap<String, u32> = launch.stderr_lines().iter().filter_map(|l| started(l)).collect();
+    assert!(support::signal(launch.pid() as i32, "INT"), "kill -INT of the launcher failed");
+    let status = launch.wait_timeout(Duration::from_secs(15)).expect("launch still running 15 s after Ctrl-C");
+    assert!(!status.success(), "an interrupted launch must fail");
+    assert!(launch.stderr().contains("interrupted"), "{}", support::tail(&launch.stderr(), 4000));
+    assert!(pids.values().all(|&p| !support::running(p)), "children left running: {pids:?}");
+    let summary = support::read_json(&out.join("summary.json"));
+    assert!(summary["failure"].as_str().is_some_and(|f| f.contains("went away")), "{summary:#}");
+    let csv = support::read_csv(&out.join("timeseries.csv"));
+    assert!(csv.text.ends_with('\n') && csv.rows.len() > 1000, "{} rows", csv.rows.len());
+    assert!(csv.rows.iter().all(|r| r.len() == csv.header.len()), "incomplete row");
+}

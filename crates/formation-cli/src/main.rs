@@ -438,6 +438,12 @@ fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArgs) -> Resul
     };
     let start = Instant::now();
     let summary_path = out.join(output::SUMMARY_FILE);
+    // A summary left by an earlier run must not be taken for this run's account.
+    if let Err(e) = std::fs::remove_file(&summary_path) {
+        if e.kind() != std::io::ErrorKind::NotFound {
+            return Err(e).with_context(|| format!("{}: cannot remove the old summary", summary_path.display()));
+        }
+    }
     formation_runtime::launch::launch(&plan, &|| {
         let text = std::fs::read_to_string(&summary_path).ok()?;
         let v: serde_json::Value = serde_json::from_str(&text).ok()?;

@@ -196,13 +196,10 @@ struct UpsilonWindow {
 impl UpsilonWindow {
     fn new(tau_max: f64, dt: f64) -> Self {
         let ratio = tau_max / dt;
-        let mut full = (ratio + 1e-9).floor() as usize;
+        let full = (ratio + 1e-9).floor() as usize;
         let mut frac = ratio - full as f64;
         if frac < 1e-9 {
             frac = 0.0;
-        }
-        if full == 0 && frac == 0.0 {
-            full = 0;
         }
         Self { samples: vec![0.0; full + 2], head: 0, full, frac, dt, sum: 0.0, started: false }
     }

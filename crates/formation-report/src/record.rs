@@ -2,10 +2,8 @@
 //! directory (`timeseries.csv` + `summary.json`) in the layout `formation sim`
 //! writes, so `plot` reads both alike.
 //!
-//! The CSV writer mirrors `formation-runtime`'s `output::RunRecorder` column for
-//! column and float for float (shortest round-trip formatting); this crate does
-//! not depend on the runtime (Zenoh). `docs/reproduction.md` records the check
-//! that the two write identical bytes.
+//! The recorder is `formation-output`'s, the one `formation sim` and the plant
+//! process use, so the bytes are the same by construction.
 
 use crate::error::{ReportError, Result};
 use formation_core::engine::Engine;

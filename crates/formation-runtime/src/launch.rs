@@ -52,6 +52,8 @@ struct Kid {
     name: String,
     child: Child,
     status: Option<ExitStatus>,
+    /// Its log forwarders, joined at the end so no last line is lost.
+    forwarders: Vec<std::thread::JoinHandle<()>>,
 }
 
 fn describe(status: &ExitStatus) -> String {
@@ -68,7 +70,7 @@ fn describe(status: &ExitStatus) -> String {
     }
 }
 
-fn forward(name: String, stream: impl Read + Send + 'static) {
+fn forward(name: String, stream: impl Read + Send + 'static) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
         for line in BufReader::new(stream).lines() {
             match line {
@@ -79,11 +81,15 @@ fn forward(name: String, stream: impl Read + Send + 'static) {
                 Err(_) => break,
             }
         }
-    });
+    })
 }
 
 fn spawn(plan: &LaunchPlan, name: &str, sub: &[String], extra: &[String]) -> Result<Kid, LaunchError> {
     let mut cmd = Command::new(&plan.exe);
+    // Its own process group: a terminal's Ctrl-C reaches only the launcher,
+    // which then stops the children in order (the plant flushes its rows).
+    #[cfg(unix)]
+    std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
     cmd.args(sub)
         .args(&plan.common_args)
         .args(extra)
@@ -92,20 +98,48 @@ fn spawn(plan: &LaunchPlan, name: &str, sub: &[String], extra: &[String]) -> Res
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
     let mut child = cmd.spawn().map_err(|source| LaunchError::Spawn { name: name.to_string(), source })?;
+    let mut forwarders = Vec::new();
     if let Some(out) = child.stdout.take() {
-        forward(name.to_string(), out);
+        forwarders.push(forward(name.to_string(), out));
     }
     if let Some(err) = child.stderr.take() {
-        forward(name.to_string(), err);
+        forwarders.push(forward(name.to_string(), err));
     }
     tracing::info!(pid = child.id(), "launch: started {name}");
-    Ok(Kid { name: name.to_string(), child, status: None })
+    Ok(Kid { name: name.to_string(), child, status: None, forwarders })
 }
 
 fn kill_all(kids: &mut [Kid]) {
     for k in kids.iter_mut().filter(|k| k.status.is_none()) {
         let _ = k.child.kill();
         k.status = k.child.wait().ok();
+    }
+}
+
+/// Stops the children in order: closing their stdin makes agents and leader
+/// leave at once and the plant record why and flush; whoever is still running
+/// after `grace` is killed.
+fn stop_all(kids: &mut [Kid], grace: Duration) {
+    for k in kids.iter_mut() {
+        drop(k.child.stdin.take());
+    }
+    let deadline = Instant::now() + grace;
+    while Instant::now() < deadline && kids.iter_mut().any(|k| k.status.is_none()) {
+        for k in kids.iter_mut().filter(|k| k.status.is_none()) {
+            if let Ok(Some(status)) = k.child.try_wait() {
+                k.status = Some(status);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    kill_all(kids);
+}
+
+fn join_forwarders(kids: &mut [Kid]) {
+    for k in kids.iter_mut() {
+        for f in k.forwarders.drain(..) {
+            let _ = f.join();
+        }
     }
 }
 
@@ -143,7 +177,9 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
     let mut failure_seen_at: Option<Instant> = None;
     loop {
         if interrupted.load(Ordering::SeqCst) {
-            kill_all(&mut kids);
+            tracing::warn!("launch: interrupted; stopping every child");
+            stop_all(&mut kids, Duration::from_secs(8));
+            join_forwarders(&mut kids);
             return Err(LaunchError::Interrupted);
         }
         for k in kids.iter_mut().filter(|k| k.status.is_none()) {
@@ -174,12 +210,13 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
                 let stuck: Vec<String> = kids.iter().filter(|k| k.status.is_none()).map(|k| k.name.clone()).collect();
                 tracing::warn!("launch: stopping {} after the grace period", stuck.join(", "));
                 first_failure.get_or_insert_with(|| format!("{} did not exit after the plant", stuck.join(", ")));
-                kill_all(&mut kids);
+                stop_all(&mut kids, Duration::from_secs(8));
                 break;
             }
         }
         std::thread::sleep(Duration::from_millis(10));
     }
+    join_forwarders(&mut kids);
     match first_failure {
         None => Ok(()),
         Some(what) => {
