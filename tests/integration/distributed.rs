@@ -392,31 +392,27 @@ fn tap_prints_decoded_messages_of_a_live_run() {
     }
 }
 
-/// `kill -9` of the launcher itself: its children see their stdin pipe close,
-/// the agents and the leader leave, the plant records why and keeps every
-/// complete row, and nothing of the run keeps running.
-#[test]
-fn kill_9_of_the_launcher_leaves_no_orphans_and_keeps_the_rows() {
-    let dir = support::tempdir();
+/// A 30 s launch of the paper scenario that has reached step 1000, with the
+/// pids of its six children.
+fn launch_past_step_1000(dir: &Path, out: &Path, tag: &str) -> (Proc, BTreeMap<String, u32>) {
     let scen = support::scenario("paper-example2");
-    let out = dir.path().join("launch");
-    let endpoint = support::free_endpoint();
-    let run = support::unique_run("orphans");
-    let mut launch = spawn_launch(&scen, &out, "30", &endpoint, &run, dir.path());
+    let launch = spawn_launch(&scen, out, "30", &support::free_endpoint(), &support::unique_run(tag), dir);
     launch
         .wait_stderr(Duration::from_secs(60), |l| l.starts_with("[plant]") && l.contains("plant: progress step=1000 "))
         .unwrap_or_else(|| panic!("the plant never reached step 1000:\n{}", support::tail(&launch.stderr(), 8000)));
     let pids: BTreeMap<String, u32> = launch.stderr_lines().iter().filter_map(|l| started(l)).collect();
     assert_eq!(pids.len(), 6, "{pids:?}");
-    assert!(support::signal(launch.pid() as i32, "KILL"), "kill -9 of the launcher failed");
-    assert!(launch.wait_timeout(Duration::from_secs(5)).is_some(), "the launcher survived kill -9");
+    (launch, pids)
+}
 
-    // The plant waits up to 5 s for the others to leave; give it 8 s in all.
-    let deadline = Instant::now() + Duration::from_secs(8);
+/// After a stopped run: no child runs past `within`, the plant's summary says
+/// a process went away, and the timeseries holds only complete rows.
+fn assert_stopped_cleanly(out: &Path, pids: &BTreeMap<String, u32>, within: Duration) {
+    let deadline = Instant::now() + within;
     while pids.values().any(|&p| support::running(p)) {
         assert!(
             Instant::now() < deadline,
-            "orphans still running: {:?}",
+            "children still running: {:?}",
             pids.iter().filter(|(_, &p)| support::running(p)).collect::<Vec<_>>()
         );
         std::thread::sleep(Duration::from_millis(20));
@@ -429,27 +425,31 @@ fn kill_9_of_the_launcher_leaves_no_orphans_and_keeps_the_rows() {
     assert!(csv.rows.iter().all(|r| r.len() == csv.header.len()), "incomplete row");
 }
 
+/// `kill -9` of the launcher itself: its children see their stdin pipe close,
+/// the agents and the leader leave, the plant records why and keeps every
+/// complete row, and nothing of the run keeps running.
+#[test]
+fn kill_9_of_the_launcher_leaves_no_orphans_and_keeps_the_rows() {
+    let dir = support::tempdir();
+    let out = dir.path().join("launch");
+    let (mut launch, pids) = launch_past_step_1000(dir.path(), &out, "orphans");
+    assert!(support::signal(launch.pid() as i32, "KILL"), "kill -9 of the launcher failed");
+    assert!(launch.wait_timeout(Duration::from_secs(5)).is_some(), "the launcher survived kill -9");
+    // The plant waits up to 5 s for the others to leave; give it 8 s in all.
+    assert_stopped_cleanly(&out, &pids, Duration::from_secs(8));
+}
+
 /// Ctrl-C (SIGINT) to the launcher: it stops the children in order, the plant
 /// records why and keeps every complete row, and launch exits non-zero.
 #[test]
 fn ctrl_c_stops_every_child_and_keeps_the_rows() {
     let dir = support::tempdir();
-    let scen = support::scenario("paper-example2");
     let out = dir.path().join("launch");
-    let run = support::unique_run("sigint");
-    let mut launch = spawn_launch(&scen, &out, "30", &support::free_endpoint(), &run, dir.path());
-    launch
-        .wait_stderr(Duration::from_secs(60), |l| l.starts_with("[plant]") && l.contains("plant: progress step=1000 "))
-        .unwrap_or_else(|| panic!("the plant never reached step 1000:\n{}", support::tail(&launch.stderr(), 8000)));
-    let pids: BTreeMap<String, u32> = launch.stderr_lines().iter().filter_map(|l| started(l)).collect();
+    let (mut launch, pids) = launch_past_step_1000(dir.path(), &out, "sigint");
     assert!(support::signal(launch.pid() as i32, "INT"), "kill -INT of the launcher failed");
     let status = launch.wait_timeout(Duration::from_secs(15)).expect("launch still running 15 s after Ctrl-C");
     assert!(!status.success(), "an interrupted launch must fail");
     assert!(launch.stderr().contains("interrupted"), "{}", support::tail(&launch.stderr(), 4000));
-    assert!(pids.values().all(|&p| !support::running(p)), "children left running: {pids:?}");
-    let summary = support::read_json(&out.join("summary.json"));
-    assert!(summary["failure"].as_str().is_some_and(|f| f.contains("went away")), "{summary:#}");
-    let csv = support::read_csv(&out.join("timeseries.csv"));
-    assert!(csv.text.ends_with('\n') && csv.rows.len() > 1000, "{} rows", csv.rows.len());
-    assert!(csv.rows.iter().all(|r| r.len() == csv.header.len()), "incomplete row");
+    // Launch itself waited for its children, so none may be left now.
+    assert_stopped_cleanly(&out, &pids, Duration::ZERO);
 }
