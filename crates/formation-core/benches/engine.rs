@@ -3,7 +3,7 @@
 //!
 //! `cargo bench -p formation-core --bench engine`. Numbers: docs/performance.md.
 
-use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use criterion::{criterion_group, criterion_main, BatchSize, BenchmarkId, Criterion, Throughput};
 use formation_core::engine::{Engine, NullSink};
 use formation_core::scenario::Scenario;
 use formation_core::synthetic;
@@ -30,10 +30,12 @@ fn paper(c: &mut Criterion) {
     group.sample_size(20);
     group.throughput(Throughput::Elements(scenario.steps + 1));
     group.bench_function("engine", |b| {
-        b.iter(|| {
-            let mut engine = Engine::new(&scenario).unwrap();
-            engine.run(&mut NullSink, &mut |_, _| {}).unwrap();
-        })
+        // Building the engine is setup, not stepping: outside the timing.
+        b.iter_batched(
+            || Engine::new(&scenario).unwrap(),
+            |mut engine| engine.run(&mut NullSink, &mut |_, _| {}).unwrap(),
+            BatchSize::PerIteration,
+        )
     });
     group.finish();
 }
@@ -47,10 +49,11 @@ fn scaling(c: &mut Criterion) {
         let scenario = grid_scenario(rows, cols, 0.1);
         group.throughput(Throughput::Elements((n as u64) * (scenario.steps + 1)));
         group.bench_with_input(BenchmarkId::from_parameter(n), &scenario, |b, s| {
-            b.iter(|| {
-                let mut engine = Engine::new(s).unwrap();
-                engine.run(&mut NullSink, &mut |_, _| {}).unwrap();
-            })
+            b.iter_batched(
+                || Engine::new(s).unwrap(),
+                |mut engine| engine.run(&mut NullSink, &mut |_, _| {}).unwrap(),
+                BatchSize::PerIteration,
+            )
         });
     }
     group.finish();

@@ -20,12 +20,25 @@
 use serde::{Deserialize, Serialize};
 
 /// Largest history the solver agrees to allocate, in `f64` values (about 1 GiB).
-const MAX_HISTORY_VALUES: usize = 1 << 27;
+pub const MAX_HISTORY_VALUES: usize = 1 << 27;
 
 /// Relative tolerance under which `τ/h` is snapped to the nearest integer, so
 /// that a delay that is a whole number of steps (up to rounding, e.g.
 /// `0.13 / 0.001`) reads its delayed values exactly at grid points.
 const GRID_SNAP_TOL: f64 = 1e-9;
+
+/// How many `f64` values the history of a `dim`-dimensional solver with delay
+/// `tau > 0` and step `step` holds (state and derivative at both ends of each
+/// of `⌈τ/h⌉ + 2` intervals), to compare with [`MAX_HISTORY_VALUES`] before
+/// building one.
+pub fn history_values(tau: f64, step: f64, dim: usize) -> f64 {
+    let mut r = tau / step;
+    let rr = r.round();
+    if (r - rr).abs() <= GRID_SNAP_TOL * rr.max(1.0) {
+        r = rr;
+    }
+    (r.ceil() + 2.0) * 4.0 * dim as f64
+}
 
 /// One-step method used by [`DdeSolver`] (and by the plant's integration of eq. (1)).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
@@ -331,7 +344,7 @@ impl<H: InitialHistory> DdeSolver<H> {
             0
         } else {
             let intervals = r.ceil() + 2.0;
-            let values = intervals * 4.0 * dim as f64;
+            let values = history_values(tau, step, dim);
             if values.is_nan() || values > MAX_HISTORY_VALUES as f64 {
                 return Err(DdeError::HistoryTooLarge { tau, step, intervals });
             }

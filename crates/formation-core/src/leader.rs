@@ -17,7 +17,9 @@ use serde::{Deserialize, Serialize};
 pub enum Target {
     /// Example 2: `v_r = [0.2, 0.5 cos 2t]`, `p_r(0) = 0`, so
     /// `p_r = [0.2 t, 0.25 sin 2t]` and `v̇_r = [0, −sin 2t]` (2-D only).
-    Paper,
+    /// (An empty struct variant, not a unit one, so that serde rejects keys
+    /// such as `radius` written beside `kind = "paper"`.)
+    Paper {},
     /// Uniform circular motion in the x-y plane (z = center's z in 3-D).
     Circle {
         /// Centre.
@@ -59,7 +61,7 @@ impl Target {
     /// The dimension this target lives in, when it fixes one.
     pub fn dim(&self) -> Option<usize> {
         match self {
-            Target::Paper => Some(2),
+            Target::Paper {} => Some(2),
             Target::Circle { center, .. } => Some(center.len()),
             Target::Line { start, .. } => Some(start.len()),
             Target::Fixed { position } => Some(position.len()),
@@ -72,7 +74,7 @@ impl Target {
         let mut v = vec![0.0; dim];
         let mut a = vec![0.0; dim];
         match self {
-            Target::Paper => {
+            Target::Paper {} => {
                 p[0] = 0.2 * t;
                 p[1] = 0.25 * libm::sin(2.0 * t);
                 v[0] = 0.2;
@@ -104,7 +106,7 @@ impl Target {
     /// A bound on ‖v̇_r‖_∞ over all t, used to check b ≥ √(2N) ‖v̇_r‖_∞ (eq. 15-1).
     pub fn accel_bound(&self) -> f64 {
         match self {
-            Target::Paper => 1.0,
+            Target::Paper {} => 1.0,
             Target::Circle { radius, omega, .. } => radius.abs() * omega * omega,
             Target::Line { .. } | Target::Fixed { .. } => 0.0,
         }
@@ -193,7 +195,7 @@ mod tests {
 
     #[test]
     fn targets_have_consistent_derivatives() {
-        finite_difference_check(&Target::Paper, 2);
+        finite_difference_check(&Target::Paper {}, 2);
         finite_difference_check(
             &Target::Circle { center: vec![1.0, -1.0, 0.5], radius: 2.0, omega: 0.7, phase: 0.3 },
             3,
@@ -204,7 +206,7 @@ mod tests {
 
     #[test]
     fn broadcast_is_target_relative() {
-        let leader = Leader::new(Target::Paper, 2, 1);
+        let leader = Leader::new(Target::Paper {}, 2, 1);
         let st = AgentState { step: 7, t: 0.5, agent: 1, p: vec![0.0, 1.0], v: vec![1.0, 1.5] };
         let b = leader.broadcast(&st).unwrap();
         assert_eq!(b.step, 7);

@@ -69,12 +69,13 @@ pub enum PlantError {
         agent: u32,
     },
     /// The agent's delay cannot be integrated with this step (see [`DdeError`]).
-    #[error("agent {agent}: {source}")]
+    #[error("agent {agent}: {cause}")]
     Delay {
         /// 1-based agent id.
         agent: u32,
-        /// Why the delay integrator refused.
-        source: DdeError,
+        /// Why the delay integrator refused (in the message, not a `source`,
+        /// so that a chained report does not print it twice).
+        cause: DdeError,
     },
     /// A control answers another step than the current one.
     #[error("agent {agent}: control for step {got}, the plant is at step {step}")]
@@ -243,7 +244,7 @@ impl Plant {
             let mut x0 = a.p0;
             x0.extend_from_slice(&a.v0);
             let solver = DdeSolver::new(2 * d, h, a.tau, method, ConstantHistory::new(x0))
-                .map_err(|source| PlantError::Delay { agent, source })?;
+                .map_err(|cause| PlantError::Delay { agent, cause })?;
             sims.push(AgentSim { model: a.model, tau: a.tau, solver });
         }
         Ok(Self { agents: sims, dim, control_period, substeps, method, step: 0, slot: vec![usize::MAX; n] })
@@ -690,52 +691,10 @@ mod tests {
         assert!(matches!(Plant::new(zero, 0.01, 1, Method::Rk4), Err(PlantError::ZeroDimension { agent: 1 })));
         // τ = 0.1 is fine with h = 0.01 but not with h = 0.2.
         let r = Plant::new(vec![di(0.3, vec![0.0; 2]), di(0.1, vec![0.0; 2])], 0.2, 1, Method::Rk4);
-        assert!(matches!(r, Err(PlantError::Delay { agent: 2, source: DdeError::DelayShorterThanStep { .. } })));
+        assert!(matches!(r, Err(PlantError::Delay { agent: 2, cause: DdeError::DelayShorterThanStep { .. } })));
         // ...unless the period is split into substeps.
         assert!(Plant::new(vec![di(0.3, vec![0.0; 2]), di(0.1, vec![0.0; 2])], 0.2, 2, Method::Rk4).is_ok());
         let r = Plant::new(vec![di(-1.0, vec![0.0; 2])], 0.01, 1, Method::Rk4);
-        assert!(matches!(r, Err(PlantError::Delay { agent: 1, source: DdeError::InvalidDelay { .. } })));
-    }
-
-    /// Rough cost of `Plant::advance` per agent-step for the paper model;
-    /// run with `cargo test -p formation-core --release plant_timing -- --ignored --nocapture`.
-    #[test]
-    #[ignore]
-    fn plant_timing_paper_model_n1000() {
-        let n = 1000;
-        let make_agents = || -> Vec<PlantAgent> {
-            (0..n)
-                .map(|i| {
-                    let base = paper_agents().swap_remove(i % 4);
-                    PlantAgent { p0: vec![base.p0[0] + 0.001 * i as f64, base.p0[1]], ..base }
-                })
-                .collect()
-        };
-        for (method, substeps) in [(Method::Rk4, 1), (Method::Euler, 1), (Method::Rk4, 2)] {
-            // Uncontrolled, the model leaves any bounded set within ~1 s:
-            // time several 0.5 s runs from fresh plants. Report the median
-            // and the 10th percentile of single steps (robust to other load
-            // on the machine).
-            let mut controls: Vec<_> = (1..=n as u32).map(|a| control(0, a, vec![0.01, -0.01])).collect();
-            let (runs, steps) = (4, 500u64);
-            let mut samples = Vec::with_capacity(runs * steps as usize);
-            for _ in 0..runs {
-                let mut plant = Plant::new(make_agents(), 0.001, substeps, method).unwrap();
-                for k in 0..steps {
-                    for c in &mut controls {
-                        c.step = k;
-                    }
-                    let start = std::time::Instant::now();
-                    plant.advance(&controls).unwrap();
-                    samples.push(start.elapsed().as_secs_f64() * 1e9 / n as f64);
-                }
-            }
-            samples.sort_by(f64::total_cmp);
-            println!(
-                "{method:?} x{substeps}: median {:.0} ns, p10 {:.0} ns per agent-step (N = {n})",
-                samples[samples.len() / 2],
-                samples[samples.len() / 10]
-            );
-        }
+        assert!(matches!(r, Err(PlantError::Delay { agent: 1, cause: DdeError::InvalidDelay { .. } })));
     }
 }

@@ -426,7 +426,16 @@ pub struct PebbleReport {
     /// spanned by earlier edges; dropping them all leaves a maximal
     /// independent set.
     pub redundant_edges: Vec<(usize, usize)>,
+    /// For a flexible graph, one missing edge (0-based) that would be
+    /// independent of the others, i.e. remove a degree of freedom: a hint
+    /// for the user. `None` when rigid, or when none was found among the
+    /// first [`EDGE_HINT_TRIES`] candidate pairs.
+    pub edge_hint: Option<(usize, usize)>,
 }
+
+/// How many non-edges [`pebble_game_2d`] tries when looking for an
+/// [`PebbleReport::edge_hint`] (each try is one pebble search).
+pub const EDGE_HINT_TRIES: usize = 10_000;
 
 /// Working state of the pebble game: two pebbles per vertex, and every
 /// accepted edge directed out of the vertex whose pebble covers it.
@@ -522,12 +531,36 @@ pub fn pebble_game_2d(graph: &Graph) -> PebbleReport {
             redundant_edges.push((u, v));
         }
     }
-    PebbleReport {
-        independent_edges,
-        rigid: independent_edges == expected_rank(graph.n(), 2),
-        independent: redundant_edges.is_empty(),
-        redundant_edges,
-    }
+    let rigid = independent_edges == expected_rank(graph.n(), 2);
+    // A failed try leaves the game valid (pebbles only move along paths), so
+    // the same game tests candidates; low-degree vertices first, where the
+    // freedom usually is.
+    let edge_hint = if rigid {
+        None
+    } else {
+        let n = graph.n();
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by_key(|&i| graph.neighbors(i).len());
+        let mut tries = 0;
+        let mut hint = None;
+        'search: for &u in &order {
+            for v in 0..n {
+                if v == u || graph.neighbors(u).contains(&v) {
+                    continue;
+                }
+                tries += 1;
+                if tries > EDGE_HINT_TRIES {
+                    break 'search;
+                }
+                if game.try_add(u, v) {
+                    hint = Some((u.min(v), u.max(v)));
+                    break 'search;
+                }
+            }
+        }
+        hint
+    };
+    PebbleReport { independent_edges, rigid, independent: redundant_edges.is_empty(), redundant_edges, edge_hint }
 }
 
 /// Minimally rigid in the plane: generically rigid, no redundant edge, and
@@ -804,6 +837,9 @@ pub struct RigidityReport {
     /// Redundant edges, 0-based: 2-D from the pebble game (generic), 3-D those
     /// whose rows of `R(p)` are spanned by earlier rows at this shape.
     pub redundant_edges: Vec<(usize, usize)>,
+    /// 2-D, flexible graph: a missing edge (0-based) that would remove a
+    /// degree of freedom ([`PebbleReport::edge_hint`]).
+    pub edge_hint: Option<(usize, usize)>,
     /// `σ_min(R̄(p))` as defined by [`sigma_min_max`].
     pub sigma_min: f64,
     /// `σ_max(R̄(p))`.
@@ -833,9 +869,9 @@ impl RigidityReport {
         let list = |edges: &[(usize, usize)]| {
             edges.iter().map(|(i, j)| format!("({}, {})", i + 1, j + 1)).collect::<Vec<_>>().join(", ")
         };
+        let flexible = self.generically_rigid == Some(false);
         match (self.generically_rigid, self.independent_edges) {
-            (Some(false), Some(ind)) => out
-                .push(format!("graph is flexible: {ind} independent edges, needs {} ({formula})", self.expected_rank)),
+            (Some(false), Some(ind)) => out.push(flexible_message(ind, self.expected_rank, &formula, self.edge_hint)),
             (Some(true), _) if !self.infinitesimally_rigid => out.push(format!(
                 "graph is generically rigid but the desired shape is degenerate for it: \
                  rank R(p) = {}, needs {} ({formula}); move agents off lines through their neighbours",
@@ -855,7 +891,7 @@ impl RigidityReport {
                 if self.redundant_edges.len() == 1 { "" } else { "s" },
                 list(&self.redundant_edges)
             ));
-        } else if self.minimally_rigid == Some(false) && self.edge_count != self.expected_rank {
+        } else if self.minimally_rigid == Some(false) && self.edge_count != self.expected_rank && !flexible {
             out.push(format!(
                 "graph has {} edges, a minimally rigid one has {} ({formula})",
                 self.edge_count, self.expected_rank
@@ -871,22 +907,34 @@ impl RigidityReport {
     }
 }
 
+/// "graph is flexible: …" with the independent-edge count, what rigidity
+/// needs, and (when known) an edge that would help, agents numbered from 1.
+pub fn flexible_message(independent: usize, expected: usize, formula: &str, hint: Option<(usize, usize)>) -> String {
+    let mut m = format!("graph is flexible: {independent} independent edges, needs {expected} ({formula})");
+    if let Some((i, j)) = hint {
+        m.push_str(&format!("; e.g. add edge [{}, {}]", i + 1, j + 1));
+    }
+    m
+}
+
 /// Full rigidity check of `graph` at the desired shape `positions`.
 pub fn rigidity_report(graph: &Graph, positions: &[f64], dim: usize) -> Result<RigidityReport, RigidityError> {
     let n = graph.n();
     let rbar = normalized_rigidity_matrix(graph, positions, dim)?;
     let sv = singular_values(&rbar);
     let (sigma_min, sigma_max) = sigma_pair(&sv, graph, dim);
-    let rank = matrix_rank(&rigidity_matrix(graph, positions, dim)?, DEFAULT_RANK_TOL);
+    // R̄ = D·R with D the positive diagonal of 1/‖p_ij‖, so rank R̄ = rank R:
+    // one SVD serves both (validation of large scenarios is SVD-bound).
+    let rank = rank_of(&sv, DEFAULT_RANK_TOL);
     let expected = expected_rank(n, dim);
     let infinitesimally_rigid = rank == expected;
-    let (generically_rigid, minimally_rigid, independent_edges, redundant_edges) = if dim == 2 {
+    let (generically_rigid, minimally_rigid, independent_edges, redundant_edges, edge_hint) = if dim == 2 {
         let pebble = pebble_game_2d(graph);
         let minimal = pebble.rigid && pebble.independent && graph.edge_count() == expected;
-        (Some(pebble.rigid), Some(minimal), Some(pebble.independent_edges), pebble.redundant_edges)
+        (Some(pebble.rigid), Some(minimal), Some(pebble.independent_edges), pebble.redundant_edges, pebble.edge_hint)
     } else {
         let minimal = infinitesimally_rigid.then_some(graph.edge_count() == expected);
-        (None, minimal, None, numerically_redundant_edges(graph, &rbar))
+        (None, minimal, None, numerically_redundant_edges(graph, &rbar), None)
     };
     Ok(RigidityReport {
         n,
@@ -899,6 +947,7 @@ pub fn rigidity_report(graph: &Graph, positions: &[f64], dim: usize) -> Result<R
         minimally_rigid,
         independent_edges,
         redundant_edges,
+        edge_hint,
         sigma_min,
         sigma_max,
         theorem1_bound: std::f64::consts::SQRT_2,

@@ -6,13 +6,15 @@
 //! Every choice READING-NOTES leaves to the project is a named field here.
 
 use crate::controller::{AgentConfig, ControlGains, ControlLaw, ControllerKind, Neighbor, NnSettings};
-use crate::dde::Method;
+use crate::dde::{self, Method};
 use crate::dynamics::{AgentModel, DoubleIntegrator, PaperExample2Model};
 use crate::leader::{Leader, Target};
 use crate::plant::PlantAgent;
 use crate::rbf::RbfSpec;
 use crate::rigidity::{self, Graph};
 use crate::shapes;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 /// A scenario error: which file, which field, what is wrong.
@@ -239,8 +241,8 @@ pub enum ModelSpec {
         /// d_i2 (Table I's b_i2 column).
         d2: f64,
     },
-    /// v̇ = u.
-    DoubleIntegrator,
+    /// v̇ = u. (An empty struct variant so that serde rejects stray keys.)
+    DoubleIntegrator {},
 }
 
 /// `[[agents]]`.
@@ -279,6 +281,16 @@ pub struct Scenario {
     /// Number of control steps K = horizon / Δ; rows are recorded for k = 0..=K.
     pub steps: u64,
 }
+
+/// Most control steps a scenario may ask for (10⁶ s at Δ = 1 ms): a bound that
+/// turns a typo such as `horizon = 1e30` into an error instead of an endless run.
+pub const MAX_STEPS: u64 = 1_000_000_000;
+
+/// Most samples of the `∫_{t−τ_M}^t Υ_i²` window (τ_M / Δ) per agent: 32 MiB.
+pub const MAX_UPSILON_WINDOW: f64 = (1u64 << 22) as f64;
+
+/// Most RBF neurons per agent.
+pub const MAX_NEURONS: usize = 1 << 16;
 
 fn err(file: &str, field: impl Into<String>, message: impl Into<String>) -> ScenarioError {
     ScenarioError { file: file.to_string(), field: field.into(), message: message.into() }
@@ -329,6 +341,20 @@ impl Scenario {
                 format!("{} s is not a whole number of control periods ({} s)", t.horizon, t.control_period),
             ));
         }
+        if steps < 1.0 {
+            return Err(err(
+                f,
+                "time.horizon",
+                format!("{} s is shorter than one control period ({} s)", t.horizon, t.control_period),
+            ));
+        }
+        if steps > MAX_STEPS as f64 {
+            return Err(err(
+                f,
+                "time.horizon",
+                format!("{} s is {steps:e} control periods, more than the limit of {MAX_STEPS:e}", t.horizon),
+            ));
+        }
         let steps = steps as u64;
         let plant_step = t.control_period / f64::from(t.substeps);
 
@@ -344,6 +370,17 @@ impl Scenario {
         ] {
             positive(f, name, v)?;
         }
+        if c.tau_max / t.control_period > MAX_UPSILON_WINDOW {
+            return Err(err(
+                f,
+                "controller.tau_max",
+                format!(
+                    "{} s is {:e} control periods; the agent's Υ² window is limited to {MAX_UPSILON_WINDOW:e} samples",
+                    c.tau_max,
+                    c.tau_max / t.control_period
+                ),
+            ));
+        }
         for (name, v) in
             [("controller.b", c.b), ("controller.dead_zone", c.dead_zone), ("controller.sign_eps", c.sign_eps)]
         {
@@ -352,8 +389,8 @@ impl Scenario {
 
         // [nn]
         let nn = &raw.nn;
-        if nn.neurons == 0 {
-            return Err(err(f, "nn.neurons", "must be at least 1"));
+        if nn.neurons == 0 || nn.neurons > MAX_NEURONS {
+            return Err(err(f, "nn.neurons", format!("must be between 1 and {MAX_NEURONS}, got {}", nn.neurons)));
         }
         finite(f, "nn.center_min", nn.center_min)?;
         finite(f, "nn.center_max", nn.center_max)?;
@@ -400,6 +437,22 @@ impl Scenario {
                     ),
                 ));
             }
+            if a.delay > 0.0 {
+                let values = dde::history_values(a.delay, plant_step, 2 * d);
+                if !(values <= dde::MAX_HISTORY_VALUES as f64) {
+                    return Err(err(
+                        f,
+                        at("delay"),
+                        format!(
+                            "delay {} s at the plant step {} s needs {values:e} history values, more than the \
+                             limit of {:e}; use a longer time.control_period or fewer time.substeps",
+                            a.delay,
+                            plant_step,
+                            dde::MAX_HISTORY_VALUES as f64
+                        ),
+                    ));
+                }
+            }
             if let Some(w) = &a.upsilon {
                 vector(f, &at("upsilon"), w, d)?;
             }
@@ -416,7 +469,7 @@ impl Scenario {
                         finite(f, &at(&format!("model.{name}")), *v)?;
                     }
                 }
-                ModelSpec::DoubleIntegrator => {}
+                ModelSpec::DoubleIntegrator {} => {}
             }
         }
         let leader = raw.formation.leader;
@@ -472,22 +525,40 @@ impl Scenario {
             None if d == 2 => {
                 let report = rigidity::pebble_game_2d(&graph);
                 if !report.rigid {
+                    let formula = format!("2N−3 with N = {n}");
+                    let why = rigidity::flexible_message(
+                        report.independent_edges,
+                        rigidity::expected_rank(n, 2),
+                        &formula,
+                        report.edge_hint,
+                    );
+                    return Err(err(f, "formation.edges", why));
+                }
+            }
+            None => {
+                // No combinatorial test in 3-D: the rank of R(p) at seeded
+                // random (hence, with probability one, generic) positions.
+                let mut rng = ChaCha8Rng::seed_from_u64(0x0f0a_7e5d);
+                let generic: Vec<f64> = (0..n * d).map(|_| rng.gen_range(-1.0..1.0)).collect();
+                let rank = rigidity::rigidity_matrix(&graph, &generic, d)
+                    .map(|r| rigidity::matrix_rank(&r, rigidity::DEFAULT_RANK_TOL))
+                    .map_err(|e| err(f, "formation.edges", e.to_string()))?;
+                let expected = rigidity::expected_rank(n, d);
+                if rank < expected {
                     return Err(err(
                         f,
                         "formation.edges",
                         format!(
-                            "graph is flexible: {} independent edges, needs {} (2N−3 with N = {n})",
-                            report.independent_edges,
-                            rigidity::expected_rank(n, 2)
+                            "graph is not rigid in 3-D: rank R(p) = {rank} at generic positions, needs {expected} \
+                             (3N−6 with N = {n})"
                         ),
                     ));
                 }
             }
-            None => {}
         }
 
         let distances = match (&raw.formation.distances, &shape) {
-            (Some(ds), _) => {
+            (Some(ds), shape) => {
                 if ds.len() != graph.edge_count() {
                     return Err(err(
                         f,
@@ -497,6 +568,27 @@ impl Scenario {
                 }
                 for (k, v) in ds.iter().enumerate() {
                     positive(f, &format!("formation.distances[{k}]"), *v)?;
+                }
+                // Both given: they must describe the same framework, or σ* and
+                // the rigidity verdict (from the shape) would not be the law's.
+                if let Some(pos) = shape {
+                    let from_shape =
+                        shapes::distances_for(&graph, pos, d).map_err(|e| err(f, "formation.shape", e.to_string()))?;
+                    for (k, (&given, &want)) in ds.iter().zip(&from_shape).enumerate() {
+                        if (given - want).abs() > 1e-9 * want.max(1.0) {
+                            let (i, j) = graph.edges()[k];
+                            return Err(err(
+                                f,
+                                format!("formation.distances[{k}]"),
+                                format!(
+                                    "{given} disagrees with the shape, which gives {want} for edge [{}, {}]; \
+                                     drop `distances` or make them agree",
+                                    i + 1,
+                                    j + 1
+                                ),
+                            ));
+                        }
+                    }
                 }
                 ds.clone()
             }
@@ -517,16 +609,49 @@ impl Scenario {
         for (k, &(i, j)) in graph.edges().iter().enumerate() {
             let pi = &raw.agents[i].p0;
             let pj = &raw.agents[j].p0;
-            if pi == pj {
+            let gap = pi.iter().zip(pj).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
+            if gap <= 1e-9 * distances[k].max(1.0) {
                 return Err(err(
                     f,
                     format!("agents[{j}].p0"),
-                    format!("agents {} and {} are neighbours (edge {k}) and start at the same position", i + 1, j + 1),
+                    format!(
+                        "agents {} and {} are neighbours (edge {k}) and start at the same position \
+                         ({gap:e} m apart)",
+                        i + 1,
+                        j + 1
+                    ),
                 ));
             }
         }
 
         Ok(Scenario { raw, run, graph, distances, shape, sigma_star, steps })
+    }
+
+    /// What is valid but probably not meant, one sentence each naming the
+    /// field; the CLI prints them (`check`) or logs them (every run).
+    pub fn warnings(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        let n = self.agent_count() as f64;
+        let b = self.raw.controller.b;
+        let need = (2.0 * n).sqrt() * self.raw.target.accel_bound();
+        if b < need {
+            out.push(format!(
+                "controller.b = {b} is below √(2N)·‖v̇_r‖∞ = {need:.4} (Theorem 2's condition on eq. 15-1): \
+                 the convergence guarantee does not cover this target"
+            ));
+        }
+        if self.raw.controller.delay_compensation {
+            for (i, a) in self.raw.agents.iter().enumerate() {
+                if a.upsilon.is_none() && matches!(a.model, ModelSpec::Paper { .. }) {
+                    out.push(format!(
+                        "agents[{i}].upsilon is not given, so Υ_{} ≡ 0 and its delay compensation terms vanish, \
+                         though the paper model's delayed term h_i is not zero",
+                        i + 1
+                    ));
+                }
+            }
+        }
+        out
     }
 
     /// Number of agents N.
@@ -576,7 +701,7 @@ impl Scenario {
             .neighbors(i)
             .iter()
             .map(|&j| {
-                let k = self.edge_index(i, j).expect("neighbour lists come from the edge list");
+                let k = self.graph.edge_index(i, j).expect("neighbour lists come from the edge list");
                 let offset = match &self.shape {
                     Some(pos) => (0..d).map(|l| pos[i * d + l] - pos[j * d + l]).collect(),
                     None => vec![0.0; d],
@@ -610,7 +735,7 @@ impl Scenario {
 
     /// Index of edge {i, j} in the edge list.
     pub fn edge_index(&self, i: usize, j: usize) -> Option<usize> {
-        self.graph.edges().iter().position(|&(a, b)| (a, b) == (i, j) || (a, b) == (j, i))
+        self.graph.edge_index(i, j)
     }
 
     /// The plant's view of every agent: model, true delay, initial state.
@@ -623,7 +748,7 @@ impl Scenario {
                     ModelSpec::Paper { a1, b1, c1, c2, d1, d2 } => {
                         Box::new(PaperExample2Model { a1: *a1, b1: *b1, c1: *c1, c2: *c2, d1: *d1, d2: *d2 })
                     }
-                    ModelSpec::DoubleIntegrator => Box::new(DoubleIntegrator { dim: self.dim() }),
+                    ModelSpec::DoubleIntegrator {} => Box::new(DoubleIntegrator { dim: self.dim() }),
                 };
                 PlantAgent { model, tau: a.delay, p0: a.p0.clone(), v0: a.v0.clone() }
             })
@@ -679,7 +804,7 @@ fn validate_target(file: &str, target: &Target, d: usize) -> Result<(), Scenario
         }
     }
     match target {
-        Target::Paper => {}
+        Target::Paper {} => {}
         Target::Circle { center, radius, omega, phase } => {
             vector(file, "target.center", center, d)?;
             positive(file, "target.radius", *radius)?;
@@ -836,6 +961,102 @@ mod tests {
     #[test]
     fn horizon_must_be_whole_periods() {
         assert_names(&edit("horizon = 10.0", "horizon = 10.0005"), "time.horizon", "whole number");
+    }
+
+    #[test]
+    fn stray_keys_beside_fieldless_kinds_are_named() {
+        let e = error(&edit("kind = \"paper\"           #", "radius = 1.0\nkind = \"paper\" #"));
+        assert!(e.field.starts_with("target") && e.message.contains("radius"), "{e}");
+        let hex = include_str!("../../../scenarios/hexagon-double-integrator.toml");
+        let text = hex.replacen("{ kind = \"double_integrator\" }", "{ kind = \"double_integrator\", a1 = 0.3 }", 1);
+        let e = Scenario::from_toml(&text, "bad.toml").unwrap_err();
+        assert!(e.field.starts_with("agents[0].model") && e.message.contains("a1"), "{e}");
+    }
+
+    #[test]
+    fn every_gain_must_be_positive() {
+        for (from, to, field) in [
+            ("k_r = 3.0", "k_r = 0.0", "controller.k_r"),
+            ("gamma = 2.0", "gamma = -2.0", "controller.gamma"),
+            ("k_c = 200.0", "k_c = 0.0", "controller.k_c"),
+            ("tau_max = 0.2", "tau_max = 0.0", "controller.tau_max"),
+            ("gain = 10.0", "gain = -10.0", "nn.gain"),
+        ] {
+            assert_names(&edit(from, to), field, "positive");
+        }
+    }
+
+    #[test]
+    fn sizes_that_would_exhaust_memory_are_named() {
+        assert_names(&edit("tau_max = 0.2", "tau_max = 1e15"), "controller.tau_max", "window");
+        assert_names(&edit("neurons = 9", "neurons = 100000000000"), "nn.neurons", "between 1 and");
+        let e = error(&edit("substeps = 1 ", "substeps = 4000000000 "));
+        assert!(e.field.starts_with("agents[") && e.field.ends_with(".delay"), "{e}");
+        assert!(e.message.contains("history values"), "{e}");
+    }
+
+    #[test]
+    fn horizon_needs_one_to_max_steps() {
+        assert_names(&edit("horizon = 10.0", "horizon = 1e30"), "time.horizon", "limit");
+        assert_names(&edit("horizon = 10.0", "horizon = 1e-10"), "time.horizon", "shorter than one control period");
+    }
+
+    #[test]
+    fn distances_must_agree_with_the_shape() {
+        let text = edit("leader = 1 #", "distances = [1.0, 1.0, 1.0, 1.0, 9.0]\nleader = 1 #");
+        assert_names(&text, "formation.distances[4]", "disagrees with the shape");
+        let text = edit("leader = 1 #", "distances = [1.0, 1.0, 1.0, 1.0]\nleader = 1 #");
+        assert_names(&text, "formation.distances", "4 distances for 5 edges");
+    }
+
+    #[test]
+    fn flexible_graph_names_an_edge_to_add() {
+        let text = edit("edges = [[1, 2], [2, 3], [3, 4], [4, 1], [1, 3]]", "edges = [[1, 2], [2, 3], [3, 4], [4, 1]]");
+        let e = error(&text);
+        assert!(e.message.contains("add edge [1, 3]"), "{e}");
+        assert!(!e.message.contains("a minimally rigid one has"), "said twice: {e}");
+    }
+
+    /// A 3-D scenario of double integrators with explicit edges and distances (no shape).
+    fn three_d(edges: &str, distances: &str) -> String {
+        let agents: String = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+            .iter()
+            .map(|p| {
+                format!(
+                    "[[agents]]\np0 = [{}, {}, {}]\nv0 = [0.0, 0.0, 0.0]\nmodel = {{ kind = \"double_integrator\" }}\n",
+                    p[0], p[1], p[2]
+                )
+            })
+            .collect();
+        let hex = include_str!("../../../scenarios/hexagon-double-integrator.toml");
+        let head = &hex[..hex.find("[[agents]]").unwrap()];
+        head.replacen("dim = 2", "dim = 3", 1)
+            .replacen("shape = { kind = \"polygon\", n = 6, side = 1.0 }", &format!("edges = {edges}\ndistances = {distances}"), 1)
+            .replacen("kind = \"circle\"\ncenter = [0.0, 0.0]\nradius = 0.5\nomega = 0.5", "kind = \"fixed\"\nposition = [0.0, 0.0, 0.0]", 1)
+            + &agents
+    }
+
+    #[test]
+    fn three_d_graph_without_shape_is_checked_for_rigidity() {
+        let tetra = three_d("[[1, 2], [1, 3], [1, 4], [2, 3], [2, 4], [3, 4]]", "[1.0, 1.0, 1.0, 1.4, 1.4, 1.4]");
+        Scenario::from_toml(&tetra, "tetra.toml").unwrap();
+        let path = three_d("[[1, 2], [2, 3], [3, 4]]", "[1.0, 1.4, 1.4]");
+        assert_names(&path, "formation.edges", "not rigid in 3-D");
+    }
+
+    #[test]
+    fn nearly_coincident_neighbours_are_named() {
+        assert_names(&edit("p0 = [-0.2, 0.0]", "p0 = [1e-13, 1.0]"), "agents[1].p0", "same position");
+    }
+
+    #[test]
+    fn warnings_name_b_below_the_theorem_bound_and_missing_upsilon() {
+        let s = Scenario::from_toml(PAPER, "paper.toml").unwrap();
+        assert!(s.warnings().is_empty(), "{:?}", s.warnings());
+        let s = Scenario::from_toml(&edit("b = 3.0", "b = 1.0"), "b.toml").unwrap();
+        assert!(s.warnings().iter().any(|w| w.starts_with("controller.b = 1 is below")), "{:?}", s.warnings());
+        let s = Scenario::from_toml(&edit("upsilon = [-2.4, 2.1]\n", ""), "u.toml").unwrap();
+        assert!(s.warnings().iter().any(|w| w.starts_with("agents[0].upsilon")), "{:?}", s.warnings());
     }
 
     #[test]

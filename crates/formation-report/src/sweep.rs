@@ -236,7 +236,7 @@ fn perturb(
                 }
                 row.param_factors.push(Some(f));
             }
-            ModelSpec::DoubleIntegrator => row.param_factors.push(None),
+            ModelSpec::DoubleIntegrator {} => row.param_factors.push(None),
         }
     }
     (raw, row)
