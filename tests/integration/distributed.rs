@@ -16,10 +16,22 @@ use zenoh::Wait;
 
 /// Starts `formation launch SCEN --out OUT --horizon H --endpoint EP --run RUN` in `cwd`.
 fn spawn_launch(scenario: &Path, out: &Path, horizon: &str, endpoint: &str, run: &str, cwd: &Path) -> Proc {
-    Proc::spawn(
-        args!["launch", scenario, "--out", out, "--horizon", horizon, "--endpoint", endpoint, "--run", run],
-        cwd,
-    )
+    spawn_launch_with(scenario, out, horizon, endpoint, run, cwd, &[])
+}
+
+/// [`spawn_launch`] with further flags.
+fn spawn_launch_with(
+    scenario: &Path,
+    out: &Path,
+    horizon: &str,
+    endpoint: &str,
+    run: &str,
+    cwd: &Path,
+    extra: &[&str],
+) -> Proc {
+    let mut a = args!["launch", scenario, "--out", out, "--horizon", horizon, "--endpoint", endpoint, "--run", run];
+    a.extend(extra.iter().map(|s| std::ffi::OsString::from(*s)));
+    Proc::spawn(a, cwd)
 }
 
 /// `formation sim SCEN --out OUT --horizon H`, which must succeed.
@@ -165,6 +177,9 @@ fn garbage_on_every_data_key_changes_nothing() {
     let targets = targets(&run_id, 4);
     let mut rng = XorShift(0x9E37_79B9_7F4A_7C15);
     let mut rounds = 0u64;
+    // A token that is not the run's (agent 99) comes and goes: not a death in the run.
+    let mut stray =
+        Some(session.liveliness().declare_token(keys::alive(&run_id, Process::Agent(99))).wait().expect("token"));
     let deadline = Instant::now() + Duration::from_secs(60);
     let status = loop {
         if let Some(s) = launch.try_wait() {
@@ -181,6 +196,9 @@ fn garbage_on_every_data_key_changes_nothing() {
             }
         }
         rounds += 1;
+        if let Some(token) = stray.take_if(|_| rounds == 10) {
+            token.undeclare().wait().expect("undeclaring the stray token");
+        }
         // Pace the flood (27 puts a round) so it does not starve a 2-core machine.
         std::thread::sleep(Duration::from_millis(20));
     };
@@ -308,6 +326,7 @@ fn documented_fields(ty: &str) -> &'static [&'static str] {
         "AgentControl" => &["agent", "c", "s", "step", "type", "u", "w_norm"],
         "LeaderBroadcast" => &["e_r", "e_r_dot", "step", "t", "type", "v_r"],
         "PlantStatus" => &["ade", "phase", "sigma_min", "step", "t", "type"],
+        "Alive" => &["process", "type"],
         other => panic!("unexpected message type {other:?}"),
     }
 }
@@ -368,8 +387,10 @@ fn tap_prints_decoded_messages_of_a_live_run() {
         fields.sort_unstable();
         assert_eq!(fields, documented_fields(ty), "{line}");
         let (_, topic) = keys::parse(key).unwrap_or_else(|| panic!("not a formation key: {line}"));
-        assert_eq!(obj["encoding"].as_str(), codec::encoding_for(&topic), "{line}");
-        if let Some(i) = topic.agent() {
+        assert_eq!(obj.get("encoding").and_then(|e| e.as_str()), codec::encoding_for(&topic), "{line}");
+        if ty == "Alive" {
+            assert!(obj["alive"].is_boolean(), "a liveliness line says whether the process is there: {line}");
+        } else if let Some(i) = topic.agent() {
             assert_eq!(msg["agent"], i, "{line}");
         }
         if ty == "AgentState" {
@@ -387,7 +408,7 @@ fn tap_prints_decoded_messages_of_a_live_run() {
         }
         *seen.entry(ty.to_string()).or_default() += 1;
     }
-    for ty in ["AgentState", "AgentControl", "LeaderBroadcast"] {
+    for ty in ["AgentState", "AgentControl", "LeaderBroadcast", "Alive"] {
         assert!(seen.contains_key(ty), "no {ty} among 200 tapped messages: {seen:?}");
     }
 }
@@ -452,4 +473,106 @@ fn ctrl_c_stops_every_child_and_keeps_the_rows() {
     assert!(launch.stderr().contains("interrupted"), "{}", support::tail(&launch.stderr(), 4000));
     // Launch itself waited for its children, so none may be left now.
     assert_stopped_cleanly(&out, &pids, Duration::ZERO);
+}
+
+/// A process that stops answering (SIGSTOP) while its token stays: the plant
+/// gives up after the step timeout, names that process alone and the step,
+/// and keeps every complete row; launch fails with the plant's account.
+fn silent_process_is_named(victim: &str, blamed: &str) {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let out = dir.path().join("launch");
+    let run = support::unique_run("silent");
+    let mut launch =
+        spawn_launch_with(&scen, &out, "30", &support::free_endpoint(), &run, dir.path(), &["--step-timeout", "1"]);
+    launch
+        .wait_stderr(Duration::from_secs(60), |l| l.starts_with("[plant]") && l.contains("plant: progress step=1000 "))
+        .unwrap_or_else(|| panic!("the plant never reached step 1000:\n{}", support::tail(&launch.stderr(), 8000)));
+    let pids: BTreeMap<String, u32> = launch.stderr_lines().iter().filter_map(|l| started(l)).collect();
+    let pid = pids[victim] as i32;
+    assert!(support::signal(pid, "STOP"), "kill -STOP {victim}");
+    let said = launch.wait_stderr(Duration::from_secs(10), |l| l.contains("no message from"));
+    // Let it run again so that it sees the plant leave, as a process that was
+    // only stalled would.
+    assert!(support::signal(pid, "CONT"), "kill -CONT {victim}");
+    let said = said.unwrap_or_else(|| panic!("no step timeout:\n{}", support::tail(&launch.stderr(), 8000)));
+    let status = launch.wait_timeout(Duration::from_secs(15)).expect("launch still running 15 s after the timeout");
+    let o = launch.finish(Duration::from_secs(5));
+    assert!(!status.success(), "a stalled {victim} must fail the run");
+    let error = o.stderr.lines().rev().find(|l| l.starts_with("error:")).expect("no error line");
+    let expected = format!("no message from {blamed} within 1s");
+    assert!(error.contains(&expected) && error.contains("step "), "{error} should say {expected:?}\n{said}");
+    let summary = support::read_json(&out.join("summary.json"));
+    assert!(summary["failure"].as_str().is_some_and(|f| f.contains(&expected)), "{summary:#}");
+    let csv = support::read_csv(&out.join("timeseries.csv"));
+    assert!(csv.text.ends_with('\n') && csv.rows.len() > 1000, "{} rows", csv.rows.len());
+    assert!(csv.rows.iter().all(|r| r.len() == csv.header.len()), "incomplete row");
+    assert!(pids.values().all(|&p| !support::running(p)), "children left: {pids:?}");
+}
+
+#[test]
+fn a_stalled_agent_is_named_after_the_step_timeout() {
+    silent_process_is_named("agent 2", "agent 2");
+}
+
+/// The agents wait for the broadcast, so a stalled leader is named alone.
+#[test]
+fn a_stalled_leader_is_named_alone() {
+    silent_process_is_named("leader", "leader");
+}
+
+/// `kill -9` of the plant: the leader and every agent see its token go and
+/// exit on their own (the launcher does not have to kill them).
+#[test]
+fn kill_9_of_the_plant_ends_every_other_process() {
+    let dir = support::tempdir();
+    let out = dir.path().join("launch");
+    let (mut launch, pids) = launch_past_step_1000(dir.path(), &out, "plantkill");
+    assert!(support::signal(pids["plant"] as i32, "KILL"), "kill -9 of the plant");
+    let status = launch.wait_timeout(Duration::from_secs(10)).expect("launch still running 10 s after the plant died");
+    let o = launch.finish(Duration::from_secs(5));
+    assert!(!status.success());
+    let error = o.stderr.lines().rev().find(|l| l.starts_with("error:")).expect("no error line");
+    assert!(error.contains("plant was killed by signal 9"), "{error}");
+    assert!(!error.contains("did not exit"), "the others had to be killed: {error}");
+    for who in ["leader", "agent 1", "agent 2", "agent 3", "agent 4"] {
+        let prefix = format!("[{who}] error: plant went away at step ");
+        assert!(o.stderr.lines().any(|l| l.starts_with(&prefix)), "{who} did not say why it left:\n{}", o.stderr);
+    }
+    assert!(pids.values().all(|&p| !support::running(p)), "children left: {pids:?}");
+}
+
+/// The plant cannot listen (its port is taken): launch fails saying why, and
+/// the plant's summary.json records it.
+#[test]
+fn a_plant_that_cannot_listen_is_explained() {
+    let dir = support::tempdir();
+    let out = dir.path().join("launch");
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").expect("binding a loopback port");
+    let endpoint = format!("tcp/{}", taken.local_addr().unwrap());
+    let scen = support::scenario("paper-example2");
+    let run = support::unique_run("taken");
+    let launch = spawn_launch_with(&scen, &out, "1", &endpoint, &run, dir.path(), &["--startup-timeout", "2"]);
+    let o = launch.finish(Duration::from_secs(30));
+    o.assert_failure("launch on a taken port");
+    let error = o.stderr.lines().rev().find(|l| l.starts_with("error:")).expect("no error line");
+    assert!(error.contains("plant exited with status 1") && error.contains("opening the zenoh session failed"), "{error}");
+    let summary = support::read_json(&out.join("summary.json"));
+    assert!(summary["failure"].as_str().is_some_and(|f| f.contains("opening the zenoh session failed")), "{summary:#}");
+    drop(taken);
+}
+
+/// An agent whose plant never appears gives up after the startup timeout.
+#[test]
+fn an_agent_without_a_plant_gives_up() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let endpoint = support::free_endpoint();
+    let o = support::run(
+        args!["agent", &scen, "--id", "2", "--endpoint", &endpoint, "--startup-timeout", "1"],
+        dir.path(),
+        Duration::from_secs(20),
+    );
+    o.assert_failure("agent without a plant");
+    assert!(o.stderr.contains("error: startup: no sign of plant after 1s"), "{}", o.stderr);
 }

@@ -38,7 +38,7 @@ enum Command {
         #[arg(long, default_value = "results")]
         out: PathBuf,
         /// Override the horizon in seconds.
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         horizon: Option<f64>,
     },
     /// Validate a scenario and print what it describes.
@@ -63,7 +63,7 @@ enum Command {
         #[arg(long, default_value = "results")]
         out: PathBuf,
         /// Override the horizon in seconds.
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         horizon: Option<f64>,
         #[command(flatten)]
         net: NetArgs,
@@ -76,7 +76,7 @@ enum Command {
         #[arg(long, default_value = "results")]
         out: PathBuf,
         /// Override the horizon in seconds.
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         horizon: Option<f64>,
         #[command(flatten)]
         net: NetArgs,
@@ -86,7 +86,7 @@ enum Command {
         /// Scenario file (TOML).
         scenario: PathBuf,
         /// Override the horizon in seconds.
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         horizon: Option<f64>,
         #[command(flatten)]
         net: NetArgs,
@@ -99,16 +99,16 @@ enum Command {
         #[arg(long)]
         id: u32,
         /// Override the horizon in seconds.
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         horizon: Option<f64>,
         #[command(flatten)]
         net: NetArgs,
     },
     /// Print every message under KEYEXPR decoded, one JSON object a line.
     Tap {
-        /// Key expression to subscribe to.
-        #[arg(default_value = "formation/**")]
-        keyexpr: String,
+        /// Key expression to subscribe to (default: `formation/<run>/**` with
+        /// --run, else `formation/**`).
+        keyexpr: Option<String>,
         /// Print per-key message rates each second instead of messages.
         #[arg(long)]
         hz: bool,
@@ -151,8 +151,8 @@ enum Command {
     /// List live processes (liveliness tokens) and the keys seen for a while.
     Topics {
         /// How long to listen, seconds.
-        #[arg(long, default_value_t = 1.0)]
-        listen: f64,
+        #[arg(long, default_value_t = 1.0, value_parser = seconds)]
+        duration: f64,
         #[command(flatten)]
         net: TapNetArgs,
     },
@@ -178,10 +178,11 @@ struct NetArgs {
     #[arg(long, default_value = "peer")]
     mode: Mode,
     /// Seconds the startup barrier waits for the other processes.
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 30.0, value_parser = positive_seconds)]
     startup_timeout: f64,
-    /// Seconds the plant waits for one step's messages.
-    #[arg(long, default_value_t = 10.0)]
+    /// Seconds the plant waits for one step's messages (leader and agents
+    /// give up on a silent plant after twice this).
+    #[arg(long, default_value_t = 10.0, value_parser = positive_seconds)]
     step_timeout: f64,
     /// Exit when stdin closes (set by `launch` on its children).
     #[arg(long, hide = true)]
@@ -191,8 +192,15 @@ struct NetArgs {
 /// Connection flags of the inspection commands.
 #[derive(clap::Args, Debug, Clone)]
 struct TapNetArgs {
-    /// Endpoint to connect to (the plant's, or a router).
-    #[arg(long, default_value = DEFAULT_ENDPOINT)]
+    /// Only this run's keys.
+    #[arg(long)]
+    run: Option<String>,
+    /// The run's endpoint (what `launch` printed, or the plant's --endpoint);
+    /// default tcp/127.0.0.1:7447 when neither this nor --connect is given.
+    #[arg(long)]
+    endpoint: Option<String>,
+    /// Further endpoints to connect to (e.g. a zenohd router).
+    #[arg(long)]
     connect: Vec<String>,
     /// Zenoh mode.
     #[arg(long, default_value = "peer")]
@@ -200,6 +208,30 @@ struct TapNetArgs {
 }
 
 const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
+/// Longest timeout or duration accepted, in seconds (about 31 years): keeps
+/// `Duration::from_secs_f64` far from overflow.
+const MAX_SECONDS: f64 = 1e9;
+
+/// Clap parser for a timeout: a positive, finite number of seconds.
+fn positive_seconds(text: &str) -> Result<f64, String> {
+    let v: f64 = text.parse().map_err(|_| format!("{text:?} is not a number of seconds"))?;
+    if v.is_finite() && v > 0.0 && v <= MAX_SECONDS {
+        Ok(v)
+    } else {
+        Err(format!("{text} must be a positive number of seconds, at most {MAX_SECONDS:e}"))
+    }
+}
+
+/// Clap parser for a duration that may be zero.
+fn seconds(text: &str) -> Result<f64, String> {
+    let v: f64 = text.parse().map_err(|_| format!("{text:?} is not a number of seconds"))?;
+    if v.is_finite() && (0.0..=MAX_SECONDS).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("{text} must be between 0 and {MAX_SECONDS:e} seconds"))
+    }
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 enum Mode {
@@ -264,22 +296,47 @@ impl NetArgs {
 
 impl TapNetArgs {
     fn zenoh(&self) -> ZenohOptions {
-        match self.mode {
-            Mode::Client => ZenohOptions::client(self.connect.clone()),
-            Mode::Peer => ZenohOptions::peer(Vec::new(), self.connect.clone()),
+        let mut connect: Vec<String> = self.endpoint.iter().cloned().chain(self.connect.iter().cloned()).collect();
+        if connect.is_empty() {
+            connect.push(DEFAULT_ENDPOINT.to_string());
         }
+        match self.mode {
+            Mode::Client => ZenohOptions::client(connect),
+            Mode::Peer => ZenohOptions::peer(Vec::new(), connect),
+        }
+    }
+
+    fn run(&self) -> Result<Option<RunId>> {
+        self.run.clone().map(RunId::new).transpose().context("--run")
     }
 }
 
-/// Reads and validates a scenario, optionally overriding its horizon.
+/// Reads and validates a scenario, optionally overriding its horizon, and
+/// logs its warnings.
 pub(crate) fn load(path: &Path, horizon: Option<f64>) -> Result<Scenario> {
+    let scenario = load_quiet(path, horizon)?;
+    for w in scenario.warnings() {
+        tracing::warn!("{}: {w}", path.display());
+    }
+    Ok(scenario)
+}
+
+fn load_quiet(path: &Path, horizon: Option<f64>) -> Result<Scenario> {
     let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read scenario", path.display()))?;
     let file = path.display().to_string();
     let mut raw = Scenario::from_toml(&text, &file)?.raw;
-    if let Some(h) = horizon {
-        raw.time.horizon = h;
+    let Some(h) = horizon else { return Ok(Scenario::from_raw(raw, &file)?) };
+    if !(h.is_finite() && h > 0.0) {
+        anyhow::bail!("--horizon {h}: must be a positive number of seconds");
     }
-    Ok(Scenario::from_raw(raw, &file)?)
+    raw.time.horizon = h;
+    Scenario::from_raw(raw, &file).map_err(|e| {
+        if e.field == "time.horizon" {
+            anyhow::anyhow!("--horizon {h}: {}", e.message)
+        } else {
+            e.into()
+        }
+    })
 }
 
 fn progress_bar(total: u64) -> indicatif::ProgressBar {
@@ -341,7 +398,10 @@ fn sim(path: &Path, out: &Path, horizon: Option<f64>) -> Result<()> {
 }
 
 fn check(path: &Path) -> Result<()> {
-    let s = load(path, None)?;
+    let s = load_quiet(path, None)?;
+    for w in s.warnings() {
+        println!("{}: warning: {w}", path.display());
+    }
     println!(
         "{}: ok: {} agents in {}-D, {} edges, {} steps of {} s ({} s), run id {:?}",
         path.display(),
@@ -399,6 +459,13 @@ fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArgs) -> Resul
         (None, Mode::Peer) => free_loopback_endpoint()?,
         (None, Mode::Client) => DEFAULT_ENDPOINT.to_string(),
     };
+    if !net.listen.is_empty() {
+        anyhow::bail!(
+            "--listen {:?}: launch starts several processes, which cannot share a listener; \
+             --endpoint sets the plant's, the others listen on free loopback ports",
+            net.listen
+        );
+    }
     let run = net.run.clone().unwrap_or_else(|| scenario.run.clone());
     // Fail here, not in six children, on a bad run id or endpoint.
     RunId::new(run.clone()).context("--run")?;
@@ -568,17 +635,22 @@ fn main() -> std::process::ExitCode {
             node::run_agent(config, s.steps, &net.node(&s, Role::Other)?)?;
             Ok(())
         }),
-        Command::Tap { keyexpr, hz, count, duration, net } => {
-            formation_runtime::inspect::tap(&net.zenoh(), keyexpr, *hz, *count, *duration).map_err(Into::into)
-        }
+        Command::Tap { keyexpr, hz, count, duration, net } => net.run().and_then(|run| {
+            let keyexpr = match (keyexpr, &run) {
+                (Some(k), _) => k.clone(),
+                (None, Some(r)) => formation_runtime::keys::run_all(r),
+                (None, None) => formation_runtime::keys::everything(),
+            };
+            formation_runtime::inspect::tap(&net.zenoh(), &keyexpr, *hz, *count, *duration).map_err(Into::into)
+        }),
         Command::Plot(a) => report::plot(a),
         Command::Compare(a) => report::compare(a),
         Command::Sweep(a) => report::sweep(a),
         Command::Bench { agents, steps, iterations, json } => bench(agents, *steps, *iterations, json.as_deref()),
         Command::BenchPong { net } => bench_pong(net),
-        Command::Topics { listen, net } => {
-            formation_runtime::inspect::topics(&net.zenoh(), *listen).map_err(Into::into)
-        }
+        Command::Topics { duration, net } => net
+            .run()
+            .and_then(|run| formation_runtime::inspect::topics(&net.zenoh(), run.as_ref(), *duration).map_err(Into::into)),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -2,7 +2,7 @@
 //! as `ros2 topic echo` / `ros2 topic list` do.
 
 use crate::codec;
-use crate::keys::{self, Topic};
+use crate::keys::{self, RunId, Topic};
 use crate::session::ZenohOptions;
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -20,7 +20,7 @@ pub enum InspectError {
     #[error("zenoh: {0}")]
     Zenoh(String),
     /// stdout closed.
-    #[error("writing to stdout: {0}")]
+    #[error("writing to stdout")]
     Io(#[from] std::io::Error),
 }
 
@@ -44,19 +44,34 @@ pub fn tap_line(key: &str, encoding: &str, payload: &[u8]) -> serde_json::Value 
 }
 
 /// Subscribes to `keyexpr` and prints each message decoded (one JSON object a
-/// line), or with `hz` the per-key rates every second. Stops after `count`
-/// messages or `duration` seconds when those are non-zero.
+/// line), or with `hz` the per-key rates every second. Liveliness tokens under
+/// `keyexpr` are printed too, as `Alive` messages with `"alive": true` when a
+/// process appears and `false` when it goes. Stops after `count` messages or
+/// `duration` seconds when those are non-zero.
 pub fn tap(opts: &ZenohOptions, keyexpr: &str, hz: bool, count: u64, duration: f64) -> Result<(), InspectError> {
     let session = opts.open()?;
-    let (tx, rx) = mpsc::channel();
+    // (key, encoding, payload, Some(present) for a liveliness change)
+    let (tx, rx) = mpsc::channel::<(String, String, Vec<u8>, Option<bool>)>();
+    let data_tx = tx.clone();
     let sub = session
         .declare_subscriber(keyexpr)
         .callback(move |s| {
-            let _ = tx.send((
+            let _ = data_tx.send((
                 s.key_expr().as_str().to_string(),
                 s.encoding().to_string(),
                 s.payload().to_bytes().into_owned(),
+                None,
             ));
+        })
+        .wait()
+        .map_err(zerr)?;
+    let alive_sub = session
+        .liveliness()
+        .declare_subscriber(keyexpr)
+        .history(true)
+        .callback(move |s| {
+            let present = s.kind() == zenoh::sample::SampleKind::Put;
+            let _ = tx.send((s.key_expr().as_str().to_string(), String::new(), Vec::new(), Some(present)));
         })
         .wait()
         .map_err(zerr)?;
@@ -73,12 +88,16 @@ pub fn tap(opts: &ZenohOptions, keyexpr: &str, hz: bool, count: u64, duration: f
         }
         let wait = Duration::from_millis(100);
         match rx.recv_timeout(wait) {
-            Ok((key, encoding, payload)) => {
+            Ok((key, encoding, payload, alive)) => {
                 seen += 1;
                 if hz {
                     *rates.entry(key).or_default() += 1;
                 } else {
-                    let line = tap_line(&key, &encoding, &payload);
+                    let mut line = tap_line(&key, &encoding, &payload);
+                    if let (Some(present), Some(obj)) = (alive, line.as_object_mut()) {
+                        obj.remove("encoding");
+                        obj.insert("alive".into(), present.into());
+                    }
                     let mut out = stdout.lock();
                     if let Err(e) = writeln!(out, "{line}").and_then(|()| out.flush()) {
                         break Err(e.into());
@@ -100,17 +119,20 @@ pub fn tap(opts: &ZenohOptions, keyexpr: &str, hz: bool, count: u64, duration: f
         }
     };
     drop(sub);
+    drop(alive_sub);
     let _ = session.close().wait();
     result
 }
 
-/// Lists live processes (liveliness tokens under `formation/**`) and the keys
-/// that carried data during `listen` seconds, with message counts.
-pub fn topics(opts: &ZenohOptions, listen: f64) -> Result<(), InspectError> {
+/// Lists live processes (liveliness tokens under `formation/**`, or of one
+/// run) and the keys that carried data during `listen` seconds, with message
+/// counts.
+pub fn topics(opts: &ZenohOptions, run: Option<&RunId>, listen: f64) -> Result<(), InspectError> {
     let session = opts.open()?;
     let (tx, rx) = mpsc::channel();
+    let scope = run.map_or_else(keys::everything, keys::run_all);
     let sub = session
-        .declare_subscriber(keys::everything())
+        .declare_subscriber(&scope)
         .callback(move |s| {
             let _ = tx.send(s.key_expr().as_str().to_string());
         })
@@ -121,7 +143,7 @@ pub fn topics(opts: &ZenohOptions, listen: f64) -> Result<(), InspectError> {
     while let Ok(key) = rx.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
         *counts.entry(key).or_default() += 1;
     }
-    let replies = session.liveliness().get(keys::everything()).timeout(Duration::from_secs(2)).wait().map_err(zerr)?;
+    let replies = session.liveliness().get(&scope).timeout(Duration::from_secs(2)).wait().map_err(zerr)?;
     let mut alive = Vec::new();
     while let Ok(reply) = replies.recv() {
         if let Ok(sample) = reply.result() {

@@ -10,7 +10,7 @@ use std::io::{BufRead, BufReader, Read, Write};
 use std::path::PathBuf;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// What to launch.
@@ -33,12 +33,12 @@ pub struct LaunchPlan {
 #[derive(Debug, thiserror::Error)]
 pub enum LaunchError {
     /// A child could not be started.
-    #[error("cannot start {name}: {source}")]
+    #[error("cannot start {name}: {cause}")]
     Spawn {
         /// Which child.
         name: String,
-        /// Cause.
-        source: std::io::Error,
+        /// Cause (in the message, not a `source`: printed once).
+        cause: std::io::Error,
     },
     /// Some child failed.
     #[error("{0}")]
@@ -54,6 +54,8 @@ struct Kid {
     status: Option<ExitStatus>,
     /// Its log forwarders, joined at the end so no last line is lost.
     forwarders: Vec<std::thread::JoinHandle<()>>,
+    /// The last `error: …` line it printed (its own account of a failure).
+    last_error: Arc<Mutex<Option<String>>>,
 }
 
 fn describe(status: &ExitStatus) -> String {
@@ -70,12 +72,19 @@ fn describe(status: &ExitStatus) -> String {
     }
 }
 
-fn forward(name: String, stream: impl Read + Send + 'static) -> std::thread::JoinHandle<()> {
+fn forward(
+    name: String,
+    stream: impl Read + Send + 'static,
+    last_error: Arc<Mutex<Option<String>>>,
+) -> std::thread::JoinHandle<()> {
     std::thread::spawn(move || {
         for line in BufReader::new(stream).lines() {
             match line {
                 // A closed stderr (e.g. `| head`) must not kill the forwarder.
                 Ok(l) => {
+                    if let Some(e) = l.strip_prefix("error: ") {
+                        *last_error.lock().unwrap_or_else(|p| p.into_inner()) = Some(e.to_string());
+                    }
                     let _ = writeln!(std::io::stderr(), "[{name}] {l}");
                 }
                 Err(_) => break,
@@ -97,16 +106,17 @@ fn spawn(plan: &LaunchPlan, name: &str, sub: &[String], extra: &[String]) -> Res
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
-    let mut child = cmd.spawn().map_err(|source| LaunchError::Spawn { name: name.to_string(), source })?;
+    let mut child = cmd.spawn().map_err(|cause| LaunchError::Spawn { name: name.to_string(), cause })?;
     let mut forwarders = Vec::new();
+    let last_error = Arc::new(Mutex::new(None));
     if let Some(out) = child.stdout.take() {
-        forwarders.push(forward(name.to_string(), out));
+        forwarders.push(forward(name.to_string(), out, last_error.clone()));
     }
     if let Some(err) = child.stderr.take() {
-        forwarders.push(forward(name.to_string(), err));
+        forwarders.push(forward(name.to_string(), err, last_error.clone()));
     }
     tracing::info!(pid = child.id(), "launch: started {name}");
-    Ok(Kid { name: name.to_string(), child, status: None, forwarders })
+    Ok(Kid { name: name.to_string(), child, status: None, forwarders, last_error })
 }
 
 fn kill_all(kids: &mut [Kid]) {
@@ -172,7 +182,8 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
         start(&mut kids, &format!("agent {i}"), vec!["agent".into()], &["--id".into(), i.to_string()])?;
     }
 
-    let mut first_failure: Option<String> = None;
+    // (description, index of the child whose own error line explains it)
+    let mut first_failure: Option<(String, Option<usize>)> = None;
     let mut plant_done_at: Option<Instant> = None;
     let mut failure_seen_at: Option<Instant> = None;
     loop {
@@ -182,7 +193,7 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
             join_forwarders(&mut kids);
             return Err(LaunchError::Interrupted);
         }
-        for k in kids.iter_mut().filter(|k| k.status.is_none()) {
+        for (idx, k) in kids.iter_mut().enumerate().filter(|(_, k)| k.status.is_none()) {
             if let Ok(Some(status)) = k.child.try_wait() {
                 k.status = Some(status);
                 if status.success() {
@@ -190,7 +201,7 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
                 } else {
                     let what = format!("{} {}", k.name, describe(&status));
                     tracing::error!("launch: {what}");
-                    first_failure.get_or_insert(what);
+                    first_failure.get_or_insert((what, Some(idx)));
                     failure_seen_at.get_or_insert_with(Instant::now);
                 }
                 if k.name == "plant" {
@@ -209,7 +220,7 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
             if t0.elapsed() > grace {
                 let stuck: Vec<String> = kids.iter().filter(|k| k.status.is_none()).map(|k| k.name.clone()).collect();
                 tracing::warn!("launch: stopping {} after the grace period", stuck.join(", "));
-                first_failure.get_or_insert_with(|| format!("{} did not exit after the plant", stuck.join(", ")));
+                first_failure.get_or_insert_with(|| (format!("{} did not exit after the plant", stuck.join(", ")), None));
                 stop_all(&mut kids, Duration::from_secs(8));
                 break;
             }
@@ -219,8 +230,17 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
     join_forwarders(&mut kids);
     match first_failure {
         None => Ok(()),
-        Some(what) => {
-            let detail = plant_failure().map(|p| format!("; plant: {p}")).unwrap_or_default();
+        Some((what, culprit)) => {
+            // The plant's recorded account names the process and the step;
+            // without one (e.g. a startup failure), the culprit's own last
+            // error line says why.
+            let detail = match plant_failure() {
+                Some(p) => format!("; plant: {p}"),
+                None => culprit
+                    .and_then(|i| kids[i].last_error.lock().unwrap_or_else(|p| p.into_inner()).clone())
+                    .map(|e| format!(": {e}"))
+                    .unwrap_or_default(),
+            };
             Err(LaunchError::Failed(format!("{what}{detail}")))
         }
     }

@@ -16,7 +16,8 @@
 //!   timeout, stops the plant, which keeps every complete row.
 //!
 //! All processes use Zenoh's blocking API from plain threads: callbacks forward
-//! samples into one channel per process, and the process's own thread owns all
+//! samples into one bounded channel per process (a flooding publisher is slowed
+//! down, never buffered without limit), and the process's own thread owns all
 //! its state.
 
 use crate::codec::{self, WireMessage};
@@ -31,7 +32,7 @@ use formation_core::plant::Plant;
 use formation_core::scenario::Scenario;
 use std::collections::BTreeSet;
 use std::path::Path;
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender};
 use std::time::{Duration, Instant};
 use zenoh::pubsub::Publisher;
 use zenoh::qos::CongestionControl;
@@ -86,6 +87,15 @@ pub enum NodeError {
         /// The timeout.
         waited: Duration,
     },
+    /// A leader or agent heard nothing from the plant for too long (a frozen
+    /// plant keeps its liveliness token until Zenoh's lease runs out).
+    #[error("no input from the plant for step {step} within {waited:?}")]
+    PlantSilent {
+        /// The step waited for.
+        step: u64,
+        /// How long.
+        waited: Duration,
+    },
     /// The core refused a step.
     #[error(transparent)]
     Engine(#[from] EngineError),
@@ -104,19 +114,34 @@ enum Event {
     Alive { process: Process, present: bool },
 }
 
+/// Capacity of a process's event channel: far above the handful of messages a
+/// lockstep step has in flight, small enough to bound memory under a flood.
+const EVENT_QUEUE: usize = 4096;
+
+/// Logs a dropped message with its key for the first few of each process and
+/// then every 1000th, so a flood cannot drown the log (the counters count all).
+fn warn_drop(drops: &DropCounters, key: &str, what: &str) {
+    let n = drops.total();
+    if n <= 20 || n % 1000 == 0 {
+        tracing::warn!(key, dropped_so_far = n, "dropped {what}");
+    }
+}
+
 /// An open session with its event channel; keeps subscribers alive.
 struct Node {
     session: Session,
     events: Receiver<Event>,
-    tx: mpsc::Sender<Event>,
+    tx: SyncSender<Event>,
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     run: RunId,
 }
 
 impl Node {
     fn open(opts: &NodeOptions) -> Result<Self, NodeError> {
-        let session = opts.zenoh.open()?;
-        let (tx, events) = mpsc::channel();
+        let z = &opts.zenoh;
+        let session = z.open()?;
+        tracing::info!(run = %opts.run, mode = %z.mode, listen = ?z.listen, connect = ?z.connect, "zenoh session open");
+        let (tx, events) = mpsc::sync_channel(EVENT_QUEUE);
         Ok(Self { session, events, tx, subscribers: Vec::new(), run: opts.run.clone() })
     }
 
@@ -198,7 +223,7 @@ fn decode_or_count<M: WireMessage>(key: &str, encoding: &str, payload: &[u8], dr
         Ok(m) => Some(m),
         Err(e) => {
             drops.malformed += 1;
-            tracing::warn!(key, "dropped malformed message: {e}");
+            warn_drop(drops, key, &format!("malformed message: {e}"));
             None
         }
     }
@@ -257,29 +282,27 @@ fn status(publisher: &Publisher<'_>, step: u64, t: f64, ade: f64, sigma_min: f64
 /// The plant process: owns simulated time, integrates eq. (1) for every agent,
 /// records `timeseries.csv` and `summary.json` in `out`.
 pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<PlantOutcome, NodeError> {
-    let n = scenario.agent_count();
-    let mut node = Node::open(opts)?;
-    node.subscribe(&keys::all_controls(&node.run))?;
-    node.subscribe(&keys::leader_broadcast(&node.run))?;
-    node.watch_alive()?;
-    let state_pubs: Vec<Publisher<'static>> = (1..=n as u32)
-        .map(|i| node.publisher::<AgentState>(keys::agent_state(&node.run, i)))
-        .collect::<Result<_, _>>()?;
-    let status_pub = node.publisher::<PlantStatus>(keys::plant_status(&node.run))?;
-    let _token = node.token(Process::Plant)?;
-    status(&status_pub, 0, 0.0, f64::NAN, f64::NAN, Phase::Waiting);
-    tracing::info!(run = %node.run, agents = n, "plant: waiting for leader and {n} agents");
-    barrier(&node, &peers_of(scenario), opts.startup_timeout, "plant")?;
-    tracing::info!(steps = scenario.steps, "plant: everyone is here, stepping");
-
     let t = &scenario.raw.time;
     let mut plant =
         Plant::new(scenario.plant_agents(), t.control_period, t.substeps, t.method).map_err(EngineError::from)?;
+    // The output directory first: whatever fails from here on (a port in use,
+    // a process that never shows up) is written down in summary.json.
     let mut recorder = RunRecorder::create(scenario, out)?;
     let mut drops = DropCounters::default();
-    let start = Instant::now();
-    let result = plant_loop(scenario, opts, &node, &mut plant, &state_pubs, &status_pub, &mut recorder, &mut drops);
-    let wall = start.elapsed().as_secs_f64();
+    let mut wall = 0.0;
+    let (conn, result) = match PlantConnection::open(scenario, opts) {
+        Err(e) => (None, Err(e)),
+        Ok(c) => {
+            let result = barrier(&c.node, &peers_of(scenario), opts.startup_timeout, "plant").and_then(|()| {
+                tracing::info!(steps = scenario.steps, "plant: everyone is here, stepping");
+                let start = Instant::now();
+                let r = plant_loop(scenario, opts, &c.node, &mut plant, &c.state_pubs, &c.status_pub, &mut recorder, &mut drops);
+                wall = start.elapsed().as_secs_f64();
+                r
+            });
+            (Some(c), result)
+        }
+    };
     let rows = recorder.rows();
     let summary = recorder.finish()?;
     let failure = result.as_ref().err().map(|e| e.to_string());
@@ -291,15 +314,44 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
             ..SummaryFile::new(scenario, &summary, "launch", wall)
         },
     )?;
-    let phase = if failure.is_some() { Phase::Failed } else { Phase::Done };
-    status(&status_pub, plant.step(), plant.time(), summary.final_ade, summary.final_sigma_min, phase);
     if drops.total() > 0 {
         tracing::warn!(?drops, "plant: dropped messages");
     }
-    node.close();
+    if let Some(c) = conn {
+        let phase = if failure.is_some() { Phase::Failed } else { Phase::Done };
+        status(&c.status_pub, plant.step(), plant.time(), summary.final_ade, summary.final_sigma_min, phase);
+        drop(c.token);
+        c.node.close();
+    }
     result?;
     tracing::info!(rows, "plant: done");
     Ok(PlantOutcome { rows, drops })
+}
+
+/// The plant's session: subscribers, publishers and, declared last, its token.
+struct PlantConnection {
+    node: Node,
+    state_pubs: Vec<Publisher<'static>>,
+    status_pub: Publisher<'static>,
+    token: zenoh::liveliness::LivelinessToken,
+}
+
+impl PlantConnection {
+    fn open(scenario: &Scenario, opts: &NodeOptions) -> Result<Self, NodeError> {
+        let n = scenario.agent_count();
+        let mut node = Node::open(opts)?;
+        node.subscribe(&keys::all_controls(&node.run))?;
+        node.subscribe(&keys::leader_broadcast(&node.run))?;
+        node.watch_alive()?;
+        let state_pubs: Vec<Publisher<'static>> = (1..=n as u32)
+            .map(|i| node.publisher::<AgentState>(keys::agent_state(&node.run, i)))
+            .collect::<Result<_, _>>()?;
+        let status_pub = node.publisher::<PlantStatus>(keys::plant_status(&node.run))?;
+        let token = node.token(Process::Plant)?;
+        status(&status_pub, 0, 0.0, f64::NAN, f64::NAN, Phase::Waiting);
+        tracing::info!(run = %node.run, agents = n, "plant: waiting for leader and {n} agents");
+        Ok(Self { node, state_pubs, status_pub, token })
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -315,6 +367,7 @@ fn plant_loop(
 ) -> Result<(), NodeError> {
     let n = scenario.agent_count();
     let dim = scenario.dim();
+    let peers = peers_of(scenario);
     let mut states = Vec::with_capacity(n);
     let mut controls: Vec<Option<AgentControl>> = vec![None; n];
     loop {
@@ -331,20 +384,24 @@ fn plant_loop(
             let event = match node.events.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
                 Ok(e) => e,
                 Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => {
-                    let mut silent: Vec<Process> = controls
-                        .iter()
-                        .enumerate()
-                        .filter(|(_, c)| c.is_none())
-                        .map(|(i, _)| Process::Agent(i as u32 + 1))
-                        .collect();
-                    if broadcast.is_none() {
-                        silent.insert(0, Process::Leader);
-                    }
+                    // Agents wait for the broadcast: without it, only the leader is to blame.
+                    let silent: Vec<Process> = if broadcast.is_none() {
+                        vec![Process::Leader]
+                    } else {
+                        controls
+                            .iter()
+                            .enumerate()
+                            .filter(|(_, c)| c.is_none())
+                            .map(|(i, _)| Process::Agent(i as u32 + 1))
+                            .collect()
+                    };
                     return Err(NodeError::StepTimeout { missing: names(silent), step: k, waited: opts.step_timeout });
                 }
             };
             match event {
-                Event::Alive { process, present: false } if process != Process::Plant => {
+                // Only this run's processes count: a stray token under our
+                // `alive/**` (another tool, agent 99) must not stop the run.
+                Event::Alive { process, present: false } if peers.contains(&process) => {
                     return Err(NodeError::ProcessDied { process, step: k });
                 }
                 Event::Alive { .. } => {}
@@ -352,16 +409,16 @@ fn plant_loop(
                     let Some(c) = decode_or_count::<AgentControl>(&key, &encoding, &payload, drops) else { continue };
                     if c.agent != id || id as usize > n {
                         drops.mismatched_id += 1;
-                        tracing::warn!(key, agent = c.agent, "dropped control whose agent id disagrees with its key");
+                        warn_drop(drops, &key, &format!("control whose agent id {} disagrees with its key", c.agent));
                     } else if c.step != k {
                         drops.wrong_step += 1;
-                        tracing::warn!(key, got = c.step, want = k, "dropped control for another step");
+                        warn_drop(drops, &key, &format!("control for step {}, want {k}", c.step));
                     } else if c.u.len() != dim || c.s.len() != dim {
                         drops.malformed += 1;
-                        tracing::warn!(key, "dropped control of the wrong dimension");
+                        warn_drop(drops, &key, "control of the wrong dimension");
                     } else if controls[id as usize - 1].is_some() {
                         drops.duplicate += 1;
-                        tracing::warn!(key, step = k, "dropped duplicate control");
+                        warn_drop(drops, &key, &format!("duplicate control for step {k}"));
                     } else {
                         controls[id as usize - 1] = Some(c);
                         missing -= 1;
@@ -373,13 +430,13 @@ fn plant_loop(
                     };
                     if b.step != k {
                         drops.wrong_step += 1;
-                        tracing::warn!(key, got = b.step, want = k, "dropped broadcast for another step");
+                        warn_drop(drops, &key, &format!("broadcast for step {}, want {k}", b.step));
                     } else if b.e_r.len() != dim || b.e_r_dot.len() != dim || b.v_r.len() != dim {
                         drops.malformed += 1;
-                        tracing::warn!(key, "dropped broadcast of the wrong dimension");
+                        warn_drop(drops, &key, "broadcast of the wrong dimension");
                     } else if broadcast.is_some() {
                         drops.duplicate += 1;
-                        tracing::warn!(key, step = k, "dropped duplicate broadcast");
+                        warn_drop(drops, &key, &format!("duplicate broadcast for step {k}"));
                     } else {
                         broadcast = Some(b);
                         missing -= 1;
@@ -406,6 +463,18 @@ fn plant_loop(
             return Ok(());
         }
         plant.advance(&controls_now).map_err(EngineError::from)?;
+    }
+}
+
+/// How long a leader or agent waits for its next message before it calls the
+/// plant gone: through the plant's startup barrier before step 0, then twice
+/// the plant's own step timeout (the plant gives up on a silent process after
+/// one and leaves, which its token's deletion reports much sooner).
+fn plant_silence_bound(opts: &NodeOptions, step: u64) -> Duration {
+    if step == 0 {
+        opts.startup_timeout + opts.step_timeout
+    } else {
+        opts.step_timeout * 2
     }
 }
 
@@ -439,9 +508,11 @@ pub fn run_leader(scenario: &Scenario, opts: &NodeOptions) -> Result<DropCounter
     let mut next: u64 = 0;
     let dim = scenario.dim();
     let result = loop {
-        let event = match node.events.recv() {
+        let waited = plant_silence_bound(opts, next);
+        let event = match node.events.recv_timeout(waited) {
             Ok(e) => e,
-            Err(_) => break Ok(()),
+            Err(RecvTimeoutError::Timeout) => break Err(NodeError::PlantSilent { step: next, waited }),
+            Err(RecvTimeoutError::Disconnected) => break Ok(()),
         };
         match event {
             Event::Alive { process: Process::Plant, present: false } => {
@@ -456,11 +527,13 @@ pub fn run_leader(scenario: &Scenario, opts: &NodeOptions) -> Result<DropCounter
                 let Some(st) = decode_or_count::<AgentState>(&key, &encoding, &payload, &mut drops) else { continue };
                 if st.agent != leader_agent {
                     drops.mismatched_id += 1;
+                    warn_drop(&drops, &key, &format!("state of agent {} on agent {leader_agent}'s key", st.agent));
                 } else if st.step != next {
                     drops.wrong_step += 1;
-                    tracing::warn!(key, got = st.step, want = next, "leader: dropped state for another step");
+                    warn_drop(&drops, &key, &format!("state for step {}, want {next}", st.step));
                 } else if st.p.len() != dim || st.v.len() != dim {
                     drops.malformed += 1;
+                    warn_drop(&drops, &key, "state of the wrong dimension");
                 } else {
                     match leader.broadcast(&st) {
                         Ok(b) => put(&publisher, &b)?,
@@ -516,9 +589,11 @@ pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<
     let mut plant_seen = false;
     let result = loop {
         let event = if plant_seen {
-            match node.events.recv() {
+            let waited = plant_silence_bound(opts, k);
+            match node.events.recv_timeout(waited) {
                 Ok(e) => e,
-                Err(_) => break Ok(()),
+                Err(RecvTimeoutError::Timeout) => break Err(NodeError::PlantSilent { step: k, waited }),
+                Err(RecvTimeoutError::Disconnected) => break Ok(()),
             }
         } else {
             match node.events.recv_timeout(opts.startup_timeout.saturating_sub(started.elapsed())) {
@@ -548,15 +623,16 @@ pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<
                 let Some(slot) = slot else { continue };
                 if st.agent != j {
                     drops.mismatched_id += 1;
-                    tracing::warn!(key, "agent: dropped state whose id disagrees with its key");
+                    warn_drop(&drops, &key, &format!("state of agent {} on agent {j}'s key", st.agent));
                 } else if st.step != k {
                     drops.wrong_step += 1;
-                    tracing::warn!(key, got = st.step, want = k, "agent: dropped state for another step");
+                    warn_drop(&drops, &key, &format!("state for step {}, want {k}", st.step));
                 } else if st.p.len() != dim || st.v.len() != dim {
                     drops.malformed += 1;
-                    tracing::warn!(key, "agent: dropped state of the wrong dimension");
+                    warn_drop(&drops, &key, "state of the wrong dimension");
                 } else if slot.is_some() {
                     drops.duplicate += 1;
+                    warn_drop(&drops, &key, &format!("duplicate state for step {k}"));
                 } else {
                     *slot = Some(st);
                 }
@@ -567,11 +643,13 @@ pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<
                 };
                 if b.step != k {
                     drops.wrong_step += 1;
-                    tracing::warn!(key, got = b.step, want = k, "agent: dropped broadcast for another step");
+                    warn_drop(&drops, &key, &format!("broadcast for step {}, want {k}", b.step));
                 } else if b.e_r.len() != dim || b.e_r_dot.len() != dim || b.v_r.len() != dim {
                     drops.malformed += 1;
+                    warn_drop(&drops, &key, "broadcast of the wrong dimension");
                 } else if inbox.broadcast.is_some() {
                     drops.duplicate += 1;
+                    warn_drop(&drops, &key, &format!("duplicate broadcast for step {k}"));
                 } else {
                     inbox.broadcast = Some(b);
                 }
