@@ -432,7 +432,8 @@ fn rigidity_cmd(path: &Path, json: bool) -> Result<()> {
         println!("rigid (pebble game, generic 2-D):   {r}");
     }
     if let Some(m) = report.minimally_rigid {
-        println!("minimally rigid (|E| = 2N - 3):     {m}");
+        let rule = if report.dim == 2 { "|E| = 2N - 3" } else { "|E| = 3N - 6" };
+        println!("minimally rigid ({rule}):     {m}");
     }
     println!(
         "infinitesimally rigid at the shape: {} (rank {} of {})",

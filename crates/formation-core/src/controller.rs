@@ -43,7 +43,7 @@ pub enum ControlLaw {
 }
 
 /// Gains and switches of the local law, shared by all agents of a scenario
-/// unless a scenario overrides them per agent.
+/// (the `[controller]` table; there are no per-agent gains).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ControlGains {
