@@ -649,9 +649,9 @@ fn main() -> std::process::ExitCode {
         Command::Sweep(a) => report::sweep(a),
         Command::Bench { agents, steps, iterations, json } => bench(agents, *steps, *iterations, json.as_deref()),
         Command::BenchPong { net } => bench_pong(net),
-        Command::Topics { duration, net } => net
-            .run()
-            .and_then(|run| formation_runtime::inspect::topics(&net.zenoh(), run.as_ref(), *duration).map_err(Into::into)),
+        Command::Topics { duration, net } => net.run().and_then(|run| {
+            formation_runtime::inspect::topics(&net.zenoh(), run.as_ref(), *duration).map_err(Into::into)
+        }),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

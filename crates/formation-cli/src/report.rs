@@ -6,7 +6,9 @@
 use crate::load;
 use anyhow::Result;
 use formation_report::compare::{METHOD1, METHOD2};
-use formation_report::{Ablation, PlotOptions, SweepOptions, SweepRanges};
+use formation_report::sweep::{DEFAULT_SUCCESS_ADE, DEFAULT_SUCCESS_SIGMA};
+use formation_report::{PlotOptions, SweepOptions, SweepRanges};
+use std::io::Write;
 use std::path::PathBuf;
 
 /// `formation plot <run-dir> [--compare <dir>]`.
@@ -36,9 +38,10 @@ pub struct CompareArgs {
     /// Output directory: comparison.csv, comparison.md and one run directory per row.
     #[arg(long)]
     pub out: PathBuf,
-    /// Ablations of Method 1, comma-separated: no-nn, no-delay-comp, printed-sign, tanh[=EPS] (default EPS 0.01).
+    /// Ablations of Method 1, comma-separated: all (= no-nn,no-delay-comp,printed-sign,tanh), no-nn,
+    /// no-delay-comp, printed-sign, tanh[=EPS] (default EPS 0.01); each at most once.
     #[arg(long, value_delimiter = ',')]
-    pub ablate: Vec<Ablation>,
+    pub ablate: Vec<String>,
     /// Override the horizon in seconds.
     #[arg(long, allow_negative_numbers = true)]
     pub horizon: Option<f64>,
@@ -53,13 +56,13 @@ pub struct SweepArgs {
     /// Scenario file (TOML).
     pub scenario: PathBuf,
     /// Number of runs.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub runs: usize,
     /// Seed of the sweep (default: the scenario's `seed`).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub seed: Option<u64>,
     /// Worker threads (default: all cores); the results do not depend on it.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub threads: Option<usize>,
     /// Output directory: sweep.csv and sweep.png.
     #[arg(long, default_value = "sweep")]
@@ -79,9 +82,15 @@ pub struct SweepArgs {
     /// Keep the scenario's delays instead of drawing them (not with --delay-max).
     #[arg(long)]
     pub keep_delays: bool,
-    /// A run succeeds when all values are finite and its final ADE is at most this (m).
-    #[arg(long, allow_negative_numbers = true, default_value_t = 0.05)]
+    /// A run succeeds when all values are finite, it runs to the horizon, its final ADE is at most
+    /// this (m) and its final |sigma_min - sigma*| is at most --success-sigma.
+    #[arg(long, allow_negative_numbers = true, default_value_t = DEFAULT_SUCCESS_ADE)]
     pub success_ade: f64,
+    /// Largest final |sigma_min - sigma*| of a successful run, so a run ending in the flipped realization
+    /// (small ADE, sigma_min near 1, two agents nearly colliding) fails; `inf` turns the check off;
+    /// not checked without sigma* or with output.sigma_min = false.
+    #[arg(long, allow_negative_numbers = true, default_value_t = DEFAULT_SUCCESS_SIGMA)]
+    pub success_sigma: f64,
     /// Override the horizon in seconds.
     #[arg(long, allow_negative_numbers = true)]
     pub horizon: Option<f64>,
@@ -102,26 +111,37 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
 
 /// `formation compare`.
 pub fn compare(args: &CompareArgs) -> Result<()> {
+    compare_to(args, &mut std::io::stdout().lock())
+}
+
+/// `formation compare`, printing to `out`. Every option is checked (ablations
+/// parsed, none twice, every variant's scenario valid) before anything is
+/// printed or written.
+fn compare_to(args: &CompareArgs, out: &mut dyn Write) -> Result<()> {
+    let ablations = formation_report::compare::parse_ablations(&args.ablate)?;
     let scenario = load(&args.scenario, args.horizon)?;
-    println!(
+    formation_report::compare::check(&scenario, &ablations)?;
+    writeln!(
+        out,
         "compare: {} on {} ({} s): Method 1, Method 2{}{}",
         scenario.raw.name,
         args.scenario.display(),
         scenario.raw.time.horizon,
-        if args.ablate.is_empty() { "" } else { ", ablations " },
-        args.ablate.iter().map(ToString::to_string).collect::<Vec<_>>().join(", ")
-    );
-    let table = formation_report::compare(&scenario, &args.out, &args.ablate)?;
-    print!("{}", table.to_markdown());
-    println!(
+        if ablations.is_empty() { "" } else { ", ablations " },
+        ablations.iter().map(ToString::to_string).collect::<Vec<_>>().join(", ")
+    )?;
+    let table = formation_report::compare(&scenario, &args.out, &ablations)?;
+    write!(out, "{}", table.to_markdown())?;
+    writeln!(
+        out,
         "-> {}, {}",
         args.out.join(formation_report::compare::COMPARISON_MD).display(),
         args.out.join(formation_report::compare::COMPARISON_CSV).display()
-    );
+    )?;
     if !args.no_plot {
         let m1 = args.out.join(METHOD1);
         for f in formation_report::plot_run(&m1, Some(&args.out.join(METHOD2)))? {
-            println!("{}", f.display());
+            writeln!(out, "{}", f.display())?;
         }
     }
     Ok(())
@@ -142,6 +162,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
             keep_delays: args.keep_delays,
         },
         success_ade: args.success_ade,
+        success_sigma: args.success_sigma,
     };
     let delay_max = opts.validate(&scenario)?;
     println!(
@@ -165,13 +186,57 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     let report = report?;
     let failed: Vec<String> = report.rows.iter().filter(|r| !r.success).map(|r| r.run.to_string()).collect();
     println!(
-        "sweep: {} of {} runs succeeded ({:.1} %; final ADE <= {} m){}",
+        "sweep: {} of {} runs succeeded ({:.1} %; {}){}",
         report.successes(),
         report.rows.len(),
         100.0 * report.success_rate(),
-        report.success_ade,
+        report.criterion(),
         if failed.is_empty() { String::new() } else { format!("; failed runs: {}", failed.join(" ")) }
     );
     println!("-> {}, {}", report.csv.display(), report.png.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+    use formation_report::Ablation;
+
+    #[derive(clap::Parser, Debug)]
+    struct Cli {
+        #[command(flatten)]
+        compare: CompareArgs,
+    }
+
+    const PAPER: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios/paper-example2.toml");
+
+    fn args(extra: &[&str]) -> CompareArgs {
+        let out = std::env::temp_dir().join("formation-report-rs-never-written");
+        let mut argv = vec!["compare", PAPER, "--out", out.to_str().unwrap()];
+        argv.extend(extra);
+        Cli::try_parse_from(argv).unwrap().compare
+    }
+
+    #[test]
+    fn ablate_all_means_every_ablation() {
+        let a = args(&["--ablate", "all"]);
+        assert_eq!(formation_report::compare::parse_ablations(&a.ablate).unwrap(), Ablation::ALL);
+        let a = args(&["--ablate", "all,tanh=0.05"]);
+        let parsed = formation_report::compare::parse_ablations(&a.ablate).unwrap();
+        assert_eq!(parsed.len(), 5);
+        assert_eq!(parsed[4], Ablation::Tanh { eps: 0.05 });
+    }
+
+    #[test]
+    fn compare_checks_its_options_before_printing_anything() {
+        for bad in ["no-nn,no-nn", "all,printed-sign", "bogus"] {
+            let a = args(&["--ablate", bad]);
+            let mut out = Vec::new();
+            let e = compare_to(&a, &mut out).unwrap_err().to_string();
+            assert!(e.contains("--ablate"), "{bad}: {e}");
+            assert!(out.is_empty(), "{bad}: printed {:?} before the error", String::from_utf8_lossy(&out));
+            assert!(!a.out.exists(), "{bad}: {} was created", a.out.display());
+        }
+    }
 }

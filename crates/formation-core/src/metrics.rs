@@ -4,6 +4,7 @@
 use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
 use crate::rigidity::{self, Graph};
 use serde::Serialize;
+use std::fmt;
 
 /// Everything one control step produced, as the plant sees it.
 #[derive(Debug, Clone, Copy)]
@@ -35,6 +36,29 @@ pub struct StepMetrics {
     pub effort: f64,
     /// max_i ‖u_i‖.
     pub peak_u: f64,
+    /// min_{i<j} ‖p_i − p_j‖ over all pairs of agents (not only edges); NaN
+    /// with fewer than two agents or a non-finite position.
+    pub min_separation: f64,
+}
+
+/// The smallest distance between two agents, over all pairs; NaN with fewer
+/// than two agents or any non-finite distance.
+pub fn min_separation(states: &[AgentState]) -> f64 {
+    let mut min = f64::INFINITY;
+    for (k, a) in states.iter().enumerate() {
+        for b in &states[k + 1..] {
+            let d = a.p.iter().zip(&b.p).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt();
+            if !d.is_finite() {
+                return f64::NAN;
+            }
+            min = min.min(d);
+        }
+    }
+    if min.is_finite() {
+        min
+    } else {
+        f64::NAN
+    }
 }
 
 /// Computes [`StepMetrics`] for a fixed graph and desired distances.
@@ -95,11 +119,68 @@ impl MetricsCalculator {
             effort += sq;
             peak_u = peak_u.max(sq.sqrt());
         }
-        StepMetrics { edge_errors, ade, sigma_min, e_r_norm, effort, peak_u }
+        let min_separation = min_separation(sample.states);
+        StepMetrics { edge_errors, ade, sigma_min, e_r_norm, effort, peak_u, min_separation }
     }
 }
 
+/// A statistic over a window of samples that may hold none: `None` when the
+/// window is empty (e.g. "after the transient" of a run shorter than
+/// `output.transient`, or of a run that stopped early), never a made-up 0.
+///
+/// In `summary.json` it is the number or `null`; formatted with `{}` or
+/// `{:.3e}` it is the number, or `n/a` when there is none.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[serde(transparent)]
+pub struct OptF64(pub Option<f64>);
+
+impl OptF64 {
+    /// The value, if the window held any sample.
+    pub fn get(self) -> Option<f64> {
+        self.0
+    }
+}
+
+impl From<Option<f64>> for OptF64 {
+    fn from(v: Option<f64>) -> Self {
+        Self(v)
+    }
+}
+
+impl PartialEq<Option<f64>> for OptF64 {
+    fn eq(&self, other: &Option<f64>) -> bool {
+        self.0 == *other
+    }
+}
+
+impl fmt::Display for OptF64 {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self.0 {
+            Some(v) => fmt::Display::fmt(&v, f),
+            None => f.write_str("n/a"),
+        }
+    }
+}
+
+impl fmt::LowerExp for OptF64 {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self.0 {
+            Some(v) => fmt::LowerExp::fmt(&v, f),
+            None => f.write_str("n/a"),
+        }
+    }
+}
+
+/// The ADE threshold of [`Summary::first_time_ade_0_01`] and
+/// [`Summary::settling_time_ade_0_01`], m.
+pub const ADE_THRESHOLD: f64 = 0.01;
+
 /// Headline numbers of a run (`summary.json`).
+///
+/// Statistics over the rows "after the transient" (t ≥ `transient`) are
+/// [`OptF64`]: `null` when there is no such row (a horizon shorter than
+/// `output.transient`, or a run that stopped before it). `final_*` values are
+/// NaN (`null` in JSON) when no step was recorded.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Summary {
     /// Steps recorded (K + 1 when complete).
@@ -118,22 +199,35 @@ pub struct Summary {
     pub final_sigma_error: Option<f64>,
     /// Start of the "after transient" window, s.
     pub transient: f64,
-    /// Mean ADE for t ≥ transient.
-    pub mean_ade_after_transient: f64,
-    /// Max ADE for t ≥ transient.
-    pub max_ade_after_transient: f64,
-    /// Max ‖e_r‖ for t ≥ transient.
-    pub max_e_r_after_transient: f64,
-    /// Max |σ_min − σ*| for t ≥ transient.
-    pub max_sigma_error_after_transient: Option<f64>,
-    /// First time after which ADE stays ≤ 0.01 to the end (None if it never settles).
-    pub time_to_ade_0_01: Option<f64>,
+    /// Steps with t ≥ transient (the rows the `*_after_transient` values are over).
+    pub steps_after_transient: u64,
+    /// Mean ADE for t ≥ transient; `null` without such a step.
+    pub mean_ade_after_transient: OptF64,
+    /// Max ADE for t ≥ transient; `null` without such a step.
+    pub max_ade_after_transient: OptF64,
+    /// Max ‖e_r‖ for t ≥ transient; `null` without such a step.
+    pub max_e_r_after_transient: OptF64,
+    /// Max |σ_min − σ*| for t ≥ transient; `null` without such a step, without
+    /// σ*, or when σ_min is not computed (`output.sigma_min = false`).
+    pub max_sigma_error_after_transient: OptF64,
+    /// First reach: the time t of the first step with ADE ≤ 0.01 m (`null` if none).
+    pub first_time_ade_0_01: Option<f64>,
+    /// Settling time: the time t of the first step from which ADE stays ≤ 0.01 m
+    /// to the last step (`null` if the last step is above, i.e. it never settles).
+    pub settling_time_ade_0_01: Option<f64>,
+    /// Smallest distance between any two agents over the run (all pairs, not
+    /// only edges); `null` without a finite one. Near zero means two agents
+    /// (nearly) collide, e.g. in the flipped realization of the square.
+    pub min_separation: Option<f64>,
+    /// Smallest distance between any two agents at the final step.
+    pub final_min_separation: f64,
     /// ∫ Σ‖u_i‖² dt (rectangle rule on the control grid, ZOH).
     pub control_energy: f64,
     /// max ‖u_i‖ over the run.
     pub peak_u: f64,
-    /// Every state, control and metric was finite.
-    pub all_finite: bool,
+    /// Every state, control and metric of every step was finite; `null` when no
+    /// step was recorded (there is nothing to vouch for).
+    pub all_finite: Option<bool>,
 }
 
 /// Accumulates a [`Summary`] step by step.
@@ -149,9 +243,10 @@ pub struct SummaryBuilder {
     ade_sum_after: f64,
     ade_max_after: f64,
     e_r_max_after: f64,
-    sigma_err_max_after: f64,
-    last_above: Option<f64>,
-    first_t: Option<f64>,
+    sigma_err_max_after: Option<f64>,
+    first_below: Option<f64>,
+    settled_since: Option<f64>,
+    min_separation: Option<f64>,
     energy: f64,
     peak_u: f64,
     all_finite: bool,
@@ -171,9 +266,10 @@ impl SummaryBuilder {
             ade_sum_after: 0.0,
             ade_max_after: 0.0,
             e_r_max_after: 0.0,
-            sigma_err_max_after: 0.0,
-            last_above: None,
-            first_t: None,
+            sigma_err_max_after: None,
+            first_below: None,
+            settled_since: None,
+            min_separation: None,
             energy: 0.0,
             peak_u: 0.0,
             all_finite: true,
@@ -184,7 +280,6 @@ impl SummaryBuilder {
     pub fn add(&mut self, sample: &Sample<'_>, m: &StepMetrics) {
         self.steps += 1;
         self.t_final = sample.t;
-        self.first_t.get_or_insert(sample.t);
         let finite_states = sample.states.iter().all(|s| s.p.iter().chain(&s.v).all(|x| x.is_finite()));
         let finite_controls = sample.controls.iter().all(|c| c.u.iter().all(|x| x.is_finite()));
         if !(finite_states && finite_controls && m.ade.is_finite() && m.e_r_norm.is_finite()) {
@@ -197,12 +292,20 @@ impl SummaryBuilder {
             self.e_r_max_after = self.e_r_max_after.max(m.e_r_norm);
             if let Some(s) = self.sigma_star {
                 if m.sigma_min.is_finite() {
-                    self.sigma_err_max_after = self.sigma_err_max_after.max((m.sigma_min - s).abs());
+                    let e = (m.sigma_min - s).abs();
+                    self.sigma_err_max_after = Some(self.sigma_err_max_after.map_or(e, |x| x.max(e)));
                 }
             }
         }
-        if m.ade.is_nan() || m.ade > 0.01 {
-            self.last_above = Some(sample.t);
+        // NaN is not ≤ the threshold: it neither reaches nor settles.
+        if m.ade <= ADE_THRESHOLD {
+            self.first_below.get_or_insert(sample.t);
+            self.settled_since.get_or_insert(sample.t);
+        } else {
+            self.settled_since = None;
+        }
+        if m.min_separation.is_finite() {
+            self.min_separation = Some(self.min_separation.map_or(m.min_separation, |x| x.min(m.min_separation)));
         }
         self.energy += m.effort * self.dt;
         self.peak_u = self.peak_u.max(m.peak_u);
@@ -218,13 +321,9 @@ impl SummaryBuilder {
             e_r_norm: f64::NAN,
             effort: 0.0,
             peak_u: 0.0,
+            min_separation: f64::NAN,
         });
-        let time_to = match (self.last_above, self.first_t) {
-            (None, Some(t0)) => Some(t0),
-            (Some(t), _) if t < self.t_final => Some(t + self.dt),
-            _ => None,
-        };
-        let after = self.after_count.max(1) as f64;
+        let after = |v: f64| OptF64((self.after_count > 0).then_some(v));
         Summary {
             steps: self.steps,
             t_final: self.t_final,
@@ -234,14 +333,163 @@ impl SummaryBuilder {
             sigma_star: self.sigma_star,
             final_sigma_error: self.sigma_star.map(|s| (last.sigma_min - s).abs()),
             transient: self.transient,
-            mean_ade_after_transient: self.ade_sum_after / after,
-            max_ade_after_transient: self.ade_max_after,
-            max_e_r_after_transient: self.e_r_max_after,
-            max_sigma_error_after_transient: self.sigma_star.map(|_| self.sigma_err_max_after),
-            time_to_ade_0_01: time_to,
+            steps_after_transient: self.after_count,
+            mean_ade_after_transient: after(self.ade_sum_after / self.after_count.max(1) as f64),
+            max_ade_after_transient: after(self.ade_max_after),
+            max_e_r_after_transient: after(self.e_r_max_after),
+            max_sigma_error_after_transient: OptF64(self.sigma_err_max_after),
+            first_time_ade_0_01: self.first_below,
+            settling_time_ade_0_01: self.settled_since,
+            min_separation: self.min_separation,
+            final_min_separation: last.min_separation,
             control_energy: self.energy,
             peak_u: self.peak_u,
-            all_finite: self.all_finite,
+            all_finite: (self.steps > 0).then_some(self.all_finite),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two agents on one edge of length 1; the builder sees `ade` directly.
+    struct Run {
+        builder: SummaryBuilder,
+        broadcast: LeaderBroadcast,
+        controls: Vec<AgentControl>,
+    }
+
+    impl Run {
+        fn new(dt: f64, transient: f64) -> Self {
+            let broadcast =
+                LeaderBroadcast { step: 0, t: 0.0, e_r: vec![0.0, 0.0], e_r_dot: vec![0.0; 2], v_r: vec![0.0; 2] };
+            let controls = (1..=2)
+                .map(|agent| AgentControl { step: 0, agent, u: vec![0.0; 2], s: vec![0.0; 2], c: 0.0, w_norm: 0.0 })
+                .collect();
+            Self { builder: SummaryBuilder::new(dt, transient, Some(1.0)), broadcast, controls }
+        }
+
+        fn add(&mut self, step: u64, t: f64, ade: f64, states: &[AgentState]) {
+            let sample = Sample { step, t, states, broadcast: &self.broadcast, controls: &self.controls };
+            let m = StepMetrics {
+                edge_errors: vec![ade],
+                ade,
+                sigma_min: 1.0,
+                e_r_norm: 0.0,
+                effort: 0.0,
+                peak_u: 0.0,
+                min_separation: min_separation(states),
+            };
+            self.builder.add(&sample, &m);
+        }
+
+        fn ades(dt: f64, transient: f64, ts: &[f64], ades: &[f64]) -> Summary {
+            let mut r = Self::new(dt, transient);
+            let states = agents(&[[0.0, 0.0], [1.0, 0.0]]);
+            for (k, (&t, &a)) in ts.iter().zip(ades).enumerate() {
+                r.add(k as u64, t, a, &states);
+            }
+            r.builder.finish()
+        }
+    }
+
+    fn agents(p: &[[f64; 2]]) -> Vec<AgentState> {
+        p.iter()
+            .enumerate()
+            .map(|(i, p)| AgentState { step: 0, t: 0.0, agent: i as u32 + 1, p: p.to_vec(), v: vec![0.0; 2] })
+            .collect()
+    }
+
+    #[test]
+    fn first_reach_and_settling_time_are_recorded_sample_times() {
+        // 9.85 + 0.001 is 9.850999999999999 in f64: the settling time must be the
+        // recorded t of the step, 9.851, not the last step above plus dt.
+        let ts = [9.848, 9.849, 9.85, 9.851, 9.852];
+        let s = Run::ades(0.001, 0.0, &ts, &[0.02, 0.005, 0.03, 0.004, 0.001]);
+        assert_eq!(s.first_time_ade_0_01, Some(9.849));
+        assert_eq!(s.settling_time_ade_0_01, Some(9.851));
+    }
+
+    #[test]
+    fn a_late_excursion_moves_the_settling_time_but_not_the_first_reach() {
+        let ts: Vec<f64> = (0..=100).map(|k| f64::from(k) * 0.1).collect();
+        let ades: Vec<f64> = ts
+            .iter()
+            .map(|&t| {
+                if t < 0.5 {
+                    0.1
+                } else if (9.0..9.35).contains(&t) {
+                    0.02
+                } else {
+                    0.001
+                }
+            })
+            .collect();
+        let s = Run::ades(0.1, 2.0, &ts, &ades);
+        assert_eq!(s.first_time_ade_0_01, Some(ts[5]));
+        assert_eq!(s.settling_time_ade_0_01, Some(ts[94]));
+    }
+
+    #[test]
+    fn settling_needs_the_last_step_below_and_nan_never_counts() {
+        let s = Run::ades(1.0, 0.0, &[0.0, 1.0, 2.0], &[0.001, 0.001, 0.5]);
+        assert_eq!(s.first_time_ade_0_01, Some(0.0));
+        assert_eq!(s.settling_time_ade_0_01, None);
+        let s = Run::ades(1.0, 0.0, &[0.0, 1.0, 2.0], &[0.001, f64::NAN, 0.002]);
+        assert_eq!(s.settling_time_ade_0_01, Some(2.0));
+        let s = Run::ades(1.0, 0.0, &[0.0, 1.0], &[f64::NAN, 0.5]);
+        assert_eq!((s.first_time_ade_0_01, s.settling_time_ade_0_01), (None, None));
+        // Below from the first step: both are the first step's t.
+        let s = Run::ades(1.0, 0.0, &[3.0, 4.0], &[0.001, 0.002]);
+        assert_eq!((s.first_time_ade_0_01, s.settling_time_ade_0_01), (Some(3.0), Some(3.0)));
+    }
+
+    #[test]
+    fn no_step_after_the_transient_gives_none_not_zero() {
+        let s = Run::ades(0.5, 2.0, &[0.0, 0.5, 1.0], &[0.3, 0.2, 0.1]);
+        assert_eq!(s.steps_after_transient, 0);
+        assert_eq!(s.mean_ade_after_transient, None);
+        assert_eq!(s.max_ade_after_transient, None);
+        assert_eq!(s.max_e_r_after_transient, None);
+        assert_eq!(s.max_sigma_error_after_transient, None);
+        assert_eq!(format!("{:.3e}", s.mean_ade_after_transient), "n/a");
+        assert_eq!(s.all_finite, Some(true));
+        // With steps after it, the statistics are over those steps only.
+        let s = Run::ades(0.5, 1.0, &[0.0, 0.5, 1.0, 1.5], &[0.3, 0.2, 0.1, 0.3]);
+        assert_eq!(s.steps_after_transient, 2);
+        assert_eq!(s.mean_ade_after_transient, Some(0.2));
+        assert_eq!(s.max_ade_after_transient, Some(0.3));
+        assert_eq!(s.max_sigma_error_after_transient, Some(0.0));
+        assert_eq!(format!("{:.3e}", s.max_ade_after_transient), "3.000e-1");
+    }
+
+    #[test]
+    fn a_run_without_steps_does_not_claim_all_finite() {
+        let s = SummaryBuilder::new(0.001, 2.0, Some(1.0)).finish();
+        assert_eq!(s.steps, 0);
+        assert_eq!(s.all_finite, None);
+        assert_eq!(s.mean_ade_after_transient, None);
+        assert_eq!(s.min_separation, None);
+        assert!(s.final_ade.is_nan());
+        assert_eq!((s.first_time_ade_0_01, s.settling_time_ade_0_01), (None, None));
+    }
+
+    #[test]
+    fn min_separation_is_over_all_pairs_and_the_whole_run() {
+        assert!(min_separation(&agents(&[[0.0, 0.0]])).is_nan());
+        let square = agents(&[[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]);
+        assert_eq!(min_separation(&square), 1.0);
+        // Agents 2 and 4 of a flipped square nearly coincide (no edge joins them).
+        let flipped = agents(&[[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [1.0, 0.002]]);
+        assert!((min_separation(&flipped) - 0.002).abs() < 1e-12);
+        assert!(min_separation(&agents(&[[0.0, f64::NAN], [1.0, 0.0]])).is_nan());
+        let mut r = Run::new(0.1, 0.0);
+        r.add(0, 0.0, 0.1, &square);
+        r.add(1, 0.1, 0.1, &flipped);
+        r.add(2, 0.2, 0.1, &square);
+        let s = r.builder.finish();
+        assert!((s.min_separation.unwrap() - 0.002).abs() < 1e-12);
+        assert_eq!(s.final_min_separation, 1.0);
     }
 }

@@ -25,12 +25,12 @@ pub const SUMMARY_FILE: &str = "summary.json";
 #[derive(Debug, thiserror::Error)]
 pub enum OutputError {
     /// Could not create or write a file.
-    #[error("{path}: {source}")]
+    #[error("{}: {cause}", path.display())]
     Io {
         /// The file.
         path: PathBuf,
-        /// Cause.
-        source: std::io::Error,
+        /// Cause (in the message, not a `source`, so it is printed once).
+        cause: std::io::Error,
     },
 }
 
@@ -79,12 +79,12 @@ impl RunRecorder {
 
     /// Creates `dir` (if needed) and `dir/timeseries.csv` with its header.
     pub fn create(scenario: &Scenario, dir: &Path) -> Result<Self, OutputError> {
-        std::fs::create_dir_all(dir).map_err(|source| OutputError::Io { path: dir.to_path_buf(), source })?;
+        std::fs::create_dir_all(dir).map_err(|cause| OutputError::Io { path: dir.to_path_buf(), cause })?;
         let path = dir.join(TIMESERIES_FILE);
-        let file = File::create(&path).map_err(|source| OutputError::Io { path: path.clone(), source })?;
+        let file = File::create(&path).map_err(|cause| OutputError::Io { path: path.clone(), cause })?;
         let mut out = BufWriter::with_capacity(1 << 16, file);
         out.write_all(table::csv_header(scenario).as_bytes())
-            .map_err(|source| OutputError::Io { path: path.clone(), source })?;
+            .map_err(|cause| OutputError::Io { path: path.clone(), cause })?;
         let mut rec = Self::summary_only(scenario);
         rec.csv = Some(CsvFile { out, path, line: String::with_capacity(4096), rows: 0 });
         Ok(rec)
@@ -103,7 +103,7 @@ impl RunRecorder {
     /// Flushes the CSV (every complete row reaches the file) and returns the summary.
     pub fn finish(self) -> Result<Summary, OutputError> {
         if let Some(mut c) = self.csv {
-            c.out.flush().map_err(|source| OutputError::Io { path: c.path.clone(), source })?;
+            c.out.flush().map_err(|cause| OutputError::Io { path: c.path.clone(), cause })?;
         }
         Ok(self.summary.finish())
     }
@@ -256,5 +256,60 @@ impl<'a> SummaryFile<'a> {
 pub fn write_summary(dir: &Path, summary: &SummaryFile<'_>) -> Result<(), OutputError> {
     let path = dir.join(SUMMARY_FILE);
     let text = serde_json::to_string_pretty(summary).expect("summary is plain data");
-    std::fs::write(&path, text + "\n").map_err(|source| OutputError::Io { path, source })
+    std::fs::write(&path, text + "\n").map_err(|cause| OutputError::Io { path, cause })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use formation_core::engine::Engine;
+
+    const PAPER: &str = include_str!("../../../scenarios/paper-example2.toml");
+
+    fn paper(horizon: f64) -> Scenario {
+        let mut raw = Scenario::from_toml(PAPER, "paper-example2.toml").unwrap().raw;
+        raw.time.horizon = horizon;
+        Scenario::from_raw(raw, "paper-example2.toml").unwrap()
+    }
+
+    fn metrics_json(scenario: &Scenario, summary: &Summary) -> serde_json::Value {
+        let file = SummaryFile::new(scenario, summary, "sim", 1.0);
+        serde_json::to_value(&file).unwrap()["metrics"].clone()
+    }
+
+    #[test]
+    fn a_run_shorter_than_the_transient_has_null_after_transient_metrics() {
+        let s = paper(1.0);
+        assert_eq!(s.raw.output.transient, 2.0);
+        let mut rec = RunRecorder::summary_only(&s);
+        Engine::new(&s).unwrap().run(&mut rec, &mut |_, _| {}).unwrap();
+        let summary = rec.finish().unwrap();
+        let m = metrics_json(&s, &summary);
+        for key in [
+            "mean_ade_after_transient",
+            "max_ade_after_transient",
+            "max_e_r_after_transient",
+            "max_sigma_error_after_transient",
+        ] {
+            assert!(m[key].is_null(), "{key} = {} (no step after the transient)", m[key]);
+        }
+        assert_eq!(m["steps_after_transient"], 0);
+        assert_eq!(m["all_finite"], true);
+        assert!(m["final_ade"].is_f64() && m["min_separation"].is_f64(), "{m:#}");
+        // The paper run first reaches ADE ≤ 0.01 m at about 0.5 s.
+        assert!(m["first_time_ade_0_01"].is_f64(), "{m:#}");
+        assert!(m.get("time_to_ade_0_01").is_none(), "the ambiguous old name is gone");
+    }
+
+    #[test]
+    fn a_run_without_steps_claims_nothing() {
+        let s = paper(0.5);
+        let summary = RunRecorder::summary_only(&s).finish().unwrap();
+        let m = metrics_json(&s, &summary);
+        assert_eq!(m["steps"], 0);
+        assert!(m["all_finite"].is_null(), "all_finite = {} with zero rows", m["all_finite"]);
+        for key in ["mean_ade_after_transient", "max_ade_after_transient", "final_ade", "min_separation"] {
+            assert!(m[key].is_null(), "{key} = {}", m[key]);
+        }
+    }
 }

@@ -73,6 +73,48 @@ impl Ablation {
     }
 }
 
+/// The `--ablate` word for every ablation ([`Ablation::ALL`]).
+pub const ALL_ABLATIONS: &str = "all";
+
+/// Parses the items of `--ablate` (already split at commas): each one of
+/// `all` (every ablation of [`Ablation::ALL`], in that order), `no-nn`,
+/// `no-delay-comp`, `printed-sign`, `tanh` or `tanh=EPS`; the same row twice
+/// (also through `all`) is an error naming `--ablate`.
+pub fn parse_ablations<S: AsRef<str>>(items: &[S]) -> Result<Vec<Ablation>> {
+    let mut out = Vec::new();
+    let mut all = false;
+    for item in items {
+        let item = item.as_ref().trim();
+        if item == ALL_ABLATIONS {
+            all = true;
+            out.extend(Ablation::ALL);
+        } else {
+            out.push(item.parse()?);
+        }
+    }
+    check_ablations(&out).map_err(|e| match e {
+        ReportError::InvalidOption { option, value, message } if all => ReportError::InvalidOption {
+            option,
+            value,
+            message: format!("{message} (`all` already holds no-nn, no-delay-comp, printed-sign and tanh)"),
+        },
+        e => e,
+    })?;
+    Ok(out)
+}
+
+/// Rejects a list holding the same ablation (the same row name) twice.
+pub fn check_ablations(ablations: &[Ablation]) -> Result<()> {
+    let mut seen = Vec::new();
+    for a in ablations {
+        if seen.contains(&a.name()) {
+            return Err(invalid("--ablate", a, "given twice"));
+        }
+        seen.push(a.name());
+    }
+    Ok(())
+}
+
 impl std::fmt::Display for Ablation {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
@@ -103,7 +145,7 @@ impl FromStr for Ablation {
                 None => Err(invalid(
                     "--ablate",
                     s,
-                    "unknown ablation; expected no-nn, no-delay-comp, printed-sign, tanh or tanh=EPS",
+                    "unknown ablation; expected all, no-nn, no-delay-comp, printed-sign, tanh or tanh=EPS",
                 )),
             },
         }
@@ -138,8 +180,19 @@ pub struct ComparisonTable {
     pub rows: Vec<ComparisonRow>,
 }
 
+/// A CSV field: the number, or empty when there is none.
 fn opt(v: Option<f64>) -> String {
     v.map_or_else(String::new, |x| x.to_string())
+}
+
+/// A CSV field: `true`, `false`, or empty when there is nothing to judge.
+fn opt_bool(v: Option<bool>) -> String {
+    v.map_or_else(String::new, |x| x.to_string())
+}
+
+/// A time in s for the Markdown table, `never` when there is none.
+fn secs(v: Option<f64>) -> String {
+    v.map_or_else(|| "never".to_string(), |t| format!("{t:.3}"))
 }
 
 fn sci(v: f64) -> String {
@@ -160,58 +213,67 @@ impl ComparisonTable {
         self.rows.iter().find(|r| r.name == name)
     }
 
-    /// `comparison.csv`: one line per row, full precision.
+    /// `comparison.csv`: one line per row, full precision. A value that does
+    /// not exist (no step after the transient, never reached, no rows) is an
+    /// empty field.
     pub fn to_csv(&self) -> String {
         let mut s = String::from(
-            "name,description,mean_ade_after_transient,max_ade_after_transient,time_to_ade_0_01,final_sigma_error,\
-             control_energy,peak_u,final_ade,max_e_r_after_transient,all_finite,failure\n",
+            "name,description,mean_ade_after_transient,max_ade_after_transient,first_time_ade_0_01,\
+             settling_time_ade_0_01,final_sigma_error,control_energy,peak_u,final_ade,max_e_r_after_transient,\
+             min_separation,all_finite,failure\n",
         );
         for r in &self.rows {
             let m = &r.summary;
             let _ = writeln!(
                 s,
-                "{},\"{}\",{},{},{},{},{},{},{},{},{},\"{}\"",
+                "{},\"{}\",{},{},{},{},{},{},{},{},{},{},{},\"{}\"",
                 r.name,
                 r.description.replace('"', "\"\""),
-                m.mean_ade_after_transient,
-                m.max_ade_after_transient,
-                opt(m.time_to_ade_0_01),
+                opt(m.mean_ade_after_transient.get()),
+                opt(m.max_ade_after_transient.get()),
+                opt(m.first_time_ade_0_01),
+                opt(m.settling_time_ade_0_01),
                 opt(m.final_sigma_error),
                 m.control_energy,
                 m.peak_u,
-                m.final_ade,
-                m.max_e_r_after_transient,
-                m.all_finite,
+                opt((m.steps > 0).then_some(m.final_ade)),
+                opt(m.max_e_r_after_transient.get()),
+                opt(m.min_separation),
+                opt_bool(m.all_finite),
                 r.failure.clone().unwrap_or_default().replace('"', "\"\"")
             );
         }
         s
     }
 
-    /// `comparison.md`: a Markdown table, 4 significant digits.
+    /// `comparison.md`: a Markdown table, 4 significant digits; `n/a` where a
+    /// value does not exist, `never` for a time that was never reached.
     pub fn to_markdown(&self) -> String {
         let mut s = format!(
-            "Comparison on `{}`, horizon {} s; \"after transient\" is t ≥ {} s.\n\n\
-             | run | settings | mean ADE after transient (m) | max ADE after transient (m) | time to ADE ≤ 0.01 (s) | \
-             final \\|σ_min − σ*\\| | ∫‖u‖² dt | peak ‖u‖ | status |\n\
-             | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |\n",
+            "Comparison on `{}`, horizon {} s; \"after transient\" is t ≥ {} s. \"First ADE ≤ 0.01\" is the \
+             first time ζ ≤ 0.01 m; \"settled\" is the time from which ζ stays ≤ 0.01 m to the end.\n\n\
+             | run | settings | mean ADE after transient (m) | max ADE after transient (m) | \
+             first ADE ≤ 0.01 (s) | settled ADE ≤ 0.01 (s) | final \\|σ_min − σ*\\| | ∫‖u‖² dt | peak ‖u‖ | status |\n\
+             | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |\n",
             self.scenario, self.horizon, self.transient
         );
         for r in &self.rows {
             let m = &r.summary;
             let status = match (&r.failure, m.all_finite) {
                 (Some(f), _) => format!("stopped: {f}"),
-                (None, false) => "non-finite values".into(),
-                (None, true) => "ok".into(),
+                (None, Some(false)) => "non-finite values".into(),
+                (None, None) => "no steps recorded".into(),
+                (None, Some(true)) => "ok".into(),
             };
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
                 r.name,
                 r.description,
-                sci(m.mean_ade_after_transient),
-                sci(m.max_ade_after_transient),
-                m.time_to_ade_0_01.map_or_else(|| "never".to_string(), |t| format!("{t:.3}")),
+                sci_opt(m.mean_ade_after_transient.get(), "n/a"),
+                sci_opt(m.max_ade_after_transient.get(), "n/a"),
+                secs(m.first_time_ade_0_01),
+                secs(m.settling_time_ade_0_01),
                 sci_opt(m.final_sigma_error, "n/a"),
                 sci(m.control_energy),
                 sci(m.peak_u),
@@ -243,21 +305,9 @@ fn variant(
     Ok(Variant { name, description, scenario })
 }
 
-/// Runs Method 1 (`controller.kind = "distance"`), Method 2 (`"displacement"`)
-/// and each ablation of Method 1 on `scenario`, in parallel; writes each run's
-/// directory `out_dir/<row name>/` (`timeseries.csv`, `summary.json`, as `sim`
-/// writes them) and `out_dir/comparison.csv`, `out_dir/comparison.md`.
-///
-/// Everything else (gains, horizon, `sign_eps`, …) is the scenario's. A run that
-/// stops early (engine error) is a row with its failure, not an error.
-pub fn compare(scenario: &Scenario, out_dir: &Path, ablations: &[Ablation]) -> Result<ComparisonTable> {
-    let mut seen = Vec::new();
-    for a in ablations {
-        if seen.contains(&a.name()) {
-            return Err(invalid("--ablate", a, "given twice"));
-        }
-        seen.push(a.name());
-    }
+/// Method 1, Method 2 and the ablations as scenarios, each validated.
+fn variants(scenario: &Scenario, ablations: &[Ablation]) -> Result<Vec<Variant>> {
+    check_ablations(ablations)?;
     let file = format!("{} (compare)", scenario.raw.name);
     let base = &scenario.raw;
     let sgn = if base.controller.sign_eps > 0.0 {
@@ -285,6 +335,24 @@ pub fn compare(scenario: &Scenario, out_dir: &Path, ablations: &[Ablation]) -> R
             a.apply(r);
         })?);
     }
+    Ok(variants)
+}
+
+/// Everything [`compare()`] checks before it runs anything: no ablation given
+/// twice, and every variant's scenario valid. Nothing is written.
+pub fn check(scenario: &Scenario, ablations: &[Ablation]) -> Result<()> {
+    variants(scenario, ablations).map(drop)
+}
+
+/// Runs Method 1 (`controller.kind = "distance"`), Method 2 (`"displacement"`)
+/// and each ablation of Method 1 on `scenario`, in parallel; writes each run's
+/// directory `out_dir/<row name>/` (`timeseries.csv`, `summary.json`, as `sim`
+/// writes them) and `out_dir/comparison.csv`, `out_dir/comparison.md`.
+///
+/// Everything else (gains, horizon, `sign_eps`, …) is the scenario's. A run that
+/// stops early (engine error) is a row with its failure, not an error.
+pub fn compare(scenario: &Scenario, out_dir: &Path, ablations: &[Ablation]) -> Result<ComparisonTable> {
+    let variants = variants(scenario, ablations)?;
     std::fs::create_dir_all(out_dir).map_err(io(out_dir))?;
     let outcomes: Vec<Result<(RunOutcome, PathBuf)>> = variants
         .par_iter()

@@ -428,13 +428,15 @@ fn draw_panel(area: &Area<'_>, st: Style, panel: &Panel) -> Result<(), String> {
     let y = padded(ya, yb, 0.05);
     let mut c = chart(area, st, &panel.title, x, y)?;
     mesh(&mut c, st, &panel.x_label, &panel.y_label, panel.log_y)?;
-    for h in &panel.hlines {
-        let curve = Curve::new(h.label.clone(), h.color, st.line(), vec![(x.0, to_y(h.y)), (x.1, to_y(h.y))]).dashed();
-        draw_curve(&mut c, &curve, st)?;
-    }
     for curve in &curves {
         let pts: Vec<(f64, f64)> = curve.points.iter().copied().filter(|p| in_x(p.0)).collect();
         draw_curve(&mut c, &Curve { points: pts, ..curve.clone() }, st)?;
+    }
+    // Reference lines last, so a curve that runs along one (σ_min settling on
+    // σ*) does not hide it.
+    for h in &panel.hlines {
+        let curve = Curve::new(h.label.clone(), h.color, st.line(), vec![(x.0, to_y(h.y)), (x.1, to_y(h.y))]).dashed();
+        draw_curve(&mut c, &curve, st)?;
     }
     if let Some(pos) = panel.legend.clone() {
         legend(&mut c, st, pos)?;
@@ -500,7 +502,15 @@ impl Run {
                 cause: std::io::Error::new(std::io::ErrorKind::NotFound, "no such run directory"),
             });
         }
-        Ok(Self { dir: dir.to_path_buf(), ts: TimeSeries::read_dir(dir)?, meta: RunMeta::read(dir)? })
+        let ts = TimeSeries::read_dir(dir)?;
+        if ts.rows() == 0 {
+            return Err(ReportError::Csv {
+                path: ts.path().to_path_buf(),
+                message: "no data rows (only the header): nothing to plot; did the run stop before its first step?"
+                    .into(),
+            });
+        }
+        Ok(Self { dir: dir.to_path_buf(), ts, meta: RunMeta::read(dir)? })
     }
 
     fn leader(&self) -> u32 {
@@ -802,6 +812,31 @@ fn tail<'a>(t: &'a [f64], s: &'a [f64], from: f64) -> (&'a [f64], &'a [f64]) {
     (&t[k..], &s[k.min(s.len())..])
 }
 
+/// σ* of the unit square with one diagonal, √(2 − √2).
+fn sigma_star_square() -> f64 {
+    (2.0 - 2f64.sqrt()).sqrt()
+}
+
+/// The legend label of the σ* line: its closed form when it is the unit
+/// square's √(2 − √2) (to 1e-9), else its value; `None` = no summary.json, where
+/// the unit square's value is assumed.
+pub fn sigma_star_label(sigma_star: Option<f64>) -> (f64, String) {
+    let sq = sigma_star_square();
+    match sigma_star {
+        Some(s) if (s - sq).abs() <= 1e-9 => (s, format!("σ* = √(2 − √2) = {s:.4}")),
+        Some(s) => (s, format!("σ* = σ_min at the desired shape = {s:.4}")),
+        None => (sq, format!("σ* = √(2 − √2) = {sq:.4} (assumed: unit square, no summary.json)")),
+    }
+}
+
+/// "Fig. 4 — A against B" only when there are two runs.
+fn fig4_title(own: &str, other: Option<&str>, scenario: &str) -> String {
+    match other {
+        Some(name) => format!("Fig. 4 — {own} against {name}, {scenario}"),
+        None => format!("Fig. 4 — ADE and σ_min of {own} (one run), {scenario}"),
+    }
+}
+
 fn fig4(run: &Run, other: Option<&Run>, path: &Path, opts: &PlotOptions) -> Result<()> {
     let mp = opts.max_points;
     let t = run.ts.t();
@@ -814,20 +849,17 @@ fn fig4(run: &Run, other: Option<&Run>, path: &Path, opts: &PlotOptions) -> Resu
         }
         None => None,
     };
-    let (sigma_star, star_label) = match run.meta.sigma_star {
-        Some(s) => (s, format!("σ* = σ_min at the desired shape = {s:.4}")),
-        None => {
-            let s = (2.0 - 2f64.sqrt()).sqrt();
-            (s, format!("√(2 − √2) = {s:.4} (unit square; no summary.json)"))
-        }
-    };
-    let title = format!(
-        "Fig. 4 — Method 1 against Method 2, {}",
-        run.meta.scenario.clone().unwrap_or_else(|| dir_name(&run.dir))
-    );
+    let (sigma_star, star_label) = sigma_star_label(run.meta.sigma_star);
+    let scenario = run.meta.scenario.clone().unwrap_or_else(|| dir_name(&run.dir));
+    let title = fig4_title(&own, theirs.as_ref().map(|t| t.0.as_str()), &scenario);
+    let t_end = t.last().copied().unwrap_or(0.0);
+    let t0 = t.first().copied().unwrap_or(0.0);
+    let transient = run.meta.transient.unwrap_or(2.0);
+    // The zoom on t ≥ transient only when there is something after it.
+    let zoom = (transient > t0 && transient < t_end).then_some(transient);
     render(path, opts, &title, |area, st| {
         let (top, bottom) = area.split_vertically(area.dim_in_pixel().1 / 2);
-        let missing = "Method 2: not given (plot with --compare DIR)";
+        let missing = "other method: not given (plot with --compare DIR)";
         let mut a = Panel::new("(a) average distance error ζ(t) = (1/|E|) Σ |e_ij|  (log scale)", "t (s)", "ADE ζ (m)");
         a.log_y = true;
         a.curves.push(Curve::new(own.clone(), color(0), st.line(), decimate(t, ade, mp)));
@@ -839,6 +871,13 @@ fn fig4(run: &Run, other: Option<&Run>, path: &Path, opts: &PlotOptions) -> Resu
         }
         a.hlines.push(HLine { y: 0.01, label: "ζ = 0.01 m".into(), color: RGBColor(120, 120, 120) });
         draw_panel(&top, st, &a)?;
+        let (full, zoomed) = match zoom {
+            Some(_) => {
+                let (l, r) = bottom.split_horizontally((f64::from(bottom.dim_in_pixel().0) * 0.6) as u32);
+                (l, Some(r))
+            }
+            None => (bottom, None),
+        };
         let mut b = Panel::new("(b) σ_min of the normalized rigidity matrix at p(t)", "t (s)", "σ_min (1)");
         b.legend = Some(SeriesLabelPosition::LowerRight);
         b.curves.push(Curve::new(own.clone(), color(0), st.line(), decimate(t, sig, mp)));
@@ -848,9 +887,25 @@ fn fig4(run: &Run, other: Option<&Run>, path: &Path, opts: &PlotOptions) -> Resu
             }
             None => b.curves.push(Curve::new(missing, color(3), st.line(), Vec::new())),
         }
-        b.hlines.push(HLine { y: sigma_star, label: star_label.clone(), color: RGBColor(44, 160, 44) });
+        let star = HLine { y: sigma_star, label: star_label.clone(), color: RGBColor(44, 160, 44) };
+        b.hlines.push(star.clone());
         b.hlines.push(HLine { y: 2f64.sqrt(), label: "Theorem 1 bound √2".into(), color: RGBColor(120, 120, 120) });
-        draw_panel(&bottom, st, &b)?;
+        draw_panel(&full, st, &b)?;
+        if let (Some(from), Some(cell)) = (zoom, zoomed) {
+            // After the transient, around σ*: without the √2 line, so the y axis
+            // fits the curves; the legend names σ* only (the curves are as on the left).
+            let mut z = Panel::new(format!("(b) σ_min after the transient, t ≥ {from} s"), "t (s)", "σ_min (1)");
+            z.x_range = Some((from, t_end));
+            z.legend = Some(SeriesLabelPosition::LowerLeft);
+            let (tt, ss) = tail(t, sig, from);
+            z.curves.push(Curve { label: None, ..Curve::new("", color(0), st.line(), decimate(tt, ss, mp)) });
+            if let Some((_, tt, _, sg)) = &theirs {
+                let (tt, ss) = tail(tt, sg, from);
+                z.curves.push(Curve { label: None, ..Curve::new("", color(3), st.line(), decimate(tt, ss, mp)) });
+            }
+            z.hlines.push(star);
+            draw_panel(&cell, st, &z)?;
+        }
         Ok(())
     })
 }
@@ -866,36 +921,41 @@ pub struct SweepPoint {
     pub success: bool,
 }
 
-/// Draws the sweep figure: (a) histogram of log10 final ADE with the success
-/// threshold, (b) success rate against the largest delay, binned on `[0, delay_max]`.
+/// Draws the sweep figure: (a) histogram of log10 final ADE with the ADE
+/// success threshold, successes and failures stacked (a run can fail with a
+/// small final ADE, e.g. in the flipped realization), (b) success rate against
+/// the largest delay, binned on `[0, delay_max]`. `criterion` is the success
+/// criterion in words, for the title.
 pub fn plot_sweep(
     points: &[SweepPoint],
     threshold: f64,
+    criterion: &str,
     delay_max: f64,
     path: &Path,
     opts: &PlotOptions,
 ) -> Result<()> {
     opts.validate()?;
-    let finite: Vec<f64> =
-        points.iter().map(|p| p.final_ade).filter(|a| a.is_finite() && *a > 0.0).map(f64::log10).collect();
+    let finite: Vec<(f64, bool)> = points
+        .iter()
+        .filter(|p| p.final_ade.is_finite() && p.final_ade > 0.0)
+        .map(|p| (p.final_ade.log10(), p.success))
+        .collect();
     let not_shown = points.len() - finite.len();
     let successes = points.iter().filter(|p| p.success).count();
-    let title = format!(
-        "Robustness sweep — {} runs, {} succeeded (final ADE ≤ {threshold} m and all values finite)",
-        points.len(),
-        successes
-    );
+    let title = format!("Robustness sweep — {} runs, {} succeeded ({criterion})", points.len(), successes);
     render(path, opts, &title, |area, st| {
         let (left, right) = area.split_horizontally(area.dim_in_pixel().0 / 2);
         // (a) histogram of log10 final ADE, 4 bins per decade.
-        let (lo, hi) = finite_range(finite.iter().copied().chain(std::iter::once(threshold.log10())));
+        let (lo, hi) = finite_range(finite.iter().map(|p| p.0).chain(std::iter::once(threshold.log10())));
         let (lo, hi) =
             if lo.is_finite() { ((lo * 4.0).floor() / 4.0, (hi * 4.0).floor() / 4.0 + 0.25) } else { (-3.0, 0.0) };
         let bins = (((hi - lo) * 4.0).round() as usize).max(1);
         let mut counts = vec![0usize; bins];
-        for &a in &finite {
+        let mut fails = vec![0usize; bins];
+        for &(a, ok) in &finite {
             let k = (((a - lo) * 4.0).floor() as usize).min(bins - 1);
             counts[k] += 1;
+            fails[k] += usize::from(!ok);
         }
         let ymax = counts.iter().copied().max().unwrap_or(0).max(1) as f64 * 1.15;
         let note = if not_shown > 0 { format!(" — {not_shown} non-finite or zero not shown") } else { String::new() };
@@ -912,13 +972,38 @@ pub fn plot_sweep(
             .draw()
             .map_err(de)?;
         let bar = color(0).mix(0.75).filled();
-        c.draw_series(counts.iter().enumerate().filter(|(_, &n)| n > 0).map(|(k, &n)| {
+        let fail_bar = color(3).mix(0.75).filled();
+        let box_at = |k: usize, y0: usize, y1: usize| {
             let x0 = lo + k as f64 / 4.0;
-            Rectangle::new([(x0 + 0.01, 0.0), (x0 + 0.24, n as f64)], bar)
-        }))
-        .map_err(de)?;
+            [(x0 + 0.01, y0 as f64), (x0 + 0.24, y1 as f64)]
+        };
+        let swatch = move |c: ShapeStyle| move |(x, y): (i32, i32)| Rectangle::new([(x, y - 5), (x + 16, y + 5)], c);
+        c.draw_series(
+            counts
+                .iter()
+                .zip(&fails)
+                .enumerate()
+                .filter(|(_, (&n, &f))| n > f)
+                .map(|(k, (&n, &f))| Rectangle::new(box_at(k, 0, n - f), bar)),
+        )
+        .map_err(de)?
+        .label("runs that succeeded")
+        .legend(swatch(bar));
+        if fails.iter().any(|&f| f > 0) {
+            c.draw_series(
+                counts
+                    .iter()
+                    .zip(&fails)
+                    .enumerate()
+                    .filter(|(_, (_, &f))| f > 0)
+                    .map(|(k, (&n, &f))| Rectangle::new(box_at(k, n - f, n), fail_bar)),
+            )
+            .map_err(de)?
+            .label("runs that failed (stacked)")
+            .legend(swatch(fail_bar));
+        }
         let thr = Curve::new(
-            format!("success threshold {threshold} m"),
+            format!("final ADE threshold {threshold} m"),
             color(3),
             st.line(),
             vec![(threshold.log10(), 0.0), (threshold.log10(), ymax)],
@@ -964,4 +1049,28 @@ pub fn plot_sweep(
         }
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sigma_star_of_the_square_is_labelled_in_closed_form() {
+        let sq = (2.0 - 2f64.sqrt()).sqrt();
+        assert_eq!(sigma_star_label(Some(sq)).1, "σ* = √(2 − √2) = 0.7654");
+        assert_eq!(sigma_star_label(Some(sq + 5e-10)).1, "σ* = √(2 − √2) = 0.7654");
+        assert_eq!(sigma_star_label(Some(0.5)), (0.5, "σ* = σ_min at the desired shape = 0.5000".to_string()));
+        let (v, label) = sigma_star_label(None);
+        assert_eq!(v, sq);
+        assert!(label.starts_with("σ* = √(2 − √2) = 0.7654") && label.contains("no summary.json"), "{label}");
+    }
+
+    #[test]
+    fn fig4_with_one_method_is_not_titled_against() {
+        let one = fig4_title("Method 2 (displacement)", None, "paper-example2");
+        assert!(!one.contains("against") && !one.contains("Method 1"), "{one}");
+        let two = fig4_title("Method 1 (distance)", Some("Method 2 (displacement)"), "paper-example2");
+        assert_eq!(two, "Fig. 4 — Method 1 (distance) against Method 2 (displacement), paper-example2");
+    }
 }

@@ -23,6 +23,10 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 pub const SWEEP_CSV: &str = "sweep.csv";
 /// File name of the sweep figure.
 pub const SWEEP_PNG: &str = "sweep.png";
+/// Default `--success-ade` (m).
+pub const DEFAULT_SUCCESS_ADE: f64 = 0.05;
+/// Default `--success-sigma`.
+pub const DEFAULT_SUCCESS_SIGMA: f64 = 0.1;
 
 /// What is perturbed, and by how much.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -61,14 +65,32 @@ pub struct SweepOptions {
     /// Perturbation ranges.
     pub ranges: SweepRanges,
     /// `--success-ade` (m): a run succeeds when every value is finite, it ran to
-    /// the horizon, and its final ADE is at most this (default 0.05).
+    /// the horizon, its final ADE is at most this (default 0.05) and its final
+    /// σ_min is near σ* (see `success_sigma`).
     pub success_ade: f64,
+    /// `--success-sigma`: a run also needs its final |σ_min − σ*| at most this
+    /// (default 0.1), so that a run which ends in the *other* realization of
+    /// the same distances (the flipped square: small ADE, σ_min ≈ 1 against
+    /// σ* = 0.765, two agents nearly on top of each other) is not a success,
+    /// while a late excursion that the ADE threshold accepts (|σ_min − σ*| up to
+    /// about 0.08 in the paper runs) still is. Not checked when the scenario has
+    /// no σ* or does not compute σ_min (`output.sigma_min = false`); `inf` turns
+    /// the check off.
+    pub success_sigma: f64,
 }
 
 impl SweepOptions {
-    /// Default ranges, success threshold 0.05 m, all cores.
+    /// Default ranges, success thresholds 0.05 m (final ADE) and 0.1 (final
+    /// |σ_min − σ*|), all cores.
     pub fn new(runs: usize, seed: u64) -> Self {
-        Self { runs, seed, threads: None, ranges: SweepRanges::default(), success_ade: 0.05 }
+        Self {
+            runs,
+            seed,
+            threads: None,
+            ranges: SweepRanges::default(),
+            success_ade: DEFAULT_SUCCESS_ADE,
+            success_sigma: DEFAULT_SUCCESS_SIGMA,
+        }
     }
 
     /// Checks every option against the scenario; returns the effective delay bound D
@@ -95,11 +117,30 @@ impl SweepOptions {
         if !(self.success_ade.is_finite() && self.success_ade > 0.0) {
             return Err(invalid("--success-ade", self.success_ade, "must be a positive, finite ADE in m"));
         }
+        if self.success_sigma.is_nan() || self.success_sigma <= 0.0 {
+            return Err(invalid("--success-sigma", self.success_sigma, "must be positive (inf turns the check off)"));
+        }
         let tau_max = scenario.raw.controller.tau_max;
+        let h = plant_step(scenario);
+        // The plant rejects 0 < τ_i < h; draws below h are rounded to 0 or h, so a
+        // bound inside (0, h) would make every run with a rounded-up draw fail.
+        let inside_step = |d: f64| d > 0.0 && d < h * (1.0 - 1e-12);
         match (r.keep_delays, r.delay_max) {
             (true, Some(d)) => Err(invalid("--delay-max", d, "cannot be combined with --keep-delays")),
             (true, None) => Ok(scenario.raw.agents.iter().map(|a| a.delay).fold(0.0, f64::max)),
-            (false, None) => Ok(tau_max),
+            (false, None) => {
+                if inside_step(tau_max) {
+                    return Err(invalid(
+                        "--delay-max",
+                        format!("(not given; default controller.tau_max = {tau_max})"),
+                        format!(
+                            "the delay bound must be 0 or at least the plant step h = {h} s \
+                             (time.control_period / time.substeps): the plant rejects 0 < τ_i < h; give --delay-max 0"
+                        ),
+                    ));
+                }
+                Ok(tau_max)
+            }
             (false, Some(d)) => {
                 non_negative("--delay-max", d)?;
                 if d > tau_max {
@@ -109,10 +150,25 @@ impl SweepOptions {
                         format!("exceeds controller.tau_max {tau_max} (Assumption 4: τ_i ≤ τ_M)"),
                     ));
                 }
+                if inside_step(d) {
+                    return Err(invalid(
+                        "--delay-max",
+                        d,
+                        format!(
+                            "must be 0 or at least the plant step h = {h} s (time.control_period / time.substeps): \
+                             the plant rejects delays 0 < τ_i < h"
+                        ),
+                    ));
+                }
                 Ok(d)
             }
         }
     }
+}
+
+/// The plant's integration step h = control period / substeps.
+fn plant_step(scenario: &Scenario) -> f64 {
+    scenario.control_period() / f64::from(scenario.raw.time.substeps)
 }
 
 fn non_negative(name: &str, v: f64) -> Result<()> {
@@ -142,7 +198,8 @@ pub struct SweepRow {
     pub summary: Option<Summary>,
     /// Why the run did not complete (validation or engine error).
     pub failure: Option<String>,
-    /// All finite, ran to the horizon, final ADE ≤ threshold.
+    /// All finite, ran to the horizon, final ADE ≤ `success_ade` and (where
+    /// checked) final |σ_min − σ*| ≤ `success_sigma`.
     pub success: bool,
 }
 
@@ -162,6 +219,11 @@ pub struct SweepReport {
     pub delay_max: f64,
     /// Success threshold on the final ADE (m).
     pub success_ade: f64,
+    /// Success threshold on the final |σ_min − σ*|, when checked (`sigma_checked`).
+    pub success_sigma: f64,
+    /// Whether success checks σ_min (the scenario has σ* and computes σ_min, and
+    /// `success_sigma` is finite).
+    pub sigma_checked: bool,
     /// `sweep.csv`.
     pub csv: PathBuf,
     /// `sweep.png`.
@@ -178,6 +240,26 @@ impl SweepReport {
     pub fn success_rate(&self) -> f64 {
         self.successes() as f64 / self.rows.len().max(1) as f64
     }
+
+    /// The success criterion in words, e.g. `all finite, to the horizon, final
+    /// ADE <= 0.05 m, final |sigma_min - sigma*| <= 0.1`.
+    pub fn criterion(&self) -> String {
+        criterion(self.success_ade, self.sigma_checked.then_some(self.success_sigma), false)
+    }
+}
+
+/// Whether a sweep of `scenario` with `opts` checks σ_min for success.
+fn sigma_checked(scenario: &Scenario, opts: &SweepOptions) -> bool {
+    scenario.sigma_star.is_some() && scenario.raw.output.sigma_min && opts.success_sigma.is_finite()
+}
+
+fn criterion(ade: f64, sigma: Option<f64>, unicode: bool) -> String {
+    let (le, sig) = if unicode { ("≤", "|σ_min − σ*|") } else { ("<=", "|sigma_min - sigma*|") };
+    let mut s = format!("all finite, to the horizon, final ADE {le} {ade} m");
+    if let Some(x) = sigma {
+        s.push_str(&format!(", final {sig} {le} {x}"));
+    }
+    s
 }
 
 const AXES: [&str; 3] = ["x", "y", "z"];
@@ -243,17 +325,19 @@ fn perturb(
 }
 
 fn run_one(scenario: &Scenario, opts: &SweepOptions, delay_max: f64, k: usize) -> Result<SweepRow> {
-    let plant_step = scenario.control_period() / f64::from(scenario.raw.time.substeps);
-    let (raw, mut row) = perturb(&scenario.raw, opts.seed, k, &opts.ranges, delay_max, plant_step);
+    let (raw, mut row) = perturb(&scenario.raw, opts.seed, k, &opts.ranges, delay_max, plant_step(scenario));
+    let check_sigma = sigma_checked(scenario, opts);
     let file = format!("{} (sweep run {k})", scenario.raw.name);
     match Scenario::from_raw(raw, &file) {
         Err(e) => row.failure = Some(e.to_string()),
         Ok(s) => match run_scenario(&s, &file, None) {
             Ok(o) => {
+                let sigma_ok = !check_sigma || o.summary.final_sigma_error.is_some_and(|e| e <= opts.success_sigma);
                 row.success = o.failure.is_none()
-                    && o.summary.all_finite
+                    && o.summary.all_finite == Some(true)
                     && o.summary.steps == s.steps + 1
-                    && o.summary.final_ade <= opts.success_ade;
+                    && o.summary.final_ade <= opts.success_ade
+                    && sigma_ok;
                 row.failure = o.failure;
                 row.summary = Some(o.summary);
             }
@@ -307,14 +391,24 @@ pub fn sweep(
             success: r.success,
         })
         .collect();
+    let checked = sigma_checked(scenario, opts);
     plot_sweep(
         &points,
         opts.success_ade,
+        &criterion(opts.success_ade, checked.then_some(opts.success_sigma), true),
         delay_max,
         &png,
         &PlotOptions { width: 1600, height: 700, max_points: 4000 },
     )?;
-    Ok(SweepReport { rows, delay_max, success_ade: opts.success_ade, csv, png })
+    Ok(SweepReport {
+        rows,
+        delay_max,
+        success_ade: opts.success_ade,
+        success_sigma: opts.success_sigma,
+        sigma_checked: checked,
+        csv,
+        png,
+    })
 }
 
 fn to_csv(scenario: &Scenario, rows: &[SweepRow]) -> String {
@@ -339,7 +433,8 @@ fn to_csv(scenario: &Scenario, rows: &[SweepRow]) -> String {
     }
     let _ = writeln!(
         s,
-        ",final_ade,mean_ade_after_transient,max_ade_after_transient,final_sigma_error,time_to_ade_0_01,\
+        ",final_ade,mean_ade_after_transient,max_ade_after_transient,final_sigma_min,final_sigma_error,\
+         first_time_ade_0_01,settling_time_ade_0_01,min_separation,final_min_separation,\
          control_energy,peak_u,all_finite,success,failure"
     );
     let o = |v: Option<f64>| v.map_or_else(String::new, |x| x.to_string());
@@ -357,22 +452,26 @@ fn to_csv(scenario: &Scenario, rows: &[SweepRow]) -> String {
                 None => s.push_str(",,,,,,"),
             }
         }
-        match &r.summary {
+        match r.summary.as_ref().filter(|m| m.steps > 0) {
             Some(m) => {
                 let _ = write!(
                     s,
-                    ",{},{},{},{},{},{},{},{}",
+                    ",{},{},{},{},{},{},{},{},{},{},{},{}",
                     m.final_ade,
-                    m.mean_ade_after_transient,
-                    m.max_ade_after_transient,
+                    o(m.mean_ade_after_transient.get()),
+                    o(m.max_ade_after_transient.get()),
+                    m.final_sigma_min,
                     o(m.final_sigma_error),
-                    o(m.time_to_ade_0_01),
+                    o(m.first_time_ade_0_01),
+                    o(m.settling_time_ade_0_01),
+                    o(m.min_separation),
+                    m.final_min_separation,
                     m.control_energy,
                     m.peak_u,
-                    m.all_finite
+                    m.all_finite.map_or_else(String::new, |b| b.to_string())
                 );
             }
-            None => s.push_str(",,,,,,,,false"),
+            None => s.push_str(",,,,,,,,,,,,"),
         }
         let failure = r.failure.clone().unwrap_or_default().replace('"', "\"\"");
         let _ = writeln!(s, ",{},\"{failure}\"", r.success);

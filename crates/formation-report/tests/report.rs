@@ -1,7 +1,7 @@
 //! Figures, comparison and sweep on short runs of the paper scenario.
 
 use formation_core::scenario::Scenario;
-use formation_report::compare::{COMPARISON_CSV, COMPARISON_MD, METHOD1, METHOD2};
+use formation_report::compare::{parse_ablations, COMPARISON_CSV, COMPARISON_MD, METHOD1, METHOD2};
 use formation_report::plot::decimate;
 use formation_report::record::{csv_header, run_scenario, SUMMARY_FILE, TIMESERIES_FILE};
 use formation_report::sweep::{SWEEP_CSV, SWEEP_PNG};
@@ -139,7 +139,7 @@ fn compare_on_the_paper_scenario_has_both_methods_and_every_ablation() {
     for r in &table.rows {
         assert!(md.contains(&format!("| {} |", r.name)), "{} in comparison.md", r.name);
         assert!(csv.contains(&format!("\n{},", r.name)), "{} in comparison.csv", r.name);
-        assert!(r.failure.is_none() && r.summary.all_finite, "{}: {:?}", r.name, r.failure);
+        assert!(r.failure.is_none() && r.summary.all_finite == Some(true), "{}: {:?}", r.name, r.failure);
         assert_eq!(r.summary.steps, s.steps + 1);
         let ts = std::fs::read_to_string(r.run_dir.join(TIMESERIES_FILE)).unwrap();
         assert!(ts.starts_with(&csv_header(&s)));
@@ -182,6 +182,13 @@ fn ablations_parse_and_bad_ones_are_named() {
     let tmp = tempfile::tempdir().unwrap();
     let e = compare(&paper(0.1), tmp.path(), &[Ablation::NoNn, Ablation::NoNn]).unwrap_err();
     assert_eq!(option_of(&e), "--ablate");
+    // `all` is every ablation; with one of them again it is a duplicate.
+    assert_eq!(parse_ablations(&["all"]).unwrap(), Ablation::ALL);
+    assert_eq!(parse_ablations(&[" all ", "tanh=0.5"]).unwrap().len(), 5);
+    let e = parse_ablations(&["all", "no-nn"]).unwrap_err();
+    assert_eq!(option_of(&e), "--ablate");
+    assert!(e.to_string().contains("given twice") && e.to_string().contains("`all`"), "{e}");
+    assert_eq!(option_of(&parse_ablations(&["no-nn", "nope"]).unwrap_err()), "--ablate");
 }
 
 fn sweep_files(seed: u64, threads: usize, dir: &Path) -> (Vec<u8>, Vec<u8>) {
@@ -274,6 +281,8 @@ fn invalid_sweep_options_are_named() {
     check(&|o| o.ranges.param_range = -0.1, "--param-range", "negative");
     check(&|o| o.ranges.param_range = 1.5, "--param-range", "at most 1");
     check(&|o| o.success_ade = 0.0, "--success-ade", "positive");
+    check(&|o| o.success_sigma = 0.0, "--success-sigma", "positive");
+    check(&|o| o.success_sigma = f64::NAN, "--success-sigma", "positive");
     check(
         &|o| {
             o.ranges.keep_delays = true;
@@ -283,4 +292,189 @@ fn invalid_sweep_options_are_named() {
         "--keep-delays",
     );
     assert!(!tmp.path().join(SWEEP_CSV).exists(), "nothing written on an invalid option");
+}
+
+/// Reads a PNG as RGB8 rows.
+fn png_rgb(path: &Path) -> (u32, u32, Vec<u8>) {
+    let decoder = png::Decoder::new(std::fs::File::open(path).unwrap());
+    let mut reader = decoder.read_info().unwrap();
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    assert_eq!(info.color_type, png::ColorType::Rgb);
+    buf.truncate(info.buffer_size());
+    (info.width, info.height, buf)
+}
+
+/// A synthetic two-agent run directory (no summary.json) whose σ_min is σ* at every row.
+fn constant_sigma_run(dir: &Path, rows: usize) {
+    let sigma_star = (2.0 - 2f64.sqrt()).sqrt();
+    let mut csv = String::from(
+        "step,t,p1_x,p1_y,p2_x,p2_y,v1_x,v1_y,v2_x,v2_y,e_1_2,e_r_x,e_r_y,e_r_dot_x,e_r_dot_y,ade,sigma_min\n",
+    );
+    for k in 0..rows {
+        let t = k as f64 * 0.01;
+        let ade = 0.1 * (-t).exp() + 1e-3;
+        csv.push_str(&format!("{k},{t},{t},0,{t},1,1,0,1,0,{ade},0,0,0,0,{ade},{sigma_star}\n"));
+    }
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::write(dir.join(TIMESERIES_FILE), csv).unwrap();
+}
+
+#[test]
+fn fig4_draws_the_sigma_star_line_over_the_curves() {
+    // σ_min sits on σ* for the whole run: the dashed green σ* line must still be
+    // seen, i.e. drawn after the curve (before, the curve covered it and only the
+    // legend's sample of it was green).
+    let tmp = tempfile::tempdir().unwrap();
+    constant_sigma_run(tmp.path(), 500);
+    let files = plot_run(tmp.path(), None).unwrap();
+    let (w, h, rgb) = png_rgb(&files[2]);
+    let green = rgb.chunks(3).filter(|p| p == &[44, 160, 44]).count();
+    let legend_sample = 2 * 26 * 2; // two legends at most, 26 px × 2 px each
+    assert!(green > legend_sample + (w as usize) / 2, "{green} σ* pixels in a {w}×{h} fig4.png");
+}
+
+#[test]
+fn plot_rejects_a_timeseries_without_data_rows() {
+    let tmp = tempfile::tempdir().unwrap();
+    run_scenario(&paper(0.1), "ok", Some(tmp.path())).unwrap();
+    let csv = tmp.path().join(TIMESERIES_FILE);
+    let header = csv_header(&paper(0.1));
+    std::fs::write(&csv, &header).unwrap();
+    let e = plot_run(tmp.path(), None).unwrap_err();
+    let text = e.to_string();
+    assert!(text.contains(&csv.display().to_string()) && text.contains("no data rows"), "{text}");
+    assert!(!tmp.path().join("fig2.png").exists(), "no figure drawn");
+    // The same for the --compare run.
+    let other = tmp.path().join("other");
+    run_scenario(&paper(0.1), "ok", Some(&other)).unwrap();
+    std::fs::write(other.join(TIMESERIES_FILE), &header).unwrap();
+    run_scenario(&paper(0.1), "ok", Some(tmp.path())).unwrap();
+    let e = plot_run(tmp.path(), Some(&other)).unwrap_err().to_string();
+    assert!(e.contains("other") && e.contains("no data rows"), "{e}");
+}
+
+#[test]
+fn fig4_plots_a_single_method_and_a_run_shorter_than_the_transient() {
+    // One method only, and every row before the transient (no zoom panel).
+    let tmp = tempfile::tempdir().unwrap();
+    run_scenario(&paper(0.3), "short", Some(tmp.path())).unwrap();
+    let files = plot_run_with(tmp.path(), None, &PlotOptions { width: 1200, height: 750, max_points: 500 }).unwrap();
+    assert_eq!(png_size(&files[2]), (1200, 750));
+}
+
+#[test]
+fn compare_reports_first_reach_and_settling_time() {
+    let tmp = tempfile::tempdir().unwrap();
+    let table = compare(&paper(3.0), tmp.path(), &[]).unwrap();
+    let md = std::fs::read_to_string(tmp.path().join(COMPARISON_MD)).unwrap();
+    assert!(md.contains("| first ADE ≤ 0.01 (s) | settled ADE ≤ 0.01 (s) |"), "{md}");
+    let csv = std::fs::read_to_string(tmp.path().join(COMPARISON_CSV)).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    assert!(header.contains(&"first_time_ade_0_01") && header.contains(&"settling_time_ade_0_01"), "{header:?}");
+    assert!(!header.contains(&"time_to_ade_0_01"));
+    for r in &table.rows {
+        let m = &r.summary;
+        let (first, settled) = (m.first_time_ade_0_01.unwrap(), m.settling_time_ade_0_01.unwrap());
+        assert!(first <= settled, "{}: first {first} after settled {settled}", r.name);
+        // Both are the t of a recorded row (not a row's t plus dt), and the ADE
+        // there is ≤ 0.01 while the row before the settling time is above.
+        let ts = std::fs::read_to_string(r.run_dir.join(TIMESERIES_FILE)).unwrap();
+        let rows: Vec<Vec<&str>> = ts.lines().skip(1).map(|l| l.split(',').collect()).collect();
+        let ade_col = csv_header(&paper(3.0)).trim_end().split(',').position(|h| h == "ade").unwrap();
+        for t in [first, settled] {
+            let k = rows.iter().position(|f| f[1] == t.to_string()).unwrap_or_else(|| panic!("no row at t = {t}"));
+            assert!(rows[k][ade_col].parse::<f64>().unwrap() <= 0.01);
+            if t == settled && k > 0 {
+                assert!(rows[k - 1][ade_col].parse::<f64>().unwrap() > 0.01, "{}: settles at the first row", r.name);
+            }
+        }
+        assert!(md.contains(&format!("| {first:.3} | {settled:.3} |")), "{} in\n{md}", r.name);
+    }
+    // Method 1 first reaches 0.01 m at about 0.5 s (docs/reproduction.md).
+    let m1 = table.row(METHOD1).unwrap().summary.first_time_ade_0_01.unwrap();
+    assert!((0.4..0.6).contains(&m1), "{m1}");
+}
+
+#[test]
+fn a_horizon_inside_the_transient_gives_no_after_transient_numbers() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = paper(0.5);
+    let table = compare(&s, tmp.path(), &[]).unwrap();
+    for r in &table.rows {
+        assert_eq!(r.summary.mean_ade_after_transient, None, "{}", r.name);
+        assert_eq!(r.summary.max_ade_after_transient, None, "{}", r.name);
+    }
+    let md = std::fs::read_to_string(tmp.path().join(COMPARISON_MD)).unwrap();
+    let m1 = md.lines().find(|l| l.starts_with(&format!("| {METHOD1} |"))).unwrap();
+    assert!(m1.contains("| n/a | n/a |"), "{m1}");
+    let csv = std::fs::read_to_string(tmp.path().join(COMPARISON_CSV)).unwrap();
+    let m1 = csv.lines().find(|l| l.starts_with(&format!("{METHOD1},"))).unwrap();
+    let after_description = &m1[m1.find("\",").unwrap() + 2..];
+    assert!(after_description.starts_with(",,"), "mean and max ADE after the transient are empty: {m1}");
+    assert!(!m1.contains(",0,0,"), "{m1}");
+    // summary.json has null, and plot still draws the run.
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tmp.path().join(METHOD1).join(SUMMARY_FILE)).unwrap()).unwrap();
+    assert!(v["metrics"]["mean_ade_after_transient"].is_null(), "{v:#}");
+    plot_run(&tmp.path().join(METHOD1), Some(&tmp.path().join(METHOD2))).unwrap();
+    // A sweep leaves the same fields empty.
+    let report = sweep(&s, &SweepOptions::new(2, 3), &tmp.path().join("sw"), &|_, _| {}).unwrap();
+    let text = std::fs::read_to_string(&report.csv).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("column {name}"));
+    for line in text.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        assert_eq!(f[col("mean_ade_after_transient")], "", "{line}");
+        assert_eq!(f[col("max_ade_after_transient")], "", "{line}");
+        assert_eq!(f[col("all_finite")], "true", "{line}");
+    }
+}
+
+#[test]
+fn sweep_rejects_a_delay_bound_inside_the_plant_step() {
+    let tmp = tempfile::tempdir().unwrap();
+    let s = paper(0.1);
+    let mut o = SweepOptions::new(2, 1);
+    o.ranges.delay_max = Some(0.0005);
+    let e = sweep(&s, &o, tmp.path(), &|_, _| {}).unwrap_err();
+    assert_eq!(option_of(&e), "--delay-max", "{e}");
+    let text = e.to_string();
+    assert!(text.contains("must be 0 or at least the plant step h = 0.001 s"), "{text}");
+    assert!(!tmp.path().join(SWEEP_CSV).exists());
+    // 0 and h itself are fine.
+    for d in [0.0, 0.001] {
+        o.ranges.delay_max = Some(d);
+        let r = sweep(&s, &o, tmp.path(), &|_, _| {}).unwrap();
+        assert!(r.rows.iter().all(|row| row.failure.is_none()), "--delay-max {d}: {:?}", r.rows[0].failure);
+    }
+}
+
+#[test]
+fn a_flipped_realization_is_not_a_success() {
+    // Run 1 of the seed-2020 sweep (docs/reproduction.md) ends in the other
+    // realization of the five distances: small final ADE, σ_min ≈ 1, agents 2
+    // and 4 a few mm apart.
+    let tmp = tempfile::tempdir().unwrap();
+    let s = paper(10.0);
+    let report = sweep(&s, &SweepOptions::new(2, 2020), tmp.path(), &|_, _| {}).unwrap();
+    let flipped = &report.rows[1];
+    let m = flipped.summary.as_ref().unwrap();
+    assert!(m.final_ade < 0.01, "{}", m.final_ade);
+    assert!(m.final_sigma_error.unwrap() > 0.2, "{:?}", m.final_sigma_error);
+    assert!(m.final_min_separation < 0.01 && m.min_separation.unwrap() < 0.001, "{m:?}");
+    assert!(!flipped.success, "a flipped run counts as a success");
+    assert!(report.rows[0].success);
+    assert!(report.criterion().contains("final |sigma_min - sigma*| <= 0.1"), "{}", report.criterion());
+    let text = std::fs::read_to_string(&report.csv).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    for c in ["final_sigma_min", "final_sigma_error", "min_separation", "final_min_separation"] {
+        assert!(header.contains(&c), "sweep.csv has no {c}: {header:?}");
+    }
+    // With the σ check off, it is the old criterion again.
+    let mut o = SweepOptions::new(2, 2020);
+    o.success_sigma = f64::INFINITY;
+    let report = sweep(&s, &o, &tmp.path().join("off"), &|_, _| {}).unwrap();
+    assert!(report.rows[1].success);
+    assert!(!report.criterion().contains("sigma"), "{}", report.criterion());
 }
