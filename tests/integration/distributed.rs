@@ -556,7 +556,10 @@ fn a_plant_that_cannot_listen_is_explained() {
     let o = launch.finish(Duration::from_secs(30));
     o.assert_failure("launch on a taken port");
     let error = o.stderr.lines().rev().find(|l| l.starts_with("error:")).expect("no error line");
-    assert!(error.contains("plant exited with status 1") && error.contains("opening the zenoh session failed"), "{error}");
+    assert!(
+        error.contains("plant exited with status 1") && error.contains("opening the zenoh session failed"),
+        "{error}"
+    );
     let summary = support::read_json(&out.join("summary.json"));
     assert!(summary["failure"].as_str().is_some_and(|f| f.contains("opening the zenoh session failed")), "{summary:#}");
     drop(taken);

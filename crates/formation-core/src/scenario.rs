@@ -439,7 +439,7 @@ impl Scenario {
             }
             if a.delay > 0.0 {
                 let values = dde::history_values(a.delay, plant_step, 2 * d);
-                if !(values <= dde::MAX_HISTORY_VALUES as f64) {
+                if values.is_nan() || values > dde::MAX_HISTORY_VALUES as f64 {
                     return Err(err(
                         f,
                         at("delay"),
@@ -1031,8 +1031,16 @@ mod tests {
         let hex = include_str!("../../../scenarios/hexagon-double-integrator.toml");
         let head = &hex[..hex.find("[[agents]]").unwrap()];
         head.replacen("dim = 2", "dim = 3", 1)
-            .replacen("shape = { kind = \"polygon\", n = 6, side = 1.0 }", &format!("edges = {edges}\ndistances = {distances}"), 1)
-            .replacen("kind = \"circle\"\ncenter = [0.0, 0.0]\nradius = 0.5\nomega = 0.5", "kind = \"fixed\"\nposition = [0.0, 0.0, 0.0]", 1)
+            .replacen(
+                "shape = { kind = \"polygon\", n = 6, side = 1.0 }",
+                &format!("edges = {edges}\ndistances = {distances}"),
+                1,
+            )
+            .replacen(
+                "kind = \"circle\"\ncenter = [0.0, 0.0]\nradius = 0.5\nomega = 0.5",
+                "kind = \"fixed\"\nposition = [0.0, 0.0, 0.0]",
+                1,
+            )
             + &agents
     }
 

@@ -220,7 +220,8 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
             if t0.elapsed() > grace {
                 let stuck: Vec<String> = kids.iter().filter(|k| k.status.is_none()).map(|k| k.name.clone()).collect();
                 tracing::warn!("launch: stopping {} after the grace period", stuck.join(", "));
-                first_failure.get_or_insert_with(|| (format!("{} did not exit after the plant", stuck.join(", ")), None));
+                first_failure
+                    .get_or_insert_with(|| (format!("{} did not exit after the plant", stuck.join(", ")), None));
                 stop_all(&mut kids, Duration::from_secs(8));
                 break;
             }

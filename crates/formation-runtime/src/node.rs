@@ -296,7 +296,16 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
             let result = barrier(&c.node, &peers_of(scenario), opts.startup_timeout, "plant").and_then(|()| {
                 tracing::info!(steps = scenario.steps, "plant: everyone is here, stepping");
                 let start = Instant::now();
-                let r = plant_loop(scenario, opts, &c.node, &mut plant, &c.state_pubs, &c.status_pub, &mut recorder, &mut drops);
+                let r = plant_loop(
+                    scenario,
+                    opts,
+                    &c.node,
+                    &mut plant,
+                    &c.state_pubs,
+                    &c.status_pub,
+                    &mut recorder,
+                    &mut drops,
+                );
                 wall = start.elapsed().as_secs_f64();
                 r
             });
