@@ -313,8 +313,15 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
         }
     };
     let rows = recorder.rows();
-    let summary = recorder.finish()?;
     let failure = result.as_ref().err().map(|e| e.to_string());
+    // Should writing the results fail too, the run's own failure must not be
+    // lost behind the output error.
+    let log_failure = |what: &str| {
+        if let Some(f) = &failure {
+            tracing::error!("plant: {f} (and then {what} failed)");
+        }
+    };
+    let summary = recorder.finish().inspect_err(|_| log_failure("flushing timeseries.csv"))?;
     output::write_summary(
         out,
         &SummaryFile {
@@ -322,7 +329,8 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
             dropped_messages: Some(drops.clone()),
             ..SummaryFile::new(scenario, &summary, "launch", wall)
         },
-    )?;
+    )
+    .inspect_err(|_| log_failure("writing summary.json"))?;
     if drops.total() > 0 {
         tracing::warn!(?drops, "plant: dropped messages");
     }
