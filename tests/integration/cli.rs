@@ -31,6 +31,20 @@ fn sim_writes_full_timeseries_and_summary() {
     assert_eq!(summary["metrics"]["steps"], 10_001, "{summary:#}");
     assert_eq!(summary["performance"]["engine"], "sim");
     assert!(summary.get("failure").is_none(), "{summary:#}");
+
+    // The paper's figures come with the run (as with launch), unless --no-plot.
+    for fig in ["fig2.png", "fig3.png", "fig4.png"] {
+        let bytes = std::fs::read(out.join(fig)).unwrap_or_else(|e| panic!("{fig}: {e}"));
+        assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n"), "{fig} is not a PNG");
+    }
+    let bare = dir.path().join("bare");
+    let o = run(
+        args!["sim", &support::scenario("paper-example2"), "--out", &bare, "--horizon", "0.1", "--no-plot"],
+        dir.path(),
+        T,
+    );
+    o.assert_success("formation sim --no-plot");
+    assert!(bare.join("timeseries.csv").exists() && !bare.join("fig2.png").exists());
 }
 
 #[test]

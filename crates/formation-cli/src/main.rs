@@ -30,7 +30,7 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Run a scenario in one process; write timeseries.csv and summary.json.
+    /// Run a scenario in one process; write timeseries.csv, summary.json and fig2-4.png.
     Sim {
         /// Scenario file (TOML).
         scenario: PathBuf,
@@ -40,6 +40,9 @@ enum Command {
         /// Override the horizon in seconds.
         #[arg(long, allow_negative_numbers = true)]
         horizon: Option<f64>,
+        /// Do not draw fig2.png, fig3.png and fig4.png after the run.
+        #[arg(long)]
+        no_plot: bool,
     },
     /// Validate a scenario and print what it describes.
     Check {
@@ -65,6 +68,9 @@ enum Command {
         /// Override the horizon in seconds.
         #[arg(long, allow_negative_numbers = true)]
         horizon: Option<f64>,
+        /// Do not draw fig2.png, fig3.png and fig4.png after the run.
+        #[arg(long)]
+        no_plot: bool,
         #[command(flatten)]
         net: NetArgs,
     },
@@ -350,6 +356,22 @@ fn progress_bar(total: u64) -> indicatif::ProgressBar {
     bar
 }
 
+/// The paper's Figures 2 to 4 of a finished run directory, unless `skip`.
+fn figures(out: &Path, skip: bool) -> Result<()> {
+    if skip {
+        return Ok(());
+    }
+    let files = formation_report::plot_run_with(out, None, &formation_report::PlotOptions::default())
+        .with_context(|| format!("{}: the run is recorded, but drawing its figures failed", out.display()))?;
+    let names: Vec<String> = files.iter().filter_map(|f| f.file_name()).map(|n| n.to_string_lossy().into()).collect();
+    println!(
+        "figures: {} in {} (`formation compare` puts Method 2 beside it in fig4)",
+        names.join(", "),
+        out.display()
+    );
+    Ok(())
+}
+
 fn sim(path: &Path, out: &Path, horizon: Option<f64>) -> Result<()> {
     let scenario = load(path, horizon)?;
     tracing::info!(scenario = %scenario.raw.name, agents = scenario.agent_count(), steps = scenario.steps, "sim: starting in-process run");
@@ -617,10 +639,14 @@ fn main() -> std::process::ExitCode {
         .init();
     let cli = Cli::parse();
     let result = match &cli.command {
-        Command::Sim { scenario, out, horizon } => sim(scenario, out, *horizon),
+        Command::Sim { scenario, out, horizon, no_plot } => {
+            sim(scenario, out, *horizon).and_then(|()| figures(out, *no_plot))
+        }
         Command::Check { scenario } => check(scenario),
         Command::Rigidity { scenario, json } => rigidity_cmd(scenario, *json),
-        Command::Launch { scenario, out, horizon, net } => launch(scenario, out, *horizon, net),
+        Command::Launch { scenario, out, horizon, net, no_plot } => {
+            launch(scenario, out, *horizon, net).and_then(|()| figures(out, *no_plot))
+        }
         Command::Plant { scenario, out, horizon, net } => load(scenario, *horizon).and_then(|s| {
             node::run_plant(&s, &net.node(&s, Role::Plant)?, out)?;
             Ok(())
