@@ -149,12 +149,16 @@ pub struct DropCounters {
     pub duplicate: u64,
     /// Messages whose id field disagrees with their key.
     pub mismatched_id: u64,
+    /// Messages and liveliness events dropped because the process's inbox was
+    /// full (a flood); a genuine message lost this way makes the run fail on
+    /// its step timeout instead of hanging.
+    pub inbox_overflow: u64,
 }
 
 impl DropCounters {
     /// Total dropped.
     pub fn total(&self) -> u64 {
-        self.malformed + self.wrong_step + self.duplicate + self.mismatched_id
+        self.malformed + self.wrong_step + self.duplicate + self.mismatched_id + self.inbox_overflow
     }
 }
 

@@ -16,9 +16,11 @@
 //!   timeout, stops the plant, which keeps every complete row.
 //!
 //! All processes use Zenoh's blocking API from plain threads: callbacks forward
-//! samples into one bounded channel per process (a flooding publisher is slowed
-//! down, never buffered without limit), and the process's own thread owns all
-//! its state.
+//! samples into one bounded inbox per process, and the process's own thread
+//! owns all its state. A callback never blocks: when the inbox is full (a
+//! flood) the event is counted and dropped, so memory stays bounded and no
+//! Zenoh thread waits on us; a genuine message lost that way makes the run
+//! fail on its step timeout, never hang.
 
 use crate::codec::{self, WireMessage};
 use crate::keys::{self, Process, RunId, Topic};
@@ -32,7 +34,9 @@ use formation_core::plant::Plant;
 use formation_core::scenario::Scenario;
 use std::collections::BTreeSet;
 use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 use zenoh::pubsub::Publisher;
 use zenoh::qos::CongestionControl;
@@ -114,9 +118,17 @@ enum Event {
     Alive { process: Process, present: bool },
 }
 
-/// Capacity of a process's event channel: far above the handful of messages a
+/// Capacity of a process's inbox: far above the handful of messages a
 /// lockstep step has in flight, small enough to bound memory under a flood.
 const EVENT_QUEUE: usize = 4096;
+
+/// Hands an event to the process's thread without ever blocking the Zenoh
+/// callback; counts it in `overflow` when the inbox is full.
+fn deliver(tx: &SyncSender<Event>, overflow: &AtomicU64, event: Event) {
+    if let Err(mpsc::TrySendError::Full(_)) = tx.try_send(event) {
+        overflow.fetch_add(1, Ordering::Relaxed);
+    }
+}
 
 /// Logs a dropped message with its key for the first few of each process and
 /// then every 1000th, so a flood cannot drown the log (the counters count all).
@@ -132,6 +144,8 @@ struct Node {
     session: Session,
     events: Receiver<Event>,
     tx: SyncSender<Event>,
+    /// Events dropped on a full inbox (see [`deliver`]).
+    overflow: Arc<AtomicU64>,
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     run: RunId,
 }
@@ -142,12 +156,20 @@ impl Node {
         let session = z.open()?;
         tracing::info!(run = %opts.run, mode = %z.mode, listen = ?z.listen, connect = ?z.connect, "zenoh session open");
         let (tx, events) = mpsc::sync_channel(EVENT_QUEUE);
-        Ok(Self { session, events, tx, subscribers: Vec::new(), run: opts.run.clone() })
+        Ok(Self {
+            session,
+            events,
+            tx,
+            overflow: Arc::new(AtomicU64::new(0)),
+            subscribers: Vec::new(),
+            run: opts.run.clone(),
+        })
     }
 
     /// Subscribes to `key`, forwarding samples of our run's topics.
     fn subscribe(&mut self, key: &str) -> Result<(), NodeError> {
         let tx = self.tx.clone();
+        let overflow = self.overflow.clone();
         let run = self.run.clone();
         let sub = self
             .session
@@ -158,12 +180,13 @@ impl Node {
                 if r != run {
                     return;
                 }
-                let _ = tx.send(Event::Data {
+                let event = Event::Data {
                     topic,
                     key,
                     encoding: sample.encoding().to_string(),
                     payload: sample.payload().to_bytes().into_owned(),
-                });
+                };
+                deliver(&tx, &overflow, event);
             })
             .wait()
             .map_err(zerr)?;
@@ -174,6 +197,7 @@ impl Node {
     /// Watches liveliness tokens under `alive/**` of our run (with history).
     fn watch_alive(&mut self) -> Result<(), NodeError> {
         let tx = self.tx.clone();
+        let overflow = self.overflow.clone();
         let sub = self
             .session
             .liveliness()
@@ -182,7 +206,7 @@ impl Node {
             .callback(move |sample| {
                 if let Some((_, Topic::Alive(process))) = keys::parse(sample.key_expr().as_str()) {
                     let present = sample.kind() == SampleKind::Put;
-                    let _ = tx.send(Event::Alive { process, present });
+                    deliver(&tx, &overflow, Event::Alive { process, present });
                 }
             })
             .wait()
@@ -313,6 +337,9 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
         }
     };
     let rows = recorder.rows();
+    if let Some(c) = &conn {
+        drops.inbox_overflow = c.node.overflow.load(Ordering::Relaxed);
+    }
     let failure = result.as_ref().err().map(|e| e.to_string());
     // Should writing the results fail too, the run's own failure must not be
     // lost behind the output error.
@@ -565,6 +592,7 @@ pub fn run_leader(scenario: &Scenario, opts: &NodeOptions) -> Result<DropCounter
             }
         }
     };
+    drops.inbox_overflow = node.overflow.load(Ordering::Relaxed);
     if drops.total() > 0 {
         tracing::warn!(?drops, "leader: dropped messages");
     }
@@ -693,6 +721,7 @@ pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<
             break Ok(());
         }
     };
+    drops.inbox_overflow = node.overflow.load(Ordering::Relaxed);
     if drops.total() > 0 {
         tracing::warn!(agent = id, ?drops, "agent: dropped messages");
     }
