@@ -539,6 +539,18 @@ fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArgs) -> Resul
         let v: serde_json::Value = serde_json::from_str(&text).ok()?;
         v.get("failure")?.as_str().map(str::to_string)
     })?;
+    // Two publishers on one key leave the run's inputs ambiguous: say so.
+    if let Some(n) = std::fs::read_to_string(&summary_path)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["dropped_messages"]["conflicting"].as_u64())
+        .filter(|&n| n > 0)
+    {
+        tracing::error!(
+            "launch: the plant saw {n} conflicting messages (two publishers on one key); \
+             the first of each was used, so this run may differ from `formation sim`"
+        );
+    }
     println!(
         "launch: {} done in {:.2} s -> {}",
         scenario.raw.name,

@@ -153,12 +153,16 @@ pub struct DropCounters {
     /// full (a flood); a genuine message lost this way makes the run fail on
     /// its step timeout instead of hanging.
     pub inbox_overflow: u64,
+    /// A second, *different* message for the same step and sender: two
+    /// publishers on one key (say two agents with the same `--id`). The first
+    /// was used, so a non-zero count means the run's inputs were ambiguous.
+    pub conflicting: u64,
 }
 
 impl DropCounters {
     /// Total dropped.
     pub fn total(&self) -> u64 {
-        self.malformed + self.wrong_step + self.duplicate + self.mismatched_id + self.inbox_overflow
+        self.malformed + self.wrong_step + self.duplicate + self.mismatched_id + self.inbox_overflow + self.conflicting
     }
 }
 

@@ -139,6 +139,26 @@ fn warn_drop(drops: &DropCounters, key: &str, what: &str) {
     }
 }
 
+/// A second message for step `k` on `key`: a harmless repeat when `same`,
+/// else a conflict (two publishers on one key, e.g. two agents started with
+/// the same id, or a rogue tool), which the first message won; logged loudly.
+fn count_duplicate(drops: &mut DropCounters, key: &str, same: bool, k: u64) {
+    if same {
+        drops.duplicate += 1;
+        warn_drop(drops, key, &format!("duplicate message for step {k}"));
+    } else {
+        drops.conflicting += 1;
+        if drops.conflicting <= 20 || drops.conflicting % 1000 == 0 {
+            tracing::error!(
+                key,
+                step = k,
+                conflicting = drops.conflicting,
+                "a second, different message for this step: two publishers on one key; the first was used"
+            );
+        }
+    }
+}
+
 /// An open session with its event channel; keeps subscribers alive.
 struct Node {
     session: Session,
@@ -460,9 +480,8 @@ fn plant_loop(
                     } else if c.u.len() != dim || c.s.len() != dim {
                         drops.malformed += 1;
                         warn_drop(drops, &key, "control of the wrong dimension");
-                    } else if controls[id as usize - 1].is_some() {
-                        drops.duplicate += 1;
-                        warn_drop(drops, &key, &format!("duplicate control for step {k}"));
+                    } else if let Some(first) = &controls[id as usize - 1] {
+                        count_duplicate(drops, &key, first == &c, k);
                     } else {
                         controls[id as usize - 1] = Some(c);
                         missing -= 1;
@@ -478,9 +497,8 @@ fn plant_loop(
                     } else if b.e_r.len() != dim || b.e_r_dot.len() != dim || b.v_r.len() != dim {
                         drops.malformed += 1;
                         warn_drop(drops, &key, "broadcast of the wrong dimension");
-                    } else if broadcast.is_some() {
-                        drops.duplicate += 1;
-                        warn_drop(drops, &key, &format!("duplicate broadcast for step {k}"));
+                    } else if let Some(first) = &broadcast {
+                        count_duplicate(drops, &key, first == &b, k);
                     } else {
                         broadcast = Some(b);
                         missing -= 1;
@@ -675,9 +693,8 @@ pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<
                 } else if st.p.len() != dim || st.v.len() != dim {
                     drops.malformed += 1;
                     warn_drop(&drops, &key, "state of the wrong dimension");
-                } else if slot.is_some() {
-                    drops.duplicate += 1;
-                    warn_drop(&drops, &key, &format!("duplicate state for step {k}"));
+                } else if let Some(first) = slot.as_ref() {
+                    count_duplicate(&mut drops, &key, first == &st, k);
                 } else {
                     *slot = Some(st);
                 }
@@ -692,9 +709,8 @@ pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<
                 } else if b.e_r.len() != dim || b.e_r_dot.len() != dim || b.v_r.len() != dim {
                     drops.malformed += 1;
                     warn_drop(&drops, &key, "broadcast of the wrong dimension");
-                } else if inbox.broadcast.is_some() {
-                    drops.duplicate += 1;
-                    warn_drop(&drops, &key, &format!("duplicate broadcast for step {k}"));
+                } else if let Some(first) = &inbox.broadcast {
+                    count_duplicate(&mut drops, &key, first == &b, k);
                 } else {
                     inbox.broadcast = Some(b);
                 }
@@ -727,4 +743,31 @@ pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<
     }
     node.close();
     result.map(|()| drops)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_repeat_is_a_duplicate_and_a_different_message_a_conflict() {
+        let mut drops = DropCounters::default();
+        count_duplicate(&mut drops, "formation/r/agent/3/control", true, 7);
+        assert_eq!((drops.duplicate, drops.conflicting), (1, 0));
+        count_duplicate(&mut drops, "formation/r/agent/3/control", false, 7);
+        assert_eq!((drops.duplicate, drops.conflicting), (1, 1));
+        assert_eq!(drops.total(), 2);
+    }
+
+    #[test]
+    fn a_full_inbox_counts_instead_of_blocking() {
+        let (tx, rx) = mpsc::sync_channel(1);
+        let overflow = AtomicU64::new(0);
+        let alive = || Event::Alive { process: Process::Leader, present: true };
+        deliver(&tx, &overflow, alive());
+        deliver(&tx, &overflow, alive());
+        deliver(&tx, &overflow, alive());
+        assert_eq!(overflow.load(Ordering::Relaxed), 2);
+        assert!(rx.try_recv().is_ok() && rx.try_recv().is_err());
+    }
 }
