@@ -374,7 +374,8 @@ fn tap_prints_decoded_messages_of_a_live_run() {
     let csv = support::read_csv(&out.join("timeseries.csv"));
     let col = |name: &str| csv.header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name}"));
     let lines: Vec<&str> = t.stdout.lines().collect();
-    assert_eq!(lines.len(), 200, "--count 200 prints 200 lines:\n{}", t.stdout);
+    let data_lines = lines.iter().filter(|l| !l.contains("\"alive\":")).count();
+    assert_eq!(data_lines, 200, "--count 200 prints 200 data lines (and the liveliness lines):\n{}", t.stdout);
     let mut seen: BTreeMap<String, usize> = BTreeMap::new();
     for line in &lines {
         let v: serde_json::Value = serde_json::from_str(line).unwrap_or_else(|e| panic!("not JSON ({e}): {line}"));

@@ -118,11 +118,11 @@ enum Command {
         /// Print per-key message rates each second instead of messages.
         #[arg(long)]
         hz: bool,
-        /// Stop after this many messages (0 = never).
+        /// Stop after this many data messages (0 = never; liveliness lines do not count).
         #[arg(long, default_value_t = 0)]
         count: u64,
         /// Stop after this many seconds (0 = never).
-        #[arg(long, default_value_t = 0.0)]
+        #[arg(long, default_value_t = 0.0, value_parser = seconds)]
         duration: f64,
         #[command(flatten)]
         net: TapNetArgs,

@@ -42,16 +42,39 @@ pub struct StepMetrics {
 }
 
 /// The smallest distance between two agents, over all pairs; NaN with fewer
-/// than two agents or any non-finite distance.
+/// than two agents or any non-finite position.
+///
+/// Computed every control step, so it must stay near-linear in N: above a
+/// few dozen agents the pairs are swept in order of the first coordinate and
+/// a pair is skipped once that coordinate alone is farther apart than the
+/// best distance so far (the distances compared are computed exactly as in
+/// the all-pairs loop, so the result is the same number).
 pub fn min_separation(states: &[AgentState]) -> f64 {
+    fn dist(a: &AgentState, b: &AgentState) -> f64 {
+        a.p.iter().zip(&b.p).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt()
+    }
+    if states.len() < 2 || states.iter().any(|s| s.p.is_empty() || s.p.iter().any(|x| !x.is_finite())) {
+        return f64::NAN;
+    }
     let mut min = f64::INFINITY;
-    for (k, a) in states.iter().enumerate() {
-        for b in &states[k + 1..] {
-            let d = a.p.iter().zip(&b.p).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt();
-            if !d.is_finite() {
-                return f64::NAN;
+    if states.len() <= 32 {
+        for (k, a) in states.iter().enumerate() {
+            for b in &states[k + 1..] {
+                min = min.min(dist(a, b));
             }
-            min = min.min(d);
+        }
+    } else {
+        let mut order: Vec<usize> = (0..states.len()).collect();
+        order.sort_unstable_by(|&i, &j| states[i].p[0].total_cmp(&states[j].p[0]));
+        for (k, &i) in order.iter().enumerate() {
+            let xi = states[i].p[0];
+            for &j in &order[k + 1..] {
+                // ‖p_i − p_j‖ ≥ |x_j − x_i|; the margin covers rounding.
+                if states[j].p[0] - xi > min * (1.0 + 1e-9) {
+                    break;
+                }
+                min = min.min(dist(&states[i], &states[j]));
+            }
         }
     }
     if min.is_finite() {
@@ -473,6 +496,28 @@ mod tests {
         assert_eq!(s.min_separation, None);
         assert!(s.final_ade.is_nan());
         assert_eq!((s.first_time_ade_0_01, s.settling_time_ade_0_01), (None, None));
+    }
+
+    #[test]
+    fn min_separation_sweep_equals_all_pairs() {
+        // A 20 × 10 grid, jittered, with one near collision: the sweep (N > 32)
+        // must give the very number the all-pairs loop gives.
+        let mut pts = Vec::new();
+        for k in 0..200 {
+            let (r, c) = ((k / 20) as f64, (k % 20) as f64);
+            pts.push([c + 0.1 * (k as f64 * 0.7).sin(), r + 0.1 * (k as f64 * 1.3).cos()]);
+        }
+        pts[77] = [pts[13][0] + 3e-4, pts[13][1] - 2e-4];
+        let states = agents(&pts);
+        let mut brute = f64::INFINITY;
+        for i in 0..states.len() {
+            for j in i + 1..states.len() {
+                let d = states[i].p.iter().zip(&states[j].p).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt();
+                brute = brute.min(d);
+            }
+        }
+        assert_eq!(min_separation(&states).to_bits(), brute.to_bits());
+        assert!((brute - (3e-4f64.hypot(2e-4))).abs() < 1e-12);
     }
 
     #[test]

@@ -438,6 +438,8 @@ fn to_csv(scenario: &Scenario, rows: &[SweepRow]) -> String {
          control_energy,peak_u,all_finite,success,failure"
     );
     let o = |v: Option<f64>| v.map_or_else(String::new, |x| x.to_string());
+    // NaN (σ_min not computed, fewer than two agents) is an empty field too.
+    let f = |x: f64| if x.is_nan() { String::new() } else { x.to_string() };
     for r in rows {
         let _ = write!(s, "{}", r.run);
         for x in r.delays.iter().chain(std::iter::once(&r.largest_delay())).chain(&r.pos_offsets).chain(&r.vel_offsets)
@@ -460,12 +462,12 @@ fn to_csv(scenario: &Scenario, rows: &[SweepRow]) -> String {
                     m.final_ade,
                     o(m.mean_ade_after_transient.get()),
                     o(m.max_ade_after_transient.get()),
-                    m.final_sigma_min,
+                    f(m.final_sigma_min),
                     o(m.final_sigma_error),
                     o(m.first_time_ade_0_01),
                     o(m.settling_time_ade_0_01),
                     o(m.min_separation),
-                    m.final_min_separation,
+                    f(m.final_min_separation),
                     m.control_energy,
                     m.peak_u,
                     m.all_finite.map_or_else(String::new, |b| b.to_string())

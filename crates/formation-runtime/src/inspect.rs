@@ -46,8 +46,9 @@ pub fn tap_line(key: &str, encoding: &str, payload: &[u8]) -> serde_json::Value 
 /// Subscribes to `keyexpr` and prints each message decoded (one JSON object a
 /// line), or with `hz` the per-key rates every second. Liveliness tokens under
 /// `keyexpr` are printed too, as `Alive` messages with `"alive": true` when a
-/// process appears and `false` when it goes. Stops after `count` messages or
-/// `duration` seconds when those are non-zero.
+/// process appears and `false` when it goes (not counted in `count`, not in
+/// the rates). Stops after `count` data messages or `duration` seconds when
+/// those are non-zero.
 pub fn tap(opts: &ZenohOptions, keyexpr: &str, hz: bool, count: u64, duration: f64) -> Result<(), InspectError> {
     let session = opts.open()?;
     // (key, encoding, payload, Some(present) for a liveliness change)
@@ -89,9 +90,13 @@ pub fn tap(opts: &ZenohOptions, keyexpr: &str, hz: bool, count: u64, duration: f
         let wait = Duration::from_millis(100);
         match rx.recv_timeout(wait) {
             Ok((key, encoding, payload, alive)) => {
-                seen += 1;
+                if alive.is_none() {
+                    seen += 1;
+                }
                 if hz {
-                    *rates.entry(key).or_default() += 1;
+                    if alive.is_none() {
+                        *rates.entry(key).or_default() += 1;
+                    }
                 } else {
                     let mut line = tap_line(&key, &encoding, &payload);
                     if let (Some(present), Some(obj)) = (alive, line.as_object_mut()) {

@@ -232,16 +232,16 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
     match first_failure {
         None => Ok(()),
         Some((what, culprit)) => {
-            // The plant's recorded account names the process and the step;
-            // without one (e.g. a startup failure), the culprit's own last
-            // error line says why.
-            let detail = match plant_failure() {
-                Some(p) => format!("; plant: {p}"),
-                None => culprit
-                    .and_then(|i| kids[i].last_error.lock().unwrap_or_else(|p| p.into_inner()).clone())
-                    .map(|e| format!(": {e}"))
-                    .unwrap_or_default(),
-            };
+            // The culprit's own last error line says why it stopped; the
+            // plant's recorded account names the process and the step. Both,
+            // unless they say the same.
+            let own = culprit.and_then(|i| kids[i].last_error.lock().unwrap_or_else(|p| p.into_inner()).clone());
+            let mut detail = own.as_ref().map(|e| format!(": {e}")).unwrap_or_default();
+            if let Some(p) = plant_failure() {
+                if !own.as_ref().is_some_and(|o| o.contains(&p)) {
+                    detail.push_str(&format!("; plant: {p}"));
+                }
+            }
             Err(LaunchError::Failed(format!("{what}{detail}")))
         }
     }

@@ -34,8 +34,8 @@ use formation_core::plant::Plant;
 use formation_core::scenario::Scenario;
 use std::collections::BTreeSet;
 use std::path::Path;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError, SyncSender};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use zenoh::pubsub::Publisher;
@@ -122,11 +122,58 @@ enum Event {
 /// lockstep step has in flight, small enough to bound memory under a flood.
 const EVENT_QUEUE: usize = 4096;
 
-/// Hands an event to the process's thread without ever blocking the Zenoh
-/// callback; counts it in `overflow` when the inbox is full.
-fn deliver(tx: &SyncSender<Event>, overflow: &AtomicU64, event: Event) {
-    if let Err(mpsc::TrySendError::Full(_)) = tx.try_send(event) {
-        overflow.fetch_add(1, Ordering::Relaxed);
+/// The sending side of a process's inbox, held by its Zenoh callbacks. It
+/// never blocks (Zenoh runs a session's own liveliness callbacks on the thread
+/// that declares or drops a token, which may be the process's own thread).
+/// Data messages are bounded: past [`EVENT_QUEUE`] waiting ones a message is
+/// dropped and counted. Liveliness events, a handful per process and each one
+/// decisive (a barrier, a death), always get through.
+#[derive(Clone)]
+struct InboxSender {
+    tx: Sender<Event>,
+    queued: Arc<AtomicUsize>,
+    overflow: Arc<AtomicU64>,
+}
+
+impl InboxSender {
+    fn deliver(&self, event: Event) {
+        if matches!(event, Event::Data { .. }) {
+            if self.queued.load(Ordering::Relaxed) >= EVENT_QUEUE {
+                self.overflow.fetch_add(1, Ordering::Relaxed);
+                return;
+            }
+            self.queued.fetch_add(1, Ordering::Relaxed);
+        }
+        let _ = self.tx.send(event);
+    }
+}
+
+/// The receiving side, owned by the process's thread.
+struct Inbox {
+    rx: Receiver<Event>,
+    queued: Arc<AtomicUsize>,
+    overflow: Arc<AtomicU64>,
+}
+
+impl Inbox {
+    fn new() -> (InboxSender, Inbox) {
+        let (tx, rx) = mpsc::channel();
+        let queued = Arc::new(AtomicUsize::new(0));
+        let overflow = Arc::new(AtomicU64::new(0));
+        (InboxSender { tx, queued: queued.clone(), overflow: overflow.clone() }, Inbox { rx, queued, overflow })
+    }
+
+    fn recv_timeout(&self, timeout: Duration) -> Result<Event, RecvTimeoutError> {
+        let event = self.rx.recv_timeout(timeout)?;
+        if matches!(event, Event::Data { .. }) {
+            self.queued.fetch_sub(1, Ordering::Relaxed);
+        }
+        Ok(event)
+    }
+
+    /// Data messages dropped so far on a full inbox.
+    fn overflow(&self) -> u64 {
+        self.overflow.load(Ordering::Relaxed)
     }
 }
 
@@ -159,13 +206,11 @@ fn count_duplicate(drops: &mut DropCounters, key: &str, same: bool, k: u64) {
     }
 }
 
-/// An open session with its event channel; keeps subscribers alive.
+/// An open session with its inbox; keeps subscribers alive.
 struct Node {
     session: Session,
-    events: Receiver<Event>,
-    tx: SyncSender<Event>,
-    /// Events dropped on a full inbox (see [`deliver`]).
-    overflow: Arc<AtomicU64>,
+    events: Inbox,
+    tx: InboxSender,
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     run: RunId,
 }
@@ -175,21 +220,13 @@ impl Node {
         let z = &opts.zenoh;
         let session = z.open()?;
         tracing::info!(run = %opts.run, mode = %z.mode, listen = ?z.listen, connect = ?z.connect, "zenoh session open");
-        let (tx, events) = mpsc::sync_channel(EVENT_QUEUE);
-        Ok(Self {
-            session,
-            events,
-            tx,
-            overflow: Arc::new(AtomicU64::new(0)),
-            subscribers: Vec::new(),
-            run: opts.run.clone(),
-        })
+        let (tx, events) = Inbox::new();
+        Ok(Self { session, events, tx, subscribers: Vec::new(), run: opts.run.clone() })
     }
 
     /// Subscribes to `key`, forwarding samples of our run's topics.
     fn subscribe(&mut self, key: &str) -> Result<(), NodeError> {
         let tx = self.tx.clone();
-        let overflow = self.overflow.clone();
         let run = self.run.clone();
         let sub = self
             .session
@@ -206,7 +243,7 @@ impl Node {
                     encoding: sample.encoding().to_string(),
                     payload: sample.payload().to_bytes().into_owned(),
                 };
-                deliver(&tx, &overflow, event);
+                tx.deliver(event);
             })
             .wait()
             .map_err(zerr)?;
@@ -217,7 +254,6 @@ impl Node {
     /// Watches liveliness tokens under `alive/**` of our run (with history).
     fn watch_alive(&mut self) -> Result<(), NodeError> {
         let tx = self.tx.clone();
-        let overflow = self.overflow.clone();
         let sub = self
             .session
             .liveliness()
@@ -226,7 +262,7 @@ impl Node {
             .callback(move |sample| {
                 if let Some((_, Topic::Alive(process))) = keys::parse(sample.key_expr().as_str()) {
                     let present = sample.kind() == SampleKind::Put;
-                    deliver(&tx, &overflow, Event::Alive { process, present });
+                    tx.deliver(Event::Alive { process, present });
                 }
             })
             .wait()
@@ -358,7 +394,7 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
     };
     let rows = recorder.rows();
     if let Some(c) = &conn {
-        drops.inbox_overflow = c.node.overflow.load(Ordering::Relaxed);
+        drops.inbox_overflow = c.node.events.overflow();
     }
     let failure = result.as_ref().err().map(|e| e.to_string());
     // Should writing the results fail too, the run's own failure must not be
@@ -459,7 +495,12 @@ fn plant_loop(
                             .map(|(i, _)| Process::Agent(i as u32 + 1))
                             .collect()
                     };
-                    return Err(NodeError::StepTimeout { missing: names(silent), step: k, waited: opts.step_timeout });
+                    let mut missing = names(silent);
+                    let overflow = node.events.overflow();
+                    if overflow > 0 {
+                        missing.push_str(&format!(" ({overflow} messages were dropped on a full inbox: a flood)"));
+                    }
+                    return Err(NodeError::StepTimeout { missing, step: k, waited: opts.step_timeout });
                 }
             };
             match event {
@@ -569,9 +610,12 @@ pub fn run_leader(scenario: &Scenario, opts: &NodeOptions) -> Result<DropCounter
     let mut drops = DropCounters::default();
     let mut next: u64 = 0;
     let dim = scenario.dim();
+    // Only progress (a broadcast sent) moves the deadline: a flood of stray
+    // messages must not keep a leader waiting on a frozen plant.
+    let mut waited = plant_silence_bound(opts, next);
+    let mut deadline = Instant::now() + waited;
     let result = loop {
-        let waited = plant_silence_bound(opts, next);
-        let event = match node.events.recv_timeout(waited) {
+        let event = match node.events.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
             Ok(e) => e,
             Err(RecvTimeoutError::Timeout) => break Err(NodeError::PlantSilent { step: next, waited }),
             Err(RecvTimeoutError::Disconnected) => break Ok(()),
@@ -602,6 +646,8 @@ pub fn run_leader(scenario: &Scenario, opts: &NodeOptions) -> Result<DropCounter
                         Err(e) => break Err(NodeError::Engine(e.into())),
                     }
                     next += 1;
+                    waited = plant_silence_bound(opts, next);
+                    deadline = Instant::now() + waited;
                     if next > scenario.steps {
                         linger_until_plant_leaves(&node, Duration::from_secs(10));
                         break Ok(());
@@ -610,7 +656,7 @@ pub fn run_leader(scenario: &Scenario, opts: &NodeOptions) -> Result<DropCounter
             }
         }
     };
-    drops.inbox_overflow = node.overflow.load(Ordering::Relaxed);
+    drops.inbox_overflow = node.events.overflow();
     if drops.total() > 0 {
         tracing::warn!(?drops, "leader: dropped messages");
     }
@@ -619,7 +665,7 @@ pub fn run_leader(scenario: &Scenario, opts: &NodeOptions) -> Result<DropCounter
 }
 
 /// Step-k inputs of one agent, assembled from whatever arrives.
-struct Inbox {
+struct StepInputs {
     own: Option<AgentState>,
     neighbors: Vec<Option<AgentState>>,
     broadcast: Option<LeaderBroadcast>,
@@ -644,16 +690,18 @@ pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<
     tracing::info!(run = %node.run, agent = id, neighbours = ?neighbor_ids, "agent: ready");
     let mut drops = DropCounters::default();
     let mut k: u64 = 0;
-    let mut inbox = Inbox { own: None, neighbors: vec![None; neighbor_ids.len()], broadcast: None };
+    let mut inbox = StepInputs { own: None, neighbors: vec![None; neighbor_ids.len()], broadcast: None };
     // Until the plant shows up, wait at most the startup timeout: an agent
     // started without a plant must not wait forever. Once the plant is here,
     // its own barrier and step timeouts bound every wait (it leaves on failure).
     let started = Instant::now();
     let mut plant_seen = false;
+    // Only progress (a control sent) moves the deadline, see run_leader.
+    let mut waited = plant_silence_bound(opts, k);
+    let mut deadline = Instant::now() + waited;
     let result = loop {
         let event = if plant_seen {
-            let waited = plant_silence_bound(opts, k);
-            match node.events.recv_timeout(waited) {
+            match node.events.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
                 Ok(e) => e,
                 Err(RecvTimeoutError::Timeout) => break Err(NodeError::PlantSilent { step: k, waited }),
                 Err(RecvTimeoutError::Disconnected) => break Ok(()),
@@ -667,7 +715,10 @@ pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<
             }
         };
         match event {
-            Event::Alive { process: Process::Plant, present: true } => plant_seen = true,
+            Event::Alive { process: Process::Plant, present: true } if !plant_seen => {
+                plant_seen = true;
+                deadline = Instant::now() + waited;
+            }
             Event::Alive { process: Process::Plant, present: false } => {
                 break if k > steps {
                     Ok(())
@@ -732,12 +783,14 @@ pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<
         };
         put(&publisher, &control)?;
         k += 1;
+        waited = plant_silence_bound(opts, k);
+        deadline = Instant::now() + waited;
         if k > steps {
             linger_until_plant_leaves(&node, Duration::from_secs(10));
             break Ok(());
         }
     };
-    drops.inbox_overflow = node.overflow.load(Ordering::Relaxed);
+    drops.inbox_overflow = node.events.overflow();
     if drops.total() > 0 {
         tracing::warn!(agent = id, ?drops, "agent: dropped messages");
     }
@@ -760,14 +813,23 @@ mod tests {
     }
 
     #[test]
-    fn a_full_inbox_counts_instead_of_blocking() {
-        let (tx, rx) = mpsc::sync_channel(1);
-        let overflow = AtomicU64::new(0);
-        let alive = || Event::Alive { process: Process::Leader, present: true };
-        deliver(&tx, &overflow, alive());
-        deliver(&tx, &overflow, alive());
-        deliver(&tx, &overflow, alive());
-        assert_eq!(overflow.load(Ordering::Relaxed), 2);
-        assert!(rx.try_recv().is_ok() && rx.try_recv().is_err());
+    fn a_full_inbox_drops_data_but_never_liveliness() {
+        let (tx, inbox) = Inbox::new();
+        let data =
+            || Event::Data { topic: Topic::Broadcast, key: "k".into(), encoding: String::new(), payload: vec![] };
+        for _ in 0..EVENT_QUEUE + 3 {
+            tx.deliver(data());
+        }
+        assert_eq!(inbox.overflow(), 3, "data past the bound is counted and dropped");
+        tx.deliver(Event::Alive { process: Process::Leader, present: false });
+        let mut alive = 0;
+        let mut received = 0;
+        while let Ok(e) = inbox.recv_timeout(Duration::ZERO) {
+            received += 1;
+            alive += matches!(e, Event::Alive { .. }) as usize;
+        }
+        assert_eq!((received, alive), (EVENT_QUEUE + 1, 1), "the liveliness event got through a full inbox");
+        tx.deliver(data());
+        assert_eq!(inbox.overflow(), 3, "draining makes room again");
     }
 }
