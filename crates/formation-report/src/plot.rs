@@ -180,6 +180,36 @@ fn decimate_path(x: &[f64], y: &[f64], max_points: usize) -> Vec<(f64, f64)> {
     out
 }
 
+/// Most agents (or edges) given a legend entry each; above it one entry
+/// stands for all of them, so the legend never covers the plot.
+const MAX_LEGEND_ENTRIES: usize = 12;
+
+/// Legend text of series `k` of `n` (named by `name`), or `None` once `n`
+/// is too large for one entry each: then only the first series carries
+/// `all` (e.g. "agents 1–1000, one colour each").
+fn series_label(k: usize, n: usize, name: impl FnOnce() -> String, all: impl FnOnce() -> String) -> Option<String> {
+    if n <= MAX_LEGEND_ENTRIES {
+        Some(name())
+    } else if k == 0 {
+        Some(all())
+    } else {
+        None
+    }
+}
+
+fn agents_label(n: usize) -> String {
+    format!("agents 1–{n}, one colour each")
+}
+
+/// `e_ij` with a comma once an id has two digits (`e_1,41`, not `e_141`).
+fn edge_name(i: u32, j: u32) -> String {
+    if i > 9 || j > 9 {
+        format!("e_{i},{j}")
+    } else {
+        format!("e_{i}{j}")
+    }
+}
+
 /// One curve of a panel.
 #[derive(Debug, Clone)]
 struct Curve {
@@ -196,6 +226,10 @@ impl Curve {
     }
     fn dashed(mut self) -> Self {
         self.dashed = true;
+        self
+    }
+    fn labelled(mut self, label: Option<String>) -> Self {
+        self.label = label;
         self
     }
 }
@@ -661,7 +695,8 @@ fn fig2(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
             let r = st.px(6.0, 4.0);
             for (i, pi) in p.iter().enumerate() {
                 let col = color(i);
-                let curve = Curve::new(format!("agent {}", i + 1), col, st.line(), decimate_path(pi[0], pi[1], mp));
+                let label = series_label(i, p.len(), || format!("agent {}", i + 1), || agents_label(p.len()));
+                let curve = Curve::new("", col, st.line(), decimate_path(pi[0], pi[1], mp)).labelled(label);
                 draw_curve(&mut c, &curve, st)?;
                 let start = (pi[0].first().copied().unwrap_or(f64::NAN), pi[1].first().copied().unwrap_or(f64::NAN));
                 let end = (last(pi[0]), last(pi[1]));
@@ -714,7 +749,8 @@ fn fig2(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
             panel.legend = if k == 0 && !vel { Some(SeriesLabelPosition::UpperLeft) } else { None };
             for i in 0..n {
                 let s = if vel { v[i][k] } else { p[i][k] };
-                panel.curves.push(Curve::new(format!("agent {}", i + 1), color(i), st.line(), decimate(t, s, mp)));
+                let label = series_label(i, n, || format!("agent {}", i + 1), || agents_label(n));
+                panel.curves.push(Curve::new("", color(i), st.line(), decimate(t, s, mp)).labelled(label));
             }
             let s = if vel { &target_v[k] } else { &target_p[k] };
             let tname = if vel { "target v_r" } else { "target p_r" };
@@ -755,7 +791,14 @@ fn fig3(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
     }
     let t_end = t.last().copied().unwrap_or(0.0);
     let t0 = t.first().copied().unwrap_or(0.0);
-    let transient = run.meta.transient.unwrap_or(2.0).clamp(t0, t_end);
+    let wanted = run.meta.transient.unwrap_or(2.0);
+    let transient = wanted.clamp(t0, t_end);
+    // A run that ends inside the transient has nothing to zoom on: say so.
+    let after = if wanted < t_end {
+        format!("after the transient, t ≥ {transient} s")
+    } else {
+        format!("after the transient: none (the run ends at {t_end} s, before t = {wanted} s)")
+    };
     let leader = run.leader();
     let title = format!(
         "Fig. 3 — distance errors and tracking error, {}",
@@ -766,7 +809,7 @@ fn fig3(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
         let cells = top.split_evenly((1, 2));
         for (zoom, cell) in [(false, &cells[0]), (true, &cells[1])] {
             let title = if zoom {
-                format!("(a) e_ij(t) after the transient, t ≥ {transient} s")
+                format!("(a) e_ij(t) {after}")
             } else {
                 format!("(a) distance errors e_ij = ‖p_ij‖ − d_ij ({} edges)", edges.len())
             };
@@ -776,7 +819,9 @@ fn fig3(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
             }
             for (k, (i, j, s)) in e.iter().enumerate() {
                 let (pts_t, pts_s) = if zoom { tail(t, s, transient) } else { (t, *s) };
-                panel.curves.push(Curve::new(format!("e_{i}{j}"), color(k), st.line(), decimate(pts_t, pts_s, mp)));
+                let label =
+                    series_label(k, e.len(), || edge_name(*i, *j), || format!("{} edges, one colour each", e.len()));
+                panel.curves.push(Curve::new("", color(k), st.line(), decimate(pts_t, pts_s, mp)).labelled(label));
             }
             draw_panel(cell, st, &panel)?;
         }
@@ -784,7 +829,7 @@ fn fig3(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
         for (k, cell) in cells.iter().enumerate() {
             let (title, y_label) = match k {
                 0 => (format!("(b) tracking error e_r = p_r − p_{leader}"), "e_r (m)"),
-                1 => (format!("(b) e_r after the transient, t ≥ {transient} s"), "e_r (m)"),
+                1 => (format!("(b) e_r {after}"), "e_r (m)"),
                 _ => (format!("(b) its derivative ė_r = v_r − v_{leader}"), "ė_r (m/s)"),
             };
             let mut panel = Panel::new(title, "t (s)", y_label);
@@ -1054,6 +1099,17 @@ pub fn plot_sweep(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn large_formations_get_one_legend_entry_and_unambiguous_edge_names() {
+        let label = |k, n| series_label(k, n, || format!("agent {}", k + 1), || agents_label(n));
+        assert_eq!(label(3, 4).as_deref(), Some("agent 4"));
+        assert_eq!(label(0, 1000).as_deref(), Some("agents 1–1000, one colour each"));
+        assert_eq!(label(1, 1000), None);
+        assert_eq!(edge_name(1, 3), "e_13");
+        assert_eq!(edge_name(1, 41), "e_1,41");
+        assert_ne!(edge_name(14, 1), edge_name(1, 41));
+    }
 
     #[test]
     fn sigma_star_of_the_square_is_labelled_in_closed_form() {
