@@ -201,7 +201,8 @@ pub struct OutputSettings {
     /// Record every n-th control step (1 = all).
     #[serde(default = "one_u64")]
     pub record_every: u64,
-    /// Compute σ_min(R̄(p(t))) on recorded rows (an SVD per row).
+    /// Compute σ_min(R̄(p(t))) (an SVD every control step: the summary covers
+    /// every step, recorded or not).
     #[serde(default = "yes")]
     pub sigma_min: bool,
     /// Time after which "worst" summary metrics are taken, in seconds.

@@ -134,7 +134,8 @@ pub struct Performance {
     pub wall_seconds: f64,
     /// Control steps per wall second.
     pub steps_per_second: f64,
-    /// How the run was executed: "sim" (in-process) or "launch" (processes over Zenoh).
+    /// How the run was executed: "sim" (in-process), "launch" (processes over
+    /// Zenoh) or "compare" (a row of `formation compare`, in-process).
     pub engine: String,
 }
 
@@ -149,9 +150,9 @@ pub struct DropCounters {
     pub duplicate: u64,
     /// Messages whose id field disagrees with their key.
     pub mismatched_id: u64,
-    /// Messages and liveliness events dropped because the process's inbox was
-    /// full (a flood); a genuine message lost this way makes the run fail on
-    /// its step timeout instead of hanging.
+    /// Data messages dropped because the process's inbox was full (a flood;
+    /// liveliness events are never dropped); a genuine message lost this way
+    /// makes the run fail on its step timeout instead of hanging.
     pub inbox_overflow: u64,
     /// A second, *different* message for the same step and sender: two
     /// publishers on one key (say two agents with the same `--id`). The first

@@ -180,9 +180,9 @@ pub struct ComparisonTable {
     pub rows: Vec<ComparisonRow>,
 }
 
-/// A CSV field: the number, or empty when there is none.
+/// A CSV field: the number, or empty when there is none (or it is NaN).
 fn opt(v: Option<f64>) -> String {
-    v.map_or_else(String::new, |x| x.to_string())
+    v.filter(|x| !x.is_nan()).map_or_else(String::new, |x| x.to_string())
 }
 
 /// A CSV field: `true`, `false`, or empty when there is nothing to judge.
@@ -234,8 +234,8 @@ impl ComparisonTable {
                 opt(m.first_time_ade_0_01),
                 opt(m.settling_time_ade_0_01),
                 opt(m.final_sigma_error),
-                m.control_energy,
-                m.peak_u,
+                opt(Some(m.control_energy)),
+                opt(Some(m.peak_u)),
                 opt((m.steps > 0).then_some(m.final_ade)),
                 opt(m.max_e_r_after_transient.get()),
                 opt(m.min_separation),

@@ -1013,7 +1013,9 @@ pub fn plot_sweep(
             .label_style((FONT, st.tick()))
             .light_line_style(RGBColor(238, 238, 238))
             .x_label_formatter(&fmt_log)
-            .y_label_formatter(&|v: &f64| format!("{v:.0}"))
+            // Counts are whole: label only whole ticks (a small y range would
+            // otherwise round 0.5 and 1.5 to repeated labels).
+            .y_label_formatter(&|v: &f64| if (v - v.round()).abs() < 1e-9 { format!("{v:.0}") } else { String::new() })
             .draw()
             .map_err(de)?;
         let bar = color(0).mix(0.75).filled();

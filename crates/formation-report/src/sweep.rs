@@ -437,7 +437,7 @@ fn to_csv(scenario: &Scenario, rows: &[SweepRow]) -> String {
          first_time_ade_0_01,settling_time_ade_0_01,min_separation,final_min_separation,\
          control_energy,peak_u,all_finite,success,failure"
     );
-    let o = |v: Option<f64>| v.map_or_else(String::new, |x| x.to_string());
+    let o = |v: Option<f64>| v.filter(|x| !x.is_nan()).map_or_else(String::new, |x| x.to_string());
     // NaN (σ_min not computed, fewer than two agents) is an empty field too.
     let f = |x: f64| if x.is_nan() { String::new() } else { x.to_string() };
     for r in rows {
@@ -459,7 +459,7 @@ fn to_csv(scenario: &Scenario, rows: &[SweepRow]) -> String {
                 let _ = write!(
                     s,
                     ",{},{},{},{},{},{},{},{},{},{},{},{}",
-                    m.final_ade,
+                    f(m.final_ade),
                     o(m.mean_ade_after_transient.get()),
                     o(m.max_ade_after_transient.get()),
                     f(m.final_sigma_min),
@@ -468,8 +468,8 @@ fn to_csv(scenario: &Scenario, rows: &[SweepRow]) -> String {
                     o(m.settling_time_ade_0_01),
                     o(m.min_separation),
                     f(m.final_min_separation),
-                    m.control_energy,
-                    m.peak_u,
+                    f(m.control_energy),
+                    f(m.peak_u),
                     m.all_finite.map_or_else(String::new, |b| b.to_string())
                 );
             }

@@ -410,6 +410,8 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
         &SummaryFile {
             failure: failure.clone(),
             dropped_messages: Some(drops.clone()),
+            // The run id in use (a --run override), not only the scenario's.
+            run: opts.run.as_str(),
             ..SummaryFile::new(scenario, &summary, "launch", wall)
         },
     )
