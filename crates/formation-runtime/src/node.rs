@@ -695,7 +695,8 @@ pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<
     let mut inbox = StepInputs { own: None, neighbors: vec![None; neighbor_ids.len()], broadcast: None };
     // Until the plant shows up, wait at most the startup timeout: an agent
     // started without a plant must not wait forever. Once the plant is here,
-    // its own barrier and step timeouts bound every wait (it leaves on failure).
+    // it leaves on failure (its token goes), and a frozen plant is caught by
+    // `plant_silence_bound`.
     let started = Instant::now();
     let mut plant_seen = false;
     // Only progress (a control sent) moves the deadline, see run_leader.
