@@ -230,6 +230,15 @@ fn garbage_on_every_data_key_changes_nothing() {
     }
 }
 
+/// The last `error: …` line a process printed (its account of a failure).
+fn last_error_line(stderr: &str) -> &str {
+    stderr
+        .lines()
+        .rev()
+        .find(|l| l.starts_with("error:"))
+        .unwrap_or_else(|| panic!("no error line:\n{}", support::tail(stderr, 8000)))
+}
+
 /// `launch: started agent 3 pid=123` (after the log prefix) → ("agent 3", 123).
 fn started(line: &str) -> Option<(String, u32)> {
     let rest = &line[line.find("launch: started ")? + "launch: started ".len()..];
@@ -277,12 +286,7 @@ fn kill_9_of_an_agent_stops_the_run_cleanly() {
         support::tail(&o.stderr, 8000)
     );
 
-    let error = o
-        .stderr
-        .lines()
-        .rev()
-        .find(|l| l.starts_with("error:"))
-        .unwrap_or_else(|| panic!("no error line:\n{}", support::tail(&o.stderr, 8000)));
+    let error = last_error_line(&o.stderr);
     assert!(error.contains("agent 3") && error.contains("step "), "the error must name agent 3 and the step: {error}");
 
     // Only complete rows, a prefix of the same run in one process.
@@ -500,7 +504,7 @@ fn silent_process_is_named(victim: &str, blamed: &str) {
     let status = launch.wait_timeout(Duration::from_secs(15)).expect("launch still running 15 s after the timeout");
     let o = launch.finish(Duration::from_secs(5));
     assert!(!status.success(), "a stalled {victim} must fail the run");
-    let error = o.stderr.lines().rev().find(|l| l.starts_with("error:")).expect("no error line");
+    let error = last_error_line(&o.stderr);
     let expected = format!("no message from {blamed} within 1s");
     assert!(error.contains(&expected) && error.contains("step "), "{error} should say {expected:?}\n{said}");
     let summary = support::read_json(&out.join("summary.json"));
@@ -533,7 +537,7 @@ fn kill_9_of_the_plant_ends_every_other_process() {
     let status = launch.wait_timeout(Duration::from_secs(10)).expect("launch still running 10 s after the plant died");
     let o = launch.finish(Duration::from_secs(5));
     assert!(!status.success());
-    let error = o.stderr.lines().rev().find(|l| l.starts_with("error:")).expect("no error line");
+    let error = last_error_line(&o.stderr);
     assert!(error.contains("plant was killed by signal 9"), "{error}");
     assert!(!error.contains("did not exit"), "the others had to be killed: {error}");
     for who in ["leader", "agent 1", "agent 2", "agent 3", "agent 4"] {
@@ -556,7 +560,7 @@ fn a_plant_that_cannot_listen_is_explained() {
     let launch = spawn_launch_with(&scen, &out, "1", &endpoint, &run, dir.path(), &["--startup-timeout", "2"]);
     let o = launch.finish(Duration::from_secs(30));
     o.assert_failure("launch on a taken port");
-    let error = o.stderr.lines().rev().find(|l| l.starts_with("error:")).expect("no error line");
+    let error = last_error_line(&o.stderr);
     assert!(
         error.contains("plant exited with status 1") && error.contains("opening the zenoh session failed"),
         "{error}"

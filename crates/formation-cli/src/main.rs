@@ -221,21 +221,23 @@ const MAX_SECONDS: f64 = 1e9;
 
 /// Clap parser for a timeout: a positive, finite number of seconds.
 fn positive_seconds(text: &str) -> Result<f64, String> {
-    let v: f64 = text.parse().map_err(|_| format!("{text:?} is not a number of seconds"))?;
-    if v.is_finite() && v > 0.0 && v <= MAX_SECONDS {
-        Ok(v)
-    } else {
-        Err(format!("{text} must be a positive number of seconds, at most {MAX_SECONDS:e}"))
-    }
+    parse_seconds(text, false)
 }
 
 /// Clap parser for a duration that may be zero.
 fn seconds(text: &str) -> Result<f64, String> {
+    parse_seconds(text, true)
+}
+
+fn parse_seconds(text: &str, zero_ok: bool) -> Result<f64, String> {
     let v: f64 = text.parse().map_err(|_| format!("{text:?} is not a number of seconds"))?;
-    if v.is_finite() && (0.0..=MAX_SECONDS).contains(&v) {
+    let low_ok = if zero_ok { v >= 0.0 } else { v > 0.0 };
+    if v.is_finite() && low_ok && v <= MAX_SECONDS {
         Ok(v)
-    } else {
+    } else if zero_ok {
         Err(format!("{text} must be between 0 and {MAX_SECONDS:e} seconds"))
+    } else {
+        Err(format!("{text} must be a positive number of seconds, at most {MAX_SECONDS:e}"))
     }
 }
 
@@ -534,18 +536,12 @@ fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArgs) -> Resul
             return Err(e).with_context(|| format!("{}: cannot remove the old summary", summary_path.display()));
         }
     }
-    formation_runtime::launch::launch(&plan, &|| {
-        let text = std::fs::read_to_string(&summary_path).ok()?;
-        let v: serde_json::Value = serde_json::from_str(&text).ok()?;
-        v.get("failure")?.as_str().map(str::to_string)
-    })?;
+    // The plant's summary.json, if it wrote one.
+    let summary =
+        || -> Option<serde_json::Value> { serde_json::from_str(&std::fs::read_to_string(&summary_path).ok()?).ok() };
+    formation_runtime::launch::launch(&plan, &|| summary()?.get("failure")?.as_str().map(str::to_string))?;
     // Two publishers on one key leave the run's inputs ambiguous: say so.
-    if let Some(n) = std::fs::read_to_string(&summary_path)
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .and_then(|v| v["dropped_messages"]["conflicting"].as_u64())
-        .filter(|&n| n > 0)
-    {
+    if let Some(n) = summary().and_then(|v| v["dropped_messages"]["conflicting"].as_u64()).filter(|&n| n > 0) {
         tracing::error!(
             "launch: the plant saw {n} conflicting messages (two publishers on one key); \
              the first of each was used, so this run may differ from `formation sim`"

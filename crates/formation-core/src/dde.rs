@@ -32,12 +32,18 @@ const GRID_SNAP_TOL: f64 = 1e-9;
 /// of `⌈τ/h⌉ + 2` intervals), to compare with [`MAX_HISTORY_VALUES`] before
 /// building one.
 pub fn history_values(tau: f64, step: f64, dim: usize) -> f64 {
-    let mut r = tau / step;
+    (delay_in_steps(tau, step).ceil() + 2.0) * 4.0 * dim as f64
+}
+
+/// `τ / h`, snapped to the nearest integer within [`GRID_SNAP_TOL`].
+fn delay_in_steps(tau: f64, step: f64) -> f64 {
+    let r = tau / step;
     let rr = r.round();
     if (r - rr).abs() <= GRID_SNAP_TOL * rr.max(1.0) {
-        r = rr;
+        rr
+    } else {
+        r
     }
-    (r.ceil() + 2.0) * 4.0 * dim as f64
 }
 
 /// One-step method used by [`DdeSolver`] (and by the plant's integration of eq. (1)).
@@ -332,11 +338,7 @@ impl<H: InitialHistory> DdeSolver<H> {
         if !(tau.is_finite() && tau >= 0.0) {
             return Err(DdeError::InvalidDelay { tau });
         }
-        let mut r = tau / step;
-        let rr = r.round();
-        if (r - rr).abs() <= GRID_SNAP_TOL * rr.max(1.0) {
-            r = rr;
-        }
+        let r = delay_in_steps(tau, step);
         if tau > 0.0 && r < 1.0 {
             return Err(DdeError::DelayShorterThanStep { tau, step });
         }

@@ -9,6 +9,7 @@ use crate::keys::{self, RunId};
 use crate::session::ZenohOptions;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
+use zenoh::pubsub::Publisher;
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
@@ -43,16 +44,16 @@ pub struct RoundTrip {
     pub mean_us: f64,
 }
 
+/// A publisher with the lockstep run's settings (reliable, `Block`, express).
+fn run_settings_publisher(session: &zenoh::Session, key: String) -> Result<Publisher<'static>, BenchError> {
+    session.declare_publisher(key).congestion_control(CongestionControl::Block).express(true).wait().map_err(zerr)
+}
+
 /// The echo side: republishes every ping as a pong until `pings` were echoed
 /// or `idle` passes without one.
 pub fn pong(opts: &ZenohOptions, run: &RunId, idle: Duration) -> Result<u64, BenchError> {
     let session = opts.open()?;
-    let publisher = session
-        .declare_publisher(keys::bench_pong(run))
-        .congestion_control(CongestionControl::Block)
-        .express(true)
-        .wait()
-        .map_err(zerr)?;
+    let publisher = run_settings_publisher(&session, keys::bench_pong(run))?;
     let (tx, rx) = mpsc::channel::<Vec<u8>>();
     let _sub = session
         .declare_subscriber(keys::bench_ping(run))
@@ -82,12 +83,7 @@ pub fn ping(
     iterations: usize,
 ) -> Result<RoundTrip, BenchError> {
     let session = opts.open()?;
-    let publisher = session
-        .declare_publisher(keys::bench_ping(run))
-        .congestion_control(CongestionControl::Block)
-        .express(true)
-        .wait()
-        .map_err(zerr)?;
+    let publisher = run_settings_publisher(&session, keys::bench_ping(run))?;
     let (tx, rx) = mpsc::channel::<()>();
     let _sub = session
         .declare_subscriber(keys::bench_pong(run))

@@ -179,7 +179,9 @@ impl Inbox {
 
 /// Logs a dropped message with its key for the first few of each process and
 /// then every 1000th, so a flood cannot drown the log (the counters count all).
-fn warn_drop(drops: &DropCounters, key: &str, what: &str) {
+/// `what` is formatted only when the line is logged (no allocation per
+/// dropped message under a flood).
+fn warn_drop(drops: &DropCounters, key: &str, what: std::fmt::Arguments<'_>) {
     let n = drops.total();
     if n <= 20 || n % 1000 == 0 {
         tracing::warn!(key, dropped_so_far = n, "dropped {what}");
@@ -192,7 +194,7 @@ fn warn_drop(drops: &DropCounters, key: &str, what: &str) {
 fn count_duplicate(drops: &mut DropCounters, key: &str, same: bool, k: u64) {
     if same {
         drops.duplicate += 1;
-        warn_drop(drops, key, &format!("duplicate message for step {k}"));
+        warn_drop(drops, key, format_args!("duplicate message for step {k}"));
     } else {
         drops.conflicting += 1;
         if drops.conflicting <= 20 || drops.conflicting % 1000 == 0 {
@@ -303,7 +305,7 @@ fn decode_or_count<M: WireMessage>(key: &str, encoding: &str, payload: &[u8], dr
         Ok(m) => Some(m),
         Err(e) => {
             drops.malformed += 1;
-            warn_drop(drops, key, &format!("malformed message: {e}"));
+            warn_drop(drops, key, format_args!("malformed message: {e}"));
             None
         }
     }
@@ -516,13 +518,17 @@ fn plant_loop(
                     let Some(c) = decode_or_count::<AgentControl>(&key, &encoding, &payload, drops) else { continue };
                     if c.agent != id || id as usize > n {
                         drops.mismatched_id += 1;
-                        warn_drop(drops, &key, &format!("control whose agent id {} disagrees with its key", c.agent));
+                        warn_drop(
+                            drops,
+                            &key,
+                            format_args!("control whose agent id {} disagrees with its key", c.agent),
+                        );
                     } else if c.step != k {
                         drops.wrong_step += 1;
-                        warn_drop(drops, &key, &format!("control for step {}, want {k}", c.step));
+                        warn_drop(drops, &key, format_args!("control for step {}, want {k}", c.step));
                     } else if c.u.len() != dim || c.s.len() != dim {
                         drops.malformed += 1;
-                        warn_drop(drops, &key, "control of the wrong dimension");
+                        warn_drop(drops, &key, format_args!("control of the wrong dimension"));
                     } else if let Some(first) = &controls[id as usize - 1] {
                         count_duplicate(drops, &key, first == &c, k);
                     } else {
@@ -536,10 +542,10 @@ fn plant_loop(
                     };
                     if b.step != k {
                         drops.wrong_step += 1;
-                        warn_drop(drops, &key, &format!("broadcast for step {}, want {k}", b.step));
+                        warn_drop(drops, &key, format_args!("broadcast for step {}, want {k}", b.step));
                     } else if b.e_r.len() != dim || b.e_r_dot.len() != dim || b.v_r.len() != dim {
                         drops.malformed += 1;
-                        warn_drop(drops, &key, "broadcast of the wrong dimension");
+                        warn_drop(drops, &key, format_args!("broadcast of the wrong dimension"));
                     } else if let Some(first) = &broadcast {
                         count_duplicate(drops, &key, first == &b, k);
                     } else {
@@ -635,13 +641,13 @@ pub fn run_leader(scenario: &Scenario, opts: &NodeOptions) -> Result<DropCounter
                 let Some(st) = decode_or_count::<AgentState>(&key, &encoding, &payload, &mut drops) else { continue };
                 if st.agent != leader_agent {
                     drops.mismatched_id += 1;
-                    warn_drop(&drops, &key, &format!("state of agent {} on agent {leader_agent}'s key", st.agent));
+                    warn_drop(&drops, &key, format_args!("state of agent {} on agent {leader_agent}'s key", st.agent));
                 } else if st.step != next {
                     drops.wrong_step += 1;
-                    warn_drop(&drops, &key, &format!("state for step {}, want {next}", st.step));
+                    warn_drop(&drops, &key, format_args!("state for step {}, want {next}", st.step));
                 } else if st.p.len() != dim || st.v.len() != dim {
                     drops.malformed += 1;
-                    warn_drop(&drops, &key, "state of the wrong dimension");
+                    warn_drop(&drops, &key, format_args!("state of the wrong dimension"));
                 } else {
                     match leader.broadcast(&st) {
                         Ok(b) => put(&publisher, &b)?,
@@ -740,13 +746,13 @@ pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<
                 let Some(slot) = slot else { continue };
                 if st.agent != j {
                     drops.mismatched_id += 1;
-                    warn_drop(&drops, &key, &format!("state of agent {} on agent {j}'s key", st.agent));
+                    warn_drop(&drops, &key, format_args!("state of agent {} on agent {j}'s key", st.agent));
                 } else if st.step != k {
                     drops.wrong_step += 1;
-                    warn_drop(&drops, &key, &format!("state for step {}, want {k}", st.step));
+                    warn_drop(&drops, &key, format_args!("state for step {}, want {k}", st.step));
                 } else if st.p.len() != dim || st.v.len() != dim {
                     drops.malformed += 1;
-                    warn_drop(&drops, &key, "state of the wrong dimension");
+                    warn_drop(&drops, &key, format_args!("state of the wrong dimension"));
                 } else if let Some(first) = slot.as_ref() {
                     count_duplicate(&mut drops, &key, first == &st, k);
                 } else {
@@ -759,10 +765,10 @@ pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<
                 };
                 if b.step != k {
                     drops.wrong_step += 1;
-                    warn_drop(&drops, &key, &format!("broadcast for step {}, want {k}", b.step));
+                    warn_drop(&drops, &key, format_args!("broadcast for step {}, want {k}", b.step));
                 } else if b.e_r.len() != dim || b.e_r_dot.len() != dim || b.v_r.len() != dim {
                     drops.malformed += 1;
-                    warn_drop(&drops, &key, "broadcast of the wrong dimension");
+                    warn_drop(&drops, &key, format_args!("broadcast of the wrong dimension"));
                 } else if let Some(first) = &inbox.broadcast {
                     count_duplicate(&mut drops, &key, first == &b, k);
                 } else {
