@@ -122,7 +122,7 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         count: u64,
         /// Stop after this many seconds (0 = never).
-        #[arg(long, default_value_t = 0.0, value_parser = seconds)]
+        #[arg(long, default_value_t = 0.0, value_parser = seconds, allow_negative_numbers = true)]
         duration: f64,
         #[command(flatten)]
         net: TapNetArgs,
@@ -157,7 +157,7 @@ enum Command {
     /// List live processes (liveliness tokens) and the keys seen for a while.
     Topics {
         /// How long to listen, seconds.
-        #[arg(long, default_value_t = 1.0, value_parser = seconds)]
+        #[arg(long, default_value_t = 1.0, value_parser = seconds, allow_negative_numbers = true)]
         duration: f64,
         #[command(flatten)]
         net: TapNetArgs,
@@ -184,11 +184,11 @@ struct NetArgs {
     #[arg(long, default_value = "peer")]
     mode: Mode,
     /// Seconds the startup barrier waits for the other processes.
-    #[arg(long, default_value_t = 30.0, value_parser = positive_seconds)]
+    #[arg(long, default_value_t = 30.0, value_parser = positive_seconds, allow_negative_numbers = true)]
     startup_timeout: f64,
     /// Seconds the plant waits for one step's messages (leader and agents
     /// give up on a silent plant after twice this).
-    #[arg(long, default_value_t = 10.0, value_parser = positive_seconds)]
+    #[arg(long, default_value_t = 10.0, value_parser = positive_seconds, allow_negative_numbers = true)]
     step_timeout: f64,
     /// Exit when stdin closes (set by `launch` on its children).
     #[arg(long, hide = true)]
