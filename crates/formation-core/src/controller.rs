@@ -11,6 +11,7 @@
 use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
 use crate::rbf::{RbfBasis, RbfSpec, RbfWeights};
 use serde::{Deserialize, Serialize};
+use std::borrow::Borrow;
 
 /// Which formation law the agent runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -305,10 +306,10 @@ impl AgentController {
         }
     }
 
-    fn check_inputs(
+    fn check_inputs<N: Borrow<AgentState>>(
         &self,
         own: &AgentState,
-        neighbors: &[&AgentState],
+        neighbors: &[N],
         broadcast: &LeaderBroadcast,
     ) -> Result<(), ControllerError> {
         let id = self.config.id;
@@ -326,10 +327,11 @@ impl AgentController {
         if neighbors.len() != self.config.neighbors.len() {
             let index = neighbors.len().min(self.config.neighbors.len());
             let want = self.config.neighbors.get(index).map_or(0, |n| n.id);
-            let got = neighbors.get(index).map_or(0, |n| n.agent);
+            let got = neighbors.get(index).map_or(0, |n| n.borrow().agent);
             return Err(ControllerError::WrongNeighbor { agent: id, index, want, got });
         }
         for (index, (spec, st)) in self.config.neighbors.iter().zip(neighbors).enumerate() {
+            let st = st.borrow();
             if st.agent != spec.id {
                 return Err(ControllerError::WrongNeighbor { agent: id, index, want: spec.id, got: st.agent });
             }
@@ -347,10 +349,10 @@ impl AgentController {
     ///
     /// `neighbors` must list the states of N_i in the order of
     /// [`AgentConfig::neighbors`], all for the same step as `own` and `broadcast`.
-    pub fn step(
+    pub fn step<N: Borrow<AgentState>>(
         &mut self,
         own: &AgentState,
-        neighbors: &[&AgentState],
+        neighbors: &[N],
         broadcast: &LeaderBroadcast,
     ) -> Result<AgentControl, ControllerError> {
         let mut out = AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0 };
@@ -360,10 +362,10 @@ impl AgentController {
 
     /// [`AgentController::step`] writing into `out`, reusing its vectors (the
     /// engine's hot path allocates nothing per step).
-    pub fn step_into(
+    pub fn step_into<N: Borrow<AgentState>>(
         &mut self,
         own: &AgentState,
-        neighbors: &[&AgentState],
+        neighbors: &[N],
         broadcast: &LeaderBroadcast,
         out: &mut AgentControl,
     ) -> Result<(), ControllerError> {
@@ -376,6 +378,7 @@ impl AgentController {
         self.sigma.iter_mut().for_each(|x| *x = 0.0);
         self.sigma_dot.iter_mut().for_each(|x| *x = 0.0);
         for (spec, nb) in self.config.neighbors.iter().zip(neighbors) {
+            let nb = nb.borrow();
             match self.config.kind {
                 ControllerKind::Distance => {
                     let mut norm_sq = 0.0;

@@ -1,16 +1,20 @@
-//! The in-process engine: plant, leader and every agent controller stepped in
-//! one loop, exchanging the plain messages of [`crate::messages`].
+//! The in-process engine: the plant's, the leader's and every agent's protocol
+//! machine ([`crate::protocol`]) driven in one loop with zero latency,
+//! exchanging the plain messages of [`crate::messages`].
 //!
-//! The pieces are separate values that share no mutable state; the loop only
-//! routes messages between them, as the Zenoh runtime routes them between
-//! processes (there each agent subscribes to exactly its neighbours' keys).
+//! The machines are separate values that share no mutable state; the loop only
+//! delivers messages between them, as the Zenoh runtime delivers them between
+//! processes, so the two give the same bytes.
 
-use crate::controller::{AgentController, ControllerError};
-use crate::leader::{Leader, LeaderError};
-use crate::messages::{AgentControl, AgentState};
+use crate::controller::ControllerError;
+use crate::leader::LeaderError;
 use crate::metrics::Sample;
 use crate::plant::{Plant, PlantError};
+use crate::protocol::{
+    AgentMachine, AgentOutput, Failure, LeaderMachine, LeaderOutput, PlantMachine, Process, StepEnd, Verdict,
+};
 use crate::scenario::Scenario;
+use std::time::Duration;
 
 /// Receives every step of a run (ripgrep's `Sink` is the model).
 pub trait Sink {
@@ -38,6 +42,27 @@ pub enum EngineError {
     /// Sink error.
     #[error(transparent)]
     Sink(#[from] SinkError),
+    /// A protocol machine stopped the run (a process left, a deadline passed).
+    #[error(transparent)]
+    Protocol(Failure),
+    /// A machine refused a message the engine delivered (a protocol bug).
+    #[error("engine: the {what} of agent {agent} was refused: {verdict}")]
+    Rejected {
+        /// Which message.
+        what: &'static str,
+        /// Its agent (0 for the broadcast).
+        agent: u32,
+        /// The verdict.
+        verdict: Verdict,
+    },
+    /// The step could not complete (a protocol bug).
+    #[error("engine: step {step} cannot complete, waiting for {waiting}")]
+    Stalled {
+        /// The step.
+        step: u64,
+        /// What the plant waits for.
+        waiting: String,
+    },
 }
 
 /// A sink that drops everything (benchmarks).
@@ -50,54 +75,70 @@ impl Sink for NullSink {
     }
 }
 
-/// Picks `controller`'s neighbours' states out of all states, in its
-/// neighbour order: what the network delivers to that agent.
-pub fn route_neighbors<'a>(controller: &AgentController, states: &'a [AgentState], out: &mut Vec<&'a AgentState>) {
-    out.clear();
-    out.extend(controller.config().neighbors.iter().map(|n| &states[n.id as usize - 1]));
-}
-
-/// Plant, leader and agents of one scenario, stepped in lockstep.
+/// Plant, leader and agents of one scenario, stepped in lockstep: the
+/// zero-latency driver of the [`crate::protocol`] machines. Every message is
+/// delivered the moment it is sent, to exactly the machines that take it,
+/// in the order the runtime's processes would see it.
 #[derive(Debug)]
 pub struct Engine {
-    plant: Plant,
-    leader: Leader,
-    agents: Vec<AgentController>,
-    leader_index: usize,
-    steps: u64,
-    states: Vec<AgentState>,
-    controls: Vec<AgentControl>,
+    plant: PlantMachine,
+    leader: LeaderMachine,
+    agents: Vec<AgentMachine>,
+    /// For agent j's state (index j − 1): the agents that take it.
+    routes: Vec<Vec<usize>>,
     finished: bool,
 }
+
+/// The engine's machines have no deadlines: the origin of their clock.
+const NOW: Duration = Duration::ZERO;
 
 impl Engine {
     /// Builds the engine of a validated scenario.
     pub fn new(scenario: &Scenario) -> Result<Self, EngineError> {
         let t = &scenario.raw.time;
+        let n = scenario.agent_count() as u32;
         let plant = Plant::new(scenario.plant_agents(), t.control_period, t.substeps, t.method)?;
-        let agents = (1..=scenario.agent_count() as u32)
-            .map(|id| AgentController::new(scenario.agent_config(id).expect("ids come from the agent list")))
+        let mut plant = PlantMachine::new(plant, scenario.steps, None);
+        let mut leader =
+            LeaderMachine::new(scenario.leader(), scenario.leader_agent(), n, scenario.dim(), scenario.steps, None);
+        let mut agents: Vec<AgentMachine> = (1..=n)
+            .map(|id| AgentMachine::new(scenario.agent_config(id).expect("ids come from the agent list"), scenario.steps, None))
             .collect();
-        Ok(Self {
-            plant,
-            leader: scenario.leader(),
-            agents,
-            leader_index: scenario.leader_agent() as usize - 1,
-            steps: scenario.steps,
-            states: Vec::new(),
-            controls: Vec::new(),
-            finished: false,
-        })
+        let mut routes = vec![Vec::new(); n as usize];
+        for (a, agent) in agents.iter().enumerate() {
+            for &j in agent.state_sources() {
+                routes[j as usize - 1].push(a);
+            }
+        }
+        // Everyone is present from the start: agents listen, then the leader
+        // joins, then the plant starts.
+        for agent in &mut agents {
+            agent.handle_presence(Process::Plant, true, NOW).map_err(EngineError::Protocol)?;
+        }
+        leader.handle_presence(Process::Plant, true, NOW).map_err(EngineError::Protocol)?;
+        for id in 1..=n {
+            leader.handle_presence(Process::Agent(id), true, NOW).map_err(EngineError::Protocol)?;
+            plant.handle_presence(Process::Agent(id), true, NOW).map_err(EngineError::Protocol)?;
+        }
+        if let Some(LeaderOutput::Join) = leader.poll(NOW)? {
+            plant.handle_presence(Process::Leader, true, NOW).map_err(EngineError::Protocol)?;
+        }
+        Ok(Self { plant, leader, agents, routes, finished: false })
     }
 
     /// Last step index K.
     pub fn steps(&self) -> u64 {
-        self.steps
+        self.plant.steps()
     }
 
     /// The plant (read-only).
     pub fn plant(&self) -> &Plant {
-        &self.plant
+        self.plant.plant()
+    }
+
+    /// The agents' machines (read-only: their controllers and weights).
+    pub fn agents(&self) -> &[AgentMachine] {
+        &self.agents
     }
 
     /// One control step: states out, broadcast, controls, record, integrate.
@@ -106,34 +147,57 @@ impl Engine {
         if self.finished {
             return Ok(false);
         }
-        let k = self.plant.step();
-        self.plant.write_states(&mut self.states);
-        let broadcast = self.leader.broadcast(&self.states[self.leader_index])?;
-        let blank = || AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0 };
-        self.controls.resize_with(self.agents.len(), blank);
-        let mut neighbors = Vec::new();
-        for ((agent, state), control) in self.agents.iter_mut().zip(&self.states).zip(&mut self.controls) {
-            route_neighbors(agent, &self.states, &mut neighbors);
-            agent.step_into(state, &neighbors, &broadcast, control)?;
+        let Self { plant, leader, agents, routes, finished } = self;
+        let step = plant.step();
+        let Some(states) = plant.poll_states() else {
+            return Err(EngineError::Stalled { step, waiting: "the states of the step".into() });
+        };
+        for st in states {
+            if st.agent == leader.leader_agent() {
+                expect_accepted(leader.handle_state(st.agent, st), "state", st.agent)?;
+            }
+            for &a in &routes[st.agent as usize - 1] {
+                expect_accepted(agents[a].handle_state(st.agent, st), "state", st.agent)?;
+            }
         }
-        let t = self.states.first().map_or(0.0, |s| s.t);
-        sink.record(&Sample { step: k, t, states: &self.states, broadcast: &broadcast, controls: &self.controls })?;
-        if k < self.steps {
-            self.plant.advance(&self.controls)?;
-            Ok(true)
-        } else {
-            self.finished = true;
-            Ok(false)
+        if let Some(LeaderOutput::Broadcast(b)) = leader.poll(NOW)? {
+            expect_accepted(plant.handle_broadcast(b), "broadcast", 0)?;
+            for agent in agents.iter_mut() {
+                expect_accepted(agent.handle_broadcast(b), "broadcast", 0)?;
+            }
+        }
+        for agent in agents.iter_mut() {
+            if let Some(AgentOutput::Control(c)) = agent.poll(NOW)? {
+                expect_accepted(plant.handle_control(c.agent, c), "control", c.agent)?;
+            }
+        }
+        match plant.finish_step(sink, NOW)? {
+            Some(StepEnd::Next { .. }) => Ok(true),
+            Some(StepEnd::Finished { .. }) => {
+                *finished = true;
+                Ok(false)
+            }
+            None => Err(EngineError::Stalled { step: plant.step(), waiting: plant.waiting_for_names() }),
         }
     }
 
     /// Runs to the horizon, calling `progress(k, K)` after each step.
     pub fn run(&mut self, sink: &mut dyn Sink, progress: &mut dyn FnMut(u64, u64)) -> Result<(), EngineError> {
         while self.step(sink)? {
-            progress(self.plant.step(), self.steps);
+            progress(self.plant.step(), self.steps());
         }
-        progress(self.steps, self.steps);
+        progress(self.steps(), self.steps());
         Ok(())
+    }
+}
+
+/// In the engine every message is the one the machine waits for; anything
+/// else is a bug of the protocol, reported rather than ignored.
+fn expect_accepted(verdict: Verdict, what: &'static str, agent: u32) -> Result<(), EngineError> {
+    if verdict.accepted() {
+        Ok(())
+    } else {
+        Err(EngineError::Rejected { what, agent, verdict })
     }
 }
 

@@ -1,0 +1,200 @@
+//! An agent's side of the protocol: gather its own state, its neighbours'
+//! states and the leader's broadcast of step k, then one control.
+//!
+//! The neighbour routing lives here once: [`AgentMachine::state_sources`] is
+//! what the agent listens to (the runtime subscribes to exactly those keys,
+//! the engine delivers exactly those states), and an inbound state lands in
+//! the slot of its sender, in the order of [`AgentConfig::neighbors`].
+
+use super::slot::{same_id, Slots};
+use super::{Deadline, DropCounters, Failure, Process, Timeouts, Verdict};
+use crate::controller::{AgentConfig, AgentController, ControllerError};
+use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
+use std::time::Duration;
+
+/// What the agent has to send.
+#[derive(Debug)]
+pub enum AgentOutput<'a> {
+    /// The control of one step.
+    Control(&'a AgentControl),
+}
+
+/// The agent's protocol state machine around its [`AgentController`].
+#[derive(Debug)]
+pub struct AgentMachine {
+    controller: AgentController,
+    steps: u64,
+    k: u64,
+    /// Own id first, then N_i in configuration order.
+    sources: Vec<u32>,
+    own: Slots<AgentState>,
+    neighbors: Slots<AgentState>,
+    broadcast: Slots<LeaderBroadcast>,
+    out: AgentControl,
+    plant_seen: bool,
+    counters: DropCounters,
+    timeouts: Option<Timeouts>,
+    deadline: Deadline,
+}
+
+impl AgentMachine {
+    /// The machine of agent `config.id`, running to step `steps` (K).
+    pub fn new(config: AgentConfig, steps: u64, timeouts: Option<Timeouts>) -> Self {
+        let sources = std::iter::once(config.id).chain(config.neighbors.iter().map(|n| n.id)).collect();
+        let degree = config.neighbors.len();
+        Self {
+            controller: AgentController::new(config),
+            steps,
+            k: 0,
+            sources,
+            own: Slots::new(1),
+            neighbors: Slots::new(degree),
+            broadcast: Slots::new(1),
+            out: AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0 },
+            plant_seen: false,
+            counters: DropCounters::default(),
+            timeouts,
+            deadline: Deadline::default(),
+        }
+    }
+
+    /// Starts the clock at `now`: an agent without a plant waits at most the
+    /// startup timeout.
+    pub fn start(&mut self, now: Duration) {
+        self.deadline.set(now, self.timeouts.map(|t| t.startup));
+    }
+
+    /// This agent's id.
+    pub fn id(&self) -> u32 {
+        self.controller.config().id
+    }
+
+    /// The controller (read-only: its weights, its configuration).
+    pub fn controller(&self) -> &AgentController {
+        &self.controller
+    }
+
+    /// The agents whose states this agent takes: itself, then N_i.
+    pub fn state_sources(&self) -> &[u32] {
+        &self.sources
+    }
+
+    /// The step whose inputs are being gathered.
+    pub fn step(&self) -> u64 {
+        self.k
+    }
+
+    /// Sent the control of step K: nothing more to do.
+    pub fn finished(&self) -> bool {
+        self.k > self.steps
+    }
+
+    /// Messages not used so far, by verdict.
+    pub fn counters(&self) -> &DropCounters {
+        &self.counters
+    }
+
+    /// Mutable counters, for what only the driver sees.
+    pub fn counters_mut(&mut self) -> &mut DropCounters {
+        &mut self.counters
+    }
+
+    /// The plant, or nothing once finished.
+    pub fn waiting_for(&self) -> Vec<Process> {
+        if self.finished() {
+            Vec::new()
+        } else {
+            vec![Process::Plant]
+        }
+    }
+
+    /// A process of the run appeared or went away; only the plant matters
+    /// to an agent (the plant watches the others).
+    pub fn handle_presence(&mut self, process: Process, present: bool, now: Duration) -> Result<(), Failure> {
+        if process != Process::Plant {
+            return Ok(());
+        }
+        if present && !self.plant_seen {
+            self.plant_seen = true;
+            self.deadline.set(now, self.timeouts.map(|t| t.plant_silence(self.k)));
+        } else if !present && !self.finished() {
+            self.deadline.clear();
+            return Err(Failure::ProcessDied { process, step: self.k });
+        }
+        Ok(())
+    }
+
+    /// A state arrived on agent `key_agent`'s state key.
+    pub fn handle_state(&mut self, key_agent: u32, state: &AgentState) -> Verdict {
+        let verdict = self.admit_state(key_agent, state);
+        self.counters.count(verdict);
+        verdict
+    }
+
+    fn admit_state(&mut self, key_agent: u32, st: &AgentState) -> Verdict {
+        let Some(index) = self.sources.iter().position(|&j| j == key_agent) else {
+            return Verdict::WrongSender;
+        };
+        if let Err(v) = same_id(key_agent, st.agent) {
+            return v;
+        }
+        let dim = self.controller.config().dim;
+        if index == 0 {
+            self.own.offer(0, st, self.k, dim)
+        } else {
+            self.neighbors.offer(index - 1, st, self.k, dim)
+        }
+    }
+
+    /// The leader's broadcast arrived.
+    pub fn handle_broadcast(&mut self, broadcast: &LeaderBroadcast) -> Verdict {
+        let verdict = self.broadcast.offer(0, broadcast, self.k, self.controller.config().dim);
+        self.counters.count(verdict);
+        verdict
+    }
+
+    /// A payload that did not decode arrived.
+    pub fn handle_malformed(&mut self) -> Verdict {
+        self.counters.count(Verdict::Malformed);
+        Verdict::Malformed
+    }
+
+    /// When [`AgentMachine::handle_timeout`] is next due.
+    pub fn poll_timeout(&self) -> Option<Duration> {
+        self.deadline.at
+    }
+
+    /// Time passed: no plant at startup, or a plant gone silent.
+    pub fn handle_timeout(&mut self, now: Duration) -> Result<(), Failure> {
+        if !self.deadline.passed(now) {
+            return Ok(());
+        }
+        let waited = self.deadline.waited;
+        self.deadline.clear();
+        if self.plant_seen {
+            Err(Failure::PlantSilent { step: self.k, waited })
+        } else {
+            Err(Failure::Startup { missing: vec![Process::Plant], waited })
+        }
+    }
+
+    /// The step's control once every input is in (eqs. 15_26, 15_27 run
+    /// here), else `None`. Only progress moves the deadline.
+    pub fn poll(&mut self, now: Duration) -> Result<Option<AgentOutput<'_>>, ControllerError> {
+        if !(self.own.complete() && self.neighbors.complete() && self.broadcast.complete()) {
+            return Ok(None);
+        }
+        let (own, broadcast) = (&self.own.values()[0], &self.broadcast.values()[0]);
+        self.controller.step_into(own, self.neighbors.values(), broadcast, &mut self.out)?;
+        self.own.clear();
+        self.neighbors.clear();
+        self.broadcast.clear();
+        self.k += 1;
+        if self.finished() {
+            self.deadline.clear();
+        } else {
+            self.deadline.set(now, self.timeouts.map(|t| t.plant_silence(self.k)));
+        }
+        Ok(Some(AgentOutput::Control(&self.out)))
+    }
+}

@@ -1,0 +1,197 @@
+//! The leader's side of the protocol: join once the plant and every agent
+//! are present, then one broadcast (Assumption 5) per state of its tracking
+//! agent.
+
+use super::slot::{same_id, Slots};
+use super::{Deadline, DropCounters, Failure, Process, Timeouts, Verdict};
+use crate::leader::{Leader, LeaderError};
+use crate::messages::{AgentState, LeaderBroadcast};
+use std::collections::BTreeSet;
+use std::time::Duration;
+
+/// What the leader has to send.
+#[derive(Debug)]
+pub enum LeaderOutput<'a> {
+    /// Declare the leader present: every agent and the plant now hear it.
+    Join,
+    /// The broadcast of one step.
+    Broadcast(&'a LeaderBroadcast),
+}
+
+/// The leader's protocol state machine around a [`Leader`].
+#[derive(Debug)]
+pub struct LeaderMachine {
+    leader: Leader,
+    leader_agent: u32,
+    dim: usize,
+    steps: u64,
+    want: BTreeSet<Process>,
+    present: BTreeSet<Process>,
+    joined: bool,
+    join_due: bool,
+    next: u64,
+    input: Slots<AgentState>,
+    out: LeaderBroadcast,
+    counters: DropCounters,
+    timeouts: Option<Timeouts>,
+    deadline: Deadline,
+}
+
+impl LeaderMachine {
+    /// The machine of a leader of `agents` agents that tracks through
+    /// `leader_agent`, in dimension `dim`, to step `steps` (K).
+    pub fn new(leader: Leader, leader_agent: u32, agents: u32, dim: usize, steps: u64, timeouts: Option<Timeouts>) -> Self {
+        let mut want: BTreeSet<Process> = (1..=agents).map(Process::Agent).collect();
+        want.insert(Process::Plant);
+        Self {
+            leader,
+            leader_agent,
+            dim,
+            steps,
+            want,
+            present: BTreeSet::new(),
+            joined: false,
+            join_due: false,
+            next: 0,
+            input: Slots::new(1),
+            out: LeaderBroadcast { step: 0, t: 0.0, e_r: Vec::new(), e_r_dot: Vec::new(), v_r: Vec::new() },
+            counters: DropCounters::default(),
+            timeouts,
+            deadline: Deadline::default(),
+        }
+    }
+
+    /// Starts the startup clock at `now`.
+    pub fn start(&mut self, now: Duration) {
+        self.deadline.set(now, self.timeouts.map(|t| t.startup));
+    }
+
+    /// The agent whose state the leader reads.
+    pub fn leader_agent(&self) -> u32 {
+        self.leader_agent
+    }
+
+    /// The next step to broadcast.
+    pub fn next_step(&self) -> u64 {
+        self.next
+    }
+
+    /// Broadcast step K: nothing more to do.
+    pub fn finished(&self) -> bool {
+        self.next > self.steps
+    }
+
+    /// Messages not used so far, by verdict.
+    pub fn counters(&self) -> &DropCounters {
+        &self.counters
+    }
+
+    /// Mutable counters, for what only the driver sees.
+    pub fn counters_mut(&mut self) -> &mut DropCounters {
+        &mut self.counters
+    }
+
+    /// Before joining: the processes not yet seen; then the plant.
+    pub fn waiting_for(&self) -> Vec<Process> {
+        if self.joined {
+            if self.finished() {
+                Vec::new()
+            } else {
+                vec![Process::Plant]
+            }
+        } else {
+            self.want.difference(&self.present).copied().collect()
+        }
+    }
+
+    /// A process of the run appeared or went away.
+    pub fn handle_presence(&mut self, process: Process, present: bool, now: Duration) -> Result<(), Failure> {
+        if !self.joined {
+            if !self.want.contains(&process) {
+                return Ok(());
+            }
+            if present {
+                self.present.insert(process);
+            } else {
+                self.present.remove(&process);
+            }
+            if self.present.len() == self.want.len() {
+                self.joined = true;
+                self.join_due = true;
+                self.deadline.set(now, self.timeouts.map(|t| t.plant_silence(0)));
+            }
+            return Ok(());
+        }
+        if process == Process::Plant && !present && !self.finished() {
+            self.deadline.clear();
+            return Err(Failure::ProcessDied { process, step: self.next });
+        }
+        Ok(())
+    }
+
+    /// A state arrived on agent `key_agent`'s state key.
+    pub fn handle_state(&mut self, key_agent: u32, state: &AgentState) -> Verdict {
+        let verdict = self.admit(key_agent, state);
+        self.counters.count(verdict);
+        verdict
+    }
+
+    fn admit(&mut self, key_agent: u32, st: &AgentState) -> Verdict {
+        if !self.joined {
+            return Verdict::Early;
+        }
+        if key_agent != self.leader_agent {
+            return Verdict::WrongSender;
+        }
+        if let Err(v) = same_id(key_agent, st.agent) {
+            return v;
+        }
+        self.input.offer(0, st, self.next, self.dim)
+    }
+
+    /// A payload that did not decode arrived.
+    pub fn handle_malformed(&mut self) -> Verdict {
+        self.counters.count(Verdict::Malformed);
+        Verdict::Malformed
+    }
+
+    /// When [`LeaderMachine::handle_timeout`] is next due.
+    pub fn poll_timeout(&self) -> Option<Duration> {
+        self.deadline.at
+    }
+
+    /// Time passed: the barrier or the plant took too long.
+    pub fn handle_timeout(&mut self, now: Duration) -> Result<(), Failure> {
+        if !self.deadline.passed(now) {
+            return Ok(());
+        }
+        let waited = self.deadline.waited;
+        self.deadline.clear();
+        if self.joined {
+            Err(Failure::PlantSilent { step: self.next, waited })
+        } else {
+            Err(Failure::Startup { missing: self.waiting_for(), waited })
+        }
+    }
+
+    /// What to send now, if anything. Only progress (a broadcast computed)
+    /// moves the deadline: a flood of stray messages must not keep a leader
+    /// waiting on a frozen plant.
+    pub fn poll(&mut self, now: Duration) -> Result<Option<LeaderOutput<'_>>, LeaderError> {
+        if std::mem::take(&mut self.join_due) {
+            return Ok(Some(LeaderOutput::Join));
+        }
+        if !self.input.complete() {
+            return Ok(None);
+        }
+        self.out = self.leader.broadcast(&self.input.values()[0])?;
+        self.input.clear();
+        self.next += 1;
+        if self.finished() {
+            self.deadline.clear();
+        } else {
+            self.deadline.set(now, self.timeouts.map(|t| t.plant_silence(self.next)));
+        }
+        Ok(Some(LeaderOutput::Broadcast(&self.out)))
+    }
+}

@@ -1,0 +1,275 @@
+//! The lockstep step protocol, as three pure state machines: one for the
+//! plant, one for the leader, one for an agent.
+//!
+//! Sans-IO, after `quinn-proto` and `rustls`: a machine never reads a clock,
+//! a socket or a file. Its driver feeds it what arrived (`handle_*`, each
+//! returning a [`Verdict`]), the passing of time (`handle_timeout(now)`,
+//! with `now` any monotonic [`Duration`] the driver chooses), and then
+//! polls it for what to send (`poll`). The two drivers are the in-process
+//! [`crate::engine::Engine`] (zero latency, no deadlines) and the Zenoh
+//! runtime (`formation-runtime`'s `node.rs`: decode, publish, liveliness,
+//! the wall clock). Both therefore run the same schedule, the same neighbour
+//! routing and the same verdict ladder, written once, here.
+//!
+//! The protocol (docs/wire.md):
+//! * **startup**: the plant waits until the leader and every agent are
+//!   present; the leader joins (declares itself present) only once the plant
+//!   and every agent are, so its first broadcast reaches everyone; an agent
+//!   is present as soon as it listens.
+//! * **step k**: plant → every agent's state k; leader (which takes its
+//!   tracking agent's state) → broadcast k; agent i, once it has its own, its
+//!   neighbours' and the leader's step-k inputs → control k; the plant, once
+//!   it has all N controls and the broadcast of step k, records step k and
+//!   integrates to k + 1, unless k = K.
+//! * every other message gets a verdict that says why it was not used, and
+//!   is counted in [`DropCounters`]; a peer that leaves, or silence past a
+//!   deadline, is a [`Failure`].
+
+mod agent;
+mod leader;
+mod plant;
+mod slot;
+
+pub use agent::{AgentMachine, AgentOutput};
+pub use leader::{LeaderMachine, LeaderOutput};
+pub use plant::{JoinVerdict, PlantMachine, StepEnd};
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeSet;
+use std::fmt;
+use std::time::Duration;
+
+/// A process of a run: who sends what, and whose presence counts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Process {
+    /// The plant (simulated dynamics, startup barrier, results).
+    Plant,
+    /// The leader (target generator).
+    Leader,
+    /// Agent `i` (1-based).
+    Agent(u32),
+}
+
+impl fmt::Display for Process {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Process::Plant => f.write_str("plant"),
+            Process::Leader => f.write_str("leader"),
+            Process::Agent(i) => write!(f, "agent {i}"),
+        }
+    }
+}
+
+/// Comma-separated names, e.g. "leader, agent 3".
+pub fn names<'a>(set: impl IntoIterator<Item = &'a Process>) -> String {
+    set.into_iter().map(|p| p.to_string()).collect::<Vec<_>>().join(", ")
+}
+
+/// The leader and agents `1..=agents`: the processes the plant waits for.
+pub fn peers_of_plant(agents: u32) -> BTreeSet<Process> {
+    let mut set: BTreeSet<Process> = (1..=agents).map(Process::Agent).collect();
+    set.insert(Process::Leader);
+    set
+}
+
+/// What became of one inbound message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Verdict {
+    /// Used: it was the input the machine waited for.
+    Accepted,
+    /// A repeat of a message already accepted for this step and sender.
+    Duplicate,
+    /// A second, *different* message for the same step and sender: two
+    /// publishers on one key. The first one was used.
+    Conflicting,
+    /// For another step than the one being assembled.
+    WrongStep {
+        /// The message's step.
+        got: u64,
+        /// The step the machine assembles.
+        want: u64,
+    },
+    /// Arrived before the machine started stepping (nothing is due yet).
+    Early,
+    /// The id inside the message disagrees with the key it came on.
+    MismatchedId {
+        /// The agent id of the key.
+        key: u32,
+        /// The agent id in the payload.
+        got: u32,
+    },
+    /// On a key of the run this machine takes no input from (a sender the
+    /// run does not have, say agent 99, or a non-neighbour's state).
+    WrongSender,
+    /// Did not decode, had the wrong encoding, or vectors of the wrong dimension.
+    Malformed,
+}
+
+impl Verdict {
+    /// The message was used.
+    pub fn accepted(&self) -> bool {
+        matches!(self, Verdict::Accepted)
+    }
+}
+
+impl fmt::Display for Verdict {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Verdict::Accepted => f.write_str("accepted"),
+            Verdict::Duplicate => f.write_str("duplicate message for this step"),
+            Verdict::Conflicting => {
+                f.write_str("a second, different message for this step: two publishers on one key; the first was used")
+            }
+            Verdict::WrongStep { got, want } => write!(f, "message for step {got}, want {want}"),
+            Verdict::Early => f.write_str("message before the run started"),
+            Verdict::MismatchedId { key, got } => write!(f, "payload of agent {got} on agent {key}'s key"),
+            Verdict::WrongSender => f.write_str("message from a sender this process takes no input from"),
+            Verdict::Malformed => f.write_str("malformed message"),
+        }
+    }
+}
+
+/// Counts of messages that were not used, by verdict (`summary.json`'s
+/// `dropped_messages`).
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(default)]
+pub struct DropCounters {
+    /// Payloads that did not decode, or whose encoding or dimension was wrong.
+    pub malformed: u64,
+    /// Messages for a step other than the one being assembled (also any
+    /// before the first step).
+    pub wrong_step: u64,
+    /// A second message for the same step and sender.
+    pub duplicate: u64,
+    /// Messages whose id field disagrees with their key.
+    pub mismatched_id: u64,
+    /// Data messages dropped because the process's inbox was full (a flood;
+    /// liveliness events are never dropped); a genuine message lost this way
+    /// makes the run fail on its step timeout instead of hanging.
+    pub inbox_overflow: u64,
+    /// A second, *different* message for the same step and sender: two
+    /// publishers on one key (say a rogue tool). The first was used, so a
+    /// non-zero count means the run's inputs were ambiguous.
+    pub conflicting: u64,
+    /// Messages on a key of the run that the process takes no input from.
+    pub wrong_sender: u64,
+}
+
+impl DropCounters {
+    /// Total dropped.
+    pub fn total(&self) -> u64 {
+        self.malformed
+            + self.wrong_step
+            + self.duplicate
+            + self.mismatched_id
+            + self.inbox_overflow
+            + self.conflicting
+            + self.wrong_sender
+    }
+
+    /// Counts `verdict` (an accepted message counts nowhere).
+    pub fn count(&mut self, verdict: Verdict) {
+        match verdict {
+            Verdict::Accepted => {}
+            Verdict::Duplicate => self.duplicate += 1,
+            Verdict::Conflicting => self.conflicting += 1,
+            Verdict::WrongStep { .. } | Verdict::Early => self.wrong_step += 1,
+            Verdict::MismatchedId { .. } => self.mismatched_id += 1,
+            Verdict::WrongSender => self.wrong_sender += 1,
+            Verdict::Malformed => self.malformed += 1,
+        }
+    }
+}
+
+/// The deadlines of a machine driven in real time (none in the engine).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Timeouts {
+    /// How long the startup barrier waits for the other processes.
+    pub startup: Duration,
+    /// How long the plant waits for one step's controls and broadcast; the
+    /// leader and agents give up on a silent plant after twice this.
+    pub step: Duration,
+}
+
+impl Timeouts {
+    /// How long a leader or agent waits for the plant's next input: through
+    /// the plant's startup barrier before step 0, then twice the plant's own
+    /// step timeout (the plant gives up on a silent process after one and
+    /// leaves, which its presence going away reports much sooner).
+    pub fn plant_silence(&self, step: u64) -> Duration {
+        if step == 0 {
+            self.startup + self.step
+        } else {
+            self.step * 2
+        }
+    }
+}
+
+/// Why a machine stopped the run.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum Failure {
+    /// The startup barrier timed out.
+    #[error("startup: no sign of {} after {waited:?}", names(missing))]
+    Startup {
+        /// The processes still missing.
+        missing: Vec<Process>,
+        /// How long we waited.
+        waited: Duration,
+    },
+    /// A process of the run went away.
+    #[error("{process} went away at step {step}")]
+    ProcessDied {
+        /// Which.
+        process: Process,
+        /// The step being assembled.
+        step: u64,
+    },
+    /// Processes stayed silent past the plant's step timeout.
+    #[error("step {step}: no message from {} within {waited:?}", names(missing))]
+    StepTimeout {
+        /// The silent processes (the leader alone when its broadcast is
+        /// missing: agents wait for it).
+        missing: Vec<Process>,
+        /// The step.
+        step: u64,
+        /// The timeout.
+        waited: Duration,
+    },
+    /// A leader or agent heard nothing from the plant for too long (a frozen
+    /// plant keeps its presence until the transport's lease runs out).
+    #[error("no input from the plant for step {step} within {waited:?}")]
+    PlantSilent {
+        /// The step waited for.
+        step: u64,
+        /// How long.
+        waited: Duration,
+    },
+}
+
+/// A deadline that only progress moves: `None` when the machine has no
+/// timeouts (the engine).
+#[derive(Debug, Clone, Copy, Default)]
+struct Deadline {
+    at: Option<Duration>,
+    waited: Duration,
+}
+
+impl Deadline {
+    fn set(&mut self, now: Duration, wait: Option<Duration>) {
+        if let Some(w) = wait {
+            self.at = Some(now.saturating_add(w));
+            self.waited = w;
+        }
+    }
+
+    fn clear(&mut self) {
+        self.at = None;
+    }
+
+    fn passed(&self, now: Duration) -> bool {
+        self.at.is_some_and(|at| now >= at)
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,313 @@
+//! The plant's side of the protocol: the startup barrier, the lockstep
+//! schedule "states → (broadcast, controls) → record → advance unless k = K",
+//! and who may join the run.
+
+use super::slot::{same_id, Slots};
+use super::{names, peers_of_plant, Deadline, DropCounters, Failure, Process, Timeouts, Verdict};
+use crate::engine::{EngineError, Sink};
+use crate::messages::{AgentControl, AgentState, LeaderBroadcast, Phase};
+use crate::metrics::Sample;
+use crate::plant::Plant;
+use std::collections::{BTreeMap, BTreeSet};
+use std::time::Duration;
+
+/// How long a granted join holds a process's place without its presence
+/// showing: long enough for a process to declare its subscriptions, short
+/// enough that a restarted process is not locked out by its dead first try.
+const CLAIM_HOLD: Duration = Duration::from_secs(5);
+
+/// What the plant answers a process that asks to join the run.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum JoinVerdict {
+    /// It may run as that process; its configuration is sent.
+    Granted,
+    /// It may not: the reason, for its error message.
+    Refused(String),
+}
+
+/// How a completed step ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StepEnd {
+    /// Step `recorded` was recorded and the plant advanced: the next states are due.
+    Next {
+        /// The step just recorded.
+        recorded: u64,
+    },
+    /// Step K was recorded: the run is complete.
+    Finished {
+        /// K.
+        recorded: u64,
+    },
+}
+
+/// The plant's protocol state machine around a [`Plant`].
+#[derive(Debug)]
+pub struct PlantMachine {
+    plant: Plant,
+    steps: u64,
+    dim: usize,
+    peers: BTreeSet<Process>,
+    present: BTreeSet<Process>,
+    /// Granted joins: claimant and when.
+    claims: BTreeMap<Process, (String, Duration)>,
+    phase: Phase,
+    states: Vec<AgentState>,
+    states_due: bool,
+    controls: Slots<AgentControl>,
+    broadcast: Slots<LeaderBroadcast>,
+    counters: DropCounters,
+    timeouts: Option<Timeouts>,
+    deadline: Deadline,
+}
+
+impl PlantMachine {
+    /// The machine of a plant that runs to step `steps` (K), with deadlines
+    /// when `timeouts` is given. It waits for the leader and every agent.
+    pub fn new(plant: Plant, steps: u64, timeouts: Option<Timeouts>) -> Self {
+        let n = plant.n_agents();
+        let dim = plant.dim();
+        let mut states = Vec::with_capacity(n);
+        plant.write_states(&mut states);
+        Self {
+            peers: peers_of_plant(n as u32),
+            present: BTreeSet::new(),
+            claims: BTreeMap::new(),
+            phase: Phase::Waiting,
+            states,
+            states_due: false,
+            controls: Slots::new(n),
+            broadcast: Slots::new(1),
+            counters: DropCounters::default(),
+            deadline: Deadline::default(),
+            timeouts,
+            steps,
+            dim,
+            plant,
+        }
+    }
+
+    /// Starts the startup clock at `now`.
+    pub fn start(&mut self, now: Duration) {
+        self.deadline.set(now, self.timeouts.map(|t| t.startup));
+    }
+
+    /// The plant (read-only).
+    pub fn plant(&self) -> &Plant {
+        &self.plant
+    }
+
+    /// The step being assembled.
+    pub fn step(&self) -> u64 {
+        self.plant.step()
+    }
+
+    /// Last step index K.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// Lifecycle phase.
+    pub fn phase(&self) -> Phase {
+        self.phase
+    }
+
+    /// The processes the plant waits for.
+    pub fn peers(&self) -> &BTreeSet<Process> {
+        &self.peers
+    }
+
+    /// Messages not used so far, by verdict.
+    pub fn counters(&self) -> &DropCounters {
+        &self.counters
+    }
+
+    /// Mutable counters, for what only the driver sees (its inbox overflow).
+    pub fn counters_mut(&mut self) -> &mut DropCounters {
+        &mut self.counters
+    }
+
+    /// The current step's states.
+    pub fn states(&self) -> &[AgentState] {
+        &self.states
+    }
+
+    /// What the plant still waits for: the processes not yet present at
+    /// startup; then the leader while its broadcast is missing (agents wait
+    /// for it, so only the leader is to blame), else the agents whose
+    /// control is missing.
+    pub fn waiting_for(&self) -> Vec<Process> {
+        match self.phase {
+            Phase::Waiting => self.peers.difference(&self.present).copied().collect(),
+            Phase::Running if !self.broadcast.complete() => vec![Process::Leader],
+            Phase::Running => self.controls.empty().map(|i| Process::Agent(i as u32 + 1)).collect(),
+            Phase::Done | Phase::Failed => Vec::new(),
+        }
+    }
+
+    /// A process asks to join as `process`; `claimant` names the asking
+    /// session (its Zenoh id), so a retry by the same session is granted again.
+    ///
+    /// Refused: a process the run does not have; one whose presence is
+    /// already seen; one granted to another session less than a few seconds
+    /// ago (two processes started with the same id at once).
+    pub fn handle_join(&mut self, process: Process, claimant: &str, now: Duration) -> JoinVerdict {
+        if !self.peers.contains(&process) {
+            let n = self.plant.n_agents();
+            return JoinVerdict::Refused(format!("the run has no {process} (it has a leader and agents 1..={n})"));
+        }
+        if self.present.contains(&process) {
+            return JoinVerdict::Refused(format!("{process} is already running in this run"));
+        }
+        if matches!(self.phase, Phase::Done | Phase::Failed) {
+            return JoinVerdict::Refused("the run is over".into());
+        }
+        if let Some((other, at)) = self.claims.get(&process) {
+            if other != claimant && now.saturating_sub(*at) < CLAIM_HOLD {
+                return JoinVerdict::Refused(format!("{process} is already running in this run (starting up)"));
+            }
+        }
+        self.claims.insert(process, (claimant.to_string(), now));
+        JoinVerdict::Granted
+    }
+
+    /// A process of the run appeared (`present`) or went away.
+    pub fn handle_presence(&mut self, process: Process, present: bool, now: Duration) -> Result<(), Failure> {
+        // Only this run's processes count: a stray presence (another tool,
+        // agent 99) must not stop the run.
+        if !self.peers.contains(&process) {
+            return Ok(());
+        }
+        match self.phase {
+            Phase::Waiting => {
+                if present {
+                    self.present.insert(process);
+                } else {
+                    self.present.remove(&process);
+                    self.claims.remove(&process);
+                }
+                if self.present.len() == self.peers.len() {
+                    self.phase = Phase::Running;
+                    self.states_due = true;
+                    self.deadline.set(now, self.timeouts.map(|t| t.step));
+                }
+                Ok(())
+            }
+            Phase::Running if !present => self.fail(Failure::ProcessDied { process, step: self.plant.step() }),
+            _ => Ok(()),
+        }
+    }
+
+    fn fail(&mut self, failure: Failure) -> Result<(), Failure> {
+        self.phase = Phase::Failed;
+        self.deadline.clear();
+        Err(failure)
+    }
+
+    /// A control arrived on agent `key_agent`'s control key.
+    pub fn handle_control(&mut self, key_agent: u32, control: &AgentControl) -> Verdict {
+        let verdict = self.admit_control(key_agent, control);
+        self.counters.count(verdict);
+        verdict
+    }
+
+    fn admit_control(&mut self, key_agent: u32, c: &AgentControl) -> Verdict {
+        if self.phase != Phase::Running {
+            return Verdict::Early;
+        }
+        let n = self.plant.n_agents();
+        if key_agent == 0 || key_agent as usize > n {
+            return Verdict::WrongSender;
+        }
+        if let Err(v) = same_id(key_agent, c.agent) {
+            return v;
+        }
+        self.controls.offer(key_agent as usize - 1, c, self.plant.step(), self.dim)
+    }
+
+    /// The leader's broadcast arrived.
+    pub fn handle_broadcast(&mut self, broadcast: &LeaderBroadcast) -> Verdict {
+        let verdict = if self.phase != Phase::Running {
+            Verdict::Early
+        } else {
+            self.broadcast.offer(0, broadcast, self.plant.step(), self.dim)
+        };
+        self.counters.count(verdict);
+        verdict
+    }
+
+    /// A payload that did not decode arrived.
+    pub fn handle_malformed(&mut self) -> Verdict {
+        self.counters.count(Verdict::Malformed);
+        Verdict::Malformed
+    }
+
+    /// When [`PlantMachine::handle_timeout`] is next due.
+    pub fn poll_timeout(&self) -> Option<Duration> {
+        self.deadline.at
+    }
+
+    /// Time passed: fails the run when the barrier or the step waited too long.
+    pub fn handle_timeout(&mut self, now: Duration) -> Result<(), Failure> {
+        if !self.deadline.passed(now) {
+            return Ok(());
+        }
+        let waited = self.deadline.waited;
+        let missing = self.waiting_for();
+        match self.phase {
+            Phase::Waiting => self.fail(Failure::Startup { missing, waited }),
+            Phase::Running => self.fail(Failure::StepTimeout { missing, step: self.plant.step(), waited }),
+            _ => Ok(()),
+        }
+    }
+
+    /// The states to publish, once per step (then `None` until the next step).
+    pub fn poll_states(&mut self) -> Option<&[AgentState]> {
+        if std::mem::take(&mut self.states_due) {
+            Some(&self.states)
+        } else {
+            None
+        }
+    }
+
+    /// All N controls and the broadcast of the current step are in.
+    pub fn step_complete(&self) -> bool {
+        self.phase == Phase::Running && self.controls.complete() && self.broadcast.complete()
+    }
+
+    /// Records the completed step into `sink` and, unless it was step K,
+    /// integrates to the next one (whose states are then due). Call only when
+    /// [`PlantMachine::step_complete`]; returns `None` otherwise.
+    pub fn finish_step(&mut self, sink: &mut dyn Sink, now: Duration) -> Result<Option<StepEnd>, EngineError> {
+        if !self.step_complete() {
+            return Ok(None);
+        }
+        let k = self.plant.step();
+        let t = self.states.first().map_or(0.0, |s| s.t);
+        let controls = self.controls.values();
+        let sample = Sample { step: k, t, states: &self.states, broadcast: &self.broadcast.values()[0], controls };
+        if let Err(e) = sink.record(&sample) {
+            self.phase = Phase::Failed;
+            return Err(e.into());
+        }
+        if k >= self.steps {
+            self.phase = Phase::Done;
+            self.deadline.clear();
+            return Ok(Some(StepEnd::Finished { recorded: k }));
+        }
+        if let Err(e) = self.plant.advance(controls) {
+            self.phase = Phase::Failed;
+            return Err(e.into());
+        }
+        self.plant.write_states(&mut self.states);
+        self.controls.clear();
+        self.broadcast.clear();
+        self.states_due = true;
+        self.deadline.set(now, self.timeouts.map(|t| t.step));
+        Ok(Some(StepEnd::Next { recorded: k }))
+    }
+
+    /// Human-readable list of what the plant waits for (logs).
+    pub fn waiting_for_names(&self) -> String {
+        names(&self.waiting_for())
+    }
+}

@@ -1,0 +1,148 @@
+//! The verdict ladder, once: where an inbound message for one sender lands.
+
+use super::Verdict;
+use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
+
+/// A message that belongs to one control step and carries vectors of the
+/// space dimension.
+pub(crate) trait StepMessage: Clone + PartialEq {
+    /// The message's step k.
+    fn step(&self) -> u64;
+    /// Every vector has `dim` entries.
+    fn dims_ok(&self, dim: usize) -> bool;
+    /// An empty value to fill (reused across steps: no allocation per step).
+    fn blank() -> Self;
+}
+
+impl StepMessage for AgentState {
+    fn step(&self) -> u64 {
+        self.step
+    }
+    fn dims_ok(&self, dim: usize) -> bool {
+        self.p.len() == dim && self.v.len() == dim
+    }
+    fn blank() -> Self {
+        AgentState { step: 0, t: 0.0, agent: 0, p: Vec::new(), v: Vec::new() }
+    }
+}
+
+impl StepMessage for AgentControl {
+    fn step(&self) -> u64 {
+        self.step
+    }
+    fn dims_ok(&self, dim: usize) -> bool {
+        self.u.len() == dim && self.s.len() == dim
+    }
+    fn blank() -> Self {
+        AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0 }
+    }
+}
+
+impl StepMessage for LeaderBroadcast {
+    fn step(&self) -> u64 {
+        self.step
+    }
+    fn dims_ok(&self, dim: usize) -> bool {
+        self.e_r.len() == dim && self.e_r_dot.len() == dim && self.v_r.len() == dim
+    }
+    fn blank() -> Self {
+        LeaderBroadcast { step: 0, t: 0.0, e_r: Vec::new(), e_r_dot: Vec::new(), v_r: Vec::new() }
+    }
+}
+
+/// The id check that precedes the ladder: the payload's agent id must be the key's.
+pub(crate) fn same_id(key: u32, got: u32) -> Result<(), Verdict> {
+    if key == got {
+        Ok(())
+    } else {
+        Err(Verdict::MismatchedId { key, got })
+    }
+}
+
+/// Step-k inputs of several senders, stored contiguously (the plant hands
+/// its controls to the recorder as one slice, an agent its neighbours' states
+/// to its controller).
+#[derive(Debug, Clone)]
+pub(crate) struct Slots<M> {
+    values: Vec<M>,
+    full: Vec<bool>,
+    missing: usize,
+}
+
+impl<M: StepMessage> Slots<M> {
+    pub(crate) fn new(n: usize) -> Self {
+        Self { values: (0..n).map(|_| M::blank()).collect(), full: vec![false; n], missing: n }
+    }
+
+    /// The ladder: wrong step, then wrong dimension, then a repeat
+    /// (duplicate or conflicting), else accepted into slot `i`.
+    pub(crate) fn offer(&mut self, i: usize, msg: &M, want: u64, dim: usize) -> Verdict {
+        if msg.step() != want {
+            return Verdict::WrongStep { got: msg.step(), want };
+        }
+        if !msg.dims_ok(dim) {
+            return Verdict::Malformed;
+        }
+        if self.full[i] {
+            return if &self.values[i] == msg { Verdict::Duplicate } else { Verdict::Conflicting };
+        }
+        self.values[i].clone_from(msg);
+        self.full[i] = true;
+        self.missing -= 1;
+        Verdict::Accepted
+    }
+
+    /// Every slot holds this step's message.
+    pub(crate) fn complete(&self) -> bool {
+        self.missing == 0
+    }
+
+    /// Indices of the empty slots.
+    pub(crate) fn empty(&self) -> impl Iterator<Item = usize> + '_ {
+        self.full.iter().enumerate().filter(|(_, f)| !**f).map(|(i, _)| i)
+    }
+
+    pub(crate) fn is_full(&self, i: usize) -> bool {
+        self.full[i]
+    }
+
+    /// The messages, valid when [`Slots::complete`].
+    pub(crate) fn values(&self) -> &[M] {
+        &self.values
+    }
+
+    /// Empties every slot for the next step (keeping the allocations).
+    pub(crate) fn clear(&mut self) {
+        self.full.fill(false);
+        self.missing = self.full.len();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn st(step: u64, x: f64) -> AgentState {
+        AgentState { step, t: 0.0, agent: 1, p: vec![x, 0.0], v: vec![0.0, 0.0] }
+    }
+
+    #[test]
+    fn the_ladder_in_order() {
+        let mut s = Slots::<AgentState>::new(2);
+        assert_eq!(s.offer(0, &st(4, 1.0), 3, 2), Verdict::WrongStep { got: 4, want: 3 });
+        let mut bad = st(3, 1.0);
+        bad.p.push(9.0);
+        assert_eq!(s.offer(0, &bad, 3, 2), Verdict::Malformed);
+        assert_eq!(s.offer(0, &st(3, 1.0), 3, 2), Verdict::Accepted);
+        assert_eq!(s.offer(0, &st(3, 1.0), 3, 2), Verdict::Duplicate);
+        assert_eq!(s.offer(0, &st(3, 2.0), 3, 2), Verdict::Conflicting);
+        assert_eq!(s.values()[0], st(3, 1.0), "the first one stays");
+        assert!(!s.complete());
+        assert_eq!(s.empty().collect::<Vec<_>>(), vec![1]);
+        assert_eq!(s.offer(1, &st(3, 5.0), 3, 2), Verdict::Accepted);
+        assert!(s.complete());
+        s.clear();
+        assert!(!s.complete() && !s.is_full(0));
+        assert_eq!(same_id(3, 4), Err(Verdict::MismatchedId { key: 3, got: 4 }));
+    }
+}

@@ -1,0 +1,487 @@
+//! The machines driven by a hostile network: every message delivered in a
+//! seeded random order, with duplicates, stale steps, conflicting copies,
+//! forged ids, wrong senders and malformed payloads mixed in. Every
+//! interleaving must reproduce the engine's rows byte for byte, and every
+//! injected fault must get its verdict.
+
+use super::*;
+use crate::engine::{Engine, Sink, SinkError};
+use crate::messages::{AgentControl, AgentState, LeaderBroadcast, Phase};
+use crate::metrics::Sample;
+use crate::plant::Plant;
+use crate::scenario::Scenario;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const PAPER: &str = include_str!("../../../../scenarios/paper-example2.toml");
+const HEXAGON: &str = include_str!("../../../../scenarios/hexagon-double-integrator.toml");
+
+fn short(text: &str, horizon: f64) -> Scenario {
+    let mut raw = Scenario::from_toml(text, "s.toml").unwrap().raw;
+    raw.time.horizon = horizon;
+    Scenario::from_raw(raw, "s.toml").unwrap()
+}
+
+/// Every recorded row, exactly (Debug of f64 round-trips).
+#[derive(Default)]
+struct Rows(Vec<String>);
+
+impl Sink for Rows {
+    fn record(&mut self, s: &Sample<'_>) -> Result<(), SinkError> {
+        self.0.push(format!("{} {:?} {:?} {:?} {:?}", s.step, s.t, s.states, s.broadcast, s.controls));
+        Ok(())
+    }
+}
+
+fn engine_rows(s: &Scenario) -> Vec<String> {
+    let mut rows = Rows::default();
+    Engine::new(s).unwrap().run(&mut rows, &mut |_, _| {}).unwrap();
+    rows.0
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Dest {
+    Plant,
+    Leader,
+    Agent(usize),
+}
+
+#[derive(Debug, Clone)]
+enum Msg {
+    State(AgentState),
+    Control(AgentControl),
+    Broadcast(LeaderBroadcast),
+    Garbage,
+}
+
+/// What a delivery is: genuine (must be accepted) or an injected fault.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Kind {
+    Genuine,
+    /// An exact copy of an accepted message.
+    Copy,
+    /// A different message for the same step and sender, after the genuine one.
+    Conflict,
+    /// The payload's id says another agent.
+    ForgedId,
+    /// A key the destination takes no input from.
+    Foreign,
+    /// Vectors of the wrong length.
+    BadDimension,
+    /// A payload that did not decode.
+    Undecodable,
+}
+
+#[derive(Debug, Clone)]
+struct Delivery {
+    dest: Dest,
+    key_agent: u32,
+    msg: Msg,
+    kind: Kind,
+}
+
+fn msg_step(m: &Msg) -> u64 {
+    match m {
+        Msg::State(s) => s.step,
+        Msg::Control(c) => c.step,
+        Msg::Broadcast(b) => b.step,
+        Msg::Garbage => 0,
+    }
+}
+
+/// The whole run, as processes with a network between them.
+struct Net {
+    plant: PlantMachine,
+    leader: LeaderMachine,
+    agents: Vec<AgentMachine>,
+    queue: Vec<Delivery>,
+    rng: ChaCha8Rng,
+    fault_rate: f64,
+    /// Faults injected, counted by the verdict they must get, per destination.
+    expected: Vec<(Dest, Verdict)>,
+    got: Vec<(Dest, Verdict)>,
+    n: u32,
+}
+
+impl Net {
+    fn new(s: &Scenario, seed: u64, fault_rate: f64) -> Self {
+        let t = &s.raw.time;
+        let n = s.agent_count() as u32;
+        let plant = Plant::new(s.plant_agents(), t.control_period, t.substeps, t.method).unwrap();
+        let timeouts = Some(Timeouts { startup: Duration::from_secs(30), step: Duration::from_secs(10) });
+        let mut net = Net {
+            plant: PlantMachine::new(plant, s.steps, timeouts),
+            leader: LeaderMachine::new(s.leader(), s.leader_agent(), n, s.dim(), s.steps, timeouts),
+            agents: (1..=n).map(|id| AgentMachine::new(s.agent_config(id).unwrap(), s.steps, timeouts)).collect(),
+            queue: Vec::new(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            fault_rate,
+            expected: Vec::new(),
+            got: Vec::new(),
+            n,
+        };
+        net.plant.start(Duration::ZERO);
+        net.leader.start(Duration::ZERO);
+        for a in &mut net.agents {
+            a.start(Duration::ZERO);
+        }
+        net
+    }
+
+    fn step_of(&self, dest: Dest) -> (u64, bool) {
+        match dest {
+            Dest::Plant => (self.plant.step(), self.plant.phase() == Phase::Running),
+            Dest::Leader => (self.leader.next_step(), true),
+            Dest::Agent(a) => (self.agents[a].step(), true),
+        }
+    }
+
+    /// The verdict a fault must get, given where its destination stands now.
+    fn due(&self, d: &Delivery) -> Verdict {
+        let (step, running) = self.step_of(d.dest);
+        if d.kind == Kind::Undecodable {
+            return Verdict::Malformed;
+        }
+        if d.dest == Dest::Plant && !running {
+            return Verdict::Early;
+        }
+        match d.kind {
+            Kind::Foreign => return Verdict::WrongSender,
+            Kind::ForgedId => {
+                let got = match &d.msg {
+                    Msg::State(s) => s.agent,
+                    Msg::Control(c) => c.agent,
+                    _ => unreachable!(),
+                };
+                return Verdict::MismatchedId { key: d.key_agent, got };
+            }
+            _ => {}
+        }
+        let s = msg_step(&d.msg);
+        if s != step {
+            return Verdict::WrongStep { got: s, want: step };
+        }
+        match d.kind {
+            Kind::Copy => Verdict::Duplicate,
+            Kind::Conflict => Verdict::Conflicting,
+            Kind::BadDimension => Verdict::Malformed,
+            _ => unreachable!(),
+        }
+    }
+
+    /// Sends a genuine message from a machine, with faults around it.
+    fn send(&mut self, dest: Dest, key_agent: u32, msg: Msg) {
+        self.queue.push(Delivery { dest, key_agent, msg, kind: Kind::Genuine });
+    }
+
+    fn publish_state(&mut self, st: &AgentState) {
+        if st.agent == self.leader.leader_agent() {
+            self.send(Dest::Leader, st.agent, Msg::State(st.clone()));
+        }
+        for a in 0..self.agents.len() {
+            if self.agents[a].state_sources().contains(&st.agent) {
+                self.send(Dest::Agent(a), st.agent, Msg::State(st.clone()));
+            } else if self.rng.gen_bool(self.fault_rate) {
+                // A state this agent does not take (a wildcard subscriber, a rogue).
+                self.inject(Dest::Agent(a), st.agent, Msg::State(st.clone()), Kind::Foreign);
+            }
+        }
+        if st.agent != self.leader.leader_agent() && self.rng.gen_bool(self.fault_rate) {
+            self.inject(Dest::Leader, st.agent, Msg::State(st.clone()), Kind::Foreign);
+        }
+    }
+
+    fn inject(&mut self, dest: Dest, key_agent: u32, msg: Msg, kind: Kind) {
+        self.queue.push(Delivery { dest, key_agent, msg, kind });
+    }
+
+    /// After a genuine delivery: maybe a copy, a conflicting copy, a forged id
+    /// or a bad dimension of the same message, delivered later.
+    fn faults_after(&mut self, d: &Delivery) {
+        if !self.rng.gen_bool(self.fault_rate) {
+            return;
+        }
+        let kind = match self.rng.gen_range(0..5) {
+            0 => Kind::Copy,
+            1 => Kind::Conflict,
+            2 => Kind::ForgedId,
+            3 => Kind::BadDimension,
+            _ => Kind::Undecodable,
+        };
+        let mut msg = d.msg.clone();
+        match (&mut msg, kind) {
+            (Msg::State(s), Kind::Conflict) => s.p[0] += 1.0,
+            (Msg::Control(c), Kind::Conflict) => c.u[0] = 1e4,
+            (Msg::Broadcast(b), Kind::Conflict) => b.e_r[0] += 0.5,
+            (Msg::State(s), Kind::ForgedId) => s.agent = s.agent % self.n + 1,
+            (Msg::Control(c), Kind::ForgedId) => c.agent = c.agent % self.n + 1,
+            (Msg::Broadcast(_), Kind::ForgedId) => return,
+            (Msg::State(s), Kind::BadDimension) => s.v.push(0.0),
+            (Msg::Control(c), Kind::BadDimension) => {
+                c.u.pop();
+            }
+            (Msg::Broadcast(b), Kind::BadDimension) => b.v_r.clear(),
+            (m, Kind::Undecodable) => *m = Msg::Garbage,
+            _ => {}
+        }
+        self.inject(d.dest, d.key_agent, msg, kind);
+        if kind == Kind::Copy && d.dest == Dest::Plant && self.rng.gen_bool(0.5) {
+            // A control on a key of an agent the run does not have.
+            if let Msg::Control(c) = &d.msg {
+                let mut c = c.clone();
+                c.agent = self.n + 1;
+                self.inject(Dest::Plant, self.n + 1, Msg::Control(c), Kind::Foreign);
+            }
+        }
+    }
+
+    fn deliver(&mut self, d: &Delivery) -> Verdict {
+        let now = Duration::from_millis(1);
+        match (&d.msg, d.dest) {
+            (Msg::Garbage, Dest::Plant) => self.plant.handle_malformed(),
+            (Msg::Garbage, Dest::Leader) => self.leader.handle_malformed(),
+            (Msg::Garbage, Dest::Agent(a)) => self.agents[a].handle_malformed(),
+            (Msg::State(s), Dest::Leader) => self.leader.handle_state(d.key_agent, s),
+            (Msg::State(s), Dest::Agent(a)) => self.agents[a].handle_state(d.key_agent, s),
+            (Msg::Broadcast(b), Dest::Plant) => self.plant.handle_broadcast(b),
+            (Msg::Broadcast(b), Dest::Agent(a)) => self.agents[a].handle_broadcast(b),
+            (Msg::Control(c), Dest::Plant) => self.plant.handle_control(d.key_agent, c),
+            (m, dest) => panic!("no route for {m:?} to {dest:?} at {now:?}"),
+        }
+    }
+
+    /// Polls every machine after a delivery, queueing what they send.
+    fn poll_all(&mut self, rows: &mut Rows) -> bool {
+        let now = Duration::from_millis(1);
+        while let Some(out) = self.leader.poll(now).unwrap() {
+            match out {
+                LeaderOutput::Join => self.plant.handle_presence(Process::Leader, true, now).unwrap(),
+                LeaderOutput::Broadcast(b) => {
+                    let b = b.clone();
+                    self.send(Dest::Plant, 0, Msg::Broadcast(b.clone()));
+                    for a in 0..self.agents.len() {
+                        self.send(Dest::Agent(a), 0, Msg::Broadcast(b.clone()));
+                    }
+                }
+            }
+        }
+        for a in 0..self.agents.len() {
+            if let Some(AgentOutput::Control(c)) = self.agents[a].poll(now).unwrap() {
+                let c = c.clone();
+                self.send(Dest::Plant, c.agent, Msg::Control(c));
+            }
+        }
+        let mut done = false;
+        if let Some(end) = self.plant.finish_step(rows, now).unwrap() {
+            done = matches!(end, StepEnd::Finished { .. });
+        }
+        if let Some(states) = self.plant.poll_states() {
+            let states = states.to_vec();
+            for st in &states {
+                self.publish_state(st);
+            }
+        }
+        done
+    }
+
+    /// Runs to the end, delivering in random order; returns the rows.
+    fn run(&mut self) -> Vec<String> {
+        let now = Duration::from_millis(1);
+        let mut rows = Rows::default();
+        // Presence in a random order: agents listen, the leader joins last.
+        let mut order: Vec<u32> = (1..=self.n).collect();
+        for i in (1..order.len()).rev() {
+            order.swap(i, self.rng.gen_range(0..=i));
+        }
+        for a in &mut self.agents {
+            a.handle_presence(Process::Plant, true, now).unwrap();
+        }
+        self.leader.handle_presence(Process::Plant, true, now).unwrap();
+        for &id in &order {
+            self.plant.handle_presence(Process::Agent(id), true, now).unwrap();
+            self.leader.handle_presence(Process::Agent(id), true, now).unwrap();
+        }
+        let mut done = self.poll_all(&mut rows);
+        while !self.queue.is_empty() {
+            let d = self.queue.swap_remove(self.rng.gen_range(0..self.queue.len()));
+            let due = if d.kind == Kind::Genuine { Verdict::Accepted } else { self.due(&d) };
+            let verdict = self.deliver(&d);
+            assert_eq!(verdict, due, "{:?} to {:?} ({:?})", d.kind, d.dest, msg_step(&d.msg));
+            if d.kind == Kind::Genuine {
+                self.faults_after(&d);
+            } else {
+                self.expected.push((d.dest, due));
+                self.got.push((d.dest, verdict));
+            }
+            done |= self.poll_all(&mut rows);
+        }
+        assert!(done, "the run reached step K");
+        rows.0
+    }
+
+    fn counters_of(&self, dest: Dest) -> &DropCounters {
+        match dest {
+            Dest::Plant => self.plant.counters(),
+            Dest::Leader => self.leader.counters(),
+            Dest::Agent(a) => self.agents[a].counters(),
+        }
+    }
+}
+
+#[test]
+fn every_interleaving_reproduces_the_engine_and_every_fault_gets_its_verdict() {
+    for (text, horizon, seeds) in [(HEXAGON, 0.06, 12u64), (PAPER, 0.05, 12)] {
+        let s = short(text, horizon);
+        let reference = engine_rows(&s);
+        assert_eq!(reference.len() as u64, s.steps + 1);
+        let mut faults = 0;
+        for seed in 0..seeds {
+            let mut net = Net::new(&s, seed, 0.15);
+            let rows = net.run();
+            assert_eq!(rows, reference, "seed {seed}: same rows as the engine, byte for byte");
+            // The machines' own counters add up to the faults injected.
+            let mut dests = vec![Dest::Plant, Dest::Leader];
+            dests.extend((0..net.agents.len()).map(Dest::Agent));
+            for dest in dests {
+                let mut want = DropCounters::default();
+                for (_, v) in net.expected.iter().filter(|(d, _)| *d == dest) {
+                    want.count(*v);
+                }
+                assert_eq!(net.counters_of(dest), &want, "seed {seed}: counters of {dest:?}");
+            }
+            faults += net.expected.len();
+            assert_eq!(net.expected, net.got);
+        }
+        assert!(faults > 1000, "{faults} faults injected");
+    }
+}
+
+#[test]
+fn every_kind_of_fault_was_exercised() {
+    let s = short(HEXAGON, 0.05);
+    let mut net = Net::new(&s, 99, 0.3);
+    net.run();
+    let mut seen = DropCounters::default();
+    for (_, v) in &net.expected {
+        seen.count(*v);
+    }
+    assert!(seen.duplicate > 0 && seen.conflicting > 0 && seen.wrong_step > 0, "{seen:?}");
+    assert!(seen.mismatched_id > 0 && seen.wrong_sender > 0 && seen.malformed > 0, "{seen:?}");
+}
+
+fn machines(s: &Scenario, timeouts: Timeouts) -> (PlantMachine, LeaderMachine, AgentMachine) {
+    let t = &s.raw.time;
+    let plant = Plant::new(s.plant_agents(), t.control_period, t.substeps, t.method).unwrap();
+    let n = s.agent_count() as u32;
+    (
+        PlantMachine::new(plant, s.steps, Some(timeouts)),
+        LeaderMachine::new(s.leader(), s.leader_agent(), n, s.dim(), s.steps, Some(timeouts)),
+        AgentMachine::new(s.agent_config(2).unwrap(), s.steps, Some(timeouts)),
+    )
+}
+
+const SEC: Duration = Duration::from_secs(1);
+
+#[test]
+fn deadlines_are_inputs_and_name_who_is_missing() {
+    let s = short(PAPER, 0.01);
+    let timeouts = Timeouts { startup: 30 * SEC, step: 10 * SEC };
+    let (mut plant, mut leader, mut agent) = machines(&s, timeouts);
+    plant.start(Duration::ZERO);
+    plant.handle_presence(Process::Agent(1), true, SEC).unwrap();
+    plant.handle_presence(Process::Agent(2), true, SEC).unwrap();
+    plant.handle_presence(Process::Agent(99), true, SEC).unwrap();
+    assert_eq!(plant.poll_timeout(), Some(30 * SEC));
+    plant.handle_timeout(29 * SEC).unwrap();
+    let e = plant.handle_timeout(30 * SEC).unwrap_err();
+    assert_eq!(
+        e,
+        Failure::Startup {
+            missing: vec![Process::Leader, Process::Agent(3), Process::Agent(4)],
+            waited: 30 * SEC
+        }
+    );
+    assert_eq!(e.to_string(), "startup: no sign of leader, agent 3, agent 4 after 30s");
+    assert_eq!(plant.phase(), Phase::Failed);
+
+    // Running: the leader alone is blamed while the broadcast is missing.
+    let (mut plant, _, _) = machines(&s, timeouts);
+    for p in peers_of_plant(4) {
+        plant.handle_presence(p, true, SEC).unwrap();
+    }
+    assert_eq!(plant.phase(), Phase::Running);
+    assert!(plant.poll_states().is_some() && plant.poll_states().is_none(), "states once per step");
+    assert_eq!(plant.waiting_for(), vec![Process::Leader]);
+    let e = plant.handle_timeout(11 * SEC).unwrap_err();
+    assert_eq!(e, Failure::StepTimeout { missing: vec![Process::Leader], step: 0, waited: 10 * SEC });
+    // A death during the run stops it; a stray process's does not.
+    let (mut plant, _, _) = machines(&s, timeouts);
+    for p in peers_of_plant(4) {
+        plant.handle_presence(p, true, SEC).unwrap();
+    }
+    plant.handle_presence(Process::Agent(7), false, SEC).unwrap();
+    let e = plant.handle_presence(Process::Agent(3), false, SEC).unwrap_err();
+    assert_eq!(e.to_string(), "agent 3 went away at step 0");
+
+    // The leader joins only when the plant and every agent are there.
+    leader.start(Duration::ZERO);
+    leader.handle_presence(Process::Plant, true, SEC).unwrap();
+    for id in 1..=3 {
+        leader.handle_presence(Process::Agent(id), true, SEC).unwrap();
+    }
+    assert!(leader.poll(SEC).unwrap().is_none());
+    assert_eq!(leader.waiting_for(), vec![Process::Agent(4)]);
+    leader.handle_presence(Process::Agent(4), true, 2 * SEC).unwrap();
+    assert!(matches!(leader.poll(2 * SEC).unwrap(), Some(LeaderOutput::Join)));
+    // Then it gives up on a silent plant after startup + step at step 0.
+    assert_eq!(leader.poll_timeout(), Some(42 * SEC));
+    assert_eq!(leader.handle_timeout(42 * SEC).unwrap_err(), Failure::PlantSilent { step: 0, waited: 40 * SEC });
+
+    // An agent without a plant gives up after the startup timeout.
+    agent.start(Duration::ZERO);
+    assert_eq!(
+        agent.handle_timeout(30 * SEC).unwrap_err(),
+        Failure::Startup { missing: vec![Process::Plant], waited: 30 * SEC }
+    );
+}
+
+#[test]
+fn only_progress_moves_an_agents_deadline() {
+    let s = short(PAPER, 0.01);
+    let timeouts = Timeouts { startup: 30 * SEC, step: 10 * SEC };
+    let (_, _, mut agent) = machines(&s, timeouts);
+    agent.start(Duration::ZERO);
+    agent.handle_presence(Process::Plant, true, SEC).unwrap();
+    assert_eq!(agent.poll_timeout(), Some(41 * SEC));
+    // A flood of stray messages does not move it.
+    let stray = AgentState { step: 5, t: 0.0, agent: 2, p: vec![0.0; 2], v: vec![0.0; 2] };
+    for _ in 0..100 {
+        assert_eq!(agent.handle_state(2, &stray), Verdict::WrongStep { got: 5, want: 0 });
+    }
+    assert_eq!(agent.poll_timeout(), Some(41 * SEC));
+    assert_eq!(agent.counters().wrong_step, 100);
+    assert_eq!(agent.handle_state(9, &stray), Verdict::WrongSender);
+    let e = agent.handle_presence(Process::Plant, false, 2 * SEC).unwrap_err();
+    assert_eq!(e, Failure::ProcessDied { process: Process::Plant, step: 0 });
+}
+
+#[test]
+fn one_id_one_process() {
+    let s = short(PAPER, 0.01);
+    let timeouts = Timeouts { startup: 30 * SEC, step: 10 * SEC };
+    let (mut plant, _, _) = machines(&s, timeouts);
+    plant.start(Duration::ZERO);
+    let a3 = Process::Agent(3);
+    assert_eq!(plant.handle_join(a3, "zid-a", SEC), JoinVerdict::Granted);
+    assert_eq!(plant.handle_join(a3, "zid-a", SEC), JoinVerdict::Granted, "a retry of the same session");
+    let JoinVerdict::Refused(why) = plant.handle_join(a3, "zid-b", 2 * SEC) else { panic!("a second claimant") };
+    assert!(why.contains("agent 3 is already running"), "{why}");
+    plant.handle_presence(a3, true, 2 * SEC).unwrap();
+    let JoinVerdict::Refused(why) = plant.handle_join(a3, "zid-a", 60 * SEC) else { panic!("a present agent") };
+    assert_eq!(why, "agent 3 is already running in this run");
+    let JoinVerdict::Refused(why) = plant.handle_join(Process::Agent(5), "zid-c", SEC) else { panic!("agent 5") };
+    assert!(why.contains("agents 1..=4"), "{why}");
+    // A claim whose process never showed up expires.
+    assert_eq!(plant.handle_join(Process::Leader, "zid-l", SEC), JoinVerdict::Granted);
+    assert_eq!(plant.handle_join(Process::Leader, "zid-m", 7 * SEC), JoinVerdict::Granted);
+}
