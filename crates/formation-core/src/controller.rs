@@ -474,6 +474,7 @@ impl AgentController {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::rbf::RbfWeights;
 
     fn window(tau: f64, dt: f64) -> UpsilonWindow {
         UpsilonWindow::new(tau, dt)
@@ -507,5 +508,318 @@ mod tests {
         assert_eq!(sign(-1e-300, 0.0), -1.0);
         assert_eq!(sign(0.0, 0.0), 0.0);
         assert!((sign(0.01, 0.01) - 1f64.tanh()).abs() < 1e-15);
+    }
+
+    // ---- the control law, equation by equation ---------------------------
+
+    /// Gains of the hand-worked example (not the paper's: round numbers).
+    fn test_gains() -> ControlGains {
+        ControlGains {
+            k_v: 2.0,
+            k_r: 1.0,
+            b: 0.5,
+            gamma: 2.0,
+            k_c: 4.0,
+            g_lower: 0.5,
+            dead_zone: 0.01,
+            sign_eps: 0.0,
+            law: ControlLaw::Proof,
+            delay_compensation: true,
+        }
+    }
+
+    fn test_nn() -> NnSettings {
+        NnSettings {
+            basis: RbfSpec { neurons: 9, center_min: -2.0, center_max: 2.0, width: 2.0 },
+            kappa: 2.5,
+            gain: 10.0,
+            enabled: true,
+        }
+    }
+
+    /// Agent 2 with neighbours `(id, d_ij, p*_i − p*_j)`, Δ = 0.01, τ_M = 0.2
+    /// (20 whole control periods), Υ weights `(2, 4[, 1])`.
+    fn test_config(kind: ControllerKind, dim: usize, neighbors: &[(u32, f64, &[f64])]) -> AgentConfig {
+        AgentConfig {
+            id: 2,
+            dim,
+            control_period: 0.01,
+            tau_max: 0.2,
+            upsilon_weights: [2.0, 4.0, 1.0][..dim].to_vec(),
+            neighbors: neighbors
+                .iter()
+                .map(|&(id, distance, offset)| Neighbor { id, distance, offset: offset.to_vec() })
+                .collect(),
+            kind,
+            gains: test_gains(),
+            nn: test_nn(),
+        }
+    }
+
+    fn agent(step: u64, agent: u32, p: &[f64], v: &[f64]) -> AgentState {
+        AgentState { step, t: step as f64 * 0.01, agent, p: p.to_vec(), v: v.to_vec() }
+    }
+
+    fn leader(step: u64, e_r: &[f64], e_r_dot: &[f64], v_r: &[f64]) -> LeaderBroadcast {
+        LeaderBroadcast { step, t: step as f64 * 0.01, e_r: e_r.to_vec(), e_r_dot: e_r_dot.to_vec(), v_r: v_r.to_vec() }
+    }
+
+    fn run(ctrl: &mut AgentController, own: &AgentState, nbrs: &[AgentState], bc: &LeaderBroadcast) -> AgentControl {
+        let refs: Vec<&AgentState> = nbrs.iter().collect();
+        ctrl.step(own, &refs, bc).unwrap()
+    }
+
+    /// σ_i recovered from the public output s_i = v_i + k_v σ_i − (v_r + k_r e_r) (eq. 10).
+    fn sigma_from_s(cfg: &AgentConfig, own: &AgentState, nbrs: &[AgentState], bc: &LeaderBroadcast) -> Vec<f64> {
+        let out = run(&mut AgentController::new(cfg.clone()), own, nbrs, bc);
+        let g = &cfg.gains;
+        (0..cfg.dim).map(|l| (out.s[l] - own.v[l] + bc.v_r[l] + g.k_r * bc.e_r[l]) / g.k_v).collect()
+    }
+
+    /// Moves a state along p(t + h) = p + h v (velocity held).
+    fn moved(st: &AgentState, h: f64) -> AgentState {
+        let p: Vec<f64> = st.p.iter().zip(&st.v).map(|(p, v)| p + h * v).collect();
+        AgentState { p, ..st.clone() }
+    }
+
+    /// Checks the controller's σ̇_i (the bracket of eq. 15-1) against a central
+    /// difference of σ_i along p(t + h) = p + h v, σ_i read from the public s_i.
+    fn check_sigma_dot(cfg: &AgentConfig, own: &AgentState, nbrs: &[AgentState], bc: &LeaderBroadcast) {
+        let mut ctrl = AgentController::new(cfg.clone());
+        run(&mut ctrl, own, nbrs, bc);
+        let sigma_dot = ctrl.sigma_dot.clone();
+        // The scratch σ is the one s_i was built from.
+        for (a, b) in ctrl.sigma.iter().zip(sigma_from_s(cfg, own, nbrs, bc)) {
+            assert!((a - b).abs() < 1e-12, "{:?}", ctrl.sigma);
+        }
+        let h = 1e-5;
+        let shift = |h: f64| (moved(own, h), nbrs.iter().map(|n| moved(n, h)).collect::<Vec<_>>());
+        let (own_p, nbrs_p) = shift(h);
+        let (own_m, nbrs_m) = shift(-h);
+        let plus = sigma_from_s(cfg, &own_p, &nbrs_p, bc);
+        let minus = sigma_from_s(cfg, &own_m, &nbrs_m, bc);
+        for l in 0..cfg.dim {
+            let fd = (plus[l] - minus[l]) / (2.0 * h);
+            assert!(
+                (fd - sigma_dot[l]).abs() < 1e-7 * (1.0 + fd.abs()),
+                "{:?}, axis {l}: σ̇ = {} vs finite difference {fd}",
+                cfg.kind,
+                sigma_dot[l]
+            );
+        }
+        // Not vacuous: σ̇ really varies along the motion.
+        assert!(sigma_dot.iter().any(|x| x.abs() > 0.1), "{sigma_dot:?}");
+    }
+
+    #[test]
+    fn controller_sigma_dot_matches_finite_difference_distance() {
+        // 2-D, three neighbours at generic positions, all moving.
+        let cfg = test_config(ControllerKind::Distance, 2, &[(1, 1.0, &[]), (3, 1.5, &[]), (4, 0.8, &[])]);
+        let own = agent(0, 2, &[0.3, -0.2], &[0.7, 0.4]);
+        let nbrs = [
+            agent(0, 1, &[1.2, 0.5], &[-0.3, 0.2]),
+            agent(0, 3, &[-0.8, 0.9], &[0.1, -0.6]),
+            agent(0, 4, &[0.1, -1.4], &[0.5, 0.5]),
+        ];
+        let bc = leader(0, &[0.1, -0.3], &[0.2, 0.1], &[0.2, 0.5]);
+        check_sigma_dot(&cfg, &own, &nbrs, &bc);
+        // 3-D, two neighbours.
+        let cfg = test_config(ControllerKind::Distance, 3, &[(1, 1.0, &[]), (3, 2.0, &[])]);
+        let own = agent(0, 2, &[0.3, -0.2, 0.5], &[0.7, 0.4, -0.9]);
+        let nbrs =
+            [agent(0, 1, &[1.2, 0.5, -0.4], &[-0.3, 0.2, 0.6]), agent(0, 3, &[-0.8, 0.9, 1.1], &[0.1, -0.6, 0.3])];
+        let bc = leader(0, &[0.1, -0.3, 0.2], &[0.2, 0.1, 0.0], &[0.2, 0.5, -0.1]);
+        check_sigma_dot(&cfg, &own, &nbrs, &bc);
+    }
+
+    #[test]
+    fn controller_sigma_dot_matches_finite_difference_displacement() {
+        let cfg = test_config(
+            ControllerKind::Displacement,
+            2,
+            &[(1, 1.0, &[1.0, 0.0]), (3, 1.0, &[0.0, -1.0]), (4, 1.5, &[-1.0, -1.0])],
+        );
+        let own = agent(0, 2, &[0.3, -0.2], &[0.7, 0.4]);
+        let nbrs = [
+            agent(0, 1, &[1.2, 0.5], &[-0.3, 0.2]),
+            agent(0, 3, &[-0.8, 0.9], &[0.1, -0.6]),
+            agent(0, 4, &[0.1, -1.4], &[0.5, 0.5]),
+        ];
+        let bc = leader(0, &[0.1, -0.3], &[0.2, 0.1], &[0.2, 0.5]);
+        check_sigma_dot(&cfg, &own, &nbrs, &bc);
+        // Method 2's σ is Σ_j (p_ij − p*_ij); by hand:
+        // (−0.9−1, −0.7) + (1.1, −1.1+1) + (0.2+1, 1.2+1) = (0.4, 1.4);
+        // σ̇ = Σ_j v_ij = (1, 0.2) + (0.6, 1) + (0.2, −0.1) = (1.8, 1.1).
+        let mut ctrl = AgentController::new(cfg.clone());
+        run(&mut ctrl, &own, &nbrs, &bc);
+        for (got, want) in ctrl.sigma.iter().zip([0.4, 1.4]).chain(ctrl.sigma_dot.iter().zip([1.8, 1.1])) {
+            assert!((got - want).abs() < 1e-12, "{:?} {:?}", ctrl.sigma, ctrl.sigma_dot);
+        }
+    }
+
+    /// The hand-worked state of `controller_u_hand_worked_*`: agent 2 at
+    /// p = (1, 0.5), v = (0.5, 0); neighbour 1 at (0, 0.5) at rest with
+    /// d = 0.5; neighbour 3 at (1, 2.5) moving (0, 1) with d = 1.
+    fn hand_state(step: u64, v: &[f64]) -> (AgentConfig, AgentState, [AgentState; 2], LeaderBroadcast) {
+        let cfg = test_config(ControllerKind::Distance, 2, &[(1, 0.5, &[]), (3, 1.0, &[])]);
+        let own = agent(step, 2, &[1.0, 0.5], v);
+        let nbrs = [agent(step, 1, &[0.0, 0.5], &[0.0, 0.0]), agent(step, 3, &[1.0, 2.5], &[0.0, 1.0])];
+        let bc = leader(step, &[0.1, -0.2], &[0.2, 0.1], &[0.3, 0.4]);
+        (cfg, own, nbrs, bc)
+    }
+
+    #[test]
+    fn controller_u_hand_worked_first_step_proof_and_printed() {
+        // Edge (2,1): p_ij = (1, 0), ‖p_ij‖ = 1, e = 0.5, v_ij = (0.5, 0), ė = 0.5 (eq. 4).
+        //   σ term (p/‖p‖) e = (0.5, 0);
+        //   σ̇ term ((v e + ė p)‖p‖² − (pᵀv) p e)/‖p‖³ = (0.25 + 0.5 − 0.25, 0) = (0.5, 0).
+        // Edge (2,3): p_ij = (0, −2), ‖p_ij‖ = 2, e = 1, v_ij = (0.5, −1), pᵀv = 2, ė = 1.
+        //   σ term = (0, −1);
+        //   σ̇ term = ((0.5, −1 − 2)·4 − 2 (0, −2))/8 = (2, −8)/8 = (0.25, −1).
+        // σ = (0.5, −1), σ̇ = (0.75, −1).
+        // s = v + k_v σ − (v_r + k_r e_r) = (0.5, 0) + (1, −2) − (0.4, 0.2) = (1.1, −2.2)   (eq. 10)
+        // ‖s‖² = 6.05 = 121/20.
+        // Υ² = (2·1)² + (4·0.5)² = 8; first step, so the history is constant and
+        // ∫_{t−τ_M}^t Υ² dz = τ_M Υ² = 0.2·8 = 1.6.
+        // c = Γ/g (∫/(2‖s‖²) + 1 + k_c/(2Γ)) = 4 (1.6/12.1 + 2) = 1032/121   (eq. C)
+        // γ = −k_v σ̇ − b sgn(s) + k_r ė_r = (−1.5, 2) + (−0.5, 0.5) + (0.2, 0.1) = (−1.8, 2.6)   (eq. 15-1)
+        // γ − σ = (−2.3, 3.6);  (γ − σ)/g = (−4.6, 7.2).
+        // Ŵ = 0, so Ŵᵀφ = 0.
+        // −c s = (−1032/110, 1032/55) = (−516/55, 1032/55).
+        // s⁻¹ Υ²/(2g) = s Υ²/(2 g ‖s‖²) = (160/121) s = (16/11, −32/11) = (80/55, −160/55).
+        // Proof form:   u = −c s + (γ − σ)/g − s⁻¹Υ²/(2g) = (−849/55, 1588/55)
+        // Printed form: u = −c s − (γ − σ)/g − s⁻¹Υ²/(2g) = (−343/55,  796/55)
+        let (mut cfg, own, nbrs, bc) = hand_state(0, &[0.5, 0.0]);
+        let close = |got: f64, want: f64| (got - want).abs() <= 1e-12 * (1.0 + want.abs());
+        let mut outs = Vec::new();
+        for (law, want_u) in
+            [(ControlLaw::Proof, [-849.0 / 55.0, 1588.0 / 55.0]), (ControlLaw::Printed, [-343.0 / 55.0, 796.0 / 55.0])]
+        {
+            cfg.gains.law = law;
+            let mut ctrl = AgentController::new(cfg.clone());
+            let out = run(&mut ctrl, &own, &nbrs, &bc);
+            assert!(close(out.s[0], 1.1) && close(out.s[1], -2.2), "{law:?}: s = {:?}", out.s);
+            assert!(close(out.c, 1032.0 / 121.0), "{law:?}: c = {}", out.c);
+            assert!(close(out.u[0], want_u[0]) && close(out.u[1], want_u[1]), "{law:?}: u = {:?} vs {want_u:?}", out.u);
+            // Ŵ(0) = 0 was used; after the step Ŵ = Δ Π φ sᵀ (eq. 15_27, one Euler step from 0),
+            // so ‖Ŵ‖_F = Δ Π ‖φ‖ ‖s‖.
+            let mut phi = vec![0.0; 9];
+            RbfBasis::new(&cfg.nn.basis, 6).eval(&[1.0, 0.5, 0.5, 0.0, out.s[0], out.s[1]], &mut phi);
+            let phi_norm = phi.iter().map(|x| x * x).sum::<f64>().sqrt();
+            let want_w = 0.01 * 10.0 * phi_norm * 6.05f64.sqrt();
+            assert!(close(out.w_norm, want_w) && want_w > 0.0, "{law:?}: ‖Ŵ‖ = {} vs {want_w}", out.w_norm);
+            // Second step at the same state: the window still holds Υ² = 8 only, so c
+            // is unchanged, and now Ŵᵀφ = Δ Π φᵀφ s, entering u as −Ŵᵀφ/g under both laws.
+            let (_, own1, nbrs1, bc1) = hand_state(1, &[0.5, 0.0]);
+            let second = run(&mut ctrl, &own1, &nbrs1, &bc1);
+            assert!(close(second.c, 1032.0 / 121.0), "{law:?}: c = {}", second.c);
+            for l in 0..2 {
+                let want = out.u[l] - 0.01 * 10.0 * phi_norm * phi_norm * out.s[l] / 0.5;
+                assert!(close(second.u[l], want), "{law:?}, axis {l}: u = {:?}, want {want}", second.u);
+            }
+            outs.push(out);
+        }
+        // The two forms differ exactly by the sign of the (γ − σ)/g term:
+        // u_proof − u_printed = 2 (γ − σ)/g = (−9.2, 14.4), and their mean is the
+        // common part −c s − Ŵᵀφ/g − s⁻¹Υ²/(2g).
+        let (proof, printed) = (&outs[0], &outs[1]);
+        for (l, (gs, common)) in [(-2.3 / 0.5, -516.0 / 55.0 - 80.0 / 55.0), (3.6 / 0.5, 1032.0 / 55.0 + 160.0 / 55.0)]
+            .into_iter()
+            .enumerate()
+        {
+            assert!(close(proof.u[l] - printed.u[l], 2.0 * gs), "axis {l}");
+            assert!(close(0.5 * (proof.u[l] + printed.u[l]), common), "axis {l}");
+        }
+        assert_eq!((proof.s.clone(), proof.c, proof.w_norm), (printed.s.clone(), printed.c, printed.w_norm));
+    }
+
+    #[test]
+    fn controller_dead_zone_zeroes_u_and_c_but_tunes_weights() {
+        // Choose v so that s = v + k_v σ − (v_r + k_r e_r) = (0.003, −0.004), ‖s‖ = 0.005 < o = 0.01.
+        // σ = (0.5, −1) as in the hand-worked state (σ does not depend on v).
+        let v = [0.4 - 1.0 + 0.003, 0.2 + 2.0 - 0.004];
+        let (cfg, _, _, _) = hand_state(0, &v);
+        let mut ctrl = AgentController::new(cfg.clone());
+        let mut last = ctrl.weights().clone();
+        assert!(last.as_slice().iter().all(|&w| w == 0.0));
+        for step in 0..5 {
+            let (_, own, nbrs, bc) = hand_state(step, &v);
+            let out = run(&mut ctrl, &own, &nbrs, &bc);
+            let s_norm = out.s.iter().map(|x| x * x).sum::<f64>().sqrt();
+            assert!((s_norm - 0.005).abs() < 1e-12, "‖s‖ = {s_norm}");
+            assert_eq!(out.u, vec![0.0, 0.0], "step {step}: u inside Ω_φ");
+            assert_eq!(out.c, 0.0, "step {step}: c inside Ω_φ");
+            // Ŵ still follows eq. (15_27).
+            let now = ctrl.weights().clone();
+            assert_ne!(now, last, "step {step}: Ŵ did not tune");
+            assert!(out.w_norm > 0.0 && out.w_norm == now.frobenius_norm());
+            last = now;
+        }
+        // Just outside the zone (‖s‖ = 0.02) the law is on again.
+        let v_out = [0.4 - 1.0 + 0.012, 0.2 + 2.0 - 0.016];
+        let (_, own, nbrs, bc) = hand_state(0, &v_out);
+        let out = run(&mut AgentController::new(cfg), &own, &nbrs, &bc);
+        assert!(out.c > 0.0 && out.u.iter().any(|&x| x != 0.0), "{out:?}");
+    }
+
+    /// A short closed trajectory: agent 2 and its neighbours drift with fixed
+    /// velocities, the leader's broadcast varies; returns every step's output.
+    fn drive(cfg: &AgentConfig, steps: u64) -> Vec<(AgentControl, RbfWeights)> {
+        let mut ctrl = AgentController::new(cfg.clone());
+        let mut out = Vec::new();
+        for k in 0..steps {
+            let t = k as f64 * 0.01;
+            let own = agent(k, 2, &[1.0 + 0.3 * t, 0.5 - 0.2 * t], &[0.3, -0.2]);
+            let nbrs = [agent(k, 1, &[0.1 * t, 0.5], &[0.1, 0.0]), agent(k, 3, &[1.0, 2.5 + 0.4 * t], &[0.0, 0.4])];
+            let bc = leader(k, &[0.1 - 0.05 * t, -0.2], &[-0.05, 0.1 * t.cos()], &[0.2, 0.5 * (2.0 * t).cos()]);
+            let o = run(&mut ctrl, &own, &nbrs, &bc);
+            out.push((o, ctrl.weights().clone()));
+        }
+        out
+    }
+
+    #[test]
+    fn controller_ablation_no_nn_keeps_weights_zero() {
+        let mut off = test_config(ControllerKind::Distance, 2, &[(1, 0.5, &[]), (3, 1.0, &[])]);
+        off.nn.enabled = false;
+        let on = AgentConfig { nn: NnSettings { enabled: true, ..off.nn.clone() }, ..off.clone() };
+        // The same law with Ŵ pinned at 0 another way: tuning gain Π = 0.
+        let frozen = AgentConfig { nn: NnSettings { enabled: true, gain: 0.0, ..off.nn.clone() }, ..off.clone() };
+        let steps = 300;
+        let (a, b, c) = (drive(&off, steps), drive(&on, steps), drive(&frozen, steps));
+        for (k, ((off_k, w_off), (frozen_k, _))) in a.iter().zip(&c).enumerate() {
+            assert!(w_off.as_slice().iter().all(|&w| w == 0.0), "step {k}: Ŵ ≠ 0");
+            assert_eq!(off_k.w_norm, 0.0, "step {k}");
+            // Ŵ ≡ 0 is the ablation's only effect.
+            assert_eq!(off_k, frozen_k, "step {k}");
+        }
+        // Not vacuous: with the NN on, the same run tunes Ŵ and that changes u.
+        assert_eq!(a[0].0.u, b[0].0.u, "Ŵ(0) = 0 in both");
+        assert!(b.iter().skip(1).all(|(o, _)| o.w_norm > 0.0));
+        assert!(a.iter().zip(&b).skip(1).all(|((x, _), (y, _))| x.u != y.u));
+    }
+
+    #[test]
+    fn controller_ablation_no_delay_compensation_drops_the_upsilon_terms() {
+        let mut off = test_config(ControllerKind::Distance, 2, &[(1, 0.5, &[]), (3, 1.0, &[])]);
+        off.gains.delay_compensation = false;
+        // The law with Υ ≡ 0 (all weights 0), compensation nominally on.
+        let mut zero_upsilon = off.clone();
+        zero_upsilon.gains.delay_compensation = true;
+        zero_upsilon.upsilon_weights = vec![0.0, 0.0];
+        let on = AgentConfig { gains: ControlGains { delay_compensation: true, ..off.gains.clone() }, ..off.clone() };
+        let steps = 300;
+        let (a, b, c) = (drive(&off, steps), drive(&zero_upsilon, steps), drive(&on, steps));
+        let g = &off.gains;
+        let c_no_delay = g.gamma / g.g_lower * (1.0 + g.k_c / (2.0 * g.gamma));
+        for (k, ((x, _), (y, _))) in a.iter().zip(&b).enumerate() {
+            assert_eq!(x, y, "step {k}");
+            assert_eq!(x.c, c_no_delay, "step {k}: c keeps only Γ/g (1 + k_c/(2Γ))");
+        }
+        // Not vacuous: with the Υ terms on, c and u differ at every step.
+        for (k, ((x, _), (z, _))) in a.iter().zip(&c).enumerate() {
+            assert!(z.c > x.c, "step {k}: {} vs {}", z.c, x.c);
+            assert!(x.u.iter().zip(&z.u).all(|(p, q)| p != q), "step {k}");
+        }
     }
 }

@@ -53,20 +53,24 @@ fn check_length(what: &'static str, value: f64) -> Result<(), ShapeError> {
 /// Regular `n`-gon (2-D, `n ≥ 3`) with side `side`, vertices numbered
 /// counter-clockwise: agent 1 at `(0, 0)`, agent 2 at `(side, 0)`, the rest
 /// above the x axis. `regular_polygon(4, d)` is [`square`]`(d)` up to rounding.
+///
+/// The trigonometry is `libm`'s, not std's (which calls the host's C library
+/// and may differ in the last bit between hosts), so the shape and the desired
+/// distances derived from it are bit-identical on every host.
 pub fn regular_polygon(n: usize, side: f64) -> Result<Vec<f64>, ShapeError> {
     if n < 3 {
         return Err(ShapeError::TooFewAgents { shape: "regular polygon", min: 3, n });
     }
     check_length("polygon side", side)?;
     let half = std::f64::consts::PI / n as f64;
-    let radius = side / (2.0 * half.sin());
-    let (cx, cy) = (side / 2.0, side / (2.0 * half.tan()));
+    let radius = side / (2.0 * libm::sin(half));
+    let (cx, cy) = (side / 2.0, side / (2.0 * libm::tan(half)));
     let mut out = Vec::with_capacity(2 * n);
     for k in 0..n {
         // Vertex 0 sits at angle −π/2 − π/n from the centre, vertex 1 at −π/2 + π/n.
         let theta = -std::f64::consts::FRAC_PI_2 - half + 2.0 * half * k as f64;
-        out.push(cx + radius * theta.cos());
-        out.push(cy + radius * theta.sin());
+        out.push(cx + radius * libm::cos(theta));
+        out.push(cy + radius * libm::sin(theta));
     }
     // Pin the first two vertices exactly.
     out[0] = 0.0;
