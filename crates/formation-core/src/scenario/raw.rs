@@ -1,0 +1,267 @@
+//! The scenario file as written: serde types, unknown keys rejected in every
+//! table (including beside a `kind` that has no fields).
+
+use crate::controller::{ControlLaw, ControllerKind};
+use crate::dde::Method;
+use crate::leader::Target;
+use serde::{Deserialize, Serialize};
+
+/// The scenario file as written.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawScenario {
+    /// Human name; also the run id when `run` is absent (then it must be a
+    /// valid [`RunId`](crate::run_id::RunId)).
+    pub name: String,
+    /// Run id used in Zenoh keys and result directories (defaults to `name`);
+    /// validated by [`RunId::new`](crate::run_id::RunId::new).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub run: Option<String>,
+    /// Space dimension d (2 or 3).
+    pub dim: usize,
+    /// Seed for anything random derived from this scenario (sweeps).
+    #[serde(default)]
+    pub seed: u64,
+    /// Sampling, integration and horizon.
+    pub time: RawTime,
+    /// Desired shape and graph.
+    pub formation: RawFormation,
+    /// Control law and gains shared by all agents.
+    pub controller: RawController,
+    /// RBF network settings shared by all agents.
+    pub nn: NnSettingsRaw,
+    /// Target trajectory.
+    pub target: Target,
+    /// What to record.
+    #[serde(default)]
+    pub output: OutputSettings,
+    /// Agents, in id order (the first is agent 1).
+    pub agents: Vec<RawAgent>,
+}
+
+/// `[time]`: READING-NOTES item 12.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawTime {
+    /// Control period Δ in seconds (controllers sample and hold, ZOH).
+    pub control_period: f64,
+    /// Horizon in seconds; must be a whole number of control periods.
+    pub horizon: f64,
+    /// Plant integration steps per control period.
+    #[serde(default = "one")]
+    pub substeps: u32,
+    /// Plant integration method.
+    #[serde(default)]
+    pub method: Method,
+}
+
+fn one() -> u32 {
+    1
+}
+
+/// Desired shapes the tool can build.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum ShapeSpec {
+    /// The paper's unit square (Fig. 1); with its default edges (1,2)(2,3)(3,4)(4,1)(1,3).
+    Square {
+        /// Side d.
+        side: f64,
+    },
+    /// Regular polygon with `n` vertices.
+    Polygon {
+        /// Vertex count.
+        n: usize,
+        /// Side length.
+        side: f64,
+    },
+    /// Rectangular grid, row-major.
+    Grid {
+        /// Rows.
+        rows: usize,
+        /// Columns.
+        cols: usize,
+        /// Spacing.
+        spacing: f64,
+    },
+    /// Explicit coordinates, one per agent.
+    Positions {
+        /// p*_i.
+        positions: Vec<Vec<f64>>,
+    },
+}
+
+/// `[formation]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawFormation {
+    /// Desired shape (needed for infinitesimal rigidity, σ* and Method 2).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shape: Option<ShapeSpec>,
+    /// Edges as 1-based pairs; default: the paper's square edges for `square`,
+    /// else a Henneberg type-I minimally rigid graph of the shape.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub edges: Option<Vec<[u32; 2]>>,
+    /// Desired distances per edge; default: measured on the shape.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub distances: Option<Vec<f64>>,
+    /// The agent that tracks the target (1-based; the paper's agent 1).
+    #[serde(default = "one_u32")]
+    pub leader: u32,
+}
+
+fn one_u32() -> u32 {
+    1
+}
+
+/// `[controller]`: eqs. (10), (15-1), (15_26), (C).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawController {
+    /// `distance` (Method 1) or `displacement` (Method 2).
+    #[serde(default)]
+    pub kind: ControllerKind,
+    /// `proof` (default) or `printed` form of eq. (15_26).
+    #[serde(default)]
+    pub law: ControlLaw,
+    /// k_v.
+    pub k_v: f64,
+    /// k_r.
+    pub k_r: f64,
+    /// b.
+    pub b: f64,
+    /// Γ_i.
+    pub gamma: f64,
+    /// k_c.
+    pub k_c: f64,
+    /// g_lower (READING-NOTES item 3).
+    pub g_lower: f64,
+    /// Dead-zone radius o_i (READING-NOTES item 7).
+    pub dead_zone: f64,
+    /// ε of tanh(s/ε); 0 = exact sgn (READING-NOTES item 11).
+    #[serde(default)]
+    pub sign_eps: f64,
+    /// Keep the Υ_i delay-compensation terms.
+    #[serde(default = "yes")]
+    pub delay_compensation: bool,
+    /// Known delay bound τ_M.
+    pub tau_max: f64,
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// `[nn]`: READING-NOTES items 5 and 6.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NnSettingsRaw {
+    /// Neurons η.
+    pub neurons: usize,
+    /// Centre diagonal lower end.
+    pub center_min: f64,
+    /// Centre diagonal upper end.
+    pub center_max: f64,
+    /// Gaussian width.
+    pub width: f64,
+    /// κ_i.
+    pub kappa: f64,
+    /// Π_i (F_i = Π_i I).
+    pub gain: f64,
+    /// False freezes Ŵ at 0 (ablation).
+    #[serde(default = "yes")]
+    pub enabled: bool,
+}
+
+/// `[output]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OutputSettings {
+    /// Record every n-th control step (1 = all).
+    #[serde(default = "one_u64")]
+    pub record_every: u64,
+    /// Compute σ_min(R̄(p(t))) (an SVD every control step: the summary covers
+    /// every step, recorded or not).
+    #[serde(default = "yes")]
+    pub sigma_min: bool,
+    /// Time after which "worst" summary metrics are taken, in seconds.
+    #[serde(default = "two")]
+    pub transient: f64,
+}
+
+fn one_u64() -> u64 {
+    1
+}
+fn two() -> f64 {
+    2.0
+}
+
+impl Default for OutputSettings {
+    fn default() -> Self {
+        Self { record_every: 1, sigma_min: true, transient: 2.0 }
+    }
+}
+
+/// Plant model of one agent (eq. 1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ModelSpec {
+    /// Example 2's nonlinear model; parameters per READING-NOTES item 2.
+    Paper {
+        /// a_i1.
+        a1: f64,
+        /// b_i1.
+        b1: f64,
+        /// c_i1.
+        c1: f64,
+        /// c_i2.
+        c2: f64,
+        /// d_i1 (Table I's a_i2 column).
+        d1: f64,
+        /// d_i2 (Table I's b_i2 column).
+        d2: f64,
+    },
+    /// v̇ = u. (An empty struct variant so that serde rejects stray keys.)
+    DoubleIntegrator {},
+}
+
+/// `[[agents]]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawAgent {
+    /// p_i(0).
+    pub p0: Vec<f64>,
+    /// v_i(0).
+    pub v0: Vec<f64>,
+    /// True state delay τ_i (plant only; the agent knows τ_M).
+    #[serde(default)]
+    pub delay: f64,
+    /// Weights w of the known bound Υ_i = ‖diag(w) p_i‖ (agent side).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub upsilon: Option<Vec<f64>>,
+    /// Plant model.
+    pub model: ModelSpec,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::fixtures::{edit, error};
+    use super::super::Scenario;
+
+    #[test]
+    fn unknown_keys_are_named() {
+        let e = error(&edit("k_v = 15.0", "k_v = 15.0\nk_vv = 1.0"));
+        assert!(e.field.starts_with("controller"), "{e}");
+        assert!(e.message.contains("k_vv"), "{e}");
+    }
+
+    #[test]
+    fn stray_keys_beside_fieldless_kinds_are_named() {
+        let e = error(&edit("kind = \"paper\"           #", "radius = 1.0\nkind = \"paper\" #"));
+        assert!(e.field.starts_with("target") && e.message.contains("radius"), "{e}");
+        let hex = include_str!("../../../../scenarios/hexagon-double-integrator.toml");
+        let text = hex.replacen("{ kind = \"double_integrator\" }", "{ kind = \"double_integrator\", a1 = 0.3 }", 1);
+        let e = Scenario::from_toml(&text, "bad.toml").unwrap_err();
+        assert!(e.field.starts_with("agents[0].model") && e.message.contains("a1"), "{e}");
+    }
+}

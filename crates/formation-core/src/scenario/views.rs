@@ -1,0 +1,119 @@
+//! What the scenario hands to each process: the plant's view of every agent
+//! (model, true delay, initial state), each agent's view (gains, neighbours,
+//! τ_M; nothing of the plant's model or true delay), the leader's logic, and
+//! small accessors.
+
+use super::{ModelSpec, Scenario};
+use crate::controller::{AgentConfig, ControlGains, Neighbor, NnSettings};
+use crate::dynamics::{AgentModel, DoubleIntegrator, PaperExample2Model};
+use crate::leader::Leader;
+use crate::plant::PlantAgent;
+use crate::rbf::RbfSpec;
+
+impl Scenario {
+    /// Number of agents N.
+    pub fn agent_count(&self) -> usize {
+        self.raw.agents.len()
+    }
+
+    /// Space dimension d.
+    pub fn dim(&self) -> usize {
+        self.raw.dim
+    }
+
+    /// Control period Δ.
+    pub fn control_period(&self) -> f64 {
+        self.raw.time.control_period
+    }
+
+    /// 1-based id of the agent that tracks the target.
+    pub fn leader_agent(&self) -> u32 {
+        self.raw.formation.leader
+    }
+
+    /// The gains shared by all agents.
+    pub fn gains(&self) -> ControlGains {
+        let c = &self.raw.controller;
+        ControlGains {
+            k_v: c.k_v,
+            k_r: c.k_r,
+            b: c.b,
+            gamma: c.gamma,
+            k_c: c.k_c,
+            g_lower: c.g_lower,
+            dead_zone: c.dead_zone,
+            sign_eps: c.sign_eps,
+            law: c.law,
+            delay_compensation: c.delay_compensation,
+        }
+    }
+
+    /// What agent `id` (1-based) may know: nothing of the plant's model or true delay.
+    pub fn agent_config(&self, id: u32) -> Option<AgentConfig> {
+        let i = (id as usize).checked_sub(1)?;
+        let agent = self.raw.agents.get(i)?;
+        let d = self.dim();
+        let neighbors = self
+            .graph
+            .neighbors(i)
+            .iter()
+            .map(|&j| {
+                let k = self.graph.edge_index(i, j).expect("neighbour lists come from the edge list");
+                let offset = match &self.shape {
+                    Some(pos) => (0..d).map(|l| pos[i * d + l] - pos[j * d + l]).collect(),
+                    None => vec![0.0; d],
+                };
+                Neighbor { id: j as u32 + 1, distance: self.distances[k], offset }
+            })
+            .collect();
+        let nn = &self.raw.nn;
+        Some(AgentConfig {
+            id,
+            dim: d,
+            control_period: self.control_period(),
+            tau_max: self.raw.controller.tau_max,
+            upsilon_weights: agent.upsilon.clone().unwrap_or_else(|| vec![0.0; d]),
+            neighbors,
+            kind: self.raw.controller.kind,
+            gains: self.gains(),
+            nn: NnSettings {
+                basis: RbfSpec {
+                    neurons: nn.neurons,
+                    center_min: nn.center_min,
+                    center_max: nn.center_max,
+                    width: nn.width,
+                },
+                kappa: nn.kappa,
+                gain: nn.gain,
+                enabled: nn.enabled,
+            },
+        })
+    }
+
+    /// Index of edge {i, j} in the edge list.
+    pub fn edge_index(&self, i: usize, j: usize) -> Option<usize> {
+        self.graph.edge_index(i, j)
+    }
+
+    /// The plant's view of every agent: model, true delay, initial state.
+    pub fn plant_agents(&self) -> Vec<PlantAgent> {
+        self.raw
+            .agents
+            .iter()
+            .map(|a| {
+                let model: Box<dyn AgentModel> = match &a.model {
+                    ModelSpec::Paper { a1, b1, c1, c2, d1, d2 } => {
+                        Box::new(PaperExample2Model { a1: *a1, b1: *b1, c1: *c1, c2: *c2, d1: *d1, d2: *d2 })
+                    }
+                    ModelSpec::DoubleIntegrator {} => Box::new(DoubleIntegrator { dim: self.dim() }),
+                };
+                PlantAgent { model, tau: a.delay, p0: a.p0.clone(), v0: a.v0.clone() }
+            })
+            .collect()
+    }
+
+    /// The leader's logic for this scenario.
+    pub fn leader(&self) -> Leader {
+        Leader::new(self.raw.target.clone(), self.dim(), self.leader_agent())
+    }
+}
