@@ -14,7 +14,7 @@ use std::path::Path;
 pub use formation_output::{SummaryFile, SUMMARY_FILE, TIMESERIES_FILE};
 
 /// The `timeseries.csv` header of a scenario, the same as `formation sim`'s.
-pub use formation_core::table::csv_header;
+pub use formation_output::csv_header;
 
 /// The recorder of `formation sim`, shared (see `formation-output`).
 pub use formation_output::RunRecorder as Recorder;

@@ -2,7 +2,8 @@
 //! `formation launch` or [`crate::record`]) and, when present, `summary.json`.
 
 use crate::error::{io, ReportError, Result};
-use crate::record::{SUMMARY_FILE, TIMESERIES_FILE};
+use crate::record::TIMESERIES_FILE;
+use formation_output::{OutputError, RunSummary};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -34,27 +35,29 @@ pub struct RunMeta {
 }
 
 impl RunMeta {
-    /// Reads `dir/summary.json`; a missing file gives the empty meta, a file that
-    /// is not JSON is an error naming it.
+    /// Reads `dir/summary.json` (with [`formation_output::read_summary`]); a
+    /// missing file gives the empty meta, a file that does not parse is an
+    /// error naming it.
     pub fn read(dir: &Path) -> Result<Self> {
-        let path = dir.join(SUMMARY_FILE);
-        let text = match std::fs::read_to_string(&path) {
-            Ok(t) => t,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Self::default()),
-            Err(e) => return Err(ReportError::Io { path, cause: e }),
-        };
-        let v: serde_json::Value = serde_json::from_str(&text)
-            .map_err(|e| ReportError::Csv { path: path.clone(), message: format!("not JSON: {e}") })?;
-        let s = |v: Option<&serde_json::Value>| v.and_then(|x| x.as_str()).map(str::to_string);
-        let metrics = v.get("metrics");
-        Ok(Self {
-            label: s(v.get("label")),
-            kind: s(v.get("controller").and_then(|c| c.get("kind"))),
-            leader: v.get("leader").and_then(|x| x.as_u64()).and_then(|x| u32::try_from(x).ok()),
-            sigma_star: metrics.and_then(|m| m.get("sigma_star")).and_then(|x| x.as_f64()),
-            transient: metrics.and_then(|m| m.get("transient")).and_then(|x| x.as_f64()),
-            scenario: s(v.get("scenario")),
-        })
+        match formation_output::read_summary(dir) {
+            Ok(summary) => Ok(summary.as_ref().map(Self::from).unwrap_or_default()),
+            Err(OutputError::Io { path, cause }) => Err(ReportError::Io { path, cause }),
+            Err(OutputError::Parse { path, message }) => Err(ReportError::Csv { path, message }),
+        }
+    }
+}
+
+impl From<&RunSummary> for RunMeta {
+    fn from(s: &RunSummary) -> Self {
+        Self {
+            label: s.label.clone(),
+            kind: Some(s.controller.kind.clone()),
+            leader: Some(s.leader),
+            sigma_star: s.metrics.sigma_star,
+            // `null` in the file reads as NaN: no transient given.
+            transient: Some(s.metrics.transient).filter(|t| t.is_finite()),
+            scenario: Some(s.scenario.clone()),
+        }
     }
 }
 
@@ -155,5 +158,24 @@ impl TimeSeries {
                 Some((i.parse().ok()?, j.parse().ok()?))
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn run_meta_of_a_missing_summary_is_empty_and_of_a_bad_one_an_error_naming_it() {
+        let dir = std::env::temp_dir().join(format!("formation-report-meta-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let _ = std::fs::remove_file(dir.join(crate::record::SUMMARY_FILE));
+        assert_eq!(RunMeta::read(&dir).unwrap(), RunMeta::default());
+        let path = dir.join(crate::record::SUMMARY_FILE);
+        std::fs::write(&path, "{ not json").unwrap();
+        let e = RunMeta::read(&dir).unwrap_err();
+        assert!(matches!(&e, ReportError::Csv { path: p, .. } if *p == path), "{e}");
+        assert!(e.to_string().contains("not JSON"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -1,12 +1,12 @@
 //! The columns and the text of `timeseries.csv`, as pure string building.
 //!
 //! `formation sim`, the plant process of `formation launch` and the report
-//! crate's `compare` all format rows here, so they write the same bytes. Floats
-//! use Rust's shortest round-trip formatting: a row is a pure function of the
-//! step's values.
+//! crate's `compare` all format rows here (through [`crate::RunRecorder`]), so
+//! they write the same bytes. Floats use Rust's shortest round-trip
+//! formatting: a row is a pure function of the step's values.
 
-use crate::metrics::{Sample, StepMetrics};
-use crate::scenario::Scenario;
+use formation_core::metrics::{Sample, StepMetrics};
+use formation_core::scenario::Scenario;
 use std::fmt::Write as _;
 
 const AXES: [&str; 3] = ["x", "y", "z"];

@@ -1,0 +1,445 @@
+//! `summary.json`: written from a [`SummaryFile`] by [`write_summary`], read
+//! back as an owned [`RunSummary`] by [`read_summary`].
+//!
+//! Reading is forward compatible: fields a newer writer adds are ignored, and
+//! the fields that are optional in the file (`label`, `failure`,
+//! `dropped_messages`, and the metrics that may be `null`) read as `None` when
+//! missing. Every other field [`SummaryFile`] writes is required. The writer
+//! prints NaN and ±∞ as `null`; a plain float field (e.g. `metrics.final_ade`)
+//! reads `null` back as NaN.
+
+use crate::{OutputError, SUMMARY_FILE};
+use formation_core::metrics::{OptF64, Summary};
+use formation_core::scenario::Scenario;
+use serde::{Deserialize, Deserializer, Serialize};
+use std::path::Path;
+
+/// Wall-clock figures of a run; not part of the deterministic results.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Performance {
+    /// Wall time of the stepping loop, seconds.
+    #[serde(deserialize_with = "nan_if_null")]
+    pub wall_seconds: f64,
+    /// Control steps per wall second.
+    #[serde(deserialize_with = "nan_if_null")]
+    pub steps_per_second: f64,
+    /// How the run was executed: "sim" (in-process), "launch" (processes over
+    /// Zenoh) or "compare" (a row of `formation compare`, in-process).
+    pub engine: String,
+}
+
+/// Counts of messages a process did not use, by verdict: the protocol's own
+/// type (`summary.json`'s `dropped_messages`).
+pub use formation_core::protocol::DropCounters;
+
+/// The controller settings of a run, as spelled in the scenario file.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RunSettings {
+    /// `distance` (Method 1) or `displacement` (Method 2).
+    pub kind: &'static str,
+    /// `proof` or `printed`.
+    pub law: &'static str,
+    /// ε of tanh(s/ε); 0 = exact sgn.
+    pub sign_eps: f64,
+    /// Υ_i delay-compensation terms on.
+    pub delay_compensation: bool,
+    /// RBF tuning on.
+    pub nn_enabled: bool,
+}
+
+impl RunSettings {
+    /// The settings of `scenario`.
+    pub fn of(scenario: &Scenario) -> Self {
+        use formation_core::controller::{ControlLaw, ControllerKind};
+        let c = &scenario.raw.controller;
+        Self {
+            kind: match c.kind {
+                ControllerKind::Distance => "distance",
+                ControllerKind::Displacement => "displacement",
+            },
+            law: match c.law {
+                ControlLaw::Proof => "proof",
+                ControlLaw::Printed => "printed",
+            },
+            sign_eps: c.sign_eps,
+            delay_compensation: c.delay_compensation,
+            nn_enabled: scenario.raw.nn.enabled,
+        }
+    }
+}
+
+/// `summary.json`, the same shape for `sim`, `launch`, `compare` and `sweep`
+/// run directories.
+#[derive(Debug, Clone, Serialize)]
+pub struct SummaryFile<'a> {
+    /// Scenario name.
+    pub scenario: &'a str,
+    /// Run id.
+    pub run: &'a str,
+    /// Name of the variant (e.g. `method-1-distance` in `compare`), the legend label of `plot`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub label: Option<&'a str>,
+    /// 1-based id of the agent that tracks the target (p_r = p_leader + e_r).
+    pub leader: u32,
+    /// Agents.
+    pub agents: usize,
+    /// Edges.
+    pub edges: usize,
+    /// Control period, s.
+    pub control_period: f64,
+    /// Controller settings.
+    pub controller: RunSettings,
+    /// Metrics.
+    pub metrics: &'a Summary,
+    /// Wall-clock figures.
+    pub performance: Performance,
+    /// Present when the run stopped early: what happened.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub failure: Option<String>,
+    /// Wire messages the plant dropped (distributed runs only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dropped_messages: Option<DropCounters>,
+}
+
+impl<'a> SummaryFile<'a> {
+    /// The summary of a run of `scenario` executed by `engine` ("sim", "launch",
+    /// "compare") that took `wall_seconds`.
+    pub fn new(scenario: &'a Scenario, metrics: &'a Summary, engine: &str, wall_seconds: f64) -> Self {
+        Self {
+            scenario: &scenario.raw.name,
+            run: scenario.run.as_str(),
+            label: None,
+            leader: scenario.leader_agent(),
+            agents: scenario.agent_count(),
+            edges: scenario.graph.edge_count(),
+            control_period: scenario.control_period(),
+            controller: RunSettings::of(scenario),
+            metrics,
+            performance: Performance {
+                wall_seconds,
+                steps_per_second: metrics.steps as f64 / wall_seconds.max(1e-12),
+                engine: engine.to_string(),
+            },
+            failure: None,
+            dropped_messages: None,
+        }
+    }
+}
+
+/// Writes `dir/summary.json`.
+pub fn write_summary(dir: &Path, summary: &SummaryFile<'_>) -> Result<(), OutputError> {
+    let path = dir.join(SUMMARY_FILE);
+    let text = serde_json::to_string_pretty(summary).expect("summary is plain data");
+    std::fs::write(&path, text + "\n").map_err(|cause| OutputError::Io { path, cause })
+}
+
+/// The controller settings of a run as read back from `summary.json` (the
+/// owned form of [`RunSettings`]). `kind` and `law` stay strings, so a value a
+/// newer writer adds still reads.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct ControllerSettings {
+    /// `distance` (Method 1) or `displacement` (Method 2).
+    pub kind: String,
+    /// `proof` or `printed`.
+    pub law: String,
+    /// ε of tanh(s/ε); 0 = exact sgn.
+    #[serde(deserialize_with = "nan_if_null")]
+    pub sign_eps: f64,
+    /// Υ_i delay-compensation terms on.
+    pub delay_compensation: bool,
+    /// RBF tuning on.
+    pub nn_enabled: bool,
+}
+
+impl From<&RunSettings> for ControllerSettings {
+    fn from(s: &RunSettings) -> Self {
+        Self {
+            kind: s.kind.to_string(),
+            law: s.law.to_string(),
+            sign_eps: s.sign_eps,
+            delay_compensation: s.delay_compensation,
+            nn_enabled: s.nn_enabled,
+        }
+    }
+}
+
+/// `summary.json` read back: the fields of [`SummaryFile`], owned.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct RunSummary {
+    /// Scenario name.
+    pub scenario: String,
+    /// Run id.
+    pub run: String,
+    /// Name of the variant (written by `compare`); `None` when absent.
+    #[serde(default)]
+    pub label: Option<String>,
+    /// 1-based id of the agent that tracks the target.
+    pub leader: u32,
+    /// Agents.
+    pub agents: usize,
+    /// Edges.
+    pub edges: usize,
+    /// Control period, s.
+    #[serde(deserialize_with = "nan_if_null")]
+    pub control_period: f64,
+    /// Controller settings.
+    pub controller: ControllerSettings,
+    /// Metrics (a `null` plain float reads as NaN; see the module docs).
+    #[serde(deserialize_with = "metrics")]
+    pub metrics: Summary,
+    /// Wall-clock figures.
+    pub performance: Performance,
+    /// Present when the run stopped early: what happened.
+    #[serde(default)]
+    pub failure: Option<String>,
+    /// Wire messages the plant dropped (distributed runs only).
+    #[serde(default)]
+    pub dropped_messages: Option<DropCounters>,
+}
+
+/// Reads `dir/summary.json`: `Ok(None)` when the file does not exist; an error
+/// naming the file (and the line and column, or the missing field) when it
+/// cannot be read, is not JSON or does not have the shape [`write_summary`] writes.
+pub fn read_summary(dir: &Path) -> Result<Option<RunSummary>, OutputError> {
+    let path = dir.join(SUMMARY_FILE);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(cause) => return Err(OutputError::Io { path, cause }),
+    };
+    parse(&text).map(Some).map_err(|message| OutputError::Parse { path, message })
+}
+
+fn parse(text: &str) -> Result<RunSummary, String> {
+    serde_json::from_str(text).map_err(|e| {
+        if e.is_data() {
+            format!("not a summary.json: {e}")
+        } else {
+            format!("not JSON: {e}")
+        }
+    })
+}
+
+/// A float the writer may have printed as `null` (NaN or ±∞): `null` is NaN.
+fn nan_if_null<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
+/// `metrics` as written from a [`Summary`]: optional values default to `None`,
+/// plain floats read `null` as NaN, every other field is required.
+fn metrics<'de, D: Deserializer<'de>>(d: D) -> Result<Summary, D::Error> {
+    #[derive(Deserialize)]
+    struct Metrics {
+        steps: u64,
+        #[serde(deserialize_with = "nan_if_null")]
+        t_final: f64,
+        #[serde(deserialize_with = "nan_if_null")]
+        final_ade: f64,
+        #[serde(deserialize_with = "nan_if_null")]
+        final_e_r: f64,
+        #[serde(deserialize_with = "nan_if_null")]
+        final_sigma_min: f64,
+        #[serde(default)]
+        sigma_star: Option<f64>,
+        #[serde(default)]
+        final_sigma_error: Option<f64>,
+        #[serde(deserialize_with = "nan_if_null")]
+        transient: f64,
+        steps_after_transient: u64,
+        #[serde(default)]
+        mean_ade_after_transient: Option<f64>,
+        #[serde(default)]
+        max_ade_after_transient: Option<f64>,
+        #[serde(default)]
+        max_e_r_after_transient: Option<f64>,
+        #[serde(default)]
+        max_sigma_error_after_transient: Option<f64>,
+        #[serde(default)]
+        first_time_ade_0_01: Option<f64>,
+        #[serde(default)]
+        settling_time_ade_0_01: Option<f64>,
+        #[serde(default)]
+        min_separation: Option<f64>,
+        #[serde(deserialize_with = "nan_if_null")]
+        final_min_separation: f64,
+        #[serde(deserialize_with = "nan_if_null")]
+        control_energy: f64,
+        #[serde(deserialize_with = "nan_if_null")]
+        peak_u: f64,
+        #[serde(default)]
+        all_finite: Option<bool>,
+    }
+    let m = Metrics::deserialize(d)?;
+    Ok(Summary {
+        steps: m.steps,
+        t_final: m.t_final,
+        final_ade: m.final_ade,
+        final_e_r: m.final_e_r,
+        final_sigma_min: m.final_sigma_min,
+        sigma_star: m.sigma_star,
+        final_sigma_error: m.final_sigma_error,
+        transient: m.transient,
+        steps_after_transient: m.steps_after_transient,
+        mean_ade_after_transient: OptF64(m.mean_ade_after_transient),
+        max_ade_after_transient: OptF64(m.max_ade_after_transient),
+        max_e_r_after_transient: OptF64(m.max_e_r_after_transient),
+        max_sigma_error_after_transient: OptF64(m.max_sigma_error_after_transient),
+        first_time_ade_0_01: m.first_time_ade_0_01,
+        settling_time_ade_0_01: m.settling_time_ade_0_01,
+        min_separation: m.min_separation,
+        final_min_separation: m.final_min_separation,
+        control_energy: m.control_energy,
+        peak_u: m.peak_u,
+        all_finite: m.all_finite,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::RunRecorder;
+    use formation_core::engine::Engine;
+
+    const PAPER: &str = include_str!("../../../scenarios/paper-example2.toml");
+
+    fn paper(horizon: f64) -> Scenario {
+        let mut raw = Scenario::from_toml(PAPER, "paper-example2.toml").unwrap().raw;
+        raw.time.horizon = horizon;
+        Scenario::from_raw(raw, "paper-example2.toml").unwrap()
+    }
+
+    fn metrics_json(scenario: &Scenario, summary: &Summary) -> serde_json::Value {
+        let file = SummaryFile::new(scenario, summary, "sim", 1.0);
+        serde_json::to_value(&file).unwrap()["metrics"].clone()
+    }
+
+    #[test]
+    fn a_run_shorter_than_the_transient_has_null_after_transient_metrics() {
+        let s = paper(1.0);
+        assert_eq!(s.raw.output.transient, 2.0);
+        let mut rec = RunRecorder::summary_only(&s);
+        Engine::new(&s).unwrap().run(&mut rec, &mut |_, _| {}).unwrap();
+        let summary = rec.finish().unwrap();
+        let m = metrics_json(&s, &summary);
+        for key in [
+            "mean_ade_after_transient",
+            "max_ade_after_transient",
+            "max_e_r_after_transient",
+            "max_sigma_error_after_transient",
+        ] {
+            assert!(m[key].is_null(), "{key} = {} (no step after the transient)", m[key]);
+        }
+        assert_eq!(m["steps_after_transient"], 0);
+        assert_eq!(m["all_finite"], true);
+        assert!(m["final_ade"].is_f64() && m["min_separation"].is_f64(), "{m:#}");
+        // The paper run first reaches ADE ≤ 0.01 m at about 0.5 s.
+        assert!(m["first_time_ade_0_01"].is_f64(), "{m:#}");
+        assert!(m.get("time_to_ade_0_01").is_none(), "the ambiguous old name is gone");
+    }
+
+    #[test]
+    fn a_run_without_steps_claims_nothing() {
+        let s = paper(0.5);
+        let summary = RunRecorder::summary_only(&s).finish().unwrap();
+        let m = metrics_json(&s, &summary);
+        assert_eq!(m["steps"], 0);
+        assert!(m["all_finite"].is_null(), "all_finite = {} with zero rows", m["all_finite"]);
+        for key in ["mean_ade_after_transient", "max_ade_after_transient", "final_ade", "min_separation"] {
+            assert!(m[key].is_null(), "{key} = {}", m[key]);
+        }
+    }
+
+    fn tempdir(name: &str) -> std::path::PathBuf {
+        let d = std::env::temp_dir().join(format!("formation-output-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    #[test]
+    fn a_written_summary_reads_back_equal() {
+        let s = paper(3.0);
+        let dir = tempdir("round-trip");
+        let mut rec = RunRecorder::create(&s, &dir).unwrap();
+        Engine::new(&s).unwrap().run(&mut rec, &mut |_, _| {}).unwrap();
+        let metrics = rec.finish().unwrap();
+        let drops = DropCounters {
+            malformed: 1,
+            wrong_step: 2,
+            duplicate: 3,
+            mismatched_id: 4,
+            inbox_overflow: 5,
+            conflicting: 6,
+            wrong_sender: 7,
+        };
+        let file = SummaryFile {
+            label: Some("m1-no-nn"),
+            failure: Some("agent 2: timed out at step 7".into()),
+            dropped_messages: Some(drops.clone()),
+            ..SummaryFile::new(&s, &metrics, "launch", 0.25)
+        };
+        write_summary(&dir, &file).unwrap();
+        let back = read_summary(&dir).unwrap().expect("summary.json was written");
+        assert_eq!(back.scenario, file.scenario);
+        assert_eq!(back.run, file.run);
+        assert_eq!(back.label.as_deref(), file.label);
+        assert_eq!(back.leader, file.leader);
+        assert_eq!(back.agents, file.agents);
+        assert_eq!(back.edges, file.edges);
+        assert_eq!(back.control_period, file.control_period);
+        assert_eq!(back.controller, ControllerSettings::from(&file.controller));
+        assert_eq!(&back.metrics, file.metrics);
+        assert_eq!(back.performance, file.performance);
+        assert_eq!(back.failure, file.failure);
+        assert_eq!(back.dropped_messages, Some(drops));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_summary_without_steps_reads_null_floats_as_nan_and_options_as_none() {
+        let s = paper(0.5);
+        let dir = tempdir("no-steps");
+        let metrics = RunRecorder::summary_only(&s).finish().unwrap();
+        write_summary(&dir, &SummaryFile::new(&s, &metrics, "sim", 1.0)).unwrap();
+        let back = read_summary(&dir).unwrap().unwrap();
+        assert!(back.metrics.final_ade.is_nan() && back.metrics.final_min_separation.is_nan());
+        assert_eq!(back.metrics.mean_ade_after_transient, None);
+        assert_eq!(back.metrics.all_finite, None);
+        assert_eq!((back.label, back.failure, back.dropped_messages), (None, None, None));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn unknown_fields_are_ignored_and_missing_optional_ones_default() {
+        let s = paper(1.0);
+        let mut rec = RunRecorder::summary_only(&s);
+        Engine::new(&s).unwrap().run(&mut rec, &mut |_, _| {}).unwrap();
+        let metrics = rec.finish().unwrap();
+        let mut v = serde_json::to_value(SummaryFile::new(&s, &metrics, "sim", 1.0)).unwrap();
+        v["from_a_newer_writer"] = serde_json::json!({ "x": 1 });
+        v["metrics"]["a_new_metric"] = serde_json::json!(2.5);
+        v["dropped_messages"] = serde_json::json!({ "malformed": 3 });
+        v["metrics"].as_object_mut().unwrap().remove("settling_time_ade_0_01");
+        let back = parse(&v.to_string()).unwrap();
+        assert_eq!(back.dropped_messages, Some(DropCounters { malformed: 3, ..DropCounters::default() }));
+        assert_eq!(back.metrics.settling_time_ade_0_01, None);
+        assert_eq!(back.metrics.first_time_ade_0_01, metrics.first_time_ade_0_01);
+    }
+
+    #[test]
+    fn a_missing_file_is_none_and_a_bad_one_an_error_naming_it() {
+        let dir = tempdir("bad");
+        assert!(read_summary(&dir).unwrap().is_none());
+        let path = dir.join(SUMMARY_FILE);
+        std::fs::write(&path, "{ not json").unwrap();
+        let e = read_summary(&dir).unwrap_err().to_string();
+        assert!(e.starts_with(&path.display().to_string()) && e.contains("not JSON"), "{e}");
+        std::fs::write(&path, r#"{"scenario": "s", "run": "r", "leader": "one"}"#).unwrap();
+        let e = read_summary(&dir).unwrap_err().to_string();
+        assert!(e.starts_with(&path.display().to_string()) && e.contains("invalid type: string \"one\""), "{e}");
+        std::fs::write(&path, "{}").unwrap();
+        let e = read_summary(&dir).unwrap_err().to_string();
+        assert!(e.contains("missing field `scenario`"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
