@@ -66,6 +66,17 @@ struct Bad {
 }
 
 const BAD: &[Bad] = &[
+    // One run-id rule for scenarios and keys: what `launch` would refuse, `check` refuses.
+    Bad {
+        file: "dot-run.toml",
+        edit: |t| replace_once(t, "name = \"paper-example2\"", "name = \"paper-example2\"\nrun = \"..\""),
+        field: "run",
+    },
+    Bad {
+        file: "space-name.toml",
+        edit: |t| replace_once(t, "name = \"paper-example2\"", "name = \"my run\""),
+        field: "name",
+    },
     Bad { file: "neg-kv.toml", edit: |t| replace_once(t, "\nk_v = 15.0", "\nk_v = -1.0"), field: "controller.k_v" },
     Bad {
         file: "unknown-key.toml",

@@ -10,3 +10,4 @@ mod support;
 mod cli;
 mod distributed;
 mod router;
+mod setup;

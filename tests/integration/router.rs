@@ -72,16 +72,17 @@ fn processes_on_two_routers_match_sim() {
     let router_b = shipped_router(&b, &[&a]);
     let run = support::unique_run("routers");
     let (d1, d2) = (dir.path().join("routers"), dir.path().join("sim"));
-    let client = |router: &str| args!["--mode", "client", "--connect", router, "--run", &run, "--horizon", "1"];
-    let mut plant_args = args!["plant", &scen, "--out", &d1];
+    let client = |router: &str| args!["--mode", "client", "--connect", router, "--run", &run];
+    let mut plant_args = args!["plant", &scen, "--out", &d1, "--horizon", "1"];
     plant_args.extend(client(&a));
     let plant = Proc::spawn(plant_args, dir.path());
+    // As the guide says: no scenario file for the leader and the agents.
     let mut others = Vec::new();
-    let mut leader_args = args!["leader", &scen];
+    let mut leader_args = args!["leader"];
     leader_args.extend(client(&a));
     others.push(Proc::spawn(leader_args, dir.path()));
     for i in 1..=4 {
-        let mut agent_args = args!["agent", &scen, "--id", i.to_string()];
+        let mut agent_args = args!["agent", "--id", i.to_string()];
         agent_args.extend(client(&b));
         others.push(Proc::spawn(agent_args, dir.path()));
     }

@@ -3,7 +3,7 @@
 //! robustness sweeps). The work is in the library; this file parses flags,
 //! loads the scenario, draws the progress bar and prints a short report.
 
-use crate::load;
+use crate::commands::load;
 use anyhow::Result;
 use formation_report::compare::{METHOD1, METHOD2};
 use formation_report::sweep::{DEFAULT_SUCCESS_ADE, DEFAULT_SUCCESS_SIGMA};

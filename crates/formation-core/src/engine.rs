@@ -102,7 +102,13 @@ impl Engine {
         let mut leader =
             LeaderMachine::new(scenario.leader(), scenario.leader_agent(), n, scenario.dim(), scenario.steps, None);
         let mut agents: Vec<AgentMachine> = (1..=n)
-            .map(|id| AgentMachine::new(scenario.agent_config(id).expect("ids come from the agent list"), scenario.steps, None))
+            .map(|id| {
+                AgentMachine::new(
+                    scenario.agent_config(id).expect("ids come from the agent list"),
+                    scenario.steps,
+                    None,
+                )
+            })
             .collect();
         let mut routes = vec![Vec::new(); n as usize];
         for (a, agent) in agents.iter().enumerate() {

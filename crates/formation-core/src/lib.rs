@@ -17,7 +17,7 @@ pub mod plant;
 pub mod protocol;
 pub mod rbf;
 pub mod rigidity;
+pub mod run_id;
 pub mod scenario;
 pub mod shapes;
 pub mod synthetic;
-pub mod table;

@@ -10,7 +10,6 @@ use crate::session::ZenohOptions;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 use zenoh::pubsub::Publisher;
-use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
 /// Errors of the benchmark.
@@ -20,16 +19,14 @@ pub enum BenchError {
     #[error(transparent)]
     Session(#[from] crate::session::SessionError),
     /// A Zenoh call failed.
-    #[error("zenoh: {0}")]
-    Zenoh(String),
+    #[error(transparent)]
+    Zenoh(#[from] crate::session::ZenohError),
     /// The echo side never answered.
     #[error("ping-pong: no pong within {0:?}")]
     NoPong(Duration),
 }
 
-fn zerr(e: impl std::fmt::Display) -> BenchError {
-    BenchError::Zenoh(e.to_string())
-}
+use crate::session::zerr;
 
 /// Round-trip statistics in microseconds.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -44,9 +41,9 @@ pub struct RoundTrip {
     pub mean_us: f64,
 }
 
-/// A publisher with the lockstep run's settings (reliable, `Block`, express).
+/// A publisher with the lockstep run's settings (opaque bytes).
 fn run_settings_publisher(session: &zenoh::Session, key: String) -> Result<Publisher<'static>, BenchError> {
-    session.declare_publisher(key).congestion_control(CongestionControl::Block).express(true).wait().map_err(zerr)
+    Ok(crate::session::publisher(session, key, zenoh::bytes::Encoding::default())?)
 }
 
 /// The echo side: republishes every ping as a pong until `pings` were echoed

@@ -17,7 +17,7 @@
 //! payload itself for a forged length prefix. It does *not* check vector
 //! dimensions or that the agent id in a payload matches its key: callers do.
 
-use formation_core::messages::{AgentControl, AgentState, LeaderBroadcast, PlantStatus};
+use formation_core::messages::{AgentControl, AgentState, JoinRequest, LeaderBroadcast, PlantStatus, SetupReply};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
@@ -34,6 +34,10 @@ pub const AGENT_CONTROL_ENCODING: &str = "formation/AgentControl;v1";
 pub const LEADER_BROADCAST_ENCODING: &str = "formation/LeaderBroadcast;v1";
 /// Encoding string of [`PlantStatus`].
 pub const PLANT_STATUS_ENCODING: &str = "formation/PlantStatus;v1";
+/// Encoding string of [`JoinRequest`] (a setup query's payload).
+pub const JOIN_REQUEST_ENCODING: &str = "formation/JoinRequest;v1";
+/// Encoding string of [`SetupReply`] (the plant's answer to a setup query).
+pub const SETUP_REPLY_ENCODING: &str = "formation/SetupReply;v1";
 
 /// Configuration for encoding: legacy layout (see the module docs).
 const ENCODE_CONFIG: bincode::config::Configuration<
@@ -76,6 +80,16 @@ impl WireMessage for LeaderBroadcast {
 impl WireMessage for PlantStatus {
     const ENCODING: &'static str = PLANT_STATUS_ENCODING;
     const TYPE_NAME: &'static str = "PlantStatus";
+}
+
+impl WireMessage for JoinRequest {
+    const ENCODING: &'static str = JOIN_REQUEST_ENCODING;
+    const TYPE_NAME: &'static str = "JoinRequest";
+}
+
+impl WireMessage for SetupReply {
+    const ENCODING: &'static str = SETUP_REPLY_ENCODING;
+    const TYPE_NAME: &'static str = "SetupReply";
 }
 
 /// Why a payload could not be decoded.
@@ -178,6 +192,7 @@ pub fn encoding_for(topic: &Topic) -> Option<&'static str> {
         Topic::Control(_) => Some(AgentControl::ENCODING),
         Topic::Broadcast => Some(LeaderBroadcast::ENCODING),
         Topic::Status => Some(PlantStatus::ENCODING),
+        Topic::Setup(_) => Some(SetupReply::ENCODING),
         Topic::Alive(_) => None,
     }
 }
@@ -206,6 +221,7 @@ pub fn decode_to_json(topic: &Topic, bytes: &[u8]) -> Result<serde_json::Value, 
         Topic::Control(_) => obj::<AgentControl>(bytes),
         Topic::Broadcast => obj::<LeaderBroadcast>(bytes),
         Topic::Status => obj::<PlantStatus>(bytes),
+        Topic::Setup(_) => obj::<SetupReply>(bytes),
         Topic::Alive(process) => {
             if !bytes.is_empty() {
                 return Err(CodecError::TrailingBytes { type_name: "Alive", used: 0, trailing: bytes.len() });
@@ -219,7 +235,8 @@ pub fn decode_to_json(topic: &Topic, bytes: &[u8]) -> Result<serde_json::Value, 
 mod tests {
     use super::*;
     use crate::keys::Process;
-    use formation_core::messages::Phase;
+    use formation_core::controller::{ControlGains, ControlLaw, ControllerKind, Neighbor};
+    use formation_core::messages::{AgentSetup, LeaderSetup, NnSetup, Phase, TargetSetup};
 
     fn hex(bytes: &[u8]) -> String {
         bytes.iter().map(|b| format!("{b:02x}")).collect()
@@ -298,6 +315,104 @@ mod tests {
         let bytes = encode(&value);
         assert_eq!(hex(&bytes), golden, "{}", M::TYPE_NAME);
         assert_eq!(decode::<M>(&unhex(golden)).unwrap(), value);
+    }
+
+    #[test]
+    fn golden_join_request_and_setup_replies() {
+        check_golden(JoinRequest { claimant: "ab".into() }, concat!("0200000000000000", "6162"));
+        check_golden(SetupReply::Refused("no".into()), concat!("02000000", "0200000000000000", "6e6f"));
+        let leader = LeaderSetup { steps: 10, dim: 2, leader_agent: 1, agents: 4, target: TargetSetup::Paper };
+        check_golden(
+            SetupReply::Leader(leader),
+            concat!("01000000", "0a00000000000000", "0200000000000000", "01000000", "04000000", "00000000"),
+        );
+        check_golden(SetupReply::Agent(golden_agent_setup()), GOLDEN_AGENT_SETUP);
+    }
+
+    fn golden_agent_setup() -> AgentSetup {
+        AgentSetup {
+            steps: 10,
+            id: 2,
+            dim: 2,
+            control_period: 0.5,
+            tau_max: 0.25,
+            upsilon_weights: vec![1.0, 2.0],
+            neighbors: vec![Neighbor { id: 1, distance: 1.0, offset: vec![1.0, 0.0] }],
+            kind: ControllerKind::Distance,
+            gains: ControlGains {
+                k_v: 1.0,
+                k_r: 2.0,
+                b: 3.0,
+                gamma: 2.0,
+                k_c: 0.5,
+                g_lower: 0.5,
+                dead_zone: 0.25,
+                sign_eps: 0.0,
+                law: ControlLaw::Printed,
+                delay_compensation: true,
+            },
+            nn: NnSetup {
+                neurons: 9,
+                center_min: -2.0,
+                center_max: 2.0,
+                width: 2.0,
+                kappa: 2.5,
+                gain: 10.0,
+                enabled: false,
+            },
+        }
+    }
+    const GOLDEN_AGENT_SETUP: &str = concat!(
+        "00000000",         // SetupReply::Agent
+        "0a00000000000000", // steps
+        "02000000",         // id
+        "0200000000000000", // dim
+        "000000000000e03f", // control_period
+        "000000000000d03f", // tau_max
+        "0200000000000000", // upsilon_weights: len 2
+        "000000000000f03f",
+        "0000000000000040",
+        "0100000000000000", // neighbors: len 1
+        "01000000",         //   id
+        "000000000000f03f", //   distance
+        "0200000000000000", //   offset: len 2
+        "000000000000f03f",
+        "0000000000000000",
+        "00000000",         // kind: Distance
+        "000000000000f03f", // gains.k_v
+        "0000000000000040", // k_r
+        "0000000000000840", // b
+        "0000000000000040", // gamma
+        "000000000000e03f", // k_c
+        "000000000000e03f", // g_lower
+        "000000000000d03f", // dead_zone
+        "0000000000000000", // sign_eps
+        "01000000",         // law: Printed
+        "01",               // delay_compensation
+        "0900000000000000", // nn.neurons
+        "00000000000000c0", // center_min
+        "0000000000000040", // center_max
+        "0000000000000040", // width
+        "0000000000000440", // kappa
+        "0000000000002440", // gain
+        "00",               // enabled
+    );
+
+    #[test]
+    fn agent_setups_carry_the_whole_agent_config() {
+        for text in [
+            include_str!("../../../scenarios/paper-example2.toml"),
+            include_str!("../../../scenarios/hexagon-double-integrator.toml"),
+        ] {
+            let s = formation_core::scenario::Scenario::from_toml(text, "s.toml").unwrap();
+            for id in 1..=s.agent_count() as u32 {
+                let config = s.agent_config(id).unwrap();
+                let reply = SetupReply::Agent(AgentSetup::new(&config, s.steps));
+                let SetupReply::Agent(back) = decode::<SetupReply>(&encode(&reply)).unwrap() else { panic!() };
+                assert_eq!(back.config(), config);
+                assert_eq!(back.steps, s.steps);
+            }
+        }
     }
 
     #[test]

@@ -17,16 +17,14 @@ pub enum InspectError {
     #[error(transparent)]
     Session(#[from] crate::session::SessionError),
     /// A Zenoh call failed.
-    #[error("zenoh: {0}")]
-    Zenoh(String),
+    #[error(transparent)]
+    Zenoh(#[from] crate::session::ZenohError),
     /// stdout closed.
     #[error("writing to stdout")]
     Io(#[from] std::io::Error),
 }
 
-fn zerr(e: impl std::fmt::Display) -> InspectError {
-    InspectError::Zenoh(e.to_string())
-}
+use crate::session::zerr;
 
 /// One line of `tap` output for a sample on `key`.
 pub fn tap_line(key: &str, encoding: &str, payload: &[u8]) -> serde_json::Value {

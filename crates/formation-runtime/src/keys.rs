@@ -12,6 +12,8 @@
 //! | `formation/<run>/alive/plant`         | [`Topic::Alive`]`(Plant)`      |
 //! | `formation/<run>/alive/leader`        | [`Topic::Alive`]`(Leader)`     |
 //! | `formation/<run>/alive/agent/<i>`     | [`Topic::Alive`]`(Agent(i))`   |
+//! | `formation/<run>/setup/leader`        | [`Topic::Setup`]`(Leader)`     |
+//! | `formation/<run>/setup/agent/<i>`     | [`Topic::Setup`]`(Agent(i))`   |
 //!
 //! Agent ids `i` are 1-based and written in canonical decimal (no sign, no
 //! leading zeros). Liveliness tokens live in their own `alive/` subtree, apart
@@ -20,136 +22,13 @@
 //! Run ids are validated once, by [`RunId::new`]; every builder takes a
 //! [`RunId`], so no unvalidated string can reach a key expression.
 
-use std::fmt;
-use std::str::FromStr;
+pub use formation_core::run_id::{RunId, RunIdError};
 
 /// First chunk of every key of the project.
 pub const ROOT: &str = "formation";
 
-/// A validated run id: the second chunk of every key.
-///
-/// Non-empty, only ASCII letters, digits, `_`, `.` and `-`, and not `.` or
-/// `..` (run ids also name result directories). In particular it cannot start
-/// with `@` (Zenoh's reserved chunks, which `**` does not cross) and cannot
-/// contain `/`, `*`, `$`, `?` or `#`, so it is always exactly one literal chunk.
-#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub struct RunId(String);
-
-/// Why a string is not a valid [`RunId`].
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum KeyError {
-    /// The run id is the empty string.
-    #[error("invalid run id \"\": a run id must not be empty")]
-    EmptyRunId,
-    /// The run id starts with `@`, which Zenoh reserves.
-    #[error("invalid run id {run:?}: it must not start with '@' (Zenoh reserves '@' chunks)")]
-    ReservedRunId {
-        /// The rejected run id.
-        run: String,
-    },
-    /// The run id contains a character outside `[A-Za-z0-9_.-]`.
-    #[error("invalid run id {run:?}: character {ch:?} is not allowed (use only A-Z a-z 0-9 _ . -)")]
-    InvalidRunIdChar {
-        /// The rejected run id.
-        run: String,
-        /// The first offending character.
-        ch: char,
-    },
-    /// The run id is `.` or `..`.
-    #[error("invalid run id {run:?}: '.' and '..' are not run ids")]
-    DotRunId {
-        /// The rejected run id.
-        run: String,
-    },
-}
-
-impl RunId {
-    /// Validates `run` as a run id.
-    pub fn new(run: impl Into<String>) -> Result<Self, KeyError> {
-        let run = run.into();
-        validate_run_id(&run)?;
-        Ok(Self(run))
-    }
-
-    /// The run id as a string slice.
-    pub fn as_str(&self) -> &str {
-        &self.0
-    }
-}
-
-fn validate_run_id(run: &str) -> Result<(), KeyError> {
-    if run.is_empty() {
-        return Err(KeyError::EmptyRunId);
-    }
-    if run.starts_with('@') {
-        return Err(KeyError::ReservedRunId { run: run.into() });
-    }
-    if let Some(ch) = run.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '_' | '.' | '-'))) {
-        return Err(KeyError::InvalidRunIdChar { run: run.into(), ch });
-    }
-    if run == "." || run == ".." {
-        return Err(KeyError::DotRunId { run: run.into() });
-    }
-    Ok(())
-}
-
-impl fmt::Display for RunId {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl FromStr for RunId {
-    type Err = KeyError;
-
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        Self::new(s)
-    }
-}
-
-impl AsRef<str> for RunId {
-    fn as_ref(&self) -> &str {
-        &self.0
-    }
-}
-
-impl TryFrom<String> for RunId {
-    type Error = KeyError;
-
-    fn try_from(s: String) -> Result<Self, Self::Error> {
-        Self::new(s)
-    }
-}
-
-impl TryFrom<&str> for RunId {
-    type Error = KeyError;
-
-    fn try_from(s: &str) -> Result<Self, Self::Error> {
-        Self::new(s)
-    }
-}
-
-/// A process of a run, as named by its liveliness token.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub enum Process {
-    /// The plant (simulated dynamics, startup barrier, results).
-    Plant,
-    /// The leader (target generator).
-    Leader,
-    /// Agent `i` (1-based).
-    Agent(u32),
-}
-
-impl fmt::Display for Process {
-    /// `plant`, `leader`, `agent 3`.
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Process::Plant => f.write_str("plant"),
-            Process::Leader => f.write_str("leader"),
-            Process::Agent(i) => write!(f, "agent {i}"),
-        }
-    }
-}
+/// A process of a run, as named by its liveliness token (the protocol's own type).
+pub use formation_core::protocol::Process;
 
 /// What a key of a run carries.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -164,6 +43,10 @@ pub enum Topic {
     Status,
     /// `alive/...`: liveliness token of a process (no payload).
     Alive(Process),
+    /// `setup/leader`, `setup/agent/<i>`: the plant's queryable that hands a
+    /// process its configuration (query [`formation_core::messages::JoinRequest`],
+    /// reply [`formation_core::messages::SetupReply`]). Never `Plant`.
+    Setup(Process),
 }
 
 impl Topic {
@@ -189,13 +72,24 @@ impl Topic {
                 debug_assert!(i >= 1, "agent ids are 1-based");
                 format!("{ROOT}/{run}/alive/agent/{i}")
             }
+            Topic::Setup(Process::Plant) => {
+                debug_assert!(false, "the plant is not set up by anyone");
+                format!("{ROOT}/{run}/setup/plant")
+            }
+            Topic::Setup(Process::Leader) => format!("{ROOT}/{run}/setup/leader"),
+            Topic::Setup(Process::Agent(i)) => {
+                debug_assert!(i >= 1, "agent ids are 1-based");
+                format!("{ROOT}/{run}/setup/agent/{i}")
+            }
         }
     }
 
     /// The agent this topic belongs to, if any.
     pub fn agent(&self) -> Option<u32> {
         match *self {
-            Topic::State(i) | Topic::Control(i) | Topic::Alive(Process::Agent(i)) => Some(i),
+            Topic::State(i) | Topic::Control(i) | Topic::Alive(Process::Agent(i)) | Topic::Setup(Process::Agent(i)) => {
+                Some(i)
+            }
             _ => None,
         }
     }
@@ -214,6 +108,17 @@ pub fn bench_pong(run: &RunId) -> String {
 /// `formation/<run>/alive/bench`: liveliness token of the bench's echo process.
 pub fn bench_alive(run: &RunId) -> String {
     format!("{ROOT}/{run}/alive/bench")
+}
+
+/// `formation/<run>/setup/leader` or `formation/<run>/setup/agent/<i>`: where
+/// `process` asks the plant for its configuration.
+pub fn setup(run: &RunId, process: Process) -> String {
+    Topic::Setup(process).key(run)
+}
+
+/// `formation/<run>/setup/**`: the plant's setup queryable.
+pub fn setup_all(run: &RunId) -> String {
+    format!("{ROOT}/{run}/setup/**")
 }
 
 /// `formation/<run>/agent/<i>/state`.
@@ -286,6 +191,8 @@ pub fn parse(key: &str) -> Option<(RunId, Topic)> {
         ["alive", "plant"] => Topic::Alive(Process::Plant),
         ["alive", "leader"] => Topic::Alive(Process::Leader),
         ["alive", "agent", i] => Topic::Alive(Process::Agent(parse_agent(i)?)),
+        ["setup", "leader"] => Topic::Setup(Process::Leader),
+        ["setup", "agent", i] => Topic::Setup(Process::Agent(parse_agent(i)?)),
         _ => return None,
     };
     Some((run, topic))
@@ -308,11 +215,18 @@ mod tests {
     }
 
     fn all_topics() -> Vec<Topic> {
-        let mut v = vec![Topic::Broadcast, Topic::Status, Topic::Alive(Process::Plant), Topic::Alive(Process::Leader)];
+        let mut v = vec![
+            Topic::Broadcast,
+            Topic::Status,
+            Topic::Alive(Process::Plant),
+            Topic::Alive(Process::Leader),
+            Topic::Setup(Process::Leader),
+        ];
         for i in [1, 2, 9, 10, 123, u32::MAX] {
             v.push(Topic::State(i));
             v.push(Topic::Control(i));
             v.push(Topic::Alive(Process::Agent(i)));
+            v.push(Topic::Setup(Process::Agent(i)));
         }
         v
     }
@@ -375,45 +289,6 @@ mod tests {
         }
         let other = RunId::new("other").unwrap();
         assert!(!all.intersects(&ke(agent_state(&other, 1))));
-    }
-
-    #[test]
-    fn rejects_bad_run_ids() {
-        assert_eq!(RunId::new(""), Err(KeyError::EmptyRunId));
-        assert!(matches!(
-            RunId::new("@admin"),
-            Err(KeyError::ReservedRunId { run }) if run == "@admin"
-        ));
-        for (bad, ch) in [
-            ("a/b", '/'),
-            ("a*", '*'),
-            ("**", '*'),
-            ("a$b", '$'),
-            ("a?", '?'),
-            ("a#b", '#'),
-            ("a b", ' '),
-            ("x@y", '@'),
-            ("é", 'é'),
-            ("tab\t", '\t'),
-        ] {
-            match RunId::new(bad) {
-                Err(KeyError::InvalidRunIdChar { run, ch: got }) => {
-                    assert_eq!(run, bad);
-                    assert_eq!(got, ch);
-                }
-                other => panic!("{bad:?}: {other:?}"),
-            }
-        }
-        assert!(matches!(RunId::new("."), Err(KeyError::DotRunId { .. })));
-        assert!(matches!(RunId::new(".."), Err(KeyError::DotRunId { .. })));
-        for good in ["a", "run-1", "2025.01.02_x", "...", "-", "A_Z-0.9"] {
-            assert_eq!(RunId::new(good).unwrap().as_str(), good);
-        }
-        // The error names the run id.
-        let msg = RunId::new("my run").unwrap_err().to_string();
-        assert!(msg.contains("\"my run\""), "{msg}");
-        let msg = "@x".parse::<RunId>().unwrap_err().to_string();
-        assert!(msg.contains("\"@x\""), "{msg}");
     }
 
     #[test]

@@ -13,20 +13,86 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-/// What to launch.
+use crate::keys::RunId;
+use crate::session::Mode;
+
+/// What to launch. The children's command lines are built here, from
+/// these fields, so that the launcher and the processes agree on one flag
+/// set: the plant gets the scenario, the leader and the agents only the run
+/// id and how to reach the plant (they get their configuration from it).
 #[derive(Debug, Clone)]
 pub struct LaunchPlan {
     /// This binary.
     pub exe: PathBuf,
-    /// Arguments common to every child after the subcommand: scenario, run,
-    /// endpoint, timeouts, horizon…
-    pub common_args: Vec<String>,
-    /// Arguments for the plant only (e.g. `--out DIR`).
-    pub plant_args: Vec<String>,
+    /// The scenario file (the plant's only).
+    pub scenario: PathBuf,
+    /// The plant's output directory.
+    pub out: PathBuf,
+    /// A horizon override for the plant, in seconds.
+    pub horizon: Option<f64>,
+    /// The run id.
+    pub run: RunId,
+    /// The plant's endpoint: it listens there, the others connect.
+    pub endpoint: String,
+    /// Peer or client.
+    pub mode: Mode,
+    /// Further endpoints every child connects to (a router).
+    pub connect: Vec<String>,
+    /// Startup barrier timeout, seconds.
+    pub startup_timeout: f64,
+    /// Step timeout, seconds.
+    pub step_timeout: f64,
     /// Number of agents.
     pub agents: u32,
     /// How long the others may take to exit after the plant did.
     pub grace: Duration,
+}
+
+impl LaunchPlan {
+    fn net_args(&self) -> Vec<String> {
+        let mut v = vec![
+            "--run".into(),
+            self.run.to_string(),
+            "--endpoint".into(),
+            self.endpoint.clone(),
+            "--mode".into(),
+            self.mode.as_str().into(),
+            "--startup-timeout".into(),
+            self.startup_timeout.to_string(),
+            "--step-timeout".into(),
+            self.step_timeout.to_string(),
+        ];
+        for c in &self.connect {
+            v.extend(["--connect".into(), c.clone()]);
+        }
+        v.push("--exit-with-parent".into());
+        v
+    }
+
+    /// `plant SCENARIO --out DIR [--horizon H] <net>`.
+    pub fn plant_argv(&self) -> Vec<String> {
+        let mut v =
+            vec!["plant".into(), self.scenario.display().to_string(), "--out".into(), self.out.display().to_string()];
+        if let Some(h) = self.horizon {
+            v.extend(["--horizon".into(), h.to_string()]);
+        }
+        v.extend(self.net_args());
+        v
+    }
+
+    /// `leader <net>`: no scenario, the plant sends the configuration.
+    pub fn leader_argv(&self) -> Vec<String> {
+        let mut v = vec!["leader".to_string()];
+        v.extend(self.net_args());
+        v
+    }
+
+    /// `agent --id I <net>`: no scenario, the plant sends the configuration.
+    pub fn agent_argv(&self, id: u32) -> Vec<String> {
+        let mut v = vec!["agent".to_string(), "--id".into(), id.to_string()];
+        v.extend(self.net_args());
+        v
+    }
 }
 
 /// Why a launch failed.
@@ -93,19 +159,13 @@ fn forward(
     })
 }
 
-fn spawn(plan: &LaunchPlan, name: &str, sub: &[String], extra: &[String]) -> Result<Kid, LaunchError> {
+fn spawn(plan: &LaunchPlan, name: &str, argv: &[String]) -> Result<Kid, LaunchError> {
     let mut cmd = Command::new(&plan.exe);
     // Its own process group: a terminal's Ctrl-C reaches only the launcher,
     // which then stops the children in order (the plant flushes its rows).
     #[cfg(unix)]
     std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
-    cmd.args(sub)
-        .args(&plan.common_args)
-        .args(extra)
-        .arg("--exit-with-parent")
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped());
+    cmd.args(argv).stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::piped());
     let mut child = cmd.spawn().map_err(|cause| LaunchError::Spawn { name: name.to_string(), cause })?;
     let mut forwarders = Vec::new();
     let last_error = Arc::new(Mutex::new(None));
@@ -164,8 +224,8 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
         }
     }
     let mut kids = Vec::new();
-    let start = |kids: &mut Vec<Kid>, name: &str, sub: Vec<String>, extra: &[String]| -> Result<(), LaunchError> {
-        match spawn(plan, name, &sub, extra) {
+    let start = |kids: &mut Vec<Kid>, name: &str, argv: Vec<String>| -> Result<(), LaunchError> {
+        match spawn(plan, name, &argv) {
             Ok(k) => {
                 kids.push(k);
                 Ok(())
@@ -176,10 +236,10 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
             }
         }
     };
-    start(&mut kids, "plant", vec!["plant".into()], &plan.plant_args)?;
-    start(&mut kids, "leader", vec!["leader".into()], &[])?;
+    start(&mut kids, "plant", plan.plant_argv())?;
+    start(&mut kids, "leader", plan.leader_argv())?;
     for i in 1..=plan.agents {
-        start(&mut kids, &format!("agent {i}"), vec!["agent".into()], &["--id".into(), i.to_string()])?;
+        start(&mut kids, &format!("agent {i}"), plan.agent_argv(i))?;
     }
 
     // (description, index of the child whose own error line explains it)

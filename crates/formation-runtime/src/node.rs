@@ -1,45 +1,50 @@
-//! The plant, leader and agent processes: the core's values wrapped in Zenoh
-//! sessions, run in lockstep.
+//! The plant, leader and agent processes: the core's protocol machines
+//! ([`formation_core::protocol`]) driven over Zenoh.
 //!
-//! Protocol (docs/wire.md):
-//! * startup: every process declares its subscribers and publishers first and
-//!   its liveliness token last; the leader declares its token only once it has
-//!   seen the plant and every agent, and the plant publishes step 0 only once it
-//!   has seen the leader and every agent. A token therefore proves that its
-//!   process hears everything the token's observer will send.
-//! * step k: plant → states k; leader → broadcast k; agent i → control k once
-//!   it has its own, its neighbours' and the leader's step-k inputs; the plant
-//!   records step k and integrates to k + 1 once all N controls and the
-//!   broadcast for k are in.
-//! * messages for another step, duplicates and malformed payloads are counted
-//!   and dropped; a process whose token goes away, or silence past the step
-//!   timeout, stops the plant, which keeps every complete row.
+//! This module is transport only: it decodes what arrives, feeds it to the
+//! process's machine with the time since the process started, publishes what
+//! the machine polls out, declares and watches liveliness tokens, and turns a
+//! machine's [`Failure`] into the process's exit. The schedule, the neighbour
+//! routing and the verdict ladder are the machines' (docs/wire.md).
+//!
+//! Startup: the plant declares its subscribers, publishers and its setup
+//! queryable, then its liveliness token. A leader or agent first asks the
+//! plant for its configuration on its setup key (the plant grants each id to
+//! one process, which is how a second process with the same id is refused),
+//! then declares its subscribers and publisher, and declares its token last
+//! (the leader only once the plant and every agent are present). A token
+//! therefore proves that its process hears everything the token's observer
+//! will send.
 //!
 //! All processes use Zenoh's blocking API from plain threads: callbacks forward
 //! samples into one bounded inbox per process, and the process's own thread
-//! owns all its state. A callback never blocks: when the inbox is full (a
-//! flood) the event is counted and dropped, so memory stays bounded and no
-//! Zenoh thread waits on us; a genuine message lost that way makes the run
-//! fail on its step timeout, never hang.
+//! owns its machine. A callback never blocks: when the inbox is full (a flood)
+//! the event is counted and dropped, so memory stays bounded and no Zenoh
+//! thread waits on us; a genuine message lost that way makes the run fail on
+//! its step timeout, never hang.
 
 use crate::codec::{self, WireMessage};
 use crate::keys::{self, Process, RunId, Topic};
 use crate::output::{self, DropCounters, RunRecorder, SummaryFile};
-use crate::session::{SessionError, ZenohOptions};
-use formation_core::controller::{AgentConfig, AgentController};
-use formation_core::engine::{EngineError, Sink};
-use formation_core::messages::{AgentControl, AgentState, LeaderBroadcast, Phase, PlantStatus};
-use formation_core::metrics::Sample;
+use crate::session::{self, SessionError, ZenohError, ZenohOptions};
+use formation_core::engine::EngineError;
+use formation_core::messages::{
+    AgentControl, AgentSetup, AgentState, JoinRequest, LeaderBroadcast, LeaderSetup, Phase, PlantStatus, SetupReply,
+};
 use formation_core::plant::Plant;
+use formation_core::protocol::{
+    AgentMachine, AgentOutput, Failure, JoinVerdict, LeaderMachine, LeaderOutput, Machine, PlantMachine, StepEnd,
+    Timeouts, Verdict,
+};
 use formation_core::scenario::Scenario;
-use std::collections::BTreeSet;
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use zenoh::pubsub::Publisher;
-use zenoh::qos::CongestionControl;
+use zenoh::query::Query;
 use zenoh::sample::SampleKind;
 use zenoh::{Session, Wait};
 
@@ -56,6 +61,12 @@ pub struct NodeOptions {
     pub step_timeout: Duration,
 }
 
+impl NodeOptions {
+    fn timeouts(&self) -> Timeouts {
+        Timeouts { startup: self.startup_timeout, step: self.step_timeout }
+    }
+}
+
 /// Why a process stopped.
 #[derive(Debug, thiserror::Error)]
 pub enum NodeError {
@@ -63,42 +74,52 @@ pub enum NodeError {
     #[error(transparent)]
     Session(#[from] SessionError),
     /// A Zenoh call failed.
-    #[error("zenoh: {0}")]
-    Zenoh(String),
-    /// The startup barrier timed out.
-    #[error("startup: no sign of {missing} after {waited:?}")]
-    Startup {
-        /// The processes still missing, e.g. "leader, agent 3".
-        missing: String,
-        /// How long we waited.
-        waited: Duration,
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
+    /// The protocol stopped the run: a process left, or a deadline passed.
+    #[error(transparent)]
+    Protocol(#[from] Failure),
+    /// A deadline passed while the inbox overflowed: a flood.
+    #[error("{failure} ({overflow} messages were dropped on a full inbox: a flood)")]
+    Flooded {
+        /// What the protocol saw.
+        failure: Failure,
+        /// Messages dropped on the full inbox.
+        overflow: u64,
     },
-    /// A process left the run.
-    #[error("{process} went away at step {step}")]
-    ProcessDied {
-        /// Which.
+    /// The plant refused to let this process join.
+    #[error("{process} of run {run:?}: refused by the plant: {reason}")]
+    Refused {
+        /// The process we tried to be.
         process: Process,
-        /// The step the plant was waiting on.
-        step: u64,
+        /// The run.
+        run: String,
+        /// The plant's reason.
+        reason: String,
     },
-    /// A process stayed silent past the step timeout.
-    #[error("step {step}: no message from {missing} within {waited:?}")]
-    StepTimeout {
-        /// The silent processes.
-        missing: String,
-        /// The step.
-        step: u64,
-        /// The timeout.
-        waited: Duration,
+    /// Another process already runs as this one.
+    #[error("{process} of run {run:?} is already running (its liveliness token is live)")]
+    AlreadyRunning {
+        /// The process.
+        process: Process,
+        /// The run.
+        run: String,
     },
-    /// A leader or agent heard nothing from the plant for too long (a frozen
-    /// plant keeps its liveliness token until Zenoh's lease runs out).
-    #[error("no input from the plant for step {step} within {waited:?}")]
-    PlantSilent {
-        /// The step waited for.
-        step: u64,
-        /// How long.
-        waited: Duration,
+    /// The configuration the plant sent disagrees with the local scenario file.
+    #[error("{process}: the plant's configuration differs from the scenario file's ({what}); run the plant and this process with the same scenario and --horizon, or start this process without a scenario")]
+    SetupMismatch {
+        /// The process.
+        process: Process,
+        /// What differs.
+        what: &'static str,
+    },
+    /// The plant sent a reply that is not this process's setup.
+    #[error("{process}: the plant's setup reply is unusable: {reason}")]
+    BadSetup {
+        /// The process.
+        process: Process,
+        /// Why.
+        reason: String,
     },
     /// The core refused a step.
     #[error(transparent)]
@@ -109,13 +130,14 @@ pub enum NodeError {
 }
 
 fn zerr(e: impl std::fmt::Display) -> NodeError {
-    NodeError::Zenoh(e.to_string())
+    NodeError::Zenoh(session::zerr(e))
 }
 
 /// What the callbacks forward to a process's thread.
 enum Event {
     Data { topic: Topic, key: String, encoding: String, payload: Vec<u8> },
     Alive { process: Process, present: bool },
+    Join { process: Process, query: Query },
 }
 
 /// Capacity of a process's inbox: far above the handful of messages a
@@ -125,9 +147,9 @@ const EVENT_QUEUE: usize = 4096;
 /// The sending side of a process's inbox, held by its Zenoh callbacks. It
 /// never blocks (Zenoh runs a session's own liveliness callbacks on the thread
 /// that declares or drops a token, which may be the process's own thread).
-/// Data messages are bounded: past [`EVENT_QUEUE`] waiting ones a message is
-/// dropped and counted. Liveliness events, a handful per process and each one
-/// decisive (a barrier, a death), always get through.
+/// Data and join messages are bounded: past [`EVENT_QUEUE`] waiting ones a
+/// message is dropped and counted. Liveliness events, a handful per process
+/// and each one decisive (a barrier, a death), always get through.
 #[derive(Clone)]
 struct InboxSender {
     tx: Sender<Event>,
@@ -137,7 +159,7 @@ struct InboxSender {
 
 impl InboxSender {
     fn deliver(&self, event: Event) {
-        if matches!(event, Event::Data { .. }) {
+        if !matches!(event, Event::Alive { .. }) {
             if self.queued.load(Ordering::Relaxed) >= EVENT_QUEUE {
                 self.overflow.fetch_add(1, Ordering::Relaxed);
                 return;
@@ -165,7 +187,7 @@ impl Inbox {
 
     fn recv_timeout(&self, timeout: Duration) -> Result<Event, RecvTimeoutError> {
         let event = self.rx.recv_timeout(timeout)?;
-        if matches!(event, Event::Data { .. }) {
+        if !matches!(event, Event::Alive { .. }) {
             self.queued.fetch_sub(1, Ordering::Relaxed);
         }
         Ok(event)
@@ -177,35 +199,47 @@ impl Inbox {
     }
 }
 
-/// Logs a dropped message with its key for the first few of each process and
-/// then every 1000th, so a flood cannot drown the log (the counters count all).
-/// `what` is formatted only when the line is logged (no allocation per
-/// dropped message under a flood).
-fn warn_drop(drops: &DropCounters, key: &str, what: std::fmt::Arguments<'_>) {
-    let n = drops.total();
-    if n <= 20 || n % 1000 == 0 {
-        tracing::warn!(key, dropped_so_far = n, "dropped {what}");
+/// Logs a message the machine did not use, with its key: the first few of
+/// each process and then every 1000th, so a flood cannot drown the log (the
+/// machine's counters count all). Conflicts are errors: two publishers on one
+/// key leave the run's inputs ambiguous.
+fn log_verdict(drops: &DropCounters, key: &str, verdict: Verdict) {
+    match verdict {
+        Verdict::Accepted => {}
+        Verdict::Conflicting => {
+            let n = drops.conflicting;
+            if n <= 20 || n % 1000 == 0 {
+                tracing::error!(key, conflicting = n, "{verdict}");
+            }
+        }
+        _ => {
+            let n = drops.total();
+            if n <= 20 || n % 1000 == 0 {
+                tracing::warn!(key, dropped_so_far = n, "dropped: {verdict}");
+            }
+        }
     }
 }
 
-/// A second message for step `k` on `key`: a harmless repeat when `same`,
-/// else a conflict (two publishers on one key, e.g. two agents started with
-/// the same id, or a rogue tool), which the first message won; logged loudly.
-fn count_duplicate(drops: &mut DropCounters, key: &str, same: bool, k: u64) {
-    if same {
-        drops.duplicate += 1;
-        warn_drop(drops, key, format_args!("duplicate message for step {k}"));
-    } else {
-        drops.conflicting += 1;
-        if drops.conflicting <= 20 || drops.conflicting % 1000 == 0 {
-            tracing::error!(
-                key,
-                step = k,
-                conflicting = drops.conflicting,
-                "a second, different message for this step: two publishers on one key; the first was used"
-            );
-        }
+/// Time since the process started: the `now` its machine is fed.
+#[derive(Debug, Clone, Copy)]
+struct Clock(Instant);
+
+impl Clock {
+    fn start() -> Self {
+        Self(Instant::now())
     }
+
+    fn now(&self) -> Duration {
+        self.0.elapsed()
+    }
+}
+
+/// What waiting for the next event gave.
+enum Wake {
+    Event(Event),
+    /// The machine's deadline passed.
+    Deadline,
 }
 
 /// An open session with its inbox; keeps subscribers alive.
@@ -214,16 +248,19 @@ struct Node {
     events: Inbox,
     tx: InboxSender,
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+    queryables: Vec<zenoh::query::Queryable<()>>,
     run: RunId,
+    clock: Clock,
 }
 
 impl Node {
     fn open(opts: &NodeOptions) -> Result<Self, NodeError> {
         let z = &opts.zenoh;
+        let clock = Clock::start();
         let session = z.open()?;
         tracing::info!(run = %opts.run, mode = %z.mode, listen = ?z.listen, connect = ?z.connect, "zenoh session open");
         let (tx, events) = Inbox::new();
-        Ok(Self { session, events, tx, subscribers: Vec::new(), run: opts.run.clone() })
+        Ok(Self { session, events, tx, subscribers: Vec::new(), queryables: Vec::new(), run: opts.run.clone(), clock })
     }
 
     /// Subscribes to `key`, forwarding samples of our run's topics.
@@ -273,77 +310,149 @@ impl Node {
         Ok(())
     }
 
-    fn publisher<M: WireMessage>(&self, key: String) -> Result<Publisher<'static>, NodeError> {
-        self.session
-            .declare_publisher(key)
-            .congestion_control(CongestionControl::Block)
-            .express(true)
-            .encoding(codec::zenoh_encoding::<M>())
+    /// Serves `setup/**` of our run: join requests go to the process's thread.
+    fn serve_setup(&mut self) -> Result<(), NodeError> {
+        let tx = self.tx.clone();
+        let run = self.run.clone();
+        let queryable = self
+            .session
+            .declare_queryable(keys::setup_all(&self.run))
+            .callback(move |query| {
+                if let Some((r, Topic::Setup(process))) = keys::parse(query.key_expr().as_str()) {
+                    if r == run {
+                        tx.deliver(Event::Join { process, query });
+                    }
+                }
+            })
             .wait()
-            .map_err(zerr)
+            .map_err(zerr)?;
+        self.queryables.push(queryable);
+        Ok(())
+    }
+
+    fn publisher<M: WireMessage>(&self, key: String) -> Result<Publisher<'static>, NodeError> {
+        publisher::<M>(&self.session, key)
     }
 
     fn token(&self, process: Process) -> Result<zenoh::liveliness::LivelinessToken, NodeError> {
         self.session.liveliness().declare_token(keys::alive(&self.run, process)).wait().map_err(zerr)
     }
 
+    /// Fails when `process` already has a live token in our run.
+    fn refuse_if_running(&self, process: Process) -> Result<(), NodeError> {
+        let replies = self
+            .session
+            .liveliness()
+            .get(keys::alive(&self.run, process))
+            .timeout(Duration::from_millis(500))
+            .wait()
+            .map_err(zerr)?;
+        if replies.recv().is_ok_and(|r| r.result().is_ok()) {
+            return Err(NodeError::AlreadyRunning { process, run: self.run.to_string() });
+        }
+        Ok(())
+    }
+
+    /// Waits for the next event, or for `deadline` (the machine's).
+    fn wait(&self, deadline: Option<Duration>) -> Wake {
+        // Without a deadline (a finished machine) wait in long slices.
+        let left = deadline.map_or(Duration::from_secs(3600), |d| d.saturating_sub(self.clock.now()));
+        match self.events.recv_timeout(left) {
+            Ok(e) => Wake::Event(e),
+            Err(_) => Wake::Deadline,
+        }
+    }
+
+    /// Asks the plant for `process`'s configuration until it answers or the
+    /// startup timeout passes (the plant may start after us).
+    fn join(&self, process: Process, startup: Duration) -> Result<SetupReply, NodeError> {
+        let zid = self.session.info().zid().wait().to_string();
+        let request = codec::encode(&JoinRequest { claimant: zid });
+        let key = keys::setup(&self.run, process);
+        let until = self.clock.now() + startup;
+        tracing::info!(key, "{process}: asking the plant for its configuration");
+        loop {
+            let replies = self
+                .session
+                .get(&key)
+                .payload(request.clone())
+                .encoding(codec::zenoh_encoding::<JoinRequest>())
+                .timeout(Duration::from_secs(2))
+                .wait()
+                .map_err(zerr)?;
+            while let Ok(reply) = replies.recv() {
+                match reply.result() {
+                    Ok(sample) => {
+                        let payload = sample.payload().to_bytes();
+                        let encoding = sample.encoding().to_string();
+                        return codec::decode_checked::<SetupReply>(&encoding, &payload)
+                            .map_err(|e| NodeError::BadSetup { process, reason: e.to_string() });
+                    }
+                    Err(e) => tracing::warn!(key, "setup query: error reply: {e:?}"),
+                }
+            }
+            if self.clock.now() >= until {
+                return Err(Failure::Startup { missing: vec![Process::Plant], waited: startup }.into());
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
     fn close(self) {
         drop(self.subscribers);
+        drop(self.queryables);
         if let Err(e) = self.session.close().wait() {
             tracing::warn!("closing the zenoh session: {e}");
         }
     }
 }
 
+/// A publisher of `M` (the one QoS of [`session::publisher`], `M`'s encoding).
+fn publisher<M: WireMessage>(session: &Session, key: String) -> Result<Publisher<'static>, NodeError> {
+    Ok(session::publisher(session, key, codec::zenoh_encoding::<M>())?)
+}
+
 fn put<M: WireMessage>(publisher: &Publisher<'_>, msg: &M) -> Result<(), NodeError> {
     publisher.put(codec::encode(msg)).wait().map_err(zerr)
 }
 
-/// Decodes a payload, checking its encoding string, or logs and counts it.
-fn decode_or_count<M: WireMessage>(key: &str, encoding: &str, payload: &[u8], drops: &mut DropCounters) -> Option<M> {
+/// Decodes a payload, checking its encoding string; `None` when it does not
+/// decode (the caller hands that to its machine as malformed).
+fn decode<M: WireMessage>(key: &str, encoding: &str, payload: &[u8]) -> Option<M> {
     match codec::decode_checked::<M>(encoding, payload) {
         Ok(m) => Some(m),
         Err(e) => {
-            drops.malformed += 1;
-            warn_drop(drops, key, format_args!("malformed message: {e}"));
+            tracing::debug!(key, "undecodable: {e}");
             None
         }
     }
 }
 
-fn names(set: impl IntoIterator<Item = Process>) -> String {
-    set.into_iter().map(|p| p.to_string()).collect::<Vec<_>>().join(", ")
+/// Decodes a payload of type `M` and hands it to `machine` (or reports it
+/// malformed), logging the verdict.
+fn feed<X: Machine, M: WireMessage>(
+    machine: &mut X,
+    key: &str,
+    encoding: &str,
+    payload: &[u8],
+    handle: impl FnOnce(&mut X, &M) -> Verdict,
+) {
+    let verdict = match decode::<M>(key, encoding, payload) {
+        Some(msg) => handle(machine, &msg),
+        None => machine.handle_malformed(),
+    };
+    log_verdict(machine.counters(), key, verdict);
 }
 
-/// The processes of a scenario other than the plant.
-fn peers_of(scenario: &Scenario) -> BTreeSet<Process> {
-    let mut set: BTreeSet<Process> = (1..=scenario.agent_count() as u32).map(Process::Agent).collect();
-    set.insert(Process::Leader);
-    set
-}
-
-/// Waits until every process in `want` has a live token.
-fn barrier(node: &Node, want: &BTreeSet<Process>, timeout: Duration, who: &str) -> Result<(), NodeError> {
-    let start = Instant::now();
-    let mut seen = BTreeSet::new();
-    while !want.is_subset(&seen) {
-        let left = timeout.saturating_sub(start.elapsed());
-        match node.events.recv_timeout(left) {
-            Ok(Event::Alive { process, present }) => {
-                if present {
-                    seen.insert(process);
-                } else {
-                    seen.remove(&process);
-                }
-            }
-            Ok(Event::Data { key, .. }) => tracing::debug!(key, "{who}: message before startup ignored"),
-            Err(_) => {
-                let missing = want.difference(&seen).copied();
-                return Err(NodeError::Startup { missing: names(missing), waited: timeout });
-            }
+/// A protocol failure, with the flood that may explain it.
+fn failure(f: Failure, node: &Node) -> NodeError {
+    let overflow = node.events.overflow();
+    match f {
+        Failure::StepTimeout { .. } | Failure::PlantSilent { .. } if overflow > 0 => {
+            NodeError::Flooded { failure: f, overflow }
         }
+        f => NodeError::Protocol(f),
     }
-    Ok(())
 }
 
 /// What the plant reports when it stops.
@@ -362,39 +471,29 @@ fn status(publisher: &Publisher<'_>, step: u64, t: f64, ade: f64, sigma_min: f64
 }
 
 /// The plant process: owns simulated time, integrates eq. (1) for every agent,
-/// records `timeseries.csv` and `summary.json` in `out`.
+/// hands every other process its configuration, records `timeseries.csv` and
+/// `summary.json` in `out`.
 pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<PlantOutcome, NodeError> {
     let t = &scenario.raw.time;
-    let mut plant =
+    let plant =
         Plant::new(scenario.plant_agents(), t.control_period, t.substeps, t.method).map_err(EngineError::from)?;
+    let mut machine = PlantMachine::new(plant, scenario.steps, Some(opts.timeouts()));
     // The output directory first: whatever fails from here on (a port in use,
     // a process that never shows up) is written down in summary.json.
     let mut recorder = RunRecorder::create(scenario, out)?;
-    let mut drops = DropCounters::default();
     let mut wall = 0.0;
     let (conn, result) = match PlantConnection::open(scenario, opts) {
         Err(e) => (None, Err(e)),
         Ok(c) => {
-            let result = barrier(&c.node, &peers_of(scenario), opts.startup_timeout, "plant").and_then(|()| {
-                tracing::info!(steps = scenario.steps, "plant: everyone is here, stepping");
-                let start = Instant::now();
-                let r = plant_loop(
-                    scenario,
-                    opts,
-                    &c.node,
-                    &mut plant,
-                    &c.state_pubs,
-                    &c.status_pub,
-                    &mut recorder,
-                    &mut drops,
-                );
-                wall = start.elapsed().as_secs_f64();
-                r
-            });
-            (Some(c), result)
+            machine.start(c.node.clock.now());
+            let start = Instant::now();
+            let r = plant_loop(&mut machine, &c, &mut recorder);
+            wall = start.elapsed().as_secs_f64();
+            (Some(c), r)
         }
     };
     let rows = recorder.rows();
+    let mut drops = machine.counters().clone();
     if let Some(c) = &conn {
         drops.inbox_overflow = c.node.events.overflow();
     }
@@ -423,7 +522,8 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
     }
     if let Some(c) = conn {
         let phase = if failure.is_some() { Phase::Failed } else { Phase::Done };
-        status(&c.status_pub, plant.step(), plant.time(), summary.final_ade, summary.final_sigma_min, phase);
+        let p = machine.plant();
+        status(&c.status_pub, p.step(), p.time(), summary.final_ade, summary.final_sigma_min, phase);
         drop(c.token);
         c.node.close();
     }
@@ -432,161 +532,161 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
     Ok(PlantOutcome { rows, drops })
 }
 
-/// The plant's session: subscribers, publishers and, declared last, its token.
+/// The plant's session: subscribers, setup queryable, publishers and,
+/// declared last, its token.
 struct PlantConnection {
     node: Node,
     state_pubs: Vec<Publisher<'static>>,
     status_pub: Publisher<'static>,
     token: zenoh::liveliness::LivelinessToken,
+    /// The encoded setup reply of every process but the plant.
+    setups: BTreeMap<Process, Vec<u8>>,
 }
 
 impl PlantConnection {
     fn open(scenario: &Scenario, opts: &NodeOptions) -> Result<Self, NodeError> {
-        let n = scenario.agent_count();
+        let n = scenario.agent_count() as u32;
+        let mut setups = BTreeMap::new();
+        for id in 1..=n {
+            let config = scenario.agent_config(id).expect("ids come from the agent list");
+            setups.insert(
+                Process::Agent(id),
+                codec::encode(&SetupReply::Agent(AgentSetup::new(&config, scenario.steps))),
+            );
+        }
+        setups.insert(Process::Leader, codec::encode(&SetupReply::Leader(leader_setup(scenario))));
         let mut node = Node::open(opts)?;
+        node.refuse_if_running(Process::Plant)?;
         node.subscribe(&keys::all_controls(&node.run))?;
         node.subscribe(&keys::leader_broadcast(&node.run))?;
         node.watch_alive()?;
-        let state_pubs: Vec<Publisher<'static>> = (1..=n as u32)
-            .map(|i| node.publisher::<AgentState>(keys::agent_state(&node.run, i)))
-            .collect::<Result<_, _>>()?;
+        node.serve_setup()?;
+        let state_pubs: Vec<Publisher<'static>> =
+            (1..=n).map(|i| node.publisher::<AgentState>(keys::agent_state(&node.run, i))).collect::<Result<_, _>>()?;
         let status_pub = node.publisher::<PlantStatus>(keys::plant_status(&node.run))?;
         let token = node.token(Process::Plant)?;
         status(&status_pub, 0, 0.0, f64::NAN, f64::NAN, Phase::Waiting);
         tracing::info!(run = %node.run, agents = n, "plant: waiting for leader and {n} agents");
-        Ok(Self { node, state_pubs, status_pub, token })
+        Ok(Self { node, state_pubs, status_pub, token, setups })
+    }
+
+    /// Answers a join request with the machine's verdict.
+    fn answer_join(&self, machine: &mut PlantMachine, process: Process, query: Query) {
+        let request = query.payload().map(|p| p.to_bytes().into_owned()).and_then(|bytes| {
+            let encoding = query.encoding().map(|e| e.to_string()).unwrap_or_default();
+            codec::decode_checked::<JoinRequest>(&encoding, &bytes).ok()
+        });
+        let reply = match request {
+            None => {
+                machine.handle_malformed();
+                codec::encode(&SetupReply::Refused("malformed join request".into()))
+            }
+            Some(r) => match machine.handle_join(process, &r.claimant, self.node.clock.now()) {
+                JoinVerdict::Granted => {
+                    tracing::info!(claimant = r.claimant, "plant: {process} joins");
+                    self.setups[&process].clone()
+                }
+                JoinVerdict::Refused(reason) => {
+                    tracing::warn!(claimant = r.claimant, "plant: {process} refused: {reason}");
+                    codec::encode(&SetupReply::Refused(reason))
+                }
+            },
+        };
+        let sent = query.reply(query.key_expr().clone(), reply).encoding(codec::zenoh_encoding::<SetupReply>()).wait();
+        if let Err(e) = sent {
+            tracing::warn!("plant: replying to {process}'s setup query: {e}");
+        }
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn plant_loop(
-    scenario: &Scenario,
-    opts: &NodeOptions,
-    node: &Node,
-    plant: &mut Plant,
-    state_pubs: &[Publisher<'static>],
-    status_pub: &Publisher<'static>,
-    recorder: &mut RunRecorder,
-    drops: &mut DropCounters,
-) -> Result<(), NodeError> {
-    let n = scenario.agent_count();
-    let dim = scenario.dim();
-    let peers = peers_of(scenario);
-    let mut states = Vec::with_capacity(n);
-    let mut controls: Vec<Option<AgentControl>> = vec![None; n];
+/// The leader's setup of a scenario.
+pub fn leader_setup(scenario: &Scenario) -> LeaderSetup {
+    LeaderSetup {
+        steps: scenario.steps,
+        dim: scenario.dim() as u64,
+        leader_agent: scenario.leader_agent(),
+        agents: scenario.agent_count() as u32,
+        target: (&scenario.raw.target).into(),
+    }
+}
+
+fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut RunRecorder) -> Result<(), NodeError> {
+    let node = &c.node;
+    let steps = machine.steps();
+    let mut announced = false;
     loop {
-        let k = plant.step();
-        plant.write_states(&mut states);
-        for (publisher, st) in state_pubs.iter().zip(&states) {
-            put(publisher, st)?;
-        }
-        controls.iter_mut().for_each(|c| *c = None);
-        let mut broadcast: Option<LeaderBroadcast> = None;
-        let mut missing = n + 1;
-        let deadline = Instant::now() + opts.step_timeout;
-        while missing > 0 {
-            let event = match node.events.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
-                Ok(e) => e,
-                Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => {
-                    // Agents wait for the broadcast: without it, only the leader is to blame.
-                    let silent: Vec<Process> = if broadcast.is_none() {
-                        vec![Process::Leader]
-                    } else {
-                        controls
-                            .iter()
-                            .enumerate()
-                            .filter(|(_, c)| c.is_none())
-                            .map(|(i, _)| Process::Agent(i as u32 + 1))
-                            .collect()
-                    };
-                    let mut missing = names(silent);
-                    let overflow = node.events.overflow();
-                    if overflow > 0 {
-                        missing.push_str(&format!(" ({overflow} messages were dropped on a full inbox: a flood)"));
-                    }
-                    return Err(NodeError::StepTimeout { missing, step: k, waited: opts.step_timeout });
-                }
-            };
-            match event {
-                // Only this run's processes count: a stray token under our
-                // `alive/**` (another tool, agent 99) must not stop the run.
-                Event::Alive { process, present: false } if peers.contains(&process) => {
-                    return Err(NodeError::ProcessDied { process, step: k });
-                }
-                Event::Alive { .. } => {}
-                Event::Data { topic: Topic::Control(id), key, encoding, payload } => {
-                    let Some(c) = decode_or_count::<AgentControl>(&key, &encoding, &payload, drops) else { continue };
-                    if c.agent != id || id as usize > n {
-                        drops.mismatched_id += 1;
-                        warn_drop(
-                            drops,
-                            &key,
-                            format_args!("control whose agent id {} disagrees with its key", c.agent),
-                        );
-                    } else if c.step != k {
-                        drops.wrong_step += 1;
-                        warn_drop(drops, &key, format_args!("control for step {}, want {k}", c.step));
-                    } else if c.u.len() != dim || c.s.len() != dim {
-                        drops.malformed += 1;
-                        warn_drop(drops, &key, format_args!("control of the wrong dimension"));
-                    } else if let Some(first) = &controls[id as usize - 1] {
-                        count_duplicate(drops, &key, first == &c, k);
-                    } else {
-                        controls[id as usize - 1] = Some(c);
-                        missing -= 1;
-                    }
-                }
-                Event::Data { topic: Topic::Broadcast, key, encoding, payload } => {
-                    let Some(b) = decode_or_count::<LeaderBroadcast>(&key, &encoding, &payload, drops) else {
-                        continue;
-                    };
-                    if b.step != k {
-                        drops.wrong_step += 1;
-                        warn_drop(drops, &key, format_args!("broadcast for step {}, want {k}", b.step));
-                    } else if b.e_r.len() != dim || b.e_r_dot.len() != dim || b.v_r.len() != dim {
-                        drops.malformed += 1;
-                        warn_drop(drops, &key, format_args!("broadcast of the wrong dimension"));
-                    } else if let Some(first) = &broadcast {
-                        count_duplicate(drops, &key, first == &b, k);
-                    } else {
-                        broadcast = Some(b);
-                        missing -= 1;
-                    }
-                }
-                Event::Data { key, .. } => tracing::debug!(key, "plant: ignored"),
+        if let Some(states) = machine.poll_states() {
+            if !announced {
+                announced = true;
+                tracing::info!(steps, "plant: everyone is here, stepping");
+            }
+            for (publisher, st) in c.state_pubs.iter().zip(states) {
+                put(publisher, st)?;
             }
         }
-        let controls_now: Vec<AgentControl> = controls.iter_mut().map(|c| c.take().expect("all present")).collect();
-        let broadcast = broadcast.expect("present");
-        let t = states[0].t;
-        recorder
-            .record(&Sample { step: k, t, states: &states, broadcast: &broadcast, controls: &controls_now })
-            .map_err(EngineError::from)?;
-        if k % 100 == 0 {
-            let (ade, sigma) = recorder.last_ade_sigma().unwrap_or((f64::NAN, f64::NAN));
-            status(status_pub, k, t, ade, sigma, Phase::Running);
-            tracing::debug!(step = k, t, ade, "plant: progress");
+        let t = machine.states().first().map_or(0.0, |s| s.t);
+        match machine.finish_step(recorder, node.clock.now())? {
+            Some(StepEnd::Finished { .. }) => return Ok(()),
+            Some(StepEnd::Next { recorded: k }) => {
+                if k % 100 == 0 {
+                    let (ade, sigma) = recorder.last_ade_sigma().unwrap_or((f64::NAN, f64::NAN));
+                    status(&c.status_pub, k, t, ade, sigma, Phase::Running);
+                }
+                if k % 1000 == 0 && k > 0 {
+                    tracing::info!(step = k, of = steps, "plant: progress");
+                }
+                continue;
+            }
+            None => {}
         }
-        if k % 1000 == 0 && k > 0 {
-            tracing::info!(step = k, of = scenario.steps, t, "plant: progress");
+        let now = || node.clock.now();
+        match node.wait(machine.poll_timeout()) {
+            Wake::Deadline => machine.handle_timeout(now()).map_err(|f| failure(f, node))?,
+            Wake::Event(Event::Alive { process, present }) => {
+                machine.handle_presence(process, present, now()).map_err(|f| failure(f, node))?
+            }
+            Wake::Event(Event::Join { process, query }) => c.answer_join(machine, process, query),
+            Wake::Event(Event::Data { topic: Topic::Control(id), key, encoding, payload }) => {
+                feed(&mut *machine, &key, &encoding, &payload, |m, c: &AgentControl| m.handle_control(id, c))
+            }
+            Wake::Event(Event::Data { topic: Topic::Broadcast, key, encoding, payload }) => {
+                feed(&mut *machine, &key, &encoding, &payload, |m, b: &LeaderBroadcast| m.handle_broadcast(b))
+            }
+            Wake::Event(Event::Data { key, .. }) => tracing::debug!(key, "plant: ignored"),
         }
-        if k >= scenario.steps {
-            return Ok(());
-        }
-        plant.advance(&controls_now).map_err(EngineError::from)?;
     }
 }
 
-/// How long a leader or agent waits for its next message before it calls the
-/// plant gone: through the plant's startup barrier before step 0, then twice
-/// the plant's own step timeout (the plant gives up on a silent process after
-/// one and leaves, which its token's deletion reports much sooner).
-fn plant_silence_bound(opts: &NodeOptions, step: u64) -> Duration {
-    if step == 0 {
-        opts.startup_timeout + opts.step_timeout
-    } else {
-        opts.step_timeout * 2
+/// Where a leader or agent gets its configuration.
+#[derive(Debug, Clone)]
+pub enum SetupSource<T> {
+    /// From the plant only (no scenario file on this host).
+    Plant,
+    /// From a local scenario file, checked against the plant's.
+    Local(T),
+}
+
+/// Joins as `process`, returning the plant's reply checked against `local`.
+fn joined<T: PartialEq>(
+    node: &Node,
+    process: Process,
+    opts: &NodeOptions,
+    local: &SetupSource<T>,
+    pick: impl Fn(SetupReply) -> Option<T>,
+) -> Result<T, NodeError> {
+    let run = node.run.to_string();
+    let reply = node.join(process, opts.startup_timeout)?;
+    if let SetupReply::Refused(reason) = reply {
+        return Err(NodeError::Refused { process, run, reason });
     }
+    let setup =
+        pick(reply).ok_or_else(|| NodeError::BadSetup { process, reason: "a setup for another process".into() })?;
+    if let SetupSource::Local(mine) = local {
+        if mine != &setup {
+            return Err(NodeError::SetupMismatch { process, what: "configuration or horizon" });
+        }
+    }
+    Ok(setup)
 }
 
 /// Waits for the plant's token to go (it leaves after writing results), up to `timeout`.
@@ -599,227 +699,143 @@ fn linger_until_plant_leaves(node: &Node, timeout: Duration) {
     }
 }
 
-/// The leader process: reads agent `leader`'s state and publishes the
+/// The leader process: reads its tracking agent's state and publishes the
 /// Assumption 5 broadcast for every step.
-pub fn run_leader(scenario: &Scenario, opts: &NodeOptions) -> Result<DropCounters, NodeError> {
-    let leader = scenario.leader();
-    let leader_agent = scenario.leader_agent();
+pub fn run_leader(source: &SetupSource<LeaderSetup>, opts: &NodeOptions) -> Result<DropCounters, NodeError> {
     let mut node = Node::open(opts)?;
-    node.subscribe(&keys::agent_state(&node.run, leader_agent))?;
-    node.watch_alive()?;
-    let publisher = node.publisher::<LeaderBroadcast>(keys::leader_broadcast(&node.run))?;
-    // Our broadcast must reach every agent: declare our token only once they all hear us.
-    let mut want = peers_of(scenario);
-    want.remove(&Process::Leader);
-    want.insert(Process::Plant);
-    tracing::info!(run = %node.run, "leader: waiting for the plant and {} agents", scenario.agent_count());
-    barrier(&node, &want, opts.startup_timeout, "leader")?;
-    let _token = node.token(Process::Leader)?;
-    let mut drops = DropCounters::default();
-    let mut next: u64 = 0;
-    let dim = scenario.dim();
-    // Only progress (a broadcast sent) moves the deadline: a flood of stray
-    // messages must not keep a leader waiting on a frozen plant.
-    let mut waited = plant_silence_bound(opts, next);
-    let mut deadline = Instant::now() + waited;
-    let result = loop {
-        let event = match node.events.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
-            Ok(e) => e,
-            Err(RecvTimeoutError::Timeout) => break Err(NodeError::PlantSilent { step: next, waited }),
-            Err(RecvTimeoutError::Disconnected) => break Ok(()),
-        };
-        match event {
-            Event::Alive { process: Process::Plant, present: false } => {
-                break if next > scenario.steps {
-                    Ok(())
-                } else {
-                    Err(NodeError::ProcessDied { process: Process::Plant, step: next })
-                };
-            }
-            Event::Alive { .. } => {}
-            Event::Data { key, encoding, payload, .. } => {
-                let Some(st) = decode_or_count::<AgentState>(&key, &encoding, &payload, &mut drops) else { continue };
-                if st.agent != leader_agent {
-                    drops.mismatched_id += 1;
-                    warn_drop(&drops, &key, format_args!("state of agent {} on agent {leader_agent}'s key", st.agent));
-                } else if st.step != next {
-                    drops.wrong_step += 1;
-                    warn_drop(&drops, &key, format_args!("state for step {}, want {next}", st.step));
-                } else if st.p.len() != dim || st.v.len() != dim {
-                    drops.malformed += 1;
-                    warn_drop(&drops, &key, format_args!("state of the wrong dimension"));
-                } else {
-                    match leader.broadcast(&st) {
-                        Ok(b) => put(&publisher, &b)?,
-                        Err(e) => break Err(NodeError::Engine(e.into())),
-                    }
-                    next += 1;
-                    waited = plant_silence_bound(opts, next);
-                    deadline = Instant::now() + waited;
-                    if next > scenario.steps {
-                        linger_until_plant_leaves(&node, Duration::from_secs(10));
-                        break Ok(());
-                    }
-                }
-            }
-        }
-    };
-    drops.inbox_overflow = node.events.overflow();
+    let result = leader_session(&mut node, source, opts);
+    let overflow = node.events.overflow();
+    node.close();
+    let mut drops = result?;
+    drops.inbox_overflow = overflow;
     if drops.total() > 0 {
         tracing::warn!(?drops, "leader: dropped messages");
     }
-    node.close();
-    result.map(|()| drops)
+    Ok(drops)
 }
 
-/// Step-k inputs of one agent, assembled from whatever arrives.
-struct StepInputs {
-    own: Option<AgentState>,
-    neighbors: Vec<Option<AgentState>>,
-    broadcast: Option<LeaderBroadcast>,
+fn leader_session(
+    node: &mut Node,
+    source: &SetupSource<LeaderSetup>,
+    opts: &NodeOptions,
+) -> Result<DropCounters, NodeError> {
+    let setup = joined(node, Process::Leader, opts, source, |r| match r {
+        SetupReply::Leader(s) => Some(s),
+        _ => None,
+    })?;
+    let mut machine = LeaderMachine::new(
+        setup.leader(),
+        setup.leader_agent,
+        setup.agents,
+        setup.dim as usize,
+        setup.steps,
+        Some(opts.timeouts()),
+    );
+    node.subscribe(&keys::agent_state(&node.run, setup.leader_agent))?;
+    node.watch_alive()?;
+    let publisher = node.publisher::<LeaderBroadcast>(keys::leader_broadcast(&node.run))?;
+    machine.start(node.clock.now());
+    tracing::info!(run = %node.run, "leader: waiting for the plant and {} agents", setup.agents);
+    let mut token = None;
+    let result = loop {
+        while let Some(out) = machine.poll(node.clock.now()).map_err(EngineError::from)? {
+            match out {
+                // Our broadcast must reach every agent: our token only once they all hear us.
+                LeaderOutput::Join => token = Some(node.token(Process::Leader)?),
+                LeaderOutput::Broadcast(b) => put(&publisher, b)?,
+            }
+        }
+        if machine.finished() {
+            linger_until_plant_leaves(node, Duration::from_secs(10));
+            break Ok(());
+        }
+        let now = node.clock.now();
+        match node.wait(machine.poll_timeout()) {
+            Wake::Deadline => {
+                if let Err(f) = machine.handle_timeout(now) {
+                    break Err(failure(f, node));
+                }
+            }
+            Wake::Event(Event::Alive { process, present }) => {
+                if let Err(f) = machine.handle_presence(process, present, node.clock.now()) {
+                    break Err(f.into());
+                }
+            }
+            Wake::Event(Event::Data { topic: Topic::State(j), key, encoding, payload }) => {
+                feed(&mut machine, &key, &encoding, &payload, |m, st: &AgentState| m.handle_state(j, st))
+            }
+            Wake::Event(_) => {}
+        }
+    };
+    drop(token);
+    result.map(|()| machine.counters().clone())
 }
 
-/// The agent process: agent `config.id`'s controller and NN tuner. It is given
-/// an [`AgentConfig`], which cannot carry the plant's model or delays.
-pub fn run_agent(config: AgentConfig, steps: u64, opts: &NodeOptions) -> Result<DropCounters, NodeError> {
-    let id = config.id;
-    let dim = config.dim;
-    let neighbor_ids: Vec<u32> = config.neighbors.iter().map(|n| n.id).collect();
-    let mut controller = AgentController::new(config);
+/// The agent process: agent `id`'s controller and NN tuner, configured by
+/// the plant (an [`formation_core::controller::AgentConfig`], which cannot
+/// carry the plant's model or delays).
+pub fn run_agent(id: u32, source: &SetupSource<AgentSetup>, opts: &NodeOptions) -> Result<DropCounters, NodeError> {
     let mut node = Node::open(opts)?;
-    node.subscribe(&keys::agent_state(&node.run, id))?;
-    for &j in &neighbor_ids {
+    let result = agent_session(&mut node, id, source, opts);
+    let overflow = node.events.overflow();
+    node.close();
+    let mut drops = result?;
+    drops.inbox_overflow = overflow;
+    if drops.total() > 0 {
+        tracing::warn!(agent = id, ?drops, "agent: dropped messages");
+    }
+    Ok(drops)
+}
+
+fn agent_session(
+    node: &mut Node,
+    id: u32,
+    source: &SetupSource<AgentSetup>,
+    opts: &NodeOptions,
+) -> Result<DropCounters, NodeError> {
+    let process = Process::Agent(id);
+    let setup = joined(node, process, opts, source, |r| match r {
+        SetupReply::Agent(s) if s.id == id => Some(s),
+        _ => None,
+    })?;
+    let mut machine = AgentMachine::new(setup.config(), setup.steps, Some(opts.timeouts()));
+    for &j in machine.state_sources() {
         node.subscribe(&keys::agent_state(&node.run, j))?;
     }
     node.subscribe(&keys::leader_broadcast(&node.run))?;
     node.watch_alive()?;
     let publisher = node.publisher::<AgentControl>(keys::agent_control(&node.run, id))?;
-    let _token = node.token(Process::Agent(id))?;
-    tracing::info!(run = %node.run, agent = id, neighbours = ?neighbor_ids, "agent: ready");
-    let mut drops = DropCounters::default();
-    let mut k: u64 = 0;
-    let mut inbox = StepInputs { own: None, neighbors: vec![None; neighbor_ids.len()], broadcast: None };
-    // Until the plant shows up, wait at most the startup timeout: an agent
-    // started without a plant must not wait forever. Once the plant is here,
-    // it leaves on failure (its token goes), and a frozen plant is caught by
-    // `plant_silence_bound`.
-    let started = Instant::now();
-    let mut plant_seen = false;
-    // Only progress (a control sent) moves the deadline, see run_leader.
-    let mut waited = plant_silence_bound(opts, k);
-    let mut deadline = Instant::now() + waited;
-    let result = loop {
-        let event = if plant_seen {
-            match node.events.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
-                Ok(e) => e,
-                Err(RecvTimeoutError::Timeout) => break Err(NodeError::PlantSilent { step: k, waited }),
-                Err(RecvTimeoutError::Disconnected) => break Ok(()),
-            }
-        } else {
-            match node.events.recv_timeout(opts.startup_timeout.saturating_sub(started.elapsed())) {
-                Ok(e) => e,
-                Err(_) => {
-                    break Err(NodeError::Startup { missing: Process::Plant.to_string(), waited: opts.startup_timeout })
-                }
-            }
-        };
-        match event {
-            Event::Alive { process: Process::Plant, present: true } if !plant_seen => {
-                plant_seen = true;
-                deadline = Instant::now() + waited;
-            }
-            Event::Alive { process: Process::Plant, present: false } => {
-                break if k > steps {
-                    Ok(())
-                } else {
-                    Err(NodeError::ProcessDied { process: Process::Plant, step: k })
-                };
-            }
-            Event::Alive { .. } => {}
-            Event::Data { topic: Topic::State(j), key, encoding, payload } => {
-                let Some(st) = decode_or_count::<AgentState>(&key, &encoding, &payload, &mut drops) else { continue };
-                let slot = if j == id {
-                    Some(&mut inbox.own)
-                } else {
-                    neighbor_ids.iter().position(|&n| n == j).map(|p| &mut inbox.neighbors[p])
-                };
-                let Some(slot) = slot else { continue };
-                if st.agent != j {
-                    drops.mismatched_id += 1;
-                    warn_drop(&drops, &key, format_args!("state of agent {} on agent {j}'s key", st.agent));
-                } else if st.step != k {
-                    drops.wrong_step += 1;
-                    warn_drop(&drops, &key, format_args!("state for step {}, want {k}", st.step));
-                } else if st.p.len() != dim || st.v.len() != dim {
-                    drops.malformed += 1;
-                    warn_drop(&drops, &key, format_args!("state of the wrong dimension"));
-                } else if let Some(first) = slot.as_ref() {
-                    count_duplicate(&mut drops, &key, first == &st, k);
-                } else {
-                    *slot = Some(st);
-                }
-            }
-            Event::Data { topic: Topic::Broadcast, key, encoding, payload } => {
-                let Some(b) = decode_or_count::<LeaderBroadcast>(&key, &encoding, &payload, &mut drops) else {
-                    continue;
-                };
-                if b.step != k {
-                    drops.wrong_step += 1;
-                    warn_drop(&drops, &key, format_args!("broadcast for step {}, want {k}", b.step));
-                } else if b.e_r.len() != dim || b.e_r_dot.len() != dim || b.v_r.len() != dim {
-                    drops.malformed += 1;
-                    warn_drop(&drops, &key, format_args!("broadcast of the wrong dimension"));
-                } else if let Some(first) = &inbox.broadcast {
-                    count_duplicate(&mut drops, &key, first == &b, k);
-                } else {
-                    inbox.broadcast = Some(b);
-                }
-            }
-            Event::Data { .. } => {}
+    machine.start(node.clock.now());
+    let _token = node.token(process)?;
+    tracing::info!(run = %node.run, agent = id, neighbours = ?&machine.state_sources()[1..], "agent: ready");
+    loop {
+        if let Some(AgentOutput::Control(c)) = machine.poll(node.clock.now()).map_err(EngineError::from)? {
+            put(&publisher, c)?;
         }
-        let ready = inbox.own.is_some() && inbox.broadcast.is_some() && inbox.neighbors.iter().all(Option::is_some);
-        if !ready {
-            continue;
+        if machine.finished() {
+            linger_until_plant_leaves(node, Duration::from_secs(10));
+            return Ok(machine.counters().clone());
         }
-        // The inbox holds the neighbours in the controller's order (N_i as configured).
-        let own = inbox.own.take().expect("ready");
-        let broadcast = inbox.broadcast.take().expect("ready");
-        let neighbor_states: Vec<AgentState> = inbox.neighbors.iter_mut().map(|s| s.take().expect("ready")).collect();
-        let refs: Vec<&AgentState> = neighbor_states.iter().collect();
-        let control = match controller.step(&own, &refs, &broadcast) {
-            Ok(c) => c,
-            Err(e) => break Err(NodeError::Engine(e.into())),
-        };
-        put(&publisher, &control)?;
-        k += 1;
-        waited = plant_silence_bound(opts, k);
-        deadline = Instant::now() + waited;
-        if k > steps {
-            linger_until_plant_leaves(&node, Duration::from_secs(10));
-            break Ok(());
+        let now = node.clock.now();
+        match node.wait(machine.poll_timeout()) {
+            Wake::Deadline => machine.handle_timeout(now).map_err(|f| failure(f, node))?,
+            Wake::Event(Event::Alive { process, present }) => {
+                machine.handle_presence(process, present, node.clock.now())?
+            }
+            Wake::Event(Event::Data { topic: Topic::State(j), key, encoding, payload }) => {
+                feed(&mut machine, &key, &encoding, &payload, |m, st: &AgentState| m.handle_state(j, st))
+            }
+            Wake::Event(Event::Data { topic: Topic::Broadcast, key, encoding, payload }) => {
+                feed(&mut machine, &key, &encoding, &payload, |m, b: &LeaderBroadcast| m.handle_broadcast(b))
+            }
+            Wake::Event(_) => {}
         }
-    };
-    drops.inbox_overflow = node.events.overflow();
-    if drops.total() > 0 {
-        tracing::warn!(agent = id, ?drops, "agent: dropped messages");
     }
-    node.close();
-    result.map(|()| drops)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn a_repeat_is_a_duplicate_and_a_different_message_a_conflict() {
-        let mut drops = DropCounters::default();
-        count_duplicate(&mut drops, "formation/r/agent/3/control", true, 7);
-        assert_eq!((drops.duplicate, drops.conflicting), (1, 0));
-        count_duplicate(&mut drops, "formation/r/agent/3/control", false, 7);
-        assert_eq!((drops.duplicate, drops.conflicting), (1, 1));
-        assert_eq!(drops.total(), 2);
-    }
 
     #[test]
     fn a_full_inbox_drops_data_but_never_liveliness() {

@@ -8,6 +8,36 @@
 
 use std::fmt;
 use std::str::FromStr;
+use zenoh::pubsub::Publisher;
+use zenoh::qos::CongestionControl;
+use zenoh::Wait;
+
+/// A Zenoh call failed: the one error every process reports for it.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("zenoh: {0}")]
+pub struct ZenohError(pub String);
+
+/// Wraps any Zenoh error (`map_err(zerr)`).
+pub fn zerr(e: impl fmt::Display) -> ZenohError {
+    ZenohError(e.to_string())
+}
+
+/// The one publisher configuration of every process: reliable (Zenoh's
+/// default), blocking on congestion (lockstep must not lose a message),
+/// express (no batching delay), tagged with `encoding`.
+pub fn publisher(
+    session: &zenoh::Session,
+    key: String,
+    encoding: zenoh::bytes::Encoding,
+) -> Result<Publisher<'static>, ZenohError> {
+    session
+        .declare_publisher(key)
+        .congestion_control(CongestionControl::Block)
+        .express(true)
+        .encoding(encoding)
+        .wait()
+        .map_err(zerr)
+}
 
 /// How long a client waits for its router in [`zenoh::open`], in milliseconds.
 pub const CLIENT_CONNECT_TIMEOUT_MS: u64 = 5_000;
@@ -18,7 +48,7 @@ pub const CLIENT_CONNECT_TIMEOUT_MS: u64 = 5_000;
 pub const CONNECT_RETRY_JSON5: &str = "{period_init_ms:100,period_max_ms:500,period_increase_factor:2}";
 
 /// Zenoh session mode.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum Mode {
     /// Peer-to-peer: listen and/or connect to other peers (the default).
     #[default]
@@ -178,7 +208,6 @@ impl ZenohOptions {
     /// `current_thread` runtime panics inside Zenoh). Close the session with
     /// `session.close().wait()` before the process exits.
     pub fn open(&self) -> Result<zenoh::Session, SessionError> {
-        use zenoh::Wait;
         let config = self.to_config()?;
         zenoh::open(config).wait().map_err(|e| SessionError::Open(e.to_string()))
     }

@@ -7,7 +7,7 @@
 //! the slot of its sender, in the order of [`AgentConfig::neighbors`].
 
 use super::slot::{same_id, Slots};
-use super::{Deadline, DropCounters, Failure, Process, Timeouts, Verdict};
+use super::{Failure, Ledger, Machine, Process, Timeouts, Verdict};
 use crate::controller::{AgentConfig, AgentController, ControllerError};
 use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
 use std::time::Duration;
@@ -32,9 +32,7 @@ pub struct AgentMachine {
     broadcast: Slots<LeaderBroadcast>,
     out: AgentControl,
     plant_seen: bool,
-    counters: DropCounters,
-    timeouts: Option<Timeouts>,
-    deadline: Deadline,
+    ledger: Ledger,
 }
 
 impl AgentMachine {
@@ -52,16 +50,14 @@ impl AgentMachine {
             broadcast: Slots::new(1),
             out: AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0 },
             plant_seen: false,
-            counters: DropCounters::default(),
-            timeouts,
-            deadline: Deadline::default(),
+            ledger: Ledger::new(timeouts),
         }
     }
 
     /// Starts the clock at `now`: an agent without a plant waits at most the
     /// startup timeout.
     pub fn start(&mut self, now: Duration) {
-        self.deadline.set(now, self.timeouts.map(|t| t.startup));
+        self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.startup));
     }
 
     /// This agent's id.
@@ -89,16 +85,6 @@ impl AgentMachine {
         self.k > self.steps
     }
 
-    /// Messages not used so far, by verdict.
-    pub fn counters(&self) -> &DropCounters {
-        &self.counters
-    }
-
-    /// Mutable counters, for what only the driver sees.
-    pub fn counters_mut(&mut self) -> &mut DropCounters {
-        &mut self.counters
-    }
-
     /// The plant, or nothing once finished.
     pub fn waiting_for(&self) -> Vec<Process> {
         if self.finished() {
@@ -116,9 +102,9 @@ impl AgentMachine {
         }
         if present && !self.plant_seen {
             self.plant_seen = true;
-            self.deadline.set(now, self.timeouts.map(|t| t.plant_silence(self.k)));
+            self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.plant_silence(self.k)));
         } else if !present && !self.finished() {
-            self.deadline.clear();
+            self.ledger.deadline.clear();
             return Err(Failure::ProcessDied { process, step: self.k });
         }
         Ok(())
@@ -127,7 +113,7 @@ impl AgentMachine {
     /// A state arrived on agent `key_agent`'s state key.
     pub fn handle_state(&mut self, key_agent: u32, state: &AgentState) -> Verdict {
         let verdict = self.admit_state(key_agent, state);
-        self.counters.count(verdict);
+        self.ledger.counters.count(verdict);
         verdict
     }
 
@@ -149,28 +135,17 @@ impl AgentMachine {
     /// The leader's broadcast arrived.
     pub fn handle_broadcast(&mut self, broadcast: &LeaderBroadcast) -> Verdict {
         let verdict = self.broadcast.offer(0, broadcast, self.k, self.controller.config().dim);
-        self.counters.count(verdict);
+        self.ledger.counters.count(verdict);
         verdict
-    }
-
-    /// A payload that did not decode arrived.
-    pub fn handle_malformed(&mut self) -> Verdict {
-        self.counters.count(Verdict::Malformed);
-        Verdict::Malformed
-    }
-
-    /// When [`AgentMachine::handle_timeout`] is next due.
-    pub fn poll_timeout(&self) -> Option<Duration> {
-        self.deadline.at
     }
 
     /// Time passed: no plant at startup, or a plant gone silent.
     pub fn handle_timeout(&mut self, now: Duration) -> Result<(), Failure> {
-        if !self.deadline.passed(now) {
+        if !self.ledger.deadline.passed(now) {
             return Ok(());
         }
-        let waited = self.deadline.waited;
-        self.deadline.clear();
+        let waited = self.ledger.deadline.waited;
+        self.ledger.deadline.clear();
         if self.plant_seen {
             Err(Failure::PlantSilent { step: self.k, waited })
         } else {
@@ -191,10 +166,20 @@ impl AgentMachine {
         self.broadcast.clear();
         self.k += 1;
         if self.finished() {
-            self.deadline.clear();
+            self.ledger.deadline.clear();
         } else {
-            self.deadline.set(now, self.timeouts.map(|t| t.plant_silence(self.k)));
+            self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.plant_silence(self.k)));
         }
         Ok(Some(AgentOutput::Control(&self.out)))
+    }
+}
+
+impl Machine for AgentMachine {
+    fn ledger(&self) -> &Ledger {
+        &self.ledger
+    }
+
+    fn ledger_mut(&mut self) -> &mut Ledger {
+        &mut self.ledger
     }
 }

@@ -3,7 +3,7 @@
 //! agent.
 
 use super::slot::{same_id, Slots};
-use super::{Deadline, DropCounters, Failure, Process, Timeouts, Verdict};
+use super::{Failure, Ledger, Machine, Process, Timeouts, Verdict};
 use crate::leader::{Leader, LeaderError};
 use crate::messages::{AgentState, LeaderBroadcast};
 use std::collections::BTreeSet;
@@ -32,15 +32,20 @@ pub struct LeaderMachine {
     next: u64,
     input: Slots<AgentState>,
     out: LeaderBroadcast,
-    counters: DropCounters,
-    timeouts: Option<Timeouts>,
-    deadline: Deadline,
+    ledger: Ledger,
 }
 
 impl LeaderMachine {
     /// The machine of a leader of `agents` agents that tracks through
     /// `leader_agent`, in dimension `dim`, to step `steps` (K).
-    pub fn new(leader: Leader, leader_agent: u32, agents: u32, dim: usize, steps: u64, timeouts: Option<Timeouts>) -> Self {
+    pub fn new(
+        leader: Leader,
+        leader_agent: u32,
+        agents: u32,
+        dim: usize,
+        steps: u64,
+        timeouts: Option<Timeouts>,
+    ) -> Self {
         let mut want: BTreeSet<Process> = (1..=agents).map(Process::Agent).collect();
         want.insert(Process::Plant);
         Self {
@@ -55,15 +60,13 @@ impl LeaderMachine {
             next: 0,
             input: Slots::new(1),
             out: LeaderBroadcast { step: 0, t: 0.0, e_r: Vec::new(), e_r_dot: Vec::new(), v_r: Vec::new() },
-            counters: DropCounters::default(),
-            timeouts,
-            deadline: Deadline::default(),
+            ledger: Ledger::new(timeouts),
         }
     }
 
     /// Starts the startup clock at `now`.
     pub fn start(&mut self, now: Duration) {
-        self.deadline.set(now, self.timeouts.map(|t| t.startup));
+        self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.startup));
     }
 
     /// The agent whose state the leader reads.
@@ -79,16 +82,6 @@ impl LeaderMachine {
     /// Broadcast step K: nothing more to do.
     pub fn finished(&self) -> bool {
         self.next > self.steps
-    }
-
-    /// Messages not used so far, by verdict.
-    pub fn counters(&self) -> &DropCounters {
-        &self.counters
-    }
-
-    /// Mutable counters, for what only the driver sees.
-    pub fn counters_mut(&mut self) -> &mut DropCounters {
-        &mut self.counters
     }
 
     /// Before joining: the processes not yet seen; then the plant.
@@ -118,12 +111,12 @@ impl LeaderMachine {
             if self.present.len() == self.want.len() {
                 self.joined = true;
                 self.join_due = true;
-                self.deadline.set(now, self.timeouts.map(|t| t.plant_silence(0)));
+                self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.plant_silence(0)));
             }
             return Ok(());
         }
         if process == Process::Plant && !present && !self.finished() {
-            self.deadline.clear();
+            self.ledger.deadline.clear();
             return Err(Failure::ProcessDied { process, step: self.next });
         }
         Ok(())
@@ -132,7 +125,7 @@ impl LeaderMachine {
     /// A state arrived on agent `key_agent`'s state key.
     pub fn handle_state(&mut self, key_agent: u32, state: &AgentState) -> Verdict {
         let verdict = self.admit(key_agent, state);
-        self.counters.count(verdict);
+        self.ledger.counters.count(verdict);
         verdict
     }
 
@@ -149,24 +142,13 @@ impl LeaderMachine {
         self.input.offer(0, st, self.next, self.dim)
     }
 
-    /// A payload that did not decode arrived.
-    pub fn handle_malformed(&mut self) -> Verdict {
-        self.counters.count(Verdict::Malformed);
-        Verdict::Malformed
-    }
-
-    /// When [`LeaderMachine::handle_timeout`] is next due.
-    pub fn poll_timeout(&self) -> Option<Duration> {
-        self.deadline.at
-    }
-
     /// Time passed: the barrier or the plant took too long.
     pub fn handle_timeout(&mut self, now: Duration) -> Result<(), Failure> {
-        if !self.deadline.passed(now) {
+        if !self.ledger.deadline.passed(now) {
             return Ok(());
         }
-        let waited = self.deadline.waited;
-        self.deadline.clear();
+        let waited = self.ledger.deadline.waited;
+        self.ledger.deadline.clear();
         if self.joined {
             Err(Failure::PlantSilent { step: self.next, waited })
         } else {
@@ -188,10 +170,20 @@ impl LeaderMachine {
         self.input.clear();
         self.next += 1;
         if self.finished() {
-            self.deadline.clear();
+            self.ledger.deadline.clear();
         } else {
-            self.deadline.set(now, self.timeouts.map(|t| t.plant_silence(self.next)));
+            self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.plant_silence(self.next)));
         }
         Ok(Some(LeaderOutput::Broadcast(&self.out)))
+    }
+}
+
+impl Machine for LeaderMachine {
+    fn ledger(&self) -> &Ledger {
+        &self.ledger
+    }
+
+    fn ledger_mut(&mut self) -> &mut Ledger {
+        &mut self.ledger
     }
 }

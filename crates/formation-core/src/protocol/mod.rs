@@ -246,6 +246,50 @@ pub enum Failure {
     },
 }
 
+/// What every machine keeps besides its own state: its counters, its
+/// timeouts and its one deadline.
+#[derive(Debug, Clone, Default)]
+pub struct Ledger {
+    counters: DropCounters,
+    timeouts: Option<Timeouts>,
+    deadline: Deadline,
+}
+
+impl Ledger {
+    fn new(timeouts: Option<Timeouts>) -> Self {
+        Self { timeouts, ..Self::default() }
+    }
+}
+
+/// The surface every machine shares with its driver.
+pub trait Machine {
+    /// The machine's ledger (counters and deadline).
+    fn ledger(&self) -> &Ledger;
+    /// Mutable ledger.
+    fn ledger_mut(&mut self) -> &mut Ledger;
+
+    /// Messages not used so far, by verdict.
+    fn counters(&self) -> &DropCounters {
+        &self.ledger().counters
+    }
+
+    /// Mutable counters, for what only the driver sees (its inbox overflow).
+    fn counters_mut(&mut self) -> &mut DropCounters {
+        &mut self.ledger_mut().counters
+    }
+
+    /// A payload that did not decode arrived.
+    fn handle_malformed(&mut self) -> Verdict {
+        self.counters_mut().count(Verdict::Malformed);
+        Verdict::Malformed
+    }
+
+    /// When the machine's `handle_timeout` is next due (`None`: no deadline).
+    fn poll_timeout(&self) -> Option<Duration> {
+        self.ledger().deadline.at
+    }
+}
+
 /// A deadline that only progress moves: `None` when the machine has no
 /// timeouts (the engine).
 #[derive(Debug, Clone, Copy, Default)]

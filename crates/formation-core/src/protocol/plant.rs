@@ -3,7 +3,7 @@
 //! and who may join the run.
 
 use super::slot::{same_id, Slots};
-use super::{names, peers_of_plant, Deadline, DropCounters, Failure, Process, Timeouts, Verdict};
+use super::{names, peers_of_plant, Failure, Ledger, Machine, Process, Timeouts, Verdict};
 use crate::engine::{EngineError, Sink};
 use crate::messages::{AgentControl, AgentState, LeaderBroadcast, Phase};
 use crate::metrics::Sample;
@@ -55,9 +55,7 @@ pub struct PlantMachine {
     states_due: bool,
     controls: Slots<AgentControl>,
     broadcast: Slots<LeaderBroadcast>,
-    counters: DropCounters,
-    timeouts: Option<Timeouts>,
-    deadline: Deadline,
+    ledger: Ledger,
 }
 
 impl PlantMachine {
@@ -77,9 +75,7 @@ impl PlantMachine {
             states_due: false,
             controls: Slots::new(n),
             broadcast: Slots::new(1),
-            counters: DropCounters::default(),
-            deadline: Deadline::default(),
-            timeouts,
+            ledger: Ledger::new(timeouts),
             steps,
             dim,
             plant,
@@ -88,7 +84,7 @@ impl PlantMachine {
 
     /// Starts the startup clock at `now`.
     pub fn start(&mut self, now: Duration) {
-        self.deadline.set(now, self.timeouts.map(|t| t.startup));
+        self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.startup));
     }
 
     /// The plant (read-only).
@@ -114,16 +110,6 @@ impl PlantMachine {
     /// The processes the plant waits for.
     pub fn peers(&self) -> &BTreeSet<Process> {
         &self.peers
-    }
-
-    /// Messages not used so far, by verdict.
-    pub fn counters(&self) -> &DropCounters {
-        &self.counters
-    }
-
-    /// Mutable counters, for what only the driver sees (its inbox overflow).
-    pub fn counters_mut(&mut self) -> &mut DropCounters {
-        &mut self.counters
     }
 
     /// The current step's states.
@@ -188,7 +174,7 @@ impl PlantMachine {
                 if self.present.len() == self.peers.len() {
                     self.phase = Phase::Running;
                     self.states_due = true;
-                    self.deadline.set(now, self.timeouts.map(|t| t.step));
+                    self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.step));
                 }
                 Ok(())
             }
@@ -199,14 +185,14 @@ impl PlantMachine {
 
     fn fail(&mut self, failure: Failure) -> Result<(), Failure> {
         self.phase = Phase::Failed;
-        self.deadline.clear();
+        self.ledger.deadline.clear();
         Err(failure)
     }
 
     /// A control arrived on agent `key_agent`'s control key.
     pub fn handle_control(&mut self, key_agent: u32, control: &AgentControl) -> Verdict {
         let verdict = self.admit_control(key_agent, control);
-        self.counters.count(verdict);
+        self.ledger.counters.count(verdict);
         verdict
     }
 
@@ -231,27 +217,16 @@ impl PlantMachine {
         } else {
             self.broadcast.offer(0, broadcast, self.plant.step(), self.dim)
         };
-        self.counters.count(verdict);
+        self.ledger.counters.count(verdict);
         verdict
-    }
-
-    /// A payload that did not decode arrived.
-    pub fn handle_malformed(&mut self) -> Verdict {
-        self.counters.count(Verdict::Malformed);
-        Verdict::Malformed
-    }
-
-    /// When [`PlantMachine::handle_timeout`] is next due.
-    pub fn poll_timeout(&self) -> Option<Duration> {
-        self.deadline.at
     }
 
     /// Time passed: fails the run when the barrier or the step waited too long.
     pub fn handle_timeout(&mut self, now: Duration) -> Result<(), Failure> {
-        if !self.deadline.passed(now) {
+        if !self.ledger.deadline.passed(now) {
             return Ok(());
         }
-        let waited = self.deadline.waited;
+        let waited = self.ledger.deadline.waited;
         let missing = self.waiting_for();
         match self.phase {
             Phase::Waiting => self.fail(Failure::Startup { missing, waited }),
@@ -291,7 +266,7 @@ impl PlantMachine {
         }
         if k >= self.steps {
             self.phase = Phase::Done;
-            self.deadline.clear();
+            self.ledger.deadline.clear();
             return Ok(Some(StepEnd::Finished { recorded: k }));
         }
         if let Err(e) = self.plant.advance(controls) {
@@ -302,12 +277,22 @@ impl PlantMachine {
         self.controls.clear();
         self.broadcast.clear();
         self.states_due = true;
-        self.deadline.set(now, self.timeouts.map(|t| t.step));
+        self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.step));
         Ok(Some(StepEnd::Next { recorded: k }))
     }
 
     /// Human-readable list of what the plant waits for (logs).
     pub fn waiting_for_names(&self) -> String {
         names(&self.waiting_for())
+    }
+}
+
+impl Machine for PlantMachine {
+    fn ledger(&self) -> &Ledger {
+        &self.ledger
+    }
+
+    fn ledger_mut(&mut self) -> &mut Ledger {
+        &mut self.ledger
     }
 }

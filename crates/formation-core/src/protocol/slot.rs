@@ -102,10 +102,6 @@ impl<M: StepMessage> Slots<M> {
         self.full.iter().enumerate().filter(|(_, f)| !**f).map(|(i, _)| i)
     }
 
-    pub(crate) fn is_full(&self, i: usize) -> bool {
-        self.full[i]
-    }
-
     /// The messages, valid when [`Slots::complete`].
     pub(crate) fn values(&self) -> &[M] {
         &self.values
@@ -142,7 +138,8 @@ mod tests {
         assert_eq!(s.offer(1, &st(3, 5.0), 3, 2), Verdict::Accepted);
         assert!(s.complete());
         s.clear();
-        assert!(!s.complete() && !s.is_full(0));
+        assert!(!s.complete());
+        assert_eq!(s.empty().count(), 2);
         assert_eq!(same_id(3, 4), Err(Verdict::MismatchedId { key: 3, got: 4 }));
     }
 }

@@ -396,10 +396,7 @@ fn deadlines_are_inputs_and_name_who_is_missing() {
     let e = plant.handle_timeout(30 * SEC).unwrap_err();
     assert_eq!(
         e,
-        Failure::Startup {
-            missing: vec![Process::Leader, Process::Agent(3), Process::Agent(4)],
-            waited: 30 * SEC
-        }
+        Failure::Startup { missing: vec![Process::Leader, Process::Agent(3), Process::Agent(4)], waited: 30 * SEC }
     );
     assert_eq!(e.to_string(), "startup: no sign of leader, agent 3, agent 4 after 30s");
     assert_eq!(plant.phase(), Phase::Failed);

@@ -1,0 +1,322 @@
+//! The command line: every subcommand, its flags and their parsers (the
+//! command bodies live in `commands.rs`).
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use formation_core::scenario::Scenario;
+use formation_runtime::keys::RunId;
+use formation_runtime::node::NodeOptions;
+use formation_runtime::session::{Mode, ZenohOptions};
+use std::path::PathBuf;
+use std::time::Duration;
+
+use crate::report;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "formation",
+    version,
+    about = "Neuro-adaptive distance-based formation control with state delay, in one process or over Zenoh"
+)]
+pub(crate) struct Cli {
+    #[command(subcommand)]
+    pub(crate) command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub(crate) enum Command {
+    /// Run a scenario in one process; write timeseries.csv, summary.json and fig2-4.png.
+    Sim {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+        /// Output directory.
+        #[arg(long, default_value = "results")]
+        out: PathBuf,
+        /// Override the horizon in seconds.
+        #[arg(long, allow_negative_numbers = true)]
+        horizon: Option<f64>,
+        /// Do not draw fig2.png, fig3.png and fig4.png after the run.
+        #[arg(long)]
+        no_plot: bool,
+    },
+    /// Validate a scenario and print what it describes.
+    Check {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+    },
+    /// Rigidity report of the scenario's graph at the desired shape.
+    Rigidity {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The main job: plant, leader and N agents as separate processes over Zenoh;
+    /// writes the same files as `sim`.
+    Launch {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+        /// Output directory.
+        #[arg(long, default_value = "results")]
+        out: PathBuf,
+        /// Override the horizon in seconds.
+        #[arg(long, allow_negative_numbers = true)]
+        horizon: Option<f64>,
+        /// Do not draw fig2.png, fig3.png and fig4.png after the run.
+        #[arg(long)]
+        no_plot: bool,
+        #[command(flatten)]
+        net: NetArgs,
+    },
+    /// The plant process: owns simulated time, integrates eq. (1), records the run.
+    Plant {
+        /// Scenario file (TOML).
+        scenario: PathBuf,
+        /// Output directory.
+        #[arg(long, default_value = "results")]
+        out: PathBuf,
+        /// Override the horizon in seconds.
+        #[arg(long, allow_negative_numbers = true)]
+        horizon: Option<f64>,
+        #[command(flatten)]
+        net: NetArgs,
+    },
+    /// The leader process: publishes the Assumption 5 broadcast (e_r, e_r', v_r).
+    Leader {
+        /// Scenario file (TOML), for offline use: without one the leader gets
+        /// its configuration from the plant (then --run is needed).
+        scenario: Option<PathBuf>,
+        /// Override the horizon in seconds (with a scenario file; it must
+        /// agree with the plant's).
+        #[arg(long, allow_negative_numbers = true, requires = "scenario")]
+        horizon: Option<f64>,
+        #[command(flatten)]
+        net: NetArgs,
+    },
+    /// One agent process: agent I's controller and NN weight tuner.
+    Agent {
+        /// Scenario file (TOML), for offline use: without one the agent gets
+        /// its configuration from the plant (then --run is needed), and
+        /// nothing of the plant's model or delays reaches this host.
+        scenario: Option<PathBuf>,
+        /// Agent id, 1-based.
+        #[arg(long)]
+        id: u32,
+        /// Override the horizon in seconds.
+        #[arg(long, allow_negative_numbers = true, requires = "scenario")]
+        horizon: Option<f64>,
+        #[command(flatten)]
+        net: NetArgs,
+    },
+    /// Print every message under KEYEXPR decoded, one JSON object a line.
+    Tap {
+        /// Key expression to subscribe to (default: `formation/<run>/**` with
+        /// --run, else `formation/**`).
+        keyexpr: Option<String>,
+        /// Print per-key message rates each second instead of messages.
+        #[arg(long)]
+        hz: bool,
+        /// Stop after this many data messages (0 = never; liveliness lines do not count).
+        #[arg(long, default_value_t = 0)]
+        count: u64,
+        /// Stop after this many seconds (0 = never).
+        #[arg(long, default_value_t = 0.0, value_parser = seconds, allow_negative_numbers = true)]
+        duration: f64,
+        #[command(flatten)]
+        net: TapNetArgs,
+    },
+    /// Draw fig2.png, fig3.png and fig4.png of a run directory (sim, launch or compare).
+    Plot(report::PlotArgs),
+    /// Method 1 against Method 2 and ablations of Method 1: comparison.csv/.md, a run dir per row, figures.
+    Compare(report::CompareArgs),
+    /// Seeded robustness sweep over initial conditions, delays and model parameters: sweep.csv, sweep.png.
+    Sweep(report::SweepArgs),
+    /// Lockstep step time of distributed runs next to a Zenoh ping-pong round trip.
+    Bench {
+        /// Agent counts to measure.
+        #[arg(long, value_delimiter = ',', default_value = "4,16")]
+        agents: Vec<usize>,
+        /// Control steps per lockstep run.
+        #[arg(long, default_value_t = 2000)]
+        steps: u64,
+        /// Ping-pong round trips to time (after 200 warm-up ones).
+        #[arg(long, default_value_t = 2000)]
+        iterations: usize,
+        /// Write the results as JSON here too.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Echo side of the ping-pong benchmark (started by `bench`).
+    #[command(hide = true)]
+    BenchPong {
+        #[command(flatten)]
+        net: NetArgs,
+    },
+    /// List live processes (liveliness tokens) and the keys seen for a while.
+    Topics {
+        /// How long to listen, seconds.
+        #[arg(long, default_value_t = 1.0, value_parser = seconds, allow_negative_numbers = true)]
+        duration: f64,
+        #[command(flatten)]
+        net: TapNetArgs,
+    },
+}
+
+/// How a process of a run reaches the others.
+#[derive(clap::Args, Debug, Clone)]
+pub(crate) struct NetArgs {
+    /// Run id (default: the scenario's `run`, else its `name`).
+    #[arg(long)]
+    pub(crate) run: Option<String>,
+    /// The run's rendezvous endpoint: the plant listens here, the others connect
+    /// here (peer mode). `launch` picks a free loopback port when not given.
+    #[arg(long)]
+    pub(crate) endpoint: Option<String>,
+    /// Further endpoints to connect to (a zenohd router in client mode).
+    #[arg(long)]
+    pub(crate) connect: Vec<String>,
+    /// Endpoints this process listens on (peers other than the plant default to tcp/127.0.0.1:0).
+    #[arg(long)]
+    pub(crate) listen: Vec<String>,
+    /// Zenoh mode: peer (default, no router) or client (through zenohd).
+    #[arg(long, default_value = "peer")]
+    pub(crate) mode: Mode,
+    /// Seconds the startup barrier waits for the other processes.
+    #[arg(long, default_value_t = 30.0, value_parser = positive_seconds, allow_negative_numbers = true)]
+    pub(crate) startup_timeout: f64,
+    /// Seconds the plant waits for one step's messages (leader and agents
+    /// give up on a silent plant after twice this).
+    #[arg(long, default_value_t = 10.0, value_parser = positive_seconds, allow_negative_numbers = true)]
+    pub(crate) step_timeout: f64,
+    /// Exit when stdin closes (set by `launch` on its children).
+    #[arg(long, hide = true)]
+    pub(crate) exit_with_parent: bool,
+}
+
+/// Connection flags of the inspection commands.
+#[derive(clap::Args, Debug, Clone)]
+pub(crate) struct TapNetArgs {
+    /// Only this run's keys.
+    #[arg(long)]
+    pub(crate) run: Option<String>,
+    /// The run's endpoint (what `launch` printed, or the plant's --endpoint);
+    /// default tcp/127.0.0.1:7447 when neither this nor --connect is given.
+    #[arg(long)]
+    pub(crate) endpoint: Option<String>,
+    /// Further endpoints to connect to (e.g. a zenohd router).
+    #[arg(long)]
+    pub(crate) connect: Vec<String>,
+    /// Zenoh mode.
+    #[arg(long, default_value = "peer")]
+    pub(crate) mode: Mode,
+}
+
+pub(crate) const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
+/// Longest timeout or duration accepted, in seconds (about 31 years): keeps
+/// `Duration::from_secs_f64` far from overflow.
+const MAX_SECONDS: f64 = 1e9;
+
+/// Clap parser for a timeout: a positive, finite number of seconds.
+pub(crate) fn positive_seconds(text: &str) -> Result<f64, String> {
+    parse_seconds(text, false)
+}
+
+/// Clap parser for a duration that may be zero.
+pub(crate) fn seconds(text: &str) -> Result<f64, String> {
+    parse_seconds(text, true)
+}
+
+fn parse_seconds(text: &str, zero_ok: bool) -> Result<f64, String> {
+    let v: f64 = text.parse().map_err(|_| format!("{text:?} is not a number of seconds"))?;
+    let low_ok = if zero_ok { v >= 0.0 } else { v > 0.0 };
+    if v.is_finite() && low_ok && v <= MAX_SECONDS {
+        Ok(v)
+    } else if zero_ok {
+        Err(format!("{text} must be between 0 and {MAX_SECONDS:e} seconds"))
+    } else {
+        Err(format!("{text} must be a positive number of seconds, at most {MAX_SECONDS:e}"))
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Role {
+    Plant,
+    Other,
+}
+
+impl NetArgs {
+    pub(crate) fn endpoint(&self) -> String {
+        self.endpoint.clone().unwrap_or_else(|| DEFAULT_ENDPOINT.to_string())
+    }
+
+    pub(crate) fn zenoh(&self, role: Role) -> ZenohOptions {
+        match self.mode {
+            Mode::Client => {
+                let mut connect = self.connect.clone();
+                if connect.is_empty() {
+                    connect.push(self.endpoint());
+                }
+                ZenohOptions::client(connect)
+            }
+            Mode::Peer => {
+                let (mut listen, mut connect) = (self.listen.clone(), self.connect.clone());
+                match role {
+                    Role::Plant => {
+                        if listen.is_empty() {
+                            listen.push(self.endpoint());
+                        }
+                    }
+                    Role::Other => {
+                        if listen.is_empty() {
+                            listen.push("tcp/127.0.0.1:0".to_string());
+                        }
+                        connect.insert(0, self.endpoint());
+                    }
+                }
+                ZenohOptions::peer(listen, connect)
+            }
+        }
+    }
+
+    /// The run id: `--run`, else the scenario's.
+    pub(crate) fn run_id(&self, scenario: Option<&Scenario>) -> Result<RunId> {
+        match (&self.run, scenario) {
+            (Some(r), _) => RunId::new(r.clone()).context("--run"),
+            (None, Some(s)) => Ok(s.run.clone()),
+            (None, None) => anyhow::bail!("--run: needed without a scenario file (the run id the plant serves)"),
+        }
+    }
+
+    pub(crate) fn node(&self, scenario: Option<&Scenario>, role: Role) -> Result<NodeOptions> {
+        if self.exit_with_parent {
+            let grace = if role == Role::Plant { Duration::from_secs(5) } else { Duration::ZERO };
+            formation_runtime::launch::exit_with_parent(grace);
+        }
+        let run = self.run_id(scenario)?;
+        Ok(NodeOptions {
+            zenoh: self.zenoh(role),
+            run,
+            startup_timeout: Duration::from_secs_f64(self.startup_timeout),
+            step_timeout: Duration::from_secs_f64(self.step_timeout),
+        })
+    }
+}
+
+impl TapNetArgs {
+    pub(crate) fn zenoh(&self) -> ZenohOptions {
+        let mut connect: Vec<String> = self.endpoint.iter().cloned().chain(self.connect.iter().cloned()).collect();
+        if connect.is_empty() {
+            connect.push(DEFAULT_ENDPOINT.to_string());
+        }
+        match self.mode {
+            Mode::Client => ZenohOptions::client(connect),
+            Mode::Peer => ZenohOptions::peer(Vec::new(), connect),
+        }
+    }
+
+    pub(crate) fn run(&self) -> Result<Option<RunId>> {
+        self.run.clone().map(RunId::new).transpose().context("--run")
+    }
+}

@@ -1,0 +1,347 @@
+//! The bodies of the commands that are not reports (those are in `report.rs`).
+
+use crate::args::{NetArgs, Role, DEFAULT_ENDPOINT};
+use anyhow::{Context, Result};
+use formation_core::engine::Engine;
+use formation_core::rigidity;
+use formation_core::scenario::Scenario;
+use formation_runtime::keys::RunId;
+use formation_runtime::node::{self, SetupSource};
+use formation_runtime::output::{self, RunRecorder, SummaryFile};
+use formation_runtime::session::{Mode, ZenohOptions};
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// Reads and validates a scenario, optionally overriding its horizon, and
+/// logs its warnings.
+pub(crate) fn load(path: &Path, horizon: Option<f64>) -> Result<Scenario> {
+    let scenario = load_quiet(path, horizon)?;
+    for w in scenario.warnings() {
+        tracing::warn!("{}: {w}", path.display());
+    }
+    Ok(scenario)
+}
+
+fn load_quiet(path: &Path, horizon: Option<f64>) -> Result<Scenario> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read scenario", path.display()))?;
+    let file = path.display().to_string();
+    let mut raw = Scenario::from_toml(&text, &file)?.raw;
+    let Some(h) = horizon else { return Ok(Scenario::from_raw(raw, &file)?) };
+    if !(h.is_finite() && h > 0.0) {
+        anyhow::bail!("--horizon {h}: must be a positive number of seconds");
+    }
+    raw.time.horizon = h;
+    Scenario::from_raw(raw, &file).map_err(|e| {
+        if e.field == "time.horizon" {
+            anyhow::anyhow!("--horizon {h}: {}", e.message)
+        } else {
+            e.into()
+        }
+    })
+}
+
+fn progress_bar(total: u64) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(total);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} steps ({per_sec}, eta {eta})",
+        )
+        .expect("static template"),
+    );
+    bar
+}
+
+/// The paper's Figures 2 to 4 of a finished run directory, unless `skip`.
+pub(crate) fn figures(out: &Path, skip: bool) -> Result<()> {
+    if skip {
+        return Ok(());
+    }
+    let files = formation_report::plot_run_with(out, None, &formation_report::PlotOptions::default())
+        .with_context(|| format!("{}: the run is recorded, but drawing its figures failed", out.display()))?;
+    let names: Vec<String> = files.iter().filter_map(|f| f.file_name()).map(|n| n.to_string_lossy().into()).collect();
+    println!(
+        "figures: {} in {} (`formation compare` puts Method 2 beside it in fig4)",
+        names.join(", "),
+        out.display()
+    );
+    Ok(())
+}
+
+pub(crate) fn sim(path: &Path, out: &Path, horizon: Option<f64>) -> Result<()> {
+    let scenario = load(path, horizon)?;
+    tracing::info!(scenario = %scenario.raw.name, agents = scenario.agent_count(), steps = scenario.steps, "sim: starting in-process run");
+    let mut engine = Engine::new(&scenario)?;
+    let mut recorder = RunRecorder::create(&scenario, out)?;
+    let bar = progress_bar(scenario.steps);
+    let start = Instant::now();
+    let result = engine.run(&mut recorder, &mut |k, _| {
+        if k % 256 == 0 {
+            bar.set_position(k);
+        }
+    });
+    let wall = start.elapsed().as_secs_f64();
+    bar.finish_and_clear();
+    let failure = result.as_ref().err().map(|e| e.to_string());
+    let rows = recorder.rows();
+    let summary = recorder.finish()?;
+    let steps = summary.steps;
+    output::write_summary(
+        out,
+        &SummaryFile { failure: failure.clone(), ..SummaryFile::new(&scenario, &summary, "sim", wall) },
+    )?;
+    println!(
+        "{}: {} steps in {:.3} s ({:.0} steps/s), {} rows -> {}",
+        scenario.raw.name,
+        steps,
+        wall,
+        steps as f64 / wall.max(1e-12),
+        rows,
+        out.join(output::TIMESERIES_FILE).display()
+    );
+    println!(
+        "final ADE {:.3e}, final |e_r| {:.3e}, sigma_min {:.4} (sigma* {}), mean ADE after {} s {:.3e}, max {:.3e}",
+        summary.final_ade,
+        summary.final_e_r,
+        summary.final_sigma_min,
+        scenario.sigma_star.map_or("n/a".into(), |s| format!("{s:.4}")),
+        summary.transient,
+        summary.mean_ade_after_transient,
+        summary.max_ade_after_transient
+    );
+    if let Some(f) = failure {
+        anyhow::bail!("run stopped early: {f}");
+    }
+    Ok(())
+}
+
+pub(crate) fn check(path: &Path) -> Result<()> {
+    let s = load_quiet(path, None)?;
+    for w in s.warnings() {
+        println!("{}: warning: {w}", path.display());
+    }
+    println!(
+        "{}: ok: {} agents in {}-D, {} edges, {} steps of {} s ({} s), run id {:?}",
+        path.display(),
+        s.agent_count(),
+        s.dim(),
+        s.graph.edge_count(),
+        s.steps,
+        s.control_period(),
+        s.raw.time.horizon,
+        s.run.as_str()
+    );
+    Ok(())
+}
+
+pub(crate) fn rigidity_cmd(path: &Path, json: bool) -> Result<()> {
+    let s = load(path, None)?;
+    let Some(shape) = &s.shape else {
+        anyhow::bail!("{}: formation.shape: a rigidity report needs the desired shape", path.display());
+    };
+    let report = rigidity::rigidity_report(&s.graph, shape, s.dim())?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    let edges: Vec<String> = s.graph.edges().iter().map(|&(i, j)| format!("({},{})", i + 1, j + 1)).collect();
+    println!("graph: {} agents, {} edges {}", report.n, report.edge_count, edges.join(" "));
+    if let Some(r) = report.generically_rigid {
+        println!("rigid (pebble game, generic 2-D):   {r}");
+    }
+    if let Some(m) = report.minimally_rigid {
+        let rule = if report.dim == 2 { "|E| = 2N - 3" } else { "|E| = 3N - 6" };
+        println!("minimally rigid ({rule}):     {m}");
+    }
+    println!(
+        "infinitesimally rigid at the shape: {} (rank {} of {})",
+        report.infinitesimally_rigid, report.rank, report.expected_rank
+    );
+    println!("sigma_min(R̄) = {:.6}  <= Theorem 1 bound sqrt 2 = {:.6}", report.sigma_min, report.theorem1_bound);
+    println!(
+        "sigma_max(R̄) = {:.6}  <= Gershgorin bound sqrt(2N - 2) = {:.6}",
+        report.sigma_max, report.gershgorin_bound
+    );
+    Ok(())
+}
+
+/// Picks a free loopback port for the run's rendezvous (tests bind only to 127.0.0.1).
+fn free_loopback_endpoint() -> Result<String> {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").context("binding a loopback port")?;
+    Ok(format!("tcp/127.0.0.1:{}", listener.local_addr()?.port()))
+}
+
+pub(crate) fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArgs) -> Result<()> {
+    let scenario = load(path, horizon)?;
+    let endpoint = match (&net.endpoint, net.mode) {
+        (Some(e), _) => e.clone(),
+        (None, Mode::Peer) => free_loopback_endpoint()?,
+        (None, Mode::Client) => DEFAULT_ENDPOINT.to_string(),
+    };
+    if !net.listen.is_empty() {
+        anyhow::bail!(
+            "--listen {:?}: launch starts several processes, which cannot share a listener; \
+             --endpoint sets the plant's, the others listen on free loopback ports",
+            net.listen
+        );
+    }
+    // Fail here, not in six children, on a bad run id or endpoint.
+    let run = net.run_id(Some(&scenario))?;
+    let probe = NetArgs { endpoint: Some(endpoint.clone()), ..net.clone() };
+    for role in [Role::Plant, Role::Other] {
+        probe.zenoh(role).to_config().context("--endpoint/--connect/--listen")?;
+    }
+    println!("launch: run {:?} on {endpoint}: plant, leader and {} agents", run.as_str(), scenario.agent_count());
+    let plan = formation_runtime::launch::LaunchPlan {
+        exe: std::env::current_exe().context("locating this binary")?,
+        scenario: path.to_path_buf(),
+        out: out.to_path_buf(),
+        horizon,
+        run,
+        endpoint,
+        mode: net.mode,
+        connect: net.connect.clone(),
+        startup_timeout: net.startup_timeout,
+        step_timeout: net.step_timeout,
+        agents: scenario.agent_count() as u32,
+        grace: Duration::from_secs(3),
+    };
+    let start = Instant::now();
+    let summary_path = out.join(output::SUMMARY_FILE);
+    // A summary left by an earlier run must not be taken for this run's account.
+    if let Err(e) = std::fs::remove_file(&summary_path) {
+        if e.kind() != std::io::ErrorKind::NotFound {
+            return Err(e).with_context(|| format!("{}: cannot remove the old summary", summary_path.display()));
+        }
+    }
+    // The plant's summary.json, if it wrote one (leniently: the plant may be
+    // half-way through writing it).
+    let summary = || output::read_summary(out).ok().flatten();
+    formation_runtime::launch::launch(&plan, &|| summary()?.failure)?;
+    // Two publishers on one key leave the run's inputs ambiguous: say so.
+    if let Some(n) = summary().and_then(|s| s.dropped_messages).map(|d| d.conflicting).filter(|&n| n > 0) {
+        tracing::error!(
+            "launch: the plant saw {n} conflicting messages (two publishers on one key); \
+             the first of each was used, so this run may differ from `formation sim`"
+        );
+    }
+    println!(
+        "launch: {} done in {:.2} s -> {}",
+        scenario.raw.name,
+        start.elapsed().as_secs_f64(),
+        out.join(output::TIMESERIES_FILE).display()
+    );
+    Ok(())
+}
+
+pub(crate) fn bench_pong(net: &NetArgs) -> Result<()> {
+    if net.exit_with_parent {
+        formation_runtime::launch::exit_with_parent(Duration::ZERO);
+    }
+    let run = RunId::new(net.run.clone().unwrap_or_else(|| "bench".into())).context("--run")?;
+    formation_runtime::bench::pong(&net.zenoh(Role::Other), &run, Duration::from_secs(5))?;
+    Ok(())
+}
+
+pub(crate) fn bench(agents: &[usize], steps: u64, iterations: usize, json: Option<&Path>) -> Result<()> {
+    use formation_runtime::bench;
+    let exe = std::env::current_exe().context("locating this binary")?;
+    let endpoint = free_loopback_endpoint()?;
+    let run = format!("bench-{}", std::process::id());
+    // Ping-pong between this process (listening) and a child (connecting), same settings as a run.
+    let mut child = std::process::Command::new(&exe)
+        .args(["bench-pong", "--run", &run, "--endpoint", &endpoint, "--exit-with-parent"])
+        .stdin(std::process::Stdio::piped())
+        .spawn()
+        .context("starting the pong process")?;
+    let rtt = bench::ping(
+        &ZenohOptions::peer(vec![endpoint.clone()], Vec::new()),
+        &RunId::new(run.clone())?,
+        64,
+        200,
+        iterations,
+    );
+    let _ = child.kill();
+    let _ = child.wait();
+    let rtt = rtt?;
+    println!(
+        "zenoh ping-pong, 64 B, 2 processes: p50 {:.1} us, p99 {:.1} us, mean {:.1} us ({} samples)",
+        rtt.p50_us, rtt.p99_us, rtt.mean_us, rtt.samples
+    );
+    let dir = std::env::temp_dir().join(format!("formation-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let mut results = Vec::new();
+    for &n in agents {
+        let path = dir.join(format!("polygon-{n}.toml"));
+        std::fs::write(&path, bench::polygon_scenario(n, steps as f64 * 0.001))
+            .with_context(|| format!("{}: cannot write", path.display()))?;
+        let out = dir.join(format!("run-{n}"));
+        let status = std::process::Command::new(&exe)
+            .args([
+                "launch",
+                &path.display().to_string(),
+                "--out",
+                &out.display().to_string(),
+                "--run",
+                &format!("{run}-{n}"),
+            ])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .status()
+            .context("running launch")?;
+        anyhow::ensure!(status.success(), "bench: launch with {n} agents failed ({status})");
+        let sps = output::read_summary(&out)?
+            .with_context(|| format!("{}: no summary.json", out.display()))?
+            .performance
+            .steps_per_second;
+        let step_us = 1e6 / sps;
+        println!(
+            "lockstep N = {n:>3}: {step_us:8.1} us per step = {:.2} round trips ({} steps, {} agents + plant + leader)",
+            step_us / rtt.p50_us,
+            steps + 1,
+            n
+        );
+        results.push(serde_json::json!({ "agents": n, "step_us": step_us, "round_trips": step_us / rtt.p50_us }));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    if let Some(path) = json {
+        let doc = serde_json::json!({ "ping_pong": rtt, "lockstep": results });
+        std::fs::write(path, serde_json::to_string_pretty(&doc)? + "\n")
+            .with_context(|| format!("{}: cannot write", path.display()))?;
+    }
+    Ok(())
+}
+
+/// `formation plant`.
+pub(crate) fn plant(scenario: &Path, out: &Path, horizon: Option<f64>, net: &NetArgs) -> Result<()> {
+    let s = load(scenario, horizon)?;
+    node::run_plant(&s, &net.node(Some(&s), Role::Plant)?, out)?;
+    Ok(())
+}
+
+/// `formation leader [SCENARIO]`.
+pub(crate) fn leader(scenario: Option<&Path>, horizon: Option<f64>, net: &NetArgs) -> Result<()> {
+    let s = scenario.map(|p| load(p, horizon)).transpose()?;
+    let source = match &s {
+        Some(s) => SetupSource::Local(node::leader_setup(s)),
+        None => SetupSource::Plant,
+    };
+    node::run_leader(&source, &net.node(s.as_ref(), Role::Other)?)?;
+    Ok(())
+}
+
+/// `formation agent [SCENARIO] --id I`.
+pub(crate) fn agent(scenario: Option<&Path>, id: u32, horizon: Option<f64>, net: &NetArgs) -> Result<()> {
+    let s = scenario.map(|p| load(p, horizon)).transpose()?;
+    let source = match &s {
+        Some(s) => {
+            let config = s
+                .agent_config(id)
+                .with_context(|| format!("--id {id}: the scenario has agents 1..={}", s.agent_count()))?;
+            SetupSource::Local(formation_core::messages::AgentSetup::new(&config, s.steps))
+        }
+        None => SetupSource::Plant,
+    };
+    anyhow::ensure!(id >= 1, "--id {id}: agent ids are 1-based");
+    node::run_agent(id, &source, &net.node(s.as_ref(), Role::Other)?)?;
+    Ok(())
+}
