@@ -1,0 +1,83 @@
+//! The leader process.
+
+use super::{
+    failure, feed, joined, linger_until_plant_leaves, put, Event, Node, NodeError, NodeOptions, SetupSource, Wake,
+};
+use crate::keys::{self, Process, Topic};
+use crate::output::DropCounters;
+use formation_core::engine::EngineError;
+use formation_core::messages::{AgentState, LeaderBroadcast, LeaderSetup, SetupReply};
+use formation_core::protocol::{LeaderMachine, LeaderOutput, Machine};
+use std::time::Duration;
+
+/// The leader process: reads its tracking agent's state and publishes the
+/// Assumption 5 broadcast for every step.
+pub fn run_leader(source: &SetupSource<LeaderSetup>, opts: &NodeOptions) -> Result<DropCounters, NodeError> {
+    let mut node = Node::open(opts)?;
+    let result = leader_session(&mut node, source, opts);
+    let overflow = node.events.overflow();
+    node.close();
+    let mut drops = result?;
+    drops.inbox_overflow = overflow;
+    if drops.total() > 0 {
+        tracing::warn!(?drops, "leader: dropped messages");
+    }
+    Ok(drops)
+}
+
+fn leader_session(
+    node: &mut Node,
+    source: &SetupSource<LeaderSetup>,
+    opts: &NodeOptions,
+) -> Result<DropCounters, NodeError> {
+    let setup = joined(node, Process::Leader, opts, source, |r| match r {
+        SetupReply::Leader(s) => Some(s),
+        _ => None,
+    })?;
+    let mut machine = LeaderMachine::new(
+        setup.leader(),
+        setup.leader_agent,
+        setup.agents,
+        setup.dim as usize,
+        setup.steps,
+        Some(opts.timeouts()),
+    );
+    node.subscribe(&keys::agent_state(&node.run, setup.leader_agent))?;
+    node.watch_alive()?;
+    let publisher = node.publisher::<LeaderBroadcast>(keys::leader_broadcast(&node.run))?;
+    machine.start(node.clock.now());
+    tracing::info!(run = %node.run, "leader: waiting for the plant and {} agents", setup.agents);
+    let mut token = None;
+    let result = loop {
+        while let Some(out) = machine.poll(node.clock.now()).map_err(EngineError::from)? {
+            match out {
+                // Our broadcast must reach every agent: our token only once they all hear us.
+                LeaderOutput::Join => token = Some(node.token(Process::Leader)?),
+                LeaderOutput::Broadcast(b) => put(&publisher, b)?,
+            }
+        }
+        if machine.finished() {
+            linger_until_plant_leaves(node, Duration::from_secs(10));
+            break Ok(());
+        }
+        let now = node.clock.now();
+        match node.wait(machine.poll_timeout()) {
+            Wake::Deadline => {
+                if let Err(f) = machine.handle_timeout(now) {
+                    break Err(failure(f, node));
+                }
+            }
+            Wake::Event(Event::Alive { process, present }) => {
+                if let Err(f) = machine.handle_presence(process, present, node.clock.now()) {
+                    break Err(f.into());
+                }
+            }
+            Wake::Event(Event::Data { topic: Topic::State(j), key, encoding, payload }) => {
+                feed(&mut machine, &key, &encoding, &payload, |m, st: &AgentState| m.handle_state(j, st))
+            }
+            Wake::Event(_) => {}
+        }
+    };
+    drop(token);
+    result.map(|()| machine.counters().clone())
+}

@@ -1,0 +1,429 @@
+//! The plant, leader and agent processes: the core's protocol machines
+//! ([`formation_core::protocol`]) driven over Zenoh.
+//!
+//! This module is transport only: it decodes what arrives, feeds it to the
+//! process's machine with the time since the process started, publishes what
+//! the machine polls out, declares and watches liveliness tokens, and turns a
+//! machine's [`Failure`] into the process's exit. The schedule, the neighbour
+//! routing and the verdict ladder are the machines' (docs/wire.md).
+//!
+//! Startup: the plant declares its subscribers, publishers and its setup
+//! queryable, then its liveliness token. A leader or agent first asks the
+//! plant for its configuration on its setup key (the plant grants each id to
+//! one process, which is how a second process with the same id is refused),
+//! then declares its subscribers and publisher, and declares its token last
+//! (the leader only once the plant and every agent are present). A token
+//! therefore proves that its process hears everything the token's observer
+//! will send.
+//!
+//! All processes use Zenoh's blocking API from plain threads: callbacks forward
+//! samples into one bounded inbox per process, and the process's own thread
+//! owns its machine. A callback never blocks: when the inbox is full (a flood)
+//! the event is counted and dropped, so memory stays bounded and no Zenoh
+//! thread waits on us; a genuine message lost that way makes the run fail on
+//! its step timeout, never hang.
+
+use crate::codec::{self, WireMessage};
+use crate::keys::{self, Process, RunId, Topic};
+use crate::output::{self, DropCounters};
+use crate::session::{self, SessionError, ZenohError, ZenohOptions};
+use formation_core::engine::EngineError;
+use formation_core::messages::{JoinRequest, SetupReply};
+use formation_core::protocol::{Failure, Machine, Timeouts, Verdict};
+use inbox::{Event, Inbox, InboxSender};
+use std::time::{Duration, Instant};
+use zenoh::pubsub::Publisher;
+use zenoh::sample::SampleKind;
+use zenoh::{Session, Wait};
+
+mod agent;
+mod inbox;
+mod leader;
+mod plant;
+
+pub use agent::run_agent;
+pub use leader::run_leader;
+pub use plant::{leader_setup, run_plant, PlantOutcome};
+
+/// Options shared by every process of a run.
+#[derive(Debug, Clone)]
+pub struct NodeOptions {
+    /// How to reach the others.
+    pub zenoh: ZenohOptions,
+    /// Run id (the second chunk of every key).
+    pub run: RunId,
+    /// How long the startup barrier waits for the other processes.
+    pub startup_timeout: Duration,
+    /// How long the plant waits for one step's controls and broadcast.
+    pub step_timeout: Duration,
+}
+
+impl NodeOptions {
+    fn timeouts(&self) -> Timeouts {
+        Timeouts { startup: self.startup_timeout, step: self.step_timeout }
+    }
+}
+
+/// Why a process stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum NodeError {
+    /// Zenoh configuration or open failed.
+    #[error(transparent)]
+    Session(#[from] SessionError),
+    /// A Zenoh call failed.
+    #[error(transparent)]
+    Zenoh(#[from] ZenohError),
+    /// The protocol stopped the run: a process left, or a deadline passed.
+    #[error(transparent)]
+    Protocol(#[from] Failure),
+    /// A deadline passed while the inbox overflowed: a flood.
+    #[error("{failure} ({overflow} messages were dropped on a full inbox: a flood)")]
+    Flooded {
+        /// What the protocol saw.
+        failure: Failure,
+        /// Messages dropped on the full inbox.
+        overflow: u64,
+    },
+    /// The plant refused to let this process join.
+    #[error("{process} of run {run:?}: refused by the plant: {reason}")]
+    Refused {
+        /// The process we tried to be.
+        process: Process,
+        /// The run.
+        run: String,
+        /// The plant's reason.
+        reason: String,
+    },
+    /// Another process already runs as this one.
+    #[error("{process} of run {run:?} is already running (its liveliness token is live)")]
+    AlreadyRunning {
+        /// The process.
+        process: Process,
+        /// The run.
+        run: String,
+    },
+    /// The configuration the plant sent disagrees with the local scenario file.
+    #[error("{process}: the plant's configuration differs from the scenario file's ({what}); run the plant and this process with the same scenario and --horizon, or start this process without a scenario")]
+    SetupMismatch {
+        /// The process.
+        process: Process,
+        /// What differs.
+        what: &'static str,
+    },
+    /// The plant sent a reply that is not this process's setup.
+    #[error("{process}: the plant's setup reply is unusable: {reason}")]
+    BadSetup {
+        /// The process.
+        process: Process,
+        /// Why.
+        reason: String,
+    },
+    /// The core refused a step.
+    #[error(transparent)]
+    Engine(#[from] EngineError),
+    /// Writing results failed.
+    #[error(transparent)]
+    Output(#[from] output::OutputError),
+}
+
+fn zerr(e: impl std::fmt::Display) -> NodeError {
+    NodeError::Zenoh(session::zerr(e))
+}
+
+/// Logs a message the machine did not use, with its key: the first few of
+/// each process and then every 1000th, so a flood cannot drown the log (the
+/// machine's counters count all). Conflicts are errors: two publishers on one
+/// key leave the run's inputs ambiguous.
+fn log_verdict(drops: &DropCounters, key: &str, verdict: Verdict) {
+    match verdict {
+        Verdict::Accepted => {}
+        Verdict::Conflicting => {
+            let n = drops.conflicting;
+            if n <= 20 || n % 1000 == 0 {
+                tracing::error!(key, conflicting = n, "{verdict}");
+            }
+        }
+        _ => {
+            let n = drops.total();
+            if n <= 20 || n % 1000 == 0 {
+                tracing::warn!(key, dropped_so_far = n, "dropped: {verdict}");
+            }
+        }
+    }
+}
+
+/// Time since the process started: the `now` its machine is fed.
+#[derive(Debug, Clone, Copy)]
+struct Clock(Instant);
+
+impl Clock {
+    fn start() -> Self {
+        Self(Instant::now())
+    }
+
+    fn now(&self) -> Duration {
+        self.0.elapsed()
+    }
+}
+
+/// What waiting for the next event gave.
+enum Wake {
+    Event(Event),
+    /// The machine's deadline passed.
+    Deadline,
+}
+
+/// An open session with its inbox; keeps subscribers alive.
+struct Node {
+    session: Session,
+    events: Inbox,
+    tx: InboxSender,
+    subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+    queryables: Vec<zenoh::query::Queryable<()>>,
+    run: RunId,
+    clock: Clock,
+}
+
+impl Node {
+    fn open(opts: &NodeOptions) -> Result<Self, NodeError> {
+        let z = &opts.zenoh;
+        let clock = Clock::start();
+        let session = z.open()?;
+        tracing::info!(run = %opts.run, mode = %z.mode, listen = ?z.listen, connect = ?z.connect, "zenoh session open");
+        let (tx, events) = Inbox::new();
+        Ok(Self { session, events, tx, subscribers: Vec::new(), queryables: Vec::new(), run: opts.run.clone(), clock })
+    }
+
+    /// Subscribes to `key`, forwarding samples of our run's topics.
+    fn subscribe(&mut self, key: &str) -> Result<(), NodeError> {
+        let tx = self.tx.clone();
+        let run = self.run.clone();
+        let sub = self
+            .session
+            .declare_subscriber(key)
+            .callback(move |sample| {
+                let key = sample.key_expr().as_str().to_string();
+                let Some((r, topic)) = keys::parse(&key) else { return };
+                if r != run {
+                    return;
+                }
+                let event = Event::Data {
+                    topic,
+                    key,
+                    encoding: sample.encoding().to_string(),
+                    payload: sample.payload().to_bytes().into_owned(),
+                };
+                tx.deliver(event);
+            })
+            .wait()
+            .map_err(zerr)?;
+        self.subscribers.push(sub);
+        Ok(())
+    }
+
+    /// Watches liveliness tokens under `alive/**` of our run (with history).
+    fn watch_alive(&mut self) -> Result<(), NodeError> {
+        let tx = self.tx.clone();
+        let sub = self
+            .session
+            .liveliness()
+            .declare_subscriber(keys::alive_all(&self.run))
+            .history(true)
+            .callback(move |sample| {
+                if let Some((_, Topic::Alive(process))) = keys::parse(sample.key_expr().as_str()) {
+                    let present = sample.kind() == SampleKind::Put;
+                    tx.deliver(Event::Alive { process, present });
+                }
+            })
+            .wait()
+            .map_err(zerr)?;
+        self.subscribers.push(sub);
+        Ok(())
+    }
+
+    /// Serves `setup/**` of our run: join requests go to the process's thread.
+    fn serve_setup(&mut self) -> Result<(), NodeError> {
+        let tx = self.tx.clone();
+        let run = self.run.clone();
+        let queryable = self
+            .session
+            .declare_queryable(keys::setup_all(&self.run))
+            .callback(move |query| {
+                if let Some((r, Topic::Setup(process))) = keys::parse(query.key_expr().as_str()) {
+                    if r == run {
+                        tx.deliver(Event::Join { process, query });
+                    }
+                }
+            })
+            .wait()
+            .map_err(zerr)?;
+        self.queryables.push(queryable);
+        Ok(())
+    }
+
+    fn publisher<M: WireMessage>(&self, key: String) -> Result<Publisher<'static>, NodeError> {
+        publisher::<M>(&self.session, key)
+    }
+
+    fn token(&self, process: Process) -> Result<zenoh::liveliness::LivelinessToken, NodeError> {
+        self.session.liveliness().declare_token(keys::alive(&self.run, process)).wait().map_err(zerr)
+    }
+
+    /// Fails when `process` already has a live token in our run.
+    fn refuse_if_running(&self, process: Process) -> Result<(), NodeError> {
+        let replies = self
+            .session
+            .liveliness()
+            .get(keys::alive(&self.run, process))
+            .timeout(Duration::from_millis(500))
+            .wait()
+            .map_err(zerr)?;
+        if replies.recv().is_ok_and(|r| r.result().is_ok()) {
+            return Err(NodeError::AlreadyRunning { process, run: self.run.to_string() });
+        }
+        Ok(())
+    }
+
+    /// Waits for the next event, or for `deadline` (the machine's).
+    fn wait(&self, deadline: Option<Duration>) -> Wake {
+        // Without a deadline (a finished machine) wait in long slices.
+        let left = deadline.map_or(Duration::from_secs(3600), |d| d.saturating_sub(self.clock.now()));
+        match self.events.recv_timeout(left) {
+            Ok(e) => Wake::Event(e),
+            Err(_) => Wake::Deadline,
+        }
+    }
+
+    /// Asks the plant for `process`'s configuration until it answers or the
+    /// startup timeout passes (the plant may start after us).
+    fn join(&self, process: Process, startup: Duration) -> Result<SetupReply, NodeError> {
+        let zid = self.session.info().zid().wait().to_string();
+        let request = codec::encode(&JoinRequest { claimant: zid });
+        let key = keys::setup(&self.run, process);
+        let until = self.clock.now() + startup;
+        tracing::info!(key, "{process}: asking the plant for its configuration");
+        loop {
+            let replies = self
+                .session
+                .get(&key)
+                .payload(request.clone())
+                .encoding(codec::zenoh_encoding::<JoinRequest>())
+                .timeout(Duration::from_secs(2))
+                .wait()
+                .map_err(zerr)?;
+            while let Ok(reply) = replies.recv() {
+                match reply.result() {
+                    Ok(sample) => {
+                        let payload = sample.payload().to_bytes();
+                        let encoding = sample.encoding().to_string();
+                        return codec::decode_checked::<SetupReply>(&encoding, &payload)
+                            .map_err(|e| NodeError::BadSetup { process, reason: e.to_string() });
+                    }
+                    Err(e) => tracing::warn!(key, "setup query: error reply: {e:?}"),
+                }
+            }
+            if self.clock.now() >= until {
+                return Err(Failure::Startup { missing: vec![Process::Plant], waited: startup }.into());
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    fn close(self) {
+        drop(self.subscribers);
+        drop(self.queryables);
+        if let Err(e) = self.session.close().wait() {
+            tracing::warn!("closing the zenoh session: {e}");
+        }
+    }
+}
+
+/// A publisher of `M` (the one QoS of [`session::publisher`], `M`'s encoding).
+fn publisher<M: WireMessage>(session: &Session, key: String) -> Result<Publisher<'static>, NodeError> {
+    Ok(session::publisher(session, key, codec::zenoh_encoding::<M>())?)
+}
+
+fn put<M: WireMessage>(publisher: &Publisher<'_>, msg: &M) -> Result<(), NodeError> {
+    publisher.put(codec::encode(msg)).wait().map_err(zerr)
+}
+
+/// Decodes a payload, checking its encoding string; `None` when it does not
+/// decode (the caller hands that to its machine as malformed).
+fn decode<M: WireMessage>(key: &str, encoding: &str, payload: &[u8]) -> Option<M> {
+    match codec::decode_checked::<M>(encoding, payload) {
+        Ok(m) => Some(m),
+        Err(e) => {
+            tracing::debug!(key, "undecodable: {e}");
+            None
+        }
+    }
+}
+
+/// Decodes a payload of type `M` and hands it to `machine` (or reports it
+/// malformed), logging the verdict.
+fn feed<X: Machine, M: WireMessage>(
+    machine: &mut X,
+    key: &str,
+    encoding: &str,
+    payload: &[u8],
+    handle: impl FnOnce(&mut X, &M) -> Verdict,
+) {
+    let verdict = match decode::<M>(key, encoding, payload) {
+        Some(msg) => handle(machine, &msg),
+        None => machine.handle_malformed(),
+    };
+    log_verdict(machine.counters(), key, verdict);
+}
+
+/// A protocol failure, with the flood that may explain it.
+fn failure(f: Failure, node: &Node) -> NodeError {
+    let overflow = node.events.overflow();
+    match f {
+        Failure::StepTimeout { .. } | Failure::PlantSilent { .. } if overflow > 0 => {
+            NodeError::Flooded { failure: f, overflow }
+        }
+        f => NodeError::Protocol(f),
+    }
+}
+
+/// Where a leader or agent gets its configuration.
+#[derive(Debug, Clone)]
+pub enum SetupSource<T> {
+    /// From the plant only (no scenario file on this host).
+    Plant,
+    /// From a local scenario file, checked against the plant's.
+    Local(T),
+}
+
+/// Joins as `process`, returning the plant's reply checked against `local`.
+fn joined<T: PartialEq>(
+    node: &Node,
+    process: Process,
+    opts: &NodeOptions,
+    local: &SetupSource<T>,
+    pick: impl Fn(SetupReply) -> Option<T>,
+) -> Result<T, NodeError> {
+    let run = node.run.to_string();
+    let reply = node.join(process, opts.startup_timeout)?;
+    if let SetupReply::Refused(reason) = reply {
+        return Err(NodeError::Refused { process, run, reason });
+    }
+    let setup =
+        pick(reply).ok_or_else(|| NodeError::BadSetup { process, reason: "a setup for another process".into() })?;
+    if let SetupSource::Local(mine) = local {
+        if mine != &setup {
+            return Err(NodeError::SetupMismatch { process, what: "configuration or horizon" });
+        }
+    }
+    Ok(setup)
+}
+
+/// Waits for the plant's token to go (it leaves after writing results), up to `timeout`.
+fn linger_until_plant_leaves(node: &Node, timeout: Duration) {
+    let deadline = Instant::now() + timeout;
+    while let Ok(e) = node.events.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
+        if let Event::Alive { process: Process::Plant, present: false } = e {
+            return;
+        }
+    }
+}

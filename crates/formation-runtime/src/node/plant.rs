@@ -1,0 +1,221 @@
+//! The plant process.
+
+use super::{failure, feed, put, Event, Node, NodeError, NodeOptions, Wake};
+use crate::codec;
+use crate::keys::{self, Process, Topic};
+use crate::output::{self, DropCounters, RunRecorder, SummaryFile};
+use formation_core::engine::EngineError;
+use formation_core::messages::{
+    AgentControl, AgentSetup, AgentState, JoinRequest, LeaderBroadcast, LeaderSetup, Phase, PlantStatus, SetupReply,
+};
+use formation_core::plant::Plant;
+use formation_core::protocol::{JoinVerdict, Machine, PlantMachine, StepEnd};
+use formation_core::scenario::Scenario;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+use zenoh::pubsub::Publisher;
+use zenoh::query::Query;
+use zenoh::Wait;
+
+/// What the plant reports when it stops.
+#[derive(Debug)]
+pub struct PlantOutcome {
+    /// Rows written.
+    pub rows: u64,
+    /// Messages dropped.
+    pub drops: DropCounters,
+}
+
+fn status(publisher: &Publisher<'_>, step: u64, t: f64, ade: f64, sigma_min: f64, phase: Phase) {
+    if let Err(e) = put(publisher, &PlantStatus { step, t, ade, sigma_min, phase }) {
+        tracing::warn!("status: {e}");
+    }
+}
+
+/// The plant process: owns simulated time, integrates eq. (1) for every agent,
+/// hands every other process its configuration, records `timeseries.csv` and
+/// `summary.json` in `out`.
+pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<PlantOutcome, NodeError> {
+    let t = &scenario.raw.time;
+    let plant =
+        Plant::new(scenario.plant_agents(), t.control_period, t.substeps, t.method).map_err(EngineError::from)?;
+    let mut machine = PlantMachine::new(plant, scenario.steps, Some(opts.timeouts()));
+    // The output directory first: whatever fails from here on (a port in use,
+    // a process that never shows up) is written down in summary.json.
+    let mut recorder = RunRecorder::create(scenario, out)?;
+    let mut wall = 0.0;
+    let (conn, result) = match PlantConnection::open(scenario, opts) {
+        Err(e) => (None, Err(e)),
+        Ok(c) => {
+            machine.start(c.node.clock.now());
+            let start = Instant::now();
+            let r = plant_loop(&mut machine, &c, &mut recorder);
+            wall = start.elapsed().as_secs_f64();
+            (Some(c), r)
+        }
+    };
+    let rows = recorder.rows();
+    let mut drops = machine.counters().clone();
+    if let Some(c) = &conn {
+        drops.inbox_overflow = c.node.events.overflow();
+    }
+    let failure = result.as_ref().err().map(|e| e.to_string());
+    // Should writing the results fail too, the run's own failure must not be
+    // lost behind the output error.
+    let log_failure = |what: &str| {
+        if let Some(f) = &failure {
+            tracing::error!("plant: {f} (and then {what} failed)");
+        }
+    };
+    let summary = recorder.finish().inspect_err(|_| log_failure("flushing timeseries.csv"))?;
+    output::write_summary(
+        out,
+        &SummaryFile {
+            failure: failure.clone(),
+            dropped_messages: Some(drops.clone()),
+            // The run id in use (a --run override), not only the scenario's.
+            run: opts.run.as_str(),
+            ..SummaryFile::new(scenario, &summary, "launch", wall)
+        },
+    )
+    .inspect_err(|_| log_failure("writing summary.json"))?;
+    if drops.total() > 0 {
+        tracing::warn!(?drops, "plant: dropped messages");
+    }
+    if let Some(c) = conn {
+        let phase = if failure.is_some() { Phase::Failed } else { Phase::Done };
+        let p = machine.plant();
+        status(&c.status_pub, p.step(), p.time(), summary.final_ade, summary.final_sigma_min, phase);
+        drop(c.token);
+        c.node.close();
+    }
+    result?;
+    tracing::info!(rows, "plant: done");
+    Ok(PlantOutcome { rows, drops })
+}
+
+/// The plant's session: subscribers, setup queryable, publishers and,
+/// declared last, its token.
+struct PlantConnection {
+    node: Node,
+    state_pubs: Vec<Publisher<'static>>,
+    status_pub: Publisher<'static>,
+    token: zenoh::liveliness::LivelinessToken,
+    /// The encoded setup reply of every process but the plant.
+    setups: BTreeMap<Process, Vec<u8>>,
+}
+
+impl PlantConnection {
+    fn open(scenario: &Scenario, opts: &NodeOptions) -> Result<Self, NodeError> {
+        let n = scenario.agent_count() as u32;
+        let mut setups = BTreeMap::new();
+        for id in 1..=n {
+            let config = scenario.agent_config(id).expect("ids come from the agent list");
+            setups.insert(
+                Process::Agent(id),
+                codec::encode(&SetupReply::Agent(AgentSetup::new(&config, scenario.steps))),
+            );
+        }
+        setups.insert(Process::Leader, codec::encode(&SetupReply::Leader(leader_setup(scenario))));
+        let mut node = Node::open(opts)?;
+        node.refuse_if_running(Process::Plant)?;
+        node.subscribe(&keys::all_controls(&node.run))?;
+        node.subscribe(&keys::leader_broadcast(&node.run))?;
+        node.watch_alive()?;
+        node.serve_setup()?;
+        let state_pubs: Vec<Publisher<'static>> =
+            (1..=n).map(|i| node.publisher::<AgentState>(keys::agent_state(&node.run, i))).collect::<Result<_, _>>()?;
+        let status_pub = node.publisher::<PlantStatus>(keys::plant_status(&node.run))?;
+        let token = node.token(Process::Plant)?;
+        status(&status_pub, 0, 0.0, f64::NAN, f64::NAN, Phase::Waiting);
+        tracing::info!(run = %node.run, agents = n, "plant: waiting for leader and {n} agents");
+        Ok(Self { node, state_pubs, status_pub, token, setups })
+    }
+
+    /// Answers a join request with the machine's verdict.
+    fn answer_join(&self, machine: &mut PlantMachine, process: Process, query: Query) {
+        let request = query.payload().map(|p| p.to_bytes().into_owned()).and_then(|bytes| {
+            let encoding = query.encoding().map(|e| e.to_string()).unwrap_or_default();
+            codec::decode_checked::<JoinRequest>(&encoding, &bytes).ok()
+        });
+        let reply = match request {
+            None => {
+                machine.handle_malformed();
+                codec::encode(&SetupReply::Refused("malformed join request".into()))
+            }
+            Some(r) => match machine.handle_join(process, &r.claimant, self.node.clock.now()) {
+                JoinVerdict::Granted => {
+                    tracing::info!(claimant = r.claimant, "plant: {process} joins");
+                    self.setups[&process].clone()
+                }
+                JoinVerdict::Refused(reason) => {
+                    tracing::warn!(claimant = r.claimant, "plant: {process} refused: {reason}");
+                    codec::encode(&SetupReply::Refused(reason))
+                }
+            },
+        };
+        let sent = query.reply(query.key_expr().clone(), reply).encoding(codec::zenoh_encoding::<SetupReply>()).wait();
+        if let Err(e) = sent {
+            tracing::warn!("plant: replying to {process}'s setup query: {e}");
+        }
+    }
+}
+
+/// The leader's setup of a scenario.
+pub fn leader_setup(scenario: &Scenario) -> LeaderSetup {
+    LeaderSetup {
+        steps: scenario.steps,
+        dim: scenario.dim() as u64,
+        leader_agent: scenario.leader_agent(),
+        agents: scenario.agent_count() as u32,
+        target: (&scenario.raw.target).into(),
+    }
+}
+
+fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut RunRecorder) -> Result<(), NodeError> {
+    let node = &c.node;
+    let steps = machine.steps();
+    let mut announced = false;
+    loop {
+        if let Some(states) = machine.poll_states() {
+            if !announced {
+                announced = true;
+                tracing::info!(steps, "plant: everyone is here, stepping");
+            }
+            for (publisher, st) in c.state_pubs.iter().zip(states) {
+                put(publisher, st)?;
+            }
+        }
+        let t = machine.states().first().map_or(0.0, |s| s.t);
+        match machine.finish_step(recorder, node.clock.now())? {
+            Some(StepEnd::Finished { .. }) => return Ok(()),
+            Some(StepEnd::Next { recorded: k }) => {
+                if k % 100 == 0 {
+                    let (ade, sigma) = recorder.last_ade_sigma().unwrap_or((f64::NAN, f64::NAN));
+                    status(&c.status_pub, k, t, ade, sigma, Phase::Running);
+                }
+                if k % 1000 == 0 && k > 0 {
+                    tracing::info!(step = k, of = steps, "plant: progress");
+                }
+                continue;
+            }
+            None => {}
+        }
+        let now = || node.clock.now();
+        match node.wait(machine.poll_timeout()) {
+            Wake::Deadline => machine.handle_timeout(now()).map_err(|f| failure(f, node))?,
+            Wake::Event(Event::Alive { process, present }) => {
+                machine.handle_presence(process, present, now()).map_err(|f| failure(f, node))?
+            }
+            Wake::Event(Event::Join { process, query }) => c.answer_join(machine, process, query),
+            Wake::Event(Event::Data { topic: Topic::Control(id), key, encoding, payload }) => {
+                feed(&mut *machine, &key, &encoding, &payload, |m, c: &AgentControl| m.handle_control(id, c))
+            }
+            Wake::Event(Event::Data { topic: Topic::Broadcast, key, encoding, payload }) => {
+                feed(&mut *machine, &key, &encoding, &payload, |m, b: &LeaderBroadcast| m.handle_broadcast(b))
+            }
+            Wake::Event(Event::Data { key, .. }) => tracing::debug!(key, "plant: ignored"),
+        }
+    }
+}
