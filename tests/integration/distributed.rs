@@ -15,12 +15,12 @@ use std::time::{Duration, Instant};
 use zenoh::Wait;
 
 /// Starts `formation launch SCEN --out OUT --horizon H --endpoint EP --run RUN` in `cwd`.
-fn spawn_launch(scenario: &Path, out: &Path, horizon: &str, endpoint: &str, run: &str, cwd: &Path) -> Proc {
+pub(crate) fn spawn_launch(scenario: &Path, out: &Path, horizon: &str, endpoint: &str, run: &str, cwd: &Path) -> Proc {
     spawn_launch_with(scenario, out, horizon, endpoint, run, cwd, &[])
 }
 
 /// [`spawn_launch`] with further flags.
-fn spawn_launch_with(
+pub(crate) fn spawn_launch_with(
     scenario: &Path,
     out: &Path,
     horizon: &str,
@@ -35,7 +35,7 @@ fn spawn_launch_with(
 }
 
 /// `formation sim SCEN --out OUT --horizon H`, which must succeed.
-fn sim(scenario: &Path, out: &Path, horizon: &str, cwd: &Path) {
+pub(crate) fn sim(scenario: &Path, out: &Path, horizon: &str, cwd: &Path) {
     support::run(args!["sim", scenario, "--out", out, "--horizon", horizon], cwd, Duration::from_secs(60))
         .assert_success("formation sim");
 }
@@ -93,10 +93,10 @@ fn launch_matches_sim_hexagon_double_integrator() {
 }
 
 /// Small deterministic PRNG for garbage bytes.
-struct XorShift(u64);
+pub(crate) struct XorShift(pub(crate) u64);
 
 impl XorShift {
-    fn next(&mut self) -> u64 {
+    pub(crate) fn next(&mut self) -> u64 {
         let mut x = self.0;
         x ^= x << 13;
         x ^= x >> 7;
@@ -108,7 +108,7 @@ impl XorShift {
     /// Random bytes whose length is 3 mod 8: no valid message has such a
     /// length (every layout is a multiple of 8 plus 0 or 4 bytes), so these
     /// can never decode, whatever the bytes.
-    fn garbage(&mut self) -> Vec<u8> {
+    pub(crate) fn garbage(&mut self) -> Vec<u8> {
         let len = 3 + 8 * (self.next() % 14) as usize;
         (0..len).map(|_| self.next() as u8).collect()
     }
@@ -116,11 +116,11 @@ impl XorShift {
 
 /// One injection target: a data key of the run, with a truncated valid
 /// payload and a well-formed message for a step that never comes.
-struct Target {
-    key: String,
-    encoding: zenoh::bytes::Encoding,
-    truncated: Vec<u8>,
-    future: Vec<u8>,
+pub(crate) struct Target {
+    pub(crate) key: String,
+    pub(crate) encoding: zenoh::bytes::Encoding,
+    pub(crate) truncated: Vec<u8>,
+    pub(crate) future: Vec<u8>,
 }
 
 fn target<M: WireMessage>(key: String, valid: M, future: M) -> Target {
@@ -130,7 +130,7 @@ fn target<M: WireMessage>(key: String, valid: M, future: M) -> Target {
     Target { key, encoding: codec::zenoh_encoding::<M>(), truncated, future: codec::encode(&future) }
 }
 
-fn targets(run: &RunId, agents: u32) -> Vec<Target> {
+pub(crate) fn targets(run: &RunId, agents: u32) -> Vec<Target> {
     const FAR: u64 = 1_000_000_000;
     let mut v = Vec::new();
     for i in 1..=agents {
@@ -146,8 +146,10 @@ fn targets(run: &RunId, agents: u32) -> Vec<Target> {
     v
 }
 
-/// Garbage, truncated payloads and messages for step 10^9 on every data key
-/// while a run is going: the run completes and its results do not change.
+/// Garbage and truncated payloads on every data key while a run is going:
+/// the run completes, its results do not change, and since nothing
+/// well-formed was forged its integrity stays clean (messages for another
+/// step are forgeries: `integrity.rs`).
 #[test]
 fn garbage_on_every_data_key_changes_nothing() {
     let dir = support::tempdir();
@@ -191,7 +193,7 @@ fn garbage_on_every_data_key_changes_nothing() {
             support::tail(&launch.stderr(), 8000)
         );
         for t in &targets {
-            for payload in [rng.garbage(), t.truncated.clone(), t.future.clone()] {
+            for payload in [rng.garbage(), t.truncated.clone()] {
                 session.put(&t.key, payload).encoding(t.encoding.clone()).wait().expect("put");
             }
         }
@@ -199,7 +201,7 @@ fn garbage_on_every_data_key_changes_nothing() {
         if let Some(token) = stray.take_if(|_| rounds == 10) {
             token.undeclare().wait().expect("undeclaring the stray token");
         }
-        // Pace the flood (27 puts a round) so it does not starve a 2-core machine.
+        // Pace the flood (18 puts a round) so it does not starve a 2-core machine.
         std::thread::sleep(Duration::from_millis(20));
     };
     drop(plant_alive);
@@ -218,8 +220,9 @@ fn garbage_on_every_data_key_changes_nothing() {
     let drops = &summary["dropped_messages"];
     let count = |f: &str| drops[f].as_u64().unwrap_or_else(|| panic!("dropped_messages.{f} missing: {summary:#}"));
     assert!(count("malformed") > 0, "plant counted no malformed message ({rounds} rounds): {summary:#}");
-    assert!(count("wrong_step") > 0, "plant counted no wrong-step message ({rounds} rounds): {summary:#}");
+    assert_eq!(count("wrong_step"), 0, "{summary:#}");
     assert_eq!(count("mismatched_id"), 0, "{summary:#}");
+    assert_eq!(summary["integrity"]["status"], "clean", "{summary:#}");
     // The agents and the leader (who hear the state keys) dropped theirs too.
     for who in ["[leader]", "[agent 1]", "[agent 4]"] {
         assert!(
@@ -463,6 +466,8 @@ fn kill_9_of_the_launcher_leaves_no_orphans_and_keeps_the_rows() {
     assert!(launch.wait_timeout(Duration::from_secs(5)).is_some(), "the launcher survived kill -9");
     // The plant waits up to 5 s for the others to leave; give it 8 s in all.
     assert_stopped_cleanly(&out, &pids, Duration::from_secs(8));
+    let failure = support::read_json(&out.join("summary.json"))["failure"].as_str().unwrap_or_default().to_string();
+    assert!(failure.starts_with("the launcher went away"), "the launcher's death, not an agent's: {failure}");
 }
 
 /// Ctrl-C (SIGINT) to the launcher: it stops the children in order, the plant
@@ -545,6 +550,14 @@ fn kill_9_of_the_plant_ends_every_other_process() {
         assert!(o.stderr.lines().any(|l| l.starts_with(&prefix)), "{who} did not say why it left:\n{}", o.stderr);
     }
     assert!(pids.values().all(|&p| !support::running(p)), "children left: {pids:?}");
+    // Launch wrote the account the plant could not; the rows it flushed on
+    // its 50 ms timer are on disk, up to about where it died.
+    let summary = support::read_json(&out.join("summary.json"));
+    let failure = summary["failure"].as_str().unwrap_or_else(|| panic!("no failure: {summary:#}"));
+    assert!(failure.contains("plant was killed by signal 9") && failure.contains("complete rows on disk"), "{failure}");
+    let csv = support::read_csv(&out.join("timeseries.csv"));
+    assert!(csv.rows.len() > 1000, "{} rows", csv.rows.len());
+    assert!(csv.rows.iter().all(|r| r.len() == csv.header.len()), "incomplete row");
 }
 
 /// The plant cannot listen (its port is taken): launch fails saying why, and

@@ -9,5 +9,6 @@ mod support;
 
 mod cli;
 mod distributed;
+mod integrity;
 mod router;
 mod setup;

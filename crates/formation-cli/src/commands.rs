@@ -216,7 +216,13 @@ pub(crate) fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArg
     // The plant's summary.json, if it wrote one (leniently: the plant may be
     // half-way through writing it).
     let summary = || output::read_summary(out).ok().flatten();
-    formation_runtime::launch::launch(&plan, &|| summary()?.failure)?;
+    if let Err(e) = formation_runtime::launch::launch(&plan, &|| summary()?.failure) {
+        // A plant killed outright (kill -9) wrote no account: write it here.
+        if summary().is_none() {
+            write_launch_summary(&scenario, out, &e.to_string(), start.elapsed().as_secs_f64());
+        }
+        return Err(e.into());
+    }
     // Two publishers on one key leave the run's inputs ambiguous: say so.
     if let Some(n) = summary().and_then(|s| s.dropped_messages).map(|d| d.conflicting).filter(|&n| n > 0) {
         tracing::error!(
@@ -231,6 +237,34 @@ pub(crate) fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArg
         out.join(output::TIMESERIES_FILE).display()
     );
     Ok(())
+}
+
+/// `summary.json` for a run whose plant died without writing one: the
+/// failure, and how far the rows on disk go. The metrics are those of no
+/// recorded step (`null`): they are the plant's to compute.
+fn write_launch_summary(scenario: &Scenario, out: &Path, failure: &str, wall: f64) {
+    let (rows, last) = rows_on_disk(&out.join(output::TIMESERIES_FILE));
+    let near = last.map_or("before step 0".to_string(), |k| format!("after step {k}"));
+    let failure = format!("{failure}; the plant wrote no summary; {rows} complete rows on disk, the last {near}");
+    let metrics = match RunRecorder::summary_only(scenario).finish() {
+        Ok(m) => m,
+        Err(e) => return tracing::error!("launch: {e}"),
+    };
+    let file = SummaryFile { failure: Some(failure), ..SummaryFile::new(scenario, &metrics, "launch", wall) };
+    match output::write_summary(out, &file) {
+        Ok(()) => tracing::warn!("launch: the plant left no summary.json; wrote one with the failure"),
+        Err(e) => tracing::error!("launch: writing summary.json: {e}"),
+    }
+}
+
+/// Complete rows of a `timeseries.csv` and the step of the last one.
+fn rows_on_disk(path: &Path) -> (u64, Option<u64>) {
+    let Ok(text) = std::fs::read_to_string(path) else { return (0, None) };
+    // Only newline-terminated lines are complete; the first is the header.
+    let complete = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
+    let rows: Vec<&str> = complete.lines().skip(1).collect();
+    let last = rows.last().and_then(|l| l.split(',').next()).and_then(|k| k.parse().ok());
+    (rows.len() as u64, last)
 }
 
 pub(crate) fn bench_pong(net: &NetArgs) -> Result<()> {

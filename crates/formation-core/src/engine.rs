@@ -160,21 +160,21 @@ impl Engine {
         };
         for st in states {
             if st.agent == leader.leader_agent() {
-                expect_accepted(leader.handle_state(st.agent, st), "state", st.agent)?;
+                expect_accepted(leader.handle_state(st.agent, None, st), "state", st.agent)?;
             }
             for &a in &routes[st.agent as usize - 1] {
-                expect_accepted(agents[a].handle_state(st.agent, st), "state", st.agent)?;
+                expect_accepted(agents[a].handle_state(st.agent, None, st), "state", st.agent)?;
             }
         }
         if let Some(LeaderOutput::Broadcast(b)) = leader.poll(NOW)? {
-            expect_accepted(plant.handle_broadcast(b), "broadcast", 0)?;
+            expect_accepted(plant.handle_broadcast(None, b), "broadcast", 0)?;
             for agent in agents.iter_mut() {
-                expect_accepted(agent.handle_broadcast(b), "broadcast", 0)?;
+                expect_accepted(agent.handle_broadcast(None, b), "broadcast", 0)?;
             }
         }
         for agent in agents.iter_mut() {
             if let Some(AgentOutput::Control(c)) = agent.poll(NOW)? {
-                expect_accepted(plant.handle_control(c.agent, c), "control", c.agent)?;
+                expect_accepted(plant.handle_control(c.agent, None, c), "control", c.agent)?;
             }
         }
         match plant.finish_step(sink, NOW)? {

@@ -100,9 +100,19 @@ pub struct JoinRequest {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum SetupReply {
     /// Agent i's configuration: everything it may know and nothing of the plant.
-    Agent(AgentSetup),
+    Agent {
+        /// The plant's session id: the only sender whose states the agent takes.
+        plant: String,
+        /// The configuration.
+        setup: AgentSetup,
+    },
     /// The leader's configuration.
-    Leader(LeaderSetup),
+    Leader {
+        /// The plant's session id.
+        plant: String,
+        /// The configuration.
+        setup: LeaderSetup,
+    },
     /// Refused, with the reason (e.g. "agent 3 is already running in this run").
     Refused(String),
 }

@@ -51,7 +51,8 @@ pub enum OutputError {
 pub use table::csv_header;
 
 pub use summary::{
-    read_summary, write_summary, ControllerSettings, DropCounters, Performance, RunSettings, RunSummary, SummaryFile,
+    read_summary, write_summary, ControllerSettings, DropCounters, Integrity, Performance, RunSettings, RunSummary,
+    SummaryFile,
 };
 
 /// The open `timeseries.csv` of a recorder.
@@ -115,6 +116,15 @@ impl RunRecorder {
     /// CSV rows written so far.
     pub fn rows(&self) -> u64 {
         self.csv.as_ref().map_or(0, |c| c.rows)
+    }
+
+    /// Writes every complete row so far to the file (the plant calls it on a
+    /// short timer, so a `kill -9` loses at most the last few milliseconds).
+    pub fn flush(&mut self) -> Result<(), OutputError> {
+        if let Some(c) = &mut self.csv {
+            c.out.flush().map_err(|cause| OutputError::Io { path: c.path.clone(), cause })?;
+        }
+        Ok(())
     }
 
     /// Flushes the CSV (every complete row reaches the file) and returns the summary.

@@ -32,6 +32,34 @@ pub struct Performance {
 /// type (`summary.json`'s `dropped_messages`).
 pub use formation_core::protocol::DropCounters;
 
+/// `summary.json`'s `integrity`: "clean", or "compromised" when the plant
+/// saw messages that only a forger sends (conflicting copies, messages for
+/// another step, ids that disagree with their key, senders the run does not
+/// have, impostor sessions). Their counts are in `dropped_messages`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Integrity {
+    /// "clean" or "compromised".
+    pub status: String,
+    /// Forged messages seen ([`DropCounters::compromising`]).
+    pub forged: u64,
+    /// Keys they came on (the first few).
+    pub keys: Vec<String>,
+}
+
+impl Integrity {
+    /// The integrity of a run whose plant counted `counts`, forgeries seen on `keys`.
+    pub fn of(counts: &DropCounters, keys: Vec<String>) -> Self {
+        let forged = counts.compromising();
+        let status = if forged == 0 { "clean" } else { "compromised" };
+        Self { status: status.into(), forged, keys }
+    }
+
+    /// No forged message was seen.
+    pub fn is_clean(&self) -> bool {
+        self.forged == 0
+    }
+}
+
 /// The controller settings of a run, as spelled in the scenario file.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct RunSettings {
@@ -99,6 +127,9 @@ pub struct SummaryFile<'a> {
     /// Wire messages the plant dropped (distributed runs only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub dropped_messages: Option<DropCounters>,
+    /// Whether the run's inputs were tampered with (distributed runs only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub integrity: Option<Integrity>,
 }
 
 impl<'a> SummaryFile<'a> {
@@ -122,6 +153,7 @@ impl<'a> SummaryFile<'a> {
             },
             failure: None,
             dropped_messages: None,
+            integrity: None,
         }
     }
 }
@@ -195,6 +227,9 @@ pub struct RunSummary {
     /// Wire messages the plant dropped (distributed runs only).
     #[serde(default)]
     pub dropped_messages: Option<DropCounters>,
+    /// Whether the run's inputs were tampered with.
+    #[serde(default)]
+    pub integrity: Option<Integrity>,
 }
 
 /// Reads `dir/summary.json`: `Ok(None)` when the file does not exist; an error
@@ -371,11 +406,13 @@ mod tests {
             inbox_overflow: 5,
             conflicting: 6,
             wrong_sender: 7,
+            impostor: 8,
         };
         let file = SummaryFile {
             label: Some("m1-no-nn"),
             failure: Some("agent 2: timed out at step 7".into()),
             dropped_messages: Some(drops.clone()),
+            integrity: Some(Integrity::of(&drops, vec!["formation/r/agent/2/control".into()])),
             ..SummaryFile::new(&s, &metrics, "launch", 0.25)
         };
         write_summary(&dir, &file).unwrap();
@@ -391,6 +428,8 @@ mod tests {
         assert_eq!(&back.metrics, file.metrics);
         assert_eq!(back.performance, file.performance);
         assert_eq!(back.failure, file.failure);
+        assert_eq!(back.integrity, file.integrity);
+        assert_eq!(back.integrity.as_ref().map(|i| i.status.as_str()), Some("compromised"));
         assert_eq!(back.dropped_messages, Some(drops));
         std::fs::remove_dir_all(&dir).unwrap();
     }

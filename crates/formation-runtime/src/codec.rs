@@ -323,10 +323,19 @@ mod tests {
         check_golden(SetupReply::Refused("no".into()), concat!("02000000", "0200000000000000", "6e6f"));
         let leader = LeaderSetup { steps: 10, dim: 2, leader_agent: 1, agents: 4, target: TargetSetup::Paper };
         check_golden(
-            SetupReply::Leader(leader),
-            concat!("01000000", "0a00000000000000", "0200000000000000", "01000000", "04000000", "00000000"),
+            SetupReply::Leader { plant: "p".into(), setup: leader },
+            concat!(
+                "01000000",
+                "0100000000000000",
+                "70",
+                "0a00000000000000",
+                "0200000000000000",
+                "01000000",
+                "04000000",
+                "00000000"
+            ),
         );
-        check_golden(SetupReply::Agent(golden_agent_setup()), GOLDEN_AGENT_SETUP);
+        check_golden(SetupReply::Agent { plant: "p".into(), setup: golden_agent_setup() }, GOLDEN_AGENT_SETUP);
     }
 
     fn golden_agent_setup() -> AgentSetup {
@@ -364,6 +373,8 @@ mod tests {
     }
     const GOLDEN_AGENT_SETUP: &str = concat!(
         "00000000",         // SetupReply::Agent
+        "0100000000000000", // plant: len 1
+        "70",               //   "p"
         "0a00000000000000", // steps
         "02000000",         // id
         "0200000000000000", // dim
@@ -407,8 +418,10 @@ mod tests {
             let s = formation_core::scenario::Scenario::from_toml(text, "s.toml").unwrap();
             for id in 1..=s.agent_count() as u32 {
                 let config = s.agent_config(id).unwrap();
-                let reply = SetupReply::Agent(AgentSetup::new(&config, s.steps));
-                let SetupReply::Agent(back) = decode::<SetupReply>(&encode(&reply)).unwrap() else { panic!() };
+                let reply = SetupReply::Agent { plant: "zid".into(), setup: AgentSetup::new(&config, s.steps) };
+                let SetupReply::Agent { setup: back, .. } = decode::<SetupReply>(&encode(&reply)).unwrap() else {
+                    panic!()
+                };
                 assert_eq!(back.config(), config);
                 assert_eq!(back.steps, s.steps);
             }

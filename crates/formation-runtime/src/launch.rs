@@ -292,19 +292,30 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
     match first_failure {
         None => Ok(()),
         Some((what, culprit)) => {
-            // The culprit's own last error line says why it stopped; the
-            // plant's recorded account names the process and the step. Both,
-            // unless they say the same.
+            // The plant's recorded account (what it waited for, which step)
+            // is the headline; then who exited first, with its own last
+            // error line, unless the plant's account already says it.
             let own = culprit.and_then(|i| kids[i].last_error.lock().unwrap_or_else(|p| p.into_inner()).clone());
-            let mut detail = own.as_ref().map(|e| format!(": {e}")).unwrap_or_default();
-            if let Some(p) = plant_failure() {
-                if !own.as_ref().is_some_and(|o| o.contains(&p)) {
-                    detail.push_str(&format!("; plant: {p}"));
-                }
+            let first = match &own {
+                Some(e) => format!("{what}: {e}"),
+                None => what,
+            };
+            match plant_failure() {
+                Some(p) if own.as_ref().is_some_and(|o| o.contains(&p)) => Err(LaunchError::Failed(first)),
+                Some(p) => Err(LaunchError::Failed(format!("plant: {p} (first to exit: {first})"))),
+                None => Err(LaunchError::Failed(first)),
             }
-            Err(LaunchError::Failed(format!("{what}{detail}")))
         }
     }
+}
+
+/// Set once this child's launcher went away (its stdin pipe closed).
+static LAUNCHER_GONE: AtomicBool = AtomicBool::new(false);
+
+/// This process is a child of a launcher that went away (so the others
+/// leaving is the launcher's death, not theirs).
+pub fn launcher_gone() -> bool {
+    LAUNCHER_GONE.load(Ordering::SeqCst)
 }
 
 /// For children of a launch: exit once stdin (a pipe from the launcher) closes,
@@ -317,6 +328,7 @@ pub fn exit_with_parent(grace: Duration) {
         loop {
             match stdin.read(&mut sink) {
                 Ok(0) | Err(_) => {
+                    LAUNCHER_GONE.store(true, Ordering::SeqCst);
                     tracing::error!("the launcher went away; exiting in {grace:?}");
                     std::thread::sleep(grace);
                     std::process::exit(70);

@@ -110,14 +110,17 @@ impl AgentMachine {
         Ok(())
     }
 
-    /// A state arrived on agent `key_agent`'s state key.
-    pub fn handle_state(&mut self, key_agent: u32, state: &AgentState) -> Verdict {
-        let verdict = self.admit_state(key_agent, state);
+    /// A state arrived on agent `key_agent`'s state key from session `sender`.
+    pub fn handle_state(&mut self, key_agent: u32, sender: Option<&str>, state: &AgentState) -> Verdict {
+        let verdict = self.admit_state(key_agent, sender, state);
         self.ledger.counters.count(verdict);
         verdict
     }
 
-    fn admit_state(&mut self, key_agent: u32, st: &AgentState) -> Verdict {
+    fn admit_state(&mut self, key_agent: u32, sender: Option<&str>, st: &AgentState) -> Verdict {
+        if let Err(v) = self.ledger.check_sender(Process::Plant, sender) {
+            return v;
+        }
         let Some(index) = self.sources.iter().position(|&j| j == key_agent) else {
             return Verdict::WrongSender;
         };
@@ -132,9 +135,12 @@ impl AgentMachine {
         }
     }
 
-    /// The leader's broadcast arrived.
-    pub fn handle_broadcast(&mut self, broadcast: &LeaderBroadcast) -> Verdict {
-        let verdict = self.broadcast.offer(0, broadcast, self.k, self.controller.config().dim);
+    /// The leader's broadcast arrived from session `sender`.
+    pub fn handle_broadcast(&mut self, sender: Option<&str>, broadcast: &LeaderBroadcast) -> Verdict {
+        let verdict = match self.ledger.check_sender(Process::Leader, sender) {
+            Err(v) => v,
+            Ok(()) => self.broadcast.offer(0, broadcast, self.k, self.controller.config().dim),
+        };
         self.ledger.counters.count(verdict);
         verdict
     }

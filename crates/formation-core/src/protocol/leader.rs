@@ -122,14 +122,17 @@ impl LeaderMachine {
         Ok(())
     }
 
-    /// A state arrived on agent `key_agent`'s state key.
-    pub fn handle_state(&mut self, key_agent: u32, state: &AgentState) -> Verdict {
-        let verdict = self.admit(key_agent, state);
+    /// A state arrived on agent `key_agent`'s state key from session `sender`.
+    pub fn handle_state(&mut self, key_agent: u32, sender: Option<&str>, state: &AgentState) -> Verdict {
+        let verdict = self.admit(key_agent, sender, state);
         self.ledger.counters.count(verdict);
         verdict
     }
 
-    fn admit(&mut self, key_agent: u32, st: &AgentState) -> Verdict {
+    fn admit(&mut self, key_agent: u32, sender: Option<&str>, st: &AgentState) -> Verdict {
+        if let Err(v) = self.ledger.check_sender(Process::Plant, sender) {
+            return v;
+        }
         if !self.joined {
             return Verdict::Early;
         }

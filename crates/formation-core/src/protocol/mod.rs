@@ -103,12 +103,32 @@ pub enum Verdict {
     WrongSender,
     /// Did not decode, had the wrong encoding, or vectors of the wrong dimension.
     Malformed,
+    /// From a session that is not the process of its key (the sender's
+    /// identity travels with every message; the plant learns each process's
+    /// at its join). Never used, whatever it says.
+    Impostor,
 }
 
 impl Verdict {
     /// The message was used.
     pub fn accepted(&self) -> bool {
         matches!(self, Verdict::Accepted)
+    }
+
+    /// A well-formed message that no genuine process of a lockstep run
+    /// sends: a forgery, which makes the run's integrity "compromised". (A
+    /// genuine message always arrives for the step its receiver assembles,
+    /// by causality; duplicates and undecodable bytes cannot change a run.)
+    pub fn compromising(&self) -> bool {
+        matches!(
+            self,
+            Verdict::Conflicting
+                | Verdict::WrongStep { .. }
+                | Verdict::Early
+                | Verdict::MismatchedId { .. }
+                | Verdict::WrongSender
+                | Verdict::Impostor
+        )
     }
 }
 
@@ -125,6 +145,7 @@ impl fmt::Display for Verdict {
             Verdict::MismatchedId { key, got } => write!(f, "payload of agent {got} on agent {key}'s key"),
             Verdict::WrongSender => f.write_str("message from a sender this process takes no input from"),
             Verdict::Malformed => f.write_str("malformed message"),
+            Verdict::Impostor => f.write_str("message from a session that is not this key's process (an impostor)"),
         }
     }
 }
@@ -153,6 +174,8 @@ pub struct DropCounters {
     pub conflicting: u64,
     /// Messages on a key of the run that the process takes no input from.
     pub wrong_sender: u64,
+    /// Messages from a session that is not the process of their key.
+    pub impostor: u64,
 }
 
 impl DropCounters {
@@ -165,6 +188,12 @@ impl DropCounters {
             + self.inbox_overflow
             + self.conflicting
             + self.wrong_sender
+            + self.impostor
+    }
+
+    /// Messages that only a forger sends (see [`Verdict::compromising`]).
+    pub fn compromising(&self) -> u64 {
+        self.conflicting + self.wrong_step + self.mismatched_id + self.wrong_sender + self.impostor
     }
 
     /// Counts `verdict` (an accepted message counts nowhere).
@@ -177,6 +206,7 @@ impl DropCounters {
             Verdict::MismatchedId { .. } => self.mismatched_id += 1,
             Verdict::WrongSender => self.wrong_sender += 1,
             Verdict::Malformed => self.malformed += 1,
+            Verdict::Impostor => self.impostor += 1,
         }
     }
 }
@@ -253,11 +283,21 @@ pub struct Ledger {
     counters: DropCounters,
     timeouts: Option<Timeouts>,
     deadline: Deadline,
+    /// The session expected on each process's keys, once known.
+    senders: std::collections::BTreeMap<Process, String>,
 }
 
 impl Ledger {
     fn new(timeouts: Option<Timeouts>) -> Self {
         Self { timeouts, ..Self::default() }
+    }
+
+    /// `Err(Impostor)` when `from`'s session is known and `sender` is not it.
+    fn check_sender(&self, from: Process, sender: Option<&str>) -> Result<(), Verdict> {
+        match self.senders.get(&from) {
+            Some(want) if sender != Some(want.as_str()) => Err(Verdict::Impostor),
+            _ => Ok(()),
+        }
     }
 }
 
@@ -282,6 +322,12 @@ pub trait Machine {
     fn handle_malformed(&mut self) -> Verdict {
         self.counters_mut().count(Verdict::Malformed);
         Verdict::Malformed
+    }
+
+    /// From now on, messages on `process`'s keys must come from session
+    /// `sender` (its Zenoh id); others are impostors.
+    fn expect_sender(&mut self, process: Process, sender: &str) {
+        self.ledger_mut().senders.insert(process, sender.to_string());
     }
 
     /// When the machine's `handle_timeout` is next due (`None`: no deadline).

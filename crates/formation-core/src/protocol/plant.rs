@@ -153,6 +153,7 @@ impl PlantMachine {
             }
         }
         self.claims.insert(process, (claimant.to_string(), now));
+        self.expect_sender(process, claimant);
         JoinVerdict::Granted
     }
 
@@ -189,20 +190,24 @@ impl PlantMachine {
         Err(failure)
     }
 
-    /// A control arrived on agent `key_agent`'s control key.
-    pub fn handle_control(&mut self, key_agent: u32, control: &AgentControl) -> Verdict {
-        let verdict = self.admit_control(key_agent, control);
+    /// A control arrived on agent `key_agent`'s control key from session
+    /// `sender` (`None`: unknown).
+    pub fn handle_control(&mut self, key_agent: u32, sender: Option<&str>, control: &AgentControl) -> Verdict {
+        let verdict = self.admit_control(key_agent, sender, control);
         self.ledger.counters.count(verdict);
         verdict
     }
 
-    fn admit_control(&mut self, key_agent: u32, c: &AgentControl) -> Verdict {
-        if self.phase != Phase::Running {
-            return Verdict::Early;
-        }
+    fn admit_control(&mut self, key_agent: u32, sender: Option<&str>, c: &AgentControl) -> Verdict {
         let n = self.plant.n_agents();
         if key_agent == 0 || key_agent as usize > n {
             return Verdict::WrongSender;
+        }
+        if let Err(v) = self.ledger.check_sender(Process::Agent(key_agent), sender) {
+            return v;
+        }
+        if self.phase != Phase::Running {
+            return Verdict::Early;
         }
         if let Err(v) = same_id(key_agent, c.agent) {
             return v;
@@ -210,15 +215,30 @@ impl PlantMachine {
         self.controls.offer(key_agent as usize - 1, c, self.plant.step(), self.dim)
     }
 
-    /// The leader's broadcast arrived.
-    pub fn handle_broadcast(&mut self, broadcast: &LeaderBroadcast) -> Verdict {
-        let verdict = if self.phase != Phase::Running {
+    /// The leader's broadcast arrived from session `sender`.
+    pub fn handle_broadcast(&mut self, sender: Option<&str>, broadcast: &LeaderBroadcast) -> Verdict {
+        let verdict = if let Err(v) = self.ledger.check_sender(Process::Leader, sender) {
+            v
+        } else if self.phase != Phase::Running {
             Verdict::Early
         } else {
             self.broadcast.offer(0, broadcast, self.plant.step(), self.dim)
         };
         self.ledger.counters.count(verdict);
         verdict
+    }
+
+    /// A state was seen on a state key (the plant listens to its own keys to
+    /// catch forged states): its own are fine and not counted, anyone
+    /// else's is an impostor's.
+    pub fn handle_state_seen(&mut self, sender: Option<&str>) -> Verdict {
+        match self.ledger.check_sender(Process::Plant, sender) {
+            Ok(()) => Verdict::Accepted,
+            Err(v) => {
+                self.ledger.counters.count(v);
+                v
+            }
+        }
     }
 
     /// Time passed: fails the run when the barrier or the step waited too long.

@@ -67,17 +67,31 @@ pub(crate) struct Slots<M> {
     values: Vec<M>,
     full: Vec<bool>,
     missing: usize,
+    /// The previous step's accepted messages, to tell a late copy
+    /// (duplicate) from a late forgery (conflicting).
+    prev: Vec<M>,
+    prev_full: Vec<bool>,
 }
 
 impl<M: StepMessage> Slots<M> {
     pub(crate) fn new(n: usize) -> Self {
-        Self { values: (0..n).map(|_| M::blank()).collect(), full: vec![false; n], missing: n }
+        Self {
+            values: (0..n).map(|_| M::blank()).collect(),
+            full: vec![false; n],
+            missing: n,
+            prev: (0..n).map(|_| M::blank()).collect(),
+            prev_full: vec![false; n],
+        }
     }
 
-    /// The ladder: wrong step, then wrong dimension, then a repeat
-    /// (duplicate or conflicting), else accepted into slot `i`.
+    /// The ladder: a late copy of the previous step's message (duplicate
+    /// or conflicting), another wrong step, then wrong dimension, then a
+    /// repeat (duplicate or conflicting), else accepted into slot `i`.
     pub(crate) fn offer(&mut self, i: usize, msg: &M, want: u64, dim: usize) -> Verdict {
         if msg.step() != want {
+            if msg.step().checked_add(1) == Some(want) && self.prev_full[i] {
+                return if &self.prev[i] == msg { Verdict::Duplicate } else { Verdict::Conflicting };
+            }
             return Verdict::WrongStep { got: msg.step(), want };
         }
         if !msg.dims_ok(dim) {
@@ -107,8 +121,11 @@ impl<M: StepMessage> Slots<M> {
         &self.values
     }
 
-    /// Empties every slot for the next step (keeping the allocations).
+    /// Empties every slot for the next step (keeping the allocations); the
+    /// step's messages become the previous step's.
     pub(crate) fn clear(&mut self) {
+        std::mem::swap(&mut self.values, &mut self.prev);
+        std::mem::swap(&mut self.full, &mut self.prev_full);
         self.full.fill(false);
         self.missing = self.full.len();
     }
@@ -138,6 +155,10 @@ mod tests {
         assert_eq!(s.offer(1, &st(3, 5.0), 3, 2), Verdict::Accepted);
         assert!(s.complete());
         s.clear();
+        // Step 4 now: late copies of step 3 are told apart, older ones are wrong steps.
+        assert_eq!(s.offer(0, &st(3, 1.0), 4, 2), Verdict::Duplicate);
+        assert_eq!(s.offer(1, &st(3, 6.0), 4, 2), Verdict::Conflicting);
+        assert_eq!(s.offer(1, &st(2, 5.0), 4, 2), Verdict::WrongStep { got: 2, want: 4 });
         assert!(!s.complete());
         assert_eq!(s.empty().count(), 2);
         assert_eq!(same_id(3, 4), Err(Verdict::MismatchedId { key: 3, got: 4 }));

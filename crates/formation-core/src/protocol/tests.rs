@@ -70,6 +70,8 @@ enum Kind {
     BadDimension,
     /// A payload that did not decode.
     Undecodable,
+    /// A well-formed copy from a session that is not the key's process.
+    Impostor,
 }
 
 #[derive(Debug, Clone)]
@@ -78,6 +80,21 @@ struct Delivery {
     key_agent: u32,
     msg: Msg,
     kind: Kind,
+}
+
+/// The session of the process that sends on a key: the plant's states,
+/// agent i's control, the leader's broadcast.
+fn sender_of(d: &Delivery) -> &'static str {
+    const AGENTS: [&str; 8] = ["a1", "a2", "a3", "a4", "a5", "a6", "a7", "a8"];
+    if d.kind == Kind::Impostor {
+        return "rogue";
+    }
+    match &d.msg {
+        Msg::State(_) => "plant",
+        Msg::Broadcast(_) => "leader",
+        Msg::Control(_) => AGENTS.get(d.key_agent as usize - 1).copied().unwrap_or("a?"),
+        Msg::Garbage => "?",
+    }
 }
 
 fn msg_step(m: &Msg) -> u64 {
@@ -124,6 +141,15 @@ impl Net {
         net.leader.start(Duration::ZERO);
         for a in &mut net.agents {
             a.start(Duration::ZERO);
+            // Agents learn the plant's session from their setup reply.
+            a.expect_sender(Process::Plant, "plant");
+        }
+        net.leader.expect_sender(Process::Plant, "plant");
+        // The plant learns each process's session at its join.
+        assert_eq!(net.plant.handle_join(Process::Leader, "leader", Duration::ZERO), JoinVerdict::Granted);
+        for id in 1..=n {
+            let zid = ["a1", "a2", "a3", "a4", "a5", "a6", "a7", "a8"][id as usize - 1];
+            assert_eq!(net.plant.handle_join(Process::Agent(id), zid, Duration::ZERO), JoinVerdict::Granted);
         }
         net
     }
@@ -142,6 +168,14 @@ impl Net {
         if d.kind == Kind::Undecodable {
             return Verdict::Malformed;
         }
+        if d.kind == Kind::Foreign && d.dest == Dest::Plant {
+            return Verdict::WrongSender;
+        }
+        // Agents know the plant's session, not the leader's.
+        let checked = !(d.dest != Dest::Plant && matches!(d.msg, Msg::Broadcast(_)));
+        if d.kind == Kind::Impostor && checked {
+            return Verdict::Impostor;
+        }
         if d.dest == Dest::Plant && !running {
             return Verdict::Early;
         }
@@ -159,11 +193,15 @@ impl Net {
         }
         let s = msg_step(&d.msg);
         if s != step {
+            // One step late: told apart from the previous step's message.
+            if s + 1 == step {
+                return if d.kind == Kind::Copy { Verdict::Duplicate } else { Verdict::Conflicting };
+            }
             return Verdict::WrongStep { got: s, want: step };
         }
         match d.kind {
             Kind::Copy => Verdict::Duplicate,
-            Kind::Conflict => Verdict::Conflicting,
+            Kind::Conflict | Kind::Impostor => Verdict::Conflicting,
             Kind::BadDimension => Verdict::Malformed,
             _ => unreachable!(),
         }
@@ -201,11 +239,12 @@ impl Net {
         if !self.rng.gen_bool(self.fault_rate) {
             return;
         }
-        let kind = match self.rng.gen_range(0..5) {
+        let kind = match self.rng.gen_range(0..6) {
             0 => Kind::Copy,
             1 => Kind::Conflict,
             2 => Kind::ForgedId,
             3 => Kind::BadDimension,
+            4 => Kind::Impostor,
             _ => Kind::Undecodable,
         };
         let mut msg = d.msg.clone();
@@ -221,6 +260,9 @@ impl Net {
                 c.u.pop();
             }
             (Msg::Broadcast(b), Kind::BadDimension) => b.v_r.clear(),
+            (Msg::State(s), Kind::Impostor) => s.p[1] -= 1.0,
+            (Msg::Control(c), Kind::Impostor) => c.u[1] = -1e4,
+            (Msg::Broadcast(b), Kind::Impostor) => b.v_r[0] += 1.0,
             (m, Kind::Undecodable) => *m = Msg::Garbage,
             _ => {}
         }
@@ -237,15 +279,16 @@ impl Net {
 
     fn deliver(&mut self, d: &Delivery) -> Verdict {
         let now = Duration::from_millis(1);
+        let from = Some(sender_of(d));
         match (&d.msg, d.dest) {
             (Msg::Garbage, Dest::Plant) => self.plant.handle_malformed(),
             (Msg::Garbage, Dest::Leader) => self.leader.handle_malformed(),
             (Msg::Garbage, Dest::Agent(a)) => self.agents[a].handle_malformed(),
-            (Msg::State(s), Dest::Leader) => self.leader.handle_state(d.key_agent, s),
-            (Msg::State(s), Dest::Agent(a)) => self.agents[a].handle_state(d.key_agent, s),
-            (Msg::Broadcast(b), Dest::Plant) => self.plant.handle_broadcast(b),
-            (Msg::Broadcast(b), Dest::Agent(a)) => self.agents[a].handle_broadcast(b),
-            (Msg::Control(c), Dest::Plant) => self.plant.handle_control(d.key_agent, c),
+            (Msg::State(s), Dest::Leader) => self.leader.handle_state(d.key_agent, from, s),
+            (Msg::State(s), Dest::Agent(a)) => self.agents[a].handle_state(d.key_agent, from, s),
+            (Msg::Broadcast(b), Dest::Plant) => self.plant.handle_broadcast(from, b),
+            (Msg::Broadcast(b), Dest::Agent(a)) => self.agents[a].handle_broadcast(from, b),
+            (Msg::Control(c), Dest::Plant) => self.plant.handle_control(d.key_agent, from, c),
             (m, dest) => panic!("no route for {m:?} to {dest:?} at {now:?}"),
         }
     }
@@ -367,6 +410,7 @@ fn every_kind_of_fault_was_exercised() {
     }
     assert!(seen.duplicate > 0 && seen.conflicting > 0 && seen.wrong_step > 0, "{seen:?}");
     assert!(seen.mismatched_id > 0 && seen.wrong_sender > 0 && seen.malformed > 0, "{seen:?}");
+    assert!(seen.impostor > 0, "{seen:?}");
 }
 
 fn machines(s: &Scenario, timeouts: Timeouts) -> (PlantMachine, LeaderMachine, AgentMachine) {
@@ -453,11 +497,16 @@ fn only_progress_moves_an_agents_deadline() {
     // A flood of stray messages does not move it.
     let stray = AgentState { step: 5, t: 0.0, agent: 2, p: vec![0.0; 2], v: vec![0.0; 2] };
     for _ in 0..100 {
-        assert_eq!(agent.handle_state(2, &stray), Verdict::WrongStep { got: 5, want: 0 });
+        assert_eq!(agent.handle_state(2, None, &stray), Verdict::WrongStep { got: 5, want: 0 });
     }
     assert_eq!(agent.poll_timeout(), Some(41 * SEC));
     assert_eq!(agent.counters().wrong_step, 100);
-    assert_eq!(agent.handle_state(9, &stray), Verdict::WrongSender);
+    assert_eq!(agent.handle_state(9, None, &stray), Verdict::WrongSender);
+    // Once the plant's session is known, nobody else's state is taken.
+    agent.expect_sender(Process::Plant, "plant");
+    assert_eq!(agent.handle_state(2, Some("rogue"), &stray), Verdict::Impostor);
+    assert_eq!(agent.handle_state(2, None, &stray), Verdict::Impostor);
+    assert_eq!(agent.counters().impostor, 2);
     let e = agent.handle_presence(Process::Plant, false, 2 * SEC).unwrap_err();
     assert_eq!(e, Failure::ProcessDied { process: Process::Plant, step: 0 });
 }

@@ -1,8 +1,6 @@
 //! An agent process.
 
-use super::{
-    failure, feed, joined, linger_until_plant_leaves, put, Event, Node, NodeError, NodeOptions, SetupSource, Wake,
-};
+use super::{failure, feed, joined, linger_until_plant_leaves, Event, Node, NodeError, NodeOptions, SetupSource, Wake};
 use crate::keys::{self, Process, Topic};
 use crate::output::DropCounters;
 use formation_core::engine::EngineError;
@@ -33,11 +31,12 @@ fn agent_session(
     opts: &NodeOptions,
 ) -> Result<DropCounters, NodeError> {
     let process = Process::Agent(id);
-    let setup = joined(node, process, opts, source, |r| match r {
-        SetupReply::Agent(s) if s.id == id => Some(s),
+    let (plant, setup) = joined(node, process, opts, source, |r| match r {
+        SetupReply::Agent { plant, setup } if setup.id == id => Some((plant, setup)),
         _ => None,
     })?;
     let mut machine = AgentMachine::new(setup.config(), setup.steps, Some(opts.timeouts()));
+    machine.expect_sender(Process::Plant, &plant);
     for &j in machine.state_sources() {
         node.subscribe(&keys::agent_state(&node.run, j))?;
     }
@@ -49,10 +48,11 @@ fn agent_session(
     tracing::info!(run = %node.run, agent = id, neighbours = ?&machine.state_sources()[1..], "agent: ready");
     loop {
         if let Some(AgentOutput::Control(c)) = machine.poll(node.clock.now()).map_err(EngineError::from)? {
-            put(&publisher, c)?;
+            node.put(&publisher, c)?;
         }
         if machine.finished() {
             linger_until_plant_leaves(node, Duration::from_secs(10));
+            node.integrity(process, machine.counters())?;
             return Ok(machine.counters().clone());
         }
         let now = node.clock.now();
@@ -61,11 +61,11 @@ fn agent_session(
             Wake::Event(Event::Alive { process, present }) => {
                 machine.handle_presence(process, present, node.clock.now())?
             }
-            Wake::Event(Event::Data { topic: Topic::State(j), key, encoding, payload }) => {
-                feed(&mut machine, &key, &encoding, &payload, |m, st: &AgentState| m.handle_state(j, st))
+            Wake::Event(Event::Data { topic: Topic::State(j), msg, .. }) => {
+                feed(node, &mut machine, &msg, |m, from, st: &AgentState| m.handle_state(j, from, st))
             }
-            Wake::Event(Event::Data { topic: Topic::Broadcast, key, encoding, payload }) => {
-                feed(&mut machine, &key, &encoding, &payload, |m, b: &LeaderBroadcast| m.handle_broadcast(b))
+            Wake::Event(Event::Data { topic: Topic::Broadcast, msg, .. }) => {
+                feed(node, &mut machine, &msg, |m, from, b: &LeaderBroadcast| m.handle_broadcast(from, b))
             }
             Wake::Event(_) => {}
         }

@@ -1,8 +1,6 @@
 //! The leader process.
 
-use super::{
-    failure, feed, joined, linger_until_plant_leaves, put, Event, Node, NodeError, NodeOptions, SetupSource, Wake,
-};
+use super::{failure, feed, joined, linger_until_plant_leaves, Event, Node, NodeError, NodeOptions, SetupSource, Wake};
 use crate::keys::{self, Process, Topic};
 use crate::output::DropCounters;
 use formation_core::engine::EngineError;
@@ -30,8 +28,8 @@ fn leader_session(
     source: &SetupSource<LeaderSetup>,
     opts: &NodeOptions,
 ) -> Result<DropCounters, NodeError> {
-    let setup = joined(node, Process::Leader, opts, source, |r| match r {
-        SetupReply::Leader(s) => Some(s),
+    let (plant, setup) = joined(node, Process::Leader, opts, source, |r| match r {
+        SetupReply::Leader { plant, setup } => Some((plant, setup)),
         _ => None,
     })?;
     let mut machine = LeaderMachine::new(
@@ -42,6 +40,7 @@ fn leader_session(
         setup.steps,
         Some(opts.timeouts()),
     );
+    machine.expect_sender(Process::Plant, &plant);
     node.subscribe(&keys::agent_state(&node.run, setup.leader_agent))?;
     node.watch_alive()?;
     let publisher = node.publisher::<LeaderBroadcast>(keys::leader_broadcast(&node.run))?;
@@ -53,7 +52,7 @@ fn leader_session(
             match out {
                 // Our broadcast must reach every agent: our token only once they all hear us.
                 LeaderOutput::Join => token = Some(node.token(Process::Leader)?),
-                LeaderOutput::Broadcast(b) => put(&publisher, b)?,
+                LeaderOutput::Broadcast(b) => node.put(&publisher, b)?,
             }
         }
         if machine.finished() {
@@ -72,12 +71,14 @@ fn leader_session(
                     break Err(f.into());
                 }
             }
-            Wake::Event(Event::Data { topic: Topic::State(j), key, encoding, payload }) => {
-                feed(&mut machine, &key, &encoding, &payload, |m, st: &AgentState| m.handle_state(j, st))
+            Wake::Event(Event::Data { topic: Topic::State(j), msg, .. }) => {
+                feed(node, &mut machine, &msg, |m, from, st: &AgentState| m.handle_state(j, from, st))
             }
             Wake::Event(_) => {}
         }
     };
     drop(token);
-    result.map(|()| machine.counters().clone())
+    result?;
+    node.integrity(Process::Leader, machine.counters())?;
+    Ok(machine.counters().clone())
 }

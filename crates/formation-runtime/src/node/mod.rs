@@ -30,7 +30,9 @@ use crate::session::{self, SessionError, ZenohError, ZenohOptions};
 use formation_core::engine::EngineError;
 use formation_core::messages::{JoinRequest, SetupReply};
 use formation_core::protocol::{Failure, Machine, Timeouts, Verdict};
-use inbox::{Event, Inbox, InboxSender};
+use inbox::{Event, Inbound, Inbox, InboxSender};
+use std::cell::RefCell;
+use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 use zenoh::pubsub::Publisher;
 use zenoh::sample::SampleKind;
@@ -118,6 +120,17 @@ pub enum NodeError {
         /// Why.
         reason: String,
     },
+    /// Messages that only a forger sends reached this process: the run's
+    /// inputs may have been tampered with (what was used is in the counts).
+    #[error("{process}: run compromised: {} forged message(s) (conflicting {}, wrong step {}, mismatched id {}, wrong sender {}, impostor {}) on {}", counts.compromising(), counts.conflicting, counts.wrong_step, counts.mismatched_id, counts.wrong_sender, counts.impostor, keys.join(", "))]
+    Compromised {
+        /// The process that saw them.
+        process: Process,
+        /// Its counters.
+        counts: DropCounters,
+        /// Keys they came on (at most a few).
+        keys: Vec<String>,
+    },
     /// The core refused a step.
     #[error(transparent)]
     Engine(#[from] EngineError),
@@ -132,15 +145,15 @@ fn zerr(e: impl std::fmt::Display) -> NodeError {
 
 /// Logs a message the machine did not use, with its key: the first few of
 /// each process and then every 1000th, so a flood cannot drown the log (the
-/// machine's counters count all). Conflicts are errors: two publishers on one
-/// key leave the run's inputs ambiguous.
+/// machine's counters count all). Forgeries are errors: they leave the run's
+/// integrity compromised.
 fn log_verdict(drops: &DropCounters, key: &str, verdict: Verdict) {
     match verdict {
         Verdict::Accepted => {}
-        Verdict::Conflicting => {
-            let n = drops.conflicting;
+        v if v.compromising() => {
+            let n = drops.compromising();
             if n <= 20 || n % 1000 == 0 {
-                tracing::error!(key, conflicting = n, "{verdict}");
+                tracing::error!(key, forged_so_far = n, "{verdict}");
             }
         }
         _ => {
@@ -173,15 +186,22 @@ enum Wake {
     Deadline,
 }
 
+/// How many keys of forged messages a process names in its account.
+const SUSPICIOUS_KEYS: usize = 16;
+
 /// An open session with its inbox; keeps subscribers alive.
 struct Node {
     session: Session,
+    /// This session's Zenoh id: attached to every message it publishes.
+    zid: String,
     events: Inbox,
     tx: InboxSender,
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     queryables: Vec<zenoh::query::Queryable<()>>,
     run: RunId,
     clock: Clock,
+    /// Keys on which forged messages arrived (the first few).
+    suspicious: RefCell<BTreeSet<String>>,
 }
 
 impl Node {
@@ -189,9 +209,45 @@ impl Node {
         let z = &opts.zenoh;
         let clock = Clock::start();
         let session = z.open()?;
-        tracing::info!(run = %opts.run, mode = %z.mode, listen = ?z.listen, connect = ?z.connect, "zenoh session open");
+        let zid = session.info().zid().wait().to_string();
+        tracing::info!(run = %opts.run, zid, mode = %z.mode, listen = ?z.listen, connect = ?z.connect, "zenoh session open");
         let (tx, events) = Inbox::new();
-        Ok(Self { session, events, tx, subscribers: Vec::new(), queryables: Vec::new(), run: opts.run.clone(), clock })
+        Ok(Self {
+            session,
+            zid,
+            events,
+            tx,
+            subscribers: Vec::new(),
+            queryables: Vec::new(),
+            run: opts.run.clone(),
+            clock,
+            suspicious: RefCell::default(),
+        })
+    }
+
+    /// Publishes `msg`, with this session's id attached.
+    fn put<M: WireMessage>(&self, publisher: &Publisher<'_>, msg: &M) -> Result<(), NodeError> {
+        publisher.put(codec::encode(msg)).attachment(self.zid.as_bytes().to_vec()).wait().map_err(zerr)
+    }
+
+    /// Logs a verdict and remembers the key of a forgery.
+    fn note(&self, drops: &DropCounters, key: &str, verdict: Verdict) {
+        if verdict.compromising() {
+            let mut keys = self.suspicious.borrow_mut();
+            if keys.len() < SUSPICIOUS_KEYS {
+                keys.insert(key.to_string());
+            }
+        }
+        log_verdict(drops, key, verdict);
+    }
+
+    /// `Err(Compromised)` when this process saw forged messages.
+    fn integrity(&self, process: Process, counts: &DropCounters) -> Result<(), NodeError> {
+        if counts.compromising() == 0 {
+            return Ok(());
+        }
+        let keys = self.suspicious.borrow().iter().cloned().collect();
+        Err(NodeError::Compromised { process, counts: counts.clone(), keys })
     }
 
     /// Subscribes to `key`, forwarding samples of our run's topics.
@@ -207,12 +263,14 @@ impl Node {
                 if r != run {
                     return;
                 }
-                let event = Event::Data {
-                    topic,
+                let sender = sample.attachment().map(|a| String::from_utf8_lossy(&a.to_bytes()).into_owned());
+                let msg = Inbound {
                     key,
                     encoding: sample.encoding().to_string(),
                     payload: sample.payload().to_bytes().into_owned(),
+                    sender,
                 };
+                let event = Event::Data { topic, msg, trusted: false };
                 tx.deliver(event);
             })
             .wait()
@@ -297,8 +355,7 @@ impl Node {
     /// Asks the plant for `process`'s configuration until it answers or the
     /// startup timeout passes (the plant may start after us).
     fn join(&self, process: Process, startup: Duration) -> Result<SetupReply, NodeError> {
-        let zid = self.session.info().zid().wait().to_string();
-        let request = codec::encode(&JoinRequest { claimant: zid });
+        let request = codec::encode(&JoinRequest { claimant: self.zid.clone() });
         let key = keys::setup(&self.run, process);
         let until = self.clock.now() + startup;
         tracing::info!(key, "{process}: asking the plant for its configuration");
@@ -343,10 +400,6 @@ fn publisher<M: WireMessage>(session: &Session, key: String) -> Result<Publisher
     Ok(session::publisher(session, key, codec::zenoh_encoding::<M>())?)
 }
 
-fn put<M: WireMessage>(publisher: &Publisher<'_>, msg: &M) -> Result<(), NodeError> {
-    publisher.put(codec::encode(msg)).wait().map_err(zerr)
-}
-
 /// Decodes a payload, checking its encoding string; `None` when it does not
 /// decode (the caller hands that to its machine as malformed).
 fn decode<M: WireMessage>(key: &str, encoding: &str, payload: &[u8]) -> Option<M> {
@@ -359,20 +412,19 @@ fn decode<M: WireMessage>(key: &str, encoding: &str, payload: &[u8]) -> Option<M
     }
 }
 
-/// Decodes a payload of type `M` and hands it to `machine` (or reports it
-/// malformed), logging the verdict.
+/// Decodes a payload of type `M` and hands it, with its sender, to
+/// `machine` (or reports it malformed), noting the verdict.
 fn feed<X: Machine, M: WireMessage>(
+    node: &Node,
     machine: &mut X,
-    key: &str,
-    encoding: &str,
-    payload: &[u8],
-    handle: impl FnOnce(&mut X, &M) -> Verdict,
+    m: &Inbound,
+    handle: impl FnOnce(&mut X, Option<&str>, &M) -> Verdict,
 ) {
-    let verdict = match decode::<M>(key, encoding, payload) {
-        Some(msg) => handle(machine, &msg),
+    let verdict = match decode::<M>(&m.key, &m.encoding, &m.payload) {
+        Some(msg) => handle(machine, m.sender.as_deref(), &msg),
         None => machine.handle_malformed(),
     };
-    log_verdict(machine.counters(), key, verdict);
+    node.note(machine.counters(), &m.key, verdict);
 }
 
 /// A protocol failure, with the flood that may explain it.
@@ -395,27 +447,30 @@ pub enum SetupSource<T> {
     Local(T),
 }
 
-/// Joins as `process`, returning the plant's reply checked against `local`.
+/// Joins as `process`, returning the plant's setup checked against `local`
+/// (`pick` takes this process's setup out of the reply); from then on the
+/// plant's session is the only one whose states this process takes.
 fn joined<T: PartialEq>(
     node: &Node,
     process: Process,
     opts: &NodeOptions,
     local: &SetupSource<T>,
-    pick: impl Fn(SetupReply) -> Option<T>,
-) -> Result<T, NodeError> {
+    pick: impl Fn(SetupReply) -> Option<(String, T)>,
+) -> Result<(String, T), NodeError> {
     let run = node.run.to_string();
     let reply = node.join(process, opts.startup_timeout)?;
     if let SetupReply::Refused(reason) = reply {
         return Err(NodeError::Refused { process, run, reason });
     }
-    let setup =
+    let (plant, setup) =
         pick(reply).ok_or_else(|| NodeError::BadSetup { process, reason: "a setup for another process".into() })?;
     if let SetupSource::Local(mine) = local {
         if mine != &setup {
             return Err(NodeError::SetupMismatch { process, what: "configuration or horizon" });
         }
     }
-    Ok(setup)
+    node.events.trust(&plant);
+    Ok((plant, setup))
 }
 
 /// Waits for the plant's token to go (it leaves after writing results), up to `timeout`.

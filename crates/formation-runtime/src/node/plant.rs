@@ -1,6 +1,6 @@
 //! The plant process.
 
-use super::{failure, feed, put, Event, Node, NodeError, NodeOptions, Wake};
+use super::{failure, feed, Event, Node, NodeError, NodeOptions, Wake};
 use crate::codec;
 use crate::keys::{self, Process, Topic};
 use crate::output::{self, DropCounters, RunRecorder, SummaryFile};
@@ -13,7 +13,7 @@ use formation_core::protocol::{JoinVerdict, Machine, PlantMachine, StepEnd};
 use formation_core::scenario::Scenario;
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 use zenoh::pubsub::Publisher;
 use zenoh::query::Query;
 use zenoh::Wait;
@@ -27,8 +27,8 @@ pub struct PlantOutcome {
     pub drops: DropCounters,
 }
 
-fn status(publisher: &Publisher<'_>, step: u64, t: f64, ade: f64, sigma_min: f64, phase: Phase) {
-    if let Err(e) = put(publisher, &PlantStatus { step, t, ade, sigma_min, phase }) {
+fn status(node: &Node, publisher: &Publisher<'_>, step: u64, t: f64, ade: f64, sigma_min: f64, phase: Phase) {
+    if let Err(e) = node.put(publisher, &PlantStatus { step, t, ade, sigma_min, phase }) {
         tracing::warn!("status: {e}");
     }
 }
@@ -49,6 +49,8 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
         Err(e) => (None, Err(e)),
         Ok(c) => {
             machine.start(c.node.clock.now());
+            // Its own states come back on its state subscription: not forgeries.
+            machine.expect_sender(Process::Plant, &c.node.zid);
             let start = Instant::now();
             let r = plant_loop(&mut machine, &c, &mut recorder);
             wall = start.elapsed().as_secs_f64();
@@ -59,8 +61,20 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
     let mut drops = machine.counters().clone();
     if let Some(c) = &conn {
         drops.inbox_overflow = c.node.events.overflow();
+        let lost = c.node.events.trusted_overflow();
+        if lost > 0 {
+            tracing::error!(lost, "plant: messages from the run's own sessions were dropped on a full inbox");
+        }
     }
-    let failure = result.as_ref().err().map(|e| e.to_string());
+    let keys = conn.as_ref().map(|c| c.node.suspicious.borrow().iter().cloned().collect()).unwrap_or_default();
+    let integrity = output::Integrity::of(&drops, keys);
+    let failure = result.as_ref().err().map(|e| {
+        if crate::launch::launcher_gone() {
+            format!("the launcher went away, and the other processes with it ({e})")
+        } else {
+            e.to_string()
+        }
+    });
     // Should writing the results fail too, the run's own failure must not be
     // lost behind the output error.
     let log_failure = |what: &str| {
@@ -74,6 +88,7 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
         &SummaryFile {
             failure: failure.clone(),
             dropped_messages: Some(drops.clone()),
+            integrity: Some(integrity.clone()),
             // The run id in use (a --run override), not only the scenario's.
             run: opts.run.as_str(),
             ..SummaryFile::new(scenario, &summary, "launch", wall)
@@ -86,11 +101,14 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
     if let Some(c) = conn {
         let phase = if failure.is_some() { Phase::Failed } else { Phase::Done };
         let p = machine.plant();
-        status(&c.status_pub, p.step(), p.time(), summary.final_ade, summary.final_sigma_min, phase);
+        status(&c.node, &c.status_pub, p.step(), p.time(), summary.final_ade, summary.final_sigma_min, phase);
         drop(c.token);
         c.node.close();
     }
     result?;
+    if !integrity.is_clean() {
+        return Err(NodeError::Compromised { process: Process::Plant, counts: drops, keys: integrity.keys });
+    }
     tracing::info!(rows, "plant: done");
     Ok(PlantOutcome { rows, drops })
 }
@@ -109,18 +127,21 @@ struct PlantConnection {
 impl PlantConnection {
     fn open(scenario: &Scenario, opts: &NodeOptions) -> Result<Self, NodeError> {
         let n = scenario.agent_count() as u32;
+        let mut node = Node::open(opts)?;
+        let plant = node.zid.clone();
         let mut setups = BTreeMap::new();
         for id in 1..=n {
             let config = scenario.agent_config(id).expect("ids come from the agent list");
-            setups.insert(
-                Process::Agent(id),
-                codec::encode(&SetupReply::Agent(AgentSetup::new(&config, scenario.steps))),
-            );
+            let setup = AgentSetup::new(&config, scenario.steps);
+            setups.insert(Process::Agent(id), codec::encode(&SetupReply::Agent { plant: plant.clone(), setup }));
         }
-        setups.insert(Process::Leader, codec::encode(&SetupReply::Leader(leader_setup(scenario))));
-        let mut node = Node::open(opts)?;
+        let setup = leader_setup(scenario);
+        setups.insert(Process::Leader, codec::encode(&SetupReply::Leader { plant: plant.clone(), setup }));
+        node.events.trust(&plant);
         node.refuse_if_running(Process::Plant)?;
         node.subscribe(&keys::all_controls(&node.run))?;
+        // Its own state keys too: a state from any other session is forged.
+        node.subscribe(&keys::all_states(&node.run))?;
         node.subscribe(&keys::leader_broadcast(&node.run))?;
         node.watch_alive()?;
         node.serve_setup()?;
@@ -128,7 +149,7 @@ impl PlantConnection {
             (1..=n).map(|i| node.publisher::<AgentState>(keys::agent_state(&node.run, i))).collect::<Result<_, _>>()?;
         let status_pub = node.publisher::<PlantStatus>(keys::plant_status(&node.run))?;
         let token = node.token(Process::Plant)?;
-        status(&status_pub, 0, 0.0, f64::NAN, f64::NAN, Phase::Waiting);
+        status(&node, &status_pub, 0, 0.0, f64::NAN, f64::NAN, Phase::Waiting);
         tracing::info!(run = %node.run, agents = n, "plant: waiting for leader and {n} agents");
         Ok(Self { node, state_pubs, status_pub, token, setups })
     }
@@ -147,6 +168,7 @@ impl PlantConnection {
             Some(r) => match machine.handle_join(process, &r.claimant, self.node.clock.now()) {
                 JoinVerdict::Granted => {
                     tracing::info!(claimant = r.claimant, "plant: {process} joins");
+                    self.node.events.trust(&r.claimant);
                     self.setups[&process].clone()
                 }
                 JoinVerdict::Refused(reason) => {
@@ -173,27 +195,39 @@ pub fn leader_setup(scenario: &Scenario) -> LeaderSetup {
     }
 }
 
+/// How often the plant flushes its rows to disk: a `kill -9` loses at most
+/// the rows of the last interval (docs/performance.md measures the cost).
+const FLUSH_EVERY: Duration = Duration::from_millis(50);
+
 fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut RunRecorder) -> Result<(), NodeError> {
     let node = &c.node;
     let steps = machine.steps();
     let mut announced = false;
+    let mut flushed = node.clock.now();
+    let mut dirty = false;
     loop {
+        if dirty && node.clock.now().saturating_sub(flushed) >= FLUSH_EVERY {
+            recorder.flush()?;
+            flushed = node.clock.now();
+            dirty = false;
+        }
         if let Some(states) = machine.poll_states() {
             if !announced {
                 announced = true;
                 tracing::info!(steps, "plant: everyone is here, stepping");
             }
             for (publisher, st) in c.state_pubs.iter().zip(states) {
-                put(publisher, st)?;
+                node.put(publisher, st)?;
             }
         }
         let t = machine.states().first().map_or(0.0, |s| s.t);
         match machine.finish_step(recorder, node.clock.now())? {
             Some(StepEnd::Finished { .. }) => return Ok(()),
             Some(StepEnd::Next { recorded: k }) => {
+                dirty = true;
                 if k % 100 == 0 {
                     let (ade, sigma) = recorder.last_ade_sigma().unwrap_or((f64::NAN, f64::NAN));
-                    status(&c.status_pub, k, t, ade, sigma, Phase::Running);
+                    status(node, &c.status_pub, k, t, ade, sigma, Phase::Running);
                 }
                 if k % 1000 == 0 && k > 0 {
                     tracing::info!(step = k, of = steps, "plant: progress");
@@ -203,19 +237,27 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
             None => {}
         }
         let now = || node.clock.now();
-        match node.wait(machine.poll_timeout()) {
+        // Rows waiting in the buffer are flushed on time even while the run stalls.
+        let flush_at = dirty.then(|| flushed + FLUSH_EVERY);
+        match node.wait([machine.poll_timeout(), flush_at].into_iter().flatten().min()) {
             Wake::Deadline => machine.handle_timeout(now()).map_err(|f| failure(f, node))?,
             Wake::Event(Event::Alive { process, present }) => {
                 machine.handle_presence(process, present, now()).map_err(|f| failure(f, node))?
             }
             Wake::Event(Event::Join { process, query }) => c.answer_join(machine, process, query),
-            Wake::Event(Event::Data { topic: Topic::Control(id), key, encoding, payload }) => {
-                feed(&mut *machine, &key, &encoding, &payload, |m, c: &AgentControl| m.handle_control(id, c))
+            Wake::Event(Event::Data { topic: Topic::Control(id), msg, .. }) => {
+                feed(node, &mut *machine, &msg, |m, from, c: &AgentControl| m.handle_control(id, from, c))
             }
-            Wake::Event(Event::Data { topic: Topic::Broadcast, key, encoding, payload }) => {
-                feed(&mut *machine, &key, &encoding, &payload, |m, b: &LeaderBroadcast| m.handle_broadcast(b))
+            Wake::Event(Event::Data { topic: Topic::Broadcast, msg, .. }) => {
+                feed(node, &mut *machine, &msg, |m, from, b: &LeaderBroadcast| m.handle_broadcast(from, b))
             }
-            Wake::Event(Event::Data { key, .. }) => tracing::debug!(key, "plant: ignored"),
+            Wake::Event(Event::Data { topic: Topic::State(_), msg, trusted }) => {
+                // Our own echo (the trusted lane, our id) costs no decode.
+                if !(trusted && msg.sender.as_deref() == Some(node.zid.as_str())) {
+                    feed(node, &mut *machine, &msg, |m, from, _: &AgentState| m.handle_state_seen(from))
+                }
+            }
+            Wake::Event(Event::Data { msg, .. }) => tracing::debug!(key = msg.key, "plant: ignored"),
         }
     }
 }

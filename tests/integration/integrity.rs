@@ -1,0 +1,178 @@
+//! An open network: forged messages are never used and never pass unnoticed
+//! (the run exits non-zero with `integrity: compromised`), and a flood of
+//! garbage costs no genuine message.
+
+use crate::distributed::{sim, spawn_launch, targets, XorShift};
+use crate::support::{self, assert_same_bytes};
+use formation_core::messages::{AgentControl, AgentState};
+use formation_runtime::codec;
+use formation_runtime::keys::{self, Process, RunId};
+use formation_runtime::session::ZenohOptions;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use zenoh::qos::CongestionControl;
+use zenoh::Wait;
+
+/// Opens an intruder's session on the run's endpoint once the plant is up.
+fn intruder(endpoint: &str, run: &RunId, launch: &support::Proc) -> zenoh::Session {
+    let session = ZenohOptions::peer(vec![], vec![endpoint.to_string()]).open().expect("intruder session");
+    let plant = session
+        .liveliness()
+        .declare_subscriber(keys::alive(run, Process::Plant))
+        .history(true)
+        .wait()
+        .expect("liveliness subscriber");
+    match plant.recv_timeout(Duration::from_secs(30)) {
+        Ok(Some(_)) => {}
+        other => panic!("no plant token within 30 s ({other:?}):\n{}", launch.stderr()),
+    }
+    session
+}
+
+/// Well-formed messages for a step that never comes, on every data key: not
+/// one is used (the run is byte-identical to sim), and the run ends non-zero
+/// with its integrity "compromised", naming counts and keys.
+#[test]
+fn messages_for_other_steps_are_forgeries_and_fail_the_run() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
+    let endpoint = support::free_endpoint();
+    let run = support::unique_run("forged-steps");
+    let run_id = RunId::new(run.clone()).unwrap();
+    let mut launch = spawn_launch(&scen, &d1, "2", &endpoint, &run, dir.path());
+    let session = intruder(&endpoint, &run_id, &launch);
+    let targets = targets(&run_id, 4);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let mut rounds = 0;
+    while launch.try_wait().is_none() {
+        assert!(Instant::now() < deadline, "launch still running after 60 s:\n{}", launch.stderr());
+        for t in &targets {
+            session.put(&t.key, t.future.clone()).encoding(t.encoding.clone()).wait().expect("put");
+        }
+        rounds += 1;
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    session.close().wait().expect("closing the session");
+    let o = launch.finish(Duration::from_secs(10));
+    o.assert_failure("a run that saw forged messages");
+    assert!(o.stderr.contains("run compromised"), "{}", support::tail(&o.stderr, 4000));
+    sim(&scen, &d2, "2", dir.path());
+    assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
+    let summary = support::read_json(&d1.join("summary.json"));
+    let integrity = &summary["integrity"];
+    assert_eq!(integrity["status"], "compromised", "{summary:#}");
+    assert!(integrity["forged"].as_u64().unwrap() > 0, "{rounds} rounds: {summary:#}");
+    let named: Vec<&str> = integrity["keys"].as_array().unwrap().iter().filter_map(|k| k.as_str()).collect();
+    assert!(named.iter().any(|k| k.ends_with("/control")), "{summary:#}");
+    assert!(named.iter().any(|k| k.ends_with("/state")), "the plant sees forged states too: {summary:#}");
+}
+
+/// An intruder that reacts to every state of agent 2 with a well-formed
+/// control for the very step, u = 10^4, racing the genuine agent: it never
+/// gets in (the plant takes agent 2's control only from the session that
+/// joined as agent 2), the run is byte-identical to sim, and it ends non-zero
+/// with every forged control counted as an impostor's.
+#[test]
+fn an_impostor_racing_an_agent_never_gets_in() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
+    let endpoint = support::free_endpoint();
+    let run = support::unique_run("impostor");
+    let run_id = RunId::new(run.clone()).unwrap();
+    let launch = spawn_launch(&scen, &d1, "2", &endpoint, &run, dir.path());
+    let session = intruder(&endpoint, &run_id, &launch);
+    let publisher = session
+        .declare_publisher(keys::agent_control(&run_id, 2))
+        .congestion_control(CongestionControl::Block)
+        .express(true)
+        .encoding(codec::zenoh_encoding::<AgentControl>())
+        .wait()
+        .expect("forger's publisher");
+    let forged = Arc::new(AtomicU64::new(0));
+    let count = forged.clone();
+    let _sub = session
+        .declare_subscriber(keys::agent_state(&run_id, 2))
+        .callback(move |sample| {
+            let Ok(st) = codec::decode::<AgentState>(&sample.payload().to_bytes()) else { return };
+            let c =
+                AgentControl { step: st.step, agent: 2, u: vec![1e4, -1e4], s: vec![0.0, 0.0], c: 1.0, w_norm: 0.0 };
+            if publisher.put(codec::encode(&c)).wait().is_ok() {
+                count.fetch_add(1, Ordering::Relaxed);
+            }
+        })
+        .wait()
+        .expect("forger's subscriber");
+    let o = launch.finish(Duration::from_secs(90));
+    drop(_sub);
+    session.close().wait().expect("closing the session");
+    o.assert_failure("a run with an impostor");
+    let sent = forged.load(Ordering::Relaxed);
+    assert!(sent > 1000, "the forger answered {sent} states");
+    sim(&scen, &d2, "2", dir.path());
+    assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
+    let summary = support::read_json(&d1.join("summary.json"));
+    assert_eq!(summary["integrity"]["status"], "compromised", "{summary:#}");
+    let impostor = summary["dropped_messages"]["impostor"].as_u64().unwrap();
+    // Every forged control that reached the plant before it finished.
+    assert!(impostor >= sent.saturating_sub(10) && impostor <= sent, "{impostor} of {sent}: {summary:#}");
+    assert_eq!(summary["integrity"]["keys"][0], keys::agent_control(&run_id, 2), "{summary:#}");
+}
+
+/// A million garbage messages from three flooders on the plant's keys
+/// during a launch: no genuine message is lost (the run completes,
+/// byte-identical to sim, integrity clean) and every garbage message is
+/// counted, as malformed or as dropped on the suspect lane.
+#[test]
+fn a_million_garbage_messages_cost_no_genuine_one() {
+    const PER_FLOODER: u64 = 333_334;
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
+    let endpoint = support::free_endpoint();
+    let run = support::unique_run("flood");
+    let run_id = RunId::new(run.clone()).unwrap();
+    let launch = spawn_launch(&scen, &d1, "10", &endpoint, &run, dir.path());
+    let mut flooders = Vec::new();
+    for f in 0..3u64 {
+        let session = intruder(&endpoint, &run_id, &launch);
+        let keys: Vec<String> = (1..=4).map(|i| keys::agent_control(&run_id, i)).collect();
+        let encoding = codec::zenoh_encoding::<AgentControl>();
+        flooders.push(std::thread::spawn(move || {
+            let publishers: Vec<_> = keys
+                .iter()
+                .map(|k| {
+                    session
+                        .declare_publisher(k.clone())
+                        .congestion_control(CongestionControl::Block)
+                        .encoding(encoding.clone())
+                        .wait()
+                        .expect("flood publisher")
+                })
+                .collect();
+            let mut rng = XorShift(0x9E37_79B9_7F4A_7C15 ^ (f + 1));
+            for n in 0..PER_FLOODER {
+                publishers[(n % 4) as usize].put(rng.garbage()).wait().expect("flood put");
+            }
+            drop(publishers);
+            session
+        }));
+    }
+    let sessions: Vec<zenoh::Session> = flooders.into_iter().map(|t| t.join().expect("flooder")).collect();
+    let flood_ended_while_running = support::alive(launch.pid());
+    let o = launch.finish(Duration::from_secs(180));
+    for s in sessions {
+        s.close().wait().expect("closing a flooder");
+    }
+    o.assert_success("a launch under a flood of garbage");
+    sim(&scen, &d2, "10", dir.path());
+    assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
+    let summary = support::read_json(&d1.join("summary.json"));
+    assert_eq!(summary["integrity"]["status"], "clean", "{summary:#}");
+    let drops = &summary["dropped_messages"];
+    let seen = drops["malformed"].as_u64().unwrap() + drops["inbox_overflow"].as_u64().unwrap();
+    assert!(flood_ended_while_running, "the run ended before the flood did: the counts cannot be compared");
+    assert_eq!(seen, 3 * PER_FLOODER, "every garbage message counted once: {summary:#}");
+}
