@@ -556,8 +556,11 @@ fn kill_9_of_the_plant_ends_every_other_process() {
     let failure = summary["failure"].as_str().unwrap_or_else(|| panic!("no failure: {summary:#}"));
     assert!(failure.contains("plant was killed by signal 9") && failure.contains("complete rows on disk"), "{failure}");
     let csv = support::read_csv(&out.join("timeseries.csv"));
-    assert!(csv.rows.len() > 1000, "{} rows", csv.rows.len());
+    // It was killed just after logging step 1000; at ~1 step/ms, the rows of
+    // its last flush interval (50 ms) may be missing, not more.
+    assert!(csv.rows.len() > 800, "{} rows", csv.rows.len());
     assert!(csv.rows.iter().all(|r| r.len() == csv.header.len()), "incomplete row");
+    assert!(failure.contains(&format!("{} complete rows on disk", csv.rows.len())), "{failure}");
 }
 
 /// The plant cannot listen (its port is taken): launch fails saying why, and
