@@ -162,3 +162,22 @@ fn rigidity_reports_paper_square() {
     assert!((sigma - expected).abs() < 1e-9, "sigma_min {sigma} vs {expected}");
     assert_eq!(v["infinitesimally_rigid"], true);
 }
+
+/// A scenario with a modelled `[network]`: `sim` runs the asynchronous
+/// engine and writes `network.json`; `launch`, whose processes run over the
+/// real links, refuses it naming the section instead of ignoring it.
+#[test]
+fn a_modelled_network_runs_in_sim_and_is_refused_by_launch() {
+    let dir = support::tempdir();
+    let src = support::scenario("paper-example2");
+    let path = edited_copy(&src, dir.path(), "net.toml", |t| {
+        format!("{t}\n[network]\nlatency = 0.001\nloss = 0.05\nseed = 3\n")
+    });
+    let out = dir.path().join("sim");
+    run(args!["sim", &path, "--out", &out, "--horizon", "1", "--no-plot"], dir.path(), T).assert_success("sim");
+    let stats = support::read_json(&out.join("network.json"));
+    let control = &stats["links"]["agent_control"];
+    assert!(control["lost"].as_u64().unwrap() > 0 && control["delivered"].as_u64().unwrap() > 0, "{stats:#}");
+    let o = run(args!["launch", &path, "--out", dir.path().join("l")], dir.path(), T);
+    assert_names_file_and_field(&o, &path, "network");
+}

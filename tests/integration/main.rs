@@ -10,5 +10,6 @@ mod support;
 mod cli;
 mod distributed;
 mod integrity;
+mod restart;
 mod router;
 mod setup;

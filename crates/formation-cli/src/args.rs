@@ -5,7 +5,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use formation_core::scenario::Scenario;
 use formation_runtime::keys::RunId;
-use formation_runtime::node::NodeOptions;
+use formation_runtime::node::{NodeOptions, RestartOptions};
 use formation_runtime::session::{Mode, ZenohOptions};
 use std::path::PathBuf;
 use std::time::Duration;
@@ -192,6 +192,48 @@ pub(crate) struct NetArgs {
     /// Exit when stdin closes (set by `launch` on its children).
     #[arg(long, hide = true)]
     pub(crate) exit_with_parent: bool,
+    #[command(flatten)]
+    pub(crate) restart: RestartArgs,
+}
+
+/// What to do when a process dies mid-run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum OnLoss {
+    /// The run fails (the default).
+    Fail,
+    /// The plant holds the step for the process to be restarted (`agent --resume`).
+    Wait,
+}
+
+/// Restart flags (docs/design.md, "Restarts").
+#[derive(clap::Args, Debug, Clone)]
+pub(crate) struct RestartArgs {
+    /// `launch`: restart an agent or the leader that dies (the plant holds the
+    /// step; the agent resumes from its checkpoint with its learned weights).
+    #[arg(long)]
+    pub(crate) restart: bool,
+    /// `plant`: fail the run when a process dies, or wait for it to rejoin.
+    #[arg(long, value_enum, default_value = "fail")]
+    pub(crate) on_loss: OnLoss,
+    /// `plant`, `launch --restart`: seconds to hold the step for a process that died.
+    #[arg(long, default_value_t = 30.0, value_parser = positive_seconds, allow_negative_numbers = true)]
+    pub(crate) rejoin_timeout: f64,
+    /// `agent`: write a checkpoint every 250 steps into DIR (agent-<i>.ckpt).
+    #[arg(long)]
+    pub(crate) checkpoint_dir: Option<PathBuf>,
+    /// `agent`, `leader`: rejoin a running run (an agent from its checkpoint in --checkpoint-dir).
+    #[arg(long)]
+    pub(crate) resume: bool,
+}
+
+impl RestartArgs {
+    fn options(&self) -> RestartOptions {
+        RestartOptions {
+            rejoin: (self.on_loss == OnLoss::Wait).then(|| Duration::from_secs_f64(self.rejoin_timeout)),
+            checkpoint_dir: self.checkpoint_dir.clone(),
+            resume: self.resume,
+        }
+    }
 }
 
 /// Connection flags of the inspection commands.
@@ -300,6 +342,7 @@ impl NetArgs {
             run,
             startup_timeout: Duration::from_secs_f64(self.startup_timeout),
             step_timeout: Duration::from_secs_f64(self.step_timeout),
+            restart: self.restart.options(),
         })
     }
 }

@@ -3,6 +3,10 @@
 use crate::args::{NetArgs, Role, DEFAULT_ENDPOINT};
 use anyhow::{Context, Result};
 use formation_core::engine::Engine;
+use formation_core::network::AsyncEngine;
+
+/// The link counters and input ages of a `sim` over a modelled network.
+pub(crate) const NETWORK_FILE: &str = "network.json";
 use formation_core::rigidity;
 use formation_core::scenario::Scenario;
 use formation_runtime::keys::RunId;
@@ -70,17 +74,32 @@ pub(crate) fn figures(out: &Path, skip: bool) -> Result<()> {
 pub(crate) fn sim(path: &Path, out: &Path, horizon: Option<f64>) -> Result<()> {
     let scenario = load(path, horizon)?;
     tracing::info!(scenario = %scenario.raw.name, agents = scenario.agent_count(), steps = scenario.steps, "sim: starting in-process run");
-    let mut engine = Engine::new(&scenario)?;
     let mut recorder = RunRecorder::create(&scenario, out)?;
     let bar = progress_bar(scenario.steps);
     let start = Instant::now();
-    let result = engine.run(&mut recorder, &mut |k, _| {
+    let mut progress = |k: u64, _| {
         if k % 256 == 0 {
             bar.set_position(k);
         }
-    });
+    };
+    // Lockstep, unless the scenario models its links ([network]).
+    let (result, network) = match &scenario.network {
+        None => (Engine::new(&scenario).and_then(|mut e| e.run(&mut recorder, &mut progress)), None),
+        Some(spec) => match AsyncEngine::new(&scenario, spec) {
+            Err(e) => (Err(e), None),
+            Ok(mut e) => {
+                let r = e.run(&mut recorder, &mut progress);
+                (r, Some(e.stats()))
+            }
+        },
+    };
     let wall = start.elapsed().as_secs_f64();
     bar.finish_and_clear();
+    if let Some(stats) = &network {
+        let path = out.join(NETWORK_FILE);
+        let text = serde_json::to_string_pretty(stats).context("network.json")? + "\n";
+        std::fs::write(&path, text).with_context(|| format!("{}: cannot write", path.display()))?;
+    }
     let failure = result.as_ref().err().map(|e| e.to_string());
     let rows = recorder.rows();
     let summary = recorder.finish()?;
@@ -172,6 +191,7 @@ fn free_loopback_endpoint() -> Result<String> {
 
 pub(crate) fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArgs) -> Result<()> {
     let scenario = load(path, horizon)?;
+    refuse_network(&scenario, path)?;
     let endpoint = match (&net.endpoint, net.mode) {
         (Some(e), _) => e.clone(),
         (None, Mode::Peer) => free_loopback_endpoint()?,
@@ -204,6 +224,7 @@ pub(crate) fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArg
         step_timeout: net.step_timeout,
         agents: scenario.agent_count() as u32,
         grace: Duration::from_secs(3),
+        restart: net.restart.restart.then_some(net.restart.rejoin_timeout),
     };
     let start = Instant::now();
     let summary_path = out.join(output::SUMMARY_FILE);
@@ -345,9 +366,24 @@ pub(crate) fn bench(agents: &[usize], steps: u64, iterations: usize, json: Optio
     Ok(())
 }
 
+/// The distributed runtime runs lockstep over real links: a modelled
+/// `[network]` is for `formation sim` and `sweep` only, and is refused here
+/// rather than silently ignored.
+fn refuse_network(scenario: &Scenario, path: &Path) -> Result<()> {
+    if scenario.network.is_some() {
+        anyhow::bail!(
+            "{}: network: the [network] model runs in `formation sim` and `formation sweep --latency/--loss`; \
+             the distributed processes run lockstep over the real links (remove [network] to launch)",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
 /// `formation plant`.
 pub(crate) fn plant(scenario: &Path, out: &Path, horizon: Option<f64>, net: &NetArgs) -> Result<()> {
     let s = load(scenario, horizon)?;
+    refuse_network(&s, scenario)?;
     node::run_plant(&s, &net.node(Some(&s), Role::Plant)?, out)?;
     Ok(())
 }

@@ -6,8 +6,9 @@
 use crate::commands::load;
 use anyhow::Result;
 use formation_report::compare::{METHOD1, METHOD2};
+use formation_report::network_sweep::DEFAULT_HOLD_ADE;
 use formation_report::sweep::{DEFAULT_SUCCESS_ADE, DEFAULT_SUCCESS_SIGMA};
-use formation_report::{PlotOptions, SweepOptions, SweepRanges};
+use formation_report::{NetworkSweepOptions, PlotOptions, SweepOptions, SweepRanges};
 use std::io::Write;
 use std::path::PathBuf;
 
@@ -94,6 +95,22 @@ pub struct SweepArgs {
     /// Override the horizon in seconds.
     #[arg(long, allow_negative_numbers = true)]
     pub horizon: Option<f64>,
+    /// Network grid instead of the robustness sweep: link latencies in SECONDS, comma-separated
+    /// (0,0.001,0.005 = 0, 1 and 5 ms), on every link of the in-process network model; the grid is
+    /// --latency x --loss (a missing axis is 0), --runs seeds per cell; writes network.csv and
+    /// network.png. The robustness sweep's perturbation and success flags do not apply.
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub latency: Vec<f64>,
+    /// Network grid: loss probabilities in [0, 1), comma-separated (0,0.01,0.05 = 0, 1 and 5 %).
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub loss: Vec<f64>,
+    /// Network grid: jitter bound of every link in seconds (each message takes latency + jitter * U[0, 1)).
+    #[arg(long, allow_negative_numbers = true, default_value_t = 0.0)]
+    pub jitter: f64,
+    /// Network grid: a run holds when it is finite to the horizon and its max ADE after the transient
+    /// is at most this (m).
+    #[arg(long, allow_negative_numbers = true, default_value_t = DEFAULT_HOLD_ADE)]
+    pub hold_ade: f64,
 }
 
 /// `formation plot`.
@@ -149,6 +166,9 @@ fn compare_to(args: &CompareArgs, out: &mut dyn Write) -> Result<()> {
 
 /// `formation sweep`.
 pub fn sweep(args: &SweepArgs) -> Result<()> {
+    if !args.latency.is_empty() || !args.loss.is_empty() {
+        return sweep_network(args);
+    }
     let scenario = load(&args.scenario, args.horizon)?;
     let opts = SweepOptions {
         runs: args.runs,
@@ -193,6 +213,52 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         report.criterion(),
         if failed.is_empty() { String::new() } else { format!("; failed runs: {}", failed.join(" ")) }
     );
+    println!("-> {}, {}", report.csv.display(), report.png.display());
+    Ok(())
+}
+
+/// `formation sweep --latency L1,L2,... --loss P1,P2,...`: the network grid.
+fn sweep_network(args: &SweepArgs) -> Result<()> {
+    if args.keep_delays || args.delay_max.is_some() {
+        anyhow::bail!(
+            "--keep-delays and --delay-max belong to the robustness sweep, not to the network grid (--latency, --loss)"
+        );
+    }
+    let scenario = load(&args.scenario, args.horizon)?;
+    let or_zero = |v: &[f64]| if v.is_empty() { vec![0.0] } else { v.to_vec() };
+    let opts = NetworkSweepOptions {
+        latencies: or_zero(&args.latency),
+        losses: or_zero(&args.loss),
+        jitter: args.jitter,
+        runs: args.runs,
+        seed: args.seed.unwrap_or(scenario.raw.seed),
+        threads: args.threads,
+        hold_ade: args.hold_ade,
+    };
+    opts.validate(&scenario)?;
+    println!(
+        "sweep: network grid of {} ({} s): latency {:?} s x loss {:?}, jitter {} s, {} runs per cell (network seed {} + run)",
+        scenario.raw.name,
+        scenario.raw.time.horizon,
+        opts.latencies,
+        opts.losses,
+        opts.jitter,
+        opts.runs,
+        opts.seed
+    );
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} runs (eta {eta})")
+            .expect("static template"),
+    );
+    let report = formation_report::network_sweep(&scenario, &opts, &args.out, &|done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    });
+    bar.finish_and_clear();
+    let report = report?;
+    print!("{}", report.to_markdown());
+    println!("({})", report.criterion());
     println!("-> {}, {}", report.csv.display(), report.png.display());
     Ok(())
 }

@@ -1,7 +1,8 @@
 //! Engine throughput: control steps per second of the in-process engine
 //! (plant RK4 + leader + every agent's controller and NN tuner), no output.
 //!
-//! `cargo bench -p formation-core --bench engine`. Numbers: docs/performance.md.
+//! `cargo bench -p formation-core --bench engine`; `-- engine_threads` for
+//! `Engine::with_threads` at 1 and 2 threads. Numbers: docs/performance.md.
 
 use criterion::{criterion_group, criterion_main, BatchSize, BenchmarkId, Criterion, Throughput};
 use formation_core::engine::{Engine, NullSink};
@@ -59,5 +60,27 @@ fn scaling(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, paper, scaling);
+/// `Engine::with_threads`: the same runs on 1 and 2 threads (same bytes;
+/// the ratio is the speed-up), N = 1000 and N = 10⁴.
+fn threads(c: &mut Criterion) {
+    let mut group = c.benchmark_group("engine_threads");
+    group.sample_size(10);
+    for (rows, cols, horizon) in [(25, 40, 0.1), (100, 100, 0.02)] {
+        let n = rows * cols;
+        let scenario = grid_scenario(rows, cols, horizon);
+        group.throughput(Throughput::Elements((n as u64) * (scenario.steps + 1)));
+        for t in [1, 2] {
+            group.bench_with_input(BenchmarkId::new(format!("N{n}"), t), &scenario, |b, s| {
+                b.iter_batched(
+                    || Engine::with_threads(s, t).unwrap(),
+                    |mut engine| engine.run(&mut NullSink, &mut |_, _| {}).unwrap(),
+                    BatchSize::PerIteration,
+                )
+            });
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, paper, scaling, threads);
 criterion_main!(benches);

@@ -240,6 +240,23 @@ impl UpsilonWindow {
     }
 }
 
+/// Everything a controller carries from step to step: Ŵ_i and the Υ_i²
+/// window, bit for bit. With its [`AgentConfig`] it restores the controller
+/// exactly (a restarted agent resumes with its learned weights).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ControllerState {
+    /// Ŵ_i, row-major (neurons × d).
+    pub weights: Vec<f64>,
+    /// The window's ring of Υ_i² samples.
+    pub window_samples: Vec<f64>,
+    /// Index of the newest sample in the ring.
+    pub window_head: u64,
+    /// The running sum of the window (kept, not recomputed: the same bits).
+    pub window_sum: f64,
+    /// A first sample was pushed.
+    pub window_started: bool,
+}
+
 /// Agent i's controller and NN weight tuner.
 #[derive(Debug, Clone)]
 pub struct AgentController {
@@ -296,6 +313,34 @@ impl AgentController {
     /// Current RBF weights Ŵ_i.
     pub fn weights(&self) -> &RbfWeights {
         &self.weights
+    }
+
+    /// The state to save for a restart.
+    pub fn state(&self) -> ControllerState {
+        ControllerState {
+            weights: self.weights.as_slice().to_vec(),
+            window_samples: self.window.samples.clone(),
+            window_head: self.window.head as u64,
+            window_sum: self.window.sum,
+            window_started: self.window.started,
+        }
+    }
+
+    /// The controller of `config` in a saved `state`; `None` when the state
+    /// does not fit the configuration (another basis size, dimension or τ_M).
+    pub fn restore(config: AgentConfig, state: &ControllerState) -> Option<Self> {
+        let mut c = Self::new(config);
+        let neurons = c.basis.len();
+        c.weights = RbfWeights::from_values(state.weights.clone(), neurons, c.config.dim)?;
+        if state.window_samples.len() != c.window.samples.len() || state.window_head as usize >= c.window.samples.len()
+        {
+            return None;
+        }
+        c.window.samples.clone_from(&state.window_samples);
+        c.window.head = state.window_head as usize;
+        c.window.sum = state.window_sum;
+        c.window.started = state.window_started;
+        Some(c)
     }
 
     fn check_len(&self, what: &'static str, v: &[f64]) -> Result<(), ControllerError> {

@@ -16,6 +16,13 @@
 //!   and at zero-order-hold control switches (READING-NOTES item 12).
 //! * The right-hand side is passed to every [`DdeSolver::step`] call, so a
 //!   caller can hold a different input on each step.
+//! * [`DdeSolver::step_staged`] tells the right-hand side, at every
+//!   evaluation, which of `t`, `x` and `x(t − τ)` are bit for bit those of
+//!   the evaluation before ([`Unchanged`]), so a caller can keep the parts of
+//!   its model that do not depend on the held input and reuse them. The
+//!   largest share: the end-of-step derivative of step n (stored in the
+//!   history) and the first stage of step n + 1 are evaluated at the very
+//!   same `(t_{n+1}, x_{n+1}, x(t_{n+1} − τ))`; only the held input differs.
 
 use serde::{Deserialize, Serialize};
 
@@ -125,6 +132,52 @@ pub enum DdeError {
     },
 }
 
+/// Which arguments of a right-hand-side evaluation are bit for bit those of
+/// the previous evaluation by the same solver (see [`DdeSolver::step_staged`]).
+///
+/// Only the arguments are compared, never the caller's held input: a model
+/// may reuse what it computed from an unchanged argument, and must always
+/// apply the input it holds now.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Unchanged {
+    /// The time `t` is the previous evaluation's.
+    pub t: bool,
+    /// The state `x` is the previous evaluation's.
+    pub x: bool,
+    /// The delayed state `x(t − τ)` is the previous evaluation's.
+    pub delayed: bool,
+}
+
+impl Unchanged {
+    /// Nothing is known to be shared (the first evaluation, or after a
+    /// [`DdeSolver::step`] with a plain closure).
+    pub const NONE: Unchanged = Unchanged { t: false, x: false, delayed: false };
+    /// Every argument is the previous evaluation's.
+    pub const ALL: Unchanged = Unchanged { t: true, x: true, delayed: true };
+}
+
+/// A right-hand side `F(t, x, x(t − τ))` that is told what it shares with the
+/// evaluation before ([`DdeSolver::step_staged`]).
+pub trait StagedRhs {
+    /// Writes `F(t, x, xd)` into `dx`. `unchanged` says which of `t`, `x`
+    /// and `xd` equal, bit for bit, the arguments of the previous call made
+    /// by the same solver (possibly during the previous step); whatever the
+    /// implementation keeps from that call (in storage that outlives one
+    /// step) it may reuse for those arguments. The result must be the same
+    /// bits as a fresh evaluation.
+    fn eval(&mut self, t: f64, x: &[f64], xd: &[f64], unchanged: Unchanged, dx: &mut [f64]);
+}
+
+/// A plain closure as a [`StagedRhs`] that never reuses anything.
+struct Fresh<'a, F>(&'a mut F);
+
+impl<F: FnMut(f64, &[f64], &[f64], &mut [f64])> StagedRhs for Fresh<'_, F> {
+    #[inline(always)]
+    fn eval(&mut self, t: f64, x: &[f64], xd: &[f64], _unchanged: Unchanged, dx: &mut [f64]) {
+        (self.0)(t, x, xd, dx)
+    }
+}
+
 /// The state on `t <= 0`, needed by a delay equation before its solution exists.
 pub trait InitialHistory {
     /// Writes the state `x(t)` and its derivative `x'(t)` for `t <= 0`.
@@ -200,6 +253,10 @@ pub struct DdeSolver<H: InitialHistory = ConstantHistory> {
     xd0_ready: bool,
     /// Whether `xd0, xd_mid, xd1` hold the delayed values of step `n`.
     prepared: bool,
+    /// Whether the last right-hand-side evaluation was the end-of-step
+    /// derivative of a [`DdeSolver::step_staged`] call, at exactly the
+    /// arguments of the next step's first stage.
+    end_shared: bool,
 }
 
 /// Cubic Hermite basis on `[0, 1]`: weights of `x0, h·d0, x1, h·d1`.
@@ -371,6 +428,7 @@ impl<H: InitialHistory> DdeSolver<H> {
             write_slot: 0,
             xd0_ready: false,
             prepared: false,
+            end_shared: false,
         })
     }
 
@@ -485,21 +543,47 @@ impl<H: InitialHistory> DdeSolver<H> {
     where
         F: FnMut(f64, &[f64], &[f64], &mut [f64]),
     {
+        let mut fresh = Fresh(rhs);
+        self.end_shared = false;
         match self.dim {
-            2 => self.step_d::<2, F>(rhs),
-            4 => self.step_d::<4, F>(rhs),
-            6 => self.step_d::<6, F>(rhs),
-            _ => self.step_d::<0, F>(rhs),
+            2 => self.step_d::<2, _>(&mut fresh, false),
+            4 => self.step_d::<4, _>(&mut fresh, false),
+            6 => self.step_d::<6, _>(&mut fresh, false),
+            _ => self.step_d::<0, _>(&mut fresh, false),
         }
     }
 
+    /// [`DdeSolver::step`] with a right-hand side that is told, at each of
+    /// its evaluations, which arguments it shares with the one before
+    /// ([`Unchanged`]): stages 2 and 3 of RK4 share `t` and `x(t − τ)`, stage
+    /// 4 and the end-of-step derivative too, and (when `τ > 0`) the first
+    /// stage of this step shares all three with the end-of-step derivative
+    /// of the previous `step_staged` call. The right-hand side may differ
+    /// from step to step only in what `unchanged` does not cover (a held
+    /// input); the states are the same bits as with [`DdeSolver::step`] when
+    /// it returns the same bits.
+    #[inline]
+    pub fn step_staged<R: StagedRhs>(&mut self, rhs: &mut R) {
+        let shared = self.end_shared;
+        match self.dim {
+            2 => self.step_d::<2, R>(rhs, shared),
+            4 => self.step_d::<4, R>(rhs, shared),
+            6 => self.step_d::<6, R>(rhs, shared),
+            _ => self.step_d::<0, R>(rhs, shared),
+        }
+        // The end-of-step derivative is evaluated only with a history.
+        self.end_shared = self.tau > 0.0;
+    }
+
     /// [`DdeSolver::step`] with the dimension `D` known at compile time
-    /// (`D = 0`: use `self.dim`).
+    /// (`D = 0`: use `self.dim`); `first_shared`: the first stage's
+    /// arguments are those of the last evaluation.
     #[inline(always)]
-    fn step_d<const D: usize, F>(&mut self, rhs: &mut F)
-    where
-        F: FnMut(f64, &[f64], &[f64], &mut [f64]),
-    {
+    fn step_d<const D: usize, R: StagedRhs>(&mut self, rhs: &mut R, first_shared: bool) {
+        // What each evaluation shares with the one before (see `Unchanged`).
+        const KEEP_T_XD: Unchanged = Unchanged { t: true, x: false, delayed: true };
+        const KEEP_T: Unchanged = Unchanged { t: true, x: false, delayed: false };
+        let first = if first_shared { Unchanged::ALL } else { Unchanged::NONE };
         self.prepare_d::<D>();
         let d = if D == 0 { self.dim } else { D };
         let n = self.n;
@@ -514,26 +598,29 @@ impl<H: InitialHistory> DdeSolver<H> {
             Method::Rk4 => {
                 let tm = (nf + 0.5) * h;
                 let hh = 0.5 * h;
-                rhs(t0, &*w.x, if delayed { &*w.xd0 } else { &*w.x }, w.k1);
+                // Without a delay the delayed argument is the stage value, so
+                // it changes with x.
+                let same_t = if delayed { KEEP_T_XD } else { KEEP_T };
+                rhs.eval(t0, &*w.x, if delayed { &*w.xd0 } else { &*w.x }, first, w.k1);
                 for i in 0..d {
                     w.tmp[i] = w.x[i] + hh * w.k1[i];
                 }
-                rhs(tm, &*w.tmp, if delayed { &*w.xd_mid } else { &*w.tmp }, w.k2);
+                rhs.eval(tm, &*w.tmp, if delayed { &*w.xd_mid } else { &*w.tmp }, Unchanged::NONE, w.k2);
                 for i in 0..d {
                     w.tmp[i] = w.x[i] + hh * w.k2[i];
                 }
-                rhs(tm, &*w.tmp, if delayed { &*w.xd_mid } else { &*w.tmp }, w.k3);
+                rhs.eval(tm, &*w.tmp, if delayed { &*w.xd_mid } else { &*w.tmp }, same_t, w.k3);
                 for i in 0..d {
                     w.tmp[i] = w.x[i] + h * w.k3[i];
                 }
-                rhs(t1, &*w.tmp, if delayed { &*w.xd1 } else { &*w.tmp }, w.k4);
+                rhs.eval(t1, &*w.tmp, if delayed { &*w.xd1 } else { &*w.tmp }, Unchanged::NONE, w.k4);
                 let h6 = h / 6.0;
                 for i in 0..d {
                     w.tmp[i] = w.x[i] + h6 * (w.k1[i] + 2.0 * (w.k2[i] + w.k3[i]) + w.k4[i]);
                 }
             }
             Method::Euler => {
-                rhs(t0, &*w.x, if delayed { &*w.xd0 } else { &*w.x }, w.k1);
+                rhs.eval(t0, &*w.x, if delayed { &*w.xd0 } else { &*w.x }, first, w.k1);
                 for i in 0..d {
                     w.tmp[i] = w.x[i] + h * w.k1[i];
                 }
@@ -542,7 +629,9 @@ impl<H: InitialHistory> DdeSolver<H> {
 
         if delayed {
             // Left derivative at t_{n+1} with the same held right-hand side.
-            rhs(t1, &*w.tmp, &*w.xd1, w.k2);
+            // RK4's last stage was at (t1, ·, xd1) too; Euler's at t0.
+            let end = if self.method == Method::Rk4 { KEEP_T_XD } else { Unchanged::NONE };
+            rhs.eval(t1, &*w.tmp, &*w.xd1, end, w.k2);
             let base = self.write_slot * 4 * d;
             let iv = &mut self.ring[base..base + 4 * d];
             iv[..d].copy_from_slice(w.x);
@@ -918,6 +1007,91 @@ mod tests {
         let s = DdeSolver::with_constant_history(&[1.0], 0.0012, 0.13, Method::Rk4).unwrap();
         assert!((s.delay_steps() - 0.13 / 0.0012).abs() < 1e-12);
         assert_eq!(s.history_capacity(), 111);
+    }
+
+    /// A staged right-hand side `y' = −y(t − τ) + u(t) + sin(x)` that
+    /// checks every `Unchanged` flag it is given against the arguments of
+    /// its own previous call, bit for bit, and counts what it was told.
+    struct Checked {
+        prev: Option<(f64, Vec<f64>, Vec<f64>)>,
+        u: f64,
+        kept: [usize; 3],
+        all: usize,
+    }
+
+    impl StagedRhs for Checked {
+        fn eval(&mut self, t: f64, x: &[f64], xd: &[f64], un: Unchanged, dx: &mut [f64]) {
+            if let Some((pt, px, pxd)) = &self.prev {
+                let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert!(!un.t || pt.to_bits() == t.to_bits(), "t said unchanged: {pt} vs {t}");
+                assert!(!un.x || bits(px) == bits(x), "x said unchanged");
+                assert!(!un.delayed || bits(pxd) == bits(xd), "x(t − τ) said unchanged");
+            } else {
+                assert_eq!(un, Unchanged::NONE, "nothing to share with");
+            }
+            self.kept[0] += usize::from(un.t);
+            self.kept[1] += usize::from(un.x);
+            self.kept[2] += usize::from(un.delayed);
+            self.all += usize::from(un == Unchanged::ALL);
+            self.prev = Some((t, x.to_vec(), xd.to_vec()));
+            for i in 0..x.len() {
+                dx[i] = -xd[i] + self.u + (x[i] * (i + 1) as f64).sin();
+            }
+        }
+    }
+
+    #[test]
+    fn dde_staged_flags_are_true_and_the_states_are_those_of_step() {
+        for method in [Method::Rk4, Method::Euler] {
+            for tau in [0.0, 0.03, 0.0537] {
+                let h = 0.01;
+                let mut staged = DdeSolver::with_constant_history(&[0.4, -0.1], h, tau, method).unwrap();
+                let mut plain = staged.clone();
+                let mut rhs = Checked { prev: None, u: 0.0, kept: [0; 3], all: 0 };
+                for n in 0..200u64 {
+                    let u = (n as f64 * 0.7).sin();
+                    rhs.u = u;
+                    if n == 120 {
+                        // A plain step in between: the next staged one may share nothing.
+                        let mut f = |_t: f64, x: &[f64], xd: &[f64], dx: &mut [f64]| {
+                            for i in 0..x.len() {
+                                dx[i] = -xd[i] + u + (x[i] * (i + 1) as f64).sin();
+                            }
+                        };
+                        staged.step(&mut f);
+                        rhs.prev = None;
+                    } else {
+                        staged.step_staged(&mut rhs);
+                    }
+                    let mut f = |_t: f64, x: &[f64], xd: &[f64], dx: &mut [f64]| {
+                        for i in 0..x.len() {
+                            dx[i] = -xd[i] + u + (x[i] * (i + 1) as f64).sin();
+                        }
+                    };
+                    plain.step(&mut f);
+                    let bits = |s: &DdeSolver| s.state().iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&staged), bits(&plain), "{method:?} τ = {tau} step {n}");
+                }
+                // What is shared, per step: RK4 with a delay: t twice (stages
+                // 2→3, 4→end), the delayed value twice, and all of the first
+                // stage; without a delay only t (stages 2→3); Euler with a
+                // delay only the first stage.
+                let steps = 199;
+                let (t, x, xd, all) = match (method, tau > 0.0) {
+                    (Method::Rk4, true) => (3, 1, 3, 1),
+                    (Method::Rk4, false) => (1, 0, 0, 0),
+                    (Method::Euler, true) => (1, 1, 1, 1),
+                    (Method::Euler, false) => (0, 0, 0, 0),
+                };
+                // Step 0 and the step after the plain one have no first share.
+                let shared_first = if tau > 0.0 { steps - 2 } else { 0 };
+                assert_eq!(rhs.all, all * shared_first, "{method:?} τ = {tau}");
+                let first = if all > 0 { shared_first } else { 0 };
+                assert_eq!(rhs.kept[1], x * first, "{method:?} τ = {tau}");
+                assert_eq!(rhs.kept[0], (t - all) * steps + first, "{method:?} τ = {tau}");
+                assert_eq!(rhs.kept[2], (xd - all) * steps + first, "{method:?} τ = {tau}");
+            }
+        }
     }
 
     #[test]

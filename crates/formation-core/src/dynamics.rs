@@ -4,6 +4,7 @@
 //! The controller never sees these functions (they are "unknown" to it, and
 //! approximated by the RBF network); only the plant integrates them.
 
+use crate::dde::Unchanged;
 use serde::{Deserialize, Serialize};
 
 /// The acceleration `v̇ = f(x) + g(x) u + h(x(t − τ)) + w(x, t)` of one agent
@@ -29,6 +30,36 @@ pub trait AgentModel: std::fmt::Debug + Send + Sync {
         u: &[f64],
         out: &mut [f64],
     );
+
+    /// Length of the `cache` that [`AgentModel::acceleration_staged`] keeps
+    /// between calls (0: it keeps nothing).
+    fn stage_cache_len(&self) -> usize {
+        0
+    }
+
+    /// [`AgentModel::acceleration`] told which arguments are bit for bit
+    /// those of the previous call with the same `cache` (`unchanged.t`;
+    /// `unchanged.x` for `p` and `v`; `unchanged.delayed` for `p_delayed`
+    /// and `v_delayed`; never `u`), so that the parts that do not depend on
+    /// the held control can be kept in `cache` (length
+    /// [`AgentModel::stage_cache_len`]) and reused. Must write the same bits
+    /// as `acceleration`; the default simply calls it.
+    #[allow(clippy::too_many_arguments)]
+    fn acceleration_staged(
+        &self,
+        unchanged: Unchanged,
+        t: f64,
+        p: &[f64],
+        v: &[f64],
+        p_delayed: &[f64],
+        v_delayed: &[f64],
+        u: &[f64],
+        cache: &mut [f64],
+        out: &mut [f64],
+    ) {
+        let _ = (unchanged, cache);
+        self.acceleration(t, p, v, p_delayed, v_delayed, u, out);
+    }
 }
 
 /// The 2-D nonlinear agent of Example 2 (eq. exam-1), with the parameters of
@@ -130,16 +161,64 @@ impl AgentModel for PaperExample2Model {
         u: &[f64],
         out: &mut [f64],
     ) {
+        let mut cache = [0.0; PAPER_STAGE_CACHE];
+        self.acceleration_staged(Unchanged::NONE, t, p, v, p_delayed, v_delayed, u, &mut cache, out);
+    }
+
+    fn stage_cache_len(&self) -> usize {
+        PAPER_STAGE_CACHE
+    }
+
+    /// Keeps `[f1, f2, g1, g2, h1, h2, w1, w2, cos 1.5t, sin t]`: f, g from
+    /// the state, h from the delayed state, the two trigonometric factors of
+    /// w from t (w itself from both). An RK4 step with a delay then computes
+    /// 32 of the model's 50 sines and cosines (stages 2 and 3 share h and t,
+    /// stage 4 and the end-of-step derivative too, and the next step's first
+    /// stage reuses all of the end-of-step derivative but `g u`). Every term
+    /// is formed by the same operations in the same order as without the
+    /// cache, so the result is the same bits.
+    #[inline]
+    fn acceleration_staged(
+        &self,
+        unchanged: Unchanged,
+        t: f64,
+        p: &[f64],
+        v: &[f64],
+        p_delayed: &[f64],
+        v_delayed: &[f64],
+        u: &[f64],
+        cache: &mut [f64],
+        out: &mut [f64],
+    ) {
+        let c = &mut cache[..PAPER_STAGE_CACHE];
         let (p1, p2, v1, v2) = (p[0], p[1], v[0], v[1]);
-        let (pd1, pd2, vd1, vd2) = (p_delayed[0], p_delayed[1], v_delayed[0], v_delayed[1]);
-        let f = [self.a1 * v2 * v1 + sin(self.a1 * p1), self.b1 * p2 * v2 + cos(self.b1 * p2)];
-        let g = [1.0 + cos(v2) * sin(v1 * v1), 1.0 + cos(v1) * sin(v2 * v2)];
-        let h = [self.c1 * pd1 * cos(vd1), self.c2 * pd2 * sin(vd2)];
-        let w = [self.d1 * v2 * p1 * p1 * cos(1.5 * t), self.d2 * (v1 + p2) * sin(t)];
-        out[0] = f[0] + g[0] * u[0] + h[0] + w[0];
-        out[1] = f[1] + g[1] * u[1] + h[1] + w[1];
+        if !unchanged.x {
+            c[0] = self.a1 * v2 * v1 + sin(self.a1 * p1);
+            c[1] = self.b1 * p2 * v2 + cos(self.b1 * p2);
+            c[2] = 1.0 + cos(v2) * sin(v1 * v1);
+            c[3] = 1.0 + cos(v1) * sin(v2 * v2);
+        }
+        if !unchanged.delayed {
+            let (pd1, pd2, vd1, vd2) = (p_delayed[0], p_delayed[1], v_delayed[0], v_delayed[1]);
+            c[4] = self.c1 * pd1 * cos(vd1);
+            c[5] = self.c2 * pd2 * sin(vd2);
+        }
+        if !unchanged.t {
+            c[8] = cos(1.5 * t);
+            c[9] = sin(t);
+        }
+        if !(unchanged.x && unchanged.t) {
+            c[6] = self.d1 * v2 * p1 * p1 * c[8];
+            c[7] = self.d2 * (v1 + p2) * c[9];
+        }
+        // f + g u + h + w, left to right.
+        out[0] = c[0] + c[2] * u[0] + c[4] + c[6];
+        out[1] = c[1] + c[3] * u[1] + c[5] + c[7];
     }
 }
+
+/// Length of [`PaperExample2Model`]'s stage cache.
+const PAPER_STAGE_CACHE: usize = 10;
 
 /// Double integrator `v̇ = u` (eq. 1 with `f = h = w = 0`, `g = I`), in any
 /// dimension; the reference case for tests and for comparison runs.
@@ -244,6 +323,60 @@ mod tests {
                 assert_eq!(out[1], f[1] + g[1] * u2 + h[1] + w[1]);
             }
         }
+    }
+
+    #[test]
+    fn dynamics_staged_evaluation_is_bit_for_bit_the_fresh_one() {
+        // Random sequences of evaluations where each argument is either kept
+        // (and said to be unchanged) or replaced; u changes every time.
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let mut reused = [0usize; 3];
+        for agent in 1..=4 {
+            let m = table_i(agent).unwrap();
+            let mut cache = vec![f64::NAN; m.stage_cache_len()];
+            let (mut t, mut p, mut v, mut pd, mut vd) = (0.3, [0.1, -0.2], [0.5, 0.4], [0.0, 0.3], [-0.1, 0.2]);
+            for call in 0..400 {
+                let mut un = Unchanged::NONE;
+                if call > 0 {
+                    un = Unchanged { t: rng.gen_bool(0.5), x: rng.gen_bool(0.5), delayed: rng.gen_bool(0.5) };
+                }
+                let mut r = || rng.gen_range(-3.0..3.0);
+                if !un.t {
+                    t = 10.0 * r();
+                }
+                if !un.x {
+                    (p, v) = ([r(), r()], [r(), r()]);
+                }
+                if !un.delayed {
+                    (pd, vd) = ([r(), r()], [r(), r()]);
+                }
+                let u = [r(), r()];
+                let (mut staged, mut fresh) = ([0.0; 2], [0.0; 2]);
+                m.acceleration_staged(un, t, &p, &v, &pd, &vd, &u, &mut cache, &mut staged);
+                m.acceleration(t, &p, &v, &pd, &vd, &u, &mut fresh);
+                assert_eq!(staged.map(f64::to_bits), fresh.map(f64::to_bits), "agent {agent} call {call} {un:?}");
+                for (k, kept) in [un.t, un.x, un.delayed].into_iter().enumerate() {
+                    reused[k] += usize::from(kept);
+                }
+            }
+        }
+        assert!(reused.iter().all(|&c| c > 500), "{reused:?}");
+        // The double integrator keeps nothing and needs no cache.
+        let di = DoubleIntegrator { dim: 2 };
+        assert_eq!(di.stage_cache_len(), 0);
+        let mut out = [0.0; 2];
+        di.acceleration_staged(
+            Unchanged::ALL,
+            0.0,
+            &[0.0; 2],
+            &[0.0; 2],
+            &[0.0; 2],
+            &[0.0; 2],
+            &[1.5, -2.0],
+            &mut [],
+            &mut out,
+        );
+        assert_eq!(out, [1.5, -2.0]);
     }
 
     #[test]

@@ -8,12 +8,14 @@
 
 use crate::controller::ControllerError;
 use crate::leader::LeaderError;
+use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
 use crate::metrics::Sample;
 use crate::plant::{Plant, PlantError};
 use crate::protocol::{
     AgentMachine, AgentOutput, Failure, LeaderMachine, LeaderOutput, PlantMachine, Process, StepEnd, Verdict,
 };
 use crate::scenario::Scenario;
+use std::sync::Arc;
 use std::time::Duration;
 
 /// Receives every step of a run (ripgrep's `Sink` is the model).
@@ -63,6 +65,14 @@ pub enum EngineError {
         /// What the plant waits for.
         waiting: String,
     },
+    /// `threads` is 0, or the thread pool could not be started.
+    #[error("engine: cannot run on {threads} threads: {reason}")]
+    Threads {
+        /// The number asked for.
+        threads: usize,
+        /// Why not.
+        reason: String,
+    },
 }
 
 /// A sink that drops everything (benchmarks).
@@ -79,6 +89,11 @@ impl Sink for NullSink {
 /// zero-latency driver of the [`crate::protocol`] machines. Every message is
 /// delivered the moment it is sent, to exactly the machines that take it,
 /// in the order the runtime's processes would see it.
+///
+/// [`Engine::with_threads`] spreads the agents' machines (their inputs, their
+/// controller and NN step) and the plant's per-agent integration over `T`
+/// threads. Each machine still receives exactly the same messages and
+/// computes alone, so every row is the same bits for any `T`.
 #[derive(Debug)]
 pub struct Engine {
     plant: PlantMachine,
@@ -87,17 +102,46 @@ pub struct Engine {
     /// For agent j's state (index j − 1): the agents that take it.
     routes: Vec<Vec<usize>>,
     finished: bool,
+    /// The worker threads, when more than one.
+    pool: Option<Arc<rayon::ThreadPool>>,
+    /// Each agent's control of the step (parallel path: the controls are
+    /// computed in parallel, then handed to the plant in id order).
+    controls: Vec<AgentControl>,
 }
+
+/// Agents per parallel task of [`Engine::step`] with threads, at most (at
+/// least four tasks per thread; any split gives the same numbers).
+const AGENTS_PER_TASK: usize = 32;
 
 /// The engine's machines have no deadlines: the origin of their clock.
 const NOW: Duration = Duration::ZERO;
 
 impl Engine {
-    /// Builds the engine of a validated scenario.
+    /// Builds the engine of a validated scenario (one thread: the caller's).
     pub fn new(scenario: &Scenario) -> Result<Self, EngineError> {
+        Self::with_threads(scenario, 1)
+    }
+
+    /// Builds the engine of a validated scenario that steps on `threads`
+    /// threads (`1`: the calling thread alone, no pool). The rows are the
+    /// same bits for every `threads`; errors when `threads` is 0 or the
+    /// threads cannot be started.
+    pub fn with_threads(scenario: &Scenario, threads: usize) -> Result<Self, EngineError> {
+        let pool = match threads {
+            0 => return Err(EngineError::Threads { threads, reason: "at least one is needed".into() }),
+            1 => None,
+            _ => Some(Arc::new(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .thread_name(|i| format!("formation-engine-{i}"))
+                    .build()
+                    .map_err(|e| EngineError::Threads { threads, reason: e.to_string() })?,
+            )),
+        };
         let t = &scenario.raw.time;
         let n = scenario.agent_count() as u32;
-        let plant = Plant::new(scenario.plant_agents(), t.control_period, t.substeps, t.method)?;
+        let mut plant = Plant::new(scenario.plant_agents(), t.control_period, t.substeps, t.method)?;
+        plant.set_pool(pool.clone());
         let mut plant = PlantMachine::new(plant, scenario.steps, None);
         let mut leader =
             LeaderMachine::new(scenario.leader(), scenario.leader_agent(), n, scenario.dim(), scenario.steps, None);
@@ -129,7 +173,15 @@ impl Engine {
         if let Some(LeaderOutput::Join) = leader.poll(NOW)? {
             plant.handle_presence(Process::Leader, true, NOW).map_err(EngineError::Protocol)?;
         }
-        Ok(Self { plant, leader, agents, routes, finished: false })
+        let controls = (0..n)
+            .map(|_| AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0 })
+            .collect();
+        Ok(Self { plant, leader, agents, routes, finished: false, pool, controls })
+    }
+
+    /// Number of threads the engine steps on.
+    pub fn threads(&self) -> usize {
+        self.pool.as_ref().map_or(1, |p| p.current_num_threads())
     }
 
     /// Last step index K.
@@ -153,7 +205,10 @@ impl Engine {
         if self.finished {
             return Ok(false);
         }
-        let Self { plant, leader, agents, routes, finished } = self;
+        if self.pool.is_some() {
+            return self.step_parallel(sink);
+        }
+        let Self { plant, leader, agents, routes, finished, .. } = self;
         let step = plant.step();
         let Some(states) = plant.poll_states() else {
             return Err(EngineError::Stalled { step, waiting: "the states of the step".into() });
@@ -177,14 +232,59 @@ impl Engine {
                 expect_accepted(plant.handle_control(c.agent, None, c), "control", c.agent)?;
             }
         }
-        match plant.finish_step(sink, NOW)? {
-            Some(StepEnd::Next { .. }) => Ok(true),
-            Some(StepEnd::Finished { .. }) => {
-                *finished = true;
-                Ok(false)
-            }
-            None => Err(EngineError::Stalled { step: plant.step(), waiting: plant.waiting_for_names() }),
+        finish(plant, finished, sink)
+    }
+
+    /// [`Engine::step`] on the pool: the same messages to the same machines.
+    /// The leader takes its agent's state and broadcasts; then every agent,
+    /// in parallel, takes its own and its neighbours' states and the
+    /// broadcast and computes its control; the controls go to the plant in
+    /// id order, which records the step and integrates (in parallel too).
+    fn step_parallel(&mut self, sink: &mut dyn Sink) -> Result<bool, EngineError> {
+        use rayon::prelude::*;
+        let Self { plant, leader, agents, finished, pool, controls, .. } = self;
+        let pool = pool.as_ref().expect("the parallel path has a pool");
+        let step = plant.step();
+        if plant.poll_states().is_none() {
+            return Err(EngineError::Stalled { step, waiting: "the states of the step".into() });
         }
+        let la = leader.leader_agent();
+        if let Some(st) = plant.states().get(la as usize - 1) {
+            expect_accepted(leader.handle_state(st.agent, None, st), "state", st.agent)?;
+        }
+        let broadcast = match leader.poll(NOW)? {
+            Some(LeaderOutput::Broadcast(b)) => {
+                expect_accepted(plant.handle_broadcast(None, b), "broadcast", 0)?;
+                Some(b)
+            }
+            _ => None,
+        };
+        let states = plant.states();
+        let task = agents.len().div_ceil(4 * pool.current_num_threads()).clamp(1, AGENTS_PER_TASK);
+        // Each task: a run of agents, their first error with its agent index.
+        let first_error = pool.install(|| {
+            agents
+                .par_chunks_mut(task)
+                .zip(controls.par_chunks_mut(task))
+                .enumerate()
+                .filter_map(|(t, (agents, controls))| {
+                    for (k, (agent, out)) in agents.iter_mut().zip(controls.iter_mut()).enumerate() {
+                        if let Err(e) = agent_step(agent, states, broadcast, out) {
+                            return Some((t * task + k, e));
+                        }
+                    }
+                    None
+                })
+                .min_by_key(|(index, _)| *index)
+        });
+        if let Some((_, e)) = first_error {
+            return Err(e);
+        }
+        // Agent 0: no control this step (the plant then reports the stall).
+        for c in controls.iter().filter(|c| c.agent != 0) {
+            expect_accepted(plant.handle_control(c.agent, None, c), "control", c.agent)?;
+        }
+        finish(plant, finished, sink)
     }
 
     /// Runs to the horizon, calling `progress(k, K)` after each step.
@@ -194,6 +294,53 @@ impl Engine {
         }
         progress(self.steps(), self.steps());
         Ok(())
+    }
+}
+
+/// One agent's part of a step on the parallel path: its own and its
+/// neighbours' states, the broadcast, and its control copied into `out`.
+fn agent_step(
+    agent: &mut AgentMachine,
+    states: &[AgentState],
+    broadcast: Option<&LeaderBroadcast>,
+    out: &mut AgentControl,
+) -> Result<(), EngineError> {
+    for k in 0..agent.state_sources().len() {
+        let j = agent.state_sources()[k];
+        let st = &states[j as usize - 1];
+        let verdict = agent.handle_state(j, None, st);
+        expect_accepted(verdict, "state", j)?;
+    }
+    if let Some(b) = broadcast {
+        expect_accepted(agent.handle_broadcast(None, b), "broadcast", 0)?;
+    }
+    if let Some(AgentOutput::Control(c)) = agent.poll(NOW)? {
+        // Field by field, so that the vectors keep their allocations.
+        out.step = c.step;
+        out.agent = c.agent;
+        out.u.clear();
+        out.u.extend_from_slice(&c.u);
+        out.s.clear();
+        out.s.extend_from_slice(&c.s);
+        out.c = c.c;
+        out.w_norm = c.w_norm;
+    } else {
+        // No control: marked as agent 0, so the plant waits for it and the
+        // step is reported as stalled, as on the sequential path.
+        out.agent = 0;
+    }
+    Ok(())
+}
+
+/// The end of a step: the plant records it and integrates, or finishes.
+fn finish(plant: &mut PlantMachine, finished: &mut bool, sink: &mut dyn Sink) -> Result<bool, EngineError> {
+    match plant.finish_step(sink, NOW)? {
+        Some(StepEnd::Next { .. }) => Ok(true),
+        Some(StepEnd::Finished { .. }) => {
+            *finished = true;
+            Ok(false)
+        }
+        None => Err(EngineError::Stalled { step: plant.step(), waiting: plant.waiting_for_names() }),
     }
 }
 
@@ -270,6 +417,72 @@ mod tests {
         assert!(rows.iter().all(|r| r.2));
         let ade = worst(&rows, 3.0, 10.0, |m| m.ade);
         assert!(ade <= 0.01, "hexagon ADE after 3 s: {ade}");
+    }
+
+    /// Every value of every step, as bits: the states, the broadcast, the
+    /// controls (u, s, c, ‖Ŵ‖) and the metrics.
+    struct Bits {
+        calc: MetricsCalculator,
+        rows: Vec<Vec<u64>>,
+    }
+
+    impl Sink for Bits {
+        fn record(&mut self, s: &Sample<'_>) -> Result<(), SinkError> {
+            let m = self.calc.eval(s);
+            let mut row = vec![s.step, s.t.to_bits()];
+            for st in s.states {
+                row.extend(st.p.iter().chain(&st.v).map(|x| x.to_bits()));
+            }
+            let b = s.broadcast;
+            row.extend(b.e_r.iter().chain(&b.e_r_dot).chain(&b.v_r).map(|x| x.to_bits()));
+            for c in s.controls {
+                row.push(u64::from(c.agent));
+                row.extend(c.u.iter().chain(&c.s).chain([&c.c, &c.w_norm]).map(|x| x.to_bits()));
+            }
+            row.extend(
+                m.edge_errors.iter().chain([&m.ade, &m.sigma_min, &m.e_r_norm, &m.min_separation]).map(|x| x.to_bits()),
+            );
+            self.rows.push(row);
+            Ok(())
+        }
+    }
+
+    fn bits(scenario: &Scenario, threads: usize) -> Vec<Vec<u64>> {
+        let calc = MetricsCalculator::new(scenario.graph.clone(), scenario.distances.clone(), scenario.dim(), true);
+        let mut sink = Bits { calc, rows: Vec::new() };
+        let mut engine = Engine::with_threads(scenario, threads).unwrap();
+        assert_eq!(engine.threads(), threads);
+        engine.run(&mut sink, &mut |_, _| {}).unwrap();
+        sink.rows
+    }
+
+    #[test]
+    fn any_number_of_threads_gives_the_same_rows() {
+        let paper = Scenario::from_toml(PAPER, "paper.toml").unwrap();
+        let mut raw = paper.raw.clone();
+        raw.time.horizon = 1.0;
+        let paper = Scenario::from_raw(raw, "paper.toml").unwrap();
+        // 64 agents of an 8 × 8 grid, each starting off its place.
+        let starts: Vec<[f64; 2]> = (0..64)
+            .map(|k| {
+                let kf = k as f64;
+                [(k % 8) as f64 + 0.05 * (kf * 0.7).sin(), (k / 8) as f64 + 0.05 * (kf * 1.3).cos()]
+            })
+            .collect();
+        let shape = r#"{ kind = "grid", rows = 8, cols = 8, spacing = 1.0 }"#;
+        let grid =
+            Scenario::from_toml(&crate::synthetic::double_integrators("grid", shape, &starts, 0.3), "grid").unwrap();
+        for s in [&paper, &grid] {
+            let one = bits(s, 1);
+            assert_eq!(one.len() as u64, s.steps + 1);
+            // Not trivially equal: the formation moves.
+            assert_ne!(one[0][2..], one[one.len() - 1][2..]);
+            for threads in [2, 3] {
+                let many = bits(s, threads);
+                assert!(many == one, "{} agents: {threads} threads differ from one", s.agent_count());
+            }
+        }
+        assert!(matches!(Engine::with_threads(&grid, 0), Err(EngineError::Threads { threads: 0, .. })));
     }
 
     #[test]

@@ -13,6 +13,7 @@ pub mod engine;
 pub mod leader;
 pub mod messages;
 pub mod metrics;
+pub mod network;
 pub mod plant;
 pub mod protocol;
 pub mod rbf;

@@ -6,7 +6,7 @@
 //! paper (agent 1 is the leader's partner that tracks the target), everywhere a
 //! user sees them: messages, keys, CLI, CSV columns. Slices in code are 0-based.
 
-use crate::controller::{AgentConfig, ControlGains, ControllerKind, Neighbor, NnSettings};
+use crate::controller::{AgentConfig, ControlGains, ControllerKind, ControllerState, Neighbor, NnSettings};
 use crate::leader::{Leader, Target};
 use crate::rbf::RbfSpec;
 use serde::{Deserialize, Serialize};
@@ -94,6 +94,43 @@ pub struct JoinRequest {
     /// Who asks: the asking session's Zenoh id, so that the plant tells a
     /// retry by the same process from a second process with the same id.
     pub claimant: String,
+    /// A restarted process: the step it resumes from (an agent's checkpoint
+    /// step; the plant sends the inputs from there on). `None` at a first start.
+    pub resume_from: Option<u64>,
+}
+
+/// The plant → a process that rejoined a running run: the inputs it missed,
+/// from the step it resumes from up to the step the run is at (`at`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CatchUp {
+    /// The step the plant is assembling: controls of earlier steps are
+    /// already applied and must not be sent again.
+    pub at: u64,
+    /// One entry per step, in order.
+    pub steps: Vec<CatchUpStep>,
+}
+
+/// The inputs of one step for one process.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CatchUpStep {
+    /// The step.
+    pub step: u64,
+    /// The states the process takes (an agent: its own, then N_i; the leader: its agent's).
+    pub states: Vec<AgentState>,
+    /// The leader's broadcast of the step, when the plant has it (agents only).
+    pub broadcast: Option<LeaderBroadcast>,
+}
+
+/// An agent's checkpoint file: its setup and its controller's state at the
+/// start of step `step` (before that step's inputs).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentCheckpoint {
+    /// The setup it ran with (a resume checks it against the plant's).
+    pub setup: AgentSetup,
+    /// The next step to compute.
+    pub step: u64,
+    /// Ŵ_i and the Υ_i² window.
+    pub controller: ControllerState,
 }
 
 /// The plant → a process that asked to join: its configuration, or why not.

@@ -50,6 +50,16 @@ pub struct StepMetrics {
 /// best distance so far (the distances compared are computed exactly as in
 /// the all-pairs loop, so the result is the same number).
 pub fn min_separation(states: &[AgentState]) -> f64 {
+    min_separation_with(states, &mut Vec::new())
+}
+
+/// [`min_separation`] with the sweep order kept in `order` between calls: no
+/// allocation once it has grown to N, and, since agents move little from one
+/// step to the next, the previous step's order is nearly sorted already (a
+/// run-detecting sort then costs about N comparisons). The order of agents
+/// with the same first coordinate does not matter: every pair the sweep
+/// skips is farther apart than the minimum, so the result is the same.
+fn min_separation_with(states: &[AgentState], order: &mut Vec<usize>) -> f64 {
     fn dist(a: &AgentState, b: &AgentState) -> f64 {
         a.p.iter().zip(&b.p).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt()
     }
@@ -64,8 +74,11 @@ pub fn min_separation(states: &[AgentState]) -> f64 {
             }
         }
     } else {
-        let mut order: Vec<usize> = (0..states.len()).collect();
-        order.sort_unstable_by(|&i, &j| states[i].p[0].total_cmp(&states[j].p[0]));
+        if order.len() != states.len() {
+            order.clear();
+            order.extend(0..states.len());
+        }
+        order.sort_by(|&i, &j| states[i].p[0].total_cmp(&states[j].p[0]));
         for (k, &i) in order.iter().enumerate() {
             let xi = states[i].p[0];
             for &j in &order[k + 1..] {
@@ -92,13 +105,15 @@ pub struct MetricsCalculator {
     dim: usize,
     sigma_min: bool,
     positions: Vec<f64>,
+    /// The closest-approach sweep's order, kept from step to step.
+    order: Vec<usize>,
 }
 
 impl MetricsCalculator {
     /// `sigma_min = false` skips the SVD (large N).
     pub fn new(graph: Graph, distances: Vec<f64>, dim: usize, sigma_min: bool) -> Self {
         let positions = vec![0.0; graph.n() * dim];
-        Self { graph, distances, dim, sigma_min, positions }
+        Self { graph, distances, dim, sigma_min, positions, order: Vec::new() }
     }
 
     /// The formation graph.
@@ -108,26 +123,39 @@ impl MetricsCalculator {
 
     /// Metrics of one sample.
     pub fn eval(&mut self, sample: &Sample<'_>) -> StepMetrics {
+        let mut out = StepMetrics {
+            edge_errors: Vec::new(),
+            ade: f64::NAN,
+            sigma_min: f64::NAN,
+            e_r_norm: f64::NAN,
+            effort: 0.0,
+            peak_u: 0.0,
+            min_separation: f64::NAN,
+        };
+        self.eval_into(sample, &mut out);
+        out
+    }
+
+    /// [`MetricsCalculator::eval`] into `out`, reusing its `edge_errors`: no
+    /// allocation per step (but the SVD's when `sigma_min` is on, which
+    /// nalgebra allocates).
+    pub fn eval_into(&mut self, sample: &Sample<'_>, out: &mut StepMetrics) {
         let d = self.dim;
         for (i, st) in sample.states.iter().enumerate() {
             self.positions[i * d..(i + 1) * d].copy_from_slice(&st.p);
         }
-        let edge_errors: Vec<f64> = self
-            .graph
-            .edges()
-            .iter()
-            .zip(&self.distances)
-            .map(|(&(i, j), dij)| {
-                let dist: f64 = (0..d)
-                    .map(|l| {
-                        let x = self.positions[i * d + l] - self.positions[j * d + l];
-                        x * x
-                    })
-                    .sum::<f64>()
-                    .sqrt();
-                dist - dij
-            })
-            .collect();
+        let mut edge_errors = std::mem::take(&mut out.edge_errors);
+        edge_errors.clear();
+        edge_errors.extend(self.graph.edges().iter().zip(&self.distances).map(|(&(i, j), dij)| {
+            let dist: f64 = (0..d)
+                .map(|l| {
+                    let x = self.positions[i * d + l] - self.positions[j * d + l];
+                    x * x
+                })
+                .sum::<f64>()
+                .sqrt();
+            dist - dij
+        }));
         let ade = edge_errors.iter().map(|e| e.abs()).sum::<f64>() / edge_errors.len().max(1) as f64;
         let sigma_min = if self.sigma_min {
             rigidity::sigma_min_max(&self.graph, &self.positions, d).map(|(lo, _)| lo).unwrap_or(f64::NAN)
@@ -142,8 +170,8 @@ impl MetricsCalculator {
             effort += sq;
             peak_u = peak_u.max(sq.sqrt());
         }
-        let min_separation = min_separation(sample.states);
-        StepMetrics { edge_errors, ade, sigma_min, e_r_norm, effort, peak_u, min_separation }
+        let min_separation = min_separation_with(sample.states, &mut self.order);
+        *out = StepMetrics { edge_errors, ade, sigma_min, e_r_norm, effort, peak_u, min_separation };
     }
 }
 
@@ -261,7 +289,7 @@ pub struct SummaryBuilder {
     sigma_star: Option<f64>,
     steps: u64,
     t_final: f64,
-    last: Option<StepMetrics>,
+    last: Option<LastStep>,
     after_count: u64,
     ade_sum_after: f64,
     ade_max_after: f64,
@@ -273,6 +301,16 @@ pub struct SummaryBuilder {
     energy: f64,
     peak_u: f64,
     all_finite: bool,
+}
+
+/// The values of the last step that [`SummaryBuilder::finish`] reports
+/// (kept by value: no per-step copy of the edge errors).
+#[derive(Debug, Clone, Copy)]
+struct LastStep {
+    ade: f64,
+    e_r_norm: f64,
+    sigma_min: f64,
+    min_separation: f64,
 }
 
 impl SummaryBuilder {
@@ -332,18 +370,20 @@ impl SummaryBuilder {
         }
         self.energy += m.effort * self.dt;
         self.peak_u = self.peak_u.max(m.peak_u);
-        self.last = Some(m.clone());
+        self.last = Some(LastStep {
+            ade: m.ade,
+            e_r_norm: m.e_r_norm,
+            sigma_min: m.sigma_min,
+            min_separation: m.min_separation,
+        });
     }
 
     /// The summary so far.
     pub fn finish(&self) -> Summary {
-        let last = self.last.clone().unwrap_or(StepMetrics {
-            edge_errors: Vec::new(),
+        let last = self.last.unwrap_or(LastStep {
             ade: f64::NAN,
-            sigma_min: f64::NAN,
             e_r_norm: f64::NAN,
-            effort: 0.0,
-            peak_u: 0.0,
+            sigma_min: f64::NAN,
             min_separation: f64::NAN,
         });
         let after = |v: f64| OptF64((self.after_count > 0).then_some(v));
@@ -518,6 +558,55 @@ mod tests {
         }
         assert_eq!(min_separation(&states).to_bits(), brute.to_bits());
         assert!((brute - (3e-4f64.hypot(2e-4))).abs() < 1e-12);
+    }
+
+    #[test]
+    fn eval_into_reuses_its_vectors_and_gives_the_numbers_of_eval() {
+        // 60 agents on a jittered 10 × 6 grid (the sweep path), moving from
+        // step to step; with σ_min.
+        let edges: Vec<(usize, usize)> = (0..59).map(|i| (i, i + 1)).chain((0..50).map(|i| (i, i + 10))).collect();
+        let graph = Graph::new(60, edges).unwrap();
+        let distances = vec![1.0; graph.edge_count()];
+        let mut a = MetricsCalculator::new(graph.clone(), distances.clone(), 2, true);
+        let mut b = MetricsCalculator::new(graph, distances, 2, true);
+        let broadcast =
+            LeaderBroadcast { step: 0, t: 0.0, e_r: vec![0.1, -0.2], e_r_dot: vec![0.0; 2], v_r: vec![0.0; 2] };
+        let controls: Vec<AgentControl> = (1..=60)
+            .map(|agent| AgentControl { step: 0, agent, u: vec![0.3, -0.1], s: vec![0.0; 2], c: 0.0, w_norm: 0.0 })
+            .collect();
+        let mut out = StepMetrics {
+            edge_errors: Vec::new(),
+            ade: 0.0,
+            sigma_min: 0.0,
+            e_r_norm: 0.0,
+            effort: 0.0,
+            peak_u: 0.0,
+            min_separation: 0.0,
+        };
+        let mut ptr = None;
+        for step in 0..20u64 {
+            let pts: Vec<[f64; 2]> = (0..60)
+                .map(|k| {
+                    let (kf, sf) = (k as f64, step as f64);
+                    [(k % 10) as f64 + 0.2 * (kf * 0.7 + sf * 0.3).sin(), (k / 10) as f64 + 0.2 * (kf + sf).cos()]
+                })
+                .collect();
+            let states = agents(&pts);
+            let sample = Sample { step, t: 0.0, states: &states, broadcast: &broadcast, controls: &controls };
+            a.eval_into(&sample, &mut out);
+            let fresh = b.eval(&sample);
+            let bits = |m: &StepMetrics| {
+                let mut v: Vec<u64> = m.edge_errors.iter().map(|x| x.to_bits()).collect();
+                v.extend([m.ade, m.sigma_min, m.e_r_norm, m.effort, m.peak_u, m.min_separation].map(f64::to_bits));
+                v
+            };
+            assert_eq!(bits(&out), bits(&fresh), "step {step}");
+            assert_eq!(out.min_separation.to_bits(), min_separation(&states).to_bits());
+            // The same buffer every step.
+            let p = out.edge_errors.as_ptr();
+            assert_eq!(*ptr.get_or_insert(p), p);
+        }
+        assert!(out.sigma_min > 0.0 && out.min_separation > 0.3);
     }
 
     #[test]

@@ -8,9 +8,10 @@
 //! the delayed state `x_i(t − τ_i)` from that agent's interpolated history,
 //! with `x_i(t) = x_i(0)` for `t < 0` (Example 2).
 
-use crate::dde::{ConstantHistory, DdeError, DdeSolver, Method};
+use crate::dde::{ConstantHistory, DdeError, DdeSolver, Method, StagedRhs, Unchanged};
 use crate::dynamics::AgentModel;
 use crate::messages::{AgentControl, AgentState};
+use std::sync::Arc;
 
 /// Errors building or stepping a [`Plant`]. Agent ids are 1-based, as in the
 /// messages.
@@ -166,19 +167,32 @@ impl PlantAgent {
     }
 }
 
-/// An agent being integrated: its model and its delay solver on `x = [p; v]`.
+/// An agent being integrated: its model, its delay solver on `x = [p; v]`
+/// and what the model keeps between evaluations
+/// ([`AgentModel::acceleration_staged`]).
 #[derive(Debug)]
 struct AgentSim {
     model: Box<dyn AgentModel>,
     tau: f64,
     solver: DdeSolver<ConstantHistory>,
+    cache: Vec<f64>,
 }
+
+/// Agents per parallel task of [`Plant::advance`], at most (each task
+/// integrates a run of consecutive agents, at least four tasks per thread;
+/// any split gives the same numbers).
+const AGENTS_PER_TASK: usize = 64;
 
 /// All agents' delayed dynamics (eq. 1) under zero-order-hold controls.
 ///
 /// Each step costs, per agent, `substeps` solver steps (RK4: 5 model
-/// evaluations each, Euler: 2) and no allocation; memory per agent is
-/// `(ceil(τ_i / h) + 2) · 8 d` values of history.
+/// evaluations each, Euler: 2, of which the model reuses what it can, see
+/// [`AgentModel::acceleration_staged`]) and no allocation; memory per agent
+/// is `(ceil(τ_i / h) + 2) · 8 d` values of history.
+///
+/// With a thread pool ([`Plant::set_pool`]) the agents are integrated in
+/// parallel; every agent's arithmetic is its own, so the states are the same
+/// bits for any number of threads.
 #[derive(Debug)]
 pub struct Plant {
     agents: Vec<AgentSim>,
@@ -189,6 +203,8 @@ pub struct Plant {
     step: u64,
     /// Scratch for [`Plant::advance`]: index into `controls` of each agent's control.
     slot: Vec<usize>,
+    /// Threads for [`Plant::advance`] (`None`: the calling thread alone).
+    pool: Option<Arc<rayon::ThreadPool>>,
 }
 
 impl Plant {
@@ -245,9 +261,16 @@ impl Plant {
             x0.extend_from_slice(&a.v0);
             let solver = DdeSolver::new(2 * d, h, a.tau, method, ConstantHistory::new(x0))
                 .map_err(|cause| PlantError::Delay { agent, cause })?;
-            sims.push(AgentSim { model: a.model, tau: a.tau, solver });
+            let cache = vec![0.0; a.model.stage_cache_len()];
+            sims.push(AgentSim { model: a.model, tau: a.tau, solver, cache });
         }
-        Ok(Self { agents: sims, dim, control_period, substeps, method, step: 0, slot: vec![usize::MAX; n] })
+        Ok(Self { agents: sims, dim, control_period, substeps, method, step: 0, slot: vec![usize::MAX; n], pool: None })
+    }
+
+    /// Integrates the agents on `pool`'s threads from now on (`None`: on the
+    /// calling thread). The states do not depend on it, bit for bit.
+    pub fn set_pool(&mut self, pool: Option<Arc<rayon::ThreadPool>>) {
+        self.pool = pool;
     }
 
     /// Number of agents `N`.
@@ -386,10 +409,20 @@ impl Plant {
 
         // Specialize the per-agent right-hand side on the space dimension,
         // so its slicing and copies have constant lengths.
-        match self.dim {
-            2 => integrate_period::<2>(&mut self.agents, &self.slot, controls, 2, self.substeps),
-            3 => integrate_period::<3>(&mut self.agents, &self.slot, controls, 3, self.substeps),
-            d => integrate_period::<0>(&mut self.agents, &self.slot, controls, d, self.substeps),
+        let (dim, substeps) = (self.dim, self.substeps);
+        let run = |agents: &mut [AgentSim], slot: &[usize]| match dim {
+            2 => integrate_period::<2>(agents, slot, controls, 2, substeps),
+            3 => integrate_period::<3>(agents, slot, controls, 3, substeps),
+            d => integrate_period::<0>(agents, slot, controls, d, substeps),
+        };
+        match &self.pool {
+            Some(pool) => {
+                use rayon::prelude::*;
+                let task = n.div_ceil(4 * pool.current_num_threads()).clamp(1, AGENTS_PER_TASK);
+                let (agents, slot) = (&mut self.agents, &self.slot);
+                pool.install(|| agents.par_chunks_mut(task).zip(slot.par_chunks(task)).for_each(|(a, s)| run(a, s)));
+            }
+            _ => run(&mut self.agents, &self.slot),
         }
         let first_bad = self.agents.iter().position(|a| !a.solver.state().iter().all(|x| x.is_finite()));
         self.step = step + 1;
@@ -419,17 +452,30 @@ fn integrate_period<const D: usize>(
             a.solver.prepare_delayed();
         }
         for (a, &ci) in agents.iter_mut().zip(slot) {
-            let u: &[f64] = &controls[ci].u[..d];
-            let model: &dyn AgentModel = &*a.model;
-            let mut rhs = |t: f64, x: &[f64], xd: &[f64], dx: &mut [f64]| {
-                let (p, v) = x[..2 * d].split_at(d);
-                let (pd, vd) = xd[..2 * d].split_at(d);
-                let (dp, dv) = dx[..2 * d].split_at_mut(d);
-                dp.copy_from_slice(v);
-                model.acceleration(t, p, v, pd, vd, u, dv);
-            };
-            a.solver.step(&mut rhs);
+            let mut rhs = Rhs::<D> { model: &*a.model, u: &controls[ci].u[..d], cache: &mut a.cache, dim: d };
+            a.solver.step_staged(&mut rhs);
         }
+    }
+}
+
+/// One agent's right-hand side `[v; v̇]` of eq. (1) under its held control,
+/// with the model's stage cache (kept in [`AgentSim`] from step to step).
+struct Rhs<'a, const D: usize> {
+    model: &'a dyn AgentModel,
+    u: &'a [f64],
+    cache: &'a mut [f64],
+    dim: usize,
+}
+
+impl<const D: usize> StagedRhs for Rhs<'_, D> {
+    #[inline(always)]
+    fn eval(&mut self, t: f64, x: &[f64], xd: &[f64], unchanged: Unchanged, dx: &mut [f64]) {
+        let d = if D == 0 { self.dim } else { D };
+        let (p, v) = x[..2 * d].split_at(d);
+        let (pd, vd) = xd[..2 * d].split_at(d);
+        let (dp, dv) = dx[..2 * d].split_at_mut(d);
+        dp.copy_from_slice(v);
+        self.model.acceleration_staged(unchanged, t, p, v, pd, vd, self.u, self.cache, dv);
     }
 }
 
@@ -601,6 +647,44 @@ mod tests {
         plant.write_states(&mut big);
         assert_eq!(big, plant.states());
         assert_eq!(plant.time(), 0.001);
+    }
+
+    #[test]
+    fn plant_states_are_the_same_bits_on_any_number_of_threads() {
+        // 70 agents (more than one task per thread), paper models with
+        // their delays and double integrators, two substeps, a control that
+        // changes every step.
+        let agents = || -> Vec<PlantAgent> {
+            (0..70)
+                .map(|i| {
+                    let (p0, v0) = (vec![0.1 * i as f64, -0.05 * i as f64], vec![0.2, -0.1]);
+                    if i % 3 == 0 {
+                        PlantAgent::new(DoubleIntegrator { dim: 2 }, 0.0, p0, v0)
+                    } else {
+                        PlantAgent::new(table_i(i % 4 + 1).unwrap(), 0.02 + 0.001 * i as f64, p0, v0)
+                    }
+                })
+                .collect()
+        };
+        let run = |threads: usize| {
+            let mut plant = Plant::new(agents(), 0.01, 2, Method::Rk4).unwrap();
+            if threads > 1 {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                plant.set_pool(Some(Arc::new(pool)));
+            }
+            let mut trace = Vec::new();
+            for k in 0..60u64 {
+                let cs: Vec<_> =
+                    (1..=70u32).map(|a| control(k, a, vec![(0.3 * (k + u64::from(a)) as f64).sin(), -0.2])).collect();
+                plant.advance(&cs).unwrap();
+                trace.extend(plant.states().iter().flat_map(|s| s.p.iter().chain(&s.v).map(|x| x.to_bits())));
+            }
+            trace
+        };
+        let one = run(1);
+        assert_eq!(one.len(), 60 * 70 * 4);
+        assert_eq!(run(2), one);
+        assert_eq!(run(3), one);
     }
 
     #[test]

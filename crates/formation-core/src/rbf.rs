@@ -87,6 +87,12 @@ impl RbfWeights {
         Self { w: vec![0.0; neurons * outputs], outputs }
     }
 
+    /// Weights `w` (row-major, neurons × outputs) as they were saved; `None`
+    /// when the length does not fit.
+    pub fn from_values(w: Vec<f64>, neurons: usize, outputs: usize) -> Option<Self> {
+        (w.len() == neurons * outputs).then_some(Self { w, outputs })
+    }
+
     /// Writes Ŵᵀ φ into `out` (length d): the network's estimate T̂_i.
     pub fn output(&self, phi: &[f64], out: &mut [f64]) {
         out.iter_mut().for_each(|o| *o = 0.0);

@@ -130,6 +130,10 @@ pub struct SummaryFile<'a> {
     /// Whether the run's inputs were tampered with (distributed runs only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub integrity: Option<Integrity>,
+    /// Times each process was restarted and rejoined (runs whose plant holds
+    /// the step for a lost process: `launch --restart`, `plant --on-loss wait`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub restarts: Option<std::collections::BTreeMap<String, u64>>,
 }
 
 impl<'a> SummaryFile<'a> {
@@ -154,6 +158,7 @@ impl<'a> SummaryFile<'a> {
             failure: None,
             dropped_messages: None,
             integrity: None,
+            restarts: None,
         }
     }
 }
@@ -230,6 +235,9 @@ pub struct RunSummary {
     /// Whether the run's inputs were tampered with.
     #[serde(default)]
     pub integrity: Option<Integrity>,
+    /// Restarts per process.
+    #[serde(default)]
+    pub restarts: Option<std::collections::BTreeMap<String, u64>>,
 }
 
 /// Reads `dir/summary.json`: `Ok(None)` when the file does not exist; an error

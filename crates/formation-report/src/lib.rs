@@ -7,12 +7,16 @@
 //! - [`sweep()`]: a seeded robustness sweep over initial conditions, delays and
 //!   model parameters; `sweep.csv`, `sweep.png`; deterministic for a seed,
 //!   whatever the thread count.
+//! - [`network_sweep()`]: the formation over a modelled network, a latency ×
+//!   loss grid of the core's asynchronous engine; `network.csv`,
+//!   `network.png` and the delay margin.
 //!
 //! Every error is a [`ReportError`] naming the file, column or option at fault.
 #![warn(missing_docs)]
 
 pub mod compare;
 pub mod error;
+pub mod network_sweep;
 pub mod plot;
 pub mod record;
 pub mod series;
@@ -20,6 +24,7 @@ pub mod sweep;
 
 pub use compare::{compare, Ablation, ComparisonRow, ComparisonTable};
 pub use error::{ReportError, Result};
+pub use network_sweep::{network_sweep, NetworkSweepOptions, NetworkSweepReport};
 pub use plot::{plot_run, plot_run_with, PlotOptions};
 pub use series::{RunMeta, TimeSeries};
 pub use sweep::{sweep, SweepOptions, SweepRanges, SweepReport, SweepRow};

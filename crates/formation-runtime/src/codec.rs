@@ -17,7 +17,9 @@
 //! payload itself for a forged length prefix. It does *not* check vector
 //! dimensions or that the agent id in a payload matches its key: callers do.
 
-use formation_core::messages::{AgentControl, AgentState, JoinRequest, LeaderBroadcast, PlantStatus, SetupReply};
+use formation_core::messages::{
+    AgentCheckpoint, AgentControl, AgentState, CatchUp, JoinRequest, LeaderBroadcast, PlantStatus, SetupReply,
+};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
@@ -38,6 +40,10 @@ pub const PLANT_STATUS_ENCODING: &str = "formation/PlantStatus;v1";
 pub const JOIN_REQUEST_ENCODING: &str = "formation/JoinRequest;v1";
 /// Encoding string of [`SetupReply`] (the plant's answer to a setup query).
 pub const SETUP_REPLY_ENCODING: &str = "formation/SetupReply;v1";
+/// Encoding string of [`CatchUp`] (the plant → a restarted process).
+pub const CATCH_UP_ENCODING: &str = "formation/CatchUp;v1";
+/// Encoding string of [`AgentCheckpoint`] (an agent's checkpoint file; also its first bytes' meaning).
+pub const AGENT_CHECKPOINT_ENCODING: &str = "formation/AgentCheckpoint;v1";
 
 /// Configuration for encoding: legacy layout (see the module docs).
 const ENCODE_CONFIG: bincode::config::Configuration<
@@ -90,6 +96,16 @@ impl WireMessage for JoinRequest {
 impl WireMessage for SetupReply {
     const ENCODING: &'static str = SETUP_REPLY_ENCODING;
     const TYPE_NAME: &'static str = "SetupReply";
+}
+
+impl WireMessage for CatchUp {
+    const ENCODING: &'static str = CATCH_UP_ENCODING;
+    const TYPE_NAME: &'static str = "CatchUp";
+}
+
+impl WireMessage for AgentCheckpoint {
+    const ENCODING: &'static str = AGENT_CHECKPOINT_ENCODING;
+    const TYPE_NAME: &'static str = "AgentCheckpoint";
 }
 
 /// Why a payload could not be decoded.
@@ -193,6 +209,7 @@ pub fn encoding_for(topic: &Topic) -> Option<&'static str> {
         Topic::Broadcast => Some(LeaderBroadcast::ENCODING),
         Topic::Status => Some(PlantStatus::ENCODING),
         Topic::Setup(_) => Some(SetupReply::ENCODING),
+        Topic::CatchUp(_) => Some(CatchUp::ENCODING),
         Topic::Alive(_) => None,
     }
 }
@@ -222,6 +239,7 @@ pub fn decode_to_json(topic: &Topic, bytes: &[u8]) -> Result<serde_json::Value, 
         Topic::Broadcast => obj::<LeaderBroadcast>(bytes),
         Topic::Status => obj::<PlantStatus>(bytes),
         Topic::Setup(_) => obj::<SetupReply>(bytes),
+        Topic::CatchUp(_) => obj::<CatchUp>(bytes),
         Topic::Alive(process) => {
             if !bytes.is_empty() {
                 return Err(CodecError::TrailingBytes { type_name: "Alive", used: 0, trailing: bytes.len() });
@@ -319,7 +337,14 @@ mod tests {
 
     #[test]
     fn golden_join_request_and_setup_replies() {
-        check_golden(JoinRequest { claimant: "ab".into() }, concat!("0200000000000000", "6162"));
+        check_golden(
+            JoinRequest { claimant: "ab".into(), resume_from: None },
+            concat!("0200000000000000", "6162", "00"),
+        );
+        check_golden(
+            JoinRequest { claimant: "ab".into(), resume_from: Some(250) },
+            concat!("0200000000000000", "6162", "01", "fa00000000000000"),
+        );
         check_golden(SetupReply::Refused("no".into()), concat!("02000000", "0200000000000000", "6e6f"));
         let leader = LeaderSetup { steps: 10, dim: 2, leader_agent: 1, agents: 4, target: TargetSetup::Paper };
         check_golden(
@@ -408,6 +433,46 @@ mod tests {
         "0000000000002440", // gain
         "00",               // enabled
     );
+
+    #[test]
+    fn a_checkpoint_restores_the_controller_bit_for_bit() {
+        use formation_core::protocol::AgentMachine;
+        let text = include_str!("../../../scenarios/paper-example2.toml");
+        let s = formation_core::scenario::Scenario::from_toml(text, "s.toml").unwrap();
+        let config = s.agent_config(3).unwrap();
+        let mut c = formation_core::controller::AgentController::new(config.clone());
+        let st = |k: u64, i: u32, x: f64| AgentState {
+            step: k,
+            t: k as f64 * 1e-3,
+            agent: i,
+            p: vec![x, 0.3 * x],
+            v: vec![0.1, -0.2 * x],
+        };
+        let b = |k: u64| LeaderBroadcast {
+            step: k,
+            t: k as f64 * 1e-3,
+            e_r: vec![0.1, 0.2],
+            e_r_dot: vec![0.0, 0.1],
+            v_r: vec![0.2, 0.5],
+        };
+        let neighbors: Vec<u32> = config.neighbors.iter().map(|n| n.id).collect();
+        let step = |c: &mut formation_core::controller::AgentController, k: u64| {
+            let nb: Vec<AgentState> = neighbors.iter().map(|&j| st(k, j, j as f64 + k as f64 * 1e-3)).collect();
+            c.step(&st(k, 3, 0.2 + k as f64 * 1e-3), &nb, &b(k)).unwrap()
+        };
+        for k in 0..300 {
+            step(&mut c, k);
+        }
+        let file = AgentCheckpoint { setup: AgentSetup::new(&config, s.steps), step: 300, controller: c.state() };
+        let back: AgentCheckpoint = decode(&encode(&file)).unwrap();
+        assert_eq!(back, file);
+        let m = AgentMachine::resume(config.clone(), s.steps, &back.controller, back.step, None).unwrap();
+        assert_eq!(m.step(), 300);
+        let mut restored = formation_core::controller::AgentController::restore(config, &back.controller).unwrap();
+        for k in 300..400 {
+            assert_eq!(step(&mut restored, k), step(&mut c, k), "step {k}: the same bits as never stopped");
+        }
+    }
 
     #[test]
     fn agent_setups_carry_the_whole_agent_config() {

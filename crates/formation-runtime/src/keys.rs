@@ -14,6 +14,8 @@
 //! | `formation/<run>/alive/agent/<i>`     | [`Topic::Alive`]`(Agent(i))`   |
 //! | `formation/<run>/setup/leader`        | [`Topic::Setup`]`(Leader)`     |
 //! | `formation/<run>/setup/agent/<i>`     | [`Topic::Setup`]`(Agent(i))`   |
+//! | `formation/<run>/agent/<i>/catchup`   | [`Topic::CatchUp`]`(Agent(i))` |
+//! | `formation/<run>/leader/catchup`      | [`Topic::CatchUp`]`(Leader)`   |
 //!
 //! Agent ids `i` are 1-based and written in canonical decimal (no sign, no
 //! leading zeros). Liveliness tokens live in their own `alive/` subtree, apart
@@ -47,6 +49,9 @@ pub enum Topic {
     /// process its configuration (query [`formation_core::messages::JoinRequest`],
     /// reply [`formation_core::messages::SetupReply`]). Never `Plant`.
     Setup(Process),
+    /// `agent/<i>/catchup`, `leader/catchup`: plant → a restarted process,
+    /// the inputs it missed ([`formation_core::messages::CatchUp`]).
+    CatchUp(Process),
 }
 
 impl Topic {
@@ -81,6 +86,12 @@ impl Topic {
                 debug_assert!(i >= 1, "agent ids are 1-based");
                 format!("{ROOT}/{run}/setup/agent/{i}")
             }
+            Topic::CatchUp(Process::Plant) => {
+                debug_assert!(false, "the plant catches nobody up on itself");
+                format!("{ROOT}/{run}/plant/catchup")
+            }
+            Topic::CatchUp(Process::Leader) => format!("{ROOT}/{run}/leader/catchup"),
+            Topic::CatchUp(Process::Agent(i)) => format!("{ROOT}/{run}/agent/{i}/catchup"),
         }
     }
 
@@ -114,6 +125,11 @@ pub fn bench_alive(run: &RunId) -> String {
 /// `process` asks the plant for its configuration.
 pub fn setup(run: &RunId, process: Process) -> String {
     Topic::Setup(process).key(run)
+}
+
+/// `formation/<run>/agent/<i>/catchup` or `formation/<run>/leader/catchup`.
+pub fn catch_up(run: &RunId, process: Process) -> String {
+    Topic::CatchUp(process).key(run)
 }
 
 /// `formation/<run>/setup/**`: the plant's setup queryable.
@@ -192,6 +208,8 @@ pub fn parse(key: &str) -> Option<(RunId, Topic)> {
         ["alive", "leader"] => Topic::Alive(Process::Leader),
         ["alive", "agent", i] => Topic::Alive(Process::Agent(parse_agent(i)?)),
         ["setup", "leader"] => Topic::Setup(Process::Leader),
+        ["leader", "catchup"] => Topic::CatchUp(Process::Leader),
+        ["agent", i, "catchup"] => Topic::CatchUp(Process::Agent(parse_agent(i)?)),
         ["setup", "agent", i] => Topic::Setup(Process::Agent(parse_agent(i)?)),
         _ => return None,
     };
@@ -221,12 +239,14 @@ mod tests {
             Topic::Alive(Process::Plant),
             Topic::Alive(Process::Leader),
             Topic::Setup(Process::Leader),
+            Topic::CatchUp(Process::Leader),
         ];
         for i in [1, 2, 9, 10, 123, u32::MAX] {
             v.push(Topic::State(i));
             v.push(Topic::Control(i));
             v.push(Topic::Alive(Process::Agent(i)));
             v.push(Topic::Setup(Process::Agent(i)));
+            v.push(Topic::CatchUp(Process::Agent(i)));
         }
         v
     }

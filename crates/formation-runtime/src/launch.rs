@@ -46,9 +46,19 @@ pub struct LaunchPlan {
     pub agents: u32,
     /// How long the others may take to exit after the plant did.
     pub grace: Duration,
+    /// Restart a leader or agent that dies, the plant holding the step this
+    /// many seconds for it (`None`: a death ends the run).
+    pub restart: Option<f64>,
 }
 
+/// Restarts of one process a launch allows before it gives up.
+pub const MAX_RESTARTS: u32 = 5;
+
 impl LaunchPlan {
+    /// Where agents keep their checkpoints under `--restart`.
+    pub fn checkpoint_dir(&self) -> PathBuf {
+        self.out.join("checkpoints")
+    }
     fn net_args(&self) -> Vec<String> {
         let mut v = vec![
             "--run".into(),
@@ -76,6 +86,9 @@ impl LaunchPlan {
         if let Some(h) = self.horizon {
             v.extend(["--horizon".into(), h.to_string()]);
         }
+        if let Some(wait) = self.restart {
+            v.extend(["--on-loss".into(), "wait".into(), "--rejoin-timeout".into(), wait.to_string()]);
+        }
         v.extend(self.net_args());
         v
     }
@@ -90,8 +103,22 @@ impl LaunchPlan {
     /// `agent --id I <net>`: no scenario, the plant sends the configuration.
     pub fn agent_argv(&self, id: u32) -> Vec<String> {
         let mut v = vec!["agent".to_string(), "--id".into(), id.to_string()];
+        if self.restart.is_some() {
+            v.extend(["--checkpoint-dir".into(), self.checkpoint_dir().display().to_string()]);
+        }
         v.extend(self.net_args());
         v
+    }
+
+    /// The command line that restarts a dead leader or agent `name` ("agent 3").
+    fn restart_argv(&self, name: &str) -> Option<Vec<String>> {
+        let mut v = match name.strip_prefix("agent ") {
+            Some(id) => self.agent_argv(id.parse().ok()?),
+            None if name == "leader" => self.leader_argv(),
+            None => return None,
+        };
+        v.push("--resume".into());
+        Some(v)
     }
 }
 
@@ -118,6 +145,8 @@ struct Kid {
     name: String,
     child: Child,
     status: Option<ExitStatus>,
+    /// Times this process was started again.
+    restarts: u32,
     /// Its log forwarders, joined at the end so no last line is lost.
     forwarders: Vec<std::thread::JoinHandle<()>>,
     /// The last `error: …` line it printed (its own account of a failure).
@@ -176,7 +205,7 @@ fn spawn(plan: &LaunchPlan, name: &str, argv: &[String]) -> Result<Kid, LaunchEr
         forwarders.push(forward(name.to_string(), err, last_error.clone()));
     }
     tracing::info!(pid = child.id(), "launch: started {name}");
-    Ok(Kid { name: name.to_string(), child, status: None, forwarders, last_error })
+    Ok(Kid { name: name.to_string(), child, status: None, restarts: 0, forwarders, last_error })
 }
 
 fn kill_all(kids: &mut [Kid]) {
@@ -242,6 +271,8 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
         start(&mut kids, &format!("agent {i}"), plan.agent_argv(i))?;
     }
 
+    // Children to start again (index, command line), under --restart.
+    let mut restart_due: Vec<(usize, Vec<String>)> = Vec::new();
     // (description, index of the child whose own error line explains it)
     let mut first_failure: Option<(String, Option<usize>)> = None;
     let mut plant_done_at: Option<Instant> = None;
@@ -258,6 +289,12 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
                 k.status = Some(status);
                 if status.success() {
                     tracing::info!("launch: {} finished", k.name);
+                } else if plan.restart.is_some() && plant_done_at.is_none() && k.restarts < MAX_RESTARTS {
+                    if let Some(argv) = plan.restart_argv(&k.name) {
+                        tracing::warn!("launch: {} {}; restarting it", k.name, describe(&status));
+                        restart_due.push((idx, argv));
+                        continue;
+                    }
                 } else {
                     let what = format!("{} {}", k.name, describe(&status));
                     tracing::error!("launch: {what}");
@@ -267,6 +304,21 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
                 if k.name == "plant" {
                     plant_done_at = Some(Instant::now());
                 }
+            }
+        }
+        for (idx, argv) in restart_due.drain(..) {
+            let name = kids[idx].name.clone();
+            let mut kid = match spawn(plan, &name, &argv) {
+                Ok(k) => k,
+                Err(e) => {
+                    kill_all(&mut kids);
+                    return Err(e);
+                }
+            };
+            kid.restarts = kids[idx].restarts + 1;
+            let old = std::mem::replace(&mut kids[idx], kid);
+            for f in old.forwarders {
+                let _ = f.join();
             }
         }
         if kids.iter().all(|k| k.status.is_some()) {

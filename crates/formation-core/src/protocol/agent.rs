@@ -8,7 +8,7 @@
 
 use super::slot::{same_id, Slots};
 use super::{Failure, Ledger, Machine, Process, Timeouts, Verdict};
-use crate::controller::{AgentConfig, AgentController, ControllerError};
+use crate::controller::{AgentConfig, AgentController, ControllerError, ControllerState};
 use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
 use std::time::Duration;
 
@@ -52,6 +52,27 @@ impl AgentMachine {
             plant_seen: false,
             ledger: Ledger::new(timeouts),
         }
+    }
+
+    /// The machine of an agent restarted from a checkpoint: its controller
+    /// in `state` at the start of step `step`. `None` when the state does not
+    /// fit the configuration.
+    pub fn resume(
+        config: AgentConfig,
+        steps: u64,
+        state: &ControllerState,
+        step: u64,
+        timeouts: Option<Timeouts>,
+    ) -> Option<Self> {
+        let mut m = Self::new(config.clone(), steps, timeouts);
+        m.controller = AgentController::restore(config, state)?;
+        m.k = step;
+        Some(m)
+    }
+
+    /// What a checkpoint holds: the next step and the controller's state.
+    pub fn checkpoint(&self) -> (u64, ControllerState) {
+        (self.k, self.controller.state())
     }
 
     /// Starts the clock at `now`: an agent without a plant waits at most the

@@ -64,6 +64,13 @@ impl LeaderMachine {
         }
     }
 
+    /// A leader restarted into a running run goes on from step `step` (the
+    /// plant's catch-up says which): earlier steps are done.
+    pub fn skip_to(&mut self, step: u64) {
+        self.next = step;
+        self.input.clear();
+    }
+
     /// Starts the startup clock at `now`.
     pub fn start(&mut self, now: Duration) {
         self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.startup));

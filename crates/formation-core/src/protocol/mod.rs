@@ -32,7 +32,10 @@ mod slot;
 
 pub use agent::{AgentMachine, AgentOutput};
 pub use leader::{LeaderMachine, LeaderOutput};
-pub use plant::{JoinVerdict, PlantMachine, StepEnd};
+pub use plant::{JoinVerdict, PlantMachine, StepEnd, HISTORY};
+
+/// How often (in steps) a restartable agent writes its checkpoint.
+pub const CHECKPOINT_EVERY: u64 = 250;
 
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeSet;
@@ -263,6 +266,16 @@ pub enum Failure {
         /// The step.
         step: u64,
         /// The timeout.
+        waited: Duration,
+    },
+    /// Processes left the running run and did not come back in time.
+    #[error("{} went away at step {step} and did not come back within {waited:?}", names(missing))]
+    NoRejoin {
+        /// The processes that left.
+        missing: Vec<Process>,
+        /// The step held for them.
+        step: u64,
+        /// The rejoin timeout.
         waited: Duration,
     },
     /// A leader or agent heard nothing from the plant for too long (a frozen

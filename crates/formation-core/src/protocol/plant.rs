@@ -8,7 +8,8 @@ use crate::engine::{EngineError, Sink};
 use crate::messages::{AgentControl, AgentState, LeaderBroadcast, Phase};
 use crate::metrics::Sample;
 use crate::plant::Plant;
-use std::collections::{BTreeMap, BTreeSet};
+use crate::messages::{CatchUp, CatchUpStep};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::time::Duration;
 
 /// How long a granted join holds a process's place without its presence
@@ -56,7 +57,29 @@ pub struct PlantMachine {
     controls: Slots<AgentControl>,
     broadcast: Slots<LeaderBroadcast>,
     ledger: Ledger,
+    /// How long to hold the step for a process that left (`None`: a death
+    /// ends the run).
+    rejoin: Option<Duration>,
+    /// Processes that left the running run and may come back.
+    absent: BTreeSet<Process>,
+    /// Times each process came back.
+    restarts: BTreeMap<Process, u64>,
+    /// N_i of each agent, in order (for catch-ups).
+    neighbors: Vec<Vec<u32>>,
+    /// The agent the leader tracks through.
+    leader_agent: u32,
+    /// The step each rejoining process resumes from (its join request's).
+    resume_from: BTreeMap<Process, u64>,
+    /// Rejoined processes whose catch-up is due.
+    catch_up_due: BTreeSet<Process>,
+    /// The last [`HISTORY`] steps' states and broadcasts, oldest first.
+    history: VecDeque<(Vec<AgentState>, LeaderBroadcast)>,
 }
+
+/// Steps of inputs the plant keeps for a process that restarts (4 × an
+/// agent's checkpoint interval): a restarted agent replays from its last
+/// checkpoint, at most [`crate::protocol::CHECKPOINT_EVERY`] steps back.
+pub const HISTORY: usize = 4 * super::CHECKPOINT_EVERY as usize;
 
 impl PlantMachine {
     /// The machine of a plant that runs to step `steps` (K), with deadlines
@@ -76,10 +99,82 @@ impl PlantMachine {
             controls: Slots::new(n),
             broadcast: Slots::new(1),
             ledger: Ledger::new(timeouts),
+            rejoin: None,
+            absent: BTreeSet::new(),
+            restarts: BTreeMap::new(),
+            neighbors: Vec::new(),
+            leader_agent: 1,
+            resume_from: BTreeMap::new(),
+            catch_up_due: BTreeSet::new(),
+            history: VecDeque::new(),
             steps,
             dim,
             plant,
         }
+    }
+
+    /// When a process of the running run leaves, hold the step for up to
+    /// `rejoin` for it to come back (restarted), instead of failing.
+    pub fn hold_on_loss(&mut self, rejoin: Duration) {
+        self.rejoin = Some(rejoin);
+    }
+
+    /// How many times each process came back into the running run.
+    pub fn restarts(&self) -> &BTreeMap<Process, u64> {
+        &self.restarts
+    }
+
+    /// A rejoined process whose missed inputs are due, with them: from the
+    /// step it resumes from to the current step (see [`CatchUp`]).
+    pub fn poll_catch_up(&mut self) -> Option<(Process, CatchUp)> {
+        let process = *self.catch_up_due.iter().next()?;
+        self.catch_up_due.remove(&process);
+        let k = self.plant.step();
+        let first_kept = k - self.history.len() as u64;
+        let inputs = |step: u64| -> (&[AgentState], Option<&LeaderBroadcast>) {
+            if step == k {
+                (&self.states, self.broadcast.complete().then(|| &self.broadcast.values()[0]))
+            } else {
+                let (s, b) = &self.history[(step - first_kept) as usize];
+                (s, Some(b))
+            }
+        };
+        let from = match process {
+            Process::Agent(_) => self.resume_from.get(&process).copied().unwrap_or(0).max(first_kept),
+            _ => k,
+        };
+        let steps = (from..=k)
+            .map(|step| {
+                let (states, broadcast) = inputs(step);
+                match process {
+                    Process::Agent(i) => CatchUpStep {
+                        step,
+                        states: std::iter::once(i)
+                            .chain(self.neighbors_of(i))
+                            .map(|j| states[j as usize - 1].clone())
+                            .collect(),
+                        broadcast: broadcast.cloned(),
+                    },
+                    _ => CatchUpStep {
+                        step,
+                        states: vec![states[self.leader_agent as usize - 1].clone()],
+                        broadcast: None,
+                    },
+                }
+            })
+            .collect();
+        Some((process, CatchUp { at: k, steps }))
+    }
+
+    fn neighbors_of(&self, i: u32) -> Vec<u32> {
+        self.neighbors.get(i as usize - 1).cloned().unwrap_or_default()
+    }
+
+    /// The agents whose states each agent takes (its N_i in order) and the
+    /// leader's agent: what a catch-up sends to whom.
+    pub fn set_routes(&mut self, neighbors: Vec<Vec<u32>>, leader_agent: u32) {
+        self.neighbors = neighbors;
+        self.leader_agent = leader_agent;
     }
 
     /// Starts the startup clock at `now`.
@@ -124,6 +219,7 @@ impl PlantMachine {
     pub fn waiting_for(&self) -> Vec<Process> {
         match self.phase {
             Phase::Waiting => self.peers.difference(&self.present).copied().collect(),
+            Phase::Running if !self.absent.is_empty() => self.absent.iter().copied().collect(),
             Phase::Running if !self.broadcast.complete() => vec![Process::Leader],
             Phase::Running => self.controls.empty().map(|i| Process::Agent(i as u32 + 1)).collect(),
             Phase::Done | Phase::Failed => Vec::new(),
@@ -137,6 +233,39 @@ impl PlantMachine {
     /// already seen; one granted to another session less than a few seconds
     /// ago (two processes started with the same id at once).
     pub fn handle_join(&mut self, process: Process, claimant: &str, now: Duration) -> JoinVerdict {
+        self.handle_rejoin(process, claimant, None, now)
+    }
+
+    /// [`PlantMachine::handle_join`] of a restarted process that resumes
+    /// from step `resume_from` (its checkpoint): refused when the plant no
+    /// longer keeps the inputs from there on.
+    pub fn handle_rejoin(
+        &mut self,
+        process: Process,
+        claimant: &str,
+        resume_from: Option<u64>,
+        now: Duration,
+    ) -> JoinVerdict {
+        if self.phase == Phase::Running && self.absent.contains(&process) {
+            let first_kept = self.plant.step() - self.history.len() as u64;
+            let from = resume_from.unwrap_or(0);
+            if matches!(process, Process::Agent(_)) && from < first_kept {
+                return JoinVerdict::Refused(format!(
+                    "{process} resumes from step {from}, but the plant keeps the inputs from step {first_kept} on \
+                     (checkpoints come every {} steps)",
+                    super::CHECKPOINT_EVERY
+                ));
+            }
+            if matches!(process, Process::Agent(_)) && from > self.plant.step() {
+                return JoinVerdict::Refused(format!(
+                    "{process} resumes from step {from}, after the run's step {}",
+                    self.plant.step()
+                ));
+            }
+            self.resume_from.insert(process, from);
+        } else if self.phase == Phase::Running && !self.present.contains(&process) && self.peers.contains(&process) {
+            return JoinVerdict::Refused(format!("{process} left the run, which does not wait for it (no --on-loss wait)"));
+        }
         if !self.peers.contains(&process) {
             let n = self.plant.n_agents();
             return JoinVerdict::Refused(format!("the run has no {process} (it has a leader and agents 1..={n})"));
@@ -179,7 +308,27 @@ impl PlantMachine {
                 }
                 Ok(())
             }
-            Phase::Running if !present => self.fail(Failure::ProcessDied { process, step: self.plant.step() }),
+            Phase::Running if !present => match self.rejoin {
+                Some(wait) => {
+                    // Hold the step: its new session will join again.
+                    self.absent.insert(process);
+                    self.present.remove(&process);
+                    self.claims.remove(&process);
+                    self.ledger.senders.remove(&process);
+                    self.ledger.deadline.set(now, Some(wait));
+                    Ok(())
+                }
+                None => self.fail(Failure::ProcessDied { process, step: self.plant.step() }),
+            },
+            Phase::Running if self.absent.remove(&process) => {
+                self.present.insert(process);
+                *self.restarts.entry(process).or_default() += 1;
+                self.catch_up_due.insert(process);
+                if self.absent.is_empty() {
+                    self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.step));
+                }
+                Ok(())
+            }
             _ => Ok(()),
         }
     }
@@ -250,6 +399,9 @@ impl PlantMachine {
         let missing = self.waiting_for();
         match self.phase {
             Phase::Waiting => self.fail(Failure::Startup { missing, waited }),
+            Phase::Running if !self.absent.is_empty() => {
+                self.fail(Failure::NoRejoin { missing, step: self.plant.step(), waited })
+            }
             Phase::Running => self.fail(Failure::StepTimeout { missing, step: self.plant.step(), waited }),
             _ => Ok(()),
         }
@@ -292,6 +444,12 @@ impl PlantMachine {
         if let Err(e) = self.plant.advance(controls) {
             self.phase = Phase::Failed;
             return Err(e.into());
+        }
+        if self.rejoin.is_some() {
+            if self.history.len() == HISTORY {
+                self.history.pop_front();
+            }
+            self.history.push_back((self.states.clone(), self.broadcast.values()[0].clone()));
         }
         self.plant.write_states(&mut self.states);
         self.controls.clear();

@@ -87,10 +87,24 @@ pub fn henneberg_minimally_rigid(positions: &[f64], dim: usize) -> Result<Graph,
         extent = extent.max(hi - lo);
     }
     let coincident = COINCIDENCE_REL_TOL * extent;
-    for j in 0..n {
-        for i in 0..j {
-            if norm(&sub(point(positions, dim, i), point(positions, dim, j))) <= coincident {
-                return Err(RigidityError::CoincidentAgents { i, j });
+    let close = |i: usize, j: usize| norm(&sub(point(positions, dim, i), point(positions, dim, j))) <= coincident;
+    // A sweep in x order finds whether any pair is that close (a close pair
+    // is at most that far apart in x); only then the pair to name, the first
+    // in (j, i) order, is looked for among all pairs.
+    let mut by_x: Vec<usize> = (0..n).collect();
+    by_x.sort_unstable_by(|&a, &b| positions[a * dim].total_cmp(&positions[b * dim]).then(a.cmp(&b)));
+    let any_close = by_x.iter().enumerate().any(|(k, &i)| {
+        by_x[k + 1..]
+            .iter()
+            .take_while(|&&j| positions[j * dim] - positions[i * dim] <= coincident)
+            .any(|&j| close(i, j))
+    });
+    if any_close {
+        for j in 0..n {
+            for i in 0..j {
+                if close(i, j) {
+                    return Err(RigidityError::CoincidentAgents { i, j });
+                }
             }
         }
     }
@@ -140,6 +154,10 @@ pub fn henneberg_minimally_rigid(positions: &[f64], dim: usize) -> Result<Graph,
     Ok(Graph::new(n, edges)?)
 }
 
+/// Candidates [`henneberg_anchors`] orders first (by partial selection, so a
+/// step costs O(placed) instead of a sort of every placed agent).
+const NEAREST_FIRST: usize = 16;
+
 /// Anchors (ascending) for attaching agent `k` to the `placed` agents in a
 /// Henneberg type-I step: `min(|placed|, d)` of them, nearest first, in
 /// general position with `p_k`; or why there are none.
@@ -154,13 +172,27 @@ fn henneberg_anchors(
     let pk = point(positions, dim, k);
     cand.clear();
     cand.extend(placed.iter().map(|&i| (norm(&sub(point(positions, dim, i), pk)), i)));
-    cand.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    // Nearest first, ties by index: a total order (indices differ), so the
+    // sequence is unique. Usually the first few candidates serve; sort only
+    // the NEAREST_FIRST nearest, and everything only when they do not.
+    let order = |a: &(f64, usize), b: &(f64, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+    let mut sorted = cand.len();
+    if cand.len() > NEAREST_FIRST {
+        cand.select_nth_unstable_by(NEAREST_FIRST - 1, order);
+        sorted = NEAREST_FIRST;
+    }
+    cand[..sorted].sort_unstable_by(order);
     let mut dirs: Vec<[f64; 3]> = Vec::with_capacity(dim);
     let mut anchors: Vec<usize> = Vec::with_capacity(dim);
-    for &(_, i) in cand.iter() {
-        if anchors.len() == need {
-            break;
+    let mut next = 0;
+    while anchors.len() < need && next < cand.len() {
+        if next == sorted {
+            // Not enough among the nearest: order the rest too.
+            cand[sorted..].sort_unstable_by(order);
+            sorted = cand.len();
         }
+        let i = cand[next].1;
+        next += 1;
         let u = sub(point(positions, dim, i), pk);
         let ok = match dirs.len() {
             0 => norm(&u) > 0.0,

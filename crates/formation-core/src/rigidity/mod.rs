@@ -28,13 +28,18 @@
 //! - `pebble`: [`pebble_game_2d`], [`PebbleReport`], [`is_minimally_rigid_2d`];
 //! - `henneberg`: [`henneberg_minimally_rigid`], [`henneberg_random`] and their
 //!   geometric helpers;
-//! - `report`: [`RigidityReport`], [`rigidity_report`], [`flexible_message`].
+//! - `report`: [`RigidityReport`], [`rigidity_report`], [`flexible_message`];
+//! - `sparse`: rank, `σ_min` and `σ_max` of large frameworks without a dense
+//!   SVD ([`sparse_rigidity`], [`framework_rank`]): a pinned, RCM-ordered
+//!   envelope `L D Lᵀ` of `R̄ᵀR̄` and shift-invert Lanczos, used above
+//!   [`DENSE_MAX_AGENTS`] agents.
 
 mod graph;
 mod henneberg;
 mod matrix;
 mod pebble;
 mod report;
+mod sparse;
 #[cfg(test)]
 mod testutil;
 
@@ -46,3 +51,4 @@ pub use matrix::{
 };
 pub use pebble::{is_minimally_rigid_2d, pebble_game_2d, PebbleReport, EDGE_HINT_TRIES};
 pub use report::{flexible_message, rigidity_report, RigidityReport};
+pub use sparse::{framework_rank, sparse_rigidity, SparseRigidity, DENSE_MAX_AGENTS, SPARSE_PIVOT_TOL};

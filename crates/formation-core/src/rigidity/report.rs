@@ -6,6 +6,7 @@ use super::matrix::{
     normalized_rigidity_matrix, numerically_redundant_edges, rank_of, sigma_pair, singular_values, DEFAULT_RANK_TOL,
 };
 use super::pebble::pebble_game_2d;
+use super::sparse::{sparse_redundant_edges, sparse_rigidity, DENSE_MAX_AGENTS};
 use serde::Serialize;
 
 /// Everything the project checks about a formation graph at its desired
@@ -119,15 +120,25 @@ pub fn flexible_message(independent: usize, expected: usize, formula: &str, hint
 }
 
 /// Full rigidity check of `graph` at the desired shape `positions`.
+///
+/// Up to [`DENSE_MAX_AGENTS`] agents from one dense SVD of `R̄(p)`; above,
+/// from the sparse path ([`sparse_rigidity`](super::sparse_rigidity)),
+/// whose rank test resolves `σ_min` down to about 1e-5 instead of 1e-9 of
+/// `σ_max` (see the `sparse` room), in seconds at N = 10⁴.
 pub fn rigidity_report(graph: &Graph, positions: &[f64], dim: usize) -> Result<RigidityReport, RigidityError> {
     let n = graph.n();
-    let rbar = normalized_rigidity_matrix(graph, positions, dim)?;
-    let sv = singular_values(&rbar);
-    let (sigma_min, sigma_max) = sigma_pair(&sv, graph, dim);
-    // R̄ = D·R with D the positive diagonal of 1/‖p_ij‖, so rank R̄ = rank R:
-    // one SVD serves both (validation of large scenarios is SVD-bound).
-    let rank = rank_of(&sv, DEFAULT_RANK_TOL);
     let expected = expected_rank(n, dim);
+    let (rank, sigma_min, sigma_max, rbar) = if n <= DENSE_MAX_AGENTS {
+        let rbar = normalized_rigidity_matrix(graph, positions, dim)?;
+        let sv = singular_values(&rbar);
+        let (sigma_min, sigma_max) = sigma_pair(&sv, graph, dim);
+        // R̄ = D·R with D the positive diagonal of 1/‖p_ij‖, so rank R̄ = rank R:
+        // one SVD serves both.
+        (rank_of(&sv, DEFAULT_RANK_TOL), sigma_min, sigma_max, Some(rbar))
+    } else {
+        let s = sparse_rigidity(graph, positions, dim)?;
+        (s.rank, s.sigma_min, s.sigma_max, None)
+    };
     let infinitesimally_rigid = rank == expected;
     let (generically_rigid, minimally_rigid, independent_edges, redundant_edges, edge_hint) = if dim == 2 {
         let pebble = pebble_game_2d(graph);
@@ -135,7 +146,13 @@ pub fn rigidity_report(graph: &Graph, positions: &[f64], dim: usize) -> Result<R
         (Some(pebble.rigid), Some(minimal), Some(pebble.independent_edges), pebble.redundant_edges, pebble.edge_hint)
     } else {
         let minimal = infinitesimally_rigid.then_some(graph.edge_count() == expected);
-        (None, minimal, None, numerically_redundant_edges(graph, &rbar), None)
+        let redundant = match &rbar {
+            Some(rbar) => numerically_redundant_edges(graph, rbar),
+            // Independent rows: nothing to look for.
+            None if rank == graph.edge_count() => Vec::new(),
+            None => sparse_redundant_edges(graph, positions, dim, graph.edge_count().saturating_sub(rank))?,
+        };
+        (None, minimal, None, redundant, None)
     };
     Ok(RigidityReport {
         n,

@@ -19,9 +19,10 @@ mod views;
 mod fixtures;
 
 pub use raw::{
-    ModelSpec, NnSettingsRaw, OutputSettings, RawAgent, RawController, RawFormation, RawScenario, RawTime, ShapeSpec,
+    ModelSpec, NnSettingsRaw, OutputSettings, RawAgent, RawController, RawFormation, RawLink, RawNetwork, RawScenario,
+    RawTime, ShapeSpec,
 };
-pub use validate::{MAX_NEURONS, MAX_STEPS, MAX_UPSILON_WINDOW};
+pub use validate::{MAX_AGENTS, MAX_NEURONS, MAX_STEPS, MAX_UPSILON_WINDOW};
 
 use crate::rigidity::Graph;
 
@@ -54,6 +55,10 @@ pub struct Scenario {
     pub sigma_star: Option<f64>,
     /// Number of control steps K = horizon / Δ; rows are recorded for k = 0..=K.
     pub steps: u64,
+    /// The resolved `[network]` section: `None` runs lockstep
+    /// ([`crate::engine::Engine`]), `Some` the asynchronous engine
+    /// ([`crate::network::AsyncEngine`]).
+    pub network: Option<crate::network::NetworkSpec>,
 }
 
 fn err(file: &str, field: impl Into<String>, message: impl Into<String>) -> ScenarioError {
@@ -77,7 +82,7 @@ impl Scenario {
     ///
     /// Sections are checked in a fixed order and the first problem is
     /// returned: top level (`dim`, run id), `[time]`, `[controller]`, `[nn]`,
-    /// `[output]`, `[target]`, `[[agents]]`, `[formation]`.
+    /// `[output]`, `[target]`, `[[agents]]`, `[formation]`, `[network]`.
     pub fn from_raw(raw: RawScenario, file: &str) -> Result<Self, ScenarioError> {
         let f = file;
         let run = validate::top_level(f, &raw)?;
@@ -88,7 +93,8 @@ impl Scenario {
         validate::target(f, &raw.target, raw.dim)?;
         validate::agents(f, &raw.agents, &raw.controller, time.plant_step, raw.dim)?;
         let validate::Formation { graph, distances, shape, sigma_star } = validate::formation(f, &raw)?;
-        Ok(Scenario { raw, run, graph, distances, shape, sigma_star, steps: time.steps })
+        let network = validate::network(f, raw.network.as_ref(), raw.seed)?;
+        Ok(Scenario { raw, run, graph, distances, shape, sigma_star, steps: time.steps, network })
     }
 }
 

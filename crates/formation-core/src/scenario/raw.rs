@@ -5,6 +5,7 @@ use crate::controller::{ControlLaw, ControllerKind};
 use crate::dde::Method;
 use crate::leader::Target;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 /// The scenario file as written.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -37,6 +38,11 @@ pub struct RawScenario {
     pub output: OutputSettings,
     /// Agents, in id order (the first is agent 1).
     pub agents: Vec<RawAgent>,
+    /// `[network]`: latency, jitter and loss of the links between plant,
+    /// leader and agents, run by the asynchronous engine
+    /// ([`crate::network`]); absent, the run is lockstep.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub network: Option<RawNetwork>,
 }
 
 /// `[time]`: READING-NOTES item 12.
@@ -241,6 +247,47 @@ pub struct RawAgent {
     pub upsilon: Option<Vec<f64>>,
     /// Plant model.
     pub model: ModelSpec,
+}
+
+/// `[network]`: every link's latency (constant plus seeded jitter) and loss,
+/// with optional per-link overrides in `[network.links.<link>]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawNetwork {
+    /// Constant latency of every link, s.
+    #[serde(default)]
+    pub latency: f64,
+    /// Jitter bound, s: each message's latency is `latency + jitter · U[0, 1)`.
+    #[serde(default)]
+    pub jitter: f64,
+    /// Probability that a message is lost, in [0, 1).
+    #[serde(default)]
+    pub loss: f64,
+    /// Seed of the links' draws (default: the scenario's `seed`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    /// Per-link overrides, keyed by link name (`plant_state`,
+    /// `neighbor_state`, `leader_broadcast`, `agent_control`).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub links: BTreeMap<String, RawLink>,
+}
+
+/// `[network.links.<link>]`: what differs from `[network]` on one link.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawLink {
+    /// Constant latency, s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub latency: Option<f64>,
+    /// Jitter bound, s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub jitter: Option<f64>,
+    /// Loss probability, in [0, 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss: Option<f64>,
+    /// Seed of this link's draws.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
 }
 
 #[cfg(test)]

@@ -24,6 +24,15 @@ pub const MAX_UPSILON_WINDOW: f64 = (1u64 << 22) as f64;
 /// Most RBF neurons per agent.
 pub const MAX_NEURONS: usize = 1 << 16;
 
+/// Most agents a scenario may have (`[[agents]]`, and the `n` of its shape).
+///
+/// What bounds it is validation, done once by every process: at N = 10⁴ a 2-D
+/// grid takes about 1 s to check (the pebble game, the Henneberg graph and
+/// the sparse rank and σ_min of R̄, see [`crate::rigidity::sparse_rigidity`]),
+/// and the engine then holds about 26 kB of delayed history per agent at the
+/// paper's Δ and τ_M. Larger formations were neither measured nor tested.
+pub const MAX_AGENTS: usize = 10_000;
+
 /// Top level: `dim`, and the run id (`run`, or `name` when `run` is absent),
 /// which is returned.
 pub(super) fn top_level(f: &str, raw: &RawScenario) -> Result<RunId, ScenarioError> {
@@ -173,6 +182,9 @@ pub(super) fn agents(
     let n = agents.len();
     if n < 2 {
         return Err(err(f, "agents", format!("a formation needs at least 2 agents, got {n}")));
+    }
+    if n > MAX_AGENTS {
+        return Err(err(f, "agents", format!("{n} agents is more than the limit of {MAX_AGENTS}")));
     }
     for (i, a) in agents.iter().enumerate() {
         let at = |field: &str| format!("agents[{i}].{field}");
@@ -326,9 +338,8 @@ fn rigid(f: &str, graph: &Graph, shape: Option<&[f64]>, d: usize) -> Result<Opti
             // random (hence, with probability one, generic) positions.
             let mut rng = ChaCha8Rng::seed_from_u64(0x0f0a_7e5d);
             let generic: Vec<f64> = (0..n * d).map(|_| rng.gen_range(-1.0..1.0)).collect();
-            let rank = rigidity::rigidity_matrix(graph, &generic, d)
-                .map(|r| rigidity::matrix_rank(&r, rigidity::DEFAULT_RANK_TOL))
-                .map_err(|e| err(f, "formation.edges", e.to_string()))?;
+            let rank =
+                rigidity::framework_rank(graph, &generic, d).map_err(|e| err(f, "formation.edges", e.to_string()))?;
             let expected = rigidity::expected_rank(n, d);
             if rank < expected {
                 return Err(err(
@@ -414,6 +425,44 @@ fn neighbours_apart(f: &str, agents: &[RawAgent], graph: &Graph, distances: &[f6
         }
     }
     Ok(())
+}
+
+/// `[network]` (absent: `None`, the run is lockstep). Every link starts from
+/// the section's `latency`, `jitter`, `loss` and `seed` (default: the
+/// scenario's `seed`); `[network.links.<link>]` overrides them on one link.
+/// Errors name the field: `network.loss`, `network.links.agent_control.latency`,
+/// or `network.links.<name>` for a link that does not exist.
+pub(super) fn network(
+    f: &str,
+    net: Option<&super::RawNetwork>,
+    scenario_seed: u64,
+) -> Result<Option<crate::network::NetworkSpec>, ScenarioError> {
+    use crate::network::{Link, LinkSpec, NetworkSpec};
+    let Some(net) = net else {
+        return Ok(None);
+    };
+    let at = |prefix: String| {
+        move |e: crate::network::LinkSpecError| err(f, format!("{prefix}.{}", e.field()), e.to_string())
+    };
+    let base = LinkSpec::new(net.latency, net.jitter, net.loss, net.seed.unwrap_or(scenario_seed))
+        .map_err(at("network".to_string()))?;
+    let mut spec = NetworkSpec::uniform(base);
+    for (name, o) in &net.links {
+        let prefix = format!("network.links.{name}");
+        let Some(link) = Link::from_name(name) else {
+            let names = Link::ALL.iter().map(|l| l.name()).collect::<Vec<_>>().join(", ");
+            return Err(err(f, prefix, format!("no such link; the links are {names}")));
+        };
+        let one = LinkSpec::new(
+            o.latency.unwrap_or(base.latency()),
+            o.jitter.unwrap_or(base.jitter()),
+            o.loss.unwrap_or(base.loss()),
+            o.seed.unwrap_or(base.seed()),
+        )
+        .map_err(at(prefix))?;
+        spec = spec.with_link(link, one);
+    }
+    Ok(Some(spec))
 }
 
 impl Scenario {
@@ -507,6 +556,13 @@ fn build_shape(file: &str, spec: &ShapeSpec, d: usize, n: usize) -> Result<Vec<f
             if *m < 3 {
                 return Err(err(file, "formation.shape.n", format!("a polygon needs at least 3 vertices, got {m}")));
             }
+            if *m > MAX_AGENTS {
+                return Err(err(
+                    file,
+                    "formation.shape.n",
+                    format!("a polygon of {m} vertices is more than the limit of {MAX_AGENTS} agents"),
+                ));
+            }
             if *m != n {
                 return Err(count_mismatch(*m));
             }
@@ -515,8 +571,15 @@ fn build_shape(file: &str, spec: &ShapeSpec, d: usize, n: usize) -> Result<Vec<f
         ShapeSpec::Grid { rows, cols, spacing } => {
             need_2d("grid")?;
             positive(file, "formation.shape.spacing", *spacing)?;
-            if rows * cols != n {
-                return Err(count_mismatch(rows * cols));
+            let count = rows.checked_mul(*cols).filter(|&c| c <= MAX_AGENTS).ok_or_else(|| {
+                err(
+                    file,
+                    "formation.shape",
+                    format!("a grid of {rows} × {cols} vertices is more than the limit of {MAX_AGENTS} agents"),
+                )
+            })?;
+            if count != n {
+                return Err(count_mismatch(count));
             }
             shapes::grid(*rows, *cols, *spacing).map_err(|e| err(file, "formation.shape", e.to_string()))
         }
@@ -721,6 +784,46 @@ mod tests {
         }
         let s = Scenario::from_toml(PAPER, "paper.toml").unwrap();
         assert_eq!(s.run.as_str(), "paper-example2");
+    }
+
+    #[test]
+    fn agent_counts_above_the_limit_are_named() {
+        let starts: Vec<[f64; 2]> = (0..=MAX_AGENTS).map(|k| [k as f64, 0.0]).collect();
+        let shape = format!("{{ kind = \"polygon\", n = {}, side = 1.0 }}", MAX_AGENTS + 1);
+        let text = crate::synthetic::double_integrators("big", &shape, &starts, 0.001);
+        assert_names(&text, "agents", &format!("{} agents is more than the limit of {MAX_AGENTS}", MAX_AGENTS + 1));
+        let square = "shape = { kind = \"square\", side = 1.0 }";
+        let big_polygon = "shape = { kind = \"polygon\", n = 20000, side = 1.0 }";
+        assert_names(
+            &edit(square, big_polygon),
+            "formation.shape.n",
+            "polygon of 20000 vertices is more than the limit",
+        );
+        let big_grid = "shape = { kind = \"grid\", rows = 200, cols = 100, spacing = 1.0 }";
+        assert_names(&edit(square, big_grid), "formation.shape", "grid of 200 × 100 vertices is more than the limit");
+        let huge_grid = "shape = { kind = \"grid\", rows = 4294967296, cols = 4294967296, spacing = 1.0 }";
+        assert_names(&edit(square, huge_grid), "formation.shape", "more than the limit of 10000 agents");
+    }
+
+    #[test]
+    fn large_formations_are_checked_without_the_dense_svd() {
+        // 20 × 20 = 400 agents, above the dense limit: σ* from the sparse
+        // path, against one dense SVD of the same framework.
+        let starts: Vec<[f64; 2]> =
+            (0..400).map(|k| [(k % 20) as f64 + 0.03 * (k as f64).sin(), (k / 20) as f64]).collect();
+        let shape = r#"{ kind = "grid", rows = 20, cols = 20, spacing = 1.0 }"#;
+        let s = Scenario::from_toml(&crate::synthetic::double_integrators("g", shape, &starts, 0.01), "g").unwrap();
+        assert!(s.agent_count() > rigidity::DENSE_MAX_AGENTS);
+        let (dense, _) = rigidity::sigma_min_max(&s.graph, s.shape.as_deref().unwrap(), 2).unwrap();
+        let sparse = s.sigma_star.unwrap();
+        assert!((sparse - dense).abs() <= 1e-10 * dense, "{sparse} vs {dense}");
+        // Without one edge the same formation is flexible, named as such.
+        let mut raw = s.raw.clone();
+        let edges: Vec<[u32; 2]> = s.graph.edges()[1..].iter().map(|&(i, j)| [i as u32 + 1, j as u32 + 1]).collect();
+        raw.formation.edges = Some(edges);
+        let e = Scenario::from_raw(raw, "g").unwrap_err();
+        assert_eq!(e.field, "formation.edges");
+        assert!(e.message.contains("graph is flexible: 796 independent edges, needs 797"), "{e}");
     }
 
     #[test]

@@ -6,16 +6,19 @@
 //! minimum and maximum: every drawn point is a recorded row, none is invented.
 //!
 //! Inside: `decimate` (thinning), `chart` (font, styles, legends, axes,
-//! panels, PNG rendering), `figures` (Figs. 2, 3, 4) and `sweep_figure`.
+//! panels, PNG rendering), `figures` (Figs. 2, 3, 4), `sweep_figure` and
+//! `network_figure` (the latency × loss grid).
 
 mod chart;
 mod decimate;
 mod figures;
+mod network_figure;
 mod sweep_figure;
 
 pub use chart::ensure_font;
 pub use decimate::decimate;
 pub use figures::{plot_run, plot_run_with, sigma_star_label, FIG2_FILE, FIG3_FILE, FIG4_FILE};
+pub use network_figure::{plot_network, NetworkPoint};
 pub use sweep_figure::{plot_sweep, SweepPoint};
 
 use crate::error::{invalid, Result};

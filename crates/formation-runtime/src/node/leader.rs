@@ -4,8 +4,8 @@ use super::{failure, feed, joined, linger_until_plant_leaves, Event, Node, NodeE
 use crate::keys::{self, Process, Topic};
 use crate::output::DropCounters;
 use formation_core::engine::EngineError;
-use formation_core::messages::{AgentState, LeaderBroadcast, LeaderSetup, SetupReply};
-use formation_core::protocol::{LeaderMachine, LeaderOutput, Machine};
+use formation_core::messages::{AgentState, CatchUp, LeaderBroadcast, LeaderSetup, SetupReply};
+use formation_core::protocol::{LeaderMachine, LeaderOutput, Machine, Verdict};
 use std::time::Duration;
 
 /// The leader process: reads its tracking agent's state and publishes the
@@ -28,7 +28,8 @@ fn leader_session(
     source: &SetupSource<LeaderSetup>,
     opts: &NodeOptions,
 ) -> Result<DropCounters, NodeError> {
-    let (plant, setup) = joined(node, Process::Leader, opts, source, |r| match r {
+    let resume_from = opts.restart.resume.then_some(0);
+    let (plant, setup) = joined(node, Process::Leader, opts, source, resume_from, |r| match r {
         SetupReply::Leader { plant, setup } => Some((plant, setup)),
         _ => None,
     })?;
@@ -42,6 +43,8 @@ fn leader_session(
     );
     machine.expect_sender(Process::Plant, &plant);
     node.subscribe(&keys::agent_state(&node.run, setup.leader_agent))?;
+    // A restarted leader learns from the plant which step the run is at.
+    node.subscribe(&keys::catch_up(&node.run, Process::Leader))?;
     node.watch_alive()?;
     let publisher = node.publisher::<LeaderBroadcast>(keys::leader_broadcast(&node.run))?;
     machine.start(node.clock.now());
@@ -73,6 +76,21 @@ fn leader_session(
             }
             Wake::Event(Event::Data { topic: Topic::State(j), msg, .. }) => {
                 feed(node, &mut machine, &msg, |m, from, st: &AgentState| m.handle_state(j, from, st))
+            }
+            Wake::Event(Event::Data { topic: Topic::CatchUp(_), msg, .. }) => {
+                feed(node, &mut machine, &msg, |m, from, c: &CatchUp| {
+                    if from != Some(plant.as_str()) {
+                        m.counters_mut().count(Verdict::Impostor);
+                        return Verdict::Impostor;
+                    }
+                    tracing::info!(at = c.at, "leader: rejoining the run");
+                    m.skip_to(c.at);
+                    let mut verdict = Verdict::Accepted;
+                    for st in c.steps.iter().flat_map(|s| &s.states) {
+                        verdict = m.handle_state(st.agent, from, st);
+                    }
+                    verdict
+                })
             }
             Wake::Event(_) => {}
         }

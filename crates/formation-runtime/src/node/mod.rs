@@ -43,7 +43,7 @@ mod inbox;
 mod leader;
 mod plant;
 
-pub use agent::run_agent;
+pub use agent::{checkpoint_path, run_agent};
 pub use leader::run_leader;
 pub use plant::{leader_setup, run_plant, PlantOutcome};
 
@@ -58,6 +58,21 @@ pub struct NodeOptions {
     pub startup_timeout: Duration,
     /// How long the plant waits for one step's controls and broadcast.
     pub step_timeout: Duration,
+    /// Restarts (see docs/design.md): for the plant, how long to hold the
+    /// step for a process that left (`None`: a death ends the run); for an
+    /// agent, where to write its checkpoints and whether to resume from them.
+    pub restart: RestartOptions,
+}
+
+/// What a process does about restarts.
+#[derive(Debug, Clone, Default)]
+pub struct RestartOptions {
+    /// Plant: hold the step up to this long for a process that left.
+    pub rejoin: Option<Duration>,
+    /// Agent: write a checkpoint every [`formation_core::protocol::CHECKPOINT_EVERY`] steps here.
+    pub checkpoint_dir: Option<std::path::PathBuf>,
+    /// Agent or leader: this is a restart into a running run.
+    pub resume: bool,
 }
 
 impl NodeOptions {
@@ -130,6 +145,14 @@ pub enum NodeError {
         counts: DropCounters,
         /// Keys they came on (at most a few).
         keys: Vec<String>,
+    },
+    /// A checkpoint could not be read or written, or does not fit.
+    #[error("{path}: checkpoint: {reason}")]
+    Checkpoint {
+        /// The checkpoint file.
+        path: std::path::PathBuf,
+        /// What is wrong.
+        reason: String,
     },
     /// The core refused a step.
     #[error(transparent)]
@@ -354,8 +377,8 @@ impl Node {
 
     /// Asks the plant for `process`'s configuration until it answers or the
     /// startup timeout passes (the plant may start after us).
-    fn join(&self, process: Process, startup: Duration) -> Result<SetupReply, NodeError> {
-        let request = codec::encode(&JoinRequest { claimant: self.zid.clone() });
+    fn join(&self, process: Process, startup: Duration, resume_from: Option<u64>) -> Result<SetupReply, NodeError> {
+        let request = codec::encode(&JoinRequest { claimant: self.zid.clone(), resume_from });
         let key = keys::setup(&self.run, process);
         let until = self.clock.now() + startup;
         tracing::info!(key, "{process}: asking the plant for its configuration");
@@ -455,10 +478,11 @@ fn joined<T: PartialEq>(
     process: Process,
     opts: &NodeOptions,
     local: &SetupSource<T>,
+    resume_from: Option<u64>,
     pick: impl Fn(SetupReply) -> Option<(String, T)>,
 ) -> Result<(String, T), NodeError> {
     let run = node.run.to_string();
-    let reply = node.join(process, opts.startup_timeout)?;
+    let reply = node.join(process, opts.startup_timeout, resume_from)?;
     if let SetupReply::Refused(reason) = reply {
         return Err(NodeError::Refused { process, run, reason });
     }

@@ -6,7 +6,8 @@ use crate::keys::{self, Process, Topic};
 use crate::output::{self, DropCounters, RunRecorder, SummaryFile};
 use formation_core::engine::EngineError;
 use formation_core::messages::{
-    AgentControl, AgentSetup, AgentState, JoinRequest, LeaderBroadcast, LeaderSetup, Phase, PlantStatus, SetupReply,
+    AgentControl, AgentSetup, AgentState, CatchUp, JoinRequest, LeaderBroadcast, LeaderSetup, Phase, PlantStatus,
+    SetupReply,
 };
 use formation_core::plant::Plant;
 use formation_core::protocol::{JoinVerdict, Machine, PlantMachine, StepEnd};
@@ -41,6 +42,16 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
     let plant =
         Plant::new(scenario.plant_agents(), t.control_period, t.substeps, t.method).map_err(EngineError::from)?;
     let mut machine = PlantMachine::new(plant, scenario.steps, Some(opts.timeouts()));
+    if let Some(wait) = opts.restart.rejoin {
+        machine.hold_on_loss(wait);
+        let neighbors = (1..=scenario.agent_count() as u32)
+            .map(|i| {
+                let config = scenario.agent_config(i).expect("ids come from the agent list");
+                config.neighbors.iter().map(|n| n.id).collect()
+            })
+            .collect();
+        machine.set_routes(neighbors, scenario.leader_agent());
+    }
     // The output directory first: whatever fails from here on (a port in use,
     // a process that never shows up) is written down in summary.json.
     let mut recorder = RunRecorder::create(scenario, out)?;
@@ -89,6 +100,8 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
             failure: failure.clone(),
             dropped_messages: Some(drops.clone()),
             integrity: Some(integrity.clone()),
+            restarts: (opts.restart.rejoin.is_some())
+                .then(|| machine.restarts().iter().map(|(p, n)| (p.to_string(), *n)).collect()),
             // The run id in use (a --run override), not only the scenario's.
             run: opts.run.as_str(),
             ..SummaryFile::new(scenario, &summary, "launch", wall)
@@ -165,7 +178,7 @@ impl PlantConnection {
                 machine.handle_malformed();
                 codec::encode(&SetupReply::Refused("malformed join request".into()))
             }
-            Some(r) => match machine.handle_join(process, &r.claimant, self.node.clock.now()) {
+            Some(r) => match machine.handle_rejoin(process, &r.claimant, r.resume_from, self.node.clock.now()) {
                 JoinVerdict::Granted => {
                     tracing::info!(claimant = r.claimant, "plant: {process} joins");
                     self.node.events.trust(&r.claimant);
@@ -242,7 +255,19 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
         match node.wait([machine.poll_timeout(), flush_at].into_iter().flatten().min()) {
             Wake::Deadline => machine.handle_timeout(now()).map_err(|f| failure(f, node))?,
             Wake::Event(Event::Alive { process, present }) => {
-                machine.handle_presence(process, present, now()).map_err(|f| failure(f, node))?
+                machine.handle_presence(process, present, now()).map_err(|f| failure(f, node))?;
+                if !present && machine.waiting_for().contains(&process) && machine.phase() == Phase::Running {
+                    tracing::warn!(step = machine.step(), "plant: {process} went away; holding the step for it");
+                }
+                while let Some((who, catch_up)) = machine.poll_catch_up() {
+                    tracing::info!(
+                        from = catch_up.steps.first().map(|s| s.step),
+                        at = catch_up.at,
+                        "plant: {who} is back"
+                    );
+                    let publisher = node.publisher::<CatchUp>(keys::catch_up(&node.run, who))?;
+                    node.put(&publisher, &catch_up)?;
+                }
             }
             Wake::Event(Event::Join { process, query }) => c.answer_join(machine, process, query),
             Wake::Event(Event::Data { topic: Topic::Control(id), msg, .. }) => {
