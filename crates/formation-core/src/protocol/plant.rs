@@ -6,9 +6,9 @@ use super::slot::{same_id, Slots};
 use super::{names, peers_of_plant, Failure, Ledger, Machine, Process, Timeouts, Verdict};
 use crate::engine::{EngineError, Sink};
 use crate::messages::{AgentControl, AgentState, LeaderBroadcast, Phase};
+use crate::messages::{CatchUp, CatchUpStep};
 use crate::metrics::Sample;
 use crate::plant::Plant;
-use crate::messages::{CatchUp, CatchUpStep};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::time::Duration;
 
@@ -264,7 +264,9 @@ impl PlantMachine {
             }
             self.resume_from.insert(process, from);
         } else if self.phase == Phase::Running && !self.present.contains(&process) && self.peers.contains(&process) {
-            return JoinVerdict::Refused(format!("{process} left the run, which does not wait for it (no --on-loss wait)"));
+            return JoinVerdict::Refused(format!(
+                "{process} left the run, which does not wait for it (no --on-loss wait)"
+            ));
         }
         if !self.peers.contains(&process) {
             let n = self.plant.n_agents();
