@@ -600,3 +600,30 @@ fn an_agent_without_a_plant_gives_up() {
     o.assert_failure("agent without a plant");
     assert!(o.stderr.contains("error: startup: no sign of plant after 1s"), "{}", o.stderr);
 }
+
+/// 64 agents in 8 processes (`--agents-per-process 8`, each process one
+/// Zenoh session hosting 8 agents with their own keys and tokens): the run
+/// is byte-identical to `formation sim`.
+#[test]
+fn sixty_four_agents_in_eight_processes_match_sim() {
+    let dir = support::tempdir();
+    let scen = dir.path().join("polygon-64.toml");
+    std::fs::write(&scen, formation_runtime::bench::polygon_scenario(64, 0.2)).unwrap();
+    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
+    let run = support::unique_run("k8");
+    let launch = spawn_launch_with(
+        &scen,
+        &d1,
+        "0.2",
+        &support::free_endpoint(),
+        &run,
+        dir.path(),
+        &["--agents-per-process", "8", "--no-plot"],
+    );
+    let o = launch.finish(Duration::from_secs(120));
+    o.assert_success("launch --agents-per-process 8");
+    assert_eq!(o.stderr.matches("launch: started agents ").count(), 8, "{}", support::tail(&o.stderr, 4000));
+    support::run(args!["sim", &scen, "--out", &d2, "--no-plot"], dir.path(), Duration::from_secs(60))
+        .assert_success("sim");
+    assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
+}

@@ -101,8 +101,12 @@ pub(crate) enum Command {
         /// nothing of the plant's model or delays reaches this host.
         scenario: Option<PathBuf>,
         /// Agent id, 1-based.
-        #[arg(long)]
-        id: u32,
+        #[arg(long, required_unless_present = "ids", conflicts_with = "ids")]
+        id: Option<u32>,
+        /// Several agents in this one process (one Zenoh session, each agent
+        /// its own keys and token): ranges and lists, e.g. `1-16` or `1-4,9`.
+        #[arg(long, value_parser = id_list)]
+        ids: Option<IdList>,
         /// Override the horizon in seconds.
         #[arg(long, allow_negative_numbers = true, requires = "scenario")]
         horizon: Option<f64>,
@@ -146,6 +150,9 @@ pub(crate) enum Command {
         /// Write the results as JSON here too.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Agents per agent process in the lockstep runs (as `launch --agents-per-process`).
+        #[arg(long, default_value_t = 1)]
+        agents_per_process: u32,
     },
     /// Echo side of the ping-pong benchmark (started by `bench`).
     #[command(hide = true)]
@@ -194,6 +201,9 @@ pub(crate) struct NetArgs {
     pub(crate) exit_with_parent: bool,
     #[command(flatten)]
     pub(crate) restart: RestartArgs,
+    /// `launch`: agents per agent process (default 1: one process per agent).
+    #[arg(long, default_value_t = 1)]
+    pub(crate) agents_per_process: u32,
 }
 
 /// What to do when a process dies mid-run.
@@ -259,6 +269,36 @@ pub(crate) const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
 /// Longest timeout or duration accepted, in seconds (about 31 years): keeps
 /// `Duration::from_secs_f64` far from overflow.
 const MAX_SECONDS: f64 = 1e9;
+
+/// Agent ids of `--ids`, sorted, no repeats.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub(crate) struct IdList(pub(crate) Vec<u32>);
+
+/// Clap parser for `--ids`: `1-4,7,9-10` → [1, 2, 3, 4, 7, 9, 10] (sorted, no repeats).
+pub(crate) fn id_list(text: &str) -> Result<IdList, String> {
+    let mut ids = std::collections::BTreeSet::new();
+    for part in text.split(',') {
+        let id = |s: &str| -> Result<u32, String> {
+            match s.trim().parse::<u32>() {
+                Ok(0) | Err(_) => Err(format!("{s:?} in {text:?} is not an agent id (1, 2, ...)")),
+                Ok(i) => Ok(i),
+            }
+        };
+        match part.split_once('-') {
+            Some((a, b)) => {
+                let (a, b) = (id(a)?, id(b)?);
+                if a > b || b - a >= formation_core::scenario::MAX_AGENTS as u32 {
+                    return Err(format!("{part:?} in {text:?} is not a range of agent ids"));
+                }
+                ids.extend(a..=b);
+            }
+            None => {
+                ids.insert(id(part)?);
+            }
+        }
+    }
+    Ok(IdList(ids.into_iter().collect()))
+}
 
 /// Clap parser for a timeout: a positive, finite number of seconds.
 pub(crate) fn positive_seconds(text: &str) -> Result<f64, String> {

@@ -192,6 +192,12 @@ fn free_loopback_endpoint() -> Result<String> {
 pub(crate) fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArgs) -> Result<()> {
     let scenario = load(path, horizon)?;
     refuse_network(&scenario, path)?;
+    anyhow::ensure!(net.agents_per_process >= 1, "--agents-per-process 0: at least one agent per process");
+    anyhow::ensure!(
+        !(net.restart.restart && net.agents_per_process > 1),
+        "--restart with --agents-per-process {}: a restart resumes one agent per process",
+        net.agents_per_process
+    );
     let endpoint = match (&net.endpoint, net.mode) {
         (Some(e), _) => e.clone(),
         (None, Mode::Peer) => free_loopback_endpoint()?,
@@ -225,6 +231,7 @@ pub(crate) fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArg
         agents: scenario.agent_count() as u32,
         grace: Duration::from_secs(3),
         restart: net.restart.restart.then_some(net.restart.rejoin_timeout),
+        agents_per_process: net.agents_per_process,
     };
     let start = Instant::now();
     let summary_path = out.join(output::SUMMARY_FILE);
@@ -297,7 +304,13 @@ pub(crate) fn bench_pong(net: &NetArgs) -> Result<()> {
     Ok(())
 }
 
-pub(crate) fn bench(agents: &[usize], steps: u64, iterations: usize, json: Option<&Path>) -> Result<()> {
+pub(crate) fn bench(
+    agents: &[usize],
+    steps: u64,
+    iterations: usize,
+    json: Option<&Path>,
+    per_process: u32,
+) -> Result<()> {
     use formation_runtime::bench;
     let exe = std::env::current_exe().context("locating this binary")?;
     let endpoint = free_loopback_endpoint()?;
@@ -338,6 +351,9 @@ pub(crate) fn bench(agents: &[usize], steps: u64, iterations: usize, json: Optio
                 &out.display().to_string(),
                 "--run",
                 &format!("{run}-{n}"),
+                "--agents-per-process",
+                &per_process.to_string(),
+                "--no-plot",
             ])
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
@@ -350,12 +366,18 @@ pub(crate) fn bench(agents: &[usize], steps: u64, iterations: usize, json: Optio
             .steps_per_second;
         let step_us = 1e6 / sps;
         println!(
-            "lockstep N = {n:>3}: {step_us:8.1} us per step = {:.2} round trips ({} steps, {} agents + plant + leader)",
+            "lockstep N = {n:>3}, {per_process} per process: {step_us:8.1} us per step = {:.2} round trips = {:.0} steps/s ({} steps)",
             step_us / rtt.p50_us,
+            sps,
             steps + 1,
-            n
         );
-        results.push(serde_json::json!({ "agents": n, "step_us": step_us, "round_trips": step_us / rtt.p50_us }));
+        results.push(serde_json::json!({
+            "agents": n,
+            "agents_per_process": per_process,
+            "step_us": step_us,
+            "steps_per_second": sps,
+            "round_trips": step_us / rtt.p50_us
+        }));
     }
     let _ = std::fs::remove_dir_all(&dir);
     if let Some(path) = json {
@@ -399,19 +421,23 @@ pub(crate) fn leader(scenario: Option<&Path>, horizon: Option<f64>, net: &NetArg
     Ok(())
 }
 
-/// `formation agent [SCENARIO] --id I`.
-pub(crate) fn agent(scenario: Option<&Path>, id: u32, horizon: Option<f64>, net: &NetArgs) -> Result<()> {
+/// `formation agent [SCENARIO] --id I` or `--ids 1-16`.
+pub(crate) fn agent(scenario: Option<&Path>, ids: &[u32], horizon: Option<f64>, net: &NetArgs) -> Result<()> {
     let s = scenario.map(|p| load(p, horizon)).transpose()?;
-    let source = match &s {
-        Some(s) => {
-            let config = s
-                .agent_config(id)
-                .with_context(|| format!("--id {id}: the scenario has agents 1..={}", s.agent_count()))?;
-            SetupSource::Local(formation_core::messages::AgentSetup::new(&config, s.steps))
-        }
-        None => SetupSource::Plant,
-    };
-    anyhow::ensure!(id >= 1, "--id {id}: agent ids are 1-based");
-    node::run_agent(id, &source, &net.node(s.as_ref(), Role::Other)?)?;
+    let mut hosted = Vec::new();
+    for &id in ids {
+        anyhow::ensure!(id >= 1, "--id {id}: agent ids are 1-based");
+        let source = match &s {
+            Some(s) => {
+                let config = s
+                    .agent_config(id)
+                    .with_context(|| format!("--id {id}: the scenario has agents 1..={}", s.agent_count()))?;
+                SetupSource::Local(formation_core::messages::AgentSetup::new(&config, s.steps))
+            }
+            None => SetupSource::Plant,
+        };
+        hosted.push((id, source));
+    }
+    node::run_agents(&hosted, &net.node(s.as_ref(), Role::Other)?)?;
     Ok(())
 }

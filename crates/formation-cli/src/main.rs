@@ -34,7 +34,10 @@ fn main() -> std::process::ExitCode {
         }
         Command::Plant { scenario, out, horizon, net } => commands::plant(scenario, out, *horizon, net),
         Command::Leader { scenario, horizon, net } => commands::leader(scenario.as_deref(), *horizon, net),
-        Command::Agent { scenario, id, horizon, net } => commands::agent(scenario.as_deref(), *id, *horizon, net),
+        Command::Agent { scenario, id, ids, horizon, net } => {
+            let ids = ids.clone().map_or_else(|| id.iter().copied().collect(), |l| l.0);
+            commands::agent(scenario.as_deref(), &ids, *horizon, net)
+        }
         Command::Tap { keyexpr, hz, count, duration, net } => net.run().and_then(|run| {
             let keyexpr = match (keyexpr, &run) {
                 (Some(k), _) => k.clone(),
@@ -46,8 +49,8 @@ fn main() -> std::process::ExitCode {
         Command::Plot(a) => report::plot(a),
         Command::Compare(a) => report::compare(a),
         Command::Sweep(a) => report::sweep(a),
-        Command::Bench { agents, steps, iterations, json } => {
-            commands::bench(agents, *steps, *iterations, json.as_deref())
+        Command::Bench { agents, steps, iterations, json, agents_per_process } => {
+            commands::bench(agents, *steps, *iterations, json.as_deref(), *agents_per_process)
         }
         Command::BenchPong { net } => commands::bench_pong(net),
         Command::Topics { duration, net } => net.run().and_then(|run| {

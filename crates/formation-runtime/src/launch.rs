@@ -49,6 +49,8 @@ pub struct LaunchPlan {
     /// Restart a leader or agent that dies, the plant holding the step this
     /// many seconds for it (`None`: a death ends the run).
     pub restart: Option<f64>,
+    /// Agents per agent process (1: one process per agent).
+    pub agents_per_process: u32,
 }
 
 /// Restarts of one process a launch allows before it gives up.
@@ -106,6 +108,28 @@ impl LaunchPlan {
         if self.restart.is_some() {
             v.extend(["--checkpoint-dir".into(), self.checkpoint_dir().display().to_string()]);
         }
+        v.extend(self.net_args());
+        v
+    }
+
+    /// The agent processes: (name, first id, last id), `agents_per_process` ids each.
+    pub fn agent_groups(&self) -> Vec<(String, u32, u32)> {
+        let k = self.agents_per_process.max(1);
+        (0..self.agents.div_ceil(k))
+            .map(|g| {
+                let (a, b) = (g * k + 1, ((g + 1) * k).min(self.agents));
+                let name = if a == b { format!("agent {a}") } else { format!("agents {a}-{b}") };
+                (name, a, b)
+            })
+            .collect()
+    }
+
+    /// `agent --ids A-B <net>`.
+    pub fn agents_argv(&self, first: u32, last: u32) -> Vec<String> {
+        if first == last {
+            return self.agent_argv(first);
+        }
+        let mut v = vec!["agent".to_string(), "--ids".into(), format!("{first}-{last}")];
         v.extend(self.net_args());
         v
     }
@@ -267,8 +291,8 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
     };
     start(&mut kids, "plant", plan.plant_argv())?;
     start(&mut kids, "leader", plan.leader_argv())?;
-    for i in 1..=plan.agents {
-        start(&mut kids, &format!("agent {i}"), plan.agent_argv(i))?;
+    for (name, first, last) in plan.agent_groups() {
+        start(&mut kids, &name, plan.agents_argv(first, last))?;
     }
 
     // Children to start again (index, command line), under --restart.

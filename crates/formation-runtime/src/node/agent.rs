@@ -43,18 +43,33 @@ fn read_checkpoint(path: &Path) -> Result<Option<AgentCheckpoint>, NodeError> {
     }
 }
 
-/// The agent process: agent `id`'s controller and NN tuner, configured by
+/// An agent process: agent `id`'s controller and NN tuner, configured by
 /// the plant (an [`formation_core::controller::AgentConfig`], which cannot
 /// carry the plant's model or delays).
 pub fn run_agent(id: u32, source: &SetupSource<AgentSetup>, opts: &NodeOptions) -> Result<DropCounters, NodeError> {
+    run_agents(&[(id, source.clone())], opts)
+}
+
+/// A process hosting several agents on one Zenoh session (`agent --ids`):
+/// each is still its own machine with its own keys, its own liveliness token
+/// and its own join; the process subscribes once to every state key any of
+/// them takes and hands each message to exactly the agents that take it.
+/// Returns the counters summed over the agents.
+pub fn run_agents(agents: &[(u32, SetupSource<AgentSetup>)], opts: &NodeOptions) -> Result<DropCounters, NodeError> {
+    if agents.len() > 1 && opts.restart.resume {
+        return Err(NodeError::BadSetup {
+            process: Process::Agent(agents[0].0),
+            reason: "--resume restarts one agent: give one --id".into(),
+        });
+    }
     let mut node = Node::open(opts)?;
-    let result = agent_session(&mut node, id, source, opts);
+    let result = agents_session(&mut node, agents, opts);
     let overflow = node.events.overflow();
     node.close();
     let mut drops = result?;
     drops.inbox_overflow = overflow;
     if drops.total() > 0 {
-        tracing::warn!(agent = id, ?drops, "agent: dropped messages");
+        tracing::warn!(?drops, "agent: dropped messages");
     }
     Ok(drops)
 }
@@ -117,12 +132,13 @@ impl Agent<'_> {
     }
 }
 
-fn agent_session(
-    node: &mut Node,
+/// Joins as agent `id` and builds its machine (from its checkpoint when resuming).
+fn join_agent(
+    node: &Node,
     id: u32,
     source: &SetupSource<AgentSetup>,
     opts: &NodeOptions,
-) -> Result<DropCounters, NodeError> {
+) -> Result<(String, Joined), NodeError> {
     let process = Process::Agent(id);
     let checkpoint = opts.restart.checkpoint_dir.as_deref().map(|d| checkpoint_path(d, id));
     let saved = match (&checkpoint, opts.restart.resume) {
@@ -149,61 +165,134 @@ fn agent_session(
         None => AgentMachine::new(setup.config(), setup.steps, timeouts),
     };
     machine.expect_sender(Process::Plant, &plant);
-    for &j in machine.state_sources() {
+    let publisher = node.publisher::<AgentControl>(keys::agent_control(&node.run, id))?;
+    Ok((plant, Joined { machine, publisher, setup, checkpoint }))
+}
+
+/// An agent that joined, before its session runs.
+struct Joined {
+    machine: AgentMachine,
+    publisher: Publisher<'static>,
+    setup: AgentSetup,
+    checkpoint: Option<PathBuf>,
+}
+
+fn agents_session(
+    node: &mut Node,
+    hosted: &[(u32, SetupSource<AgentSetup>)],
+    opts: &NodeOptions,
+) -> Result<DropCounters, NodeError> {
+    // Every agent joins first; then one subscription per key any of them takes.
+    let mut joined_agents = Vec::new();
+    for (id, source) in hosted {
+        joined_agents.push(join_agent(node, *id, source, opts)?);
+    }
+    let plant = joined_agents[0].0.clone();
+    let mut keys_taken = std::collections::BTreeSet::new();
+    for (_, a) in &joined_agents {
+        keys_taken.extend(a.machine.state_sources().iter().copied());
+    }
+    for &j in &keys_taken {
         node.subscribe(&keys::agent_state(&node.run, j))?;
     }
     node.subscribe(&keys::leader_broadcast(&node.run))?;
-    node.subscribe(&keys::catch_up(&node.run, process))?;
-    node.watch_alive()?;
-    let publisher = node.publisher::<AgentControl>(keys::agent_control(&node.run, id))?;
-    machine.start(node.clock.now());
-    let mut agent = Agent { node, machine, publisher, setup, checkpoint, send_from: 0 };
-    if !opts.restart.resume {
-        agent.save()?;
+    if opts.restart.resume {
+        node.subscribe(&keys::catch_up(&node.run, Process::Agent(hosted[0].0)))?;
     }
-    let _token = node.token(process)?;
-    tracing::info!(run = %node.run, agent = id, neighbours = ?&agent.machine.state_sources()[1..], "agent: ready");
+    node.watch_alive()?;
+    let node: &Node = node;
+    let mut agents: Vec<Agent> = joined_agents
+        .into_iter()
+        .map(|(_, j)| Agent {
+            node,
+            machine: j.machine,
+            publisher: j.publisher,
+            setup: j.setup,
+            checkpoint: j.checkpoint,
+            send_from: 0,
+        })
+        .collect();
+    for a in &mut agents {
+        a.machine.start(node.clock.now());
+        if !opts.restart.resume {
+            a.save()?;
+        }
+    }
+    let _tokens = agents.iter().map(|a| node.token(Process::Agent(a.machine.id()))).collect::<Result<Vec<_>, _>>()?;
+    for a in &agents {
+        let id = a.machine.id();
+        tracing::info!(run = %node.run, agent = id, neighbours = ?&a.machine.state_sources()[1..], "agent: ready");
+    }
     // A restarted agent is behind the run until its catch-up: live messages
     // wait for it (they are for a later step than its machine's).
     let mut waiting: Option<Vec<Event>> = opts.restart.resume.then(Vec::new);
     loop {
-        agent.poll()?;
-        let machine = &mut agent.machine;
-        if machine.finished() {
+        for a in &mut agents {
+            a.poll()?;
+        }
+        if agents.iter().all(|a| a.machine.finished()) {
             linger_until_plant_leaves(node, Duration::from_secs(10));
-            node.integrity(process, machine.counters())?;
-            return Ok(machine.counters().clone());
+            let mut total = DropCounters::default();
+            for a in &agents {
+                node.integrity(Process::Agent(a.machine.id()), a.machine.counters())?;
+                add(&mut total, a.machine.counters());
+            }
+            return Ok(total);
         }
         let now = node.clock.now();
-        let event = match node.wait(machine.poll_timeout()) {
+        let deadline = agents.iter().filter_map(|a| a.machine.poll_timeout()).min();
+        let event = match node.wait(deadline) {
             Wake::Deadline => {
-                machine.handle_timeout(now).map_err(|f| failure(f, node))?;
+                for a in &mut agents {
+                    a.machine.handle_timeout(now).map_err(|f| failure(f, node))?;
+                }
                 continue;
             }
             Wake::Event(e) => e,
         };
         match event {
             Event::Data { topic: Topic::CatchUp(_), msg, .. } => {
-                agent.catch_up(&msg, &plant)?;
+                agents[0].catch_up(&msg, &plant)?;
                 for e in waiting.take().unwrap_or_default() {
-                    handle(&mut agent.machine, node, e)?;
+                    handle(&mut agents, node, e)?;
                 }
             }
             e @ Event::Data { .. } if waiting.is_some() => waiting.as_mut().expect("checked").push(e),
-            e => handle(machine, node, e)?,
+            e => handle(&mut agents, node, e)?,
         }
     }
 }
 
-/// One event for the agent's machine.
-fn handle(machine: &mut AgentMachine, node: &Node, event: Event) -> Result<(), NodeError> {
+/// Adds `b` into `a`, counter by counter.
+fn add(a: &mut DropCounters, b: &DropCounters) {
+    a.malformed += b.malformed;
+    a.wrong_step += b.wrong_step;
+    a.duplicate += b.duplicate;
+    a.mismatched_id += b.mismatched_id;
+    a.inbox_overflow += b.inbox_overflow;
+    a.conflicting += b.conflicting;
+    a.wrong_sender += b.wrong_sender;
+    a.impostor += b.impostor;
+}
+
+/// One event for the hosted agents: a state goes to those that take it, a
+/// broadcast and a presence to all.
+fn handle(agents: &mut [Agent<'_>], node: &Node, event: Event) -> Result<(), NodeError> {
     match event {
-        Event::Alive { process, present } => machine.handle_presence(process, present, node.clock.now())?,
+        Event::Alive { process, present } => {
+            for a in agents {
+                a.machine.handle_presence(process, present, node.clock.now())?;
+            }
+        }
         Event::Data { topic: Topic::State(j), msg, .. } => {
-            feed(node, machine, &msg, |m, from, st: &AgentState| m.handle_state(j, from, st))
+            for a in agents.iter_mut().filter(|a| a.machine.state_sources().contains(&j)) {
+                feed(node, &mut a.machine, &msg, |m, from, st: &AgentState| m.handle_state(j, from, st));
+            }
         }
         Event::Data { topic: Topic::Broadcast, msg, .. } => {
-            feed(node, machine, &msg, |m, from, b: &LeaderBroadcast| m.handle_broadcast(from, b))
+            for a in agents {
+                feed(node, &mut a.machine, &msg, |m, from, b: &LeaderBroadcast| m.handle_broadcast(from, b));
+            }
         }
         _ => {}
     }

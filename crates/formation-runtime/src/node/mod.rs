@@ -43,7 +43,7 @@ mod inbox;
 mod leader;
 mod plant;
 
-pub use agent::{checkpoint_path, run_agent};
+pub use agent::{checkpoint_path, run_agent, run_agents};
 pub use leader::run_leader;
 pub use plant::{leader_setup, run_plant, PlantOutcome};
 
