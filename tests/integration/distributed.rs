@@ -627,3 +627,36 @@ fn sixty_four_agents_in_eight_processes_match_sim() {
         .assert_success("sim");
     assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
 }
+
+/// `topics` and `tap` that cannot reach their endpoint say so and exit 1.
+#[test]
+fn inspection_without_a_reachable_endpoint_fails_clearly() {
+    let dir = support::tempdir();
+    let nobody = support::free_endpoint();
+    for cmd in ["topics", "tap"] {
+        let o = support::run(
+            args![cmd, "--endpoint", &nobody, "--connect-timeout", "1"],
+            dir.path(),
+            Duration::from_secs(20),
+        );
+        o.assert_failure(&format!("{cmd} without an endpoint"));
+        assert!(o.stderr.contains("could not reach any of") && o.stderr.contains(&nobody), "{cmd}: {}", o.stderr);
+    }
+}
+
+/// A `tap` started before a run sees it from step 0.
+#[test]
+fn a_tap_started_before_the_run_sees_step_zero() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let endpoint = support::free_endpoint();
+    let run = support::unique_run("early-tap");
+    let tap = Proc::spawn(args!["tap", "--run", &run, "--endpoint", &endpoint, "--count", "20"], dir.path());
+    std::thread::sleep(Duration::from_millis(300));
+    let launch = spawn_launch(&scen, &dir.path().join("l"), "0.5", &endpoint, &run, dir.path());
+    launch.finish(Duration::from_secs(60)).assert_success("launch");
+    let o = tap.finish(Duration::from_secs(20));
+    o.assert_success("tap");
+    let first = o.stdout.lines().find(|l| l.contains("\"AgentState\"")).unwrap_or_else(|| panic!("{}", o.stdout));
+    assert!(first.contains("\"step\":0,"), "the first state seen: {first}");
+}

@@ -262,6 +262,9 @@ pub(crate) struct TapNetArgs {
     /// Zenoh mode.
     #[arg(long, default_value = "peer")]
     pub(crate) mode: Mode,
+    /// Seconds to wait for the endpoint to answer before giving up (exit 1).
+    #[arg(long, default_value_t = 10.0, value_parser = positive_seconds, allow_negative_numbers = true)]
+    pub(crate) connect_timeout: f64,
 }
 
 pub(crate) const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
@@ -397,6 +400,10 @@ impl TapNetArgs {
             Mode::Client => ZenohOptions::client(connect),
             Mode::Peer => ZenohOptions::peer(Vec::new(), connect),
         }
+    }
+
+    pub(crate) fn connect_wait(&self) -> Duration {
+        Duration::from_secs_f64(self.connect_timeout)
     }
 
     pub(crate) fn run(&self) -> Result<Option<RunId>> {

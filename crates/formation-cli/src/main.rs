@@ -44,7 +44,8 @@ fn main() -> std::process::ExitCode {
                 (None, Some(r)) => formation_runtime::keys::run_all(r),
                 (None, None) => formation_runtime::keys::everything(),
             };
-            formation_runtime::inspect::tap(&net.zenoh(), &keyexpr, *hz, *count, *duration).map_err(Into::into)
+            formation_runtime::inspect::tap(&net.zenoh(), &keyexpr, *hz, *count, *duration, net.connect_wait())
+                .map_err(Into::into)
         }),
         Command::Plot(a) => report::plot(a),
         Command::Compare(a) => report::compare(a),
@@ -54,7 +55,8 @@ fn main() -> std::process::ExitCode {
         }
         Command::BenchPong { net } => commands::bench_pong(net),
         Command::Topics { duration, net } => net.run().and_then(|run| {
-            formation_runtime::inspect::topics(&net.zenoh(), run.as_ref(), *duration).map_err(Into::into)
+            formation_runtime::inspect::topics(&net.zenoh(), run.as_ref(), *duration, net.connect_wait())
+                .map_err(Into::into)
         }),
     };
     match result {

@@ -19,6 +19,16 @@ pub enum InspectError {
     /// A Zenoh call failed.
     #[error(transparent)]
     Zenoh(#[from] crate::session::ZenohError),
+    /// No endpoint could be reached in time.
+    #[error(
+        "could not reach any of {endpoints:?} within {waited:?} (is the run's plant or router up? see --endpoint)"
+    )]
+    Unreachable {
+        /// The endpoints tried.
+        endpoints: Vec<String>,
+        /// How long.
+        waited: Duration,
+    },
     /// stdout closed.
     #[error("writing to stdout")]
     Io(#[from] std::io::Error),
@@ -41,14 +51,49 @@ pub fn tap_line(key: &str, encoding: &str, payload: &[u8]) -> serde_json::Value 
     }
 }
 
+/// An observer retries its connection every 50 ms (not the processes' 100 to
+/// 500 ms back-off), so that one started before a run is connected before the
+/// plant's step 0.
+const OBSERVER_RETRY_JSON5: &str = "{period_init_ms:50,period_max_ms:50,period_increase_factor:1}";
+
+/// Opens an observer's session and waits until it reaches a peer or a
+/// router, up to `timeout`; an error names the endpoints otherwise.
+fn open_observer(opts: &ZenohOptions, timeout: Duration) -> Result<zenoh::Session, InspectError> {
+    let mut config = opts.to_config()?;
+    config
+        .insert_json5("connect/retry", OBSERVER_RETRY_JSON5)
+        .map_err(|e| crate::session::SessionError::Open(e.to_string()))?;
+    let session = zenoh::open(config).wait().map_err(|e| crate::session::SessionError::Open(e.to_string()))?;
+    let deadline = Instant::now() + timeout;
+    loop {
+        let info = session.info();
+        let peers = info.peers_zid().wait().count() + info.routers_zid().wait().count();
+        if peers > 0 {
+            return Ok(session);
+        }
+        if Instant::now() >= deadline {
+            let _ = session.close().wait();
+            return Err(InspectError::Unreachable { endpoints: opts.connect.clone(), waited: timeout });
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// Subscribes to `keyexpr` and prints each message decoded (one JSON object a
 /// line), or with `hz` the per-key rates every second. Liveliness tokens under
 /// `keyexpr` are printed too, as `Alive` messages with `"alive": true` when a
 /// process appears and `false` when it goes (not counted in `count`, not in
 /// the rates). Stops after `count` data messages or `duration` seconds when
 /// those are non-zero.
-pub fn tap(opts: &ZenohOptions, keyexpr: &str, hz: bool, count: u64, duration: f64) -> Result<(), InspectError> {
-    let session = opts.open()?;
+pub fn tap(
+    opts: &ZenohOptions,
+    keyexpr: &str,
+    hz: bool,
+    count: u64,
+    duration: f64,
+    connect_timeout: Duration,
+) -> Result<(), InspectError> {
+    let session = open_observer(opts, connect_timeout)?;
     // (key, encoding, payload, Some(present) for a liveliness change)
     let (tx, rx) = mpsc::channel::<(String, String, Vec<u8>, Option<bool>)>();
     let data_tx = tx.clone();
@@ -130,8 +175,13 @@ pub fn tap(opts: &ZenohOptions, keyexpr: &str, hz: bool, count: u64, duration: f
 /// Lists live processes (liveliness tokens under `formation/**`, or of one
 /// run) and the keys that carried data during `listen` seconds, with message
 /// counts.
-pub fn topics(opts: &ZenohOptions, run: Option<&RunId>, listen: f64) -> Result<(), InspectError> {
-    let session = opts.open()?;
+pub fn topics(
+    opts: &ZenohOptions,
+    run: Option<&RunId>,
+    listen: f64,
+    connect_timeout: Duration,
+) -> Result<(), InspectError> {
+    let session = open_observer(opts, connect_timeout)?;
     let (tx, rx) = mpsc::channel();
     let scope = run.map_or_else(keys::everything, keys::run_all);
     let sub = session
