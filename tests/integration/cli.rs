@@ -181,3 +181,52 @@ fn a_modelled_network_runs_in_sim_and_is_refused_by_launch() {
     let o = run(args!["launch", &path, "--out", dir.path().join("l")], dir.path(), T);
     assert_names_file_and_field(&o, &path, "network");
 }
+
+/// (topic, log time, JSON) of every message of an MCAP recording.
+fn recorded(path: &Path) -> Vec<(String, u64, serde_json::Value)> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    mcap::MessageStream::new(&bytes)
+        .expect("an MCAP file")
+        .map(|m| {
+            let m = m.expect("a whole message");
+            assert_eq!(m.channel.message_encoding, "json");
+            let schema = m.channel.schema.as_ref().expect("every channel has a schema");
+            assert_eq!(schema.encoding, "jsonschema");
+            (m.channel.topic.clone(), m.log_time, serde_json::from_slice(&m.data).expect("JSON"))
+        })
+        .collect()
+}
+
+/// `sim --record` and `launch --record` of the same scenario hold the same
+/// messages (one channel per key, JSON with a JSON Schema, simulated time as
+/// log time), every step of every key, and the states are the CSV's.
+#[test]
+fn sim_and_launch_recordings_hold_the_same_messages() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let (a, b) = (dir.path().join("sim.mcap"), dir.path().join("launch.mcap"));
+    let out = dir.path().join("sim");
+    run(args!["sim", &scen, "--out", &out, "--horizon", "0.5", "--no-plot", "--record", &a], dir.path(), T)
+        .assert_success("sim --record");
+    let endpoint = support::free_endpoint();
+    let l = dir.path().join("launch");
+    run(
+        args!["launch", &scen, "--out", &l, "--horizon", "0.5", "--no-plot", "--record", &b, "--endpoint", &endpoint],
+        dir.path(),
+        Duration::from_secs(60),
+    )
+    .assert_success("launch --record");
+    let (ra, rb) = (recorded(&a), recorded(&b));
+    assert_eq!(ra, rb, "the same messages in the same order");
+    // 501 steps × (4 states + 4 controls + broadcast + metrics).
+    assert_eq!(ra.len(), 501 * 10);
+    let state_1: Vec<_> = ra.iter().filter(|m| m.0 == "formation/paper-example2/agent/1/state").collect();
+    assert_eq!(state_1.len(), 501);
+    assert_eq!(state_1[500].1, 500_000_000, "log time is the simulated time in ns");
+    let csv = support::read_csv(&out.join("timeseries.csv"));
+    let px = csv.header.iter().position(|h| h == "p1_x").expect("a p1_x column");
+    let last = &state_1[500].2;
+    assert_eq!(last["p"][0].as_f64().unwrap().to_string(), csv.rows[500][px].parse::<f64>().unwrap().to_string());
+    let metrics: Vec<_> = ra.iter().filter(|m| m.0.ends_with("/plant/metrics")).collect();
+    assert!(metrics.iter().all(|m| m.2["ade"].is_number() && m.2["sigma_min"].is_number()), "ADE and σ_min charted");
+}

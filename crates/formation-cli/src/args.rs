@@ -35,6 +35,10 @@ pub(crate) enum Command {
         /// Override the horizon in seconds.
         #[arg(long, allow_negative_numbers = true)]
         horizon: Option<f64>,
+        /// Record every step's messages into this MCAP file (JSON with JSON
+        /// Schemas: Foxglove opens it; docs/output.md).
+        #[arg(long)]
+        record: Option<PathBuf>,
         /// Do not draw fig2.png, fig3.png and fig4.png after the run.
         #[arg(long)]
         no_plot: bool,
@@ -63,6 +67,10 @@ pub(crate) enum Command {
         /// Override the horizon in seconds.
         #[arg(long, allow_negative_numbers = true)]
         horizon: Option<f64>,
+        /// Record every step's messages into this MCAP file (JSON with JSON
+        /// Schemas: Foxglove opens it; docs/output.md).
+        #[arg(long)]
+        record: Option<PathBuf>,
         /// Do not draw fig2.png, fig3.png and fig4.png after the run.
         #[arg(long)]
         no_plot: bool,
@@ -79,6 +87,10 @@ pub(crate) enum Command {
         /// Override the horizon in seconds.
         #[arg(long, allow_negative_numbers = true)]
         horizon: Option<f64>,
+        /// Record every step's messages into this MCAP file (JSON with JSON
+        /// Schemas: Foxglove opens it; docs/output.md).
+        #[arg(long)]
+        record: Option<PathBuf>,
         #[command(flatten)]
         net: NetArgs,
     },

@@ -71,10 +71,13 @@ pub(crate) fn figures(out: &Path, skip: bool) -> Result<()> {
     Ok(())
 }
 
-pub(crate) fn sim(path: &Path, out: &Path, horizon: Option<f64>) -> Result<()> {
+pub(crate) fn sim(path: &Path, out: &Path, horizon: Option<f64>, record: Option<&Path>) -> Result<()> {
     let scenario = load(path, horizon)?;
     tracing::info!(scenario = %scenario.raw.name, agents = scenario.agent_count(), steps = scenario.steps, "sim: starting in-process run");
     let mut recorder = RunRecorder::create(&scenario, out)?;
+    if let Some(file) = record {
+        recorder.record_mcap(file, scenario.run.as_str(), scenario.agent_count())?;
+    }
     let bar = progress_bar(scenario.steps);
     let start = Instant::now();
     let mut progress = |k: u64, _| {
@@ -189,7 +192,13 @@ fn free_loopback_endpoint() -> Result<String> {
     Ok(format!("tcp/127.0.0.1:{}", listener.local_addr()?.port()))
 }
 
-pub(crate) fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArgs) -> Result<()> {
+pub(crate) fn launch(
+    path: &Path,
+    out: &Path,
+    horizon: Option<f64>,
+    net: &NetArgs,
+    record: Option<&Path>,
+) -> Result<()> {
     let scenario = load(path, horizon)?;
     refuse_network(&scenario, path)?;
     anyhow::ensure!(net.agents_per_process >= 1, "--agents-per-process 0: at least one agent per process");
@@ -232,6 +241,7 @@ pub(crate) fn launch(path: &Path, out: &Path, horizon: Option<f64>, net: &NetArg
         grace: Duration::from_secs(3),
         restart: net.restart.restart.then_some(net.restart.rejoin_timeout),
         agents_per_process: net.agents_per_process,
+        record: record.map(Path::to_path_buf),
     };
     let start = Instant::now();
     let summary_path = out.join(output::SUMMARY_FILE);
@@ -403,10 +413,16 @@ fn refuse_network(scenario: &Scenario, path: &Path) -> Result<()> {
 }
 
 /// `formation plant`.
-pub(crate) fn plant(scenario: &Path, out: &Path, horizon: Option<f64>, net: &NetArgs) -> Result<()> {
+pub(crate) fn plant(
+    scenario: &Path,
+    out: &Path,
+    horizon: Option<f64>,
+    net: &NetArgs,
+    record: Option<&Path>,
+) -> Result<()> {
     let s = load(scenario, horizon)?;
     refuse_network(&s, scenario)?;
-    node::run_plant(&s, &net.node(Some(&s), Role::Plant)?, out)?;
+    node::run_plant(&s, &net.node(Some(&s), Role::Plant)?, out, record)?;
     Ok(())
 }
 

@@ -24,15 +24,18 @@ fn main() -> std::process::ExitCode {
         .init();
     let cli = Cli::parse();
     let result = match &cli.command {
-        Command::Sim { scenario, out, horizon, no_plot } => {
-            commands::sim(scenario, out, *horizon).and_then(|()| commands::figures(out, *no_plot))
+        Command::Sim { scenario, out, horizon, no_plot, record } => {
+            commands::sim(scenario, out, *horizon, record.as_deref()).and_then(|()| commands::figures(out, *no_plot))
         }
         Command::Check { scenario } => commands::check(scenario),
         Command::Rigidity { scenario, json } => commands::rigidity_cmd(scenario, *json),
-        Command::Launch { scenario, out, horizon, net, no_plot } => {
-            commands::launch(scenario, out, *horizon, net).and_then(|()| commands::figures(out, *no_plot))
+        Command::Launch { scenario, out, horizon, net, no_plot, record } => {
+            commands::launch(scenario, out, *horizon, net, record.as_deref())
+                .and_then(|()| commands::figures(out, *no_plot))
         }
-        Command::Plant { scenario, out, horizon, net } => commands::plant(scenario, out, *horizon, net),
+        Command::Plant { scenario, out, horizon, net, record } => {
+            commands::plant(scenario, out, *horizon, net, record.as_deref())
+        }
         Command::Leader { scenario, horizon, net } => commands::leader(scenario.as_deref(), *horizon, net),
         Command::Agent { scenario, id, ids, horizon, net } => {
             let ids = ids.clone().map_or_else(|| id.iter().copied().collect(), |l| l.0);

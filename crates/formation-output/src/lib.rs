@@ -11,6 +11,7 @@
 //! - [`summary`]: `summary.json`, written from a [`SummaryFile`] and read back
 //!   as a [`RunSummary`] by [`read_summary`].
 
+pub mod mcap;
 pub mod summary;
 pub mod table;
 
@@ -74,6 +75,7 @@ pub struct RunRecorder {
     record_every: u64,
     last_step: u64,
     last: Option<(f64, f64)>,
+    mcap: Option<mcap::McapRecorder>,
 }
 
 impl RunRecorder {
@@ -92,6 +94,7 @@ impl RunRecorder {
             record_every: o.record_every,
             last_step: scenario.steps,
             last: None,
+            mcap: None,
         }
     }
 
@@ -127,8 +130,19 @@ impl RunRecorder {
         Ok(())
     }
 
-    /// Flushes the CSV (every complete row reaches the file) and returns the summary.
-    pub fn finish(self) -> Result<Summary, OutputError> {
+    /// Records every step's messages into the MCAP file `path` too (see
+    /// [`mcap::McapRecorder`]), on the keys of run `run`.
+    pub fn record_mcap(&mut self, path: &Path, run: &str, agents: usize) -> Result<(), OutputError> {
+        self.mcap = Some(mcap::McapRecorder::create(path, run, agents)?);
+        Ok(())
+    }
+
+    /// Flushes the CSV (every complete row reaches the file), closes the
+    /// MCAP recording if any, and returns the summary.
+    pub fn finish(mut self) -> Result<Summary, OutputError> {
+        if let Some(rec) = self.mcap.take() {
+            rec.finish()?;
+        }
         if let Some(mut c) = self.csv {
             c.out.flush().map_err(|cause| OutputError::Io { path: c.path.clone(), cause })?;
         }
@@ -141,6 +155,10 @@ impl Sink for RunRecorder {
         let m = self.calc.eval(sample);
         self.summary.add(sample, &m);
         self.last = Some((m.ade, m.sigma_min));
+        if let Some(rec) = &mut self.mcap {
+            // Every step, whatever `record_every` keeps in the CSV.
+            rec.record(sample, &m).map_err(|e| SinkError(e.to_string()))?;
+        }
         let Some(c) = &mut self.csv else {
             return Ok(());
         };

@@ -51,6 +51,8 @@ pub struct LaunchPlan {
     pub restart: Option<f64>,
     /// Agents per agent process (1: one process per agent).
     pub agents_per_process: u32,
+    /// The plant records the run's messages into this MCAP file.
+    pub record: Option<PathBuf>,
 }
 
 /// Restarts of one process a launch allows before it gives up.
@@ -90,6 +92,9 @@ impl LaunchPlan {
         }
         if let Some(wait) = self.restart {
             v.extend(["--on-loss".into(), "wait".into(), "--rejoin-timeout".into(), wait.to_string()]);
+        }
+        if let Some(file) = &self.record {
+            v.extend(["--record".into(), file.display().to_string()]);
         }
         v.extend(self.net_args());
         v

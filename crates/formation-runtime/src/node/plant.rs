@@ -37,7 +37,12 @@ fn status(node: &Node, publisher: &Publisher<'_>, step: u64, t: f64, ade: f64, s
 /// The plant process: owns simulated time, integrates eq. (1) for every agent,
 /// hands every other process its configuration, records `timeseries.csv` and
 /// `summary.json` in `out`.
-pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<PlantOutcome, NodeError> {
+pub fn run_plant(
+    scenario: &Scenario,
+    opts: &NodeOptions,
+    out: &Path,
+    record: Option<&Path>,
+) -> Result<PlantOutcome, NodeError> {
     let t = &scenario.raw.time;
     let plant =
         Plant::new(scenario.plant_agents(), t.control_period, t.substeps, t.method).map_err(EngineError::from)?;
@@ -55,6 +60,10 @@ pub fn run_plant(scenario: &Scenario, opts: &NodeOptions, out: &Path) -> Result<
     // The output directory first: whatever fails from here on (a port in use,
     // a process that never shows up) is written down in summary.json.
     let mut recorder = RunRecorder::create(scenario, out)?;
+    if let Some(file) = record {
+        // The run id in use, so the channels are the keys of this run.
+        recorder.record_mcap(file, opts.run.as_str(), scenario.agent_count())?;
+    }
     let mut wall = 0.0;
     let (conn, result) = match PlantConnection::open(scenario, opts) {
         Err(e) => (None, Err(e)),
