@@ -238,7 +238,8 @@ pub(crate) struct RestartArgs {
     #[arg(long, value_enum, default_value = "fail")]
     pub(crate) on_loss: OnLoss,
     /// `plant`, `launch --restart`: seconds to hold the step for a process that died.
-    #[arg(long, default_value_t = 30.0, value_parser = positive_seconds, allow_negative_numbers = true)]
+    /// Keep it below twice --step-timeout: the dead agent's neighbours wait that long for the plant.
+    #[arg(long, default_value_t = 15.0, value_parser = positive_seconds, allow_negative_numbers = true)]
     pub(crate) rejoin_timeout: f64,
     /// `agent`: write a checkpoint every 250 steps into DIR (agent-<i>.ckpt).
     #[arg(long)]

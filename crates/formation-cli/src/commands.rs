@@ -245,6 +245,15 @@ pub(crate) fn launch(
     };
     let start = Instant::now();
     let summary_path = out.join(output::SUMMARY_FILE);
+    // Checkpoints of an earlier run must not be resumed into this one.
+    if plan.restart.is_some() {
+        let dir = plan.checkpoint_dir();
+        if let Err(e) = std::fs::remove_dir_all(&dir) {
+            if e.kind() != std::io::ErrorKind::NotFound {
+                return Err(e).with_context(|| format!("{}: cannot remove old checkpoints", dir.display()));
+            }
+        }
+    }
     // A summary left by an earlier run must not be taken for this run's account.
     if let Err(e) = std::fs::remove_file(&summary_path) {
         if e.kind() != std::io::ErrorKind::NotFound {
@@ -260,6 +269,10 @@ pub(crate) fn launch(
             write_launch_summary(&scenario, out, &e.to_string(), start.elapsed().as_secs_f64());
         }
         return Err(e.into());
+    }
+    // The plant's exit status says it too; this is the backstop.
+    if let Some(i) = summary().and_then(|s| s.integrity).filter(|i| !i.is_clean()) {
+        anyhow::bail!("run compromised: {} forged message(s) on {} (summary.json)", i.forged, i.keys.join(", "));
     }
     // Two publishers on one key leave the run's inputs ambiguous: say so.
     if let Some(n) = summary().and_then(|s| s.dropped_messages).map(|d| d.conflicting).filter(|&n| n > 0) {

@@ -182,6 +182,20 @@ struct Kid {
     last_error: Arc<Mutex<Option<String>>>,
 }
 
+/// The process was killed by a signal (not an exit with an error).
+fn killed(status: &ExitStatus) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::process::ExitStatusExt;
+        status.signal().is_some()
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = status;
+        false
+    }
+}
+
 fn describe(status: &ExitStatus) -> String {
     #[cfg(unix)]
     {
@@ -316,14 +330,19 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
         for (idx, k) in kids.iter_mut().enumerate().filter(|(_, k)| k.status.is_none()) {
             if let Ok(Some(status)) = k.child.try_wait() {
                 k.status = Some(status);
+                // Only a death (a signal: kill -9, a crash) is restarted: a
+                // process that exits with an error (the plant went away, it
+                // was refused, it saw forgeries) has said why, and that stands.
+                let restart =
+                    (plan.restart.is_some() && plant_done_at.is_none() && killed(&status) && k.restarts < MAX_RESTARTS)
+                        .then(|| plan.restart_argv(&k.name))
+                        .flatten();
                 if status.success() {
                     tracing::info!("launch: {} finished", k.name);
-                } else if plan.restart.is_some() && plant_done_at.is_none() && k.restarts < MAX_RESTARTS {
-                    if let Some(argv) = plan.restart_argv(&k.name) {
-                        tracing::warn!("launch: {} {}; restarting it", k.name, describe(&status));
-                        restart_due.push((idx, argv));
-                        continue;
-                    }
+                } else if let Some(argv) = restart {
+                    tracing::warn!("launch: {} {}; restarting it", k.name, describe(&status));
+                    restart_due.push((idx, argv));
+                    continue;
                 } else {
                     let what = format!("{} {}", k.name, describe(&status));
                     tracing::error!("launch: {what}");
@@ -392,17 +411,34 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
 
 /// Set once this child's launcher went away (its stdin pipe closed).
 static LAUNCHER_GONE: AtomicBool = AtomicBool::new(false);
+/// This process watches its launcher ([`exit_with_parent`]).
+static WATCHING: AtomicBool = AtomicBool::new(false);
 
 /// This process is a child of a launcher that went away (so the others
-/// leaving is the launcher's death, not theirs).
-pub fn launcher_gone() -> bool {
-    LAUNCHER_GONE.load(Ordering::SeqCst)
+/// leaving is the launcher's death, not theirs). The siblings see the same
+/// pipe close at the same moment and may leave first, so a failure asks this
+/// with a short grace: up to `within` for the news to arrive.
+pub fn launcher_gone(within: Duration) -> bool {
+    if !WATCHING.load(Ordering::SeqCst) {
+        return false;
+    }
+    let deadline = Instant::now() + within;
+    loop {
+        if LAUNCHER_GONE.load(Ordering::SeqCst) {
+            return true;
+        }
+        if Instant::now() >= deadline {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
 }
 
 /// For children of a launch: exit once stdin (a pipe from the launcher) closes,
 /// after `grace`. The plant gets a grace period so that it can notice the other
 /// processes leaving, flush every complete row and write its summary first.
 pub fn exit_with_parent(grace: Duration) {
+    WATCHING.store(true, Ordering::SeqCst);
     std::thread::spawn(move || {
         let mut sink = [0u8; 64];
         let mut stdin = std::io::stdin();

@@ -246,9 +246,23 @@ impl PlantMachine {
         resume_from: Option<u64>,
         now: Duration,
     ) -> JoinVerdict {
-        if self.phase == Phase::Running && self.absent.contains(&process) {
+        if self.phase == Phase::Waiting && resume_from.is_some() {
+            // A process restarted before the run started: nothing to catch up
+            // on, but a checkpoint past step 0 belongs to another run.
+            if resume_from != Some(0) {
+                return JoinVerdict::Refused(format!(
+                    "{process} resumes from step {}, but this run has not started: a checkpoint of another run?",
+                    resume_from.unwrap_or(0)
+                ));
+            }
+            self.resume_from.insert(process, 0);
+        } else if self.phase == Phase::Running && self.absent.contains(&process) {
             let first_kept = self.plant.step() - self.history.len() as u64;
-            let from = resume_from.unwrap_or(0);
+            let Some(from) = resume_from else {
+                return JoinVerdict::Refused(format!(
+                    "{process} left the running run: start it again with --resume (and its --checkpoint-dir)"
+                ));
+            };
             if matches!(process, Process::Agent(_)) && from < first_kept {
                 return JoinVerdict::Refused(format!(
                     "{process} resumes from step {from}, but the plant keeps the inputs from step {first_kept} on \
@@ -299,6 +313,9 @@ impl PlantMachine {
             Phase::Waiting => {
                 if present {
                     self.present.insert(process);
+                    if self.resume_from.contains_key(&process) {
+                        self.catch_up_due.insert(process);
+                    }
                 } else {
                     self.present.remove(&process);
                     self.claims.remove(&process);
@@ -457,7 +474,10 @@ impl PlantMachine {
         self.controls.clear();
         self.broadcast.clear();
         self.states_due = true;
-        self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.step));
+        // While a process is away, its rejoin deadline stands.
+        if self.absent.is_empty() {
+            self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.step));
+        }
         Ok(Some(StepEnd::Next { recorded: k }))
     }
 

@@ -531,3 +531,39 @@ fn one_id_one_process() {
     assert_eq!(plant.handle_join(Process::Leader, "zid-l", SEC), JoinVerdict::Granted);
     assert_eq!(plant.handle_join(Process::Leader, "zid-m", 7 * SEC), JoinVerdict::Granted);
 }
+
+#[test]
+fn a_plant_that_holds_on_loss_waits_for_the_process_and_catches_it_up() {
+    let s = short(PAPER, 0.01);
+    let timeouts = Timeouts { startup: 30 * SEC, step: 10 * SEC };
+    let (mut plant, _, _) = machines(&s, timeouts);
+    plant.hold_on_loss(15 * SEC);
+    let neighbors = (1..=4).map(|i| s.agent_config(i).unwrap().neighbors.iter().map(|n| n.id).collect()).collect();
+    plant.set_routes(neighbors, 1);
+    for p in peers_of_plant(4) {
+        assert_eq!(plant.handle_join(p, &p.to_string(), SEC), JoinVerdict::Granted);
+        plant.handle_presence(p, true, SEC).unwrap();
+    }
+    let a3 = Process::Agent(3);
+    // A death holds the step for the rejoin timeout instead of failing.
+    plant.handle_presence(a3, false, 2 * SEC).unwrap();
+    assert_eq!(plant.phase(), Phase::Running);
+    assert_eq!(plant.waiting_for(), vec![a3]);
+    assert_eq!(plant.poll_timeout(), Some(17 * SEC));
+    // Its new session must say it resumes; then it is granted.
+    let JoinVerdict::Refused(why) = plant.handle_rejoin(a3, "new", None, 3 * SEC) else { panic!("no --resume") };
+    assert!(why.contains("--resume"), "{why}");
+    assert_eq!(plant.handle_rejoin(a3, "new", Some(0), 3 * SEC), JoinVerdict::Granted);
+    plant.handle_presence(a3, true, 3 * SEC).unwrap();
+    assert_eq!(plant.restarts().get(&a3), Some(&1));
+    let (who, catch_up) = plant.poll_catch_up().expect("a catch-up for agent 3");
+    assert_eq!((who, catch_up.at, catch_up.steps.len()), (a3, 0, 1));
+    let ids: Vec<u32> = catch_up.steps[0].states.iter().map(|st| st.agent).collect();
+    let mut want = vec![3];
+    want.extend(s.agent_config(3).unwrap().neighbors.iter().map(|n| n.id));
+    assert_eq!(ids, want, "its own state, then its neighbours'");
+    // Never coming back fails the run, naming it.
+    plant.handle_presence(a3, false, 4 * SEC).unwrap();
+    let e = plant.handle_timeout(19 * SEC).unwrap_err();
+    assert_eq!(e, Failure::NoRejoin { missing: vec![a3], step: 0, waited: 15 * SEC });
+}

@@ -108,14 +108,18 @@ impl Agent<'_> {
 
     /// Replays the inputs the plant kept for us, step by step, sending only
     /// the controls the plant does not have yet.
-    fn catch_up(&mut self, msg: &Inbound, plant: &str) -> Result<(), NodeError> {
+    /// Whether it was the plant's catch-up and was applied.
+    fn catch_up(&mut self, msg: &Inbound, plant: &str) -> Result<bool, NodeError> {
         if msg.sender.as_deref() != Some(plant) {
-            self.machine.counters_mut().count(formation_core::protocol::Verdict::Impostor);
-            return Ok(());
+            let v = formation_core::protocol::Verdict::Impostor;
+            self.machine.counters_mut().count(v);
+            self.node.note(self.machine.counters(), &msg.key, v);
+            return Ok(false);
         }
         let Ok(c) = codec::decode_checked::<CatchUp>(&msg.encoding, &msg.payload) else {
-            self.machine.handle_malformed();
-            return Ok(());
+            let v = self.machine.handle_malformed();
+            self.node.note(self.machine.counters(), &msg.key, v);
+            return Ok(false);
         };
         self.send_from = c.at;
         tracing::info!(from = c.steps.first().map(|s| s.step), at = c.at, "agent: catching up");
@@ -128,7 +132,7 @@ impl Agent<'_> {
             }
             self.poll()?;
         }
-        Ok(())
+        Ok(true)
     }
 }
 
@@ -252,9 +256,10 @@ fn agents_session(
         };
         match event {
             Event::Data { topic: Topic::CatchUp(_), msg, .. } => {
-                agents[0].catch_up(&msg, &plant)?;
-                for e in waiting.take().unwrap_or_default() {
-                    handle(&mut agents, node, e)?;
+                if agents[0].catch_up(&msg, &plant)? {
+                    for e in waiting.take().unwrap_or_default() {
+                        handle(&mut agents, node, e)?;
+                    }
                 }
             }
             e @ Event::Data { .. } if waiting.is_some() => waiting.as_mut().expect("checked").push(e),

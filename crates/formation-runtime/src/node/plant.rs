@@ -89,7 +89,7 @@ pub fn run_plant(
     let keys = conn.as_ref().map(|c| c.node.suspicious.borrow().iter().cloned().collect()).unwrap_or_default();
     let integrity = output::Integrity::of(&drops, keys);
     let failure = result.as_ref().err().map(|e| {
-        if crate::launch::launcher_gone() {
+        if crate::launch::launcher_gone(Duration::from_millis(300)) {
             format!("the launcher went away, and the other processes with it ({e})")
         } else {
             e.to_string()
