@@ -87,8 +87,10 @@ impl Sink for NullSink {
 
 /// Plant, leader and agents of one scenario, stepped in lockstep: the
 /// zero-latency driver of the [`crate::protocol`] machines. Every message is
-/// delivered the moment it is sent, to exactly the machines that take it,
-/// in the order the runtime's processes would see it.
+/// delivered the moment it is sent, to exactly the machines that take it, in
+/// an order the runtime's processes could see it: the leader's agent's state
+/// to the leader, the broadcast to the plant, then each agent its own and its
+/// neighbours' states and the broadcast, then the controls to the plant.
 ///
 /// [`Engine::with_threads`] spreads the agents' machines (their inputs, their
 /// controller and NN step) and the plant's per-agent integration over `T`
@@ -99,13 +101,11 @@ pub struct Engine {
     plant: PlantMachine,
     leader: LeaderMachine,
     agents: Vec<AgentMachine>,
-    /// For agent j's state (index j − 1): the agents that take it.
-    routes: Vec<Vec<usize>>,
     finished: bool,
     /// The worker threads, when more than one.
     pool: Option<Arc<rayon::ThreadPool>>,
-    /// Each agent's control of the step (parallel path: the controls are
-    /// computed in parallel, then handed to the plant in id order).
+    /// Each agent's control of the step (computed agent by agent, possibly
+    /// in parallel, then handed to the plant in id order).
     controls: Vec<AgentControl>,
 }
 
@@ -154,12 +154,6 @@ impl Engine {
                 )
             })
             .collect();
-        let mut routes = vec![Vec::new(); n as usize];
-        for (a, agent) in agents.iter().enumerate() {
-            for &j in agent.state_sources() {
-                routes[j as usize - 1].push(a);
-            }
-        }
         // Everyone is present from the start: agents listen, then the leader
         // joins, then the plant starts.
         for agent in &mut agents {
@@ -176,7 +170,7 @@ impl Engine {
         let controls = (0..n)
             .map(|_| AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0 })
             .collect();
-        Ok(Self { plant, leader, agents, routes, finished: false, pool, controls })
+        Ok(Self { plant, leader, agents, finished: false, pool, controls })
     }
 
     /// Number of threads the engine steps on.
@@ -205,45 +199,19 @@ impl Engine {
         if self.finished {
             return Ok(false);
         }
-        if self.pool.is_some() {
-            return self.step_parallel(sink);
-        }
-        let Self { plant, leader, agents, routes, finished, .. } = self;
-        let step = plant.step();
-        let Some(states) = plant.poll_states() else {
-            return Err(EngineError::Stalled { step, waiting: "the states of the step".into() });
-        };
-        for st in states {
-            if st.agent == leader.leader_agent() {
-                expect_accepted(leader.handle_state(st.agent, None, st), "state", st.agent)?;
-            }
-            for &a in &routes[st.agent as usize - 1] {
-                expect_accepted(agents[a].handle_state(st.agent, None, st), "state", st.agent)?;
-            }
-        }
-        if let Some(LeaderOutput::Broadcast(b)) = leader.poll(NOW)? {
-            expect_accepted(plant.handle_broadcast(None, b), "broadcast", 0)?;
-            for agent in agents.iter_mut() {
-                expect_accepted(agent.handle_broadcast(None, b), "broadcast", 0)?;
-            }
-        }
-        for agent in agents.iter_mut() {
-            if let Some(AgentOutput::Control(c)) = agent.poll(NOW)? {
-                expect_accepted(plant.handle_control(c.agent, None, c), "control", c.agent)?;
-            }
-        }
-        finish(plant, finished, sink)
+        self.step_agents(sink)
     }
 
-    /// [`Engine::step`] on the pool: the same messages to the same machines.
-    /// The leader takes its agent's state and broadcasts; then every agent,
-    /// in parallel, takes its own and its neighbours' states and the
-    /// broadcast and computes its control; the controls go to the plant in
-    /// id order, which records the step and integrates (in parallel too).
-    fn step_parallel(&mut self, sink: &mut dyn Sink) -> Result<bool, EngineError> {
+    /// [`Engine::step`]: the leader takes its agent's state and broadcasts;
+    /// then every agent, one after the other or in parallel on the pool,
+    /// takes its own and its neighbours' states and the broadcast and
+    /// computes its control; the controls go to the plant in id order, which
+    /// records the step and integrates (in parallel too). Gathering each
+    /// agent's inputs while its machine is in the cache (rather than routing
+    /// state by state) is also what makes one thread faster at large N.
+    fn step_agents(&mut self, sink: &mut dyn Sink) -> Result<bool, EngineError> {
         use rayon::prelude::*;
         let Self { plant, leader, agents, finished, pool, controls, .. } = self;
-        let pool = pool.as_ref().expect("the parallel path has a pool");
         let step = plant.step();
         if plant.poll_states().is_none() {
             return Err(EngineError::Stalled { step, waiting: "the states of the step".into() });
@@ -260,23 +228,32 @@ impl Engine {
             _ => None,
         };
         let states = plant.states();
-        let task = agents.len().div_ceil(4 * pool.current_num_threads()).clamp(1, AGENTS_PER_TASK);
-        // Each task: a run of agents, their first error with its agent index.
-        let first_error = pool.install(|| {
-            agents
-                .par_chunks_mut(task)
-                .zip(controls.par_chunks_mut(task))
+        let first_error = match pool {
+            None => agents
+                .iter_mut()
+                .zip(controls.iter_mut())
                 .enumerate()
-                .filter_map(|(t, (agents, controls))| {
-                    for (k, (agent, out)) in agents.iter_mut().zip(controls.iter_mut()).enumerate() {
-                        if let Err(e) = agent_step(agent, states, broadcast, out) {
-                            return Some((t * task + k, e));
-                        }
-                    }
-                    None
+                .find_map(|(k, (agent, out))| agent_step(agent, states, broadcast, out).err().map(|e| (k, e))),
+            Some(pool) => {
+                let task = agents.len().div_ceil(4 * pool.current_num_threads()).clamp(1, AGENTS_PER_TASK);
+                // Each task: a run of agents, their first error with its agent index.
+                pool.install(|| {
+                    agents
+                        .par_chunks_mut(task)
+                        .zip(controls.par_chunks_mut(task))
+                        .enumerate()
+                        .filter_map(|(t, (agents, controls))| {
+                            for (k, (agent, out)) in agents.iter_mut().zip(controls.iter_mut()).enumerate() {
+                                if let Err(e) = agent_step(agent, states, broadcast, out) {
+                                    return Some((t * task + k, e));
+                                }
+                            }
+                            None
+                        })
+                        .min_by_key(|(index, _)| *index)
                 })
-                .min_by_key(|(index, _)| *index)
-        });
+            }
+        };
         if let Some((_, e)) = first_error {
             return Err(e);
         }
@@ -297,8 +274,8 @@ impl Engine {
     }
 }
 
-/// One agent's part of a step on the parallel path: its own and its
-/// neighbours' states, the broadcast, and its control copied into `out`.
+/// One agent's part of a step: its own and its neighbours' states, the
+/// broadcast, and its control copied into `out`.
 fn agent_step(
     agent: &mut AgentMachine,
     states: &[AgentState],

@@ -352,20 +352,39 @@ impl Plant {
     pub fn write_states(&self, out: &mut Vec<AgentState>) {
         let n = self.agents.len();
         out.truncate(n);
-        let t = self.time();
-        for (i, a) in self.agents.iter().enumerate() {
-            let x = a.solver.state();
-            let (p, v) = x.split_at(self.dim);
-            if let Some(s) = out.get_mut(i) {
-                s.step = self.step;
-                s.t = t;
-                s.agent = i as u32 + 1;
-                s.p.clear();
-                s.p.extend_from_slice(p);
-                s.v.clear();
-                s.v.extend_from_slice(v);
-            } else {
-                out.push(AgentState { step: self.step, t, agent: i as u32 + 1, p: p.to_vec(), v: v.to_vec() });
+        let (t, step, dim) = (self.time(), self.step, self.dim);
+        let fill = |i: usize, a: &AgentSim, s: &mut AgentState| {
+            let (p, v) = a.solver.state().split_at(dim);
+            s.step = step;
+            s.t = t;
+            s.agent = i as u32 + 1;
+            s.p.clear();
+            s.p.extend_from_slice(p);
+            s.v.clear();
+            s.v.extend_from_slice(v);
+        };
+        match &self.pool {
+            // Every state in place already: on the threads (a plain copy each).
+            Some(pool) if out.len() == n => {
+                use rayon::prelude::*;
+                let task = n.div_ceil(4 * pool.current_num_threads()).clamp(1, 4 * AGENTS_PER_TASK);
+                pool.install(|| {
+                    out.par_chunks_mut(task).zip(self.agents.par_chunks(task)).enumerate().for_each(|(c, (o, a))| {
+                        for (k, (s, a)) in o.iter_mut().zip(a).enumerate() {
+                            fill(c * task + k, a, s);
+                        }
+                    })
+                });
+            }
+            _ => {
+                for (i, a) in self.agents.iter().enumerate() {
+                    if let Some(s) = out.get_mut(i) {
+                        fill(i, a, s);
+                    } else {
+                        let (p, v) = a.solver.state().split_at(dim);
+                        out.push(AgentState { step, t, agent: i as u32 + 1, p: p.to_vec(), v: v.to_vec() });
+                    }
+                }
             }
         }
     }
@@ -410,21 +429,31 @@ impl Plant {
         // Specialize the per-agent right-hand side on the space dimension,
         // so its slicing and copies have constant lengths.
         let (dim, substeps) = (self.dim, self.substeps);
-        let run = |agents: &mut [AgentSim], slot: &[usize]| match dim {
-            2 => integrate_period::<2>(agents, slot, controls, 2, substeps),
-            3 => integrate_period::<3>(agents, slot, controls, 3, substeps),
-            d => integrate_period::<0>(agents, slot, controls, d, substeps),
+        // Returns the index (in `agents`) of the first agent left non-finite.
+        let run = |agents: &mut [AgentSim], slot: &[usize]| {
+            match dim {
+                2 => integrate_period::<2>(agents, slot, controls, 2, substeps),
+                3 => integrate_period::<3>(agents, slot, controls, 3, substeps),
+                d => integrate_period::<0>(agents, slot, controls, d, substeps),
+            }
+            agents.iter().position(|a| !a.solver.state().iter().all(|x| x.is_finite()))
         };
-        match &self.pool {
+        let first_bad = match &self.pool {
             Some(pool) => {
                 use rayon::prelude::*;
                 let task = n.div_ceil(4 * pool.current_num_threads()).clamp(1, AGENTS_PER_TASK);
                 let (agents, slot) = (&mut self.agents, &self.slot);
-                pool.install(|| agents.par_chunks_mut(task).zip(slot.par_chunks(task)).for_each(|(a, s)| run(a, s)));
+                pool.install(|| {
+                    agents
+                        .par_chunks_mut(task)
+                        .zip(slot.par_chunks(task))
+                        .enumerate()
+                        .filter_map(|(c, (a, s))| run(a, s).map(|k| c * task + k))
+                        .min()
+                })
             }
             _ => run(&mut self.agents, &self.slot),
-        }
-        let first_bad = self.agents.iter().position(|a| !a.solver.state().iter().all(|x| x.is_finite()));
+        };
         self.step = step + 1;
         match first_bad {
             Some(i) => Err(PlantError::NonFiniteState { agent: i as u32 + 1, step: self.step, from: step }),
@@ -685,6 +714,12 @@ mod tests {
         assert_eq!(one.len(), 60 * 70 * 4);
         assert_eq!(run(2), one);
         assert_eq!(run(3), one);
+        // A blow-up is named the same way: the first agent left non-finite.
+        let pool = Arc::new(rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap());
+        let mut plant = Plant::new(agents(), 0.01, 1, Method::Rk4).unwrap();
+        plant.set_pool(Some(pool));
+        let cs: Vec<_> = (1..=70u32).map(|a| control(0, a, vec![if a >= 50 { f64::MAX } else { 0.0 }, 0.0])).collect();
+        assert_eq!(plant.advance(&cs), Err(PlantError::NonFiniteState { agent: 50, step: 1, from: 0 }));
     }
 
     #[test]

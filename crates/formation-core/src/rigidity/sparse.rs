@@ -49,9 +49,10 @@ use rand_chacha::ChaCha8Rng;
 
 /// Above this many agents, [`rigidity_report`](super::rigidity_report) and
 /// [`framework_rank`] use the sparse path of this module; at or below it, one
-/// dense SVD of `R̄` (exact to rounding and, at `2N ≤ 400` columns, a few
-/// tens of milliseconds).
-pub const DENSE_MAX_AGENTS: usize = 200;
+/// dense SVD of `R̄` (exact to rounding, and at most about 5 ms: 4 ms at a
+/// 10 × 10 grid, against 30 ms at N = 200, where the sparse path takes
+/// under 1 ms).
+pub const DENSE_MAX_AGENTS: usize = 100;
 
 /// Relative zero-pivot tolerance of the sparse `L D Lᵀ` factorizations: a
 /// pivot `d_k ≤ SPARSE_PIVOT_TOL · a_kk` is a zero pivot.
@@ -866,33 +867,33 @@ mod tests {
 
     #[test]
     fn rigidity_report_above_the_dense_limit_uses_the_sparse_path() {
-        // N = 250 > DENSE_MAX_AGENTS: the report's numbers against one dense SVD.
-        let p = shapes::grid(10, 25, 1.0).unwrap();
+        // N = 150 > DENSE_MAX_AGENTS: the report's numbers against one dense SVD.
+        let p = shapes::grid(10, 15, 1.0).unwrap();
         let g = henneberg_minimally_rigid(&p, 2).unwrap();
         assert!(g.n() > DENSE_MAX_AGENTS);
         let report = rigidity_report(&g, &p, 2).unwrap();
         let (lo, hi) = sigma_min_max(&g, &p, 2).unwrap();
         assert!(report.is_ok(), "{:?}", report.problems());
-        assert_eq!(report.rank, expected_rank(250, 2));
+        assert_eq!(report.rank, expected_rank(150, 2));
         assert!(close(report.sigma_min, lo, 1e-10) && close(report.sigma_max, hi, 1e-10));
         assert_eq!(framework_rank(&g, &p, 2).unwrap(), report.rank);
         // One edge fewer: flexible, named with the pebble game's count.
-        let fewer = Graph::new(250, g.edges()[1..].to_vec()).unwrap();
+        let fewer = Graph::new(150, g.edges()[1..].to_vec()).unwrap();
         let report = rigidity_report(&fewer, &p, 2).unwrap();
         assert!(!report.infinitesimally_rigid);
-        assert_eq!(report.rank, expected_rank(250, 2) - 1);
-        assert!(report.diagnosis().unwrap().contains("graph is flexible: 496 independent edges, needs 497"));
+        assert_eq!(report.rank, expected_rank(150, 2) - 1);
+        assert!(report.diagnosis().unwrap().contains("graph is flexible: 296 independent edges, needs 297"));
         // 3-D, above the limit, with two redundant edges.
         let mut rng = ChaCha8Rng::seed_from_u64(9);
-        let g3 = graph(&mut rng, 210, 3, 0, 2);
-        let p3 = random_positions(&mut rng, 210, 3);
+        let g3 = graph(&mut rng, 120, 3, 0, 2);
+        let p3 = random_positions(&mut rng, 120, 3);
         let report = rigidity_report(&g3, &p3, 3).unwrap();
         assert!(report.infinitesimally_rigid);
         assert_eq!(report.redundant_edges.len(), 2);
         assert_eq!(report.minimally_rigid, Some(false));
         let rbar = normalized_rigidity_matrix(&g3, &p3, 3).unwrap();
         assert_eq!(report.redundant_edges, super::super::matrix::numerically_redundant_edges(&g3, &rbar));
-        assert_eq!(framework_rank(&g3, &p3, 3).unwrap(), expected_rank(210, 3));
+        assert_eq!(framework_rank(&g3, &p3, 3).unwrap(), expected_rank(120, 3));
     }
 
     #[test]
