@@ -230,3 +230,16 @@ fn sim_and_launch_recordings_hold_the_same_messages() {
     let metrics: Vec<_> = ra.iter().filter(|m| m.0.ends_with("/plant/metrics")).collect();
     assert!(metrics.iter().all(|m| m.2["ade"].is_number() && m.2["sigma_min"].is_number()), "ADE and σ_min charted");
 }
+
+/// `sim --threads 2` writes the same bytes as one thread.
+#[test]
+fn sim_on_two_threads_gives_the_same_bytes() {
+    let dir = support::tempdir();
+    let scen = support::scenario("hexagon-double-integrator");
+    let (a, b) = (dir.path().join("t1"), dir.path().join("t2"));
+    for (out, t) in [(&a, "1"), (&b, "2")] {
+        run(args!["sim", &scen, "--out", out, "--horizon", "2", "--no-plot", "--threads", t], dir.path(), T)
+            .assert_success("sim --threads");
+    }
+    support::assert_same_bytes(&a.join("timeseries.csv"), &b.join("timeseries.csv"));
+}

@@ -29,6 +29,9 @@ pub(crate) enum Command {
     Sim {
         /// Scenario file (TOML).
         scenario: PathBuf,
+        /// Threads of the lockstep engine (the same bytes for any number).
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
         /// Output directory.
         #[arg(long, default_value = "results")]
         out: PathBuf,

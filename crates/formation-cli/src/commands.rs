@@ -71,9 +71,14 @@ pub(crate) fn figures(out: &Path, skip: bool) -> Result<()> {
     Ok(())
 }
 
-pub(crate) fn sim(path: &Path, out: &Path, horizon: Option<f64>, record: Option<&Path>) -> Result<()> {
+pub(crate) fn sim(path: &Path, out: &Path, horizon: Option<f64>, record: Option<&Path>, threads: usize) -> Result<()> {
     let scenario = load(path, horizon)?;
-    tracing::info!(scenario = %scenario.raw.name, agents = scenario.agent_count(), steps = scenario.steps, "sim: starting in-process run");
+    anyhow::ensure!(threads >= 1, "--threads 0: at least one thread");
+    anyhow::ensure!(
+        threads == 1 || scenario.network.is_none(),
+        "--threads {threads}: the [network] model runs on one thread"
+    );
+    tracing::info!(scenario = %scenario.raw.name, agents = scenario.agent_count(), steps = scenario.steps, threads, "sim: starting in-process run");
     let mut recorder = RunRecorder::create(&scenario, out)?;
     if let Some(file) = record {
         recorder.record_mcap(file, scenario.run.as_str(), scenario.agent_count())?;
@@ -87,7 +92,10 @@ pub(crate) fn sim(path: &Path, out: &Path, horizon: Option<f64>, record: Option<
     };
     // Lockstep, unless the scenario models its links ([network]).
     let (result, network) = match &scenario.network {
-        None => (Engine::new(&scenario).and_then(|mut e| e.run(&mut recorder, &mut progress)), None),
+        None => {
+            let run = Engine::with_threads(&scenario, threads).and_then(|mut e| e.run(&mut recorder, &mut progress));
+            (run, None)
+        }
         Some(spec) => match AsyncEngine::new(&scenario, spec) {
             Err(e) => (Err(e), None),
             Ok(mut e) => {

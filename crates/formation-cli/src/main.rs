@@ -24,8 +24,9 @@ fn main() -> std::process::ExitCode {
         .init();
     let cli = Cli::parse();
     let result = match &cli.command {
-        Command::Sim { scenario, out, horizon, no_plot, record } => {
-            commands::sim(scenario, out, *horizon, record.as_deref()).and_then(|()| commands::figures(out, *no_plot))
+        Command::Sim { scenario, out, horizon, no_plot, record, threads } => {
+            commands::sim(scenario, out, *horizon, record.as_deref(), *threads)
+                .and_then(|()| commands::figures(out, *no_plot))
         }
         Command::Check { scenario } => commands::check(scenario),
         Command::Rigidity { scenario, json } => commands::rigidity_cmd(scenario, *json),
