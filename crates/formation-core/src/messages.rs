@@ -12,7 +12,7 @@ use crate::rbf::RbfSpec;
 use serde::{Deserialize, Serialize};
 
 /// Plant → agent `agent`, its neighbours and the leader: the state at step `step`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, PartialEq, Serialize, Deserialize)]
 pub struct AgentState {
     /// Control step index k (t = k · control period).
     pub step: u64,
@@ -27,7 +27,7 @@ pub struct AgentState {
 }
 
 /// Agent `agent` → plant: the control held over `[t_k, t_{k+1})`, with diagnostics.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, PartialEq, Serialize, Deserialize)]
 pub struct AgentControl {
     /// Control step index k this control answers.
     pub step: u64,
@@ -44,7 +44,7 @@ pub struct AgentControl {
 }
 
 /// Leader → agents: the target-relative state of Assumption 5 at step `step`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, PartialEq, Serialize, Deserialize)]
 pub struct LeaderBroadcast {
     /// Control step index k.
     pub step: u64,
@@ -56,6 +56,59 @@ pub struct LeaderBroadcast {
     pub e_r_dot: Vec<f64>,
     /// Target velocity v_r = ṗ_r.
     pub v_r: Vec<f64>,
+}
+
+// `Clone` by hand so that `clone_from` reuses the vectors: the protocol's
+// slots and the plant copy every message of every step with it, and the
+// derived one allocates each time (about a fifth of the engine's instructions).
+impl Clone for AgentState {
+    fn clone(&self) -> Self {
+        Self { step: self.step, t: self.t, agent: self.agent, p: self.p.clone(), v: self.v.clone() }
+    }
+
+    fn clone_from(&mut self, o: &Self) {
+        self.step = o.step;
+        self.t = o.t;
+        self.agent = o.agent;
+        self.p.clone_from(&o.p);
+        self.v.clone_from(&o.v);
+    }
+}
+
+impl Clone for AgentControl {
+    fn clone(&self) -> Self {
+        Self {
+            step: self.step,
+            agent: self.agent,
+            u: self.u.clone(),
+            s: self.s.clone(),
+            c: self.c,
+            w_norm: self.w_norm,
+        }
+    }
+
+    fn clone_from(&mut self, o: &Self) {
+        self.step = o.step;
+        self.agent = o.agent;
+        self.u.clone_from(&o.u);
+        self.s.clone_from(&o.s);
+        self.c = o.c;
+        self.w_norm = o.w_norm;
+    }
+}
+
+impl Clone for LeaderBroadcast {
+    fn clone(&self) -> Self {
+        Self { step: self.step, t: self.t, e_r: self.e_r.clone(), e_r_dot: self.e_r_dot.clone(), v_r: self.v_r.clone() }
+    }
+
+    fn clone_from(&mut self, o: &Self) {
+        self.step = o.step;
+        self.t = o.t;
+        self.e_r.clone_from(&o.e_r);
+        self.e_r_dot.clone_from(&o.e_r_dot);
+        self.v_r.clone_from(&o.v_r);
+    }
 }
 
 /// Lifecycle phase reported by the plant.

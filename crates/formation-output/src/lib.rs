@@ -76,6 +76,7 @@ pub struct RunRecorder {
     last_step: u64,
     last: Option<(f64, f64)>,
     mcap: Option<mcap::McapRecorder>,
+    metrics: Option<formation_core::metrics::StepMetrics>,
 }
 
 impl RunRecorder {
@@ -95,6 +96,7 @@ impl RunRecorder {
             last_step: scenario.steps,
             last: None,
             mcap: None,
+            metrics: None,
         }
     }
 
@@ -152,12 +154,31 @@ impl RunRecorder {
 
 impl Sink for RunRecorder {
     fn record(&mut self, sample: &Sample<'_>) -> Result<(), SinkError> {
-        let m = self.calc.eval(sample);
-        self.summary.add(sample, &m);
+        // One StepMetrics kept across steps: no allocation per step.
+        let m = match self.metrics.take() {
+            Some(mut m) => {
+                self.calc.eval_into(sample, &mut m);
+                m
+            }
+            None => self.calc.eval(sample),
+        };
+        let result = self.record_metrics(sample, &m);
+        self.metrics = Some(m);
+        result
+    }
+}
+
+impl RunRecorder {
+    fn record_metrics(
+        &mut self,
+        sample: &Sample<'_>,
+        m: &formation_core::metrics::StepMetrics,
+    ) -> Result<(), SinkError> {
+        self.summary.add(sample, m);
         self.last = Some((m.ade, m.sigma_min));
         if let Some(rec) = &mut self.mcap {
             // Every step, whatever `record_every` keeps in the CSV.
-            rec.record(sample, &m).map_err(|e| SinkError(e.to_string()))?;
+            rec.record(sample, m).map_err(|e| SinkError(e.to_string()))?;
         }
         let Some(c) = &mut self.csv else {
             return Ok(());
@@ -165,7 +186,7 @@ impl Sink for RunRecorder {
         if !table::is_recorded(sample.step, self.record_every, self.last_step) {
             return Ok(());
         }
-        table::format_row(&mut c.line, sample, &m);
+        table::format_row(&mut c.line, sample, m);
         c.out.write_all(c.line.as_bytes()).map_err(|e| SinkError(format!("{}: {e}", c.path.display())))?;
         c.rows += 1;
         Ok(())
