@@ -243,3 +243,14 @@ fn sim_on_two_threads_gives_the_same_bytes() {
     }
     support::assert_same_bytes(&a.join("timeseries.csv"), &b.join("timeseries.csv"));
 }
+
+/// `launch` refuses more processes than one host can run, naming the way out.
+#[test]
+fn launch_refuses_too_many_processes() {
+    let dir = support::tempdir();
+    let scen = dir.path().join("polygon-200.toml");
+    std::fs::write(&scen, formation_runtime::bench::polygon_scenario(200, 0.01)).unwrap();
+    let o = run(args!["launch", &scen, "--out", dir.path().join("l")], dir.path(), T);
+    o.assert_failure("launch of 202 processes");
+    assert!(o.stderr.contains("202 processes") && o.stderr.contains("--agents-per-process 2"), "{}", o.stderr);
+}

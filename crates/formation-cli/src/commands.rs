@@ -5,6 +5,11 @@ use anyhow::{Context, Result};
 use formation_core::engine::Engine;
 use formation_core::network::AsyncEngine;
 
+/// Most processes `launch` starts on one host (plant, leader and agent
+/// processes): beyond this a 2-core machine spends its time switching
+/// between Zenoh thread pools (docs/performance.md).
+pub(crate) const MAX_PROCESSES: u32 = 130;
+
 /// The link counters and input ages of a `sim` over a modelled network.
 pub(crate) const NETWORK_FILE: &str = "network.json";
 use formation_core::rigidity;
@@ -210,6 +215,16 @@ pub(crate) fn launch(
     let scenario = load(path, horizon)?;
     refuse_network(&scenario, path)?;
     anyhow::ensure!(net.agents_per_process >= 1, "--agents-per-process 0: at least one agent per process");
+    let processes = (scenario.agent_count() as u32).div_ceil(net.agents_per_process) + 2;
+    anyhow::ensure!(
+        processes <= MAX_PROCESSES,
+        "{}: {} agents at --agents-per-process {} would be {processes} processes; launch starts at most \
+         {MAX_PROCESSES} (give --agents-per-process {} or more)",
+        path.display(),
+        scenario.agent_count(),
+        net.agents_per_process,
+        (scenario.agent_count() as u32).div_ceil(MAX_PROCESSES - 2)
+    );
     anyhow::ensure!(
         !(net.restart.restart && net.agents_per_process > 1),
         "--restart with --agents-per-process {}: a restart resumes one agent per process",
