@@ -214,14 +214,24 @@ impl PlantMachine {
 
     /// What the plant still waits for: the processes not yet present at
     /// startup; then the leader while its broadcast is missing (agents wait
-    /// for it, so only the leader is to blame), else the agents whose
-    /// control is missing.
+    /// for it, so only the leader is to blame) or when every agent is silent
+    /// (see below), else the agents whose control is missing.
     pub fn waiting_for(&self) -> Vec<Process> {
         match self.phase {
             Phase::Waiting => self.peers.difference(&self.present).copied().collect(),
             Phase::Running if !self.absent.is_empty() => self.absent.iter().copied().collect(),
             Phase::Running if !self.broadcast.complete() => vec![Process::Leader],
-            Phase::Running => self.controls.empty().map(|i| Process::Agent(i as u32 + 1)).collect(),
+            Phase::Running => {
+                let silent: Vec<Process> = self.controls.empty().map(|i| Process::Agent(i as u32 + 1)).collect();
+                // Every agent silent at once while the broadcast is here: the
+                // one input they share is the leader's broadcast, which can
+                // reach the plant and not them (a leader stopped mid-put).
+                if silent.len() > 1 && silent.len() == self.plant.n_agents() {
+                    vec![Process::Leader]
+                } else {
+                    silent
+                }
+            }
             Phase::Done | Phase::Failed => Vec::new(),
         }
     }
