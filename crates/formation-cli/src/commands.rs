@@ -466,7 +466,7 @@ pub(crate) fn plant(
 pub(crate) fn leader(scenario: Option<&Path>, horizon: Option<f64>, net: &NetArgs) -> Result<()> {
     let s = scenario.map(|p| load(p, horizon)).transpose()?;
     let source = match &s {
-        Some(s) => SetupSource::Local(node::leader_setup(s)),
+        Some(s) => SetupSource::Local(s.leader_setup()),
         None => SetupSource::Plant,
     };
     node::run_leader(&source, &net.node(s.as_ref(), Role::Other)?)?;
@@ -481,10 +481,10 @@ pub(crate) fn agent(scenario: Option<&Path>, ids: &[u32], horizon: Option<f64>, 
         anyhow::ensure!(id >= 1, "--id {id}: agent ids are 1-based");
         let source = match &s {
             Some(s) => {
-                let config = s
-                    .agent_config(id)
+                let setup = s
+                    .agent_setup(id)
                     .with_context(|| format!("--id {id}: the scenario has agents 1..={}", s.agent_count()))?;
-                SetupSource::Local(formation_core::messages::AgentSetup::new(&config, s.steps))
+                SetupSource::Local(setup)
             }
             None => SetupSource::Plant,
         };

@@ -199,6 +199,28 @@ impl DropCounters {
         self.conflicting + self.wrong_step + self.mismatched_id + self.wrong_sender + self.impostor
     }
 
+    /// Adds `other`'s counts to these (a process hosting several agents).
+    pub fn add(&mut self, other: &DropCounters) {
+        let DropCounters {
+            malformed,
+            wrong_step,
+            duplicate,
+            mismatched_id,
+            inbox_overflow,
+            conflicting,
+            wrong_sender,
+            impostor,
+        } = other;
+        self.malformed += malformed;
+        self.wrong_step += wrong_step;
+        self.duplicate += duplicate;
+        self.mismatched_id += mismatched_id;
+        self.inbox_overflow += inbox_overflow;
+        self.conflicting += conflicting;
+        self.wrong_sender += wrong_sender;
+        self.impostor += impostor;
+    }
+
     /// Counts `verdict` (an accepted message counts nowhere).
     pub fn count(&mut self, verdict: Verdict) {
         match verdict {

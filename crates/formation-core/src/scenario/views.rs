@@ -7,6 +7,7 @@ use super::{ModelSpec, Scenario};
 use crate::controller::{AgentConfig, ControlGains, Neighbor, NnSettings};
 use crate::dynamics::{AgentModel, DoubleIntegrator, PaperExample2Model};
 use crate::leader::Leader;
+use crate::messages::{AgentSetup, LeaderSetup};
 use crate::plant::PlantAgent;
 use crate::rbf::RbfSpec;
 
@@ -110,6 +111,23 @@ impl Scenario {
                 PlantAgent { model, tau: a.delay, p0: a.p0.clone(), v0: a.v0.clone() }
             })
             .collect()
+    }
+
+    /// What the plant sends agent `id` (1-based) at its join: its
+    /// configuration and the horizon.
+    pub fn agent_setup(&self, id: u32) -> Option<AgentSetup> {
+        Some(AgentSetup::new(&self.agent_config(id)?, self.steps))
+    }
+
+    /// What the plant sends the leader at its join.
+    pub fn leader_setup(&self) -> LeaderSetup {
+        LeaderSetup {
+            steps: self.steps,
+            dim: self.dim() as u64,
+            leader_agent: self.leader_agent(),
+            agents: self.agent_count() as u32,
+            target: (&self.raw.target).into(),
+        }
     }
 
     /// The leader's logic for this scenario.

@@ -239,7 +239,7 @@ fn agents_session(
             let mut total = DropCounters::default();
             for a in &agents {
                 node.integrity(Process::Agent(a.machine.id()), a.machine.counters())?;
-                add(&mut total, a.machine.counters());
+                total.add(a.machine.counters());
             }
             return Ok(total);
         }
@@ -266,18 +266,6 @@ fn agents_session(
             e => handle(&mut agents, node, e)?,
         }
     }
-}
-
-/// Adds `b` into `a`, counter by counter.
-fn add(a: &mut DropCounters, b: &DropCounters) {
-    a.malformed += b.malformed;
-    a.wrong_step += b.wrong_step;
-    a.duplicate += b.duplicate;
-    a.mismatched_id += b.mismatched_id;
-    a.inbox_overflow += b.inbox_overflow;
-    a.conflicting += b.conflicting;
-    a.wrong_sender += b.wrong_sender;
-    a.impostor += b.impostor;
 }
 
 /// One event for the hosted agents: a state goes to those that take it, a

@@ -45,7 +45,7 @@ mod plant;
 
 pub use agent::{checkpoint_path, run_agent, run_agents};
 pub use leader::run_leader;
-pub use plant::{leader_setup, run_plant, PlantOutcome};
+pub use plant::{run_plant, PlantOutcome};
 
 /// Options shared by every process of a run.
 #[derive(Debug, Clone)]
@@ -217,6 +217,8 @@ struct Node {
     session: Session,
     /// This session's Zenoh id: attached to every message it publishes.
     zid: String,
+    /// `zid` as the attachment's bytes, built once (a clone shares them).
+    attachment: zenoh::bytes::ZBytes,
     events: Inbox,
     tx: InboxSender,
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
@@ -237,6 +239,7 @@ impl Node {
         let (tx, events) = Inbox::new();
         Ok(Self {
             session,
+            attachment: zenoh::bytes::ZBytes::from(zid.as_bytes().to_vec()),
             zid,
             events,
             tx,
@@ -250,7 +253,7 @@ impl Node {
 
     /// Publishes `msg`, with this session's id attached.
     fn put<M: WireMessage>(&self, publisher: &Publisher<'_>, msg: &M) -> Result<(), NodeError> {
-        publisher.put(codec::encode(msg)).attachment(self.zid.as_bytes().to_vec()).wait().map_err(zerr)
+        publisher.put(codec::encode(msg)).attachment(self.attachment.clone()).wait().map_err(zerr)
     }
 
     /// Logs a verdict and remembers the key of a forgery.

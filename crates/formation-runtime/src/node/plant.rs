@@ -6,8 +6,7 @@ use crate::keys::{self, Process, Topic};
 use crate::output::{self, DropCounters, RunRecorder, SummaryFile};
 use formation_core::engine::EngineError;
 use formation_core::messages::{
-    AgentControl, AgentSetup, AgentState, CatchUp, JoinRequest, LeaderBroadcast, LeaderSetup, Phase, PlantStatus,
-    SetupReply,
+    AgentControl, AgentState, CatchUp, JoinRequest, LeaderBroadcast, Phase, PlantStatus, SetupReply,
 };
 use formation_core::plant::Plant;
 use formation_core::protocol::{JoinVerdict, Machine, PlantMachine, StepEnd};
@@ -153,11 +152,10 @@ impl PlantConnection {
         let plant = node.zid.clone();
         let mut setups = BTreeMap::new();
         for id in 1..=n {
-            let config = scenario.agent_config(id).expect("ids come from the agent list");
-            let setup = AgentSetup::new(&config, scenario.steps);
+            let setup = scenario.agent_setup(id).expect("ids come from the agent list");
             setups.insert(Process::Agent(id), codec::encode(&SetupReply::Agent { plant: plant.clone(), setup }));
         }
-        let setup = leader_setup(scenario);
+        let setup = scenario.leader_setup();
         setups.insert(Process::Leader, codec::encode(&SetupReply::Leader { plant: plant.clone(), setup }));
         node.events.trust(&plant);
         node.refuse_if_running(Process::Plant)?;
@@ -203,17 +201,6 @@ impl PlantConnection {
         if let Err(e) = sent {
             tracing::warn!("plant: replying to {process}'s setup query: {e}");
         }
-    }
-}
-
-/// The leader's setup of a scenario.
-pub fn leader_setup(scenario: &Scenario) -> LeaderSetup {
-    LeaderSetup {
-        steps: scenario.steps,
-        dim: scenario.dim() as u64,
-        leader_agent: scenario.leader_agent(),
-        agents: scenario.agent_count() as u32,
-        target: (&scenario.raw.target).into(),
     }
 }
 
