@@ -6,7 +6,7 @@ use clap::{Parser, Subcommand};
 use formation_core::scenario::Scenario;
 use formation_runtime::keys::RunId;
 use formation_runtime::node::{NodeOptions, RestartOptions};
-use formation_runtime::session::{Mode, ZenohOptions};
+use formation_runtime::session::{ConfigFile, Mode, ZenohOptions};
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -168,6 +168,27 @@ pub(crate) enum Command {
         /// Agents per agent process in the lockstep runs (as `launch --agents-per-process`).
         #[arg(long, default_value_t = 1)]
         agents_per_process: u32,
+        /// A Zenoh configuration file for every session of the benchmark
+        /// (e.g. transport tuning); its endpoints are replaced by loopback ones.
+        #[arg(long, value_name = "FILE")]
+        zenoh_config: Option<PathBuf>,
+    },
+    /// A throw-away CA, one certificate per process, and the zenohd and
+    /// process configurations of a secure deployment (mTLS + access control;
+    /// deploy/README.md).
+    Certs {
+        /// Directory to write into (configurations name the files under it as given).
+        #[arg(long)]
+        out: PathBuf,
+        /// Number of agents (identities agent-1 … agent-N).
+        #[arg(long)]
+        agents: u32,
+        /// The router's endpoint, tls/HOST:PORT: it listens there, every process connects there.
+        #[arg(long, default_value = "tls/127.0.0.1:7447")]
+        router: String,
+        /// Replace a certificate set already in --out.
+        #[arg(long)]
+        force: bool,
     },
     /// Echo side of the ping-pong benchmark (started by `bench`).
     #[command(hide = true)]
@@ -201,9 +222,19 @@ pub(crate) struct NetArgs {
     /// Endpoints this process listens on (peers other than the plant default to tcp/127.0.0.1:0).
     #[arg(long)]
     pub(crate) listen: Vec<String>,
-    /// Zenoh mode: peer (default, no router) or client (through zenohd).
-    #[arg(long, default_value = "peer")]
-    pub(crate) mode: Mode,
+    /// Zenoh mode: peer (no router) or client (through zenohd); default
+    /// the --zenoh-config file's, else peer.
+    #[arg(long)]
+    pub(crate) mode: Option<Mode>,
+    /// A Zenoh configuration file (Zenoh's JSON5 format: TLS, user/password,
+    /// transport tuning). The flags win over it; its mode and endpoints apply
+    /// when no flag names any (docs/deploy: deploy/README.md).
+    #[arg(long, value_name = "FILE")]
+    pub(crate) zenoh_config: Option<PathBuf>,
+    /// `launch`: one Zenoh configuration per process, DIR/plant.json5,
+    /// DIR/leader.json5, DIR/agent-<i>.json5 (what `formation certs` writes).
+    #[arg(long, value_name = "DIR", conflicts_with = "zenoh_config")]
+    pub(crate) zenoh_config_dir: Option<PathBuf>,
     /// Seconds the startup barrier waits for the other processes.
     #[arg(long, default_value_t = 30.0, value_parser = positive_seconds, allow_negative_numbers = true)]
     pub(crate) startup_timeout: f64,
@@ -275,9 +306,13 @@ pub(crate) struct TapNetArgs {
     /// Further endpoints to connect to (e.g. a zenohd router).
     #[arg(long)]
     pub(crate) connect: Vec<String>,
-    /// Zenoh mode.
-    #[arg(long, default_value = "peer")]
-    pub(crate) mode: Mode,
+    /// Zenoh mode (default the --zenoh-config file's, else peer).
+    #[arg(long)]
+    pub(crate) mode: Option<Mode>,
+    /// A Zenoh configuration file (JSON5), e.g. deploy/secure/observer.json5;
+    /// the flags win over it.
+    #[arg(long, value_name = "FILE")]
+    pub(crate) zenoh_config: Option<PathBuf>,
     /// Seconds to wait for the endpoint to answer before giving up (exit 1).
     #[arg(long, default_value_t = 10.0, value_parser = positive_seconds, allow_negative_numbers = true)]
     pub(crate) connect_timeout: f64,
@@ -352,8 +387,22 @@ impl NetArgs {
         self.endpoint.clone().unwrap_or_else(|| DEFAULT_ENDPOINT.to_string())
     }
 
-    pub(crate) fn zenoh(&self, role: Role) -> ZenohOptions {
-        match self.mode {
+    /// This process's Zenoh options: the flags over the --zenoh-config file.
+    pub(crate) fn zenoh(&self, role: Role) -> Result<ZenohOptions> {
+        let base = self.zenoh_config.as_deref().map(ConfigFile::load).transpose()?;
+        let mode = self.mode.or(base.as_ref().and_then(ConfigFile::mode)).unwrap_or_default();
+        let flags_name_endpoints = self.endpoint.is_some() || !self.connect.is_empty() || !self.listen.is_empty();
+        let options = match base.as_ref().and_then(ConfigFile::endpoints) {
+            Some((listen, connect)) if !flags_name_endpoints => ZenohOptions { mode, listen, connect, base: None },
+            _ => self.flag_endpoints(mode, role),
+        };
+        Ok(options.with_base(base))
+    }
+
+    /// Endpoints from the flags: the plant listens on --endpoint, the others
+    /// connect there (peers also listen on a free loopback port, for gossip).
+    fn flag_endpoints(&self, mode: Mode, role: Role) -> ZenohOptions {
+        match mode {
             Mode::Client => {
                 let mut connect = self.connect.clone();
                 if connect.is_empty() {
@@ -397,7 +446,7 @@ impl NetArgs {
         }
         let run = self.run_id(scenario)?;
         Ok(NodeOptions {
-            zenoh: self.zenoh(role),
+            zenoh: self.zenoh(role)?,
             run,
             startup_timeout: Duration::from_secs_f64(self.startup_timeout),
             step_timeout: Duration::from_secs_f64(self.step_timeout),
@@ -407,15 +456,26 @@ impl NetArgs {
 }
 
 impl TapNetArgs {
-    pub(crate) fn zenoh(&self) -> ZenohOptions {
+    /// The observer's Zenoh options: the flags over the --zenoh-config file.
+    pub(crate) fn zenoh(&self) -> Result<ZenohOptions> {
+        let base = self.zenoh_config.as_deref().map(ConfigFile::load).transpose()?;
+        let mode = self.mode.or(base.as_ref().and_then(ConfigFile::mode)).unwrap_or_default();
         let mut connect: Vec<String> = self.endpoint.iter().cloned().chain(self.connect.iter().cloned()).collect();
-        if connect.is_empty() {
-            connect.push(DEFAULT_ENDPOINT.to_string());
-        }
-        match self.mode {
-            Mode::Client => ZenohOptions::client(connect),
-            Mode::Peer => ZenohOptions::peer(Vec::new(), connect),
-        }
+        let options = match base.as_ref().and_then(ConfigFile::endpoints) {
+            Some((listen, file_connect)) if connect.is_empty() => {
+                ZenohOptions { mode, listen, connect: file_connect, base: None }
+            }
+            _ => {
+                if connect.is_empty() {
+                    connect.push(DEFAULT_ENDPOINT.to_string());
+                }
+                match mode {
+                    Mode::Client => ZenohOptions::client(connect),
+                    Mode::Peer => ZenohOptions::peer(Vec::new(), connect),
+                }
+            }
+        };
+        Ok(options.with_base(base))
     }
 
     pub(crate) fn connect_wait(&self) -> Duration {

@@ -14,10 +14,12 @@ pub(crate) const MAX_PROCESSES: u32 = 130;
 pub(crate) const NETWORK_FILE: &str = "network.json";
 use formation_core::rigidity;
 use formation_core::scenario::Scenario;
+use formation_runtime::keys::Process;
 use formation_runtime::keys::RunId;
+use formation_runtime::launch::ZenohConfigs;
 use formation_runtime::node::{self, SetupSource};
 use formation_runtime::output::{self, RunRecorder, SummaryFile};
-use formation_runtime::session::{Mode, ZenohOptions};
+use formation_runtime::session::{ConfigFile, Mode, ZenohOptions};
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -230,10 +232,26 @@ pub(crate) fn launch(
         "--restart with --agents-per-process {}: a restart resumes one agent per process",
         net.agents_per_process
     );
-    let endpoint = match (&net.endpoint, net.mode) {
-        (Some(e), _) => e.clone(),
-        (None, Mode::Peer) => free_loopback_endpoint()?,
-        (None, Mode::Client) => DEFAULT_ENDPOINT.to_string(),
+    let configs = match (&net.zenoh_config, &net.zenoh_config_dir) {
+        (Some(file), _) => Some(ZenohConfigs::One(file.clone())),
+        (None, Some(dir)) => Some(ZenohConfigs::PerProcess(dir.clone())),
+        (None, None) => None,
+    };
+    anyhow::ensure!(
+        !(matches!(configs, Some(ZenohConfigs::PerProcess(_))) && net.agents_per_process > 1),
+        "--zenoh-config-dir with --agents-per-process {}: a per-process configuration is one identity, \
+         and one process would hold several agents",
+        net.agents_per_process
+    );
+    // The plant's file decides the mode and whether launch picks an endpoint.
+    let plant_file = configs.as_ref().map(|c| ConfigFile::load(&c.file(Process::Plant))).transpose()?;
+    let mode = net.mode.or(plant_file.as_ref().and_then(ConfigFile::mode)).unwrap_or_default();
+    let file_endpoints = plant_file.as_ref().and_then(ConfigFile::endpoints).is_some();
+    let endpoint = match (&net.endpoint, mode) {
+        (Some(e), _) => Some(e.clone()),
+        (None, _) if file_endpoints && net.connect.is_empty() => None,
+        (None, Mode::Peer) => Some(free_loopback_endpoint()?),
+        (None, Mode::Client) => Some(DEFAULT_ENDPOINT.to_string()),
     };
     if !net.listen.is_empty() {
         anyhow::bail!(
@@ -242,13 +260,24 @@ pub(crate) fn launch(
             net.listen
         );
     }
-    // Fail here, not in six children, on a bad run id or endpoint.
+    // Fail here, not in six children, on a bad run id, endpoint or configuration file.
     let run = net.run_id(Some(&scenario))?;
-    let probe = NetArgs { endpoint: Some(endpoint.clone()), ..net.clone() };
-    for role in [Role::Plant, Role::Other] {
-        probe.zenoh(role).to_config().context("--endpoint/--connect/--listen")?;
+    let agents = scenario.agent_count() as u32;
+    let mut probes = vec![(Process::Plant, Role::Plant), (Process::Leader, Role::Other)];
+    if matches!(configs, Some(ZenohConfigs::PerProcess(_))) {
+        probes.extend((1..=agents).map(|i| (Process::Agent(i), Role::Other)));
     }
-    println!("launch: run {:?} on {endpoint}: plant, leader and {} agents", run.as_str(), scenario.agent_count());
+    for (process, role) in probes {
+        let probe = NetArgs {
+            endpoint: endpoint.clone(),
+            mode: Some(mode),
+            zenoh_config: configs.as_ref().map(|c| c.file(process)),
+            ..net.clone()
+        };
+        probe.zenoh(role)?.to_config().context("--endpoint/--connect/--listen")?;
+    }
+    let place = endpoint.clone().unwrap_or_else(|| "the endpoints of its Zenoh configuration".into());
+    println!("launch: run {:?} on {place}: plant, leader and {agents} agents", run.as_str());
     let plan = formation_runtime::launch::LaunchPlan {
         exe: std::env::current_exe().context("locating this binary")?,
         scenario: path.to_path_buf(),
@@ -256,15 +285,16 @@ pub(crate) fn launch(
         horizon,
         run,
         endpoint,
-        mode: net.mode,
+        mode,
         connect: net.connect.clone(),
         startup_timeout: net.startup_timeout,
         step_timeout: net.step_timeout,
-        agents: scenario.agent_count() as u32,
+        agents,
         grace: Duration::from_secs(3),
         restart: net.restart.restart.then_some(net.restart.rejoin_timeout),
         agents_per_process: net.agents_per_process,
         record: record.map(Path::to_path_buf),
+        zenoh_config: configs,
     };
     let start = Instant::now();
     let summary_path = out.join(output::SUMMARY_FILE);
@@ -341,12 +371,29 @@ fn rows_on_disk(path: &Path) -> (u64, Option<u64>) {
     (rows.len() as u64, last)
 }
 
+/// `formation certs`: a certificate set and the configurations of a secure deployment.
+pub(crate) fn certs(out: &Path, agents: u32, router: &str, force: bool) -> Result<()> {
+    let layout = formation_runtime::secure::Layout::new(out.to_path_buf(), router.to_owned(), agents)?;
+    let files = layout.write(out, force)?;
+    tracing::info!(files = files.len(), dir = %out.display(), "certificate set written");
+    println!(
+        "certs: {} files in {} (a CA, {} certificates and keys, router.json5 and one client configuration per process)",
+        files.len(),
+        out.display(),
+        layout.identities().len() + 1
+    );
+    println!("  router:  zenohd -c {}", out.join("router.json5").display());
+    println!("  plant:   formation plant SCENARIO --zenoh-config {}", out.join("plant.json5").display());
+    println!("  agent i: formation agent --id I --run RUN --zenoh-config {}", out.join("agent-I.json5").display());
+    Ok(())
+}
+
 pub(crate) fn bench_pong(net: &NetArgs) -> Result<()> {
     if net.exit_with_parent {
         formation_runtime::launch::exit_with_parent(Duration::ZERO);
     }
     let run = RunId::new(net.run.clone().unwrap_or_else(|| "bench".into())).context("--run")?;
-    formation_runtime::bench::pong(&net.zenoh(Role::Other), &run, Duration::from_secs(5))?;
+    formation_runtime::bench::pong(&net.zenoh(Role::Other)?, &run, Duration::from_secs(5))?;
     Ok(())
 }
 
@@ -356,19 +403,24 @@ pub(crate) fn bench(
     iterations: usize,
     json: Option<&Path>,
     per_process: u32,
+    zenoh_config: Option<&Path>,
 ) -> Result<()> {
     use formation_runtime::bench;
     let exe = std::env::current_exe().context("locating this binary")?;
+    let base = zenoh_config.map(ConfigFile::load).transpose()?;
+    let config_args: Vec<String> =
+        zenoh_config.map(|f| vec!["--zenoh-config".into(), f.display().to_string()]).unwrap_or_default();
     let endpoint = free_loopback_endpoint()?;
     let run = format!("bench-{}", std::process::id());
     // Ping-pong between this process (listening) and a child (connecting), same settings as a run.
     let mut child = std::process::Command::new(&exe)
-        .args(["bench-pong", "--run", &run, "--endpoint", &endpoint, "--exit-with-parent"])
+        .args(["bench-pong", "--run", &run, "--endpoint", &endpoint, "--mode", "peer", "--exit-with-parent"])
+        .args(&config_args)
         .stdin(std::process::Stdio::piped())
         .spawn()
         .context("starting the pong process")?;
     let rtt = bench::ping(
-        &ZenohOptions::peer(vec![endpoint.clone()], Vec::new()),
+        &ZenohOptions::peer(vec![endpoint.clone()], Vec::new()).with_base(base),
         &RunId::new(run.clone())?,
         64,
         200,
@@ -399,8 +451,13 @@ pub(crate) fn bench(
                 &format!("{run}-{n}"),
                 "--agents-per-process",
                 &per_process.to_string(),
+                "--endpoint",
+                &free_loopback_endpoint()?,
+                "--mode",
+                "peer",
                 "--no-plot",
             ])
+            .args(&config_args)
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
             .status()

@@ -48,18 +48,19 @@ fn main() -> std::process::ExitCode {
                 (None, Some(r)) => formation_runtime::keys::run_all(r),
                 (None, None) => formation_runtime::keys::everything(),
             };
-            formation_runtime::inspect::tap(&net.zenoh(), &keyexpr, *hz, *count, *duration, net.connect_wait())
+            formation_runtime::inspect::tap(&net.zenoh()?, &keyexpr, *hz, *count, *duration, net.connect_wait())
                 .map_err(Into::into)
         }),
         Command::Plot(a) => report::plot(a),
         Command::Compare(a) => report::compare(a),
         Command::Sweep(a) => report::sweep(a),
-        Command::Bench { agents, steps, iterations, json, agents_per_process } => {
-            commands::bench(agents, *steps, *iterations, json.as_deref(), *agents_per_process)
+        Command::Bench { agents, steps, iterations, json, agents_per_process, zenoh_config } => {
+            commands::bench(agents, *steps, *iterations, json.as_deref(), *agents_per_process, zenoh_config.as_deref())
         }
+        Command::Certs { out, agents, router, force } => commands::certs(out, *agents, router, *force),
         Command::BenchPong { net } => commands::bench_pong(net),
         Command::Topics { duration, net } => net.run().and_then(|run| {
-            formation_runtime::inspect::topics(&net.zenoh(), run.as_ref(), *duration, net.connect_wait())
+            formation_runtime::inspect::topics(&net.zenoh()?, run.as_ref(), *duration, net.connect_wait())
                 .map_err(Into::into)
         }),
     };

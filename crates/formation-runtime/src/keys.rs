@@ -60,6 +60,11 @@ impl Topic {
     /// Agent ids are 1-based; `0` is a caller bug (debug builds panic) and
     /// gives a key that [`parse`] rejects.
     pub fn key(&self, run: &RunId) -> String {
+        self.key_in(run.as_str())
+    }
+
+    /// The key with `run` as its run chunk (a validated id, or `*`).
+    fn key_in(&self, run: &str) -> String {
         match *self {
             Topic::State(i) => {
                 debug_assert!(i >= 1, "agent ids are 1-based");
@@ -187,6 +192,47 @@ pub fn everything() -> String {
     format!("{ROOT}/**")
 }
 
+/// Key expressions over every run, for access-control rules (a router's ACL
+/// is written before any run exists): the run chunk is `*`.
+pub mod any_run {
+    use super::{Process, Topic, ROOT};
+
+    /// `formation/*/…`: `topic`'s key in every run.
+    pub fn key(topic: Topic) -> String {
+        topic.key_in("*")
+    }
+
+    /// `formation/*/agent/*/state`: every agent's state.
+    pub fn all_states() -> String {
+        format!("{ROOT}/*/agent/*/state")
+    }
+
+    /// `formation/*/agent/*/control`: every agent's control.
+    pub fn all_controls() -> String {
+        format!("{ROOT}/*/agent/*/control")
+    }
+
+    /// `formation/*/agent/*/catchup`: every agent's catch-up.
+    pub fn all_agent_catch_ups() -> String {
+        format!("{ROOT}/*/agent/*/catchup")
+    }
+
+    /// `formation/*/setup/**`: the plant's setup queryable.
+    pub fn setup_all() -> String {
+        format!("{ROOT}/*/setup/**")
+    }
+
+    /// `formation/*/alive/**`: every liveliness token.
+    pub fn alive_all() -> String {
+        format!("{ROOT}/*/alive/**")
+    }
+
+    /// The liveliness token of `process` in every run.
+    pub fn alive(process: Process) -> String {
+        key(Topic::Alive(process))
+    }
+}
+
 /// Parses a concrete key (no wildcards) into its run and topic.
 ///
 /// Returns `None` for any key this module would not build: foreign roots,
@@ -249,6 +295,30 @@ mod tests {
             v.push(Topic::CatchUp(Process::Agent(i)));
         }
         v
+    }
+
+    #[test]
+    fn any_run_patterns_match_every_run_and_only_their_topic() {
+        use zenoh::key_expr::KeyExpr;
+        let matches =
+            |pattern: &str, key: &str| KeyExpr::try_from(pattern).unwrap().intersects(&KeyExpr::try_from(key).unwrap());
+        let r = RunId::new("paper").unwrap();
+        assert_eq!(any_run::key(Topic::Control(3)), "formation/*/agent/3/control");
+        assert!(matches(&any_run::key(Topic::Control(3)), &agent_control(&r, 3)));
+        assert!(!matches(&any_run::key(Topic::Control(3)), &agent_control(&r, 2)));
+        assert!(matches(&any_run::all_states(), &agent_state(&r, 7)));
+        assert!(!matches(&any_run::all_states(), &agent_control(&r, 7)));
+        assert!(matches(&any_run::all_controls(), &agent_control(&r, 7)));
+        assert!(matches(&any_run::all_agent_catch_ups(), &catch_up(&r, Process::Agent(2))));
+        assert!(!matches(&any_run::all_agent_catch_ups(), &catch_up(&r, Process::Leader)));
+        assert!(matches(&any_run::setup_all(), &setup(&r, Process::Agent(4))));
+        assert!(matches(&any_run::alive_all(), &alive(&r, Process::Plant)));
+        assert!(!matches(&any_run::alive(Process::Agent(1)), &alive(&r, Process::Agent(2))));
+        for t in all_topics() {
+            if !matches!(t, Topic::Setup(Process::Plant) | Topic::CatchUp(Process::Plant)) {
+                assert!(matches(&any_run::key(t), &t.key(&r)), "{t:?}");
+            }
+        }
     }
 
     #[test]

@@ -13,7 +13,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use crate::keys::RunId;
+use crate::keys::{Process, RunId};
 use crate::session::Mode;
 
 /// What to launch. The children's command lines are built here, from
@@ -32,8 +32,9 @@ pub struct LaunchPlan {
     pub horizon: Option<f64>,
     /// The run id.
     pub run: RunId,
-    /// The plant's endpoint: it listens there, the others connect.
-    pub endpoint: String,
+    /// The plant's endpoint: it listens there, the others connect (`None`:
+    /// the endpoints of the Zenoh configuration files).
+    pub endpoint: Option<String>,
     /// Peer or client.
     pub mode: Mode,
     /// Further endpoints every child connects to (a router).
@@ -53,6 +54,28 @@ pub struct LaunchPlan {
     pub agents_per_process: u32,
     /// The plant records the run's messages into this MCAP file.
     pub record: Option<PathBuf>,
+    /// Zenoh configuration files of the children.
+    pub zenoh_config: Option<ZenohConfigs>,
+}
+
+/// Where the children's Zenoh configuration files are.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ZenohConfigs {
+    /// One file for every process.
+    One(PathBuf),
+    /// One file per process, named by its identity: `DIR/plant.json5`,
+    /// `DIR/leader.json5`, `DIR/agent-<i>.json5` (as `formation certs` writes).
+    PerProcess(PathBuf),
+}
+
+impl ZenohConfigs {
+    /// The file of `process`.
+    pub fn file(&self, process: Process) -> PathBuf {
+        match self {
+            ZenohConfigs::One(file) => file.clone(),
+            ZenohConfigs::PerProcess(dir) => dir.join(format!("{}.json5", crate::secure::identity(process))),
+        }
+    }
 }
 
 /// Restarts of one process a launch allows before it gives up.
@@ -63,19 +86,22 @@ impl LaunchPlan {
     pub fn checkpoint_dir(&self) -> PathBuf {
         self.out.join("checkpoints")
     }
-    fn net_args(&self) -> Vec<String> {
-        let mut v = vec![
-            "--run".into(),
-            self.run.to_string(),
-            "--endpoint".into(),
-            self.endpoint.clone(),
+    fn net_args(&self, process: Process) -> Vec<String> {
+        let mut v = vec!["--run".into(), self.run.to_string()];
+        if let Some(endpoint) = &self.endpoint {
+            v.extend(["--endpoint".into(), endpoint.clone()]);
+        }
+        if let Some(configs) = &self.zenoh_config {
+            v.extend(["--zenoh-config".into(), configs.file(process).display().to_string()]);
+        }
+        v.extend([
             "--mode".into(),
             self.mode.as_str().into(),
             "--startup-timeout".into(),
             self.startup_timeout.to_string(),
             "--step-timeout".into(),
             self.step_timeout.to_string(),
-        ];
+        ]);
         for c in &self.connect {
             v.extend(["--connect".into(), c.clone()]);
         }
@@ -96,14 +122,14 @@ impl LaunchPlan {
         if let Some(file) = &self.record {
             v.extend(["--record".into(), file.display().to_string()]);
         }
-        v.extend(self.net_args());
+        v.extend(self.net_args(Process::Plant));
         v
     }
 
     /// `leader <net>`: no scenario, the plant sends the configuration.
     pub fn leader_argv(&self) -> Vec<String> {
         let mut v = vec!["leader".to_string()];
-        v.extend(self.net_args());
+        v.extend(self.net_args(Process::Leader));
         v
     }
 
@@ -113,7 +139,7 @@ impl LaunchPlan {
         if self.restart.is_some() {
             v.extend(["--checkpoint-dir".into(), self.checkpoint_dir().display().to_string()]);
         }
-        v.extend(self.net_args());
+        v.extend(self.net_args(Process::Agent(id)));
         v
     }
 
@@ -135,7 +161,8 @@ impl LaunchPlan {
             return self.agent_argv(first);
         }
         let mut v = vec!["agent".to_string(), "--ids".into(), format!("{first}-{last}")];
-        v.extend(self.net_args());
+        // One identity per process: a per-process file is the first agent's.
+        v.extend(self.net_args(Process::Agent(first)));
         v
     }
 

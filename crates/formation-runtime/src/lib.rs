@@ -10,4 +10,5 @@ pub mod launch;
 pub mod node;
 /// Result files (re-exported from `formation-output`).
 pub use formation_output as output;
+pub mod secure;
 pub mod session;

@@ -5,8 +5,16 @@
 //! [`zenoh::Config`] always disables multicast scouting (unreliable in
 //! containers and CI): peers find each other through explicit `listen` /
 //! `connect` endpoints and Zenoh's gossip, clients through a router.
+//!
+//! A Zenoh configuration file (`--zenoh-config FILE`, Zenoh's own JSON5
+//! format: TLS, user/password, transport tuning) is the base the rest is
+//! merged onto. Precedence, lowest first: Zenoh's defaults, formation's
+//! defaults (no multicast, fast connect retry, client connect timeout, no
+//! listener), the file, the explicit flags (mode and endpoints; see
+//! [`ConfigFile`]).
 
 use std::fmt;
+use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use zenoh::pubsub::Publisher;
 use zenoh::qos::CongestionControl;
@@ -85,6 +93,70 @@ impl FromStr for Mode {
     }
 }
 
+/// A Zenoh configuration file (JSON5), read and checked once, at startup.
+///
+/// What the file sets wins over formation's defaults; the mode and the
+/// endpoints in [`ZenohOptions`] win over the file. A file that names a mode
+/// or endpoints is what those fields default to when the flags do not say
+/// (see [`ConfigFile::mode`], [`ConfigFile::endpoints`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ConfigFile {
+    path: PathBuf,
+    text: String,
+    tree: serde_json::Value,
+}
+
+impl ConfigFile {
+    /// Reads `path` and checks it is a Zenoh 1.10 configuration for a peer
+    /// or a client (errors name the file and what is wrong).
+    pub fn load(path: &Path) -> Result<Self, SessionError> {
+        let bad = |reason: String| SessionError::ConfigFile { path: path.to_path_buf(), reason };
+        let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+        let tree: serde_json::Value = json5::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        if !tree.is_object() {
+            return Err(bad("not a JSON5 object".into()));
+        }
+        zenoh::Config::from_json5(&text).map_err(|e| bad(format!("not a zenoh 1.10 configuration: {e}")))?;
+        let file = Self { path: path.to_path_buf(), text, tree };
+        match file.tree.get("mode").map(|m| m.as_str().map(str::parse::<Mode>)) {
+            None | Some(Some(Ok(_))) => Ok(file),
+            _ => Err(bad(format!(
+                "`mode` = {}: a formation process is a \"peer\" or a \"client\" (routers are zenohd)",
+                file.tree["mode"]
+            ))),
+        }
+    }
+
+    /// The file's path, as given.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The mode the file sets, if any.
+    pub fn mode(&self) -> Option<Mode> {
+        self.tree.get("mode").and_then(|m| m.as_str()).and_then(|m| m.parse().ok())
+    }
+
+    /// The file's `listen/endpoints` and `connect/endpoints`, when it names
+    /// any endpoint at all (then the flags' defaults do not apply).
+    pub fn endpoints(&self) -> Option<(Vec<String>, Vec<String>)> {
+        let list = |section: &str| -> Vec<String> {
+            let endpoints = self.tree.get(section).and_then(|s| s.get("endpoints"));
+            endpoints
+                .and_then(|e| e.as_array())
+                .map(|a| a.iter().filter_map(|v| v.as_str().map(str::to_owned)).collect())
+                .unwrap_or_default()
+        };
+        let (listen, connect) = (list("listen"), list("connect"));
+        (!listen.is_empty() || !connect.is_empty()).then_some((listen, connect))
+    }
+
+    /// Whether the file sets `key` (`/`-separated, as Zenoh spells keys).
+    fn sets(&self, key: &str) -> bool {
+        self.tree.pointer(&format!("/{key}")).is_some()
+    }
+}
+
 /// Zenoh connection options of one process (plain fields; the CLI maps its
 /// flags onto them).
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
@@ -99,6 +171,8 @@ pub struct ZenohOptions {
     pub listen: Vec<String>,
     /// Endpoints to connect to: the seed peer(s), or the router in client mode.
     pub connect: Vec<String>,
+    /// The Zenoh configuration file these options are merged onto.
+    pub base: Option<ConfigFile>,
 }
 
 /// Why a session could not be configured or opened.
@@ -135,14 +209,23 @@ pub enum SessionError {
     /// Client mode with listen endpoints (clients do not accept connections).
     #[error("zenoh client mode does not listen; remove the listen endpoints {0:?}")]
     ClientListen(Vec<String>),
+    /// A Zenoh configuration file that cannot be used.
+    #[error("zenoh config file {}: {reason}", path.display())]
+    ConfigFile {
+        /// The file as given.
+        path: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
     /// `zenoh::open` failed (e.g. the port is taken, or no router answered in time).
     #[error("opening the zenoh session failed: {0}")]
     Open(String),
 }
 
-/// Link protocols compiled into this build (zenoh features `transport_tcp`,
-/// `transport_unixsock-stream`).
-pub const SUPPORTED_PROTOCOLS: &[&str] = &["tcp", "unixsock-stream"];
+/// Link protocols compiled into this build: the workspace's zenoh features
+/// `transport_tcp`, `transport_unixsock-stream` and `transport_tls` (the
+/// session tests open a listener on each, so this list cannot outgrow them).
+pub const SUPPORTED_PROTOCOLS: &[&str] = &["tcp", "unixsock-stream", "tls"];
 
 /// `tcp/127.0.0.1:<port>`: a loopback TCP endpoint (tests bind only to 127.0.0.1).
 pub fn loopback_endpoint(port: u16) -> String {
@@ -152,18 +235,24 @@ pub fn loopback_endpoint(port: u16) -> String {
 impl ZenohOptions {
     /// A peer listening on `listen` and connecting to `connect`.
     pub fn peer(listen: Vec<String>, connect: Vec<String>) -> Self {
-        Self { mode: Mode::Peer, listen, connect }
+        Self { mode: Mode::Peer, listen, connect, base: None }
     }
 
     /// A client of the router(s) at `connect`.
     pub fn client(connect: Vec<String>) -> Self {
-        Self { mode: Mode::Client, listen: Vec::new(), connect }
+        Self { mode: Mode::Client, listen: Vec::new(), connect, base: None }
+    }
+
+    /// These options merged onto the configuration file `base`.
+    pub fn with_base(self, base: Option<ConfigFile>) -> Self {
+        Self { base, ..self }
     }
 
     /// The Zenoh configuration for these options.
     ///
-    /// Sets `mode`, `listen/endpoints`, `connect/endpoints`,
-    /// `scouting/multicast/enabled = false` and `connect/retry` =
+    /// Starts from the file in `base`, if any. Sets `mode`,
+    /// `listen/endpoints` and `connect/endpoints`, and, unless the file sets
+    /// them, `scouting/multicast/enabled = false` and `connect/retry` =
     /// [`CONNECT_RETRY_JSON5`]; for clients also `connect/timeout_ms` =
     /// [`CLIENT_CONNECT_TIMEOUT_MS`] (Zenoh's default 0 fails at once if the
     /// router is not up yet). Endpoints are validated by Zenoh here.
@@ -174,7 +263,12 @@ impl ZenohOptions {
             Mode::Client if !self.listen.is_empty() => return Err(SessionError::ClientListen(self.listen.clone())),
             _ => {}
         }
-        let mut config = zenoh::Config::default();
+        let mut config = match &self.base {
+            Some(file) => zenoh::Config::from_json5(&file.text)
+                .map_err(|e| SessionError::ConfigFile { path: file.path.clone(), reason: e.to_string() })?,
+            None => zenoh::Config::default(),
+        };
+        let file_sets = |key: &str| self.base.as_ref().is_some_and(|f| f.sets(key));
         // Zenoh's own parse comes with `insert_json5` below; this only catches
         // protocols that would pass it and fail later in `open`.
         for endpoint in self.listen.iter().chain(&self.connect) {
@@ -193,10 +287,14 @@ impl ZenohOptions {
         insert("mode", json_string(self.mode.as_str()))?;
         insert("listen/endpoints", json_strings(&self.listen))?;
         insert("connect/endpoints", json_strings(&self.connect))?;
-        insert("scouting/multicast/enabled", "false".into())?;
+        if !file_sets("scouting/multicast/enabled") {
+            insert("scouting/multicast/enabled", "false".into())?;
+        }
         // `connect/retry` is one struct: its fields cannot be inserted alone.
-        insert("connect/retry", CONNECT_RETRY_JSON5.into())?;
-        if self.mode == Mode::Client {
+        if !file_sets("connect/retry") {
+            insert("connect/retry", CONNECT_RETRY_JSON5.into())?;
+        }
+        if self.mode == Mode::Client && !file_sets("connect/timeout_ms") {
             insert("connect/timeout_ms", CLIENT_CONNECT_TIMEOUT_MS.to_string())?;
         }
         Ok(config)
@@ -307,9 +405,10 @@ mod tests {
             mode: Mode::Client,
             listen: vec![loopback_endpoint(1)],
             connect: vec![loopback_endpoint(2)],
+            base: None,
         };
         assert!(matches!(opts.to_config(), Err(SessionError::ClientListen(_))));
-        for bad in ["udp/127.0.0.1:1", "quic/127.0.0.1:1", "tls/127.0.0.1:1"] {
+        for bad in ["udp/127.0.0.1:1", "quic/127.0.0.1:1", "ws/127.0.0.1:1"] {
             let err = ZenohOptions::peer(vec![], vec![bad.into()]).to_config().unwrap_err();
             assert!(
                 matches!(&err, SessionError::UnsupportedProtocol { endpoint, .. } if endpoint == bad),
@@ -326,6 +425,99 @@ mod tests {
         let c = ZenohOptions::peer(vec![], vec![tricky.into()]).to_config().unwrap();
         let got: Vec<String> = serde_json::from_str(&c.get_json("connect/endpoints").unwrap()).unwrap();
         assert_eq!(got, [tricky]);
+    }
+
+    fn config_file(name: &str, text: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("formation-session-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join(name);
+        std::fs::write(&path, text).unwrap();
+        path
+    }
+
+    /// Zenoh's defaults < formation's < the file < the flags.
+    #[test]
+    fn a_config_file_is_merged_under_the_flags() {
+        let path = config_file(
+            "merge.json5",
+            r#"{ // a comment, as JSON5 allows
+                mode: "client",
+                connect: { endpoints: ["tcp/127.0.0.1:9"] },
+                scouting: { multicast: { enabled: true } },
+                transport: { link: { tx: { batch_size: 8192 } } },
+            }"#,
+        );
+        let file = ConfigFile::load(&path).unwrap();
+        assert_eq!(file.mode(), Some(Mode::Client));
+        assert_eq!(file.endpoints(), Some((vec![], vec!["tcp/127.0.0.1:9".to_string()])));
+        let c = ZenohOptions::peer(vec![loopback_endpoint(7501)], vec![])
+            .with_base(Some(file.clone()))
+            .to_config()
+            .unwrap();
+        // The flags win: mode and endpoints.
+        assert_eq!(c.get_json("mode").unwrap(), r#""peer""#);
+        assert_eq!(c.get_json("listen/endpoints").unwrap(), r#"["tcp/127.0.0.1:7501"]"#);
+        assert_eq!(c.get_json("connect/endpoints").unwrap(), "[]");
+        // The file wins over formation's defaults, and keeps what it alone sets.
+        assert_eq!(c.get_json("scouting/multicast/enabled").unwrap(), "true");
+        assert_eq!(c.get_json("transport/link/tx/batch_size").unwrap(), "8192");
+        // Formation's defaults fill what the file does not set.
+        let retry: serde_json::Value = serde_json::from_str(&c.get_json("connect/retry").unwrap()).unwrap();
+        assert_eq!(retry["period_init_ms"], 100);
+        let c = ZenohOptions::client(vec![loopback_endpoint(9)]).with_base(Some(file)).to_config().unwrap();
+        assert_eq!(c.get_json("connect/timeout_ms").unwrap(), CLIENT_CONNECT_TIMEOUT_MS.to_string());
+    }
+
+    #[test]
+    fn a_bad_config_file_is_an_error_naming_it() {
+        let missing = std::env::temp_dir().join("formation-no-such-config.json5");
+        let cases = [
+            (missing, "No such file"),
+            (config_file("syntax.json5", "{ mode: "), ""),
+            (config_file("array.json5", "[1, 2]"), "not a JSON5 object"),
+            (config_file("unknown.json5", "{ no_such_section: { a: 1 } }"), "not a zenoh 1.10 configuration"),
+            (config_file("router.json5", r#"{ mode: "router" }"#), "routers are zenohd"),
+        ];
+        for (path, why) in cases {
+            let err = ConfigFile::load(&path).unwrap_err();
+            let text = err.to_string();
+            assert!(matches!(&err, SessionError::ConfigFile { path: p, .. } if *p == path), "{text}");
+            assert!(text.contains(&path.display().to_string()) && text.contains(why), "{text}");
+        }
+    }
+
+    /// Every protocol in SUPPORTED_PROTOCOLS is compiled in: a listener
+    /// opens on each (TLS with a throw-away certificate set).
+    #[test]
+    fn every_supported_protocol_opens_a_listener() {
+        with_deadline(Duration::from_secs(60), || {
+            let dir = std::env::temp_dir().join(format!("formation-protocols-{}", std::process::id()));
+            let port = free_loopback_port();
+            let tls = format!("tls/127.0.0.1:{port}");
+            let layout = crate::secure::Layout::new(dir.clone(), tls.clone(), 1).unwrap();
+            layout.write(&dir, true).unwrap();
+            let file = |name: &str| serde_json::Value::from(dir.join(name).display().to_string());
+            let tls_listener = serde_json::json!({ "transport": { "link": { "tls": {
+                "root_ca_certificate": file("ca.pem"),
+                "listen_certificate": file("router.pem"),
+                "listen_private_key": file("router.key"),
+            } } } });
+            let base = ConfigFile::load(&config_file("tls-listener.json5", &tls_listener.to_string())).unwrap();
+            for protocol in SUPPORTED_PROTOCOLS {
+                let endpoint = match *protocol {
+                    "tcp" => loopback_endpoint(free_loopback_port()),
+                    "unixsock-stream" => format!("unixsock-stream/{}", dir.join("s.sock").display()),
+                    "tls" => tls.clone(),
+                    other => panic!("no listener test for {other}"),
+                };
+                let session = ZenohOptions::peer(vec![endpoint.clone()], vec![])
+                    .with_base(Some(base.clone()))
+                    .open()
+                    .unwrap_or_else(|e| panic!("{endpoint}: {e}"));
+                session.close().wait().unwrap();
+            }
+            std::fs::remove_dir_all(&dir).unwrap();
+        });
     }
 
     #[test]
