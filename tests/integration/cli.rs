@@ -254,3 +254,38 @@ fn launch_refuses_too_many_processes() {
     o.assert_failure("launch of 202 processes");
     assert!(o.stderr.contains("202 processes") && o.stderr.contains("--agents-per-process 2"), "{}", o.stderr);
 }
+
+/// A Zenoh configuration file that cannot be used stops every process
+/// command at once, naming the file and what is wrong; a per-process
+/// directory missing one process's file stops `launch` before it starts any.
+#[test]
+fn a_bad_zenoh_config_is_refused_naming_the_file() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let bad = dir.path().join("bad.json5");
+    std::fs::write(&bad, "{ transport: { link: { tx: { no_such_field: 1 } } } }").unwrap();
+    let missing = dir.path().join("missing.json5");
+    let out = dir.path().join("out");
+    let cases = [
+        (args!["tap", "--zenoh-config", &bad, "--count", "1"], &bad, "not a zenoh 1.10 configuration"),
+        (args!["topics", "--zenoh-config", &missing], &missing, "No such file"),
+        (args!["agent", "--id", "1", "--run", "r", "--zenoh-config", &bad], &bad, "not a zenoh"),
+        (args!["launch", &scen, "--out", &out, "--zenoh-config", &bad], &bad, "not a zenoh"),
+    ];
+    for (argv, file, why) in cases {
+        let o = run(argv, dir.path(), T);
+        o.assert_failure("a bad --zenoh-config");
+        let shown = file.display().to_string();
+        assert!(o.stderr.contains(&shown) && o.stderr.contains(why), "{shown}: {}", o.stderr);
+        assert!(!o.stderr.contains("panicked"), "{}", o.stderr);
+    }
+    // `formation certs` writes a set; launch needs every process's file.
+    let certs = dir.path().join("certs");
+    run(args!["certs", "--out", &certs, "--agents", "4"], dir.path(), T).assert_success("formation certs");
+    std::fs::remove_file(certs.join("agent-3.json5")).unwrap();
+    let o = run(args!["launch", &scen, "--out", &out, "--zenoh-config-dir", &certs], dir.path(), T);
+    o.assert_failure("launch with a per-process file missing");
+    assert!(o.stderr.contains("agent-3.json5"), "{}", o.stderr);
+    assert!(!o.stdout.contains("launch: run"), "no run may be announced:\n{}", o.stdout);
+    assert!(!out.join("timeseries.csv").exists());
+}

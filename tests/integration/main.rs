@@ -12,4 +12,5 @@ mod distributed;
 mod integrity;
 mod restart;
 mod router;
+mod secure;
 mod setup;
