@@ -8,7 +8,7 @@
 
 use crate::distributed::sim;
 use crate::support::{self, assert_same_bytes, Proc};
-use formation_core::messages::{AgentControl, AgentState, LeaderBroadcast};
+use formation_core::messages::{AgentControl, AgentState, LeaderBroadcast, StepStates};
 use formation_runtime::codec;
 use formation_runtime::keys::{self, Process, RunId};
 use formation_runtime::session::{ConfigFile, ZenohOptions};
@@ -167,9 +167,10 @@ fn a_secure_run_through_zenohd_admits_no_intruder() {
         (keys::agent_control(&run_id, 2), keys::agent_state(&run_id, 1), keys::leader_broadcast(&run_id));
     let forger = intruder.clone();
     let _sub = intruder
-        .declare_subscriber(keys::agent_state(&run_id, 2))
+        .declare_subscriber(keys::step_states(&run_id))
         .callback(move |sample| {
-            let Ok(st) = codec::decode::<AgentState>(&sample.payload().to_bytes()) else { return };
+            let Ok(batch) = codec::decode::<StepStates>(&sample.payload().to_bytes()) else { return };
+            let Some(st) = batch.states.iter().find(|s| s.agent == 2) else { return };
             let control =
                 AgentControl { step: st.step, agent: 2, u: vec![1e4, -1e4], s: vec![0.0, 0.0], c: 1.0, w_norm: 0.0 };
             let state = AgentState { step: st.step + 1, t: st.t, agent: 1, p: vec![9.0, 9.0], v: vec![0.0, 0.0] };
@@ -194,7 +195,7 @@ fn a_secure_run_through_zenohd_admits_no_intruder() {
             }
         })
         .wait()
-        .expect("agent 3 may subscribe to states");
+        .expect("agent 3 may subscribe to the step's states");
     // An observer watches with its own certificate, and tries to put too.
     let tap = Proc::spawn(
         args![

@@ -26,6 +26,18 @@ pub struct AgentState {
     pub v: Vec<f64>,
 }
 
+/// Plant → every agent process and the leader: all agents' states at step
+/// `step` in one message, so a receiving process gets one delivery per step
+/// instead of one per state it takes (the per-agent state keys carry the same
+/// states, for observers).
+#[derive(Debug, PartialEq, Serialize, Deserialize)]
+pub struct StepStates {
+    /// Control step index k of every state inside.
+    pub step: u64,
+    /// The states of agents 1..=N, in id order.
+    pub states: Vec<AgentState>,
+}
+
 /// Agent `agent` → plant: the control held over `[t_k, t_{k+1})`, with diagnostics.
 #[derive(Debug, PartialEq, Serialize, Deserialize)]
 pub struct AgentControl {

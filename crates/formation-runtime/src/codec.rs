@@ -19,6 +19,7 @@
 
 use formation_core::messages::{
     AgentCheckpoint, AgentControl, AgentState, CatchUp, JoinRequest, LeaderBroadcast, PlantStatus, SetupReply,
+    StepStates,
 };
 use serde::de::DeserializeOwned;
 use serde::Serialize;
@@ -30,6 +31,8 @@ pub const MAX_PAYLOAD: usize = 1 << 20;
 
 /// Encoding string of [`AgentState`].
 pub const AGENT_STATE_ENCODING: &str = "formation/AgentState;v1";
+/// Encoding string of [`StepStates`] (every agent's state of one step, in one message).
+pub const STEP_STATES_ENCODING: &str = "formation/StepStates;v1";
 /// Encoding string of [`AgentControl`].
 pub const AGENT_CONTROL_ENCODING: &str = "formation/AgentControl;v1";
 /// Encoding string of [`LeaderBroadcast`].
@@ -71,6 +74,11 @@ pub trait WireMessage: Serialize + DeserializeOwned {
 impl WireMessage for AgentState {
     const ENCODING: &'static str = AGENT_STATE_ENCODING;
     const TYPE_NAME: &'static str = "AgentState";
+}
+
+impl WireMessage for StepStates {
+    const ENCODING: &'static str = STEP_STATES_ENCODING;
+    const TYPE_NAME: &'static str = "StepStates";
 }
 
 impl WireMessage for AgentControl {
@@ -165,6 +173,18 @@ pub fn encode<M: WireMessage>(msg: &M) -> Vec<u8> {
         .expect("wire messages always encode (fixed structs of ints, floats, Vec<f64>, enums)")
 }
 
+/// The bytes of `StepStates { step, states }` without copying the states
+/// (the plant's batch, every step).
+pub fn encode_step_states(step: u64, states: &[AgentState]) -> Vec<u8> {
+    #[derive(Serialize)]
+    struct Borrowed<'a> {
+        step: u64,
+        states: &'a [AgentState],
+    }
+    bincode::serde::encode_to_vec(Borrowed { step, states }, ENCODE_CONFIG)
+        .expect("wire messages always encode (fixed structs of ints, floats, Vec<f64>, enums)")
+}
+
 /// Decodes one `M` that must fill `bytes` exactly.
 pub fn decode<M: WireMessage>(bytes: &[u8]) -> Result<M, CodecError> {
     let type_name = M::TYPE_NAME;
@@ -205,6 +225,7 @@ pub fn zenoh_encoding<M: WireMessage>() -> zenoh::bytes::Encoding {
 pub fn encoding_for(topic: &Topic) -> Option<&'static str> {
     match topic {
         Topic::State(_) => Some(AgentState::ENCODING),
+        Topic::States => Some(StepStates::ENCODING),
         Topic::Control(_) => Some(AgentControl::ENCODING),
         Topic::Broadcast => Some(LeaderBroadcast::ENCODING),
         Topic::Status => Some(PlantStatus::ENCODING),
@@ -235,6 +256,7 @@ pub fn decode_to_json(topic: &Topic, bytes: &[u8]) -> Result<serde_json::Value, 
     }
     match topic {
         Topic::State(_) => obj::<AgentState>(bytes),
+        Topic::States => obj::<StepStates>(bytes),
         Topic::Control(_) => obj::<AgentControl>(bytes),
         Topic::Broadcast => obj::<LeaderBroadcast>(bytes),
         Topic::Status => obj::<PlantStatus>(bytes),
@@ -497,6 +519,32 @@ mod tests {
     fn golden_agent_state() {
         check_golden(golden_state(), GOLDEN_STATE);
         assert_eq!(GOLDEN_STATE.len() / 2, 20 + 8 + 16 + 8 + 16);
+    }
+
+    /// A batch is its step, then the states as a Vec: the AgentState
+    /// layout after a u64 count (docs/wire.md); the borrowed encoder gives
+    /// the same bytes.
+    #[test]
+    fn golden_step_states() {
+        let second = AgentState { step: 42, t: 0.5, agent: 4, p: vec![0.0, 1.0], v: vec![0.0, 0.0] };
+        let batch = StepStates { step: 42, states: vec![golden_state(), second] };
+        let golden = [
+            "2a00000000000000",
+            "0200000000000000",
+            GOLDEN_STATE,
+            "2a00000000000000",
+            "000000000000e03f",
+            "04000000",
+            "0200000000000000",
+            "0000000000000000",
+            "000000000000f03f",
+            "0200000000000000",
+            "0000000000000000",
+            "0000000000000000",
+        ]
+        .concat();
+        assert_eq!(hex(&encode_step_states(42, &batch.states)), golden);
+        check_golden(batch, &golden);
     }
 
     #[test]

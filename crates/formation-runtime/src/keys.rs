@@ -6,6 +6,7 @@
 //! | key                                   | topic                          |
 //! |---------------------------------------|--------------------------------|
 //! | `formation/<run>/agent/<i>/state`     | [`Topic::State`]`(i)`          |
+//! | `formation/<run>/plant/states`        | [`Topic::States`]              |
 //! | `formation/<run>/agent/<i>/control`   | [`Topic::Control`]`(i)`        |
 //! | `formation/<run>/leader/broadcast`    | [`Topic::Broadcast`]           |
 //! | `formation/<run>/plant/status`        | [`Topic::Status`]              |
@@ -37,6 +38,9 @@ pub use formation_core::protocol::Process;
 pub enum Topic {
     /// `agent/<i>/state`: plant → agent i, its neighbours and the leader ([`formation_core::messages::AgentState`]).
     State(u32),
+    /// `plant/states`: plant → agents and leader, every agent's state of a
+    /// step in one message ([`formation_core::messages::StepStates`]).
+    States,
     /// `agent/<i>/control`: agent i → plant ([`formation_core::messages::AgentControl`]).
     Control(u32),
     /// `leader/broadcast`: leader → agents ([`formation_core::messages::LeaderBroadcast`]).
@@ -74,6 +78,7 @@ impl Topic {
                 debug_assert!(i >= 1, "agent ids are 1-based");
                 format!("{ROOT}/{run}/agent/{i}/control")
             }
+            Topic::States => format!("{ROOT}/{run}/plant/states"),
             Topic::Broadcast => format!("{ROOT}/{run}/leader/broadcast"),
             Topic::Status => format!("{ROOT}/{run}/plant/status"),
             Topic::Alive(Process::Plant) => format!("{ROOT}/{run}/alive/plant"),
@@ -145,6 +150,11 @@ pub fn setup_all(run: &RunId) -> String {
 /// `formation/<run>/agent/<i>/state`.
 pub fn agent_state(run: &RunId, agent: u32) -> String {
     Topic::State(agent).key(run)
+}
+
+/// `formation/<run>/plant/states`: every agent's state of a step, in one message.
+pub fn step_states(run: &RunId) -> String {
+    Topic::States.key(run)
 }
 
 /// `formation/<run>/agent/<i>/control`.
@@ -250,6 +260,7 @@ pub fn parse(key: &str) -> Option<(RunId, Topic)> {
         ["agent", i, "control"] => Topic::Control(parse_agent(i)?),
         ["leader", "broadcast"] => Topic::Broadcast,
         ["plant", "status"] => Topic::Status,
+        ["plant", "states"] => Topic::States,
         ["alive", "plant"] => Topic::Alive(Process::Plant),
         ["alive", "leader"] => Topic::Alive(Process::Leader),
         ["alive", "agent", i] => Topic::Alive(Process::Agent(parse_agent(i)?)),
@@ -280,6 +291,7 @@ mod tests {
 
     fn all_topics() -> Vec<Topic> {
         let mut v = vec![
+            Topic::States,
             Topic::Broadcast,
             Topic::Status,
             Topic::Alive(Process::Plant),

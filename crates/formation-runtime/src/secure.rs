@@ -11,8 +11,8 @@
 //! | identity   | may put                                  | may subscribe to                                   |
 //! |------------|------------------------------------------|----------------------------------------------------|
 //! | `plant`    | states, status, catch-ups                | controls, states, broadcast                        |
-//! | `leader`   | the broadcast                            | states, its catch-up                               |
-//! | `agent-i`  | `agent/i/control`                        | states, broadcast, its catch-up                    |
+//! | `leader`   | the broadcast                            | agents' states, its catch-up                       |
+//! | `agent-i`  | `agent/i/control`                        | `plant/states`, broadcast, its catch-up            |
 //! | `observer` | nothing                                  | everything                                         |
 //!
 //! plus each process's own liveliness token, the plant's setup queryable and
@@ -199,6 +199,7 @@ impl Layout {
                         &["put"],
                         vec![
                             any_run::all_states(),
+                            any_run::key(Topic::States),
                             any_run::key(Topic::Status),
                             any_run::all_agent_catch_ups(),
                             any_run::key(Topic::CatchUp(Process::Leader)),
@@ -208,7 +209,12 @@ impl Layout {
                         "plant-subscribe",
                         "ingress",
                         &["declare_subscriber"],
-                        vec![any_run::all_controls(), any_run::all_states(), any_run::key(Topic::Broadcast)],
+                        vec![
+                            any_run::all_controls(),
+                            any_run::all_states(),
+                            any_run::key(Topic::States),
+                            any_run::key(Topic::Broadcast),
+                        ],
                     ));
                     own.push(rule(
                         "plant-serve",
@@ -240,7 +246,7 @@ impl Layout {
                         "ingress",
                         &["declare_subscriber"],
                         vec![
-                            any_run::all_states(),
+                            any_run::key(Topic::States),
                             any_run::key(Topic::Broadcast),
                             any_run::key(Topic::CatchUp(Process::Agent(i))),
                         ],

@@ -1,14 +1,15 @@
 //! An agent process, and its checkpoints.
 
 use super::{
-    failure, feed, joined, linger_until_plant_leaves, Event, Inbound, Node, NodeError, NodeOptions, SetupSource, Wake,
+    decode, failure, feed, joined, linger_until_plant_leaves, Event, Inbound, Node, NodeError, NodeOptions,
+    SetupSource, Wake,
 };
 use crate::codec;
 use crate::keys::{self, Process, Topic};
 use crate::output::DropCounters;
 use formation_core::engine::EngineError;
 use formation_core::messages::{
-    AgentCheckpoint, AgentControl, AgentSetup, AgentState, CatchUp, LeaderBroadcast, SetupReply,
+    AgentCheckpoint, AgentControl, AgentSetup, CatchUp, LeaderBroadcast, SetupReply, StepStates,
 };
 use formation_core::protocol::{AgentMachine, AgentOutput, Machine, CHECKPOINT_EVERY};
 use std::path::{Path, PathBuf};
@@ -192,13 +193,8 @@ fn agents_session(
         joined_agents.push(join_agent(node, *id, source, opts)?);
     }
     let plant = joined_agents[0].0.clone();
-    let mut keys_taken = std::collections::BTreeSet::new();
-    for (_, a) in &joined_agents {
-        keys_taken.extend(a.machine.state_sources().iter().copied());
-    }
-    for &j in &keys_taken {
-        node.subscribe(&keys::agent_state(&node.run, j))?;
-    }
+    // Every state we take comes in the plant's one batch per step.
+    node.subscribe(&keys::step_states(&node.run))?;
     node.subscribe(&keys::leader_broadcast(&node.run))?;
     if opts.restart.resume {
         node.subscribe(&keys::catch_up(&node.run, Process::Agent(hosted[0].0)))?;
@@ -277,9 +273,20 @@ fn handle(agents: &mut [Agent<'_>], node: &Node, event: Event) -> Result<(), Nod
                 a.machine.handle_presence(process, present, node.clock.now())?;
             }
         }
-        Event::Data { topic: Topic::State(j), msg, .. } => {
-            for a in agents.iter_mut().filter(|a| a.machine.state_sources().contains(&j)) {
-                feed(node, &mut a.machine, &msg, |m, from, st: &AgentState| m.handle_state(j, from, st));
+        Event::Data { topic: Topic::States, msg, .. } => {
+            // A batch whose states are not all of its step does not decode.
+            let batch = decode::<StepStates>(&msg.key, &msg.encoding, &msg.payload)
+                .filter(|b| b.states.iter().all(|st| st.step == b.step));
+            let Some(batch) = batch else {
+                let v = agents[0].machine.handle_malformed();
+                node.note(agents[0].machine.counters(), &msg.key, v);
+                return Ok(());
+            };
+            for st in &batch.states {
+                for a in agents.iter_mut().filter(|a| a.machine.state_sources().contains(&st.agent)) {
+                    let v = a.machine.handle_state(st.agent, msg.sender.as_deref(), st);
+                    node.note(a.machine.counters(), &msg.key, v);
+                }
             }
         }
         Event::Data { topic: Topic::Broadcast, msg, .. } => {

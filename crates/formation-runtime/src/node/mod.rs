@@ -35,7 +35,7 @@ use std::cell::RefCell;
 use std::collections::BTreeSet;
 use std::time::{Duration, Instant};
 use zenoh::pubsub::Publisher;
-use zenoh::sample::SampleKind;
+use zenoh::sample::{Locality, SampleKind};
 use zenoh::{Session, Wait};
 
 mod agent;
@@ -253,7 +253,12 @@ impl Node {
 
     /// Publishes `msg`, with this session's id attached.
     fn put<M: WireMessage>(&self, publisher: &Publisher<'_>, msg: &M) -> Result<(), NodeError> {
-        publisher.put(codec::encode(msg)).attachment(self.attachment.clone()).wait().map_err(zerr)
+        self.put_encoded(publisher, codec::encode(msg))
+    }
+
+    /// Publishes a payload encoded already, with our sender attachment.
+    fn put_encoded(&self, publisher: &Publisher<'_>, payload: Vec<u8>) -> Result<(), NodeError> {
+        publisher.put(payload).attachment(self.attachment.clone()).wait().map_err(zerr)
     }
 
     /// Logs a verdict and remembers the key of a forgery.
@@ -278,11 +283,23 @@ impl Node {
 
     /// Subscribes to `key`, forwarding samples of our run's topics.
     fn subscribe(&mut self, key: &str) -> Result<(), NodeError> {
+        self.subscribe_from(key, Locality::Any)
+    }
+
+    /// Subscribes to `key` for what other sessions publish there only: the
+    /// plant's watch on its own keys, which would otherwise wake it for
+    /// every one of its own puts.
+    fn watch_others(&mut self, key: &str) -> Result<(), NodeError> {
+        self.subscribe_from(key, Locality::Remote)
+    }
+
+    fn subscribe_from(&mut self, key: &str, origin: Locality) -> Result<(), NodeError> {
         let tx = self.tx.clone();
         let run = self.run.clone();
         let sub = self
             .session
             .declare_subscriber(key)
+            .allowed_origin(origin)
             .callback(move |sample| {
                 let key = sample.key_expr().as_str().to_string();
                 let Some((r, topic)) = keys::parse(&key) else { return };

@@ -6,7 +6,7 @@ use crate::keys::{self, Process, Topic};
 use crate::output::{self, DropCounters, RunRecorder, SummaryFile};
 use formation_core::engine::EngineError;
 use formation_core::messages::{
-    AgentControl, AgentState, CatchUp, JoinRequest, LeaderBroadcast, Phase, PlantStatus, SetupReply,
+    AgentControl, AgentState, CatchUp, JoinRequest, LeaderBroadcast, Phase, PlantStatus, SetupReply, StepStates,
 };
 use formation_core::plant::Plant;
 use formation_core::protocol::{JoinVerdict, Machine, PlantMachine, StepEnd};
@@ -139,6 +139,8 @@ pub fn run_plant(
 struct PlantConnection {
     node: Node,
     state_pubs: Vec<Publisher<'static>>,
+    /// `plant/states`: the step's states in one message.
+    batch_pub: Publisher<'static>,
     status_pub: Publisher<'static>,
     token: zenoh::liveliness::LivelinessToken,
     /// The encoded setup reply of every process but the plant.
@@ -160,18 +162,21 @@ impl PlantConnection {
         node.events.trust(&plant);
         node.refuse_if_running(Process::Plant)?;
         node.subscribe(&keys::all_controls(&node.run))?;
-        // Its own state keys too: a state from any other session is forged.
-        node.subscribe(&keys::all_states(&node.run))?;
+        // Its own state keys too: a state from any other session is forged
+        // (remote only: its own puts need no look).
+        node.watch_others(&keys::all_states(&node.run))?;
+        node.watch_others(&keys::step_states(&node.run))?;
         node.subscribe(&keys::leader_broadcast(&node.run))?;
         node.watch_alive()?;
         node.serve_setup()?;
         let state_pubs: Vec<Publisher<'static>> =
             (1..=n).map(|i| node.publisher::<AgentState>(keys::agent_state(&node.run, i))).collect::<Result<_, _>>()?;
+        let batch_pub = node.publisher::<StepStates>(keys::step_states(&node.run))?;
         let status_pub = node.publisher::<PlantStatus>(keys::plant_status(&node.run))?;
         let token = node.token(Process::Plant)?;
         status(&node, &status_pub, 0, 0.0, f64::NAN, f64::NAN, Phase::Waiting);
         tracing::info!(run = %node.run, agents = n, "plant: waiting for leader and {n} agents");
-        Ok(Self { node, state_pubs, status_pub, token, setups })
+        Ok(Self { node, state_pubs, batch_pub, status_pub, token, setups })
     }
 
     /// Answers a join request with the machine's verdict.
@@ -225,6 +230,11 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
                 announced = true;
                 tracing::info!(steps, "plant: everyone is here, stepping");
             }
+            // One batch for the agent processes, and each state on its own
+            // key (the leader's one state, observers; a key nobody
+            // subscribes to costs no delivery).
+            let step = states.first().map_or(0, |s| s.step);
+            node.put_encoded(&c.batch_pub, codec::encode_step_states(step, states))?;
             for (publisher, st) in c.state_pubs.iter().zip(states) {
                 node.put(publisher, st)?;
             }
@@ -272,11 +282,11 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
             Wake::Event(Event::Data { topic: Topic::Broadcast, msg, .. }) => {
                 feed(node, &mut *machine, &msg, |m, from, b: &LeaderBroadcast| m.handle_broadcast(from, b))
             }
-            Wake::Event(Event::Data { topic: Topic::State(_), msg, trusted }) => {
-                // Our own echo (the trusted lane, our id) costs no decode.
-                if !(trusted && msg.sender.as_deref() == Some(node.zid.as_str())) {
-                    feed(node, &mut *machine, &msg, |m, from, _: &AgentState| m.handle_state_seen(from))
-                }
+            Wake::Event(Event::Data { topic: Topic::State(_), msg, .. }) => {
+                feed(node, &mut *machine, &msg, |m, from, _: &AgentState| m.handle_state_seen(from))
+            }
+            Wake::Event(Event::Data { topic: Topic::States, msg, .. }) => {
+                feed(node, &mut *machine, &msg, |m, from, _: &StepStates| m.handle_state_seen(from))
             }
             Wake::Event(Event::Data { msg, .. }) => tracing::debug!(key = msg.key, "plant: ignored"),
         }
