@@ -5,7 +5,7 @@
 //! Every test has its own endpoint (a free loopback port) and its own run id.
 
 use crate::support::{self, alive, assert_same_bytes, Proc};
-use formation_core::messages::{AgentControl, AgentState, LeaderBroadcast};
+use formation_core::messages::{AgentControl, AgentState, LeaderBroadcast, StepControls, StepStates};
 use formation_runtime::codec::{self, WireMessage};
 use formation_runtime::keys::{self, Process, RunId};
 use formation_runtime::session::ZenohOptions;
@@ -143,6 +143,13 @@ pub(crate) fn targets(run: &RunId, agents: u32) -> Vec<Target> {
     let broadcast =
         |step| LeaderBroadcast { step, t: 0.0, e_r: vec![0.0, 1.0], e_r_dot: vec![0.0, 0.0], v_r: vec![0.2, 0.5] };
     v.push(target(keys::leader_broadcast(run), broadcast(1), broadcast(FAR)));
+    // The batches: the plant's states of a step, a multi-agent process's controls.
+    let state = |step| AgentState { step, t: 0.0, agent: 1, p: vec![0.5, -0.5], v: vec![0.0, 0.0] };
+    let states = |step| StepStates { step, states: vec![state(step)] };
+    v.push(target(keys::step_states(run), states(1), states(FAR)));
+    let control = |step| AgentControl { step, agent: 1, u: vec![1.0, 2.0], s: vec![0.0, 0.0], c: 200.0, w_norm: 0.0 };
+    let controls = |step| StepControls { step, controls: vec![control(step)] };
+    v.push(target(keys::step_controls(run, 1), controls(1), controls(FAR)));
     v
 }
 

@@ -55,6 +55,16 @@ pub struct AgentControl {
     pub w_norm: f64,
 }
 
+/// A process hosting several agents → plant: their controls of step `step`
+/// in one message (one delivery per process per step instead of one per agent).
+#[derive(Debug, PartialEq, Serialize, Deserialize)]
+pub struct StepControls {
+    /// Control step index k of every control inside.
+    pub step: u64,
+    /// The hosted agents' controls, in id order.
+    pub controls: Vec<AgentControl>,
+}
+
 /// Leader → agents: the target-relative state of Assumption 5 at step `step`.
 #[derive(Debug, PartialEq, Serialize, Deserialize)]
 pub struct LeaderBroadcast {

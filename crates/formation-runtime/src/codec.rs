@@ -19,7 +19,7 @@
 
 use formation_core::messages::{
     AgentCheckpoint, AgentControl, AgentState, CatchUp, JoinRequest, LeaderBroadcast, PlantStatus, SetupReply,
-    StepStates,
+    StepControls, StepStates,
 };
 use serde::de::DeserializeOwned;
 use serde::Serialize;
@@ -33,6 +33,8 @@ pub const MAX_PAYLOAD: usize = 1 << 20;
 pub const AGENT_STATE_ENCODING: &str = "formation/AgentState;v1";
 /// Encoding string of [`StepStates`] (every agent's state of one step, in one message).
 pub const STEP_STATES_ENCODING: &str = "formation/StepStates;v1";
+/// Encoding string of [`StepControls`] (the controls of the agents one process hosts, in one message).
+pub const STEP_CONTROLS_ENCODING: &str = "formation/StepControls;v1";
 /// Encoding string of [`AgentControl`].
 pub const AGENT_CONTROL_ENCODING: &str = "formation/AgentControl;v1";
 /// Encoding string of [`LeaderBroadcast`].
@@ -79,6 +81,11 @@ impl WireMessage for AgentState {
 impl WireMessage for StepStates {
     const ENCODING: &'static str = STEP_STATES_ENCODING;
     const TYPE_NAME: &'static str = "StepStates";
+}
+
+impl WireMessage for StepControls {
+    const ENCODING: &'static str = STEP_CONTROLS_ENCODING;
+    const TYPE_NAME: &'static str = "StepControls";
 }
 
 impl WireMessage for AgentControl {
@@ -226,6 +233,7 @@ pub fn encoding_for(topic: &Topic) -> Option<&'static str> {
     match topic {
         Topic::State(_) => Some(AgentState::ENCODING),
         Topic::States => Some(StepStates::ENCODING),
+        Topic::Controls(_) => Some(StepControls::ENCODING),
         Topic::Control(_) => Some(AgentControl::ENCODING),
         Topic::Broadcast => Some(LeaderBroadcast::ENCODING),
         Topic::Status => Some(PlantStatus::ENCODING),
@@ -257,6 +265,7 @@ pub fn decode_to_json(topic: &Topic, bytes: &[u8]) -> Result<serde_json::Value, 
     match topic {
         Topic::State(_) => obj::<AgentState>(bytes),
         Topic::States => obj::<StepStates>(bytes),
+        Topic::Controls(_) => obj::<StepControls>(bytes),
         Topic::Control(_) => obj::<AgentControl>(bytes),
         Topic::Broadcast => obj::<LeaderBroadcast>(bytes),
         Topic::Status => obj::<PlantStatus>(bytes),
@@ -545,6 +554,13 @@ mod tests {
         .concat();
         assert_eq!(hex(&encode_step_states(42, &batch.states)), golden);
         check_golden(batch, &golden);
+    }
+
+    /// A process's controls: its step, then the AgentControls as a Vec.
+    #[test]
+    fn golden_step_controls() {
+        let golden = ["2a00000000000000", "0100000000000000", GOLDEN_CONTROL].concat();
+        check_golden(StepControls { step: 42, controls: vec![golden_control()] }, &golden);
     }
 
     #[test]

@@ -8,6 +8,7 @@
 //! | `formation/<run>/agent/<i>/state`     | [`Topic::State`]`(i)`          |
 //! | `formation/<run>/plant/states`        | [`Topic::States`]              |
 //! | `formation/<run>/agent/<i>/control`   | [`Topic::Control`]`(i)`        |
+//! | `formation/<run>/agents/<i>/controls` | [`Topic::Controls`]`(i)`       |
 //! | `formation/<run>/leader/broadcast`    | [`Topic::Broadcast`]           |
 //! | `formation/<run>/plant/status`        | [`Topic::Status`]              |
 //! | `formation/<run>/alive/plant`         | [`Topic::Alive`]`(Plant)`      |
@@ -43,6 +44,10 @@ pub enum Topic {
     States,
     /// `agent/<i>/control`: agent i → plant ([`formation_core::messages::AgentControl`]).
     Control(u32),
+    /// `agents/<i>/controls`: a process hosting agents i, i+1, … → plant,
+    /// their controls of a step in one message
+    /// ([`formation_core::messages::StepControls`]).
+    Controls(u32),
     /// `leader/broadcast`: leader → agents ([`formation_core::messages::LeaderBroadcast`]).
     Broadcast,
     /// `plant/status`: plant → watchers ([`formation_core::messages::PlantStatus`]).
@@ -79,6 +84,10 @@ impl Topic {
                 format!("{ROOT}/{run}/agent/{i}/control")
             }
             Topic::States => format!("{ROOT}/{run}/plant/states"),
+            Topic::Controls(i) => {
+                debug_assert!(i >= 1, "agent ids are 1-based");
+                format!("{ROOT}/{run}/agents/{i}/controls")
+            }
             Topic::Broadcast => format!("{ROOT}/{run}/leader/broadcast"),
             Topic::Status => format!("{ROOT}/{run}/plant/status"),
             Topic::Alive(Process::Plant) => format!("{ROOT}/{run}/alive/plant"),
@@ -157,6 +166,17 @@ pub fn step_states(run: &RunId) -> String {
     Topic::States.key(run)
 }
 
+/// `formation/<run>/agents/<first>/controls`: the controls of the process
+/// whose first hosted agent is `first`.
+pub fn step_controls(run: &RunId, first: u32) -> String {
+    Topic::Controls(first).key(run)
+}
+
+/// `formation/<run>/agents/*/controls`: every multi-agent process's controls.
+pub fn all_step_controls(run: &RunId) -> String {
+    format!("{ROOT}/{run}/agents/*/controls")
+}
+
 /// `formation/<run>/agent/<i>/control`.
 pub fn agent_control(run: &RunId, agent: u32) -> String {
     Topic::Control(agent).key(run)
@@ -222,6 +242,11 @@ pub mod any_run {
         format!("{ROOT}/*/agent/*/control")
     }
 
+    /// `formation/*/agents/*/controls`: every multi-agent process's controls.
+    pub fn all_step_controls() -> String {
+        format!("{ROOT}/*/agents/*/controls")
+    }
+
     /// `formation/*/agent/*/catchup`: every agent's catch-up.
     pub fn all_agent_catch_ups() -> String {
         format!("{ROOT}/*/agent/*/catchup")
@@ -261,6 +286,7 @@ pub fn parse(key: &str) -> Option<(RunId, Topic)> {
         ["leader", "broadcast"] => Topic::Broadcast,
         ["plant", "status"] => Topic::Status,
         ["plant", "states"] => Topic::States,
+        ["agents", i, "controls"] => Topic::Controls(parse_agent(i)?),
         ["alive", "plant"] => Topic::Alive(Process::Plant),
         ["alive", "leader"] => Topic::Alive(Process::Leader),
         ["alive", "agent", i] => Topic::Alive(Process::Agent(parse_agent(i)?)),
@@ -302,6 +328,7 @@ mod tests {
         for i in [1, 2, 9, 10, 123, u32::MAX] {
             v.push(Topic::State(i));
             v.push(Topic::Control(i));
+            v.push(Topic::Controls(i));
             v.push(Topic::Alive(Process::Agent(i)));
             v.push(Topic::Setup(Process::Agent(i)));
             v.push(Topic::CatchUp(Process::Agent(i)));

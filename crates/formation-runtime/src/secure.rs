@@ -211,6 +211,7 @@ impl Layout {
                         &["declare_subscriber"],
                         vec![
                             any_run::all_controls(),
+                            any_run::all_step_controls(),
                             any_run::all_states(),
                             any_run::key(Topic::States),
                             any_run::key(Topic::Broadcast),

@@ -9,7 +9,7 @@ use crate::keys::{self, Process, Topic};
 use crate::output::DropCounters;
 use formation_core::engine::EngineError;
 use formation_core::messages::{
-    AgentCheckpoint, AgentControl, AgentSetup, CatchUp, LeaderBroadcast, SetupReply, StepStates,
+    AgentCheckpoint, AgentControl, AgentSetup, CatchUp, LeaderBroadcast, SetupReply, StepControls, StepStates,
 };
 use formation_core::protocol::{AgentMachine, AgentOutput, Machine, CHECKPOINT_EVERY};
 use std::path::{Path, PathBuf};
@@ -89,16 +89,24 @@ struct Agent<'a> {
 impl Agent<'_> {
     /// Publishes the control the machine has, if any, and checkpoints.
     fn poll(&mut self) -> Result<(), NodeError> {
-        let now = self.node.clock.now();
-        if let Some(AgentOutput::Control(c)) = self.machine.poll(now).map_err(EngineError::from)? {
-            if c.step >= self.send_from {
-                self.node.put(&self.publisher, c)?;
-            }
-            if self.machine.step() % CHECKPOINT_EVERY == 0 {
-                self.save()?;
-            }
+        if let Some(c) = self.poll_control()? {
+            self.node.put(&self.publisher, &c)?;
         }
         Ok(())
+    }
+
+    /// The control the machine has for the plant, if any (checkpointing
+    /// first when one is due).
+    fn poll_control(&mut self) -> Result<Option<AgentControl>, NodeError> {
+        let now = self.node.clock.now();
+        let Some(AgentOutput::Control(c)) = self.machine.poll(now).map_err(EngineError::from)? else {
+            return Ok(None);
+        };
+        let c = (c.step >= self.send_from).then(|| c.clone());
+        if self.machine.step() % CHECKPOINT_EVERY == 0 {
+            self.save()?;
+        }
+        Ok(c)
     }
 
     fn save(&self) -> Result<(), NodeError> {
@@ -223,12 +231,30 @@ fn agents_session(
         let id = a.machine.id();
         tracing::info!(run = %node.run, agent = id, neighbours = ?&a.machine.state_sources()[1..], "agent: ready");
     }
+    // Several agents send their controls of a step in one message.
+    let batch = match agents.len() {
+        1 => None,
+        _ => Some(node.publisher::<StepControls>(keys::step_controls(&node.run, agents[0].machine.id()))?),
+    };
+    let mut pending: Vec<AgentControl> = Vec::with_capacity(agents.len());
     // A restarted agent is behind the run until its catch-up: live messages
     // wait for it (they are for a later step than its machine's).
     let mut waiting: Option<Vec<Event>> = opts.restart.resume.then(Vec::new);
     loop {
-        for a in &mut agents {
-            a.poll()?;
+        match &batch {
+            None => agents[0].poll()?,
+            Some(publisher) => {
+                for a in &mut agents {
+                    pending.extend(a.poll_control()?);
+                }
+                // Every hosted agent answers the same inputs: the batch is
+                // whole once each has its control of the step.
+                if pending.len() == agents.len() {
+                    let step = pending[0].step;
+                    debug_assert!(pending.iter().all(|c| c.step == step), "hosted agents out of step");
+                    node.put(publisher, &StepControls { step, controls: std::mem::take(&mut pending) })?;
+                }
+            }
         }
         if agents.iter().all(|a| a.machine.finished()) {
             linger_until_plant_leaves(node, Duration::from_secs(10));

@@ -1,12 +1,13 @@
 //! The plant process.
 
-use super::{failure, feed, Event, Node, NodeError, NodeOptions, Wake};
+use super::{decode, failure, feed, Event, Node, NodeError, NodeOptions, Wake};
 use crate::codec;
 use crate::keys::{self, Process, Topic};
 use crate::output::{self, DropCounters, RunRecorder, SummaryFile};
 use formation_core::engine::EngineError;
 use formation_core::messages::{
-    AgentControl, AgentState, CatchUp, JoinRequest, LeaderBroadcast, Phase, PlantStatus, SetupReply, StepStates,
+    AgentControl, AgentState, CatchUp, JoinRequest, LeaderBroadcast, Phase, PlantStatus, SetupReply, StepControls,
+    StepStates,
 };
 use formation_core::plant::Plant;
 use formation_core::protocol::{JoinVerdict, Machine, PlantMachine, StepEnd};
@@ -162,6 +163,7 @@ impl PlantConnection {
         node.events.trust(&plant);
         node.refuse_if_running(Process::Plant)?;
         node.subscribe(&keys::all_controls(&node.run))?;
+        node.subscribe(&keys::all_step_controls(&node.run))?;
         // Its own state keys too: a state from any other session is forged
         // (remote only: its own puts need no look).
         node.watch_others(&keys::all_states(&node.run))?;
@@ -278,6 +280,23 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
             Wake::Event(Event::Join { process, query }) => c.answer_join(machine, process, query),
             Wake::Event(Event::Data { topic: Topic::Control(id), msg, .. }) => {
                 feed(node, &mut *machine, &msg, |m, from, c: &AgentControl| m.handle_control(id, from, c))
+            }
+            Wake::Event(Event::Data { topic: Topic::Controls(_), msg, .. }) => {
+                // A batch whose controls are not all of its step does not decode.
+                let batch = decode::<StepControls>(&msg.key, &msg.encoding, &msg.payload)
+                    .filter(|b| b.controls.iter().all(|c| c.step == b.step));
+                match batch {
+                    Some(batch) => {
+                        for c in &batch.controls {
+                            let v = machine.handle_control(c.agent, msg.sender.as_deref(), c);
+                            node.note(machine.counters(), &msg.key, v);
+                        }
+                    }
+                    None => {
+                        let v = machine.handle_malformed();
+                        node.note(machine.counters(), &msg.key, v);
+                    }
+                }
             }
             Wake::Event(Event::Data { topic: Topic::Broadcast, msg, .. }) => {
                 feed(node, &mut *machine, &msg, |m, from, b: &LeaderBroadcast| m.handle_broadcast(from, b))
