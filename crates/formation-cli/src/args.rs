@@ -172,6 +172,13 @@ pub(crate) enum Command {
         /// (e.g. transport tuning); its endpoints are replaced by loopback ones.
         #[arg(long, value_name = "FILE")]
         zenoh_config: Option<PathBuf>,
+        /// peer: every process a peer on loopback (full mesh); client: every
+        /// process, the ping-pong pair included, a client of the router at --connect.
+        #[arg(long, default_value = "peer")]
+        mode: Mode,
+        /// The router (zenohd) for --mode client, e.g. tcp/127.0.0.1:7447.
+        #[arg(long, required_if_eq("mode", "client"))]
+        connect: Option<String>,
     },
     /// A throw-away CA, one certificate per process, and the zenohd and
     /// process configurations of a secure deployment (mTLS + access control;

@@ -397,40 +397,55 @@ pub(crate) fn bench_pong(net: &NetArgs) -> Result<()> {
     Ok(())
 }
 
+/// How `formation bench` connects its processes.
+#[derive(Debug)]
+pub(crate) struct BenchSetup<'a> {
+    /// Agents per agent process.
+    pub(crate) per_process: u32,
+    /// A Zenoh configuration file for every session.
+    pub(crate) zenoh_config: Option<&'a Path>,
+    /// Every process a client of this router (`None`: peers on loopback).
+    pub(crate) router: Option<&'a str>,
+}
+
 pub(crate) fn bench(
     agents: &[usize],
     steps: u64,
     iterations: usize,
     json: Option<&Path>,
-    per_process: u32,
-    zenoh_config: Option<&Path>,
+    setup: &BenchSetup<'_>,
 ) -> Result<()> {
     use formation_runtime::bench;
+    let per_process = setup.per_process;
     let exe = std::env::current_exe().context("locating this binary")?;
-    let base = zenoh_config.map(ConfigFile::load).transpose()?;
-    let config_args: Vec<String> =
-        zenoh_config.map(|f| vec!["--zenoh-config".into(), f.display().to_string()]).unwrap_or_default();
+    let base = setup.zenoh_config.map(ConfigFile::load).transpose()?;
+    let mut net_args: Vec<String> =
+        setup.zenoh_config.map(|f| vec!["--zenoh-config".into(), f.display().to_string()]).unwrap_or_default();
+    if let Some(router) = setup.router {
+        net_args.extend(["--mode".into(), "client".into(), "--connect".into(), router.into()]);
+    } else {
+        net_args.extend(["--mode".into(), "peer".into()]);
+    }
     let endpoint = free_loopback_endpoint()?;
     let run = format!("bench-{}", std::process::id());
     // Ping-pong between this process (listening) and a child (connecting), same settings as a run.
     let mut child = std::process::Command::new(&exe)
-        .args(["bench-pong", "--run", &run, "--endpoint", &endpoint, "--mode", "peer", "--exit-with-parent"])
-        .args(&config_args)
+        .args(["bench-pong", "--run", &run, "--endpoint", &endpoint, "--exit-with-parent"])
+        .args(&net_args)
         .stdin(std::process::Stdio::piped())
         .spawn()
         .context("starting the pong process")?;
-    let rtt = bench::ping(
-        &ZenohOptions::peer(vec![endpoint.clone()], Vec::new()).with_base(base),
-        &RunId::new(run.clone())?,
-        64,
-        200,
-        iterations,
-    );
+    let ping_opts = match setup.router {
+        Some(router) => ZenohOptions::client(vec![router.to_string()]),
+        None => ZenohOptions::peer(vec![endpoint.clone()], Vec::new()),
+    };
+    let rtt = bench::ping(&ping_opts.with_base(base), &RunId::new(run.clone())?, 64, 200, iterations);
     let _ = child.kill();
     let _ = child.wait();
     let rtt = rtt?;
+    let via = setup.router.map_or_else(|| "peers".to_string(), |r| format!("clients of {r}"));
     println!(
-        "zenoh ping-pong, 64 B, 2 processes: p50 {:.1} us, p99 {:.1} us, mean {:.1} us ({} samples)",
+        "zenoh ping-pong, 64 B, 2 processes ({via}): p50 {:.1} us, p99 {:.1} us, mean {:.1} us ({} samples)",
         rtt.p50_us, rtt.p99_us, rtt.mean_us, rtt.samples
     );
     let dir = std::env::temp_dir().join(format!("formation-bench-{}", std::process::id()));
@@ -453,11 +468,9 @@ pub(crate) fn bench(
                 &per_process.to_string(),
                 "--endpoint",
                 &free_loopback_endpoint()?,
-                "--mode",
-                "peer",
                 "--no-plot",
             ])
-            .args(&config_args)
+            .args(&net_args)
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
             .status()
@@ -477,6 +490,7 @@ pub(crate) fn bench(
         results.push(serde_json::json!({
             "agents": n,
             "agents_per_process": per_process,
+            "mode": if setup.router.is_some() { "client" } else { "peer" },
             "step_us": step_us,
             "steps_per_second": sps,
             "round_trips": step_us / rtt.p50_us

@@ -54,8 +54,17 @@ fn main() -> std::process::ExitCode {
         Command::Plot(a) => report::plot(a),
         Command::Compare(a) => report::compare(a),
         Command::Sweep(a) => report::sweep(a),
-        Command::Bench { agents, steps, iterations, json, agents_per_process, zenoh_config } => {
-            commands::bench(agents, *steps, *iterations, json.as_deref(), *agents_per_process, zenoh_config.as_deref())
+        Command::Bench { agents, steps, iterations, json, agents_per_process, zenoh_config, mode, connect } => {
+            let router = match mode {
+                formation_runtime::session::Mode::Client => connect.as_deref(),
+                formation_runtime::session::Mode::Peer => None,
+            };
+            let setup = commands::BenchSetup {
+                per_process: *agents_per_process,
+                zenoh_config: zenoh_config.as_deref(),
+                router,
+            };
+            commands::bench(agents, *steps, *iterations, json.as_deref(), &setup)
         }
         Command::Certs { out, agents, router, force } => commands::certs(out, *agents, router, *force),
         Command::BenchPong { net } => commands::bench_pong(net),
