@@ -175,6 +175,10 @@ pub(crate) enum Command {
         #[command(flatten)]
         net: NetArgs,
     },
+    /// Record a live run into an MCAP file (JSON Foxglove opens, plus the exact wire bytes) until it ends.
+    Record(RecordArgs),
+    /// Republish a `formation record` file onto Zenoh with its keys, encodings, bytes and pacing.
+    Replay(ReplayArgs),
     /// List live processes (liveliness tokens) and the keys seen for a while.
     Topics {
         /// How long to listen, seconds.
@@ -183,6 +187,41 @@ pub(crate) enum Command {
         #[command(flatten)]
         net: TapNetArgs,
     },
+}
+
+/// `formation record --run ID --out FILE.mcap`: an observer that records one
+/// run (docs/recording.md).
+#[derive(clap::Args, Debug, Clone)]
+pub(crate) struct RecordArgs {
+    /// The MCAP file to write (created, with its directory; replaced if it exists).
+    #[arg(long)]
+    pub(crate) out: PathBuf,
+    /// Also listen here, so that the run's processes can connect to the
+    /// recorder (`launch --connect` this endpoint): then it hears step 0 for sure.
+    #[arg(long)]
+    pub(crate) listen: Vec<String>,
+    /// `--run` is required: the run to record.
+    #[command(flatten)]
+    pub(crate) net: TapNetArgs,
+}
+
+/// `formation replay FILE.mcap`: republishes a recording (docs/recording.md).
+/// It listens on `--endpoint` as a plant does (default tcp/127.0.0.1:7447),
+/// so `tap`, `topics` and other observers connect there; `--run NEW_ID`
+/// republishes under another run id. The run-process flags (timeouts,
+/// restarts) do not apply.
+#[derive(clap::Args, Debug, Clone)]
+pub(crate) struct ReplayArgs {
+    /// A file written by `formation record`.
+    pub(crate) file: PathBuf,
+    /// Pacing: 1 as recorded, 2 twice as fast, 0 as fast as possible.
+    #[arg(long, default_value_t = 1.0, value_parser = speed, allow_negative_numbers = true)]
+    pub(crate) speed: f64,
+    /// Seconds to wait for a subscriber before the first message (0: start at once).
+    #[arg(long, default_value_t = 10.0, value_parser = seconds, allow_negative_numbers = true)]
+    pub(crate) wait_subscriber: f64,
+    #[command(flatten)]
+    pub(crate) net: NetArgs,
 }
 
 /// How a process of a run reaches the others.
@@ -322,6 +361,14 @@ pub(crate) fn id_list(text: &str) -> Result<IdList, String> {
 /// Clap parser for a timeout: a positive, finite number of seconds.
 pub(crate) fn positive_seconds(text: &str) -> Result<f64, String> {
     parse_seconds(text, false)
+}
+
+/// Clap parser for `replay --speed`: a finite factor >= 0.
+pub(crate) fn speed(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
+        _ => Err(format!("{text:?} is not a speed factor (a number >= 0; 0 = as fast as possible)")),
+    }
 }
 
 /// Clap parser for a duration that may be zero.

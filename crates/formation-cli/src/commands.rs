@@ -493,3 +493,47 @@ pub(crate) fn agent(scenario: Option<&Path>, ids: &[u32], horizon: Option<f64>, 
     node::run_agents(&hosted, &net.node(s.as_ref(), Role::Other)?)?;
     Ok(())
 }
+
+/// `formation record --run ID --out FILE.mcap`.
+pub(crate) fn record(a: &crate::args::RecordArgs) -> Result<()> {
+    let run = a.net.run()?.context("--run: record needs the id of the run to record")?;
+    let mut zenoh = a.net.zenoh();
+    zenoh.listen.extend(a.listen.iter().cloned());
+    let stats = formation_runtime::record::record(&zenoh, &run, &a.out, a.net.connect_wait())?;
+    println!(
+        "record: run {:?}: {} messages -> {} ({} states, {} controls, {} broadcasts, {} status, {} catch-ups, \
+         {} liveliness events; {} malformed and {} foreign dropped)",
+        run.as_str(),
+        stats.messages,
+        a.out.display(),
+        stats.states,
+        stats.controls,
+        stats.broadcasts,
+        stats.status,
+        stats.catch_ups,
+        stats.alive,
+        stats.malformed,
+        stats.foreign
+    );
+    Ok(())
+}
+
+/// `formation replay FILE.mcap [--speed X] [--run NEW_ID]`.
+pub(crate) fn replay(a: &crate::args::ReplayArgs) -> Result<()> {
+    let run = a.net.run.clone().map(RunId::new).transpose().context("--run")?;
+    let options = formation_runtime::record::ReplayOptions {
+        speed: a.speed,
+        run,
+        wait_subscriber: Duration::from_secs_f64(a.wait_subscriber),
+    };
+    let stats = formation_runtime::record::replay(&a.net.zenoh(Role::Plant), &a.file, &options)?;
+    println!(
+        "replay: {}: {} messages, {} liveliness tokens declared, {} undeclared{}",
+        a.file.display(),
+        stats.puts,
+        stats.tokens_declared,
+        stats.tokens_undeclared,
+        if stats.interrupted { " (interrupted)" } else { "" }
+    );
+    Ok(())
+}

@@ -58,6 +58,8 @@ fn main() -> std::process::ExitCode {
             commands::bench(agents, *steps, *iterations, json.as_deref(), *agents_per_process)
         }
         Command::BenchPong { net } => commands::bench_pong(net),
+        Command::Record(a) => commands::record(a),
+        Command::Replay(a) => commands::replay(a),
         Command::Topics { duration, net } => net.run().and_then(|run| {
             formation_runtime::inspect::topics(&net.zenoh(), run.as_ref(), *duration, net.connect_wait())
                 .map_err(Into::into)

@@ -55,6 +55,27 @@ fn schema(name: &str) -> String {
             ],
             &["step", "t", "e_r", "e_r_dot", "v_r"],
         ),
+        "PlantStatus" => (
+            vec![
+                ("step", r#"{"type":"integer"}"#.into()),
+                ("t", r#"{"type":"number"}"#.into()),
+                ("ade", r#"{"type":["number","null"]}"#.into()),
+                ("sigma_min", r#"{"type":["number","null"]}"#.into()),
+                ("phase", r#"{"type":"string","enum":["Waiting","Running","Done","Failed"]}"#.into()),
+            ],
+            &["step", "t", "ade", "sigma_min", "phase"],
+        ),
+        "CatchUp" => (
+            vec![
+                ("at", r#"{"type":"integer"}"#.into()),
+                ("steps", r#"{"type":"array","items":{"type":"object"}}"#.into()),
+            ],
+            &["at", "steps"],
+        ),
+        "Alive" => (
+            vec![("process", r#"{"type":"string"}"#.into()), ("alive", r#"{"type":"boolean"}"#.into())],
+            &["process", "alive"],
+        ),
         _ => (
             vec![
                 ("step", r#"{"type":"integer"}"#.into()),
@@ -104,19 +125,35 @@ fn err(path: &Path, e: impl std::fmt::Display) -> OutputError {
     OutputError::Parse { path: path.to_path_buf(), message: format!("MCAP: {e}") }
 }
 
+/// Creates `path` (and its directory) as an uncompressed MCAP file.
+fn open_writer(path: &Path) -> Result<mcap::Writer<BufWriter<File>>, OutputError> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|cause| OutputError::Io { path: dir.to_path_buf(), cause })?;
+    }
+    let file = File::create(path).map_err(|cause| OutputError::Io { path: path.to_path_buf(), cause })?;
+    mcap::WriteOptions::new()
+        .compression(None)
+        .profile("")
+        .create(BufWriter::with_capacity(1 << 16, file))
+        .map_err(|e| err(path, e))
+}
+
+/// The `log_time` of a message of simulated time `t` seconds: nanoseconds,
+/// rounded, never negative (the one rule of every recording).
+pub fn log_time(t: f64) -> u64 {
+    (t * 1e9).round().max(0.0) as u64
+}
+
+/// The wall clock in nanoseconds since the Unix epoch (a recording's `publish_time`).
+pub fn wall_clock_ns() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
+}
+
 impl McapRecorder {
     /// Creates `path` for a run `run` of `agents` agents (its channels are
     /// the run's keys, `formation/<run>/…`).
     pub fn create(path: &Path, run: &str, agents: usize) -> Result<Self, OutputError> {
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(|cause| OutputError::Io { path: dir.to_path_buf(), cause })?;
-        }
-        let file = File::create(path).map_err(|cause| OutputError::Io { path: path.to_path_buf(), cause })?;
-        let mut writer = mcap::WriteOptions::new()
-            .compression(None)
-            .profile("")
-            .create(BufWriter::with_capacity(1 << 16, file))
-            .map_err(|e| err(path, e))?;
+        let mut writer = open_writer(path)?;
         let mut channel = |ty: &str, topic: String| -> Result<u16, OutputError> {
             let id = writer.add_schema(&format!("formation.{ty}"), "jsonschema", schema(ty).as_bytes());
             let id = id.map_err(|e| err(path, e))?;
@@ -140,7 +177,7 @@ impl McapRecorder {
         self.json.clear();
         serde_json::to_writer(&mut self.json, value).map_err(|e| err(&self.path, e))?;
         self.sequence = self.sequence.wrapping_add(1);
-        let log_time = (t * 1e9).round().max(0.0) as u64;
+        let log_time = log_time(t);
         let header = MessageHeader { channel_id: channel, sequence: self.sequence, log_time, publish_time: wall };
         self.writer.write_to_known_channel(&header, &self.json).map_err(|e| err(&self.path, e))?;
         self.messages += 1;
@@ -149,8 +186,7 @@ impl McapRecorder {
 
     /// Records one step with its metrics.
     pub fn record(&mut self, s: &Sample<'_>, m: &StepMetrics) -> Result<(), OutputError> {
-        let wall =
-            std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+        let wall = wall_clock_ns();
         for st in s.states {
             let ch = self.channel(&self.channels.states, st.agent)?;
             self.put::<AgentState>(ch, st, s.t, wall)?;
@@ -193,5 +229,313 @@ fn finite(x: f64) -> serde_json::Value {
         x.into()
     } else {
         serde_json::Value::Null
+    }
+}
+
+/// Topic prefix of the raw channels of a wire recording (`formation record`):
+/// `raw/<key>` holds the exact payload bytes of `<key>`.
+pub const RAW_PREFIX: &str = "raw/";
+/// Raw channel metadata: the Zenoh key expression the payloads were put on.
+pub const META_KEY: &str = "key";
+/// Raw channel metadata: the Zenoh encoding string of the payloads (also the
+/// channel's `message_encoding`).
+pub const META_ENCODING: &str = "zenoh_encoding";
+/// Raw channel metadata: the Zenoh attachment every payload carried, hex
+/// (absent: no attachment).
+pub const META_ATTACHMENT: &str = "attachment_hex";
+/// Schema name of the liveliness channels (`{"process": …, "alive": bool}`).
+pub const ALIVE_SCHEMA: &str = "formation.Alive";
+
+/// Identity of a raw channel: key, encoding, attachment.
+type RawId = (String, String, Option<Vec<u8>>);
+
+/// Writes what an observer heard on the wire into an MCAP file: a JSON
+/// channel per key (the schemas of [`McapRecorder`], so the channels both
+/// write agree) and a raw channel per key ([`RAW_PREFIX`]) with the exact
+/// payload bytes, the Zenoh encoding and the attachment, for bit-exact
+/// replay. Channels are added as their keys first appear.
+pub struct WireRecorder {
+    writer: mcap::Writer<BufWriter<File>>,
+    path: PathBuf,
+    json_channels: BTreeMap<String, u16>,
+    raw_channels: BTreeMap<RawId, u16>,
+    sequence: u32,
+    json: Vec<u8>,
+    messages: u64,
+}
+
+impl std::fmt::Debug for WireRecorder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("WireRecorder").field("path", &self.path).field("messages", &self.messages).finish()
+    }
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn unhex(s: &str) -> Option<Vec<u8>> {
+    if s.len() % 2 != 0 || !s.is_ascii() {
+        return None;
+    }
+    (0..s.len()).step_by(2).map(|i| u8::from_str_radix(&s[i..i + 2], 16).ok()).collect()
+}
+
+impl WireRecorder {
+    /// Creates `path` (and its directory).
+    pub fn create(path: &Path) -> Result<Self, OutputError> {
+        Ok(Self {
+            writer: open_writer(path)?,
+            path: path.to_path_buf(),
+            json_channels: BTreeMap::new(),
+            raw_channels: BTreeMap::new(),
+            sequence: 0,
+            json: Vec::new(),
+            messages: 0,
+        })
+    }
+
+    /// The file being written.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn write(&mut self, channel: u16, data: &[u8], log_time: u64, publish_time: u64) -> Result<(), OutputError> {
+        self.sequence = self.sequence.wrapping_add(1);
+        let header = MessageHeader { channel_id: channel, sequence: self.sequence, log_time, publish_time };
+        self.writer.write_to_known_channel(&header, data).map_err(|e| err(&self.path, e))?;
+        self.messages += 1;
+        Ok(())
+    }
+
+    /// Writes `value` as JSON on the channel `topic`, whose schema is the
+    /// JSON Schema of `type_name` (`AgentState`, `AgentControl`,
+    /// `LeaderBroadcast`, `PlantStatus`, `CatchUp`, `Alive`).
+    pub fn json<T: serde::Serialize>(
+        &mut self,
+        topic: &str,
+        type_name: &str,
+        value: &T,
+        log_time: u64,
+        publish_time: u64,
+    ) -> Result<(), OutputError> {
+        let channel = match self.json_channels.get(topic) {
+            Some(&id) => id,
+            None => {
+                let schema = self
+                    .writer
+                    .add_schema(&format!("formation.{type_name}"), "jsonschema", schema(type_name).as_bytes())
+                    .map_err(|e| err(&self.path, e))?;
+                let id =
+                    self.writer.add_channel(schema, topic, "json", &BTreeMap::new()).map_err(|e| err(&self.path, e))?;
+                self.json_channels.insert(topic.to_owned(), id);
+                id
+            }
+        };
+        self.json.clear();
+        serde_json::to_writer(&mut self.json, value).map_err(|e| err(&self.path, e))?;
+        let json = std::mem::take(&mut self.json);
+        let r = self.write(channel, &json, log_time, publish_time);
+        self.json = json;
+        r
+    }
+
+    /// Writes the exact `payload` of a sample on `key` with its Zenoh
+    /// `encoding` and `attachment`, on the raw channel `raw/<key>`.
+    pub fn raw(
+        &mut self,
+        key: &str,
+        encoding: &str,
+        attachment: Option<&[u8]>,
+        payload: &[u8],
+        log_time: u64,
+        publish_time: u64,
+    ) -> Result<(), OutputError> {
+        let id: RawId = (key.to_owned(), encoding.to_owned(), attachment.map(<[u8]>::to_vec));
+        let channel = match self.raw_channels.get(&id) {
+            Some(&c) => c,
+            None => {
+                let mut meta = BTreeMap::new();
+                meta.insert(META_KEY.to_owned(), key.to_owned());
+                meta.insert(META_ENCODING.to_owned(), encoding.to_owned());
+                if let Some(a) = attachment {
+                    meta.insert(META_ATTACHMENT.to_owned(), hex(a));
+                }
+                let topic = format!("{RAW_PREFIX}{key}");
+                let c = self.writer.add_channel(0, &topic, encoding, &meta).map_err(|e| err(&self.path, e))?;
+                self.raw_channels.insert(id, c);
+                c
+            }
+        };
+        self.write(channel, payload, log_time, publish_time)
+    }
+
+    /// Messages written so far (JSON and raw).
+    pub fn messages(&self) -> u64 {
+        self.messages
+    }
+
+    /// Writes the summary and index sections and closes the file.
+    pub fn finish(mut self) -> Result<u64, OutputError> {
+        self.writer.finish().map_err(|e| err(&self.path, e))?;
+        Ok(self.messages)
+    }
+}
+
+/// What happened on the wire, as a [`WireRecorder`] file holds it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum WireEvent {
+    /// A sample put on `key` (from a raw channel).
+    Put {
+        /// Key expression.
+        key: String,
+        /// Zenoh encoding string.
+        encoding: String,
+        /// Zenoh attachment, if the sample had one.
+        attachment: Option<Vec<u8>>,
+        /// The exact payload.
+        payload: Vec<u8>,
+    },
+    /// A liveliness token `key` appeared (`present`) or went away.
+    Alive {
+        /// The token's key expression.
+        key: String,
+        /// True when it appeared.
+        present: bool,
+    },
+}
+
+/// One [`WireEvent`] with its times.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RecordedEvent {
+    /// Simulated time, ns.
+    pub log_time: u64,
+    /// Wall clock when it was heard, ns since the Unix epoch.
+    pub publish_time: u64,
+    /// What it was.
+    pub event: WireEvent,
+}
+
+/// Reads the wire events of a `formation record` file in file order (the
+/// order they were heard): raw channels and liveliness channels; the JSON
+/// views of the data are skipped. Errors name the file and what is wrong: not
+/// an MCAP file, a truncated one, a raw channel without its key, or a file
+/// without any wire channel (e.g. one of `formation sim --record`, which holds
+/// only JSON views).
+pub fn read_wire_recording(path: &Path) -> Result<Vec<RecordedEvent>, OutputError> {
+    let bytes = std::fs::read(path).map_err(|cause| OutputError::Io { path: path.to_path_buf(), cause })?;
+    let stream = mcap::MessageStream::new(&bytes).map_err(|e| err(path, format!("not a readable MCAP file: {e}")))?;
+    let mut events = Vec::new();
+    let mut json_only = 0u64;
+    for (i, m) in stream.enumerate() {
+        let m = m.map_err(|e| err(path, format!("message {}: {e} (truncated or corrupt file?)", i + 1)))?;
+        let ch = &m.channel;
+        let event = if ch.topic.starts_with(RAW_PREFIX) {
+            let meta = |name: &str| {
+                ch.metadata.get(name).cloned().ok_or_else(|| {
+                    err(path, format!("raw channel {:?} has no {name:?} in its metadata", ch.topic))
+                })
+            };
+            let attachment = match ch.metadata.get(META_ATTACHMENT) {
+                None => None,
+                Some(h) => Some(unhex(h).ok_or_else(|| {
+                    err(path, format!("raw channel {:?}: {META_ATTACHMENT} {h:?} is not hex", ch.topic))
+                })?),
+            };
+            WireEvent::Put {
+                key: meta(META_KEY)?,
+                encoding: meta(META_ENCODING)?,
+                attachment,
+                payload: m.data.into_owned(),
+            }
+        } else if ch.schema.as_ref().is_some_and(|s| s.name == ALIVE_SCHEMA) {
+            let v: serde_json::Value = serde_json::from_slice(&m.data)
+                .map_err(|e| err(path, format!("liveliness channel {:?}: message {}: {e}", ch.topic, i + 1)))?;
+            let present = v.get("alive").and_then(serde_json::Value::as_bool).ok_or_else(|| {
+                err(path, format!("liveliness channel {:?}: message {} has no boolean \"alive\"", ch.topic, i + 1))
+            })?;
+            WireEvent::Alive { key: ch.topic.clone(), present }
+        } else {
+            json_only += 1;
+            continue;
+        };
+        events.push(RecordedEvent { log_time: m.log_time, publish_time: m.publish_time, event });
+    }
+    if events.is_empty() {
+        let what = if json_only > 0 {
+            format!(
+                "no wire channels (raw/… or liveliness) among its {json_only} messages: only JSON views, as \
+                 `formation sim --record` writes; record a live run with `formation record` to replay it"
+            )
+        } else {
+            "no messages".to_owned()
+        };
+        return Err(err(path, what));
+    }
+    Ok(events)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wire_recording_round_trips_bytes_encodings_attachments_and_tokens() {
+        let dir = std::env::temp_dir().join(format!("formation-mcap-test-{}", std::process::id()));
+        let path = dir.join("w.mcap");
+        let mut w = WireRecorder::create(&path).unwrap();
+        let state = AgentState { step: 1, t: 0.001, agent: 2, p: vec![1.0, 2.0], v: vec![0.0, -0.5] };
+        w.json("formation/r/agent/2/state", "AgentState", &state, log_time(0.001), 10).unwrap();
+        w.raw("formation/r/agent/2/state", "formation/AgentState;v1", Some(b"ab01"), &[1, 2, 3], 1_000_000, 10)
+            .unwrap();
+        w.json("formation/r/alive/plant", "Alive", &serde_json::json!({"process": "plant", "alive": true}), 0, 5)
+            .unwrap();
+        w.raw("formation/r/plant/status", "formation/PlantStatus;v1", None, &[], 7, 11).unwrap();
+        w.raw("formation/r/agent/2/state", "formation/AgentState;v1", Some(b"ab01"), &[4], 8, 12).unwrap();
+        assert_eq!(w.finish().unwrap(), 5);
+        let events = read_wire_recording(&path).unwrap();
+        let put = |key: &str, enc: &str, att: Option<&[u8]>, payload: &[u8]| WireEvent::Put {
+            key: key.into(),
+            encoding: enc.into(),
+            attachment: att.map(<[u8]>::to_vec),
+            payload: payload.to_vec(),
+        };
+        let got: Vec<(u64, u64, WireEvent)> = events.into_iter().map(|e| (e.log_time, e.publish_time, e.event)).collect();
+        assert_eq!(
+            got,
+            vec![
+                (1_000_000, 10, put("formation/r/agent/2/state", "formation/AgentState;v1", Some(b"ab01"), &[1, 2, 3])),
+                (0, 5, WireEvent::Alive { key: "formation/r/alive/plant".into(), present: true }),
+                (7, 11, put("formation/r/plant/status", "formation/PlantStatus;v1", None, &[])),
+                (8, 12, put("formation/r/agent/2/state", "formation/AgentState;v1", Some(b"ab01"), &[4])),
+            ]
+        );
+        // A JSON-only file (what `sim --record` writes) is refused, by name.
+        let sim = dir.join("sim.mcap");
+        let mut r = McapRecorder::create(&sim, "r", 1).unwrap();
+        r.put(r.channels.broadcast, &serde_json::json!({}), 0.0, 0).unwrap();
+        r.finish().unwrap();
+        let e = read_wire_recording(&sim).unwrap_err().to_string();
+        assert!(e.contains("sim.mcap") && e.contains("no wire channels"), "{e}");
+        // Not MCAP at all; missing.
+        std::fs::write(dir.join("bad.mcap"), b"not an mcap file").unwrap();
+        let e = read_wire_recording(&dir.join("bad.mcap")).unwrap_err().to_string();
+        assert!(e.contains("bad.mcap") && e.contains("not a readable MCAP file"), "{e}");
+        let e = read_wire_recording(&dir.join("missing.mcap")).unwrap_err().to_string();
+        assert!(e.contains("missing.mcap"), "{e}");
+        // Truncated: the file cut in the middle of its messages.
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(dir.join("cut.mcap"), &bytes[..bytes.len() / 2]).unwrap();
+        let e = read_wire_recording(&dir.join("cut.mcap")).unwrap_err().to_string();
+        assert!(e.contains("cut.mcap"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn hex_round_trip() {
+        assert_eq!(hex(b"\x00\xffA"), "00ff41");
+        assert_eq!(unhex("00ff41"), Some(b"\x00\xffA".to_vec()));
+        assert_eq!(unhex("0"), None);
+        assert_eq!(unhex("zz"), None);
     }
 }

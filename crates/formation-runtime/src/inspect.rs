@@ -58,7 +58,7 @@ const OBSERVER_RETRY_JSON5: &str = "{period_init_ms:50,period_max_ms:50,period_i
 
 /// Opens an observer's session and waits until it reaches a peer or a
 /// router, up to `timeout`; an error names the endpoints otherwise.
-fn open_observer(opts: &ZenohOptions, timeout: Duration) -> Result<zenoh::Session, InspectError> {
+pub(crate) fn open_observer(opts: &ZenohOptions, timeout: Duration) -> Result<zenoh::Session, InspectError> {
     let mut config = opts.to_config()?;
     config
         .insert_json5("connect/retry", OBSERVER_RETRY_JSON5)

@@ -216,6 +216,12 @@ pub fn parse(key: &str) -> Option<(RunId, Topic)> {
     Some((run, topic))
 }
 
+/// `key` moved to run `run`: the same topic under `formation/<run>/…`
+/// (`formation replay --run`). `None` for a key [`parse`] rejects.
+pub fn with_run(key: &str, run: &RunId) -> Option<String> {
+    parse(key).map(|(_, topic)| topic.key(run))
+}
+
 /// Canonical 1-based decimal: digits only, no leading zero, fits u32, not 0.
 fn parse_agent(s: &str) -> Option<u32> {
     if s.is_empty() || s.starts_with('0') || !s.bytes().all(|b| b.is_ascii_digit()) {
@@ -349,6 +355,21 @@ mod tests {
             "demo/example/zenoh-rs-pub",
         ] {
             assert_eq!(parse(key), None, "{key:?}");
+        }
+    }
+
+    #[test]
+    fn with_run_moves_every_key_and_only_formation_keys() {
+        let (from, to) = (run(), RunId::new("replayed-2").unwrap());
+        for topic in all_topics() {
+            assert_eq!(with_run(&topic.key(&from), &to), Some(topic.key(&to)), "{topic:?}");
+            assert_eq!(with_run(&topic.key(&from), &from), Some(topic.key(&from)));
+        }
+        assert_eq!(with_run("formation/a/agent/3/state", &to).as_deref(), Some("formation/replayed-2/agent/3/state"));
+        // The run id is a whole chunk: a key whose run merely contains the old id moves whole too.
+        assert_eq!(with_run("formation/aa/leader/broadcast", &to).as_deref(), Some("formation/replayed-2/leader/broadcast"));
+        for bad in ["formation/r/**", "other/r/plant/status", "formation/r/agent/0/state", "formation/r/bench/ping"] {
+            assert_eq!(with_run(bad, &to), None, "{bad}");
         }
     }
 
