@@ -424,11 +424,14 @@ pub struct RecordedEvent {
 /// only JSON views).
 pub fn read_wire_recording(path: &Path) -> Result<Vec<RecordedEvent>, OutputError> {
     let bytes = std::fs::read(path).map_err(|cause| OutputError::Io { path: path.to_path_buf(), cause })?;
+    if !bytes.starts_with(mcap::MAGIC) {
+        return Err(err(path, "not a readable MCAP file (it does not start with the MCAP magic)"));
+    }
     let stream = mcap::MessageStream::new(&bytes).map_err(|e| err(path, format!("not a readable MCAP file: {e}")))?;
     let mut events = Vec::new();
     let mut json_only = 0u64;
     for (i, m) in stream.enumerate() {
-        let m = m.map_err(|e| err(path, format!("message {}: {e} (truncated or corrupt file?)", i + 1)))?;
+        let m = m.map_err(|e| err(path, format!("corrupt or truncated after {i} messages: {e}")))?;
         let ch = &m.channel;
         let event = if ch.topic.starts_with(RAW_PREFIX) {
             let meta = |name: &str| {
