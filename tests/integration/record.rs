@@ -89,8 +89,15 @@ fn record_a_launch(dir: &Path) -> (PathBuf, String) {
         dir,
     );
     wait_listening(&listen, &recorder);
-    let launch =
-        spawn_launch_with(&scen, &dir.join("launch"), "0.5", &endpoint, &run, dir, &["--connect", &listen, "--no-plot"]);
+    let launch = spawn_launch_with(
+        &scen,
+        &dir.join("launch"),
+        "0.5",
+        &endpoint,
+        &run,
+        dir,
+        &["--connect", &listen, "--no-plot"],
+    );
     launch.finish(T).assert_success("formation launch");
     let o = recorder.finish(T);
     o.assert_success("formation record");
@@ -99,8 +106,11 @@ fn record_a_launch(dir: &Path) -> (PathBuf, String) {
     (file, run)
 }
 
+/// (encoding, attachment hex, payload) of each message of a key, in order, by key.
+type PerKey = BTreeMap<String, Vec<(String, Option<String>, Vec<u8>)>>;
+
 /// Every key's payloads in order, keys moved to run `to`.
-fn per_key(r: &Recording, to: &RunId) -> BTreeMap<String, Vec<(String, Option<String>, Vec<u8>)>> {
+fn per_key(r: &Recording, to: &RunId) -> PerKey {
     let mut m: BTreeMap<String, Vec<_>> = BTreeMap::new();
     for (key, enc, att, payload) in &r.raw {
         let k = keys::with_run(key, to).unwrap_or_else(|| panic!("not a formation key: {key}"));
@@ -121,11 +131,7 @@ fn record_of_a_launch_holds_every_step_of_every_key() {
     let run = RunId::new(run).unwrap();
     let r = read(&file);
     let raw = per_key(&r, &run);
-    fn steps<M: WireMessage>(
-        raw: &BTreeMap<String, Vec<(String, Option<String>, Vec<u8>)>>,
-        key: &str,
-        step: impl Fn(&M) -> u64,
-    ) -> Vec<M> {
+    fn steps<M: WireMessage>(raw: &PerKey, key: &str, step: impl Fn(&M) -> u64) -> Vec<M> {
         let msgs = raw.get(key).unwrap_or_else(|| panic!("no raw channel for {key}: {:?}", raw.keys()));
         let decoded: Vec<M> = msgs
             .iter()
@@ -249,7 +255,12 @@ fn replay_of_a_recording_records_the_same_messages() {
     let (ka, kb) = (per_key(&a, &new_run), per_key(&b, &new_run));
     assert_eq!(ka.keys().collect::<Vec<_>>(), kb.keys().collect::<Vec<_>>(), "the same keys");
     for (key, msgs) in &ka {
-        assert!(kb[key] == *msgs, "{key}: {} messages recorded, {} after the replay, or different bytes", msgs.len(), kb[key].len());
+        assert!(
+            kb[key] == *msgs,
+            "{key}: {} messages recorded, {} after the replay, or different bytes",
+            msgs.len(),
+            kb[key].len()
+        );
     }
     assert!(b.raw.iter().all(|m| keys::parse(&m.0).is_some_and(|(r, _)| r == new_run)), "every key in the new run");
     let appeared = |r: &Recording| {

@@ -435,9 +435,10 @@ pub fn read_wire_recording(path: &Path) -> Result<Vec<RecordedEvent>, OutputErro
         let ch = &m.channel;
         let event = if ch.topic.starts_with(RAW_PREFIX) {
             let meta = |name: &str| {
-                ch.metadata.get(name).cloned().ok_or_else(|| {
-                    err(path, format!("raw channel {:?} has no {name:?} in its metadata", ch.topic))
-                })
+                ch.metadata
+                    .get(name)
+                    .cloned()
+                    .ok_or_else(|| err(path, format!("raw channel {:?} has no {name:?} in its metadata", ch.topic)))
             };
             let attachment = match ch.metadata.get(META_ATTACHMENT) {
                 None => None,
@@ -503,7 +504,8 @@ mod tests {
             attachment: att.map(<[u8]>::to_vec),
             payload: payload.to_vec(),
         };
-        let got: Vec<(u64, u64, WireEvent)> = events.into_iter().map(|e| (e.log_time, e.publish_time, e.event)).collect();
+        let got: Vec<(u64, u64, WireEvent)> =
+            events.into_iter().map(|e| (e.log_time, e.publish_time, e.event)).collect();
         assert_eq!(
             got,
             vec![

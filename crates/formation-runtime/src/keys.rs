@@ -367,7 +367,10 @@ mod tests {
         }
         assert_eq!(with_run("formation/a/agent/3/state", &to).as_deref(), Some("formation/replayed-2/agent/3/state"));
         // The run id is a whole chunk: a key whose run merely contains the old id moves whole too.
-        assert_eq!(with_run("formation/aa/leader/broadcast", &to).as_deref(), Some("formation/replayed-2/leader/broadcast"));
+        assert_eq!(
+            with_run("formation/aa/leader/broadcast", &to).as_deref(),
+            Some("formation/replayed-2/leader/broadcast")
+        );
         for bad in ["formation/r/**", "other/r/plant/status", "formation/r/agent/0/state", "formation/r/bench/ping"] {
             assert_eq!(with_run(bad, &to), None, "{bad}");
         }

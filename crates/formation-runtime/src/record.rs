@@ -465,9 +465,12 @@ pub fn replay(opts: &ZenohOptions, path: &Path, o: &ReplayOptions) -> Result<Rep
     let mut publishers: HashMap<(String, String), zenoh::pubsub::Publisher<'static>> = HashMap::new();
     for e in &events {
         if let WireEvent::Put { key, encoding, .. } = &e.event {
-            if !publishers.contains_key(&(key.clone(), encoding.clone())) {
-                let p = session::publisher(&session, key.clone(), zenoh::bytes::Encoding::from(encoding.as_str()))?;
-                publishers.insert((key.clone(), encoding.clone()), p);
+            if let std::collections::hash_map::Entry::Vacant(slot) = publishers.entry((key.clone(), encoding.clone())) {
+                slot.insert(session::publisher(
+                    &session,
+                    key.clone(),
+                    zenoh::bytes::Encoding::from(encoding.as_str()),
+                )?);
             }
         }
     }
@@ -519,16 +522,15 @@ pub fn replay(opts: &ZenohOptions, path: &Path, o: &ReplayOptions) -> Result<Rep
                 }
                 .map_err(zerr)
             }
-            WireEvent::Alive { key, present: true } => {
-                if tokens.contains_key(&key) {
-                    Ok(())
-                } else {
-                    session.liveliness().declare_token(key.clone()).wait().map_err(zerr).map(|t| {
+            WireEvent::Alive { key, present: true } => match tokens.entry(key) {
+                std::collections::hash_map::Entry::Occupied(_) => Ok(()),
+                std::collections::hash_map::Entry::Vacant(slot) => {
+                    session.liveliness().declare_token(slot.key().clone()).wait().map_err(zerr).map(|t| {
                         stats.tokens_declared += 1;
-                        tokens.insert(key, t);
+                        slot.insert(t);
                     })
                 }
-            }
+            },
             WireEvent::Alive { key, present: false } => match tokens.remove(&key) {
                 Some(t) => {
                     stats.tokens_undeclared += 1;
