@@ -12,7 +12,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-const T: Duration = Duration::from_secs(90);
+const T: Duration = Duration::from_secs(30);
 /// Steps of the recorded run: 0.5 s at 1 ms.
 const STEPS: u64 = 501;
 const AGENTS: u32 = 4;
@@ -73,19 +73,7 @@ fn record_a_launch(dir: &Path) -> (PathBuf, String) {
     let run = support::unique_run("record");
     let file = dir.join("rec").join("run.mcap");
     let recorder = Proc::spawn(
-        args![
-            "record",
-            "--run",
-            &run,
-            "--out",
-            &file,
-            "--endpoint",
-            &endpoint,
-            "--listen",
-            &listen,
-            "--connect-timeout",
-            "60"
-        ],
+        args!["record", "--run", &run, "--out", &file, "--listen", &listen, "--connect-timeout", "60"],
         dir,
     );
     wait_listening(&listen, &recorder);

@@ -196,8 +196,9 @@ pub(crate) struct RecordArgs {
     /// The MCAP file to write (created, with its directory; replaced if it exists).
     #[arg(long)]
     pub(crate) out: PathBuf,
-    /// Also listen here, so that the run's processes can connect to the
-    /// recorder (`launch --connect` this endpoint): then it hears step 0 for sure.
+    /// Listen here, so that the run's processes can connect to the recorder
+    /// (`launch --connect` this endpoint): then it hears step 0 for sure.
+    /// Without --endpoint or --connect it then connects to nothing itself.
     #[arg(long)]
     pub(crate) listen: Vec<String>,
     /// `--run` is required: the run to record.

@@ -498,6 +498,10 @@ pub(crate) fn agent(scenario: Option<&Path>, ids: &[u32], horizon: Option<f64>, 
 pub(crate) fn record(a: &crate::args::RecordArgs) -> Result<()> {
     let run = a.net.run()?.context("--run: record needs the id of the run to record")?;
     let mut zenoh = a.net.zenoh();
+    if !a.listen.is_empty() && a.net.endpoint.is_none() && a.net.connect.is_empty() {
+        // Only listening: the run connects to the recorder, not the default endpoint.
+        zenoh.connect.clear();
+    }
     zenoh.listen.extend(a.listen.iter().cloned());
     let stats = formation_runtime::record::record(&zenoh, &run, &a.out, a.net.connect_wait())?;
     println!(

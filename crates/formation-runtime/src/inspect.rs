@@ -54,11 +54,11 @@ pub fn tap_line(key: &str, encoding: &str, payload: &[u8]) -> serde_json::Value 
 /// An observer retries its connection every 50 ms (not the processes' 100 to
 /// 500 ms back-off), so that one started before a run is connected before the
 /// plant's step 0.
-const OBSERVER_RETRY_JSON5: &str = "{period_init_ms:50,period_max_ms:50,period_increase_factor:1}";
+pub(crate) const OBSERVER_RETRY_JSON5: &str = "{period_init_ms:50,period_max_ms:50,period_increase_factor:1}";
 
 /// Opens an observer's session and waits until it reaches a peer or a
 /// router, up to `timeout`; an error names the endpoints otherwise.
-pub(crate) fn open_observer(opts: &ZenohOptions, timeout: Duration) -> Result<zenoh::Session, InspectError> {
+fn open_observer(opts: &ZenohOptions, timeout: Duration) -> Result<zenoh::Session, InspectError> {
     let mut config = opts.to_config()?;
     config
         .insert_json5("connect/retry", OBSERVER_RETRY_JSON5)

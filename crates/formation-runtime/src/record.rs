@@ -11,7 +11,7 @@
 //! finishes the file. The layout is in `docs/recording.md`.
 
 use crate::codec::{self, CodecError, WireMessage};
-use crate::inspect::{open_observer, InspectError};
+use crate::inspect::InspectError;
 use crate::keys::{self, Process, RunId, Topic};
 use crate::session::{self, zerr, SessionError, ZenohError, ZenohOptions};
 use formation_core::messages::{AgentControl, AgentState, CatchUp, LeaderBroadcast, Phase, PlantStatus};
@@ -278,14 +278,18 @@ pub fn record(
     let stop = interrupted().clone();
     // The file first: a bad path fails before any waiting.
     let recorder = WireRecorder::create(out)?;
-    let session = match open_observer(opts, connect_timeout) {
+    let session = match open_recorder_session(opts) {
         Ok(s) => s,
         Err(e) => {
             let _ = recorder.finish();
             let _ = std::fs::remove_file(out);
-            return Err(e.into());
+            return Err(e);
         }
     };
+    // Subscribe before any peer is there: Zenoh sends a session's
+    // declarations to each peer as its link opens, so a process that
+    // connects to the recorder (`--listen`) knows the subscription before it
+    // publishes anything.
     let (tx, rx) = mpsc::channel::<Heard>();
     let data_tx = tx.clone();
     let sub = session
@@ -313,11 +317,20 @@ pub fn record(
         })
         .wait()
         .map_err(zerr)?;
+    if let Err(e) = wait_for_peer(&session, opts, connect_timeout) {
+        drop(sub);
+        drop(alive_sub);
+        let _ = session.close().wait();
+        let _ = recorder.finish();
+        let _ = std::fs::remove_file(out);
+        return Err(e);
+    }
     tracing::info!(run = %run, file = %out.display(), "record: listening on {}", keys::run_all(run));
     let mut rec = Recording { file: recorder, clock: SimClock::default(), stats: RecordStats::default() };
     let mut ending: Option<(Instant, &'static str)> = None;
     let mut last_heard = Instant::now();
     let mut progress = Instant::now();
+    let mut reported = 0;
     let outcome: Result<&'static str, OutputError> = loop {
         if stop.load(Ordering::SeqCst) {
             break Ok("interrupted (Ctrl-C or SIGTERM)");
@@ -344,10 +357,12 @@ pub fn record(
             Err(mpsc::RecvTimeoutError::Timeout) => {}
             Err(mpsc::RecvTimeoutError::Disconnected) => break Ok("the subscriptions closed"),
         }
-        if progress.elapsed() >= PROGRESS_EVERY {
+        let heard_more = rec.stats.messages != reported;
+        if progress.elapsed() >= if heard_more { PROGRESS_EVERY } else { 5 * PROGRESS_EVERY } {
             let step = rec.stats.last_step.map_or("none".into(), |k| k.to_string());
             tracing::info!("record: {} messages so far: {}; last step {step}", rec.stats.messages, rec.stats.line());
             progress = Instant::now();
+            reported = rec.stats.messages;
         }
     };
     // Stop listening, then write everything already heard.
@@ -369,6 +384,33 @@ pub fn record(
     let messages = written?;
     tracing::info!("record: stopped: {why}");
     Ok(RecordStats { messages, ..stats })
+}
+
+/// The recorder's session: an observer's (connection retried every 50 ms),
+/// opened without waiting for anyone.
+fn open_recorder_session(opts: &ZenohOptions) -> Result<zenoh::Session, RecordError> {
+    let mut config = opts.to_config()?;
+    config
+        .insert_json5("connect/retry", crate::inspect::OBSERVER_RETRY_JSON5)
+        .map_err(|e| SessionError::Open(e.to_string()))?;
+    Ok(zenoh::open(config).wait().map_err(|e| SessionError::Open(e.to_string()))?)
+}
+
+/// Waits until the session reaches a peer or a router (it connected to one,
+/// or one connected to its `--listen`), up to `timeout`.
+fn wait_for_peer(session: &zenoh::Session, opts: &ZenohOptions, timeout: Duration) -> Result<(), RecordError> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        let info = session.info();
+        if info.peers_zid().wait().count() + info.routers_zid().wait().count() > 0 {
+            return Ok(());
+        }
+        if Instant::now() >= deadline || interrupted().load(Ordering::SeqCst) {
+            let endpoints = opts.connect.iter().chain(&opts.listen).cloned().collect();
+            return Err(InspectError::Unreachable { endpoints, waited: timeout }.into());
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 /// When each message of a recording is replayed, from the start of the
