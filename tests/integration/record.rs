@@ -314,3 +314,36 @@ fn bad_recordings_and_unreachable_runs_are_refused_by_name() {
     o.assert_failure("record without --run");
     assert!(o.stderr.contains("--run"), "{}", o.stderr);
 }
+
+/// `formation plot FILE.mcap` rebuilds the run directory of a `sim --record`
+/// recording: its timeseries.csv is the run's, byte for byte, and the
+/// figures are drawn there; `--compare` takes a recording too. A `formation
+/// record` file carries no scenario and is refused by name.
+#[test]
+fn plot_rebuilds_the_time_series_of_a_sim_recording() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let (out, file) = (dir.path().join("sim"), dir.path().join("rec").join("run.mcap"));
+    support::run(args!["sim", &scen, "--out", &out, "--horizon", "0.5", "--no-plot", "--record", &file], dir.path(), T)
+        .assert_success("sim --record");
+    let o = support::run(args!["plot", &file, "--compare", &file], dir.path(), T);
+    o.assert_success("plot FILE.mcap");
+    let rebuilt = dir.path().join("rec").join("run-rebuilt");
+    support::assert_same_bytes(&rebuilt.join("timeseries.csv"), &out.join("timeseries.csv"));
+    for fig in ["fig2.png", "fig3.png", "fig4.png"] {
+        assert!(rebuilt.join(fig).is_file(), "{fig} drawn: {}", o.stdout);
+    }
+    let summary = support::read_json(&rebuilt.join("summary.json"));
+    let sim = support::read_json(&out.join("summary.json"));
+    assert_eq!(summary["metrics"], sim["metrics"], "the same metrics as the run's");
+    // --out elsewhere, and the sim's own directory untouched.
+    let elsewhere = dir.path().join("elsewhere");
+    support::run(args!["plot", &file, "--out", &elsewhere], dir.path(), T).assert_success("plot --out");
+    support::assert_same_bytes(&elsewhere.join("timeseries.csv"), &out.join("timeseries.csv"));
+    assert_eq!(support::read_json(&out.join("summary.json")), sim);
+
+    let (wire, _) = record_a_launch(dir.path());
+    let o = support::run(args!["plot", &wire], dir.path(), T);
+    o.assert_failure("plot of a formation record file");
+    assert!(o.stderr.contains(&wire.display().to_string()) && o.stderr.contains("no scenario"), "{}", o.stderr);
+}

@@ -15,11 +15,16 @@ use std::path::PathBuf;
 /// `formation plot <run-dir> [--compare <dir>]`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct PlotArgs {
-    /// Run directory holding timeseries.csv (written by sim, launch or compare).
+    /// Run directory holding timeseries.csv (written by sim, launch or compare), or an
+    /// MCAP file of `sim`/`launch`/`plant --record` (its run directory is rebuilt first).
     pub run_dir: PathBuf,
-    /// A second run directory whose ADE and sigma_min are Method 2's curves in fig4.png.
+    /// A second run directory (or `--record` MCAP file) whose ADE and sigma_min are Method 2's curves in fig4.png.
     #[arg(long)]
     pub compare: Option<PathBuf>,
+    /// With an MCAP file: the directory to rebuild timeseries.csv and summary.json into and
+    /// draw the figures in (default: beside the file, `NAME-rebuilt` for `NAME.mcap`).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
     /// Figure width in pixels.
     #[arg(long, default_value_t = 1600)]
     pub width: u32,
@@ -116,7 +121,9 @@ pub struct SweepArgs {
 /// `formation plot`.
 pub fn plot(args: &PlotArgs) -> Result<()> {
     let opts = PlotOptions { width: args.width, height: args.height, max_points: args.max_points };
-    let files = formation_report::plot_run_with(&args.run_dir, args.compare.as_deref(), &opts)?;
+    let run_dir = run_dir_of(&args.run_dir, args.out.as_deref())?;
+    let compare = args.compare.as_deref().map(|c| run_dir_of(c, None)).transpose()?;
+    let files = formation_report::plot_run_with(&run_dir, compare.as_deref(), &opts)?;
     if args.compare.is_none() {
         println!("plot: no --compare run given: fig4.png shows this run only");
     }
@@ -124,6 +131,27 @@ pub fn plot(args: &PlotArgs) -> Result<()> {
         println!("{}", f.display());
     }
     Ok(())
+}
+
+/// The run directory `path`, or, when `path` is a file (an MCAP recording
+/// of `sim`, `launch` or `plant --record`), the directory rebuilt from it:
+/// `out`, else `NAME-rebuilt` beside `NAME.mcap`.
+fn run_dir_of(path: &std::path::Path, out: Option<&std::path::Path>) -> Result<PathBuf> {
+    if !path.is_file() {
+        anyhow::ensure!(out.is_none(), "--out: only for an MCAP file ({} is not a file)", path.display());
+        return Ok(path.to_path_buf());
+    }
+    // Not the recording run's own directory: its summary.json has more than a rebuild can know.
+    let dir = match out {
+        Some(d) => d.to_path_buf(),
+        None => {
+            let stem = path.file_stem().map_or_else(|| "recording".into(), |s| s.to_string_lossy().into_owned());
+            path.with_file_name(format!("{stem}-rebuilt"))
+        }
+    };
+    let summary = formation_runtime::output::rebuild_from_mcap(path, &dir)?;
+    println!("plot: rebuilt {} steps of {} into {}", summary.steps, path.display(), dir.display());
+    Ok(dir)
 }
 
 /// `formation compare`.

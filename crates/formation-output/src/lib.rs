@@ -77,6 +77,8 @@ pub struct RunRecorder {
     last: Option<(f64, f64)>,
     mcap: Option<mcap::McapRecorder>,
     metrics: Option<formation_core::metrics::StepMetrics>,
+    /// The scenario as JSON, for an MCAP recording to carry (set by [`RunRecorder::create`]).
+    scenario_json: Option<String>,
 }
 
 impl RunRecorder {
@@ -97,6 +99,7 @@ impl RunRecorder {
             last: None,
             mcap: None,
             metrics: None,
+            scenario_json: None,
         }
     }
 
@@ -110,6 +113,7 @@ impl RunRecorder {
             .map_err(|cause| OutputError::Io { path: path.clone(), cause })?;
         let mut rec = Self::summary_only(scenario);
         rec.csv = Some(CsvFile { out, path, line: String::with_capacity(4096), rows: 0 });
+        rec.scenario_json = serde_json::to_string(&scenario.raw).ok();
         Ok(rec)
     }
 
@@ -135,7 +139,11 @@ impl RunRecorder {
     /// Records every step's messages into the MCAP file `path` too (see
     /// [`mcap::McapRecorder`]), on the keys of run `run`.
     pub fn record_mcap(&mut self, path: &Path, run: &str, agents: usize) -> Result<(), OutputError> {
-        self.mcap = Some(mcap::McapRecorder::create(path, run, agents)?);
+        let mut rec = mcap::McapRecorder::create(path, run, agents)?;
+        if let Some(json) = &self.scenario_json {
+            rec.write_scenario(json)?;
+        }
+        self.mcap = Some(rec);
         Ok(())
     }
 
@@ -191,4 +199,36 @@ impl RunRecorder {
         c.rows += 1;
         Ok(())
     }
+}
+
+/// Rebuilds a run directory (`timeseries.csv`, `summary.json`) from an MCAP
+/// recording of `sim`, `launch` or `plant --record`: the scenario it carries
+/// and every step's states, controls and broadcast go through the same
+/// [`RunRecorder`] as the run did, so the CSV is the run's, byte for byte.
+/// Errors name the file: not MCAP, no scenario (a `formation record` file
+/// carries none), a step with a missing message, a value that is not a
+/// finite number (`null` in JSON).
+pub fn rebuild_from_mcap(file: &Path, out: &Path) -> Result<Summary, OutputError> {
+    let parse = |message: String| OutputError::Parse { path: file.to_path_buf(), message };
+    let (scenario, steps) = mcap::read_run(file)?;
+    let n = scenario.agent_count();
+    let mut rec = RunRecorder::create(&scenario, out)?;
+    for (k, step) in steps.into_iter().enumerate() {
+        let k = k as u64;
+        let (Some(broadcast), true, true) = (&step.broadcast, step.states.len() == n, step.controls.len() == n) else {
+            return Err(parse(format!(
+                "step {k}: {} of {n} states, {} of {n} controls, {} broadcast: the recording is incomplete",
+                step.states.len(),
+                step.controls.len(),
+                if step.broadcast.is_some() { "a" } else { "no" }
+            )));
+        };
+        let states: Vec<_> = step.states.into_values().collect();
+        let controls: Vec<_> = step.controls.into_values().collect();
+        let sample = Sample { step: k, t: states[0].t, states: &states, broadcast, controls: &controls };
+        rec.record(&sample).map_err(|e| parse(format!("step {k}: {e}")))?;
+    }
+    let summary = rec.finish()?;
+    write_summary(out, &SummaryFile::new(&scenario, &summary, "mcap", 0.0))?;
+    Ok(summary)
 }

@@ -217,11 +217,109 @@ impl McapRecorder {
         self.messages
     }
 
+    /// Stores the run's scenario (`RawScenario` as JSON) in the file, as the
+    /// metadata record [`SCENARIO_METADATA`], so [`read_run`] can rebuild
+    /// the run's time series.
+    pub fn write_scenario(&mut self, json: &str) -> Result<(), OutputError> {
+        let mut metadata = BTreeMap::new();
+        metadata.insert(SCENARIO_KEY.to_owned(), json.to_owned());
+        let record = mcap::records::Metadata { name: SCENARIO_METADATA.to_owned(), metadata };
+        self.writer.write_metadata(&record).map_err(|e| err(&self.path, e))
+    }
+
     /// Writes the summary and index sections and closes the file.
     pub fn finish(mut self) -> Result<u64, OutputError> {
         self.writer.finish().map_err(|e| err(&self.path, e))?;
         Ok(self.messages)
     }
+}
+
+/// Name of the metadata record holding the run's scenario.
+pub const SCENARIO_METADATA: &str = "formation.scenario";
+/// Its key: the scenario as JSON (`RawScenario`, every field written out).
+pub const SCENARIO_KEY: &str = "raw_json";
+
+/// The messages of one step of a recording, by agent id.
+#[derive(Debug, Default)]
+pub struct RecordedStep {
+    /// States by agent id.
+    pub states: BTreeMap<u32, AgentState>,
+    /// Controls by agent id.
+    pub controls: BTreeMap<u32, AgentControl>,
+    /// The leader's broadcast.
+    pub broadcast: Option<LeaderBroadcast>,
+}
+
+/// The scenario and every step (0, 1, …) of a `--record` file. Channels are
+/// told apart by their schema (`formation.AgentState`, …) and agents by the
+/// messages' own `agent` field.
+pub fn read_run(path: &Path) -> Result<(formation_core::scenario::Scenario, Vec<RecordedStep>), OutputError> {
+    let bytes = std::fs::read(path).map_err(|cause| OutputError::Io { path: path.to_path_buf(), cause })?;
+    if !bytes.starts_with(mcap::MAGIC) {
+        return Err(err(path, "not a readable MCAP file (it does not start with the MCAP magic)"));
+    }
+    let mut scenario = None;
+    for record in mcap::read::LinearReader::new(&bytes).map_err(|e| err(path, e))? {
+        if let mcap::records::Record::Metadata(m) =
+            record.map_err(|e| err(path, format!("corrupt or truncated: {e}")))?
+        {
+            if m.name == SCENARIO_METADATA {
+                scenario = m.metadata.get(SCENARIO_KEY).cloned();
+            }
+        }
+    }
+    let json = scenario.ok_or_else(|| {
+        err(
+            path,
+            "no scenario in the recording: only `sim`, `launch` and `plant --record` files carry one \
+             (a `formation record` file holds what the wire carried, and the scenario never is)",
+        )
+    })?;
+    let raw = serde_json::from_str(&json).map_err(|e| err(path, format!("its scenario metadata: {e}")))?;
+    let scenario = formation_core::scenario::Scenario::from_raw(raw, &path.display().to_string())
+        .map_err(|e| err(path, format!("the scenario it carries is not valid: {e}")))?;
+    let mut steps: Vec<RecordedStep> = Vec::new();
+    let stream = mcap::MessageStream::new(&bytes).map_err(|e| err(path, e))?;
+    for (i, m) in stream.enumerate() {
+        let m = m.map_err(|e| err(path, format!("corrupt or truncated after {i} messages: {e}")))?;
+        let Some(schema) = m.channel.schema.as_ref() else { continue };
+        let bad = |e: serde_json::Error| {
+            err(path, format!("{}: message {}: {e} (a value that was not a finite number?)", m.channel.topic, i + 1))
+        };
+        let at = |steps: &mut Vec<RecordedStep>, step: u64| -> Result<usize, OutputError> {
+            if step > scenario.steps {
+                let last = scenario.steps;
+                return Err(err(path, format!("{}: step {step} is past the scenario's last, {last}", m.channel.topic)));
+            }
+            let k = step as usize;
+            if steps.len() <= k {
+                steps.resize_with(k + 1, RecordedStep::default);
+            }
+            Ok(k)
+        };
+        match schema.name.as_str() {
+            "formation.AgentState" => {
+                let s: AgentState = serde_json::from_slice(&m.data).map_err(bad)?;
+                let k = at(&mut steps, s.step)?;
+                steps[k].states.insert(s.agent, s);
+            }
+            "formation.AgentControl" => {
+                let c: AgentControl = serde_json::from_slice(&m.data).map_err(bad)?;
+                let k = at(&mut steps, c.step)?;
+                steps[k].controls.insert(c.agent, c);
+            }
+            "formation.LeaderBroadcast" => {
+                let b: LeaderBroadcast = serde_json::from_slice(&m.data).map_err(bad)?;
+                let k = at(&mut steps, b.step)?;
+                steps[k].broadcast = Some(b);
+            }
+            _ => {}
+        }
+    }
+    if steps.is_empty() {
+        return Err(err(path, "no steps recorded"));
+    }
+    Ok((scenario, steps))
 }
 
 fn finite(x: f64) -> serde_json::Value {
