@@ -347,3 +347,50 @@ fn plot_rebuilds_the_time_series_of_a_sim_recording() {
     o.assert_failure("plot of a formation record file");
     assert!(o.stderr.contains(&wire.display().to_string()) && o.stderr.contains("no scenario"), "{}", o.stderr);
 }
+
+/// SIGTERM mid-run: the recorder stops at once, exits 0 and leaves a whole
+/// MCAP file (summary and index written) holding every state from step 0 up
+/// to where it stopped, none missing; the run goes on without it.
+#[test]
+fn sigterm_finishes_the_file_with_every_step_heard() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let (endpoint, listen) = (support::free_endpoint(), support::free_endpoint());
+    let run = support::unique_run("sigterm");
+    let file = dir.path().join("cut.mcap");
+    let recorder = Proc::spawn(
+        args!["record", "--run", &run, "--out", &file, "--listen", &listen, "--connect-timeout", "60"],
+        dir.path(),
+    );
+    wait_listening(&listen, &recorder);
+    let launch = spawn_launch_with(
+        &scen,
+        &dir.path().join("launch"),
+        "30",
+        &endpoint,
+        &run,
+        dir.path(),
+        &["--connect", &listen, "--no-plot"],
+    );
+    recorder
+        .wait_stderr(T, |l| l.contains("messages so far") && !l.contains("record: 0 messages"))
+        .unwrap_or_else(|| panic!("the recorder heard nothing:\n{}", recorder.stderr()));
+    assert!(support::signal(recorder.pid() as i32, "TERM"));
+    let o = recorder.finish(T);
+    o.assert_success("record stopped by SIGTERM");
+    assert!(o.stderr.contains("interrupted"), "{}", support::tail(&o.stderr, 4000));
+    let mut launch = launch;
+    assert!(launch.try_wait().is_none(), "the run goes on without its recorder:\n{}", launch.stderr());
+    drop(launch); // kills the run: the rest of its 30 s is of no interest
+    let bytes = std::fs::read(&file).unwrap();
+    // A finished file: the reader that needs the summary section and end magic opens it.
+    let summary = mcap::Summary::read(&bytes).expect("a readable summary").expect("a summary section");
+    assert!(!summary.channels.is_empty());
+    let r = read(&file);
+    let run = RunId::new(run).unwrap();
+    let per = per_key(&r, &run);
+    let states = per.get(&keys::agent_state(&run, 1)).expect("agent 1's states");
+    let steps: Vec<u64> =
+        states.iter().map(|(enc, _, b)| codec::decode_checked::<AgentState>(enc, b).unwrap().step).collect();
+    assert_eq!(steps, (0..steps.len() as u64).collect::<Vec<_>>(), "every step from 0 to where it stopped");
+}

@@ -397,15 +397,18 @@ fn open_recorder_session(opts: &ZenohOptions) -> Result<zenoh::Session, RecordEr
 }
 
 /// Waits until the session reaches a peer or a router (it connected to one,
-/// or one connected to its `--listen`), up to `timeout`.
+/// or one connected to its `--listen`), up to `timeout`; Ctrl-C/SIGTERM ends
+/// the wait too (the recording then stops at once, empty but finished).
 fn wait_for_peer(session: &zenoh::Session, opts: &ZenohOptions, timeout: Duration) -> Result<(), RecordError> {
     let deadline = Instant::now() + timeout;
     loop {
         let info = session.info();
-        if info.peers_zid().wait().count() + info.routers_zid().wait().count() > 0 {
+        if info.peers_zid().wait().count() + info.routers_zid().wait().count() > 0
+            || interrupted().load(Ordering::SeqCst)
+        {
             return Ok(());
         }
-        if Instant::now() >= deadline || interrupted().load(Ordering::SeqCst) {
+        if Instant::now() >= deadline {
             let endpoints = opts.connect.iter().chain(&opts.listen).cloned().collect();
             return Err(InspectError::Unreachable { endpoints, waited: timeout }.into());
         }
