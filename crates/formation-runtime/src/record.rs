@@ -200,6 +200,7 @@ impl Recording {
                 let json = serde_json::json!({ "process": process.to_string(), "alive": present });
                 self.file.json(&key, "Alive", &json, file::log_time(self.clock.last()), wall)?;
                 self.stats.alive += 1;
+                self.stats.messages = self.file.messages();
                 Ok((process == Process::Plant && !present).then_some("the plant's liveliness token went away"))
             }
             Heard::Data { key, encoding, attachment, payload, wall } => {
