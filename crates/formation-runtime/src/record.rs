@@ -641,6 +641,60 @@ mod tests {
         assert_eq!(c.of_step(0), 4999.0, "forgotten steps get the last time");
     }
 
+    #[test]
+    fn recording_drops_malformed_and_foreign_times_controls_by_step_and_sees_the_end() {
+        let dir = std::env::temp_dir().join(format!("formation-record-unit-{}", std::process::id()));
+        let path = dir.join("r.mcap");
+        let mut rec = Recording {
+            file: WireRecorder::create(&path).unwrap(),
+            clock: SimClock::default(),
+            stats: RecordStats::default(),
+        };
+        let run = RunId::new("u").unwrap();
+        let data = |key: String, encoding: &str, payload: Vec<u8>| Heard::Data {
+            key,
+            encoding: encoding.into(),
+            attachment: Some(b"zid".to_vec()),
+            payload,
+            wall: 7,
+        };
+        let state = AgentState { step: 3, t: 0.003, agent: 1, p: vec![1.0, 2.0], v: vec![0.0, 0.0] };
+        let control = AgentControl { step: 3, agent: 1, u: vec![0.5, 0.5], s: vec![0.0, 0.0], c: 1.0, w_norm: 0.0 };
+        // Garbage, a wrong encoding, a key that is not a formation key: counted, not written.
+        assert_eq!(rec.take(data(keys::agent_state(&run, 1), AgentState::ENCODING, vec![1, 2, 3])).unwrap(), None);
+        let wrong = data(keys::agent_state(&run, 1), AgentControl::ENCODING, codec::encode(&state));
+        assert_eq!(rec.take(wrong).unwrap(), None);
+        assert_eq!(rec.take(data("formation/u/bench/ping".into(), "x", vec![0; 64])).unwrap(), None);
+        assert_eq!((rec.stats.malformed, rec.stats.foreign, rec.file.messages()), (2, 1, 0));
+        // A state, then its step's control: JSON view and raw bytes each.
+        rec.take(data(keys::agent_state(&run, 1), AgentState::ENCODING, codec::encode(&state))).unwrap();
+        rec.take(data(keys::agent_control(&run, 1), AgentControl::ENCODING, codec::encode(&control))).unwrap();
+        assert_eq!((rec.stats.states, rec.stats.controls, rec.file.messages()), (1, 1, 4));
+        assert_eq!(rec.clock.of_step(3), 0.003);
+        // The end of the run, either way.
+        let done = PlantStatus { step: 3, t: 0.003, ade: 0.1, sigma_min: f64::NAN, phase: Phase::Done };
+        let end = rec.take(data(keys::plant_status(&run), PlantStatus::ENCODING, codec::encode(&done))).unwrap();
+        assert!(end.is_some_and(|why| why.contains("end of the run")));
+        let gone = Heard::Alive { key: keys::alive(&run, Process::Plant), present: false, wall: 8 };
+        assert!(rec.take(gone).unwrap().is_some_and(|why| why.contains("token")));
+        let agent_gone = Heard::Alive { key: keys::alive(&run, Process::Agent(1)), present: false, wall: 9 };
+        assert_eq!(rec.take(agent_gone).unwrap(), None);
+        rec.file.finish().unwrap();
+        let events = file::read_wire_recording(&path).unwrap();
+        let logs: Vec<u64> = events.iter().map(|e| e.log_time).collect();
+        assert_eq!(logs, [3_000_000; 5], "the control and the tokens get step 3's time");
+        match &events[1].event {
+            WireEvent::Put { key, encoding, attachment, payload } => {
+                assert_eq!(key, &keys::agent_control(&run, 1));
+                assert_eq!(encoding, AgentControl::ENCODING);
+                assert_eq!(attachment.as_deref(), Some(&b"zid"[..]));
+                assert_eq!(payload, &codec::encode(&control));
+            }
+            other => panic!("{other:?}"),
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     fn put(key: &str) -> RecordedEvent {
         RecordedEvent {
             log_time: 0,
