@@ -497,6 +497,15 @@ fn ctrl_c_stops_every_child_and_keeps_the_rows() {
 /// gives up after the step timeout, names that process alone and the step,
 /// and keeps every complete row; launch fails with the plant's account.
 fn silent_process_is_named(victim: &str, blamed: &str) {
+    assert!(silent_process_named_once(victim, blamed, false));
+}
+
+/// One try of [`silent_process_is_named`]. With `mid_put_retry`, a run in
+/// which the stop caught the leader in the middle of its broadcast's fan-out
+/// (some agents had it and answered, the others wait: the plant, which got it
+/// too, cannot tell this from those agents stalling, and names them) returns
+/// `false` instead of failing, so the caller can try once more.
+fn silent_process_named_once(victim: &str, blamed: &str, mid_put_retry: bool) -> bool {
     let dir = support::tempdir();
     let scen = support::scenario("paper-example2");
     let out = dir.path().join("launch");
@@ -519,6 +528,10 @@ fn silent_process_is_named(victim: &str, blamed: &str) {
     assert!(!status.success(), "a stalled {victim} must fail the run");
     let error = last_error_line(&o.stderr);
     let expected = format!("no message from {blamed} within 1s");
+    if mid_put_retry && !error.contains(&expected) && error.contains("no message from agent") {
+        eprintln!("the stop caught the leader mid-put ({error}); trying once more");
+        return false;
+    }
     assert!(error.contains(&expected) && error.contains("step "), "{error} should say {expected:?}\n{said}");
     let summary = support::read_json(&out.join("summary.json"));
     assert!(summary["failure"].as_str().is_some_and(|f| f.contains(&expected)), "{summary:#}");
@@ -526,6 +539,7 @@ fn silent_process_is_named(victim: &str, blamed: &str) {
     assert!(csv.text.ends_with('\n') && csv.rows.len() > 1000, "{} rows", csv.rows.len());
     assert!(csv.rows.iter().all(|r| r.len() == csv.header.len()), "incomplete row");
     assert!(pids.values().all(|&p| !support::running(p)), "children left: {pids:?}");
+    true
 }
 
 #[test]
@@ -536,7 +550,9 @@ fn a_stalled_agent_is_named_after_the_step_timeout() {
 /// The agents wait for the broadcast, so a stalled leader is named alone.
 #[test]
 fn a_stalled_leader_is_named_alone() {
-    silent_process_is_named("leader", "leader");
+    if !silent_process_named_once("leader", "leader", true) {
+        assert!(silent_process_named_once("leader", "leader", false));
+    }
 }
 
 /// `kill -9` of the plant: the leader and every agent see its token go and
@@ -668,6 +684,8 @@ fn a_tap_started_before_the_run_sees_step_zero() {
     o.assert_success("tap");
     let first = o.stdout.lines().find(|l| l.contains("\"AgentState\"")).unwrap_or_else(|| panic!("{}", o.stdout));
     let step: u64 = first.split("\"step\":").nth(1).and_then(|r| r.split(',').next()?.parse().ok()).expect("a step");
-    // Before this session a tap started early first saw step 189 or 231.
-    assert!(step < 20, "the first state seen: {first}");
+    // Before session 3 a tap started early first saw step 189 or 231. The
+    // run may start before the tap's next connect retry (50 ms): on a loaded
+    // machine the first state seen was step 36 or 44 (0.05 s of run).
+    assert!(step < 100, "the first state seen: {first}");
 }

@@ -68,6 +68,8 @@ fn main() -> std::process::ExitCode {
         }
         Command::Certs { out, agents, router, force } => commands::certs(out, *agents, router, *force),
         Command::BenchPong { net } => commands::bench_pong(net),
+        Command::Record(a) => commands::record(a),
+        Command::Replay(a) => commands::replay(a),
         Command::Topics { duration, net } => net.run().and_then(|run| {
             formation_runtime::inspect::topics(&net.zenoh()?, run.as_ref(), *duration, net.connect_wait())
                 .map_err(Into::into)

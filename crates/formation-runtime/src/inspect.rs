@@ -54,16 +54,30 @@ pub fn tap_line(key: &str, encoding: &str, payload: &[u8]) -> serde_json::Value 
 /// An observer retries its connection every 50 ms (not the processes' 100 to
 /// 500 ms back-off), so that one started before a run is connected before the
 /// plant's step 0.
-const OBSERVER_RETRY_JSON5: &str = "{period_init_ms:50,period_max_ms:50,period_increase_factor:1}";
+pub(crate) const OBSERVER_RETRY_JSON5: &str = "{period_init_ms:50,period_max_ms:50,period_increase_factor:1}";
 
 /// Opens an observer's session and waits until it reaches a peer or a
 /// router, up to `timeout`; an error names the endpoints otherwise.
 fn open_observer(opts: &ZenohOptions, timeout: Duration) -> Result<zenoh::Session, InspectError> {
+    let session = open_observer_session(opts)?;
+    wait_for_peer(session, opts, timeout)
+}
+
+/// Opens an observer's session (fast connect retry), without waiting.
+fn open_observer_session(opts: &ZenohOptions) -> Result<zenoh::Session, InspectError> {
     let mut config = opts.to_config()?;
     config
         .insert_json5("connect/retry", OBSERVER_RETRY_JSON5)
         .map_err(|e| crate::session::SessionError::Open(e.to_string()))?;
-    let session = zenoh::open(config).wait().map_err(|e| crate::session::SessionError::Open(e.to_string()))?;
+    Ok(zenoh::open(config).wait().map_err(|e| crate::session::SessionError::Open(e.to_string()))?)
+}
+
+/// Waits until `session` reaches a peer or a router, up to `timeout`.
+fn wait_for_peer(
+    session: zenoh::Session,
+    opts: &ZenohOptions,
+    timeout: Duration,
+) -> Result<zenoh::Session, InspectError> {
     let deadline = Instant::now() + timeout;
     loop {
         let info = session.info();
@@ -93,7 +107,10 @@ pub fn tap(
     duration: f64,
     connect_timeout: Duration,
 ) -> Result<(), InspectError> {
-    let session = open_observer(opts, connect_timeout)?;
+    // Subscribe before a peer is there: the declarations then go out with
+    // the first handshake, and a tap started before the run hears it from
+    // its first steps.
+    let session = open_observer_session(opts)?;
     // (key, encoding, payload, Some(present) for a liveliness change)
     let (tx, rx) = mpsc::channel::<(String, String, Vec<u8>, Option<bool>)>();
     let data_tx = tx.clone();
@@ -119,6 +136,13 @@ pub fn tap(
         })
         .wait()
         .map_err(zerr)?;
+    let session = match wait_for_peer(session.clone(), opts, connect_timeout) {
+        Ok(s) => s,
+        Err(e) => {
+            drop((sub, alive_sub));
+            return Err(e);
+        }
+    };
     tracing::info!(keyexpr, "tap: listening");
     let start = Instant::now();
     let end = (duration > 0.0).then(|| start + Duration::from_secs_f64(duration));
