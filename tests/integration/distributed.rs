@@ -145,7 +145,7 @@ pub(crate) fn targets(run: &RunId, agents: u32) -> Vec<Target> {
     v.push(target(keys::leader_broadcast(run), broadcast(1), broadcast(FAR)));
     // The batches: the plant's states of a step, a multi-agent process's controls.
     let state = |step| AgentState { step, t: 0.0, agent: 1, p: vec![0.5, -0.5], v: vec![0.0, 0.0] };
-    let states = |step| StepStates { step, states: vec![state(step)] };
+    let states = |step| StepStates { step, leader: String::new(), states: vec![state(step)] };
     v.push(target(keys::step_states(run), states(1), states(FAR)));
     let control = |step| AgentControl { step, agent: 1, u: vec![1.0, 2.0], s: vec![0.0, 0.0], c: 200.0, w_norm: 0.0 };
     let controls = |step| StepControls { step, controls: vec![control(step)] };
@@ -337,7 +337,7 @@ fn kill_9_of_an_agent_stops_the_run_cleanly() {
 fn documented_fields(ty: &str) -> &'static [&'static str] {
     match ty {
         "AgentState" => &["agent", "p", "step", "t", "type", "v"],
-        "StepStates" => &["states", "step", "type"],
+        "StepStates" => &["leader", "states", "step", "type"],
         "AgentControl" => &["agent", "c", "s", "step", "type", "u", "w_norm"],
         "LeaderBroadcast" => &["e_r", "e_r_dot", "step", "t", "type", "v_r"],
         "PlantStatus" => &["ade", "phase", "sigma_min", "step", "t", "type"],

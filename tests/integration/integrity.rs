@@ -4,7 +4,7 @@
 
 use crate::distributed::{sim, spawn_launch, targets, XorShift};
 use crate::support::{self, assert_same_bytes};
-use formation_core::messages::{AgentControl, AgentState};
+use formation_core::messages::{AgentControl, AgentState, LeaderBroadcast};
 use formation_runtime::codec;
 use formation_runtime::keys::{self, Process, RunId};
 use formation_runtime::session::ZenohOptions;
@@ -120,6 +120,61 @@ fn an_impostor_racing_an_agent_never_gets_in() {
     // forger's last ones may still be in flight then).
     assert!(impostor >= sent * 9 / 10 && impostor <= sent, "{impostor} of {sent}: {summary:#}");
     assert_eq!(summary["integrity"]["keys"][0], keys::agent_control(&run_id, 2), "{summary:#}");
+}
+
+/// An intruder that answers agent 1's state (the leader's input) at once
+/// with a forged broadcast for that very step, racing the leader to every
+/// agent: the agents take broadcasts only from the session the plant names
+/// as the leader's (in its `StepStates`), so not one forged broadcast is
+/// used (byte-identical to sim), and the run ends non-zero, compromised.
+#[test]
+fn a_forged_broadcast_racing_the_leader_is_never_used() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
+    let endpoint = support::free_endpoint();
+    let run = support::unique_run("forged-broadcast");
+    let run_id = RunId::new(run.clone()).unwrap();
+    let launch = spawn_launch(&scen, &d1, "2", &endpoint, &run, dir.path());
+    let session = intruder(&endpoint, &run_id, &launch);
+    let publisher = session
+        .declare_publisher(keys::leader_broadcast(&run_id))
+        .congestion_control(CongestionControl::Block)
+        .express(true)
+        .encoding(codec::zenoh_encoding::<LeaderBroadcast>())
+        .wait()
+        .expect("forger's publisher");
+    let forged = Arc::new(AtomicU64::new(0));
+    let count = forged.clone();
+    let _sub = session
+        .declare_subscriber(keys::agent_state(&run_id, 1))
+        .callback(move |sample| {
+            let Ok(st) = codec::decode::<AgentState>(&sample.payload().to_bytes()) else { return };
+            let b = LeaderBroadcast {
+                step: st.step,
+                t: st.t,
+                e_r: vec![3.0, -3.0],
+                e_r_dot: vec![1.0, 1.0],
+                v_r: vec![2.0, 2.0],
+            };
+            if publisher.put(codec::encode(&b)).wait().is_ok() {
+                count.fetch_add(1, Ordering::Relaxed);
+            }
+        })
+        .wait()
+        .expect("forger's subscriber");
+    let o = launch.finish(Duration::from_secs(90));
+    drop(_sub);
+    session.close().wait().expect("closing the session");
+    o.assert_failure("a run with a forged leader");
+    let sent = forged.load(Ordering::Relaxed);
+    assert!(sent > 1000, "the forger answered {sent} states");
+    sim(&scen, &d2, "2", dir.path());
+    assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
+    assert!(o.stderr.contains("run compromised"), "{}", support::tail(&o.stderr, 4000));
+    let summary = support::read_json(&d1.join("summary.json"));
+    assert_eq!(summary["integrity"]["status"], "compromised", "{summary:#}");
+    assert!(summary["dropped_messages"]["impostor"].as_u64().unwrap() > 0, "{summary:#}");
 }
 
 /// A million garbage messages from three flooders on the plant's keys

@@ -34,6 +34,10 @@ pub struct AgentState {
 pub struct StepStates {
     /// Control step index k of every state inside.
     pub step: u64,
+    /// The session the plant granted the leader's id (empty before the
+    /// leader joined): agents take broadcasts from that session only, as
+    /// vouched for by the plant, and learn a restarted leader's new one here.
+    pub leader: String,
     /// The states of agents 1..=N, in id order.
     pub states: Vec<AgentState>,
 }

@@ -182,13 +182,14 @@ pub fn encode<M: WireMessage>(msg: &M) -> Vec<u8> {
 
 /// The bytes of `StepStates { step, states }` without copying the states
 /// (the plant's batch, every step).
-pub fn encode_step_states(step: u64, states: &[AgentState]) -> Vec<u8> {
+pub fn encode_step_states(step: u64, leader: &str, states: &[AgentState]) -> Vec<u8> {
     #[derive(Serialize)]
     struct Borrowed<'a> {
         step: u64,
+        leader: &'a str,
         states: &'a [AgentState],
     }
-    bincode::serde::encode_to_vec(Borrowed { step, states }, ENCODE_CONFIG)
+    bincode::serde::encode_to_vec(Borrowed { step, leader, states }, ENCODE_CONFIG)
         .expect("wire messages always encode (fixed structs of ints, floats, Vec<f64>, enums)")
 }
 
@@ -530,15 +531,17 @@ mod tests {
         assert_eq!(GOLDEN_STATE.len() / 2, 20 + 8 + 16 + 8 + 16);
     }
 
-    /// A batch is its step, then the states as a Vec: the AgentState
-    /// layout after a u64 count (docs/wire.md); the borrowed encoder gives
-    /// the same bytes.
+    /// A batch is its step, the leader's session (a string: u64 length,
+    /// UTF-8), then the states as a Vec: the AgentState layout after a u64
+    /// count (docs/wire.md); the borrowed encoder gives the same bytes.
     #[test]
     fn golden_step_states() {
         let second = AgentState { step: 42, t: 0.5, agent: 4, p: vec![0.0, 1.0], v: vec![0.0, 0.0] };
-        let batch = StepStates { step: 42, states: vec![golden_state(), second] };
+        let batch = StepStates { step: 42, leader: "ab".into(), states: vec![golden_state(), second] };
         let golden = [
             "2a00000000000000",
+            "0200000000000000",
+            "6162",
             "0200000000000000",
             GOLDEN_STATE,
             "2a00000000000000",
@@ -552,7 +555,7 @@ mod tests {
             "0000000000000000",
         ]
         .concat();
-        assert_eq!(hex(&encode_step_states(42, &batch.states)), golden);
+        assert_eq!(hex(&encode_step_states(42, "ab", &batch.states)), golden);
         check_golden(batch, &golden);
     }
 

@@ -365,6 +365,11 @@ pub trait Machine {
         self.ledger_mut().senders.insert(process, sender.to_string());
     }
 
+    /// The session this machine takes `process`'s messages from, if it knows one.
+    fn sender_of(&self, process: Process) -> Option<&str> {
+        self.ledger().senders.get(&process).map(String::as_str)
+    }
+
     /// When the machine's `handle_timeout` is next due (`None`: no deadline).
     fn poll_timeout(&self) -> Option<Duration> {
         self.ledger().deadline.at

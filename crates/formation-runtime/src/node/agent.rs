@@ -240,6 +240,9 @@ fn agents_session(
     // A restarted agent is behind the run until its catch-up: live messages
     // wait for it (they are for a later step than its machine's).
     let mut waiting: Option<Vec<Event>> = opts.restart.resume.then(Vec::new);
+    // The step of the plant's last batch: a batch of the same step again is
+    // the plant naming a restarted leader, not new states.
+    let mut last_batch: Option<u64> = None;
     loop {
         match &batch {
             None => agents[0].poll()?,
@@ -280,19 +283,25 @@ fn agents_session(
             Event::Data { topic: Topic::CatchUp(_), msg, .. } => {
                 if agents[0].catch_up(&msg, &plant)? {
                     for e in waiting.take().unwrap_or_default() {
-                        handle(&mut agents, node, e)?;
+                        handle(&mut agents, node, e, &plant, &mut last_batch)?;
                     }
                 }
             }
             e @ Event::Data { .. } if waiting.is_some() => waiting.as_mut().expect("checked").push(e),
-            e => handle(&mut agents, node, e)?,
+            e => handle(&mut agents, node, e, &plant, &mut last_batch)?,
         }
     }
 }
 
 /// One event for the hosted agents: a state goes to those that take it, a
 /// broadcast and a presence to all.
-fn handle(agents: &mut [Agent<'_>], node: &Node, event: Event) -> Result<(), NodeError> {
+fn handle(
+    agents: &mut [Agent<'_>],
+    node: &Node,
+    event: Event,
+    plant: &str,
+    last_batch: &mut Option<u64>,
+) -> Result<(), NodeError> {
     match event {
         Event::Alive { process, present } => {
             for a in agents {
@@ -308,6 +317,21 @@ fn handle(agents: &mut [Agent<'_>], node: &Node, event: Event) -> Result<(), Nod
                 node.note(agents[0].machine.counters(), &msg.key, v);
                 return Ok(());
             };
+            if msg.sender.as_deref() == Some(plant) {
+                // The plant vouches for the leader's session.
+                let known = agents[0].machine.sender_of(Process::Leader);
+                if !batch.leader.is_empty() && known != Some(batch.leader.as_str()) {
+                    // Its broadcasts then travel in the trusted lane too.
+                    node.events.trust(&batch.leader);
+                    for a in agents.iter_mut() {
+                        a.machine.expect_sender(Process::Leader, &batch.leader);
+                    }
+                }
+                if *last_batch == Some(batch.step) {
+                    return Ok(());
+                }
+                *last_batch = Some(batch.step);
+            }
             for st in &batch.states {
                 for a in agents.iter_mut().filter(|a| a.machine.state_sources().contains(&st.agent)) {
                     let v = a.machine.handle_state(st.agent, msg.sender.as_deref(), st);

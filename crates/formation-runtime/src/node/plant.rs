@@ -181,6 +181,18 @@ impl PlantConnection {
         Ok(Self { node, state_pubs, batch_pub, status_pub, token, setups })
     }
 
+    /// A restarted leader has a new session: the current step's batch again,
+    /// naming it, before the leader gets its setup (so before its first
+    /// broadcast), for the agents to take its broadcasts.
+    fn announce_leader(&self, machine: &PlantMachine) {
+        let states = machine.states();
+        let step = states.first().map_or(0, |s| s.step);
+        let leader = machine.sender_of(Process::Leader).unwrap_or_default();
+        if let Err(e) = self.node.put_encoded(&self.batch_pub, codec::encode_step_states(step, leader, states)) {
+            tracing::warn!("plant: announcing the restarted leader: {e}");
+        }
+    }
+
     /// Answers a join request with the machine's verdict.
     fn answer_join(&self, machine: &mut PlantMachine, process: Process, query: Query) {
         let request = query.payload().map(|p| p.to_bytes().into_owned()).and_then(|bytes| {
@@ -196,6 +208,9 @@ impl PlantConnection {
                 JoinVerdict::Granted => {
                     tracing::info!(claimant = r.claimant, "plant: {process} joins");
                     self.node.events.trust(&r.claimant);
+                    if process == Process::Leader && machine.phase() == Phase::Running {
+                        self.announce_leader(machine);
+                    }
                     self.setups[&process].clone()
                 }
                 JoinVerdict::Refused(reason) => {
@@ -221,11 +236,18 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
     let mut announced = false;
     let mut flushed = node.clock.now();
     let mut dirty = false;
+    let mut leader = String::new();
     loop {
         if dirty && node.clock.now().saturating_sub(flushed) >= FLUSH_EVERY {
             recorder.flush()?;
             flushed = node.clock.now();
             dirty = false;
+        }
+        // The leader's session, as the batch names it (copied only when it changes).
+        if let Some(now_leader) = machine.sender_of(Process::Leader) {
+            if now_leader != leader {
+                leader = now_leader.to_owned();
+            }
         }
         if let Some(states) = machine.poll_states() {
             if !announced {
@@ -236,7 +258,7 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
             // key (the leader's one state, observers; a key nobody
             // subscribes to costs no delivery).
             let step = states.first().map_or(0, |s| s.step);
-            node.put_encoded(&c.batch_pub, codec::encode_step_states(step, states))?;
+            node.put_encoded(&c.batch_pub, codec::encode_step_states(step, &leader, states))?;
             for (publisher, st) in c.state_pubs.iter().zip(states) {
                 node.put(publisher, st)?;
             }
