@@ -84,6 +84,11 @@ struct Agent<'a> {
     checkpoint: Option<PathBuf>,
     /// Controls of steps before this one are already applied (a catch-up).
     send_from: u64,
+    /// A checkpoint of the start of this step is due; it is written when the
+    /// plant's batch of the step arrives, which proves the plant has our
+    /// control of the step before (a checkpoint ahead of the plant could not
+    /// be resumed: nobody would have that control).
+    checkpoint_due: Option<u64>,
 }
 
 impl Agent<'_> {
@@ -103,8 +108,8 @@ impl Agent<'_> {
             return Ok(None);
         };
         let c = (c.step >= self.send_from).then(|| c.clone());
-        if self.machine.step() % CHECKPOINT_EVERY == 0 {
-            self.save()?;
+        if self.checkpoint.is_some() && self.machine.step() % CHECKPOINT_EVERY == 0 {
+            self.checkpoint_due = Some(self.machine.step());
         }
         Ok(c)
     }
@@ -218,6 +223,7 @@ fn agents_session(
             setup: j.setup,
             checkpoint: j.checkpoint,
             send_from: 0,
+            checkpoint_due: None,
         })
         .collect();
     for a in &mut agents {
@@ -318,6 +324,12 @@ fn handle(
                 return Ok(());
             };
             if msg.sender.as_deref() == Some(plant) {
+                for a in agents.iter_mut() {
+                    if a.checkpoint_due.is_some_and(|d| batch.step >= d) && a.machine.step() == batch.step {
+                        a.save()?;
+                        a.checkpoint_due = None;
+                    }
+                }
                 // The plant vouches for the leader's session.
                 let known = agents[0].machine.sender_of(Process::Leader);
                 if !batch.leader.is_empty() && known != Some(batch.leader.as_str()) {
