@@ -15,3 +15,4 @@ mod restart;
 mod router;
 mod secure;
 mod setup;
+mod view;

@@ -207,6 +207,18 @@ pub(crate) enum Command {
     Record(RecordArgs),
     /// Republish a `formation record` file onto Zenoh with its keys, encodings, bytes and pacing.
     Replay(ReplayArgs),
+    /// A live view of a run in the browser: agents, edges coloured by |e_ij|,
+    /// the target and its path, ADE and σ_min (serves 127.0.0.1 only).
+    View {
+        /// The run's scenario, for its edges and desired distances (and its run id).
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        /// Port on 127.0.0.1 (0: any free one; the address is printed).
+        #[arg(long, default_value_t = 8090)]
+        port: u16,
+        #[command(flatten)]
+        net: TapNetArgs,
+    },
     /// List live processes (liveliness tokens) and the keys seen for a while.
     Topics {
         /// How long to listen, seconds.

@@ -371,6 +371,27 @@ fn rows_on_disk(path: &Path) -> (u64, Option<u64>) {
     (rows.len() as u64, last)
 }
 
+/// `formation view`: the live view of a run in the browser.
+pub(crate) fn view(scenario: Option<&Path>, port: u16, net: &crate::args::TapNetArgs) -> Result<()> {
+    use formation_runtime::view::ViewGraph;
+    let scenario = scenario.map(|p| load(p, None)).transpose()?;
+    let run = match (net.run()?, &scenario) {
+        (Some(run), _) => run,
+        (None, Some(s)) => s.run.clone(),
+        (None, None) => anyhow::bail!("--run: which run to view (or --scenario, whose run id is the default)"),
+    };
+    let graph = scenario.as_ref().map_or_else(ViewGraph::default, |s| ViewGraph {
+        leader_agent: s.leader_agent(),
+        edges: s.graph.edges().iter().zip(&s.distances).map(|(&(i, j), &d)| (i as u32 + 1, j as u32 + 1, d)).collect(),
+    });
+    formation_runtime::view::serve(&net.zenoh()?, &run, graph, port, |url| {
+        println!("view: run {:?} at {url}", run.as_str());
+        use std::io::Write;
+        let _ = std::io::stdout().flush();
+    })?;
+    Ok(())
+}
+
 /// `formation certs`: a certificate set and the configurations of a secure deployment.
 pub(crate) fn certs(out: &Path, agents: u32, router: &str, force: bool) -> Result<()> {
     let layout = formation_runtime::secure::Layout::new(out.to_path_buf(), router.to_owned(), agents)?;

@@ -13,3 +13,4 @@ pub mod record;
 pub use formation_output as output;
 pub mod secure;
 pub mod session;
+pub mod view;

@@ -66,7 +66,7 @@ const PROGRESS_EVERY: Duration = Duration::from_secs(2);
 const REPLAY_LINGER: Duration = Duration::from_millis(500);
 
 /// Set by Ctrl-C or SIGTERM (one handler per process).
-fn interrupted() -> &'static Arc<AtomicBool> {
+pub(crate) fn interrupted() -> &'static Arc<AtomicBool> {
     static FLAG: OnceLock<Arc<AtomicBool>> = OnceLock::new();
     FLAG.get_or_init(|| {
         let flag = Arc::new(AtomicBool::new(false));

@@ -1,0 +1,274 @@
+//! `formation view`: a live view of a run in the browser.
+//!
+//! An observer session takes the run's `plant/states` batches, the leader's
+//! broadcast and the plant's status; an HTTP server on 127.0.0.1 serves one
+//! page (shipped in the binary: `view.html`, no CDN) and a WebSocket at
+//! `/ws` that sends the page the newest frame as JSON about 30 times a
+//! second. The page draws the agents, the edges coloured by |e_ij| (with the
+//! scenario's desired distances), the target and its path, the step and the
+//! simulated time, with ADE and σ_min as strip charts.
+
+use crate::codec;
+use crate::keys::{self, RunId, Topic};
+use crate::session::ZenohOptions;
+use formation_core::messages::{LeaderBroadcast, PlantStatus, StepStates};
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use zenoh::Wait;
+
+/// The page, with its script and styles inline.
+const PAGE: &str = include_str!("view.html");
+
+/// How often a WebSocket client gets the newest frame.
+const FRAME_EVERY: Duration = Duration::from_millis(33);
+
+/// What the view knows of the run's graph (from the scenario, when given).
+#[derive(Debug, Clone, Default)]
+pub struct ViewGraph {
+    /// The agent whose state the leader's `e_r` is relative to (1-based).
+    pub leader_agent: u32,
+    /// Edges as (i, j, desired distance), 1-based.
+    pub edges: Vec<(u32, u32, f64)>,
+}
+
+/// Why the view stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum ViewError {
+    /// The port could not be bound.
+    #[error("view: cannot listen on 127.0.0.1:{port}: {cause}")]
+    Bind {
+        /// The port asked for.
+        port: u16,
+        /// The I/O error.
+        cause: std::io::Error,
+    },
+    /// The Zenoh session failed.
+    #[error(transparent)]
+    Session(#[from] crate::session::SessionError),
+    /// A Zenoh call failed.
+    #[error(transparent)]
+    Zenoh(#[from] crate::session::ZenohError),
+}
+
+/// The newest state of the run, as the page gets it.
+#[derive(Debug, Default)]
+struct Live {
+    version: u64,
+    step: Option<u64>,
+    t: f64,
+    p: Vec<[f64; 2]>,
+    target: Option<[f64; 2]>,
+    ade: Option<f64>,
+    sigma_min: Option<f64>,
+    phase: String,
+    malformed: u64,
+}
+
+impl Live {
+    fn frame(&self) -> String {
+        serde_json::json!({
+            "type": "frame",
+            "step": self.step,
+            "t": self.t,
+            "p": self.p,
+            "target": self.target,
+            "ade": self.ade,
+            "sigma_min": self.sigma_min,
+            "phase": self.phase,
+        })
+        .to_string()
+    }
+}
+
+fn finite(x: f64) -> Option<f64> {
+    x.is_finite().then_some(x)
+}
+
+/// Serves the view of run `run` on 127.0.0.1:`port` (0: any free port)
+/// until Ctrl-C; calls `ready` with the page's address once it listens.
+pub fn serve(
+    opts: &ZenohOptions,
+    run: &RunId,
+    graph: ViewGraph,
+    port: u16,
+    ready: impl FnOnce(&str),
+) -> Result<(), ViewError> {
+    let listener = TcpListener::bind(("127.0.0.1", port)).map_err(|cause| ViewError::Bind { port, cause })?;
+    let address = listener.local_addr().map_err(|cause| ViewError::Bind { port, cause })?;
+    let session = opts.open()?;
+    let live = Arc::new(Mutex::new(Live::default()));
+    let leader_agent = graph.leader_agent.max(1) as usize;
+    let subscriber = {
+        let live = live.clone();
+        let run = run.clone();
+        session
+            .declare_subscriber(keys::run_all(&run))
+            .callback(move |sample| {
+                let key = sample.key_expr().as_str();
+                let Some((r, topic)) = keys::parse(key) else { return };
+                if r != run {
+                    return;
+                }
+                let encoding = sample.encoding().to_string();
+                let bytes = sample.payload().to_bytes();
+                let Ok(mut live) = live.lock() else { return };
+                match topic {
+                    Topic::States => match codec::decode_checked::<StepStates>(&encoding, &bytes) {
+                        Ok(batch) => {
+                            live.step = Some(batch.step);
+                            live.t = batch.states.first().map_or(live.t, |s| s.t);
+                            live.p = batch
+                                .states
+                                .iter()
+                                .map(|s| [s.p.first().copied().unwrap_or(0.0), s.p.get(1).copied().unwrap_or(0.0)])
+                                .collect();
+                            live.version += 1;
+                        }
+                        Err(_) => live.malformed += 1,
+                    },
+                    Topic::Broadcast => match codec::decode_checked::<LeaderBroadcast>(&encoding, &bytes) {
+                        // e_r = p_l - p_r (Assumption 5): the target is p_l - e_r.
+                        Ok(b) => {
+                            if let (Some(p), Some(x), Some(y)) =
+                                (live.p.get(leader_agent - 1).copied(), b.e_r.first(), b.e_r.get(1))
+                            {
+                                live.target = Some([p[0] - x, p[1] - y]);
+                                live.version += 1;
+                            }
+                        }
+                        Err(_) => live.malformed += 1,
+                    },
+                    Topic::Status => match codec::decode_checked::<PlantStatus>(&encoding, &bytes) {
+                        Ok(s) => {
+                            live.ade = finite(s.ade).or(live.ade);
+                            live.sigma_min = finite(s.sigma_min).or(live.sigma_min);
+                            live.phase = format!("{:?}", s.phase);
+                            live.version += 1;
+                        }
+                        Err(_) => live.malformed += 1,
+                    },
+                    _ => {}
+                }
+            })
+            .wait()
+            .map_err(crate::session::zerr)?
+    };
+    let url = format!("http://{address}/");
+    tracing::info!(%url, run = %run, "view: serving");
+    ready(&url);
+    let hello = serde_json::json!({
+        "type": "hello",
+        "run": run.as_str(),
+        "edges": graph.edges,
+    })
+    .to_string();
+    let stop = crate::record::interrupted().clone();
+    listener.set_nonblocking(true).map_err(|cause| ViewError::Bind { port, cause })?;
+    while !stop.load(Ordering::Relaxed) {
+        match listener.accept() {
+            Ok((stream, _)) => {
+                let (live, hello, stop) = (live.clone(), hello.clone(), stop.clone());
+                std::thread::spawn(move || {
+                    if let Err(e) = client(stream, &live, &hello, &stop) {
+                        tracing::debug!("view: a client left: {e}");
+                    }
+                });
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(20)),
+            Err(e) => tracing::warn!("view: accept: {e}"),
+        }
+    }
+    let malformed = live.lock().map(|l| l.malformed).unwrap_or(0);
+    tracing::info!(malformed, "view: stopped");
+    drop(subscriber);
+    let _ = session.close().wait();
+    Ok(())
+}
+
+/// One HTTP connection: the page, or the WebSocket of frames.
+fn client(mut stream: TcpStream, live: &Mutex<Live>, hello: &str, stop: &AtomicBool) -> Result<(), String> {
+    stream.set_nonblocking(false).map_err(|e| e.to_string())?;
+    stream.set_read_timeout(Some(Duration::from_secs(5))).map_err(|e| e.to_string())?;
+    let mut head = [0u8; 16];
+    let n = stream.peek(&mut head).map_err(|e| e.to_string())?;
+    let line = String::from_utf8_lossy(&head[..n]).into_owned();
+    if line.starts_with("GET /ws") {
+        let mut ws = tungstenite::accept(stream).map_err(|e| e.to_string())?;
+        ws.send(tungstenite::Message::text(hello.to_string())).map_err(|e| e.to_string())?;
+        let mut sent = 0;
+        while !stop.load(Ordering::Relaxed) {
+            let frame = {
+                let live = live.lock().map_err(|e| e.to_string())?;
+                (live.version != sent).then(|| (live.version, live.frame()))
+            };
+            if let Some((version, text)) = frame {
+                ws.send(tungstenite::Message::text(text)).map_err(|e| e.to_string())?;
+                sent = version;
+            }
+            std::thread::sleep(FRAME_EVERY);
+        }
+        let _ = ws.close(None);
+        return Ok(());
+    }
+    // Plain HTTP: read the request head, answer the page or 404.
+    let mut request = Vec::new();
+    let mut buf = [0u8; 1024];
+    while !request.windows(4).any(|w| w == b"\r\n\r\n") && request.len() < 16 * 1024 {
+        let n = stream.read(&mut buf).map_err(|e| e.to_string())?;
+        if n == 0 {
+            break;
+        }
+        request.extend_from_slice(&buf[..n]);
+    }
+    let first = String::from_utf8_lossy(&request).lines().next().unwrap_or_default().to_string();
+    let (status, kind, body) = if first.starts_with("GET / ") || first.starts_with("GET /index.html ") {
+        ("200 OK", "text/html; charset=utf-8", PAGE)
+    } else {
+        ("404 Not Found", "text/plain; charset=utf-8", "not found\n")
+    };
+    let response = format!(
+        "HTTP/1.1 {status}\r\nContent-Type: {kind}\r\nContent-Length: {}\r\nCache-Control: no-store\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    );
+    stream.write_all(response.as_bytes()).map_err(|e| e.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_frame_is_the_json_the_page_reads() {
+        let live = Live {
+            version: 3,
+            step: Some(7),
+            t: 0.007,
+            p: vec![[0.0, 1.0], [2.0, -1.0]],
+            target: Some([0.5, 0.5]),
+            ade: None,
+            sigma_min: Some(0.25),
+            phase: "Running".into(),
+            malformed: 0,
+        };
+        let v: serde_json::Value = serde_json::from_str(&live.frame()).unwrap();
+        assert_eq!(v["type"], "frame");
+        assert_eq!(v["step"], 7);
+        assert_eq!(v["p"][1][0], 2.0);
+        assert_eq!(v["target"][1], 0.5);
+        assert!(v["ade"].is_null());
+        assert_eq!(v["sigma_min"], 0.25);
+    }
+
+    /// The page ships in the binary and loads nothing from elsewhere.
+    #[test]
+    fn the_page_is_self_contained() {
+        assert!(PAGE.contains("<canvas"), "the page draws on a canvas");
+        assert!(PAGE.contains("/ws"), "the page opens the WebSocket");
+        for external in ["http://", "https://", "//cdn", "<link "] {
+            assert!(!PAGE.contains(external), "the page must not load {external}");
+        }
+    }
+}

@@ -1,0 +1,95 @@
+//! `formation view` in a real browser: headless Chromium, driven by
+//! playwright-core (`tests/browser/view-check.mjs`), opens the page of a
+//! live run and reads from the page itself what it draws.
+//!
+//! `.ci/run` installs Chromium and playwright-core and sets
+//! `FORMATION_REQUIRE_BROWSER=1`, so there this test fails, not skips,
+//! without them. Elsewhere it skips, loudly.
+
+use crate::support::{self, Proc};
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Duration;
+
+/// Chromium, node and playwright-core, or `None` (skip) unless CI requires them.
+fn browser() -> Option<(PathBuf, PathBuf)> {
+    let chromium = PathBuf::from(std::env::var_os("CHROMIUM").unwrap_or_else(|| "/usr/bin/chromium".into()));
+    let script = support::workspace_root().join("tests/browser/view-check.mjs");
+    let playwright = support::workspace_root().join("tests/browser/node_modules/playwright-core");
+    let node = Command::new("node").arg("--version").output().is_ok_and(|o| o.status.success());
+    let missing: Vec<&str> = [
+        (!chromium.is_file()).then_some("chromium"),
+        (!node).then_some("node"),
+        (!playwright.is_dir()).then_some("playwright-core (npm ci --prefix tests/browser)"),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
+    if missing.is_empty() {
+        return Some((chromium, script));
+    }
+    assert!(
+        std::env::var_os("FORMATION_REQUIRE_BROWSER").is_none(),
+        "FORMATION_REQUIRE_BROWSER is set but {missing:?} missing"
+    );
+    eprintln!("SKIPPED: the browser test needs {missing:?}");
+    None
+}
+
+/// The view of a live paper run, in headless Chromium: the page draws the
+/// run's 4 agents and its 5 edges, and its step counter advances.
+#[test]
+fn the_live_view_draws_the_formation_in_a_browser() {
+    let Some((chromium, script)) = browser() else { return };
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let endpoint = support::free_endpoint();
+    let run = support::unique_run("view");
+    let view = Proc::spawn(
+        args!["view", "--run", &run, "--scenario", &scen, "--endpoint", &endpoint, "--port", "0"],
+        dir.path(),
+    );
+    let line = view
+        .wait_stdout(Duration::from_secs(20), |l| l.starts_with("view: run"))
+        .unwrap_or_else(|| panic!("the view did not start:\n{}", view.stderr()));
+    let url = line.rsplit(' ').next().expect("the view prints its address").to_string();
+    assert!(url.starts_with("http://127.0.0.1:"), "{line}");
+    let launch = Proc::spawn(
+        args![
+            "launch",
+            &scen,
+            "--out",
+            dir.path().join("l"),
+            "--horizon",
+            "30",
+            "--endpoint",
+            &endpoint,
+            "--run",
+            &run,
+            "--no-plot"
+        ],
+        dir.path(),
+    );
+    let shot = dir.path().join("view.png");
+    let out = Command::new("node")
+        .arg(&script)
+        .arg(&url)
+        .arg(&shot)
+        .env("CHROMIUM", &chromium)
+        .output()
+        .expect("running node");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "view-check failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let seen: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("{e}: {stdout}"));
+    let (first, later) = (&seen["first"], &seen["later"]);
+    assert_eq!(later["agents"], 4, "{seen}");
+    assert_eq!(later["drawnAgents"], 4, "the page drew every agent: {seen}");
+    assert_eq!(later["edges"], 5, "the paper graph's edges: {seen}");
+    assert!(later["step"].as_i64() > first["step"].as_i64(), "the step counter advances: {seen}");
+    assert!(seen["header"].as_str().is_some_and(|h| h.contains("4 agents")), "{seen}");
+    assert!(std::fs::metadata(&shot).is_ok_and(|m| m.len() > 10_000), "no screenshot");
+    launch.finish(Duration::from_secs(90)).assert_success("the viewed launch");
+    // Ctrl-C or SIGTERM stops the view cleanly.
+    assert!(support::signal(view.pid() as i32, "TERM"), "kill -TERM the view");
+    view.finish(Duration::from_secs(10)).assert_success("the view, stopped by SIGTERM");
+}
