@@ -67,7 +67,7 @@ fn wait_listening(endpoint: &str, recorder: &Proc) {
 /// `formation record` of a 0.5 s `formation launch` of the paper scenario,
 /// the run connected to the recorder (so it hears step 0 for sure). Returns
 /// the file and the run id.
-fn record_a_launch(dir: &Path) -> (PathBuf, String) {
+pub(crate) fn record_a_launch(dir: &Path) -> (PathBuf, String) {
     let scen = support::scenario("paper-example2");
     let (endpoint, listen) = (support::free_endpoint(), support::free_endpoint());
     let run = support::unique_run("record");

@@ -7,7 +7,7 @@
 //! without them. Elsewhere it skips, loudly.
 
 use crate::support::{self, Proc};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
@@ -36,6 +36,45 @@ fn browser() -> Option<(PathBuf, PathBuf)> {
     None
 }
 
+/// Runs the page check in headless Chromium; returns what the page reported.
+fn check_page(chromium: &Path, script: &Path, url: &str, shot: &Path) -> serde_json::Value {
+    let out =
+        Command::new("node").arg(script).arg(url).arg(shot).env("CHROMIUM", chromium).output().expect("running node");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "view-check failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("{e}: {stdout}"))
+}
+
+/// `formation view` started in `dir` with `args`; returns it and its page's address.
+fn start_view(dir: &Path, args: Vec<std::ffi::OsString>) -> (Proc, String) {
+    let view = Proc::spawn(args, dir);
+    let line = view
+        .wait_stdout(Duration::from_secs(20), |l| l.starts_with("view: run"))
+        .unwrap_or_else(|| panic!("the view did not start:\n{}", view.stderr()));
+    let url = line.rsplit(' ').next().expect("the view prints its address").to_string();
+    assert!(url.starts_with("http://127.0.0.1:"), "{line}");
+    (view, url)
+}
+
+/// A recording played in the view (`formation view FILE.mcap`, replayed
+/// onto a private endpoint at 1/50 of its pace): the page draws the 4
+/// agents and its step counter advances.
+#[test]
+fn a_recording_plays_in_the_view() {
+    let Some((chromium, script)) = browser() else { return };
+    let dir = support::tempdir();
+    let (file, _run) = crate::record::record_a_launch(dir.path());
+    let scen = support::scenario("paper-example2");
+    let (view, url) =
+        start_view(dir.path(), args!["view", &file, "--speed", "0.02", "--scenario", &scen, "--port", "0"]);
+    let seen = check_page(&chromium, &script, &url, &dir.path().join("replayed.png"));
+    let (first, later) = (&seen["first"], &seen["later"]);
+    assert_eq!(later["drawnAgents"], 4, "the page drew every agent: {seen}");
+    assert!(later["step"].as_i64() > first["step"].as_i64(), "the step counter advances: {seen}");
+    assert!(support::signal(view.pid() as i32, "TERM"), "kill -TERM the view");
+    view.finish(Duration::from_secs(10)).assert_success("the view of a recording, stopped by SIGTERM");
+}
+
 /// The view of a live paper run, in headless Chromium: the page draws the
 /// run's 4 agents and its 5 edges, and its step counter advances.
 #[test]
@@ -45,15 +84,10 @@ fn the_live_view_draws_the_formation_in_a_browser() {
     let scen = support::scenario("paper-example2");
     let endpoint = support::free_endpoint();
     let run = support::unique_run("view");
-    let view = Proc::spawn(
-        args!["view", "--run", &run, "--scenario", &scen, "--endpoint", &endpoint, "--port", "0"],
+    let (view, url) = start_view(
         dir.path(),
+        args!["view", "--run", &run, "--scenario", &scen, "--endpoint", &endpoint, "--port", "0"],
     );
-    let line = view
-        .wait_stdout(Duration::from_secs(20), |l| l.starts_with("view: run"))
-        .unwrap_or_else(|| panic!("the view did not start:\n{}", view.stderr()));
-    let url = line.rsplit(' ').next().expect("the view prints its address").to_string();
-    assert!(url.starts_with("http://127.0.0.1:"), "{line}");
     let launch = Proc::spawn(
         args![
             "launch",
@@ -71,16 +105,7 @@ fn the_live_view_draws_the_formation_in_a_browser() {
         dir.path(),
     );
     let shot = dir.path().join("view.png");
-    let out = Command::new("node")
-        .arg(&script)
-        .arg(&url)
-        .arg(&shot)
-        .env("CHROMIUM", &chromium)
-        .output()
-        .expect("running node");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "view-check failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
-    let seen: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("{e}: {stdout}"));
+    let seen = check_page(&chromium, &script, &url, &shot);
     let (first, later) = (&seen["first"], &seen["later"]);
     assert_eq!(later["agents"], 4, "{seen}");
     assert_eq!(later["drawnAgents"], 4, "the page drew every agent: {seen}");

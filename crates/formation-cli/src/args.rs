@@ -210,6 +210,12 @@ pub(crate) enum Command {
     /// A live view of a run in the browser: agents, edges coloured by |e_ij|,
     /// the target and its path, ADE and σ_min (serves 127.0.0.1 only).
     View {
+        /// A `formation record` file to play (replayed onto a private loopback
+        /// endpoint) instead of a live run.
+        recording: Option<PathBuf>,
+        /// Pacing of a recording: 1 as recorded, 0 as fast as possible.
+        #[arg(long, default_value_t = 1.0, value_parser = seconds, allow_negative_numbers = true, requires = "recording")]
+        speed: f64,
         /// The run's scenario, for its edges and desired distances (and its run id).
         #[arg(long)]
         scenario: Option<PathBuf>,

@@ -371,20 +371,46 @@ fn rows_on_disk(path: &Path) -> (u64, Option<u64>) {
     (rows.len() as u64, last)
 }
 
-/// `formation view`: the live view of a run in the browser.
-pub(crate) fn view(scenario: Option<&Path>, port: u16, net: &crate::args::TapNetArgs) -> Result<()> {
+/// `formation view`: the live view of a run in the browser, or of a recording.
+pub(crate) fn view(
+    recording: Option<&Path>,
+    speed: f64,
+    scenario: Option<&Path>,
+    port: u16,
+    net: &crate::args::TapNetArgs,
+) -> Result<()> {
     use formation_runtime::view::ViewGraph;
     let scenario = scenario.map(|p| load(p, None)).transpose()?;
-    let run = match (net.run()?, &scenario) {
-        (Some(run), _) => run,
-        (None, Some(s)) => s.run.clone(),
-        (None, None) => anyhow::bail!("--run: which run to view (or --scenario, whose run id is the default)"),
+    let recorded = recording.map(formation_runtime::view::recorded_run).transpose()?;
+    let run = match (net.run()?, recorded, &scenario) {
+        (Some(run), _, _) => run,
+        (None, Some(run), _) => run,
+        (None, None, Some(s)) => s.run.clone(),
+        (None, None, None) => anyhow::bail!("--run: which run to view (or --scenario, whose run id is the default)"),
     };
     let graph = scenario.as_ref().map_or_else(ViewGraph::default, |s| ViewGraph {
         leader_agent: s.leader_agent(),
         edges: s.graph.edges().iter().zip(&s.distances).map(|(&(i, j), &d)| (i as u32 + 1, j as u32 + 1, d)).collect(),
     });
-    formation_runtime::view::serve(&net.zenoh()?, &run, graph, port, |url| {
+    // A recording is replayed onto a private loopback endpoint the view connects to.
+    let zenoh = match recording {
+        Some(file) => {
+            let endpoint = free_loopback_endpoint()?;
+            let (file, listen) = (file.to_path_buf(), ZenohOptions::peer(vec![endpoint.clone()], Vec::new()));
+            let options = formation_runtime::record::ReplayOptions {
+                speed,
+                run: Some(run.clone()),
+                wait_subscriber: Duration::from_secs(30),
+            };
+            std::thread::spawn(move || match formation_runtime::record::replay(&listen, &file, &options) {
+                Ok(stats) => tracing::info!(puts = stats.puts, "view: the recording is played; Ctrl-C to stop"),
+                Err(e) => tracing::error!("view: replaying {}: {e}", file.display()),
+            });
+            ZenohOptions::peer(Vec::new(), vec![endpoint])
+        }
+        None => net.zenoh()?,
+    };
+    formation_runtime::view::serve(&zenoh, &run, graph, port, |url| {
         println!("view: run {:?} at {url}", run.as_str());
         use std::io::Write;
         let _ = std::io::stdout().flush();

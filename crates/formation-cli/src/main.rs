@@ -68,7 +68,9 @@ fn main() -> std::process::ExitCode {
         }
         Command::Certs { out, agents, router, force } => commands::certs(out, *agents, router, *force),
         Command::BenchPong { net } => commands::bench_pong(net),
-        Command::View { scenario, port, net } => commands::view(scenario.as_deref(), *port, net),
+        Command::View { recording, speed, scenario, port, net } => {
+            commands::view(recording.as_deref(), *speed, scenario.as_deref(), *port, net)
+        }
         Command::Record(a) => commands::record(a),
         Command::Replay(a) => commands::replay(a),
         Command::Topics { duration, net } => net.run().and_then(|run| {

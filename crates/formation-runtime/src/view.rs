@@ -188,6 +188,21 @@ pub fn serve(
     Ok(())
 }
 
+/// The run a `formation record` file holds (the run of its first key).
+pub fn recorded_run(path: &std::path::Path) -> Result<RunId, crate::record::RecordError> {
+    use formation_output::mcap::{read_wire_recording, WireEvent};
+    let events = read_wire_recording(path)?;
+    events
+        .iter()
+        .find_map(|e| match &e.event {
+            WireEvent::Put { key, .. } | WireEvent::Alive { key, .. } => keys::parse(key).map(|(run, _)| run),
+        })
+        .ok_or_else(|| crate::record::RecordError::File {
+            path: path.to_path_buf(),
+            message: "holds no message of a formation run".into(),
+        })
+}
+
 /// One HTTP connection: the page, or the WebSocket of frames.
 fn client(mut stream: TcpStream, live: &Mutex<Live>, hello: &str, stop: &AtomicBool) -> Result<(), String> {
     stream.set_nonblocking(false).map_err(|e| e.to_string())?;
