@@ -231,6 +231,44 @@ fn sim_and_launch_recordings_hold_the_same_messages() {
     assert!(metrics.iter().all(|m| m.2["ade"].is_number() && m.2["sigma_min"].is_number()), "ADE and σ_min charted");
 }
 
+/// docs/foxglove-layout.json charts what a `sim --record` of the paper
+/// scenario holds: every path's topic is a channel of the file, and its field
+/// (with its index) is a number in that channel's messages.
+#[test]
+fn the_foxglove_layout_charts_fields_the_recording_has() {
+    let dir = support::tempdir();
+    let file = dir.path().join("paper.mcap");
+    let scen = support::scenario("paper-example2");
+    let out = dir.path().join("sim");
+    run(args!["sim", &scen, "--out", &out, "--horizon", "0.2", "--no-plot", "--record", &file], dir.path(), T)
+        .assert_success("sim --record");
+    let messages = recorded(&file);
+    let layout = support::read_json(&support::workspace_root().join("docs/foxglove-layout.json"));
+    let panels = layout["configById"].as_object().expect("configById");
+    assert!(panels.len() >= 4, "{layout:#}");
+    let mut checked = 0;
+    for (id, panel) in panels {
+        for path in panel["paths"].as_array().unwrap_or_else(|| panic!("{id}: paths")) {
+            let value = path["value"].as_str().expect("a message path");
+            // Foxglove's `topic.field[index]`: our topics have no dots.
+            let (topic, field) = value.split_once('.').unwrap_or_else(|| panic!("{value}: no field"));
+            let (name, index) = match field.split_once('[') {
+                Some((n, i)) => (n, Some(i.trim_end_matches(']').parse::<usize>().expect("an index"))),
+                None => (field, None),
+            };
+            let on_topic: Vec<_> = messages.iter().filter(|m| m.0 == topic).collect();
+            assert!(!on_topic.is_empty(), "{value}: no channel {topic} in the recording");
+            for m in on_topic {
+                let v = &m.2[name];
+                let v = index.map_or(v, |i| &v[i]);
+                assert!(v.is_number(), "{value}: {v} in {}", m.2);
+            }
+            checked += 1;
+        }
+    }
+    assert!(checked >= 10, "{checked} paths");
+}
+
 /// `sim --threads 2` writes the same bytes as one thread.
 #[test]
 fn sim_on_two_threads_gives_the_same_bytes() {
