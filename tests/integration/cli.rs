@@ -317,6 +317,12 @@ fn a_bad_zenoh_config_is_refused_naming_the_file() {
         assert!(o.stderr.contains(&shown) && o.stderr.contains(why), "{shown}: {}", o.stderr);
         assert!(!o.stderr.contains("panicked"), "{}", o.stderr);
     }
+    // One file for every child cannot name where they listen.
+    let listening = dir.path().join("listening.json5");
+    std::fs::write(&listening, r#"{ listen: { endpoints: ["tcp/127.0.0.1:7"] } }"#).unwrap();
+    let o = run(args!["launch", &scen, "--out", &out, "--zenoh-config", &listening], dir.path(), T);
+    o.assert_failure("launch with one listening configuration for every child");
+    assert!(o.stderr.contains("listening.json5") && o.stderr.contains("cannot all"), "{}", o.stderr);
     // `formation certs` writes a set; launch needs every process's file.
     let certs = dir.path().join("certs");
     run(args!["certs", "--out", &certs, "--agents", "4"], dir.path(), T).assert_success("formation certs");

@@ -2,7 +2,7 @@
 //! (the run exits non-zero with `integrity: compromised`), and a flood of
 //! garbage costs no genuine message.
 
-use crate::distributed::{sim, spawn_launch, targets, XorShift};
+use crate::distributed::{sim, spawn_launch, spawn_launch_with, targets, XorShift};
 use crate::support::{self, assert_same_bytes};
 use formation_core::messages::{AgentControl, AgentState, LeaderBroadcast};
 use formation_runtime::codec;
@@ -122,11 +122,13 @@ fn an_impostor_racing_an_agent_never_gets_in() {
     assert_eq!(summary["integrity"]["keys"][0], keys::agent_control(&run_id, 2), "{summary:#}");
 }
 
-/// An intruder that answers agent 1's state (the leader's input) at once
-/// with a forged broadcast for that very step, racing the leader to every
-/// agent: the agents take broadcasts only from the session the plant names
-/// as the leader's (in its `StepStates`), so not one forged broadcast is
-/// used (byte-identical to sim), and the run ends non-zero, compromised.
+/// An intruder that forges broadcasts of step 0 while the run is starting,
+/// then answers agent 1's state (the leader's input) at once with a forged
+/// broadcast for that very step, racing the leader to every agent: the
+/// agents take broadcasts only from the session the plant names as the
+/// leader's (in its `StepStates`; one heard earlier waits for that), so not
+/// one forged broadcast is used (byte-identical to sim), and the run ends
+/// non-zero, compromised.
 #[test]
 fn a_forged_broadcast_racing_the_leader_is_never_used() {
     let dir = support::tempdir();
@@ -135,8 +137,33 @@ fn a_forged_broadcast_racing_the_leader_is_never_used() {
     let endpoint = support::free_endpoint();
     let run = support::unique_run("forged-broadcast");
     let run_id = RunId::new(run.clone()).unwrap();
-    let launch = spawn_launch(&scen, &d1, "2", &endpoint, &run, dir.path());
-    let session = intruder(&endpoint, &run_id, &launch);
+    // The intruder listens, and the run's processes connect to it (as to a
+    // recorder), so its forgeries reach every agent from the moment it subscribes.
+    let lair = support::free_endpoint();
+    let session = ZenohOptions::peer(vec![lair.clone()], vec![]).open().expect("intruder session");
+    let forged = Arc::new(AtomicU64::new(0));
+    let count = forged.clone();
+    // Before the run starts (while the plant waits for everyone), forged
+    // broadcasts of step 0: an agent must not take one before the plant has
+    // named the leader.
+    let started = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let early_sent = Arc::new(AtomicU64::new(0));
+    let early = {
+        let (session, run_id, started, count) = (session.clone(), run_id.clone(), started.clone(), early_sent.clone());
+        std::thread::spawn(move || {
+            let b =
+                LeaderBroadcast { step: 0, t: 0.0, e_r: vec![4.0, 4.0], e_r_dot: vec![0.0, 0.0], v_r: vec![1.0, 0.0] };
+            let key = keys::leader_broadcast(&run_id);
+            while !started.load(Ordering::Relaxed) {
+                let put = session.put(&key, codec::encode(&b)).encoding(codec::zenoh_encoding::<LeaderBroadcast>());
+                if put.wait().is_ok() {
+                    count.fetch_add(1, Ordering::Relaxed);
+                }
+                std::thread::sleep(Duration::from_millis(2));
+            }
+        })
+    };
+    let launch = spawn_launch_with(&scen, &d1, "2", &endpoint, &run, dir.path(), &["--connect", &lair]);
     let publisher = session
         .declare_publisher(keys::leader_broadcast(&run_id))
         .congestion_control(CongestionControl::Block)
@@ -144,12 +171,14 @@ fn a_forged_broadcast_racing_the_leader_is_never_used() {
         .encoding(codec::zenoh_encoding::<LeaderBroadcast>())
         .wait()
         .expect("forger's publisher");
-    let forged = Arc::new(AtomicU64::new(0));
-    let count = forged.clone();
+    let first_state = started.clone();
     let _sub = session
         .declare_subscriber(keys::agent_state(&run_id, 1))
         .callback(move |sample| {
             let Ok(st) = codec::decode::<AgentState>(&sample.payload().to_bytes()) else { return };
+            if st.step > 0 {
+                first_state.store(true, Ordering::Relaxed);
+            }
             let b = LeaderBroadcast {
                 step: st.step,
                 t: st.t,
@@ -164,11 +193,14 @@ fn a_forged_broadcast_racing_the_leader_is_never_used() {
         .wait()
         .expect("forger's subscriber");
     let o = launch.finish(Duration::from_secs(90));
+    started.store(true, Ordering::Relaxed);
+    early.join().expect("the early forger");
     drop(_sub);
     session.close().wait().expect("closing the session");
     o.assert_failure("a run with a forged leader");
     let sent = forged.load(Ordering::Relaxed);
     assert!(sent > 1000, "the forger answered {sent} states");
+    assert!(early_sent.load(Ordering::Relaxed) > 0, "no broadcast forged before the start");
     sim(&scen, &d2, "2", dir.path());
     assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
     assert!(o.stderr.contains("run compromised"), "{}", support::tail(&o.stderr, 4000));

@@ -246,7 +246,17 @@ pub(crate) fn launch(
     // The plant's file decides the mode and whether launch picks an endpoint.
     let plant_file = configs.as_ref().map(|c| ConfigFile::load(&c.file(Process::Plant))).transpose()?;
     let mode = net.mode.or(plant_file.as_ref().and_then(ConfigFile::mode)).unwrap_or_default();
-    let file_endpoints = plant_file.as_ref().and_then(ConfigFile::endpoints).is_some();
+    let file_endpoints = plant_file.as_ref().and_then(ConfigFile::endpoints);
+    if let (Some(ZenohConfigs::One(file)), Some((listen, _)), None) = (&configs, &file_endpoints, &net.endpoint) {
+        anyhow::ensure!(
+            listen.is_empty(),
+            "{}: listen/endpoints {listen:?}: launch gives this one file to every child, and they cannot all \
+             listen there; give --endpoint (the plant listens there, the others connect), or one file per \
+             process with --zenoh-config-dir",
+            file.display()
+        );
+    }
+    let file_endpoints = file_endpoints.is_some();
     let endpoint = match (&net.endpoint, mode) {
         (Some(e), _) => Some(e.clone()),
         (None, _) if file_endpoints && net.connect.is_empty() => None,

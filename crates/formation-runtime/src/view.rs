@@ -211,7 +211,24 @@ fn client(mut stream: TcpStream, live: &Mutex<Live>, hello: &str, stop: &AtomicB
     let n = stream.peek(&mut head).map_err(|e| e.to_string())?;
     let line = String::from_utf8_lossy(&head[..n]).into_owned();
     if line.starts_with("GET /ws") {
-        let mut ws = tungstenite::accept(stream).map_err(|e| e.to_string())?;
+        // Browsers let any page open a WebSocket to 127.0.0.1: take only our
+        // own page's (or a client that sends no Origin, which is no browser).
+        let port = stream.local_addr().map_err(|e| e.to_string())?.port();
+        let allowed = [format!("http://127.0.0.1:{port}"), format!("http://localhost:{port}")];
+        let check = |request: &tungstenite::handshake::server::Request,
+                     response: tungstenite::handshake::server::Response| {
+            match request.headers().get("origin").map(|o| o.to_str().unwrap_or("")) {
+                Some(origin) if !allowed.iter().any(|a| a == origin) => {
+                    let mut refusal = tungstenite::handshake::server::ErrorResponse::new(Some(format!(
+                        "origin {origin} may not watch this run"
+                    )));
+                    *refusal.status_mut() = tungstenite::http::StatusCode::FORBIDDEN;
+                    Err(refusal)
+                }
+                _ => Ok(response),
+            }
+        };
+        let mut ws = tungstenite::accept_hdr(stream, check).map_err(|e| e.to_string())?;
         ws.send(tungstenite::Message::text(hello.to_string())).map_err(|e| e.to_string())?;
         let mut sent = 0;
         while !stop.load(Ordering::Relaxed) {
@@ -275,6 +292,48 @@ mod tests {
         assert_eq!(v["target"][1], 0.5);
         assert!(v["ade"].is_null());
         assert_eq!(v["sigma_min"], 0.25);
+    }
+
+    /// A WebSocket from another page's origin is refused (403); our own
+    /// page's origin gets the hello and the frames.
+    #[test]
+    fn a_websocket_from_another_origin_is_refused() {
+        use tungstenite::client::IntoClientRequest;
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let port = listener.local_addr().unwrap().port();
+        let live = Arc::new(Mutex::new(Live { version: 1, step: Some(3), ..Live::default() }));
+        let stop = Arc::new(AtomicBool::new(false));
+        let server = {
+            let (live, stop) = (live.clone(), stop.clone());
+            std::thread::spawn(move || {
+                let mut clients = Vec::new();
+                for _ in 0..2 {
+                    let (stream, _) = listener.accept().unwrap();
+                    let (live, stop) = (live.clone(), stop.clone());
+                    clients.push(std::thread::spawn(move || client(stream, &live, r#"{"type":"hello"}"#, &stop)));
+                }
+                clients.into_iter().map(|c| c.join().unwrap()).collect::<Vec<_>>()
+            })
+        };
+        let request = |origin: &str| {
+            let mut r = format!("ws://127.0.0.1:{port}/ws").into_client_request().unwrap();
+            r.headers_mut().insert("Origin", origin.parse().unwrap());
+            r
+        };
+        let tcp = || TcpStream::connect(("127.0.0.1", port)).unwrap();
+        match tungstenite::client(request("http://evil.example"), tcp()) {
+            Err(tungstenite::handshake::HandshakeError::Failure(tungstenite::Error::Http(r))) => {
+                assert_eq!(r.status(), 403)
+            }
+            other => panic!("another origin was let in: {:?}", other.map(|_| ())),
+        }
+        let (mut ws, _) = tungstenite::client(request(&format!("http://127.0.0.1:{port}")), tcp()).unwrap();
+        assert_eq!(ws.read().unwrap().into_text().unwrap().as_str(), r#"{"type":"hello"}"#);
+        let frame: serde_json::Value = serde_json::from_str(ws.read().unwrap().into_text().unwrap().as_str()).unwrap();
+        assert_eq!(frame["step"], 3);
+        stop.store(true, Ordering::Relaxed);
+        let results = server.join().unwrap();
+        assert!(results[0].is_err(), "the refused handshake is an error: {results:?}");
     }
 
     /// The page ships in the binary and loads nothing from elsewhere.

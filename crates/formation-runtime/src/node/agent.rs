@@ -246,9 +246,7 @@ fn agents_session(
     // A restarted agent is behind the run until its catch-up: live messages
     // wait for it (they are for a later step than its machine's).
     let mut waiting: Option<Vec<Event>> = opts.restart.resume.then(Vec::new);
-    // The step of the plant's last batch: a batch of the same step again is
-    // the plant naming a restarted leader, not new states.
-    let mut last_batch: Option<u64> = None;
+    let mut intake = Intake { plant: &plant, last_batch: None, early: Vec::new() };
     loop {
         match &batch {
             None => agents[0].poll()?,
@@ -288,26 +286,46 @@ fn agents_session(
         match event {
             Event::Data { topic: Topic::CatchUp(_), msg, .. } => {
                 if agents[0].catch_up(&msg, &plant)? {
+                    // The catch-up held the states of its last step: the
+                    // plant's batch of that step (naming the leader) is not new.
+                    intake.last_batch = Some(agents[0].send_from);
                     for e in waiting.take().unwrap_or_default() {
-                        handle(&mut agents, node, e, &plant, &mut last_batch)?;
+                        handle(&mut agents, node, e, &mut intake)?;
                     }
                 }
             }
             e @ Event::Data { .. } if waiting.is_some() => waiting.as_mut().expect("checked").push(e),
-            e => handle(&mut agents, node, e, &plant, &mut last_batch)?,
+            e => handle(&mut agents, node, e, &mut intake)?,
         }
     }
 }
 
+/// A broadcast for every hosted agent, checked against the leader's session.
+fn offer_broadcast(agents: &mut [Agent<'_>], node: &Node, msg: &Inbound) {
+    for a in agents {
+        feed(node, &mut a.machine, msg, |m, from, b: &LeaderBroadcast| m.handle_broadcast(from, b));
+    }
+}
+
+/// Broadcasts held until the plant names the leader, at most.
+const EARLY_BROADCASTS: usize = 1024;
+
+/// What the hosted agents' intake keeps between events.
+struct Intake<'p> {
+    /// The plant's session.
+    plant: &'p str,
+    /// The step of the plant's last batch: a batch of the same step again is
+    /// the plant naming the leader anew (a restart), not new states.
+    last_batch: Option<u64>,
+    /// Broadcasts heard before the plant named the leader's session: held,
+    /// then checked against it (a broadcast is never taken unchecked).
+    early: Vec<Inbound>,
+}
+
 /// One event for the hosted agents: a state goes to those that take it, a
 /// broadcast and a presence to all.
-fn handle(
-    agents: &mut [Agent<'_>],
-    node: &Node,
-    event: Event,
-    plant: &str,
-    last_batch: &mut Option<u64>,
-) -> Result<(), NodeError> {
+fn handle(agents: &mut [Agent<'_>], node: &Node, event: Event, intake: &mut Intake<'_>) -> Result<(), NodeError> {
+    let plant = intake.plant;
     match event {
         Event::Alive { process, present } => {
             for a in agents {
@@ -338,11 +356,14 @@ fn handle(
                     for a in agents.iter_mut() {
                         a.machine.expect_sender(Process::Leader, &batch.leader);
                     }
+                    for msg in std::mem::take(&mut intake.early) {
+                        offer_broadcast(agents, node, &msg);
+                    }
                 }
-                if *last_batch == Some(batch.step) {
+                if intake.last_batch == Some(batch.step) {
                     return Ok(());
                 }
-                *last_batch = Some(batch.step);
+                intake.last_batch = Some(batch.step);
             }
             for st in &batch.states {
                 for a in agents.iter_mut().filter(|a| a.machine.state_sources().contains(&st.agent)) {
@@ -352,8 +373,12 @@ fn handle(
             }
         }
         Event::Data { topic: Topic::Broadcast, msg, .. } => {
-            for a in agents {
-                feed(node, &mut a.machine, &msg, |m, from, b: &LeaderBroadcast| m.handle_broadcast(from, b));
+            if agents[0].machine.sender_of(Process::Leader).is_some() {
+                offer_broadcast(agents, node, &msg);
+            } else if intake.early.len() < EARLY_BROADCASTS {
+                intake.early.push(msg);
+            } else {
+                tracing::warn!(key = msg.key, "agent: too many broadcasts before the plant named the leader; dropped");
             }
         }
         _ => {}

@@ -181,9 +181,11 @@ impl PlantConnection {
         Ok(Self { node, state_pubs, batch_pub, status_pub, token, setups })
     }
 
-    /// A restarted leader has a new session: the current step's batch again,
-    /// naming it, before the leader gets its setup (so before its first
-    /// broadcast), for the agents to take its broadcasts.
+    /// The current step's batch again, naming the leader's session: sent to
+    /// a restarted process before its catch-up (so before a restarted
+    /// leader's first broadcast), for the agents to take the leader's
+    /// broadcasts from the right session, and for a restarted agent, which
+    /// knows no leader yet, to learn it.
     fn announce_leader(&self, machine: &PlantMachine) {
         let states = machine.states();
         let step = states.first().map_or(0, |s| s.step);
@@ -208,9 +210,6 @@ impl PlantConnection {
                 JoinVerdict::Granted => {
                     tracing::info!(claimant = r.claimant, "plant: {process} joins");
                     self.node.events.trust(&r.claimant);
-                    if process == Process::Leader && machine.phase() == Phase::Running {
-                        self.announce_leader(machine);
-                    }
                     self.setups[&process].clone()
                 }
                 JoinVerdict::Refused(reason) => {
@@ -295,6 +294,7 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
                         at = catch_up.at,
                         "plant: {who} is back"
                     );
+                    c.announce_leader(machine);
                     let publisher = node.publisher::<CatchUp>(keys::catch_up(&node.run, who))?;
                     node.put(&publisher, &catch_up)?;
                 }
