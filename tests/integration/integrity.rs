@@ -164,13 +164,12 @@ fn a_forged_broadcast_racing_the_leader_is_never_used() {
         })
     };
     let launch = spawn_launch_with(&scen, &d1, "2", &endpoint, &run, dir.path(), &["--connect", &lair]);
-    let publisher = session
-        .declare_publisher(keys::leader_broadcast(&run_id))
-        .congestion_control(CongestionControl::Block)
-        .express(true)
-        .encoding(codec::zenoh_encoding::<LeaderBroadcast>())
-        .wait()
-        .expect("forger's publisher");
+    let publisher = formation_runtime::session::publisher(
+        &session,
+        keys::leader_broadcast(&run_id),
+        codec::zenoh_encoding::<LeaderBroadcast>(),
+    )
+    .expect("forger's publisher");
     let first_state = started.clone();
     let _sub = session
         .declare_subscriber(keys::agent_state(&run_id, 1))

@@ -7,7 +7,7 @@ use formation_core::scenario::Scenario;
 use formation_runtime::keys::RunId;
 use formation_runtime::node::{NodeOptions, RestartOptions};
 use formation_runtime::session::{ConfigFile, Mode, ZenohOptions};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use crate::report;
@@ -449,6 +449,14 @@ fn parse_seconds(text: &str, zero_ok: bool) -> Result<f64, String> {
     }
 }
 
+/// The `--zenoh-config` file, loaded and checked, and the mode: `--mode`,
+/// else the file's, else peer.
+pub(crate) fn zenoh_base(file: Option<&Path>, mode: Option<Mode>) -> Result<(Option<ConfigFile>, Mode)> {
+    let base = file.map(ConfigFile::load).transpose()?;
+    let mode = mode.or(base.as_ref().and_then(ConfigFile::mode)).unwrap_or_default();
+    Ok((base, mode))
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Role {
     Plant,
@@ -462,8 +470,7 @@ impl NetArgs {
 
     /// This process's Zenoh options: the flags over the --zenoh-config file.
     pub(crate) fn zenoh(&self, role: Role) -> Result<ZenohOptions> {
-        let base = self.zenoh_config.as_deref().map(ConfigFile::load).transpose()?;
-        let mode = self.mode.or(base.as_ref().and_then(ConfigFile::mode)).unwrap_or_default();
+        let (base, mode) = zenoh_base(self.zenoh_config.as_deref(), self.mode)?;
         let flags_name_endpoints = self.endpoint.is_some() || !self.connect.is_empty() || !self.listen.is_empty();
         let options = match base.as_ref().and_then(ConfigFile::endpoints) {
             Some((listen, connect)) if !flags_name_endpoints => ZenohOptions { mode, listen, connect, base: None },
@@ -531,8 +538,7 @@ impl NetArgs {
 impl TapNetArgs {
     /// The observer's Zenoh options: the flags over the --zenoh-config file.
     pub(crate) fn zenoh(&self) -> Result<ZenohOptions> {
-        let base = self.zenoh_config.as_deref().map(ConfigFile::load).transpose()?;
-        let mode = self.mode.or(base.as_ref().and_then(ConfigFile::mode)).unwrap_or_default();
+        let (base, mode) = zenoh_base(self.zenoh_config.as_deref(), self.mode)?;
         let mut connect: Vec<String> = self.endpoint.iter().cloned().chain(self.connect.iter().cloned()).collect();
         let options = match base.as_ref().and_then(ConfigFile::endpoints) {
             Some((listen, file_connect)) if connect.is_empty() => {

@@ -244,8 +244,8 @@ pub(crate) fn launch(
         net.agents_per_process
     );
     // The plant's file decides the mode and whether launch picks an endpoint.
-    let plant_file = configs.as_ref().map(|c| ConfigFile::load(&c.file(Process::Plant))).transpose()?;
-    let mode = net.mode.or(plant_file.as_ref().and_then(ConfigFile::mode)).unwrap_or_default();
+    let (plant_file, mode) =
+        crate::args::zenoh_base(configs.as_ref().map(|c| c.file(Process::Plant)).as_deref(), net.mode)?;
     let file_endpoints = plant_file.as_ref().and_then(ConfigFile::endpoints);
     if let (Some(ZenohConfigs::One(file)), Some((listen, _)), None) = (&configs, &file_endpoints, &net.endpoint) {
         anyhow::ensure!(

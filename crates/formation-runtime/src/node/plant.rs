@@ -187,12 +187,16 @@ impl PlantConnection {
     /// broadcasts from the right session, and for a restarted agent, which
     /// knows no leader yet, to learn it.
     fn announce_leader(&self, machine: &PlantMachine) {
-        let states = machine.states();
-        let step = states.first().map_or(0, |s| s.step);
         let leader = machine.sender_of(Process::Leader).unwrap_or_default();
-        if let Err(e) = self.node.put_encoded(&self.batch_pub, codec::encode_step_states(step, leader, states)) {
-            tracing::warn!("plant: announcing the restarted leader: {e}");
+        if let Err(e) = self.put_batch(leader, machine.states()) {
+            tracing::warn!("plant: announcing the leader again: {e}");
         }
+    }
+
+    /// `plant/states`: the step's states in one message, naming the leader's session.
+    fn put_batch(&self, leader: &str, states: &[AgentState]) -> Result<(), NodeError> {
+        let step = states.first().map_or(0, |s| s.step);
+        self.node.put_encoded(&self.batch_pub, codec::encode_step_states(step, leader, states))
     }
 
     /// Answers a join request with the machine's verdict.
@@ -256,8 +260,7 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
             // One batch for the agent processes, and each state on its own
             // key (the leader's one state, observers; a key nobody
             // subscribes to costs no delivery).
-            let step = states.first().map_or(0, |s| s.step);
-            node.put_encoded(&c.batch_pub, codec::encode_step_states(step, &leader, states))?;
+            c.put_batch(&leader, states)?;
             for (publisher, st) in c.state_pubs.iter().zip(states) {
                 node.put(publisher, st)?;
             }
