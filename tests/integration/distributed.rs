@@ -136,8 +136,15 @@ pub(crate) fn targets(run: &RunId, agents: u32) -> Vec<Target> {
     for i in 1..=agents {
         let state = |step| AgentState { step, t: 0.0, agent: i, p: vec![0.5, -0.5], v: vec![0.0, 0.0] };
         v.push(target(keys::agent_state(run, i), state(1), state(FAR)));
-        let control =
-            |step| AgentControl { step, agent: i, u: vec![1.0, 2.0], s: vec![0.0, 0.0], c: 200.0, w_norm: 0.0 };
+        let control = |step| AgentControl {
+            step,
+            agent: i,
+            u: vec![1.0, 2.0],
+            s: vec![0.0, 0.0],
+            c: 200.0,
+            w_norm: 0.0,
+            ages: None,
+        };
         v.push(target(keys::agent_control(run, i), control(1), control(FAR)));
     }
     let broadcast =
@@ -147,7 +154,8 @@ pub(crate) fn targets(run: &RunId, agents: u32) -> Vec<Target> {
     let state = |step| AgentState { step, t: 0.0, agent: 1, p: vec![0.5, -0.5], v: vec![0.0, 0.0] };
     let states = |step| StepStates { step, leader: String::new(), states: vec![state(step)] };
     v.push(target(keys::step_states(run), states(1), states(FAR)));
-    let control = |step| AgentControl { step, agent: 1, u: vec![1.0, 2.0], s: vec![0.0, 0.0], c: 200.0, w_norm: 0.0 };
+    let control =
+        |step| AgentControl { step, agent: 1, u: vec![1.0, 2.0], s: vec![0.0, 0.0], c: 200.0, w_norm: 0.0, ages: None };
     let controls = |step| StepControls { step, controls: vec![control(step)] };
     v.push(target(keys::step_controls(run, 1), controls(1), controls(FAR)));
     v
@@ -338,7 +346,7 @@ fn documented_fields(ty: &str) -> &'static [&'static str] {
     match ty {
         "AgentState" => &["agent", "p", "step", "t", "type", "v"],
         "StepStates" => &["leader", "states", "step", "type"],
-        "AgentControl" => &["agent", "c", "s", "step", "type", "u", "w_norm"],
+        "AgentControl" => &["agent", "ages", "c", "s", "step", "type", "u", "w_norm"],
         "LeaderBroadcast" => &["e_r", "e_r_dot", "step", "t", "type", "v_r"],
         "PlantStatus" => &["ade", "phase", "sigma_min", "step", "t", "type"],
         "Alive" => &["process", "type"],

@@ -171,8 +171,15 @@ fn a_secure_run_through_zenohd_admits_no_intruder() {
         .callback(move |sample| {
             let Ok(batch) = codec::decode::<StepStates>(&sample.payload().to_bytes()) else { return };
             let Some(st) = batch.states.iter().find(|s| s.agent == 2) else { return };
-            let control =
-                AgentControl { step: st.step, agent: 2, u: vec![1e4, -1e4], s: vec![0.0, 0.0], c: 1.0, w_norm: 0.0 };
+            let control = AgentControl {
+                step: st.step,
+                agent: 2,
+                u: vec![1e4, -1e4],
+                s: vec![0.0, 0.0],
+                c: 1.0,
+                w_norm: 0.0,
+                ages: None,
+            };
             let state = AgentState { step: st.step + 1, t: st.t, agent: 1, p: vec![9.0, 9.0], v: vec![0.0, 0.0] };
             let broadcast = LeaderBroadcast {
                 step: st.step + 1,
@@ -213,7 +220,7 @@ fn a_secure_run_through_zenohd_admits_no_intruder() {
     );
     let observer = client(&certs.join("observer.json5")).expect("the observer's certificate is valid");
     for step in 0..200 {
-        let c = AgentControl { step, agent: 1, u: vec![1e4, 1e4], s: vec![0.0, 0.0], c: 1.0, w_norm: 0.0 };
+        let c = AgentControl { step, agent: 1, u: vec![1e4, 1e4], s: vec![0.0, 0.0], c: 1.0, w_norm: 0.0, ages: None };
         let key = keys::agent_control(&run_id, 1);
         observer.put(&key, codec::encode(&c)).encoding(codec::zenoh_encoding::<AgentControl>()).wait().unwrap();
     }

@@ -77,6 +77,12 @@ pub(crate) enum Command {
         /// Do not draw fig2.png, fig3.png and fig4.png after the run.
         #[arg(long)]
         no_plot: bool,
+        /// lockstep: every step waits for every message (byte-identical to
+        /// `sim`); realtime: the plant ticks on the wall clock and waits for
+        /// nothing, the others answer on arrival; a scenario's [network] is
+        /// then injected on the real links (docs/realtime.md).
+        #[arg(long, default_value = "lockstep")]
+        clock: ClockArg,
         #[command(flatten)]
         net: NetArgs,
     },
@@ -94,6 +100,12 @@ pub(crate) enum Command {
         /// Schemas: Foxglove opens it; docs/output.md).
         #[arg(long)]
         record: Option<PathBuf>,
+        /// lockstep: every step waits for every message (byte-identical to
+        /// `sim`); realtime: the plant ticks on the wall clock and waits for
+        /// nothing, the others answer on arrival; a scenario's [network] is
+        /// then injected on the real links (docs/realtime.md).
+        #[arg(long, default_value = "lockstep")]
+        clock: ClockArg,
         #[command(flatten)]
         net: NetArgs,
     },
@@ -269,6 +281,24 @@ pub(crate) struct ReplayArgs {
     pub(crate) wait_subscriber: f64,
     #[command(flatten)]
     pub(crate) net: NetArgs,
+}
+
+/// `--clock`.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum ClockArg {
+    /// Every step waits for every message.
+    Lockstep,
+    /// The plant ticks on the wall clock.
+    Realtime,
+}
+
+impl From<ClockArg> for formation_core::messages::Clock {
+    fn from(c: ClockArg) -> Self {
+        match c {
+            ClockArg::Lockstep => Self::Lockstep,
+            ClockArg::Realtime => Self::Realtime,
+        }
+    }
 }
 
 /// How a process of a run reaches the others.
@@ -531,6 +561,7 @@ impl NetArgs {
             startup_timeout: Duration::from_secs_f64(self.startup_timeout),
             step_timeout: Duration::from_secs_f64(self.step_timeout),
             restart: self.restart.options(),
+            clock: formation_core::messages::Clock::Lockstep,
         })
     }
 }

@@ -12,12 +12,13 @@ pub(crate) const MAX_PROCESSES: u32 = 130;
 
 /// The link counters and input ages of a `sim` over a modelled network.
 pub(crate) const NETWORK_FILE: &str = "network.json";
+use formation_core::messages::Clock;
 use formation_core::rigidity;
 use formation_core::scenario::Scenario;
 use formation_runtime::keys::Process;
 use formation_runtime::keys::RunId;
 use formation_runtime::launch::ZenohConfigs;
-use formation_runtime::node::{self, SetupSource};
+use formation_runtime::node::{self, NodeOptions, SetupSource};
 use formation_runtime::output::{self, RunRecorder, SummaryFile};
 use formation_runtime::session::{ConfigFile, Mode, ZenohOptions};
 use std::path::Path;
@@ -213,9 +214,10 @@ pub(crate) fn launch(
     horizon: Option<f64>,
     net: &NetArgs,
     record: Option<&Path>,
+    clock: Clock,
 ) -> Result<()> {
     let scenario = load(path, horizon)?;
-    refuse_network(&scenario, path)?;
+    check_clock(&scenario, path, net, clock)?;
     anyhow::ensure!(net.agents_per_process >= 1, "--agents-per-process 0: at least one agent per process");
     let processes = (scenario.agent_count() as u32).div_ceil(net.agents_per_process) + 2;
     anyhow::ensure!(
@@ -305,6 +307,7 @@ pub(crate) fn launch(
         agents_per_process: net.agents_per_process,
         record: record.map(Path::to_path_buf),
         zenoh_config: configs,
+        clock,
     };
     let start = Instant::now();
     let summary_path = out.join(output::SUMMARY_FILE);
@@ -562,16 +565,21 @@ pub(crate) fn bench(
     Ok(())
 }
 
-/// The distributed runtime runs lockstep over real links: a modelled
-/// `[network]` is for `formation sim` and `sweep` only, and is refused here
-/// rather than silently ignored.
-fn refuse_network(scenario: &Scenario, path: &Path) -> Result<()> {
-    if scenario.network.is_some() {
+/// A modelled `[network]` is for `formation sim` and `sweep`, and for the
+/// real-time runtime, which injects it on the real links; lockstep would
+/// ignore it, so it is refused there rather than silently ignored. A
+/// real-time run waits for no one, so it takes no restarts.
+fn check_clock(scenario: &Scenario, path: &Path, net: &NetArgs, clock: Clock) -> Result<()> {
+    if clock == Clock::Lockstep && scenario.network.is_some() {
         anyhow::bail!(
-            "{}: network: the [network] model runs in `formation sim` and `formation sweep --latency/--loss`; \
-             the distributed processes run lockstep over the real links (remove [network] to launch)",
+            "{}: network: lockstep runs over the real links as they are; the [network] model runs in \
+             `formation sim`, `formation sweep --latency/--loss` and on real links with --clock realtime \
+             (remove [network], or give --clock realtime)",
             path.display()
         );
+    }
+    if clock == Clock::Realtime && (net.restart.restart || net.restart.on_loss == crate::args::OnLoss::Wait) {
+        anyhow::bail!("--clock realtime with --restart or --on-loss wait: a real-time run waits for no one");
     }
     Ok(())
 }
@@ -583,10 +591,12 @@ pub(crate) fn plant(
     horizon: Option<f64>,
     net: &NetArgs,
     record: Option<&Path>,
+    clock: Clock,
 ) -> Result<()> {
     let s = load(scenario, horizon)?;
-    refuse_network(&s, scenario)?;
-    node::run_plant(&s, &net.node(Some(&s), Role::Plant)?, out, record)?;
+    check_clock(&s, scenario, net, clock)?;
+    let opts = NodeOptions { clock, ..net.node(Some(&s), Role::Plant)? };
+    node::run_plant(&s, &opts, out, record)?;
     Ok(())
 }
 

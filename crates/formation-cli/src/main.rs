@@ -30,12 +30,12 @@ fn main() -> std::process::ExitCode {
         }
         Command::Check { scenario } => commands::check(scenario),
         Command::Rigidity { scenario, json } => commands::rigidity_cmd(scenario, *json),
-        Command::Launch { scenario, out, horizon, net, no_plot, record } => {
-            commands::launch(scenario, out, *horizon, net, record.as_deref())
+        Command::Launch { scenario, out, horizon, net, no_plot, record, clock } => {
+            commands::launch(scenario, out, *horizon, net, record.as_deref(), (*clock).into())
                 .and_then(|()| commands::figures(out, *no_plot))
         }
-        Command::Plant { scenario, out, horizon, net, record } => {
-            commands::plant(scenario, out, *horizon, net, record.as_deref())
+        Command::Plant { scenario, out, horizon, net, record, clock } => {
+            commands::plant(scenario, out, *horizon, net, record.as_deref(), (*clock).into())
         }
         Command::Leader { scenario, horizon, net } => commands::leader(scenario.as_deref(), *horizon, net),
         Command::Agent { scenario, id, ids, horizon, net } => {

@@ -400,7 +400,7 @@ impl AgentController {
         neighbors: &[N],
         broadcast: &LeaderBroadcast,
     ) -> Result<AgentControl, ControllerError> {
-        let mut out = AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0 };
+        let mut out = AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0, ages: None };
         self.step_into(own, neighbors, broadcast, &mut out)?;
         Ok(out)
     }

@@ -168,7 +168,7 @@ impl Engine {
             plant.handle_presence(Process::Leader, true, NOW).map_err(EngineError::Protocol)?;
         }
         let controls = (0..n)
-            .map(|_| AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0 })
+            .map(|_| AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0, ages: None })
             .collect();
         Ok(Self { plant, leader, agents, finished: false, pool, controls })
     }

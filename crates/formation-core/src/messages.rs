@@ -57,6 +57,72 @@ pub struct AgentControl {
     pub c: f64,
     /// Frobenius norm of the RBF weights ‖Ŵ_i‖_F (eq. 15_27).
     pub w_norm: f64,
+    /// Real-time mode: how old the inputs of this control were when it was
+    /// computed (measured by the agent's driver); `None` in lockstep, where
+    /// every input is of step `step` by construction.
+    pub ages: Option<InputAgesAtUse>,
+}
+
+/// How old an agent's inputs were when it computed a control (real-time
+/// mode): from the moment each was published to the moment it was used, on
+/// the sender's and the agent's wall clocks (synchronised clocks across
+/// hosts; exact on one host and across its network namespaces).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct InputAgesAtUse {
+    /// The plant's batch holding the agent's own and its neighbours' states, s.
+    pub states: f64,
+    /// The leader's broadcast, s.
+    pub broadcast: f64,
+}
+
+/// How the processes of a run keep time, as the plant tells each one at its join.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Timing {
+    /// Lockstep or real time.
+    pub clock: Clock,
+    /// Real time: the scenario's `[network]`, injected by every receiving
+    /// process on the links it models (`None`: the links as they are).
+    pub network: Option<NetworkSetup>,
+}
+
+/// A `[network]` section on the wire: one [`LinkSetup`] per link, in
+/// [`crate::network::Link`] order.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct NetworkSetup {
+    /// `plant_state`.
+    pub plant_state: LinkSetup,
+    /// `neighbor_state` (no such hop in the runtime: carried for completeness).
+    pub neighbor_state: LinkSetup,
+    /// `leader_broadcast`.
+    pub leader_broadcast: LinkSetup,
+    /// `agent_control`.
+    pub agent_control: LinkSetup,
+}
+
+/// One link of a [`NetworkSetup`] (see [`crate::network::LinkSpec`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LinkSetup {
+    /// Latency L, s.
+    pub latency: f64,
+    /// Jitter bound J, s.
+    pub jitter: f64,
+    /// Loss probability p.
+    pub loss: f64,
+    /// Seed of the link's streams.
+    pub seed: u64,
+}
+
+/// How the processes of a distributed run keep time (`--clock`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Clock {
+    /// Every step waits for every message: the network can slow a run but
+    /// never change it (byte-identical to `formation sim`).
+    #[default]
+    Lockstep,
+    /// The plant ticks on the wall clock, one control period per tick, and
+    /// waits for nothing; agents and the leader answer as inputs arrive, on
+    /// the newest they hold (docs/realtime.md).
+    Realtime,
 }
 
 /// A process hosting several agents → plant: their controls of step `step`
@@ -110,6 +176,7 @@ impl Clone for AgentControl {
             s: self.s.clone(),
             c: self.c,
             w_norm: self.w_norm,
+            ages: self.ages,
         }
     }
 
@@ -120,6 +187,7 @@ impl Clone for AgentControl {
         self.s.clone_from(&o.s);
         self.c = o.c;
         self.w_norm = o.w_norm;
+        self.ages = o.ages;
     }
 }
 
@@ -221,6 +289,8 @@ pub enum SetupReply {
         plant: String,
         /// The configuration.
         setup: AgentSetup,
+        /// How the run keeps time (the plant's `--clock`, its `[network]`).
+        timing: Timing,
     },
     /// The leader's configuration.
     Leader {
@@ -228,6 +298,8 @@ pub enum SetupReply {
         plant: String,
         /// The configuration.
         setup: LeaderSetup,
+        /// How the run keeps time.
+        timing: Timing,
     },
     /// Refused, with the reason (e.g. "agent 3 is already running in this run").
     Refused(String),

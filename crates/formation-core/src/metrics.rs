@@ -428,7 +428,15 @@ mod tests {
             let broadcast =
                 LeaderBroadcast { step: 0, t: 0.0, e_r: vec![0.0, 0.0], e_r_dot: vec![0.0; 2], v_r: vec![0.0; 2] };
             let controls = (1..=2)
-                .map(|agent| AgentControl { step: 0, agent, u: vec![0.0; 2], s: vec![0.0; 2], c: 0.0, w_norm: 0.0 })
+                .map(|agent| AgentControl {
+                    step: 0,
+                    agent,
+                    u: vec![0.0; 2],
+                    s: vec![0.0; 2],
+                    c: 0.0,
+                    w_norm: 0.0,
+                    ages: None,
+                })
                 .collect();
             Self { builder: SummaryBuilder::new(dt, transient, Some(1.0)), broadcast, controls }
         }
@@ -572,7 +580,15 @@ mod tests {
         let broadcast =
             LeaderBroadcast { step: 0, t: 0.0, e_r: vec![0.1, -0.2], e_r_dot: vec![0.0; 2], v_r: vec![0.0; 2] };
         let controls: Vec<AgentControl> = (1..=60)
-            .map(|agent| AgentControl { step: 0, agent, u: vec![0.3, -0.1], s: vec![0.0; 2], c: 0.0, w_norm: 0.0 })
+            .map(|agent| AgentControl {
+                step: 0,
+                agent,
+                u: vec![0.3, -0.1],
+                s: vec![0.0; 2],
+                c: 0.0,
+                w_norm: 0.0,
+                ages: None,
+            })
             .collect();
         let mut out = StepMetrics {
             edge_errors: Vec::new(),

@@ -74,7 +74,7 @@
 use crate::controller::{AgentController, Neighbor};
 use crate::engine::{Engine, EngineError, Sink};
 use crate::leader::Leader;
-use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
+use crate::messages::{AgentControl, AgentState, LeaderBroadcast, LinkSetup, NetworkSetup};
 use crate::metrics::Sample;
 use crate::plant::{Plant, PlantError};
 use crate::scenario::Scenario;
@@ -269,6 +269,33 @@ impl NetworkSpec {
     pub fn links(&self) -> &PerLink<LinkSpec> {
         &self.links
     }
+
+    /// As the plant sends it to the other processes of a real-time run.
+    pub fn to_setup(&self) -> NetworkSetup {
+        let l = |link: Link| {
+            let s = self.link(link);
+            LinkSetup { latency: s.latency(), jitter: s.jitter(), loss: s.loss(), seed: s.seed() }
+        };
+        NetworkSetup {
+            plant_state: l(Link::PlantState),
+            neighbor_state: l(Link::NeighborState),
+            leader_broadcast: l(Link::LeaderBroadcast),
+            agent_control: l(Link::AgentControl),
+        }
+    }
+
+    /// From the wire, checked as the scenario's `[network]` is.
+    pub fn from_setup(setup: &NetworkSetup) -> Result<Self, LinkSpecError> {
+        let l = |s: &LinkSetup| LinkSpec::new(s.latency, s.jitter, s.loss, s.seed);
+        Ok(Self {
+            links: PerLink {
+                plant_state: l(&setup.plant_state)?,
+                neighbor_state: l(&setup.neighbor_state)?,
+                leader_broadcast: l(&setup.leader_broadcast)?,
+                agent_control: l(&setup.agent_control)?,
+            },
+        })
+    }
 }
 
 /// What happened to the messages of one kind of link.
@@ -420,14 +447,13 @@ impl Ord for Event {
 /// The links and the messages in flight.
 #[derive(Debug)]
 struct Wire {
-    spec: NetworkSpec,
     /// Plant step h, s.
     h: f64,
     /// Last grid instant of the run (K · substeps).
     last_tick: u64,
     /// One stream per link instance: `plant_state` 0..N (agents), N (leader);
     /// `neighbor_state` j·N + i; `leader_broadcast` and `agent_control` i.
-    rngs: PerLink<Vec<ChaCha8Rng>>,
+    rngs: PerLink<Vec<LinkStream>>,
     queue: BinaryHeap<Event>,
     seq: u64,
     stats: PerLink<LinkStats>,
@@ -435,14 +461,8 @@ struct Wire {
 
 impl Wire {
     fn new(spec: NetworkSpec, h: f64, last_tick: u64, n: usize, neighbor_pairs: &[(usize, usize)]) -> Self {
-        let streams = |link: Link, instances: &mut dyn Iterator<Item = u64>| -> Vec<ChaCha8Rng> {
-            instances
-                .map(|i| {
-                    let mut rng = ChaCha8Rng::seed_from_u64(spec.link(link).seed());
-                    rng.set_stream((link.index() as u64) << 56 | i);
-                    rng
-                })
-                .collect()
+        let streams = |link: Link, instances: &mut dyn Iterator<Item = u64>| -> Vec<LinkStream> {
+            instances.map(|i| LinkStream::new(&spec, link, i)).collect()
         };
         let nu = n as u64;
         let rngs = PerLink {
@@ -454,21 +474,19 @@ impl Wire {
             leader_broadcast: streams(Link::LeaderBroadcast, &mut (0..nu)),
             agent_control: streams(Link::AgentControl, &mut (0..nu)),
         };
-        Self { spec, h, last_tick, rngs, queue: BinaryHeap::new(), seq: 0, stats: PerLink::default() }
+        Self { h, last_tick, rngs, queue: BinaryHeap::new(), seq: 0, stats: PerLink::default() }
     }
 
     /// Sends `payload` on instance `instance` of `link` at `at` (plant steps).
     fn send(&mut self, link: Link, instance: usize, at: f64, payload: Payload) {
-        let rng = &mut self.rngs.get_mut(link)[instance];
-        let (u_loss, u_jitter): (f64, f64) = (rng.gen(), rng.gen());
-        let spec = self.spec.link(link);
+        let draw = self.rngs.get_mut(link)[instance].draw();
         let stats = self.stats.get_mut(link);
         stats.sent += 1;
-        if u_loss < spec.loss() {
+        let Some(latency) = draw else {
             stats.lost += 1;
             return;
-        }
-        let arrival = at + (spec.latency() + spec.jitter() * u_jitter) / self.h;
+        };
+        let arrival = at + latency / self.h;
         let due = (arrival - TICK_TOL).ceil().max(0.0);
         if due > self.last_tick as f64 {
             stats.after_horizon += 1;
@@ -485,6 +503,33 @@ impl Wire {
         } else {
             None
         }
+    }
+}
+
+/// The draws of one link instance (see the module docs): the model's, and
+/// the runtime's `[network]` injection on real links, which uses the same
+/// streams with the same instance numbers (`plant_state`: agent i is i − 1,
+/// the leader N; `leader_broadcast` and `agent_control`: i − 1).
+#[derive(Debug, Clone)]
+pub struct LinkStream {
+    spec: LinkSpec,
+    rng: ChaCha8Rng,
+}
+
+impl LinkStream {
+    /// Instance `instance` of `link` in `network`.
+    pub fn new(network: &NetworkSpec, link: Link, instance: u64) -> Self {
+        let spec = *network.link(link);
+        let mut rng = ChaCha8Rng::seed_from_u64(spec.seed());
+        rng.set_stream((link.index() as u64) << 56 | instance);
+        Self { spec, rng }
+    }
+
+    /// The next message on the link: `None` when it is lost, else its
+    /// latency, s (L + J·u).
+    pub fn draw(&mut self) -> Option<f64> {
+        let (u_loss, u_jitter): (f64, f64) = (self.rng.gen(), self.rng.gen());
+        (u_loss >= self.spec.loss()).then(|| self.spec.latency() + self.spec.jitter() * u_jitter)
     }
 }
 
@@ -589,8 +634,15 @@ impl AsyncEngine {
                 pairs.push((j, i));
             }
         }
-        let zero =
-            |agent: u32| AgentControl { step: 0, agent, u: vec![0.0; dim], s: vec![0.0; dim], c: 0.0, w_norm: 0.0 };
+        let zero = |agent: u32| AgentControl {
+            step: 0,
+            agent,
+            u: vec![0.0; dim],
+            s: vec![0.0; dim],
+            c: 0.0,
+            w_norm: 0.0,
+            ages: None,
+        };
         let agents = configs
             .into_iter()
             .zip(forward.into_iter().zip(forward_links))

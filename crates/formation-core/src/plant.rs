@@ -515,7 +515,7 @@ mod tests {
 
     fn control(step: u64, agent: u32, u: Vec<f64>) -> AgentControl {
         let d = u.len();
-        AgentControl { step, agent, u, s: vec![0.0; d], c: 0.0, w_norm: 0.0 }
+        AgentControl { step, agent, u, s: vec![0.0; d], c: 0.0, w_norm: 0.0, ages: None }
     }
 
     fn paper_agents() -> Vec<PlantAgent> {

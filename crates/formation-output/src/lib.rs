@@ -52,8 +52,8 @@ pub enum OutputError {
 pub use table::csv_header;
 
 pub use summary::{
-    read_summary, write_summary, ControllerSettings, DropCounters, Integrity, Performance, RunSettings, RunSummary,
-    SummaryFile,
+    read_summary, write_summary, ControllerSettings, DropCounters, Injected, InputAges, Integrity, Performance,
+    Quantiles, Realtime, RunSettings, RunSummary, SummaryFile,
 };
 
 /// The open `timeseries.csv` of a recorder.

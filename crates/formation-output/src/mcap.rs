@@ -42,6 +42,11 @@ fn schema(name: &str) -> String {
                 ("s", vec.into()),
                 ("c", r#"{"type":"number"}"#.into()),
                 ("w_norm", r#"{"type":"number"}"#.into()),
+                (
+                    "ages",
+                    r#"{"type":["object","null"],"properties":{"states":{"type":"number"},"broadcast":{"type":"number"}}}"#
+                        .into(),
+                ),
             ],
             &["step", "agent", "u", "s", "c", "w_norm"],
         ),

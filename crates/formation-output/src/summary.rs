@@ -134,6 +134,107 @@ pub struct SummaryFile<'a> {
     /// the step for a lost process: `launch --restart`, `plant --on-loss wait`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub restarts: Option<std::collections::BTreeMap<String, u64>>,
+    /// How a `--clock realtime` run kept time and how old its inputs were.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub realtime: Option<Realtime>,
+}
+
+/// `summary.json`'s `realtime` object: how a `--clock realtime` run kept
+/// time, and how old the inputs were that its processes acted on
+/// (docs/output.md, docs/realtime.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Realtime {
+    /// The control period Δ, s: one tick.
+    pub control_period: f64,
+    /// Ticks done (steps recorded).
+    pub ticks: u64,
+    /// Ticks that started more than [`Realtime::late_limit`] after their instant.
+    pub ticks_late: u64,
+    /// The lateness counted in `ticks_late`, s.
+    pub late_limit: f64,
+    /// Ticks that started more than one control period late (the plant fell
+    /// behind the wall clock and caught up).
+    pub ticks_overrun: u64,
+    /// Whether the machine held the control period: at most 1 % of ticks
+    /// overran. A run that did not hold it fails (its results are not those
+    /// of a real-time system).
+    pub schedule_held: bool,
+    /// How late the ticks started, s.
+    pub tick_lateness: Quantiles,
+    /// Input ages at use, s: from publication to use, on the sender's and the
+    /// receiver's wall clocks. `states`: the plant's batch when an agent
+    /// computed a control; `broadcast`: the leader's broadcast then;
+    /// `control`: an agent's control when the plant's tick first applied it.
+    pub input_age: InputAges,
+    /// Control periods from a state sampled to the control computed from it
+    /// taking effect, over every tick and agent with a control.
+    pub loop_periods: Quantiles,
+    /// Per agent (index i is agent i + 1): ticks, after its first control, at
+    /// which no newer control had arrived than at the tick before.
+    pub controls_missed: Vec<u64>,
+    /// Per agent: ticks at which the plant held u_i = 0 (no control yet).
+    pub zero_control: Vec<u64>,
+    /// The `[network]` impairment the plant injected on the controls it
+    /// received (`None` without `[network]`; the other processes log theirs).
+    #[serde(default)]
+    pub injected: Option<Injected>,
+}
+
+/// Input ages of a real-time run, s.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InputAges {
+    /// The plant's states, at the agents.
+    pub states: Quantiles,
+    /// The leader's broadcast, at the agents.
+    pub broadcast: Quantiles,
+    /// The agents' controls, at the plant.
+    pub control: Quantiles,
+}
+
+/// Order statistics of a sample (`null` fields when it is empty).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Quantiles {
+    /// Values counted.
+    pub count: u64,
+    /// Median.
+    pub p50: Option<f64>,
+    /// 99th percentile.
+    pub p99: Option<f64>,
+    /// Largest.
+    pub max: Option<f64>,
+    /// Mean.
+    pub mean: Option<f64>,
+}
+
+impl Quantiles {
+    /// The statistics of `values` (sorted here; NaN is ignored). The
+    /// q-quantile is the smallest value with at least q of the values at or
+    /// below it.
+    pub fn of(values: &mut [f64]) -> Self {
+        let mut v: Vec<f64> = values.iter().copied().filter(|x| !x.is_nan()).collect();
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        let q = |q: f64| (n > 0).then(|| v[((q * n as f64).ceil() as usize).clamp(1, n) - 1]);
+        Self {
+            count: n as u64,
+            p50: q(0.5),
+            p99: q(0.99),
+            max: v.last().copied(),
+            mean: (n > 0).then(|| v.iter().sum::<f64>() / n as f64),
+        }
+    }
+}
+
+/// What a process injected of its `[network]` links: messages seen, dropped
+/// and delayed.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Injected {
+    /// Messages of the modelled link that arrived.
+    pub arrived: u64,
+    /// Dropped by the loss draw.
+    pub dropped: u64,
+    /// Held back by a positive latency draw.
+    pub delayed: u64,
 }
 
 impl<'a> SummaryFile<'a> {
@@ -159,6 +260,7 @@ impl<'a> SummaryFile<'a> {
             dropped_messages: None,
             integrity: None,
             restarts: None,
+            realtime: None,
         }
     }
 }
@@ -238,6 +340,9 @@ pub struct RunSummary {
     /// Restarts per process.
     #[serde(default)]
     pub restarts: Option<std::collections::BTreeMap<String, u64>>,
+    /// A real-time run's clock and input ages.
+    #[serde(default)]
+    pub realtime: Option<Realtime>,
 }
 
 /// Reads `dir/summary.json`: `Ok(None)` when the file does not exist; an error
@@ -415,8 +520,26 @@ mod tests {
             conflicting: 6,
             wrong_sender: 7,
             impostor: 8,
+            stale: 9,
+        };
+        let q = Quantiles::of(&mut [3e-4, 1e-4, f64::NAN, 2e-4]);
+        assert_eq!((q.count, q.p50, q.p99, q.max), (3, Some(2e-4), Some(3e-4), Some(3e-4)));
+        let realtime = Realtime {
+            control_period: 1e-3,
+            ticks: 11,
+            ticks_late: 1,
+            late_limit: 2e-4,
+            ticks_overrun: 0,
+            schedule_held: true,
+            tick_lateness: q.clone(),
+            input_age: InputAges { states: q.clone(), broadcast: Quantiles::of(&mut []), control: q.clone() },
+            loop_periods: q,
+            controls_missed: vec![1, 0],
+            zero_control: vec![2, 2],
+            injected: Some(Injected { arrived: 10, dropped: 1, delayed: 9 }),
         };
         let file = SummaryFile {
+            realtime: Some(realtime.clone()),
             label: Some("m1-no-nn"),
             failure: Some("agent 2: timed out at step 7".into()),
             dropped_messages: Some(drops.clone()),
@@ -427,6 +550,7 @@ mod tests {
         let back = read_summary(&dir).unwrap().expect("summary.json was written");
         assert_eq!(back.scenario, file.scenario);
         assert_eq!(back.run, file.run);
+        assert_eq!(back.realtime, Some(realtime));
         assert_eq!(back.label.as_deref(), file.label);
         assert_eq!(back.leader, file.leader);
         assert_eq!(back.agents, file.agents);

@@ -34,9 +34,9 @@ pub const AGENT_STATE_ENCODING: &str = "formation/AgentState;v1";
 /// Encoding string of [`StepStates`] (every agent's state of one step, in one message).
 pub const STEP_STATES_ENCODING: &str = "formation/StepStates;v1";
 /// Encoding string of [`StepControls`] (the controls of the agents one process hosts, in one message).
-pub const STEP_CONTROLS_ENCODING: &str = "formation/StepControls;v1";
+pub const STEP_CONTROLS_ENCODING: &str = "formation/StepControls;v2";
 /// Encoding string of [`AgentControl`].
-pub const AGENT_CONTROL_ENCODING: &str = "formation/AgentControl;v1";
+pub const AGENT_CONTROL_ENCODING: &str = "formation/AgentControl;v2";
 /// Encoding string of [`LeaderBroadcast`].
 pub const LEADER_BROADCAST_ENCODING: &str = "formation/LeaderBroadcast;v1";
 /// Encoding string of [`PlantStatus`].
@@ -44,7 +44,7 @@ pub const PLANT_STATUS_ENCODING: &str = "formation/PlantStatus;v1";
 /// Encoding string of [`JoinRequest`] (a setup query's payload).
 pub const JOIN_REQUEST_ENCODING: &str = "formation/JoinRequest;v1";
 /// Encoding string of [`SetupReply`] (the plant's answer to a setup query).
-pub const SETUP_REPLY_ENCODING: &str = "formation/SetupReply;v1";
+pub const SETUP_REPLY_ENCODING: &str = "formation/SetupReply;v2";
 /// Encoding string of [`CatchUp`] (the plant → a restarted process).
 pub const CATCH_UP_ENCODING: &str = "formation/CatchUp;v1";
 /// Encoding string of [`AgentCheckpoint`] (an agent's checkpoint file; also its first bytes' meaning).
@@ -286,7 +286,9 @@ mod tests {
     use super::*;
     use crate::keys::Process;
     use formation_core::controller::{ControlGains, ControlLaw, ControllerKind, Neighbor};
-    use formation_core::messages::{AgentSetup, LeaderSetup, NnSetup, Phase, TargetSetup};
+    use formation_core::messages::{
+        AgentSetup, Clock, InputAgesAtUse, LeaderSetup, LinkSetup, NetworkSetup, NnSetup, Phase, TargetSetup, Timing,
+    };
 
     fn hex(bytes: &[u8]) -> String {
         bytes.iter().map(|b| format!("{b:02x}")).collect()
@@ -314,7 +316,15 @@ mod tests {
     );
 
     fn golden_control() -> AgentControl {
-        AgentControl { step: 42, agent: 3, u: vec![-0.5, 1.5], s: vec![0.125, -0.0625], c: 2.0, w_norm: 0.75 }
+        AgentControl {
+            step: 42,
+            agent: 3,
+            u: vec![-0.5, 1.5],
+            s: vec![0.125, -0.0625],
+            c: 2.0,
+            w_norm: 0.75,
+            ages: None,
+        }
     }
     const GOLDEN_CONTROL: &str = concat!(
         "2a00000000000000",
@@ -327,7 +337,11 @@ mod tests {
         "000000000000b0bf",
         "0000000000000040",
         "000000000000e83f",
+        "00",
     );
+
+    /// A real-time control: the ages of its inputs follow (`Some`).
+    const GOLDEN_CONTROL_AGES: &str = concat!("01", "000000000000403f", "000000000000503f");
 
     fn golden_broadcast() -> LeaderBroadcast {
         LeaderBroadcast {
@@ -380,7 +394,7 @@ mod tests {
         check_golden(SetupReply::Refused("no".into()), concat!("02000000", "0200000000000000", "6e6f"));
         let leader = LeaderSetup { steps: 10, dim: 2, leader_agent: 1, agents: 4, target: TargetSetup::Paper };
         check_golden(
-            SetupReply::Leader { plant: "p".into(), setup: leader },
+            SetupReply::Leader { plant: "p".into(), setup: leader.clone(), timing: Timing::default() },
             concat!(
                 "01000000",
                 "0100000000000000",
@@ -389,10 +403,44 @@ mod tests {
                 "0200000000000000",
                 "01000000",
                 "04000000",
-                "00000000"
+                "00000000",
+                // Timing: Lockstep, no network.
+                "00000000",
+                "00"
             ),
         );
-        check_golden(SetupReply::Agent { plant: "p".into(), setup: golden_agent_setup() }, GOLDEN_AGENT_SETUP);
+        let link = |latency: f64, seed: u64| LinkSetup { latency, jitter: 0.0, loss: 0.25, seed };
+        let network = NetworkSetup {
+            plant_state: link(0.5, 1),
+            neighbor_state: link(0.0, 2),
+            leader_broadcast: link(0.5, 3),
+            agent_control: link(2.0, 4),
+        };
+        let realtime = Timing { clock: Clock::Realtime, network: Some(network) };
+        let link_hex = |latency: &str, seed: &str| [latency, "0000000000000000", "000000000000d03f", seed].concat();
+        let golden = [
+            "01000000",
+            "0100000000000000",
+            "70",
+            "0a00000000000000",
+            "0200000000000000",
+            "01000000",
+            "04000000",
+            "00000000",
+            // Timing: Realtime, Some(network): four links of latency, jitter, loss, seed.
+            "01000000",
+            "01",
+            &link_hex("000000000000e03f", "0100000000000000"),
+            &link_hex("0000000000000000", "0200000000000000"),
+            &link_hex("000000000000e03f", "0300000000000000"),
+            &link_hex("0000000000000040", "0400000000000000"),
+        ]
+        .concat();
+        check_golden(SetupReply::Leader { plant: "p".into(), setup: leader, timing: realtime }, &golden);
+        check_golden(
+            SetupReply::Agent { plant: "p".into(), setup: golden_agent_setup(), timing: Timing::default() },
+            &[GOLDEN_AGENT_SETUP, "00000000", "00"].concat(),
+        );
     }
 
     fn golden_agent_setup() -> AgentSetup {
@@ -515,7 +563,11 @@ mod tests {
             let s = formation_core::scenario::Scenario::from_toml(text, "s.toml").unwrap();
             for id in 1..=s.agent_count() as u32 {
                 let config = s.agent_config(id).unwrap();
-                let reply = SetupReply::Agent { plant: "zid".into(), setup: AgentSetup::new(&config, s.steps) };
+                let reply = SetupReply::Agent {
+                    plant: "zid".into(),
+                    setup: AgentSetup::new(&config, s.steps),
+                    timing: Timing::default(),
+                };
                 let SetupReply::Agent { setup: back, .. } = decode::<SetupReply>(&encode(&reply)).unwrap() else {
                     panic!()
                 };
@@ -569,6 +621,12 @@ mod tests {
     #[test]
     fn golden_agent_control() {
         check_golden(golden_control(), GOLDEN_CONTROL);
+        let with_ages = AgentControl {
+            ages: Some(InputAgesAtUse { states: 1.0 / 2048.0, broadcast: 1.0 / 1024.0 }),
+            ..golden_control()
+        };
+        let golden = [&GOLDEN_CONTROL[..GOLDEN_CONTROL.len() - 2], GOLDEN_CONTROL_AGES].concat();
+        check_golden(with_ages, &golden);
     }
 
     #[test]
@@ -601,7 +659,7 @@ mod tests {
     #[test]
     fn encoding_strings() {
         assert_eq!(AgentState::ENCODING, "formation/AgentState;v1");
-        assert_eq!(AgentControl::ENCODING, "formation/AgentControl;v1");
+        assert_eq!(AgentControl::ENCODING, "formation/AgentControl;v2");
         assert_eq!(LeaderBroadcast::ENCODING, "formation/LeaderBroadcast;v1");
         assert_eq!(PlantStatus::ENCODING, "formation/PlantStatus;v1");
         for enc in [AGENT_STATE_ENCODING, AGENT_CONTROL_ENCODING, LEADER_BROADCAST_ENCODING, PLANT_STATUS_ENCODING] {
@@ -711,7 +769,7 @@ mod tests {
         let v = decode_to_json(&Topic::Control(3), &unhex(GOLDEN_CONTROL)).unwrap();
         assert_eq!(
             serde_json::to_string(&v).unwrap(),
-            r#"{"agent":3,"c":2.0,"s":[0.125,-0.0625],"step":42,"type":"AgentControl","u":[-0.5,1.5],"w_norm":0.75}"#
+            r#"{"agent":3,"ages":null,"c":2.0,"s":[0.125,-0.0625],"step":42,"type":"AgentControl","u":[-0.5,1.5],"w_norm":0.75}"#
         );
         let v = decode_to_json(&Topic::Broadcast, &unhex(GOLDEN_BROADCAST)).unwrap();
         assert_eq!(
@@ -790,6 +848,7 @@ mod tests {
                 s: r.vec(),
                 c: r.f64(),
                 w_norm: r.f64(),
+                ages: (r.next() % 2 == 0).then(|| InputAgesAtUse { states: r.f64(), broadcast: r.f64() }),
             };
             let b = round_trip(&c);
             assert!(same_bits(&b.u, &c.u) && same_bits(&b.s, &c.s));

@@ -56,6 +56,8 @@ pub struct LaunchPlan {
     pub record: Option<PathBuf>,
     /// Zenoh configuration files of the children.
     pub zenoh_config: Option<ZenohConfigs>,
+    /// How the run keeps time (the plant's `--clock`; the others follow it).
+    pub clock: formation_core::messages::Clock,
 }
 
 /// Where the children's Zenoh configuration files are.
@@ -121,6 +123,9 @@ impl LaunchPlan {
         }
         if let Some(file) = &self.record {
             v.extend(["--record".into(), file.display().to_string()]);
+        }
+        if self.clock == formation_core::messages::Clock::Realtime {
+            v.extend(["--clock".into(), "realtime".into()]);
         }
         v.extend(self.net_args(Process::Plant));
         v

@@ -683,7 +683,8 @@ mod tests {
             wall: 7,
         };
         let state = AgentState { step: 3, t: 0.003, agent: 1, p: vec![1.0, 2.0], v: vec![0.0, 0.0] };
-        let control = AgentControl { step: 3, agent: 1, u: vec![0.5, 0.5], s: vec![0.0, 0.0], c: 1.0, w_norm: 0.0 };
+        let control =
+            AgentControl { step: 3, agent: 1, u: vec![0.5, 0.5], s: vec![0.0, 0.0], c: 1.0, w_norm: 0.0, ages: None };
         // Garbage, a wrong encoding, a key that is not a formation key: counted, not written.
         assert_eq!(rec.take(data(keys::agent_state(&run, 1), AgentState::ENCODING, vec![1, 2, 3])).unwrap(), None);
         let wrong = data(keys::agent_state(&run, 1), AgentControl::ENCODING, codec::encode(&state));

@@ -33,6 +33,20 @@ pub struct AgentMachine {
     out: AgentControl,
     plant_seen: bool,
     ledger: Ledger,
+    /// Real-time mode: the inputs as handed to the controller (relabelled).
+    realtime: Option<RealtimeInputs>,
+}
+
+/// What real-time mode keeps besides the slots.
+#[derive(Debug)]
+struct RealtimeInputs {
+    /// The own state in the slot has not been answered yet.
+    fresh: bool,
+    own: AgentState,
+    neighbors: Vec<AgentState>,
+    broadcast: LeaderBroadcast,
+    /// Own states not answered because an input had never arrived.
+    idle: u64,
 }
 
 impl AgentMachine {
@@ -48,10 +62,38 @@ impl AgentMachine {
             own: Slots::new(1),
             neighbors: Slots::new(degree),
             broadcast: Slots::new(1),
-            out: AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0 },
+            out: AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0, ages: None },
             plant_seen: false,
             ledger: Ledger::new(timeouts),
+            realtime: None,
         }
+    }
+
+    /// Switches to real-time mode (see the module docs): newest input wins,
+    /// every new own state is answered at once.
+    pub fn realtime(mut self) -> Self {
+        let blank = || AgentState { step: 0, t: 0.0, agent: 0, p: Vec::new(), v: Vec::new() };
+        self.realtime = Some(RealtimeInputs {
+            fresh: false,
+            own: blank(),
+            neighbors: (0..self.sources.len() - 1).map(|_| blank()).collect(),
+            broadcast: LeaderBroadcast { step: 0, t: 0.0, e_r: Vec::new(), e_r_dot: Vec::new(), v_r: Vec::new() },
+            idle: 0,
+        });
+        self
+    }
+
+    /// Real-time mode: own states not answered because a neighbour's state
+    /// or the broadcast had never arrived (0 in lockstep).
+    pub fn idle(&self) -> u64 {
+        self.realtime.as_ref().map_or(0, |r| r.idle)
+    }
+
+    /// Real-time mode: the steps of the inputs a control would use now (own
+    /// state, oldest neighbour state, broadcast), for the driver's account.
+    pub fn held_steps(&self) -> (Option<u64>, Option<u64>, Option<u64>) {
+        let oldest = (0..self.sources.len() - 1).map(|i| self.neighbors.step_of(i)).min().flatten();
+        (self.own.step_of(0), oldest, self.broadcast.step_of(0))
     }
 
     /// The machine of an agent restarted from a checkpoint: its controller
@@ -149,10 +191,17 @@ impl AgentMachine {
             return v;
         }
         let dim = self.controller.config().dim;
-        if index == 0 {
-            self.own.offer(0, st, self.k, dim)
-        } else {
-            self.neighbors.offer(index - 1, st, self.k, dim)
+        match (&mut self.realtime, index) {
+            (Some(rt), 0) => {
+                let v = self.own.offer_newest(0, st, dim);
+                if v.accepted() && st.step <= self.steps {
+                    rt.fresh = true;
+                }
+                v
+            }
+            (Some(_), i) => self.neighbors.offer_newest(i - 1, st, dim),
+            (None, 0) => self.own.offer(0, st, self.k, dim),
+            (None, i) => self.neighbors.offer(i - 1, st, self.k, dim),
         }
     }
 
@@ -160,10 +209,22 @@ impl AgentMachine {
     pub fn handle_broadcast(&mut self, sender: Option<&str>, broadcast: &LeaderBroadcast) -> Verdict {
         let verdict = match self.ledger.check_sender(Process::Leader, sender) {
             Err(v) => v,
+            Ok(()) if self.realtime.is_some() => {
+                self.broadcast.offer_newest(0, broadcast, self.controller.config().dim)
+            }
             Ok(()) => self.broadcast.offer(0, broadcast, self.k, self.controller.config().dim),
         };
         self.ledger.counters.count(verdict);
         verdict
+    }
+
+    /// The plant announced that the run is over (real-time mode, where the
+    /// agent may never see the last step's state: nothing is resent).
+    pub fn handle_plant_done(&mut self) {
+        if self.realtime.is_some() {
+            self.k = self.k.max(self.steps + 1);
+            self.ledger.deadline.clear();
+        }
     }
 
     /// Time passed: no plant at startup, or a plant gone silent.
@@ -183,6 +244,9 @@ impl AgentMachine {
     /// The step's control once every input is in (eqs. 15_26, 15_27 run
     /// here), else `None`. Only progress moves the deadline.
     pub fn poll(&mut self, now: Duration) -> Result<Option<AgentOutput<'_>>, ControllerError> {
+        if self.realtime.is_some() {
+            return self.poll_realtime(now);
+        }
         if !(self.own.complete() && self.neighbors.complete() && self.broadcast.complete()) {
             return Ok(None);
         }
@@ -192,6 +256,38 @@ impl AgentMachine {
         self.neighbors.clear();
         self.broadcast.clear();
         self.k += 1;
+        if self.finished() {
+            self.ledger.deadline.clear();
+        } else {
+            self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.plant_silence(self.k)));
+        }
+        Ok(Some(AgentOutput::Control(&self.out)))
+    }
+}
+
+impl AgentMachine {
+    /// Real-time mode's answer to a fresh own state of step k: the control
+    /// of step k from the newest inputs held, relabelled to k.
+    fn poll_realtime(&mut self, now: Duration) -> Result<Option<AgentOutput<'_>>, ControllerError> {
+        let rt = self.realtime.as_mut().expect("real-time mode");
+        if !std::mem::take(&mut rt.fresh) {
+            return Ok(None);
+        }
+        if !(self.neighbors.complete() && self.broadcast.complete()) {
+            rt.idle += 1;
+            return Ok(None);
+        }
+        let own = &self.own.values()[0];
+        let k = own.step;
+        rt.own.clone_from(own);
+        for (dst, src) in rt.neighbors.iter_mut().zip(self.neighbors.values()) {
+            dst.clone_from(src);
+            dst.step = k;
+        }
+        rt.broadcast.clone_from(&self.broadcast.values()[0]);
+        rt.broadcast.step = k;
+        self.controller.step_into(&rt.own, &rt.neighbors, &rt.broadcast, &mut self.out)?;
+        self.k = k + 1;
         if self.finished() {
             self.ledger.deadline.clear();
         } else {

@@ -1,6 +1,10 @@
 //! The leader's side of the protocol: join once the plant and every agent
 //! are present, then one broadcast (Assumption 5) per state of its tracking
 //! agent.
+//!
+//! In real-time mode ([`LeaderMachine::realtime`]) the leader answers every
+//! state of its tracking agent that is newer than the last one it answered,
+//! with the broadcast of that state's step; an older one is stale.
 
 use super::slot::{same_id, Slots};
 use super::{Failure, Ledger, Machine, Process, Timeouts, Verdict};
@@ -33,6 +37,8 @@ pub struct LeaderMachine {
     input: Slots<AgentState>,
     out: LeaderBroadcast,
     ledger: Ledger,
+    /// Real-time mode: `Some(fresh)`, whether the held input is unanswered.
+    realtime: Option<bool>,
 }
 
 impl LeaderMachine {
@@ -61,6 +67,22 @@ impl LeaderMachine {
             input: Slots::new(1),
             out: LeaderBroadcast { step: 0, t: 0.0, e_r: Vec::new(), e_r_dot: Vec::new(), v_r: Vec::new() },
             ledger: Ledger::new(timeouts),
+            realtime: None,
+        }
+    }
+
+    /// Switches to real-time mode (see the module docs).
+    pub fn realtime(mut self) -> Self {
+        self.realtime = Some(false);
+        self
+    }
+
+    /// The plant announced that the run is over (real-time mode: the last
+    /// step's state may never come).
+    pub fn handle_plant_done(&mut self) {
+        if self.realtime.is_some() {
+            self.next = self.next.max(self.steps + 1);
+            self.ledger.deadline.clear();
         }
     }
 
@@ -149,7 +171,16 @@ impl LeaderMachine {
         if let Err(v) = same_id(key_agent, st.agent) {
             return v;
         }
-        self.input.offer(0, st, self.next, self.dim)
+        match &mut self.realtime {
+            Some(fresh) => {
+                let v = self.input.offer_newest(0, st, self.dim);
+                if v.accepted() && st.step <= self.steps {
+                    *fresh = true;
+                }
+                v
+            }
+            None => self.input.offer(0, st, self.next, self.dim),
+        }
     }
 
     /// Time passed: the barrier or the plant took too long.
@@ -173,12 +204,23 @@ impl LeaderMachine {
         if std::mem::take(&mut self.join_due) {
             return Ok(Some(LeaderOutput::Join));
         }
-        if !self.input.complete() {
-            return Ok(None);
+        match &mut self.realtime {
+            Some(fresh) => {
+                if !std::mem::take(fresh) {
+                    return Ok(None);
+                }
+                self.out = self.leader.broadcast(&self.input.values()[0])?;
+                self.next = self.out.step + 1;
+            }
+            None => {
+                if !self.input.complete() {
+                    return Ok(None);
+                }
+                self.out = self.leader.broadcast(&self.input.values()[0])?;
+                self.input.clear();
+                self.next += 1;
+            }
         }
-        self.out = self.leader.broadcast(&self.input.values()[0])?;
-        self.input.clear();
-        self.next += 1;
         if self.finished() {
             self.ledger.deadline.clear();
         } else {

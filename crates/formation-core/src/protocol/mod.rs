@@ -32,7 +32,7 @@ mod slot;
 
 pub use agent::{AgentMachine, AgentOutput};
 pub use leader::{LeaderMachine, LeaderOutput};
-pub use plant::{JoinVerdict, PlantMachine, StepEnd, HISTORY};
+pub use plant::{JoinVerdict, PlantMachine, RealtimeCounts, StepEnd, HISTORY};
 
 /// How often (in steps) a restartable agent writes its checkpoint.
 pub const CHECKPOINT_EVERY: u64 = 250;
@@ -110,6 +110,10 @@ pub enum Verdict {
     /// identity travels with every message; the plant learns each process's
     /// at its join). Never used, whatever it says.
     Impostor,
+    /// Real-time mode: not newer than the message of its sender already held
+    /// (overtaken by a later one, or late). A real link does this, so it is
+    /// not a forgery.
+    Stale,
 }
 
 impl Verdict {
@@ -149,6 +153,7 @@ impl fmt::Display for Verdict {
             Verdict::WrongSender => f.write_str("message from a sender this process takes no input from"),
             Verdict::Malformed => f.write_str("malformed message"),
             Verdict::Impostor => f.write_str("message from a session that is not this key's process (an impostor)"),
+            Verdict::Stale => f.write_str("not newer than the message already held (real-time: late or overtaken)"),
         }
     }
 }
@@ -179,6 +184,9 @@ pub struct DropCounters {
     pub wrong_sender: u64,
     /// Messages from a session that is not the process of their key.
     pub impostor: u64,
+    /// Real-time mode: messages not newer than the one of their sender
+    /// already held (late or overtaken on the link; not a forgery).
+    pub stale: u64,
 }
 
 impl DropCounters {
@@ -192,6 +200,7 @@ impl DropCounters {
             + self.conflicting
             + self.wrong_sender
             + self.impostor
+            + self.stale
     }
 
     /// Messages that only a forger sends (see [`Verdict::compromising`]).
@@ -210,6 +219,7 @@ impl DropCounters {
             conflicting,
             wrong_sender,
             impostor,
+            stale,
         } = other;
         self.malformed += malformed;
         self.wrong_step += wrong_step;
@@ -219,6 +229,7 @@ impl DropCounters {
         self.conflicting += conflicting;
         self.wrong_sender += wrong_sender;
         self.impostor += impostor;
+        self.stale += stale;
     }
 
     /// Counts `verdict` (an accepted message counts nowhere).
@@ -232,6 +243,7 @@ impl DropCounters {
             Verdict::WrongSender => self.wrong_sender += 1,
             Verdict::Malformed => self.malformed += 1,
             Verdict::Impostor => self.impostor += 1,
+            Verdict::Stale => self.stale += 1,
         }
     }
 }

@@ -1,14 +1,27 @@
 //! The plant's side of the protocol: the startup barrier, the lockstep
 //! schedule "states → (broadcast, controls) → record → advance unless k = K",
 //! and who may join the run.
+//!
+//! In real-time mode ([`PlantMachine::realtime`]) the plant does not wait for
+//! a step to complete: its driver calls [`PlantMachine::tick`] on the wall
+//! clock, once per control period. Tick k records step k with the newest
+//! control of each agent that arrived *before* the tick (zero until the
+//! first), then integrates [t_k, t_{k+1}] with those controls held (zero-order
+//! hold), so a control takes effect at the first tick after it arrives: the
+//! rule of the in-process network model ([`crate::network`]), whose plant
+//! uses a message from the first grid instant at or after its arrival. The
+//! recorded broadcast is the true one (the plant's own [`Leader`] on the true
+//! state of t_k), as there.
 
 use super::slot::{same_id, Slots};
 use super::{names, peers_of_plant, Failure, Ledger, Machine, Process, Timeouts, Verdict};
 use crate::engine::{EngineError, Sink};
+use crate::leader::Leader;
 use crate::messages::{AgentControl, AgentState, LeaderBroadcast, Phase};
 use crate::messages::{CatchUp, CatchUpStep};
 use crate::metrics::Sample;
 use crate::plant::Plant;
+use crate::plant::PlantError;
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::time::Duration;
 
@@ -74,7 +87,66 @@ pub struct PlantMachine {
     catch_up_due: BTreeSet<Process>,
     /// The last [`HISTORY`] steps' states and broadcasts, oldest first.
     history: VecDeque<(Vec<AgentState>, LeaderBroadcast)>,
+    /// Real-time mode's state (`None`: lockstep).
+    realtime: Option<Box<RealtimePlant>>,
 }
+
+/// What the plant keeps in real-time mode.
+#[derive(Debug)]
+struct RealtimePlant {
+    /// The true broadcast of each recorded step.
+    truth: Leader,
+    /// The step of the last states published (inputs of later steps cannot
+    /// exist yet: they are forgeries).
+    published: Option<u64>,
+    /// What step k records, and what is held over [t_k, t_{k+1}].
+    recorded: Vec<AgentControl>,
+    applied: Vec<AgentControl>,
+    /// The step of the control held at the previous tick, per agent.
+    last_held: Vec<Option<u64>>,
+    counts: RealtimeCounts,
+}
+
+/// The plant's account of a real-time run (its part of `summary.json`'s
+/// `realtime` object; wall-clock figures are the driver's).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RealtimeCounts {
+    /// Ticks done (steps recorded).
+    pub ticks: u64,
+    /// Per agent: ticks at which the plant held u_i = 0, no control of the
+    /// agent having arrived yet.
+    pub zero_control: Vec<u64>,
+    /// Per agent: ticks, after its first control, at which no control newer
+    /// than the previous tick's had arrived (late or lost on the way).
+    pub controls_missed: Vec<u64>,
+    /// How many ticks applied a control computed from the state of that many
+    /// periods before (index = k − the control's step): the loop delay from
+    /// a state sampled to its control taking effect, in control periods.
+    pub loop_periods: Vec<u64>,
+}
+
+impl RealtimeCounts {
+    /// The `q`-quantile (0..=1) of the loop delay, in periods (`None` when
+    /// nothing was applied).
+    pub fn loop_quantile(&self, q: f64) -> Option<u64> {
+        let total: u64 = self.loop_periods.iter().sum();
+        if total == 0 {
+            return None;
+        }
+        let rank = ((q * total as f64).ceil() as u64).clamp(1, total);
+        let mut seen = 0;
+        for (periods, n) in self.loop_periods.iter().enumerate() {
+            seen += n;
+            if seen >= rank {
+                return Some(periods as u64);
+            }
+        }
+        None
+    }
+}
+
+/// Loop delays counted one by one up to this many periods; longer ones in the last bin.
+const LOOP_BINS: usize = 1024;
 
 /// Steps of inputs the plant keeps for a process that restarts (4 × an
 /// agent's checkpoint interval): a restarted agent replays from its last
@@ -107,10 +179,51 @@ impl PlantMachine {
             resume_from: BTreeMap::new(),
             catch_up_due: BTreeSet::new(),
             history: VecDeque::new(),
+            realtime: None,
             steps,
             dim,
             plant,
         }
+    }
+
+    /// Switches to real-time mode (see the module docs); `truth` gives the
+    /// recorded broadcast. Restarts (`hold_on_loss`) are lockstep's only.
+    pub fn realtime(mut self, truth: Leader) -> Self {
+        let n = self.plant.n_agents();
+        let zero = |agent: u32| AgentControl {
+            step: 0,
+            agent,
+            u: vec![0.0; self.dim],
+            s: vec![0.0; self.dim],
+            c: 0.0,
+            w_norm: 0.0,
+            ages: None,
+        };
+        self.realtime = Some(Box::new(RealtimePlant {
+            truth,
+            published: None,
+            recorded: (1..=n as u32).map(zero).collect(),
+            applied: (1..=n as u32).map(zero).collect(),
+            last_held: vec![None; n],
+            counts: RealtimeCounts {
+                zero_control: vec![0; n],
+                controls_missed: vec![0; n],
+                ..RealtimeCounts::default()
+            },
+        }));
+        self
+    }
+
+    /// Real-time mode's account so far (`None` in lockstep).
+    pub fn realtime_counts(&self) -> Option<&RealtimeCounts> {
+        self.realtime.as_ref().map(|r| &r.counts)
+    }
+
+    /// The controls the plant holds now, per agent (real-time mode; the
+    /// driver reads their ages): `None` for an agent not heard from yet.
+    pub fn held_controls(&self) -> impl Iterator<Item = Option<&AgentControl>> + '_ {
+        let values = self.controls.values();
+        (0..values.len()).map(move |i| self.controls.step_of(i).map(|_| &values[i]))
     }
 
     /// When a process of the running run leaves, hold the step for up to
@@ -219,6 +332,7 @@ impl PlantMachine {
     pub fn waiting_for(&self) -> Vec<Process> {
         match self.phase {
             Phase::Waiting => self.peers.difference(&self.present).copied().collect(),
+            Phase::Running if self.realtime.is_some() => Vec::new(),
             Phase::Running if !self.absent.is_empty() => self.absent.iter().copied().collect(),
             Phase::Running if !self.broadcast.complete() => vec![Process::Leader],
             Phase::Running => {
@@ -333,7 +447,12 @@ impl PlantMachine {
                 if self.present.len() == self.peers.len() {
                     self.phase = Phase::Running;
                     self.states_due = true;
-                    self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.step));
+                    if self.realtime.is_some() {
+                        // Nothing waits: no step deadline (a death still ends the run).
+                        self.ledger.deadline.clear();
+                    } else {
+                        self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.step));
+                    }
                 }
                 Ok(())
             }
@@ -384,21 +503,39 @@ impl PlantMachine {
         if let Err(v) = self.ledger.check_sender(Process::Agent(key_agent), sender) {
             return v;
         }
-        if self.phase != Phase::Running {
+        if !self.taking_inputs() {
             return Verdict::Early;
         }
         if let Err(v) = same_id(key_agent, c.agent) {
             return v;
         }
+        if let Some(rt) = &self.realtime {
+            // An answer to a state not published yet cannot be genuine.
+            return match rt.published {
+                Some(p) if c.step <= p => self.controls.offer_newest(key_agent as usize - 1, c, self.dim),
+                _ => Verdict::WrongStep { got: c.step, want: rt.published.unwrap_or(0) },
+            };
+        }
         self.controls.offer(key_agent as usize - 1, c, self.plant.step(), self.dim)
+    }
+
+    /// Inputs are due: the run is running, or (real time) it has just
+    /// finished and answers to the last states are still on their way.
+    fn taking_inputs(&self) -> bool {
+        self.phase == Phase::Running || (self.realtime.is_some() && self.phase == Phase::Done)
     }
 
     /// The leader's broadcast arrived from session `sender`.
     pub fn handle_broadcast(&mut self, sender: Option<&str>, broadcast: &LeaderBroadcast) -> Verdict {
         let verdict = if let Err(v) = self.ledger.check_sender(Process::Leader, sender) {
             v
-        } else if self.phase != Phase::Running {
+        } else if !self.taking_inputs() {
             Verdict::Early
+        } else if let Some(rt) = &self.realtime {
+            match rt.published {
+                Some(p) if broadcast.step <= p => self.broadcast.offer_newest(0, broadcast, self.dim),
+                _ => Verdict::WrongStep { got: broadcast.step, want: rt.published.unwrap_or(0) },
+            }
         } else {
             self.broadcast.offer(0, broadcast, self.plant.step(), self.dim)
         };
@@ -439,6 +576,9 @@ impl PlantMachine {
     /// The states to publish, once per step (then `None` until the next step).
     pub fn poll_states(&mut self) -> Option<&[AgentState]> {
         if std::mem::take(&mut self.states_due) {
+            if let Some(rt) = &mut self.realtime {
+                rt.published = self.states.first().map(|s| s.step);
+            }
             Some(&self.states)
         } else {
             None
@@ -447,7 +587,73 @@ impl PlantMachine {
 
     /// All N controls and the broadcast of the current step are in.
     pub fn step_complete(&self) -> bool {
-        self.phase == Phase::Running && self.controls.complete() && self.broadcast.complete()
+        self.realtime.is_none() && self.phase == Phase::Running && self.controls.complete() && self.broadcast.complete()
+    }
+
+    /// Real-time mode, at the wall-clock instant of step k (the current
+    /// step, whose states the driver has just published): records step k
+    /// with the controls held now and, unless k = K, integrates to k + 1
+    /// with them held. `None` in lockstep or before the run is running.
+    pub fn tick(&mut self, sink: &mut dyn Sink) -> Result<Option<StepEnd>, EngineError> {
+        let Some(rt) = self.realtime.as_deref_mut() else { return Ok(None) };
+        if self.phase != Phase::Running {
+            return Ok(None);
+        }
+        let k = self.plant.step();
+        let t = self.states.first().map_or(0.0, |s| s.t);
+        let truth = match rt.truth.broadcast(&self.states[self.leader_agent as usize - 1]) {
+            Ok(b) => b,
+            Err(e) => {
+                self.phase = Phase::Failed;
+                return Err(e.into());
+            }
+        };
+        let held = self.controls.values();
+        let c = &mut rt.counts;
+        c.ticks += 1;
+        for (i, (rec, control)) in rt.recorded.iter_mut().zip(held).enumerate() {
+            match self.controls.step_of(i) {
+                Some(step) => {
+                    rec.clone_from(control);
+                    if rt.last_held[i] == Some(step) {
+                        c.controls_missed[i] += 1;
+                    }
+                    rt.last_held[i] = Some(step);
+                    let bin = ((k.saturating_sub(step)) as usize).min(LOOP_BINS - 1);
+                    if c.loop_periods.len() <= bin {
+                        c.loop_periods.resize(bin + 1, 0);
+                    }
+                    c.loop_periods[bin] += 1;
+                }
+                None => c.zero_control[i] += 1,
+            }
+        }
+        let sample = Sample { step: k, t, states: &self.states, broadcast: &truth, controls: &rt.recorded };
+        if let Err(e) = sink.record(&sample) {
+            self.phase = Phase::Failed;
+            return Err(e.into());
+        }
+        if k >= self.steps {
+            self.phase = Phase::Done;
+            self.ledger.deadline.clear();
+            return Ok(Some(StepEnd::Finished { recorded: k }));
+        }
+        for (ap, rec) in rt.applied.iter_mut().zip(&rt.recorded) {
+            ap.step = k;
+            ap.u.clone_from(&rec.u);
+        }
+        if let Err(e) = self.plant.advance(&rt.applied) {
+            self.phase = Phase::Failed;
+            return Err(match e {
+                PlantError::NonFiniteState { agent, .. } => {
+                    EngineError::Plant(PlantError::NonFiniteState { agent, step: k + 1, from: k })
+                }
+                e => EngineError::Plant(e),
+            });
+        }
+        self.plant.write_states(&mut self.states);
+        self.states_due = true;
+        Ok(Some(StepEnd::Next { recorded: k }))
     }
 
     /// Records the completed step into `sink` and, unless it was step K,

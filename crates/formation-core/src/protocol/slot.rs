@@ -34,7 +34,7 @@ impl StepMessage for AgentControl {
         self.u.len() == dim && self.s.len() == dim
     }
     fn blank() -> Self {
-        AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0 }
+        AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0, ages: None }
     }
 }
 
@@ -104,6 +104,35 @@ impl<M: StepMessage> Slots<M> {
         self.full[i] = true;
         self.missing -= 1;
         Verdict::Accepted
+    }
+
+    /// Real-time mode's rule, newest wins: accepted into slot `i` when the
+    /// slot is empty or `msg` is of a later step than the one held (which it
+    /// replaces); a repeat of the held step is a duplicate or conflicting,
+    /// an older step is stale. A slot once filled stays filled.
+    pub(crate) fn offer_newest(&mut self, i: usize, msg: &M, dim: usize) -> Verdict {
+        if !msg.dims_ok(dim) {
+            return Verdict::Malformed;
+        }
+        if self.full[i] {
+            let held = self.values[i].step();
+            if msg.step() == held {
+                return if &self.values[i] == msg { Verdict::Duplicate } else { Verdict::Conflicting };
+            }
+            if msg.step() < held {
+                return Verdict::Stale;
+            }
+        } else {
+            self.full[i] = true;
+            self.missing -= 1;
+        }
+        self.values[i].clone_from(msg);
+        Verdict::Accepted
+    }
+
+    /// The step of the message in slot `i`, if it holds one.
+    pub(crate) fn step_of(&self, i: usize) -> Option<u64> {
+        self.full[i].then(|| self.values[i].step())
     }
 
     /// Every slot holds this step's message.

@@ -567,3 +567,173 @@ fn a_plant_that_holds_on_loss_waits_for_the_process_and_catches_it_up() {
     let e = plant.handle_timeout(19 * SEC).unwrap_err();
     assert_eq!(e, Failure::NoRejoin { missing: vec![a3], step: 0, waited: 15 * SEC });
 }
+
+/// Real-time mode, driven with instant delivery in the runtime's natural
+/// order: at tick k the plant publishes states k and ticks at once (records
+/// k with the controls that came before, integrates); then the leader and
+/// the agents get states k, the agents answer at once with the broadcast
+/// they hold (of step k − 1: the leader's broadcast of k is one hop behind),
+/// and the broadcast of k arrives after. `lose_state(i, k)` drops the batch
+/// of step k to agent i; `late(k)` holds every control answered at tick k
+/// back to just after the next tick.
+fn realtime_rows(
+    s: &Scenario,
+    lose_state: impl Fn(usize, u64) -> bool,
+    late: impl Fn(u64) -> bool,
+) -> (Vec<String>, RealtimeCounts, Vec<AgentMachine>, DropCounters) {
+    let t = &s.raw.time;
+    let plant = Plant::new(s.plant_agents(), t.control_period, t.substeps, t.method).unwrap();
+    let n = s.agent_count();
+    let mut pm = PlantMachine::new(plant, s.steps, None).realtime(s.leader());
+    let mut lm = LeaderMachine::new(s.leader(), s.leader_agent(), n as u32, s.dim(), s.steps, None).realtime();
+    let mut agents: Vec<AgentMachine> =
+        (1..=n as u32).map(|i| AgentMachine::new(s.agent_config(i).unwrap(), s.steps, None).realtime()).collect();
+    let now = Duration::ZERO;
+    for p in peers_of_plant(n as u32) {
+        pm.handle_presence(p, true, now).unwrap();
+        lm.handle_presence(p, true, now).unwrap();
+    }
+    lm.handle_presence(Process::Plant, true, now).unwrap();
+    assert!(matches!(lm.poll(now).unwrap(), Some(LeaderOutput::Join)));
+    let mut rows = Rows::default();
+    let mut delayed: Vec<AgentControl> = Vec::new();
+    loop {
+        let states = pm.poll_states().expect("states every tick").to_vec();
+        let k = states[0].step;
+        let end = pm.tick(&mut rows).unwrap().expect("running");
+        for c in std::mem::take(&mut delayed) {
+            assert!(pm.handle_control(c.agent, None, &c).accepted());
+        }
+        let leader_state = &states[s.leader_agent() as usize - 1];
+        assert!(lm.handle_state(leader_state.agent, None, leader_state).accepted());
+        let broadcast = match lm.poll(now).unwrap() {
+            Some(LeaderOutput::Broadcast(b)) => b.clone(),
+            other => panic!("no broadcast: {other:?}"),
+        };
+        for (i, a) in agents.iter_mut().enumerate() {
+            if lose_state(i, k) {
+                continue;
+            }
+            for st in &states {
+                if a.state_sources().contains(&st.agent) {
+                    assert!(a.handle_state(st.agent, None, st).accepted());
+                }
+            }
+            if let Some(AgentOutput::Control(c)) = a.poll(now).unwrap() {
+                assert_eq!(c.step, k, "a control answers the own state's step");
+                if late(k) {
+                    delayed.push(c.clone());
+                } else {
+                    let v = pm.handle_control(c.agent, None, c);
+                    assert!(v.accepted(), "{v:?} step {k}");
+                }
+            }
+        }
+        for a in &mut agents {
+            assert!(a.handle_broadcast(None, &broadcast).accepted());
+        }
+        if let StepEnd::Finished { .. } = end {
+            break;
+        }
+    }
+    let counts = pm.realtime_counts().unwrap().clone();
+    (rows.0, counts, agents, pm.counters().clone())
+}
+
+fn async_rows(s: &Scenario, network: &crate::network::NetworkSpec) -> Vec<String> {
+    let mut rows = Rows::default();
+    crate::network::AsyncEngine::new(s, network).unwrap().run(&mut rows, &mut |_, _| {}).unwrap();
+    rows.0
+}
+
+#[test]
+fn realtime_machines_are_the_network_model_with_one_period_on_broadcast_and_control() {
+    use crate::network::{Link, LinkSpec, NetworkSpec};
+    for text in [PAPER, HEXAGON] {
+        let s = short(text, 0.3);
+        let dt = s.raw.time.control_period;
+        let one = LinkSpec::new(dt, 0.0, 0.0, 0).unwrap();
+        let model = NetworkSpec::uniform(LinkSpec::ideal())
+            .with_link(Link::LeaderBroadcast, one)
+            .with_link(Link::AgentControl, one);
+        let (rows, counts, agents, drops) = realtime_rows(&s, |_, _| false, |_| false);
+        assert_eq!(rows, async_rows(&s, &model), "the real-time machines and the model disagree");
+        assert_ne!(rows, engine_rows(&s), "real time is not lockstep");
+        let n = s.agent_count();
+        assert_eq!(counts.ticks, s.steps + 1);
+        // Tick 0: nothing yet; tick 1: agents were idle at tick 0 (no broadcast).
+        assert_eq!(counts.zero_control, vec![2; n]);
+        assert_eq!(counts.controls_missed, vec![0; n]);
+        // Every control applied was computed from the state one period before.
+        assert_eq!(counts.loop_quantile(0.0), Some(1));
+        assert_eq!(counts.loop_quantile(1.0), Some(1));
+        assert!(agents.iter().all(|a| a.idle() == 1 && a.finished()));
+        assert_eq!(drops.total(), 0, "{drops:?}");
+    }
+}
+
+#[test]
+fn realtime_holds_the_newest_and_counts_what_missed() {
+    let s = short(PAPER, 0.2);
+    let n = s.agent_count();
+    // Agent 2 loses every 10th batch: its control of that step never comes,
+    // so at the next tick the plant holds the previous one (a miss, loop 2).
+    // Every 7th tick's controls are one tick late: each agent misses that
+    // tick, and the next tick has both (the newer wins; the older is stale).
+    let lose = |i: usize, k: u64| i == 1 && k % 10 == 5;
+    let late = |k: u64| k % 7 == 3;
+    let (_, counts, agents, drops) = realtime_rows(&s, lose, late);
+    let steps = s.steps;
+    // A lost batch j misses at tick j + 1, unless that tick is a late one's
+    // miss already, or the late control of j − 1 lands just after tick j.
+    let lost_ticks = (2..=steps).filter(|k| (k - 1) % 10 == 5 && !late(k - 1) && !late(k - 2)).count() as u64;
+    let late_ticks = (2..=steps).filter(|k| late(k - 1)).count() as u64;
+    assert!(lost_ticks > 0 && late_ticks > 0);
+    assert_eq!(counts.controls_missed[0], late_ticks);
+    assert_eq!(counts.controls_missed[1], late_ticks + lost_ticks);
+    assert_eq!(counts.zero_control, vec![2; n]);
+    // Mostly one period; two after a miss; three when a lost batch is
+    // followed by a late tick.
+    assert_eq!(counts.loop_quantile(0.5), Some(1));
+    assert_eq!(counts.loop_quantile(1.0), Some(3));
+    // A late control arriving with the next tick's newer one is not stale
+    // (the older is handed in first); none is a forgery either way.
+    assert_eq!(drops.compromising(), 0, "{drops:?}");
+    assert!(agents.iter().all(|a| a.finished()));
+}
+
+#[test]
+fn realtime_verdicts_stale_is_not_a_forgery_and_the_future_is() {
+    let s = short(PAPER, 0.05);
+    let t = &s.raw.time;
+    let plant = Plant::new(s.plant_agents(), t.control_period, t.substeps, t.method).unwrap();
+    let n = s.agent_count() as u32;
+    let mut pm = PlantMachine::new(plant, s.steps, None).realtime(s.leader());
+    let mut am = AgentMachine::new(s.agent_config(2).unwrap(), s.steps, None).realtime();
+    let now = Duration::ZERO;
+    for p in peers_of_plant(n) {
+        pm.handle_presence(p, true, now).unwrap();
+    }
+    let mut rows = Rows::default();
+    let s0 = pm.poll_states().unwrap().to_vec();
+    let control =
+        |step: u64| AgentControl { step, agent: 2, u: vec![0.0; 2], s: vec![0.0; 2], c: 0.0, w_norm: 0.0, ages: None };
+    // A control for a state not published yet: forged.
+    assert_eq!(pm.handle_control(2, None, &control(1)), Verdict::WrongStep { got: 1, want: 0 });
+    pm.tick(&mut rows).unwrap();
+    let s1 = pm.poll_states().unwrap().to_vec();
+    assert!(pm.handle_control(2, None, &control(1)).accepted());
+    assert_eq!(pm.handle_control(2, None, &control(0)), Verdict::Stale);
+    assert_eq!(pm.handle_control(2, None, &control(1)), Verdict::Duplicate);
+    assert!(!Verdict::Stale.compromising());
+    assert_eq!(pm.counters().stale, 1);
+    // The agent: newer states replace older, older are stale.
+    assert!(am.handle_state(2, None, &s1[1]).accepted());
+    assert_eq!(am.handle_state(2, None, &s0[1]), Verdict::Stale);
+    assert_eq!(am.held_steps().0, Some(1));
+    // No broadcast ever: the fresh own state is not answered.
+    assert!(am.poll(now).unwrap().is_none());
+    assert_eq!(am.idle(), 1);
+    am.handle_plant_done();
+    assert!(am.finished());
+}

@@ -1,19 +1,21 @@
 //! An agent process, and its checkpoints.
 
 use super::{
-    decode, failure, feed, joined, linger_until_plant_leaves, Event, Inbound, Node, NodeError, NodeOptions,
-    SetupSource, Wake,
+    age, decode, failure, feed, injector_of, joined, linger_until_plant_leaves, Event, Inbound, Node, NodeError,
+    NodeOptions, SetupSource, Wake,
 };
 use crate::codec;
 use crate::keys::{self, Process, Topic};
 use crate::output::DropCounters;
 use formation_core::engine::EngineError;
 use formation_core::messages::{
-    AgentCheckpoint, AgentControl, AgentSetup, CatchUp, LeaderBroadcast, SetupReply, StepControls, StepStates,
+    AgentCheckpoint, AgentControl, AgentSetup, CatchUp, Clock, InputAgesAtUse, LeaderBroadcast, Phase, PlantStatus,
+    SetupReply, StepControls, StepStates, Timing,
 };
+use formation_core::network::Link;
 use formation_core::protocol::{AgentMachine, AgentOutput, Machine, CHECKPOINT_EVERY};
 use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::time::{Duration, SystemTime};
 use zenoh::pubsub::Publisher;
 
 /// `DIR/agent-<i>.ckpt`: where agent `id` keeps its checkpoint.
@@ -89,6 +91,15 @@ struct Agent<'a> {
     /// control of the step before (a checkpoint ahead of the plant could not
     /// be resumed: nobody would have that control).
     checkpoint_due: Option<u64>,
+    /// Real time: when the inputs held were published (`None` in lockstep).
+    stamps: Option<Stamps>,
+}
+
+/// When the newest inputs an agent holds were published (real time).
+#[derive(Debug, Default, Clone, Copy)]
+struct Stamps {
+    states: Option<SystemTime>,
+    broadcast: Option<SystemTime>,
 }
 
 impl Agent<'_> {
@@ -107,7 +118,13 @@ impl Agent<'_> {
         let Some(AgentOutput::Control(c)) = self.machine.poll(now).map_err(EngineError::from)? else {
             return Ok(None);
         };
-        let c = (c.step >= self.send_from).then(|| c.clone());
+        let mut c = (c.step >= self.send_from).then(|| c.clone());
+        if let (Some(c), Some(st)) = (&mut c, &self.stamps) {
+            // The ages of the inputs this control was computed from.
+            let now = SystemTime::now();
+            let since = |s: Option<SystemTime>| s.map_or(f64::NAN, |s| age(now, s));
+            c.ages = Some(InputAgesAtUse { states: since(st.states), broadcast: since(st.broadcast) });
+        }
         if self.checkpoint.is_some() && self.machine.step() % CHECKPOINT_EVERY == 0 {
             self.checkpoint_due = Some(self.machine.step());
         }
@@ -164,8 +181,8 @@ fn join_agent(
         _ => None,
     };
     let resume_from = opts.restart.resume.then(|| saved.as_ref().map_or(0, |c| c.step));
-    let (plant, setup) = joined(node, process, opts, source, resume_from, |r| match r {
-        SetupReply::Agent { plant, setup } if setup.id == id => Some((plant, setup)),
+    let (plant, setup, timing) = joined(node, process, opts, source, resume_from, |r| match r {
+        SetupReply::Agent { plant, setup, timing } if setup.id == id => Some((plant, setup, timing)),
         _ => None,
     })?;
     let timeouts = Some(opts.timeouts());
@@ -182,9 +199,15 @@ fn join_agent(
         }
         None => AgentMachine::new(setup.config(), setup.steps, timeouts),
     };
+    if timing.clock == Clock::Realtime {
+        if opts.restart.resume {
+            return Err(NodeError::BadSetup { process, reason: "a real-time run takes no restarts".into() });
+        }
+        machine = machine.realtime();
+    }
     machine.expect_sender(Process::Plant, &plant);
     let publisher = node.publisher::<AgentControl>(keys::agent_control(&node.run, id))?;
-    Ok((plant, Joined { machine, publisher, setup, checkpoint }))
+    Ok((plant, Joined { machine, publisher, setup, checkpoint, timing }))
 }
 
 /// An agent that joined, before its session runs.
@@ -193,6 +216,7 @@ struct Joined {
     publisher: Publisher<'static>,
     setup: AgentSetup,
     checkpoint: Option<PathBuf>,
+    timing: Timing,
 }
 
 fn agents_session(
@@ -206,6 +230,16 @@ fn agents_session(
         joined_agents.push(join_agent(node, *id, source, opts)?);
     }
     let plant = joined_agents[0].0.clone();
+    let first = hosted[0].0;
+    let timing = joined_agents[0].1.timing;
+    let realtime = timing.clock == Clock::Realtime;
+    let mut injector = injector_of(&timing, Process::Agent(first))?;
+    if realtime {
+        // Input ages need the publication instants; the end comes as the
+        // plant's status (the last state may never arrive).
+        node.stamped = true;
+        node.subscribe(&keys::plant_status(&node.run))?;
+    }
     // Every state we take comes in the plant's one batch per step.
     node.subscribe(&keys::step_states(&node.run))?;
     node.subscribe(&keys::leader_broadcast(&node.run))?;
@@ -224,6 +258,7 @@ fn agents_session(
             checkpoint: j.checkpoint,
             send_from: 0,
             checkpoint_due: None,
+            stamps: realtime.then(Stamps::default),
         })
         .collect();
     for a in &mut agents {
@@ -264,7 +299,20 @@ fn agents_session(
             }
         }
         if agents.iter().all(|a| a.machine.finished()) {
-            linger_until_plant_leaves(node, Duration::from_secs(10));
+            if let Some(inj) = &injector {
+                let c = inj.counts();
+                tracing::info!(
+                    arrived = c.arrived,
+                    dropped = c.dropped,
+                    delayed = c.delayed,
+                    "agent: [network] injected"
+                );
+            }
+            // Lockstep: stay until the plant has our last control (it leaves
+            // after recording it). Real time: the plant said it is done.
+            if !realtime {
+                linger_until_plant_leaves(node, Duration::from_secs(10));
+            }
             let mut total = DropCounters::default();
             for a in &agents {
                 node.integrity(Process::Agent(a.machine.id()), a.machine.counters())?;
@@ -274,7 +322,14 @@ fn agents_session(
         }
         let now = node.clock.now();
         let deadline = agents.iter().filter_map(|a| a.machine.poll_timeout()).min();
-        let event = match node.wait(deadline) {
+        // [network] on real links: the plant's batch and the broadcast, per
+        // receiving process (the instance of its first agent).
+        let link_of = |topic: &Topic| match topic {
+            Topic::States => Some((Link::PlantState, u64::from(first) - 1)),
+            Topic::Broadcast => Some((Link::LeaderBroadcast, u64::from(first) - 1)),
+            _ => None,
+        };
+        let event = match node.wait_through(deadline, injector.as_mut(), link_of) {
             Wake::Deadline => {
                 for a in &mut agents {
                     a.machine.handle_timeout(now).map_err(|f| failure(f, node))?;
@@ -303,7 +358,15 @@ fn agents_session(
 /// A broadcast for every hosted agent, checked against the leader's session.
 fn offer_broadcast(agents: &mut [Agent<'_>], node: &Node, msg: &Inbound) {
     for a in agents {
-        feed(node, &mut a.machine, msg, |m, from, b: &LeaderBroadcast| m.handle_broadcast(from, b));
+        let mut used = false;
+        feed(node, &mut a.machine, msg, |m, from, b: &LeaderBroadcast| {
+            let v = m.handle_broadcast(from, b);
+            used = v.accepted();
+            v
+        });
+        if let (true, Some(st)) = (used, &mut a.stamps) {
+            st.broadcast = msg.stamp;
+        }
     }
 }
 
@@ -368,7 +431,20 @@ fn handle(agents: &mut [Agent<'_>], node: &Node, event: Event, intake: &mut Inta
             for st in &batch.states {
                 for a in agents.iter_mut().filter(|a| a.machine.state_sources().contains(&st.agent)) {
                     let v = a.machine.handle_state(st.agent, msg.sender.as_deref(), st);
+                    if let (true, Some(stamps)) = (v.accepted() && st.agent == a.machine.id(), &mut a.stamps) {
+                        stamps.states = msg.stamp;
+                    }
                     node.note(a.machine.counters(), &msg.key, v);
+                }
+            }
+        }
+        Event::Data { topic: Topic::Status, msg, .. } => {
+            // Real time: the plant's last tick is done (its own status only).
+            let done =
+                decode::<PlantStatus>(&msg.key, &msg.encoding, &msg.payload).is_some_and(|s| s.phase == Phase::Done);
+            if done && msg.sender.as_deref() == Some(plant) {
+                for a in agents.iter_mut() {
+                    a.machine.handle_plant_done();
                 }
             }
         }

@@ -34,6 +34,9 @@ pub(super) struct Inbound {
     pub(super) payload: Vec<u8>,
     /// The sending session's id, from the sample's attachment.
     pub(super) sender: Option<String>,
+    /// When it was published (real-time runs stamp every put), on the
+    /// sender's wall clock.
+    pub(super) stamp: Option<std::time::SystemTime>,
 }
 
 /// Room for messages from unknown senders (and join requests): far above
@@ -154,7 +157,13 @@ mod tests {
     fn data(sender: &str) -> Event {
         Event::Data {
             topic: Topic::Broadcast,
-            msg: Inbound { key: "k".into(), encoding: String::new(), payload: vec![], sender: Some(sender.into()) },
+            msg: Inbound {
+                key: "k".into(),
+                encoding: String::new(),
+                payload: vec![],
+                sender: Some(sender.into()),
+                stamp: None,
+            },
             trusted: false,
         }
     }

@@ -1,10 +1,16 @@
 //! The leader process.
 
-use super::{failure, feed, joined, linger_until_plant_leaves, Event, Node, NodeError, NodeOptions, SetupSource, Wake};
+use super::{
+    decode, failure, feed, injector_of, joined, linger_until_plant_leaves, Event, Node, NodeError, NodeOptions,
+    SetupSource, Wake,
+};
 use crate::keys::{self, Process, Topic};
 use crate::output::DropCounters;
 use formation_core::engine::EngineError;
-use formation_core::messages::{AgentState, CatchUp, LeaderBroadcast, LeaderSetup, SetupReply};
+use formation_core::messages::{
+    AgentState, CatchUp, Clock, LeaderBroadcast, LeaderSetup, Phase, PlantStatus, SetupReply,
+};
+use formation_core::network::Link;
 use formation_core::protocol::{LeaderMachine, LeaderOutput, Machine, Verdict};
 use std::time::Duration;
 
@@ -29,10 +35,12 @@ fn leader_session(
     opts: &NodeOptions,
 ) -> Result<DropCounters, NodeError> {
     let resume_from = opts.restart.resume.then_some(0);
-    let (plant, setup) = joined(node, Process::Leader, opts, source, resume_from, |r| match r {
-        SetupReply::Leader { plant, setup } => Some((plant, setup)),
+    let (plant, setup, timing) = joined(node, Process::Leader, opts, source, resume_from, |r| match r {
+        SetupReply::Leader { plant, setup, timing } => Some((plant, setup, timing)),
         _ => None,
     })?;
+    let realtime = timing.clock == Clock::Realtime;
+    let mut injector = injector_of(&timing, Process::Leader)?;
     let mut machine = LeaderMachine::new(
         setup.leader(),
         setup.leader_agent,
@@ -41,6 +49,11 @@ fn leader_session(
         setup.steps,
         Some(opts.timeouts()),
     );
+    if realtime {
+        machine = machine.realtime();
+        node.stamped = true;
+        node.subscribe(&keys::plant_status(&node.run))?;
+    }
     machine.expect_sender(Process::Plant, &plant);
     node.subscribe(&keys::agent_state(&node.run, setup.leader_agent))?;
     // A restarted leader learns from the plant which step the run is at.
@@ -59,11 +72,25 @@ fn leader_session(
             }
         }
         if machine.finished() {
-            linger_until_plant_leaves(node, Duration::from_secs(10));
+            if let Some(inj) = &injector {
+                let c = inj.counts();
+                tracing::info!(
+                    arrived = c.arrived,
+                    dropped = c.dropped,
+                    delayed = c.delayed,
+                    "leader: [network] injected"
+                );
+            }
+            if !realtime {
+                linger_until_plant_leaves(node, Duration::from_secs(10));
+            }
             break Ok(());
         }
         let now = node.clock.now();
-        match node.wait(machine.poll_timeout()) {
+        // [network] on real links: the tracking agent's state is instance N of plant_state.
+        let link_of =
+            |topic: &Topic| matches!(topic, Topic::State(_)).then_some((Link::PlantState, u64::from(setup.agents)));
+        match node.wait_through(machine.poll_timeout(), injector.as_mut(), link_of) {
             Wake::Deadline => {
                 if let Err(f) = machine.handle_timeout(now) {
                     break Err(failure(f, node));
@@ -91,6 +118,13 @@ fn leader_session(
                     }
                     verdict
                 })
+            }
+            Wake::Event(Event::Data { topic: Topic::Status, msg, .. }) => {
+                let done = decode::<PlantStatus>(&msg.key, &msg.encoding, &msg.payload)
+                    .is_some_and(|s| s.phase == Phase::Done);
+                if done && msg.sender.as_deref() == Some(plant.as_str()) {
+                    machine.handle_plant_done();
+                }
             }
             Wake::Event(_) => {}
         }

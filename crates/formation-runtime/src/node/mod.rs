@@ -28,17 +28,20 @@ use crate::keys::{self, Process, RunId, Topic};
 use crate::output::{self, DropCounters};
 use crate::session::{self, SessionError, ZenohError, ZenohOptions};
 use formation_core::engine::EngineError;
-use formation_core::messages::{JoinRequest, SetupReply};
+use formation_core::messages::{Clock, JoinRequest, SetupReply, Timing};
+use formation_core::network::{Link, NetworkSpec};
 use formation_core::protocol::{Failure, Machine, Timeouts, Verdict};
+use impair::Injector;
 use inbox::{Event, Inbound, Inbox, InboxSender};
 use std::cell::RefCell;
 use std::collections::BTreeSet;
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime};
 use zenoh::pubsub::Publisher;
 use zenoh::sample::{Locality, SampleKind};
 use zenoh::{Session, Wait};
 
 mod agent;
+mod impair;
 mod inbox;
 mod leader;
 mod plant;
@@ -62,6 +65,9 @@ pub struct NodeOptions {
     /// step for a process that left (`None`: a death ends the run); for an
     /// agent, where to write its checkpoints and whether to resume from them.
     pub restart: RestartOptions,
+    /// The plant: how the run keeps time (the other processes follow the
+    /// plant's, sent at their join).
+    pub clock: Clock,
 }
 
 /// What a process does about restarts.
@@ -146,6 +152,16 @@ pub enum NodeError {
         /// Keys they came on (at most a few).
         keys: Vec<String>,
     },
+    /// A real-time run whose plant could not keep to the wall clock.
+    #[error("real time not held: {overrun} of {ticks} ticks started more than one control period late (tick lateness p99 {:.3} ms); use a longer control period or a less loaded machine", p99 * 1e3)]
+    ScheduleNotHeld {
+        /// Ticks more than a period late.
+        overrun: u64,
+        /// Ticks done.
+        ticks: u64,
+        /// 99th percentile of the tick lateness, s.
+        p99: f64,
+    },
     /// A checkpoint could not be read or written, or does not fit.
     #[error("{path}: checkpoint: {reason}")]
     Checkpoint {
@@ -190,9 +206,9 @@ fn log_verdict(drops: &DropCounters, key: &str, verdict: Verdict) {
 
 /// Time since the process started: the `now` its machine is fed.
 #[derive(Debug, Clone, Copy)]
-struct Clock(Instant);
+struct ProcessClock(Instant);
 
-impl Clock {
+impl ProcessClock {
     fn start() -> Self {
         Self(Instant::now())
     }
@@ -224,15 +240,17 @@ struct Node {
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     queryables: Vec<zenoh::query::Queryable<()>>,
     run: RunId,
-    clock: Clock,
+    clock: ProcessClock,
     /// Keys on which forged messages arrived (the first few).
     suspicious: RefCell<BTreeSet<String>>,
+    /// Real time: every put carries a timestamp, for input ages.
+    stamped: bool,
 }
 
 impl Node {
     fn open(opts: &NodeOptions) -> Result<Self, NodeError> {
         let z = &opts.zenoh;
-        let clock = Clock::start();
+        let clock = ProcessClock::start();
         let session = z.open()?;
         let zid = session.info().zid().wait().to_string();
         tracing::info!(run = %opts.run, zid, mode = %z.mode, listen = ?z.listen, connect = ?z.connect, "zenoh session open");
@@ -248,6 +266,7 @@ impl Node {
             run: opts.run.clone(),
             clock,
             suspicious: RefCell::default(),
+            stamped: false,
         })
     }
 
@@ -258,7 +277,9 @@ impl Node {
 
     /// Publishes a payload encoded already, with our sender attachment.
     fn put_encoded(&self, publisher: &Publisher<'_>, payload: Vec<u8>) -> Result<(), NodeError> {
-        publisher.put(payload).attachment(self.attachment.clone()).wait().map_err(zerr)
+        let put = publisher.put(payload).attachment(self.attachment.clone());
+        let put = if self.stamped { put.timestamp(self.session.new_timestamp()) } else { put };
+        put.wait().map_err(zerr)
     }
 
     /// Logs a verdict and remembers the key of a forgery.
@@ -312,6 +333,7 @@ impl Node {
                     encoding: sample.encoding().to_string(),
                     payload: sample.payload().to_bytes().into_owned(),
                     sender,
+                    stamp: sample.timestamp().map(|t| t.get_time().to_system_time()),
                 };
                 let event = Event::Data { topic, msg, trusted: false };
                 tx.deliver(event);
@@ -392,6 +414,43 @@ impl Node {
         match self.events.recv_timeout(left) {
             Ok(e) => Wake::Event(e),
             Err(_) => Wake::Deadline,
+        }
+    }
+
+    /// [`Node::wait`] through the `[network]` injection of a real-time run:
+    /// the data messages `link_of` names a link instance for are dropped or
+    /// held back by `injector`'s draws, and come out when due.
+    fn wait_through(
+        &self,
+        deadline: Option<Duration>,
+        injector: Option<&mut Injector>,
+        link_of: impl Fn(&Topic) -> Option<(Link, u64)>,
+    ) -> Wake {
+        let Some(injector) = injector else { return self.wait(deadline) };
+        loop {
+            let now = self.clock.now();
+            if let Some(e) = injector.pop_due(now) {
+                return Wake::Event(e);
+            }
+            let until = [deadline, injector.next_due()].into_iter().flatten().min();
+            match self.wait(until) {
+                Wake::Deadline if deadline.is_some_and(|d| self.clock.now() >= d) => return Wake::Deadline,
+                Wake::Deadline => {}
+                Wake::Event(e) => {
+                    let link = match &e {
+                        Event::Data { topic, .. } => link_of(topic),
+                        _ => None,
+                    };
+                    match link {
+                        Some((link, instance)) => {
+                            if let Some(e) = injector.admit(link, instance, e, self.clock.now()) {
+                                return Wake::Event(e);
+                            }
+                        }
+                        None => return Wake::Event(e),
+                    }
+                }
+            }
         }
     }
 
@@ -499,14 +558,14 @@ fn joined<T: PartialEq>(
     opts: &NodeOptions,
     local: &SetupSource<T>,
     resume_from: Option<u64>,
-    pick: impl Fn(SetupReply) -> Option<(String, T)>,
-) -> Result<(String, T), NodeError> {
+    pick: impl Fn(SetupReply) -> Option<(String, T, Timing)>,
+) -> Result<(String, T, Timing), NodeError> {
     let run = node.run.to_string();
     let reply = node.join(process, opts.startup_timeout, resume_from)?;
     if let SetupReply::Refused(reason) = reply {
         return Err(NodeError::Refused { process, run, reason });
     }
-    let (plant, setup) =
+    let (plant, setup, timing) =
         pick(reply).ok_or_else(|| NodeError::BadSetup { process, reason: "a setup for another process".into() })?;
     if let SetupSource::Local(mine) = local {
         if mine != &setup {
@@ -514,7 +573,7 @@ fn joined<T: PartialEq>(
         }
     }
     node.events.trust(&plant);
-    Ok((plant, setup))
+    Ok((plant, setup, timing))
 }
 
 /// Waits for the plant's token to go (it leaves after writing results), up to `timeout`.
@@ -524,5 +583,21 @@ fn linger_until_plant_leaves(node: &Node, timeout: Duration) {
         if let Event::Alive { process: Process::Plant, present: false } = e {
             return;
         }
+    }
+}
+
+/// Seconds from `stamp` (a publication, on the sender's clock) to `now` (on
+/// ours); 0 when the clocks disagree the other way.
+fn age(now: SystemTime, stamp: SystemTime) -> f64 {
+    now.duration_since(stamp).map_or(0.0, |d| d.as_secs_f64())
+}
+
+/// The `[network]` a real-time run injects, from the plant's timing.
+fn injector_of(timing: &Timing, process: Process) -> Result<Option<Injector>, NodeError> {
+    match (&timing.clock, &timing.network) {
+        (Clock::Realtime, Some(setup)) => NetworkSpec::from_setup(setup)
+            .map(|n| Some(Injector::new(n)))
+            .map_err(|e| NodeError::BadSetup { process, reason: format!("network: {e}") }),
+        _ => Ok(None),
     }
 }

@@ -1,20 +1,22 @@
 //! The plant process.
 
-use super::{decode, failure, feed, Event, Node, NodeError, NodeOptions, Wake};
+use super::impair::Injector;
+use super::{age, decode, failure, feed, Event, Inbound, Node, NodeError, NodeOptions, Wake};
 use crate::codec;
 use crate::keys::{self, Process, Topic};
 use crate::output::{self, DropCounters, RunRecorder, SummaryFile};
 use formation_core::engine::EngineError;
 use formation_core::messages::{
-    AgentControl, AgentState, CatchUp, JoinRequest, LeaderBroadcast, Phase, PlantStatus, SetupReply, StepControls,
-    StepStates,
+    AgentControl, AgentState, CatchUp, Clock, JoinRequest, LeaderBroadcast, Phase, PlantStatus, SetupReply,
+    StepControls, StepStates, Timing,
 };
+use formation_core::network::Link;
 use formation_core::plant::Plant;
-use formation_core::protocol::{JoinVerdict, Machine, PlantMachine, StepEnd};
+use formation_core::protocol::{JoinVerdict, Machine, PlantMachine, StepEnd, Verdict};
 use formation_core::scenario::Scenario;
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime};
 use zenoh::pubsub::Publisher;
 use zenoh::query::Query;
 use zenoh::Wait;
@@ -47,6 +49,20 @@ pub fn run_plant(
     let plant =
         Plant::new(scenario.plant_agents(), t.control_period, t.substeps, t.method).map_err(EngineError::from)?;
     let mut machine = PlantMachine::new(plant, scenario.steps, Some(opts.timeouts()));
+    let realtime = opts.clock == Clock::Realtime;
+    if realtime {
+        if opts.restart.rejoin.is_some() {
+            return Err(NodeError::BadSetup {
+                process: Process::Plant,
+                reason: "--clock realtime does not wait for a lost process (no --on-loss wait)".into(),
+            });
+        }
+        machine = machine.realtime(scenario.leader());
+    }
+    let timing = Timing {
+        clock: opts.clock,
+        network: if realtime { scenario.network.as_ref().map(|n| n.to_setup()) } else { None },
+    };
     if let Some(wait) = opts.restart.rejoin {
         machine.hold_on_loss(wait);
         let neighbors = (1..=scenario.agent_count() as u32)
@@ -65,17 +81,40 @@ pub fn run_plant(
         recorder.record_mcap(file, opts.run.as_str(), scenario.agent_count())?;
     }
     let mut wall = 0.0;
-    let (conn, result) = match PlantConnection::open(scenario, opts) {
+    let mut trace = RealtimeTrace::new(scenario.agent_count());
+    let (conn, result) = match PlantConnection::open(scenario, opts, timing) {
         Err(e) => (None, Err(e)),
-        Ok(c) => {
+        Ok(mut c) => {
             machine.start(c.node.clock.now());
             // Its own states come back on its state subscription: not forgeries.
             machine.expect_sender(Process::Plant, &c.node.zid);
             let start = Instant::now();
-            let r = plant_loop(&mut machine, &c, &mut recorder);
+            let r = if realtime {
+                c.node.stamped = true;
+                let mut injector = scenario.network.map(Injector::new);
+                let period = Duration::from_secs_f64(scenario.control_period());
+                let r = realtime_loop(&mut machine, &c, &mut recorder, period, injector.as_mut(), &mut trace);
+                trace.injected = injector.map(|i| i.counts().clone());
+                if r.is_ok() {
+                    c.see_off(&machine);
+                }
+                r
+            } else {
+                plant_loop(&mut machine, &c, &mut recorder)
+            };
             wall = start.elapsed().as_secs_f64();
             (Some(c), r)
         }
+    };
+    let realtime_summary = machine.realtime_counts().map(|counts| trace.summary(counts, scenario.control_period()));
+    // A run that did not keep to the wall clock is not a real-time run.
+    let result = match (result, &realtime_summary) {
+        (Ok(()), Some(rt)) if !rt.schedule_held => Err(NodeError::ScheduleNotHeld {
+            overrun: rt.ticks_overrun,
+            ticks: rt.ticks,
+            p99: rt.tick_lateness.p99.unwrap_or(f64::NAN),
+        }),
+        (r, _) => r,
     };
     let rows = recorder.rows();
     let mut drops = machine.counters().clone();
@@ -113,6 +152,7 @@ pub fn run_plant(
                 .then(|| machine.restarts().iter().map(|(p, n)| (p.to_string(), *n)).collect()),
             // The run id in use (a --run override), not only the scenario's.
             run: opts.run.as_str(),
+            realtime: realtime_summary,
             ..SummaryFile::new(scenario, &summary, "launch", wall)
         },
     )
@@ -149,17 +189,18 @@ struct PlantConnection {
 }
 
 impl PlantConnection {
-    fn open(scenario: &Scenario, opts: &NodeOptions) -> Result<Self, NodeError> {
+    fn open(scenario: &Scenario, opts: &NodeOptions, timing: Timing) -> Result<Self, NodeError> {
         let n = scenario.agent_count() as u32;
         let mut node = Node::open(opts)?;
         let plant = node.zid.clone();
         let mut setups = BTreeMap::new();
         for id in 1..=n {
             let setup = scenario.agent_setup(id).expect("ids come from the agent list");
-            setups.insert(Process::Agent(id), codec::encode(&SetupReply::Agent { plant: plant.clone(), setup }));
+            setups
+                .insert(Process::Agent(id), codec::encode(&SetupReply::Agent { plant: plant.clone(), setup, timing }));
         }
         let setup = scenario.leader_setup();
-        setups.insert(Process::Leader, codec::encode(&SetupReply::Leader { plant: plant.clone(), setup }));
+        setups.insert(Process::Leader, codec::encode(&SetupReply::Leader { plant: plant.clone(), setup, timing }));
         node.events.trust(&plant);
         node.refuse_if_running(Process::Plant)?;
         node.subscribe(&keys::all_controls(&node.run))?;
@@ -170,6 +211,9 @@ impl PlantConnection {
         node.watch_others(&keys::step_states(&node.run))?;
         node.subscribe(&keys::leader_broadcast(&node.run))?;
         node.watch_alive()?;
+        if timing.clock == Clock::Realtime {
+            tracing::info!(period = scenario.control_period(), network = timing.network.is_some(), "plant: real time");
+        }
         node.serve_setup()?;
         let state_pubs: Vec<Publisher<'static>> =
             (1..=n).map(|i| node.publisher::<AgentState>(keys::agent_state(&node.run, i))).collect::<Result<_, _>>()?;
@@ -197,6 +241,29 @@ impl PlantConnection {
     fn put_batch(&self, leader: &str, states: &[AgentState]) -> Result<(), NodeError> {
         let step = states.first().map_or(0, |s| s.step);
         self.node.put_encoded(&self.batch_pub, codec::encode_step_states(step, leader, states))
+    }
+
+    /// The end of a real-time run: the others may never see the last
+    /// step's state (nothing waits for them), so the plant tells them it is
+    /// done and keeps its presence until they have left (or a few seconds
+    /// passed), so that they end on "done", not on "the plant went away".
+    fn see_off(&self, machine: &PlantMachine) {
+        let p = machine.plant();
+        status(&self.node, &self.status_pub, p.step(), p.time(), f64::NAN, f64::NAN, Phase::Done);
+        let mut present = machine.peers().clone();
+        let until = self.node.clock.now() + Duration::from_secs(5);
+        while !present.is_empty() {
+            match self.node.wait(Some(until)) {
+                Wake::Deadline => {
+                    tracing::warn!("plant: {} still here after the run", formation_core::protocol::names(&present));
+                    return;
+                }
+                Wake::Event(Event::Alive { process, present: false }) => {
+                    present.remove(&process);
+                }
+                Wake::Event(_) => {}
+            }
+        }
     }
 
     /// Answers a join request with the machine's verdict.
@@ -281,58 +348,259 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
             }
             None => {}
         }
-        let now = || node.clock.now();
         // Rows waiting in the buffer are flushed on time even while the run stalls.
         let flush_at = dirty.then(|| flushed + FLUSH_EVERY);
         match node.wait([machine.poll_timeout(), flush_at].into_iter().flatten().min()) {
-            Wake::Deadline => machine.handle_timeout(now()).map_err(|f| failure(f, node))?,
-            Wake::Event(Event::Alive { process, present }) => {
-                machine.handle_presence(process, present, now()).map_err(|f| failure(f, node))?;
-                if !present && machine.waiting_for().contains(&process) && machine.phase() == Phase::Running {
-                    tracing::warn!(step = machine.step(), "plant: {process} went away; holding the step for it");
-                }
-                while let Some((who, catch_up)) = machine.poll_catch_up() {
-                    tracing::info!(
-                        from = catch_up.steps.first().map(|s| s.step),
-                        at = catch_up.at,
-                        "plant: {who} is back"
-                    );
-                    c.announce_leader(machine);
-                    let publisher = node.publisher::<CatchUp>(keys::catch_up(&node.run, who))?;
-                    node.put(&publisher, &catch_up)?;
-                }
+            Wake::Deadline => machine.handle_timeout(node.clock.now()).map_err(|f| failure(f, node))?,
+            Wake::Event(e) => handle_event(machine, c, e, &mut |_, _, _| {})?,
+        }
+    }
+}
+
+/// What the plant does with one event, in either clock; `on_control` sees
+/// every control with its verdict and the message it came in.
+fn handle_event(
+    machine: &mut PlantMachine,
+    c: &PlantConnection,
+    event: Event,
+    on_control: &mut dyn FnMut(&AgentControl, Verdict, &Inbound),
+) -> Result<(), NodeError> {
+    let node = &c.node;
+    let now = || node.clock.now();
+    match event {
+        Event::Alive { process, present } => {
+            machine.handle_presence(process, present, now()).map_err(|f| failure(f, node))?;
+            if !present && machine.waiting_for().contains(&process) && machine.phase() == Phase::Running {
+                tracing::warn!(step = machine.step(), "plant: {process} went away; holding the step for it");
             }
-            Wake::Event(Event::Join { process, query }) => c.answer_join(machine, process, query),
-            Wake::Event(Event::Data { topic: Topic::Control(id), msg, .. }) => {
-                feed(node, &mut *machine, &msg, |m, from, c: &AgentControl| m.handle_control(id, from, c))
+            while let Some((who, catch_up)) = machine.poll_catch_up() {
+                tracing::info!(from = catch_up.steps.first().map(|s| s.step), at = catch_up.at, "plant: {who} is back");
+                c.announce_leader(machine);
+                let publisher = node.publisher::<CatchUp>(keys::catch_up(&node.run, who))?;
+                node.put(&publisher, &catch_up)?;
             }
-            Wake::Event(Event::Data { topic: Topic::Controls(_), msg, .. }) => {
-                // A batch whose controls are not all of its step does not decode.
-                let batch = decode::<StepControls>(&msg.key, &msg.encoding, &msg.payload)
-                    .filter(|b| b.controls.iter().all(|c| c.step == b.step));
-                match batch {
-                    Some(batch) => {
-                        for c in &batch.controls {
-                            let v = machine.handle_control(c.agent, msg.sender.as_deref(), c);
-                            node.note(machine.counters(), &msg.key, v);
-                        }
-                    }
-                    None => {
-                        let v = machine.handle_malformed();
+        }
+        Event::Join { process, query } => c.answer_join(machine, process, query),
+        Event::Data { topic: Topic::Control(id), msg, .. } => {
+            feed(node, &mut *machine, &msg, |m, from, control: &AgentControl| {
+                let v = m.handle_control(id, from, control);
+                on_control(control, v, &msg);
+                v
+            })
+        }
+        Event::Data { topic: Topic::Controls(_), msg, .. } => {
+            // A batch whose controls are not all of its step does not decode.
+            let batch = decode::<StepControls>(&msg.key, &msg.encoding, &msg.payload)
+                .filter(|b| b.controls.iter().all(|c| c.step == b.step));
+            match batch {
+                Some(batch) => {
+                    for control in &batch.controls {
+                        let v = machine.handle_control(control.agent, msg.sender.as_deref(), control);
+                        on_control(control, v, &msg);
                         node.note(machine.counters(), &msg.key, v);
                     }
                 }
+                None => {
+                    let v = machine.handle_malformed();
+                    node.note(machine.counters(), &msg.key, v);
+                }
             }
-            Wake::Event(Event::Data { topic: Topic::Broadcast, msg, .. }) => {
-                feed(node, &mut *machine, &msg, |m, from, b: &LeaderBroadcast| m.handle_broadcast(from, b))
+        }
+        Event::Data { topic: Topic::Broadcast, msg, .. } => {
+            feed(node, &mut *machine, &msg, |m, from, b: &LeaderBroadcast| m.handle_broadcast(from, b))
+        }
+        Event::Data { topic: Topic::State(_), msg, .. } => {
+            feed(node, &mut *machine, &msg, |m, from, _: &AgentState| m.handle_state_seen(from))
+        }
+        Event::Data { topic: Topic::States, msg, .. } => {
+            feed(node, &mut *machine, &msg, |m, from, _: &StepStates| m.handle_state_seen(from))
+        }
+        Event::Data { msg, .. } => tracing::debug!(key = msg.key, "plant: ignored"),
+    }
+    Ok(())
+}
+
+/// A tick that starts later than this after its instant is late (the
+/// real-time target of docs/performance.md).
+const LATE_LIMIT: Duration = Duration::from_micros(200);
+
+/// What the plant's driver measures of a real-time run on the wall clock.
+#[derive(Debug)]
+struct RealtimeTrace {
+    /// Per tick: how late it started, s.
+    lateness: Vec<f64>,
+    /// Ticks later than [`LATE_LIMIT`], and later than a whole period.
+    late: u64,
+    overrun: u64,
+    /// Input ages the agents reported with their controls, s.
+    state_ages: Vec<f64>,
+    broadcast_ages: Vec<f64>,
+    /// Controls' ages when a tick first applied them, s.
+    control_ages: Vec<f64>,
+    /// Per agent: when the newest control not applied yet was published.
+    pending: Vec<Option<SystemTime>>,
+    injected: Option<crate::output::Injected>,
+}
+
+impl RealtimeTrace {
+    fn new(agents: usize) -> Self {
+        Self {
+            lateness: Vec::new(),
+            late: 0,
+            overrun: 0,
+            state_ages: Vec::new(),
+            broadcast_ages: Vec::new(),
+            control_ages: Vec::new(),
+            pending: vec![None; agents],
+            injected: None,
+        }
+    }
+
+    /// A control and its verdict: an accepted one waits for the next tick,
+    /// and brings the ages of the agent's inputs.
+    fn control(&mut self, control: &AgentControl, verdict: Verdict, msg: &Inbound) {
+        if !verdict.accepted() {
+            return;
+        }
+        if let Some(slot) = self.pending.get_mut(control.agent as usize - 1) {
+            *slot = msg.stamp;
+        }
+        if let Some(a) = control.ages {
+            self.state_ages.push(a.states);
+            self.broadcast_ages.push(a.broadcast);
+        }
+    }
+
+    /// A tick `late` after its instant, with `period` the control period.
+    fn tick(&mut self, late: Duration, period: Duration) {
+        self.lateness.push(late.as_secs_f64());
+        if late > LATE_LIMIT {
+            self.late += 1;
+        }
+        if late > period {
+            self.overrun += 1;
+            if self.overrun == 1 || self.overrun % 100 == 0 {
+                tracing::warn!(
+                    tick = self.lateness.len() - 1,
+                    late_ms = late.as_secs_f64() * 1e3,
+                    overruns = self.overrun,
+                    "plant: a tick started more than one control period late: this machine is not holding the period"
+                );
             }
-            Wake::Event(Event::Data { topic: Topic::State(_), msg, .. }) => {
-                feed(node, &mut *machine, &msg, |m, from, _: &AgentState| m.handle_state_seen(from))
+        }
+        let now = SystemTime::now();
+        for p in &mut self.pending {
+            if let Some(stamp) = p.take() {
+                self.control_ages.push(age(now, stamp));
             }
-            Wake::Event(Event::Data { topic: Topic::States, msg, .. }) => {
-                feed(node, &mut *machine, &msg, |m, from, _: &StepStates| m.handle_state_seen(from))
+        }
+    }
+
+    fn summary(&mut self, counts: &formation_core::protocol::RealtimeCounts, period: f64) -> output::Realtime {
+        use output::Quantiles;
+        let ticks = counts.ticks;
+        let mut loops: Vec<f64> = Vec::new();
+        for (periods, n) in counts.loop_periods.iter().enumerate() {
+            loops.extend(std::iter::repeat_n(periods as f64, *n as usize));
+        }
+        output::Realtime {
+            control_period: period,
+            ticks,
+            ticks_late: self.late,
+            late_limit: LATE_LIMIT.as_secs_f64(),
+            ticks_overrun: self.overrun,
+            schedule_held: self.overrun * 100 <= ticks,
+            tick_lateness: Quantiles::of(&mut self.lateness),
+            input_age: output::InputAges {
+                states: Quantiles::of(&mut self.state_ages),
+                broadcast: Quantiles::of(&mut self.broadcast_ages),
+                control: Quantiles::of(&mut self.control_ages),
+            },
+            loop_periods: Quantiles::of(&mut loops),
+            controls_missed: counts.controls_missed.clone(),
+            zero_control: counts.zero_control.clone(),
+            injected: self.injected.clone(),
+        }
+    }
+}
+
+/// The plant on the wall clock: tick k at `t0 + k·Δ` publishes the states of
+/// step k and ticks the machine (records step k, integrates with the
+/// controls held); between ticks it takes what arrives. It never waits for
+/// anyone, and a tick that comes late is done at once (the run catches up,
+/// and the lateness is counted).
+fn realtime_loop(
+    machine: &mut PlantMachine,
+    c: &PlantConnection,
+    recorder: &mut RunRecorder,
+    period: Duration,
+    mut injector: Option<&mut Injector>,
+    trace: &mut RealtimeTrace,
+) -> Result<(), NodeError> {
+    let node = &c.node;
+    let steps = machine.steps();
+    let mut t0: Option<Duration> = None;
+    let mut k: u64 = 0;
+    let mut flushed = node.clock.now();
+    let mut dirty = false;
+    let mut leader = String::new();
+    // [network] on real links: each agent's control is its instance of agent_control.
+    let link_of = |topic: &Topic| match topic {
+        Topic::Control(i) | Topic::Controls(i) => Some((Link::AgentControl, u64::from(*i).saturating_sub(1))),
+        _ => None,
+    };
+    loop {
+        let now = node.clock.now();
+        if dirty && now.saturating_sub(flushed) >= FLUSH_EVERY {
+            recorder.flush()?;
+            flushed = node.clock.now();
+            dirty = false;
+        }
+        if let Some(now_leader) = machine.sender_of(Process::Leader) {
+            if now_leader != leader {
+                leader = now_leader.to_owned();
             }
-            Wake::Event(Event::Data { msg, .. }) => tracing::debug!(key = msg.key, "plant: ignored"),
+        }
+        if t0.is_none() && machine.phase() == Phase::Running {
+            t0 = Some(now);
+            tracing::info!(
+                steps,
+                period_ms = period.as_secs_f64() * 1e3,
+                "plant: everyone is here, ticking on the wall clock"
+            );
+        }
+        let due = t0.map(|t0| t0 + Duration::from_nanos((period.as_nanos() * u128::from(k)) as u64));
+        if let Some(due) = due.filter(|&d| now >= d) {
+            trace.tick(now - due, period);
+            if let Some(states) = machine.poll_states() {
+                c.put_batch(&leader, states)?;
+                for (publisher, st) in c.state_pubs.iter().zip(states) {
+                    node.put(publisher, st)?;
+                }
+            }
+            let t = machine.states().first().map_or(0.0, |s| s.t);
+            match machine.tick(recorder)? {
+                Some(StepEnd::Finished { .. }) => return Ok(()),
+                Some(StepEnd::Next { recorded }) => {
+                    dirty = true;
+                    if recorded % 100 == 0 {
+                        let (ade, sigma) = recorder.last_ade_sigma().unwrap_or((f64::NAN, f64::NAN));
+                        status(node, &c.status_pub, recorded, t, ade, sigma, Phase::Running);
+                    }
+                    if recorded % 1000 == 0 && recorded > 0 {
+                        tracing::info!(step = recorded, of = steps, "plant: progress");
+                    }
+                    k += 1;
+                }
+                None => unreachable!("a running real-time machine ticks"),
+            }
+            continue;
+        }
+        let flush_at = dirty.then(|| flushed + FLUSH_EVERY);
+        let deadline = [machine.poll_timeout(), flush_at, due].into_iter().flatten().min();
+        match node.wait_through(deadline, injector.as_deref_mut(), link_of) {
+            Wake::Deadline => machine.handle_timeout(node.clock.now()).map_err(|f| failure(f, node))?,
+            Wake::Event(e) => handle_event(machine, c, e, &mut |control, v, msg| trace.control(control, v, msg))?,
         }
     }
 }
