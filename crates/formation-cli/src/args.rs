@@ -191,6 +191,16 @@ pub(crate) enum Command {
         /// The router (zenohd) for --mode client, e.g. tcp/127.0.0.1:7447.
         #[arg(long, required_if_eq("mode", "client"))]
         connect: Option<String>,
+        /// lockstep: steps per second against the round trip; realtime: how
+        /// well the plant keeps to the wall clock (ticks on time, lateness
+        /// p99) for each --agents at the matching --periods, against a bare
+        /// thread timer and a tokio timer measured in the same run.
+        #[arg(long, default_value = "lockstep")]
+        clock: ClockArg,
+        /// With --clock realtime: the control period of each --agents entry,
+        /// s (one value: the same for all).
+        #[arg(long, value_delimiter = ',', default_value = "0.001,0.005")]
+        periods: Vec<f64>,
     },
     /// A throw-away CA, one certificate per process, and the zenohd and
     /// process configurations of a secure deployment (mTLS + access control;

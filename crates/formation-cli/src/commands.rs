@@ -565,6 +565,93 @@ pub(crate) fn bench(
     Ok(())
 }
 
+/// `formation bench --clock realtime`: for each (N, Δ), a real-time launch
+/// of the polygon workload for `ticks` ticks, read back from its
+/// summary.json; first, as the anchor of the same run, the lateness of a bare
+/// thread timer (what the plant's loop waits with) and of a tokio timer at Δ.
+pub(crate) fn bench_realtime(agents: &[usize], periods: &[f64], ticks: u64, json: Option<&Path>) -> Result<()> {
+    use formation_runtime::bench::{self, TickTimer};
+    anyhow::ensure!(
+        periods.len() == 1 || periods.len() == agents.len(),
+        "--periods: give one period, or one per --agents entry ({} given for {} agent counts)",
+        periods.len(),
+        agents.len()
+    );
+    for &p in periods {
+        anyhow::ensure!(p.is_finite() && p > 0.0, "--periods: {p} is not a positive number of seconds");
+    }
+    let ticks32 = u32::try_from(ticks).context("--steps: too many ticks")?;
+    let exe = std::env::current_exe().context("locating this binary")?;
+    let dir = std::env::temp_dir().join(format!("formation-bench-rt-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let on_time = |rt: &output::Realtime| 1.0 - rt.ticks_late as f64 / rt.ticks.max(1) as f64;
+    let mut results = Vec::new();
+    for (i, &n) in agents.iter().enumerate() {
+        let period = periods[if periods.len() == 1 { 0 } else { i }];
+        let dt = Duration::from_secs_f64(period);
+        let mut anchors = serde_json::Map::new();
+        for (name, timer) in [("thread", TickTimer::Thread), ("tokio", TickTimer::Tokio)] {
+            let mut late = bench::tick_lateness(timer, dt, ticks32.min(2000))?;
+            let within = late.iter().filter(|&&l| l <= 200e-6).count() as f64 / late.len().max(1) as f64;
+            let q = output::Quantiles::of(&mut late);
+            println!(
+                "timer {name:>6} at {:.3} ms: {:5.1} % of ticks within 200 us, lateness p50 {:.0} us, p99 {:.0} us, max {:.0} us",
+                period * 1e3,
+                within * 100.0,
+                q.p50.unwrap_or(f64::NAN) * 1e6,
+                q.p99.unwrap_or(f64::NAN) * 1e6,
+                q.max.unwrap_or(f64::NAN) * 1e6
+            );
+            anchors.insert(name.into(), serde_json::json!({ "within_200us": within, "lateness": q }));
+        }
+        let path = dir.join(format!("polygon-{n}.toml"));
+        std::fs::write(&path, bench::polygon_scenario_at(n, ticks as f64 * period, period))
+            .with_context(|| format!("{}: cannot write", path.display()))?;
+        let out = dir.join(format!("run-{n}"));
+        let status = std::process::Command::new(&exe)
+            .args(["launch", &path.display().to_string(), "--out", &out.display().to_string()])
+            .args(["--run", &format!("bench-rt-{}-{n}", std::process::id()), "--clock", "realtime"])
+            .args(["--endpoint", &free_loopback_endpoint()?, "--no-plot"])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .status()
+            .context("running launch")?;
+        let summary = output::read_summary(&out)?.with_context(|| format!("{}: no summary.json", out.display()))?;
+        let rt = summary.realtime.with_context(|| format!("{}: no realtime account", out.display()))?;
+        let l = &rt.tick_lateness;
+        println!(
+            "realtime N = {n:>3} at {:.3} ms: {:5.1} % of ticks within 200 us, lateness p50 {:.0} us, p99 {:.0} us, max {:.0} us, {} of {} ticks overran a period{}",
+            period * 1e3,
+            on_time(&rt) * 100.0,
+            l.p50.unwrap_or(f64::NAN) * 1e6,
+            l.p99.unwrap_or(f64::NAN) * 1e6,
+            l.max.unwrap_or(f64::NAN) * 1e6,
+            rt.ticks_overrun,
+            rt.ticks,
+            match (&summary.failure, status.success()) {
+                (_, true) => String::new(),
+                (Some(f), false) => format!(" (the run failed: {f})"),
+                (None, false) => format!(" (the run failed: {status})"),
+            }
+        );
+        results.push(serde_json::json!({
+            "agents": n,
+            "period": period,
+            "within_200us": on_time(&rt),
+            "realtime": rt,
+            "anchors": anchors,
+            "run_succeeded": status.success(),
+        }));
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    if let Some(path) = json {
+        let doc = serde_json::json!({ "realtime": results });
+        std::fs::write(path, serde_json::to_string_pretty(&doc)? + "\n")
+            .with_context(|| format!("{}: cannot write", path.display()))?;
+    }
+    Ok(())
+}
+
 /// A modelled `[network]` is for `formation sim` and `sweep`, and for the
 /// real-time runtime, which injects it on the real links; lockstep would
 /// ignore it, so it is refused there rather than silently ignored. A

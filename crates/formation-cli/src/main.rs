@@ -54,7 +54,10 @@ fn main() -> std::process::ExitCode {
         Command::Plot(a) => report::plot(a),
         Command::Compare(a) => report::compare(a),
         Command::Sweep(a) => report::sweep(a),
-        Command::Bench { agents, steps, iterations, json, agents_per_process, zenoh_config, mode, connect } => {
+        Command::Bench { agents, steps, json, clock: crate::args::ClockArg::Realtime, periods, .. } => {
+            commands::bench_realtime(agents, periods, *steps, json.as_deref())
+        }
+        Command::Bench { agents, steps, iterations, json, agents_per_process, zenoh_config, mode, connect, .. } => {
             let router = match mode {
                 formation_runtime::session::Mode::Client => connect.as_deref(),
                 formation_runtime::session::Mode::Peer => None,

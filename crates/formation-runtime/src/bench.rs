@@ -24,6 +24,9 @@ pub enum BenchError {
     /// The echo side never answered.
     #[error("ping-pong: no pong within {0:?}")]
     NoPong(Duration),
+    /// The tokio runtime of the timer benchmark did not start.
+    #[error("tokio runtime: {0}")]
+    Runtime(String),
 }
 
 use crate::session::zerr;
@@ -137,4 +140,63 @@ pub fn polygon_scenario(n: usize, horizon: f64) -> String {
         .collect();
     let shape = format!("{{ kind = \"polygon\", n = {n}, side = 1.0 }}");
     formation_core::synthetic::double_integrators(&format!("bench-polygon-{n}"), &shape, &starts, horizon)
+}
+
+/// `polygon_scenario` at control period `period`, s, with the gain k_c
+/// scaled by 1 ms / `period`: a real-time loop is one period slower than
+/// lockstep's, and c_i ≥ (Γ/g̲)(1 + k_c/2Γ) sets its delay margin
+/// (docs/realtime.md), so the gain that holds at 1 ms blows up at 5 ms.
+pub fn polygon_scenario_at(n: usize, horizon: f64, period: f64) -> String {
+    let text = polygon_scenario(n, horizon);
+    let (line, gain) = ("control_period = 0.001", "k_c = 200.0");
+    debug_assert_eq!(text.matches(line).count(), 1, "the synthetic scenario names its control period once");
+    debug_assert_eq!(text.matches(gain).count(), 1, "and its k_c once");
+    let k_c = 200.0 * (0.001 / period).min(1.0);
+    text.replacen(line, &format!("control_period = {period:?}"), 1).replacen(gain, &format!("k_c = {k_c:?}"), 1)
+}
+
+/// A timer that wakes a thread once per control period.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TickTimer {
+    /// The plant's: a plain thread waiting on its inbox (`mpsc::Receiver::recv_timeout`) until the tick.
+    Thread,
+    /// `tokio::time::sleep_until` on a multi-thread tokio runtime (tokio's timer wheel).
+    Tokio,
+}
+
+/// How late each of `ticks` ticks of `period` woke under `timer`, s: the
+/// anchor of `bench --clock realtime`, measured in the same run.
+pub fn tick_lateness(timer: TickTimer, period: Duration, ticks: u32) -> Result<Vec<f64>, BenchError> {
+    let mut late = Vec::with_capacity(ticks as usize);
+    match timer {
+        TickTimer::Thread => {
+            let (_tx, rx) = std::sync::mpsc::channel::<()>();
+            let start = std::time::Instant::now();
+            for k in 1..=ticks {
+                let due = start + period * k;
+                while let Some(left) = due.checked_duration_since(std::time::Instant::now()) {
+                    let _ = rx.recv_timeout(left);
+                }
+                late.push(std::time::Instant::now().duration_since(due).as_secs_f64());
+            }
+        }
+        TickTimer::Tokio => {
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(1)
+                .enable_time()
+                .build()
+                .map_err(|e| BenchError::Runtime(e.to_string()))?;
+            late = rt.block_on(async move {
+                let start = tokio::time::Instant::now();
+                let mut late = Vec::with_capacity(ticks as usize);
+                for k in 1..=ticks {
+                    let due = start + period * k;
+                    tokio::time::sleep_until(due).await;
+                    late.push(tokio::time::Instant::now().duration_since(due).as_secs_f64());
+                }
+                late
+            });
+        }
+    }
+    Ok(late)
 }
