@@ -590,7 +590,8 @@ pub(crate) fn bench_realtime(agents: &[usize], periods: &[f64], ticks: u64, json
         let period = periods[if periods.len() == 1 { 0 } else { i }];
         let dt = Duration::from_secs_f64(period);
         let mut anchors = serde_json::Map::new();
-        for (name, timer) in [("thread", TickTimer::Thread), ("tokio", TickTimer::Tokio)] {
+        let timers = [("thread", TickTimer::Thread), ("plant", TickTimer::ThreadLowSlack), ("tokio", TickTimer::Tokio)];
+        for (name, timer) in timers {
             let mut late = bench::tick_lateness(timer, dt, ticks32.min(2000))?;
             let within = late.iter().filter(|&&l| l <= 200e-6).count() as f64 / late.len().max(1) as f64;
             let q = output::Quantiles::of(&mut late);

@@ -158,8 +158,12 @@ pub fn polygon_scenario_at(n: usize, horizon: f64, period: f64) -> String {
 /// A timer that wakes a thread once per control period.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TickTimer {
-    /// The plant's: a plain thread waiting on its inbox (`mpsc::Receiver::recv_timeout`) until the tick.
+    /// A plain thread waiting on a channel (`mpsc::Receiver::recv_timeout`)
+    /// until the tick, with Linux's default timer slack (50 µs).
     Thread,
+    /// The same with the timer slack the real-time plant sets
+    /// ([`crate::node::TICK_TIMER_SLACK`]): the plant's tick.
+    ThreadLowSlack,
     /// `tokio::time::sleep_until` on a multi-thread tokio runtime (tokio's timer wheel).
     Tokio,
 }
@@ -167,18 +171,18 @@ pub enum TickTimer {
 /// How late each of `ticks` ticks of `period` woke under `timer`, s: the
 /// anchor of `bench --clock realtime`, measured in the same run.
 pub fn tick_lateness(timer: TickTimer, period: Duration, ticks: u32) -> Result<Vec<f64>, BenchError> {
-    let mut late = Vec::with_capacity(ticks as usize);
-    match timer {
-        TickTimer::Thread => {
-            let (_tx, rx) = std::sync::mpsc::channel::<()>();
-            let start = std::time::Instant::now();
-            for k in 1..=ticks {
-                let due = start + period * k;
-                while let Some(left) = due.checked_duration_since(std::time::Instant::now()) {
-                    let _ = rx.recv_timeout(left);
-                }
-                late.push(std::time::Instant::now().duration_since(due).as_secs_f64());
-            }
+    let late = match timer {
+        TickTimer::Thread | TickTimer::ThreadLowSlack => {
+            let slack = if timer == TickTimer::Thread { 50_000 } else { crate::node::TICK_TIMER_SLACK };
+            std::thread::scope(|scope| {
+                scope
+                    .spawn(|| {
+                        crate::node::set_timer_slack(slack);
+                        thread_ticks(period, ticks)
+                    })
+                    .join()
+                    .expect("the timer thread does not panic")
+            })
         }
         TickTimer::Tokio => {
             let rt = tokio::runtime::Builder::new_multi_thread()
@@ -186,7 +190,7 @@ pub fn tick_lateness(timer: TickTimer, period: Duration, ticks: u32) -> Result<V
                 .enable_time()
                 .build()
                 .map_err(|e| BenchError::Runtime(e.to_string()))?;
-            late = rt.block_on(async move {
+            rt.block_on(async move {
                 let start = tokio::time::Instant::now();
                 let mut late = Vec::with_capacity(ticks as usize);
                 for k in 1..=ticks {
@@ -195,8 +199,22 @@ pub fn tick_lateness(timer: TickTimer, period: Duration, ticks: u32) -> Result<V
                     late.push(tokio::time::Instant::now().duration_since(due).as_secs_f64());
                 }
                 late
-            });
+            })
         }
-    }
+    };
     Ok(late)
+}
+
+fn thread_ticks(period: Duration, ticks: u32) -> Vec<f64> {
+    let (_tx, rx) = std::sync::mpsc::channel::<()>();
+    let mut late = Vec::with_capacity(ticks as usize);
+    let start = std::time::Instant::now();
+    for k in 1..=ticks {
+        let due = start + period * k;
+        while let Some(left) = due.checked_duration_since(std::time::Instant::now()) {
+            let _ = rx.recv_timeout(left);
+        }
+        late.push(std::time::Instant::now().duration_since(due).as_secs_f64());
+    }
+    late
 }

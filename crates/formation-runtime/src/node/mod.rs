@@ -601,3 +601,18 @@ fn injector_of(timing: &Timing, process: Process) -> Result<Option<Injector>, No
         _ => Ok(None),
     }
 }
+
+/// The timer slack of the real-time plant's thread, ns: Linux lets a timed
+/// wait of a normal thread end up to 50 µs late by default (to batch
+/// wake-ups), a quarter of the 200 µs a tick may be late.
+pub const TICK_TIMER_SLACK: u64 = 1_000;
+
+/// Sets this thread's timer slack to `ns` (Linux; elsewhere, and on error, nothing).
+pub fn set_timer_slack(ns: u64) {
+    #[cfg(target_os = "linux")]
+    if let Err(e) = nix::sys::prctl::set_timerslack(ns) {
+        tracing::warn!("timer slack {ns} ns: {e}");
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = ns;
+}

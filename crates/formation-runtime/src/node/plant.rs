@@ -91,6 +91,8 @@ pub fn run_plant(
             let start = Instant::now();
             let r = if realtime {
                 c.node.stamped = true;
+                // The tick waits on this thread: the kernel must not batch its wake-up.
+                super::set_timer_slack(super::TICK_TIMER_SLACK);
                 let mut injector = scenario.network.map(Injector::new);
                 let period = Duration::from_secs_f64(scenario.control_period());
                 let r = realtime_loop(&mut machine, &c, &mut recorder, period, injector.as_mut(), &mut trace);
