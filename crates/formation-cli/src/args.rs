@@ -237,6 +237,9 @@ pub(crate) enum Command {
         #[command(flatten)]
         net: TapNetArgs,
     },
+    /// A TCP proxy that delays every byte it forwards (user-space `netem`
+    /// for a Zenoh TCP link; docs/realtime.md). Runs until Ctrl-C or SIGTERM.
+    DelayProxy(DelayProxyArgs),
     /// List live processes (liveliness tokens) and the keys seen for a while.
     Topics {
         /// How long to listen, seconds.
@@ -299,6 +302,27 @@ impl From<ClockArg> for formation_core::messages::Clock {
             ClockArg::Realtime => Self::Realtime,
         }
     }
+}
+
+/// `formation delay-proxy --listen HOST:PORT --connect HOST:PORT --delay S`.
+#[derive(clap::Args, Debug, Clone)]
+pub(crate) struct DelayProxyArgs {
+    /// Listen here, HOST:PORT (port 0: any free one; the address is printed).
+    #[arg(long, value_name = "HOST:PORT")]
+    pub(crate) listen: String,
+    /// The upstream, HOST:PORT (e.g. a zenohd router); one connection there per accepted one.
+    #[arg(long, value_name = "HOST:PORT")]
+    pub(crate) connect: String,
+    /// Seconds every chunk is held, each direction (at least this; about
+    /// 0.1-0.2 ms more: docs/realtime.md).
+    #[arg(long, value_name = "SECONDS", value_parser = seconds, allow_negative_numbers = true)]
+    pub(crate) delay: f64,
+    /// Up to this many seconds more per chunk, uniform (bytes stay in order).
+    #[arg(long, value_name = "SECONDS", default_value_t = 0.0, value_parser = seconds, allow_negative_numbers = true)]
+    pub(crate) jitter: f64,
+    /// Seed of the jitter.
+    #[arg(long, default_value_t = 0)]
+    pub(crate) seed: u64,
 }
 
 /// How a process of a run reaches the others.

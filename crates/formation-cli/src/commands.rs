@@ -661,6 +661,36 @@ pub(crate) fn record(a: &crate::args::RecordArgs) -> Result<()> {
     Ok(())
 }
 
+/// `formation delay-proxy --listen A --connect B --delay S`: runs until
+/// Ctrl-C or SIGTERM; prints its address first (one line), its counters last.
+pub(crate) fn delay_proxy(a: &crate::args::DelayProxyArgs) -> Result<()> {
+    use std::io::Write;
+    let config = formation_runtime::proxy::ProxyConfig {
+        listen: a.listen.clone(),
+        connect: a.connect.clone(),
+        delay: a.delay,
+        jitter: a.jitter,
+        seed: a.seed,
+    };
+    let stats = formation_runtime::proxy::run_until_interrupted(&config, |addr| {
+        println!(
+            "delay-proxy: listening on {addr}, forwarding to {} with delay {} s, jitter {} s",
+            a.connect, a.delay, a.jitter
+        );
+        let _ = std::io::stdout().flush();
+    })?;
+    println!(
+        "delay-proxy: {} connections ({} upstream failures); up {} bytes in {} chunks, down {} bytes in {} chunks",
+        stats.connections,
+        stats.upstream_failures,
+        stats.up.bytes,
+        stats.up.chunks,
+        stats.down.bytes,
+        stats.down.chunks
+    );
+    Ok(())
+}
+
 /// `formation replay FILE.mcap [--speed X] [--run NEW_ID]`.
 pub(crate) fn replay(a: &crate::args::ReplayArgs) -> Result<()> {
     let run = a.net.run.clone().map(RunId::new).transpose().context("--run")?;

@@ -72,6 +72,7 @@ fn main() -> std::process::ExitCode {
             commands::view(recording.as_deref(), *speed, scenario.as_deref(), *port, net)
         }
         Command::Record(a) => commands::record(a),
+        Command::DelayProxy(a) => commands::delay_proxy(a),
         Command::Replay(a) => commands::replay(a),
         Command::Topics { duration, net } => net.run().and_then(|run| {
             formation_runtime::inspect::topics(&net.zenoh()?, run.as_ref(), *duration, net.connect_wait())

@@ -8,6 +8,7 @@ pub mod inspect;
 pub mod keys;
 pub mod launch;
 pub mod node;
+pub mod proxy;
 pub mod record;
 /// Result files (re-exported from `formation-output`).
 pub use formation_output as output;
