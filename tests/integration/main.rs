@@ -10,6 +10,7 @@ mod support;
 mod cli;
 mod distributed;
 mod integrity;
+mod namespaces;
 mod record;
 mod restart;
 mod router;

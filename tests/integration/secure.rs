@@ -13,31 +13,15 @@ use formation_runtime::codec;
 use formation_runtime::keys::{self, Process, RunId};
 use formation_runtime::session::{ConfigFile, ZenohOptions};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use zenoh::Wait;
 
-/// The `zenohd` 1.10.2 on PATH; `None` (skip) without one, unless CI requires it.
+/// The `zenohd` 1.10.2 on PATH (the skip rule is in `support::zenohd`).
 fn zenohd() -> Option<PathBuf> {
-    let found = std::env::var_os("PATH")
-        .into_iter()
-        .flat_map(|p| std::env::split_paths(&p).collect::<Vec<_>>())
-        .find_map(|dir| {
-            let exe = dir.join("zenohd");
-            let out = Command::new(&exe).arg("--version").stderr(Stdio::null()).output().ok()?;
-            String::from_utf8_lossy(&out.stdout).contains("zenohd v1.10.2").then_some(exe)
-        });
-    if found.is_none() {
-        assert!(
-            std::env::var_os("FORMATION_REQUIRE_ZENOHD").is_none(),
-            "FORMATION_REQUIRE_ZENOHD is set but no zenohd v1.10.2 is on PATH \
-             (cargo install zenohd --version 1.10.2 --locked)"
-        );
-        eprintln!("SKIPPED: no zenohd v1.10.2 on PATH (cargo install zenohd --version 1.10.2 --locked)");
-    }
-    found
+    support::zenohd()
 }
 
 /// A running `zenohd`, killed when dropped.

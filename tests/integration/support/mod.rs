@@ -18,6 +18,8 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 pub use tempfile::TempDir;
 
+pub mod netns;
+
 /// The `formation` binary cargo built for this test run.
 pub fn bin() -> &'static str {
     env!("CARGO_BIN_EXE_formation")
@@ -26,6 +28,28 @@ pub fn bin() -> &'static str {
 /// The workspace root (`crates/formation-cli/../..`).
 pub fn workspace_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").canonicalize().expect("workspace root")
+}
+
+/// The `zenohd` 1.10.2 on PATH; `None` (skip, loudly) without one, unless
+/// `FORMATION_REQUIRE_ZENOHD` is set (`.ci/run` sets it): then it panics.
+pub fn zenohd() -> Option<PathBuf> {
+    let found = std::env::var_os("PATH")
+        .into_iter()
+        .flat_map(|p| std::env::split_paths(&p).collect::<Vec<_>>())
+        .find_map(|dir| {
+            let exe = dir.join("zenohd");
+            let out = Command::new(&exe).arg("--version").stderr(Stdio::null()).output().ok()?;
+            String::from_utf8_lossy(&out.stdout).contains("zenohd v1.10.2").then_some(exe)
+        });
+    if found.is_none() {
+        assert!(
+            std::env::var_os("FORMATION_REQUIRE_ZENOHD").is_none(),
+            "FORMATION_REQUIRE_ZENOHD is set but no zenohd v1.10.2 is on PATH \
+             (cargo install zenohd --version 1.10.2 --locked)"
+        );
+        eprintln!("SKIPPED: no zenohd v1.10.2 on PATH (cargo install zenohd --version 1.10.2 --locked)");
+    }
+    found
 }
 
 /// A shipped scenario, e.g. `scenario("paper-example2")`.
@@ -211,10 +235,23 @@ impl Proc {
         I: IntoIterator<Item = S>,
         S: AsRef<OsStr>,
     {
+        Proc::spawn_program(bin(), args, cwd)
+    }
+
+    /// Starts `PROGRAM ARGS` as [`Proc::spawn`] starts `formation` (e.g.
+    /// `ip netns exec NS formation …` or `zenohd`).
+    pub fn spawn_program<P, I, S>(program: P, args: I, cwd: &Path) -> Proc
+    where
+        P: AsRef<OsStr>,
+        I: IntoIterator<Item = S>,
+        S: AsRef<OsStr>,
+    {
         use std::os::unix::process::CommandExt;
+        let program = program.as_ref();
         let args: Vec<_> = args.into_iter().map(|a| a.as_ref().to_os_string()).collect();
-        let what = format!("formation {}", args.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>().join(" "));
-        let mut child = Command::new(bin())
+        let name = if program == OsStr::new(bin()) { "formation".into() } else { program.to_string_lossy() };
+        let what = format!("{name} {}", args.iter().map(|a| a.to_string_lossy()).collect::<Vec<_>>().join(" "));
+        let mut child = Command::new(program)
             .args(&args)
             .current_dir(cwd)
             .env("RUST_LOG", "info,zenoh=warn")

@@ -1,0 +1,90 @@
+//! The paper run across two network namespaces joined by a veth pair (two
+//! "sites", `support::netns::TwoSites`): the plant and the leader in A, the
+//! agents in B, a real `zenohd` in each, every process a client of its own
+//! site's router, router B connected to router A over the veth. The link
+//! between the sites is made bad on purpose (packet loss with iptables, delay
+//! with `formation delay-proxy`); lockstep makes the result independent of
+//! it: byte-identical to `formation sim`.
+//!
+//! Needs root, `ip`, `iptables` and zenohd: elsewhere these tests print
+//! `SKIPPED` and pass; `.ci/run` sets `FORMATION_REQUIRE_NETNS=1` and
+//! `FORMATION_REQUIRE_ZENOHD=1`, and then they fail instead.
+
+use crate::distributed::sim;
+use crate::support::netns::{DelayOptions, Site, SiteOptions, TwoSites};
+use crate::support::{self, assert_same_bytes, Proc};
+use std::path::Path;
+use std::time::Duration;
+
+/// Horizon of the runs, seconds (501 control steps of 1 ms).
+const HORIZON: &str = "0.5";
+
+/// The paper scenario with the plant and the leader in site A and the four
+/// agents in site B; waits for all of them, checks they succeeded and that
+/// the timeseries equals `formation sim`'s. Returns the plant's summary.
+fn paper_run_across_sites(sites: &TwoSites, tag: &str, dir: &Path) -> serde_json::Value {
+    let scen = support::scenario("paper-example2");
+    let run = support::unique_run(tag);
+    let (d1, d2) = (dir.join("sites"), dir.join("sim"));
+    let plant = sites.formation(Site::A, args!["plant", &scen, "--out", &d1, "--horizon", HORIZON, "--run", &run], dir);
+    let mut others = vec![sites.formation(Site::A, args!["leader", "--run", &run], dir)];
+    for i in 1..=4 {
+        others.push(sites.formation(Site::B, args!["agent", "--id", i.to_string(), "--run", &run], dir));
+    }
+    sim(&scen, &d2, HORIZON, dir);
+    let o = plant.finish(Duration::from_secs(120));
+    if !o.status.success() {
+        panic!(
+            "the plant in site A failed: {}\n--- stderr ---\n{}\n{}",
+            o.status,
+            support::tail(&o.stderr, 6000),
+            sites.router_logs()
+        );
+    }
+    for p in others {
+        finish_ok(p, "a leader or agent across the sites");
+    }
+    assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
+    support::read_json(&d1.join("summary.json"))
+}
+
+fn finish_ok(p: Proc, what: &str) {
+    p.finish(Duration::from_secs(30)).assert_success(what);
+}
+
+/// 5% of the packets arriving in B over the veth are dropped (iptables on
+/// B's INPUT): router A's messages to the agents, and the TCP ACKs of the
+/// agents' controls. TCP retransmits them; the run is byte-identical to sim,
+/// and the rule did drop packets.
+#[test]
+fn lockstep_across_namespaces_with_packet_loss_matches_sim() {
+    let dir = support::tempdir();
+    let options = SiteOptions { loss_b: Some(0.05), ..SiteOptions::default() };
+    let Some(sites) = TwoSites::start(&options, dir.path()) else { return };
+    assert_eq!(sites.dropped_packets(), 0, "packets dropped before the run started");
+    paper_run_across_sites(&sites, "netns-loss", dir.path());
+    let dropped = sites.dropped_packets();
+    assert!(dropped > 0, "the 5% loss rule on B's veth dropped no packet");
+    eprintln!("loss: iptables dropped {dropped} packets arriving in B");
+}
+
+/// Router B reaches router A only through `formation delay-proxy` in B,
+/// 2 ms each way. The run is byte-identical to sim, the proxy carried the
+/// traffic both ways, and (each of the 501 lockstep steps crossing the
+/// proxy at least once each way) the stepping took at least 501 · 4 ms.
+#[test]
+fn lockstep_across_namespaces_through_a_delay_proxy_matches_sim() {
+    let dir = support::tempdir();
+    let delay = 0.002;
+    let options = SiteOptions { delay: Some(DelayOptions { delay, jitter: 0.0, seed: 1 }), ..SiteOptions::default() };
+    let Some(mut sites) = TwoSites::start(&options, dir.path()) else { return };
+    let summary = paper_run_across_sites(&sites, "netns-delay", dir.path());
+    let (out, report) = sites.stop_proxy();
+    assert!(report.connections >= 1, "router B never connected through the proxy:\n{}", out.stdout);
+    assert!(report.up_bytes > 0 && report.down_bytes > 0, "the proxy carried no traffic: {report:?}");
+    let steps = summary["metrics"]["steps"].as_f64().expect("metrics.steps");
+    let wall = summary["performance"]["wall_seconds"].as_f64().expect("performance.wall_seconds");
+    // A lower bound the injected delay causes, not a timing target.
+    assert!(wall >= (steps - 1.0) * 2.0 * delay, "{steps} steps in {wall} s: faster than the proxy's delay allows");
+    eprintln!("delay: {steps} steps in {wall:.2} s through the proxy; {report:?}");
+}
