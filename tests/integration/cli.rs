@@ -333,3 +333,69 @@ fn a_bad_zenoh_config_is_refused_naming_the_file() {
     assert!(!o.stdout.contains("launch: run"), "no run may be announced:\n{}", o.stdout);
     assert!(!out.join("timeseries.csv").exists());
 }
+
+/// `formation delay-proxy` rejects bad input naming the flag (never a
+/// panic); a good one announces its address, forwards a connection to an
+/// echo server both ways with its delay, and on SIGTERM prints its counters
+/// and exits 0.
+#[test]
+fn delay_proxy_checks_its_flags_forwards_and_stops_on_sigterm() {
+    use std::io::{Read, Write};
+    let dir = support::tempdir();
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let taken = taken.local_addr().unwrap().to_string();
+    let base = |listen: &str, connect: &str, delay: &str| {
+        args!["delay-proxy", "--listen", listen, "--connect", connect, "--delay", delay]
+    };
+    let cases = [
+        (base("127.0.0.1:0", "127.0.0.1:9", "-0.001"), "--delay"),
+        (base("127.0.0.1:0", "127.0.0.1:9", "inf"), "--delay"),
+        (base("127.0.0.1:0", "127.0.0.1:9", "soon"), "--delay"),
+        (base("localhost", "127.0.0.1:9", "0.001"), "--listen"),
+        (base("127.0.0.1:0", "127.0.0.1:70000", "0.001"), "--connect"),
+        (base(&taken, "127.0.0.1:9", "0.001"), "--listen"),
+    ];
+    for (argv, flag) in cases {
+        let o = run(argv, dir.path(), T);
+        o.assert_failure(flag);
+        assert!(o.stderr.contains(flag) && !o.stderr.contains("panicked"), "{flag}: {}", o.stderr);
+    }
+    let mut jitter = base("127.0.0.1:0", "127.0.0.1:9", "0.001");
+    jitter.extend(args!["--jitter", "-1"]);
+    let o = run(jitter, dir.path(), T);
+    o.assert_failure("--jitter -1");
+    assert!(o.stderr.contains("--jitter"), "{}", o.stderr);
+
+    // An echo server behind a 5 ms proxy.
+    let echo = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let upstream = echo.local_addr().unwrap().to_string();
+    std::thread::spawn(move || {
+        if let Ok((mut s, _)) = echo.accept() {
+            let mut buf = [0u8; 4096];
+            while let Ok(n) = s.read(&mut buf) {
+                if n == 0 || s.write_all(&buf[..n]).is_err() {
+                    break;
+                }
+            }
+        }
+    });
+    let proxy = support::Proc::spawn(base("127.0.0.1:0", &upstream, "0.005"), dir.path());
+    let line = proxy
+        .wait_stdout(Duration::from_secs(30), |l| l.starts_with("delay-proxy: listening on "))
+        .unwrap_or_else(|| panic!("no listening line:\n{}", proxy.stderr()));
+    let addr = line.trim_start_matches("delay-proxy: listening on ").split(',').next().unwrap().to_string();
+    let mut s = std::net::TcpStream::connect(&addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let t = std::time::Instant::now();
+    s.write_all(b"hello through the proxy").unwrap();
+    let mut got = [0u8; 23];
+    s.read_exact(&mut got).unwrap();
+    assert!(t.elapsed() >= Duration::from_millis(10), "a round trip through 5 ms each way took {:?}", t.elapsed());
+    assert_eq!(&got, b"hello through the proxy");
+    drop(s);
+    assert!(support::signal(proxy.pid() as i32, "TERM"));
+    let o = proxy.finish(T);
+    o.assert_success("delay-proxy after SIGTERM");
+    assert!(o.stdout.contains("1 connections") && o.stdout.contains("up 23 bytes"), "{}", o.stdout);
+    assert!(o.stdout.contains("down 23 bytes"), "{}", o.stdout);
+}

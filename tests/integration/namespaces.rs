@@ -61,11 +61,16 @@ fn lockstep_across_namespaces_with_packet_loss_matches_sim() {
     let dir = support::tempdir();
     let options = SiteOptions { loss_b: Some(0.05), ..SiteOptions::default() };
     let Some(sites) = TwoSites::start(&options, dir.path()) else { return };
-    assert_eq!(sites.dropped_packets(), 0, "packets dropped before the run started");
-    paper_run_across_sites(&sites, "netns-loss", dir.path());
-    let dropped = sites.dropped_packets();
-    assert!(dropped > 0, "the 5% loss rule on B's veth dropped no packet");
-    eprintln!("loss: iptables dropped {dropped} packets arriving in B");
+    // The routers' own handshake may have lost packets already: count the run's.
+    let before = sites.dropped_packets();
+    let summary = paper_run_across_sites(&sites, "netns-loss", dir.path());
+    let dropped = sites.dropped_packets() - before;
+    // About 1 500 packets reach B during the run: 0 drops at 5% is e^-75 unlikely.
+    assert!(dropped > 0, "the 5% loss rule on B's veth dropped no packet of the run");
+    let wall = &summary["performance"]["wall_seconds"];
+    eprintln!(
+        "loss: iptables dropped {dropped} packets arriving in B (and {before} before the run); stepping {wall} s"
+    );
 }
 
 /// Router B reaches router A only through `formation delay-proxy` in B,
