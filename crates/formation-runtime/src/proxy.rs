@@ -23,9 +23,10 @@
 //! inside `block_in_place`). Measured then on a 2-core machine, 64 B echo
 //! over loopback, extra one-way latency over a direct connection, 1000
 //! round trips (`cargo test --release -p formation-runtime proxy::tests::measure
-//! -- --ignored --nocapture`): delay 2 ms → p50 2.16 ms, p99 2.47 ms;
-//! 1 ms → p50 1.17 ms, p99 2.19 ms; 0.5 ms → p50 0.64 ms; 0.1 ms → p50 0.19 ms;
-//! 0 → no timer, ≈ 0. The added delay is never less than `delay` (each
+//! -- --ignored --nocapture`, three runs): delay 2 ms → p50 2.17–2.21 ms,
+//! p99 2.3–3.4 ms; 1 ms → p50 1.17 ms, p99 1.3–1.9 ms; 0.5 ms → p50 0.64 ms;
+//! 0.1 ms → p50 0.19 ms; 5 ms → p50 5.2 ms, p99 6.6 ms;
+//! 0 → no timer, < 0.03 ms. The added delay is never less than `delay` (each
 //! chunk waits at least until its due time); it is more by the OS wake-up
 //! latency (≈ 0.1–0.2 ms) and, on a loaded machine, by scheduling. Each
 //! waiting chunk holds a worker thread for up to 1.5 ms: meant for a few
@@ -330,11 +331,11 @@ async fn serve(id: u64, client: TcpStream, peer: SocketAddr, link: Link, counter
     let up = DelaySchedule::new(link.delay, link.jitter, link.seed, 2 * id);
     let down = DelaySchedule::new(link.delay, link.jitter, link.seed, 2 * id + 1);
     let mine = (Arc::new(DirCounters::default()), Arc::new(DirCounters::default()));
-    // The first error drops the other direction (its sockets close).
-    let result = tokio::try_join!(
-        pump(cr, uw, up, [counters.up.clone(), mine.0.clone()]),
-        pump(ur, cw, down, [counters.down.clone(), mine.1.clone()]),
-    );
+    // Each direction a task of its own (a writer's precise wait blocks its
+    // task only); the first error drops the other direction (its sockets close).
+    let up = AbortOnDrop(tokio::spawn(pump(cr, uw, up, [counters.up.clone(), mine.0.clone()])));
+    let down = AbortOnDrop(tokio::spawn(pump(ur, cw, down, [counters.down.clone(), mine.1.clone()])));
+    let result = tokio::try_join!(up.join(), down.join());
     counters.closed.fetch_add(1, Ordering::Relaxed);
     let (u, d) = (mine.0.get(), mine.1.get());
     match result {
@@ -382,6 +383,16 @@ async fn wait_until(due: Instant) {
 /// Aborts a spawned task when dropped (a pair that ends stops its readers).
 struct AbortOnDrop<T>(tokio::task::JoinHandle<T>);
 
+impl AbortOnDrop<std::io::Result<()>> {
+    /// The task's result (a panic or abort as an error).
+    async fn join(mut self) -> std::io::Result<()> {
+        match (&mut self.0).await {
+            Ok(r) => r,
+            Err(e) => Err(std::io::Error::other(e)),
+        }
+    }
+}
+
 impl<T> Drop for AbortOnDrop<T> {
     fn drop(&mut self) {
         self.0.abort();
@@ -423,12 +434,7 @@ async fn pump(
         }
     }
     // The channel closed: the reader saw EOF or an error.
-    let mut reader = reader;
-    let read = match (&mut reader.0).await {
-        Ok(r) => r,
-        Err(e) => Err(std::io::Error::other(e)),
-    };
-    read?;
+    reader.join().await?;
     to.shutdown().await
 }
 
