@@ -62,9 +62,9 @@ fn lockstep_across_namespaces_with_packet_loss_matches_sim() {
     let options = SiteOptions { loss_b: Some(0.05), ..SiteOptions::default() };
     let Some(sites) = TwoSites::start(&options, dir.path()) else { return };
     // The routers' own handshake may have lost packets already: count the run's.
-    let before = sites.dropped_packets();
+    let before = sites.dropped_packets(Site::B);
     let summary = paper_run_across_sites(&sites, "netns-loss", dir.path());
-    let dropped = sites.dropped_packets() - before;
+    let dropped = sites.dropped_packets(Site::B) - before;
     // About 1 500 packets reach B during the run: 0 drops at 5% is e^-75 unlikely.
     assert!(dropped > 0, "the 5% loss rule on B's veth dropped no packet of the run");
     let wall = &summary["performance"]["wall_seconds"];

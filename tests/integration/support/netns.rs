@@ -91,12 +91,14 @@ pub struct Namespace {
     pub iface: String,
     /// Its address on the veth pair (no prefix length).
     pub addr: String,
+    /// The loss rule added, if any.
+    loss: Option<f64>,
 }
 
 impl Namespace {
     fn add(name: String) -> Namespace {
         must("ip", &["netns", "add", &name]);
-        Namespace { name, iface: String::new(), addr: String::new() }
+        Namespace { name, iface: String::new(), addr: String::new(), loss: None }
     }
 
     /// The namespace's name (for `ip netns exec NAME`).
@@ -169,7 +171,7 @@ impl Namespace {
     /// Drops each packet arriving on the veth with `probability` (iptables
     /// `statistic` match on INPUT: loss of what the *other* namespace sends
     /// here; dropping on OUTPUT would fail the sender's sends with EPERM).
-    pub fn add_loss(&self, probability: f64) {
+    pub fn add_loss(&mut self, probability: f64) {
         let p = format!("{probability}");
         self.must(
             "iptables",
@@ -188,11 +190,15 @@ impl Namespace {
                 "DROP",
             ],
         );
+        self.loss = Some(probability);
     }
 
     /// Packets the loss rules of [`Namespace::add_loss`] dropped so far
-    /// (`iptables -L INPUT -v -n -x`).
+    /// (`iptables -L INPUT -v -n -x`; 0 without a rule).
     pub fn dropped_packets(&self) -> u64 {
+        if self.loss.is_none() {
+            return 0;
+        }
         let table = self.must("iptables", &["-L", "INPUT", "-v", "-n", "-x"]);
         table
             .lines()
@@ -260,6 +266,8 @@ pub struct DelayOptions {
 /// What [`TwoSites::start`] sets up besides the two routers.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct SiteOptions {
+    /// Drop this share of the packets arriving in A over the veth (B → A).
+    pub loss_a: Option<f64>,
     /// Drop this share of the packets arriving in B over the veth (A → B).
     pub loss_b: Option<f64>,
     /// Router B reaches router A through a delay proxy running in B
@@ -325,11 +333,14 @@ impl TwoSites {
     /// Sets the sites up, or returns None (after a `SKIPPED:` line) where
     /// namespaces, iptables (for loss) or zenohd are missing and not required.
     pub fn start(options: &SiteOptions, cwd: &Path) -> Option<TwoSites> {
-        if !available(options.loss_b.is_some()) {
+        if !available(options.loss_a.is_some() || options.loss_b.is_some()) {
             return None;
         }
         let zenohd = super::zenohd()?;
-        let pair = NamespacePair::create();
+        let mut pair = NamespacePair::create();
+        if let Some(p) = options.loss_a {
+            pair.a.add_loss(p);
+        }
         if let Some(p) = options.loss_b {
             pair.b.add_loss(p);
         }
@@ -401,9 +412,9 @@ impl TwoSites {
         self.namespace(site).spawn_formation(all, cwd)
     }
 
-    /// Packets B's loss rule dropped so far.
-    pub fn dropped_packets(&self) -> u64 {
-        self.pair.b.dropped_packets()
+    /// Packets the site's loss rule dropped so far (0 without one).
+    pub fn dropped_packets(&self, site: Site) -> u64 {
+        self.namespace(site).dropped_packets()
     }
 
     /// Stops the delay proxy (SIGTERM) and returns its exit output and counters.
