@@ -93,3 +93,84 @@ fn lockstep_across_namespaces_through_a_delay_proxy_matches_sim() {
     assert!(wall >= (steps - 1.0) * 2.0 * delay, "{steps} steps in {wall} s: faster than the proxy's delay allows");
     eprintln!("delay: {steps} steps in {wall:.2} s through the proxy; {report:?}");
 }
+
+/// The paper run across the sites in real time (`--clock realtime`): the
+/// plant waits for no one, so the bad link shows in the run's account
+/// instead of in its wall time. Returns the plant's summary.
+fn realtime_run_across_sites(sites: &TwoSites, tag: &str, dir: &Path) -> serde_json::Value {
+    let scen = support::scenario("paper-example2");
+    let run = support::unique_run(tag);
+    let out = dir.join("sites");
+    let args = args!["plant", &scen, "--out", &out, "--horizon", HORIZON, "--run", &run, "--clock", "realtime"];
+    let plant = sites.formation(Site::A, args, dir);
+    let mut others = vec![sites.formation(Site::A, args!["leader", "--run", &run], dir)];
+    for i in 1..=4 {
+        others.push(sites.formation(Site::B, args!["agent", "--id", i.to_string(), "--run", &run], dir));
+    }
+    let o = plant.finish(Duration::from_secs(120));
+    if !o.status.success() {
+        panic!(
+            "the real-time plant in site A failed: {}\n--- stderr ---\n{}\n{}",
+            o.status,
+            support::tail(&o.stderr, 6000),
+            sites.router_logs()
+        );
+    }
+    for p in others {
+        finish_ok(p, "a leader or agent across the sites, in real time");
+    }
+    let rows = support::read_csv(&out.join("timeseries.csv")).rows.len();
+    assert_eq!(rows, 501, "every tick recorded");
+    support::read_json(&out.join("summary.json"))
+}
+
+fn p50(summary: &serde_json::Value, input: &str) -> f64 {
+    summary["realtime"]["input_age"][input]["p50"].as_f64().unwrap_or_else(|| panic!("no {input} age: {summary}"))
+}
+
+/// Real time through a 0.5 ms delay proxy between the sites: every input
+/// crossing the link (states A → B, broadcasts A → B, controls B → A) is
+/// at least that old when it is used, and the run completes on schedule.
+#[test]
+fn realtime_across_namespaces_through_a_delay_proxy_shows_the_delay_in_the_input_ages() {
+    let dir = support::tempdir();
+    let delay = 0.0005;
+    let options = SiteOptions { delay: Some(DelayOptions { delay, jitter: 0.0, seed: 1 }), ..SiteOptions::default() };
+    let Some(mut sites) = TwoSites::start(&options, dir.path()) else { return };
+    let summary = realtime_run_across_sites(&sites, "netns-rt-delay", dir.path());
+    let (_, report) = sites.stop_proxy();
+    assert!(report.up_bytes > 0 && report.down_bytes > 0, "the proxy carried no traffic: {report:?}");
+    for input in ["states", "broadcast", "control"] {
+        assert!(p50(&summary, input) >= delay, "{input}: the link holds inputs {delay} s: {}", summary["realtime"]);
+    }
+    let rt = &summary["realtime"];
+    eprintln!("real time through a {delay} s proxy: {}", rt["input_age"]);
+    // State to control back at the plant crosses the proxy twice: ≥ 2 periods of loop.
+    assert!(rt["loop_periods"]["p50"].as_f64().unwrap() >= 2.0, "{rt}");
+}
+
+/// Real time with 1 % of the packets arriving in B dropped: TCP resends
+/// them, so no message is lost, but the inputs behind a lost packet are
+/// late; the plant counts the ticks without a new control, and none of it
+/// is taken for a forgery. (At 5 % the retransmission stalls hold controls
+/// long enough for the paper formation to diverge within half a second:
+/// docs/realtime.md.)
+#[test]
+fn realtime_across_namespaces_with_packet_loss_counts_what_came_late() {
+    const LOSS: f64 = 0.01;
+    let dir = support::tempdir();
+    let options = SiteOptions { loss_b: Some(LOSS), ..SiteOptions::default() };
+    let Some(sites) = TwoSites::start(&options, dir.path()) else { return };
+    let before = sites.dropped_packets(Site::B);
+    let summary = realtime_run_across_sites(&sites, "netns-rt-loss", dir.path());
+    let dropped = sites.dropped_packets(Site::B) - before;
+    assert!(dropped > 0, "the 1% loss rule on B's veth dropped no packet of the run");
+    let rt = &summary["realtime"];
+    let missed: u64 = rt["controls_missed"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).sum();
+    assert!(missed > 0, "packets were lost and no tick went without a new control: {rt}");
+    let drops = &summary["dropped_messages"];
+    for forged in ["wrong_step", "conflicting", "impostor", "mismatched_id", "wrong_sender"] {
+        assert_eq!(drops[forged], 0, "{forged}: {drops}");
+    }
+    eprintln!("real time, {dropped} packets dropped: {missed} ticks without a new control; ages {}", rt["input_age"]);
+}

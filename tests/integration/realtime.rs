@@ -94,13 +94,12 @@ fn an_injected_network_delays_the_inputs_and_drops_what_it_draws() {
     let summary = support::read_json(&out.join("summary.json"));
     let rt = &summary["realtime"];
     let ages = &rt["input_age"];
-    // Each input is at least the injected latency old when it is used.
+    // Each input is at least the injected latency old when it is used (ages
+    // run from the input's own publication: one injected link each).
     for input in ["states", "broadcast", "control"] {
         let p50 = f(&ages[input]["p50"]);
         assert!(p50 >= 0.0015, "{input}: injected 1.5 ms, p50 age {p50}: {ages}");
     }
-    // The broadcast crossed two injected links (plant → leader → agents).
-    assert!(f(&ages["broadcast"]["p50"]) >= 0.003, "{ages}");
     let injected = &rt["injected"];
     let (arrived, dropped) = (u(&injected["arrived"]), u(&injected["dropped"]));
     assert!(arrived > 1500, "{injected}");

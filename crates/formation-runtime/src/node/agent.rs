@@ -239,6 +239,8 @@ fn agents_session(
         // plant's status (the last state may never arrive).
         node.stamped = true;
         node.subscribe(&keys::plant_status(&node.run))?;
+        // Held-back ([network]) inputs come out on a timed wait: on time.
+        super::set_timer_slack(super::TICK_TIMER_SLACK);
     }
     // Every state we take comes in the plant's one batch per step.
     node.subscribe(&keys::step_states(&node.run))?;

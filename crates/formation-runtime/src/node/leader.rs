@@ -53,6 +53,7 @@ fn leader_session(
         machine = machine.realtime();
         node.stamped = true;
         node.subscribe(&keys::plant_status(&node.run))?;
+        super::set_timer_slack(super::TICK_TIMER_SLACK);
     }
     machine.expect_sender(Process::Plant, &plant);
     node.subscribe(&keys::agent_state(&node.run, setup.leader_agent))?;
