@@ -291,9 +291,20 @@ fn agents_session(
                 for a in &mut agents {
                     pending.extend(a.poll_control()?);
                 }
-                // Every hosted agent answers the same inputs: the batch is
-                // whole once each has its control of the step.
-                if pending.len() == agents.len() {
+                // Every hosted agent answers the same inputs: in lockstep the
+                // batch is whole once each has its control of the step. In
+                // real time nothing waits: what this event produced goes out
+                // now, one batch per step (an agent that never heard the
+                // leader yet answers nothing).
+                if realtime && !pending.is_empty() {
+                    pending.sort_by_key(|c| c.step);
+                    while !pending.is_empty() {
+                        let step = pending[0].step;
+                        let cut = pending.iter().position(|c| c.step != step).unwrap_or(pending.len());
+                        let controls: Vec<AgentControl> = pending.drain(..cut).collect();
+                        node.put(publisher, &StepControls { step, controls })?;
+                    }
+                } else if pending.len() == agents.len() {
                     let step = pending[0].step;
                     debug_assert!(pending.iter().all(|c| c.step == step), "hosted agents out of step");
                     node.put(publisher, &StepControls { step, controls: std::mem::take(&mut pending) })?;
