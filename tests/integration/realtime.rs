@@ -65,8 +65,8 @@ fn a_realtime_launch_ticks_every_step_and_accounts_for_its_clock() {
         assert!(u(&a["count"]) > 400 * 4, "{input}: {a}");
         assert!(f(&a["p50"]) > 0.0, "{input}: an age is never zero on a real link: {a}");
     }
-    // The broadcast is one hop behind the states (plant → leader → agents),
-    // and a control waits for the next tick: at most a period plus the link.
+    // The broadcast an agent holds when the states arrive is the leader's
+    // answer to the step before (about a period older than the states).
     assert!(f(&ages["broadcast"]["p50"]) > f(&ages["states"]["p50"]), "{ages}");
     // A control takes effect at the first tick after it arrives: one period
     // after the state it answers, unless it was late.
@@ -75,8 +75,7 @@ fn a_realtime_launch_ticks_every_step_and_accounts_for_its_clock() {
     assert_eq!(zero.len(), 4);
     assert!(zero.iter().all(|&z| (1..=50).contains(&z)), "u = 0 only until the first control: {zero:?}");
     assert!(rt["injected"].is_null(), "no [network], nothing injected: {rt}");
-    let drops = &summary["dropped_messages"];
-    assert_eq!(u(&drops["wrong_step"]) + u(&drops["conflicting"]) + u(&drops["impostor"]), 0, "{drops}");
+    assert_eq!(summary["integrity"]["status"], "clean", "{summary}");
 }
 
 #[test]
@@ -157,6 +156,13 @@ fn clock_combinations_that_cannot_work_are_refused_up_front() {
         Duration::from_secs(60),
     );
     o.assert_failure("realtime with --restart");
+    assert!(o.stderr.contains("waits for no one"), "{}", o.stderr);
+    let o = support::run(
+        args!["plant", &scen, "--out", &out, "--clock", "realtime", "--on-loss", "wait", "--startup-timeout", "1"],
+        dir.path(),
+        Duration::from_secs(60),
+    );
+    o.assert_failure("realtime plant with --on-loss wait");
     assert!(o.stderr.contains("waits for no one"), "{}", o.stderr);
     assert!(!out.join("timeseries.csv").exists(), "refused before anything ran");
 }

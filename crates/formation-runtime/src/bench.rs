@@ -218,3 +218,20 @@ fn thread_ticks(period: Duration, ticks: u32) -> Vec<f64> {
     }
     late
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use formation_core::scenario::Scenario;
+
+    #[test]
+    fn the_real_time_workload_has_its_period_and_scaled_gain() {
+        let text = polygon_scenario_at(16, 0.5, 0.005);
+        let s = Scenario::from_toml(&text, "bench").unwrap();
+        assert_eq!(s.control_period(), 0.005);
+        assert_eq!(s.raw.controller.k_c, 40.0, "k_c scaled by 1 ms / 5 ms");
+        assert_eq!((s.agent_count(), s.steps), (16, 100));
+        let one = Scenario::from_toml(&polygon_scenario_at(4, 0.1, 0.001), "bench").unwrap();
+        assert_eq!(one.raw.controller.k_c, 200.0, "unchanged at 1 ms");
+    }
+}

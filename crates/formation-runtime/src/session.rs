@@ -47,6 +47,24 @@ pub fn publisher(
         .map_err(zerr)
 }
 
+/// A real-time run's data publisher: as [`publisher`], but it drops on
+/// congestion instead of blocking, so a stalled link (TCP resending over a
+/// lossy one) cannot stop the plant's tick inside a put: a real-time process
+/// waits for nothing, and the newest message wins anyway.
+pub fn realtime_publisher(
+    session: &zenoh::Session,
+    key: String,
+    encoding: zenoh::bytes::Encoding,
+) -> Result<Publisher<'static>, ZenohError> {
+    session
+        .declare_publisher(key)
+        .congestion_control(CongestionControl::Drop)
+        .express(true)
+        .encoding(encoding)
+        .wait()
+        .map_err(zerr)
+}
+
 /// How long a client waits for its router in [`zenoh::open`], in milliseconds.
 pub const CLIENT_CONNECT_TIMEOUT_MS: u64 = 5_000;
 

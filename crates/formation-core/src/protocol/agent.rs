@@ -89,13 +89,6 @@ impl AgentMachine {
         self.realtime.as_ref().map_or(0, |r| r.idle)
     }
 
-    /// Real-time mode: the steps of the inputs a control would use now (own
-    /// state, oldest neighbour state, broadcast), for the driver's account.
-    pub fn held_steps(&self) -> (Option<u64>, Option<u64>, Option<u64>) {
-        let oldest = (0..self.sources.len() - 1).map(|i| self.neighbors.step_of(i)).min().flatten();
-        (self.own.step_of(0), oldest, self.broadcast.step_of(0))
-    }
-
     /// The machine of an agent restarted from a checkpoint: its controller
     /// in `state` at the start of step `step`. `None` when the state does not
     /// fit the configuration.

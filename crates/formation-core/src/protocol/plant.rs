@@ -219,13 +219,6 @@ impl PlantMachine {
         self.realtime.as_ref().map(|r| &r.counts)
     }
 
-    /// The controls the plant holds now, per agent (real-time mode; the
-    /// driver reads their ages): `None` for an agent not heard from yet.
-    pub fn held_controls(&self) -> impl Iterator<Item = Option<&AgentControl>> + '_ {
-        let values = self.controls.values();
-        (0..values.len()).map(move |i| self.controls.step_of(i).map(|_| &values[i]))
-    }
-
     /// When a process of the running run leaves, hold the step for up to
     /// `rejoin` for it to come back (restarted), instead of failing.
     pub fn hold_on_loss(&mut self, rejoin: Duration) {

@@ -730,7 +730,6 @@ fn realtime_verdicts_stale_is_not_a_forgery_and_the_future_is() {
     // The agent: newer states replace older, older are stale.
     assert!(am.handle_state(2, None, &s1[1]).accepted());
     assert_eq!(am.handle_state(2, None, &s0[1]), Verdict::Stale);
-    assert_eq!(am.held_steps().0, Some(1));
     // No broadcast ever: the fresh own state is not answered.
     assert!(am.poll(now).unwrap().is_none());
     assert_eq!(am.idle(), 1);

@@ -50,6 +50,12 @@ fn leader_session(
         Some(opts.timeouts()),
     );
     if realtime {
+        if opts.restart.resume {
+            return Err(NodeError::BadSetup {
+                process: Process::Leader,
+                reason: "a real-time run takes no restarts".into(),
+            });
+        }
         machine = machine.realtime();
         node.stamped = true;
         node.subscribe(&keys::plant_status(&node.run))?;
@@ -60,7 +66,7 @@ fn leader_session(
     // A restarted leader learns from the plant which step the run is at.
     node.subscribe(&keys::catch_up(&node.run, Process::Leader))?;
     node.watch_alive()?;
-    let publisher = node.publisher::<LeaderBroadcast>(keys::leader_broadcast(&node.run))?;
+    let publisher = node.data_publisher::<LeaderBroadcast>(keys::leader_broadcast(&node.run))?;
     machine.start(node.clock.now());
     tracing::info!(run = %node.run, "leader: waiting for the plant and {} agents", setup.agents);
     let mut token = None;

@@ -162,6 +162,14 @@ pub enum NodeError {
         /// 99th percentile of the tick lateness, s.
         p99: f64,
     },
+    /// A real-time run in which no control of some agents ever reached the plant.
+    #[error("real time: no control of agent(s) {agents:?} reached the plant in {ticks} ticks (u = 0 held throughout)")]
+    NoControl {
+        /// The agents, 1-based.
+        agents: Vec<u32>,
+        /// Ticks done.
+        ticks: u64,
+    },
     /// A checkpoint could not be read or written, or does not fit.
     #[error("{path}: checkpoint: {reason}")]
     Checkpoint {
@@ -386,6 +394,16 @@ impl Node {
 
     fn publisher<M: WireMessage>(&self, key: String) -> Result<Publisher<'static>, NodeError> {
         publisher::<M>(&self.session, key)
+    }
+
+    /// A publisher of the run's data (states, broadcast, controls): in real
+    /// time ([`Node::stamped`]) one that drops on congestion rather than block.
+    fn data_publisher<M: WireMessage>(&self, key: String) -> Result<Publisher<'static>, NodeError> {
+        if self.stamped {
+            Ok(session::realtime_publisher(&self.session, key, codec::zenoh_encoding::<M>())?)
+        } else {
+            self.publisher::<M>(key)
+        }
     }
 
     fn token(&self, process: Process) -> Result<zenoh::liveliness::LivelinessToken, NodeError> {

@@ -84,13 +84,12 @@ pub fn run_plant(
     let mut trace = RealtimeTrace::new(scenario.agent_count());
     let (conn, result) = match PlantConnection::open(scenario, opts, timing) {
         Err(e) => (None, Err(e)),
-        Ok(mut c) => {
+        Ok(c) => {
             machine.start(c.node.clock.now());
             // Its own states come back on its state subscription: not forgeries.
             machine.expect_sender(Process::Plant, &c.node.zid);
             let start = Instant::now();
             let r = if realtime {
-                c.node.stamped = true;
                 // The tick waits on this thread: the kernel must not batch its wake-up.
                 super::set_timer_slack(super::TICK_TIMER_SLACK);
                 let mut injector = scenario.network.map(Injector::new);
@@ -115,6 +114,12 @@ pub fn run_plant(
             overrun: rt.ticks_overrun,
             ticks: rt.ticks,
             p99: rt.tick_lateness.p99.unwrap_or(f64::NAN),
+        }),
+        // An agent none of whose controls ever reached the plant was not in
+        // the loop at all: the run is not the run it claims to be.
+        (Ok(()), Some(rt)) if rt.ticks > 0 && rt.zero_control.contains(&rt.ticks) => Err(NodeError::NoControl {
+            agents: (1..).zip(&rt.zero_control).filter(|(_, &z)| z == rt.ticks).map(|(i, _)| i).collect(),
+            ticks: rt.ticks,
         }),
         (r, _) => r,
     };
@@ -194,6 +199,8 @@ impl PlantConnection {
     fn open(scenario: &Scenario, opts: &NodeOptions, timing: Timing) -> Result<Self, NodeError> {
         let n = scenario.agent_count() as u32;
         let mut node = Node::open(opts)?;
+        // Real time: stamped puts (input ages), data publishers that never block.
+        node.stamped = timing.clock == Clock::Realtime;
         let plant = node.zid.clone();
         let mut setups = BTreeMap::new();
         for id in 1..=n {
@@ -217,9 +224,10 @@ impl PlantConnection {
             tracing::info!(period = scenario.control_period(), network = timing.network.is_some(), "plant: real time");
         }
         node.serve_setup()?;
-        let state_pubs: Vec<Publisher<'static>> =
-            (1..=n).map(|i| node.publisher::<AgentState>(keys::agent_state(&node.run, i))).collect::<Result<_, _>>()?;
-        let batch_pub = node.publisher::<StepStates>(keys::step_states(&node.run))?;
+        let state_pubs: Vec<Publisher<'static>> = (1..=n)
+            .map(|i| node.data_publisher::<AgentState>(keys::agent_state(&node.run, i)))
+            .collect::<Result<_, _>>()?;
+        let batch_pub = node.data_publisher::<StepStates>(keys::step_states(&node.run))?;
         let status_pub = node.publisher::<PlantStatus>(keys::plant_status(&node.run))?;
         let token = node.token(Process::Plant)?;
         status(&node, &status_pub, 0, 0.0, f64::NAN, f64::NAN, Phase::Waiting);
@@ -501,10 +509,17 @@ impl RealtimeTrace {
     fn summary(&mut self, counts: &formation_core::protocol::RealtimeCounts, period: f64) -> output::Realtime {
         use output::Quantiles;
         let ticks = counts.ticks;
-        let mut loops: Vec<f64> = Vec::new();
-        for (periods, n) in counts.loop_periods.iter().enumerate() {
-            loops.extend(std::iter::repeat_n(periods as f64, *n as usize));
-        }
+        // From the histogram (its quantiles are Quantiles::of's nearest rank).
+        let hist = &counts.loop_periods;
+        let count: u64 = hist.iter().sum();
+        let loops = Quantiles {
+            count,
+            p50: counts.loop_quantile(0.5).map(|p| p as f64),
+            p99: counts.loop_quantile(0.99).map(|p| p as f64),
+            max: hist.iter().rposition(|&n| n > 0).map(|p| p as f64),
+            mean: (count > 0)
+                .then(|| hist.iter().enumerate().map(|(p, &n)| p as f64 * n as f64).sum::<f64>() / count as f64),
+        };
         output::Realtime {
             control_period: period,
             ticks,
@@ -518,7 +533,7 @@ impl RealtimeTrace {
                 broadcast: Quantiles::of(&mut self.broadcast_ages),
                 control: Quantiles::of(&mut self.control_ages),
             },
-            loop_periods: Quantiles::of(&mut loops),
+            loop_periods: loops,
             controls_missed: counts.controls_missed.clone(),
             zero_control: counts.zero_control.clone(),
             injected: self.injected.clone(),
@@ -594,7 +609,12 @@ fn realtime_loop(
                     }
                     k += 1;
                 }
-                None => unreachable!("a running real-time machine ticks"),
+                None => {
+                    return Err(NodeError::BadSetup {
+                        process: Process::Plant,
+                        reason: format!("the real-time machine did not tick at step {k} (phase {:?})", machine.phase()),
+                    })
+                }
             }
             continue;
         }
