@@ -139,6 +139,10 @@ fn clock_combinations_that_cannot_work_are_refused_up_front() {
         t.to_string() + "\n[network]\nlatency = 0.001\n"
     });
     let out = dir.path().join("x");
+    // `check` says what the section does and where.
+    let o = support::run(args!["check", &net], dir.path(), Duration::from_secs(60));
+    o.assert_success("check of a scenario with [network]");
+    assert!(o.stdout.contains("network: plant_state 0.001 s") && o.stdout.contains("--clock realtime"), "{}", o.stdout);
     let o = support::run(args!["launch", &net, "--out", &out, "--horizon", "0.1"], dir.path(), Duration::from_secs(60));
     o.assert_failure("lockstep launch with [network]");
     assert!(o.stderr.contains("net.toml: network:") && o.stderr.contains("--clock realtime"), "{}", o.stderr);

@@ -168,6 +168,22 @@ pub(crate) fn check(path: &Path) -> Result<()> {
         s.raw.time.horizon,
         s.run.as_str()
     );
+    if let Some(network) = &s.network {
+        use formation_core::network::Link;
+        let links: Vec<String> = Link::ALL
+            .iter()
+            .map(|&l| {
+                let x = network.link(l);
+                format!("{} {} s + U[0, {} s), loss {}", l.name(), x.latency(), x.jitter(), x.loss())
+            })
+            .collect();
+        println!(
+            "{}: network: {} (the model in `sim` and `sweep`; injected on the real links by `launch --clock realtime`, \
+             which has no neighbour hop)",
+            path.display(),
+            links.join("; ")
+        );
+    }
     Ok(())
 }
 
