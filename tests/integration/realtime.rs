@@ -81,11 +81,12 @@ fn a_realtime_launch_ticks_every_step_and_accounts_for_its_clock() {
 #[test]
 fn an_injected_network_delays_the_inputs_and_drops_what_it_draws() {
     let dir = support::tempdir();
-    // 1.5 ms on every link the runtime has, 20 % of the controls lost at the
+    // 0.5 ms on every link the runtime has, 20 % of the controls lost at the
     // plant; no neighbour hop (neighbour states come in the plant's batch).
+    // (Well inside the real delay margin of about 1.25 ms: docs/realtime.md.)
     let scen = support::edited_copy(&support::scenario("paper-example2"), dir.path(), "net.toml", |t| {
         t.to_string()
-            + "\n[network]\nlatency = 0.0015\nseed = 7\n\n[network.links.agent_control]\nlatency = 0.0015\nloss = 0.2\n"
+            + "\n[network]\nlatency = 0.0005\nseed = 7\n\n[network.links.agent_control]\nlatency = 0.0005\nloss = 0.2\n"
     });
     let out = dir.path().join("rt");
     let o = launch_realtime(&scen, &out, "0.5", "rt-net");
@@ -97,7 +98,7 @@ fn an_injected_network_delays_the_inputs_and_drops_what_it_draws() {
     // run from the input's own publication: one injected link each).
     for input in ["states", "broadcast", "control"] {
         let p50 = f(&ages[input]["p50"]);
-        assert!(p50 >= 0.0015, "{input}: injected 1.5 ms, p50 age {p50}: {ages}");
+        assert!(p50 >= 0.0005, "{input}: injected 0.5 ms, p50 age {p50}: {ages}");
     }
     let injected = &rt["injected"];
     let (arrived, dropped) = (u(&injected["arrived"]), u(&injected["dropped"]));
@@ -106,9 +107,10 @@ fn an_injected_network_delays_the_inputs_and_drops_what_it_draws() {
     assert!(dropped * 100 > arrived * 14 && dropped * 100 < arrived * 26, "{injected}");
     let missed: u64 = rt["controls_missed"].as_array().unwrap().iter().map(u).sum();
     assert!(missed > 0, "lost controls show as ticks without a new one: {rt}");
-    // Loop: own state 1.5 ms + control 1.5 ms + waiting for the tick: 3–4 periods.
+    // Loop: own state 0.5 ms + control 0.5 ms + the links' own latency, then
+    // the wait for the tick: 2 periods (3 when a control was lost).
     let loop_p50 = f(&rt["loop_periods"]["p50"]);
-    assert!((3.0..=5.0).contains(&loop_p50), "{rt}");
+    assert!((2.0..=3.0).contains(&loop_p50), "{rt}");
 }
 
 #[test]

@@ -193,6 +193,8 @@ struct PlantConnection {
     token: zenoh::liveliness::LivelinessToken,
     /// The encoded setup reply of every process but the plant.
     setups: BTreeMap<Process, Vec<u8>>,
+    /// Index of the agent the leader tracks through.
+    leader_agent: usize,
 }
 
 impl PlantConnection {
@@ -232,7 +234,8 @@ impl PlantConnection {
         let token = node.token(Process::Plant)?;
         status(&node, &status_pub, 0, 0.0, f64::NAN, f64::NAN, Phase::Waiting);
         tracing::info!(run = %node.run, agents = n, "plant: waiting for leader and {n} agents");
-        Ok(Self { node, state_pubs, batch_pub, status_pub, token, setups })
+        let leader_agent = scenario.leader_agent() as usize - 1;
+        Ok(Self { node, state_pubs, batch_pub, status_pub, token, setups, leader_agent })
     }
 
     /// The current step's batch again, naming the leader's session: sent to
@@ -245,6 +248,22 @@ impl PlantConnection {
         if let Err(e) = self.put_batch(leader, machine.states()) {
             tracing::warn!("plant: announcing the leader again: {e}");
         }
+    }
+
+    /// A step's states: the leader's agent's first (the leader's broadcast is
+    /// the longest path of a step: plant → leader → agents), then the batch
+    /// for the agent processes, then every other state on its own key (for
+    /// observers; a key nobody subscribes to costs no delivery).
+    fn publish_states(&self, leader: &str, states: &[AgentState]) -> Result<(), NodeError> {
+        let first = self.leader_agent;
+        self.node.put(&self.state_pubs[first], &states[first])?;
+        self.put_batch(leader, states)?;
+        for (i, (publisher, st)) in self.state_pubs.iter().zip(states).enumerate() {
+            if i != first {
+                self.node.put(publisher, st)?;
+            }
+        }
+        Ok(())
     }
 
     /// `plant/states`: the step's states in one message, naming the leader's session.
@@ -334,13 +353,7 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
                 announced = true;
                 tracing::info!(steps, "plant: everyone is here, stepping");
             }
-            // One batch for the agent processes, and each state on its own
-            // key (the leader's one state, observers; a key nobody
-            // subscribes to costs no delivery).
-            c.put_batch(&leader, states)?;
-            for (publisher, st) in c.state_pubs.iter().zip(states) {
-                node.put(publisher, st)?;
-            }
+            c.publish_states(&leader, states)?;
         }
         let t = machine.states().first().map_or(0.0, |s| s.t);
         match machine.finish_step(recorder, node.clock.now())? {
@@ -590,10 +603,7 @@ fn realtime_loop(
         if let Some(due) = due.filter(|&d| now >= d) {
             trace.tick(now - due, period);
             if let Some(states) = machine.poll_states() {
-                c.put_batch(&leader, states)?;
-                for (publisher, st) in c.state_pubs.iter().zip(states) {
-                    node.put(publisher, st)?;
-                }
+                c.publish_states(&leader, states)?;
             }
             let t = machine.states().first().map_or(0.0, |s| s.t);
             match machine.tick(recorder)? {
