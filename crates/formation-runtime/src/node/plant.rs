@@ -443,6 +443,11 @@ fn handle_event(
     Ok(())
 }
 
+/// Tick 0 comes this long after the startup barrier: the processes' own
+/// start-up (the leader's presence and declarations spreading through the
+/// routers, first allocations) is not charged to the schedule.
+const SETTLE: Duration = Duration::from_millis(200);
+
 /// A tick that starts later than this after its instant is late (the
 /// real-time target of docs/performance.md).
 const LATE_LIMIT: Duration = Duration::from_micros(200);
@@ -592,7 +597,7 @@ fn realtime_loop(
             }
         }
         if t0.is_none() && machine.phase() == Phase::Running {
-            t0 = Some(now);
+            t0 = Some(now + SETTLE);
             tracing::info!(
                 steps,
                 period_ms = period.as_secs_f64() * 1e3,
