@@ -172,3 +172,40 @@ fn clock_combinations_that_cannot_work_are_refused_up_front() {
     assert!(o.stderr.contains("waits for no one"), "{}", o.stderr);
     assert!(!out.join("timeseries.csv").exists(), "refused before anything ran");
 }
+
+#[test]
+fn agents_sharing_a_process_answer_in_real_time_too() {
+    let dir = support::tempdir();
+    let out = dir.path().join("rt");
+    let scen = support::scenario("paper-example2");
+    let run = support::unique_run("rt-k2");
+    let o = Proc::spawn(
+        args![
+            "launch",
+            &scen,
+            "--out",
+            &out,
+            "--horizon",
+            "0.3",
+            "--clock",
+            "realtime",
+            "--agents-per-process",
+            "2",
+            "--no-plot",
+            "--run",
+            &run
+        ],
+        dir.path(),
+    )
+    .finish(Duration::from_secs(120));
+    o.assert_success("launch --clock realtime --agents-per-process 2");
+    let summary = support::read_json(&out.join("summary.json"));
+    let rt = &summary["realtime"];
+    // Two processes of two agents each: every agent's controls reached the
+    // plant in their batches, from the second tick on.
+    let zero: Vec<u64> = rt["zero_control"].as_array().unwrap().iter().map(u).collect();
+    assert!(zero.iter().all(|&z| (1..=50).contains(&z)), "{rt}");
+    assert!(u(&rt["input_age"]["control"]["count"]) > 4 * 250, "{rt}");
+    assert_eq!(summary["integrity"]["status"], "clean", "{summary}");
+    assert_eq!(u(&summary["dropped_messages"]["malformed"]), 0, "a batch of mixed steps would be malformed: {summary}");
+}

@@ -206,7 +206,14 @@ fn join_agent(
         machine = machine.realtime();
     }
     machine.expect_sender(Process::Plant, &plant);
-    let publisher = node.publisher::<AgentControl>(keys::agent_control(&node.run, id))?;
+    let key = keys::agent_control(&node.run, id);
+    let publisher = match timing.clock {
+        // Real time: a control that cannot go out now is not waited for.
+        Clock::Realtime => {
+            crate::session::realtime_publisher(&node.session, key, codec::zenoh_encoding::<AgentControl>())?
+        }
+        Clock::Lockstep => node.publisher::<AgentControl>(key)?,
+    };
     Ok((plant, Joined { machine, publisher, setup, checkpoint, timing }))
 }
 
@@ -277,7 +284,7 @@ fn agents_session(
     // Several agents send their controls of a step in one message.
     let batch = match agents.len() {
         1 => None,
-        _ => Some(node.publisher::<StepControls>(keys::step_controls(&node.run, agents[0].machine.id()))?),
+        _ => Some(node.data_publisher::<StepControls>(keys::step_controls(&node.run, agents[0].machine.id()))?),
     };
     let mut pending: Vec<AgentControl> = Vec::with_capacity(agents.len());
     // A restarted agent is behind the run until its catch-up: live messages
@@ -320,6 +327,10 @@ fn agents_session(
                     delayed = c.delayed,
                     "agent: [network] injected"
                 );
+            }
+            for a in agents.iter().filter(|a| a.machine.idle() > 0) {
+                // Real time: own states that came before every input had (start-up).
+                tracing::info!(agent = a.machine.id(), idle = a.machine.idle(), "agent: states not answered");
             }
             // Lockstep: stay until the plant has our last control (it leaves
             // after recording it). Real time: the plant said it is done.
