@@ -381,6 +381,18 @@ mod tests {
         assert_eq!(decode::<M>(&unhex(golden)).unwrap(), value);
     }
 
+    /// `Leader { plant: "p", steps 10, dim 2, agent 1, 4 agents, Paper }`, before its timing.
+    const LEADER_SETUP_HEX: &str = concat!(
+        "01000000",
+        "0100000000000000",
+        "70",
+        "0a00000000000000",
+        "0200000000000000",
+        "01000000",
+        "04000000",
+        "00000000"
+    );
+
     #[test]
     fn golden_join_request_and_setup_replies() {
         check_golden(
@@ -395,19 +407,7 @@ mod tests {
         let leader = LeaderSetup { steps: 10, dim: 2, leader_agent: 1, agents: 4, target: TargetSetup::Paper };
         check_golden(
             SetupReply::Leader { plant: "p".into(), setup: leader.clone(), timing: Timing::default() },
-            concat!(
-                "01000000",
-                "0100000000000000",
-                "70",
-                "0a00000000000000",
-                "0200000000000000",
-                "01000000",
-                "04000000",
-                "00000000",
-                // Timing: Lockstep, no network.
-                "00000000",
-                "00"
-            ),
+            &[LEADER_SETUP_HEX, "00000000", "00"].concat(), // timing: Lockstep, no network
         );
         let link = |latency: f64, seed: u64| LinkSetup { latency, jitter: 0.0, loss: 0.25, seed };
         let network = NetworkSetup {
@@ -419,14 +419,7 @@ mod tests {
         let realtime = Timing { clock: Clock::Realtime, network: Some(network) };
         let link_hex = |latency: &str, seed: &str| [latency, "0000000000000000", "000000000000d03f", seed].concat();
         let golden = [
-            "01000000",
-            "0100000000000000",
-            "70",
-            "0a00000000000000",
-            "0200000000000000",
-            "01000000",
-            "04000000",
-            "00000000",
+            LEADER_SETUP_HEX,
             // Timing: Realtime, Some(network): four links of latency, jitter, loss, seed.
             "01000000",
             "01",

@@ -38,13 +38,7 @@ pub fn publisher(
     key: String,
     encoding: zenoh::bytes::Encoding,
 ) -> Result<Publisher<'static>, ZenohError> {
-    session
-        .declare_publisher(key)
-        .congestion_control(CongestionControl::Block)
-        .express(true)
-        .encoding(encoding)
-        .wait()
-        .map_err(zerr)
+    declare(session, key, encoding, CongestionControl::Block)
 }
 
 /// A real-time run's data publisher: as [`publisher`], but it drops on
@@ -56,13 +50,16 @@ pub fn realtime_publisher(
     key: String,
     encoding: zenoh::bytes::Encoding,
 ) -> Result<Publisher<'static>, ZenohError> {
-    session
-        .declare_publisher(key)
-        .congestion_control(CongestionControl::Drop)
-        .express(true)
-        .encoding(encoding)
-        .wait()
-        .map_err(zerr)
+    declare(session, key, encoding, CongestionControl::Drop)
+}
+
+fn declare(
+    session: &zenoh::Session,
+    key: String,
+    encoding: zenoh::bytes::Encoding,
+    congestion: CongestionControl,
+) -> Result<Publisher<'static>, ZenohError> {
+    session.declare_publisher(key).congestion_control(congestion).express(true).encoding(encoding).wait().map_err(zerr)
 }
 
 /// How long a client waits for its router in [`zenoh::open`], in milliseconds.

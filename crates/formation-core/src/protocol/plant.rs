@@ -21,7 +21,6 @@ use crate::messages::{AgentControl, AgentState, LeaderBroadcast, Phase};
 use crate::messages::{CatchUp, CatchUpStep};
 use crate::metrics::Sample;
 use crate::plant::Plant;
-use crate::plant::PlantError;
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::time::Duration;
 
@@ -637,12 +636,7 @@ impl PlantMachine {
         }
         if let Err(e) = self.plant.advance(&rt.applied) {
             self.phase = Phase::Failed;
-            return Err(match e {
-                PlantError::NonFiniteState { agent, .. } => {
-                    EngineError::Plant(PlantError::NonFiniteState { agent, step: k + 1, from: k })
-                }
-                e => EngineError::Plant(e),
-            });
+            return Err(e.into());
         }
         self.plant.write_states(&mut self.states);
         self.states_due = true;

@@ -206,14 +206,8 @@ fn join_agent(
         machine = machine.realtime();
     }
     machine.expect_sender(Process::Plant, &plant);
-    let key = keys::agent_control(&node.run, id);
-    let publisher = match timing.clock {
-        // Real time: a control that cannot go out now is not waited for.
-        Clock::Realtime => {
-            crate::session::realtime_publisher(&node.session, key, codec::zenoh_encoding::<AgentControl>())?
-        }
-        Clock::Lockstep => node.publisher::<AgentControl>(key)?,
-    };
+    let realtime = timing.clock == Clock::Realtime;
+    let publisher = node.data_publisher::<AgentControl>(keys::agent_control(&node.run, id), realtime)?;
     Ok((plant, Joined { machine, publisher, setup, checkpoint, timing }))
 }
 
@@ -284,7 +278,9 @@ fn agents_session(
     // Several agents send their controls of a step in one message.
     let batch = match agents.len() {
         1 => None,
-        _ => Some(node.data_publisher::<StepControls>(keys::step_controls(&node.run, agents[0].machine.id()))?),
+        _ => {
+            Some(node.data_publisher::<StepControls>(keys::step_controls(&node.run, agents[0].machine.id()), realtime)?)
+        }
     };
     let mut pending: Vec<AgentControl> = Vec::with_capacity(agents.len());
     // A restarted agent is behind the run until its catch-up: live messages
@@ -320,13 +316,7 @@ fn agents_session(
         }
         if agents.iter().all(|a| a.machine.finished()) {
             if let Some(inj) = &injector {
-                let c = inj.counts();
-                tracing::info!(
-                    arrived = c.arrived,
-                    dropped = c.dropped,
-                    delayed = c.delayed,
-                    "agent: [network] injected"
-                );
+                inj.log("agent");
             }
             for a in agents.iter().filter(|a| a.machine.idle() > 0) {
                 // Real time: own states that came before every input had (start-up).

@@ -60,6 +60,12 @@ impl Injector {
         self.queue.remove(&key)
     }
 
+    /// Logs what `process` injected.
+    pub(super) fn log(&self, process: &str) {
+        let c = &self.counts;
+        tracing::info!(arrived = c.arrived, dropped = c.dropped, delayed = c.delayed, "{process}: [network] injected");
+    }
+
     /// What was injected so far.
     pub(super) fn counts(&self) -> &Injected {
         &self.counts

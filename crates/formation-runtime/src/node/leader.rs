@@ -66,7 +66,7 @@ fn leader_session(
     // A restarted leader learns from the plant which step the run is at.
     node.subscribe(&keys::catch_up(&node.run, Process::Leader))?;
     node.watch_alive()?;
-    let publisher = node.data_publisher::<LeaderBroadcast>(keys::leader_broadcast(&node.run))?;
+    let publisher = node.data_publisher::<LeaderBroadcast>(keys::leader_broadcast(&node.run), realtime)?;
     machine.start(node.clock.now());
     tracing::info!(run = %node.run, "leader: waiting for the plant and {} agents", setup.agents);
     let mut token = None;
@@ -80,13 +80,7 @@ fn leader_session(
         }
         if machine.finished() {
             if let Some(inj) = &injector {
-                let c = inj.counts();
-                tracing::info!(
-                    arrived = c.arrived,
-                    dropped = c.dropped,
-                    delayed = c.delayed,
-                    "leader: [network] injected"
-                );
+                inj.log("leader");
             }
             if !realtime {
                 linger_until_plant_leaves(node, Duration::from_secs(10));

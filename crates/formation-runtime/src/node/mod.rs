@@ -397,9 +397,9 @@ impl Node {
     }
 
     /// A publisher of the run's data (states, broadcast, controls): in real
-    /// time ([`Node::stamped`]) one that drops on congestion rather than block.
-    fn data_publisher<M: WireMessage>(&self, key: String) -> Result<Publisher<'static>, NodeError> {
-        if self.stamped {
+    /// time one that drops on congestion rather than block.
+    fn data_publisher<M: WireMessage>(&self, key: String, realtime: bool) -> Result<Publisher<'static>, NodeError> {
+        if realtime {
             Ok(session::realtime_publisher(&self.session, key, codec::zenoh_encoding::<M>())?)
         } else {
             self.publisher::<M>(key)

@@ -227,9 +227,9 @@ impl PlantConnection {
         }
         node.serve_setup()?;
         let state_pubs: Vec<Publisher<'static>> = (1..=n)
-            .map(|i| node.data_publisher::<AgentState>(keys::agent_state(&node.run, i)))
+            .map(|i| node.data_publisher::<AgentState>(keys::agent_state(&node.run, i), node.stamped))
             .collect::<Result<_, _>>()?;
-        let batch_pub = node.data_publisher::<StepStates>(keys::step_states(&node.run))?;
+        let batch_pub = node.data_publisher::<StepStates>(keys::step_states(&node.run), node.stamped)?;
         let status_pub = node.publisher::<PlantStatus>(keys::plant_status(&node.run))?;
         let token = node.token(Process::Plant)?;
         status(&node, &status_pub, 0, 0.0, f64::NAN, f64::NAN, Phase::Waiting);
@@ -333,49 +333,76 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
     let node = &c.node;
     let steps = machine.steps();
     let mut announced = false;
-    let mut flushed = node.clock.now();
-    let mut dirty = false;
-    let mut leader = String::new();
+    let mut pace = Pace::new(node);
     loop {
-        if dirty && node.clock.now().saturating_sub(flushed) >= FLUSH_EVERY {
-            recorder.flush()?;
-            flushed = node.clock.now();
-            dirty = false;
-        }
-        // The leader's session, as the batch names it (copied only when it changes).
-        if let Some(now_leader) = machine.sender_of(Process::Leader) {
-            if now_leader != leader {
-                leader = now_leader.to_owned();
-            }
-        }
+        pace.tend(node, machine, recorder)?;
         if let Some(states) = machine.poll_states() {
             if !announced {
                 announced = true;
                 tracing::info!(steps, "plant: everyone is here, stepping");
             }
-            c.publish_states(&leader, states)?;
+            c.publish_states(&pace.leader, states)?;
         }
         let t = machine.states().first().map_or(0.0, |s| s.t);
         match machine.finish_step(recorder, node.clock.now())? {
             Some(StepEnd::Finished { .. }) => return Ok(()),
-            Some(StepEnd::Next { recorded: k }) => {
-                dirty = true;
-                if k % 100 == 0 {
-                    let (ade, sigma) = recorder.last_ade_sigma().unwrap_or((f64::NAN, f64::NAN));
-                    status(node, &c.status_pub, k, t, ade, sigma, Phase::Running);
-                }
-                if k % 1000 == 0 && k > 0 {
-                    tracing::info!(step = k, of = steps, "plant: progress");
-                }
+            Some(StepEnd::Next { recorded }) => {
+                pace.recorded(c, recorder, recorded, t, steps);
                 continue;
             }
             None => {}
         }
-        // Rows waiting in the buffer are flushed on time even while the run stalls.
-        let flush_at = dirty.then(|| flushed + FLUSH_EVERY);
-        match node.wait([machine.poll_timeout(), flush_at].into_iter().flatten().min()) {
+        match node.wait([machine.poll_timeout(), pace.flush_at()].into_iter().flatten().min()) {
             Wake::Deadline => machine.handle_timeout(node.clock.now()).map_err(|f| failure(f, node))?,
             Wake::Event(e) => handle_event(machine, c, e, &mut |_, _, _| {})?,
+        }
+    }
+}
+
+/// What both plant loops keep between events: the rows waiting to be
+/// flushed, and the leader's session as the batches name it.
+struct Pace {
+    flushed: Duration,
+    dirty: bool,
+    leader: String,
+}
+
+impl Pace {
+    fn new(node: &Node) -> Self {
+        Self { flushed: node.clock.now(), dirty: false, leader: String::new() }
+    }
+
+    /// Flushes the rows when due, and takes the leader's session anew
+    /// (copied only when it changes).
+    fn tend(&mut self, node: &Node, machine: &PlantMachine, recorder: &mut RunRecorder) -> Result<(), NodeError> {
+        if self.dirty && node.clock.now().saturating_sub(self.flushed) >= FLUSH_EVERY {
+            recorder.flush()?;
+            self.flushed = node.clock.now();
+            self.dirty = false;
+        }
+        if let Some(leader) = machine.sender_of(Process::Leader) {
+            if leader != self.leader {
+                self.leader = leader.to_owned();
+            }
+        }
+        Ok(())
+    }
+
+    /// When rows waiting in the buffer are due on disk, even while the run stalls.
+    fn flush_at(&self) -> Option<Duration> {
+        self.dirty.then(|| self.flushed + FLUSH_EVERY)
+    }
+
+    /// Step `k` (at time `t`, of `steps`) was recorded: a status every 100
+    /// steps, a progress line every 1000.
+    fn recorded(&mut self, c: &PlantConnection, recorder: &RunRecorder, k: u64, t: f64, steps: u64) {
+        self.dirty = true;
+        if k % 100 == 0 {
+            let (ade, sigma) = recorder.last_ade_sigma().unwrap_or((f64::NAN, f64::NAN));
+            status(&c.node, &c.status_pub, k, t, ade, sigma, Phase::Running);
+        }
+        if k % 1000 == 0 && k > 0 {
+            tracing::info!(step = k, of = steps, "plant: progress");
         }
     }
 }
@@ -576,26 +603,15 @@ fn realtime_loop(
     let steps = machine.steps();
     let mut t0: Option<Duration> = None;
     let mut k: u64 = 0;
-    let mut flushed = node.clock.now();
-    let mut dirty = false;
-    let mut leader = String::new();
+    let mut pace = Pace::new(node);
     // [network] on real links: each agent's control is its instance of agent_control.
     let link_of = |topic: &Topic| match topic {
         Topic::Control(i) | Topic::Controls(i) => Some((Link::AgentControl, u64::from(*i).saturating_sub(1))),
         _ => None,
     };
     loop {
+        pace.tend(node, machine, recorder)?;
         let now = node.clock.now();
-        if dirty && now.saturating_sub(flushed) >= FLUSH_EVERY {
-            recorder.flush()?;
-            flushed = node.clock.now();
-            dirty = false;
-        }
-        if let Some(now_leader) = machine.sender_of(Process::Leader) {
-            if now_leader != leader {
-                leader = now_leader.to_owned();
-            }
-        }
         if t0.is_none() && machine.phase() == Phase::Running {
             t0 = Some(now + SETTLE);
             tracing::info!(
@@ -608,20 +624,13 @@ fn realtime_loop(
         if let Some(due) = due.filter(|&d| now >= d) {
             trace.tick(now - due, period);
             if let Some(states) = machine.poll_states() {
-                c.publish_states(&leader, states)?;
+                c.publish_states(&pace.leader, states)?;
             }
             let t = machine.states().first().map_or(0.0, |s| s.t);
             match machine.tick(recorder)? {
                 Some(StepEnd::Finished { .. }) => return Ok(()),
                 Some(StepEnd::Next { recorded }) => {
-                    dirty = true;
-                    if recorded % 100 == 0 {
-                        let (ade, sigma) = recorder.last_ade_sigma().unwrap_or((f64::NAN, f64::NAN));
-                        status(node, &c.status_pub, recorded, t, ade, sigma, Phase::Running);
-                    }
-                    if recorded % 1000 == 0 && recorded > 0 {
-                        tracing::info!(step = recorded, of = steps, "plant: progress");
-                    }
+                    pace.recorded(c, recorder, recorded, t, steps);
                     k += 1;
                 }
                 None => {
@@ -633,8 +642,7 @@ fn realtime_loop(
             }
             continue;
         }
-        let flush_at = dirty.then(|| flushed + FLUSH_EVERY);
-        let deadline = [machine.poll_timeout(), flush_at, due].into_iter().flatten().min();
+        let deadline = [machine.poll_timeout(), pace.flush_at(), due].into_iter().flatten().min();
         match node.wait_through(deadline, injector.as_deref_mut(), link_of) {
             Wake::Deadline => machine.handle_timeout(node.clock.now()).map_err(|f| failure(f, node))?,
             Wake::Event(e) => handle_event(machine, c, e, &mut |control, v, msg| trace.control(control, v, msg))?,
