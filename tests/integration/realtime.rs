@@ -186,7 +186,7 @@ fn agents_sharing_a_process_answer_in_real_time_too() {
             "--out",
             &out,
             "--horizon",
-            "0.3",
+            "0.5",
             "--clock",
             "realtime",
             "--agents-per-process",

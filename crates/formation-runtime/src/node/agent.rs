@@ -286,7 +286,7 @@ fn agents_session(
     // A restarted agent is behind the run until its catch-up: live messages
     // wait for it (they are for a later step than its machine's).
     let mut waiting: Option<Vec<Event>> = opts.restart.resume.then(Vec::new);
-    let mut intake = Intake { plant: &plant, last_batch: None, early: Vec::new() };
+    let mut intake = Intake { plant: &plant, last_batch: None, held: Vec::new() };
     loop {
         match &batch {
             None => agents[0].poll()?,
@@ -384,8 +384,8 @@ fn offer_broadcast(agents: &mut [Agent<'_>], node: &Node, msg: &Inbound) {
     }
 }
 
-/// Broadcasts held until the plant names the leader, at most.
-const EARLY_BROADCASTS: usize = 1024;
+/// Broadcasts held until the plant's next batch names their sender, at most.
+const HELD_BROADCASTS: usize = 1024;
 
 /// What the hosted agents' intake keeps between events.
 struct Intake<'p> {
@@ -394,9 +394,11 @@ struct Intake<'p> {
     /// The step of the plant's last batch: a batch of the same step again is
     /// the plant naming the leader anew (a restart), not new states.
     last_batch: Option<u64>,
-    /// Broadcasts heard before the plant named the leader's session: held,
-    /// then checked against it (a broadcast is never taken unchecked).
-    early: Vec<Inbound>,
+    /// Broadcasts from a session other than the leader the plant named
+    /// (none named yet, or a restarted leader's new one): held until the
+    /// plant's next batch, then checked against the leader it names (a
+    /// broadcast is never taken unchecked).
+    held: Vec<Inbound>,
 }
 
 /// One event for the hosted agents: a state goes to those that take it, a
@@ -433,9 +435,11 @@ fn handle(agents: &mut [Agent<'_>], node: &Node, event: Event, intake: &mut Inta
                     for a in agents.iter_mut() {
                         a.machine.expect_sender(Process::Leader, &batch.leader);
                     }
-                    for msg in std::mem::take(&mut intake.early) {
-                        offer_broadcast(agents, node, &msg);
-                    }
+                }
+                // Broadcasts held since the last batch are checked against
+                // the leader this one names (a forger's are impostors now).
+                for msg in std::mem::take(&mut intake.held) {
+                    offer_broadcast(agents, node, &msg);
                 }
                 if intake.last_batch == Some(batch.step) {
                     return Ok(());
@@ -463,12 +467,18 @@ fn handle(agents: &mut [Agent<'_>], node: &Node, event: Event, intake: &mut Inta
             }
         }
         Event::Data { topic: Topic::Broadcast, msg, .. } => {
-            if agents[0].machine.sender_of(Process::Leader).is_some() {
+            // From the leader the plant named: used. From any other session
+            // (before the plant named one, or a restarted leader whose new
+            // session the plant's next batch will name): held until that batch.
+            if msg.sender.is_some() && agents[0].machine.sender_of(Process::Leader) == msg.sender.as_deref() {
                 offer_broadcast(agents, node, &msg);
-            } else if intake.early.len() < EARLY_BROADCASTS {
-                intake.early.push(msg);
+            } else if intake.held.len() < HELD_BROADCASTS {
+                intake.held.push(msg);
             } else {
-                tracing::warn!(key = msg.key, "agent: too many broadcasts before the plant named the leader; dropped");
+                tracing::warn!(
+                    key = msg.key,
+                    "agent: too many broadcasts from a session the plant has not named; dropped"
+                );
             }
         }
         _ => {}
