@@ -11,6 +11,7 @@
 //! - [`summary`]: `summary.json`, written from a [`SummaryFile`] and read back
 //!   as a [`RunSummary`] by [`read_summary`].
 
+mod decimal;
 pub mod mcap;
 pub mod summary;
 pub mod table;

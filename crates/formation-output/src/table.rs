@@ -2,9 +2,11 @@
 //!
 //! `formation sim`, the plant process of `formation launch` and the report
 //! crate's `compare` all format rows here (through [`crate::RunRecorder`]), so
-//! they write the same bytes. Floats use Rust's shortest round-trip
-//! formatting: a row is a pure function of the step's values.
+//! they write the same bytes. Floats are Rust's shortest round-trip `{}`
+//! text (written faster, same bytes: `decimal`): a row is a pure function of
+//! the step's values.
 
+use crate::decimal::push_f64;
 use formation_core::metrics::{Sample, StepMetrics};
 use formation_core::scenario::Scenario;
 use std::fmt::Write as _;
@@ -52,28 +54,34 @@ pub fn is_recorded(step: u64, record_every: u64, last_step: u64) -> bool {
 /// Replaces `line` with the row (with `\n`) of one step, in [`csv_header`]'s column order.
 pub fn format_row(line: &mut String, sample: &Sample<'_>, m: &StepMetrics) {
     line.clear();
-    let _ = write!(line, "{},{}", sample.step, sample.t);
-    for x in sample.states.iter().flat_map(|s| &s.p) {
-        let _ = write!(line, ",{x}");
+    let _ = write!(line, "{}", sample.step);
+    let mut col = |x: f64| {
+        line.push(',');
+        push_f64(line, x);
+    };
+    col(sample.t);
+    for &x in sample.states.iter().flat_map(|s| &s.p) {
+        col(x);
     }
-    for x in sample.states.iter().flat_map(|s| &s.v) {
-        let _ = write!(line, ",{x}");
+    for &x in sample.states.iter().flat_map(|s| &s.v) {
+        col(x);
     }
-    for x in sample.controls.iter().flat_map(|c| &c.u) {
-        let _ = write!(line, ",{x}");
+    for &x in sample.controls.iter().flat_map(|c| &c.u) {
+        col(x);
     }
-    for e in &m.edge_errors {
-        let _ = write!(line, ",{e}");
+    for &e in &m.edge_errors {
+        col(e);
     }
-    for x in sample.broadcast.e_r.iter().chain(&sample.broadcast.e_r_dot) {
-        let _ = write!(line, ",{x}");
+    for &x in sample.broadcast.e_r.iter().chain(&sample.broadcast.e_r_dot) {
+        col(x);
     }
-    let _ = write!(line, ",{},{}", m.ade, m.sigma_min);
+    col(m.ade);
+    col(m.sigma_min);
     for c in sample.controls {
-        let _ = write!(line, ",{}", c.c);
+        col(c.c);
     }
     for c in sample.controls {
-        let _ = write!(line, ",{}", c.w_norm);
+        col(c.w_norm);
     }
     line.push('\n');
 }
