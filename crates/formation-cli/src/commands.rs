@@ -529,9 +529,15 @@ pub(crate) fn bench(
     let mut results = Vec::new();
     for &n in agents {
         let path = dir.join(format!("polygon-{n}.toml"));
-        std::fs::write(&path, bench::polygon_scenario(n, steps as f64 * 0.001))
-            .with_context(|| format!("{}: cannot write", path.display()))?;
+        let scenario = bench::lockstep_scenario(n, steps as f64 * 0.001).with_context(|| {
+            format!(
+                "--agents {n}: above {} agents the benchmark runs a rows × cols grid, and {n} has no factors",
+                bench::POLYGON_MAX_AGENTS
+            )
+        })?;
+        std::fs::write(&path, scenario).with_context(|| format!("{}: cannot write", path.display()))?;
         let out = dir.join(format!("run-{n}"));
+        let log = dir.join(format!("launch-{n}.log"));
         let status = std::process::Command::new(&exe)
             .args([
                 "launch",
@@ -548,10 +554,15 @@ pub(crate) fn bench(
             ])
             .args(&net_args)
             .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
+            .stderr(std::fs::File::create(&log).with_context(|| format!("{}: cannot create", log.display()))?)
             .status()
             .context("running launch")?;
-        anyhow::ensure!(status.success(), "bench: launch with {n} agents failed ({status})");
+        // The log stays (with the scenario) when the launch failed.
+        anyhow::ensure!(
+            status.success(),
+            "bench: launch with {n} agents failed ({status}); its log: {}",
+            log.display()
+        );
         let sps = output::read_summary(&out)?
             .with_context(|| format!("{}: no summary.json", out.display()))?
             .performance

@@ -11,18 +11,9 @@ use formation_core::synthetic;
 
 const PAPER: &str = include_str!("../../../scenarios/paper-example2.toml");
 
-/// A rows × cols grid of double integrators (Henneberg graph), each agent
-/// starting 5 cm off its grid point, leader tracking a line.
+/// A rows × cols grid of double integrators (`synthetic::grid`).
 fn grid_scenario(rows: usize, cols: usize, horizon: f64) -> Scenario {
-    let starts: Vec<[f64; 2]> = (0..rows * cols)
-        .map(|k| {
-            let (r, c, kf) = (k / cols, k % cols, k as f64);
-            [c as f64 + 0.05 * (kf * 0.7).sin(), r as f64 + 0.05 * (kf * 1.3).cos()]
-        })
-        .collect();
-    let shape = format!("{{ kind = \"grid\", rows = {rows}, cols = {cols}, spacing = 1.0 }}");
-    let toml = synthetic::double_integrators(&format!("grid-{rows}x{cols}"), &shape, &starts, horizon);
-    Scenario::from_toml(&toml, "bench").expect("bench scenario is valid")
+    Scenario::from_toml(&synthetic::grid(rows, cols, horizon), "bench").expect("bench scenario is valid")
 }
 
 fn paper(c: &mut Criterion) {

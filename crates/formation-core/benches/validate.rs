@@ -9,23 +9,11 @@ use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use formation_core::scenario::Scenario;
 use formation_core::synthetic;
 
-/// TOML of a rows × cols grid, each agent 5 cm off its grid point.
-fn grid_toml(rows: usize, cols: usize) -> String {
-    let starts: Vec<[f64; 2]> = (0..rows * cols)
-        .map(|k| {
-            let (r, c, kf) = (k / cols, k % cols, k as f64);
-            [c as f64 + 0.05 * (kf * 0.7).sin(), r as f64 + 0.05 * (kf * 1.3).cos()]
-        })
-        .collect();
-    let shape = format!("{{ kind = \"grid\", rows = {rows}, cols = {cols}, spacing = 1.0 }}");
-    synthetic::double_integrators(&format!("grid-{rows}x{cols}"), &shape, &starts, 0.1)
-}
-
 fn validate(c: &mut Criterion) {
     let mut group = c.benchmark_group("scenario_from_toml");
     group.sample_size(10);
     for (rows, cols) in [(10, 20), (25, 40), (100, 100)] {
-        let text = grid_toml(rows, cols);
+        let text = synthetic::grid(rows, cols, 0.1);
         group.bench_with_input(BenchmarkId::from_parameter(rows * cols), &text, |b, t| {
             b.iter(|| Scenario::from_toml(t, "bench").expect("bench scenario is valid"))
         });

@@ -52,6 +52,20 @@ sigma_min = false
     toml
 }
 
+/// TOML of a `rows × cols` grid of double integrators (a Henneberg graph of
+/// the grid shape, spacing 1 m), each starting 5 cm off its grid point:
+/// rigid and non-degenerate at any size, unlike a large regular polygon.
+pub fn grid(rows: usize, cols: usize, horizon: f64) -> String {
+    let starts: Vec<[f64; 2]> = (0..rows * cols)
+        .map(|k| {
+            let (r, c, kf) = (k / cols, k % cols, k as f64);
+            [c as f64 + 0.05 * (kf * 0.7).sin(), r as f64 + 0.05 * (kf * 1.3).cos()]
+        })
+        .collect();
+    let shape = format!("{{ kind = \"grid\", rows = {rows}, cols = {cols}, spacing = 1.0 }}");
+    double_integrators(&format!("grid-{rows}x{cols}"), &shape, &starts, horizon)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -128,6 +128,23 @@ pub fn ping(
     })
 }
 
+/// Up to this many agents the lockstep benchmark runs a polygon; above, a
+/// grid (a regular polygon of a few hundred vertices is too close to
+/// degenerate for the rigidity check: its σ_min falls under the resolution).
+pub const POLYGON_MAX_AGENTS: usize = 100;
+
+/// The lockstep benchmark's workload for `n` agents: [`polygon_scenario`]
+/// up to [`POLYGON_MAX_AGENTS`], above it the most nearly square
+/// `rows × cols = n` grid ([`formation_core::synthetic::grid`]); `None`
+/// when `n` above the limit has no such grid (a prime, say).
+pub fn lockstep_scenario(n: usize, horizon: f64) -> Option<String> {
+    if n <= POLYGON_MAX_AGENTS {
+        return Some(polygon_scenario(n, horizon));
+    }
+    let rows = (2..=n.isqrt()).rev().find(|r| n % r == 0)?;
+    Some(formation_core::synthetic::grid(rows, n / rows, horizon))
+}
+
 /// Scenario text of `n` double integrators on a regular polygon (Henneberg
 /// graph), leader on a line: the lockstep benchmark's workload.
 pub fn polygon_scenario(n: usize, horizon: f64) -> String {
@@ -233,5 +250,14 @@ mod tests {
         assert_eq!((s.agent_count(), s.steps), (16, 100));
         let one = Scenario::from_toml(&polygon_scenario_at(4, 0.1, 0.001), "bench").unwrap();
         assert_eq!(one.raw.controller.k_c, 200.0, "unchanged at 1 ms");
+    }
+
+    #[test]
+    fn large_lockstep_workloads_are_valid_grids_and_primes_are_refused() {
+        let s = Scenario::from_toml(&lockstep_scenario(1000, 0.01).unwrap(), "bench").unwrap();
+        assert_eq!((s.agent_count(), s.raw.name.as_str()), (1000, "grid-25x40"));
+        let s = Scenario::from_toml(&lockstep_scenario(64, 0.01).unwrap(), "bench").unwrap();
+        assert_eq!((s.agent_count(), s.raw.name.as_str()), (64, "bench-polygon-64"));
+        assert!(lockstep_scenario(101, 0.01).is_none(), "101 is prime: no grid");
     }
 }
