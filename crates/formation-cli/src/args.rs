@@ -165,7 +165,8 @@ pub(crate) enum Command {
     Sweep(report::SweepArgs),
     /// Lockstep step time of distributed runs next to a Zenoh ping-pong round trip.
     Bench {
-        /// Agent counts to measure.
+        /// Agent counts to measure: double integrators on a polygon up to 100, on
+        /// the most nearly square rows × cols grid above (1000 = 25 × 40).
         #[arg(long, value_delimiter = ',', default_value = "4,16")]
         agents: Vec<usize>,
         /// Control steps per lockstep run.

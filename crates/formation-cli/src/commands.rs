@@ -493,6 +493,17 @@ pub(crate) fn bench(
 ) -> Result<()> {
     use formation_runtime::bench;
     let per_process = setup.per_process;
+    // Every workload before anything runs: a bad --agents fails at once.
+    let mut workloads = std::collections::BTreeMap::new();
+    for &n in agents {
+        let text = bench::lockstep_scenario(n, steps as f64 * 0.001).with_context(|| {
+            format!(
+                "--agents {n}: above {} agents the benchmark runs a rows × cols grid, and {n} has no factors",
+                bench::POLYGON_MAX_AGENTS
+            )
+        })?;
+        workloads.insert(n, text);
+    }
     let exe = std::env::current_exe().context("locating this binary")?;
     let base = setup.zenoh_config.map(ConfigFile::load).transpose()?;
     let mut net_args: Vec<String> =
@@ -528,14 +539,8 @@ pub(crate) fn bench(
     std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
     let mut results = Vec::new();
     for &n in agents {
-        let path = dir.join(format!("polygon-{n}.toml"));
-        let scenario = bench::lockstep_scenario(n, steps as f64 * 0.001).with_context(|| {
-            format!(
-                "--agents {n}: above {} agents the benchmark runs a rows × cols grid, and {n} has no factors",
-                bench::POLYGON_MAX_AGENTS
-            )
-        })?;
-        std::fs::write(&path, scenario).with_context(|| format!("{}: cannot write", path.display()))?;
+        let path = dir.join(format!("workload-{n}.toml"));
+        std::fs::write(&path, &workloads[&n]).with_context(|| format!("{}: cannot write", path.display()))?;
         let out = dir.join(format!("run-{n}"));
         let log = dir.join(format!("launch-{n}.log"));
         let status = std::process::Command::new(&exe)
