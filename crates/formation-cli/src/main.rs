@@ -13,6 +13,8 @@ mod report;
 
 fn main() -> std::process::ExitCode {
     use std::io::IsTerminal;
+    // Before any thread: Zenoh's pools, for this process and its children.
+    formation_runtime::session::default_zenoh_runtime();
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_ansi(std::io::stderr().is_terminal())
