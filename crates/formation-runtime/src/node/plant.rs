@@ -5,11 +5,12 @@ use super::{age, decode, failure, feed, Event, Inbound, Node, NodeError, NodeOpt
 use crate::codec;
 use crate::keys::{self, Process, Topic};
 use crate::output::{self, DropCounters, RunRecorder, SummaryFile};
-use formation_core::engine::EngineError;
+use formation_core::engine::{EngineError, Sink, SinkError};
 use formation_core::messages::{
     AgentControl, AgentState, CatchUp, Clock, JoinRequest, LeaderBroadcast, Phase, PlantStatus, SetupReply,
     StepControls, StepStates, Timing,
 };
+use formation_core::metrics::Sample;
 use formation_core::network::Link;
 use formation_core::plant::Plant;
 use formation_core::protocol::{JoinVerdict, Machine, PlantMachine, StepEnd, Verdict};
@@ -334,6 +335,9 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
     let steps = machine.steps();
     let mut announced = false;
     let mut pace = Pace::new(node);
+    // Step k's row is written after step k + 1's states are out: the others
+    // compute while the plant formats (a row at N = 1 000 is ~10⁴ floats).
+    let mut row = DeferredRow::default();
     loop {
         pace.tend(node, machine, recorder)?;
         if let Some(states) = machine.poll_states() {
@@ -343,19 +347,61 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
             }
             c.publish_states(&pace.leader, states)?;
         }
-        let t = machine.states().first().map_or(0.0, |s| s.t);
-        match machine.finish_step(recorder, node.clock.now())? {
-            Some(StepEnd::Finished { .. }) => return Ok(()),
-            Some(StepEnd::Next { recorded }) => {
-                pace.recorded(c, recorder, recorded, t, steps);
-                continue;
+        if let Some((k, t)) = row.record_into(recorder)? {
+            pace.recorded(c, recorder, k, t, steps);
+        }
+        match machine.finish_step(&mut row, node.clock.now())? {
+            Some(StepEnd::Finished { .. }) => {
+                row.record_into(recorder)?;
+                return Ok(());
             }
+            Some(StepEnd::Next { .. }) => continue,
             None => {}
         }
         match node.wait([machine.poll_timeout(), pace.flush_at()].into_iter().flatten().min()) {
             Wake::Deadline => machine.handle_timeout(node.clock.now()).map_err(|f| failure(f, node))?,
             Wake::Event(e) => handle_event(machine, c, e, &mut |_, _, _| {})?,
         }
+    }
+}
+
+/// A [`Sink`] that keeps one step's sample (its own copy, allocations
+/// reused from step to step) until [`DeferredRow::record_into`] hands it to
+/// the recorder: the lockstep plant publishes the next states in between.
+#[derive(Default)]
+struct DeferredRow {
+    due: bool,
+    step: u64,
+    t: f64,
+    states: Vec<AgentState>,
+    broadcast: Option<LeaderBroadcast>,
+    controls: Vec<AgentControl>,
+}
+
+impl Sink for DeferredRow {
+    fn record(&mut self, sample: &Sample<'_>) -> Result<(), SinkError> {
+        debug_assert!(!self.due, "a row recorded before the previous one was written");
+        self.due = true;
+        (self.step, self.t) = (sample.step, sample.t);
+        // `clone_into` reuses the vectors of the elements already there.
+        sample.states.clone_into(&mut self.states);
+        sample.controls.clone_into(&mut self.controls);
+        match &mut self.broadcast {
+            Some(b) => b.clone_from(sample.broadcast),
+            None => self.broadcast = Some(sample.broadcast.clone()),
+        }
+        Ok(())
+    }
+}
+
+impl DeferredRow {
+    /// Writes the kept row, if one is due; returns its step and time.
+    fn record_into(&mut self, recorder: &mut RunRecorder) -> Result<Option<(u64, f64)>, NodeError> {
+        let Some(broadcast) = self.broadcast.as_ref().filter(|_| self.due) else { return Ok(None) };
+        self.due = false;
+        let sample = Sample { step: self.step, t: self.t, states: &self.states, broadcast, controls: &self.controls };
+        recorder.record(&sample).map_err(EngineError::from)?;
+        Ok(Some((self.step, self.t)))
     }
 }
 
