@@ -633,31 +633,53 @@ fn an_agent_without_a_plant_gives_up() {
     assert!(o.stderr.contains("error: startup: no sign of plant after 1s"), "{}", o.stderr);
 }
 
+/// `launch` of the lockstep benchmark's workload for `n` agents
+/// (`bench::lockstep_scenario`) with `per_process` agents in each agent
+/// process is byte-identical to `formation sim`.
+fn workload_launch_matches_sim(n: usize, per_process: usize, horizon: &str) {
+    let dir = support::tempdir();
+    let scen = dir.path().join(format!("workload-{n}.toml"));
+    let text = formation_runtime::bench::lockstep_scenario(n, horizon.parse().unwrap()).unwrap();
+    std::fs::write(&scen, text).unwrap();
+    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
+    let run = support::unique_run(&format!("n{n}k{per_process}"));
+    let launch = spawn_launch_with(
+        &scen,
+        &d1,
+        horizon,
+        &support::free_endpoint(),
+        &run,
+        dir.path(),
+        &["--agents-per-process", &per_process.to_string(), "--no-plot"],
+    );
+    let o = launch.finish(Duration::from_secs(180));
+    o.assert_success(&format!("launch of {n} agents, {per_process} per process"));
+    let processes = n.div_ceil(per_process);
+    let started = if per_process == 1 { "launch: started agent " } else { "launch: started agents " };
+    assert_eq!(o.stderr.matches(started).count(), processes, "{}", support::tail(&o.stderr, 4000));
+    support::run(args!["sim", &scen, "--out", &d2, "--no-plot"], dir.path(), Duration::from_secs(60))
+        .assert_success("sim");
+    assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
+}
+
 /// 64 agents in 8 processes (`--agents-per-process 8`, each process one
 /// Zenoh session hosting 8 agents with their own keys and tokens): the run
 /// is byte-identical to `formation sim`.
 #[test]
 fn sixty_four_agents_in_eight_processes_match_sim() {
-    let dir = support::tempdir();
-    let scen = dir.path().join("polygon-64.toml");
-    std::fs::write(&scen, formation_runtime::bench::polygon_scenario(64, 0.2)).unwrap();
-    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
-    let run = support::unique_run("k8");
-    let launch = spawn_launch_with(
-        &scen,
-        &d1,
-        "0.2",
-        &support::free_endpoint(),
-        &run,
-        dir.path(),
-        &["--agents-per-process", "8", "--no-plot"],
-    );
-    let o = launch.finish(Duration::from_secs(120));
-    o.assert_success("launch --agents-per-process 8");
-    assert_eq!(o.stderr.matches("launch: started agents ").count(), 8, "{}", support::tail(&o.stderr, 4000));
-    support::run(args!["sim", &scen, "--out", &d2, "--no-plot"], dir.path(), Duration::from_secs(60))
-        .assert_success("sim");
-    assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
+    workload_launch_matches_sim(64, 8, "0.2");
+}
+
+/// 64 agent processes, one agent each (66 processes with plant and leader).
+#[test]
+fn sixty_four_agent_processes_match_sim() {
+    workload_launch_matches_sim(64, 1, "0.1");
+}
+
+/// 1 000 agents (a 25 × 40 grid) in 8 processes of 125.
+#[test]
+fn a_thousand_agents_in_eight_processes_match_sim() {
+    workload_launch_matches_sim(1000, 125, "0.05");
 }
 
 /// `topics` and `tap` that cannot reach their endpoint say so and exit 1.
