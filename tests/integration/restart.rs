@@ -33,16 +33,20 @@ fn killed_agents_and_leader_resume_and_the_run_matches_sim() {
     let scen = support::scenario("paper-example2");
     let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
     let run = support::unique_run("restart");
-    let mut launch = spawn_launch_with(&scen, &d1, "4", &support::free_endpoint(), &run, dir.path(), &["--restart"]);
+    let mut launch = spawn_launch_with(&scen, &d1, "8", &support::free_endpoint(), &run, dir.path(), &["--restart"]);
     launch
         .wait_stderr(Duration::from_secs(60), |l| l.contains("everyone is here"))
         .unwrap_or_else(|| panic!("the run did not start:\n{}", launch.stderr()));
-    // Kill at steps that differ from run to run (the test's own clock).
-    let jitter = u64::from(std::process::id() % 200);
-    for (victim, times, after_ms) in
-        [("agent 3", 1, 300 + jitter), ("agent 3", 2, 700 + jitter), ("leader", 1, 500 + jitter)]
-    {
-        std::thread::sleep(Duration::from_millis(after_ms));
+    // Kill after the plant's progress lines of steps 1000, 3000 and 5000 (of
+    // 8000) plus a jitter on the test's own clock: steps that differ from
+    // run to run, wherever the run's speed lies.
+    let jitter = u64::from(std::process::id() % 100);
+    for (victim, times, past) in [("agent 3", 1, 1000), ("agent 3", 2, 3000), ("leader", 1, 5000)] {
+        let line = format!("plant: progress step={past} ");
+        launch
+            .wait_stderr(Duration::from_secs(60), |l| l.contains(&line))
+            .unwrap_or_else(|| panic!("no step {past}:\n{}", support::tail(&launch.stderr(), 6000)));
+        std::thread::sleep(Duration::from_millis(jitter));
         wait_started(&launch, victim, times);
         let pid = newest_pid(&launch, victim).expect("a pid");
         assert!(support::signal(pid as i32, "KILL"), "kill -9 {victim}");
@@ -52,7 +56,7 @@ fn killed_agents_and_leader_resume_and_the_run_matches_sim() {
     let o = launch.finish(Duration::from_secs(5));
     assert!(status.success(), "launch --restart: {status}\n{}", support::tail(&o.stderr, 8000));
     assert!(o.stderr.contains("resuming from its checkpoint, with its learned weights"), "{}", o.stderr);
-    sim(&scen, &d2, "4", dir.path());
+    sim(&scen, &d2, "8", dir.path());
     assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
     let summary = support::read_json(&d1.join("summary.json"));
     assert_eq!(summary["restarts"]["agent 3"], 2, "{summary:#}");

@@ -1,8 +1,9 @@
 //! An agent process, and its checkpoints.
 
+use super::inbox::{InboxSender, Inline};
 use super::{
     age, decode, failure, feed, injector_of, joined, linger_until_plant_leaves, Event, Inbound, Node, NodeError,
-    NodeOptions, SetupSource, Wake,
+    NodeOptions, SetupSource, Wake, Wire,
 };
 use crate::codec;
 use crate::keys::{self, Process, Topic};
@@ -15,6 +16,7 @@ use formation_core::messages::{
 use formation_core::network::Link;
 use formation_core::protocol::{AgentMachine, AgentOutput, Machine, CHECKPOINT_EVERY};
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime};
 use zenoh::pubsub::Publisher;
 
@@ -78,8 +80,8 @@ pub fn run_agents(agents: &[(u32, SetupSource<AgentSetup>)], opts: &NodeOptions)
 }
 
 /// A running agent's session: its machine, its publisher, its checkpoints.
-struct Agent<'a> {
-    node: &'a Node,
+struct Agent {
+    wire: Wire,
     machine: AgentMachine,
     publisher: Publisher<'static>,
     setup: AgentSetup,
@@ -102,11 +104,11 @@ struct Stamps {
     broadcast: Option<SystemTime>,
 }
 
-impl Agent<'_> {
+impl Agent {
     /// Publishes the control the machine has, if any, and checkpoints.
     fn poll(&mut self) -> Result<(), NodeError> {
         if let Some(c) = self.poll_control()? {
-            self.node.put(&self.publisher, &c)?;
+            self.wire.put(&self.publisher, &c)?;
         }
         Ok(())
     }
@@ -114,7 +116,7 @@ impl Agent<'_> {
     /// The control the machine has for the plant, if any (checkpointing
     /// first when one is due).
     fn poll_control(&mut self) -> Result<Option<AgentControl>, NodeError> {
-        let now = self.node.clock.now();
+        let now = self.wire.clock.now();
         let Some(AgentOutput::Control(c)) = self.machine.poll(now).map_err(EngineError::from)? else {
             return Ok(None);
         };
@@ -144,12 +146,12 @@ impl Agent<'_> {
         if msg.sender.as_deref() != Some(plant) {
             let v = formation_core::protocol::Verdict::Impostor;
             self.machine.counters_mut().count(v);
-            self.node.note(self.machine.counters(), &msg.key, v);
+            self.wire.note(self.machine.counters(), &msg.key, v);
             return Ok(false);
         }
         let Ok(c) = codec::decode_checked::<CatchUp>(&msg.encoding, &msg.payload) else {
             let v = self.machine.handle_malformed();
-            self.node.note(self.machine.counters(), &msg.key, v);
+            self.wire.note(self.machine.counters(), &msg.key, v);
             return Ok(false);
         };
         self.send_from = c.at;
@@ -251,10 +253,10 @@ fn agents_session(
     }
     node.watch_alive()?;
     let node: &Node = node;
-    let mut agents: Vec<Agent> = joined_agents
+    let agents: Vec<Agent> = joined_agents
         .into_iter()
         .map(|(_, j)| Agent {
-            node,
+            wire: node.wire.clone(),
             machine: j.machine,
             publisher: j.publisher,
             setup: j.setup,
@@ -264,78 +266,46 @@ fn agents_session(
             stamps: realtime.then(Stamps::default),
         })
         .collect();
-    for a in &mut agents {
+    let mut hosted = Hosted {
+        wire: node.wire.clone(),
+        agents,
+        intake: Intake { plant: plant.clone(), last_batch: None, held: Vec::new() },
+        batch: None,
+        pending: Vec::new(),
+        realtime,
+    };
+    for a in &mut hosted.agents {
         a.machine.start(node.clock.now());
         if !opts.restart.resume {
             a.save()?;
         }
     }
-    let _tokens = agents.iter().map(|a| node.token(Process::Agent(a.machine.id()))).collect::<Result<Vec<_>, _>>()?;
-    for a in &agents {
+    let _tokens =
+        hosted.agents.iter().map(|a| node.token(Process::Agent(a.machine.id()))).collect::<Result<Vec<_>, _>>()?;
+    for a in &hosted.agents {
         let id = a.machine.id();
         tracing::info!(run = %node.run, agent = id, neighbours = ?&a.machine.state_sources()[1..], "agent: ready");
     }
     // Several agents send their controls of a step in one message.
-    let batch = match agents.len() {
-        1 => None,
-        _ => {
-            Some(node.data_publisher::<StepControls>(keys::step_controls(&node.run, agents[0].machine.id()), realtime)?)
-        }
-    };
-    let mut pending: Vec<AgentControl> = Vec::with_capacity(agents.len());
+    if hosted.agents.len() > 1 {
+        let key = keys::step_controls(&node.run, hosted.agents[0].machine.id());
+        hosted.batch = Some(node.data_publisher::<StepControls>(key, realtime)?);
+    }
+    hosted.pending.reserve(hosted.agents.len());
+    // Lockstep, live from the start: the data is handled on the Zenoh thread
+    // that delivers it. A restart's catch-up and a real-time run's held-back
+    // inputs keep to this process's thread.
+    let mut hosted =
+        if !realtime && !opts.restart.resume && injector.is_none() { inline_session(node, hosted)? } else { hosted };
     // A restarted agent is behind the run until its catch-up: live messages
     // wait for it (they are for a later step than its machine's).
     let mut waiting: Option<Vec<Event>> = opts.restart.resume.then(Vec::new);
-    let mut intake = Intake { plant: &plant, last_batch: None, held: Vec::new() };
     loop {
-        match &batch {
-            None => agents[0].poll()?,
-            Some(publisher) => {
-                for a in &mut agents {
-                    pending.extend(a.poll_control()?);
-                }
-                // Every hosted agent answers the same inputs: in lockstep the
-                // batch is whole once each has its control of the step. In
-                // real time nothing waits: what this event produced goes out
-                // now, one batch per step (an agent that never heard the
-                // leader yet answers nothing).
-                if realtime && !pending.is_empty() {
-                    pending.sort_by_key(|c| c.step);
-                    while !pending.is_empty() {
-                        let step = pending[0].step;
-                        let cut = pending.iter().position(|c| c.step != step).unwrap_or(pending.len());
-                        let controls: Vec<AgentControl> = pending.drain(..cut).collect();
-                        node.put(publisher, &StepControls { step, controls })?;
-                    }
-                } else if pending.len() == agents.len() {
-                    let step = pending[0].step;
-                    debug_assert!(pending.iter().all(|c| c.step == step), "hosted agents out of step");
-                    node.put(publisher, &StepControls { step, controls: std::mem::take(&mut pending) })?;
-                }
-            }
-        }
-        if agents.iter().all(|a| a.machine.finished()) {
-            if let Some(inj) = &injector {
-                inj.log("agent");
-            }
-            for a in agents.iter().filter(|a| a.machine.idle() > 0) {
-                // Real time: own states that came before every input had (start-up).
-                tracing::info!(agent = a.machine.id(), idle = a.machine.idle(), "agent: states not answered");
-            }
-            // Lockstep: stay until the plant has our last control (it leaves
-            // after recording it). Real time: the plant said it is done.
-            if !realtime {
-                linger_until_plant_leaves(node, Duration::from_secs(10));
-            }
-            let mut total = DropCounters::default();
-            for a in &agents {
-                node.integrity(Process::Agent(a.machine.id()), a.machine.counters())?;
-                total.add(a.machine.counters());
-            }
-            return Ok(total);
+        if hosted.publish()? {
+            break;
         }
         let now = node.clock.now();
-        let deadline = agents.iter().filter_map(|a| a.machine.poll_timeout()).min();
+        let deadline = hosted.deadline();
         // [network] on real links: the plant's batch and the broadcast, per
         // receiving process (the instance of its first agent).
         let link_of = |topic: &Topic| match topic {
@@ -345,32 +315,200 @@ fn agents_session(
         };
         let event = match node.wait_through(deadline, injector.as_mut(), link_of) {
             Wake::Deadline => {
-                for a in &mut agents {
-                    a.machine.handle_timeout(now).map_err(|f| failure(f, node))?;
-                }
+                hosted.handle_timeouts(now).map_err(|f| failure(f, node))?;
                 continue;
             }
             Wake::Event(e) => e,
         };
         match event {
             Event::Data { topic: Topic::CatchUp(_), msg, .. } => {
-                if agents[0].catch_up(&msg, &plant)? {
+                if hosted.agents[0].catch_up(&msg, &plant)? {
                     // The catch-up held the states of its last step: the
                     // plant's batch of that step (naming the leader) is not new.
-                    intake.last_batch = Some(agents[0].send_from);
+                    hosted.intake.last_batch = Some(hosted.agents[0].send_from);
                     for e in waiting.take().unwrap_or_default() {
-                        handle(&mut agents, node, e, &mut intake)?;
+                        hosted.handle(e)?;
                     }
                 }
             }
             e @ Event::Data { .. } if waiting.is_some() => waiting.as_mut().expect("checked").push(e),
-            e => handle(&mut agents, node, e, &mut intake)?,
+            e => hosted.handle(e)?,
         }
+    }
+    if let Some(inj) = &injector {
+        inj.log("agent");
+    }
+    for a in hosted.agents.iter().filter(|a| a.machine.idle() > 0) {
+        // Real time: own states that came before every input had (start-up).
+        tracing::info!(agent = a.machine.id(), idle = a.machine.idle(), "agent: states not answered");
+    }
+    // Lockstep: stay until the plant has our last control (it leaves
+    // after recording it). Real time: the plant said it is done.
+    if !realtime {
+        linger_until_plant_leaves(node, Duration::from_secs(10));
+    }
+    let mut total = DropCounters::default();
+    for a in &hosted.agents {
+        node.integrity(Process::Agent(a.machine.id()), a.machine.counters())?;
+        total.add(a.machine.counters());
+    }
+    Ok(total)
+}
+
+/// The hosted agents once they joined: what both of the process's loops
+/// (its own thread's and the inline one) work on.
+struct Hosted {
+    wire: Wire,
+    agents: Vec<Agent>,
+    intake: Intake,
+    /// Several agents send their controls of a step in one message.
+    batch: Option<Publisher<'static>>,
+    pending: Vec<AgentControl>,
+    realtime: bool,
+}
+
+impl Hosted {
+    /// Publishes the controls the machines have; whether every hosted
+    /// agent has finished.
+    fn publish(&mut self) -> Result<bool, NodeError> {
+        match &self.batch {
+            None => self.agents[0].poll()?,
+            Some(publisher) => {
+                for a in &mut self.agents {
+                    self.pending.extend(a.poll_control()?);
+                }
+                let pending = &mut self.pending;
+                // Every hosted agent answers the same inputs: in lockstep the
+                // batch is whole once each has its control of the step. In
+                // real time nothing waits: what this event produced goes out
+                // now, one batch per step (an agent that never heard the
+                // leader yet answers nothing).
+                if self.realtime && !pending.is_empty() {
+                    pending.sort_by_key(|c| c.step);
+                    while !pending.is_empty() {
+                        let step = pending[0].step;
+                        let cut = pending.iter().position(|c| c.step != step).unwrap_or(pending.len());
+                        let controls: Vec<AgentControl> = pending.drain(..cut).collect();
+                        self.wire.put(publisher, &StepControls { step, controls })?;
+                    }
+                } else if pending.len() == self.agents.len() {
+                    let step = pending[0].step;
+                    debug_assert!(pending.iter().all(|c| c.step == step), "hosted agents out of step");
+                    self.wire.put(publisher, &StepControls { step, controls: std::mem::take(pending) })?;
+                }
+            }
+        }
+        Ok(self.agents.iter().all(|a| a.machine.finished()))
+    }
+
+    /// The earliest deadline of the hosted machines.
+    fn deadline(&self) -> Option<Duration> {
+        self.agents.iter().filter_map(|a| a.machine.poll_timeout()).min()
+    }
+
+    fn handle_timeouts(&mut self, now: Duration) -> Result<(), formation_core::protocol::Failure> {
+        self.agents.iter_mut().try_for_each(|a| a.machine.handle_timeout(now))
+    }
+
+    fn handle(&mut self, event: Event) -> Result<(), NodeError> {
+        handle(&mut self.agents, &self.wire, event, &mut self.intake)
     }
 }
 
+/// The hosted agents behind the lock that the Zenoh thread (inline) and the
+/// process's thread (timeouts, presence, whatever the inline side handed
+/// back) share; `end` is set once they finished or failed.
+struct Shared {
+    hosted: Hosted,
+    end: Option<Result<(), NodeError>>,
+}
+
+/// [`Inline`] for the hosted agents: an event, then the controls it
+/// completes, published from the delivering thread.
+struct InlineAgents {
+    shared: Mutex<Shared>,
+    wake: InboxSender,
+}
+
+impl Inline for InlineAgents {
+    fn try_handle(&self, event: Event) -> Option<Event> {
+        // Busy (the process's thread has it, or this thread itself does: a
+        // callback run from inside a Zenoh call) or over: the inbox takes it.
+        let Ok(mut s) = self.shared.try_lock() else { return Some(event) };
+        if s.end.is_some() {
+            return Some(event);
+        }
+        let h = &mut s.hosted;
+        match h.handle(event).and_then(|()| h.publish()) {
+            Ok(false) => {}
+            Ok(true) => {
+                s.end = Some(Ok(()));
+                self.wake.wake();
+            }
+            Err(e) => {
+                s.end = Some(Err(e));
+                self.wake.wake();
+            }
+        }
+        None
+    }
+}
+
+/// Runs the hosted agents with their data handled inline until they
+/// finish, fail or time out; what comes through the inbox (presence, and
+/// data while the state was busy) is handled here, in order. Returns the
+/// agents, finished.
+fn inline_session(node: &Node, mut hosted: Hosted) -> Result<Hosted, NodeError> {
+    let process = Process::Agent(hosted.agents[0].machine.id());
+    let panicked = || NodeError::HandlerPanicked { process };
+    let finished = hosted.publish()?;
+    let inline = Arc::new(InlineAgents { shared: Mutex::new(Shared { hosted, end: None }), wake: node.tx.clone() });
+    let lock = || inline.shared.lock().map_err(|_| panicked());
+    if finished {
+        lock()?.end = Some(Ok(()));
+    } else {
+        node.events.set_inline(Some(inline.clone()));
+    }
+    let result = loop {
+        let deadline = {
+            let mut s = lock()?;
+            if let Some(end) = s.end.take() {
+                break end;
+            }
+            s.hosted.deadline()
+        };
+        let left = deadline.map_or(Duration::from_secs(3600), |d| d.saturating_sub(node.clock.now()));
+        match node.events.recv_held(left) {
+            Err(_) => {
+                let mut s = lock()?;
+                if let Err(f) = s.hosted.handle_timeouts(node.clock.now()) {
+                    break Err(failure(f, node));
+                }
+            }
+            Ok(Event::Wake) => {}
+            Ok(event) => {
+                let mut s = lock()?;
+                node.events.release(&event);
+                let h = &mut s.hosted;
+                match h.handle(event).and_then(|()| h.publish()) {
+                    Ok(false) => {}
+                    Ok(true) => break Ok(()),
+                    Err(e) => break Err(e),
+                }
+            }
+        }
+    };
+    // The callbacks hand everything to the inbox again (and, once a
+    // handling in progress is over, hold no reference to the agents).
+    node.events.set_inline(None);
+    result?;
+    let inline = Arc::try_unwrap(inline).map_err(|_| panicked())?;
+    let shared = inline.shared.into_inner().map_err(|_| panicked())?;
+    Ok(shared.hosted)
+}
+
 /// A broadcast for every hosted agent, checked against the leader's session.
-fn offer_broadcast(agents: &mut [Agent<'_>], node: &Node, msg: &Inbound) {
+fn offer_broadcast(agents: &mut [Agent], node: &Wire, msg: &Inbound) {
     for a in agents {
         let mut used = false;
         feed(node, &mut a.machine, msg, |m, from, b: &LeaderBroadcast| {
@@ -388,9 +526,9 @@ fn offer_broadcast(agents: &mut [Agent<'_>], node: &Node, msg: &Inbound) {
 const HELD_BROADCASTS: usize = 1024;
 
 /// What the hosted agents' intake keeps between events.
-struct Intake<'p> {
+struct Intake {
     /// The plant's session.
-    plant: &'p str,
+    plant: String,
     /// The step of the plant's last batch: a batch of the same step again is
     /// the plant naming the leader anew (a restart), not new states.
     last_batch: Option<u64>,
@@ -403,8 +541,8 @@ struct Intake<'p> {
 
 /// One event for the hosted agents: a state goes to those that take it, a
 /// broadcast and a presence to all.
-fn handle(agents: &mut [Agent<'_>], node: &Node, event: Event, intake: &mut Intake<'_>) -> Result<(), NodeError> {
-    let plant = intake.plant;
+fn handle(agents: &mut [Agent], node: &Wire, event: Event, intake: &mut Intake) -> Result<(), NodeError> {
+    let plant = intake.plant.as_str();
     match event {
         Event::Alive { process, present } => {
             for a in agents {
@@ -431,7 +569,7 @@ fn handle(agents: &mut [Agent<'_>], node: &Node, event: Event, intake: &mut Inta
                 let known = agents[0].machine.sender_of(Process::Leader);
                 if !batch.leader.is_empty() && known != Some(batch.leader.as_str()) {
                     // Its broadcasts then travel in the trusted lane too.
-                    node.events.trust(&batch.leader);
+                    node.trust(&batch.leader);
                     for a in agents.iter_mut() {
                         a.machine.expect_sender(Process::Leader, &batch.leader);
                     }

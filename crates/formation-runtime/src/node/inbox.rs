@@ -25,7 +25,23 @@ pub(super) enum Event {
         process: Process,
         query: Query,
     },
+    /// An [`Inline`] handler finished or failed: the process's thread has
+    /// something to look at.
+    Wake,
 }
+
+/// Handles data events on the Zenoh thread that delivered them, so the
+/// process's own thread is not woken for each (a wake-up per message is
+/// most of what a lockstep step costs on a loaded host).
+pub(super) trait Inline: Send + Sync {
+    /// Handles `event` now, or hands it back (its state is busy, say) to go
+    /// through the inbox. Called only while no data event waits there, so
+    /// events keep their order.
+    fn try_handle(&self, event: Event) -> Option<Event>;
+}
+
+/// Where a process installs its [`Inline`] handler, shared by every callback.
+type InlineSlot = Arc<RwLock<Option<Arc<dyn Inline>>>>;
 
 /// One data message as it arrived.
 pub(super) struct Inbound {
@@ -64,6 +80,7 @@ pub(super) struct InboxSender {
     tx: Sender<Event>,
     lanes: Arc<Lanes>,
     trusted: Trusted,
+    inline: InlineSlot,
 }
 
 /// Waiting messages and drops, per lane.
@@ -78,7 +95,7 @@ struct Lanes {
 impl InboxSender {
     pub(super) fn deliver(&self, mut event: Event) {
         let lane = match &mut event {
-            Event::Alive { .. } => None,
+            Event::Alive { .. } | Event::Wake => None,
             Event::Join { .. } => Some(false),
             Event::Data { msg, trusted, .. } => {
                 let known = msg.sender.as_ref().is_some_and(|s| self.trusted.read().is_ok_and(|t| t.contains(s)));
@@ -86,6 +103,17 @@ impl InboxSender {
                 Some(known)
             }
         };
+        if let (Event::Data { .. }, Ok(slot)) = (&event, self.inline.read()) {
+            // Inline only while no data event waits: the process's thread
+            // releases an event's place only once it has handled it.
+            let waiting = self.lanes.trusted.load(Ordering::Acquire) + self.lanes.suspect.load(Ordering::Acquire);
+            if let (Some(handler), 0) = (slot.as_ref(), waiting) {
+                match handler.try_handle(event) {
+                    None => return,
+                    Some(back) => event = back,
+                }
+            }
+        }
         if let Some(trusted) = lane {
             let (queued, overflow, cap) = if trusted {
                 (&self.lanes.trusted, &self.lanes.trusted_overflow, TRUSTED_QUEUE)
@@ -100,6 +128,11 @@ impl InboxSender {
         }
         let _ = self.tx.send(event);
     }
+
+    /// Wakes the process's thread (an [`Inline`] handler finished or failed).
+    pub(super) fn wake(&self) {
+        let _ = self.tx.send(Event::Wake);
+    }
 }
 
 /// The receiving side, owned by the process's thread.
@@ -107,6 +140,7 @@ pub(super) struct Inbox {
     rx: Receiver<Event>,
     lanes: Arc<Lanes>,
     trusted: Trusted,
+    inline: InlineSlot,
 }
 
 impl Inbox {
@@ -114,28 +148,48 @@ impl Inbox {
         let (tx, rx) = mpsc::channel();
         let lanes = Arc::new(Lanes::default());
         let trusted = Trusted::default();
-        (InboxSender { tx, lanes: lanes.clone(), trusted: trusted.clone() }, Inbox { rx, lanes, trusted })
+        let inline = InlineSlot::default();
+        let tx = InboxSender { tx, lanes: lanes.clone(), trusted: trusted.clone(), inline: inline.clone() };
+        (tx, Inbox { rx, lanes, trusted, inline })
     }
 
     pub(super) fn recv_timeout(&self, timeout: Duration) -> Result<Event, RecvTimeoutError> {
-        let event = self.rx.recv_timeout(timeout)?;
-        match &event {
-            Event::Alive { .. } => {}
-            Event::Data { trusted: true, .. } => {
-                self.lanes.trusted.fetch_sub(1, Ordering::Relaxed);
-            }
-            _ => {
-                self.lanes.suspect.fetch_sub(1, Ordering::Relaxed);
-            }
-        }
+        let event = self.recv_held(timeout)?;
+        self.release(&event);
         Ok(event)
     }
 
-    /// From now on, data from session `zid` goes in the trusted lane.
-    pub(super) fn trust(&self, zid: &str) {
-        if let Ok(mut t) = self.trusted.write() {
-            t.insert(zid.to_string());
+    /// The next event, still holding its place in its lane: with an
+    /// [`Inline`] handler, [`Inbox::release`] it once handled (under the
+    /// handler's lock), so no later event overtakes it inline.
+    pub(super) fn recv_held(&self, timeout: Duration) -> Result<Event, RecvTimeoutError> {
+        self.rx.recv_timeout(timeout)
+    }
+
+    /// Gives up the lane place of an event from [`Inbox::recv_held`].
+    pub(super) fn release(&self, event: &Event) {
+        match event {
+            Event::Alive { .. } | Event::Wake => {}
+            Event::Data { trusted: true, .. } => {
+                self.lanes.trusted.fetch_sub(1, Ordering::AcqRel);
+            }
+            _ => {
+                self.lanes.suspect.fetch_sub(1, Ordering::AcqRel);
+            }
         }
+    }
+
+    /// From now on, data events go to `handler` first (see [`Inline`]);
+    /// `None` removes it (the process's thread takes them all again).
+    pub(super) fn set_inline(&self, handler: Option<Arc<dyn Inline>>) {
+        if let Ok(mut slot) = self.inline.write() {
+            *slot = handler;
+        }
+    }
+
+    /// The set of trusted sessions, shared (see `Wire::trust`).
+    pub(super) fn trusted(&self) -> Trusted {
+        self.trusted.clone()
     }
 
     /// Messages dropped so far on a full lane (both lanes).
@@ -171,7 +225,7 @@ mod tests {
     #[test]
     fn a_flood_of_strangers_never_costs_a_trusted_message_its_place() {
         let (tx, inbox) = Inbox::new();
-        inbox.trust("plant");
+        inbox.trusted().write().unwrap().insert("plant".into());
         for _ in 0..SUSPECT_QUEUE + 3 {
             tx.deliver(data("rogue"));
         }
@@ -191,5 +245,55 @@ mod tests {
         tx.deliver(data("rogue"));
         assert_eq!(inbox.overflow(), 3, "draining makes room again");
         assert_eq!(inbox.trusted_overflow(), 0);
+    }
+
+    /// Takes data inline unless told to be busy; records what it took.
+    #[derive(Default)]
+    struct Recorder {
+        busy: std::sync::atomic::AtomicBool,
+        taken: std::sync::Mutex<Vec<String>>,
+    }
+
+    impl Inline for Recorder {
+        fn try_handle(&self, event: Event) -> Option<Event> {
+            if self.busy.load(Ordering::Relaxed) {
+                return Some(event);
+            }
+            if let Event::Data { msg, .. } = &event {
+                self.taken.lock().unwrap().push(msg.sender.clone().unwrap_or_default());
+            }
+            None
+        }
+    }
+
+    #[test]
+    fn inline_handling_never_overtakes_an_event_waiting_in_the_inbox() {
+        let (tx, inbox) = Inbox::new();
+        let handler = Arc::new(Recorder::default());
+        inbox.set_inline(Some(handler.clone()));
+        tx.deliver(data("a"));
+        handler.busy.store(true, Ordering::Relaxed);
+        tx.deliver(data("b"));
+        handler.busy.store(false, Ordering::Relaxed);
+        // "b" waits in the inbox: "c" must queue behind it, not go inline.
+        tx.deliver(data("c"));
+        tx.deliver(Event::Alive { process: Process::Leader, present: true });
+        assert_eq!(*handler.taken.lock().unwrap(), ["a"]);
+        let sender = |e: &Event| match e {
+            Event::Data { msg, .. } => msg.sender.clone().unwrap_or_default(),
+            _ => "alive".into(),
+        };
+        let mut order = Vec::new();
+        while let Ok(e) = inbox.recv_held(Duration::ZERO) {
+            order.push(sender(&e));
+            inbox.release(&e);
+        }
+        assert_eq!(order, ["b", "c", "alive"], "the inbox keeps its order; liveliness never goes inline");
+        // Drained: inline again; removed: the inbox takes everything.
+        tx.deliver(data("d"));
+        inbox.set_inline(None);
+        tx.deliver(data("e"));
+        assert_eq!(*handler.taken.lock().unwrap(), ["a", "d"]);
+        assert!(matches!(inbox.recv_timeout(Duration::ZERO), Ok(Event::Data { .. })));
     }
 }

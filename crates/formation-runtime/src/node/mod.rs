@@ -22,6 +22,13 @@
 //! the event is counted and dropped, so memory stays bounded and no Zenoh
 //! thread waits on us; a genuine message lost that way makes the run fail on
 //! its step timeout, never hang.
+//!
+//! One exception, for speed: a lockstep agent process (not resuming, so with
+//! no catch-up to wait for) handles its data on the Zenoh thread that
+//! delivers it ([`inbox::Inline`]): decode, machine, control, publish, with
+//! no wake-up of its own thread, which keeps timeouts and presence. When
+//! its state is busy the message goes through the inbox as before, and
+//! nothing is handled inline while a message waits there, so the order holds.
 
 use crate::codec::{self, WireMessage};
 use crate::keys::{self, Process, RunId, Topic};
@@ -33,8 +40,8 @@ use formation_core::network::{Link, NetworkSpec};
 use formation_core::protocol::{Failure, Machine, Timeouts, Verdict};
 use impair::Injector;
 use inbox::{Event, Inbound, Inbox, InboxSender};
-use std::cell::RefCell;
 use std::collections::BTreeSet;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 use zenoh::pubsub::Publisher;
 use zenoh::sample::{Locality, SampleKind};
@@ -178,6 +185,13 @@ pub enum NodeError {
         /// What is wrong.
         reason: String,
     },
+    /// Handling a message panicked on Zenoh's thread (a bug): the process
+    /// stops rather than go on with a state it cannot trust.
+    #[error("{process}: a message handler panicked (a bug; see the log above)")]
+    HandlerPanicked {
+        /// The process (its first agent).
+        process: Process,
+    },
     /// The core refused a step.
     #[error(transparent)]
     Engine(#[from] EngineError),
@@ -236,23 +250,49 @@ enum Wake {
 /// How many keys of forged messages a process names in its account.
 const SUSPICIOUS_KEYS: usize = 16;
 
-/// An open session with its inbox; keeps subscribers alive.
-struct Node {
+/// What a process sends and judges messages with: its session, its sender
+/// attachment, its clock, the keys forgeries came on and the sessions it
+/// trusts. Cheap to clone and `Send`, so Zenoh's callback thread can hold
+/// one (agent processes handle their data there in lockstep).
+#[derive(Clone)]
+struct Wire {
     session: Session,
+    /// This session's Zenoh id as the attachment's bytes, built once (a
+    /// clone shares them).
+    attachment: zenoh::bytes::ZBytes,
+    clock: ProcessClock,
+    /// Keys on which forged messages arrived (the first few).
+    suspicious: Arc<Mutex<BTreeSet<String>>>,
+    /// The sessions whose data goes in the inbox's trusted lane.
+    trusted: inbox::Trusted,
+    run: RunId,
+    /// Real time: every put carries a timestamp, for input ages.
+    stamped: bool,
+}
+
+/// An open session with its inbox; keeps subscribers alive. Dereferences
+/// to its [`Wire`] (`node.put`, `node.note`, `node.clock`).
+struct Node {
+    wire: Wire,
     /// This session's Zenoh id: attached to every message it publishes.
     zid: String,
-    /// `zid` as the attachment's bytes, built once (a clone shares them).
-    attachment: zenoh::bytes::ZBytes,
     events: Inbox,
     tx: InboxSender,
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     queryables: Vec<zenoh::query::Queryable<()>>,
-    run: RunId,
-    clock: ProcessClock,
-    /// Keys on which forged messages arrived (the first few).
-    suspicious: RefCell<BTreeSet<String>>,
-    /// Real time: every put carries a timestamp, for input ages.
-    stamped: bool,
+}
+
+impl std::ops::Deref for Node {
+    type Target = Wire;
+    fn deref(&self) -> &Wire {
+        &self.wire
+    }
+}
+
+impl std::ops::DerefMut for Node {
+    fn deref_mut(&mut self) -> &mut Wire {
+        &mut self.wire
+    }
 }
 
 impl Node {
@@ -263,21 +303,33 @@ impl Node {
         let zid = session.info().zid().wait().to_string();
         tracing::info!(run = %opts.run, zid, mode = %z.mode, listen = ?z.listen, connect = ?z.connect, "zenoh session open");
         let (tx, events) = Inbox::new();
-        Ok(Self {
+        let wire = Wire {
             session,
             attachment: zenoh::bytes::ZBytes::from(zid.as_bytes().to_vec()),
-            zid,
-            events,
-            tx,
-            subscribers: Vec::new(),
-            queryables: Vec::new(),
-            run: opts.run.clone(),
             clock,
-            suspicious: RefCell::default(),
+            suspicious: Arc::default(),
+            trusted: events.trusted(),
+            run: opts.run.clone(),
             stamped: false,
-        })
+        };
+        Ok(Self { wire, zid, events, tx, subscribers: Vec::new(), queryables: Vec::new() })
     }
 
+    /// The keys forged messages came on (the first few).
+    fn suspicious_keys(&self) -> Vec<String> {
+        self.suspicious.lock().map(|k| k.iter().cloned().collect()).unwrap_or_default()
+    }
+
+    /// `Err(Compromised)` when this process saw forged messages.
+    fn integrity(&self, process: Process, counts: &DropCounters) -> Result<(), NodeError> {
+        if counts.compromising() == 0 {
+            return Ok(());
+        }
+        Err(NodeError::Compromised { process, counts: counts.clone(), keys: self.suspicious_keys() })
+    }
+}
+
+impl Wire {
     /// Publishes `msg`, with this session's id attached.
     fn put<M: WireMessage>(&self, publisher: &Publisher<'_>, msg: &M) -> Result<(), NodeError> {
         self.put_encoded(publisher, codec::encode(msg))
@@ -293,23 +345,24 @@ impl Node {
     /// Logs a verdict and remembers the key of a forgery.
     fn note(&self, drops: &DropCounters, key: &str, verdict: Verdict) {
         if verdict.compromising() {
-            let mut keys = self.suspicious.borrow_mut();
-            if keys.len() < SUSPICIOUS_KEYS {
-                keys.insert(key.to_string());
+            if let Ok(mut keys) = self.suspicious.lock() {
+                if keys.len() < SUSPICIOUS_KEYS {
+                    keys.insert(key.to_string());
+                }
             }
         }
         log_verdict(drops, key, verdict);
     }
 
-    /// `Err(Compromised)` when this process saw forged messages.
-    fn integrity(&self, process: Process, counts: &DropCounters) -> Result<(), NodeError> {
-        if counts.compromising() == 0 {
-            return Ok(());
+    /// From now on, data from session `zid` goes in the trusted lane.
+    fn trust(&self, zid: &str) {
+        if let Ok(mut t) = self.trusted.write() {
+            t.insert(zid.to_string());
         }
-        let keys = self.suspicious.borrow().iter().cloned().collect();
-        Err(NodeError::Compromised { process, counts: counts.clone(), keys })
     }
+}
 
+impl Node {
     /// Subscribes to `key`, forwarding samples of our run's topics.
     fn subscribe(&mut self, key: &str) -> Result<(), NodeError> {
         self.subscribe_from(key, Locality::Any)
@@ -509,7 +562,7 @@ impl Node {
     fn close(self) {
         drop(self.subscribers);
         drop(self.queryables);
-        if let Err(e) = self.session.close().wait() {
+        if let Err(e) = self.wire.session.close().wait() {
             tracing::warn!("closing the zenoh session: {e}");
         }
     }
@@ -535,7 +588,7 @@ fn decode<M: WireMessage>(key: &str, encoding: &str, payload: &[u8]) -> Option<M
 /// Decodes a payload of type `M` and hands it, with its sender, to
 /// `machine` (or reports it malformed), noting the verdict.
 fn feed<X: Machine, M: WireMessage>(
-    node: &Node,
+    node: &Wire,
     machine: &mut X,
     m: &Inbound,
     handle: impl FnOnce(&mut X, Option<&str>, &M) -> Verdict,
@@ -590,7 +643,7 @@ fn joined<T: PartialEq>(
             return Err(NodeError::SetupMismatch { process, what: "configuration or horizon" });
         }
     }
-    node.events.trust(&plant);
+    node.trust(&plant);
     Ok((plant, setup, timing))
 }
 

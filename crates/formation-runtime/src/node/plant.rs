@@ -133,7 +133,7 @@ pub fn run_plant(
             tracing::error!(lost, "plant: messages from the run's own sessions were dropped on a full inbox");
         }
     }
-    let keys = conn.as_ref().map(|c| c.node.suspicious.borrow().iter().cloned().collect()).unwrap_or_default();
+    let keys = conn.as_ref().map(|c| c.node.suspicious_keys()).unwrap_or_default();
     let integrity = output::Integrity::of(&drops, keys);
     let failure = result.as_ref().err().map(|e| {
         if crate::launch::launcher_gone(Duration::from_millis(300)) {
@@ -213,7 +213,7 @@ impl PlantConnection {
         }
         let setup = scenario.leader_setup();
         setups.insert(Process::Leader, codec::encode(&SetupReply::Leader { plant: plant.clone(), setup, timing }));
-        node.events.trust(&plant);
+        node.trust(&plant);
         node.refuse_if_running(Process::Plant)?;
         node.subscribe(&keys::all_controls(&node.run))?;
         node.subscribe(&keys::all_step_controls(&node.run))?;
@@ -310,7 +310,7 @@ impl PlantConnection {
             Some(r) => match machine.handle_rejoin(process, &r.claimant, r.resume_from, self.node.clock.now()) {
                 JoinVerdict::Granted => {
                     tracing::info!(claimant = r.claimant, "plant: {process} joins");
-                    self.node.events.trust(&r.claimant);
+                    self.node.trust(&r.claimant);
                     self.setups[&process].clone()
                 }
                 JoinVerdict::Refused(reason) => {
@@ -477,6 +477,7 @@ fn handle_event(
             }
         }
         Event::Join { process, query } => c.answer_join(machine, process, query),
+        Event::Wake => {}
         Event::Data { topic: Topic::Control(id), msg, .. } => {
             feed(node, &mut *machine, &msg, |m, from, control: &AgentControl| {
                 let v = m.handle_control(id, from, control);
