@@ -13,8 +13,6 @@ mod report;
 
 fn main() -> std::process::ExitCode {
     use std::io::IsTerminal;
-    // Before any thread: Zenoh's pools, for this process and its children.
-    formation_runtime::session::default_zenoh_runtime();
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
         .with_ansi(std::io::stderr().is_terminal())
@@ -25,6 +23,16 @@ fn main() -> std::process::ExitCode {
         )
         .init();
     let cli = Cli::parse();
+    // Before any thread: Zenoh's pools, for this process and its children
+    // (one shared worker in lockstep; Zenoh's own pools in real time).
+    use crate::args::ClockArg::Realtime;
+    let realtime = matches!(
+        &cli.command,
+        Command::Launch { clock: Realtime, .. }
+            | Command::Plant { clock: Realtime, .. }
+            | Command::Bench { clock: Realtime, .. }
+    );
+    formation_runtime::session::choose_zenoh_runtime(!realtime);
     let result = match &cli.command {
         Command::Sim { scenario, out, horizon, no_plot, record, threads } => {
             commands::sim(scenario, out, *horizon, record.as_deref(), *threads)

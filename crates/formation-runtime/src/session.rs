@@ -62,24 +62,31 @@ fn declare(
     session.declare_publisher(key).congestion_control(congestion).express(true).encoding(encoding).wait().map_err(zerr)
 }
 
-/// Zenoh's thread pools for every formation process unless `ZENOH_RUNTIME`
-/// says otherwise: all five pools (rx, tx, net, acc, app) handed over to one
-/// tokio runtime with one worker, instead of Zenoh's six workers in five
-/// runtimes. `launch` puts a few dozen processes on one host, where thread
-/// wake-ups are what a step costs, and each of the default's pools woke for
-/// the step's messages. Measured (docs/performance.md): kernel context
-/// switches per lockstep step 192 → 104 at N = 16 (71 → 40 at N = 4), N = 64
-/// agent processes 73 → 93 steps/s, the ping-pong round trip 160 → 120 µs.
+/// Zenoh's thread pools for a lockstep formation process unless
+/// `ZENOH_RUNTIME` says otherwise: all five pools (rx, tx, net, acc, app)
+/// handed over to one tokio runtime with one worker, instead of Zenoh's six
+/// workers in five runtimes. `launch` puts a few dozen processes on one
+/// host, where thread wake-ups are what a step costs, and each of the
+/// default's pools woke for the step's messages. Measured
+/// (docs/performance.md): kernel context switches per lockstep step
+/// 192 → 104 at N = 16 (71 → 40 at N = 4), N = 64 agent processes 73 → 93
+/// steps/s, the ping-pong round trip 160 → 120 µs.
 pub const SHARED_RUNTIME: &str =
     "(app:(worker_threads:1),net:(handover:app),acc:(handover:app),tx:(handover:app),rx:(handover:app))";
 
-/// Sets `ZENOH_RUNTIME` to [`SHARED_RUNTIME`] when it is not set, so this
-/// process and every process it starts use it. Call it first thing in
-/// `main`, before any thread exists (Zenoh reads the variable once, at its
-/// first use).
-pub fn default_zenoh_runtime() {
+/// Zenoh's own pools (every parameter at its default), for real-time runs:
+/// one worker for everything lets one slow task stall every message of the
+/// process, and a real-time tick cannot wait (a run with the shared pool
+/// once stalled ~50 ms; docs/performance.md).
+pub const ZENOH_DEFAULT_RUNTIME: &str = "()";
+
+/// Sets `ZENOH_RUNTIME`, unless the user set it, to [`SHARED_RUNTIME`]
+/// (`shared`) or to [`ZENOH_DEFAULT_RUNTIME`], for this process and every
+/// process it starts. Call it in `main` before any thread exists (Zenoh
+/// reads the variable once, at its first use).
+pub fn choose_zenoh_runtime(shared: bool) {
     if std::env::var_os("ZENOH_RUNTIME").is_none() {
-        std::env::set_var("ZENOH_RUNTIME", SHARED_RUNTIME);
+        std::env::set_var("ZENOH_RUNTIME", if shared { SHARED_RUNTIME } else { ZENOH_DEFAULT_RUNTIME });
     }
 }
 

@@ -1,9 +1,8 @@
 //! An agent process, and its checkpoints.
 
-use super::inbox::{InboxSender, Inline};
 use super::{
-    age, decode, failure, feed, injector_of, joined, linger_until_plant_leaves, Event, Inbound, Node, NodeError,
-    NodeOptions, SetupSource, Wake, Wire,
+    age, decode, failure, feed, injector_of, joined, linger_until_plant_leaves, run_inline, Driven, Event, Inbound,
+    Node, NodeError, NodeOptions, SetupSource, Wake, Wire,
 };
 use crate::codec;
 use crate::keys::{self, Process, Topic};
@@ -16,7 +15,6 @@ use formation_core::messages::{
 use formation_core::network::Link;
 use formation_core::protocol::{AgentMachine, AgentOutput, Machine, CHECKPOINT_EVERY};
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime};
 use zenoh::pubsub::Publisher;
 
@@ -295,8 +293,12 @@ fn agents_session(
     // Lockstep, live from the start: the data is handled on the Zenoh thread
     // that delivers it. A restart's catch-up and a real-time run's held-back
     // inputs keep to this process's thread.
-    let mut hosted =
-        if !realtime && !opts.restart.resume && injector.is_none() { inline_session(node, hosted)? } else { hosted };
+    let mut hosted = if !realtime && !opts.restart.resume && injector.is_none() && !hosted.publish()? {
+        let process = Process::Agent(hosted.agents[0].machine.id());
+        run_inline(node, hosted, process)?
+    } else {
+        hosted
+    };
     // A restarted agent is behind the run until its catch-up: live messages
     // wait for it (they are for a later step than its machine's).
     let mut waiting: Option<Vec<Event>> = opts.restart.resume.then(Vec::new);
@@ -415,96 +417,19 @@ impl Hosted {
     }
 }
 
-/// The hosted agents behind the lock that the Zenoh thread (inline) and the
-/// process's thread (timeouts, presence, whatever the inline side handed
-/// back) share; `end` is set once they finished or failed.
-struct Shared {
-    hosted: Hosted,
-    end: Option<Result<(), NodeError>>,
-}
-
-/// [`Inline`] for the hosted agents: an event, then the controls it
-/// completes, published from the delivering thread.
-struct InlineAgents {
-    shared: Mutex<Shared>,
-    wake: InboxSender,
-}
-
-impl Inline for InlineAgents {
-    fn try_handle(&self, event: Event) -> Option<Event> {
-        // Busy (the process's thread has it, or this thread itself does: a
-        // callback run from inside a Zenoh call) or over: the inbox takes it.
-        let Ok(mut s) = self.shared.try_lock() else { return Some(event) };
-        if s.end.is_some() {
-            return Some(event);
-        }
-        let h = &mut s.hosted;
-        match h.handle(event).and_then(|()| h.publish()) {
-            Ok(false) => {}
-            Ok(true) => {
-                s.end = Some(Ok(()));
-                self.wake.wake();
-            }
-            Err(e) => {
-                s.end = Some(Err(e));
-                self.wake.wake();
-            }
-        }
-        None
+impl Driven for Hosted {
+    fn handle_and_publish(&mut self, event: Event) -> Result<bool, NodeError> {
+        self.handle(event)?;
+        self.publish()
     }
-}
 
-/// Runs the hosted agents with their data handled inline until they
-/// finish, fail or time out; what comes through the inbox (presence, and
-/// data while the state was busy) is handled here, in order. Returns the
-/// agents, finished.
-fn inline_session(node: &Node, mut hosted: Hosted) -> Result<Hosted, NodeError> {
-    let process = Process::Agent(hosted.agents[0].machine.id());
-    let panicked = || NodeError::HandlerPanicked { process };
-    let finished = hosted.publish()?;
-    let inline = Arc::new(InlineAgents { shared: Mutex::new(Shared { hosted, end: None }), wake: node.tx.clone() });
-    let lock = || inline.shared.lock().map_err(|_| panicked());
-    if finished {
-        lock()?.end = Some(Ok(()));
-    } else {
-        node.events.set_inline(Some(inline.clone()));
+    fn deadline(&self) -> Option<Duration> {
+        Hosted::deadline(self)
     }
-    let result = loop {
-        let deadline = {
-            let mut s = lock()?;
-            if let Some(end) = s.end.take() {
-                break end;
-            }
-            s.hosted.deadline()
-        };
-        let left = deadline.map_or(Duration::from_secs(3600), |d| d.saturating_sub(node.clock.now()));
-        match node.events.recv_held(left) {
-            Err(_) => {
-                let mut s = lock()?;
-                if let Err(f) = s.hosted.handle_timeouts(node.clock.now()) {
-                    break Err(failure(f, node));
-                }
-            }
-            Ok(Event::Wake) => {}
-            Ok(event) => {
-                let mut s = lock()?;
-                node.events.release(&event);
-                let h = &mut s.hosted;
-                match h.handle(event).and_then(|()| h.publish()) {
-                    Ok(false) => {}
-                    Ok(true) => break Ok(()),
-                    Err(e) => break Err(e),
-                }
-            }
-        }
-    };
-    // The callbacks hand everything to the inbox again (and, once a
-    // handling in progress is over, hold no reference to the agents).
-    node.events.set_inline(None);
-    result?;
-    let inline = Arc::try_unwrap(inline).map_err(|_| panicked())?;
-    let shared = inline.shared.into_inner().map_err(|_| panicked())?;
-    Ok(shared.hosted)
+
+    fn handle_timeouts(&mut self, now: Duration) -> Result<(), formation_core::protocol::Failure> {
+        Hosted::handle_timeouts(self, now)
+    }
 }
 
 /// A broadcast for every hosted agent, checked against the leader's session.

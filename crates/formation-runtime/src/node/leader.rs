@@ -1,8 +1,8 @@
 //! The leader process.
 
 use super::{
-    decode, failure, feed, injector_of, joined, linger_until_plant_leaves, Event, Node, NodeError, NodeOptions,
-    SetupSource, Wake,
+    decode, failure, feed, injector_of, joined, linger_until_plant_leaves, run_inline, Driven, Event, Node, NodeError,
+    NodeOptions, SetupSource, Wake, Wire,
 };
 use crate::keys::{self, Process, Topic};
 use crate::output::DropCounters;
@@ -13,6 +13,8 @@ use formation_core::messages::{
 use formation_core::network::Link;
 use formation_core::protocol::{LeaderMachine, LeaderOutput, Machine, Verdict};
 use std::time::Duration;
+use zenoh::liveliness::LivelinessToken;
+use zenoh::pubsub::Publisher;
 
 /// The leader process: reads its tracking agent's state and publishes the
 /// Assumption 5 broadcast for every step.
@@ -69,16 +71,13 @@ fn leader_session(
     let publisher = node.data_publisher::<LeaderBroadcast>(keys::leader_broadcast(&node.run), realtime)?;
     machine.start(node.clock.now());
     tracing::info!(run = %node.run, "leader: waiting for the plant and {} agents", setup.agents);
-    let mut token = None;
+    let mut leader = Leader { wire: node.wire.clone(), machine, publisher, plant, token: None };
+    // Lockstep once joined, live from the start: the tracking agent's state
+    // is handled on the Zenoh thread that delivers it (a restart's catch-up
+    // and a real-time run's held-back inputs keep to this thread).
+    let inline = !realtime && !opts.restart.resume && injector.is_none();
     let result = loop {
-        while let Some(out) = machine.poll(node.clock.now()).map_err(EngineError::from)? {
-            match out {
-                // Our broadcast must reach every agent: our token only once they all hear us.
-                LeaderOutput::Join => token = Some(node.token(Process::Leader)?),
-                LeaderOutput::Broadcast(b) => node.put(&publisher, b)?,
-            }
-        }
-        if machine.finished() {
+        if leader.publish(node)? {
             if let Some(inj) = &injector {
                 inj.log("leader");
             }
@@ -87,51 +86,104 @@ fn leader_session(
             }
             break Ok(());
         }
+        if inline && leader.token.is_some() {
+            leader = run_inline(node, leader, Process::Leader)?;
+            continue;
+        }
         let now = node.clock.now();
         // [network] on real links: the tracking agent's state is instance N of plant_state.
         let link_of =
             |topic: &Topic| matches!(topic, Topic::State(_)).then_some((Link::PlantState, u64::from(setup.agents)));
-        match node.wait_through(machine.poll_timeout(), injector.as_mut(), link_of) {
+        match node.wait_through(leader.machine.poll_timeout(), injector.as_mut(), link_of) {
             Wake::Deadline => {
-                if let Err(f) = machine.handle_timeout(now) {
+                if let Err(f) = leader.machine.handle_timeout(now) {
                     break Err(failure(f, node));
                 }
             }
-            Wake::Event(Event::Alive { process, present }) => {
-                if let Err(f) = machine.handle_presence(process, present, node.clock.now()) {
-                    break Err(f.into());
+            Wake::Event(e) => leader.handle(e)?,
+        }
+    };
+    drop(leader.token.take());
+    result?;
+    node.integrity(Process::Leader, leader.machine.counters())?;
+    Ok(leader.machine.counters().clone())
+}
+
+/// The leader once it runs: its machine, its publisher, its token.
+struct Leader {
+    wire: Wire,
+    machine: LeaderMachine,
+    publisher: Publisher<'static>,
+    /// The plant's session.
+    plant: String,
+    token: Option<LivelinessToken>,
+}
+
+impl Leader {
+    /// Publishes the broadcasts the machine has and declares our token
+    /// when it says so (never inline: `node` is the process's own);
+    /// whether the run is over for us.
+    fn publish(&mut self, node: &Node) -> Result<bool, NodeError> {
+        while let Some(out) = self.machine.poll(node.clock.now()).map_err(EngineError::from)? {
+            match out {
+                // Our broadcast must reach every agent: our token only once they all hear us.
+                LeaderOutput::Join => self.token = Some(node.token(Process::Leader)?),
+                LeaderOutput::Broadcast(b) => node.put(&self.publisher, b)?,
+            }
+        }
+        Ok(self.machine.finished())
+    }
+
+    fn handle(&mut self, event: Event) -> Result<(), NodeError> {
+        let (machine, wire, plant) = (&mut self.machine, &self.wire, self.plant.as_str());
+        match event {
+            Event::Alive { process, present } => machine.handle_presence(process, present, wire.clock.now())?,
+            Event::Data { topic: Topic::State(j), msg, .. } => {
+                feed(wire, machine, &msg, |m, from, st: &AgentState| m.handle_state(j, from, st))
+            }
+            Event::Data { topic: Topic::CatchUp(_), msg, .. } => feed(wire, machine, &msg, |m, from, c: &CatchUp| {
+                if from != Some(plant) {
+                    m.counters_mut().count(Verdict::Impostor);
+                    return Verdict::Impostor;
                 }
-            }
-            Wake::Event(Event::Data { topic: Topic::State(j), msg, .. }) => {
-                feed(node, &mut machine, &msg, |m, from, st: &AgentState| m.handle_state(j, from, st))
-            }
-            Wake::Event(Event::Data { topic: Topic::CatchUp(_), msg, .. }) => {
-                feed(node, &mut machine, &msg, |m, from, c: &CatchUp| {
-                    if from != Some(plant.as_str()) {
-                        m.counters_mut().count(Verdict::Impostor);
-                        return Verdict::Impostor;
-                    }
-                    tracing::info!(at = c.at, "leader: rejoining the run");
-                    m.skip_to(c.at);
-                    let mut verdict = Verdict::Accepted;
-                    for st in c.steps.iter().flat_map(|s| &s.states) {
-                        verdict = m.handle_state(st.agent, from, st);
-                    }
-                    verdict
-                })
-            }
-            Wake::Event(Event::Data { topic: Topic::Status, msg, .. }) => {
+                tracing::info!(at = c.at, "leader: rejoining the run");
+                m.skip_to(c.at);
+                let mut verdict = Verdict::Accepted;
+                for st in c.steps.iter().flat_map(|s| &s.states) {
+                    verdict = m.handle_state(st.agent, from, st);
+                }
+                verdict
+            }),
+            Event::Data { topic: Topic::Status, msg, .. } => {
                 let done = decode::<PlantStatus>(&msg.key, &msg.encoding, &msg.payload)
                     .is_some_and(|s| s.phase == Phase::Done);
-                if done && msg.sender.as_deref() == Some(plant.as_str()) {
+                if done && msg.sender.as_deref() == Some(plant) {
                     machine.handle_plant_done();
                 }
             }
-            Wake::Event(_) => {}
+            _ => {}
         }
-    };
-    drop(token);
-    result?;
-    node.integrity(Process::Leader, machine.counters())?;
-    Ok(machine.counters().clone())
+        Ok(())
+    }
+}
+
+impl Driven for Leader {
+    fn handle_and_publish(&mut self, event: Event) -> Result<bool, NodeError> {
+        self.handle(event)?;
+        // Joined already: the machine only has broadcasts now.
+        while let Some(out) = self.machine.poll(self.wire.clock.now()).map_err(EngineError::from)? {
+            if let LeaderOutput::Broadcast(b) = out {
+                self.wire.put(&self.publisher, b)?;
+            }
+        }
+        Ok(self.machine.finished())
+    }
+
+    fn deadline(&self) -> Option<Duration> {
+        self.machine.poll_timeout()
+    }
+
+    fn handle_timeouts(&mut self, now: Duration) -> Result<(), formation_core::protocol::Failure> {
+        self.machine.handle_timeout(now)
+    }
 }

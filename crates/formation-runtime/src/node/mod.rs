@@ -611,6 +611,93 @@ fn failure(f: Failure, node: &Node) -> NodeError {
     }
 }
 
+/// A process's state once it runs, as [`run_inline`] drives it.
+trait Driven: Send + 'static {
+    /// Handles one event and publishes what it produced; whether the
+    /// process's work is done.
+    fn handle_and_publish(&mut self, event: Event) -> Result<bool, NodeError>;
+    /// The earliest deadline of its machines.
+    fn deadline(&self) -> Option<Duration>;
+    /// The machines' step deadlines at `now`.
+    fn handle_timeouts(&mut self, now: Duration) -> Result<(), Failure>;
+}
+
+/// The state behind the lock that the Zenoh thread (inline) and the
+/// process's thread (timeouts, presence, whatever found it busy) share;
+/// `end` is set once it finished or failed.
+struct Shared<D> {
+    state: D,
+    end: Option<Result<(), NodeError>>,
+}
+
+/// [`inbox::Inline`] for a [`Driven`] state: an event and what it
+/// produces, handled and published from the delivering thread.
+struct InlineState<D> {
+    shared: Mutex<Shared<D>>,
+    wake: InboxSender,
+}
+
+impl<D: Driven> inbox::Inline for InlineState<D> {
+    fn try_handle(&self, event: Event) -> Option<Event> {
+        // Busy (the process's thread has it, or this thread itself does: a
+        // callback run from inside a Zenoh call) or over: the inbox takes it.
+        let Ok(mut s) = self.shared.try_lock() else { return Some(event) };
+        if s.end.is_some() {
+            return Some(event);
+        }
+        match s.state.handle_and_publish(event) {
+            Ok(false) => {}
+            Ok(true) => {
+                s.end = Some(Ok(()));
+                self.wake.wake();
+            }
+            Err(e) => {
+                s.end = Some(Err(e));
+                self.wake.wake();
+            }
+        }
+        None
+    }
+}
+
+/// Runs `state` with its data handled inline (on the Zenoh thread that
+/// delivers it) until it is done, fails or times out; what comes through
+/// the inbox (presence, and data that found the state busy) is handled
+/// here, in order. Returns the state, done.
+fn run_inline<D: Driven>(node: &Node, state: D, process: Process) -> Result<D, NodeError> {
+    let panicked = || NodeError::HandlerPanicked { process };
+    let inline = Arc::new(InlineState { shared: Mutex::new(Shared { state, end: None }), wake: node.tx.clone() });
+    node.events.set_inline(Some(inline.clone()));
+    let lock = || inline.shared.lock().map_err(|_| panicked());
+    let result = (|| loop {
+        let deadline = {
+            let mut s = lock()?;
+            if let Some(end) = s.end.take() {
+                return end;
+            }
+            s.state.deadline()
+        };
+        let left = deadline.map_or(Duration::from_secs(3600), |d| d.saturating_sub(node.clock.now()));
+        match node.events.recv_held(left) {
+            Err(_) => lock()?.state.handle_timeouts(node.clock.now()).map_err(|f| failure(f, node))?,
+            Ok(Event::Wake) => {}
+            Ok(event) => {
+                let mut s = lock()?;
+                node.events.release(&event);
+                if s.state.handle_and_publish(event)? {
+                    return Ok(());
+                }
+            }
+        }
+    })();
+    // The callbacks hand everything to the inbox again (and, once a
+    // handling in progress is over, hold no reference to the state).
+    node.events.set_inline(None);
+    result?;
+    let inline = Arc::try_unwrap(inline).map_err(|_| panicked())?;
+    Ok(inline.shared.into_inner().map_err(|_| panicked())?.state)
+}
+
 /// Where a leader or agent gets its configuration.
 #[derive(Debug, Clone)]
 pub enum SetupSource<T> {
