@@ -293,7 +293,8 @@ fn agents_session(
     // Lockstep, live from the start: the data is handled on the Zenoh thread
     // that delivers it. A restart's catch-up and a real-time run's held-back
     // inputs keep to this process's thread.
-    let mut hosted = if !realtime && !opts.restart.resume && injector.is_none() && !hosted.publish()? {
+    let inline = !realtime && !opts.restart.resume && injector.is_none() && small_batches(&hosted);
+    let mut hosted = if inline && !hosted.publish()? {
         let process = Process::Agent(hosted.agents[0].machine.id());
         run_inline(node, hosted, process)?
     } else {
@@ -355,6 +356,20 @@ fn agents_session(
         total.add(a.machine.counters());
     }
     Ok(total)
+}
+
+/// The largest control batch sent from Zenoh's thread, bytes: one Zenoh
+/// batch (64 KiB) with room to spare. A larger message travels in
+/// fragments, and past the link queue's two batches a fragment waits for
+/// the very thread that would send it (`CongestionControl::Block`).
+const INLINE_BATCH_MAX: usize = 32 * 1024;
+
+/// Whether the hosted agents' batch of controls (wire.md: 45 + 16·dim bytes
+/// a control in lockstep) stays under [`INLINE_BATCH_MAX`] (up to ~400
+/// agents in a process at dim 2).
+fn small_batches(hosted: &Hosted) -> bool {
+    let dim = hosted.agents[0].setup.config().dim;
+    hosted.agents.len() * (45 + 16 * dim) <= INLINE_BATCH_MAX
 }
 
 /// The hosted agents once they joined: what both of the process's loops

@@ -623,11 +623,15 @@ trait Driven: Send + 'static {
 }
 
 /// The state behind the lock that the Zenoh thread (inline) and the
-/// process's thread (timeouts, presence, whatever found it busy) share;
-/// `end` is set once it finished or failed.
+/// process's thread (timeouts, presence, whatever found it busy) share.
 struct Shared<D> {
     state: D,
+    /// Set once the state finished or failed, on either side; nothing is
+    /// handled after it.
     end: Option<Result<(), NodeError>>,
+    /// The deadline the process's thread sleeps until: an inline handling
+    /// that brings the state's deadline earlier wakes it.
+    sleeps_until: Option<Duration>,
 }
 
 /// [`inbox::Inline`] for a [`Driven`] state: an event and what it
@@ -635,6 +639,7 @@ struct Shared<D> {
 struct InlineState<D> {
     shared: Mutex<Shared<D>>,
     wake: InboxSender,
+    process: Process,
 }
 
 impl<D: Driven> inbox::Inline for InlineState<D> {
@@ -645,14 +650,25 @@ impl<D: Driven> inbox::Inline for InlineState<D> {
         if s.end.is_some() {
             return Some(event);
         }
-        match s.state.handle_and_publish(event) {
-            Ok(false) => {}
-            Ok(true) => {
+        // A panic must not unwind into Zenoh's receive task: it ends the state.
+        let handled = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| s.state.handle_and_publish(event)));
+        match handled {
+            Ok(Ok(false)) => {
+                let sooner = s.state.deadline().is_some_and(|d| s.sleeps_until.is_none_or(|w| d < w));
+                if sooner {
+                    self.wake.wake();
+                }
+            }
+            Ok(Ok(true)) => {
                 s.end = Some(Ok(()));
                 self.wake.wake();
             }
-            Err(e) => {
+            Ok(Err(e)) => {
                 s.end = Some(Err(e));
+                self.wake.wake();
+            }
+            Err(_) => {
+                s.end = Some(Err(NodeError::HandlerPanicked { process: self.process }));
                 self.wake.wake();
             }
         }
@@ -666,7 +682,8 @@ impl<D: Driven> inbox::Inline for InlineState<D> {
 /// here, in order. Returns the state, done.
 fn run_inline<D: Driven>(node: &Node, state: D, process: Process) -> Result<D, NodeError> {
     let panicked = || NodeError::HandlerPanicked { process };
-    let inline = Arc::new(InlineState { shared: Mutex::new(Shared { state, end: None }), wake: node.tx.clone() });
+    let shared = Mutex::new(Shared { state, end: None, sleeps_until: None });
+    let inline = Arc::new(InlineState { shared, wake: node.tx.clone(), process });
     node.events.set_inline(Some(inline.clone()));
     let lock = || inline.shared.lock().map_err(|_| panicked());
     let result = (|| loop {
@@ -675,19 +692,30 @@ fn run_inline<D: Driven>(node: &Node, state: D, process: Process) -> Result<D, N
             if let Some(end) = s.end.take() {
                 return end;
             }
-            s.state.deadline()
+            s.sleeps_until = s.state.deadline();
+            s.sleeps_until
         };
         let left = deadline.map_or(Duration::from_secs(3600), |d| d.saturating_sub(node.clock.now()));
-        match node.events.recv_held(left) {
-            Err(_) => lock()?.state.handle_timeouts(node.clock.now()).map_err(|f| failure(f, node))?,
-            Ok(Event::Wake) => {}
-            Ok(event) => {
-                let mut s = lock()?;
-                node.events.release(&event);
-                if s.state.handle_and_publish(event)? {
-                    return Ok(());
-                }
-            }
+        let event = node.events.recv_held(left);
+        let mut s = lock()?;
+        if let Ok(e) = &event {
+            node.events.release(e);
+        }
+        // Ended while this thread slept: nothing more is handled.
+        if s.end.is_some() {
+            continue;
+        }
+        // Whatever ends the state here ends it under the lock, so no
+        // inline handling follows it.
+        let outcome = match event {
+            Err(_) => s.state.handle_timeouts(node.clock.now()).map(|()| false).map_err(|f| failure(f, node)),
+            Ok(Event::Wake) => Ok(false),
+            Ok(event) => s.state.handle_and_publish(event),
+        };
+        match outcome {
+            Ok(false) => {}
+            Ok(true) => s.end = Some(Ok(())),
+            Err(e) => s.end = Some(Err(e)),
         }
     })();
     // The callbacks hand everything to the inbox again (and, once a
