@@ -97,15 +97,7 @@ fn an_impostor_racing_an_agent_never_gets_in() {
         .declare_subscriber(keys::agent_state(&run_id, 2))
         .callback(move |sample| {
             let Ok(st) = codec::decode::<AgentState>(&sample.payload().to_bytes()) else { return };
-            let c = AgentControl {
-                step: st.step,
-                agent: 2,
-                u: vec![1e4, -1e4],
-                s: vec![0.0, 0.0],
-                c: 1.0,
-                w_norm: 0.0,
-                ages: None,
-            };
+            let c = support::forged_control(st.step);
             if publisher.put(codec::encode(&c)).wait().is_ok() {
                 count.fetch_add(1, Ordering::Relaxed);
             }

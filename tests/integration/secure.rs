@@ -155,15 +155,7 @@ fn a_secure_run_through_zenohd_admits_no_intruder() {
         .callback(move |sample| {
             let Ok(batch) = codec::decode::<StepStates>(&sample.payload().to_bytes()) else { return };
             let Some(st) = batch.states.iter().find(|s| s.agent == 2) else { return };
-            let control = AgentControl {
-                step: st.step,
-                agent: 2,
-                u: vec![1e4, -1e4],
-                s: vec![0.0, 0.0],
-                c: 1.0,
-                w_norm: 0.0,
-                ages: None,
-            };
+            let control = support::forged_control(st.step);
             let state = AgentState { step: st.step + 1, t: st.t, agent: 1, p: vec![9.0, 9.0], v: vec![0.0, 0.0] };
             let broadcast = LeaderBroadcast {
                 step: st.step + 1,

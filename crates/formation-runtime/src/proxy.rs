@@ -338,24 +338,18 @@ async fn serve(id: u64, client: TcpStream, peer: SocketAddr, link: Link, counter
     let result = tokio::try_join!(up.join(), down.join());
     counters.closed.fetch_add(1, Ordering::Relaxed);
     let (u, d) = (mine.0.get(), mine.1.get());
-    match result {
-        Ok(_) => tracing::info!(
-            conn = id,
-            up_bytes = u.bytes,
-            up_chunks = u.chunks,
-            down_bytes = d.bytes,
-            down_chunks = d.chunks,
-            "delay proxy: connection closed"
-        ),
-        Err(e) => tracing::info!(
-            conn = id,
-            up_bytes = u.bytes,
-            up_chunks = u.chunks,
-            down_bytes = d.bytes,
-            down_chunks = d.chunks,
-            "delay proxy: connection ended: {e}"
-        ),
-    }
+    let how = match result {
+        Ok(_) => "closed".to_string(),
+        Err(e) => format!("ended: {e}"),
+    };
+    tracing::info!(
+        conn = id,
+        up_bytes = u.bytes,
+        up_chunks = u.chunks,
+        down_bytes = d.bytes,
+        down_chunks = d.chunks,
+        "delay proxy: connection {how}"
+    );
 }
 
 /// tokio's timer rounds a deadline up to its next 1 ms tick; a wait ends on

@@ -215,6 +215,19 @@ impl Output {
     }
 }
 
+/// A forger's control for agent 2 at `step`: a huge input, well-formed.
+pub fn forged_control(step: u64) -> formation_core::messages::AgentControl {
+    formation_core::messages::AgentControl {
+        step,
+        agent: 2,
+        u: vec![1e4, -1e4],
+        s: vec![0.0, 0.0],
+        c: 1.0,
+        w_norm: 0.0,
+        ages: None,
+    }
+}
+
 /// The last `max` bytes of `s` (on a char boundary), for failure messages.
 pub fn tail(s: &str, max: usize) -> &str {
     if s.len() <= max {

@@ -621,26 +621,35 @@ impl PlantMachine {
             }
         }
         let sample = Sample { step: k, t, states: &self.states, broadcast: &truth, controls: &rt.recorded };
-        if let Err(e) = sink.record(&sample) {
-            self.phase = Phase::Failed;
-            return Err(e.into());
+        sink.record(&sample).map_err(|e| self.fail_with(e))?;
+        if let Some(end) = self.end_at(k) {
+            return Ok(Some(end));
         }
-        if k >= self.steps {
-            self.phase = Phase::Done;
-            self.ledger.deadline.clear();
-            return Ok(Some(StepEnd::Finished { recorded: k }));
-        }
+        let Some(rt) = self.realtime.as_deref_mut() else { return Ok(None) };
         for (ap, rec) in rt.applied.iter_mut().zip(&rt.recorded) {
             ap.step = k;
             ap.u.clone_from(&rec.u);
         }
-        if let Err(e) = self.plant.advance(&rt.applied) {
-            self.phase = Phase::Failed;
-            return Err(e.into());
-        }
+        let advanced = self.plant.advance(&rt.applied);
+        advanced.map_err(|e| self.fail_with(e))?;
         self.plant.write_states(&mut self.states);
         self.states_due = true;
         Ok(Some(StepEnd::Next { recorded: k }))
+    }
+
+    /// The run failed with `e` (the sink or the integration).
+    fn fail_with(&mut self, e: impl Into<EngineError>) -> EngineError {
+        self.phase = Phase::Failed;
+        e.into()
+    }
+
+    /// Step `k` was just recorded: at K, the run is done.
+    fn end_at(&mut self, k: u64) -> Option<StepEnd> {
+        (k >= self.steps).then(|| {
+            self.phase = Phase::Done;
+            self.ledger.deadline.clear();
+            StepEnd::Finished { recorded: k }
+        })
     }
 
     /// Records the completed step into `sink` and, unless it was step K,
@@ -654,19 +663,12 @@ impl PlantMachine {
         let t = self.states.first().map_or(0.0, |s| s.t);
         let controls = self.controls.values();
         let sample = Sample { step: k, t, states: &self.states, broadcast: &self.broadcast.values()[0], controls };
-        if let Err(e) = sink.record(&sample) {
-            self.phase = Phase::Failed;
-            return Err(e.into());
+        sink.record(&sample).map_err(|e| self.fail_with(e))?;
+        if let Some(end) = self.end_at(k) {
+            return Ok(Some(end));
         }
-        if k >= self.steps {
-            self.phase = Phase::Done;
-            self.ledger.deadline.clear();
-            return Ok(Some(StepEnd::Finished { recorded: k }));
-        }
-        if let Err(e) = self.plant.advance(controls) {
-            self.phase = Phase::Failed;
-            return Err(e.into());
-        }
+        let advanced = self.plant.advance(self.controls.values());
+        advanced.map_err(|e| self.fail_with(e))?;
         if self.rejoin.is_some() {
             if self.history.len() == HISTORY {
                 self.history.pop_front();

@@ -418,15 +418,6 @@ impl Hosted {
         Ok(self.agents.iter().all(|a| a.machine.finished()))
     }
 
-    /// The earliest deadline of the hosted machines.
-    fn deadline(&self) -> Option<Duration> {
-        self.agents.iter().filter_map(|a| a.machine.poll_timeout()).min()
-    }
-
-    fn handle_timeouts(&mut self, now: Duration) -> Result<(), formation_core::protocol::Failure> {
-        self.agents.iter_mut().try_for_each(|a| a.machine.handle_timeout(now))
-    }
-
     fn handle(&mut self, event: Event) -> Result<(), NodeError> {
         handle(&mut self.agents, &self.wire, event, &mut self.intake)
     }
@@ -438,12 +429,13 @@ impl Driven for Hosted {
         self.publish()
     }
 
+    /// The earliest deadline of the hosted machines.
     fn deadline(&self) -> Option<Duration> {
-        Hosted::deadline(self)
+        self.agents.iter().filter_map(|a| a.machine.poll_timeout()).min()
     }
 
     fn handle_timeouts(&mut self, now: Duration) -> Result<(), formation_core::protocol::Failure> {
-        Hosted::handle_timeouts(self, now)
+        self.agents.iter_mut().try_for_each(|a| a.machine.handle_timeout(now))
     }
 }
 
