@@ -11,6 +11,7 @@
 //! `FORMATION_REQUIRE_ZENOHD=1`, and then they fail instead.
 
 use crate::distributed::sim;
+use crate::realtime;
 use crate::support::netns::{DelayOptions, Site, SiteOptions, TwoSites};
 use crate::support::{self, assert_same_bytes, Proc};
 use std::path::Path;
@@ -94,18 +95,37 @@ fn lockstep_across_namespaces_through_a_delay_proxy_matches_sim() {
     eprintln!("delay: {steps} steps in {wall:.2} s through the proxy; {report:?}");
 }
 
-/// The paper run across the sites in real time (`--clock realtime`): the
-/// plant waits for no one, so the bad link shows in the run's account
-/// instead of in its wall time. Returns the plant's summary.
-fn realtime_run_across_sites(sites: &TwoSites, tag: &str, dir: &Path) -> serde_json::Value {
-    let scen = support::scenario("paper-example2");
+/// A run across the sites in real time (`--clock realtime`): the plant
+/// waits for no one, so the bad link shows in the run's account instead of
+/// in its wall time. The real-time tests' scenario (`realtime::SCENARIO`,
+/// Δ = 5 ms, a model delay margin of `realtime::MODEL_MARGIN` per link), for
+/// `horizon` seconds, `ticks` ticks; a slipped tick is counted, not failed
+/// (`--overrun-limit 1`): these tests check the links, not the machine's
+/// timing. Returns the plant's summary.
+fn realtime_run_across_sites(sites: &TwoSites, tag: &str, dir: &Path, horizon: &str, ticks: usize) -> serde_json::Value {
+    let scen = realtime::scenario();
     let run = support::unique_run(tag);
     let out = dir.join("sites");
-    let args = args!["plant", &scen, "--out", &out, "--horizon", HORIZON, "--run", &run, "--clock", "realtime"];
+    let args = args![
+        "plant",
+        &scen,
+        "--out",
+        &out,
+        "--horizon",
+        horizon,
+        "--run",
+        &run,
+        "--clock",
+        "realtime",
+        "--overrun-limit",
+        "1"
+    ];
     let plant = sites.formation(Site::A, args, dir);
-    let mut others = vec![sites.formation(Site::A, args!["leader", "--run", &run], dir)];
+    // Started by hand, the leader and agents do not know the clock before
+    // Zenoh starts: Zenoh's own pools, as a real-time launch gives them.
+    let mut others = vec![sites.formation_realtime(Site::A, args!["leader", "--run", &run], dir)];
     for i in 1..=4 {
-        others.push(sites.formation(Site::B, args!["agent", "--id", i.to_string(), "--run", &run], dir));
+        others.push(sites.formation_realtime(Site::B, args!["agent", "--id", i.to_string(), "--run", &run], dir));
     }
     let o = plant.finish(Duration::from_secs(120));
     if !o.status.success() {
@@ -120,7 +140,7 @@ fn realtime_run_across_sites(sites: &TwoSites, tag: &str, dir: &Path) -> serde_j
         finish_ok(p, "a leader or agent across the sites, in real time");
     }
     let rows = support::read_csv(&out.join("timeseries.csv")).rows.len();
-    assert_eq!(rows, 501, "every tick recorded");
+    assert_eq!(rows, ticks, "every tick recorded");
     support::read_json(&out.join("summary.json"))
 }
 
@@ -128,16 +148,19 @@ fn p50(summary: &serde_json::Value, input: &str) -> f64 {
     summary["realtime"]["input_age"][input]["p50"].as_f64().unwrap_or_else(|| panic!("no {input} age: {summary}"))
 }
 
-/// Real time through a 0.5 ms delay proxy between the sites: every input
-/// crossing the link (states A → B, broadcasts A → B, controls B → A) is
-/// at least that old when it is used, and the run completes on schedule.
+/// Real time through a delay proxy between the sites holding every chunk
+/// half a period (`realtime::INJECTED`, 2.5 ms; a twentieth of the
+/// scenario's model margin): every input crossing the link (states A → B,
+/// broadcasts A → B, controls B → A) is at least that old when it is used,
+/// and a state's control, having crossed it twice, misses the next tick.
 #[test]
 fn realtime_across_namespaces_through_a_delay_proxy_shows_the_delay_in_the_input_ages() {
     let dir = support::tempdir();
-    let delay = 0.0005;
+    let delay = realtime::INJECTED;
     let options = SiteOptions { delay: Some(DelayOptions { delay, jitter: 0.0, seed: 1 }), ..SiteOptions::default() };
     let Some(mut sites) = TwoSites::start(&options, dir.path()) else { return };
-    let summary = realtime_run_across_sites(&sites, "netns-rt-delay", dir.path());
+    let summary =
+        realtime_run_across_sites(&sites, "netns-rt-delay", dir.path(), realtime::HORIZON, realtime::TICKS as usize);
     let (_, report) = sites.stop_proxy();
     assert!(report.up_bytes > 0 && report.down_bytes > 0, "the proxy carried no traffic: {report:?}");
     for input in ["states", "broadcast", "control"] {
@@ -152,9 +175,10 @@ fn realtime_across_namespaces_through_a_delay_proxy_shows_the_delay_in_the_input
 /// Real time with 1 % of the packets arriving in B dropped: TCP resends
 /// them, so no message is lost, but the inputs behind a lost packet are
 /// late; the plant counts the ticks without a new control, and none of it
-/// is taken for a forgery. (At 5 % the retransmission stalls hold controls
-/// long enough for the paper formation to diverge within half a second:
-/// docs/realtime.md.)
+/// is taken for a forgery. (At 5 % the retransmission stalls held controls
+/// long enough for the paper formation, with its 2 ms margin, to diverge
+/// within half a second: docs/realtime.md.) 2 s, 401 ticks: about 1 400
+/// packets reach B, so a run without a drop is e^-14 unlikely.
 #[test]
 fn realtime_across_namespaces_with_packet_loss_counts_what_came_late() {
     const LOSS: f64 = 0.01;
@@ -162,7 +186,7 @@ fn realtime_across_namespaces_with_packet_loss_counts_what_came_late() {
     let options = SiteOptions { loss_b: Some(LOSS), ..SiteOptions::default() };
     let Some(sites) = TwoSites::start(&options, dir.path()) else { return };
     let before = sites.dropped_packets(Site::B);
-    let summary = realtime_run_across_sites(&sites, "netns-rt-loss", dir.path());
+    let summary = realtime_run_across_sites(&sites, "netns-rt-loss", dir.path(), "2.0", 401);
     let dropped = sites.dropped_packets(Site::B) - before;
     assert!(dropped > 0, "the 1% loss rule on B's veth dropped no packet of the run");
     let rt = &summary["realtime"];

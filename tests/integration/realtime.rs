@@ -5,32 +5,78 @@
 //! off them: the run ends, its account in `summary.json` is there and adds
 //! up, an injected delay shows in the input ages, and a period the machine
 //! cannot hold is said, with a non-zero exit.
+//!
+//! None of them bets on the machine's timing or on a controller's thin
+//! margin (docs/realtime.md, "What the real-time tests check"):
+//! - they run `scenarios/square-realtime.toml`, Δ = 5 ms, whose delay margin
+//!   by the in-process model is [`MODEL_MARGIN`] per link, more than ten
+//!   times the [`INJECTED`] they inject (the paper scenario's is about 2 ms,
+//!   and its 1 ms period overruns on an ordinary shared machine);
+//! - a test of something other than the schedule gives `--overrun-limit 1`,
+//!   so a slipped tick is counted in the account but does not fail the run;
+//! - what they assert of times are bounds the mechanism guarantees (an
+//!   injected hold makes an input at least that old) or medians at least
+//!   twenty times away from their bound.
+//!
+//! How well the machine keeps time is `formation bench --clock realtime`'s
+//! to measure, not a test's.
 
 use crate::support::{self, Proc};
 use serde_json::Value;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-fn launch_realtime(scenario: &Path, out: &Path, horizon: &str, tag: &str) -> support::Output {
-    let run = support::unique_run(tag);
-    Proc::spawn(
-        args![
-            "launch",
-            scenario,
-            "--out",
-            out,
-            "--horizon",
-            horizon,
-            "--clock",
-            "realtime",
-            "--no-plot",
-            "--run",
-            &run
-        ],
-        out.parent().unwrap(),
-    )
-    .finish(Duration::from_secs(120))
+/// The scenario of the real-time tests: the paper's square with double
+/// integrators and gains for a 5 ms period.
+pub const SCENARIO: &str = "square-realtime";
+
+/// Its control period, s.
+pub const PERIOD: f64 = 0.005;
+
+/// Its delay margin per link by the in-process network model
+/// (`formation sweep scenarios/square-realtime.toml --latency … --runs 20`,
+/// docs/realtime.md): every run holds up to here, s.
+pub const MODEL_MARGIN: f64 = 0.050;
+
+/// The delay the tests inject per link (the network model's latency, or the
+/// delay proxy's hold), s: half a period, a tenth of the model's margin at
+/// most.
+pub const INJECTED: f64 = PERIOD / 2.0;
+
+/// Horizon of the runs, s: 201 ticks.
+pub const HORIZON: &str = "1.0";
+
+/// Ticks of a run of [`HORIZON`].
+pub const TICKS: u64 = 201;
+
+/// The tests' scenario file.
+pub fn scenario() -> PathBuf {
+    assert!(INJECTED * 10.0 <= MODEL_MARGIN, "the tests must stay ten times inside the model's margin");
+    support::scenario(SCENARIO)
 }
+
+fn launch_realtime(scenario: &Path, out: &Path, horizon: &str, tag: &str, extra: &[&str]) -> support::Output {
+    let run = support::unique_run(tag);
+    let mut argv: Vec<std::ffi::OsString> = args![
+        "launch",
+        scenario,
+        "--out",
+        out,
+        "--horizon",
+        horizon,
+        "--clock",
+        "realtime",
+        "--no-plot",
+        "--run",
+        &run
+    ];
+    argv.extend(extra.iter().map(Into::into));
+    Proc::spawn(argv, out.parent().unwrap()).finish(Duration::from_secs(120))
+}
+
+/// A run that checks something other than the schedule: every overrun is
+/// tolerated (and counted).
+const ANY_OVERRUN: &[&str] = &["--overrun-limit", "1"];
 
 fn f(v: &Value) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
@@ -40,40 +86,63 @@ fn u(v: &Value) -> u64 {
     v.as_u64().unwrap_or_else(|| panic!("not a count: {v}"))
 }
 
+/// What every real-time account must say, however the machine kept time:
+/// a row and a lateness per tick, late ticks counted consistently, and the
+/// schedule held exactly when the overruns are within the limit.
+fn assert_account_adds_up(out: &Path, summary: &Value) {
+    let rt = &summary["realtime"];
+    let ticks = u(&rt["ticks"]);
+    let csv = support::read_csv(&out.join("timeseries.csv"));
+    assert_eq!(csv.rows.len() as u64, ticks, "one row per tick: {rt}");
+    assert_eq!(u(&rt["tick_lateness"]["count"]), ticks, "{rt}");
+    let (late, overrun) = (u(&rt["ticks_late"]), u(&rt["ticks_overrun"]));
+    // Late is later than `late_limit`, overrun later than a period: the
+    // smaller bound counts every tick the larger one does.
+    if f(&rt["control_period"]) >= f(&rt["late_limit"]) {
+        assert!(overrun <= late && late <= ticks, "an overrun tick is a late one: {rt}");
+    } else {
+        assert!(late <= overrun && overrun <= ticks, "a late tick overran a period shorter than late_limit: {rt}");
+    }
+    let limit = f(&rt["overrun_limit"]);
+    let held = overrun as f64 <= limit * ticks as f64;
+    assert_eq!(rt["schedule_held"].as_bool(), Some(held), "{rt}");
+    let lateness = &rt["tick_lateness"];
+    assert!(f(&lateness["p50"]) >= 0.0 && f(&lateness["p50"]) <= f(&lateness["max"]), "{lateness}");
+}
+
 #[test]
 fn a_realtime_launch_ticks_every_step_and_accounts_for_its_clock() {
     let dir = support::tempdir();
     let out = dir.path().join("rt");
-    let scen = support::scenario("paper-example2");
-    let o = launch_realtime(&scen, &out, "0.5", "rt");
-    o.assert_success("launch --clock realtime");
-    let csv = support::read_csv(&out.join("timeseries.csv"));
-    assert_eq!(csv.rows.len(), 501, "one row per tick, steps 0..=500");
+    let o = launch_realtime(&scenario(), &out, HORIZON, "rt", ANY_OVERRUN);
+    o.assert_success("launch --clock realtime --overrun-limit 1");
     let summary = support::read_json(&out.join("summary.json"));
     assert!(summary.get("failure").is_none(), "{summary}");
     let rt = &summary["realtime"];
-    assert_eq!(u(&rt["ticks"]), 501, "{rt}");
-    assert_eq!(f(&rt["control_period"]), 0.001);
-    assert!(rt["schedule_held"].as_bool().unwrap(), "{rt}");
-    let lateness = &rt["tick_lateness"];
-    assert_eq!(u(&lateness["count"]), 501);
-    assert!(f(&lateness["p50"]) >= 0.0 && f(&lateness["p50"]) <= f(&lateness["max"]), "{lateness}");
+    assert_eq!(u(&rt["ticks"]), TICKS, "ticks 0..=200: {rt}");
+    assert_eq!(f(&rt["control_period"]), PERIOD);
+    assert_eq!(f(&rt["overrun_limit"]), 1.0, "{rt}");
+    assert!(rt["schedule_held"].as_bool().unwrap(), "any overrun is tolerated: {rt}");
+    assert_account_adds_up(&out, &summary);
     // Every agent's controls reached the plant and carried their inputs' ages.
     let ages = &rt["input_age"];
     for input in ["states", "broadcast", "control"] {
         let a = &ages[input];
-        assert!(u(&a["count"]) > 400 * 4, "{input}: {a}");
+        assert!(u(&a["count"]) > TICKS / 2 * 4, "{input}: {a}");
         assert!(f(&a["p50"]) > 0.0, "{input}: an age is never zero on a real link: {a}");
     }
     // The broadcast an agent holds when the states arrive is the leader's
     // answer to the step before (about a period older than the states).
     assert!(f(&ages["broadcast"]["p50"]) > f(&ages["states"]["p50"]), "{ages}");
     // A control takes effect at the first tick after it arrives: one period
-    // after the state it answers, unless it was late.
+    // after the state it answers (a loopback round trip is a few hundred µs
+    // of the 5 ms), unless it was late.
     assert_eq!(f(&rt["loop_periods"]["p50"]), 1.0, "{rt}");
+    // Tick 0 cannot have a control yet (it answers tick 0's states); from
+    // then on the agents answer.
     let zero: Vec<u64> = rt["zero_control"].as_array().unwrap().iter().map(u).collect();
     assert_eq!(zero.len(), 4);
-    assert!(zero.iter().all(|&z| (1..=50).contains(&z)), "u = 0 only until the first control: {zero:?}");
+    assert!(zero.iter().all(|&z| (1..=TICKS / 2).contains(&z)), "u = 0 only until the first control: {zero:?}");
     assert!(rt["injected"].is_null(), "no [network], nothing injected: {rt}");
     assert_eq!(summary["integrity"]["status"], "clean", "{summary}");
 }
@@ -81,34 +150,37 @@ fn a_realtime_launch_ticks_every_step_and_accounts_for_its_clock() {
 #[test]
 fn an_injected_network_delays_the_inputs_and_drops_what_it_draws() {
     let dir = support::tempdir();
-    // 0.5 ms on every link the runtime has, 20 % of the controls lost at the
-    // plant; no neighbour hop (neighbour states come in the plant's batch).
-    // (Well inside the real delay margin of about 1.25 ms: docs/realtime.md.)
-    let scen = support::edited_copy(&support::scenario("paper-example2"), dir.path(), "net.toml", |t| {
-        t.to_string()
-            + "\n[network]\nlatency = 0.0005\nseed = 7\n\n[network.links.agent_control]\nlatency = 0.0005\nloss = 0.2\n"
-    });
+    // Half a period on every link the runtime has, 20 % of the controls lost
+    // at the plant; no neighbour hop (neighbour states come in the plant's
+    // batch). A twentieth of the scenario's model margin (MODEL_MARGIN).
+    let net = format!(
+        "\n[network]\nlatency = {INJECTED}\nseed = 7\n\n[network.links.agent_control]\nlatency = {INJECTED}\nloss = 0.2\n"
+    );
+    let scen = support::edited_copy(&scenario(), dir.path(), "net.toml", |t| t.to_string() + &net);
     let out = dir.path().join("rt");
-    let o = launch_realtime(&scen, &out, "0.5", "rt-net");
+    let o = launch_realtime(&scen, &out, HORIZON, "rt-net", ANY_OVERRUN);
     o.assert_success("launch --clock realtime with [network]");
     let summary = support::read_json(&out.join("summary.json"));
+    assert_account_adds_up(&out, &summary);
     let rt = &summary["realtime"];
     let ages = &rt["input_age"];
     // Each input is at least the injected latency old when it is used (ages
-    // run from the input's own publication: one injected link each).
+    // run from the input's own publication: one injected link each; the
+    // runtime holds a message at least its drawn latency).
     for input in ["states", "broadcast", "control"] {
         let p50 = f(&ages[input]["p50"]);
-        assert!(p50 >= 0.0005, "{input}: injected 0.5 ms, p50 age {p50}: {ages}");
+        assert!(p50 >= INJECTED, "{input}: injected {INJECTED} s, p50 age {p50}: {ages}");
     }
     let injected = &rt["injected"];
     let (arrived, dropped) = (u(&injected["arrived"]), u(&injected["dropped"]));
-    assert!(arrived > 1500, "{injected}");
-    // 20 % drawn: far from 0 and from all (binomial, n > 1500).
-    assert!(dropped * 100 > arrived * 14 && dropped * 100 < arrived * 26, "{injected}");
+    assert!(arrived > TICKS * 2, "{injected}");
+    // 20 % drawn from the seeded stream: far from 0 and from all.
+    assert!(dropped * 100 > arrived * 10 && dropped * 100 < arrived * 30, "{injected}");
     let missed: u64 = rt["controls_missed"].as_array().unwrap().iter().map(u).sum();
     assert!(missed > 0, "lost controls show as ticks without a new one: {rt}");
-    // Loop: own state 0.5 ms + control 0.5 ms + the links' own latency, then
-    // the wait for the tick: 2 periods (3 when a control was lost).
+    // Loop: own state Δ/2 + control Δ/2 + the links' own latency is more
+    // than a period, so the control takes effect two ticks after the state
+    // (three when it was lost).
     let loop_p50 = f(&rt["loop_periods"]["p50"]);
     assert!((2.0..=3.0).contains(&loop_p50), "{rt}");
 }
@@ -121,17 +193,17 @@ fn a_control_period_the_machine_cannot_hold_fails_the_run_and_says_so() {
         support::replace_once(t, "control_period = 0.001 ", "control_period = 0.00002 ")
     });
     let out = dir.path().join("rt");
-    let o = launch_realtime(&scen, &out, "0.06", "rt-fast");
+    let o = launch_realtime(&scen, &out, "0.06", "rt-fast", &[]);
     o.assert_failure("launch --clock realtime at 20 µs");
     assert!(o.stderr.contains("real time not held"), "{}", support::tail(&o.stderr, 4000));
     let summary = support::read_json(&out.join("summary.json"));
     let rt = &summary["realtime"];
     assert!(!rt["schedule_held"].as_bool().unwrap(), "{rt}");
+    assert_eq!(f(&rt["overrun_limit"]), 0.01, "the default limit: {rt}");
     assert!(u(&rt["ticks_overrun"]) * 100 > u(&rt["ticks"]), "{rt}");
     assert!(summary["failure"].as_str().unwrap().contains("real time not held"), "{summary}");
     // Nothing recorded is lost: every tick's row is there.
-    let csv = support::read_csv(&out.join("timeseries.csv"));
-    assert_eq!(csv.rows.len() as u64, u(&rt["ticks"]));
+    assert_account_adds_up(&out, &summary);
 }
 
 #[test]
@@ -170,6 +242,21 @@ fn clock_combinations_that_cannot_work_are_refused_up_front() {
     );
     o.assert_failure("realtime plant with --on-loss wait");
     assert!(o.stderr.contains("waits for no one"), "{}", o.stderr);
+    // The overrun limit is the real-time schedule's; lockstep has none.
+    let o = support::run(
+        args!["launch", &scen, "--out", &out, "--overrun-limit", "0.5"],
+        dir.path(),
+        Duration::from_secs(60),
+    );
+    o.assert_failure("lockstep launch with --overrun-limit");
+    assert!(o.stderr.contains("--overrun-limit applies to --clock realtime"), "{}", o.stderr);
+    let o = support::run(
+        args!["plant", &scen, "--out", &out, "--clock", "realtime", "--overrun-limit", "2"],
+        dir.path(),
+        Duration::from_secs(60),
+    );
+    o.assert_failure("--overrun-limit above 1");
+    assert!(o.stderr.contains("is not a share"), "{}", o.stderr);
     assert!(!out.join("timeseries.csv").exists(), "refused before anything ran");
 }
 
@@ -177,35 +264,48 @@ fn clock_combinations_that_cannot_work_are_refused_up_front() {
 fn agents_sharing_a_process_answer_in_real_time_too() {
     let dir = support::tempdir();
     let out = dir.path().join("rt");
-    let scen = support::scenario("paper-example2");
-    let run = support::unique_run("rt-k2");
-    let o = Proc::spawn(
-        args![
-            "launch",
-            &scen,
-            "--out",
-            &out,
-            "--horizon",
-            "0.5",
-            "--clock",
-            "realtime",
-            "--agents-per-process",
-            "2",
-            "--no-plot",
-            "--run",
-            &run
-        ],
-        dir.path(),
-    )
-    .finish(Duration::from_secs(120));
+    let extra = ["--agents-per-process", "2", "--overrun-limit", "1"];
+    let o = launch_realtime(&scenario(), &out, HORIZON, "rt-k2", &extra);
     o.assert_success("launch --clock realtime --agents-per-process 2");
     let summary = support::read_json(&out.join("summary.json"));
+    assert_account_adds_up(&out, &summary);
     let rt = &summary["realtime"];
     // Two processes of two agents each: every agent's controls reached the
     // plant in their batches, from the second tick on.
     let zero: Vec<u64> = rt["zero_control"].as_array().unwrap().iter().map(u).collect();
-    assert!(zero.iter().all(|&z| (1..=50).contains(&z)), "{rt}");
-    assert!(u(&rt["input_age"]["control"]["count"]) > 4 * 250, "{rt}");
+    assert!(zero.iter().all(|&z| (1..=TICKS / 2).contains(&z)), "{rt}");
+    assert!(u(&rt["input_age"]["control"]["count"]) > 4 * TICKS / 2, "{rt}");
     assert_eq!(summary["integrity"]["status"], "clean", "{summary}");
     assert_eq!(u(&summary["dropped_messages"]["malformed"]), 0, "a batch of mixed steps would be malformed: {summary}");
+}
+
+/// The paper's Example 2 at its own 1 ms period, in real time: a
+/// demonstration, not a test of the machine. A shared 2-core machine
+/// overruns a 1 ms period by a few per cent on an ordinary day, and the
+/// paper law holds only up to about four periods of loop delay
+/// (docs/realtime.md), so whether this run holds is the machine's luck.
+/// What it must do whatever happens: end, write a row for every tick it
+/// did, and have its exit status, its `failure` and its account agree.
+#[test]
+fn the_paper_run_at_1_ms_says_what_happened_whatever_the_machine() {
+    let dir = support::tempdir();
+    let out = dir.path().join("rt");
+    let o = launch_realtime(&support::scenario("paper-example2"), &out, "0.5", "rt-paper", &[]);
+    let summary = support::read_json(&out.join("summary.json"));
+    assert_account_adds_up(&out, &summary);
+    let rt = &summary["realtime"];
+    let (ticks, held) = (u(&rt["ticks"]), rt["schedule_held"].as_bool().unwrap());
+    match summary["failure"].as_str() {
+        None => {
+            o.assert_success("a real-time run without a failure");
+            assert!(held && ticks == 501, "a run that succeeded held its schedule to the end: {rt}");
+        }
+        Some(failure) => {
+            o.assert_failure("a real-time run with a failure");
+            assert!(o.stderr.contains(failure), "the failure is said: {failure}\n{}", support::tail(&o.stderr, 4000));
+            // A run that went to the end and failed did so for its schedule.
+            assert!(ticks < 501 || (!held && failure.contains("real time not held")), "{failure}: {rt}");
+        }
+    }
+    eprintln!("the paper at 1 ms: {} ({ticks} ticks, {} overrun)", summary["failure"], rt["ticks_overrun"]);
 }

@@ -83,6 +83,13 @@ pub(crate) enum Command {
         /// then injected on the real links (docs/realtime.md).
         #[arg(long, default_value = "lockstep")]
         clock: ClockArg,
+        /// With --clock realtime: the share of ticks, 0 to 1, that may start
+        /// more than a control period late before the run fails "real time
+        /// not held" (default 0.01). 1 tolerates any overrun, for a run that
+        /// checks something other than the schedule; overruns are counted
+        /// in summary.json either way.
+        #[arg(long, value_name = "SHARE", value_parser = share)]
+        overrun_limit: Option<f64>,
         #[command(flatten)]
         net: NetArgs,
     },
@@ -106,6 +113,13 @@ pub(crate) enum Command {
         /// then injected on the real links (docs/realtime.md).
         #[arg(long, default_value = "lockstep")]
         clock: ClockArg,
+        /// With --clock realtime: the share of ticks, 0 to 1, that may start
+        /// more than a control period late before the run fails "real time
+        /// not held" (default 0.01). 1 tolerates any overrun, for a run that
+        /// checks something other than the schedule; overruns are counted
+        /// in summary.json either way.
+        #[arg(long, value_name = "SHARE", value_parser = share)]
+        overrun_limit: Option<f64>,
         #[command(flatten)]
         net: NetArgs,
     },
@@ -489,6 +503,14 @@ pub(crate) fn positive_seconds(text: &str) -> Result<f64, String> {
     parse_seconds(text, false)
 }
 
+/// Clap parser for a share: a number from 0 to 1.
+pub(crate) fn share(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        _ => Err(format!("{text:?} is not a share (a number from 0 to 1, e.g. 0.01 for 1 %)")),
+    }
+}
+
 /// Clap parser for `replay --speed`: a finite factor >= 0.
 pub(crate) fn speed(text: &str) -> Result<f64, String> {
     match text.parse::<f64>() {
@@ -597,6 +619,7 @@ impl NetArgs {
             step_timeout: Duration::from_secs_f64(self.step_timeout),
             restart: self.restart.options(),
             clock: formation_core::messages::Clock::Lockstep,
+            overrun_limit: formation_runtime::output::DEFAULT_OVERRUN_LIMIT,
         })
     }
 }

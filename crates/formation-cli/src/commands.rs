@@ -230,10 +230,11 @@ pub(crate) fn launch(
     horizon: Option<f64>,
     net: &NetArgs,
     record: Option<&Path>,
-    clock: Clock,
+    choice: ClockChoice,
 ) -> Result<()> {
     let scenario = load(path, horizon)?;
-    check_clock(&scenario, path, net, clock)?;
+    check_clock(&scenario, path, net, choice)?;
+    let clock = choice.clock;
     anyhow::ensure!(net.agents_per_process >= 1, "--agents-per-process 0: at least one agent per process");
     let processes = (scenario.agent_count() as u32).div_ceil(net.agents_per_process) + 2;
     anyhow::ensure!(
@@ -324,6 +325,7 @@ pub(crate) fn launch(
         record: record.map(Path::to_path_buf),
         zenoh_config: configs,
         clock,
+        overrun_limit: choice.overrun_limit,
     };
     let start = Instant::now();
     let summary_path = out.join(output::SUMMARY_FILE);
@@ -685,11 +687,26 @@ pub(crate) fn bench_realtime(agents: &[usize], periods: &[f64], ticks: u64, json
     Ok(())
 }
 
+/// How a `launch` or `plant` keeps time: `--clock` and, in real time, the
+/// share of ticks that may overrun (`--overrun-limit`, `None` when not given).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct ClockChoice {
+    pub(crate) clock: Clock,
+    pub(crate) overrun_limit: Option<f64>,
+}
+
 /// A modelled `[network]` is for `formation sim` and `sweep`, and for the
 /// real-time runtime, which injects it on the real links; lockstep would
 /// ignore it, so it is refused there rather than silently ignored. A
 /// real-time run waits for no one, so it takes no restarts.
-fn check_clock(scenario: &Scenario, path: &Path, net: &NetArgs, clock: Clock) -> Result<()> {
+fn check_clock(scenario: &Scenario, path: &Path, net: &NetArgs, choice: ClockChoice) -> Result<()> {
+    let clock = choice.clock;
+    if clock == Clock::Lockstep && choice.overrun_limit.is_some() {
+        anyhow::bail!(
+            "--overrun-limit applies to --clock realtime: a lockstep run waits for every message and has no \
+             schedule to overrun"
+        );
+    }
     if clock == Clock::Lockstep && scenario.network.is_some() {
         anyhow::bail!(
             "{}: network: lockstep runs over the real links as they are; the [network] model runs in \
@@ -711,11 +728,15 @@ pub(crate) fn plant(
     horizon: Option<f64>,
     net: &NetArgs,
     record: Option<&Path>,
-    clock: Clock,
+    choice: ClockChoice,
 ) -> Result<()> {
     let s = load(scenario, horizon)?;
-    check_clock(&s, scenario, net, clock)?;
-    let opts = NodeOptions { clock, ..net.node(Some(&s), Role::Plant)? };
+    check_clock(&s, scenario, net, choice)?;
+    let opts = NodeOptions {
+        clock: choice.clock,
+        overrun_limit: choice.overrun_limit.unwrap_or(output::DEFAULT_OVERRUN_LIMIT),
+        ..net.node(Some(&s), Role::Plant)?
+    };
     node::run_plant(&s, &opts, out, record)?;
     Ok(())
 }

@@ -40,12 +40,14 @@ fn main() -> std::process::ExitCode {
         }
         Command::Check { scenario } => commands::check(scenario),
         Command::Rigidity { scenario, json } => commands::rigidity_cmd(scenario, *json),
-        Command::Launch { scenario, out, horizon, net, no_plot, record, clock } => {
-            commands::launch(scenario, out, *horizon, net, record.as_deref(), (*clock).into())
+        Command::Launch { scenario, out, horizon, net, no_plot, record, clock, overrun_limit } => {
+            let clock = commands::ClockChoice { clock: (*clock).into(), overrun_limit: *overrun_limit };
+            commands::launch(scenario, out, *horizon, net, record.as_deref(), clock)
                 .and_then(|()| commands::figures(out, *no_plot))
         }
-        Command::Plant { scenario, out, horizon, net, record, clock } => {
-            commands::plant(scenario, out, *horizon, net, record.as_deref(), (*clock).into())
+        Command::Plant { scenario, out, horizon, net, record, clock, overrun_limit } => {
+            let clock = commands::ClockChoice { clock: (*clock).into(), overrun_limit: *overrun_limit };
+            commands::plant(scenario, out, *horizon, net, record.as_deref(), clock)
         }
         Command::Leader { scenario, horizon, net } => commands::leader(scenario.as_deref(), *horizon, net),
         Command::Agent { scenario, id, ids, horizon, net } => {

@@ -155,9 +155,13 @@ pub struct Realtime {
     /// Ticks that started more than one control period late (the plant fell
     /// behind the wall clock and caught up).
     pub ticks_overrun: u64,
-    /// Whether the machine held the control period: at most 1 % of ticks
-    /// overran. A run that did not hold it fails (its results are not those
-    /// of a real-time system).
+    /// The share of ticks allowed to overrun (`--overrun-limit`; 0.01 by
+    /// default). Summaries written before it existed read as the default.
+    #[serde(default = "default_overrun_limit")]
+    pub overrun_limit: f64,
+    /// Whether the machine held the control period: at most `overrun_limit`
+    /// of the ticks overran. A run that did not hold it fails (its results
+    /// are not those of a real-time system).
     pub schedule_held: bool,
     /// How late the ticks started, s.
     pub tick_lateness: Quantiles,
@@ -178,6 +182,14 @@ pub struct Realtime {
     /// received (`None` without `[network]`; the other processes log theirs).
     #[serde(default)]
     pub injected: Option<Injected>,
+}
+
+/// The share of ticks a real-time run may overrun unless `--overrun-limit`
+/// says otherwise: 1 %.
+pub const DEFAULT_OVERRUN_LIMIT: f64 = 0.01;
+
+fn default_overrun_limit() -> f64 {
+    DEFAULT_OVERRUN_LIMIT
 }
 
 /// Input ages of a real-time run, s.
@@ -530,6 +542,7 @@ mod tests {
             ticks_late: 1,
             late_limit: 2e-4,
             ticks_overrun: 0,
+            overrun_limit: DEFAULT_OVERRUN_LIMIT,
             schedule_held: true,
             tick_lateness: q.clone(),
             input_age: InputAges { states: q.clone(), broadcast: Quantiles::of(&mut []), control: q.clone() },

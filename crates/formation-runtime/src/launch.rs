@@ -58,6 +58,8 @@ pub struct LaunchPlan {
     pub zenoh_config: Option<ZenohConfigs>,
     /// How the run keeps time (the plant's `--clock`; the others follow it).
     pub clock: formation_core::messages::Clock,
+    /// The plant's `--overrun-limit` (real time only; `None`: its default).
+    pub overrun_limit: Option<f64>,
 }
 
 /// Where the children's Zenoh configuration files are.
@@ -126,6 +128,9 @@ impl LaunchPlan {
         }
         if self.clock == formation_core::messages::Clock::Realtime {
             v.extend(["--clock".into(), "realtime".into()]);
+        }
+        if let Some(limit) = self.overrun_limit {
+            v.extend(["--overrun-limit".into(), limit.to_string()]);
         }
         v.extend(self.net_args(Process::Plant));
         v

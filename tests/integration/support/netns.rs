@@ -412,6 +412,21 @@ impl TwoSites {
         self.namespace(site).spawn_formation(all, cwd)
     }
 
+    /// Starts a leader or agent of a real-time run in `site`, like
+    /// [`TwoSites::formation`], on Zenoh's own thread pools
+    /// (`ZENOH_RUNTIME='()'`): started by hand, it cannot know the plant's
+    /// clock before Zenoh starts, and docs/realtime.md says to start it so.
+    pub fn formation_realtime<I, S>(&self, site: Site, args: I, cwd: &Path) -> Proc
+    where
+        I: IntoIterator<Item = S>,
+        S: AsRef<OsStr>,
+    {
+        let mut all: Vec<OsString> = crate::args!["ZENOH_RUNTIME=()", bin()];
+        all.extend(args.into_iter().map(|a| a.as_ref().to_os_string()));
+        all.extend(crate::args!["--mode", "client", "--connect", self.endpoint(site)]);
+        self.namespace(site).spawn("env", all, cwd)
+    }
+
     /// Packets the site's loss rule dropped so far (0 without one).
     pub fn dropped_packets(&self, site: Site) -> u64 {
         self.namespace(site).dropped_packets()

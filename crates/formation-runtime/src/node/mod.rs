@@ -75,6 +75,9 @@ pub struct NodeOptions {
     /// The plant: how the run keeps time (the other processes follow the
     /// plant's, sent at their join).
     pub clock: Clock,
+    /// The plant in real time: the share of ticks that may start more than a
+    /// period late before the run counts as not held (`--overrun-limit`).
+    pub overrun_limit: f64,
 }
 
 /// What a process does about restarts.
@@ -160,12 +163,14 @@ pub enum NodeError {
         keys: Vec<String>,
     },
     /// A real-time run whose plant could not keep to the wall clock.
-    #[error("real time not held: {overrun} of {ticks} ticks started more than one control period late (tick lateness p99 {:.3} ms); use a longer control period or a less loaded machine", p99 * 1e3)]
+    #[error("real time not held: {overrun} of {ticks} ticks started more than one control period late, more than the {:.4}% --overrun-limit allows (tick lateness p99 {:.3} ms); use a longer control period or a less loaded machine", limit * 100.0, p99 * 1e3)]
     ScheduleNotHeld {
         /// Ticks more than a period late.
         overrun: u64,
         /// Ticks done.
         ticks: u64,
+        /// The share of ticks allowed to overrun.
+        limit: f64,
         /// 99th percentile of the tick lateness, s.
         p99: f64,
     },

@@ -108,12 +108,15 @@ pub fn run_plant(
             (Some(c), r)
         }
     };
-    let realtime_summary = machine.realtime_counts().map(|counts| trace.summary(counts, scenario.control_period()));
+    let realtime_summary = machine
+        .realtime_counts()
+        .map(|counts| trace.summary(counts, scenario.control_period(), opts.overrun_limit));
     // A run that did not keep to the wall clock is not a real-time run.
     let result = match (result, &realtime_summary) {
         (Ok(()), Some(rt)) if !rt.schedule_held => Err(NodeError::ScheduleNotHeld {
             overrun: rt.ticks_overrun,
             ticks: rt.ticks,
+            limit: rt.overrun_limit,
             p99: rt.tick_lateness.p99.unwrap_or(f64::NAN),
         }),
         // An agent none of whose controls ever reached the plant was not in
@@ -598,7 +601,14 @@ impl RealtimeTrace {
         }
     }
 
-    fn summary(&mut self, counts: &formation_core::protocol::RealtimeCounts, period: f64) -> output::Realtime {
+    /// The run's account; `overrun_limit` is the share of ticks that may
+    /// overrun a period with the schedule still held.
+    fn summary(
+        &mut self,
+        counts: &formation_core::protocol::RealtimeCounts,
+        period: f64,
+        overrun_limit: f64,
+    ) -> output::Realtime {
         use output::Quantiles;
         let ticks = counts.ticks;
         // From the histogram (its quantiles are Quantiles::of's nearest rank).
@@ -618,7 +628,8 @@ impl RealtimeTrace {
             ticks_late: self.late,
             late_limit: LATE_LIMIT.as_secs_f64(),
             ticks_overrun: self.overrun,
-            schedule_held: self.overrun * 100 <= ticks,
+            overrun_limit,
+            schedule_held: self.overrun as f64 <= overrun_limit * ticks as f64,
             tick_lateness: Quantiles::of(&mut self.lateness),
             input_age: output::InputAges {
                 states: Quantiles::of(&mut self.state_ages),
