@@ -128,7 +128,11 @@ fn launch_rejects_bad_scenario_before_starting_processes() {
     // Refused before any child starts, so long before the startup barrier's
     // 30 s would have run out (a bound with room for a busy machine, not a
     // speed target).
-    assert!(o.elapsed < Duration::from_secs(15), "a bad scenario must fail before any startup wait, took {:?}", o.elapsed);
+    assert!(
+        o.elapsed < Duration::from_secs(15),
+        "a bad scenario must fail before any startup wait, took {:?}",
+        o.elapsed
+    );
     assert!(!o.stderr.contains("launch: started"), "no child may be started:\n{}", o.stderr);
     assert!(!o.stdout.contains("launch: run"), "no run may be announced:\n{}", o.stdout);
     assert!(!out.join("timeseries.csv").exists(), "no results may be written");

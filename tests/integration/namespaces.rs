@@ -102,7 +102,13 @@ fn lockstep_across_namespaces_through_a_delay_proxy_matches_sim() {
 /// `horizon` seconds, `ticks` ticks; a slipped tick is counted, not failed
 /// (`--overrun-limit 1`): these tests check the links, not the machine's
 /// timing. Returns the plant's summary.
-fn realtime_run_across_sites(sites: &TwoSites, tag: &str, dir: &Path, horizon: &str, ticks: usize) -> serde_json::Value {
+fn realtime_run_across_sites(
+    sites: &TwoSites,
+    tag: &str,
+    dir: &Path,
+    horizon: &str,
+    ticks: usize,
+) -> serde_json::Value {
     let scen = realtime::scenario();
     let run = support::unique_run(tag);
     let out = dir.join("sites");

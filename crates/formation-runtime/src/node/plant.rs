@@ -108,9 +108,8 @@ pub fn run_plant(
             (Some(c), r)
         }
     };
-    let realtime_summary = machine
-        .realtime_counts()
-        .map(|counts| trace.summary(counts, scenario.control_period(), opts.overrun_limit));
+    let realtime_summary =
+        machine.realtime_counts().map(|counts| trace.summary(counts, scenario.control_period(), opts.overrun_limit));
     // A run that did not keep to the wall clock is not a real-time run.
     let result = match (result, &realtime_summary) {
         (Ok(()), Some(rt)) if !rt.schedule_held => Err(NodeError::ScheduleNotHeld {
