@@ -49,9 +49,11 @@ pub const HORIZON: &str = "1.0";
 /// Ticks of a run of [`HORIZON`].
 pub const TICKS: u64 = 201;
 
+// The tests stay ten times inside the model's margin (checked at compile time).
+const _: () = assert!(INJECTED * 10.0 <= MODEL_MARGIN, "the tests must stay ten times inside the model's margin");
+
 /// The tests' scenario file.
 pub fn scenario() -> PathBuf {
-    assert!(INJECTED * 10.0 <= MODEL_MARGIN, "the tests must stay ten times inside the model's margin");
     support::scenario(SCENARIO)
 }
 
