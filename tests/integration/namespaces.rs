@@ -179,28 +179,44 @@ fn realtime_across_namespaces_through_a_delay_proxy_shows_the_delay_in_the_input
 }
 
 /// Real time with 1 % of the packets arriving in B dropped: TCP resends
-/// them, so no message is lost, but the inputs behind a lost packet are
-/// late; the plant counts the ticks without a new control, and none of it
-/// is taken for a forgery. (At 5 % the retransmission stalls held controls
-/// long enough for the paper formation, with its 2 ms margin, to diverge
-/// within half a second: docs/realtime.md.) 2 s, 401 ticks: about 1 400
-/// packets reach B, so a run without a drop is e^-14 unlikely.
+/// them, so no message is lost and none of it is taken for a forgery; the
+/// run goes to the end, and what came late is in its account, which adds
+/// up. (Whether a resent packet costs a tick is the machine's timing: at a
+/// 5 ms period, TCP's recovery on a sub-millisecond round trip usually lands
+/// within the period, and some runs miss no control at all; at 5 % loss the
+/// retransmission stalls held controls long enough for the paper formation,
+/// with its 2 ms margin, to diverge within half a second: docs/realtime.md.)
+/// 2 s, 401 ticks: about 1 400 packets reach B, so a run without a drop is
+/// e^-14 unlikely.
 #[test]
 fn realtime_across_namespaces_with_packet_loss_counts_what_came_late() {
     const LOSS: f64 = 0.01;
+    const TICKS: u64 = 401;
     let dir = support::tempdir();
     let options = SiteOptions { loss_b: Some(LOSS), ..SiteOptions::default() };
     let Some(sites) = TwoSites::start(&options, dir.path()) else { return };
     let before = sites.dropped_packets(Site::B);
-    let summary = realtime_run_across_sites(&sites, "netns-rt-loss", dir.path(), "2.0", 401);
+    let summary = realtime_run_across_sites(&sites, "netns-rt-loss", dir.path(), "2.0", TICKS as usize);
     let dropped = sites.dropped_packets(Site::B) - before;
     assert!(dropped > 0, "the 1% loss rule on B's veth dropped no packet of the run");
     let rt = &summary["realtime"];
-    let missed: u64 = rt["controls_missed"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).sum();
-    assert!(missed > 0, "packets were lost and no tick went without a new control: {rt}");
+    let count = |v: &serde_json::Value| v.as_u64().unwrap_or_else(|| panic!("not a count: {v}"));
+    let per_agent = |key: &str| -> Vec<u64> { rt[key].as_array().unwrap().iter().map(count).collect() };
+    let (missed, zero) = (per_agent("controls_missed"), per_agent("zero_control"));
+    assert_eq!((missed.len(), zero.len()), (4, 4), "{rt}");
+    for (m, z) in missed.iter().zip(&zero) {
+        // Every tick either held u = 0 (before the first control), applied
+        // a newer control, or is counted as missed.
+        assert!(m + z <= TICKS && *z < TICKS, "missed {m} and u = 0 {z} of {TICKS} ticks: {rt}");
+    }
+    // Every control that took effect is in the loop count (an agent-tick each).
+    let applied: u64 = zero.iter().map(|z| TICKS - z).sum();
+    assert!(count(&rt["loop_periods"]["count"]) <= applied, "{rt}");
     let drops = &summary["dropped_messages"];
     for forged in ["wrong_step", "conflicting", "impostor", "mismatched_id", "wrong_sender"] {
         assert_eq!(drops[forged], 0, "{forged}: {drops}");
     }
+    assert_eq!(summary["integrity"]["status"], "clean", "{summary}");
+    let missed: u64 = missed.iter().sum();
     eprintln!("real time, {dropped} packets dropped: {missed} ticks without a new control; ages {}", rt["input_age"]);
 }
