@@ -110,6 +110,26 @@ fn assert_account_adds_up(out: &Path, summary: &Value) {
     assert_eq!(rt["schedule_held"].as_bool(), Some(held), "{rt}");
     let lateness = &rt["tick_lateness"];
     assert!(f(&lateness["p50"]) >= 0.0 && f(&lateness["p50"]) <= f(&lateness["max"]), "{lateness}");
+    // Who was late: the slowest input is the largest p99 of any agent's.
+    let by_agent = rt["input_age_by_agent"].as_array().unwrap();
+    assert_eq!(by_agent.len(), rt["zero_control"].as_array().unwrap().len(), "one entry per agent: {rt}");
+    let mut slowest: Option<(u64, &str, f64)> = None;
+    for (agent, ages) in (1..).zip(by_agent) {
+        for input in ["states", "broadcast", "control"] {
+            if let Some(p99) = ages[input]["p99"].as_f64() {
+                if slowest.is_none_or(|(_, _, s)| p99 > s) {
+                    slowest = Some((agent, input, p99));
+                }
+            }
+        }
+    }
+    match slowest {
+        None => assert!(rt["slowest_input"].is_null(), "{rt}"),
+        Some((agent, input, p99)) => {
+            let s = &rt["slowest_input"];
+            assert_eq!((u(&s["agent"]), s["input"].as_str().unwrap(), f(&s["p99"])), (agent, input, p99), "{rt}");
+        }
+    }
 }
 
 #[test]
@@ -172,6 +192,10 @@ fn an_injected_network_delays_the_inputs_and_drops_what_it_draws() {
     for input in ["states", "broadcast", "control"] {
         let p50 = f(&ages[input]["p50"]);
         assert!(p50 >= INJECTED, "{input}: injected {INJECTED} s, p50 age {p50}: {ages}");
+        for (agent, mine) in (1..).zip(rt["input_age_by_agent"].as_array().unwrap()) {
+            let p50 = f(&mine[input]["p50"]);
+            assert!(p50 >= INJECTED, "agent {agent}'s {input}: injected {INJECTED} s, p50 age {p50}: {mine}");
+        }
     }
     let injected = &rt["injected"];
     let (arrived, dropped) = (u(&injected["arrived"]), u(&injected["dropped"]));
@@ -197,7 +221,11 @@ fn a_control_period_the_machine_cannot_hold_fails_the_run_and_says_so() {
     let out = dir.path().join("rt");
     let o = launch_realtime(&scen, &out, "0.06", "rt-fast", &[]);
     o.assert_failure("launch --clock realtime at 20 µs");
-    assert!(o.stderr.contains("real time not held"), "{}", support::tail(&o.stderr, 4000));
+    assert!(
+        o.stderr.contains("real time not held: the plant's own ticks were late"),
+        "{}",
+        support::tail(&o.stderr, 4000)
+    );
     let summary = support::read_json(&out.join("summary.json"));
     let rt = &summary["realtime"];
     assert!(!rt["schedule_held"].as_bool().unwrap(), "{rt}");

@@ -182,6 +182,52 @@ pub struct Realtime {
     /// received (`None` without `[network]`; the other processes log theirs).
     #[serde(default)]
     pub injected: Option<Injected>,
+    /// Per agent (index i is agent i + 1): the ages of its own inputs, so
+    /// that a late link is found by agent and by input.
+    #[serde(default)]
+    pub input_age_by_agent: Vec<InputAges>,
+    /// The input whose ages had the largest p99: who was late, when the
+    /// plant's own ticks were not (`None` before any input was used).
+    #[serde(default)]
+    pub slowest_input: Option<SlowestInput>,
+}
+
+/// The slowest input of a real-time run: which agent, which link, how old.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SlowestInput {
+    /// The agent, 1-based.
+    pub agent: u32,
+    /// `states` (the plant's batch, at the agent), `broadcast` (the
+    /// leader's, at the agent) or `control` (the agent's, at the plant).
+    pub input: String,
+    /// Its ages' 99th percentile, s.
+    pub p99: f64,
+}
+
+impl SlowestInput {
+    /// The input with the largest p99 age over `by_agent`.
+    pub fn of(by_agent: &[InputAges]) -> Option<Self> {
+        let mut slowest: Option<Self> = None;
+        for (agent, ages) in (1..).zip(by_agent) {
+            for (input, q) in [("states", &ages.states), ("broadcast", &ages.broadcast), ("control", &ages.control)] {
+                if let Some(p99) = q.p99.filter(|p| slowest.as_ref().is_none_or(|s| *p > s.p99)) {
+                    slowest = Some(Self { agent, input: input.to_string(), p99 });
+                }
+            }
+        }
+        slowest
+    }
+}
+
+impl std::fmt::Display for SlowestInput {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let what = match self.input.as_str() {
+            "states" => "the plant's states at agent",
+            "broadcast" => "the leader's broadcast at agent",
+            _ => "the control of agent",
+        };
+        write!(f, "{what} {} (p99 {:.3} ms from publication to use)", self.agent, self.p99 * 1e3)
+    }
 }
 
 /// The share of ticks a real-time run may overrun unless `--overrun-limit`
@@ -550,6 +596,8 @@ mod tests {
             controls_missed: vec![1, 0],
             zero_control: vec![2, 2],
             injected: Some(Injected { arrived: 10, dropped: 1, delayed: 9 }),
+            input_age_by_agent: vec![],
+            slowest_input: Some(SlowestInput { agent: 2, input: "control".into(), p99: 3e-4 }),
         };
         let file = SummaryFile {
             realtime: Some(realtime.clone()),

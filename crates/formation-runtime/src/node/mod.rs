@@ -163,8 +163,10 @@ pub enum NodeError {
         keys: Vec<String>,
     },
     /// A real-time run whose plant could not keep to the wall clock.
-    #[error("real time not held: {overrun} of {ticks} ticks started more than one control period late, more than the {:.4}% --overrun-limit allows (tick lateness p99 {:.3} ms); use a longer control period or a less loaded machine", limit * 100.0, p99 * 1e3)]
+    #[error("real time not held: the plant's own ticks were late: {overrun} of {ticks} ticks started more than one control period late, more than --overrun-limit {limit} allows (tick lateness p99 {:.3} ms; the slowest input: {slowest}); use a longer control period or a less loaded machine", p99 * 1e3)]
     ScheduleNotHeld {
+        /// The input with the largest p99 age, said.
+        slowest: String,
         /// Ticks more than a period late.
         overrun: u64,
         /// Ticks done.

@@ -116,6 +116,7 @@ pub fn run_plant(
             overrun: rt.ticks_overrun,
             ticks: rt.ticks,
             limit: rt.overrun_limit,
+            slowest: rt.slowest_input.as_ref().map_or_else(|| "no input was used".into(), |s| s.to_string()),
             p99: rt.tick_lateness.p99.unwrap_or(f64::NAN),
         }),
         // An agent none of whose controls ever reached the plant was not in
@@ -543,7 +544,17 @@ struct RealtimeTrace {
     control_ages: Vec<f64>,
     /// Per agent: when the newest control not applied yet was published.
     pending: Vec<Option<SystemTime>>,
+    /// Per agent: the same three ages, its own only.
+    by_agent: Vec<AgentAges>,
     injected: Option<crate::output::Injected>,
+}
+
+/// One agent's input ages of a real-time run, s.
+#[derive(Debug, Default, Clone)]
+struct AgentAges {
+    states: Vec<f64>,
+    broadcast: Vec<f64>,
+    control: Vec<f64>,
 }
 
 impl RealtimeTrace {
@@ -556,6 +567,7 @@ impl RealtimeTrace {
             broadcast_ages: Vec::new(),
             control_ages: Vec::new(),
             pending: vec![None; agents],
+            by_agent: vec![AgentAges::default(); agents],
             injected: None,
         }
     }
@@ -566,12 +578,17 @@ impl RealtimeTrace {
         if !verdict.accepted() {
             return;
         }
-        if let Some(slot) = self.pending.get_mut(control.agent as usize - 1) {
+        let index = control.agent as usize - 1;
+        if let Some(slot) = self.pending.get_mut(index) {
             *slot = msg.stamp;
         }
         if let Some(a) = control.ages {
             self.state_ages.push(a.states);
             self.broadcast_ages.push(a.broadcast);
+            if let Some(mine) = self.by_agent.get_mut(index) {
+                mine.states.push(a.states);
+                mine.broadcast.push(a.broadcast);
+            }
         }
     }
 
@@ -593,9 +610,11 @@ impl RealtimeTrace {
             }
         }
         let now = SystemTime::now();
-        for p in &mut self.pending {
+        for (p, mine) in self.pending.iter_mut().zip(&mut self.by_agent) {
             if let Some(stamp) = p.take() {
-                self.control_ages.push(age(now, stamp));
+                let a = age(now, stamp);
+                self.control_ages.push(a);
+                mine.control.push(a);
             }
         }
     }
@@ -621,6 +640,15 @@ impl RealtimeTrace {
             mean: (count > 0)
                 .then(|| hist.iter().enumerate().map(|(p, &n)| p as f64 * n as f64).sum::<f64>() / count as f64),
         };
+        let by_agent: Vec<output::InputAges> = self
+            .by_agent
+            .iter_mut()
+            .map(|a| output::InputAges {
+                states: Quantiles::of(&mut a.states),
+                broadcast: Quantiles::of(&mut a.broadcast),
+                control: Quantiles::of(&mut a.control),
+            })
+            .collect();
         output::Realtime {
             control_period: period,
             ticks,
@@ -639,6 +667,8 @@ impl RealtimeTrace {
             controls_missed: counts.controls_missed.clone(),
             zero_control: counts.zero_control.clone(),
             injected: self.injected.clone(),
+            slowest_input: output::SlowestInput::of(&by_agent),
+            input_age_by_agent: by_agent,
         }
     }
 }
