@@ -50,7 +50,7 @@ fn sim_writes_full_timeseries_and_summary() {
 #[test]
 fn check_accepts_shipped_scenarios() {
     let dir = support::tempdir();
-    for name in ["paper-example2", "hexagon-double-integrator"] {
+    for name in ["paper-example2", "hexagon-double-integrator", "square-realtime"] {
         let path = support::scenario(name);
         let o = run(args!["check", &path], dir.path(), T);
         o.assert_success(&format!("formation check {name}"));
@@ -405,4 +405,84 @@ fn delay_proxy_checks_its_flags_forwards_and_stops_on_sigterm() {
     o.assert_success("delay-proxy after SIGTERM");
     assert!(o.stdout.contains("1 connections") && o.stdout.contains("up 23 bytes"), "{}", o.stdout);
     assert!(o.stdout.contains("down 23 bytes"), "{}", o.stdout);
+}
+
+/// A flag a command cannot use is refused, never accepted and ignored: an
+/// `agent --zenoh-config-dir deploy/secure` that ran without TLS would be a
+/// trap for exactly the user who asked for security. Flags of another
+/// command are unknown to the parser; flags of another mode of the same
+/// command are refused with the reason. All before any network or file.
+#[test]
+fn flags_a_command_cannot_use_are_refused_not_ignored() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let out = dir.path().join("out");
+    let unknown = |argv: Vec<std::ffi::OsString>, flag: &str| {
+        let o = run(argv, dir.path(), T);
+        o.assert_failure(flag);
+        assert!(o.stderr.contains(&format!("unexpected argument '{flag}'")), "{flag}: {}", o.stderr);
+    };
+    unknown(args!["agent", "--id", "1", "--run", "r", "--zenoh-config-dir", "deploy/secure"], "--zenoh-config-dir");
+    unknown(args!["agent", "--id", "1", "--run", "r", "--agents-per-process", "2"], "--agents-per-process");
+    unknown(args!["agent", "--id", "1", "--run", "r", "--restart"], "--restart");
+    unknown(args!["agent", "--id", "1", "--run", "r", "--on-loss", "wait"], "--on-loss");
+    unknown(args!["leader", "--run", "r", "--checkpoint-dir", "ck"], "--checkpoint-dir");
+    unknown(args!["leader", "--run", "r", "--zenoh-config-dir", "deploy/secure"], "--zenoh-config-dir");
+    unknown(args!["plant", &scen, "--agents-per-process", "2"], "--agents-per-process");
+    unknown(args!["plant", &scen, "--restart"], "--restart");
+    unknown(args!["plant", &scen, "--resume"], "--resume");
+    unknown(args!["launch", &scen, "--resume"], "--resume");
+    unknown(args!["launch", &scen, "--checkpoint-dir", "ck"], "--checkpoint-dir");
+    unknown(args!["launch", &scen, "--on-loss", "wait"], "--on-loss");
+    unknown(args!["replay", "x.mcap", "--step-timeout", "3"], "--step-timeout");
+    unknown(args!["bench-pong", "--startup-timeout", "3"], "--startup-timeout");
+    let refused = |argv: Vec<std::ffi::OsString>, what: &str, says: &str| {
+        let o = run(argv, dir.path(), T);
+        o.assert_failure(what);
+        assert!(o.stderr.contains(says), "{what}: {}", o.stderr);
+    };
+    refused(args!["launch", &scen, "--out", &out, "--rejoin-timeout", "3"], "launch --rejoin-timeout", "--restart");
+    refused(
+        args!["plant", &scen, "--out", &out, "--rejoin-timeout", "3"],
+        "plant --rejoin-timeout with --on-loss fail",
+        "--rejoin-timeout applies with --on-loss wait",
+    );
+    for (flag, value) in [("--iterations", "5"), ("--agents-per-process", "2"), ("--zenoh-config", "x.json5")] {
+        refused(
+            args!["bench", "--clock", "realtime", flag, value],
+            flag,
+            &format!("{flag} applies to the lockstep bench"),
+        );
+    }
+    refused(
+        args!["bench", "--clock", "realtime", "--mode", "client", "--connect", "tcp/127.0.0.1:9"],
+        "bench --clock realtime --mode client",
+        "--mode applies to the lockstep bench",
+    );
+    refused(
+        args!["bench", "--periods", "0.001"],
+        "lockstep bench --periods",
+        "--periods applies to `bench --clock realtime`",
+    );
+    refused(
+        args!["bench", "--connect", "tcp/127.0.0.1:9"],
+        "bench --connect in peer mode",
+        "--connect applies with --mode client",
+    );
+    // The two sweeps: each refuses the other's flags.
+    for (flag, value) in [("--pos-range", "0.1"), ("--success-ade", "0.2"), ("--keep-delays", "")] {
+        let mut argv = args!["sweep", &scen, "--runs", "1", "--out", &out, "--latency", "0", flag];
+        if !value.is_empty() {
+            argv.push(value.into());
+        }
+        refused(argv, flag, &format!("{flag} belongs to the robustness sweep"));
+    }
+    for (flag, value) in [("--jitter", "0.001"), ("--hold-ade", "0.2")] {
+        refused(
+            args!["sweep", &scen, "--runs", "1", "--out", &out, flag, value],
+            flag,
+            &format!("{flag} belongs to the network grid"),
+        );
+    }
+    assert!(!out.exists(), "nothing ran");
 }

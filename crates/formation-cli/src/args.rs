@@ -61,99 +61,13 @@ pub(crate) enum Command {
     },
     /// The main job: plant, leader and N agents as separate processes over Zenoh;
     /// writes the same files as `sim`.
-    Launch {
-        /// Scenario file (TOML).
-        scenario: PathBuf,
-        /// Output directory.
-        #[arg(long, default_value = "results")]
-        out: PathBuf,
-        /// Override the horizon in seconds.
-        #[arg(long, allow_negative_numbers = true)]
-        horizon: Option<f64>,
-        /// Record every step's messages into this MCAP file (JSON with JSON
-        /// Schemas: Foxglove opens it; docs/output.md).
-        #[arg(long)]
-        record: Option<PathBuf>,
-        /// Do not draw fig2.png, fig3.png and fig4.png after the run.
-        #[arg(long)]
-        no_plot: bool,
-        /// lockstep: every step waits for every message (byte-identical to
-        /// `sim`); realtime: the plant ticks on the wall clock and waits for
-        /// nothing, the others answer on arrival; a scenario's [network] is
-        /// then injected on the real links (docs/realtime.md).
-        #[arg(long, default_value = "lockstep")]
-        clock: ClockArg,
-        /// With --clock realtime: the share of ticks, 0 to 1, that may start
-        /// more than a control period late before the run fails "real time
-        /// not held" (default 0.01). 1 tolerates any overrun, for a run that
-        /// checks something other than the schedule; overruns are counted
-        /// in summary.json either way.
-        #[arg(long, value_name = "SHARE", value_parser = share)]
-        overrun_limit: Option<f64>,
-        #[command(flatten)]
-        net: NetArgs,
-    },
+    Launch(LaunchArgs),
     /// The plant process: owns simulated time, integrates eq. (1), records the run.
-    Plant {
-        /// Scenario file (TOML).
-        scenario: PathBuf,
-        /// Output directory.
-        #[arg(long, default_value = "results")]
-        out: PathBuf,
-        /// Override the horizon in seconds.
-        #[arg(long, allow_negative_numbers = true)]
-        horizon: Option<f64>,
-        /// Record every step's messages into this MCAP file (JSON with JSON
-        /// Schemas: Foxglove opens it; docs/output.md).
-        #[arg(long)]
-        record: Option<PathBuf>,
-        /// lockstep: every step waits for every message (byte-identical to
-        /// `sim`); realtime: the plant ticks on the wall clock and waits for
-        /// nothing, the others answer on arrival; a scenario's [network] is
-        /// then injected on the real links (docs/realtime.md).
-        #[arg(long, default_value = "lockstep")]
-        clock: ClockArg,
-        /// With --clock realtime: the share of ticks, 0 to 1, that may start
-        /// more than a control period late before the run fails "real time
-        /// not held" (default 0.01). 1 tolerates any overrun, for a run that
-        /// checks something other than the schedule; overruns are counted
-        /// in summary.json either way.
-        #[arg(long, value_name = "SHARE", value_parser = share)]
-        overrun_limit: Option<f64>,
-        #[command(flatten)]
-        net: NetArgs,
-    },
+    Plant(PlantArgs),
     /// The leader process: publishes the Assumption 5 broadcast (e_r, e_r', v_r).
-    Leader {
-        /// Scenario file (TOML), for offline use: without one the leader gets
-        /// its configuration from the plant (then --run is needed).
-        scenario: Option<PathBuf>,
-        /// Override the horizon in seconds (with a scenario file; it must
-        /// agree with the plant's).
-        #[arg(long, allow_negative_numbers = true, requires = "scenario")]
-        horizon: Option<f64>,
-        #[command(flatten)]
-        net: NetArgs,
-    },
+    Leader(LeaderArgs),
     /// One agent process: agent I's controller and NN weight tuner.
-    Agent {
-        /// Scenario file (TOML), for offline use: without one the agent gets
-        /// its configuration from the plant (then --run is needed), and
-        /// nothing of the plant's model or delays reaches this host.
-        scenario: Option<PathBuf>,
-        /// Agent id, 1-based.
-        #[arg(long, required_unless_present = "ids", conflicts_with = "ids")]
-        id: Option<u32>,
-        /// Several agents in this one process (one Zenoh session, each agent
-        /// its own keys and token): ranges and lists, e.g. `1-16` or `1-4,9`.
-        #[arg(long, value_parser = id_list)]
-        ids: Option<IdList>,
-        /// Override the horizon in seconds.
-        #[arg(long, allow_negative_numbers = true, requires = "scenario")]
-        horizon: Option<f64>,
-        #[command(flatten)]
-        net: NetArgs,
-    },
+    Agent(AgentArgs),
     /// Print every message under KEYEXPR decoded, one JSON object a line.
     Tap {
         /// Key expression to subscribe to (default: `formation/<run>/**` with
@@ -178,45 +92,7 @@ pub(crate) enum Command {
     /// Seeded robustness sweep over initial conditions, delays and model parameters: sweep.csv, sweep.png.
     Sweep(report::SweepArgs),
     /// Lockstep step time of distributed runs next to a Zenoh ping-pong round trip.
-    Bench {
-        /// Agent counts to measure: double integrators on a polygon up to 100, on
-        /// the most nearly square rows × cols grid above (1000 = 25 × 40).
-        #[arg(long, value_delimiter = ',', default_value = "4,16")]
-        agents: Vec<usize>,
-        /// Control steps per lockstep run.
-        #[arg(long, default_value_t = 2000)]
-        steps: u64,
-        /// Ping-pong round trips to time (after 200 warm-up ones).
-        #[arg(long, default_value_t = 2000)]
-        iterations: usize,
-        /// Write the results as JSON here too.
-        #[arg(long)]
-        json: Option<PathBuf>,
-        /// Agents per agent process in the lockstep runs (as `launch --agents-per-process`).
-        #[arg(long, default_value_t = 1)]
-        agents_per_process: u32,
-        /// A Zenoh configuration file for every session of the benchmark
-        /// (e.g. transport tuning); its endpoints are replaced by loopback ones.
-        #[arg(long, value_name = "FILE")]
-        zenoh_config: Option<PathBuf>,
-        /// peer: every process a peer on loopback (full mesh); client: every
-        /// process, the ping-pong pair included, a client of the router at --connect.
-        #[arg(long, default_value = "peer")]
-        mode: Mode,
-        /// The router (zenohd) for --mode client, e.g. tcp/127.0.0.1:7447.
-        #[arg(long, required_if_eq("mode", "client"))]
-        connect: Option<String>,
-        /// lockstep: steps per second against the round trip; realtime: how
-        /// well the plant keeps to the wall clock (ticks on time, lateness
-        /// p99) for each --agents at the matching --periods, against a bare
-        /// thread timer and a tokio timer measured in the same run.
-        #[arg(long, default_value = "lockstep")]
-        clock: ClockArg,
-        /// With --clock realtime: the control period of each --agents entry,
-        /// s (one value: the same for all).
-        #[arg(long, value_delimiter = ',', default_value = "0.001,0.005")]
-        periods: Vec<f64>,
-    },
+    Bench(BenchArgs),
     /// A throw-away CA, one certificate per process, and the zenohd and
     /// process configurations of a secure deployment (mTLS + access control;
     /// deploy/README.md).
@@ -239,6 +115,8 @@ pub(crate) enum Command {
     BenchPong {
         #[command(flatten)]
         net: NetArgs,
+        #[command(flatten)]
+        child: ChildArgs,
     },
     /// Record a live run into an MCAP file (JSON Foxglove opens, plus the exact wire bytes) until it ends.
     Record(RecordArgs),
@@ -275,6 +153,203 @@ pub(crate) enum Command {
     },
 }
 
+/// `formation launch SCENARIO`: plant, leader and agents as child processes.
+#[derive(clap::Args, Debug, Clone)]
+pub(crate) struct LaunchArgs {
+    /// Scenario file (TOML).
+    pub(crate) scenario: PathBuf,
+    /// Output directory.
+    #[arg(long, default_value = "results")]
+    pub(crate) out: PathBuf,
+    /// Override the horizon in seconds.
+    #[arg(long, allow_negative_numbers = true)]
+    pub(crate) horizon: Option<f64>,
+    /// Record every step's messages into this MCAP file (JSON with JSON
+    /// Schemas: Foxglove opens it; docs/output.md).
+    #[arg(long)]
+    pub(crate) record: Option<PathBuf>,
+    /// Do not draw fig2.png, fig3.png and fig4.png after the run.
+    #[arg(long)]
+    pub(crate) no_plot: bool,
+    /// lockstep: every step waits for every message (byte-identical to
+    /// `sim`); realtime: the plant ticks on the wall clock and waits for
+    /// nothing, the others answer on arrival; a scenario's [network] is
+    /// then injected on the real links (docs/realtime.md).
+    #[arg(long, default_value = "lockstep")]
+    pub(crate) clock: ClockArg,
+    /// With --clock realtime: the share of ticks, 0 to 1, that may start
+    /// more than a control period late before the run fails "real time
+    /// not held" (default 0.01). 1 tolerates any overrun, for a run that
+    /// checks something other than the schedule; overruns are counted
+    /// in summary.json either way.
+    #[arg(long, value_name = "SHARE", value_parser = share)]
+    pub(crate) overrun_limit: Option<f64>,
+    #[command(flatten)]
+    pub(crate) net: NetArgs,
+    #[command(flatten)]
+    pub(crate) timeouts: TimeoutArgs,
+    /// One Zenoh configuration per process, DIR/plant.json5,
+    /// DIR/leader.json5, DIR/agent-<i>.json5 (what `formation certs` writes).
+    #[arg(long, value_name = "DIR", conflicts_with = "zenoh_config")]
+    pub(crate) zenoh_config_dir: Option<PathBuf>,
+    /// Agents per agent process (default 1: one process per agent).
+    #[arg(long, default_value_t = 1)]
+    pub(crate) agents_per_process: u32,
+    /// Restart an agent or the leader that dies (the plant holds the
+    /// step; the agent resumes from its checkpoint with its learned weights).
+    #[arg(long)]
+    pub(crate) restart: bool,
+    /// With --restart: seconds the plant holds the step for a process
+    /// that died (default 15). Keep it below twice --step-timeout: the
+    /// dead agent's neighbours wait that long for the plant.
+    #[arg(long, requires = "restart", value_parser = positive_seconds, allow_negative_numbers = true)]
+    pub(crate) rejoin_timeout: Option<f64>,
+}
+
+/// `formation plant SCENARIO`: the plant process.
+#[derive(clap::Args, Debug, Clone)]
+pub(crate) struct PlantArgs {
+    /// Scenario file (TOML).
+    pub(crate) scenario: PathBuf,
+    /// Output directory.
+    #[arg(long, default_value = "results")]
+    pub(crate) out: PathBuf,
+    /// Override the horizon in seconds.
+    #[arg(long, allow_negative_numbers = true)]
+    pub(crate) horizon: Option<f64>,
+    /// Record every step's messages into this MCAP file (JSON with JSON
+    /// Schemas: Foxglove opens it; docs/output.md).
+    #[arg(long)]
+    pub(crate) record: Option<PathBuf>,
+    /// lockstep: every step waits for every message (byte-identical to
+    /// `sim`); realtime: the plant ticks on the wall clock and waits for
+    /// nothing, the others answer on arrival; a scenario's [network] is
+    /// then injected on the real links (docs/realtime.md).
+    #[arg(long, default_value = "lockstep")]
+    pub(crate) clock: ClockArg,
+    /// With --clock realtime: the share of ticks, 0 to 1, that may start
+    /// more than a control period late before the run fails "real time
+    /// not held" (default 0.01). 1 tolerates any overrun, for a run that
+    /// checks something other than the schedule; overruns are counted
+    /// in summary.json either way.
+    #[arg(long, value_name = "SHARE", value_parser = share)]
+    pub(crate) overrun_limit: Option<f64>,
+    #[command(flatten)]
+    pub(crate) net: NetArgs,
+    #[command(flatten)]
+    pub(crate) timeouts: TimeoutArgs,
+    #[command(flatten)]
+    pub(crate) child: ChildArgs,
+    /// Fail the run when a process dies, or wait for it to rejoin
+    /// (`agent --resume`, `leader --resume`).
+    #[arg(long, value_enum, default_value = "fail")]
+    pub(crate) on_loss: OnLoss,
+    /// With --on-loss wait: seconds to hold the step for a process that
+    /// died (default 15). Keep it below twice --step-timeout: the dead
+    /// agent's neighbours wait that long for the plant.
+    #[arg(long, value_parser = positive_seconds, allow_negative_numbers = true)]
+    pub(crate) rejoin_timeout: Option<f64>,
+}
+
+/// `formation leader`: the leader process.
+#[derive(clap::Args, Debug, Clone)]
+pub(crate) struct LeaderArgs {
+    /// Scenario file (TOML), for offline use: without one the leader gets
+    /// its configuration from the plant (then --run is needed).
+    pub(crate) scenario: Option<PathBuf>,
+    /// Override the horizon in seconds (with a scenario file; it must
+    /// agree with the plant's).
+    #[arg(long, allow_negative_numbers = true, requires = "scenario")]
+    pub(crate) horizon: Option<f64>,
+    #[command(flatten)]
+    pub(crate) net: NetArgs,
+    #[command(flatten)]
+    pub(crate) timeouts: TimeoutArgs,
+    #[command(flatten)]
+    pub(crate) child: ChildArgs,
+    /// Rejoin a running run (one whose plant holds the step: `plant
+    /// --on-loss wait`).
+    #[arg(long)]
+    pub(crate) resume: bool,
+}
+
+/// `formation agent --id I`: one agent process (or several, `--ids`).
+#[derive(clap::Args, Debug, Clone)]
+pub(crate) struct AgentArgs {
+    /// Scenario file (TOML), for offline use: without one the agent gets
+    /// its configuration from the plant (then --run is needed), and
+    /// nothing of the plant's model or delays reaches this host.
+    pub(crate) scenario: Option<PathBuf>,
+    /// Agent id, 1-based.
+    #[arg(long, required_unless_present = "ids", conflicts_with = "ids")]
+    pub(crate) id: Option<u32>,
+    /// Several agents in this one process (one Zenoh session, each agent
+    /// its own keys and token): ranges and lists, e.g. `1-16` or `1-4,9`.
+    #[arg(long, value_parser = id_list)]
+    pub(crate) ids: Option<IdList>,
+    /// Override the horizon in seconds.
+    #[arg(long, allow_negative_numbers = true, requires = "scenario")]
+    pub(crate) horizon: Option<f64>,
+    #[command(flatten)]
+    pub(crate) net: NetArgs,
+    #[command(flatten)]
+    pub(crate) timeouts: TimeoutArgs,
+    #[command(flatten)]
+    pub(crate) child: ChildArgs,
+    /// Write a checkpoint every 250 steps into DIR (agent-<i>.ckpt).
+    #[arg(long, value_name = "DIR")]
+    pub(crate) checkpoint_dir: Option<PathBuf>,
+    /// Rejoin a running run (one whose plant holds the step: `plant
+    /// --on-loss wait`), from the checkpoint in --checkpoint-dir when
+    /// there is one, with its learned weights.
+    #[arg(long)]
+    pub(crate) resume: bool,
+}
+
+/// `formation bench`: lockstep step time, or real-time tick quality.
+#[derive(clap::Args, Debug, Clone)]
+pub(crate) struct BenchArgs {
+    /// Agent counts to measure: double integrators on a polygon up to 100, on
+    /// the most nearly square rows × cols grid above (1000 = 25 × 40).
+    #[arg(long, value_delimiter = ',', default_value = "4,16")]
+    pub(crate) agents: Vec<usize>,
+    /// Control steps per run (lockstep) or ticks per run (realtime).
+    #[arg(long, default_value_t = 2000)]
+    pub(crate) steps: u64,
+    /// Lockstep: ping-pong round trips to time (after 200 warm-up ones; default 2000).
+    #[arg(long)]
+    pub(crate) iterations: Option<usize>,
+    /// Write the results as JSON here too.
+    #[arg(long)]
+    pub(crate) json: Option<PathBuf>,
+    /// Lockstep: agents per agent process (as `launch --agents-per-process`; default 1).
+    #[arg(long)]
+    pub(crate) agents_per_process: Option<u32>,
+    /// Lockstep: a Zenoh configuration file for every session of the
+    /// benchmark (e.g. transport tuning); its endpoints are replaced by
+    /// loopback ones.
+    #[arg(long, value_name = "FILE")]
+    pub(crate) zenoh_config: Option<PathBuf>,
+    /// Lockstep: peer (default), every process a peer on loopback (full
+    /// mesh); client, every process, the ping-pong pair included, a client
+    /// of the router at --connect.
+    #[arg(long)]
+    pub(crate) mode: Option<Mode>,
+    /// The router (zenohd) for --mode client, e.g. tcp/127.0.0.1:7447.
+    #[arg(long, required_if_eq("mode", "client"))]
+    pub(crate) connect: Option<String>,
+    /// lockstep: steps per second against the round trip; realtime: how
+    /// well the plant keeps to the wall clock (ticks on time, lateness
+    /// p99) for each --agents at the matching --periods, against a bare
+    /// thread timer and a tokio timer measured in the same run.
+    #[arg(long, default_value = "lockstep")]
+    pub(crate) clock: ClockArg,
+    /// Realtime: the control period of each --agents entry, s (one value:
+    /// the same for all; default 0.001,0.005).
+    #[arg(long, value_delimiter = ',')]
+    pub(crate) periods: Option<Vec<f64>>,
+}
+
 /// `formation record --run ID --out FILE.mcap`: an observer that records one
 /// run (docs/recording.md).
 #[derive(clap::Args, Debug, Clone)]
@@ -295,8 +370,8 @@ pub(crate) struct RecordArgs {
 /// `formation replay FILE.mcap`: republishes a recording (docs/recording.md).
 /// It listens on `--endpoint` as a plant does (default tcp/127.0.0.1:7447),
 /// so `tap`, `topics` and other observers connect there; `--run NEW_ID`
-/// republishes under another run id. The run-process flags (timeouts,
-/// restarts) do not apply.
+/// republishes under another run id. It takes the connection flags only (no
+/// timeouts or restarts: it is not a process of a run).
 #[derive(clap::Args, Debug, Clone)]
 pub(crate) struct ReplayArgs {
     /// A file written by `formation record`.
@@ -350,7 +425,8 @@ pub(crate) struct DelayProxyArgs {
     pub(crate) seed: u64,
 }
 
-/// How a process of a run reaches the others.
+/// How a process reaches the others: every process command, `replay` and
+/// `bench-pong`.
 #[derive(clap::Args, Debug, Clone)]
 pub(crate) struct NetArgs {
     /// Run id (default: the scenario's `run`, else its `name`).
@@ -375,10 +451,11 @@ pub(crate) struct NetArgs {
     /// when no flag names any (docs/deploy: deploy/README.md).
     #[arg(long, value_name = "FILE")]
     pub(crate) zenoh_config: Option<PathBuf>,
-    /// `launch`: one Zenoh configuration per process, DIR/plant.json5,
-    /// DIR/leader.json5, DIR/agent-<i>.json5 (what `formation certs` writes).
-    #[arg(long, value_name = "DIR", conflicts_with = "zenoh_config")]
-    pub(crate) zenoh_config_dir: Option<PathBuf>,
+}
+
+/// The timeouts of a run's processes: `launch`, `plant`, `leader`, `agent`.
+#[derive(clap::Args, Debug, Clone)]
+pub(crate) struct TimeoutArgs {
     /// Seconds the startup barrier waits for the other processes.
     #[arg(long, default_value_t = 30.0, value_parser = positive_seconds, allow_negative_numbers = true)]
     pub(crate) startup_timeout: f64,
@@ -386,14 +463,24 @@ pub(crate) struct NetArgs {
     /// give up on a silent plant after twice this).
     #[arg(long, default_value_t = 10.0, value_parser = positive_seconds, allow_negative_numbers = true)]
     pub(crate) step_timeout: f64,
+}
+
+/// A process `launch` (or `bench`) starts as its child.
+#[derive(clap::Args, Debug, Clone)]
+pub(crate) struct ChildArgs {
     /// Exit when stdin closes (set by `launch` on its children).
     #[arg(long, hide = true)]
     pub(crate) exit_with_parent: bool,
-    #[command(flatten)]
-    pub(crate) restart: RestartArgs,
-    /// `launch`: agents per agent process (default 1: one process per agent).
-    #[arg(long, default_value_t = 1)]
-    pub(crate) agents_per_process: u32,
+}
+
+impl ChildArgs {
+    /// Arms the exit on a closed stdin, the plant with a grace to write its files.
+    pub(crate) fn arm(&self, role: Role) {
+        if self.exit_with_parent {
+            let grace = if role == Role::Plant { Duration::from_secs(5) } else { Duration::ZERO };
+            formation_runtime::launch::exit_with_parent(grace);
+        }
+    }
 }
 
 /// What to do when a process dies mid-run.
@@ -405,37 +492,9 @@ pub(crate) enum OnLoss {
     Wait,
 }
 
-/// Restart flags (docs/design.md, "Restarts").
-#[derive(clap::Args, Debug, Clone)]
-pub(crate) struct RestartArgs {
-    /// `launch`: restart an agent or the leader that dies (the plant holds the
-    /// step; the agent resumes from its checkpoint with its learned weights).
-    #[arg(long)]
-    pub(crate) restart: bool,
-    /// `plant`: fail the run when a process dies, or wait for it to rejoin.
-    #[arg(long, value_enum, default_value = "fail")]
-    pub(crate) on_loss: OnLoss,
-    /// `plant`, `launch --restart`: seconds to hold the step for a process that died.
-    /// Keep it below twice --step-timeout: the dead agent's neighbours wait that long for the plant.
-    #[arg(long, default_value_t = 15.0, value_parser = positive_seconds, allow_negative_numbers = true)]
-    pub(crate) rejoin_timeout: f64,
-    /// `agent`: write a checkpoint every 250 steps into DIR (agent-<i>.ckpt).
-    #[arg(long)]
-    pub(crate) checkpoint_dir: Option<PathBuf>,
-    /// `agent`, `leader`: rejoin a running run (an agent from its checkpoint in --checkpoint-dir).
-    #[arg(long)]
-    pub(crate) resume: bool,
-}
-
-impl RestartArgs {
-    fn options(&self) -> RestartOptions {
-        RestartOptions {
-            rejoin: (self.on_loss == OnLoss::Wait).then(|| Duration::from_secs_f64(self.rejoin_timeout)),
-            checkpoint_dir: self.checkpoint_dir.clone(),
-            resume: self.resume,
-        }
-    }
-}
+/// Seconds the plant holds the step for a process that died, unless
+/// `--rejoin-timeout` says otherwise.
+pub(crate) const DEFAULT_REJOIN_TIMEOUT: f64 = 15.0;
 
 /// Connection flags of the inspection commands.
 #[derive(clap::Args, Debug, Clone)]
@@ -606,18 +665,22 @@ impl NetArgs {
         }
     }
 
-    pub(crate) fn node(&self, scenario: Option<&Scenario>, role: Role) -> Result<NodeOptions> {
-        if self.exit_with_parent {
-            let grace = if role == Role::Plant { Duration::from_secs(5) } else { Duration::ZERO };
-            formation_runtime::launch::exit_with_parent(grace);
-        }
+    /// A run process's options: these connection flags, `timeouts` and
+    /// what it does about restarts.
+    pub(crate) fn node(
+        &self,
+        scenario: Option<&Scenario>,
+        role: Role,
+        timeouts: &TimeoutArgs,
+        restart: RestartOptions,
+    ) -> Result<NodeOptions> {
         let run = self.run_id(scenario)?;
         Ok(NodeOptions {
             zenoh: self.zenoh(role)?,
             run,
-            startup_timeout: Duration::from_secs_f64(self.startup_timeout),
-            step_timeout: Duration::from_secs_f64(self.step_timeout),
-            restart: self.restart.options(),
+            startup_timeout: Duration::from_secs_f64(timeouts.startup_timeout),
+            step_timeout: Duration::from_secs_f64(timeouts.step_timeout),
+            restart,
             clock: formation_core::messages::Clock::Lockstep,
             overrun_limit: formation_runtime::output::DEFAULT_OVERRUN_LIMIT,
         })
@@ -652,5 +715,126 @@ impl TapNetArgs {
 
     pub(crate) fn run(&self) -> Result<Option<RunId>> {
         self.run.clone().map(RunId::new).transpose().context("--run")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Cli;
+    use clap::CommandFactory;
+    use std::collections::BTreeMap;
+
+    /// Every flag each subcommand accepts, and only those: each was checked
+    /// to be used by its command, or refused with the reason in a mode that
+    /// cannot use it (tests/integration/cli.rs,
+    /// `flags_a_command_cannot_use_are_refused_not_ignored`). A shared group
+    /// flattened into a command that does not use it — how `agent
+    /// --zenoh-config-dir` was once accepted and ignored, so an agent ran
+    /// without TLS — fails here until the new pair is decided.
+    const ACCEPTED: &[(&str, &str)] = &[
+        ("sim", "horizon no-plot out record threads"),
+        ("check", ""),
+        ("rigidity", "json"),
+        (
+            "launch",
+            "agents-per-process clock connect endpoint horizon listen mode no-plot out overrun-limit record \
+             rejoin-timeout restart run startup-timeout step-timeout zenoh-config zenoh-config-dir",
+        ),
+        (
+            "plant",
+            "clock connect endpoint exit-with-parent horizon listen mode on-loss out overrun-limit record \
+             rejoin-timeout run startup-timeout step-timeout zenoh-config",
+        ),
+        (
+            "leader",
+            "connect endpoint exit-with-parent horizon listen mode resume run startup-timeout step-timeout \
+             zenoh-config",
+        ),
+        (
+            "agent",
+            "checkpoint-dir connect endpoint exit-with-parent horizon id ids listen mode resume run \
+             startup-timeout step-timeout zenoh-config",
+        ),
+        ("tap", "connect connect-timeout count duration endpoint hz mode run zenoh-config"),
+        ("plot", "compare height max-points out width"),
+        ("compare", "ablate horizon no-plot out"),
+        (
+            "sweep",
+            "delay-max hold-ade horizon jitter keep-delays latency loss out param-range pos-range runs seed \
+             success-ade success-sigma threads vel-range",
+        ),
+        ("bench", "agents agents-per-process clock connect iterations json mode periods steps zenoh-config"),
+        ("certs", "agents force out router"),
+        ("bench-pong", "connect endpoint exit-with-parent listen mode run zenoh-config"),
+        ("record", "connect connect-timeout endpoint listen mode out run zenoh-config"),
+        ("replay", "connect endpoint listen mode run speed wait-subscriber zenoh-config"),
+        ("view", "connect connect-timeout endpoint mode port run scenario speed zenoh-config"),
+        ("delay-proxy", "connect delay jitter listen seed"),
+        ("topics", "connect connect-timeout duration endpoint mode run zenoh-config"),
+    ];
+
+    /// What `launch` writes on its children's command lines, this binary
+    /// accepts: every child of a plan with each option set parses.
+    #[test]
+    fn the_children_launch_starts_parse() {
+        use clap::Parser;
+        use formation_runtime::launch::{LaunchPlan, ZenohConfigs};
+        for (clock, restart, configs) in [
+            (formation_core::messages::Clock::Lockstep, Some(5.0), Some(ZenohConfigs::PerProcess("dir".into()))),
+            (formation_core::messages::Clock::Realtime, None, Some(ZenohConfigs::One("z.json5".into()))),
+        ] {
+            let plan = LaunchPlan {
+                exe: "formation".into(),
+                scenario: "s.toml".into(),
+                out: "out".into(),
+                horizon: Some(1.5),
+                run: formation_runtime::keys::RunId::new("r".to_string()).unwrap(),
+                endpoint: Some("tcp/127.0.0.1:7447".into()),
+                mode: formation_runtime::session::Mode::Client,
+                connect: vec!["tcp/127.0.0.1:7448".into()],
+                startup_timeout: 30.0,
+                step_timeout: 10.0,
+                agents: 4,
+                grace: std::time::Duration::from_secs(3),
+                restart,
+                agents_per_process: 1,
+                record: Some("run.mcap".into()),
+                zenoh_config: configs,
+                clock,
+                overrun_limit: (clock == formation_core::messages::Clock::Realtime).then_some(0.5),
+            };
+            let mut argvs = vec![plan.plant_argv(), plan.leader_argv(), plan.agent_argv(3), plan.agents_argv(1, 2)];
+            argvs.extend([plan.agent_argv(3), plan.leader_argv()].map(|mut v| {
+                v.push("--resume".into());
+                v
+            }));
+            for argv in argvs {
+                let parsed = Cli::try_parse_from(std::iter::once("formation".to_string()).chain(argv.iter().cloned()));
+                assert!(parsed.is_ok(), "{argv:?}: {}", parsed.unwrap_err());
+            }
+        }
+    }
+
+    #[test]
+    fn every_subcommand_accepts_exactly_the_flags_it_uses() {
+        let want: BTreeMap<&str, Vec<&str>> =
+            ACCEPTED.iter().map(|(c, f)| (*c, f.split_whitespace().collect())).collect();
+        let mut got = BTreeMap::new();
+        for sub in Cli::command().get_subcommands() {
+            let mut flags: Vec<String> = sub
+                .get_arguments()
+                .filter_map(|a| a.get_long().map(str::to_string))
+                .filter(|l| l != "help" && l != "version")
+                .collect();
+            flags.sort();
+            got.insert(sub.get_name().to_string(), flags);
+        }
+        for (name, flags) in &got {
+            let want = want.get(name.as_str()).unwrap_or_else(|| panic!("`{name}`: a new subcommand: list its flags"));
+            assert_eq!(flags, want, "`{name}`: the flags it accepts changed: decide each new one");
+        }
+        for name in want.keys() {
+            assert!(got.contains_key(*name), "`{name}` is listed but is no subcommand");
+        }
     }
 }

@@ -1,6 +1,9 @@
 //! The bodies of the commands that are not reports (those are in `report.rs`).
 
-use crate::args::{NetArgs, Role, DEFAULT_ENDPOINT};
+use crate::args::{
+    AgentArgs, BenchArgs, ChildArgs, LaunchArgs, LeaderArgs, NetArgs, OnLoss, PlantArgs, Role, DEFAULT_ENDPOINT,
+    DEFAULT_REJOIN_TIMEOUT,
+};
 use anyhow::{Context, Result};
 use formation_core::engine::Engine;
 use formation_core::network::AsyncEngine;
@@ -18,7 +21,7 @@ use formation_core::scenario::Scenario;
 use formation_runtime::keys::Process;
 use formation_runtime::keys::RunId;
 use formation_runtime::launch::ZenohConfigs;
-use formation_runtime::node::{self, NodeOptions, SetupSource};
+use formation_runtime::node::{self, NodeOptions, RestartOptions, SetupSource};
 use formation_runtime::output::{self, RunRecorder, SummaryFile};
 use formation_runtime::session::{ConfigFile, Mode, ZenohOptions};
 use std::path::Path;
@@ -224,43 +227,38 @@ fn free_loopback_endpoint() -> Result<String> {
     Ok(format!("tcp/127.0.0.1:{}", listener.local_addr()?.port()))
 }
 
-pub(crate) fn launch(
-    path: &Path,
-    out: &Path,
-    horizon: Option<f64>,
-    net: &NetArgs,
-    record: Option<&Path>,
-    choice: ClockChoice,
-) -> Result<()> {
+pub(crate) fn launch(a: &LaunchArgs) -> Result<()> {
+    let (path, out, horizon, net, record) = (&a.scenario, &a.out, a.horizon, &a.net, a.record.as_deref());
     let scenario = load(path, horizon)?;
-    check_clock(&scenario, path, net, choice)?;
+    let choice = ClockChoice { clock: a.clock.into(), overrun_limit: a.overrun_limit };
+    check_clock(&scenario, path, choice, a.restart)?;
     let clock = choice.clock;
-    anyhow::ensure!(net.agents_per_process >= 1, "--agents-per-process 0: at least one agent per process");
-    let processes = (scenario.agent_count() as u32).div_ceil(net.agents_per_process) + 2;
+    anyhow::ensure!(a.agents_per_process >= 1, "--agents-per-process 0: at least one agent per process");
+    let processes = (scenario.agent_count() as u32).div_ceil(a.agents_per_process) + 2;
     anyhow::ensure!(
         processes <= MAX_PROCESSES,
         "{}: {} agents at --agents-per-process {} would be {processes} processes; launch starts at most \
          {MAX_PROCESSES} (give --agents-per-process {} or more)",
         path.display(),
         scenario.agent_count(),
-        net.agents_per_process,
+        a.agents_per_process,
         (scenario.agent_count() as u32).div_ceil(MAX_PROCESSES - 2)
     );
     anyhow::ensure!(
-        !(net.restart.restart && net.agents_per_process > 1),
+        !(a.restart && a.agents_per_process > 1),
         "--restart with --agents-per-process {}: a restart resumes one agent per process",
-        net.agents_per_process
+        a.agents_per_process
     );
-    let configs = match (&net.zenoh_config, &net.zenoh_config_dir) {
+    let configs = match (&net.zenoh_config, &a.zenoh_config_dir) {
         (Some(file), _) => Some(ZenohConfigs::One(file.clone())),
         (None, Some(dir)) => Some(ZenohConfigs::PerProcess(dir.clone())),
         (None, None) => None,
     };
     anyhow::ensure!(
-        !(matches!(configs, Some(ZenohConfigs::PerProcess(_))) && net.agents_per_process > 1),
+        !(matches!(configs, Some(ZenohConfigs::PerProcess(_))) && a.agents_per_process > 1),
         "--zenoh-config-dir with --agents-per-process {}: a per-process configuration is one identity, \
          and one process would hold several agents",
-        net.agents_per_process
+        a.agents_per_process
     );
     // The plant's file decides the mode and whether launch picks an endpoint.
     let (plant_file, mode) =
@@ -316,12 +314,12 @@ pub(crate) fn launch(
         endpoint,
         mode,
         connect: net.connect.clone(),
-        startup_timeout: net.startup_timeout,
-        step_timeout: net.step_timeout,
+        startup_timeout: a.timeouts.startup_timeout,
+        step_timeout: a.timeouts.step_timeout,
         agents,
         grace: Duration::from_secs(3),
-        restart: net.restart.restart.then_some(net.restart.rejoin_timeout),
-        agents_per_process: net.agents_per_process,
+        restart: a.restart.then_some(a.rejoin_timeout.unwrap_or(DEFAULT_REJOIN_TIMEOUT)),
+        agents_per_process: a.agents_per_process,
         record: record.map(Path::to_path_buf),
         zenoh_config: configs,
         clock,
@@ -466,13 +464,49 @@ pub(crate) fn certs(out: &Path, agents: u32, router: &str, force: bool) -> Resul
     Ok(())
 }
 
-pub(crate) fn bench_pong(net: &NetArgs) -> Result<()> {
-    if net.exit_with_parent {
+pub(crate) fn bench_pong(net: &NetArgs, child: &ChildArgs) -> Result<()> {
+    if child.exit_with_parent {
         formation_runtime::launch::exit_with_parent(Duration::ZERO);
     }
     let run = RunId::new(net.run.clone().unwrap_or_else(|| "bench".into())).context("--run")?;
     formation_runtime::bench::pong(&net.zenoh(Role::Other)?, &run, Duration::from_secs(5))?;
     Ok(())
+}
+
+/// `formation bench`: the lockstep or the real-time benchmark; a flag of the
+/// other one is refused, not ignored.
+pub(crate) fn bench_cmd(a: &BenchArgs) -> Result<()> {
+    if a.clock == crate::args::ClockArg::Realtime {
+        let lockstep_only = [
+            ("--iterations", a.iterations.is_some()),
+            ("--agents-per-process", a.agents_per_process.is_some()),
+            ("--zenoh-config", a.zenoh_config.is_some()),
+            ("--mode", a.mode.is_some()),
+            ("--connect", a.connect.is_some()),
+        ];
+        if let Some((flag, _)) = lockstep_only.iter().find(|(_, given)| *given) {
+            anyhow::bail!(
+                "{flag} applies to the lockstep bench: `bench --clock realtime` launches its runs on loopback \
+                 peers, one process per agent, and measures no round trip"
+            );
+        }
+        let periods = a.periods.clone().unwrap_or_else(|| vec![0.001, 0.005]);
+        return bench_realtime(&a.agents, &periods, a.steps, a.json.as_deref());
+    }
+    anyhow::ensure!(
+        a.periods.is_none(),
+        "--periods applies to `bench --clock realtime`: a lockstep step waits for every message and has no period"
+    );
+    let router = match a.mode.unwrap_or_default() {
+        Mode::Client => a.connect.as_deref(),
+        Mode::Peer => {
+            anyhow::ensure!(a.connect.is_none(), "--connect applies with --mode client (the router to go through)");
+            None
+        }
+    };
+    let setup =
+        BenchSetup { per_process: a.agents_per_process.unwrap_or(1), zenoh_config: a.zenoh_config.as_deref(), router };
+    bench(&a.agents, a.steps, a.iterations.unwrap_or(2000), a.json.as_deref(), &setup)
 }
 
 /// How `formation bench` connects its processes.
@@ -699,7 +733,7 @@ pub(crate) struct ClockChoice {
 /// real-time runtime, which injects it on the real links; lockstep would
 /// ignore it, so it is refused there rather than silently ignored. A
 /// real-time run waits for no one, so it takes no restarts.
-fn check_clock(scenario: &Scenario, path: &Path, net: &NetArgs, choice: ClockChoice) -> Result<()> {
+fn check_clock(scenario: &Scenario, path: &Path, choice: ClockChoice, waits_for_loss: bool) -> Result<()> {
     let clock = choice.clock;
     if clock == Clock::Lockstep && choice.overrun_limit.is_some() {
         anyhow::bail!(
@@ -715,48 +749,54 @@ fn check_clock(scenario: &Scenario, path: &Path, net: &NetArgs, choice: ClockCho
             path.display()
         );
     }
-    if clock == Clock::Realtime && (net.restart.restart || net.restart.on_loss == crate::args::OnLoss::Wait) {
+    if clock == Clock::Realtime && waits_for_loss {
         anyhow::bail!("--clock realtime with --restart or --on-loss wait: a real-time run waits for no one");
     }
     Ok(())
 }
 
 /// `formation plant`.
-pub(crate) fn plant(
-    scenario: &Path,
-    out: &Path,
-    horizon: Option<f64>,
-    net: &NetArgs,
-    record: Option<&Path>,
-    choice: ClockChoice,
-) -> Result<()> {
-    let s = load(scenario, horizon)?;
-    check_clock(&s, scenario, net, choice)?;
+pub(crate) fn plant(a: &PlantArgs) -> Result<()> {
+    a.child.arm(Role::Plant);
+    let s = load(&a.scenario, a.horizon)?;
+    let choice = ClockChoice { clock: a.clock.into(), overrun_limit: a.overrun_limit };
+    let wait = a.on_loss == OnLoss::Wait;
+    check_clock(&s, &a.scenario, choice, wait)?;
+    anyhow::ensure!(
+        wait || a.rejoin_timeout.is_none(),
+        "--rejoin-timeout applies with --on-loss wait: with --on-loss fail a death ends the run at once"
+    );
+    let rejoin = a.rejoin_timeout.unwrap_or(DEFAULT_REJOIN_TIMEOUT);
+    let restart = RestartOptions { rejoin: wait.then(|| Duration::from_secs_f64(rejoin)), ..RestartOptions::default() };
     let opts = NodeOptions {
         clock: choice.clock,
         overrun_limit: choice.overrun_limit.unwrap_or(output::DEFAULT_OVERRUN_LIMIT),
-        ..net.node(Some(&s), Role::Plant)?
+        ..a.net.node(Some(&s), Role::Plant, &a.timeouts, restart)?
     };
-    node::run_plant(&s, &opts, out, record)?;
+    node::run_plant(&s, &opts, &a.out, a.record.as_deref())?;
     Ok(())
 }
 
 /// `formation leader [SCENARIO]`.
-pub(crate) fn leader(scenario: Option<&Path>, horizon: Option<f64>, net: &NetArgs) -> Result<()> {
-    let s = scenario.map(|p| load(p, horizon)).transpose()?;
+pub(crate) fn leader(a: &LeaderArgs) -> Result<()> {
+    a.child.arm(Role::Other);
+    let s = a.scenario.as_deref().map(|p| load(p, a.horizon)).transpose()?;
     let source = match &s {
         Some(s) => SetupSource::Local(s.leader_setup()),
         None => SetupSource::Plant,
     };
-    node::run_leader(&source, &net.node(s.as_ref(), Role::Other)?)?;
+    let restart = RestartOptions { resume: a.resume, ..RestartOptions::default() };
+    node::run_leader(&source, &a.net.node(s.as_ref(), Role::Other, &a.timeouts, restart)?)?;
     Ok(())
 }
 
 /// `formation agent [SCENARIO] --id I` or `--ids 1-16`.
-pub(crate) fn agent(scenario: Option<&Path>, ids: &[u32], horizon: Option<f64>, net: &NetArgs) -> Result<()> {
-    let s = scenario.map(|p| load(p, horizon)).transpose()?;
+pub(crate) fn agent(a: &AgentArgs) -> Result<()> {
+    a.child.arm(Role::Other);
+    let ids: Vec<u32> = a.ids.clone().map_or_else(|| a.id.iter().copied().collect(), |l| l.0);
+    let s = a.scenario.as_deref().map(|p| load(p, a.horizon)).transpose()?;
     let mut hosted = Vec::new();
-    for &id in ids {
+    for &id in &ids {
         anyhow::ensure!(id >= 1, "--id {id}: agent ids are 1-based");
         let source = match &s {
             Some(s) => {
@@ -769,7 +809,8 @@ pub(crate) fn agent(scenario: Option<&Path>, ids: &[u32], horizon: Option<f64>, 
         };
         hosted.push((id, source));
     }
-    node::run_agents(&hosted, &net.node(s.as_ref(), Role::Other)?)?;
+    let restart = RestartOptions { checkpoint_dir: a.checkpoint_dir.clone(), resume: a.resume, rejoin: None };
+    node::run_agents(&hosted, &a.net.node(s.as_ref(), Role::Other, &a.timeouts, restart)?)?;
     Ok(())
 }
 

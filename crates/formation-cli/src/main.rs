@@ -26,12 +26,12 @@ fn main() -> std::process::ExitCode {
     // Before any thread: Zenoh's pools, for this process and its children
     // (one shared worker in lockstep; Zenoh's own pools in real time).
     use crate::args::ClockArg::Realtime;
-    let realtime = matches!(
-        &cli.command,
-        Command::Launch { clock: Realtime, .. }
-            | Command::Plant { clock: Realtime, .. }
-            | Command::Bench { clock: Realtime, .. }
-    );
+    let realtime = match &cli.command {
+        Command::Launch(a) => a.clock == Realtime,
+        Command::Plant(a) => a.clock == Realtime,
+        Command::Bench(a) => a.clock == Realtime,
+        _ => false,
+    };
     formation_runtime::session::choose_zenoh_runtime(!realtime);
     let result = match &cli.command {
         Command::Sim { scenario, out, horizon, no_plot, record, threads } => {
@@ -40,20 +40,10 @@ fn main() -> std::process::ExitCode {
         }
         Command::Check { scenario } => commands::check(scenario),
         Command::Rigidity { scenario, json } => commands::rigidity_cmd(scenario, *json),
-        Command::Launch { scenario, out, horizon, net, no_plot, record, clock, overrun_limit } => {
-            let clock = commands::ClockChoice { clock: (*clock).into(), overrun_limit: *overrun_limit };
-            commands::launch(scenario, out, *horizon, net, record.as_deref(), clock)
-                .and_then(|()| commands::figures(out, *no_plot))
-        }
-        Command::Plant { scenario, out, horizon, net, record, clock, overrun_limit } => {
-            let clock = commands::ClockChoice { clock: (*clock).into(), overrun_limit: *overrun_limit };
-            commands::plant(scenario, out, *horizon, net, record.as_deref(), clock)
-        }
-        Command::Leader { scenario, horizon, net } => commands::leader(scenario.as_deref(), *horizon, net),
-        Command::Agent { scenario, id, ids, horizon, net } => {
-            let ids = ids.clone().map_or_else(|| id.iter().copied().collect(), |l| l.0);
-            commands::agent(scenario.as_deref(), &ids, *horizon, net)
-        }
+        Command::Launch(a) => commands::launch(a).and_then(|()| commands::figures(&a.out, a.no_plot)),
+        Command::Plant(a) => commands::plant(a),
+        Command::Leader(a) => commands::leader(a),
+        Command::Agent(a) => commands::agent(a),
         Command::Tap { keyexpr, hz, count, duration, net } => net.run().and_then(|run| {
             let keyexpr = match (keyexpr, &run) {
                 (Some(k), _) => k.clone(),
@@ -66,23 +56,9 @@ fn main() -> std::process::ExitCode {
         Command::Plot(a) => report::plot(a),
         Command::Compare(a) => report::compare(a),
         Command::Sweep(a) => report::sweep(a),
-        Command::Bench { agents, steps, json, clock: crate::args::ClockArg::Realtime, periods, .. } => {
-            commands::bench_realtime(agents, periods, *steps, json.as_deref())
-        }
-        Command::Bench { agents, steps, iterations, json, agents_per_process, zenoh_config, mode, connect, .. } => {
-            let router = match mode {
-                formation_runtime::session::Mode::Client => connect.as_deref(),
-                formation_runtime::session::Mode::Peer => None,
-            };
-            let setup = commands::BenchSetup {
-                per_process: *agents_per_process,
-                zenoh_config: zenoh_config.as_deref(),
-                router,
-            };
-            commands::bench(agents, *steps, *iterations, json.as_deref(), &setup)
-        }
+        Command::Bench(a) => commands::bench_cmd(a),
         Command::Certs { out, agents, router, force } => commands::certs(out, *agents, router, *force),
-        Command::BenchPong { net } => commands::bench_pong(net),
+        Command::BenchPong { net, child } => commands::bench_pong(net, child),
         Command::View { recording, speed, scenario, port, net } => {
             commands::view(recording.as_deref(), *speed, scenario.as_deref(), *port, net)
         }

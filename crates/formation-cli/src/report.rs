@@ -73,30 +73,30 @@ pub struct SweepArgs {
     /// Output directory: sweep.csv and sweep.png.
     #[arg(long, default_value = "sweep")]
     pub out: PathBuf,
-    /// Offset of each initial position component, uniform in [-R, R] (m).
-    #[arg(long, allow_negative_numbers = true, default_value_t = SweepRanges::default().pos_range)]
-    pub pos_range: f64,
-    /// Offset of each initial velocity component, uniform in [-R, R] (m/s).
-    #[arg(long, allow_negative_numbers = true, default_value_t = SweepRanges::default().vel_range)]
-    pub vel_range: f64,
+    /// Offset of each initial position component, uniform in [-R, R] (m; default 0.2).
+    #[arg(long, allow_negative_numbers = true)]
+    pub pos_range: Option<f64>,
+    /// Offset of each initial velocity component, uniform in [-R, R] (m/s; default 0.2).
+    #[arg(long, allow_negative_numbers = true)]
+    pub vel_range: Option<f64>,
     /// Delays tau_i uniform in [0, D] (s); default controller.tau_max.
     #[arg(long, allow_negative_numbers = true)]
     pub delay_max: Option<f64>,
-    /// Model parameters scaled by 1 + uniform [-F, F] (0 <= F <= 1).
-    #[arg(long, allow_negative_numbers = true, default_value_t = SweepRanges::default().param_range)]
-    pub param_range: f64,
+    /// Model parameters scaled by 1 + uniform [-F, F] (0 <= F <= 1; default 0.1).
+    #[arg(long, allow_negative_numbers = true)]
+    pub param_range: Option<f64>,
     /// Keep the scenario's delays instead of drawing them (not with --delay-max).
     #[arg(long)]
     pub keep_delays: bool,
     /// A run succeeds when all values are finite, it runs to the horizon, its final ADE is at most
-    /// this (m) and its final |sigma_min - sigma*| is at most --success-sigma.
-    #[arg(long, allow_negative_numbers = true, default_value_t = DEFAULT_SUCCESS_ADE)]
-    pub success_ade: f64,
+    /// this (m; default 0.05) and its final |sigma_min - sigma*| is at most --success-sigma.
+    #[arg(long, allow_negative_numbers = true)]
+    pub success_ade: Option<f64>,
     /// Largest final |sigma_min - sigma*| of a successful run, so a run ending in the flipped realization
     /// (small ADE, sigma_min near 1, two agents nearly colliding) fails; `inf` turns the check off;
-    /// not checked without sigma* or with output.sigma_min = false.
-    #[arg(long, allow_negative_numbers = true, default_value_t = DEFAULT_SUCCESS_SIGMA)]
-    pub success_sigma: f64,
+    /// not checked without sigma* or with output.sigma_min = false (default 0.1).
+    #[arg(long, allow_negative_numbers = true)]
+    pub success_sigma: Option<f64>,
     /// Override the horizon in seconds.
     #[arg(long, allow_negative_numbers = true)]
     pub horizon: Option<f64>,
@@ -109,13 +109,14 @@ pub struct SweepArgs {
     /// Network grid: loss probabilities in [0, 1), comma-separated (0,0.01,0.05 = 0, 1 and 5 %).
     #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
     pub loss: Vec<f64>,
-    /// Network grid: jitter bound of every link in seconds (each message takes latency + jitter * U[0, 1)).
-    #[arg(long, allow_negative_numbers = true, default_value_t = 0.0)]
-    pub jitter: f64,
+    /// Network grid: jitter bound of every link in seconds (each message takes latency + jitter * U[0, 1));
+    /// default 0.
+    #[arg(long, allow_negative_numbers = true)]
+    pub jitter: Option<f64>,
     /// Network grid: a run holds when it is finite to the horizon and its max ADE after the transient
-    /// is at most this (m).
-    #[arg(long, allow_negative_numbers = true, default_value_t = DEFAULT_HOLD_ADE)]
-    pub hold_ade: f64,
+    /// is at most this (m; default 0.1).
+    #[arg(long, allow_negative_numbers = true)]
+    pub hold_ade: Option<f64>,
 }
 
 /// `formation plot`.
@@ -197,20 +198,27 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     if !args.latency.is_empty() || !args.loss.is_empty() {
         return sweep_network(args);
     }
+    if let Some(flag) = [("--jitter", args.jitter.is_some()), ("--hold-ade", args.hold_ade.is_some())]
+        .iter()
+        .find_map(|(flag, given)| given.then_some(flag))
+    {
+        anyhow::bail!("{flag} belongs to the network grid (give --latency or --loss), not to the robustness sweep");
+    }
     let scenario = load(&args.scenario, args.horizon)?;
+    let defaults = SweepRanges::default();
     let opts = SweepOptions {
         runs: args.runs,
         seed: args.seed.unwrap_or(scenario.raw.seed),
         threads: args.threads,
         ranges: SweepRanges {
-            pos_range: args.pos_range,
-            vel_range: args.vel_range,
+            pos_range: args.pos_range.unwrap_or(defaults.pos_range),
+            vel_range: args.vel_range.unwrap_or(defaults.vel_range),
             delay_max: args.delay_max,
-            param_range: args.param_range,
+            param_range: args.param_range.unwrap_or(defaults.param_range),
             keep_delays: args.keep_delays,
         },
-        success_ade: args.success_ade,
-        success_sigma: args.success_sigma,
+        success_ade: args.success_ade.unwrap_or(DEFAULT_SUCCESS_ADE),
+        success_sigma: args.success_sigma.unwrap_or(DEFAULT_SUCCESS_SIGMA),
     };
     let delay_max = opts.validate(&scenario)?;
     println!(
@@ -219,10 +227,10 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         scenario.raw.name,
         scenario.raw.time.horizon,
         opts.seed,
-        args.pos_range,
-        args.vel_range,
+        opts.ranges.pos_range,
+        opts.ranges.vel_range,
         if args.keep_delays { "the scenario's delays".to_string() } else { format!("tau_i in [0, {delay_max}] s") },
-        100.0 * args.param_range
+        100.0 * opts.ranges.param_range
     );
     let bar = indicatif::ProgressBar::new(opts.runs as u64);
     bar.set_style(
@@ -247,21 +255,28 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
 
 /// `formation sweep --latency L1,L2,... --loss P1,P2,...`: the network grid.
 fn sweep_network(args: &SweepArgs) -> Result<()> {
-    if args.keep_delays || args.delay_max.is_some() {
-        anyhow::bail!(
-            "--keep-delays and --delay-max belong to the robustness sweep, not to the network grid (--latency, --loss)"
-        );
+    let robustness_only = [
+        ("--keep-delays", args.keep_delays),
+        ("--delay-max", args.delay_max.is_some()),
+        ("--pos-range", args.pos_range.is_some()),
+        ("--vel-range", args.vel_range.is_some()),
+        ("--param-range", args.param_range.is_some()),
+        ("--success-ade", args.success_ade.is_some()),
+        ("--success-sigma", args.success_sigma.is_some()),
+    ];
+    if let Some((flag, _)) = robustness_only.iter().find(|(_, given)| *given) {
+        anyhow::bail!("{flag} belongs to the robustness sweep, not to the network grid (--latency, --loss)");
     }
     let scenario = load(&args.scenario, args.horizon)?;
     let or_zero = |v: &[f64]| if v.is_empty() { vec![0.0] } else { v.to_vec() };
     let opts = NetworkSweepOptions {
         latencies: or_zero(&args.latency),
         losses: or_zero(&args.loss),
-        jitter: args.jitter,
+        jitter: args.jitter.unwrap_or(0.0),
         runs: args.runs,
         seed: args.seed.unwrap_or(scenario.raw.seed),
         threads: args.threads,
-        hold_ade: args.hold_ade,
+        hold_ade: args.hold_ade.unwrap_or(DEFAULT_HOLD_ADE),
     };
     opts.validate(&scenario)?;
     println!(
