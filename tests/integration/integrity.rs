@@ -210,7 +210,11 @@ fn a_forged_broadcast_racing_the_leader_is_never_used() {
 /// A million garbage messages from three flooders on the plant's keys
 /// during a launch: no genuine message is lost (the run completes,
 /// byte-identical to sim, integrity clean) and every garbage message is
-/// counted, as malformed or as dropped on the suspect lane.
+/// counted, as malformed or as dropped on the suspect lane, when the flood
+/// ended with the plant well before its last step. (Once the plant has
+/// left, a put finds no subscriber and is gone at once: on a busy machine
+/// the flood can end after the plant did though `launch` is still waiting
+/// for its children, so whether the launch is alive says nothing.)
 #[test]
 fn a_million_garbage_messages_cost_no_genuine_one() {
     const PER_FLOODER: u64 = 333_334;
@@ -247,7 +251,17 @@ fn a_million_garbage_messages_cost_no_genuine_one() {
         }));
     }
     let sessions: Vec<zenoh::Session> = flooders.into_iter().map(|t| t.join().expect("flooder")).collect();
-    let flood_ended_while_running = support::alive(launch.pid());
+    // The plant logs every 1000th step: one that had logged at most 7000 of
+    // 10 000 had at least 2000 steps to go, seconds in which what the
+    // flooders queued last is delivered and counted.
+    let last_logged = launch
+        .stderr_lines()
+        .iter()
+        .filter_map(|l| l.split("plant: progress step=").nth(1))
+        .filter_map(|rest| rest.split(|c: char| !c.is_ascii_digit()).next()?.parse::<u64>().ok())
+        .max()
+        .unwrap_or(0);
+    let flood_ended_well_before_the_end = last_logged <= 7000;
     let o = launch.finish(Duration::from_secs(180));
     for s in sessions {
         s.close().wait().expect("closing a flooder");
@@ -259,10 +273,15 @@ fn a_million_garbage_messages_cost_no_genuine_one() {
     assert_eq!(summary["integrity"]["status"], "clean", "{summary:#}");
     let drops = &summary["dropped_messages"];
     let seen = drops["malformed"].as_u64().unwrap() + drops["inbox_overflow"].as_u64().unwrap();
-    if flood_ended_while_running {
-        assert_eq!(seen, 3 * PER_FLOODER, "every garbage message counted once: {summary:#}");
+    if flood_ended_well_before_the_end {
+        assert_eq!(
+            seen,
+            3 * PER_FLOODER,
+            "every garbage message counted once (plant at step {last_logged}+ when the flood ended): {summary:#}"
+        );
     } else {
-        // A slow machine: the run ended first, and what came after it is not counted.
+        // The run was near its end (or over) first: what came after it is not counted.
         assert!(seen > 0 && seen <= 3 * PER_FLOODER, "{seen} counted: {summary:#}");
     }
+    eprintln!("flood: {seen} of {} counted; the plant had logged step {last_logged} when it ended", 3 * PER_FLOODER);
 }
