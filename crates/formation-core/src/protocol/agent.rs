@@ -9,7 +9,7 @@
 use super::slot::{same_id, Slots};
 use super::{Failure, Ledger, Machine, Process, Timeouts, Verdict};
 use crate::controller::{AgentConfig, AgentController, ControllerError, ControllerState};
-use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
+use crate::messages::{AgentControl, AgentState, LeaderBroadcast, Phase, PlantStatus};
 use std::time::Duration;
 
 /// What the agent has to send.
@@ -209,6 +209,18 @@ impl AgentMachine {
         };
         self.ledger.counters.count(verdict);
         verdict
+    }
+
+    /// The plant's status arrived from `sender`: from the plant's session,
+    /// a `Done` phase ends the run for this machine
+    /// ([`Self::handle_plant_done`]); from any other session it is an
+    /// impostor's, counted and not used.
+    pub fn handle_status(&mut self, sender: Option<&str>, status: &PlantStatus) -> Verdict {
+        let v = self.handle_from_plant(sender);
+        if v.accepted() && status.phase == Phase::Done {
+            self.handle_plant_done();
+        }
+        v
     }
 
     /// The plant announced that the run is over (real-time mode, where the

@@ -9,7 +9,7 @@
 use super::slot::{same_id, Slots};
 use super::{Failure, Ledger, Machine, Process, Timeouts, Verdict};
 use crate::leader::{Leader, LeaderError};
-use crate::messages::{AgentState, LeaderBroadcast};
+use crate::messages::{AgentState, LeaderBroadcast, Phase, PlantStatus};
 use std::collections::BTreeSet;
 use std::time::Duration;
 
@@ -75,6 +75,18 @@ impl LeaderMachine {
     pub fn realtime(mut self) -> Self {
         self.realtime = Some(false);
         self
+    }
+
+    /// The plant's status arrived from `sender`: from the plant's session,
+    /// a `Done` phase ends the run for this machine
+    /// ([`Self::handle_plant_done`]); from any other session it is an
+    /// impostor's, counted and not used.
+    pub fn handle_status(&mut self, sender: Option<&str>, status: &PlantStatus) -> Verdict {
+        let v = self.handle_from_plant(sender);
+        if v.accepted() && status.phase == Phase::Done {
+            self.handle_plant_done();
+        }
+        v
     }
 
     /// The plant announced that the run is over (real-time mode: the last

@@ -32,7 +32,7 @@ mod slot;
 
 pub use agent::{AgentMachine, AgentOutput};
 pub use leader::{LeaderMachine, LeaderOutput};
-pub use plant::{JoinVerdict, PlantMachine, RealtimeCounts, StepEnd, HISTORY};
+pub use plant::{JoinVerdict, PlantMachine, RealtimeCounts, StepEnd, HISTORY, REALTIME_SETTLE};
 
 /// How often (in steps) a restartable agent writes its checkpoint.
 pub const CHECKPOINT_EVERY: u64 = 250;
@@ -363,6 +363,19 @@ pub trait Machine {
     /// Mutable counters, for what only the driver sees (its inbox overflow).
     fn counters_mut(&mut self) -> &mut DropCounters {
         &mut self.ledger_mut().counters
+    }
+
+    /// A message only the plant may send (a catch-up) came from `sender`:
+    /// accepted from the plant's session, counted as an impostor's from any
+    /// other (what the driver applies only when accepted).
+    fn handle_from_plant(&mut self, sender: Option<&str>) -> Verdict {
+        match self.ledger().check_sender(Process::Plant, sender) {
+            Ok(()) => Verdict::Accepted,
+            Err(v) => {
+                self.counters_mut().count(v);
+                v
+            }
+        }
     }
 
     /// A payload that did not decode arrived.

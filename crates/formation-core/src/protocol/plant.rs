@@ -3,8 +3,10 @@
 //! and who may join the run.
 //!
 //! In real-time mode ([`PlantMachine::realtime`]) the plant does not wait for
-//! a step to complete: its driver calls [`PlantMachine::tick`] on the wall
-//! clock, once per control period. Tick k records step k with the newest
+//! a step to complete: tick k is due [`REALTIME_SETTLE`] after the startup
+//! barrier plus k control periods ([`PlantMachine::tick_due`], also its
+//! [`Machine::poll_timeout`]), and its driver calls [`PlantMachine::tick`]
+//! once it is due, however late. Tick k records step k with the newest
 //! control of each agent that arrived *before* the tick (zero until the
 //! first), then integrates [t_k, t_{k+1}] with those controls held (zero-order
 //! hold), so a control takes effect at the first tick after it arrives: the
@@ -90,9 +92,19 @@ pub struct PlantMachine {
     realtime: Option<Box<RealtimePlant>>,
 }
 
+/// In real time, tick 0 is due this long after the startup barrier: the
+/// processes' own start-up (the leader's presence and declarations
+/// spreading through the routers, first allocations) is not charged to the
+/// schedule.
+pub const REALTIME_SETTLE: Duration = Duration::from_millis(200);
+
 /// What the plant keeps in real-time mode.
 #[derive(Debug)]
 struct RealtimePlant {
+    /// The control period on the driver's clock.
+    period: Duration,
+    /// When tick 0 is due (set when the barrier completes).
+    t0: Option<Duration>,
     /// The true broadcast of each recorded step.
     truth: Leader,
     /// The step of the last states published (inputs of later steps cannot
@@ -198,7 +210,10 @@ impl PlantMachine {
             w_norm: 0.0,
             ages: None,
         };
+        let period = Duration::from_secs_f64(self.plant.control_period());
         self.realtime = Some(Box::new(RealtimePlant {
+            period,
+            t0: None,
             truth,
             published: None,
             recorded: (1..=n as u32).map(zero).collect(),
@@ -439,9 +454,11 @@ impl PlantMachine {
                 if self.present.len() == self.peers.len() {
                     self.phase = Phase::Running;
                     self.states_due = true;
-                    if self.realtime.is_some() {
-                        // Nothing waits: no step deadline (a death still ends the run).
+                    if let Some(rt) = &mut self.realtime {
+                        // Nothing waits: no step deadline (a death still ends
+                        // the run); the ticks start after the settle.
                         self.ledger.deadline.clear();
+                        rt.t0 = Some(now.saturating_add(REALTIME_SETTLE));
                     } else {
                         self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.step));
                     }
@@ -582,6 +599,16 @@ impl PlantMachine {
         self.realtime.is_none() && self.phase == Phase::Running && self.controls.complete() && self.broadcast.complete()
     }
 
+    /// Real-time mode: when the next tick (of the current step k) is due on
+    /// the driver's clock, t0 + k·Δ; `None` in lockstep, before the barrier
+    /// and after the run.
+    pub fn tick_due(&self) -> Option<Duration> {
+        let rt = self.realtime.as_deref()?;
+        let t0 = rt.t0.filter(|_| self.phase == Phase::Running)?;
+        let offset = rt.period.as_nanos().saturating_mul(u128::from(self.plant.step()));
+        Some(t0.saturating_add(Duration::from_nanos(u64::try_from(offset).unwrap_or(u64::MAX))))
+    }
+
     /// Real-time mode, at the wall-clock instant of step k (the current
     /// step, whose states the driver has just published): records step k
     /// with the controls held now and, unless k = K, integrates to k + 1
@@ -699,5 +726,10 @@ impl Machine for PlantMachine {
 
     fn ledger_mut(&mut self) -> &mut Ledger {
         &mut self.ledger
+    }
+
+    /// The deadline, or in real time the next tick if that comes first.
+    fn poll_timeout(&self) -> Option<Duration> {
+        [self.ledger.deadline.at, self.tick_due()].into_iter().flatten().min()
     }
 }

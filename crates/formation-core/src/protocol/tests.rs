@@ -6,7 +6,7 @@
 
 use super::*;
 use crate::engine::{Engine, Sink, SinkError};
-use crate::messages::{AgentControl, AgentState, LeaderBroadcast, Phase};
+use crate::messages::{AgentControl, AgentState, LeaderBroadcast, Phase, PlantStatus};
 use crate::metrics::Sample;
 use crate::plant::Plant;
 use crate::scenario::Scenario;
@@ -735,4 +735,59 @@ fn realtime_verdicts_stale_is_not_a_forgery_and_the_future_is() {
     assert_eq!(am.idle(), 1);
     am.handle_plant_done();
     assert!(am.finished());
+}
+
+/// The real-time schedule is the machine's: nothing is due before the
+/// barrier, tick 0 is due the settle after it, tick k k periods later, each
+/// its `poll_timeout` (real time has no step deadline), and nothing after
+/// the last tick; a late tick is still the one due (the driver catches up).
+#[test]
+fn the_realtime_plant_says_when_each_tick_is_due() {
+    let s = short(PAPER, 0.003);
+    let t = &s.raw.time;
+    let plant = Plant::new(s.plant_agents(), t.control_period, t.substeps, t.method).unwrap();
+    let n = s.agent_count() as u32;
+    let timeouts = Timeouts { startup: Duration::from_secs(30), step: Duration::from_secs(10) };
+    let mut pm = PlantMachine::new(plant, s.steps, Some(timeouts)).realtime(s.leader());
+    let start = Duration::from_secs(5);
+    pm.start(start);
+    assert_eq!(pm.tick_due(), None, "nothing is due before the barrier");
+    assert_eq!(pm.poll_timeout(), Some(start + timeouts.startup), "the barrier's deadline");
+    let barrier = Duration::from_secs(7);
+    for p in peers_of_plant(n) {
+        pm.handle_presence(p, true, barrier).unwrap();
+    }
+    let period = Duration::from_millis(1);
+    let mut rows = Rows::default();
+    for k in 0..=s.steps {
+        let due = barrier + REALTIME_SETTLE + period * k as u32;
+        assert_eq!(pm.tick_due(), Some(due), "tick {k}");
+        assert_eq!(pm.poll_timeout(), Some(due), "tick {k}: no step deadline in real time");
+        pm.poll_states().unwrap();
+        pm.tick(&mut rows).unwrap().unwrap();
+    }
+    assert_eq!(pm.tick_due(), None, "nothing after the last tick");
+    assert_eq!(rows.0.len() as u64, s.steps + 1);
+}
+
+/// The plant's status is the plant's: from another session it is an
+/// impostor's, counted, and does not end the run; the plant's own `Done`
+/// does (real time, where the last state may never come).
+#[test]
+fn only_the_plants_own_status_ends_a_realtime_run() {
+    let s = short(PAPER, 0.05);
+    let status = |phase| PlantStatus { step: 50, t: 0.05, ade: 0.0, sigma_min: 0.0, phase };
+    let mut am = AgentMachine::new(s.agent_config(2).unwrap(), s.steps, None).realtime();
+    let mut lm = LeaderMachine::new(s.leader(), s.leader_agent(), 4, s.dim(), s.steps, None).realtime();
+    am.expect_sender(Process::Plant, "plant-zid");
+    lm.expect_sender(Process::Plant, "plant-zid");
+    assert_eq!(am.handle_status(Some("forger"), &status(Phase::Done)), Verdict::Impostor);
+    assert_eq!(lm.handle_status(None, &status(Phase::Done)), Verdict::Impostor);
+    assert_eq!((am.counters().impostor, lm.counters().impostor), (1, 1));
+    assert!(!am.finished() && !lm.finished(), "a forged status ends nothing");
+    assert!(am.handle_status(Some("plant-zid"), &status(Phase::Running)).accepted());
+    assert!(!am.finished(), "a running status ends nothing");
+    assert!(am.handle_status(Some("plant-zid"), &status(Phase::Done)).accepted());
+    assert!(lm.handle_status(Some("plant-zid"), &status(Phase::Done)).accepted());
+    assert!(am.finished() && lm.finished());
 }

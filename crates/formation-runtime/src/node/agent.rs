@@ -9,7 +9,7 @@ use crate::keys::{self, Process, Topic};
 use crate::output::DropCounters;
 use formation_core::engine::EngineError;
 use formation_core::messages::{
-    AgentCheckpoint, AgentControl, AgentSetup, CatchUp, Clock, InputAgesAtUse, LeaderBroadcast, Phase, PlantStatus,
+    AgentCheckpoint, AgentControl, AgentSetup, CatchUp, Clock, InputAgesAtUse, LeaderBroadcast, PlantStatus,
     SetupReply, StepControls, StepStates, Timing,
 };
 use formation_core::network::Link;
@@ -141,9 +141,8 @@ impl Agent {
     /// the controls the plant does not have yet.
     /// Whether it was the plant's catch-up and was applied.
     fn catch_up(&mut self, msg: &Inbound, plant: &str) -> Result<bool, NodeError> {
-        if msg.sender.as_deref() != Some(plant) {
-            let v = formation_core::protocol::Verdict::Impostor;
-            self.machine.counters_mut().count(v);
+        let v = self.machine.handle_from_plant(msg.sender.as_deref());
+        if !v.accepted() {
             self.wire.note(self.machine.counters(), &msg.key, v);
             return Ok(false);
         }
@@ -527,13 +526,15 @@ fn handle(agents: &mut [Agent], node: &Wire, event: Event, intake: &mut Intake) 
             }
         }
         Event::Data { topic: Topic::Status, msg, .. } => {
-            // Real time: the plant's last tick is done (its own status only).
-            let done =
-                decode::<PlantStatus>(&msg.key, &msg.encoding, &msg.payload).is_some_and(|s| s.phase == Phase::Done);
-            if done && msg.sender.as_deref() == Some(plant) {
-                for a in agents.iter_mut() {
-                    a.machine.handle_plant_done();
-                }
+            // Real time: the plant's last tick is done (the machines take its own status only).
+            let Some(status) = decode::<PlantStatus>(&msg.key, &msg.encoding, &msg.payload) else {
+                let v = agents[0].machine.handle_malformed();
+                node.note(agents[0].machine.counters(), &msg.key, v);
+                return Ok(());
+            };
+            for a in agents.iter_mut() {
+                let v = a.machine.handle_status(msg.sender.as_deref(), &status);
+                node.note(a.machine.counters(), &msg.key, v);
             }
         }
         Event::Data { topic: Topic::Broadcast, msg, .. } => {

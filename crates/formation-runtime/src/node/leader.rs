@@ -1,15 +1,13 @@
 //! The leader process.
 
 use super::{
-    decode, failure, feed, injector_of, joined, linger_until_plant_leaves, run_inline, Driven, Event, Node, NodeError,
+    failure, feed, injector_of, joined, linger_until_plant_leaves, run_inline, Driven, Event, Node, NodeError,
     NodeOptions, SetupSource, Wake, Wire,
 };
 use crate::keys::{self, Process, Topic};
 use crate::output::DropCounters;
 use formation_core::engine::EngineError;
-use formation_core::messages::{
-    AgentState, CatchUp, Clock, LeaderBroadcast, LeaderSetup, Phase, PlantStatus, SetupReply,
-};
+use formation_core::messages::{AgentState, CatchUp, Clock, LeaderBroadcast, LeaderSetup, PlantStatus, SetupReply};
 use formation_core::network::Link;
 use formation_core::protocol::{LeaderMachine, LeaderOutput, Machine, Verdict};
 use std::time::Duration;
@@ -71,7 +69,7 @@ fn leader_session(
     let publisher = node.data_publisher::<LeaderBroadcast>(keys::leader_broadcast(&node.run), realtime)?;
     machine.start(node.clock.now());
     tracing::info!(run = %node.run, "leader: waiting for the plant and {} agents", setup.agents);
-    let mut leader = Leader { wire: node.wire.clone(), machine, publisher, plant, token: None };
+    let mut leader = Leader { wire: node.wire.clone(), machine, publisher, token: None };
     // Lockstep once joined, live from the start: the tracking agent's state
     // is handled on the Zenoh thread that delivers it (a restart's catch-up
     // and a real-time run's held-back inputs keep to this thread).
@@ -114,8 +112,6 @@ struct Leader {
     wire: Wire,
     machine: LeaderMachine,
     publisher: Publisher<'static>,
-    /// The plant's session.
-    plant: String,
     token: Option<LivelinessToken>,
 }
 
@@ -135,16 +131,16 @@ impl Leader {
     }
 
     fn handle(&mut self, event: Event) -> Result<(), NodeError> {
-        let (machine, wire, plant) = (&mut self.machine, &self.wire, self.plant.as_str());
+        let (machine, wire) = (&mut self.machine, &self.wire);
         match event {
             Event::Alive { process, present } => machine.handle_presence(process, present, wire.clock.now())?,
             Event::Data { topic: Topic::State(j), msg, .. } => {
                 feed(wire, machine, &msg, |m, from, st: &AgentState| m.handle_state(j, from, st))
             }
             Event::Data { topic: Topic::CatchUp(_), msg, .. } => feed(wire, machine, &msg, |m, from, c: &CatchUp| {
-                if from != Some(plant) {
-                    m.counters_mut().count(Verdict::Impostor);
-                    return Verdict::Impostor;
+                let v = m.handle_from_plant(from);
+                if !v.accepted() {
+                    return v;
                 }
                 tracing::info!(at = c.at, "leader: rejoining the run");
                 m.skip_to(c.at);
@@ -155,11 +151,7 @@ impl Leader {
                 verdict
             }),
             Event::Data { topic: Topic::Status, msg, .. } => {
-                let done = decode::<PlantStatus>(&msg.key, &msg.encoding, &msg.payload)
-                    .is_some_and(|s| s.phase == Phase::Done);
-                if done && msg.sender.as_deref() == Some(plant) {
-                    machine.handle_plant_done();
-                }
+                feed(wire, machine, &msg, |m, from, s: &PlantStatus| m.handle_status(from, s))
             }
             _ => {}
         }

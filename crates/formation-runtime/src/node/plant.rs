@@ -520,11 +520,6 @@ fn handle_event(
     Ok(())
 }
 
-/// Tick 0 comes this long after the startup barrier: the processes' own
-/// start-up (the leader's presence and declarations spreading through the
-/// routers, first allocations) is not charged to the schedule.
-const SETTLE: Duration = Duration::from_millis(200);
-
 /// A tick that starts later than this after its instant is late (the
 /// real-time target of docs/performance.md).
 const LATE_LIMIT: Duration = Duration::from_micros(200);
@@ -673,11 +668,12 @@ impl RealtimeTrace {
     }
 }
 
-/// The plant on the wall clock: tick k at `t0 + k·Δ` publishes the states of
-/// step k and ticks the machine (records step k, integrates with the
-/// controls held); between ticks it takes what arrives. It never waits for
-/// anyone, and a tick that comes late is done at once (the run catches up,
-/// and the lateness is counted).
+/// The plant on the wall clock: when the machine's tick is due
+/// ([`PlantMachine::tick_due`], t0 + k·Δ) it publishes the states of step k
+/// and ticks the machine (records step k, integrates with the controls
+/// held); between ticks it takes what arrives. It never waits for anyone,
+/// and a tick that comes late is done at once (the run catches up, and the
+/// lateness is counted).
 fn realtime_loop(
     machine: &mut PlantMachine,
     c: &PlantConnection,
@@ -688,8 +684,7 @@ fn realtime_loop(
 ) -> Result<(), NodeError> {
     let node = &c.node;
     let steps = machine.steps();
-    let mut t0: Option<Duration> = None;
-    let mut k: u64 = 0;
+    let mut announced = false;
     let mut pace = Pace::new(node);
     // [network] on real links: each agent's control is its instance of agent_control.
     let link_of = |topic: &Topic| match topic {
@@ -699,15 +694,15 @@ fn realtime_loop(
     loop {
         pace.tend(node, machine, recorder)?;
         let now = node.clock.now();
-        if t0.is_none() && machine.phase() == Phase::Running {
-            t0 = Some(now + SETTLE);
+        let due = machine.tick_due();
+        if !announced && due.is_some() {
+            announced = true;
             tracing::info!(
                 steps,
                 period_ms = period.as_secs_f64() * 1e3,
                 "plant: everyone is here, ticking on the wall clock"
             );
         }
-        let due = t0.map(|t0| t0 + Duration::from_nanos((period.as_nanos() * u128::from(k)) as u64));
         if let Some(due) = due.filter(|&d| now >= d) {
             trace.tick(now - due, period);
             if let Some(states) = machine.poll_states() {
@@ -716,20 +711,22 @@ fn realtime_loop(
             let t = machine.states().first().map_or(0.0, |s| s.t);
             match machine.tick(recorder)? {
                 Some(StepEnd::Finished { .. }) => return Ok(()),
-                Some(StepEnd::Next { recorded }) => {
-                    pace.recorded(c, recorder, recorded, t, steps);
-                    k += 1;
-                }
+                Some(StepEnd::Next { recorded }) => pace.recorded(c, recorder, recorded, t, steps),
                 None => {
                     return Err(NodeError::BadSetup {
                         process: Process::Plant,
-                        reason: format!("the real-time machine did not tick at step {k} (phase {:?})", machine.phase()),
+                        reason: format!(
+                            "the real-time machine did not tick at step {} (phase {:?})",
+                            machine.step(),
+                            machine.phase()
+                        ),
                     })
                 }
             }
             continue;
         }
-        let deadline = [machine.poll_timeout(), pace.flush_at(), due].into_iter().flatten().min();
+        // The machine's deadline includes its next tick.
+        let deadline = [machine.poll_timeout(), pace.flush_at()].into_iter().flatten().min();
         match node.wait_through(deadline, injector.as_deref_mut(), link_of) {
             Wake::Deadline => machine.handle_timeout(node.clock.now()).map_err(|f| failure(f, node))?,
             Wake::Event(e) => handle_event(machine, c, e, &mut |control, v, msg| trace.control(control, v, msg))?,
