@@ -210,11 +210,14 @@ fn a_forged_broadcast_racing_the_leader_is_never_used() {
 /// A million garbage messages from three flooders on the plant's keys
 /// during a launch: no genuine message is lost (the run completes,
 /// byte-identical to sim, integrity clean) and every garbage message is
-/// counted, as malformed or as dropped on the suspect lane, when the flood
-/// ended with the plant well before its last step. (Once the plant has
-/// left, a put finds no subscriber and is gone at once: on a busy machine
-/// the flood can end after the plant did though `launch` is still waiting
-/// for its children, so whether the launch is alive says nothing.)
+/// counted, as malformed or as dropped on the suspect lane, when every
+/// flooder's link to the plant held through its flood and the flood ended
+/// with the plant well before its last step. Otherwise a put may never
+/// reach the plant, and the count is only bounded: Zenoh takes a link down
+/// whose blocked queue does not drain in time (a starved plant on a busy
+/// machine; the flooder then sees the plant's token go), and once the
+/// plant has left a put finds no subscriber and is gone at once, though
+/// `launch` may still be waiting for its children.
 #[test]
 fn a_million_garbage_messages_cost_no_genuine_one() {
     const PER_FLOODER: u64 = 333_334;
@@ -226,8 +229,22 @@ fn a_million_garbage_messages_cost_no_genuine_one() {
     let run_id = RunId::new(run.clone()).unwrap();
     let launch = spawn_launch(&scen, &d1, "10", &endpoint, &run, dir.path());
     let mut flooders = Vec::new();
+    let link_lost = Arc::new(std::sync::atomic::AtomicBool::new(false));
     for f in 0..3u64 {
         let session = intruder(&endpoint, &run_id, &launch);
+        // The plant's token going away, for this flooder: its link is down
+        // (taken down by Zenoh, or the plant left), and puts may go nowhere.
+        let lost = link_lost.clone();
+        let watch = session
+            .liveliness()
+            .declare_subscriber(keys::alive(&run_id, Process::Plant))
+            .callback(move |sample| {
+                if sample.kind() == zenoh::sample::SampleKind::Delete {
+                    lost.store(true, Ordering::Relaxed);
+                }
+            })
+            .wait()
+            .expect("watching the plant's token");
         let keys: Vec<String> = (1..=4).map(|i| keys::agent_control(&run_id, i)).collect();
         let encoding = codec::zenoh_encoding::<AgentControl>();
         flooders.push(std::thread::spawn(move || {
@@ -247,6 +264,7 @@ fn a_million_garbage_messages_cost_no_genuine_one() {
                 publishers[(n % 4) as usize].put(rng.garbage()).wait().expect("flood put");
             }
             drop(publishers);
+            drop(watch);
             session
         }));
     }
@@ -261,7 +279,8 @@ fn a_million_garbage_messages_cost_no_genuine_one() {
         .filter_map(|rest| rest.split(|c: char| !c.is_ascii_digit()).next()?.parse::<u64>().ok())
         .max()
         .unwrap_or(0);
-    let flood_ended_well_before_the_end = last_logged <= 7000;
+    let links_held = !link_lost.load(Ordering::Relaxed);
+    let flood_ended_well_before_the_end = links_held && last_logged <= 7000;
     let o = launch.finish(Duration::from_secs(180));
     for s in sessions {
         s.close().wait().expect("closing a flooder");
@@ -283,5 +302,8 @@ fn a_million_garbage_messages_cost_no_genuine_one() {
         // The run was near its end (or over) first: what came after it is not counted.
         assert!(seen > 0 && seen <= 3 * PER_FLOODER, "{seen} counted: {summary:#}");
     }
-    eprintln!("flood: {seen} of {} counted; the plant had logged step {last_logged} when it ended", 3 * PER_FLOODER);
+    eprintln!(
+        "flood: {seen} of {} counted; the plant had logged step {last_logged} when it ended; links held: {links_held}",
+        3 * PER_FLOODER
+    );
 }
