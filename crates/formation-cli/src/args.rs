@@ -171,19 +171,8 @@ pub(crate) struct LaunchArgs {
     /// Do not draw fig2.png, fig3.png and fig4.png after the run.
     #[arg(long)]
     pub(crate) no_plot: bool,
-    /// lockstep: every step waits for every message (byte-identical to
-    /// `sim`); realtime: the plant ticks on the wall clock and waits for
-    /// nothing, the others answer on arrival; a scenario's [network] is
-    /// then injected on the real links (docs/realtime.md).
-    #[arg(long, default_value = "lockstep")]
-    pub(crate) clock: ClockArg,
-    /// With --clock realtime: the share of ticks, 0 to 1, that may start
-    /// more than a control period late before the run fails "real time
-    /// not held" (default 0.01). 1 tolerates any overrun, for a run that
-    /// checks something other than the schedule; overruns are counted
-    /// in summary.json either way.
-    #[arg(long, value_name = "SHARE", value_parser = share)]
-    pub(crate) overrun_limit: Option<f64>,
+    #[command(flatten)]
+    pub(crate) clock: ClockArgs,
     #[command(flatten)]
     pub(crate) net: NetArgs,
     #[command(flatten)]
@@ -221,19 +210,8 @@ pub(crate) struct PlantArgs {
     /// Schemas: Foxglove opens it; docs/output.md).
     #[arg(long)]
     pub(crate) record: Option<PathBuf>,
-    /// lockstep: every step waits for every message (byte-identical to
-    /// `sim`); realtime: the plant ticks on the wall clock and waits for
-    /// nothing, the others answer on arrival; a scenario's [network] is
-    /// then injected on the real links (docs/realtime.md).
-    #[arg(long, default_value = "lockstep")]
-    pub(crate) clock: ClockArg,
-    /// With --clock realtime: the share of ticks, 0 to 1, that may start
-    /// more than a control period late before the run fails "real time
-    /// not held" (default 0.01). 1 tolerates any overrun, for a run that
-    /// checks something other than the schedule; overruns are counted
-    /// in summary.json either way.
-    #[arg(long, value_name = "SHARE", value_parser = share)]
-    pub(crate) overrun_limit: Option<f64>,
+    #[command(flatten)]
+    pub(crate) clock: ClockArgs,
     #[command(flatten)]
     pub(crate) net: NetArgs,
     #[command(flatten)]
@@ -384,6 +362,31 @@ pub(crate) struct ReplayArgs {
     pub(crate) wait_subscriber: f64,
     #[command(flatten)]
     pub(crate) net: NetArgs,
+}
+
+/// How a `launch` or `plant` keeps time.
+#[derive(clap::Args, Debug, Clone, Copy)]
+pub(crate) struct ClockArgs {
+    /// lockstep: every step waits for every message (byte-identical to
+    /// `sim`); realtime: the plant ticks on the wall clock and waits for
+    /// nothing, the others answer on arrival; a scenario's [network] is
+    /// then injected on the real links (docs/realtime.md).
+    #[arg(long, default_value = "lockstep")]
+    pub(crate) clock: ClockArg,
+    /// With --clock realtime: the share of ticks, 0 to 1, that may start
+    /// more than a control period late before the run fails "real time
+    /// not held" (default 0.01). 1 tolerates any overrun, for a run that
+    /// checks something other than the schedule; overruns are counted
+    /// in summary.json either way.
+    #[arg(long, value_name = "SHARE", value_parser = share)]
+    pub(crate) overrun_limit: Option<f64>,
+}
+
+impl ClockArgs {
+    /// The run's clock.
+    pub(crate) fn clock(&self) -> formation_core::messages::Clock {
+        self.clock.into()
+    }
 }
 
 /// `--clock`.
@@ -560,6 +563,12 @@ pub(crate) fn id_list(text: &str) -> Result<IdList, String> {
 /// Clap parser for a timeout: a positive, finite number of seconds.
 pub(crate) fn positive_seconds(text: &str) -> Result<f64, String> {
     parse_seconds(text, false)
+}
+
+/// The first of `flags` (name, whether given) that was given: for refusing
+/// the flags of another mode of a command, with the reason.
+pub(crate) fn first_given(flags: &[(&'static str, bool)]) -> Option<&'static str> {
+    flags.iter().find(|(_, given)| *given).map(|(flag, _)| *flag)
 }
 
 /// Clap parser for a share: a number from 0 to 1.

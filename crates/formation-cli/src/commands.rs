@@ -1,8 +1,8 @@
 //! The bodies of the commands that are not reports (those are in `report.rs`).
 
 use crate::args::{
-    AgentArgs, BenchArgs, ChildArgs, LaunchArgs, LeaderArgs, NetArgs, OnLoss, PlantArgs, Role, DEFAULT_ENDPOINT,
-    DEFAULT_REJOIN_TIMEOUT,
+    AgentArgs, BenchArgs, ChildArgs, ClockArgs, LaunchArgs, LeaderArgs, NetArgs, OnLoss, PlantArgs, Role,
+    DEFAULT_ENDPOINT, DEFAULT_REJOIN_TIMEOUT,
 };
 use anyhow::{Context, Result};
 use formation_core::engine::Engine;
@@ -230,9 +230,8 @@ fn free_loopback_endpoint() -> Result<String> {
 pub(crate) fn launch(a: &LaunchArgs) -> Result<()> {
     let (path, out, horizon, net, record) = (&a.scenario, &a.out, a.horizon, &a.net, a.record.as_deref());
     let scenario = load(path, horizon)?;
-    let choice = ClockChoice { clock: a.clock.into(), overrun_limit: a.overrun_limit };
-    check_clock(&scenario, path, choice, a.restart)?;
-    let clock = choice.clock;
+    check_clock(&scenario, path, &a.clock, a.restart)?;
+    let clock = a.clock.clock();
     anyhow::ensure!(a.agents_per_process >= 1, "--agents-per-process 0: at least one agent per process");
     let processes = (scenario.agent_count() as u32).div_ceil(a.agents_per_process) + 2;
     anyhow::ensure!(
@@ -323,7 +322,7 @@ pub(crate) fn launch(a: &LaunchArgs) -> Result<()> {
         record: record.map(Path::to_path_buf),
         zenoh_config: configs,
         clock,
-        overrun_limit: choice.overrun_limit,
+        overrun_limit: a.clock.overrun_limit,
     };
     let start = Instant::now();
     let summary_path = out.join(output::SUMMARY_FILE);
@@ -477,14 +476,14 @@ pub(crate) fn bench_pong(net: &NetArgs, child: &ChildArgs) -> Result<()> {
 /// other one is refused, not ignored.
 pub(crate) fn bench_cmd(a: &BenchArgs) -> Result<()> {
     if a.clock == crate::args::ClockArg::Realtime {
-        let lockstep_only = [
+        let lockstep_only = crate::args::first_given(&[
             ("--iterations", a.iterations.is_some()),
             ("--agents-per-process", a.agents_per_process.is_some()),
             ("--zenoh-config", a.zenoh_config.is_some()),
             ("--mode", a.mode.is_some()),
             ("--connect", a.connect.is_some()),
-        ];
-        if let Some((flag, _)) = lockstep_only.iter().find(|(_, given)| *given) {
+        ]);
+        if let Some(flag) = lockstep_only {
             anyhow::bail!(
                 "{flag} applies to the lockstep bench: `bench --clock realtime` launches its runs on loopback \
                  peers, one process per agent, and measures no round trip"
@@ -721,20 +720,12 @@ pub(crate) fn bench_realtime(agents: &[usize], periods: &[f64], ticks: u64, json
     Ok(())
 }
 
-/// How a `launch` or `plant` keeps time: `--clock` and, in real time, the
-/// share of ticks that may overrun (`--overrun-limit`, `None` when not given).
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct ClockChoice {
-    pub(crate) clock: Clock,
-    pub(crate) overrun_limit: Option<f64>,
-}
-
 /// A modelled `[network]` is for `formation sim` and `sweep`, and for the
 /// real-time runtime, which injects it on the real links; lockstep would
 /// ignore it, so it is refused there rather than silently ignored. A
 /// real-time run waits for no one, so it takes no restarts.
-fn check_clock(scenario: &Scenario, path: &Path, choice: ClockChoice, waits_for_loss: bool) -> Result<()> {
-    let clock = choice.clock;
+fn check_clock(scenario: &Scenario, path: &Path, choice: &ClockArgs, waits_for_loss: bool) -> Result<()> {
+    let clock = choice.clock();
     if clock == Clock::Lockstep && choice.overrun_limit.is_some() {
         anyhow::bail!(
             "--overrun-limit applies to --clock realtime: a lockstep run waits for every message and has no \
@@ -759,9 +750,8 @@ fn check_clock(scenario: &Scenario, path: &Path, choice: ClockChoice, waits_for_
 pub(crate) fn plant(a: &PlantArgs) -> Result<()> {
     a.child.arm(Role::Plant);
     let s = load(&a.scenario, a.horizon)?;
-    let choice = ClockChoice { clock: a.clock.into(), overrun_limit: a.overrun_limit };
     let wait = a.on_loss == OnLoss::Wait;
-    check_clock(&s, &a.scenario, choice, wait)?;
+    check_clock(&s, &a.scenario, &a.clock, wait)?;
     anyhow::ensure!(
         wait || a.rejoin_timeout.is_none(),
         "--rejoin-timeout applies with --on-loss wait: with --on-loss fail a death ends the run at once"
@@ -769,8 +759,8 @@ pub(crate) fn plant(a: &PlantArgs) -> Result<()> {
     let rejoin = a.rejoin_timeout.unwrap_or(DEFAULT_REJOIN_TIMEOUT);
     let restart = RestartOptions { rejoin: wait.then(|| Duration::from_secs_f64(rejoin)), ..RestartOptions::default() };
     let opts = NodeOptions {
-        clock: choice.clock,
-        overrun_limit: choice.overrun_limit.unwrap_or(output::DEFAULT_OVERRUN_LIMIT),
+        clock: a.clock.clock(),
+        overrun_limit: a.clock.overrun_limit.unwrap_or(output::DEFAULT_OVERRUN_LIMIT),
         ..a.net.node(Some(&s), Role::Plant, &a.timeouts, restart)?
     };
     node::run_plant(&s, &opts, &a.out, a.record.as_deref())?;

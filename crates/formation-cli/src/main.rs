@@ -27,8 +27,8 @@ fn main() -> std::process::ExitCode {
     // (one shared worker in lockstep; Zenoh's own pools in real time).
     use crate::args::ClockArg::Realtime;
     let realtime = match &cli.command {
-        Command::Launch(a) => a.clock == Realtime,
-        Command::Plant(a) => a.clock == Realtime,
+        Command::Launch(a) => a.clock.clock == Realtime,
+        Command::Plant(a) => a.clock.clock == Realtime,
         Command::Bench(a) => a.clock == Realtime,
         _ => false,
     };

@@ -198,10 +198,9 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     if !args.latency.is_empty() || !args.loss.is_empty() {
         return sweep_network(args);
     }
-    if let Some(flag) = [("--jitter", args.jitter.is_some()), ("--hold-ade", args.hold_ade.is_some())]
-        .iter()
-        .find_map(|(flag, given)| given.then_some(flag))
-    {
+    let grid_only =
+        crate::args::first_given(&[("--jitter", args.jitter.is_some()), ("--hold-ade", args.hold_ade.is_some())]);
+    if let Some(flag) = grid_only {
         anyhow::bail!("{flag} belongs to the network grid (give --latency or --loss), not to the robustness sweep");
     }
     let scenario = load(&args.scenario, args.horizon)?;
@@ -255,7 +254,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
 
 /// `formation sweep --latency L1,L2,... --loss P1,P2,...`: the network grid.
 fn sweep_network(args: &SweepArgs) -> Result<()> {
-    let robustness_only = [
+    let robustness_only = crate::args::first_given(&[
         ("--keep-delays", args.keep_delays),
         ("--delay-max", args.delay_max.is_some()),
         ("--pos-range", args.pos_range.is_some()),
@@ -263,8 +262,8 @@ fn sweep_network(args: &SweepArgs) -> Result<()> {
         ("--param-range", args.param_range.is_some()),
         ("--success-ade", args.success_ade.is_some()),
         ("--success-sigma", args.success_sigma.is_some()),
-    ];
-    if let Some((flag, _)) = robustness_only.iter().find(|(_, given)| *given) {
+    ]);
+    if let Some(flag) = robustness_only {
         anyhow::bail!("{flag} belongs to the robustness sweep, not to the network grid (--latency, --loss)");
     }
     let scenario = load(&args.scenario, args.horizon)?;

@@ -7,9 +7,9 @@
 //! the slot of its sender, in the order of [`AgentConfig::neighbors`].
 
 use super::slot::{same_id, Slots};
-use super::{Failure, Ledger, Machine, Process, Timeouts, Verdict};
+use super::{Failure, FollowsPlant, Ledger, Machine, Process, Timeouts, Verdict};
 use crate::controller::{AgentConfig, AgentController, ControllerError, ControllerState};
-use crate::messages::{AgentControl, AgentState, LeaderBroadcast, Phase, PlantStatus};
+use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
 use std::time::Duration;
 
 /// What the agent has to send.
@@ -211,27 +211,6 @@ impl AgentMachine {
         verdict
     }
 
-    /// The plant's status arrived from `sender`: from the plant's session,
-    /// a `Done` phase ends the run for this machine
-    /// ([`Self::handle_plant_done`]); from any other session it is an
-    /// impostor's, counted and not used.
-    pub fn handle_status(&mut self, sender: Option<&str>, status: &PlantStatus) -> Verdict {
-        let v = self.handle_from_plant(sender);
-        if v.accepted() && status.phase == Phase::Done {
-            self.handle_plant_done();
-        }
-        v
-    }
-
-    /// The plant announced that the run is over (real-time mode, where the
-    /// agent may never see the last step's state: nothing is resent).
-    pub fn handle_plant_done(&mut self) {
-        if self.realtime.is_some() {
-            self.k = self.k.max(self.steps + 1);
-            self.ledger.deadline.clear();
-        }
-    }
-
     /// Time passed: no plant at startup, or a plant gone silent.
     pub fn handle_timeout(&mut self, now: Duration) -> Result<(), Failure> {
         if !self.ledger.deadline.passed(now) {
@@ -309,5 +288,16 @@ impl Machine for AgentMachine {
 
     fn ledger_mut(&mut self) -> &mut Ledger {
         &mut self.ledger
+    }
+}
+
+impl FollowsPlant for AgentMachine {
+    /// The plant announced that the run is over (real-time mode, where the
+    /// agent may never see the last step's state: nothing is resent).
+    fn handle_plant_done(&mut self) {
+        if self.realtime.is_some() {
+            self.k = self.k.max(self.steps + 1);
+            self.ledger.deadline.clear();
+        }
     }
 }

@@ -7,9 +7,9 @@
 //! with the broadcast of that state's step; an older one is stale.
 
 use super::slot::{same_id, Slots};
-use super::{Failure, Ledger, Machine, Process, Timeouts, Verdict};
+use super::{Failure, FollowsPlant, Ledger, Machine, Process, Timeouts, Verdict};
 use crate::leader::{Leader, LeaderError};
-use crate::messages::{AgentState, LeaderBroadcast, Phase, PlantStatus};
+use crate::messages::{AgentState, LeaderBroadcast};
 use std::collections::BTreeSet;
 use std::time::Duration;
 
@@ -75,27 +75,6 @@ impl LeaderMachine {
     pub fn realtime(mut self) -> Self {
         self.realtime = Some(false);
         self
-    }
-
-    /// The plant's status arrived from `sender`: from the plant's session,
-    /// a `Done` phase ends the run for this machine
-    /// ([`Self::handle_plant_done`]); from any other session it is an
-    /// impostor's, counted and not used.
-    pub fn handle_status(&mut self, sender: Option<&str>, status: &PlantStatus) -> Verdict {
-        let v = self.handle_from_plant(sender);
-        if v.accepted() && status.phase == Phase::Done {
-            self.handle_plant_done();
-        }
-        v
-    }
-
-    /// The plant announced that the run is over (real-time mode: the last
-    /// step's state may never come).
-    pub fn handle_plant_done(&mut self) {
-        if self.realtime.is_some() {
-            self.next = self.next.max(self.steps + 1);
-            self.ledger.deadline.clear();
-        }
     }
 
     /// A leader restarted into a running run goes on from step `step` (the
@@ -249,5 +228,16 @@ impl Machine for LeaderMachine {
 
     fn ledger_mut(&mut self) -> &mut Ledger {
         &mut self.ledger
+    }
+}
+
+impl FollowsPlant for LeaderMachine {
+    /// The plant announced that the run is over (real-time mode: the last
+    /// step's state may never come).
+    fn handle_plant_done(&mut self) {
+        if self.realtime.is_some() {
+            self.next = self.next.max(self.steps + 1);
+            self.ledger.deadline.clear();
+        }
     }
 }

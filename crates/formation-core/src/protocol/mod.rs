@@ -37,6 +37,7 @@ pub use plant::{JoinVerdict, PlantMachine, RealtimeCounts, StepEnd, HISTORY, REA
 /// How often (in steps) a restartable agent writes its checkpoint.
 pub const CHECKPOINT_EVERY: u64 = 250;
 
+use crate::messages::{Phase, PlantStatus};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeSet;
 use std::fmt;
@@ -398,6 +399,25 @@ pub trait Machine {
     /// When the machine's `handle_timeout` is next due (`None`: no deadline).
     fn poll_timeout(&self) -> Option<Duration> {
         self.ledger().deadline.at
+    }
+}
+
+/// A machine that follows the plant (the leader's and an agent's): the
+/// plant's status can end its run.
+pub trait FollowsPlant: Machine {
+    /// The plant announced that the run is over.
+    fn handle_plant_done(&mut self);
+
+    /// The plant's status arrived from `sender`: from the plant's session,
+    /// a `Done` phase ends the run for this machine
+    /// ([`FollowsPlant::handle_plant_done`]); from any other session it is
+    /// an impostor's, counted and not used.
+    fn handle_status(&mut self, sender: Option<&str>, status: &PlantStatus) -> Verdict {
+        let v = self.handle_from_plant(sender);
+        if v.accepted() && status.phase == Phase::Done {
+            self.handle_plant_done();
+        }
+        v
     }
 }
 

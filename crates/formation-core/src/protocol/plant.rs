@@ -556,13 +556,7 @@ impl PlantMachine {
     /// catch forged states): its own are fine and not counted, anyone
     /// else's is an impostor's.
     pub fn handle_state_seen(&mut self, sender: Option<&str>) -> Verdict {
-        match self.ledger.check_sender(Process::Plant, sender) {
-            Ok(()) => Verdict::Accepted,
-            Err(v) => {
-                self.ledger.counters.count(v);
-                v
-            }
-        }
+        self.handle_from_plant(sender)
     }
 
     /// Time passed: fails the run when the barrier or the step waited too long.

@@ -13,7 +13,7 @@ use formation_core::messages::{
     SetupReply, StepControls, StepStates, Timing,
 };
 use formation_core::network::Link;
-use formation_core::protocol::{AgentMachine, AgentOutput, Machine, CHECKPOINT_EVERY};
+use formation_core::protocol::{AgentMachine, AgentOutput, FollowsPlant, Machine, CHECKPOINT_EVERY};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 use zenoh::pubsub::Publisher;

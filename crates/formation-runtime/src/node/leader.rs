@@ -9,7 +9,7 @@ use crate::output::DropCounters;
 use formation_core::engine::EngineError;
 use formation_core::messages::{AgentState, CatchUp, Clock, LeaderBroadcast, LeaderSetup, PlantStatus, SetupReply};
 use formation_core::network::Link;
-use formation_core::protocol::{LeaderMachine, LeaderOutput, Machine, Verdict};
+use formation_core::protocol::{FollowsPlant, LeaderMachine, LeaderOutput, Machine, Verdict};
 use std::time::Duration;
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::Publisher;

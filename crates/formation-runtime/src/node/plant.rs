@@ -532,14 +532,9 @@ struct RealtimeTrace {
     /// Ticks later than [`LATE_LIMIT`], and later than a whole period.
     late: u64,
     overrun: u64,
-    /// Input ages the agents reported with their controls, s.
-    state_ages: Vec<f64>,
-    broadcast_ages: Vec<f64>,
-    /// Controls' ages when a tick first applied them, s.
-    control_ages: Vec<f64>,
     /// Per agent: when the newest control not applied yet was published.
     pending: Vec<Option<SystemTime>>,
-    /// Per agent: the same three ages, its own only.
+    /// Per agent: its input ages (the run's are all agents' together).
     by_agent: Vec<AgentAges>,
     injected: Option<crate::output::Injected>,
 }
@@ -547,9 +542,23 @@ struct RealtimeTrace {
 /// One agent's input ages of a real-time run, s.
 #[derive(Debug, Default, Clone)]
 struct AgentAges {
+    /// The plant's batch and the leader's broadcast when the agent computed
+    /// a control (reported with the control).
     states: Vec<f64>,
     broadcast: Vec<f64>,
+    /// The agent's controls when a tick first applied them.
     control: Vec<f64>,
+}
+
+impl AgentAges {
+    fn quantiles(&mut self) -> output::InputAges {
+        use output::Quantiles;
+        output::InputAges {
+            states: Quantiles::of(&mut self.states),
+            broadcast: Quantiles::of(&mut self.broadcast),
+            control: Quantiles::of(&mut self.control),
+        }
+    }
 }
 
 impl RealtimeTrace {
@@ -558,9 +567,6 @@ impl RealtimeTrace {
             lateness: Vec::new(),
             late: 0,
             overrun: 0,
-            state_ages: Vec::new(),
-            broadcast_ages: Vec::new(),
-            control_ages: Vec::new(),
             pending: vec![None; agents],
             by_agent: vec![AgentAges::default(); agents],
             injected: None,
@@ -578,8 +584,6 @@ impl RealtimeTrace {
             *slot = msg.stamp;
         }
         if let Some(a) = control.ages {
-            self.state_ages.push(a.states);
-            self.broadcast_ages.push(a.broadcast);
             if let Some(mine) = self.by_agent.get_mut(index) {
                 mine.states.push(a.states);
                 mine.broadcast.push(a.broadcast);
@@ -607,9 +611,7 @@ impl RealtimeTrace {
         let now = SystemTime::now();
         for (p, mine) in self.pending.iter_mut().zip(&mut self.by_agent) {
             if let Some(stamp) = p.take() {
-                let a = age(now, stamp);
-                self.control_ages.push(a);
-                mine.control.push(a);
+                mine.control.push(age(now, stamp));
             }
         }
     }
@@ -635,15 +637,14 @@ impl RealtimeTrace {
             mean: (count > 0)
                 .then(|| hist.iter().enumerate().map(|(p, &n)| p as f64 * n as f64).sum::<f64>() / count as f64),
         };
-        let by_agent: Vec<output::InputAges> = self
-            .by_agent
-            .iter_mut()
-            .map(|a| output::InputAges {
-                states: Quantiles::of(&mut a.states),
-                broadcast: Quantiles::of(&mut a.broadcast),
-                control: Quantiles::of(&mut a.control),
-            })
-            .collect();
+        let by_agent: Vec<output::InputAges> = self.by_agent.iter_mut().map(AgentAges::quantiles).collect();
+        // The run's ages: every agent's together.
+        let mut all = AgentAges::default();
+        for a in &self.by_agent {
+            all.states.extend(&a.states);
+            all.broadcast.extend(&a.broadcast);
+            all.control.extend(&a.control);
+        }
         output::Realtime {
             control_period: period,
             ticks,
@@ -653,11 +654,7 @@ impl RealtimeTrace {
             overrun_limit,
             schedule_held: self.overrun as f64 <= overrun_limit * ticks as f64,
             tick_lateness: Quantiles::of(&mut self.lateness),
-            input_age: output::InputAges {
-                states: Quantiles::of(&mut self.state_ages),
-                broadcast: Quantiles::of(&mut self.broadcast_ages),
-                control: Quantiles::of(&mut self.control_ages),
-            },
+            input_age: all.quantiles(),
             loop_periods: loops,
             controls_missed: counts.controls_missed.clone(),
             zero_control: counts.zero_control.clone(),
