@@ -33,6 +33,11 @@ pub struct LeaderMachine {
     present: BTreeSet<Process>,
     joined: bool,
     join_due: bool,
+    /// Lockstep: an agent came back (restarted); the last broadcast is sent
+    /// again (see [`LeaderMachine::handle_presence`]).
+    resend_due: bool,
+    /// `out` holds a broadcast this machine computed (not the placeholder).
+    broadcast_once: bool,
     next: u64,
     input: Slots<AgentState>,
     out: LeaderBroadcast,
@@ -63,6 +68,8 @@ impl LeaderMachine {
             present: BTreeSet::new(),
             joined: false,
             join_due: false,
+            resend_due: false,
+            broadcast_once: false,
             next: 0,
             input: Slots::new(1),
             out: LeaderBroadcast { step: 0, t: 0.0, e_r: Vec::new(), e_r_dot: Vec::new(), v_r: Vec::new() },
@@ -118,6 +125,14 @@ impl LeaderMachine {
     }
 
     /// A process of the run appeared or went away.
+    ///
+    /// Lockstep, once joined: an agent that appears again is a restarted
+    /// one, and its new session may have missed the last broadcast. Its
+    /// token reached us after its subscriptions did (declarations keep
+    /// their order on a link), but the plant may have seen it earlier,
+    /// caught it up and moved on before we knew of the subscription: then
+    /// the broadcast of the step it waits for went to nobody. So the last
+    /// broadcast goes out again; a session that had it counts a duplicate.
     pub fn handle_presence(&mut self, process: Process, present: bool, now: Duration) -> Result<(), Failure> {
         if !self.joined {
             if !self.want.contains(&process) {
@@ -138,6 +153,9 @@ impl LeaderMachine {
         if process == Process::Plant && !present && !self.finished() {
             self.ledger.deadline.clear();
             return Err(Failure::ProcessDied { process, step: self.next });
+        }
+        if present && matches!(process, Process::Agent(_)) && self.realtime.is_none() && self.broadcast_once {
+            self.resend_due = true;
         }
         Ok(())
     }
@@ -195,6 +213,9 @@ impl LeaderMachine {
         if std::mem::take(&mut self.join_due) {
             return Ok(Some(LeaderOutput::Join));
         }
+        if std::mem::take(&mut self.resend_due) {
+            return Ok(Some(LeaderOutput::Broadcast(&self.out)));
+        }
         match &mut self.realtime {
             Some(fresh) => {
                 if !std::mem::take(fresh) {
@@ -212,6 +233,7 @@ impl LeaderMachine {
                 self.next += 1;
             }
         }
+        self.broadcast_once = true;
         if self.finished() {
             self.ledger.deadline.clear();
         } else {

@@ -568,6 +568,50 @@ fn a_plant_that_holds_on_loss_waits_for_the_process_and_catches_it_up() {
     assert_eq!(e, Failure::NoRejoin { missing: vec![a3], step: 0, waited: 15 * SEC });
 }
 
+/// A restarted agent's new session may subscribe to the broadcasts after the
+/// leader sent the one of the step it waits for (the plant caught it up on
+/// its token first): the leader sends its last broadcast again when it sees
+/// an agent come back, and a session that had it counts a duplicate.
+#[test]
+fn a_returning_agent_gets_the_last_broadcast_again() {
+    let s = short(PAPER, 0.01);
+    let timeouts = Timeouts { startup: 30 * SEC, step: 10 * SEC };
+    let (mut plant, mut leader, mut agent) = machines(&s, timeouts);
+    leader.start(Duration::ZERO);
+    let returning = Process::Agent(2);
+    for p in [Process::Plant, Process::Agent(1), returning, Process::Agent(3), Process::Agent(4)] {
+        leader.handle_presence(p, true, SEC).unwrap();
+    }
+    assert!(matches!(leader.poll(SEC).unwrap(), Some(LeaderOutput::Join)));
+    // Back before any broadcast: nothing to send again.
+    leader.handle_presence(returning, false, SEC).unwrap();
+    leader.handle_presence(returning, true, SEC).unwrap();
+    assert!(leader.poll(SEC).unwrap().is_none());
+    for p in peers_of_plant(4) {
+        plant.handle_presence(p, true, SEC).unwrap();
+    }
+    let states = plant.poll_states().unwrap().to_vec();
+    assert!(leader.handle_state(1, None, &states[0]).accepted());
+    let Some(LeaderOutput::Broadcast(b)) = leader.poll(SEC).unwrap() else { panic!("the broadcast of step 0") };
+    let first = b.clone();
+    assert!(leader.poll(SEC).unwrap().is_none(), "one broadcast a step");
+    // An agent comes back: the same broadcast again, once.
+    leader.handle_presence(returning, false, 2 * SEC).unwrap();
+    leader.handle_presence(returning, true, 2 * SEC).unwrap();
+    let Some(LeaderOutput::Broadcast(again)) = leader.poll(2 * SEC).unwrap() else { panic!("sent again") };
+    assert_eq!(again, &first);
+    assert!(leader.poll(2 * SEC).unwrap().is_none());
+    // The plant's presence sends nothing again.
+    leader.handle_presence(Process::Plant, true, 2 * SEC).unwrap();
+    assert!(leader.poll(2 * SEC).unwrap().is_none());
+    // An agent that had it: a duplicate, not a forgery.
+    agent.start(Duration::ZERO);
+    agent.handle_presence(Process::Plant, true, SEC).unwrap();
+    assert!(agent.handle_broadcast(None, &first).accepted());
+    assert_eq!(agent.handle_broadcast(None, &first), Verdict::Duplicate);
+    assert!(!Verdict::Duplicate.compromising());
+}
+
 /// Real-time mode, driven with instant delivery in the runtime's natural
 /// order: at tick k the plant publishes states k and ticks at once (records
 /// k with the controls that came before, integrates); then the leader and
