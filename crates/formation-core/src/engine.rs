@@ -12,7 +12,8 @@ use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
 use crate::metrics::Sample;
 use crate::plant::{Plant, PlantError};
 use crate::protocol::{
-    AgentMachine, AgentOutput, Failure, LeaderMachine, LeaderOutput, PlantMachine, Process, StepEnd, Verdict,
+    AgentMachine, AgentOutput, Failure, LeaderMachine, LeaderOutput, PlantMachine, PlantOutput, Process, StepError,
+    Verdict,
 };
 use crate::scenario::Scenario;
 use std::sync::Arc;
@@ -73,6 +74,15 @@ pub enum EngineError {
         /// Why not.
         reason: String,
     },
+}
+
+impl From<StepError> for EngineError {
+    fn from(e: StepError) -> Self {
+        match e {
+            StepError::Plant(e) => EngineError::Plant(e),
+            StepError::Leader(e) => EngineError::Leader(e),
+        }
+    }
 }
 
 /// A sink that drops everything (benchmarks).
@@ -167,6 +177,9 @@ impl Engine {
         if let Some(LeaderOutput::Join) = leader.poll(NOW)? {
             plant.handle_presence(Process::Leader, true, NOW).map_err(EngineError::Protocol)?;
         }
+        if !matches!(plant.poll(NOW)?, Some(PlantOutput::States { .. })) {
+            return Err(EngineError::Stalled { step: 0, waiting: plant.waiting_for_names() });
+        }
         let controls = (0..n)
             .map(|_| AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0, ages: None })
             .collect();
@@ -212,10 +225,8 @@ impl Engine {
     fn step_agents(&mut self, sink: &mut dyn Sink) -> Result<bool, EngineError> {
         use rayon::prelude::*;
         let Self { plant, leader, agents, finished, pool, controls, .. } = self;
-        let step = plant.step();
-        if plant.poll_states().is_none() {
-            return Err(EngineError::Stalled { step, waiting: "the states of the step".into() });
-        }
+        // The step's states are out: step 0's since the start, later ones
+        // since the poll after the previous record.
         let la = leader.leader_agent();
         if let Some(st) = plant.states().get(la as usize - 1) {
             expect_accepted(leader.handle_state(st.agent, None, st), "state", st.agent)?;
@@ -309,15 +320,22 @@ fn agent_step(
     Ok(())
 }
 
-/// The end of a step: the plant records it and integrates, or finishes.
+/// The end of a step: the plant records it and, unless it was step K,
+/// integrates to the next one and gives its states (the poll after the
+/// record, made here so that the plant is at the next step when
+/// [`Engine::step`] returns; the next step uses them).
 fn finish(plant: &mut PlantMachine, finished: &mut bool, sink: &mut dyn Sink) -> Result<bool, EngineError> {
-    match plant.finish_step(sink, NOW)? {
-        Some(StepEnd::Next { .. }) => Ok(true),
-        Some(StepEnd::Finished { .. }) => {
-            *finished = true;
-            Ok(false)
-        }
-        None => Err(EngineError::Stalled { step: plant.step(), waiting: plant.waiting_for_names() }),
+    match plant.poll(NOW)? {
+        Some(PlantOutput::Record(sample)) => sink.record(&sample)?,
+        _ => return Err(EngineError::Stalled { step: plant.step(), waiting: plant.waiting_for_names() }),
+    }
+    if plant.finished() {
+        *finished = true;
+        return Ok(false);
+    }
+    match plant.poll(NOW)? {
+        Some(PlantOutput::States { .. }) => Ok(true),
+        _ => Err(EngineError::Stalled { step: plant.step(), waiting: "the states of the next step".into() }),
     }
 }
 

@@ -32,7 +32,7 @@ mod slot;
 
 pub use agent::{AgentMachine, AgentOutput};
 pub use leader::{LeaderMachine, LeaderOutput};
-pub use plant::{JoinVerdict, PlantMachine, RealtimeCounts, StepEnd, HISTORY, REALTIME_SETTLE};
+pub use plant::{JoinVerdict, PlantMachine, PlantOutput, RealtimeCounts, StepError, HISTORY, REALTIME_SETTLE};
 
 /// How often (in steps) a restartable agent writes its checkpoint.
 pub const CHECKPOINT_EVERY: u64 = 250;

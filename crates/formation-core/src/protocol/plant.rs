@@ -2,11 +2,16 @@
 //! schedule "states → (broadcast, controls) → record → advance unless k = K",
 //! and who may join the run.
 //!
+//! The driver feeds it (`handle_*`) and polls it: [`PlantMachine::poll`]
+//! gives what to do next ([`PlantOutput`]: publish states, record a step,
+//! catch a rejoined process up) until it returns `None`, and
+//! [`Machine::poll_timeout`] when to poll next.
+//!
 //! In real-time mode ([`PlantMachine::realtime`]) the plant does not wait for
 //! a step to complete: tick k is due [`REALTIME_SETTLE`] after the startup
 //! barrier plus k control periods ([`PlantMachine::tick_due`], also its
-//! [`Machine::poll_timeout`]), and its driver calls [`PlantMachine::tick`]
-//! once it is due, however late. Tick k records step k with the newest
+//! [`Machine::poll_timeout`]), and a poll at or after that instant, however
+//! late, publishes the states of step k and records it. Tick k records step k with the newest
 //! control of each agent that arrived *before* the tick (zero until the
 //! first), then integrates [t_k, t_{k+1}] with those controls held (zero-order
 //! hold), so a control takes effect at the first tick after it arrives: the
@@ -17,12 +22,11 @@
 
 use super::slot::{same_id, Slots};
 use super::{names, peers_of_plant, Failure, Ledger, Machine, Process, Timeouts, Verdict};
-use crate::engine::{EngineError, Sink};
-use crate::leader::Leader;
+use crate::leader::{Leader, LeaderError};
 use crate::messages::{AgentControl, AgentState, LeaderBroadcast, Phase};
 use crate::messages::{CatchUp, CatchUpStep};
 use crate::metrics::Sample;
-use crate::plant::Plant;
+use crate::plant::{Plant, PlantError};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::time::Duration;
 
@@ -40,19 +44,41 @@ pub enum JoinVerdict {
     Refused(String),
 }
 
-/// How a completed step ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum StepEnd {
-    /// Step `recorded` was recorded and the plant advanced: the next states are due.
-    Next {
-        /// The step just recorded.
-        recorded: u64,
+/// What the plant has to do next ([`PlantMachine::poll`]).
+#[derive(Debug)]
+pub enum PlantOutput<'a> {
+    /// Publish the states of the current step, in the batch that names
+    /// `leader`, the leader's session as the plant knows it ("" before).
+    States {
+        /// The step's states, agent 1 first.
+        states: &'a [AgentState],
+        /// The leader's session.
+        leader: &'a str,
     },
-    /// Step K was recorded: the run is complete.
-    Finished {
-        /// K.
-        recorded: u64,
+    /// Publish the current step's batch again (not the single states): a
+    /// rejoined process learns the leader's session from it. Its
+    /// [`PlantOutput::CatchUp`] comes next.
+    NameLeader {
+        /// The step's states.
+        states: &'a [AgentState],
+        /// The leader's session.
+        leader: &'a str,
     },
+    /// Send a rejoined process the inputs it missed.
+    CatchUp(Process, CatchUp),
+    /// Record one step (k = 0..=K, in order); after step K the run is done.
+    Record(Sample<'a>),
+}
+
+/// Why the plant cannot go on (the run fails).
+#[derive(Debug, thiserror::Error)]
+pub enum StepError {
+    /// The integration failed (a non-finite state, …).
+    #[error(transparent)]
+    Plant(#[from] PlantError),
+    /// The recorded (true) broadcast could not be computed.
+    #[error(transparent)]
+    Leader(#[from] LeaderError),
 }
 
 /// The plant's protocol state machine around a [`Plant`].
@@ -86,6 +112,10 @@ pub struct PlantMachine {
     resume_from: BTreeMap<Process, u64>,
     /// Rejoined processes whose catch-up is due.
     catch_up_due: BTreeSet<Process>,
+    /// The process whose [`PlantOutput::NameLeader`] went out; its catch-up is next.
+    named_for: Option<Process>,
+    /// A step was recorded: the next poll integrates to the next one.
+    advance_due: bool,
     /// The last [`HISTORY`] steps' states and broadcasts, oldest first.
     history: VecDeque<(Vec<AgentState>, LeaderBroadcast)>,
     /// Real-time mode's state (`None`: lockstep).
@@ -107,6 +137,8 @@ struct RealtimePlant {
     t0: Option<Duration>,
     /// The true broadcast of each recorded step.
     truth: Leader,
+    /// The true broadcast of the step recorded last.
+    truth_out: LeaderBroadcast,
     /// The step of the last states published (inputs of later steps cannot
     /// exist yet: they are forgeries).
     published: Option<u64>,
@@ -116,6 +148,45 @@ struct RealtimePlant {
     /// The step of the control held at the previous tick, per agent.
     last_held: Vec<Option<u64>>,
     counts: RealtimeCounts,
+}
+
+impl RealtimePlant {
+    /// Tick k: the true broadcast of the leader's agent's state `tracked`,
+    /// what step k records of the controls held (`held`: newest per agent),
+    /// and the account.
+    fn tick(&mut self, k: u64, tracked: &AgentState, held: &Slots<AgentControl>) -> Result<(), LeaderError> {
+        self.truth_out = self.truth.broadcast(tracked)?;
+        let c = &mut self.counts;
+        c.ticks += 1;
+        for (i, (rec, control)) in self.recorded.iter_mut().zip(held.values()).enumerate() {
+            match held.step_of(i) {
+                Some(step) => {
+                    rec.clone_from(control);
+                    if self.last_held[i] == Some(step) {
+                        c.controls_missed[i] += 1;
+                    }
+                    self.last_held[i] = Some(step);
+                    let bin = ((k.saturating_sub(step)) as usize).min(LOOP_BINS - 1);
+                    if c.loop_periods.len() <= bin {
+                        c.loop_periods.resize(bin + 1, 0);
+                    }
+                    c.loop_periods[bin] += 1;
+                }
+                None => c.zero_control[i] += 1,
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Step `k` was just recorded: at K (`steps`) the run is done; whether it is.
+fn end_at(phase: &mut Phase, ledger: &mut Ledger, k: u64, steps: u64) -> bool {
+    let done = k >= steps;
+    if done {
+        *phase = Phase::Done;
+        ledger.deadline.clear();
+    }
+    done
 }
 
 /// The plant's account of a real-time run (its part of `summary.json`'s
@@ -189,6 +260,8 @@ impl PlantMachine {
             leader_agent: 1,
             resume_from: BTreeMap::new(),
             catch_up_due: BTreeSet::new(),
+            named_for: None,
+            advance_due: false,
             history: VecDeque::new(),
             realtime: None,
             steps,
@@ -215,6 +288,7 @@ impl PlantMachine {
             period,
             t0: None,
             truth,
+            truth_out: LeaderBroadcast { step: 0, t: 0.0, e_r: Vec::new(), e_r_dot: Vec::new(), v_r: Vec::new() },
             published: None,
             recorded: (1..=n as u32).map(zero).collect(),
             applied: (1..=n as u32).map(zero).collect(),
@@ -244,11 +318,9 @@ impl PlantMachine {
         &self.restarts
     }
 
-    /// A rejoined process whose missed inputs are due, with them: from the
-    /// step it resumes from to the current step (see [`CatchUp`]).
-    pub fn poll_catch_up(&mut self) -> Option<(Process, CatchUp)> {
-        let process = *self.catch_up_due.iter().next()?;
-        self.catch_up_due.remove(&process);
+    /// The inputs rejoined `process` missed: from the step it resumes from
+    /// to the current step (see [`CatchUp`]).
+    fn catch_up_of(&self, process: Process) -> CatchUp {
         let k = self.plant.step();
         let first_kept = k - self.history.len() as u64;
         let inputs = |step: u64| -> (&[AgentState], Option<&LeaderBroadcast>) {
@@ -283,7 +355,7 @@ impl PlantMachine {
                 }
             })
             .collect();
-        Some((process, CatchUp { at: k, steps }))
+        CatchUp { at: k, steps }
     }
 
     fn neighbors_of(&self, i: u32) -> Vec<u32> {
@@ -576,21 +648,99 @@ impl PlantMachine {
         }
     }
 
-    /// The states to publish, once per step (then `None` until the next step).
-    pub fn poll_states(&mut self) -> Option<&[AgentState]> {
-        if std::mem::take(&mut self.states_due) {
+    /// Whether step K was recorded: the run is complete.
+    pub fn finished(&self) -> bool {
+        self.phase == Phase::Done
+    }
+
+    /// The next thing to do at `now`, or `None` until the machine is fed or
+    /// its [`Machine::poll_timeout`] passes; call it until it returns `None`.
+    /// Each step gives [`PlantOutput::States`] once, then (lockstep: once
+    /// every control and the broadcast are in; real time: at its tick)
+    /// [`PlantOutput::Record`]; the poll after a record integrates to the
+    /// next step. An error fails the run.
+    pub fn poll(&mut self, now: Duration) -> Result<Option<PlantOutput<'_>>, StepError> {
+        if std::mem::take(&mut self.advance_due) {
+            self.advance(now)?;
+        }
+        let tick_is_due = self.tick_due().is_some_and(|due| now >= due);
+        if self.states_due && (self.realtime.is_none() || tick_is_due) {
+            self.states_due = false;
             if let Some(rt) = &mut self.realtime {
                 rt.published = self.states.first().map(|s| s.step);
             }
-            Some(&self.states)
-        } else {
-            None
+            let leader = self.ledger.senders.get(&Process::Leader).map_or("", String::as_str);
+            return Ok(Some(PlantOutput::States { states: &self.states, leader }));
         }
+        if let Some(&process) = self.catch_up_due.iter().next() {
+            let leader = self.ledger.senders.get(&Process::Leader).map_or("", String::as_str);
+            if self.named_for != Some(process) {
+                self.named_for = Some(process);
+                return Ok(Some(PlantOutput::NameLeader { states: &self.states, leader }));
+            }
+            self.named_for = None;
+            self.catch_up_due.remove(&process);
+            return Ok(Some(PlantOutput::CatchUp(process, self.catch_up_of(process))));
+        }
+        let k = self.plant.step();
+        let t = self.states.first().map_or(0.0, |s| s.t);
+        if let Some(rt) = self.realtime.as_deref_mut() {
+            // Real time: step k at its instant, with the controls held now.
+            if !(tick_is_due && self.phase == Phase::Running) {
+                return Ok(None);
+            }
+            if let Err(e) = rt.tick(k, &self.states[self.leader_agent as usize - 1], &self.controls) {
+                self.phase = Phase::Failed;
+                return Err(e.into());
+            }
+            self.advance_due = !end_at(&mut self.phase, &mut self.ledger, k, self.steps);
+            let (broadcast, controls) = (&rt.truth_out, &rt.recorded[..]);
+            return Ok(Some(PlantOutput::Record(Sample { step: k, t, states: &self.states, broadcast, controls })));
+        }
+        if !(self.phase == Phase::Running && self.controls.complete() && self.broadcast.complete()) {
+            return Ok(None);
+        }
+        self.advance_due = !end_at(&mut self.phase, &mut self.ledger, k, self.steps);
+        let (broadcast, controls) = (&self.broadcast.values()[0], self.controls.values());
+        Ok(Some(PlantOutput::Record(Sample { step: k, t, states: &self.states, broadcast, controls })))
     }
 
-    /// All N controls and the broadcast of the current step are in.
-    pub fn step_complete(&self) -> bool {
-        self.realtime.is_none() && self.phase == Phase::Running && self.controls.complete() && self.broadcast.complete()
+    /// Integrates the recorded step to the next one, whose states are then
+    /// due: lockstep with the step's controls, real time with the controls
+    /// recorded (held over the period).
+    fn advance(&mut self, now: Duration) -> Result<(), StepError> {
+        let advanced = match self.realtime.as_deref_mut() {
+            Some(rt) => {
+                let k = self.plant.step();
+                for (ap, rec) in rt.applied.iter_mut().zip(&rt.recorded) {
+                    ap.step = k;
+                    ap.u.clone_from(&rec.u);
+                }
+                self.plant.advance(&rt.applied)
+            }
+            None => self.plant.advance(self.controls.values()),
+        };
+        if let Err(e) = advanced {
+            self.phase = Phase::Failed;
+            return Err(e.into());
+        }
+        if self.realtime.is_none() {
+            if self.rejoin.is_some() {
+                if self.history.len() == HISTORY {
+                    self.history.pop_front();
+                }
+                self.history.push_back((self.states.clone(), self.broadcast.values()[0].clone()));
+            }
+            self.controls.clear();
+            self.broadcast.clear();
+            // While a process is away, its rejoin deadline stands.
+            if self.absent.is_empty() {
+                self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.step));
+            }
+        }
+        self.plant.write_states(&mut self.states);
+        self.states_due = true;
+        Ok(())
     }
 
     /// Real-time mode: when the next tick (of the current step k) is due on
@@ -601,110 +751,6 @@ impl PlantMachine {
         let t0 = rt.t0.filter(|_| self.phase == Phase::Running)?;
         let offset = rt.period.as_nanos().saturating_mul(u128::from(self.plant.step()));
         Some(t0.saturating_add(Duration::from_nanos(u64::try_from(offset).unwrap_or(u64::MAX))))
-    }
-
-    /// Real-time mode, at the wall-clock instant of step k (the current
-    /// step, whose states the driver has just published): records step k
-    /// with the controls held now and, unless k = K, integrates to k + 1
-    /// with them held. `None` in lockstep or before the run is running.
-    pub fn tick(&mut self, sink: &mut dyn Sink) -> Result<Option<StepEnd>, EngineError> {
-        let Some(rt) = self.realtime.as_deref_mut() else { return Ok(None) };
-        if self.phase != Phase::Running {
-            return Ok(None);
-        }
-        let k = self.plant.step();
-        let t = self.states.first().map_or(0.0, |s| s.t);
-        let truth = match rt.truth.broadcast(&self.states[self.leader_agent as usize - 1]) {
-            Ok(b) => b,
-            Err(e) => {
-                self.phase = Phase::Failed;
-                return Err(e.into());
-            }
-        };
-        let held = self.controls.values();
-        let c = &mut rt.counts;
-        c.ticks += 1;
-        for (i, (rec, control)) in rt.recorded.iter_mut().zip(held).enumerate() {
-            match self.controls.step_of(i) {
-                Some(step) => {
-                    rec.clone_from(control);
-                    if rt.last_held[i] == Some(step) {
-                        c.controls_missed[i] += 1;
-                    }
-                    rt.last_held[i] = Some(step);
-                    let bin = ((k.saturating_sub(step)) as usize).min(LOOP_BINS - 1);
-                    if c.loop_periods.len() <= bin {
-                        c.loop_periods.resize(bin + 1, 0);
-                    }
-                    c.loop_periods[bin] += 1;
-                }
-                None => c.zero_control[i] += 1,
-            }
-        }
-        let sample = Sample { step: k, t, states: &self.states, broadcast: &truth, controls: &rt.recorded };
-        sink.record(&sample).map_err(|e| self.fail_with(e))?;
-        if let Some(end) = self.end_at(k) {
-            return Ok(Some(end));
-        }
-        let Some(rt) = self.realtime.as_deref_mut() else { return Ok(None) };
-        for (ap, rec) in rt.applied.iter_mut().zip(&rt.recorded) {
-            ap.step = k;
-            ap.u.clone_from(&rec.u);
-        }
-        let advanced = self.plant.advance(&rt.applied);
-        advanced.map_err(|e| self.fail_with(e))?;
-        self.plant.write_states(&mut self.states);
-        self.states_due = true;
-        Ok(Some(StepEnd::Next { recorded: k }))
-    }
-
-    /// The run failed with `e` (the sink or the integration).
-    fn fail_with(&mut self, e: impl Into<EngineError>) -> EngineError {
-        self.phase = Phase::Failed;
-        e.into()
-    }
-
-    /// Step `k` was just recorded: at K, the run is done.
-    fn end_at(&mut self, k: u64) -> Option<StepEnd> {
-        (k >= self.steps).then(|| {
-            self.phase = Phase::Done;
-            self.ledger.deadline.clear();
-            StepEnd::Finished { recorded: k }
-        })
-    }
-
-    /// Records the completed step into `sink` and, unless it was step K,
-    /// integrates to the next one (whose states are then due). Call only when
-    /// [`PlantMachine::step_complete`]; returns `None` otherwise.
-    pub fn finish_step(&mut self, sink: &mut dyn Sink, now: Duration) -> Result<Option<StepEnd>, EngineError> {
-        if !self.step_complete() {
-            return Ok(None);
-        }
-        let k = self.plant.step();
-        let t = self.states.first().map_or(0.0, |s| s.t);
-        let controls = self.controls.values();
-        let sample = Sample { step: k, t, states: &self.states, broadcast: &self.broadcast.values()[0], controls };
-        sink.record(&sample).map_err(|e| self.fail_with(e))?;
-        if let Some(end) = self.end_at(k) {
-            return Ok(Some(end));
-        }
-        let advanced = self.plant.advance(self.controls.values());
-        advanced.map_err(|e| self.fail_with(e))?;
-        if self.rejoin.is_some() {
-            if self.history.len() == HISTORY {
-                self.history.pop_front();
-            }
-            self.history.push_back((self.states.clone(), self.broadcast.values()[0].clone()));
-        }
-        self.plant.write_states(&mut self.states);
-        self.controls.clear();
-        self.broadcast.clear();
-        self.states_due = true;
-        // While a process is away, its rejoin deadline stands.
-        if self.absent.is_empty() {
-            self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.step));
-        }
-        Ok(Some(StepEnd::Next { recorded: k }))
     }
 
     /// Human-readable list of what the plant waits for (logs).

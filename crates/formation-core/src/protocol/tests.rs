@@ -314,15 +314,9 @@ impl Net {
                 self.send(Dest::Plant, c.agent, Msg::Control(c));
             }
         }
-        let mut done = false;
-        if let Some(end) = self.plant.finish_step(rows, now).unwrap() {
-            done = matches!(end, StepEnd::Finished { .. });
-        }
-        if let Some(states) = self.plant.poll_states() {
-            let states = states.to_vec();
-            for st in &states {
-                self.publish_state(st);
-            }
+        let (states, done) = poll_plant(&mut self.plant, now, rows);
+        for st in states.iter().flatten() {
+            self.publish_state(st);
         }
         done
     }
@@ -426,6 +420,20 @@ fn machines(s: &Scenario, timeouts: Timeouts) -> (PlantMachine, LeaderMachine, A
 
 const SEC: Duration = Duration::from_secs(1);
 
+/// Polls the plant at `now` until it has nothing more to do, recording into
+/// `rows`: the states it published last, and whether step K is recorded.
+fn poll_plant(pm: &mut PlantMachine, now: Duration, rows: &mut Rows) -> (Option<Vec<AgentState>>, bool) {
+    let mut published = None;
+    while let Some(out) = pm.poll(now).unwrap() {
+        match out {
+            PlantOutput::States { states, .. } => published = Some(states.to_vec()),
+            PlantOutput::Record(sample) => rows.record(&sample).unwrap(),
+            other => panic!("not expected here: {other:?}"),
+        }
+    }
+    (published, pm.finished())
+}
+
 #[test]
 fn deadlines_are_inputs_and_name_who_is_missing() {
     let s = short(PAPER, 0.01);
@@ -451,7 +459,8 @@ fn deadlines_are_inputs_and_name_who_is_missing() {
         plant.handle_presence(p, true, SEC).unwrap();
     }
     assert_eq!(plant.phase(), Phase::Running);
-    assert!(plant.poll_states().is_some() && plant.poll_states().is_none(), "states once per step");
+    assert!(matches!(plant.poll(SEC).unwrap(), Some(PlantOutput::States { .. })));
+    assert!(plant.poll(SEC).unwrap().is_none(), "states once per step");
     assert_eq!(plant.waiting_for(), vec![Process::Leader]);
     let e = plant.handle_timeout(11 * SEC).unwrap_err();
     assert_eq!(e, Failure::StepTimeout { missing: vec![Process::Leader], step: 0, waited: 10 * SEC });
@@ -556,7 +565,13 @@ fn a_plant_that_holds_on_loss_waits_for_the_process_and_catches_it_up() {
     assert_eq!(plant.handle_rejoin(a3, "new", Some(0), 3 * SEC), JoinVerdict::Granted);
     plant.handle_presence(a3, true, 3 * SEC).unwrap();
     assert_eq!(plant.restarts().get(&a3), Some(&1));
-    let (who, catch_up) = plant.poll_catch_up().expect("a catch-up for agent 3");
+    assert!(matches!(plant.poll(3 * SEC).unwrap(), Some(PlantOutput::States { .. })), "step 0's states");
+    // The batch again first, naming the leader (whose session the new one
+    // does not know), then the catch-up.
+    let Some(PlantOutput::NameLeader { states, leader }) = plant.poll(3 * SEC).unwrap() else { panic!("the batch") };
+    assert_eq!((states[0].step, leader), (0, "leader"));
+    let Some(PlantOutput::CatchUp(who, catch_up)) = plant.poll(3 * SEC).unwrap() else { panic!("a catch-up") };
+    assert!(plant.poll(3 * SEC).unwrap().is_none(), "one catch-up");
     assert_eq!((who, catch_up.at, catch_up.steps.len()), (a3, 0, 1));
     let ids: Vec<u32> = catch_up.steps[0].states.iter().map(|st| st.agent).collect();
     let mut want = vec![3];
@@ -590,7 +605,8 @@ fn a_returning_agent_gets_the_last_broadcast_again() {
     for p in peers_of_plant(4) {
         plant.handle_presence(p, true, SEC).unwrap();
     }
-    let states = plant.poll_states().unwrap().to_vec();
+    let Some(PlantOutput::States { states, .. }) = plant.poll(SEC).unwrap() else { panic!("step 0's states") };
+    let states = states.to_vec();
     assert!(leader.handle_state(1, None, &states[0]).accepted());
     let Some(LeaderOutput::Broadcast(b)) = leader.poll(SEC).unwrap() else { panic!("the broadcast of step 0") };
     let first = b.clone();
@@ -642,9 +658,12 @@ fn realtime_rows(
     let mut rows = Rows::default();
     let mut delayed: Vec<AgentControl> = Vec::new();
     loop {
-        let states = pm.poll_states().expect("states every tick").to_vec();
+        let (states, end) = {
+            let due = pm.tick_due().expect("running");
+            poll_plant(&mut pm, due, &mut rows)
+        };
+        let states = states.expect("states every tick");
         let k = states[0].step;
-        let end = pm.tick(&mut rows).unwrap().expect("running");
         for c in std::mem::take(&mut delayed) {
             assert!(pm.handle_control(c.agent, None, &c).accepted());
         }
@@ -676,7 +695,7 @@ fn realtime_rows(
         for a in &mut agents {
             assert!(a.handle_broadcast(None, &broadcast).accepted());
         }
-        if let StepEnd::Finished { .. } = end {
+        if end {
             break;
         }
     }
@@ -759,13 +778,22 @@ fn realtime_verdicts_stale_is_not_a_forgery_and_the_future_is() {
         pm.handle_presence(p, true, now).unwrap();
     }
     let mut rows = Rows::default();
-    let s0 = pm.poll_states().unwrap().to_vec();
+    let s0 = {
+        let due = pm.tick_due().unwrap();
+        poll_plant(&mut pm, due, &mut rows)
+    }
+    .0
+    .unwrap();
     let control =
         |step: u64| AgentControl { step, agent: 2, u: vec![0.0; 2], s: vec![0.0; 2], c: 0.0, w_norm: 0.0, ages: None };
     // A control for a state not published yet: forged.
     assert_eq!(pm.handle_control(2, None, &control(1)), Verdict::WrongStep { got: 1, want: 0 });
-    pm.tick(&mut rows).unwrap();
-    let s1 = pm.poll_states().unwrap().to_vec();
+    let s1 = {
+        let due = pm.tick_due().unwrap();
+        poll_plant(&mut pm, due, &mut rows)
+    }
+    .0
+    .unwrap();
     assert!(pm.handle_control(2, None, &control(1)).accepted());
     assert_eq!(pm.handle_control(2, None, &control(0)), Verdict::Stale);
     assert_eq!(pm.handle_control(2, None, &control(1)), Verdict::Duplicate);
@@ -807,8 +835,10 @@ fn the_realtime_plant_says_when_each_tick_is_due() {
         let due = barrier + REALTIME_SETTLE + period * k as u32;
         assert_eq!(pm.tick_due(), Some(due), "tick {k}");
         assert_eq!(pm.poll_timeout(), Some(due), "tick {k}: no step deadline in real time");
-        pm.poll_states().unwrap();
-        pm.tick(&mut rows).unwrap().unwrap();
+        assert!(pm.poll(due - Duration::from_nanos(1)).unwrap().is_none(), "tick {k}: nothing before its instant");
+        let (states, _) = poll_plant(&mut pm, due, &mut rows);
+        assert_eq!(states.map(|s| s[0].step), Some(k), "tick {k} publishes step {k}'s states");
+        assert_eq!(rows.0.len() as u64, k + 1, "and records step {k}");
     }
     assert_eq!(pm.tick_due(), None, "nothing after the last tick");
     assert_eq!(rows.0.len() as u64, s.steps + 1);

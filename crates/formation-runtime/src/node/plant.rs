@@ -13,7 +13,7 @@ use formation_core::messages::{
 use formation_core::metrics::Sample;
 use formation_core::network::Link;
 use formation_core::plant::Plant;
-use formation_core::protocol::{JoinVerdict, Machine, PlantMachine, StepEnd, Verdict};
+use formation_core::protocol::{JoinVerdict, Machine, PlantMachine, PlantOutput, Verdict};
 use formation_core::scenario::Scenario;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -242,15 +242,26 @@ impl PlantConnection {
         Ok(Self { node, state_pubs, batch_pub, status_pub, token, setups, leader_agent })
     }
 
-    /// The current step's batch again, naming the leader's session: sent to
-    /// a restarted process before its catch-up (so before a restarted
-    /// leader's first broadcast), for the agents to take the leader's
-    /// broadcasts from the right session, and for a restarted agent, which
-    /// knows no leader yet, to learn it.
-    fn announce_leader(&self, machine: &PlantMachine) {
-        let leader = machine.sender_of(Process::Leader).unwrap_or_default();
-        if let Err(e) = self.put_batch(leader, machine.states()) {
-            tracing::warn!("plant: announcing the leader again: {e}");
+    /// Carries out what the machine says, but a record (each loop records
+    /// its own way). The batch again before a catch-up names the leader's
+    /// session: for the agents to take the leader's broadcasts from the
+    /// right session (so before a restarted leader's first broadcast), and
+    /// for a restarted agent, which knows no leader yet, to learn it.
+    fn carry_out(&self, out: &PlantOutput<'_>) -> Result<(), NodeError> {
+        match out {
+            PlantOutput::States { states, leader } => self.publish_states(leader, states),
+            PlantOutput::NameLeader { states, leader } => {
+                if let Err(e) = self.put_batch(leader, states) {
+                    tracing::warn!("plant: naming the leader again: {e}");
+                }
+                Ok(())
+            }
+            PlantOutput::CatchUp(who, catch_up) => {
+                tracing::info!(from = catch_up.steps.first().map(|s| s.step), at = catch_up.at, "plant: {who} is back");
+                let publisher = self.node.publisher::<CatchUp>(keys::catch_up(&self.node.run, *who))?;
+                self.node.put(&publisher, catch_up)
+            }
+            PlantOutput::Record(_) => Ok(()),
         }
     }
 
@@ -342,24 +353,23 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
     // compute while the plant formats (a row at N = 1 000 is ~10⁴ floats).
     let mut row = DeferredRow::default();
     loop {
-        pace.tend(node, machine, recorder)?;
-        if let Some(states) = machine.poll_states() {
-            if !announced {
-                announced = true;
-                tracing::info!(steps, "plant: everyone is here, stepping");
+        pace.tend(node, recorder)?;
+        while let Some(out) = machine.poll(node.clock.now()).map_err(EngineError::from)? {
+            match &out {
+                PlantOutput::Record(sample) => row.record(sample).map_err(EngineError::from)?,
+                PlantOutput::States { .. } if !announced => {
+                    announced = true;
+                    tracing::info!(steps, "plant: everyone is here, stepping");
+                }
+                _ => {}
             }
-            c.publish_states(&pace.leader, states)?;
+            c.carry_out(&out)?;
         }
         if let Some((k, t)) = row.record_into(recorder)? {
-            pace.recorded(c, recorder, k, t, steps);
-        }
-        match machine.finish_step(&mut row, node.clock.now())? {
-            Some(StepEnd::Finished { .. }) => {
-                row.record_into(recorder)?;
+            if machine.finished() {
                 return Ok(());
             }
-            Some(StepEnd::Next { .. }) => continue,
-            None => {}
+            pace.recorded(c, recorder, k, t, steps);
         }
         match node.wait([machine.poll_timeout(), pace.flush_at()].into_iter().flatten().min()) {
             Wake::Deadline => machine.handle_timeout(node.clock.now()).map_err(|f| failure(f, node))?,
@@ -408,31 +418,23 @@ impl DeferredRow {
     }
 }
 
-/// What both plant loops keep between events: the rows waiting to be
-/// flushed, and the leader's session as the batches name it.
+/// What both plant loops keep between events: the rows waiting to be flushed.
 struct Pace {
     flushed: Duration,
     dirty: bool,
-    leader: String,
 }
 
 impl Pace {
     fn new(node: &Node) -> Self {
-        Self { flushed: node.clock.now(), dirty: false, leader: String::new() }
+        Self { flushed: node.clock.now(), dirty: false }
     }
 
-    /// Flushes the rows when due, and takes the leader's session anew
-    /// (copied only when it changes).
-    fn tend(&mut self, node: &Node, machine: &PlantMachine, recorder: &mut RunRecorder) -> Result<(), NodeError> {
+    /// Flushes the rows when due.
+    fn tend(&mut self, node: &Node, recorder: &mut RunRecorder) -> Result<(), NodeError> {
         if self.dirty && node.clock.now().saturating_sub(self.flushed) >= FLUSH_EVERY {
             recorder.flush()?;
             self.flushed = node.clock.now();
             self.dirty = false;
-        }
-        if let Some(leader) = machine.sender_of(Process::Leader) {
-            if leader != self.leader {
-                self.leader = leader.to_owned();
-            }
         }
         Ok(())
     }
@@ -471,12 +473,6 @@ fn handle_event(
             machine.handle_presence(process, present, now()).map_err(|f| failure(f, node))?;
             if !present && machine.waiting_for().contains(&process) && machine.phase() == Phase::Running {
                 tracing::warn!(step = machine.step(), "plant: {process} went away; holding the step for it");
-            }
-            while let Some((who, catch_up)) = machine.poll_catch_up() {
-                tracing::info!(from = catch_up.steps.first().map(|s| s.step), at = catch_up.at, "plant: {who} is back");
-                c.announce_leader(machine);
-                let publisher = node.publisher::<CatchUp>(keys::catch_up(&node.run, who))?;
-                node.put(&publisher, &catch_up)?;
             }
         }
         Event::Join { process, query } => c.answer_join(machine, process, query),
@@ -666,9 +662,9 @@ impl RealtimeTrace {
 }
 
 /// The plant on the wall clock: when the machine's tick is due
-/// ([`PlantMachine::tick_due`], t0 + k·Δ) it publishes the states of step k
-/// and ticks the machine (records step k, integrates with the controls
-/// held); between ticks it takes what arrives. It never waits for anyone,
+/// ([`PlantMachine::tick_due`], t0 + k·Δ, in its `poll_timeout`) its poll
+/// gives the states of step k to publish and the step to record (then
+/// integrates with the controls held); between ticks it takes what arrives. It never waits for anyone,
 /// and a tick that comes late is done at once (the run catches up, and the
 /// lateness is counted).
 fn realtime_loop(
@@ -689,7 +685,7 @@ fn realtime_loop(
         _ => None,
     };
     loop {
-        pace.tend(node, machine, recorder)?;
+        pace.tend(node, recorder)?;
         let now = node.clock.now();
         let due = machine.tick_due();
         if !announced && due.is_some() {
@@ -700,26 +696,24 @@ fn realtime_loop(
                 "plant: everyone is here, ticking on the wall clock"
             );
         }
-        if let Some(due) = due.filter(|&d| now >= d) {
-            trace.tick(now - due, period);
-            if let Some(states) = machine.poll_states() {
-                c.publish_states(&pace.leader, states)?;
-            }
-            let t = machine.states().first().map_or(0.0, |s| s.t);
-            match machine.tick(recorder)? {
-                Some(StepEnd::Finished { .. }) => return Ok(()),
-                Some(StepEnd::Next { recorded }) => pace.recorded(c, recorder, recorded, t, steps),
-                None => {
-                    return Err(NodeError::BadSetup {
-                        process: Process::Plant,
-                        reason: format!(
-                            "the real-time machine did not tick at step {} (phase {:?})",
-                            machine.step(),
-                            machine.phase()
-                        ),
-                    })
+        let mut recorded = None;
+        while let Some(out) = machine.poll(now).map_err(EngineError::from)? {
+            match &out {
+                PlantOutput::Record(sample) => {
+                    recorder.record(sample).map_err(EngineError::from)?;
+                    recorded = Some((sample.step, sample.t));
                 }
+                // A tick starts with its states.
+                PlantOutput::States { .. } => trace.tick(now.saturating_sub(due.unwrap_or(now)), period),
+                _ => {}
             }
+            c.carry_out(&out)?;
+        }
+        if machine.finished() {
+            return Ok(());
+        }
+        if let Some((k, t)) = recorded {
+            pace.recorded(c, recorder, k, t, steps);
             continue;
         }
         // The machine's deadline includes its next tick.
