@@ -33,8 +33,16 @@ pub struct AgentMachine {
     out: AgentControl,
     plant_seen: bool,
     ledger: Ledger,
-    /// Real-time mode: the inputs as handed to the controller (relabelled).
-    realtime: Option<RealtimeInputs>,
+    schedule: Schedule,
+}
+
+/// The agent's schedule.
+#[derive(Debug)]
+enum Schedule {
+    /// One control per step, from that step's inputs.
+    Lockstep,
+    /// Every fresh own state answered from the newest inputs held.
+    Realtime(Box<RealtimeInputs>),
 }
 
 /// What real-time mode keeps besides the slots.
@@ -65,7 +73,7 @@ impl AgentMachine {
             out: AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0, ages: None },
             plant_seen: false,
             ledger: Ledger::new(timeouts),
-            realtime: None,
+            schedule: Schedule::Lockstep,
         }
     }
 
@@ -73,20 +81,23 @@ impl AgentMachine {
     /// every new own state is answered at once.
     pub fn realtime(mut self) -> Self {
         let blank = || AgentState { step: 0, t: 0.0, agent: 0, p: Vec::new(), v: Vec::new() };
-        self.realtime = Some(RealtimeInputs {
+        self.schedule = Schedule::Realtime(Box::new(RealtimeInputs {
             fresh: false,
             own: blank(),
             neighbors: (0..self.sources.len() - 1).map(|_| blank()).collect(),
             broadcast: LeaderBroadcast { step: 0, t: 0.0, e_r: Vec::new(), e_r_dot: Vec::new(), v_r: Vec::new() },
             idle: 0,
-        });
+        }));
         self
     }
 
     /// Real-time mode: own states not answered because a neighbour's state
     /// or the broadcast had never arrived (0 in lockstep).
     pub fn idle(&self) -> u64 {
-        self.realtime.as_ref().map_or(0, |r| r.idle)
+        match &self.schedule {
+            Schedule::Realtime(rt) => rt.idle,
+            Schedule::Lockstep => 0,
+        }
     }
 
     /// The machine of an agent restarted from a checkpoint: its controller
@@ -184,17 +195,17 @@ impl AgentMachine {
             return v;
         }
         let dim = self.controller.config().dim;
-        match (&mut self.realtime, index) {
-            (Some(rt), 0) => {
+        match (&mut self.schedule, index) {
+            (Schedule::Realtime(rt), 0) => {
                 let v = self.own.offer_newest(0, st, dim);
                 if v.accepted() && st.step <= self.steps {
                     rt.fresh = true;
                 }
                 v
             }
-            (Some(_), i) => self.neighbors.offer_newest(i - 1, st, dim),
-            (None, 0) => self.own.offer(0, st, self.k, dim),
-            (None, i) => self.neighbors.offer(i - 1, st, self.k, dim),
+            (Schedule::Realtime(_), i) => self.neighbors.offer_newest(i - 1, st, dim),
+            (Schedule::Lockstep, 0) => self.own.offer(0, st, self.k, dim),
+            (Schedule::Lockstep, i) => self.neighbors.offer(i - 1, st, self.k, dim),
         }
     }
 
@@ -202,7 +213,7 @@ impl AgentMachine {
     pub fn handle_broadcast(&mut self, sender: Option<&str>, broadcast: &LeaderBroadcast) -> Verdict {
         let verdict = match self.ledger.check_sender(Process::Leader, sender) {
             Err(v) => v,
-            Ok(()) if self.realtime.is_some() => {
+            Ok(()) if matches!(self.schedule, Schedule::Realtime(_)) => {
                 self.broadcast.offer_newest(0, broadcast, self.controller.config().dim)
             }
             Ok(()) => self.broadcast.offer(0, broadcast, self.k, self.controller.config().dim),
@@ -226,20 +237,30 @@ impl AgentMachine {
     }
 
     /// The step's control once every input is in (eqs. 15_26, 15_27 run
-    /// here), else `None`. Only progress moves the deadline.
+    /// here), else `None`; in real time, the answer to a fresh own state.
+    /// Only progress moves the deadline.
     pub fn poll(&mut self, now: Duration) -> Result<Option<AgentOutput<'_>>, ControllerError> {
-        if self.realtime.is_some() {
-            return self.poll_realtime(now);
-        }
-        if !(self.own.complete() && self.neighbors.complete() && self.broadcast.complete()) {
-            return Ok(None);
-        }
-        let (own, broadcast) = (&self.own.values()[0], &self.broadcast.values()[0]);
-        self.controller.step_into(own, self.neighbors.values(), broadcast, &mut self.out)?;
-        self.own.clear();
-        self.neighbors.clear();
-        self.broadcast.clear();
-        self.k += 1;
+        let answered = match &mut self.schedule {
+            Schedule::Realtime(rt) => {
+                let inputs = (&self.own, &self.neighbors, &self.broadcast);
+                match rt.answer(&mut self.controller, inputs, &mut self.out)? {
+                    Some(k) => k,
+                    None => return Ok(None),
+                }
+            }
+            Schedule::Lockstep => {
+                if !(self.own.complete() && self.neighbors.complete() && self.broadcast.complete()) {
+                    return Ok(None);
+                }
+                let (own, broadcast) = (&self.own.values()[0], &self.broadcast.values()[0]);
+                self.controller.step_into(own, self.neighbors.values(), broadcast, &mut self.out)?;
+                self.own.clear();
+                self.neighbors.clear();
+                self.broadcast.clear();
+                self.k
+            }
+        };
+        self.k = answered + 1;
         if self.finished() {
             self.ledger.deadline.clear();
         } else {
@@ -249,35 +270,35 @@ impl AgentMachine {
     }
 }
 
-impl AgentMachine {
+impl RealtimeInputs {
     /// Real-time mode's answer to a fresh own state of step k: the control
-    /// of step k from the newest inputs held, relabelled to k.
-    fn poll_realtime(&mut self, now: Duration) -> Result<Option<AgentOutput<'_>>, ControllerError> {
-        let rt = self.realtime.as_mut().expect("real-time mode");
-        if !std::mem::take(&mut rt.fresh) {
+    /// of step k into `out` from the newest inputs held (own, neighbours',
+    /// broadcast), relabelled to k; `Some(k)`, or `None` when the own state
+    /// is not fresh or another input never came (idle).
+    fn answer(
+        &mut self,
+        controller: &mut AgentController,
+        (own, neighbors, broadcast): (&Slots<AgentState>, &Slots<AgentState>, &Slots<LeaderBroadcast>),
+        out: &mut AgentControl,
+    ) -> Result<Option<u64>, ControllerError> {
+        if !std::mem::take(&mut self.fresh) {
             return Ok(None);
         }
-        if !(self.neighbors.complete() && self.broadcast.complete()) {
-            rt.idle += 1;
+        if !(neighbors.complete() && broadcast.complete()) {
+            self.idle += 1;
             return Ok(None);
         }
-        let own = &self.own.values()[0];
+        let own = &own.values()[0];
         let k = own.step;
-        rt.own.clone_from(own);
-        for (dst, src) in rt.neighbors.iter_mut().zip(self.neighbors.values()) {
+        self.own.clone_from(own);
+        for (dst, src) in self.neighbors.iter_mut().zip(neighbors.values()) {
             dst.clone_from(src);
             dst.step = k;
         }
-        rt.broadcast.clone_from(&self.broadcast.values()[0]);
-        rt.broadcast.step = k;
-        self.controller.step_into(&rt.own, &rt.neighbors, &rt.broadcast, &mut self.out)?;
-        self.k = k + 1;
-        if self.finished() {
-            self.ledger.deadline.clear();
-        } else {
-            self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.plant_silence(self.k)));
-        }
-        Ok(Some(AgentOutput::Control(&self.out)))
+        self.broadcast.clone_from(&broadcast.values()[0]);
+        self.broadcast.step = k;
+        controller.step_into(&self.own, &self.neighbors, &self.broadcast, out)?;
+        Ok(Some(k))
     }
 }
 
@@ -295,7 +316,7 @@ impl FollowsPlant for AgentMachine {
     /// The plant announced that the run is over (real-time mode, where the
     /// agent may never see the last step's state: nothing is resent).
     fn handle_plant_done(&mut self) {
-        if self.realtime.is_some() {
+        if let Schedule::Realtime(_) = self.schedule {
             self.k = self.k.max(self.steps + 1);
             self.ledger.deadline.clear();
         }

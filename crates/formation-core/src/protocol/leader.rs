@@ -42,8 +42,16 @@ pub struct LeaderMachine {
     input: Slots<AgentState>,
     out: LeaderBroadcast,
     ledger: Ledger,
-    /// Real-time mode: `Some(fresh)`, whether the held input is unanswered.
-    realtime: Option<bool>,
+    schedule: Schedule,
+}
+
+/// The leader's schedule.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Schedule {
+    /// One broadcast per step, in order.
+    Lockstep,
+    /// Every fresh state answered; `fresh`: the held one is not answered yet.
+    Realtime { fresh: bool },
 }
 
 impl LeaderMachine {
@@ -74,13 +82,13 @@ impl LeaderMachine {
             input: Slots::new(1),
             out: LeaderBroadcast { step: 0, t: 0.0, e_r: Vec::new(), e_r_dot: Vec::new(), v_r: Vec::new() },
             ledger: Ledger::new(timeouts),
-            realtime: None,
+            schedule: Schedule::Lockstep,
         }
     }
 
     /// Switches to real-time mode (see the module docs).
     pub fn realtime(mut self) -> Self {
-        self.realtime = Some(false);
+        self.schedule = Schedule::Realtime { fresh: false };
         self
     }
 
@@ -154,7 +162,8 @@ impl LeaderMachine {
             self.ledger.deadline.clear();
             return Err(Failure::ProcessDied { process, step: self.next });
         }
-        if present && matches!(process, Process::Agent(_)) && self.realtime.is_none() && self.broadcast_once {
+        if present && matches!(process, Process::Agent(_)) && self.schedule == Schedule::Lockstep && self.broadcast_once
+        {
             self.resend_due = true;
         }
         Ok(())
@@ -180,15 +189,15 @@ impl LeaderMachine {
         if let Err(v) = same_id(key_agent, st.agent) {
             return v;
         }
-        match &mut self.realtime {
-            Some(fresh) => {
+        match &mut self.schedule {
+            Schedule::Realtime { fresh } => {
                 let v = self.input.offer_newest(0, st, self.dim);
                 if v.accepted() && st.step <= self.steps {
                     *fresh = true;
                 }
                 v
             }
-            None => self.input.offer(0, st, self.next, self.dim),
+            Schedule::Lockstep => self.input.offer(0, st, self.next, self.dim),
         }
     }
 
@@ -216,15 +225,15 @@ impl LeaderMachine {
         if std::mem::take(&mut self.resend_due) {
             return Ok(Some(LeaderOutput::Broadcast(&self.out)));
         }
-        match &mut self.realtime {
-            Some(fresh) => {
+        match &mut self.schedule {
+            Schedule::Realtime { fresh } => {
                 if !std::mem::take(fresh) {
                     return Ok(None);
                 }
                 self.out = self.leader.broadcast(&self.input.values()[0])?;
                 self.next = self.out.step + 1;
             }
-            None => {
+            Schedule::Lockstep => {
                 if !self.input.complete() {
                     return Ok(None);
                 }
@@ -257,7 +266,7 @@ impl FollowsPlant for LeaderMachine {
     /// The plant announced that the run is over (real-time mode: the last
     /// step's state may never come).
     fn handle_plant_done(&mut self) {
-        if self.realtime.is_some() {
+        if self.schedule != Schedule::Lockstep {
             self.next = self.next.max(self.steps + 1);
             self.ledger.deadline.clear();
         }
