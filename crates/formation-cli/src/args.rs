@@ -153,9 +153,9 @@ pub(crate) enum Command {
     },
 }
 
-/// `formation launch SCENARIO`: plant, leader and agents as child processes.
+/// What the run a plant records is (`launch` and `plant`).
 #[derive(clap::Args, Debug, Clone)]
-pub(crate) struct LaunchArgs {
+pub(crate) struct RunArgs {
     /// Scenario file (TOML).
     pub(crate) scenario: PathBuf,
     /// Output directory.
@@ -168,6 +168,13 @@ pub(crate) struct LaunchArgs {
     /// Schemas: Foxglove opens it; docs/output.md).
     #[arg(long)]
     pub(crate) record: Option<PathBuf>,
+}
+
+/// `formation launch SCENARIO`: plant, leader and agents as child processes.
+#[derive(clap::Args, Debug, Clone)]
+pub(crate) struct LaunchArgs {
+    #[command(flatten)]
+    pub(crate) run: RunArgs,
     /// Do not draw fig2.png, fig3.png and fig4.png after the run.
     #[arg(long)]
     pub(crate) no_plot: bool,
@@ -198,18 +205,8 @@ pub(crate) struct LaunchArgs {
 /// `formation plant SCENARIO`: the plant process.
 #[derive(clap::Args, Debug, Clone)]
 pub(crate) struct PlantArgs {
-    /// Scenario file (TOML).
-    pub(crate) scenario: PathBuf,
-    /// Output directory.
-    #[arg(long, default_value = "results")]
-    pub(crate) out: PathBuf,
-    /// Override the horizon in seconds.
-    #[arg(long, allow_negative_numbers = true)]
-    pub(crate) horizon: Option<f64>,
-    /// Record every step's messages into this MCAP file (JSON with JSON
-    /// Schemas: Foxglove opens it; docs/output.md).
-    #[arg(long)]
-    pub(crate) record: Option<PathBuf>,
+    #[command(flatten)]
+    pub(crate) run: RunArgs,
     #[command(flatten)]
     pub(crate) clock: ClockArgs,
     #[command(flatten)]

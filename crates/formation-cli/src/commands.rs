@@ -228,7 +228,8 @@ fn free_loopback_endpoint() -> Result<String> {
 }
 
 pub(crate) fn launch(a: &LaunchArgs) -> Result<()> {
-    let (path, out, horizon, net, record) = (&a.scenario, &a.out, a.horizon, &a.net, a.record.as_deref());
+    let (path, out, horizon, net, record) =
+        (&a.run.scenario, &a.run.out, a.run.horizon, &a.net, a.run.record.as_deref());
     let scenario = load(path, horizon)?;
     check_clock(&scenario, path, &a.clock, a.restart)?;
     let clock = a.clock.clock();
@@ -749,9 +750,9 @@ fn check_clock(scenario: &Scenario, path: &Path, choice: &ClockArgs, waits_for_l
 /// `formation plant`.
 pub(crate) fn plant(a: &PlantArgs) -> Result<()> {
     a.child.arm(Role::Plant);
-    let s = load(&a.scenario, a.horizon)?;
+    let s = load(&a.run.scenario, a.run.horizon)?;
     let wait = a.on_loss == OnLoss::Wait;
-    check_clock(&s, &a.scenario, &a.clock, wait)?;
+    check_clock(&s, &a.run.scenario, &a.clock, wait)?;
     anyhow::ensure!(
         wait || a.rejoin_timeout.is_none(),
         "--rejoin-timeout applies with --on-loss wait: with --on-loss fail a death ends the run at once"
@@ -763,7 +764,7 @@ pub(crate) fn plant(a: &PlantArgs) -> Result<()> {
         overrun_limit: a.clock.overrun_limit.unwrap_or(output::DEFAULT_OVERRUN_LIMIT),
         ..a.net.node(Some(&s), Role::Plant, &a.timeouts, restart)?
     };
-    node::run_plant(&s, &opts, &a.out, a.record.as_deref())?;
+    node::run_plant(&s, &opts, &a.run.out, a.run.record.as_deref())?;
     Ok(())
 }
 

@@ -40,7 +40,7 @@ fn main() -> std::process::ExitCode {
         }
         Command::Check { scenario } => commands::check(scenario),
         Command::Rigidity { scenario, json } => commands::rigidity_cmd(scenario, *json),
-        Command::Launch(a) => commands::launch(a).and_then(|()| commands::figures(&a.out, a.no_plot)),
+        Command::Launch(a) => commands::launch(a).and_then(|()| commands::figures(&a.run.out, a.no_plot)),
         Command::Plant(a) => commands::plant(a),
         Command::Leader(a) => commands::leader(a),
         Command::Agent(a) => commands::agent(a),
