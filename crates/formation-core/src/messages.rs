@@ -30,7 +30,7 @@ pub struct AgentState {
 /// `step` in one message, so a receiving process gets one delivery per step
 /// instead of one per state it takes (the per-agent state keys carry the same
 /// states, for observers).
-#[derive(Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StepStates {
     /// Control step index k of every state inside.
     pub step: u64,

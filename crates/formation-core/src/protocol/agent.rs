@@ -5,18 +5,109 @@
 //! what the agent listens to (the runtime subscribes to exactly those keys,
 //! the engine delivers exactly those states), and an inbound state lands in
 //! the slot of its sender, in the order of [`AgentConfig::neighbors`].
+//!
+//! On real links the plant vouches for the leader: [`AgentMachine::receive_batch`]
+//! and [`AgentMachine::receive_broadcast`] are the intake of an agent
+//! process (a broadcast is taken only from the session the plant's batch
+//! names; a resumed agent keeps live inputs until its catch-up, which
+//! [`AgentMachine::handle_catch_up`] replays; checkpoints are due as
+//! [`AgentOutput::Checkpoint`]). The engine and the tests feed the slots
+//! directly with `handle_state` and `handle_broadcast`.
 
 use super::slot::{same_id, Slots};
-use super::{Failure, FollowsPlant, Ledger, Machine, Process, Timeouts, Verdict};
+use super::{Failure, FollowsPlant, Ledger, Machine, Process, Timeouts, Verdict, CHECKPOINT_EVERY};
 use crate::controller::{AgentConfig, AgentController, ControllerError, ControllerState};
-use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
+use crate::messages::{AgentControl, AgentState, CatchUp, CatchUpStep, LeaderBroadcast, StepStates};
+use std::collections::VecDeque;
 use std::time::Duration;
 
-/// What the agent has to send.
+/// What the agent has to do.
 #[derive(Debug)]
 pub enum AgentOutput<'a> {
-    /// The control of one step.
+    /// Send the control of one step.
     Control(&'a AgentControl),
+    /// Write a checkpoint now ([`AgentMachine::checkpoint`]): the plant's
+    /// batch of its step proves the plant has the control of the step
+    /// before (a checkpoint ahead of the plant could not be resumed).
+    Checkpoint,
+}
+
+/// What an input did, for the driver's bookkeeping ([`AgentMachine::receive_batch`],
+/// [`AgentMachine::receive_broadcast`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Taken {
+    /// The verdict to report for the message: its first compromising part,
+    /// else its first part not accepted, else accepted.
+    pub verdict: Verdict,
+    /// Held broadcasts decided now: the most severe of their verdicts.
+    pub held: Option<Verdict>,
+    /// The agent's own state was taken.
+    pub own_state: bool,
+    /// A broadcast was taken: the tag it came with (the driver's, e.g. its
+    /// publication instant; `None` for none).
+    pub broadcast: Option<Option<u64>>,
+}
+
+impl Taken {
+    fn of(verdict: Verdict) -> Self {
+        Taken { verdict, held: None, own_state: false, broadcast: None }
+    }
+
+    /// Folds a part's verdict in (see [`Taken::verdict`]).
+    fn note(&mut self, v: Verdict) {
+        if self.verdict.compromising() || (!self.verdict.accepted() && !v.compromising()) {
+            return;
+        }
+        if !v.accepted() {
+            self.verdict = v;
+        }
+    }
+}
+
+/// A broadcast from a session the plant has not named yet, with its tag.
+#[derive(Debug)]
+struct Held {
+    sender: Option<String>,
+    broadcast: LeaderBroadcast,
+    tag: Option<u64>,
+}
+
+/// A resumed agent's live input, kept until its catch-up.
+#[derive(Debug)]
+enum Kept {
+    Batch(Option<String>, StepStates),
+    Broadcast(Option<String>, LeaderBroadcast, Option<u64>),
+}
+
+/// Broadcasts held until the plant's next batch names their sender, at most
+/// (more are dropped as held; a flood of them must not fill the memory).
+const HELD_BROADCASTS: usize = 1024;
+
+/// Live inputs a resumed agent keeps until its catch-up, at most.
+const KEPT_BEFORE_CATCH_UP: usize = 4096;
+
+/// An agent process's intake on real links (see the module docs).
+#[derive(Debug, Default)]
+struct Intake {
+    /// The step of the plant's last batch: a batch of the same step again is
+    /// the plant naming the leader anew (before a catch-up), not new states.
+    last_batch: Option<u64>,
+    /// Broadcasts from a session other than the leader the plant named.
+    held: Vec<Held>,
+    /// A resumed agent's live inputs until its catch-up (`None`: not waiting).
+    kept: Option<Vec<Kept>>,
+    /// The catch-up came: once it is replayed, so are the inputs kept.
+    caught_up: bool,
+    /// The catch-up's steps not replayed yet.
+    replay: VecDeque<CatchUpStep>,
+    /// Controls of steps before this one are applied already (a catch-up).
+    send_from: u64,
+    /// Checkpoints are written (every [`CHECKPOINT_EVERY`] steps).
+    checkpoints: bool,
+    /// The step whose checkpoint is due once the plant's batch of it comes.
+    checkpoint_due: Option<u64>,
+    /// A checkpoint is to be written before anything else.
+    checkpoint_now: bool,
 }
 
 /// The agent's protocol state machine around its [`AgentController`].
@@ -34,6 +125,7 @@ pub struct AgentMachine {
     plant_seen: bool,
     ledger: Ledger,
     schedule: Schedule,
+    intake: Intake,
 }
 
 /// The agent's schedule.
@@ -74,7 +166,14 @@ impl AgentMachine {
             plant_seen: false,
             ledger: Ledger::new(timeouts),
             schedule: Schedule::Lockstep,
+            intake: Intake::default(),
         }
+    }
+
+    /// Checkpoints are written: [`AgentMachine::poll`] says when.
+    pub fn with_checkpoints(mut self) -> Self {
+        self.intake.checkpoints = true;
+        self
     }
 
     /// Switches to real-time mode (see the module docs): newest input wins,
@@ -113,6 +212,8 @@ impl AgentMachine {
         let mut m = Self::new(config.clone(), steps, timeouts);
         m.controller = AgentController::restore(config, state)?;
         m.k = step;
+        // Behind the run until the catch-up: live inputs are for later steps.
+        m.intake.kept = Some(Vec::new());
         Some(m)
     }
 
@@ -236,21 +337,57 @@ impl AgentMachine {
         }
     }
 
-    /// The step's control once every input is in (eqs. 15_26, 15_27 run
-    /// here), else `None`; in real time, the answer to a fresh own state.
-    /// Only progress moves the deadline.
+    /// What to do next, until `None`: a checkpoint when due, then the
+    /// step's control once every input is in (eqs. 15_26, 15_27 run here);
+    /// in real time, the answer to a fresh own state. A catch-up's steps are
+    /// replayed here, one by one (only the controls the plant does not have
+    /// yet come out), then the live inputs kept until it. Only progress
+    /// moves the deadline.
     pub fn poll(&mut self, now: Duration) -> Result<Option<AgentOutput<'_>>, ControllerError> {
+        loop {
+            if std::mem::take(&mut self.intake.checkpoint_now) {
+                return Ok(Some(AgentOutput::Checkpoint));
+            }
+            if self.compute(now)? {
+                if self.intake.checkpoints && self.k % CHECKPOINT_EVERY == 0 {
+                    self.intake.checkpoint_due = Some(self.k);
+                }
+                if self.out.step >= self.intake.send_from {
+                    return Ok(Some(AgentOutput::Control(&self.out)));
+                }
+                continue;
+            }
+            if let Some(step) = self.intake.replay.pop_front() {
+                self.replay_step(&step);
+                continue;
+            }
+            if !(self.intake.caught_up && self.intake.kept.is_some()) {
+                return Ok(None);
+            }
+            // Caught up: the live inputs kept meanwhile, in order.
+            for kept in self.intake.kept.take().unwrap_or_default() {
+                // Counted as they are decided; the driver saw them as held.
+                match kept {
+                    Kept::Batch(sender, batch) => drop(self.receive_batch(sender.as_deref(), &batch)),
+                    Kept::Broadcast(sender, b, tag) => drop(self.receive_broadcast(sender.as_deref(), &b, tag)),
+                }
+            }
+        }
+    }
+
+    /// Computes the control into `out` when its inputs are in; whether it did.
+    fn compute(&mut self, now: Duration) -> Result<bool, ControllerError> {
         let answered = match &mut self.schedule {
             Schedule::Realtime(rt) => {
                 let inputs = (&self.own, &self.neighbors, &self.broadcast);
                 match rt.answer(&mut self.controller, inputs, &mut self.out)? {
                     Some(k) => k,
-                    None => return Ok(None),
+                    None => return Ok(false),
                 }
             }
             Schedule::Lockstep => {
                 if !(self.own.complete() && self.neighbors.complete() && self.broadcast.complete()) {
-                    return Ok(None);
+                    return Ok(false);
                 }
                 let (own, broadcast) = (&self.own.values()[0], &self.broadcast.values()[0]);
                 self.controller.step_into(own, self.neighbors.values(), broadcast, &mut self.out)?;
@@ -266,7 +403,125 @@ impl AgentMachine {
         } else {
             self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.plant_silence(self.k)));
         }
-        Ok(Some(AgentOutput::Control(&self.out)))
+        Ok(true)
+    }
+}
+
+/// The intake of an agent process on real links (see the module docs).
+impl AgentMachine {
+    /// The plant's batch of a step from session `sender`: it vouches for the
+    /// leader's session it names (the broadcasts held are decided against
+    /// it), it is due a checkpoint, and the states this agent takes are
+    /// taken, unless it repeats the last batch's step (the plant naming the
+    /// leader again before a catch-up).
+    pub fn receive_batch(&mut self, sender: Option<&str>, batch: &StepStates) -> Taken {
+        if let Some(kept) = &mut self.intake.kept {
+            if kept.len() < KEPT_BEFORE_CATCH_UP {
+                kept.push(Kept::Batch(sender.map(str::to_owned), batch.clone()));
+            }
+            return Taken::of(Verdict::Held);
+        }
+        let mut taken = Taken::of(Verdict::Accepted);
+        if self.ledger.check_sender(Process::Plant, sender).is_ok() {
+            if self.intake.checkpoint_due.is_some_and(|d| batch.step >= d) && self.k == batch.step {
+                self.intake.checkpoint_due = None;
+                self.intake.checkpoint_now = true;
+            }
+            if !batch.leader.is_empty() && self.sender_of(Process::Leader) != Some(batch.leader.as_str()) {
+                self.expect_sender(Process::Leader, &batch.leader);
+            }
+            taken.held = self.decide_held(&mut taken.broadcast);
+            if self.intake.last_batch == Some(batch.step) {
+                return taken;
+            }
+            self.intake.last_batch = Some(batch.step);
+        }
+        let own = self.id();
+        for st in &batch.states {
+            if self.sources.contains(&st.agent) {
+                let v = self.handle_state(st.agent, sender, st);
+                taken.own_state |= v.accepted() && st.agent == own;
+                taken.note(v);
+            }
+        }
+        taken
+    }
+
+    /// The leader's broadcast from session `sender`, with the driver's
+    /// `tag`: taken from the leader the plant named; from any other session
+    /// (none named yet, or a restarted leader whose new session the plant's
+    /// next batch names) held until that batch, then checked against the
+    /// leader it names: a broadcast is never taken unchecked.
+    pub fn receive_broadcast(&mut self, sender: Option<&str>, b: &LeaderBroadcast, tag: Option<u64>) -> Taken {
+        if let Some(kept) = &mut self.intake.kept {
+            if kept.len() < KEPT_BEFORE_CATCH_UP {
+                kept.push(Kept::Broadcast(sender.map(str::to_owned), b.clone(), tag));
+            }
+            return Taken::of(Verdict::Held);
+        }
+        if sender.is_some() && self.sender_of(Process::Leader) == sender {
+            let v = self.handle_broadcast(sender, b);
+            let mut taken = Taken::of(v);
+            taken.broadcast = v.accepted().then_some(tag);
+            return taken;
+        }
+        if self.intake.held.len() < HELD_BROADCASTS {
+            self.intake.held.push(Held { sender: sender.map(str::to_owned), broadcast: b.clone(), tag });
+        }
+        Taken::of(Verdict::Held)
+    }
+
+    /// Decides the held broadcasts against the leader now named; the most
+    /// severe verdict, and into `taken` the tag of the last one taken.
+    fn decide_held(&mut self, taken: &mut Option<Option<u64>>) -> Option<Verdict> {
+        let mut worst: Option<Taken> = None;
+        for h in std::mem::take(&mut self.intake.held) {
+            let v = self.handle_broadcast(h.sender.as_deref(), &h.broadcast);
+            if v.accepted() {
+                *taken = Some(h.tag);
+            }
+            match &mut worst {
+                Some(w) => w.note(v),
+                None => worst = Some(Taken::of(v)),
+            }
+        }
+        worst.map(|w| w.verdict)
+    }
+
+    /// The plant's catch-up of a resumed agent, from session `sender`: its
+    /// steps are replayed by [`AgentMachine::poll`], which sends only the
+    /// controls from `at` on; the live inputs kept meanwhile follow.
+    pub fn handle_catch_up(&mut self, sender: Option<&str>, c: &CatchUp) -> Verdict {
+        let v = self.handle_from_plant(sender);
+        if !v.accepted() {
+            return v;
+        }
+        self.intake.send_from = c.at;
+        // The plant's batch of step `at` (naming the leader) is not new.
+        self.intake.last_batch = Some(c.at);
+        self.intake.replay.extend(c.steps.iter().cloned());
+        self.intake.kept.get_or_insert_with(Vec::new);
+        self.intake.caught_up = true;
+        Verdict::Accepted
+    }
+
+    /// One step of a catch-up: the plant's own copy of the inputs (checked
+    /// at the catch-up), into the slots.
+    fn replay_step(&mut self, step: &CatchUpStep) {
+        let dim = self.controller.config().dim;
+        for st in &step.states {
+            if let Some(index) = self.sources.iter().position(|&j| j == st.agent) {
+                let v = match index {
+                    0 => self.own.offer(0, st, self.k, dim),
+                    i => self.neighbors.offer(i - 1, st, self.k, dim),
+                };
+                self.ledger.counters.count(v);
+            }
+        }
+        if let Some(b) = &step.broadcast {
+            let v = self.broadcast.offer(0, b, self.k, dim);
+            self.ledger.counters.count(v);
+        }
     }
 }
 

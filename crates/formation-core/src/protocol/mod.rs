@@ -30,7 +30,7 @@ mod leader;
 mod plant;
 mod slot;
 
-pub use agent::{AgentMachine, AgentOutput};
+pub use agent::{AgentMachine, AgentOutput, Taken};
 pub use leader::{LeaderMachine, LeaderOutput};
 pub use plant::{JoinVerdict, PlantMachine, PlantOutput, RealtimeCounts, StepError, HISTORY, REALTIME_SETTLE};
 
@@ -115,6 +115,10 @@ pub enum Verdict {
     /// (overtaken by a later one, or late). A real link does this, so it is
     /// not a forgery.
     Stale,
+    /// Kept for later, not decided yet: a broadcast from a session the
+    /// plant has not named the leader's (decided at the plant's next
+    /// batch), or a resumed agent's live input before its catch-up.
+    Held,
 }
 
 impl Verdict {
@@ -155,6 +159,7 @@ impl fmt::Display for Verdict {
             Verdict::Malformed => f.write_str("malformed message"),
             Verdict::Impostor => f.write_str("message from a session that is not this key's process (an impostor)"),
             Verdict::Stale => f.write_str("not newer than the message already held (real-time: late or overtaken)"),
+            Verdict::Held => f.write_str("held until the plant vouches for its sender, or until the catch-up"),
         }
     }
 }
@@ -245,6 +250,7 @@ impl DropCounters {
             Verdict::Malformed => self.malformed += 1,
             Verdict::Impostor => self.impostor += 1,
             Verdict::Stale => self.stale += 1,
+            Verdict::Held => {}
         }
     }
 }

@@ -1,8 +1,8 @@
 //! An agent process, and its checkpoints.
 
 use super::{
-    age, decode, failure, feed, injector_of, joined, linger_until_plant_leaves, run_inline, Driven, Event, Inbound,
-    Node, NodeError, NodeOptions, SetupSource, Wake, Wire,
+    age, decode, failure, injector_of, joined, linger_until_plant_leaves, run_inline, Driven, Event, Inbound, Node,
+    NodeError, NodeOptions, SetupSource, Wake, Wire,
 };
 use crate::codec;
 use crate::keys::{self, Process, Topic};
@@ -13,9 +13,9 @@ use formation_core::messages::{
     SetupReply, StepControls, StepStates, Timing,
 };
 use formation_core::network::Link;
-use formation_core::protocol::{AgentMachine, AgentOutput, FollowsPlant, Machine, CHECKPOINT_EVERY};
+use formation_core::protocol::{AgentMachine, AgentOutput, FollowsPlant, Machine, Taken};
 use std::path::{Path, PathBuf};
-use std::time::{Duration, SystemTime};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use zenoh::pubsub::Publisher;
 
 /// `DIR/agent-<i>.ckpt`: where agent `id` keeps its checkpoint.
@@ -84,15 +84,10 @@ struct Agent {
     publisher: Publisher<'static>,
     setup: AgentSetup,
     checkpoint: Option<PathBuf>,
-    /// Controls of steps before this one are already applied (a catch-up).
-    send_from: u64,
-    /// A checkpoint of the start of this step is due; it is written when the
-    /// plant's batch of the step arrives, which proves the plant has our
-    /// control of the step before (a checkpoint ahead of the plant could not
-    /// be resumed: nobody would have that control).
-    checkpoint_due: Option<u64>,
     /// Real time: when the inputs held were published (`None` in lockstep).
     stamps: Option<Stamps>,
+    /// The leader's session as this process trusts it (its lane).
+    trusted_leader: Option<String>,
 }
 
 /// When the newest inputs an agent holds were published (real time).
@@ -103,32 +98,34 @@ struct Stamps {
 }
 
 impl Agent {
-    /// Publishes the control the machine has, if any, and checkpoints.
+    /// Publishes the controls the machine has, if any, checkpointing when due.
     fn poll(&mut self) -> Result<(), NodeError> {
-        if let Some(c) = self.poll_control()? {
+        while let Some(c) = self.poll_control()? {
             self.wire.put(&self.publisher, &c)?;
         }
         Ok(())
     }
 
-    /// The control the machine has for the plant, if any (checkpointing
-    /// first when one is due).
+    /// The next control the machine has for the plant, if any (writing the
+    /// checkpoints it says are due on the way).
     fn poll_control(&mut self) -> Result<Option<AgentControl>, NodeError> {
-        let now = self.wire.clock.now();
-        let Some(AgentOutput::Control(c)) = self.machine.poll(now).map_err(EngineError::from)? else {
-            return Ok(None);
-        };
-        let mut c = (c.step >= self.send_from).then(|| c.clone());
-        if let (Some(c), Some(st)) = (&mut c, &self.stamps) {
-            // The ages of the inputs this control was computed from.
-            let now = SystemTime::now();
-            let since = |s: Option<SystemTime>| s.map_or(f64::NAN, |s| age(now, s));
-            c.ages = Some(InputAgesAtUse { states: since(st.states), broadcast: since(st.broadcast) });
+        loop {
+            let now = self.wire.clock.now();
+            match self.machine.poll(now).map_err(EngineError::from)? {
+                None => return Ok(None),
+                Some(AgentOutput::Checkpoint) => self.save()?,
+                Some(AgentOutput::Control(c)) => {
+                    let mut c = c.clone();
+                    if let Some(st) = &self.stamps {
+                        // The ages of the inputs this control was computed from.
+                        let now = SystemTime::now();
+                        let since = |s: Option<SystemTime>| s.map_or(f64::NAN, |s| age(now, s));
+                        c.ages = Some(InputAgesAtUse { states: since(st.states), broadcast: since(st.broadcast) });
+                    }
+                    return Ok(Some(c));
+                }
+            }
         }
-        if self.checkpoint.is_some() && self.machine.step() % CHECKPOINT_EVERY == 0 {
-            self.checkpoint_due = Some(self.machine.step());
-        }
-        Ok(c)
     }
 
     fn save(&self) -> Result<(), NodeError> {
@@ -137,42 +134,24 @@ impl Agent {
         write_checkpoint(path, &AgentCheckpoint { setup: self.setup.clone(), step, controller })
     }
 
-    /// Replays the inputs the plant kept for us, step by step, sending only
-    /// the controls the plant does not have yet.
-    /// Whether it was the plant's catch-up and was applied.
-    fn catch_up(&mut self, msg: &Inbound, plant: &str) -> Result<bool, NodeError> {
-        let v = self.machine.handle_from_plant(msg.sender.as_deref());
-        if !v.accepted() {
-            self.wire.note(self.machine.counters(), &msg.key, v);
-            return Ok(false);
-        }
-        let Ok(c) = codec::decode_checked::<CatchUp>(&msg.encoding, &msg.payload) else {
-            let v = self.machine.handle_malformed();
-            self.wire.note(self.machine.counters(), &msg.key, v);
-            return Ok(false);
+    /// The plant's catch-up: the machine replays it in its polls.
+    fn catch_up(&mut self, msg: &Inbound) {
+        let v = match codec::decode_checked::<CatchUp>(&msg.encoding, &msg.payload) {
+            Ok(c) => {
+                let v = self.machine.handle_catch_up(msg.sender.as_deref(), &c);
+                if v.accepted() {
+                    tracing::info!(from = c.steps.first().map(|s| s.step), at = c.at, "agent: catching up");
+                }
+                v
+            }
+            Err(_) => self.machine.handle_malformed(),
         };
-        self.send_from = c.at;
-        tracing::info!(from = c.steps.first().map(|s| s.step), at = c.at, "agent: catching up");
-        for step in &c.steps {
-            for st in &step.states {
-                self.machine.handle_state(st.agent, Some(plant), st);
-            }
-            if let Some(b) = &step.broadcast {
-                self.machine.handle_broadcast(None, b);
-            }
-            self.poll()?;
-        }
-        Ok(true)
+        self.wire.note(self.machine.counters(), &msg.key, v);
     }
 }
 
 /// Joins as agent `id` and builds its machine (from its checkpoint when resuming).
-fn join_agent(
-    node: &Node,
-    id: u32,
-    source: &SetupSource<AgentSetup>,
-    opts: &NodeOptions,
-) -> Result<(String, Joined), NodeError> {
+fn join_agent(node: &Node, id: u32, source: &SetupSource<AgentSetup>, opts: &NodeOptions) -> Result<Joined, NodeError> {
     let process = Process::Agent(id);
     let checkpoint = opts.restart.checkpoint_dir.as_deref().map(|d| checkpoint_path(d, id));
     let saved = match (&checkpoint, opts.restart.resume) {
@@ -204,10 +183,13 @@ fn join_agent(
         }
         machine = machine.realtime();
     }
+    if checkpoint.is_some() {
+        machine = machine.with_checkpoints();
+    }
     machine.expect_sender(Process::Plant, &plant);
     let realtime = timing.clock == Clock::Realtime;
     let publisher = node.data_publisher::<AgentControl>(keys::agent_control(&node.run, id), realtime)?;
-    Ok((plant, Joined { machine, publisher, setup, checkpoint, timing }))
+    Ok(Joined { machine, publisher, setup, checkpoint, timing })
 }
 
 /// An agent that joined, before its session runs.
@@ -229,9 +211,8 @@ fn agents_session(
     for (id, source) in hosted {
         joined_agents.push(join_agent(node, *id, source, opts)?);
     }
-    let plant = joined_agents[0].0.clone();
     let first = hosted[0].0;
-    let timing = joined_agents[0].1.timing;
+    let timing = joined_agents[0].timing;
     let realtime = timing.clock == Clock::Realtime;
     let mut injector = injector_of(&timing, Process::Agent(first))?;
     if realtime {
@@ -252,25 +233,17 @@ fn agents_session(
     let node: &Node = node;
     let agents: Vec<Agent> = joined_agents
         .into_iter()
-        .map(|(_, j)| Agent {
+        .map(|j| Agent {
             wire: node.wire.clone(),
             machine: j.machine,
             publisher: j.publisher,
             setup: j.setup,
             checkpoint: j.checkpoint,
-            send_from: 0,
-            checkpoint_due: None,
+            trusted_leader: None,
             stamps: realtime.then(Stamps::default),
         })
         .collect();
-    let mut hosted = Hosted {
-        wire: node.wire.clone(),
-        agents,
-        intake: Intake { plant: plant.clone(), last_batch: None, held: Vec::new() },
-        batch: None,
-        pending: Vec::new(),
-        realtime,
-    };
+    let mut hosted = Hosted { wire: node.wire.clone(), agents, batch: None, pending: Vec::new(), realtime };
     for a in &mut hosted.agents {
         a.machine.start(node.clock.now());
         if !opts.restart.resume {
@@ -299,9 +272,6 @@ fn agents_session(
     } else {
         hosted
     };
-    // A restarted agent is behind the run until its catch-up: live messages
-    // wait for it (they are for a later step than its machine's).
-    let mut waiting: Option<Vec<Event>> = opts.restart.resume.then(Vec::new);
     loop {
         if hosted.publish()? {
             break;
@@ -323,17 +293,7 @@ fn agents_session(
             Wake::Event(e) => e,
         };
         match event {
-            Event::Data { topic: Topic::CatchUp(_), msg, .. } => {
-                if hosted.agents[0].catch_up(&msg, &plant)? {
-                    // The catch-up held the states of its last step: the
-                    // plant's batch of that step (naming the leader) is not new.
-                    hosted.intake.last_batch = Some(hosted.agents[0].send_from);
-                    for e in waiting.take().unwrap_or_default() {
-                        hosted.handle(e)?;
-                    }
-                }
-            }
-            e @ Event::Data { .. } if waiting.is_some() => waiting.as_mut().expect("checked").push(e),
+            Event::Data { topic: Topic::CatchUp(_), msg, .. } => hosted.agents[0].catch_up(&msg),
             e => hosted.handle(e)?,
         }
     }
@@ -376,7 +336,6 @@ fn small_batches(hosted: &Hosted) -> bool {
 struct Hosted {
     wire: Wire,
     agents: Vec<Agent>,
-    intake: Intake,
     /// Several agents send their controls of a step in one message.
     batch: Option<Publisher<'static>>,
     pending: Vec<AgentControl>,
@@ -418,7 +377,7 @@ impl Hosted {
     }
 
     fn handle(&mut self, event: Event) -> Result<(), NodeError> {
-        handle(&mut self.agents, &self.wire, event, &mut self.intake)
+        handle(&mut self.agents, &self.wire, event)
     }
 }
 
@@ -438,42 +397,43 @@ impl Driven for Hosted {
     }
 }
 
-/// A broadcast for every hosted agent, checked against the leader's session.
-fn offer_broadcast(agents: &mut [Agent], node: &Wire, msg: &Inbound) {
-    for a in agents {
-        let mut used = false;
-        feed(node, &mut a.machine, msg, |m, from, b: &LeaderBroadcast| {
-            let v = m.handle_broadcast(from, b);
-            used = v.accepted();
-            v
-        });
-        if let (true, Some(st)) = (used, &mut a.stamps) {
-            st.broadcast = msg.stamp;
+/// A publication instant as a machine's tag (nanoseconds since the epoch), and back.
+fn tag_of(stamp: Option<SystemTime>) -> Option<u64> {
+    stamp.and_then(|s| s.duration_since(UNIX_EPOCH).ok()).and_then(|d| u64::try_from(d.as_nanos()).ok())
+}
+
+fn stamp_of(tag: Option<u64>) -> Option<SystemTime> {
+    tag.map(|t| UNIX_EPOCH + Duration::from_nanos(t))
+}
+
+/// What a hosted agent's machine took: its verdicts noted (the held
+/// broadcasts' under the broadcast key), the real-time stamps kept, and the
+/// leader's session the plant named trusted.
+fn took(node: &Wire, a: &mut Agent, key: &str, taken: Taken, stamp: Option<SystemTime>) {
+    node.note(a.machine.counters(), key, taken.verdict);
+    if let Some(v) = taken.held {
+        node.note(a.machine.counters(), &keys::leader_broadcast(&node.run), v);
+    }
+    if let Some(named) = a.machine.sender_of(Process::Leader) {
+        if a.trusted_leader.as_deref() != Some(named) {
+            // Its broadcasts then travel in the trusted lane too.
+            node.trust(named);
+            a.trusted_leader = Some(named.to_owned());
+        }
+    }
+    if let Some(st) = &mut a.stamps {
+        if taken.own_state {
+            st.states = stamp;
+        }
+        if let Some(tag) = taken.broadcast {
+            st.broadcast = stamp_of(tag);
         }
     }
 }
 
-/// Broadcasts held until the plant's next batch names their sender, at most.
-const HELD_BROADCASTS: usize = 1024;
-
-/// What the hosted agents' intake keeps between events.
-struct Intake {
-    /// The plant's session.
-    plant: String,
-    /// The step of the plant's last batch: a batch of the same step again is
-    /// the plant naming the leader anew (a restart), not new states.
-    last_batch: Option<u64>,
-    /// Broadcasts from a session other than the leader the plant named
-    /// (none named yet, or a restarted leader's new one): held until the
-    /// plant's next batch, then checked against the leader it names (a
-    /// broadcast is never taken unchecked).
-    held: Vec<Inbound>,
-}
-
-/// One event for the hosted agents: a state goes to those that take it, a
-/// broadcast and a presence to all.
-fn handle(agents: &mut [Agent], node: &Wire, event: Event, intake: &mut Intake) -> Result<(), NodeError> {
-    let plant = intake.plant.as_str();
+/// One event for the hosted agents: the plant's batch and a broadcast to
+/// each machine's intake, a presence and the plant's status to all.
+fn handle(agents: &mut [Agent], node: &Wire, event: Event) -> Result<(), NodeError> {
     match event {
         Event::Alive { process, present } => {
             for a in agents {
@@ -489,40 +449,9 @@ fn handle(agents: &mut [Agent], node: &Wire, event: Event, intake: &mut Intake) 
                 node.note(agents[0].machine.counters(), &msg.key, v);
                 return Ok(());
             };
-            if msg.sender.as_deref() == Some(plant) {
-                for a in agents.iter_mut() {
-                    if a.checkpoint_due.is_some_and(|d| batch.step >= d) && a.machine.step() == batch.step {
-                        a.save()?;
-                        a.checkpoint_due = None;
-                    }
-                }
-                // The plant vouches for the leader's session.
-                let known = agents[0].machine.sender_of(Process::Leader);
-                if !batch.leader.is_empty() && known != Some(batch.leader.as_str()) {
-                    // Its broadcasts then travel in the trusted lane too.
-                    node.trust(&batch.leader);
-                    for a in agents.iter_mut() {
-                        a.machine.expect_sender(Process::Leader, &batch.leader);
-                    }
-                }
-                // Broadcasts held since the last batch are checked against
-                // the leader this one names (a forger's are impostors now).
-                for msg in std::mem::take(&mut intake.held) {
-                    offer_broadcast(agents, node, &msg);
-                }
-                if intake.last_batch == Some(batch.step) {
-                    return Ok(());
-                }
-                intake.last_batch = Some(batch.step);
-            }
-            for st in &batch.states {
-                for a in agents.iter_mut().filter(|a| a.machine.state_sources().contains(&st.agent)) {
-                    let v = a.machine.handle_state(st.agent, msg.sender.as_deref(), st);
-                    if let (true, Some(stamps)) = (v.accepted() && st.agent == a.machine.id(), &mut a.stamps) {
-                        stamps.states = msg.stamp;
-                    }
-                    node.note(a.machine.counters(), &msg.key, v);
-                }
+            for a in agents.iter_mut() {
+                let taken = a.machine.receive_batch(msg.sender.as_deref(), &batch);
+                took(node, a, &msg.key, taken, msg.stamp);
             }
         }
         Event::Data { topic: Topic::Status, msg, .. } => {
@@ -538,18 +467,16 @@ fn handle(agents: &mut [Agent], node: &Wire, event: Event, intake: &mut Intake) 
             }
         }
         Event::Data { topic: Topic::Broadcast, msg, .. } => {
-            // From the leader the plant named: used. From any other session
-            // (before the plant named one, or a restarted leader whose new
-            // session the plant's next batch will name): held until that batch.
-            if msg.sender.is_some() && agents[0].machine.sender_of(Process::Leader) == msg.sender.as_deref() {
-                offer_broadcast(agents, node, &msg);
-            } else if intake.held.len() < HELD_BROADCASTS {
-                intake.held.push(msg);
-            } else {
-                tracing::warn!(
-                    key = msg.key,
-                    "agent: too many broadcasts from a session the plant has not named; dropped"
-                );
+            let Some(b) = decode::<LeaderBroadcast>(&msg.key, &msg.encoding, &msg.payload) else {
+                for a in agents.iter_mut() {
+                    let v = a.machine.handle_malformed();
+                    node.note(a.machine.counters(), &msg.key, v);
+                }
+                return Ok(());
+            };
+            for a in agents.iter_mut() {
+                let taken = a.machine.receive_broadcast(msg.sender.as_deref(), &b, tag_of(msg.stamp));
+                took(node, a, &msg.key, taken, msg.stamp);
             }
         }
         _ => {}

@@ -217,7 +217,8 @@ fn zerr(e: impl std::fmt::Display) -> NodeError {
 /// integrity compromised.
 fn log_verdict(drops: &DropCounters, key: &str, verdict: Verdict) {
     match verdict {
-        Verdict::Accepted => {}
+        // Held: decided later, and noted then.
+        Verdict::Accepted | Verdict::Held => {}
         v if v.compromising() => {
             let n = drops.compromising();
             if n <= 20 || n % 1000 == 0 {
