@@ -6,7 +6,9 @@
 
 use super::*;
 use crate::engine::{Engine, Sink, SinkError};
-use crate::messages::{AgentControl, AgentState, LeaderBroadcast, Phase, PlantStatus};
+use crate::messages::{
+    AgentControl, AgentState, CatchUp, CatchUpStep, LeaderBroadcast, Phase, PlantStatus, StepStates,
+};
 use crate::metrics::Sample;
 use crate::plant::Plant;
 use crate::scenario::Scenario;
@@ -626,6 +628,125 @@ fn a_returning_agent_gets_the_last_broadcast_again() {
     assert!(agent.handle_broadcast(None, &first).accepted());
     assert_eq!(agent.handle_broadcast(None, &first), Verdict::Duplicate);
     assert!(!Verdict::Duplicate.compromising());
+}
+
+/// On real links the plant vouches for the leader: a broadcast from a
+/// session the plant's batch has not named is held, then decided against
+/// the leader the batch names (a forger's an impostor's, the leader's
+/// taken with its tag); a batch repeating the last step names the leader
+/// again but its states are not new.
+#[test]
+fn an_agent_takes_broadcasts_only_from_the_leader_the_plant_names() {
+    let s = short(PAPER, 0.01);
+    let timeouts = Timeouts { startup: 30 * SEC, step: 10 * SEC };
+    let (mut plant, mut leader, mut agent) = machines(&s, timeouts);
+    agent.expect_sender(Process::Plant, "plant");
+    agent.start(Duration::ZERO);
+    agent.handle_presence(Process::Plant, true, SEC).unwrap();
+    for p in peers_of_plant(4) {
+        plant.handle_presence(p, true, SEC).unwrap();
+        leader.handle_presence(p, true, SEC).unwrap();
+    }
+    leader.handle_presence(Process::Plant, true, SEC).unwrap();
+    assert!(matches!(leader.poll(SEC).unwrap(), Some(LeaderOutput::Join)));
+    let Some(PlantOutput::States { states, .. }) = plant.poll(SEC).unwrap() else { panic!("states") };
+    let states = states.to_vec();
+    assert!(leader.handle_state(1, None, &states[0]).accepted());
+    let Some(LeaderOutput::Broadcast(b)) = leader.poll(SEC).unwrap() else { panic!("broadcast") };
+    let b = b.clone();
+    let mut forged = b.clone();
+    forged.e_r[0] += 1.0;
+    // Before the plant names anyone: both held, neither counted.
+    for (from, msg, tag) in [("forger", &forged, 1), ("leader", &b, 2)] {
+        let t = agent.receive_broadcast(Some(from), msg, Some(tag));
+        assert_eq!((t.verdict, t.broadcast), (Verdict::Held, None));
+    }
+    assert_eq!(agent.counters().total(), 0);
+    // The plant's batch names the leader: the forger's is an impostor's,
+    // the leader's taken (with its tag), the agent's states taken.
+    let batch = StepStates { step: 0, leader: "leader".into(), states: states.clone() };
+    let t = agent.receive_batch(Some("plant"), &batch);
+    assert_eq!(t.verdict, Verdict::Accepted);
+    assert_eq!(t.held, Some(Verdict::Impostor));
+    assert_eq!(t.broadcast, Some(Some(2)));
+    assert!(t.own_state);
+    assert_eq!(agent.counters().impostor, 1);
+    assert_eq!(agent.sender_of(Process::Leader), Some("leader"));
+    // From now on the leader's session is checked at once.
+    assert_eq!(agent.receive_broadcast(Some("forger"), &forged, None).verdict, Verdict::Held);
+    assert_eq!(agent.receive_broadcast(Some("leader"), &b, None).verdict, Verdict::Duplicate);
+    // The same step's batch again: it names the leader (deciding what is
+    // held), but its states are not new (no duplicates counted).
+    let duplicates = agent.counters().duplicate;
+    let t = agent.receive_batch(Some("plant"), &batch);
+    assert_eq!((t.verdict, t.held, t.own_state), (Verdict::Accepted, Some(Verdict::Impostor), false));
+    assert_eq!(agent.counters().duplicate, duplicates);
+    // A batch from anyone else is not the plant's: its states are impostors'.
+    let t = agent.receive_batch(Some("forger"), &StepStates { step: 1, ..batch.clone() });
+    assert_eq!(t.verdict, Verdict::Impostor);
+    assert!(matches!(agent.poll(SEC).unwrap(), Some(AgentOutput::Control(c)) if c.step == 0));
+}
+
+/// A resumed agent is behind the run: live inputs wait for its catch-up,
+/// whose steps it replays (sending only the controls the plant lacks), and
+/// it checkpoints when the plant's batch of a checkpoint step comes.
+#[test]
+fn a_resumed_agent_replays_its_catch_up_then_what_came_meanwhile() {
+    let s = short(PAPER, 0.6);
+    let every = CHECKPOINT_EVERY;
+    let (from, at) = (every - 2, every - 1);
+    // The reference, agent 2 in the engine: its inputs, controls and states.
+    struct Keep<'a>(&'a mut Vec<(Vec<AgentState>, LeaderBroadcast, AgentControl)>);
+    impl Sink for Keep<'_> {
+        fn record(&mut self, sample: &Sample<'_>) -> Result<(), SinkError> {
+            self.0.push((sample.states.to_vec(), sample.broadcast.clone(), sample.controls[1].clone()));
+            Ok(())
+        }
+    }
+    let mut engine = Engine::new(&s).unwrap();
+    let mut steps = Vec::new();
+    let mut saved = Vec::new();
+    for k in 0..=every {
+        saved.push(engine.agents()[1].checkpoint());
+        engine.step(&mut Keep(&mut steps)).unwrap();
+        assert_eq!(saved[k as usize].0, k);
+    }
+    let sources: Vec<u32> =
+        std::iter::once(2).chain(s.agent_config(2).unwrap().neighbors.iter().map(|n| n.id)).collect();
+    let catch_up = CatchUp {
+        at,
+        steps: (from..=at)
+            .map(|k| CatchUpStep {
+                step: k,
+                states: sources.iter().map(|&j| steps[k as usize].0[j as usize - 1].clone()).collect(),
+                broadcast: Some(steps[k as usize].1.clone()),
+            })
+            .collect(),
+    };
+    let config = s.agent_config(2).unwrap();
+    let state = &saved[from as usize].1;
+    let mut agent = AgentMachine::resume(config, s.steps, state, from, None).unwrap().with_checkpoints();
+    agent.expect_sender(Process::Plant, "plant");
+    agent.expect_sender(Process::Leader, "leader");
+    // The live batch and broadcast of step `every`, before the catch-up: kept.
+    let live = StepStates { step: every, leader: "leader".into(), states: steps[every as usize].0.clone() };
+    assert_eq!(agent.receive_batch(Some("plant"), &live).verdict, Verdict::Held);
+    assert_eq!(agent.receive_broadcast(Some("leader"), &steps[every as usize].1, None).verdict, Verdict::Held);
+    assert!(agent.poll(SEC).unwrap().is_none(), "nothing before the catch-up");
+    assert_eq!(agent.handle_catch_up(Some("forger"), &catch_up), Verdict::Impostor);
+    assert!(agent.handle_catch_up(Some("plant"), &catch_up).accepted());
+    // Only the control the plant lacks (`at`; it has `from`'s) goes out ...
+    let Some(AgentOutput::Control(c)) = agent.poll(SEC).unwrap() else { panic!("control {at}") };
+    assert_eq!(c, &steps[at as usize].2, "control {at} as in the engine");
+    // ... then the kept batch of step `every` makes its checkpoint due (the
+    // plant has control `at`), written before the control of `every`.
+    assert!(matches!(agent.poll(SEC).unwrap(), Some(AgentOutput::Checkpoint)));
+    assert_eq!(agent.checkpoint(), saved[every as usize], "the checkpoint of step {every}");
+    let Some(AgentOutput::Control(c)) = agent.poll(SEC).unwrap() else { panic!("control {every}") };
+    assert_eq!(c, &steps[every as usize].2, "control {every} from what was kept");
+    assert!(agent.poll(SEC).unwrap().is_none());
+    assert_eq!(agent.counters().impostor, 1);
+    assert_eq!(agent.counters().total(), 1, "{:?}", agent.counters());
 }
 
 /// Real-time mode, driven with instant delivery in the runtime's natural
