@@ -9,7 +9,7 @@
 use super::slot::{same_id, Slots};
 use super::{Failure, FollowsPlant, Ledger, Machine, Process, Timeouts, Verdict};
 use crate::leader::{Leader, LeaderError};
-use crate::messages::{AgentState, LeaderBroadcast};
+use crate::messages::{AgentState, CatchUp, LeaderBroadcast};
 use std::collections::BTreeSet;
 use std::time::Duration;
 
@@ -92,11 +92,21 @@ impl LeaderMachine {
         self
     }
 
-    /// A leader restarted into a running run goes on from step `step` (the
-    /// plant's catch-up says which): earlier steps are done.
-    pub fn skip_to(&mut self, step: u64) {
-        self.next = step;
+    /// The plant's catch-up of a restarted leader, from session `sender`:
+    /// the run goes on from its step `at` (earlier steps are done), with the
+    /// state of the leader's agent it holds; the verdict of the last state.
+    pub fn handle_catch_up(&mut self, sender: Option<&str>, c: &CatchUp) -> Verdict {
+        let v = self.handle_from_plant(sender);
+        if !v.accepted() {
+            return v;
+        }
+        self.next = c.at;
         self.input.clear();
+        let mut verdict = Verdict::Accepted;
+        for st in c.steps.iter().flat_map(|s| &s.states) {
+            verdict = self.handle_state(st.agent, sender, st);
+        }
+        verdict
     }
 
     /// Starts the startup clock at `now`.

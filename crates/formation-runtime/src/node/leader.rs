@@ -9,7 +9,7 @@ use crate::output::DropCounters;
 use formation_core::engine::EngineError;
 use formation_core::messages::{AgentState, CatchUp, Clock, LeaderBroadcast, LeaderSetup, PlantStatus, SetupReply};
 use formation_core::network::Link;
-use formation_core::protocol::{FollowsPlant, LeaderMachine, LeaderOutput, Machine, Verdict};
+use formation_core::protocol::{FollowsPlant, LeaderMachine, LeaderOutput, Machine};
 use std::time::Duration;
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::Publisher;
@@ -138,17 +138,11 @@ impl Leader {
                 feed(wire, machine, &msg, |m, from, st: &AgentState| m.handle_state(j, from, st))
             }
             Event::Data { topic: Topic::CatchUp(_), msg, .. } => feed(wire, machine, &msg, |m, from, c: &CatchUp| {
-                let v = m.handle_from_plant(from);
-                if !v.accepted() {
-                    return v;
+                let v = m.handle_catch_up(from, c);
+                if v.accepted() {
+                    tracing::info!(at = c.at, "leader: rejoining the run");
                 }
-                tracing::info!(at = c.at, "leader: rejoining the run");
-                m.skip_to(c.at);
-                let mut verdict = Verdict::Accepted;
-                for st in c.steps.iter().flat_map(|s| &s.states) {
-                    verdict = m.handle_state(st.agent, from, st);
-                }
-                verdict
+                v
             }),
             Event::Data { topic: Topic::Status, msg, .. } => {
                 feed(wire, machine, &msg, |m, from, s: &PlantStatus| m.handle_status(from, s))
