@@ -14,6 +14,7 @@ pub mod leader;
 pub mod messages;
 pub mod metrics;
 pub mod network;
+pub mod network_engine;
 pub mod plant;
 pub mod protocol;
 pub mod rbf;

@@ -140,13 +140,25 @@ enum Schedule {
 /// What real-time mode keeps besides the slots.
 #[derive(Debug)]
 struct RealtimeInputs {
-    /// The own state in the slot has not been answered yet.
-    fresh: bool,
+    /// What the agent answers.
+    trigger: Trigger,
     own: AgentState,
     neighbors: Vec<AgentState>,
     broadcast: LeaderBroadcast,
     /// Own states not answered because an input had never arrived.
     idle: u64,
+    /// The steps of the inputs last answered: own, the neighbours', the broadcast.
+    used: Vec<u64>,
+}
+
+/// What a real-time agent answers.
+#[derive(Debug, Clone, Copy)]
+enum Trigger {
+    /// Every fresh own state (`true`: the held one is not answered yet).
+    Fresh(bool),
+    /// The network model's: every sampling instant k of the shared clock
+    /// (`Some(k)`: due), from the newest inputs held, fresh or not.
+    Sample(Option<u64>),
 }
 
 impl AgentMachine {
@@ -178,16 +190,48 @@ impl AgentMachine {
 
     /// Switches to real-time mode (see the module docs): newest input wins,
     /// every new own state is answered at once.
-    pub fn realtime(mut self) -> Self {
+    pub fn realtime(self) -> Self {
+        self.newest_wins(Trigger::Fresh(false))
+    }
+
+    /// Switches to the network model's sampled schedule: newest input wins,
+    /// and at every instant k ([`AgentMachine::handle_sample`]) the control
+    /// of step k from the newest inputs held, fresh or not, relabelled to k
+    /// (idle while one never came).
+    pub fn sampled(self) -> Self {
+        self.newest_wins(Trigger::Sample(None))
+    }
+
+    fn newest_wins(mut self, trigger: Trigger) -> Self {
         let blank = || AgentState { step: 0, t: 0.0, agent: 0, p: Vec::new(), v: Vec::new() };
         self.schedule = Schedule::Realtime(Box::new(RealtimeInputs {
-            fresh: false,
+            trigger,
             own: blank(),
             neighbors: (0..self.sources.len() - 1).map(|_| blank()).collect(),
             broadcast: LeaderBroadcast { step: 0, t: 0.0, e_r: Vec::new(), e_r_dot: Vec::new(), v_r: Vec::new() },
             idle: 0,
+            used: Vec::with_capacity(self.sources.len() + 1),
         }));
         self
+    }
+
+    /// Sampling instant k of the shared clock came (sampled schedule only).
+    pub fn handle_sample(&mut self, k: u64) {
+        if let Schedule::Realtime(rt) = &mut self.schedule {
+            if let Trigger::Sample(due) = &mut rt.trigger {
+                *due = Some(k);
+            }
+        }
+    }
+
+    /// Real time: the steps of the inputs the last control was computed
+    /// from (own, the neighbours' in configuration order, the broadcast);
+    /// empty in lockstep, where they are the control's step.
+    pub fn used_steps(&self) -> &[u64] {
+        match &self.schedule {
+            Schedule::Realtime(rt) => &rt.used,
+            Schedule::Lockstep => &[],
+        }
     }
 
     /// Real-time mode: own states not answered because a neighbour's state
@@ -299,8 +343,8 @@ impl AgentMachine {
         match (&mut self.schedule, index) {
             (Schedule::Realtime(rt), 0) => {
                 let v = self.own.offer_newest(0, st, dim);
-                if v.accepted() && st.step <= self.steps {
-                    rt.fresh = true;
+                if let (true, Trigger::Fresh(fresh)) = (v.accepted() && st.step <= self.steps, &mut rt.trigger) {
+                    *fresh = true;
                 }
                 v
             }
@@ -526,31 +570,44 @@ impl AgentMachine {
 }
 
 impl RealtimeInputs {
-    /// Real-time mode's answer to a fresh own state of step k: the control
-    /// of step k into `out` from the newest inputs held (own, neighbours',
-    /// broadcast), relabelled to k; `Some(k)`, or `None` when the own state
-    /// is not fresh or another input never came (idle).
+    /// Real-time mode's answer to a fresh own state of step k (sampled: to
+    /// instant k): the control of step k into `out` from the newest inputs
+    /// held (own, neighbours', broadcast), relabelled to k; `Some(k)`, or
+    /// `None` when nothing is to be answered or an input never came (idle).
     fn answer(
         &mut self,
         controller: &mut AgentController,
         (own, neighbors, broadcast): (&Slots<AgentState>, &Slots<AgentState>, &Slots<LeaderBroadcast>),
         out: &mut AgentControl,
     ) -> Result<Option<u64>, ControllerError> {
-        if !std::mem::take(&mut self.fresh) {
-            return Ok(None);
-        }
-        if !(neighbors.complete() && broadcast.complete()) {
+        let instant = match &mut self.trigger {
+            Trigger::Fresh(fresh) => match std::mem::take(fresh) {
+                true => None,
+                false => return Ok(None),
+            },
+            Trigger::Sample(due) => match due.take() {
+                Some(k) => Some(k),
+                None => return Ok(None),
+            },
+        };
+        if !(own.complete() && neighbors.complete() && broadcast.complete()) {
             self.idle += 1;
             return Ok(None);
         }
         let own = &own.values()[0];
-        let k = own.step;
+        let k = instant.unwrap_or(own.step);
+        self.used.clear();
+        self.used.push(own.step);
         self.own.clone_from(own);
+        self.own.step = k;
         for (dst, src) in self.neighbors.iter_mut().zip(neighbors.values()) {
+            self.used.push(src.step);
             dst.clone_from(src);
             dst.step = k;
         }
-        self.broadcast.clone_from(&broadcast.values()[0]);
+        let b = &broadcast.values()[0];
+        self.used.push(b.step);
+        self.broadcast.clone_from(b);
         self.broadcast.step = k;
         controller.step_into(&self.own, &self.neighbors, &self.broadcast, out)?;
         Ok(Some(k))

@@ -52,6 +52,10 @@ enum Schedule {
     Lockstep,
     /// Every fresh state answered; `fresh`: the held one is not answered yet.
     Realtime { fresh: bool },
+    /// The network model's: at every sampling instant t_k of the shared
+    /// clock, a broadcast from the newest state held, fresh or not
+    /// (`due`: an instant came).
+    Sampled { due: bool },
 }
 
 impl LeaderMachine {
@@ -90,6 +94,22 @@ impl LeaderMachine {
     pub fn realtime(mut self) -> Self {
         self.schedule = Schedule::Realtime { fresh: false };
         self
+    }
+
+    /// Switches to the network model's sampled schedule: newest input
+    /// wins, and at every instant ([`LeaderMachine::handle_sample`]) the
+    /// broadcast of the newest state held, fresh or not (a lost broadcast
+    /// is repaired at the next instant).
+    pub fn sampled(mut self) -> Self {
+        self.schedule = Schedule::Sampled { due: false };
+        self
+    }
+
+    /// A sampling instant of the shared clock came (sampled schedule only).
+    pub fn handle_sample(&mut self) {
+        if let Schedule::Sampled { due } = &mut self.schedule {
+            *due = true;
+        }
     }
 
     /// The plant's catch-up of a restarted leader, from session `sender`:
@@ -207,6 +227,7 @@ impl LeaderMachine {
                 }
                 v
             }
+            Schedule::Sampled { .. } => self.input.offer_newest(0, st, self.dim),
             Schedule::Lockstep => self.input.offer(0, st, self.next, self.dim),
         }
     }
@@ -238,6 +259,13 @@ impl LeaderMachine {
         match &mut self.schedule {
             Schedule::Realtime { fresh } => {
                 if !std::mem::take(fresh) {
+                    return Ok(None);
+                }
+                self.out = self.leader.broadcast(&self.input.values()[0])?;
+                self.next = self.out.step + 1;
+            }
+            Schedule::Sampled { due } => {
+                if !(std::mem::take(due) && self.input.complete()) {
                     return Ok(None);
                 }
                 self.out = self.leader.broadcast(&self.input.values()[0])?;

@@ -147,6 +147,12 @@ struct RealtimePlant {
     applied: Vec<AgentControl>,
     /// The step of the control held at the previous tick, per agent.
     last_held: Vec<Option<u64>>,
+    /// Plant steps per control period (1 but in the network model, whose
+    /// plant steps on a finer grid and switches to a newer control at any
+    /// grid instant; [`PlantMachine::on_grid`]).
+    grid: u64,
+    /// The control period Δ, s (the states' time on a finer grid is k·Δ).
+    control_period: f64,
     counts: RealtimeCounts,
 }
 
@@ -293,6 +299,8 @@ impl PlantMachine {
             recorded: (1..=n as u32).map(zero).collect(),
             applied: (1..=n as u32).map(zero).collect(),
             last_held: vec![None; n],
+            grid: 1,
+            control_period: self.plant.control_period(),
             counts: RealtimeCounts {
                 zero_control: vec![0; n],
                 controls_missed: vec![0; n],
@@ -300,6 +308,24 @@ impl PlantMachine {
             },
         }));
         self
+    }
+
+    /// Real-time mode on a grid finer than the control period (the network
+    /// model's plant, built with one integration step of Δ/`substeps` per
+    /// plant step): a tick at every plant step switches in the newest
+    /// control held, and every `substeps`-th records control step k, whose
+    /// states are relabelled to step k and time k·`control_period`.
+    pub fn on_grid(mut self, substeps: u64, control_period: f64) -> Self {
+        if let Some(rt) = self.realtime.as_deref_mut() {
+            rt.grid = substeps.max(1);
+            rt.control_period = control_period;
+        }
+        self
+    }
+
+    /// Plant steps per recorded step (1 but [`PlantMachine::on_grid`]).
+    fn grid(&self) -> u64 {
+        self.realtime.as_deref().map_or(1, |rt| rt.grid)
     }
 
     /// Real-time mode's account so far (`None` in lockstep).
@@ -381,7 +407,7 @@ impl PlantMachine {
 
     /// The step being assembled.
     pub fn step(&self) -> u64 {
-        self.plant.step()
+        self.plant.step() / self.grid()
     }
 
     /// Last step index K.
@@ -663,6 +689,14 @@ impl PlantMachine {
         if std::mem::take(&mut self.advance_due) {
             self.advance(now)?;
         }
+        // On a finer grid, the instants inside a period only switch in the
+        // newest controls held.
+        while self.phase == Phase::Running
+            && self.plant.step() % self.grid() != 0
+            && self.tick_due().is_some_and(|due| now >= due)
+        {
+            self.advance(now)?;
+        }
         let tick_is_due = self.tick_due().is_some_and(|due| now >= due);
         if self.states_due && (self.realtime.is_none() || tick_is_due) {
             self.states_due = false;
@@ -682,7 +716,7 @@ impl PlantMachine {
             self.catch_up_due.remove(&process);
             return Ok(Some(PlantOutput::CatchUp(process, self.catch_up_of(process))));
         }
-        let k = self.plant.step();
+        let k = self.step();
         let t = self.states.first().map_or(0.0, |s| s.t);
         if let Some(rt) = self.realtime.as_deref_mut() {
             // Real time: step k at its instant, with the controls held now.
@@ -706,15 +740,18 @@ impl PlantMachine {
     }
 
     /// Integrates the recorded step to the next one, whose states are then
-    /// due: lockstep with the step's controls, real time with the controls
-    /// recorded (held over the period).
+    /// due: lockstep with the step's controls, real time with the newest
+    /// control held of each agent (zero until its first), held over the
+    /// period (on a finer grid, over one plant step).
     fn advance(&mut self, now: Duration) -> Result<(), StepError> {
         let advanced = match self.realtime.as_deref_mut() {
             Some(rt) => {
-                let k = self.plant.step();
-                for (ap, rec) in rt.applied.iter_mut().zip(&rt.recorded) {
-                    ap.step = k;
-                    ap.u.clone_from(&rec.u);
+                let g = self.plant.step();
+                for (i, ap) in rt.applied.iter_mut().enumerate() {
+                    ap.step = g;
+                    if self.controls.step_of(i).is_some() {
+                        ap.u.clone_from(&self.controls.values()[i].u);
+                    }
                 }
                 self.plant.advance(&rt.applied)
             }
@@ -738,8 +775,18 @@ impl PlantMachine {
                 self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.step));
             }
         }
-        self.plant.write_states(&mut self.states);
-        self.states_due = true;
+        let grid = self.grid();
+        if self.plant.step() % grid == 0 {
+            self.plant.write_states(&mut self.states);
+            if let Some(rt) = self.realtime.as_deref().filter(|_| grid > 1) {
+                let k = self.plant.step() / grid;
+                let t = k as f64 * rt.control_period;
+                for st in &mut self.states {
+                    (st.step, st.t) = (k, t);
+                }
+            }
+            self.states_due = true;
+        }
         Ok(())
     }
 
