@@ -46,7 +46,6 @@ pub enum ControlLaw {
 /// Gains and switches of the local law, shared by all agents of a scenario
 /// (the `[controller]` table; there are no per-agent gains).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct ControlGains {
     /// Distance/displacement gain k_v of u_s (eq. 10).
     pub k_v: f64,
@@ -72,10 +71,8 @@ pub struct ControlGains {
 
 /// NN settings of one agent: basis, tuning gains, and the no-NN ablation switch.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct NnSettings {
     /// Basis shape.
-    #[serde(flatten)]
     pub basis: RbfSpec,
     /// κ_i of eq. (15_27).
     pub kappa: f64,

@@ -11,14 +11,13 @@
 use crate::messages::{AgentState, LeaderBroadcast};
 use serde::{Deserialize, Serialize};
 
-/// A target trajectory p_r(t) with its velocity and acceleration.
+/// A target trajectory p_r(t) with its velocity and acceleration (as the
+/// scenario's `[target]` gives it, [`crate::scenario::RawTarget`]; it travels
+/// in the leader's setup as it is: docs/wire.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
 pub enum Target {
     /// Example 2: `v_r = [0.2, 0.5 cos 2t]`, `p_r(0) = 0`, so
     /// `p_r = [0.2 t, 0.25 sin 2t]` and `v̇_r = [0, −sin 2t]` (2-D only).
-    /// (An empty struct variant, not a unit one, so that serde rejects keys
-    /// such as `radius` written beside `kind = "paper"`.)
     Paper {},
     /// Uniform circular motion in the x-y plane (z = center's z in 3-D).
     Circle {
@@ -29,7 +28,6 @@ pub enum Target {
         /// Angular rate in rad/s.
         omega: f64,
         /// Phase at t = 0 in rad.
-        #[serde(default)]
         phase: f64,
     },
     /// Straight line at constant velocity: `p_r = start + velocity t`.

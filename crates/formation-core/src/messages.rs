@@ -6,9 +6,8 @@
 //! paper (agent 1 is the leader's partner that tracks the target), everywhere a
 //! user sees them: messages, keys, CLI, CSV columns. Slices in code are 0-based.
 
-use crate::controller::{AgentConfig, ControlGains, ControllerKind, ControllerState, Neighbor, NnSettings};
+use crate::controller::{AgentConfig, ControllerState};
 use crate::leader::{Leader, Target};
-use crate::rbf::RbfSpec;
 use serde::{Deserialize, Serialize};
 
 /// Plant → agent `agent`, its neighbours and the leader: the state at step `step`.
@@ -305,103 +304,15 @@ pub enum SetupReply {
     Refused(String),
 }
 
-/// What agent i is sent: its [`AgentConfig`] and the horizon, in a layout
-/// with no serde attributes (so bincode and the docs/wire.md byte layout
-/// need no self-describing format).
+/// What agent i is sent: the horizon and its [`AgentConfig`] as it is
+/// (bincode writes a nested struct as its fields in order, so the layout of
+/// docs/wire.md is the config's fields after `steps`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AgentSetup {
     /// Last step index K.
     pub steps: u64,
-    /// 1-based agent id.
-    pub id: u32,
-    /// Space dimension d.
-    pub dim: u64,
-    /// Control period Δ.
-    pub control_period: f64,
-    /// Known delay bound τ_M.
-    pub tau_max: f64,
-    /// Weights of the known bound Υ_i.
-    pub upsilon_weights: Vec<f64>,
-    /// Neighbours N_i in order, with d_ij and (Method 2) p*_i − p*_j.
-    pub neighbors: Vec<Neighbor>,
-    /// Formation law.
-    pub kind: ControllerKind,
-    /// Gains of eqs. (10), (15-1), (15_26), (C).
-    pub gains: ControlGains,
-    /// RBF basis and tuning of eq. (15_27).
-    pub nn: NnSetup,
-}
-
-/// [`NnSettings`] spelled out flat.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct NnSetup {
-    /// Number of neurons.
-    pub neurons: u64,
-    /// Lower end of the centres' diagonal.
-    pub center_min: f64,
-    /// Upper end.
-    pub center_max: f64,
-    /// Gaussian width.
-    pub width: f64,
-    /// κ_i.
-    pub kappa: f64,
-    /// Π_i (F_i = Π_i I).
-    pub gain: f64,
-    /// NN on (off: the no-NN ablation).
-    pub enabled: bool,
-}
-
-impl AgentSetup {
-    /// The setup of `config` for a run to step `steps`.
-    pub fn new(config: &AgentConfig, steps: u64) -> Self {
-        let nn = &config.nn;
-        Self {
-            steps,
-            id: config.id,
-            dim: config.dim as u64,
-            control_period: config.control_period,
-            tau_max: config.tau_max,
-            upsilon_weights: config.upsilon_weights.clone(),
-            neighbors: config.neighbors.clone(),
-            kind: config.kind,
-            gains: config.gains.clone(),
-            nn: NnSetup {
-                neurons: nn.basis.neurons as u64,
-                center_min: nn.basis.center_min,
-                center_max: nn.basis.center_max,
-                width: nn.basis.width,
-                kappa: nn.kappa,
-                gain: nn.gain,
-                enabled: nn.enabled,
-            },
-        }
-    }
-
-    /// The configuration it carries.
-    pub fn config(&self) -> AgentConfig {
-        let nn = &self.nn;
-        AgentConfig {
-            id: self.id,
-            dim: self.dim as usize,
-            control_period: self.control_period,
-            tau_max: self.tau_max,
-            upsilon_weights: self.upsilon_weights.clone(),
-            neighbors: self.neighbors.clone(),
-            kind: self.kind,
-            gains: self.gains.clone(),
-            nn: NnSettings {
-                basis: RbfSpec {
-                    neurons: nn.neurons as usize,
-                    center_min: nn.center_min,
-                    center_max: nn.center_max,
-                    width: nn.width,
-                },
-                kappa: nn.kappa,
-                gain: nn.gain,
-                enabled: nn.enabled,
-            },
-        }
-    }
+    /// Everything the agent may know.
+    pub config: AgentConfig,
 }
 
 /// What the leader is sent: the target and whom it tracks through.
@@ -416,64 +327,12 @@ pub struct LeaderSetup {
     /// Number of agents N (the leader joins once all are present).
     pub agents: u32,
     /// The target trajectory.
-    pub target: TargetSetup,
-}
-
-/// [`Target`] without serde's internal tagging (bincode needs a plain enum).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub enum TargetSetup {
-    /// Example 2's target.
-    Paper,
-    /// Uniform circular motion.
-    Circle {
-        /// Centre.
-        center: Vec<f64>,
-        /// Radius.
-        radius: f64,
-        /// Angular rate.
-        omega: f64,
-        /// Phase at t = 0.
-        phase: f64,
-    },
-    /// Straight line.
-    Line {
-        /// Position at t = 0.
-        start: Vec<f64>,
-        /// Velocity.
-        velocity: Vec<f64>,
-    },
-    /// A fixed point.
-    Fixed {
-        /// The point.
-        position: Vec<f64>,
-    },
-}
-
-impl From<&Target> for TargetSetup {
-    fn from(t: &Target) -> Self {
-        match t.clone() {
-            Target::Paper {} => TargetSetup::Paper,
-            Target::Circle { center, radius, omega, phase } => TargetSetup::Circle { center, radius, omega, phase },
-            Target::Line { start, velocity } => TargetSetup::Line { start, velocity },
-            Target::Fixed { position } => TargetSetup::Fixed { position },
-        }
-    }
-}
-
-impl From<&TargetSetup> for Target {
-    fn from(t: &TargetSetup) -> Self {
-        match t.clone() {
-            TargetSetup::Paper => Target::Paper {},
-            TargetSetup::Circle { center, radius, omega, phase } => Target::Circle { center, radius, omega, phase },
-            TargetSetup::Line { start, velocity } => Target::Line { start, velocity },
-            TargetSetup::Fixed { position } => Target::Fixed { position },
-        }
-    }
+    pub target: Target,
 }
 
 impl LeaderSetup {
     /// The leader's logic it carries.
     pub fn leader(&self) -> Leader {
-        Leader::new(Target::from(&self.target), self.dim as usize, self.leader_agent)
+        Leader::new(self.target.clone(), self.dim as usize, self.leader_agent)
     }
 }

@@ -9,7 +9,6 @@ use serde::{Deserialize, Serialize};
 
 /// Shape of the RBF network: number of neurons and their placement.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct RbfSpec {
     /// Number of neurons η_i (the paper uses 9).
     pub neurons: usize,

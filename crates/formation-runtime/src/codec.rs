@@ -285,10 +285,12 @@ pub fn decode_to_json(topic: &Topic, bytes: &[u8]) -> Result<serde_json::Value, 
 mod tests {
     use super::*;
     use crate::keys::Process;
-    use formation_core::controller::{ControlGains, ControlLaw, ControllerKind, Neighbor};
+    use formation_core::controller::{AgentConfig, ControlGains, ControlLaw, ControllerKind, Neighbor, NnSettings};
+    use formation_core::leader::Target;
     use formation_core::messages::{
-        AgentSetup, Clock, InputAgesAtUse, LeaderSetup, LinkSetup, NetworkSetup, NnSetup, Phase, TargetSetup, Timing,
+        AgentSetup, Clock, InputAgesAtUse, LeaderSetup, LinkSetup, NetworkSetup, Phase, Timing,
     };
+    use formation_core::rbf::RbfSpec;
 
     fn hex(bytes: &[u8]) -> String {
         bytes.iter().map(|b| format!("{b:02x}")).collect()
@@ -404,7 +406,7 @@ mod tests {
             concat!("0200000000000000", "6162", "01", "fa00000000000000"),
         );
         check_golden(SetupReply::Refused("no".into()), concat!("02000000", "0200000000000000", "6e6f"));
-        let leader = LeaderSetup { steps: 10, dim: 2, leader_agent: 1, agents: 4, target: TargetSetup::Paper };
+        let leader = LeaderSetup { steps: 10, dim: 2, leader_agent: 1, agents: 4, target: Target::Paper {} };
         check_golden(
             SetupReply::Leader { plant: "p".into(), setup: leader.clone(), timing: Timing::default() },
             &[LEADER_SETUP_HEX, "00000000", "00"].concat(), // timing: Lockstep, no network
@@ -439,33 +441,32 @@ mod tests {
     fn golden_agent_setup() -> AgentSetup {
         AgentSetup {
             steps: 10,
-            id: 2,
-            dim: 2,
-            control_period: 0.5,
-            tau_max: 0.25,
-            upsilon_weights: vec![1.0, 2.0],
-            neighbors: vec![Neighbor { id: 1, distance: 1.0, offset: vec![1.0, 0.0] }],
-            kind: ControllerKind::Distance,
-            gains: ControlGains {
-                k_v: 1.0,
-                k_r: 2.0,
-                b: 3.0,
-                gamma: 2.0,
-                k_c: 0.5,
-                g_lower: 0.5,
-                dead_zone: 0.25,
-                sign_eps: 0.0,
-                law: ControlLaw::Printed,
-                delay_compensation: true,
-            },
-            nn: NnSetup {
-                neurons: 9,
-                center_min: -2.0,
-                center_max: 2.0,
-                width: 2.0,
-                kappa: 2.5,
-                gain: 10.0,
-                enabled: false,
+            config: AgentConfig {
+                id: 2,
+                dim: 2,
+                control_period: 0.5,
+                tau_max: 0.25,
+                upsilon_weights: vec![1.0, 2.0],
+                neighbors: vec![Neighbor { id: 1, distance: 1.0, offset: vec![1.0, 0.0] }],
+                kind: ControllerKind::Distance,
+                gains: ControlGains {
+                    k_v: 1.0,
+                    k_r: 2.0,
+                    b: 3.0,
+                    gamma: 2.0,
+                    k_c: 0.5,
+                    g_lower: 0.5,
+                    dead_zone: 0.25,
+                    sign_eps: 0.0,
+                    law: ControlLaw::Printed,
+                    delay_compensation: true,
+                },
+                nn: NnSettings {
+                    basis: RbfSpec { neurons: 9, center_min: -2.0, center_max: 2.0, width: 2.0 },
+                    kappa: 2.5,
+                    gain: 10.0,
+                    enabled: false,
+                },
             },
         }
     }
@@ -536,7 +537,11 @@ mod tests {
         for k in 0..300 {
             step(&mut c, k);
         }
-        let file = AgentCheckpoint { setup: AgentSetup::new(&config, s.steps), step: 300, controller: c.state() };
+        let file = AgentCheckpoint {
+            setup: AgentSetup { steps: s.steps, config: config.clone() },
+            step: 300,
+            controller: c.state(),
+        };
         let back: AgentCheckpoint = decode(&encode(&file)).unwrap();
         assert_eq!(back, file);
         let m = AgentMachine::resume(config.clone(), s.steps, &back.controller, back.step, None).unwrap();
@@ -558,13 +563,13 @@ mod tests {
                 let config = s.agent_config(id).unwrap();
                 let reply = SetupReply::Agent {
                     plant: "zid".into(),
-                    setup: AgentSetup::new(&config, s.steps),
+                    setup: AgentSetup { steps: s.steps, config: config.clone() },
                     timing: Timing::default(),
                 };
                 let SetupReply::Agent { setup: back, .. } = decode::<SetupReply>(&encode(&reply)).unwrap() else {
                     panic!()
                 };
-                assert_eq!(back.config(), config);
+                assert_eq!(back.config, config);
                 assert_eq!(back.steps, s.steps);
             }
         }

@@ -20,7 +20,7 @@ mod fixtures;
 
 pub use raw::{
     ModelSpec, NnSettingsRaw, OutputSettings, RawAgent, RawController, RawFormation, RawLink, RawNetwork, RawScenario,
-    RawTime, ShapeSpec,
+    RawTarget, RawTime, ShapeSpec,
 };
 pub use validate::{MAX_AGENTS, MAX_NEURONS, MAX_STEPS, MAX_UPSILON_WINDOW};
 
@@ -45,6 +45,8 @@ pub struct Scenario {
     pub raw: RawScenario,
     /// Run id: `run`, or `name` when `run` is absent.
     pub run: crate::run_id::RunId,
+    /// The target trajectory.
+    pub target: crate::leader::Target,
     /// Formation graph (0-based vertices).
     pub graph: Graph,
     /// Desired distance per edge.
@@ -90,11 +92,12 @@ impl Scenario {
         validate::controller(f, &raw.controller, raw.time.control_period)?;
         validate::nn(f, &raw.nn)?;
         validate::output(f, &raw.output)?;
-        validate::target(f, &raw.target, raw.dim)?;
+        let target = crate::leader::Target::from(&raw.target);
+        validate::target(f, &target, raw.dim)?;
         validate::agents(f, &raw.agents, &raw.controller, time.plant_step, raw.dim)?;
         let validate::Formation { graph, distances, shape, sigma_star } = validate::formation(f, &raw)?;
         let network = validate::network(f, raw.network.as_ref(), raw.seed)?;
-        Ok(Scenario { raw, run, graph, distances, shape, sigma_star, steps: time.steps, network })
+        Ok(Scenario { raw, run, target, graph, distances, shape, sigma_star, steps: time.steps, network })
     }
 }
 

@@ -32,7 +32,7 @@ pub struct RawScenario {
     /// RBF network settings shared by all agents.
     pub nn: NnSettingsRaw,
     /// Target trajectory.
-    pub target: Target,
+    pub target: RawTarget,
     /// What to record.
     #[serde(default)]
     pub output: OutputSettings,
@@ -288,6 +288,51 @@ pub struct RawLink {
     /// Seed of this link's draws.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
+}
+
+/// `[target]` as written: a `kind` and that kind's keys (the plain
+/// [`Target`] is what the leader computes with and what travels).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub enum RawTarget {
+    /// Example 2's target. (An empty struct variant, not a unit one, so
+    /// that serde rejects keys such as `radius` written beside `kind = "paper"`.)
+    Paper {},
+    /// Uniform circular motion in the x-y plane.
+    Circle {
+        /// Centre.
+        center: Vec<f64>,
+        /// Radius in metres.
+        radius: f64,
+        /// Angular rate in rad/s.
+        omega: f64,
+        /// Phase at t = 0 in rad.
+        #[serde(default)]
+        phase: f64,
+    },
+    /// Straight line at constant velocity.
+    Line {
+        /// Position at t = 0.
+        start: Vec<f64>,
+        /// Constant velocity.
+        velocity: Vec<f64>,
+    },
+    /// A fixed point.
+    Fixed {
+        /// The point.
+        position: Vec<f64>,
+    },
+}
+
+impl From<&RawTarget> for Target {
+    fn from(t: &RawTarget) -> Self {
+        match t.clone() {
+            RawTarget::Paper {} => Target::Paper {},
+            RawTarget::Circle { center, radius, omega, phase } => Target::Circle { center, radius, omega, phase },
+            RawTarget::Line { start, velocity } => Target::Line { start, velocity },
+            RawTarget::Fixed { position } => Target::Fixed { position },
+        }
+    }
 }
 
 #[cfg(test)]

@@ -472,7 +472,7 @@ impl Scenario {
         let mut out = Vec::new();
         let n = self.agent_count() as f64;
         let b = self.raw.controller.b;
-        let need = (2.0 * n).sqrt() * self.raw.target.accel_bound();
+        let need = (2.0 * n).sqrt() * self.target.accel_bound();
         if b < need {
             out.push(format!(
                 "controller.b = {b} is below √(2N)·‖v̇_r‖∞ = {need:.4} (Theorem 2's condition on eq. 15-1): \

@@ -116,7 +116,7 @@ impl Scenario {
     /// What the plant sends agent `id` (1-based) at its join: its
     /// configuration and the horizon.
     pub fn agent_setup(&self, id: u32) -> Option<AgentSetup> {
-        Some(AgentSetup::new(&self.agent_config(id)?, self.steps))
+        Some(AgentSetup { steps: self.steps, config: self.agent_config(id)? })
     }
 
     /// What the plant sends the leader at its join.
@@ -126,12 +126,12 @@ impl Scenario {
             dim: self.dim() as u64,
             leader_agent: self.leader_agent(),
             agents: self.agent_count() as u32,
-            target: (&self.raw.target).into(),
+            target: self.target.clone(),
         }
     }
 
     /// The leader's logic for this scenario.
     pub fn leader(&self) -> Leader {
-        Leader::new(self.raw.target.clone(), self.dim(), self.leader_agent())
+        Leader::new(self.target.clone(), self.dim(), self.leader_agent())
     }
 }

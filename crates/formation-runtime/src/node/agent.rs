@@ -160,7 +160,7 @@ fn join_agent(node: &Node, id: u32, source: &SetupSource<AgentSetup>, opts: &Nod
     };
     let resume_from = opts.restart.resume.then(|| saved.as_ref().map_or(0, |c| c.step));
     let (plant, setup, timing) = joined(node, process, opts, source, resume_from, |r| match r {
-        SetupReply::Agent { plant, setup, timing } if setup.id == id => Some((plant, setup, timing)),
+        SetupReply::Agent { plant, setup, timing } if setup.config.id == id => Some((plant, setup, timing)),
         _ => None,
     })?;
     let timeouts = Some(opts.timeouts());
@@ -172,10 +172,10 @@ fn join_agent(node: &Node, id: u32, source: &SetupSource<AgentSetup>, opts: &Nod
                 return Err(NodeError::Checkpoint { path, reason });
             }
             tracing::info!(step = c.step, "agent: resuming from its checkpoint, with its learned weights");
-            AgentMachine::resume(setup.config(), setup.steps, &c.controller, c.step, timeouts)
+            AgentMachine::resume(setup.config.clone(), setup.steps, &c.controller, c.step, timeouts)
                 .ok_or(NodeError::Checkpoint { path, reason: "does not fit the configuration".into() })?
         }
-        None => AgentMachine::new(setup.config(), setup.steps, timeouts),
+        None => AgentMachine::new(setup.config.clone(), setup.steps, timeouts),
     };
     if timing.clock == Clock::Realtime {
         if opts.restart.resume {
@@ -327,7 +327,7 @@ const INLINE_BATCH_MAX: usize = 32 * 1024;
 /// a control in lockstep) stays under [`INLINE_BATCH_MAX`] (up to ~400
 /// agents in a process at dim 2).
 fn small_batches(hosted: &Hosted) -> bool {
-    let dim = hosted.agents[0].setup.config().dim;
+    let dim = hosted.agents[0].setup.config.dim;
     hosted.agents.len() * (45 + 16 * dim) <= INLINE_BATCH_MAX
 }
 
