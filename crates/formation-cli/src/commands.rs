@@ -168,7 +168,7 @@ pub(crate) fn check(path: &Path) -> Result<()> {
         s.graph.edge_count(),
         s.steps,
         s.control_period(),
-        s.raw.time.horizon,
+        s.horizon(),
         s.run.as_str()
     );
     if let Some(network) = &s.network {

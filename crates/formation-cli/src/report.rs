@@ -172,7 +172,7 @@ fn compare_to(args: &CompareArgs, out: &mut dyn Write) -> Result<()> {
         "compare: {} on {} ({} s): Method 1, Method 2{}{}",
         scenario.raw.name,
         args.scenario.display(),
-        scenario.raw.time.horizon,
+        scenario.horizon(),
         if ablations.is_empty() { "" } else { ", ablations " },
         ablations.iter().map(ToString::to_string).collect::<Vec<_>>().join(", ")
     )?;
@@ -224,7 +224,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         "sweep: {} runs of {} ({} s), seed {}: p0 ± {} m, v0 ± {} m/s, {}, parameters ± {} %",
         opts.runs,
         scenario.raw.name,
-        scenario.raw.time.horizon,
+        scenario.horizon(),
         opts.seed,
         opts.ranges.pos_range,
         opts.ranges.vel_range,
@@ -281,7 +281,7 @@ fn sweep_network(args: &SweepArgs) -> Result<()> {
     println!(
         "sweep: network grid of {} ({} s): latency {:?} s x loss {:?}, jitter {} s, {} runs per cell (network seed {} + run)",
         scenario.raw.name,
-        scenario.raw.time.horizon,
+        scenario.horizon(),
         opts.latencies,
         opts.losses,
         opts.jitter,

@@ -148,21 +148,16 @@ impl Engine {
                     .map_err(|e| EngineError::Threads { threads, reason: e.to_string() })?,
             )),
         };
-        let t = &scenario.raw.time;
         let n = scenario.agent_count() as u32;
-        let mut plant = Plant::new(scenario.plant_agents(), t.control_period, t.substeps, t.method)?;
+        let mut plant = scenario.plant()?;
         plant.set_pool(pool.clone());
         let mut plant = PlantMachine::new(plant, scenario.steps, None);
         let mut leader =
             LeaderMachine::new(scenario.leader(), scenario.leader_agent(), n, scenario.dim(), scenario.steps, None);
-        let mut agents: Vec<AgentMachine> = (1..=n)
-            .map(|id| {
-                AgentMachine::new(
-                    scenario.agent_config(id).expect("ids come from the agent list"),
-                    scenario.steps,
-                    None,
-                )
-            })
+        let mut agents: Vec<AgentMachine> = scenario
+            .agent_configs()
+            .into_iter()
+            .map(|config| AgentMachine::new(config, scenario.steps, None))
             .collect();
         // Everyone is present from the start: agents listen, then the leader
         // joins, then the plant starts.

@@ -71,16 +71,14 @@ impl AsyncEngine {
     /// The engine of a validated scenario over `network` (usually
     /// `scenario.network`, but any spec works).
     pub fn new(scenario: &Scenario, network: &NetworkSpec) -> Result<Self, EngineError> {
-        let t = &scenario.raw.time;
         let n = scenario.agent_count();
-        let h = t.control_period / f64::from(t.substeps);
-        let substeps = u64::from(t.substeps);
-        let plant = Plant::new(scenario.plant_agents(), h, 1, t.method)?;
-        let mut plant = PlantMachine::new(plant, scenario.steps, None)
+        let period = scenario.control_period();
+        let h = period / f64::from(scenario.substeps());
+        let substeps = u64::from(scenario.substeps());
+        let mut plant = PlantMachine::new(scenario.grid_plant()?, scenario.steps, None)
             .realtime(scenario.leader())
-            .on_grid(substeps, t.control_period);
-        let configs: Vec<_> =
-            (1..=n as u32).map(|id| scenario.agent_config(id).expect("ids come from the agent list")).collect();
+            .on_grid(substeps, period);
+        let configs = scenario.agent_configs();
         // Who takes whose state: the `neighbor_state` instances, sender by
         // sender, receivers in id order.
         let mut takers: Vec<Vec<usize>> = vec![Vec::new(); n];
@@ -129,7 +127,7 @@ impl AsyncEngine {
             finished: false,
             wire: Wire::new(*network, h, last_tick, n, &pairs),
             ages: {
-                let a = AgeStats::new(t.control_period);
+                let a = AgeStats::new(period);
                 InputAges { own_state: a, neighbor_state: a, broadcast: a, leader_state: a, control: a }
             },
             held: vec![None; n],

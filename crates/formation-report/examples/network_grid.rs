@@ -53,7 +53,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "grid: {} cells x {} runs, horizon {} s, control period {} s, jitter {} s: {:.1} s wall on {} threads",
         report.cells.len(),
         opts.runs,
-        scenario.raw.time.horizon,
+        scenario.horizon(),
         scenario.control_period(),
         opts.jitter,
         start.elapsed().as_secs_f64(),

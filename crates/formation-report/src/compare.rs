@@ -374,7 +374,7 @@ pub fn compare(scenario: &Scenario, out_dir: &Path, ablations: &[Ablation]) -> R
     }
     let table = ComparisonTable {
         scenario: scenario.raw.name.clone(),
-        horizon: scenario.raw.time.horizon,
+        horizon: scenario.horizon(),
         transient: scenario.raw.output.transient,
         rows,
     };

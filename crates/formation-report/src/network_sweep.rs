@@ -120,7 +120,7 @@ impl NetworkSweepOptions {
         if !(self.hold_ade.is_finite() && self.hold_ade > 0.0) {
             return Err(invalid("--hold-ade", self.hold_ade, "must be a positive, finite ADE in m"));
         }
-        let (horizon, transient) = (scenario.raw.time.horizon, scenario.raw.output.transient);
+        let (horizon, transient) = (scenario.horizon(), scenario.raw.output.transient);
         if horizon <= transient {
             return Err(invalid(
                 "--horizon",

@@ -168,7 +168,7 @@ impl SweepOptions {
 
 /// The plant's integration step h = control period / substeps.
 fn plant_step(scenario: &Scenario) -> f64 {
-    scenario.control_period() / f64::from(scenario.raw.time.substeps)
+    scenario.control_period() / f64::from(scenario.substeps())
 }
 
 fn non_negative(name: &str, v: f64) -> Result<()> {

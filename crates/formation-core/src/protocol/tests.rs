@@ -10,7 +10,6 @@ use crate::messages::{
     AgentControl, AgentState, CatchUp, CatchUpStep, LeaderBroadcast, Phase, PlantStatus, StepStates,
 };
 use crate::metrics::Sample;
-use crate::plant::Plant;
 use crate::scenario::Scenario;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -124,9 +123,8 @@ struct Net {
 
 impl Net {
     fn new(s: &Scenario, seed: u64, fault_rate: f64) -> Self {
-        let t = &s.raw.time;
         let n = s.agent_count() as u32;
-        let plant = Plant::new(s.plant_agents(), t.control_period, t.substeps, t.method).unwrap();
+        let plant = s.plant().unwrap();
         let timeouts = Some(Timeouts { startup: Duration::from_secs(30), step: Duration::from_secs(10) });
         let mut net = Net {
             plant: PlantMachine::new(plant, s.steps, timeouts),
@@ -410,8 +408,7 @@ fn every_kind_of_fault_was_exercised() {
 }
 
 fn machines(s: &Scenario, timeouts: Timeouts) -> (PlantMachine, LeaderMachine, AgentMachine) {
-    let t = &s.raw.time;
-    let plant = Plant::new(s.plant_agents(), t.control_period, t.substeps, t.method).unwrap();
+    let plant = s.plant().unwrap();
     let n = s.agent_count() as u32;
     (
         PlantMachine::new(plant, s.steps, Some(timeouts)),
@@ -762,8 +759,7 @@ fn realtime_rows(
     lose_state: impl Fn(usize, u64) -> bool,
     late: impl Fn(u64) -> bool,
 ) -> (Vec<String>, RealtimeCounts, Vec<AgentMachine>, DropCounters) {
-    let t = &s.raw.time;
-    let plant = Plant::new(s.plant_agents(), t.control_period, t.substeps, t.method).unwrap();
+    let plant = s.plant().unwrap();
     let n = s.agent_count();
     let mut pm = PlantMachine::new(plant, s.steps, None).realtime(s.leader());
     let mut lm = LeaderMachine::new(s.leader(), s.leader_agent(), n as u32, s.dim(), s.steps, None).realtime();
@@ -835,7 +831,7 @@ fn realtime_machines_are_the_network_model_with_one_period_on_broadcast_and_cont
     use crate::network::{Link, LinkSpec, NetworkSpec};
     for text in [PAPER, HEXAGON] {
         let s = short(text, 0.3);
-        let dt = s.raw.time.control_period;
+        let dt = s.control_period();
         let one = LinkSpec::new(dt, 0.0, 0.0, 0).unwrap();
         let model = NetworkSpec::uniform(LinkSpec::ideal())
             .with_link(Link::LeaderBroadcast, one)
@@ -889,8 +885,7 @@ fn realtime_holds_the_newest_and_counts_what_missed() {
 #[test]
 fn realtime_verdicts_stale_is_not_a_forgery_and_the_future_is() {
     let s = short(PAPER, 0.05);
-    let t = &s.raw.time;
-    let plant = Plant::new(s.plant_agents(), t.control_period, t.substeps, t.method).unwrap();
+    let plant = s.plant().unwrap();
     let n = s.agent_count() as u32;
     let mut pm = PlantMachine::new(plant, s.steps, None).realtime(s.leader());
     let mut am = AgentMachine::new(s.agent_config(2).unwrap(), s.steps, None).realtime();
@@ -937,8 +932,7 @@ fn realtime_verdicts_stale_is_not_a_forgery_and_the_future_is() {
 #[test]
 fn the_realtime_plant_says_when_each_tick_is_due() {
     let s = short(PAPER, 0.003);
-    let t = &s.raw.time;
-    let plant = Plant::new(s.plant_agents(), t.control_period, t.substeps, t.method).unwrap();
+    let plant = s.plant().unwrap();
     let n = s.agent_count() as u32;
     let timeouts = Timeouts { startup: Duration::from_secs(30), step: Duration::from_secs(10) };
     let mut pm = PlantMachine::new(plant, s.steps, Some(timeouts)).realtime(s.leader());

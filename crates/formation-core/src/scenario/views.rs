@@ -8,7 +8,7 @@ use crate::controller::{AgentConfig, ControlGains, Neighbor, NnSettings};
 use crate::dynamics::{AgentModel, DoubleIntegrator, PaperExample2Model};
 use crate::leader::Leader;
 use crate::messages::{AgentSetup, LeaderSetup};
-use crate::plant::PlantAgent;
+use crate::plant::{Plant, PlantAgent, PlantError};
 use crate::rbf::RbfSpec;
 
 impl Scenario {
@@ -25,6 +25,35 @@ impl Scenario {
     /// Control period Δ.
     pub fn control_period(&self) -> f64 {
         self.raw.time.control_period
+    }
+
+    /// Horizon T, s.
+    pub fn horizon(&self) -> f64 {
+        self.raw.time.horizon
+    }
+
+    /// Integration steps per control period.
+    pub fn substeps(&self) -> u32 {
+        self.raw.time.substeps
+    }
+
+    /// The plant of this scenario: every agent's model, true delay and
+    /// initial state, integrated at Δ/`substeps`.
+    pub fn plant(&self) -> Result<Plant, PlantError> {
+        let t = &self.raw.time;
+        Plant::new(self.plant_agents(), t.control_period, t.substeps, t.method)
+    }
+
+    /// The same plant on the grid of one integration step per plant step
+    /// (the network model's, where a control may switch at any of them).
+    pub fn grid_plant(&self) -> Result<Plant, PlantError> {
+        let t = &self.raw.time;
+        Plant::new(self.plant_agents(), t.control_period / f64::from(t.substeps), 1, t.method)
+    }
+
+    /// Every agent's configuration, agent 1 first (see [`Scenario::agent_config`]).
+    pub fn agent_configs(&self) -> Vec<AgentConfig> {
+        (0..self.agent_count()).map(|i| self.config_at(i)).collect()
     }
 
     /// 1-based id of the agent that tracks the target.
@@ -49,10 +78,17 @@ impl Scenario {
         }
     }
 
-    /// What agent `id` (1-based) may know: nothing of the plant's model or true delay.
+    /// What agent `id` (1-based) may know: nothing of the plant's model or
+    /// true delay; `None` for an id the scenario does not have.
     pub fn agent_config(&self, id: u32) -> Option<AgentConfig> {
-        let i = (id as usize).checked_sub(1)?;
-        let agent = self.raw.agents.get(i)?;
+        let i = (id as usize).checked_sub(1).filter(|&i| i < self.agent_count())?;
+        Some(self.config_at(i))
+    }
+
+    /// Agent index `i`'s configuration (`i` < N, validated).
+    fn config_at(&self, i: usize) -> AgentConfig {
+        let agent = &self.raw.agents[i];
+        let id = i as u32 + 1;
         let d = self.dim();
         let neighbors = self
             .graph
@@ -68,7 +104,7 @@ impl Scenario {
             })
             .collect();
         let nn = &self.raw.nn;
-        Some(AgentConfig {
+        AgentConfig {
             id,
             dim: d,
             control_period: self.control_period(),
@@ -88,7 +124,7 @@ impl Scenario {
                 gain: nn.gain,
                 enabled: nn.enabled,
             },
-        })
+        }
     }
 
     /// Index of edge {i, j} in the edge list.

@@ -12,7 +12,6 @@ use formation_core::messages::{
 };
 use formation_core::metrics::Sample;
 use formation_core::network::Link;
-use formation_core::plant::Plant;
 use formation_core::protocol::{JoinVerdict, Machine, PlantMachine, PlantOutput, Verdict};
 use formation_core::scenario::Scenario;
 use std::collections::BTreeMap;
@@ -46,9 +45,7 @@ pub fn run_plant(
     out: &Path,
     record: Option<&Path>,
 ) -> Result<PlantOutcome, NodeError> {
-    let t = &scenario.raw.time;
-    let plant =
-        Plant::new(scenario.plant_agents(), t.control_period, t.substeps, t.method).map_err(EngineError::from)?;
+    let plant = scenario.plant().map_err(EngineError::from)?;
     let mut machine = PlantMachine::new(plant, scenario.steps, Some(opts.timeouts()));
     let realtime = opts.clock == Clock::Realtime;
     if realtime {
@@ -66,12 +63,8 @@ pub fn run_plant(
     };
     if let Some(wait) = opts.restart.rejoin {
         machine.hold_on_loss(wait);
-        let neighbors = (1..=scenario.agent_count() as u32)
-            .map(|i| {
-                let config = scenario.agent_config(i).expect("ids come from the agent list");
-                config.neighbors.iter().map(|n| n.id).collect()
-            })
-            .collect();
+        let neighbors =
+            scenario.agent_configs().iter().map(|config| config.neighbors.iter().map(|n| n.id).collect()).collect();
         machine.set_routes(neighbors, scenario.leader_agent());
     }
     // The output directory first: whatever fails from here on (a port in use,
