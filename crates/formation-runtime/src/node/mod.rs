@@ -610,7 +610,11 @@ fn feed<X: Machine, M: WireMessage>(
 
 /// A protocol failure, with the flood that may explain it.
 fn failure(f: Failure, node: &Node) -> NodeError {
-    let overflow = node.events.overflow();
+    failure_with(f, node.events.overflow())
+}
+
+/// [`failure`], with `overflow` the inbox's drops so far.
+fn failure_with(f: Failure, overflow: u64) -> NodeError {
     match f {
         Failure::StepTimeout { .. } | Failure::PlantSilent { .. } if overflow > 0 => {
             NodeError::Flooded { failure: f, overflow }
@@ -689,10 +693,24 @@ impl<D: Driven> inbox::Inline for InlineState<D> {
 /// the inbox (presence, and data that found the state busy) is handled
 /// here, in order. Returns the state, done.
 fn run_inline<D: Driven>(node: &Node, state: D, process: Process) -> Result<D, NodeError> {
+    drive_inline(&node.events, node.tx.clone(), node.clock, state, process)
+}
+
+/// [`run_inline`] on an inbox, the sender that wakes it and a clock: the
+/// lock the delivering threads and this one share, and the wake-ups that
+/// make this one look again (an inline handling that ended the state, or
+/// brought its deadline before the one this thread sleeps until).
+fn drive_inline<D: Driven>(
+    events: &Inbox,
+    wake: InboxSender,
+    clock: ProcessClock,
+    state: D,
+    process: Process,
+) -> Result<D, NodeError> {
     let panicked = || NodeError::HandlerPanicked { process };
     let shared = Mutex::new(Shared { state, end: None, sleeps_until: None });
-    let inline = Arc::new(InlineState { shared, wake: node.tx.clone(), process });
-    node.events.set_inline(Some(inline.clone()));
+    let inline = Arc::new(InlineState { shared, wake, process });
+    events.set_inline(Some(inline.clone()));
     let lock = || inline.shared.lock().map_err(|_| panicked());
     let result = (|| loop {
         let deadline = {
@@ -703,11 +721,11 @@ fn run_inline<D: Driven>(node: &Node, state: D, process: Process) -> Result<D, N
             s.sleeps_until = s.state.deadline();
             s.sleeps_until
         };
-        let left = deadline.map_or(Duration::from_secs(3600), |d| d.saturating_sub(node.clock.now()));
-        let event = node.events.recv_held(left);
+        let left = deadline.map_or(Duration::from_secs(3600), |d| d.saturating_sub(clock.now()));
+        let event = events.recv_held(left);
         let mut s = lock()?;
         if let Ok(e) = &event {
-            node.events.release(e);
+            events.release(e);
         }
         // Ended while this thread slept: nothing more is handled.
         if s.end.is_some() {
@@ -716,7 +734,9 @@ fn run_inline<D: Driven>(node: &Node, state: D, process: Process) -> Result<D, N
         // Whatever ends the state here ends it under the lock, so no
         // inline handling follows it.
         let outcome = match event {
-            Err(_) => s.state.handle_timeouts(node.clock.now()).map(|()| false).map_err(|f| failure(f, node)),
+            Err(_) => {
+                s.state.handle_timeouts(clock.now()).map(|()| false).map_err(|f| failure_with(f, events.overflow()))
+            }
             Ok(Event::Wake) => Ok(false),
             Ok(event) => s.state.handle_and_publish(event),
         };
@@ -728,7 +748,7 @@ fn run_inline<D: Driven>(node: &Node, state: D, process: Process) -> Result<D, N
     })();
     // The callbacks hand everything to the inbox again (and, once a
     // handling in progress is over, hold no reference to the state).
-    node.events.set_inline(None);
+    events.set_inline(None);
     result?;
     let inline = Arc::try_unwrap(inline).map_err(|_| panicked())?;
     Ok(inline.shared.into_inner().map_err(|_| panicked())?.state)
@@ -809,4 +829,115 @@ pub fn set_timer_slack(ns: u64) {
     }
     #[cfg(not(target_os = "linux"))]
     let _ = ns;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::inbox::Inbox;
+    use super::*;
+    use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+    use std::thread::ThreadId;
+
+    /// What the test sees of the state the driver runs.
+    #[derive(Default)]
+    struct Seen {
+        /// Times the driver asked for the deadline (it then sleeps).
+        asked: AtomicU32,
+        /// A message was handled on a delivering thread (inline).
+        inline: AtomicBool,
+        /// The new deadline passed and the driver's thread saw it.
+        timed_out: AtomicBool,
+    }
+
+    /// A state asleep until an hour from now; a message handled inline
+    /// brings its deadline to 20 ms from then; once that deadline was seen,
+    /// the next message ends it.
+    struct Soon {
+        clock: ProcessClock,
+        driver: Option<ThreadId>,
+        deadline: Option<Duration>,
+        seen: Arc<Seen>,
+    }
+
+    impl Driven for Soon {
+        fn handle_and_publish(&mut self, _event: Event) -> Result<bool, NodeError> {
+            if self.seen.timed_out.load(Ordering::Acquire) {
+                return Ok(true);
+            }
+            if self.driver != Some(std::thread::current().id()) {
+                self.deadline = Some(self.clock.now() + Duration::from_millis(20));
+                self.seen.inline.store(true, Ordering::Release);
+            }
+            Ok(false)
+        }
+
+        fn deadline(&self) -> Option<Duration> {
+            self.seen.asked.fetch_add(1, Ordering::AcqRel);
+            self.deadline
+        }
+
+        fn handle_timeouts(&mut self, now: Duration) -> Result<(), Failure> {
+            if self.deadline.is_some_and(|d| now >= d && d < Duration::from_secs(3600)) {
+                self.deadline = None;
+                self.seen.timed_out.store(true, Ordering::Release);
+            }
+            Ok(())
+        }
+    }
+
+    fn data() -> Event {
+        let msg = Inbound { key: "k".into(), encoding: String::new(), payload: vec![], sender: None, stamp: None };
+        Event::Data { topic: Topic::Broadcast, msg, trusted: false }
+    }
+
+    fn wait_for(what: impl Fn() -> bool, within: Duration) -> bool {
+        let until = Instant::now() + within;
+        while !what() {
+            if Instant::now() > until {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        true
+    }
+
+    /// A message handled inline (on the delivering thread) that brings the
+    /// state's deadline sooner must wake the process's thread, asleep until
+    /// the old deadline an hour away: without the wake-up the new deadline
+    /// would be seen an hour late. The bound waited for is 250 times the
+    /// 20 ms; a message that found the state busy (it then went through the
+    /// inbox, to the driver's own thread) is sent again.
+    #[test]
+    fn an_inline_message_that_brings_the_deadline_sooner_wakes_the_process_thread() {
+        let (tx, inbox) = Inbox::new();
+        let clock = ProcessClock::start();
+        let seen = Arc::new(Seen::default());
+        let driver = {
+            let (tx, seen) = (tx.clone(), seen.clone());
+            std::thread::spawn(move || {
+                let state = Soon {
+                    clock,
+                    driver: Some(std::thread::current().id()),
+                    deadline: Some(Duration::from_secs(3600)),
+                    seen,
+                };
+                drive_inline(&inbox, tx, clock, state, Process::Agent(1))
+            })
+        };
+        assert!(wait_for(|| seen.asked.load(Ordering::Acquire) > 0, Duration::from_secs(5)), "the driver never ran");
+        for _ in 0..100 {
+            tx.deliver(data());
+            if wait_for(|| seen.inline.load(Ordering::Acquire), Duration::from_millis(50)) {
+                break;
+            }
+        }
+        assert!(seen.inline.load(Ordering::Acquire), "no message was ever handled inline");
+        assert!(
+            wait_for(|| seen.timed_out.load(Ordering::Acquire), Duration::from_secs(5)),
+            "the process thread slept through the deadline an inline message brought sooner"
+        );
+        tx.deliver(data());
+        let end = driver.join().expect("the driver thread");
+        assert!(end.is_ok(), "the state ends on the message after its deadline");
+    }
 }
