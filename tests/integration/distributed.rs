@@ -41,11 +41,8 @@ pub(crate) fn sim(scenario: &Path, out: &Path, horizon: &str, cwd: &Path) {
 }
 
 fn launch_matches_sim(name: &str) {
-    let dir = support::tempdir();
-    let scen = support::scenario(name);
-    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
-    let endpoint = support::free_endpoint();
-    let run = support::unique_run(name);
+    let support::LaunchRun { dir, scenario: scen, launch_out: d1, sim_out: d2, endpoint, run } =
+        support::LaunchRun::new(name, name);
     let launch = spawn_launch(&scen, &d1, "2", &endpoint, &run, dir.path());
     sim(&scen, &d2, "2", dir.path());
     let o = launch.finish(Duration::from_secs(60));
@@ -167,11 +164,8 @@ pub(crate) fn targets(run: &RunId, agents: u32) -> Vec<Target> {
 /// step are forgeries: `integrity.rs`).
 #[test]
 fn garbage_on_every_data_key_changes_nothing() {
-    let dir = support::tempdir();
-    let scen = support::scenario("paper-example2");
-    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
-    let endpoint = support::free_endpoint();
-    let run = support::unique_run("garbage");
+    let support::LaunchRun { dir, scenario: scen, launch_out: d1, sim_out: d2, endpoint, run } =
+        support::LaunchRun::new("paper-example2", "garbage");
     let run_id = RunId::new(run.clone()).unwrap();
     let mut launch = spawn_launch(&scen, &d1, "3", &endpoint, &run, dir.path());
     launch

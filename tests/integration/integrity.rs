@@ -35,11 +35,8 @@ fn intruder(endpoint: &str, run: &RunId, launch: &support::Proc) -> zenoh::Sessi
 /// with its integrity "compromised", naming counts and keys.
 #[test]
 fn messages_for_other_steps_are_forgeries_and_fail_the_run() {
-    let dir = support::tempdir();
-    let scen = support::scenario("paper-example2");
-    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
-    let endpoint = support::free_endpoint();
-    let run = support::unique_run("forged-steps");
+    let support::LaunchRun { dir, scenario: scen, launch_out: d1, sim_out: d2, endpoint, run } =
+        support::LaunchRun::new("paper-example2", "forged-steps");
     let run_id = RunId::new(run.clone()).unwrap();
     let mut launch = spawn_launch(&scen, &d1, "2", &endpoint, &run, dir.path());
     let session = intruder(&endpoint, &run_id, &launch);
@@ -76,11 +73,8 @@ fn messages_for_other_steps_are_forgeries_and_fail_the_run() {
 /// with every forged control counted as an impostor's.
 #[test]
 fn an_impostor_racing_an_agent_never_gets_in() {
-    let dir = support::tempdir();
-    let scen = support::scenario("paper-example2");
-    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
-    let endpoint = support::free_endpoint();
-    let run = support::unique_run("impostor");
+    let support::LaunchRun { dir, scenario: scen, launch_out: d1, sim_out: d2, endpoint, run } =
+        support::LaunchRun::new("paper-example2", "impostor");
     let run_id = RunId::new(run.clone()).unwrap();
     let launch = spawn_launch(&scen, &d1, "2", &endpoint, &run, dir.path());
     let session = intruder(&endpoint, &run_id, &launch);
@@ -130,11 +124,8 @@ fn an_impostor_racing_an_agent_never_gets_in() {
 /// non-zero, compromised.
 #[test]
 fn a_forged_broadcast_racing_the_leader_is_never_used() {
-    let dir = support::tempdir();
-    let scen = support::scenario("paper-example2");
-    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
-    let endpoint = support::free_endpoint();
-    let run = support::unique_run("forged-broadcast");
+    let support::LaunchRun { dir, scenario: scen, launch_out: d1, sim_out: d2, endpoint, run } =
+        support::LaunchRun::new("paper-example2", "forged-broadcast");
     let run_id = RunId::new(run.clone()).unwrap();
     // The intruder listens, and the run's processes connect to it (as to a
     // recorder), so its forgeries reach every agent from the moment it subscribes.
@@ -221,11 +212,8 @@ fn a_forged_broadcast_racing_the_leader_is_never_used() {
 #[test]
 fn a_million_garbage_messages_cost_no_genuine_one() {
     const PER_FLOODER: u64 = 333_334;
-    let dir = support::tempdir();
-    let scen = support::scenario("paper-example2");
-    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
-    let endpoint = support::free_endpoint();
-    let run = support::unique_run("flood");
+    let support::LaunchRun { dir, scenario: scen, launch_out: d1, sim_out: d2, endpoint, run } =
+        support::LaunchRun::new("paper-example2", "flood");
     let run_id = RunId::new(run.clone()).unwrap();
     let launch = spawn_launch(&scen, &d1, "10", &endpoint, &run, dir.path());
     let mut flooders = Vec::new();

@@ -29,11 +29,9 @@ fn wait_started(launch: &Proc, name: &str, times: usize) {
 
 #[test]
 fn killed_agents_and_leader_resume_and_the_run_matches_sim() {
-    let dir = support::tempdir();
-    let scen = support::scenario("paper-example2");
-    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
-    let run = support::unique_run("restart");
-    let mut launch = spawn_launch_with(&scen, &d1, "8", &support::free_endpoint(), &run, dir.path(), &["--restart"]);
+    let support::LaunchRun { dir, scenario: scen, launch_out: d1, sim_out: d2, endpoint, run } =
+        support::LaunchRun::new("paper-example2", "restart");
+    let mut launch = spawn_launch_with(&scen, &d1, "8", &endpoint, &run, dir.path(), &["--restart"]);
     launch
         .wait_stderr(Duration::from_secs(60), |l| l.contains("everyone is here"))
         .unwrap_or_else(|| panic!("the run did not start:\n{}", launch.stderr()));

@@ -90,6 +90,34 @@ pub fn unique_run(tag: &str) -> String {
     format!("it-{tag}-{}-{}-{nanos}", std::process::id(), N.fetch_add(1, Ordering::Relaxed))
 }
 
+/// The places of one `formation launch` of a shipped scenario and of the
+/// `formation sim` it is compared with: a directory of its own, the two
+/// output directories in it, a free loopback endpoint and a run id no other
+/// test uses (the preamble every launch test had).
+pub struct LaunchRun {
+    /// Removed when dropped.
+    pub dir: TempDir,
+    /// `scenarios/<name>.toml`.
+    pub scenario: PathBuf,
+    /// `<dir>/launch`.
+    pub launch_out: PathBuf,
+    /// `<dir>/sim`.
+    pub sim_out: PathBuf,
+    /// `tcp/127.0.0.1:<free port>`.
+    pub endpoint: String,
+    /// `it-<tag>-…`.
+    pub run: String,
+}
+
+impl LaunchRun {
+    /// The places of a launch of `scenarios/<name>.toml`, its run id tagged `tag`.
+    pub fn new(name: &str, tag: &str) -> Self {
+        let dir = tempdir();
+        let (launch_out, sim_out) = (dir.path().join("launch"), dir.path().join("sim"));
+        Self { scenario: scenario(name), launch_out, sim_out, endpoint: free_endpoint(), run: unique_run(tag), dir }
+    }
+}
+
 /// Lines a child printed so far, with a condition variable to wait on.
 #[derive(Default)]
 struct Lines {
