@@ -308,7 +308,7 @@ pub(crate) struct BenchArgs {
     /// Lockstep: peer (default), every process a peer on loopback (full
     /// mesh); client, every process, the ping-pong pair included, a client
     /// of the router at --connect.
-    #[arg(long)]
+    #[arg(long, value_name = "peer|client")]
     pub(crate) mode: Option<Mode>,
     /// The router (zenohd) for --mode client, e.g. tcp/127.0.0.1:7447.
     #[arg(long, required_if_eq("mode", "client"))]
@@ -444,7 +444,7 @@ pub(crate) struct NetArgs {
     pub(crate) listen: Vec<String>,
     /// Zenoh mode: peer (no router) or client (through zenohd); default
     /// the --zenoh-config file's, else peer.
-    #[arg(long)]
+    #[arg(long, value_name = "peer|client")]
     pub(crate) mode: Option<Mode>,
     /// A Zenoh configuration file (Zenoh's JSON5 format: TLS, user/password,
     /// transport tuning). The flags win over it; its mode and endpoints apply
@@ -510,7 +510,7 @@ pub(crate) struct TapNetArgs {
     #[arg(long)]
     pub(crate) connect: Vec<String>,
     /// Zenoh mode (default the --zenoh-config file's, else peer).
-    #[arg(long)]
+    #[arg(long, value_name = "peer|client")]
     pub(crate) mode: Option<Mode>,
     /// A Zenoh configuration file (JSON5), e.g. deploy/secure/observer.json5;
     /// the flags win over it.

@@ -1,17 +1,17 @@
-//! Zenoh runtime of the formation project: key space, wire codec and session
-//! configuration for the plant, leader and agent processes.
+//! The tools around a formation run over Zenoh: `launch` (every process of
+//! a run as children), the benchmarks, `record`/`replay`, the live view, the
+//! delay proxy, the inspection tools and the secure deployment's
+//! certificates and access rules. The node transport they use is
+//! `formation-node`'s, re-exported here under its own names.
 #![warn(missing_docs)]
 
 pub mod bench;
-pub mod codec;
+pub use formation_node::{codec, keys, node, session};
 pub mod inspect;
-pub mod keys;
 pub mod launch;
-pub mod node;
 pub mod proxy;
 pub mod record;
 /// Result files (re-exported from `formation-output`).
 pub use formation_output as output;
 pub mod secure;
-pub mod session;
 pub mod view;

@@ -375,6 +375,71 @@ fn write_file(path: &Path, text: &str, secret: bool) -> std::io::Result<()> {
 mod tests {
     use super::*;
 
+    /// Runs `f` on its own thread and fails the test if it takes longer than
+    /// `limit`, so a Zenoh hang cannot hang the test suite.
+    fn with_deadline<F: FnOnce() + Send + 'static>(limit: std::time::Duration, f: F) {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let handle = std::thread::spawn(move || {
+            f();
+            let _ = tx.send(());
+        });
+        match rx.recv_timeout(limit) {
+            Ok(()) => handle.join().unwrap(),
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                std::panic::resume_unwind(handle.join().unwrap_err())
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => panic!("test exceeded {limit:?}"),
+        }
+    }
+
+    fn free_loopback_port() -> u16 {
+        std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+    }
+
+    fn config_file(name: &str, text: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("formation-secure-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join(name);
+        std::fs::write(&path, text).unwrap();
+        path
+    }
+
+    /// Every protocol in the node's SUPPORTED_PROTOCOLS is compiled in: a
+    /// listener opens on each (TLS with a throw-away certificate set written
+    /// by [`Layout`]).
+    #[test]
+    fn every_supported_protocol_opens_a_listener() {
+        with_deadline(std::time::Duration::from_secs(60), || {
+            let dir = std::env::temp_dir().join(format!("formation-protocols-{}", std::process::id()));
+            let port = free_loopback_port();
+            let tls = format!("tls/127.0.0.1:{port}");
+            let layout = Layout::new(dir.clone(), tls.clone(), 1).unwrap();
+            layout.write(&dir, true).unwrap();
+            let file = |name: &str| serde_json::Value::from(dir.join(name).display().to_string());
+            let tls_listener = serde_json::json!({ "transport": { "link": { "tls": {
+                "root_ca_certificate": file("ca.pem"),
+                "listen_certificate": file("router.pem"),
+                "listen_private_key": file("router.key"),
+            } } } });
+            let base = crate::session::ConfigFile::load(&config_file("tls-listener.json5", &tls_listener.to_string()))
+                .unwrap();
+            for protocol in crate::session::SUPPORTED_PROTOCOLS {
+                let endpoint = match *protocol {
+                    "tcp" => crate::session::loopback_endpoint(free_loopback_port()),
+                    "unixsock-stream" => format!("unixsock-stream/{}", dir.join("s.sock").display()),
+                    "tls" => tls.clone(),
+                    other => panic!("no listener test for {other}"),
+                };
+                let session = crate::session::ZenohOptions::peer(vec![endpoint.clone()], vec![])
+                    .with_base(Some(base.clone()))
+                    .open()
+                    .unwrap_or_else(|e| panic!("{endpoint}: {e}"));
+                zenoh::Wait::wait(session.close()).unwrap();
+            }
+            std::fs::remove_dir_all(&dir).unwrap();
+        });
+    }
+
     fn shipped() -> Layout {
         Layout::new(PathBuf::from("deploy/secure"), "tls/127.0.0.1:7447".into(), 4).unwrap()
     }

@@ -132,7 +132,7 @@ pub fn run_plant(
     let keys = conn.as_ref().map(|c| c.node.suspicious_keys()).unwrap_or_default();
     let integrity = output::Integrity::of(&drops, keys);
     let failure = result.as_ref().err().map(|e| {
-        if crate::launch::launcher_gone(Duration::from_millis(300)) {
+        if crate::lifecycle::launcher_gone(Duration::from_millis(300)) {
             format!("the launcher went away, and the other processes with it ({e})")
         } else {
             e.to_string()

@@ -99,7 +99,7 @@ pub const CLIENT_CONNECT_TIMEOUT_MS: u64 = 5_000;
 pub const CONNECT_RETRY_JSON5: &str = "{period_init_ms:100,period_max_ms:500,period_increase_factor:2}";
 
 /// Zenoh session mode.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Mode {
     /// Peer-to-peer: listen and/or connect to other peers (the default).
     #[default]
@@ -527,40 +527,6 @@ mod tests {
             assert!(matches!(&err, SessionError::ConfigFile { path: p, .. } if *p == path), "{text}");
             assert!(text.contains(&path.display().to_string()) && text.contains(why), "{text}");
         }
-    }
-
-    /// Every protocol in SUPPORTED_PROTOCOLS is compiled in: a listener
-    /// opens on each (TLS with a throw-away certificate set).
-    #[test]
-    fn every_supported_protocol_opens_a_listener() {
-        with_deadline(Duration::from_secs(60), || {
-            let dir = std::env::temp_dir().join(format!("formation-protocols-{}", std::process::id()));
-            let port = free_loopback_port();
-            let tls = format!("tls/127.0.0.1:{port}");
-            let layout = crate::secure::Layout::new(dir.clone(), tls.clone(), 1).unwrap();
-            layout.write(&dir, true).unwrap();
-            let file = |name: &str| serde_json::Value::from(dir.join(name).display().to_string());
-            let tls_listener = serde_json::json!({ "transport": { "link": { "tls": {
-                "root_ca_certificate": file("ca.pem"),
-                "listen_certificate": file("router.pem"),
-                "listen_private_key": file("router.key"),
-            } } } });
-            let base = ConfigFile::load(&config_file("tls-listener.json5", &tls_listener.to_string())).unwrap();
-            for protocol in SUPPORTED_PROTOCOLS {
-                let endpoint = match *protocol {
-                    "tcp" => loopback_endpoint(free_loopback_port()),
-                    "unixsock-stream" => format!("unixsock-stream/{}", dir.join("s.sock").display()),
-                    "tls" => tls.clone(),
-                    other => panic!("no listener test for {other}"),
-                };
-                let session = ZenohOptions::peer(vec![endpoint.clone()], vec![])
-                    .with_base(Some(base.clone()))
-                    .open()
-                    .unwrap_or_else(|e| panic!("{endpoint}: {e}"));
-                session.close().wait().unwrap();
-            }
-            std::fs::remove_dir_all(&dir).unwrap();
-        });
     }
 
     #[test]
