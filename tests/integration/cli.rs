@@ -289,6 +289,43 @@ fn sim_on_two_threads_gives_the_same_bytes() {
     support::assert_same_bytes(&a.join("timeseries.csv"), &b.join("timeseries.csv"));
 }
 
+/// `--set KEY=VALUE` runs as the edited file would, in `sim` and in
+/// `launch` (whose plant child gets the same settings), and a bad one is
+/// refused naming it.
+#[test]
+fn a_set_key_runs_as_the_edited_file_would() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let edited = edited_copy(&scen, dir.path(), "edited.toml", |t| {
+        replace_once(&replace_once(t, "k_c = 200.0", "k_c = 80.0"), "delay = 0.18", "delay = 0.05")
+    });
+    let sets = ["--set", "controller.k_c=80", "--set", "agents.1.delay=0.05"];
+    let (by_file, by_set, launched) = (dir.path().join("file"), dir.path().join("set"), dir.path().join("launch"));
+    run(args!["sim", &edited, "--out", &by_file, "--horizon", "0.5", "--no-plot"], dir.path(), T)
+        .assert_success("sim of the edited file");
+    let mut a = args!["sim", &scen, "--out", &by_set, "--horizon", "0.5", "--no-plot"];
+    a.extend(sets.iter().map(std::ffi::OsString::from));
+    run(a, dir.path(), T).assert_success("sim --set");
+    support::assert_same_bytes(&by_file.join("timeseries.csv"), &by_set.join("timeseries.csv"));
+    let untouched = dir.path().join("untouched");
+    run(args!["sim", &scen, "--out", &untouched, "--horizon", "0.5", "--no-plot"], dir.path(), T).assert_success("sim");
+    assert_ne!(
+        std::fs::read(untouched.join("timeseries.csv")).unwrap(),
+        std::fs::read(by_set.join("timeseries.csv")).unwrap(),
+        "the settings changed the run"
+    );
+    let mut a = args!["launch", &scen, "--out", &launched, "--horizon", "0.5", "--no-plot"];
+    a.extend(sets.iter().map(std::ffi::OsString::from));
+    run(a, dir.path(), T).assert_success("launch --set");
+    support::assert_same_bytes(&by_file.join("timeseries.csv"), &launched.join("timeseries.csv"));
+    let o = run(args!["check", &scen, "--set", "agents.9.delay=0.1"], dir.path(), T);
+    o.assert_failure("a --set past the agents");
+    assert!(o.stderr.contains("--set agents.9.delay=0.1") && o.stderr.contains("4 entries"), "{}", o.stderr);
+    let o = run(args!["check", &scen, "--set", "controller.k_c=-1"], dir.path(), T);
+    o.assert_failure("a --set the file would be refused for");
+    assert!(o.stderr.contains("with --set") && o.stderr.contains("controller.k_c"), "{}", o.stderr);
+}
+
 /// `launch` refuses more processes than one host can run, naming the way out.
 #[test]
 fn launch_refuses_too_many_processes() {

@@ -45,11 +45,15 @@ pub(crate) enum Command {
         /// Do not draw fig2.png, fig3.png and fig4.png after the run.
         #[arg(long)]
         no_plot: bool,
+        #[command(flatten)]
+        set: SetArgs,
     },
     /// Validate a scenario and print what it describes.
     Check {
         /// Scenario file (TOML).
         scenario: PathBuf,
+        #[command(flatten)]
+        set: SetArgs,
     },
     /// Rigidity report of the scenario's graph at the desired shape.
     Rigidity {
@@ -58,6 +62,8 @@ pub(crate) enum Command {
         /// Print JSON instead of text.
         #[arg(long)]
         json: bool,
+        #[command(flatten)]
+        set: SetArgs,
     },
     /// The main job: plant, leader and N agents as separate processes over Zenoh;
     /// writes the same files as `sim`.
@@ -134,6 +140,9 @@ pub(crate) enum Command {
         /// The run's scenario, for its edges and desired distances (and its run id).
         #[arg(long)]
         scenario: Option<PathBuf>,
+        /// With --scenario: set a key as the file would (as the run's `--set`; repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE", requires = "scenario")]
+        set: Vec<String>,
         /// Port on 127.0.0.1 (0: any free one; the address is printed).
         #[arg(long, default_value_t = 8090)]
         port: u16,
@@ -153,6 +162,16 @@ pub(crate) enum Command {
     },
 }
 
+/// `--set KEY=VALUE` over the scenario file, for this run only.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct SetArgs {
+    /// Set a scenario key for this run as the file would, checked like the
+    /// file (repeatable): `--set controller.k_c=100 --set agents.1.delay=0.1`
+    /// (a number indexes an array from 0; docs/scenario.md).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
 /// What the run a plant records is (`launch` and `plant`).
 #[derive(clap::Args, Debug, Clone)]
 pub(crate) struct RunArgs {
@@ -168,6 +187,8 @@ pub(crate) struct RunArgs {
     /// Schemas: Foxglove opens it; docs/output.md).
     #[arg(long)]
     pub(crate) record: Option<PathBuf>,
+    #[command(flatten)]
+    pub(crate) set: SetArgs,
 }
 
 /// `formation launch SCENARIO`: plant, leader and agents as child processes.
@@ -236,6 +257,10 @@ pub(crate) struct LeaderArgs {
     /// agree with the plant's).
     #[arg(long, allow_negative_numbers = true, requires = "scenario")]
     pub(crate) horizon: Option<f64>,
+    /// With a scenario file: set a key for this run as the file would (as
+    /// the plant's `--set`; repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE", requires = "scenario")]
+    pub(crate) set: Vec<String>,
     #[command(flatten)]
     pub(crate) net: NetArgs,
     #[command(flatten)]
@@ -265,6 +290,10 @@ pub(crate) struct AgentArgs {
     /// Override the horizon in seconds.
     #[arg(long, allow_negative_numbers = true, requires = "scenario")]
     pub(crate) horizon: Option<f64>,
+    /// With a scenario file: set a key for this run as the file would (as
+    /// the plant's `--set`; repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE", requires = "scenario")]
+    pub(crate) set: Vec<String>,
     #[command(flatten)]
     pub(crate) net: NetArgs,
     #[command(flatten)]
@@ -738,43 +767,43 @@ mod tests {
     /// --zenoh-config-dir` was once accepted and ignored, so an agent ran
     /// without TLS — fails here until the new pair is decided.
     const ACCEPTED: &[(&str, &str)] = &[
-        ("sim", "horizon no-plot out record threads"),
-        ("check", ""),
-        ("rigidity", "json"),
+        ("sim", "horizon no-plot out record set threads"),
+        ("check", "set"),
+        ("rigidity", "json set"),
         (
             "launch",
             "agents-per-process clock connect endpoint horizon listen mode no-plot out overrun-limit record \
-             rejoin-timeout restart run startup-timeout step-timeout zenoh-config zenoh-config-dir",
+             rejoin-timeout restart run set startup-timeout step-timeout zenoh-config zenoh-config-dir",
         ),
         (
             "plant",
             "clock connect endpoint exit-with-parent horizon listen mode on-loss out overrun-limit record \
-             rejoin-timeout run startup-timeout step-timeout zenoh-config",
+             rejoin-timeout run set startup-timeout step-timeout zenoh-config",
         ),
         (
             "leader",
-            "connect endpoint exit-with-parent horizon listen mode resume run startup-timeout step-timeout \
-             zenoh-config",
+            "connect endpoint exit-with-parent horizon listen mode resume run set startup-timeout \
+             step-timeout zenoh-config",
         ),
         (
             "agent",
-            "checkpoint-dir connect endpoint exit-with-parent horizon id ids listen mode resume run \
+            "checkpoint-dir connect endpoint exit-with-parent horizon id ids listen mode resume run set \
              startup-timeout step-timeout zenoh-config",
         ),
         ("tap", "connect connect-timeout count duration endpoint hz mode run zenoh-config"),
         ("plot", "compare height max-points out width"),
-        ("compare", "ablate horizon no-plot out"),
+        ("compare", "ablate horizon no-plot out set"),
         (
             "sweep",
             "delay-max hold-ade horizon jitter keep-delays latency loss out param-range pos-range runs seed \
-             success-ade success-sigma threads vel-range",
+             set success-ade success-sigma threads vel-range",
         ),
         ("bench", "agents agents-per-process clock connect iterations json mode periods steps zenoh-config"),
         ("certs", "agents force out router"),
         ("bench-pong", "connect endpoint exit-with-parent listen mode run zenoh-config"),
         ("record", "connect connect-timeout endpoint listen mode out run zenoh-config"),
         ("replay", "connect endpoint listen mode run speed wait-subscriber zenoh-config"),
-        ("view", "connect connect-timeout endpoint mode port run scenario speed zenoh-config"),
+        ("view", "connect connect-timeout endpoint mode port run scenario set speed zenoh-config"),
         ("delay-proxy", "connect delay jitter listen seed"),
         ("topics", "connect connect-timeout duration endpoint mode run zenoh-config"),
     ];
@@ -794,6 +823,7 @@ mod tests {
                 scenario: "s.toml".into(),
                 out: "out".into(),
                 horizon: Some(1.5),
+                set: vec!["controller.k_c=2".into()],
                 run: formation_runtime::keys::RunId::new("r".to_string()).unwrap(),
                 endpoint: Some("tcp/127.0.0.1:7447".into()),
                 mode: formation_runtime::session::Mode::Client,

@@ -27,20 +27,20 @@ use formation_runtime::session::{ConfigFile, Mode, ZenohOptions};
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-/// Reads and validates a scenario, optionally overriding its horizon, and
-/// logs its warnings.
-pub(crate) fn load(path: &Path, horizon: Option<f64>) -> Result<Scenario> {
-    let scenario = load_quiet(path, horizon)?;
+/// Reads and validates a scenario with its `--set` settings, optionally
+/// overriding its horizon, and logs its warnings.
+pub(crate) fn load(path: &Path, horizon: Option<f64>, set: &[String]) -> Result<Scenario> {
+    let scenario = load_quiet(path, horizon, set)?;
     for w in scenario.warnings() {
         tracing::warn!("{}: {w}", path.display());
     }
     Ok(scenario)
 }
 
-fn load_quiet(path: &Path, horizon: Option<f64>) -> Result<Scenario> {
+fn load_quiet(path: &Path, horizon: Option<f64>, set: &[String]) -> Result<Scenario> {
     let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read scenario", path.display()))?;
     let file = path.display().to_string();
-    let mut raw = Scenario::from_toml(&text, &file)?.raw;
+    let mut raw = Scenario::from_toml_with(&text, &file, set)?.raw;
     let Some(h) = horizon else { return Ok(Scenario::from_raw(raw, &file)?) };
     if !(h.is_finite() && h > 0.0) {
         anyhow::bail!("--horizon {h}: must be a positive number of seconds");
@@ -82,8 +82,15 @@ pub(crate) fn figures(out: &Path, skip: bool) -> Result<()> {
     Ok(())
 }
 
-pub(crate) fn sim(path: &Path, out: &Path, horizon: Option<f64>, record: Option<&Path>, threads: usize) -> Result<()> {
-    let scenario = load(path, horizon)?;
+pub(crate) fn sim(
+    path: &Path,
+    out: &Path,
+    horizon: Option<f64>,
+    record: Option<&Path>,
+    threads: usize,
+    set: &[String],
+) -> Result<()> {
+    let scenario = load(path, horizon, set)?;
     anyhow::ensure!(threads >= 1, "--threads 0: at least one thread");
     anyhow::ensure!(
         threads == 1 || scenario.network.is_none(),
@@ -155,8 +162,8 @@ pub(crate) fn sim(path: &Path, out: &Path, horizon: Option<f64>, record: Option<
     Ok(())
 }
 
-pub(crate) fn check(path: &Path) -> Result<()> {
-    let s = load_quiet(path, None)?;
+pub(crate) fn check(path: &Path, set: &[String]) -> Result<()> {
+    let s = load_quiet(path, None, set)?;
     for w in s.warnings() {
         println!("{}: warning: {w}", path.display());
     }
@@ -190,8 +197,8 @@ pub(crate) fn check(path: &Path) -> Result<()> {
     Ok(())
 }
 
-pub(crate) fn rigidity_cmd(path: &Path, json: bool) -> Result<()> {
-    let s = load(path, None)?;
+pub(crate) fn rigidity_cmd(path: &Path, json: bool, set: &[String]) -> Result<()> {
+    let s = load(path, None, set)?;
     let Some(shape) = &s.shape else {
         anyhow::bail!("{}: formation.shape: a rigidity report needs the desired shape", path.display());
     };
@@ -230,7 +237,7 @@ fn free_loopback_endpoint() -> Result<String> {
 pub(crate) fn launch(a: &LaunchArgs) -> Result<()> {
     let (path, out, horizon, net, record) =
         (&a.run.scenario, &a.run.out, a.run.horizon, &a.net, a.run.record.as_deref());
-    let scenario = load(path, horizon)?;
+    let scenario = load(path, horizon, &a.run.set.set)?;
     check_clock(&scenario, path, &a.clock, a.restart)?;
     let clock = a.clock.clock();
     anyhow::ensure!(a.agents_per_process >= 1, "--agents-per-process 0: at least one agent per process");
@@ -310,6 +317,7 @@ pub(crate) fn launch(a: &LaunchArgs) -> Result<()> {
         scenario: path.to_path_buf(),
         out: out.to_path_buf(),
         horizon,
+        set: a.run.set.set.clone(),
         run,
         endpoint,
         mode,
@@ -405,11 +413,12 @@ pub(crate) fn view(
     recording: Option<&Path>,
     speed: f64,
     scenario: Option<&Path>,
+    set: &[String],
     port: u16,
     net: &crate::args::TapNetArgs,
 ) -> Result<()> {
     use formation_runtime::view::ViewGraph;
-    let scenario = scenario.map(|p| load(p, None)).transpose()?;
+    let scenario = scenario.map(|p| load(p, None, set)).transpose()?;
     let recorded = recording.map(formation_runtime::view::recorded_run).transpose()?;
     let run = match (net.run()?, recorded, &scenario) {
         (Some(run), _, _) => run,
@@ -750,7 +759,7 @@ fn check_clock(scenario: &Scenario, path: &Path, choice: &ClockArgs, waits_for_l
 /// `formation plant`.
 pub(crate) fn plant(a: &PlantArgs) -> Result<()> {
     a.child.arm(Role::Plant);
-    let s = load(&a.run.scenario, a.run.horizon)?;
+    let s = load(&a.run.scenario, a.run.horizon, &a.run.set.set)?;
     let wait = a.on_loss == OnLoss::Wait;
     check_clock(&s, &a.run.scenario, &a.clock, wait)?;
     anyhow::ensure!(
@@ -771,7 +780,7 @@ pub(crate) fn plant(a: &PlantArgs) -> Result<()> {
 /// `formation leader [SCENARIO]`.
 pub(crate) fn leader(a: &LeaderArgs) -> Result<()> {
     a.child.arm(Role::Other);
-    let s = a.scenario.as_deref().map(|p| load(p, a.horizon)).transpose()?;
+    let s = a.scenario.as_deref().map(|p| load(p, a.horizon, &a.set)).transpose()?;
     let source = match &s {
         Some(s) => SetupSource::Local(s.leader_setup()),
         None => SetupSource::Plant,
@@ -785,7 +794,7 @@ pub(crate) fn leader(a: &LeaderArgs) -> Result<()> {
 pub(crate) fn agent(a: &AgentArgs) -> Result<()> {
     a.child.arm(Role::Other);
     let ids: Vec<u32> = a.ids.clone().map_or_else(|| a.id.iter().copied().collect(), |l| l.0);
-    let s = a.scenario.as_deref().map(|p| load(p, a.horizon)).transpose()?;
+    let s = a.scenario.as_deref().map(|p| load(p, a.horizon, &a.set)).transpose()?;
     let mut hosted = Vec::new();
     for &id in &ids {
         anyhow::ensure!(id >= 1, "--id {id}: agent ids are 1-based");

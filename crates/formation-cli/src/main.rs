@@ -34,12 +34,12 @@ fn main() -> std::process::ExitCode {
     };
     formation_runtime::session::choose_zenoh_runtime(!realtime);
     let result = match &cli.command {
-        Command::Sim { scenario, out, horizon, no_plot, record, threads } => {
-            commands::sim(scenario, out, *horizon, record.as_deref(), *threads)
+        Command::Sim { scenario, out, horizon, no_plot, record, threads, set } => {
+            commands::sim(scenario, out, *horizon, record.as_deref(), *threads, &set.set)
                 .and_then(|()| commands::figures(out, *no_plot))
         }
-        Command::Check { scenario } => commands::check(scenario),
-        Command::Rigidity { scenario, json } => commands::rigidity_cmd(scenario, *json),
+        Command::Check { scenario, set } => commands::check(scenario, &set.set),
+        Command::Rigidity { scenario, json, set } => commands::rigidity_cmd(scenario, *json, &set.set),
         Command::Launch(a) => commands::launch(a).and_then(|()| commands::figures(&a.run.out, a.no_plot)),
         Command::Plant(a) => commands::plant(a),
         Command::Leader(a) => commands::leader(a),
@@ -59,8 +59,8 @@ fn main() -> std::process::ExitCode {
         Command::Bench(a) => commands::bench_cmd(a),
         Command::Certs { out, agents, router, force } => commands::certs(out, *agents, router, *force),
         Command::BenchPong { net, child } => commands::bench_pong(net, child),
-        Command::View { recording, speed, scenario, port, net } => {
-            commands::view(recording.as_deref(), *speed, scenario.as_deref(), *port, net)
+        Command::View { recording, speed, scenario, set, port, net } => {
+            commands::view(recording.as_deref(), *speed, scenario.as_deref(), set, *port, net)
         }
         Command::Record(a) => commands::record(a),
         Command::DelayProxy(a) => commands::delay_proxy(a),

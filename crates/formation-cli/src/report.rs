@@ -54,6 +54,8 @@ pub struct CompareArgs {
     /// Do not draw fig2-4.png of Method 1 (with Method 2 in fig4.png).
     #[arg(long)]
     pub no_plot: bool,
+    #[command(flatten)]
+    pub set: crate::args::SetArgs,
 }
 
 /// `formation sweep <scenario.toml> --runs N --seed S [...]`.
@@ -61,6 +63,8 @@ pub struct CompareArgs {
 pub struct SweepArgs {
     /// Scenario file (TOML).
     pub scenario: PathBuf,
+    #[command(flatten)]
+    pub set: crate::args::SetArgs,
     /// Number of runs.
     #[arg(long, allow_negative_numbers = true)]
     pub runs: usize,
@@ -165,7 +169,7 @@ pub fn compare(args: &CompareArgs) -> Result<()> {
 /// printed or written.
 fn compare_to(args: &CompareArgs, out: &mut dyn Write) -> Result<()> {
     let ablations = formation_report::compare::parse_ablations(&args.ablate)?;
-    let scenario = load(&args.scenario, args.horizon)?;
+    let scenario = load(&args.scenario, args.horizon, &args.set.set)?;
     formation_report::compare::check(&scenario, &ablations)?;
     writeln!(
         out,
@@ -203,7 +207,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     if let Some(flag) = grid_only {
         anyhow::bail!("{flag} belongs to the network grid (give --latency or --loss), not to the robustness sweep");
     }
-    let scenario = load(&args.scenario, args.horizon)?;
+    let scenario = load(&args.scenario, args.horizon, &args.set.set)?;
     let defaults = SweepRanges::default();
     let opts = SweepOptions {
         runs: args.runs,
@@ -266,7 +270,7 @@ fn sweep_network(args: &SweepArgs) -> Result<()> {
     if let Some(flag) = robustness_only {
         anyhow::bail!("{flag} belongs to the robustness sweep, not to the network grid (--latency, --loss)");
     }
-    let scenario = load(&args.scenario, args.horizon)?;
+    let scenario = load(&args.scenario, args.horizon, &args.set.set)?;
     let or_zero = |v: &[f64]| if v.is_empty() { vec![0.0] } else { v.to_vec() };
     let opts = NetworkSweepOptions {
         latencies: or_zero(&args.latency),

@@ -30,6 +30,8 @@ pub struct LaunchPlan {
     pub out: PathBuf,
     /// A horizon override for the plant, in seconds.
     pub horizon: Option<f64>,
+    /// The plant's `--set KEY=VALUE` settings over the scenario file.
+    pub set: Vec<String>,
     /// The run id.
     pub run: RunId,
     /// The plant's endpoint: it listens there, the others connect (`None`:
@@ -113,12 +115,15 @@ impl LaunchPlan {
         v
     }
 
-    /// `plant SCENARIO --out DIR [--horizon H] <net>`.
+    /// `plant SCENARIO --out DIR [--horizon H] [--set K=V …] <net>`.
     pub fn plant_argv(&self) -> Vec<String> {
         let mut v =
             vec!["plant".into(), self.scenario.display().to_string(), "--out".into(), self.out.display().to_string()];
         if let Some(h) = self.horizon {
             v.extend(["--horizon".into(), h.to_string()]);
+        }
+        for set in &self.set {
+            v.extend(["--set".into(), set.clone()]);
         }
         if let Some(wait) = self.restart {
             v.extend(["--on-loss".into(), "wait".into(), "--rejoin-timeout".into(), wait.to_string()]);

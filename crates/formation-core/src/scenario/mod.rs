@@ -11,6 +11,7 @@
 //! and the leader may each know ([`Scenario::plant_agents`],
 //! [`Scenario::agent_config`], [`Scenario::leader`]).
 
+mod overrides;
 mod raw;
 mod validate;
 mod views;
@@ -78,6 +79,35 @@ impl Scenario {
             err(file, field, inner.message().trim().to_string())
         })?;
         Self::from_raw(raw, file)
+    }
+
+    /// [`Scenario::from_toml`] with `KEY=VALUE` settings over the file
+    /// (`--set`, applied in order, then checked like the file): KEY is a
+    /// dotted path (`controller.k_c`, `agents.1.delay` or `agents[1].delay`:
+    /// a number indexes an array from 0, as the errors' `agents[1]` do); a
+    /// table on the way that the file lacks is created (`network.latency`),
+    /// an array index must exist. VALUE is a TOML value (`1e-3`, `true`,
+    /// `[0.5, 1.0]`, `"circle"`); a bare word is a string (`kind=circle`).
+    /// Errors name the setting.
+    pub fn from_toml_with(text: &str, file: &str, sets: &[String]) -> Result<Self, ScenarioError> {
+        if sets.is_empty() {
+            return Self::from_toml(text, file);
+        }
+        let mut doc: toml::Table = toml::from_str(text).map_err(|e| {
+            let message = e.message().trim().to_string();
+            err(file, "(top level)", message)
+        })?;
+        for set in sets {
+            overrides::apply(&mut doc, set).map_err(|m| err(file, format!("--set {set}"), m))?;
+        }
+        let labelled = format!("{file} (with --set)");
+        let raw: RawScenario = serde_path_to_error::deserialize(toml::Value::Table(doc)).map_err(|e| {
+            let path = e.path().to_string();
+            let inner = e.into_inner();
+            let field = if path == "." { "(top level)".to_string() } else { path };
+            err(&labelled, field, inner.message().trim().to_string())
+        })?;
+        Self::from_raw(raw, &labelled)
     }
 
     /// Validates an already parsed scenario (sweeps modify a [`RawScenario`] and re-validate).
