@@ -63,8 +63,6 @@ pub struct AsyncEngine {
     finished: bool,
     wire: Wire<Payload>,
     ages: InputAges,
-    /// Per agent: the step of the newest control the plant took.
-    held: Vec<Option<u64>>,
 }
 
 impl AsyncEngine {
@@ -130,7 +128,6 @@ impl AsyncEngine {
                 let a = AgeStats::new(period);
                 InputAges { own_state: a, neighbor_state: a, broadcast: a, leader_state: a, control: a }
             },
-            held: vec![None; n],
         })
     }
 
@@ -162,7 +159,7 @@ impl AsyncEngine {
     /// Delivers everything due by grid instant `tick` to the machines.
     fn drain(&mut self, tick: u64) -> Result<(), EngineError> {
         while let Some(ev) = self.wire.pop_due(tick) {
-            let Self { wire, agents, plant, leader, forward, held, leader_agent, .. } = self;
+            let Self { wire, agents, plant, leader, forward, leader_agent, .. } = self;
             match ev.payload {
                 Payload::Own { to, state } => {
                     let v = agents[to].handle_state(to as u32 + 1, None, &state);
@@ -188,9 +185,7 @@ impl AsyncEngine {
                 }
                 Payload::Control { from, control } => {
                     let v = plant.handle_control(from as u32 + 1, None, &control);
-                    if delivered(wire, Link::AgentControl, v, "control", control.agent)? {
-                        held[from] = Some(control.step);
-                    }
+                    delivered(wire, Link::AgentControl, v, "control", control.agent)?;
                 }
             }
         }
@@ -266,13 +261,12 @@ impl AsyncEngine {
 
         // 4. Record step k: true states, true broadcast, the controls held.
         match self.plant.poll(now)? {
-            Some(PlantOutput::Record(sample)) => {
-                for step in self.held.iter().flatten() {
-                    self.ages.control.add(k - step);
-                }
-                sink.record(&sample)?;
-            }
+            Some(PlantOutput::Record(sample)) => sink.record(&sample)?,
             _ => return Err(stalled("the record of the step")),
+        }
+        // The ages of the controls the plant held for that record.
+        for step in self.plant.held_control_steps().flatten() {
+            self.ages.control.add(k - step);
         }
         if self.plant.finished() {
             return Ok(false);

@@ -396,14 +396,6 @@ mod tests {
         std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
     }
 
-    fn config_file(name: &str, text: &str) -> PathBuf {
-        let dir = std::env::temp_dir().join(format!("formation-secure-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join(name);
-        std::fs::write(&path, text).unwrap();
-        path
-    }
-
     /// Every protocol in the node's SUPPORTED_PROTOCOLS is compiled in: a
     /// listener opens on each (TLS with a throw-away certificate set written
     /// by [`Layout`]).
@@ -421,8 +413,9 @@ mod tests {
                 "listen_certificate": file("router.pem"),
                 "listen_private_key": file("router.key"),
             } } } });
-            let base = crate::session::ConfigFile::load(&config_file("tls-listener.json5", &tls_listener.to_string()))
-                .unwrap();
+            let listener_file = dir.join("tls-listener.json5");
+            std::fs::write(&listener_file, tls_listener.to_string()).unwrap();
+            let base = crate::session::ConfigFile::load(&listener_file).unwrap();
             for protocol in crate::session::SUPPORTED_PROTOCOLS {
                 let endpoint = match *protocol {
                     "tcp" => crate::session::loopback_endpoint(free_loopback_port()),

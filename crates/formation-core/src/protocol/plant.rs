@@ -674,6 +674,12 @@ impl PlantMachine {
         }
     }
 
+    /// Per agent, the step of the control the plant holds (`None` before
+    /// its first; real time: the newest that arrived).
+    pub fn held_control_steps(&self) -> impl Iterator<Item = Option<u64>> + '_ {
+        (0..self.plant.n_agents()).map(|i| self.controls.step_of(i))
+    }
+
     /// Whether step K was recorded: the run is complete.
     pub fn finished(&self) -> bool {
         self.phase == Phase::Done
