@@ -8,6 +8,7 @@
 //! [`crate::plant`]. Each step takes the agent's own state, its neighbours'
 //! states and the leader's broadcast, and nothing else.
 
+use crate::delay_robust::{DelayRobust, GainCaps, RobustSettings, RobustState};
 use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
 use crate::rbf::{RbfBasis, RbfSpec, RbfWeights};
 use serde::{Deserialize, Serialize};
@@ -67,6 +68,8 @@ pub struct ControlGains {
     pub law: ControlLaw,
     /// Keep the Υ_i terms of eqs. (15_26) and (C) (off only for ablations).
     pub delay_compensation: bool,
+    /// The delay-robust variant (`[controller.robust]`), `None`: the paper's law.
+    pub robust: Option<RobustSettings>,
 }
 
 /// NN settings of one agent: basis, tuning gains, and the no-NN ablation switch.
@@ -252,6 +255,8 @@ pub struct ControllerState {
     pub window_sum: f64,
     /// A first sample was pushed.
     pub window_started: bool,
+    /// The delay-robust variant's history (`None` for the paper's law).
+    pub robust: Option<RobustState>,
 }
 
 /// Agent i's controller and NN weight tuner.
@@ -267,6 +272,7 @@ pub struct AgentController {
     nn_out: Vec<f64>,
     sigma: Vec<f64>,
     sigma_dot: Vec<f64>,
+    robust: Option<DelayRobust>,
 }
 
 /// Exact sign (ε = 0) or boundary layer tanh(x/ε).
@@ -289,7 +295,10 @@ impl AgentController {
         let basis = RbfBasis::new(&config.nn.basis, 3 * d);
         let weights = RbfWeights::zeros(basis.len(), d);
         let window = UpsilonWindow::new(config.tau_max, config.control_period);
+        let robust =
+            config.gains.robust.clone().map(|r| DelayRobust::new(r, config.control_period, config.gains.g_lower, d));
         Self {
+            robust,
             basis,
             weights,
             window,
@@ -320,6 +329,7 @@ impl AgentController {
             window_head: self.window.head as u64,
             window_sum: self.window.sum,
             window_started: self.window.started,
+            robust: self.robust.as_ref().map(|r| r.state.clone()),
         }
     }
 
@@ -337,6 +347,11 @@ impl AgentController {
         c.window.head = state.window_head as usize;
         c.window.sum = state.window_sum;
         c.window.started = state.window_started;
+        match (&mut c.robust, &state.robust) {
+            (Some(r), Some(saved)) if saved.disturbance.len() == c.config.dim => r.state.clone_from(saved),
+            (None, None) => {}
+            _ => return None,
+        }
         Some(c)
     }
 
@@ -353,6 +368,7 @@ impl AgentController {
         own: &AgentState,
         neighbors: &[N],
         broadcast: &LeaderBroadcast,
+        same_step: bool,
     ) -> Result<(), ControllerError> {
         let id = self.config.id;
         if own.agent != id {
@@ -360,7 +376,7 @@ impl AgentController {
         }
         self.check_len("position", &own.p)?;
         self.check_len("velocity", &own.v)?;
-        if broadcast.step != own.step {
+        if same_step && broadcast.step != own.step {
             return Err(ControllerError::StepMismatch { agent: id, want: own.step, got: broadcast.step });
         }
         self.check_len("e_r", &broadcast.e_r)?;
@@ -377,7 +393,7 @@ impl AgentController {
             if st.agent != spec.id {
                 return Err(ControllerError::WrongNeighbor { agent: id, index, want: spec.id, got: st.agent });
             }
-            if st.step != own.step {
+            if same_step && st.step != own.step {
                 return Err(ControllerError::StepMismatch { agent: id, want: own.step, got: st.step });
             }
             self.check_len("neighbour position", &st.p)?;
@@ -411,7 +427,58 @@ impl AgentController {
         broadcast: &LeaderBroadcast,
         out: &mut AgentControl,
     ) -> Result<(), ControllerError> {
-        self.check_inputs(own, neighbors, broadcast)?;
+        if self.robust.is_some() {
+            return self.step_at(own.t, own, neighbors, broadcast, out);
+        }
+        self.check_inputs(own, neighbors, broadcast, true)?;
+        self.law(own, neighbors, broadcast, None, out)
+    }
+
+    /// The delay-robust variant's step at `now`, the plant time as the
+    /// driver knows it: each input is used at its own sampling time (its `t`,
+    /// any step), predicted to the instant the control acts, with the gains
+    /// bounded by the measured loop delay ([`crate::delay_robust`]). For the
+    /// paper's law (no `robust` settings) this is [`AgentController::step_into`]
+    /// and `now` is not used.
+    pub fn step_at<N: Borrow<AgentState>>(
+        &mut self,
+        now: f64,
+        own: &AgentState,
+        neighbors: &[N],
+        broadcast: &LeaderBroadcast,
+        out: &mut AgentControl,
+    ) -> Result<(), ControllerError> {
+        let Some(mut robust) = self.robust.take() else {
+            self.check_inputs(own, neighbors, broadcast, true)?;
+            return self.law(own, neighbors, broadcast, None, out);
+        };
+        let result = self.check_inputs(own, neighbors, broadcast, false).and_then(|()| {
+            let nbrs: Vec<&AgentState> = neighbors.iter().map(Borrow::borrow).collect();
+            let (caps, predicted) = robust.begin(now, own, &nbrs, broadcast, self.config.gains.b);
+            match predicted {
+                Some(p) => self.law(&p.own, &p.neighbors, &p.broadcast, Some(caps), out),
+                None => self.law(own, &nbrs, broadcast, Some(caps), out),
+            }
+        });
+        if result.is_ok() {
+            robust.compensate(&mut out.u);
+            robust.sent(now, &out.u);
+            out.step = own.step;
+        }
+        self.robust = Some(robust);
+        result
+    }
+
+    /// Eqs. (10), (15-1), (15_26), (C), (15_27) on inputs of one instant; with
+    /// `caps`, the total gain on s_i and the boundary layer bounded.
+    fn law<N: Borrow<AgentState>>(
+        &mut self,
+        own: &AgentState,
+        neighbors: &[N],
+        broadcast: &LeaderBroadcast,
+        caps: Option<GainCaps>,
+        out: &mut AgentControl,
+    ) -> Result<(), ControllerError> {
         let d = self.config.dim;
         let g = &self.config.gains;
         let (p, v) = (&own.p, &own.v);
@@ -457,13 +524,15 @@ impl AgentController {
             }
         }
 
-        // s_i = v_i + k_v σ_i − (v_r + k_r e_r)  (eq. 10)
+        // s_i = v_i + k_v σ_i − (v_r + k_r e_r)  (eq. 10); k_v bounded by the
+        // delay in the robust variant.
+        let k_v = caps.map_or(g.k_v, |c| g.k_v.min(c.k_v));
         let s = &mut out.s;
         s.clear();
         s.resize(d, 0.0);
         let mut s_norm_sq = 0.0;
         for l in 0..d {
-            s[l] = v[l] + g.k_v * self.sigma[l] - (broadcast.v_r[l] + g.k_r * broadcast.e_r[l]);
+            s[l] = v[l] + k_v * self.sigma[l] - (broadcast.v_r[l] + g.k_r * broadcast.e_r[l]);
             s_norm_sq += s[l] * s[l];
         }
         let s_norm = s_norm_sq.sqrt();
@@ -488,10 +557,21 @@ impl AgentController {
             let delay_term = if g.delay_compensation { window_integral / (2.0 * s_norm_sq) } else { 0.0 };
             // eq. (C)
             c = g.gamma * inv_g * (delay_term + 1.0 + g.k_c / (2.0 * g.gamma));
-            let upsilon_gain = if g.delay_compensation { 0.5 * inv_g * upsilon_sq / s_norm_sq } else { 0.0 };
+            let mut upsilon_gain = if g.delay_compensation { 0.5 * inv_g * upsilon_sq / s_norm_sq } else { 0.0 };
+            let mut sign_eps = g.sign_eps;
+            if let Some(caps) = caps {
+                // The delay-robust bound on the loop gain (crate::delay_robust).
+                let total = c + upsilon_gain;
+                if total > caps.s_gain {
+                    let scale = caps.s_gain / total;
+                    c *= scale;
+                    upsilon_gain *= scale;
+                }
+                sign_eps = sign_eps.max(caps.sign_eps);
+            }
             for l in 0..d {
                 // γ_i (eq. 15-1), with v̇_r replaced by the robust term −b sgn(s_i).
-                let gamma_i = -g.k_v * self.sigma_dot[l] - g.b * sign(s[l], g.sign_eps) + g.k_r * broadcast.e_r_dot[l];
+                let gamma_i = -k_v * self.sigma_dot[l] - g.b * sign(s[l], sign_eps) + g.k_r * broadcast.e_r_dot[l];
                 let formation = match g.law {
                     ControlLaw::Proof => inv_g * (-self.sigma[l] + gamma_i),
                     ControlLaw::Printed => -inv_g * (-self.sigma[l] + gamma_i),
@@ -567,6 +647,7 @@ mod tests {
             sign_eps: 0.0,
             law: ControlLaw::Proof,
             delay_compensation: true,
+            robust: None,
         }
     }
 

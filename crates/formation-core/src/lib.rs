@@ -8,6 +8,7 @@
 
 pub mod controller;
 pub mod dde;
+pub mod delay_robust;
 pub mod dynamics;
 pub mod engine;
 pub mod leader;

@@ -612,4 +612,49 @@ mod tests {
         assert_eq!(*net.link(Link::PlantState), LinkSpec::new(0.002, 0.001, 0.05, 7).unwrap());
         assert_eq!(*net.link(Link::AgentControl), LinkSpec::new(0.004, 0.001, 0.05, 8).unwrap());
     }
+
+    /// The largest ADE after `after` seconds of `rows`, `None` when a value
+    /// is not finite.
+    fn max_ade_after(s: &Scenario, rows: &[Row], after: f64) -> Option<f64> {
+        let mut calc = MetricsCalculator::new(s.graph.clone(), s.distances.clone(), s.dim(), false);
+        let mut worst: f64 = 0.0;
+        for (step, t, states, broadcast, controls) in rows {
+            let m = calc.eval(&Sample { step: *step, t: *t, states, broadcast, controls });
+            if !m.ade.is_finite() || states.iter().any(|st| st.p.iter().chain(&st.v).any(|x| !x.is_finite())) {
+                return None;
+            }
+            if *t >= after {
+                worst = worst.max(m.ade);
+            }
+        }
+        Some(worst)
+    }
+
+    #[test]
+    fn the_delay_robust_variant_holds_where_the_papers_law_diverges() {
+        // 10 ms on every link: four times the paper law's margin (about
+        // 2.25 ms), half of the variant's design point.
+        let network = "[network]\nlatency = 0.01\nseed = 7";
+        let paper = scenario(PAPER, 3.0, network);
+        let (rows, _) = attempt(&paper);
+        let steps = paper.steps as usize + 1;
+        assert!(
+            rows.len() < steps || max_ade_after(&paper, &rows, 2.0).is_none_or(|m| m > 0.1),
+            "the paper's law was expected to lose the formation at 10 ms"
+        );
+        let robust = scenario(&PAPER.replacen("[nn]", "[controller.robust]\nenabled = true\n\n[nn]", 1), 3.0, network);
+        let (rows, _) = asynchronous(&robust);
+        assert_eq!(rows.len(), steps);
+        let worst = max_ade_after(&robust, &rows, 2.0).expect("every value finite");
+        assert!(worst < 0.02, "max ADE after 2 s {worst} m (measured about 2e-3)");
+    }
+
+    #[test]
+    fn a_robust_table_switched_off_is_the_papers_law_byte_for_byte() {
+        let network = "[network]\nlatency = 0.0005\njitter = 0.0005\nloss = 0.05\nseed = 3";
+        let paper = scenario(PAPER, 0.3, network);
+        let off = scenario(&PAPER.replacen("[nn]", "[controller.robust]\nenabled = false\n\n[nn]", 1), 0.3, network);
+        assert_eq!(bits(&asynchronous(&paper).0), bits(&asynchronous(&off).0));
+        assert_eq!(bits(&lockstep(&paper)), bits(&lockstep(&off)));
+    }
 }

@@ -44,11 +44,11 @@ pub const PLANT_STATUS_ENCODING: &str = "formation/PlantStatus;v1";
 /// Encoding string of [`JoinRequest`] (a setup query's payload).
 pub const JOIN_REQUEST_ENCODING: &str = "formation/JoinRequest;v1";
 /// Encoding string of [`SetupReply`] (the plant's answer to a setup query).
-pub const SETUP_REPLY_ENCODING: &str = "formation/SetupReply;v2";
+pub const SETUP_REPLY_ENCODING: &str = "formation/SetupReply;v3";
 /// Encoding string of [`CatchUp`] (the plant → a restarted process).
 pub const CATCH_UP_ENCODING: &str = "formation/CatchUp;v1";
 /// Encoding string of [`AgentCheckpoint`] (an agent's checkpoint file; also its first bytes' meaning).
-pub const AGENT_CHECKPOINT_ENCODING: &str = "formation/AgentCheckpoint;v1";
+pub const AGENT_CHECKPOINT_ENCODING: &str = "formation/AgentCheckpoint;v2";
 
 /// Configuration for encoding: legacy layout (see the module docs).
 const ENCODE_CONFIG: bincode::config::Configuration<
@@ -434,7 +434,7 @@ mod tests {
         check_golden(SetupReply::Leader { plant: "p".into(), setup: leader, timing: realtime }, &golden);
         check_golden(
             SetupReply::Agent { plant: "p".into(), setup: golden_agent_setup(), timing: Timing::default() },
-            &[GOLDEN_AGENT_SETUP, "00000000", "00"].concat(),
+            &[GOLDEN_AGENT_SETUP_GAINS, GOLDEN_NO_ROBUST, GOLDEN_AGENT_SETUP_NN, "00000000", "00"].concat(),
         );
     }
 
@@ -460,6 +460,7 @@ mod tests {
                     sign_eps: 0.0,
                     law: ControlLaw::Printed,
                     delay_compensation: true,
+                    robust: None,
                 },
                 nn: NnSettings {
                     basis: RbfSpec { neurons: 9, center_min: -2.0, center_max: 2.0, width: 2.0 },
@@ -470,7 +471,7 @@ mod tests {
             },
         }
     }
-    const GOLDEN_AGENT_SETUP: &str = concat!(
+    const GOLDEN_AGENT_SETUP_GAINS: &str = concat!(
         "00000000",         // SetupReply::Agent
         "0100000000000000", // plant: len 1
         "70",               //   "p"
@@ -499,6 +500,10 @@ mod tests {
         "0000000000000000", // sign_eps
         "01000000",         // law: Printed
         "01",               // delay_compensation
+    );
+    /// `robust: None` (the paper's law) between the gains and the NN settings.
+    const GOLDEN_NO_ROBUST: &str = "00";
+    const GOLDEN_AGENT_SETUP_NN: &str = concat!(
         "0900000000000000", // nn.neurons
         "00000000000000c0", // center_min
         "0000000000000040", // center_max
@@ -507,6 +512,32 @@ mod tests {
         "0000000000002440", // gain
         "00",               // enabled
     );
+
+    #[test]
+    fn golden_robust_settings() {
+        use formation_core::delay_robust::{RobustDesign, RobustSettings};
+        let mut setup = golden_agent_setup();
+        setup.config.gains.robust = Some(RobustSettings {
+            design: RobustDesign::Bound,
+            safety: 2.0,
+            g_upper: 2.0,
+            observer: 0.25,
+            control_latency: Some(0.5),
+        });
+        let robust = concat!(
+            "01",               // Some
+            "01000000",         // design: Bound
+            "0000000000000040", // safety
+            "0000000000000040", // g_upper
+            "000000000000d03f", // observer
+            "01",               // control_latency: Some
+            "000000000000e03f", //   0.5
+        );
+        check_golden(
+            SetupReply::Agent { plant: "p".into(), setup, timing: Timing::default() },
+            &[GOLDEN_AGENT_SETUP_GAINS, robust, GOLDEN_AGENT_SETUP_NN, "00000000", "00"].concat(),
+        );
+    }
 
     #[test]
     fn a_checkpoint_restores_the_controller_bit_for_bit() {

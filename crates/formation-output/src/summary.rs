@@ -73,6 +73,9 @@ pub struct RunSettings {
     pub delay_compensation: bool,
     /// RBF tuning on.
     pub nn_enabled: bool,
+    /// The delay-robust variant's design (`[controller.robust]`), absent for the paper's law.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub robust: Option<&'static str>,
 }
 
 impl RunSettings {
@@ -92,6 +95,10 @@ impl RunSettings {
             sign_eps: c.sign_eps,
             delay_compensation: c.delay_compensation,
             nn_enabled: scenario.raw.nn.enabled,
+            robust: scenario.gains().robust.map(|r| match r.design {
+                formation_core::delay_robust::RobustDesign::Predict => "predict",
+                formation_core::delay_robust::RobustDesign::Bound => "bound",
+            }),
         }
     }
 }

@@ -609,7 +609,13 @@ impl RealtimeInputs {
         self.used.push(b.step);
         self.broadcast.clone_from(b);
         self.broadcast.step = k;
-        controller.step_into(&self.own, &self.neighbors, &self.broadcast, out)?;
+        // The plant time of this answer, for the delay-robust variant's ages
+        // (the inputs keep their own sampling times `t`).
+        let now = match instant {
+            Some(k) => k as f64 * controller.config().control_period,
+            None => self.own.t,
+        };
+        controller.step_at(now, &self.own, &self.neighbors, &self.broadcast, out)?;
         Ok(Some(k))
     }
 }

@@ -20,8 +20,8 @@ mod views;
 mod fixtures;
 
 pub use raw::{
-    ModelSpec, NnSettingsRaw, OutputSettings, RawAgent, RawController, RawFormation, RawLink, RawNetwork, RawScenario,
-    RawTarget, RawTime, ShapeSpec,
+    ModelSpec, NnSettingsRaw, OutputSettings, RawAgent, RawController, RawFormation, RawLink, RawNetwork, RawRobust,
+    RawRobustDesign, RawScenario, RawTarget, RawTime, ShapeSpec,
 };
 pub use validate::{MAX_AGENTS, MAX_NEURONS, MAX_STEPS, MAX_UPSILON_WINDOW};
 

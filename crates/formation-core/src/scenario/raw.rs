@@ -152,10 +152,53 @@ pub struct RawController {
     pub delay_compensation: bool,
     /// Known delay bound τ_M.
     pub tau_max: f64,
+    /// `[controller.robust]`: the delay-robust variant.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robust: Option<RawRobust>,
 }
 
 fn yes() -> bool {
     true
+}
+
+/// `[controller.robust]`: the variant for communication delay
+/// (`formation_core::delay_robust`); `enabled = true` alone runs it with the
+/// defaults below.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawRobust {
+    /// Run the variant (false: the paper's law, as without the table).
+    pub enabled: bool,
+    /// `predict` (default) or `bound`.
+    #[serde(default)]
+    pub design: RawRobustDesign,
+    /// κ ≥ 1: the designed delay margin over the measured loop delay.
+    #[serde(default = "two")]
+    pub safety: f64,
+    /// ḡ, upper bound of g_i's eigenvalues (Example 2: 2).
+    #[serde(default = "two")]
+    pub g_upper: f64,
+    /// Disturbance observer time constant, s.
+    #[serde(default = "observer_default")]
+    pub observer: f64,
+    /// Latency of the control back to the plant, s; default: the own state's measured age.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub control_latency: Option<f64>,
+}
+
+/// `controller.robust.design`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum RawRobustDesign {
+    /// Prediction over the measured ages, gains bounded for the residual.
+    #[default]
+    Predict,
+    /// Gains bounded by the delay alone.
+    Bound,
+}
+
+fn observer_default() -> f64 {
+    0.1
 }
 
 /// `[nn]`: READING-NOTES items 5 and 6.

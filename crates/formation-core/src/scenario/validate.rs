@@ -2,7 +2,7 @@
 //! fixed order by [`Scenario::from_raw`]; and the warnings of a valid scenario.
 
 use super::{
-    err, ModelSpec, NnSettingsRaw, OutputSettings, RawAgent, RawController, RawScenario, RawTime, Scenario,
+    err, ModelSpec, NnSettingsRaw, OutputSettings, RawAgent, RawController, RawRobust, RawScenario, RawTime, Scenario,
     ScenarioError, ShapeSpec,
 };
 use crate::controller::ControllerKind;
@@ -117,6 +117,35 @@ pub(super) fn controller(f: &str, c: &RawController, control_period: f64) -> Res
     for (name, v) in [("controller.b", c.b), ("controller.dead_zone", c.dead_zone), ("controller.sign_eps", c.sign_eps)]
     {
         non_negative(f, name, v)?;
+    }
+    if let Some(r) = &c.robust {
+        robust(f, r, c.g_lower)?;
+    }
+    Ok(())
+}
+
+/// `[controller.robust]`: checked even when `enabled = false`, so a table
+/// switched off is a valid one to switch on.
+fn robust(f: &str, r: &RawRobust, g_lower: f64) -> Result<(), ScenarioError> {
+    finite(f, "controller.robust.safety", r.safety)?;
+    if r.safety < 1.0 {
+        return Err(err(
+            f,
+            "controller.robust.safety",
+            format!("must be at least 1 (the margin over the measured loop delay), got {}", r.safety),
+        ));
+    }
+    finite(f, "controller.robust.g_upper", r.g_upper)?;
+    if r.g_upper < g_lower {
+        return Err(err(
+            f,
+            "controller.robust.g_upper",
+            format!("{} is below controller.g_lower = {g_lower}: the bounds of g_i's eigenvalues cross", r.g_upper),
+        ));
+    }
+    positive(f, "controller.robust.observer", r.observer)?;
+    if let Some(l) = r.control_latency {
+        non_negative(f, "controller.robust.control_latency", l)?;
     }
     Ok(())
 }
@@ -830,5 +859,23 @@ mod tests {
     fn invalid_dim_is_reported_before_the_run_id() {
         let text = edit("dim = 2", "dim = 4").replacen(NAME, "name = \"..\"\n", 1);
         assert_names(&text, "dim", "must be 2 or 3");
+    }
+
+    #[test]
+    fn robust_settings_out_of_range_are_refused_naming_the_key() {
+        let with = |table: &str| edit("[nn]", &format!("[controller.robust]\n{table}\n\n[nn]"));
+        assert_names(&with("enabled = true\nsafety = 0.5"), "controller.robust.safety", "at least 1");
+        assert_names(&with("enabled = true\ng_upper = 0.25"), "controller.robust.g_upper", "below controller.g_lower");
+        assert_names(&with("enabled = true\nobserver = 0.0"), "controller.robust.observer", "");
+        assert_names(&with("enabled = true\ncontrol_latency = -1.0"), "controller.robust.control_latency", "");
+        // Checked when switched off too: switching it on must not reveal an error.
+        assert_names(&with("enabled = false\nsafety = 0.5"), "controller.robust.safety", "at least 1");
+        let e = error(&with("enabled = true\ndesign = \"smith\""));
+        assert!(e.to_string().contains("smith"), "{e}");
+        let s = Scenario::from_toml(&with("enabled = true"), "ok.toml").unwrap();
+        let r = s.gains().robust.expect("enabled = true alone runs the variant");
+        assert_eq!((r.safety, r.g_upper, r.observer, r.control_latency), (2.0, 2.0, 0.1, None));
+        let off = Scenario::from_toml(&with("enabled = false"), "ok.toml").unwrap();
+        assert_eq!(off.gains(), Scenario::from_toml(super::super::fixtures::PAPER, "ok.toml").unwrap().gains());
     }
 }

@@ -3,8 +3,9 @@
 //! τ_M; nothing of the plant's model or true delay), the leader's logic, and
 //! small accessors.
 
-use super::{ModelSpec, Scenario};
+use super::{ModelSpec, RawRobustDesign, Scenario};
 use crate::controller::{AgentConfig, ControlGains, Neighbor, NnSettings};
+use crate::delay_robust::{RobustDesign, RobustSettings};
 use crate::dynamics::{AgentModel, DoubleIntegrator, PaperExample2Model};
 use crate::leader::Leader;
 use crate::messages::{AgentSetup, LeaderSetup};
@@ -75,6 +76,16 @@ impl Scenario {
             sign_eps: c.sign_eps,
             law: c.law,
             delay_compensation: c.delay_compensation,
+            robust: c.robust.as_ref().filter(|r| r.enabled).map(|r| RobustSettings {
+                design: match r.design {
+                    RawRobustDesign::Predict => RobustDesign::Predict,
+                    RawRobustDesign::Bound => RobustDesign::Bound,
+                },
+                safety: r.safety,
+                g_upper: r.g_upper,
+                observer: r.observer,
+                control_latency: r.control_latency,
+            }),
         }
     }
 
