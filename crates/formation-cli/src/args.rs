@@ -5,9 +5,11 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use formation_core::scenario::Scenario;
 use formation_runtime::keys::RunId;
+pub(crate) use formation_runtime::net::Role;
+use formation_runtime::net::{zenoh_base, NetFlags, DEFAULT_ENDPOINT};
 use formation_runtime::node::{NodeOptions, RestartOptions};
 use formation_runtime::session::{ConfigFile, Mode, ZenohOptions};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Duration;
 
 use crate::report;
@@ -550,8 +552,6 @@ pub(crate) struct TapNetArgs {
     pub(crate) connect_timeout: f64,
 }
 
-pub(crate) const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
-
 /// Longest timeout or duration accepted, in seconds (about 31 years): keeps
 /// `Duration::from_secs_f64` far from overflow.
 const MAX_SECONDS: f64 = 1e9;
@@ -630,74 +630,22 @@ fn parse_seconds(text: &str, zero_ok: bool) -> Result<f64, String> {
     }
 }
 
-/// The `--zenoh-config` file, loaded and checked, and the mode: `--mode`,
-/// else the file's, else peer.
-pub(crate) fn zenoh_base(file: Option<&Path>, mode: Option<Mode>) -> Result<(Option<ConfigFile>, Mode)> {
-    let base = file.map(ConfigFile::load).transpose()?;
-    let mode = mode.or(base.as_ref().and_then(ConfigFile::mode)).unwrap_or_default();
-    Ok((base, mode))
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Role {
-    Plant,
-    Other,
-}
-
 impl NetArgs {
-    pub(crate) fn endpoint(&self) -> String {
-        self.endpoint.clone().unwrap_or_else(|| DEFAULT_ENDPOINT.to_string())
+    /// These flags as the library's plain settings.
+    pub(crate) fn flags(&self) -> NetFlags {
+        NetFlags {
+            run: self.run.clone(),
+            endpoint: self.endpoint.clone(),
+            connect: self.connect.clone(),
+            listen: self.listen.clone(),
+            mode: self.mode,
+            zenoh_config: self.zenoh_config.clone(),
+        }
     }
 
     /// This process's Zenoh options: the flags over the --zenoh-config file.
     pub(crate) fn zenoh(&self, role: Role) -> Result<ZenohOptions> {
-        let (base, mode) = zenoh_base(self.zenoh_config.as_deref(), self.mode)?;
-        let flags_name_endpoints = self.endpoint.is_some() || !self.connect.is_empty() || !self.listen.is_empty();
-        let options = match base.as_ref().and_then(ConfigFile::endpoints) {
-            Some((listen, connect)) if !flags_name_endpoints => ZenohOptions { mode, listen, connect, base: None },
-            _ => self.flag_endpoints(mode, role),
-        };
-        Ok(options.with_base(base))
-    }
-
-    /// Endpoints from the flags: the plant listens on --endpoint, the others
-    /// connect there (peers also listen on a free loopback port, for gossip).
-    fn flag_endpoints(&self, mode: Mode, role: Role) -> ZenohOptions {
-        match mode {
-            Mode::Client => {
-                let mut connect = self.connect.clone();
-                if connect.is_empty() {
-                    connect.push(self.endpoint());
-                }
-                ZenohOptions::client(connect)
-            }
-            Mode::Peer => {
-                let (mut listen, mut connect) = (self.listen.clone(), self.connect.clone());
-                match role {
-                    Role::Plant => {
-                        if listen.is_empty() {
-                            listen.push(self.endpoint());
-                        }
-                    }
-                    Role::Other => {
-                        if listen.is_empty() {
-                            listen.push("tcp/127.0.0.1:0".to_string());
-                        }
-                        connect.insert(0, self.endpoint());
-                    }
-                }
-                ZenohOptions::peer(listen, connect)
-            }
-        }
-    }
-
-    /// The run id: `--run`, else the scenario's.
-    pub(crate) fn run_id(&self, scenario: Option<&Scenario>) -> Result<RunId> {
-        match (&self.run, scenario) {
-            (Some(r), _) => RunId::new(r.clone()).context("--run"),
-            (None, Some(s)) => Ok(s.run.clone()),
-            (None, None) => anyhow::bail!("--run: needed without a scenario file (the run id the plant serves)"),
-        }
+        Ok(self.flags().zenoh(role)?)
     }
 
     /// A run process's options: these connection flags, `timeouts` and
@@ -709,7 +657,7 @@ impl NetArgs {
         timeouts: &TimeoutArgs,
         restart: RestartOptions,
     ) -> Result<NodeOptions> {
-        let run = self.run_id(scenario)?;
+        let run = self.flags().run_id(scenario)?;
         Ok(NodeOptions {
             zenoh: self.zenoh(role)?,
             run,

@@ -2,7 +2,7 @@
 
 use crate::args::{
     AgentArgs, BenchArgs, ChildArgs, ClockArgs, LaunchArgs, LeaderArgs, NetArgs, OnLoss, PlantArgs, Role,
-    DEFAULT_ENDPOINT, DEFAULT_REJOIN_TIMEOUT,
+    DEFAULT_REJOIN_TIMEOUT,
 };
 use anyhow::{Context, Result};
 use formation_core::engine::Engine;
@@ -21,6 +21,7 @@ use formation_core::scenario::Scenario;
 use formation_runtime::keys::Process;
 use formation_runtime::keys::RunId;
 use formation_runtime::launch::ZenohConfigs;
+use formation_runtime::net::{free_loopback_endpoint, NetFlags, DEFAULT_ENDPOINT};
 use formation_runtime::node::{self, NodeOptions, RestartOptions, SetupSource};
 use formation_runtime::output::{self, RunRecorder, SummaryFile};
 use formation_runtime::session::{ConfigFile, Mode, ZenohOptions};
@@ -228,12 +229,6 @@ pub(crate) fn rigidity_cmd(path: &Path, json: bool, set: &[String]) -> Result<()
     Ok(())
 }
 
-/// Picks a free loopback port for the run's rendezvous (tests bind only to 127.0.0.1).
-fn free_loopback_endpoint() -> Result<String> {
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").context("binding a loopback port")?;
-    Ok(format!("tcp/127.0.0.1:{}", listener.local_addr()?.port()))
-}
-
 pub(crate) fn launch(a: &LaunchArgs) -> Result<()> {
     let (path, out, horizon, net, record) =
         (&a.run.scenario, &a.run.out, a.run.horizon, &a.net, a.run.record.as_deref());
@@ -269,7 +264,7 @@ pub(crate) fn launch(a: &LaunchArgs) -> Result<()> {
     );
     // The plant's file decides the mode and whether launch picks an endpoint.
     let (plant_file, mode) =
-        crate::args::zenoh_base(configs.as_ref().map(|c| c.file(Process::Plant)).as_deref(), net.mode)?;
+        formation_runtime::net::zenoh_base(configs.as_ref().map(|c| c.file(Process::Plant)).as_deref(), net.mode)?;
     let file_endpoints = plant_file.as_ref().and_then(ConfigFile::endpoints);
     if let (Some(ZenohConfigs::One(file)), Some((listen, _)), None) = (&configs, &file_endpoints, &net.endpoint) {
         anyhow::ensure!(
@@ -295,6 +290,7 @@ pub(crate) fn launch(a: &LaunchArgs) -> Result<()> {
         );
     }
     // Fail here, not in six children, on a bad run id, endpoint or configuration file.
+    let net = net.flags();
     let run = net.run_id(Some(&scenario))?;
     let agents = scenario.agent_count() as u32;
     let mut probes = vec![(Process::Plant, Role::Plant), (Process::Leader, Role::Other)];
@@ -302,7 +298,7 @@ pub(crate) fn launch(a: &LaunchArgs) -> Result<()> {
         probes.extend((1..=agents).map(|i| (Process::Agent(i), Role::Other)));
     }
     for (process, role) in probes {
-        let probe = NetArgs {
+        let probe = NetFlags {
             endpoint: endpoint.clone(),
             mode: Some(mode),
             zenoh_config: configs.as_ref().map(|c| c.file(process)),

@@ -9,6 +9,7 @@ pub mod bench;
 pub use formation_node::{codec, keys, node, session};
 pub mod inspect;
 pub mod launch;
+pub mod net;
 pub mod proxy;
 pub mod record;
 /// Result files (re-exported from `formation-output`).
