@@ -1,32 +1,23 @@
 //! The bodies of the commands that are not reports (those are in `report.rs`).
 
 use crate::args::{
-    AgentArgs, BenchArgs, ChildArgs, ClockArgs, LaunchArgs, LeaderArgs, NetArgs, OnLoss, PlantArgs, Role,
-    DEFAULT_REJOIN_TIMEOUT,
+    AgentArgs, BenchArgs, ChildArgs, LaunchArgs, LeaderArgs, NetArgs, OnLoss, PlantArgs, Role, DEFAULT_REJOIN_TIMEOUT,
 };
 use anyhow::{Context, Result};
 use formation_core::engine::Engine;
 use formation_core::network::AsyncEngine;
-
-/// Most processes `launch` starts on one host (plant, leader and agent
-/// processes): beyond this a 2-core machine spends its time switching
-/// between Zenoh thread pools (docs/performance.md).
-pub(crate) const MAX_PROCESSES: u32 = 130;
-
-/// The link counters and input ages of a `sim` over a modelled network.
-pub(crate) const NETWORK_FILE: &str = "network.json";
-use formation_core::messages::Clock;
 use formation_core::rigidity;
 use formation_core::scenario::Scenario;
-use formation_runtime::keys::Process;
 use formation_runtime::keys::RunId;
-use formation_runtime::launch::ZenohConfigs;
-use formation_runtime::net::{free_loopback_endpoint, NetFlags, DEFAULT_ENDPOINT};
+use formation_runtime::net::free_loopback_endpoint;
 use formation_runtime::node::{self, NodeOptions, RestartOptions, SetupSource};
 use formation_runtime::output::{self, RunRecorder, SummaryFile};
 use formation_runtime::session::{ConfigFile, Mode, ZenohOptions};
 use std::path::Path;
 use std::time::{Duration, Instant};
+
+/// The link counters and input ages of a `sim` over a modelled network.
+pub(crate) const NETWORK_FILE: &str = "network.json";
 
 /// Reads and validates a scenario with its `--set` settings, optionally
 /// overriding its horizon, and logs its warnings.
@@ -229,179 +220,37 @@ pub(crate) fn rigidity_cmd(path: &Path, json: bool, set: &[String]) -> Result<()
     Ok(())
 }
 
+/// `formation launch`: the scenario loaded here, the rules and the run in
+/// `formation_runtime::launch`.
 pub(crate) fn launch(a: &LaunchArgs) -> Result<()> {
-    let (path, out, horizon, net, record) =
-        (&a.run.scenario, &a.run.out, a.run.horizon, &a.net, a.run.record.as_deref());
-    let scenario = load(path, horizon, &a.run.set.set)?;
-    check_clock(&scenario, path, &a.clock, a.restart)?;
-    let clock = a.clock.clock();
-    anyhow::ensure!(a.agents_per_process >= 1, "--agents-per-process 0: at least one agent per process");
-    let processes = (scenario.agent_count() as u32).div_ceil(a.agents_per_process) + 2;
-    anyhow::ensure!(
-        processes <= MAX_PROCESSES,
-        "{}: {} agents at --agents-per-process {} would be {processes} processes; launch starts at most \
-         {MAX_PROCESSES} (give --agents-per-process {} or more)",
-        path.display(),
-        scenario.agent_count(),
-        a.agents_per_process,
-        (scenario.agent_count() as u32).div_ceil(MAX_PROCESSES - 2)
-    );
-    anyhow::ensure!(
-        !(a.restart && a.agents_per_process > 1),
-        "--restart with --agents-per-process {}: a restart resumes one agent per process",
-        a.agents_per_process
-    );
-    let configs = match (&net.zenoh_config, &a.zenoh_config_dir) {
-        (Some(file), _) => Some(ZenohConfigs::One(file.clone())),
-        (None, Some(dir)) => Some(ZenohConfigs::PerProcess(dir.clone())),
-        (None, None) => None,
-    };
-    anyhow::ensure!(
-        !(matches!(configs, Some(ZenohConfigs::PerProcess(_))) && a.agents_per_process > 1),
-        "--zenoh-config-dir with --agents-per-process {}: a per-process configuration is one identity, \
-         and one process would hold several agents",
-        a.agents_per_process
-    );
-    // The plant's file decides the mode and whether launch picks an endpoint.
-    let (plant_file, mode) =
-        formation_runtime::net::zenoh_base(configs.as_ref().map(|c| c.file(Process::Plant)).as_deref(), net.mode)?;
-    let file_endpoints = plant_file.as_ref().and_then(ConfigFile::endpoints);
-    if let (Some(ZenohConfigs::One(file)), Some((listen, _)), None) = (&configs, &file_endpoints, &net.endpoint) {
-        anyhow::ensure!(
-            listen.is_empty(),
-            "{}: listen/endpoints {listen:?}: launch gives this one file to every child, and they cannot all \
-             listen there; give --endpoint (the plant listens there, the others connect), or one file per \
-             process with --zenoh-config-dir",
-            file.display()
-        );
-    }
-    let file_endpoints = file_endpoints.is_some();
-    let endpoint = match (&net.endpoint, mode) {
-        (Some(e), _) => Some(e.clone()),
-        (None, _) if file_endpoints && net.connect.is_empty() => None,
-        (None, Mode::Peer) => Some(free_loopback_endpoint()?),
-        (None, Mode::Client) => Some(DEFAULT_ENDPOINT.to_string()),
-    };
-    if !net.listen.is_empty() {
-        anyhow::bail!(
-            "--listen {:?}: launch starts several processes, which cannot share a listener; \
-             --endpoint sets the plant's, the others listen on free loopback ports",
-            net.listen
-        );
-    }
-    // Fail here, not in six children, on a bad run id, endpoint or configuration file.
-    let net = net.flags();
-    let run = net.run_id(Some(&scenario))?;
-    let agents = scenario.agent_count() as u32;
-    let mut probes = vec![(Process::Plant, Role::Plant), (Process::Leader, Role::Other)];
-    if matches!(configs, Some(ZenohConfigs::PerProcess(_))) {
-        probes.extend((1..=agents).map(|i| (Process::Agent(i), Role::Other)));
-    }
-    for (process, role) in probes {
-        let probe = NetFlags {
-            endpoint: endpoint.clone(),
-            mode: Some(mode),
-            zenoh_config: configs.as_ref().map(|c| c.file(process)),
-            ..net.clone()
-        };
-        probe.zenoh(role)?.to_config().context("--endpoint/--connect/--listen")?;
-    }
-    let place = endpoint.clone().unwrap_or_else(|| "the endpoints of its Zenoh configuration".into());
-    println!("launch: run {:?} on {place}: plant, leader and {agents} agents", run.as_str());
-    let plan = formation_runtime::launch::LaunchPlan {
+    let scenario = load(&a.run.scenario, a.run.horizon, &a.run.set.set)?;
+    let request = formation_runtime::launch::LaunchRequest {
         exe: std::env::current_exe().context("locating this binary")?,
-        scenario: path.to_path_buf(),
-        out: out.to_path_buf(),
-        horizon,
+        scenario: a.run.scenario.clone(),
+        out: a.run.out.clone(),
+        horizon: a.run.horizon,
         set: a.run.set.set.clone(),
-        run,
-        endpoint,
-        mode,
-        connect: net.connect.clone(),
+        record: a.run.record.clone(),
+        clock: a.clock.clock(),
+        overrun_limit: a.clock.overrun_limit,
+        net: a.net.flags(),
+        zenoh_config_dir: a.zenoh_config_dir.clone(),
         startup_timeout: a.timeouts.startup_timeout,
         step_timeout: a.timeouts.step_timeout,
-        agents,
-        grace: Duration::from_secs(3),
-        restart: a.restart.then_some(a.rejoin_timeout.unwrap_or(DEFAULT_REJOIN_TIMEOUT)),
         agents_per_process: a.agents_per_process,
-        record: record.map(Path::to_path_buf),
-        zenoh_config: configs,
-        clock,
-        overrun_limit: a.clock.overrun_limit,
+        restart: a.restart.then_some(a.rejoin_timeout.unwrap_or(DEFAULT_REJOIN_TIMEOUT)),
     };
-    let start = Instant::now();
-    let summary_path = out.join(output::SUMMARY_FILE);
-    // Checkpoints of an earlier run must not be resumed into this one.
-    if plan.restart.is_some() {
-        let dir = plan.checkpoint_dir();
-        if let Err(e) = std::fs::remove_dir_all(&dir) {
-            if e.kind() != std::io::ErrorKind::NotFound {
-                return Err(e).with_context(|| format!("{}: cannot remove old checkpoints", dir.display()));
-            }
-        }
-    }
-    // A summary left by an earlier run must not be taken for this run's account.
-    if let Err(e) = std::fs::remove_file(&summary_path) {
-        if e.kind() != std::io::ErrorKind::NotFound {
-            return Err(e).with_context(|| format!("{}: cannot remove the old summary", summary_path.display()));
-        }
-    }
-    // The plant's summary.json, if it wrote one (leniently: the plant may be
-    // half-way through writing it).
-    let summary = || output::read_summary(out).ok().flatten();
-    if let Err(e) = formation_runtime::launch::launch(&plan, &|| summary()?.failure) {
-        // A plant killed outright (kill -9) wrote no account: write it here.
-        if summary().is_none() {
-            write_launch_summary(&scenario, out, &e.to_string(), start.elapsed().as_secs_f64());
-        }
-        return Err(e.into());
-    }
-    // The plant's exit status says it too; this is the backstop.
-    if let Some(i) = summary().and_then(|s| s.integrity).filter(|i| !i.is_clean()) {
-        anyhow::bail!("run compromised: {} forged message(s) on {} (summary.json)", i.forged, i.keys.join(", "));
-    }
-    // Two publishers on one key leave the run's inputs ambiguous: say so.
-    if let Some(n) = summary().and_then(|s| s.dropped_messages).map(|d| d.conflicting).filter(|&n| n > 0) {
-        tracing::error!(
-            "launch: the plant saw {n} conflicting messages (two publishers on one key); \
-             the first of each was used, so this run may differ from `formation sim`"
-        );
-    }
+    let plan = request.plan(&scenario)?;
+    let place = plan.endpoint.clone().unwrap_or_else(|| "the endpoints of its Zenoh configuration".into());
+    println!("launch: run {:?} on {place}: plant, leader and {} agents", plan.run.as_str(), plan.agents);
+    let wall = formation_runtime::launch::run(&plan, &scenario)?;
     println!(
         "launch: {} done in {:.2} s -> {}",
         scenario.raw.name,
-        start.elapsed().as_secs_f64(),
-        out.join(output::TIMESERIES_FILE).display()
+        wall.as_secs_f64(),
+        a.run.out.join(output::TIMESERIES_FILE).display()
     );
     Ok(())
-}
-
-/// `summary.json` for a run whose plant died without writing one: the
-/// failure, and how far the rows on disk go. The metrics are those of no
-/// recorded step (`null`): they are the plant's to compute.
-fn write_launch_summary(scenario: &Scenario, out: &Path, failure: &str, wall: f64) {
-    let (rows, last) = rows_on_disk(&out.join(output::TIMESERIES_FILE));
-    let near = last.map_or("before step 0".to_string(), |k| format!("after step {k}"));
-    let failure = format!("{failure}; the plant wrote no summary; {rows} complete rows on disk, the last {near}");
-    let metrics = match RunRecorder::summary_only(scenario).finish() {
-        Ok(m) => m,
-        Err(e) => return tracing::error!("launch: {e}"),
-    };
-    let file = SummaryFile { failure: Some(failure), ..SummaryFile::new(scenario, &metrics, "launch", wall) };
-    match output::write_summary(out, &file) {
-        Ok(()) => tracing::warn!("launch: the plant left no summary.json; wrote one with the failure"),
-        Err(e) => tracing::error!("launch: writing summary.json: {e}"),
-    }
-}
-
-/// Complete rows of a `timeseries.csv` and the step of the last one.
-fn rows_on_disk(path: &Path) -> (u64, Option<u64>) {
-    let Ok(text) = std::fs::read_to_string(path) else { return (0, None) };
-    // Only newline-terminated lines are complete; the first is the header.
-    let complete = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
-    let rows: Vec<&str> = complete.lines().skip(1).collect();
-    let last = rows.last().and_then(|l| l.split(',').next()).and_then(|k| k.parse().ok());
-    (rows.len() as u64, last)
 }
 
 /// `formation view`: the live view of a run in the browser, or of a recording.
@@ -726,38 +575,12 @@ pub(crate) fn bench_realtime(agents: &[usize], periods: &[f64], ticks: u64, json
     Ok(())
 }
 
-/// A modelled `[network]` is for `formation sim` and `sweep`, and for the
-/// real-time runtime, which injects it on the real links; lockstep would
-/// ignore it, so it is refused there rather than silently ignored. A
-/// real-time run waits for no one, so it takes no restarts.
-fn check_clock(scenario: &Scenario, path: &Path, choice: &ClockArgs, waits_for_loss: bool) -> Result<()> {
-    let clock = choice.clock();
-    if clock == Clock::Lockstep && choice.overrun_limit.is_some() {
-        anyhow::bail!(
-            "--overrun-limit applies to --clock realtime: a lockstep run waits for every message and has no \
-             schedule to overrun"
-        );
-    }
-    if clock == Clock::Lockstep && scenario.network.is_some() {
-        anyhow::bail!(
-            "{}: network: lockstep runs over the real links as they are; the [network] model runs in \
-             `formation sim`, `formation sweep --latency/--loss` and on real links with --clock realtime \
-             (remove [network], or give --clock realtime)",
-            path.display()
-        );
-    }
-    if clock == Clock::Realtime && waits_for_loss {
-        anyhow::bail!("--clock realtime with --restart or --on-loss wait: a real-time run waits for no one");
-    }
-    Ok(())
-}
-
 /// `formation plant`.
 pub(crate) fn plant(a: &PlantArgs) -> Result<()> {
     a.child.arm(Role::Plant);
     let s = load(&a.run.scenario, a.run.horizon, &a.run.set.set)?;
     let wait = a.on_loss == OnLoss::Wait;
-    check_clock(&s, &a.run.scenario, &a.clock, wait)?;
+    formation_runtime::launch::check_clock(&s, &a.run.scenario, a.clock.clock(), a.clock.overrun_limit, wait)?;
     anyhow::ensure!(
         wait || a.rejoin_timeout.is_none(),
         "--rejoin-timeout applies with --on-loss wait: with --on-loss fail a death ends the run at once"

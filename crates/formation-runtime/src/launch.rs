@@ -16,6 +16,9 @@ use std::time::{Duration, Instant};
 use crate::keys::{Process, RunId};
 use crate::session::Mode;
 
+mod request;
+pub use request::{check_clock, run, LaunchRequest, MAX_PROCESSES};
+
 /// What to launch. The children's command lines are built here, from
 /// these fields, so that the launcher and the processes agree on one flag
 /// set: the plant gets the scenario, the leader and the agents only the run
@@ -210,6 +213,36 @@ pub enum LaunchError {
     /// Interrupted by a signal.
     #[error("interrupted; all children stopped")]
     Interrupted,
+    /// The request breaks one of launch's rules (the message says which).
+    #[error("{0}")]
+    Refused(String),
+    /// A child's connection settings: its file, its run id.
+    #[error(transparent)]
+    Net(#[from] crate::net::NetError),
+    /// A child's Zenoh configuration file.
+    #[error(transparent)]
+    Session(#[from] crate::session::SessionError),
+    /// Zenoh refuses the endpoints a child would get.
+    #[error("--endpoint/--connect/--listen: {0}")]
+    Endpoints(crate::session::SessionError),
+    /// A file of an earlier run that must go could not be removed.
+    #[error("{}: {what}: {cause}", path.display())]
+    Remove {
+        /// The file or directory.
+        path: PathBuf,
+        /// What could not be done.
+        what: &'static str,
+        /// Cause (in the message, not a `source`: printed once).
+        cause: std::io::Error,
+    },
+    /// The plant saw forged messages (its summary.json says so).
+    #[error("run compromised: {forged} forged message(s) on {} (summary.json)", keys.join(", "))]
+    Compromised {
+        /// Forged messages.
+        forged: u64,
+        /// The keys they came on.
+        keys: Vec<String>,
+    },
 }
 
 struct Kid {
