@@ -12,7 +12,7 @@ use formation_runtime::keys::RunId;
 use formation_runtime::net::free_loopback_endpoint;
 use formation_runtime::node::{self, NodeOptions, RestartOptions, SetupSource};
 use formation_runtime::output::{self, RunRecorder, SummaryFile};
-use formation_runtime::session::{ConfigFile, Mode, ZenohOptions};
+use formation_runtime::session::{ConfigFile, ZenohOptions};
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -327,251 +327,60 @@ pub(crate) fn bench_pong(net: &NetArgs, child: &ChildArgs) -> Result<()> {
     Ok(())
 }
 
-/// `formation bench`: the lockstep or the real-time benchmark; a flag of the
-/// other one is refused, not ignored.
+/// `formation bench`: the lockstep or the real-time benchmark
+/// (`formation_runtime::bench::run`), each result printed as it comes.
 pub(crate) fn bench_cmd(a: &BenchArgs) -> Result<()> {
-    if a.clock == crate::args::ClockArg::Realtime {
-        let lockstep_only = crate::args::first_given(&[
-            ("--iterations", a.iterations.is_some()),
-            ("--agents-per-process", a.agents_per_process.is_some()),
-            ("--zenoh-config", a.zenoh_config.is_some()),
-            ("--mode", a.mode.is_some()),
-            ("--connect", a.connect.is_some()),
-        ]);
-        if let Some(flag) = lockstep_only {
-            anyhow::bail!(
-                "{flag} applies to the lockstep bench: `bench --clock realtime` launches its runs on loopback \
-                 peers, one process per agent, and measures no round trip"
-            );
-        }
-        let periods = a.periods.clone().unwrap_or_else(|| vec![0.001, 0.005]);
-        return bench_realtime(&a.agents, &periods, a.steps, a.json.as_deref());
-    }
-    anyhow::ensure!(
-        a.periods.is_none(),
-        "--periods applies to `bench --clock realtime`: a lockstep step waits for every message and has no period"
-    );
-    let router = match a.mode.unwrap_or_default() {
-        Mode::Client => a.connect.as_deref(),
-        Mode::Peer => {
-            anyhow::ensure!(a.connect.is_none(), "--connect applies with --mode client (the router to go through)");
-            None
-        }
+    use formation_runtime::bench::{self, Measured};
+    let request = bench::BenchRequest {
+        exe: std::env::current_exe().context("locating this binary")?,
+        agents: a.agents.clone(),
+        steps: a.steps,
+        clock: a.clock.into(),
+        iterations: a.iterations,
+        json: a.json.clone(),
+        agents_per_process: a.agents_per_process,
+        zenoh_config: a.zenoh_config.clone(),
+        mode: a.mode,
+        connect: a.connect.clone(),
+        periods: a.periods.clone(),
     };
-    let setup =
-        BenchSetup { per_process: a.agents_per_process.unwrap_or(1), zenoh_config: a.zenoh_config.as_deref(), router };
-    bench(&a.agents, a.steps, a.iterations.unwrap_or(2000), a.json.as_deref(), &setup)
-}
-
-/// How `formation bench` connects its processes.
-#[derive(Debug)]
-pub(crate) struct BenchSetup<'a> {
-    /// Agents per agent process.
-    pub(crate) per_process: u32,
-    /// A Zenoh configuration file for every session.
-    pub(crate) zenoh_config: Option<&'a Path>,
-    /// Every process a client of this router (`None`: peers on loopback).
-    pub(crate) router: Option<&'a str>,
-}
-
-pub(crate) fn bench(
-    agents: &[usize],
-    steps: u64,
-    iterations: usize,
-    json: Option<&Path>,
-    setup: &BenchSetup<'_>,
-) -> Result<()> {
-    use formation_runtime::bench;
-    let per_process = setup.per_process;
-    // Every workload before anything runs: a bad --agents fails at once.
-    let mut workloads = std::collections::BTreeMap::new();
-    for &n in agents {
-        let text = bench::lockstep_scenario(n, steps as f64 * 0.001).with_context(|| {
-            format!(
-                "--agents {n}: above {} agents the benchmark runs a rows × cols grid, and {n} has no factors",
-                bench::POLYGON_MAX_AGENTS
-            )
-        })?;
-        workloads.insert(n, text);
-    }
-    let exe = std::env::current_exe().context("locating this binary")?;
-    let base = setup.zenoh_config.map(ConfigFile::load).transpose()?;
-    let mut net_args: Vec<String> =
-        setup.zenoh_config.map(|f| vec!["--zenoh-config".into(), f.display().to_string()]).unwrap_or_default();
-    if let Some(router) = setup.router {
-        net_args.extend(["--mode".into(), "client".into(), "--connect".into(), router.into()]);
-    } else {
-        net_args.extend(["--mode".into(), "peer".into()]);
-    }
-    let endpoint = free_loopback_endpoint()?;
-    let run = format!("bench-{}", std::process::id());
-    // Ping-pong between this process (listening) and a child (connecting), same settings as a run.
-    let mut child = std::process::Command::new(&exe)
-        .args(["bench-pong", "--run", &run, "--endpoint", &endpoint, "--exit-with-parent"])
-        .args(&net_args)
-        .stdin(std::process::Stdio::piped())
-        .spawn()
-        .context("starting the pong process")?;
-    let ping_opts = match setup.router {
-        Some(router) => ZenohOptions::client(vec![router.to_string()]),
-        None => ZenohOptions::peer(vec![endpoint.clone()], Vec::new()),
-    };
-    let rtt = bench::ping(&ping_opts.with_base(base), &RunId::new(run.clone())?, 64, 200, iterations);
-    let _ = child.kill();
-    let _ = child.wait();
-    let rtt = rtt?;
-    let via = setup.router.map_or_else(|| "peers".to_string(), |r| format!("clients of {r}"));
-    println!(
-        "zenoh ping-pong, 64 B, 2 processes ({via}): p50 {:.1} us, p99 {:.1} us, mean {:.1} us ({} samples)",
-        rtt.p50_us, rtt.p99_us, rtt.mean_us, rtt.samples
-    );
-    let dir = std::env::temp_dir().join(format!("formation-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
-    let mut results = Vec::new();
-    for &n in agents {
-        let path = dir.join(format!("workload-{n}.toml"));
-        std::fs::write(&path, &workloads[&n]).with_context(|| format!("{}: cannot write", path.display()))?;
-        let out = dir.join(format!("run-{n}"));
-        let log = dir.join(format!("launch-{n}.log"));
-        let status = std::process::Command::new(&exe)
-            .args([
-                "launch",
-                &path.display().to_string(),
-                "--out",
-                &out.display().to_string(),
-                "--run",
-                &format!("{run}-{n}"),
-                "--agents-per-process",
-                &per_process.to_string(),
-                "--endpoint",
-                &free_loopback_endpoint()?,
-                "--no-plot",
-            ])
-            .args(&net_args)
-            .stdout(std::process::Stdio::null())
-            .stderr(std::fs::File::create(&log).with_context(|| format!("{}: cannot create", log.display()))?)
-            .status()
-            .context("running launch")?;
-        // The log stays (with the scenario) when the launch failed.
-        anyhow::ensure!(
-            status.success(),
-            "bench: launch with {n} agents failed ({status}); its log: {}",
-            log.display()
-        );
-        let sps = output::read_summary(&out)?
-            .with_context(|| format!("{}: no summary.json", out.display()))?
-            .performance
-            .steps_per_second;
-        let step_us = 1e6 / sps;
-        println!(
-            "lockstep N = {n:>3}, {per_process} per process: {step_us:8.1} us per step = {:.2} round trips = {:.0} steps/s ({} steps)",
-            step_us / rtt.p50_us,
-            sps,
-            steps + 1,
-        );
-        results.push(serde_json::json!({
-            "agents": n,
-            "agents_per_process": per_process,
-            "mode": if setup.router.is_some() { "client" } else { "peer" },
-            "step_us": step_us,
-            "steps_per_second": sps,
-            "round_trips": step_us / rtt.p50_us
-        }));
-    }
-    let _ = std::fs::remove_dir_all(&dir);
-    if let Some(path) = json {
-        let doc = serde_json::json!({ "ping_pong": rtt, "lockstep": results });
-        std::fs::write(path, serde_json::to_string_pretty(&doc)? + "\n")
-            .with_context(|| format!("{}: cannot write", path.display()))?;
-    }
-    Ok(())
-}
-
-/// `formation bench --clock realtime`: for each (N, Δ), a real-time launch
-/// of the polygon workload for `ticks` ticks, read back from its
-/// summary.json; first, as the anchor of the same run, the lateness of a bare
-/// thread timer (what the plant's loop waits with) and of a tokio timer at Δ.
-pub(crate) fn bench_realtime(agents: &[usize], periods: &[f64], ticks: u64, json: Option<&Path>) -> Result<()> {
-    use formation_runtime::bench::{self, TickTimer};
-    anyhow::ensure!(
-        periods.len() == 1 || periods.len() == agents.len(),
-        "--periods: give one period, or one per --agents entry ({} given for {} agent counts)",
-        periods.len(),
-        agents.len()
-    );
-    for &p in periods {
-        anyhow::ensure!(p.is_finite() && p > 0.0, "--periods: {p} is not a positive number of seconds");
-    }
-    let ticks32 = u32::try_from(ticks).context("--steps: too many ticks")?;
-    let exe = std::env::current_exe().context("locating this binary")?;
-    let dir = std::env::temp_dir().join(format!("formation-bench-rt-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
-    let on_time = |rt: &output::Realtime| 1.0 - rt.ticks_late as f64 / rt.ticks.max(1) as f64;
-    let mut results = Vec::new();
-    for (i, &n) in agents.iter().enumerate() {
-        let period = periods[if periods.len() == 1 { 0 } else { i }];
-        let dt = Duration::from_secs_f64(period);
-        let mut anchors = serde_json::Map::new();
-        let timers = [("thread", TickTimer::Thread), ("plant", TickTimer::ThreadLowSlack), ("tokio", TickTimer::Tokio)];
-        for (name, timer) in timers {
-            let mut late = bench::tick_lateness(timer, dt, ticks32.min(2000))?;
-            let within = late.iter().filter(|&&l| l <= 200e-6).count() as f64 / late.len().max(1) as f64;
-            let q = output::Quantiles::of(&mut late);
+    bench::run(&request, &mut |measured| {
+        match measured {
+        Measured::PingPong { round_trip: rtt, router } => {
+            let via = router.map_or_else(|| "peers".to_string(), |r| format!("clients of {r}"));
             println!(
-                "timer {name:>6} at {:.3} ms: {:5.1} % of ticks within 200 us, lateness p50 {:.0} us, p99 {:.0} us, max {:.0} us",
-                period * 1e3,
-                within * 100.0,
-                q.p50.unwrap_or(f64::NAN) * 1e6,
-                q.p99.unwrap_or(f64::NAN) * 1e6,
-                q.max.unwrap_or(f64::NAN) * 1e6
+                "zenoh ping-pong, 64 B, 2 processes ({via}): p50 {:.1} us, p99 {:.1} us, mean {:.1} us ({} samples)",
+                rtt.p50_us, rtt.p99_us, rtt.mean_us, rtt.samples
             );
-            anchors.insert(name.into(), serde_json::json!({ "within_200us": within, "lateness": q }));
         }
-        let path = dir.join(format!("polygon-{n}.toml"));
-        std::fs::write(&path, bench::polygon_scenario_at(n, ticks as f64 * period, period))
-            .with_context(|| format!("{}: cannot write", path.display()))?;
-        let out = dir.join(format!("run-{n}"));
-        let status = std::process::Command::new(&exe)
-            .args(["launch", &path.display().to_string(), "--out", &out.display().to_string()])
-            .args(["--run", &format!("bench-rt-{}-{n}", std::process::id()), "--clock", "realtime"])
-            .args(["--endpoint", &free_loopback_endpoint()?, "--no-plot"])
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .status()
-            .context("running launch")?;
-        let summary = output::read_summary(&out)?.with_context(|| format!("{}: no summary.json", out.display()))?;
-        let rt = summary.realtime.with_context(|| format!("{}: no realtime account", out.display()))?;
-        let l = &rt.tick_lateness;
-        println!(
-            "realtime N = {n:>3} at {:.3} ms: {:5.1} % of ticks within 200 us, lateness p50 {:.0} us, p99 {:.0} us, max {:.0} us, {} of {} ticks overran a period{}",
+        Measured::Lockstep(r) => println!(
+            "lockstep N = {:>3}, {} per process: {:8.1} us per step = {:.2} round trips = {:.0} steps/s ({} steps)",
+            r.agents, r.agents_per_process, r.step_us, r.round_trips, r.steps_per_second, r.steps,
+        ),
+        Measured::Timer { name, period, within_200us, lateness: q } => println!(
+            "timer {name:>6} at {:.3} ms: {:5.1} % of ticks within 200 us, lateness p50 {:.0} us, p99 {:.0} us, max {:.0} us",
             period * 1e3,
-            on_time(&rt) * 100.0,
-            l.p50.unwrap_or(f64::NAN) * 1e6,
-            l.p99.unwrap_or(f64::NAN) * 1e6,
-            l.max.unwrap_or(f64::NAN) * 1e6,
-            rt.ticks_overrun,
-            rt.ticks,
-            match (&summary.failure, status.success()) {
-                (_, true) => String::new(),
-                (Some(f), false) => format!(" (the run failed: {f})"),
-                (None, false) => format!(" (the run failed: {status})"),
-            }
-        );
-        results.push(serde_json::json!({
-            "agents": n,
-            "period": period,
-            "within_200us": on_time(&rt),
-            "realtime": rt,
-            "anchors": anchors,
-            "run_succeeded": status.success(),
-        }));
+            within_200us * 100.0,
+            q.p50.unwrap_or(f64::NAN) * 1e6,
+            q.p99.unwrap_or(f64::NAN) * 1e6,
+            q.max.unwrap_or(f64::NAN) * 1e6
+        ),
+        Measured::Realtime { agents: n, period, within_200us, realtime: rt, failure } => {
+            let l = &rt.tick_lateness;
+            println!(
+                "realtime N = {n:>3} at {:.3} ms: {:5.1} % of ticks within 200 us, lateness p50 {:.0} us, p99 {:.0} us, max {:.0} us, {} of {} ticks overran a period{}",
+                period * 1e3,
+                within_200us * 100.0,
+                l.p50.unwrap_or(f64::NAN) * 1e6,
+                l.p99.unwrap_or(f64::NAN) * 1e6,
+                l.max.unwrap_or(f64::NAN) * 1e6,
+                rt.ticks_overrun,
+                rt.ticks,
+                failure.map_or_else(String::new, |f| format!(" (the run failed: {f})"))
+            );
+        }
     }
-    let _ = std::fs::remove_dir_all(&dir);
-    if let Some(path) = json {
-        let doc = serde_json::json!({ "realtime": results });
-        std::fs::write(path, serde_json::to_string_pretty(&doc)? + "\n")
-            .with_context(|| format!("{}: cannot write", path.display()))?;
-    }
+    })?;
     Ok(())
 }
 

@@ -12,6 +12,9 @@ use std::time::{Duration, Instant};
 use zenoh::pubsub::Publisher;
 use zenoh::Wait;
 
+mod runs;
+pub use runs::{run, BenchRequest, LockstepRun, Measured};
+
 /// Errors of the benchmark.
 #[derive(Debug, thiserror::Error)]
 pub enum BenchError {
@@ -27,6 +30,32 @@ pub enum BenchError {
     /// The tokio runtime of the timer benchmark did not start.
     #[error("tokio runtime: {0}")]
     Runtime(String),
+    /// The request breaks a rule of the benchmark (the message says which).
+    #[error("{0}")]
+    Refused(String),
+    /// A file or a child process.
+    #[error("{what}: {cause}")]
+    Io {
+        /// What was being done.
+        what: String,
+        /// Cause (in the message, not a `source`: printed once).
+        cause: std::io::Error,
+    },
+    /// A launch failed or left no account.
+    #[error("{0}")]
+    Failed(String),
+    /// A launch's summary.json.
+    #[error(transparent)]
+    Output(#[from] crate::output::OutputError),
+    /// The results as JSON.
+    #[error(transparent)]
+    Json(#[from] serde_json::Error),
+    /// A loopback endpoint.
+    #[error(transparent)]
+    Net(#[from] crate::net::NetError),
+    /// The benchmark's run id.
+    #[error(transparent)]
+    RunId(#[from] crate::keys::RunIdError),
 }
 
 use crate::session::zerr;
