@@ -9,10 +9,9 @@ use formation_core::network::AsyncEngine;
 use formation_core::rigidity;
 use formation_core::scenario::Scenario;
 use formation_runtime::keys::RunId;
-use formation_runtime::net::free_loopback_endpoint;
 use formation_runtime::node::{self, NodeOptions, RestartOptions, SetupSource};
 use formation_runtime::output::{self, RunRecorder, SummaryFile};
-use formation_runtime::session::{ConfigFile, ZenohOptions};
+use formation_runtime::session::ConfigFile;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
@@ -271,26 +270,10 @@ pub(crate) fn view(
         (None, None, Some(s)) => s.run.clone(),
         (None, None, None) => anyhow::bail!("--run: which run to view (or --scenario, whose run id is the default)"),
     };
-    let graph = scenario.as_ref().map_or_else(ViewGraph::default, |s| ViewGraph {
-        leader_agent: s.leader_agent(),
-        edges: s.graph.edges().iter().zip(&s.distances).map(|(&(i, j), &d)| (i as u32 + 1, j as u32 + 1, d)).collect(),
-    });
+    let graph = scenario.as_ref().map_or_else(ViewGraph::default, ViewGraph::of);
     // A recording is replayed onto a private loopback endpoint the view connects to.
     let zenoh = match recording {
-        Some(file) => {
-            let endpoint = free_loopback_endpoint()?;
-            let (file, listen) = (file.to_path_buf(), ZenohOptions::peer(vec![endpoint.clone()], Vec::new()));
-            let options = formation_runtime::record::ReplayOptions {
-                speed,
-                run: Some(run.clone()),
-                wait_subscriber: Duration::from_secs(30),
-            };
-            std::thread::spawn(move || match formation_runtime::record::replay(&listen, &file, &options) {
-                Ok(stats) => tracing::info!(puts = stats.puts, "view: the recording is played; Ctrl-C to stop"),
-                Err(e) => tracing::error!("view: replaying {}: {e}", file.display()),
-            });
-            ZenohOptions::peer(Vec::new(), vec![endpoint])
-        }
+        Some(file) => formation_runtime::view::play_recording(file, speed, &run)?,
         None => net.zenoh()?,
     };
     formation_runtime::view::serve(&zenoh, &run, graph, port, |url| {

@@ -34,6 +34,32 @@ pub struct ViewGraph {
     pub edges: Vec<(u32, u32, f64)>,
 }
 
+impl ViewGraph {
+    /// The graph of `scenario`: its tracking agent, its edges and their desired distances.
+    pub fn of(scenario: &formation_core::scenario::Scenario) -> Self {
+        let edges = scenario.graph.edges().iter().zip(&scenario.distances);
+        Self {
+            leader_agent: scenario.leader_agent(),
+            edges: edges.map(|(&(i, j), &d)| (i as u32 + 1, j as u32 + 1, d)).collect(),
+        }
+    }
+}
+
+/// Plays the recording `file` as run `run` at `speed` onto a private
+/// loopback endpoint, in a thread, and returns the options of a view
+/// session that connects there (the replay waits for it up to 30 s).
+pub fn play_recording(file: &std::path::Path, speed: f64, run: &RunId) -> Result<ZenohOptions, ViewError> {
+    let endpoint = crate::net::free_loopback_endpoint()?;
+    let (file, listen) = (file.to_path_buf(), ZenohOptions::peer(vec![endpoint.clone()], Vec::new()));
+    let options =
+        crate::record::ReplayOptions { speed, run: Some(run.clone()), wait_subscriber: Duration::from_secs(30) };
+    std::thread::spawn(move || match crate::record::replay(&listen, &file, &options) {
+        Ok(stats) => tracing::info!(puts = stats.puts, "view: the recording is played; Ctrl-C to stop"),
+        Err(e) => tracing::error!("view: replaying {}: {e}", file.display()),
+    });
+    Ok(ZenohOptions::peer(Vec::new(), vec![endpoint]))
+}
+
 /// Why the view stopped.
 #[derive(Debug, thiserror::Error)]
 pub enum ViewError {
@@ -51,6 +77,9 @@ pub enum ViewError {
     /// A Zenoh call failed.
     #[error(transparent)]
     Zenoh(#[from] crate::session::ZenohError),
+    /// No loopback endpoint to play a recording onto.
+    #[error(transparent)]
+    Net(#[from] crate::net::NetError),
 }
 
 /// The newest state of the run, as the page gets it.
@@ -271,6 +300,16 @@ fn client(mut stream: TcpStream, live: &Mutex<Live>, hello: &str, stop: &AtomicB
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_graph_of_a_scenario_is_one_based_with_its_distances() {
+        let text = crate::bench::polygon_scenario(4, 0.1);
+        let s = formation_core::scenario::Scenario::from_toml(&text, "bench").unwrap();
+        let g = ViewGraph::of(&s);
+        assert_eq!((g.leader_agent, g.edges.len()), (s.leader_agent(), s.graph.edge_count()));
+        let (i, j) = s.graph.edges()[0];
+        assert_eq!(g.edges[0], (i as u32 + 1, j as u32 + 1, s.distances[0]));
+    }
 
     #[test]
     fn a_frame_is_the_json_the_page_reads() {
