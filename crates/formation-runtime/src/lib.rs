@@ -1,6 +1,7 @@
-//! The tools around a formation run over Zenoh: `launch` (every process of
-//! a run as children), the benchmarks, `record`/`replay`, the live view, the
-//! delay proxy, the inspection tools and the secure deployment's
+//! The tools around a formation run over Zenoh: `launch` (its rules, and
+//! every process of a run as children), the benchmarks, the connection
+//! settings of a run's processes (`net`), `record`/`replay`, the live view,
+//! the delay proxy, the inspection tools and the secure deployment's
 //! certificates and access rules. The node transport they use is
 //! `formation-node`'s, re-exported here under its own names.
 #![warn(missing_docs)]
