@@ -1,31 +1,22 @@
 //! The bodies of the commands that are not reports (those are in `report.rs`).
 
 use crate::args::{
-    AgentArgs, BenchArgs, ChildArgs, ClockArgs, LaunchArgs, LeaderArgs, NetArgs, OnLoss, PlantArgs, Role,
-    DEFAULT_ENDPOINT, DEFAULT_REJOIN_TIMEOUT,
+    AgentArgs, BenchArgs, ChildArgs, LaunchArgs, LeaderArgs, NetArgs, OnLoss, PlantArgs, Role, DEFAULT_REJOIN_TIMEOUT,
 };
 use anyhow::{Context, Result};
 use formation_core::engine::Engine;
 use formation_core::network::AsyncEngine;
-
-/// Most processes `launch` starts on one host (plant, leader and agent
-/// processes): beyond this a 2-core machine spends its time switching
-/// between Zenoh thread pools (docs/performance.md).
-pub(crate) const MAX_PROCESSES: u32 = 130;
+use formation_core::rigidity;
+use formation_core::scenario::Scenario;
+use formation_runtime::keys::RunId;
+use formation_runtime::node::{self, NodeOptions, RestartOptions, SetupSource};
+use formation_runtime::output::{self, RunRecorder, SummaryFile};
+use formation_runtime::session::ConfigFile;
+use std::path::Path;
+use std::time::{Duration, Instant};
 
 /// The link counters and input ages of a `sim` over a modelled network.
 pub(crate) const NETWORK_FILE: &str = "network.json";
-use formation_core::messages::Clock;
-use formation_core::rigidity;
-use formation_core::scenario::Scenario;
-use formation_runtime::keys::Process;
-use formation_runtime::keys::RunId;
-use formation_runtime::launch::ZenohConfigs;
-use formation_runtime::node::{self, NodeOptions, RestartOptions, SetupSource};
-use formation_runtime::output::{self, RunRecorder, SummaryFile};
-use formation_runtime::session::{ConfigFile, Mode, ZenohOptions};
-use std::path::Path;
-use std::time::{Duration, Instant};
 
 /// Reads and validates a scenario with its `--set` settings, optionally
 /// overriding its horizon, and logs its warnings.
@@ -228,184 +219,37 @@ pub(crate) fn rigidity_cmd(path: &Path, json: bool, set: &[String]) -> Result<()
     Ok(())
 }
 
-/// Picks a free loopback port for the run's rendezvous (tests bind only to 127.0.0.1).
-fn free_loopback_endpoint() -> Result<String> {
-    let listener = std::net::TcpListener::bind("127.0.0.1:0").context("binding a loopback port")?;
-    Ok(format!("tcp/127.0.0.1:{}", listener.local_addr()?.port()))
-}
-
+/// `formation launch`: the scenario loaded here, the rules and the run in
+/// `formation_runtime::launch`.
 pub(crate) fn launch(a: &LaunchArgs) -> Result<()> {
-    let (path, out, horizon, net, record) =
-        (&a.run.scenario, &a.run.out, a.run.horizon, &a.net, a.run.record.as_deref());
-    let scenario = load(path, horizon, &a.run.set.set)?;
-    check_clock(&scenario, path, &a.clock, a.restart)?;
-    let clock = a.clock.clock();
-    anyhow::ensure!(a.agents_per_process >= 1, "--agents-per-process 0: at least one agent per process");
-    let processes = (scenario.agent_count() as u32).div_ceil(a.agents_per_process) + 2;
-    anyhow::ensure!(
-        processes <= MAX_PROCESSES,
-        "{}: {} agents at --agents-per-process {} would be {processes} processes; launch starts at most \
-         {MAX_PROCESSES} (give --agents-per-process {} or more)",
-        path.display(),
-        scenario.agent_count(),
-        a.agents_per_process,
-        (scenario.agent_count() as u32).div_ceil(MAX_PROCESSES - 2)
-    );
-    anyhow::ensure!(
-        !(a.restart && a.agents_per_process > 1),
-        "--restart with --agents-per-process {}: a restart resumes one agent per process",
-        a.agents_per_process
-    );
-    let configs = match (&net.zenoh_config, &a.zenoh_config_dir) {
-        (Some(file), _) => Some(ZenohConfigs::One(file.clone())),
-        (None, Some(dir)) => Some(ZenohConfigs::PerProcess(dir.clone())),
-        (None, None) => None,
-    };
-    anyhow::ensure!(
-        !(matches!(configs, Some(ZenohConfigs::PerProcess(_))) && a.agents_per_process > 1),
-        "--zenoh-config-dir with --agents-per-process {}: a per-process configuration is one identity, \
-         and one process would hold several agents",
-        a.agents_per_process
-    );
-    // The plant's file decides the mode and whether launch picks an endpoint.
-    let (plant_file, mode) =
-        crate::args::zenoh_base(configs.as_ref().map(|c| c.file(Process::Plant)).as_deref(), net.mode)?;
-    let file_endpoints = plant_file.as_ref().and_then(ConfigFile::endpoints);
-    if let (Some(ZenohConfigs::One(file)), Some((listen, _)), None) = (&configs, &file_endpoints, &net.endpoint) {
-        anyhow::ensure!(
-            listen.is_empty(),
-            "{}: listen/endpoints {listen:?}: launch gives this one file to every child, and they cannot all \
-             listen there; give --endpoint (the plant listens there, the others connect), or one file per \
-             process with --zenoh-config-dir",
-            file.display()
-        );
-    }
-    let file_endpoints = file_endpoints.is_some();
-    let endpoint = match (&net.endpoint, mode) {
-        (Some(e), _) => Some(e.clone()),
-        (None, _) if file_endpoints && net.connect.is_empty() => None,
-        (None, Mode::Peer) => Some(free_loopback_endpoint()?),
-        (None, Mode::Client) => Some(DEFAULT_ENDPOINT.to_string()),
-    };
-    if !net.listen.is_empty() {
-        anyhow::bail!(
-            "--listen {:?}: launch starts several processes, which cannot share a listener; \
-             --endpoint sets the plant's, the others listen on free loopback ports",
-            net.listen
-        );
-    }
-    // Fail here, not in six children, on a bad run id, endpoint or configuration file.
-    let run = net.run_id(Some(&scenario))?;
-    let agents = scenario.agent_count() as u32;
-    let mut probes = vec![(Process::Plant, Role::Plant), (Process::Leader, Role::Other)];
-    if matches!(configs, Some(ZenohConfigs::PerProcess(_))) {
-        probes.extend((1..=agents).map(|i| (Process::Agent(i), Role::Other)));
-    }
-    for (process, role) in probes {
-        let probe = NetArgs {
-            endpoint: endpoint.clone(),
-            mode: Some(mode),
-            zenoh_config: configs.as_ref().map(|c| c.file(process)),
-            ..net.clone()
-        };
-        probe.zenoh(role)?.to_config().context("--endpoint/--connect/--listen")?;
-    }
-    let place = endpoint.clone().unwrap_or_else(|| "the endpoints of its Zenoh configuration".into());
-    println!("launch: run {:?} on {place}: plant, leader and {agents} agents", run.as_str());
-    let plan = formation_runtime::launch::LaunchPlan {
+    let scenario = load(&a.run.scenario, a.run.horizon, &a.run.set.set)?;
+    let request = formation_runtime::launch::LaunchRequest {
         exe: std::env::current_exe().context("locating this binary")?,
-        scenario: path.to_path_buf(),
-        out: out.to_path_buf(),
-        horizon,
+        scenario: a.run.scenario.clone(),
+        out: a.run.out.clone(),
+        horizon: a.run.horizon,
         set: a.run.set.set.clone(),
-        run,
-        endpoint,
-        mode,
-        connect: net.connect.clone(),
+        record: a.run.record.clone(),
+        clock: a.clock.clock(),
+        overrun_limit: a.clock.overrun_limit,
+        net: a.net.flags(),
+        zenoh_config_dir: a.zenoh_config_dir.clone(),
         startup_timeout: a.timeouts.startup_timeout,
         step_timeout: a.timeouts.step_timeout,
-        agents,
-        grace: Duration::from_secs(3),
-        restart: a.restart.then_some(a.rejoin_timeout.unwrap_or(DEFAULT_REJOIN_TIMEOUT)),
         agents_per_process: a.agents_per_process,
-        record: record.map(Path::to_path_buf),
-        zenoh_config: configs,
-        clock,
-        overrun_limit: a.clock.overrun_limit,
+        restart: a.restart.then_some(a.rejoin_timeout.unwrap_or(DEFAULT_REJOIN_TIMEOUT)),
     };
-    let start = Instant::now();
-    let summary_path = out.join(output::SUMMARY_FILE);
-    // Checkpoints of an earlier run must not be resumed into this one.
-    if plan.restart.is_some() {
-        let dir = plan.checkpoint_dir();
-        if let Err(e) = std::fs::remove_dir_all(&dir) {
-            if e.kind() != std::io::ErrorKind::NotFound {
-                return Err(e).with_context(|| format!("{}: cannot remove old checkpoints", dir.display()));
-            }
-        }
-    }
-    // A summary left by an earlier run must not be taken for this run's account.
-    if let Err(e) = std::fs::remove_file(&summary_path) {
-        if e.kind() != std::io::ErrorKind::NotFound {
-            return Err(e).with_context(|| format!("{}: cannot remove the old summary", summary_path.display()));
-        }
-    }
-    // The plant's summary.json, if it wrote one (leniently: the plant may be
-    // half-way through writing it).
-    let summary = || output::read_summary(out).ok().flatten();
-    if let Err(e) = formation_runtime::launch::launch(&plan, &|| summary()?.failure) {
-        // A plant killed outright (kill -9) wrote no account: write it here.
-        if summary().is_none() {
-            write_launch_summary(&scenario, out, &e.to_string(), start.elapsed().as_secs_f64());
-        }
-        return Err(e.into());
-    }
-    // The plant's exit status says it too; this is the backstop.
-    if let Some(i) = summary().and_then(|s| s.integrity).filter(|i| !i.is_clean()) {
-        anyhow::bail!("run compromised: {} forged message(s) on {} (summary.json)", i.forged, i.keys.join(", "));
-    }
-    // Two publishers on one key leave the run's inputs ambiguous: say so.
-    if let Some(n) = summary().and_then(|s| s.dropped_messages).map(|d| d.conflicting).filter(|&n| n > 0) {
-        tracing::error!(
-            "launch: the plant saw {n} conflicting messages (two publishers on one key); \
-             the first of each was used, so this run may differ from `formation sim`"
-        );
-    }
+    let plan = request.plan(&scenario)?;
+    let place = plan.endpoint.clone().unwrap_or_else(|| "the endpoints of its Zenoh configuration".into());
+    println!("launch: run {:?} on {place}: plant, leader and {} agents", plan.run.as_str(), plan.agents);
+    let wall = formation_runtime::launch::run(&plan, &scenario)?;
     println!(
         "launch: {} done in {:.2} s -> {}",
         scenario.raw.name,
-        start.elapsed().as_secs_f64(),
-        out.join(output::TIMESERIES_FILE).display()
+        wall.as_secs_f64(),
+        a.run.out.join(output::TIMESERIES_FILE).display()
     );
     Ok(())
-}
-
-/// `summary.json` for a run whose plant died without writing one: the
-/// failure, and how far the rows on disk go. The metrics are those of no
-/// recorded step (`null`): they are the plant's to compute.
-fn write_launch_summary(scenario: &Scenario, out: &Path, failure: &str, wall: f64) {
-    let (rows, last) = rows_on_disk(&out.join(output::TIMESERIES_FILE));
-    let near = last.map_or("before step 0".to_string(), |k| format!("after step {k}"));
-    let failure = format!("{failure}; the plant wrote no summary; {rows} complete rows on disk, the last {near}");
-    let metrics = match RunRecorder::summary_only(scenario).finish() {
-        Ok(m) => m,
-        Err(e) => return tracing::error!("launch: {e}"),
-    };
-    let file = SummaryFile { failure: Some(failure), ..SummaryFile::new(scenario, &metrics, "launch", wall) };
-    match output::write_summary(out, &file) {
-        Ok(()) => tracing::warn!("launch: the plant left no summary.json; wrote one with the failure"),
-        Err(e) => tracing::error!("launch: writing summary.json: {e}"),
-    }
-}
-
-/// Complete rows of a `timeseries.csv` and the step of the last one.
-fn rows_on_disk(path: &Path) -> (u64, Option<u64>) {
-    let Ok(text) = std::fs::read_to_string(path) else { return (0, None) };
-    // Only newline-terminated lines are complete; the first is the header.
-    let complete = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
-    let rows: Vec<&str> = complete.lines().skip(1).collect();
-    let last = rows.last().and_then(|l| l.split(',').next()).and_then(|k| k.parse().ok());
-    (rows.len() as u64, last)
 }
 
 /// `formation view`: the live view of a run in the browser, or of a recording.
@@ -426,26 +270,10 @@ pub(crate) fn view(
         (None, None, Some(s)) => s.run.clone(),
         (None, None, None) => anyhow::bail!("--run: which run to view (or --scenario, whose run id is the default)"),
     };
-    let graph = scenario.as_ref().map_or_else(ViewGraph::default, |s| ViewGraph {
-        leader_agent: s.leader_agent(),
-        edges: s.graph.edges().iter().zip(&s.distances).map(|(&(i, j), &d)| (i as u32 + 1, j as u32 + 1, d)).collect(),
-    });
+    let graph = scenario.as_ref().map_or_else(ViewGraph::default, ViewGraph::of);
     // A recording is replayed onto a private loopback endpoint the view connects to.
     let zenoh = match recording {
-        Some(file) => {
-            let endpoint = free_loopback_endpoint()?;
-            let (file, listen) = (file.to_path_buf(), ZenohOptions::peer(vec![endpoint.clone()], Vec::new()));
-            let options = formation_runtime::record::ReplayOptions {
-                speed,
-                run: Some(run.clone()),
-                wait_subscriber: Duration::from_secs(30),
-            };
-            std::thread::spawn(move || match formation_runtime::record::replay(&listen, &file, &options) {
-                Ok(stats) => tracing::info!(puts = stats.puts, "view: the recording is played; Ctrl-C to stop"),
-                Err(e) => tracing::error!("view: replaying {}: {e}", file.display()),
-            });
-            ZenohOptions::peer(Vec::new(), vec![endpoint])
-        }
+        Some(file) => formation_runtime::view::play_recording(file, speed, &run)?,
         None => net.zenoh()?,
     };
     formation_runtime::view::serve(&zenoh, &run, graph, port, |url| {
@@ -482,277 +310,60 @@ pub(crate) fn bench_pong(net: &NetArgs, child: &ChildArgs) -> Result<()> {
     Ok(())
 }
 
-/// `formation bench`: the lockstep or the real-time benchmark; a flag of the
-/// other one is refused, not ignored.
+/// `formation bench`: the lockstep or the real-time benchmark
+/// (`formation_runtime::bench::run`), each result printed as it comes.
 pub(crate) fn bench_cmd(a: &BenchArgs) -> Result<()> {
-    if a.clock == crate::args::ClockArg::Realtime {
-        let lockstep_only = crate::args::first_given(&[
-            ("--iterations", a.iterations.is_some()),
-            ("--agents-per-process", a.agents_per_process.is_some()),
-            ("--zenoh-config", a.zenoh_config.is_some()),
-            ("--mode", a.mode.is_some()),
-            ("--connect", a.connect.is_some()),
-        ]);
-        if let Some(flag) = lockstep_only {
-            anyhow::bail!(
-                "{flag} applies to the lockstep bench: `bench --clock realtime` launches its runs on loopback \
-                 peers, one process per agent, and measures no round trip"
-            );
-        }
-        let periods = a.periods.clone().unwrap_or_else(|| vec![0.001, 0.005]);
-        return bench_realtime(&a.agents, &periods, a.steps, a.json.as_deref());
-    }
-    anyhow::ensure!(
-        a.periods.is_none(),
-        "--periods applies to `bench --clock realtime`: a lockstep step waits for every message and has no period"
-    );
-    let router = match a.mode.unwrap_or_default() {
-        Mode::Client => a.connect.as_deref(),
-        Mode::Peer => {
-            anyhow::ensure!(a.connect.is_none(), "--connect applies with --mode client (the router to go through)");
-            None
-        }
+    use formation_runtime::bench::{self, Measured};
+    let request = bench::BenchRequest {
+        exe: std::env::current_exe().context("locating this binary")?,
+        agents: a.agents.clone(),
+        steps: a.steps,
+        clock: a.clock.into(),
+        iterations: a.iterations,
+        json: a.json.clone(),
+        agents_per_process: a.agents_per_process,
+        zenoh_config: a.zenoh_config.clone(),
+        mode: a.mode,
+        connect: a.connect.clone(),
+        periods: a.periods.clone(),
     };
-    let setup =
-        BenchSetup { per_process: a.agents_per_process.unwrap_or(1), zenoh_config: a.zenoh_config.as_deref(), router };
-    bench(&a.agents, a.steps, a.iterations.unwrap_or(2000), a.json.as_deref(), &setup)
-}
-
-/// How `formation bench` connects its processes.
-#[derive(Debug)]
-pub(crate) struct BenchSetup<'a> {
-    /// Agents per agent process.
-    pub(crate) per_process: u32,
-    /// A Zenoh configuration file for every session.
-    pub(crate) zenoh_config: Option<&'a Path>,
-    /// Every process a client of this router (`None`: peers on loopback).
-    pub(crate) router: Option<&'a str>,
-}
-
-pub(crate) fn bench(
-    agents: &[usize],
-    steps: u64,
-    iterations: usize,
-    json: Option<&Path>,
-    setup: &BenchSetup<'_>,
-) -> Result<()> {
-    use formation_runtime::bench;
-    let per_process = setup.per_process;
-    // Every workload before anything runs: a bad --agents fails at once.
-    let mut workloads = std::collections::BTreeMap::new();
-    for &n in agents {
-        let text = bench::lockstep_scenario(n, steps as f64 * 0.001).with_context(|| {
-            format!(
-                "--agents {n}: above {} agents the benchmark runs a rows × cols grid, and {n} has no factors",
-                bench::POLYGON_MAX_AGENTS
-            )
-        })?;
-        workloads.insert(n, text);
-    }
-    let exe = std::env::current_exe().context("locating this binary")?;
-    let base = setup.zenoh_config.map(ConfigFile::load).transpose()?;
-    let mut net_args: Vec<String> =
-        setup.zenoh_config.map(|f| vec!["--zenoh-config".into(), f.display().to_string()]).unwrap_or_default();
-    if let Some(router) = setup.router {
-        net_args.extend(["--mode".into(), "client".into(), "--connect".into(), router.into()]);
-    } else {
-        net_args.extend(["--mode".into(), "peer".into()]);
-    }
-    let endpoint = free_loopback_endpoint()?;
-    let run = format!("bench-{}", std::process::id());
-    // Ping-pong between this process (listening) and a child (connecting), same settings as a run.
-    let mut child = std::process::Command::new(&exe)
-        .args(["bench-pong", "--run", &run, "--endpoint", &endpoint, "--exit-with-parent"])
-        .args(&net_args)
-        .stdin(std::process::Stdio::piped())
-        .spawn()
-        .context("starting the pong process")?;
-    let ping_opts = match setup.router {
-        Some(router) => ZenohOptions::client(vec![router.to_string()]),
-        None => ZenohOptions::peer(vec![endpoint.clone()], Vec::new()),
-    };
-    let rtt = bench::ping(&ping_opts.with_base(base), &RunId::new(run.clone())?, 64, 200, iterations);
-    let _ = child.kill();
-    let _ = child.wait();
-    let rtt = rtt?;
-    let via = setup.router.map_or_else(|| "peers".to_string(), |r| format!("clients of {r}"));
-    println!(
-        "zenoh ping-pong, 64 B, 2 processes ({via}): p50 {:.1} us, p99 {:.1} us, mean {:.1} us ({} samples)",
-        rtt.p50_us, rtt.p99_us, rtt.mean_us, rtt.samples
-    );
-    let dir = std::env::temp_dir().join(format!("formation-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
-    let mut results = Vec::new();
-    for &n in agents {
-        let path = dir.join(format!("workload-{n}.toml"));
-        std::fs::write(&path, &workloads[&n]).with_context(|| format!("{}: cannot write", path.display()))?;
-        let out = dir.join(format!("run-{n}"));
-        let log = dir.join(format!("launch-{n}.log"));
-        let status = std::process::Command::new(&exe)
-            .args([
-                "launch",
-                &path.display().to_string(),
-                "--out",
-                &out.display().to_string(),
-                "--run",
-                &format!("{run}-{n}"),
-                "--agents-per-process",
-                &per_process.to_string(),
-                "--endpoint",
-                &free_loopback_endpoint()?,
-                "--no-plot",
-            ])
-            .args(&net_args)
-            .stdout(std::process::Stdio::null())
-            .stderr(std::fs::File::create(&log).with_context(|| format!("{}: cannot create", log.display()))?)
-            .status()
-            .context("running launch")?;
-        // The log stays (with the scenario) when the launch failed.
-        anyhow::ensure!(
-            status.success(),
-            "bench: launch with {n} agents failed ({status}); its log: {}",
-            log.display()
-        );
-        let sps = output::read_summary(&out)?
-            .with_context(|| format!("{}: no summary.json", out.display()))?
-            .performance
-            .steps_per_second;
-        let step_us = 1e6 / sps;
-        println!(
-            "lockstep N = {n:>3}, {per_process} per process: {step_us:8.1} us per step = {:.2} round trips = {:.0} steps/s ({} steps)",
-            step_us / rtt.p50_us,
-            sps,
-            steps + 1,
-        );
-        results.push(serde_json::json!({
-            "agents": n,
-            "agents_per_process": per_process,
-            "mode": if setup.router.is_some() { "client" } else { "peer" },
-            "step_us": step_us,
-            "steps_per_second": sps,
-            "round_trips": step_us / rtt.p50_us
-        }));
-    }
-    let _ = std::fs::remove_dir_all(&dir);
-    if let Some(path) = json {
-        let doc = serde_json::json!({ "ping_pong": rtt, "lockstep": results });
-        std::fs::write(path, serde_json::to_string_pretty(&doc)? + "\n")
-            .with_context(|| format!("{}: cannot write", path.display()))?;
-    }
-    Ok(())
-}
-
-/// `formation bench --clock realtime`: for each (N, Δ), a real-time launch
-/// of the polygon workload for `ticks` ticks, read back from its
-/// summary.json; first, as the anchor of the same run, the lateness of a bare
-/// thread timer (what the plant's loop waits with) and of a tokio timer at Δ.
-pub(crate) fn bench_realtime(agents: &[usize], periods: &[f64], ticks: u64, json: Option<&Path>) -> Result<()> {
-    use formation_runtime::bench::{self, TickTimer};
-    anyhow::ensure!(
-        periods.len() == 1 || periods.len() == agents.len(),
-        "--periods: give one period, or one per --agents entry ({} given for {} agent counts)",
-        periods.len(),
-        agents.len()
-    );
-    for &p in periods {
-        anyhow::ensure!(p.is_finite() && p > 0.0, "--periods: {p} is not a positive number of seconds");
-    }
-    let ticks32 = u32::try_from(ticks).context("--steps: too many ticks")?;
-    let exe = std::env::current_exe().context("locating this binary")?;
-    let dir = std::env::temp_dir().join(format!("formation-bench-rt-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
-    let on_time = |rt: &output::Realtime| 1.0 - rt.ticks_late as f64 / rt.ticks.max(1) as f64;
-    let mut results = Vec::new();
-    for (i, &n) in agents.iter().enumerate() {
-        let period = periods[if periods.len() == 1 { 0 } else { i }];
-        let dt = Duration::from_secs_f64(period);
-        let mut anchors = serde_json::Map::new();
-        let timers = [("thread", TickTimer::Thread), ("plant", TickTimer::ThreadLowSlack), ("tokio", TickTimer::Tokio)];
-        for (name, timer) in timers {
-            let mut late = bench::tick_lateness(timer, dt, ticks32.min(2000))?;
-            let within = late.iter().filter(|&&l| l <= 200e-6).count() as f64 / late.len().max(1) as f64;
-            let q = output::Quantiles::of(&mut late);
+    bench::run(&request, &mut |measured| {
+        match measured {
+        Measured::PingPong { round_trip: rtt, router } => {
+            let via = router.map_or_else(|| "peers".to_string(), |r| format!("clients of {r}"));
             println!(
-                "timer {name:>6} at {:.3} ms: {:5.1} % of ticks within 200 us, lateness p50 {:.0} us, p99 {:.0} us, max {:.0} us",
-                period * 1e3,
-                within * 100.0,
-                q.p50.unwrap_or(f64::NAN) * 1e6,
-                q.p99.unwrap_or(f64::NAN) * 1e6,
-                q.max.unwrap_or(f64::NAN) * 1e6
+                "zenoh ping-pong, 64 B, 2 processes ({via}): p50 {:.1} us, p99 {:.1} us, mean {:.1} us ({} samples)",
+                rtt.p50_us, rtt.p99_us, rtt.mean_us, rtt.samples
             );
-            anchors.insert(name.into(), serde_json::json!({ "within_200us": within, "lateness": q }));
         }
-        let path = dir.join(format!("polygon-{n}.toml"));
-        std::fs::write(&path, bench::polygon_scenario_at(n, ticks as f64 * period, period))
-            .with_context(|| format!("{}: cannot write", path.display()))?;
-        let out = dir.join(format!("run-{n}"));
-        let status = std::process::Command::new(&exe)
-            .args(["launch", &path.display().to_string(), "--out", &out.display().to_string()])
-            .args(["--run", &format!("bench-rt-{}-{n}", std::process::id()), "--clock", "realtime"])
-            .args(["--endpoint", &free_loopback_endpoint()?, "--no-plot"])
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .status()
-            .context("running launch")?;
-        let summary = output::read_summary(&out)?.with_context(|| format!("{}: no summary.json", out.display()))?;
-        let rt = summary.realtime.with_context(|| format!("{}: no realtime account", out.display()))?;
-        let l = &rt.tick_lateness;
-        println!(
-            "realtime N = {n:>3} at {:.3} ms: {:5.1} % of ticks within 200 us, lateness p50 {:.0} us, p99 {:.0} us, max {:.0} us, {} of {} ticks overran a period{}",
+        Measured::Lockstep(r) => println!(
+            "lockstep N = {:>3}, {} per process: {:8.1} us per step = {:.2} round trips = {:.0} steps/s ({} steps)",
+            r.agents, r.agents_per_process, r.step_us, r.round_trips, r.steps_per_second, r.steps,
+        ),
+        Measured::Timer { name, period, within_200us, lateness: q } => println!(
+            "timer {name:>6} at {:.3} ms: {:5.1} % of ticks within 200 us, lateness p50 {:.0} us, p99 {:.0} us, max {:.0} us",
             period * 1e3,
-            on_time(&rt) * 100.0,
-            l.p50.unwrap_or(f64::NAN) * 1e6,
-            l.p99.unwrap_or(f64::NAN) * 1e6,
-            l.max.unwrap_or(f64::NAN) * 1e6,
-            rt.ticks_overrun,
-            rt.ticks,
-            match (&summary.failure, status.success()) {
-                (_, true) => String::new(),
-                (Some(f), false) => format!(" (the run failed: {f})"),
-                (None, false) => format!(" (the run failed: {status})"),
-            }
-        );
-        results.push(serde_json::json!({
-            "agents": n,
-            "period": period,
-            "within_200us": on_time(&rt),
-            "realtime": rt,
-            "anchors": anchors,
-            "run_succeeded": status.success(),
-        }));
+            within_200us * 100.0,
+            q.p50.unwrap_or(f64::NAN) * 1e6,
+            q.p99.unwrap_or(f64::NAN) * 1e6,
+            q.max.unwrap_or(f64::NAN) * 1e6
+        ),
+        Measured::Realtime { agents: n, period, within_200us, realtime: rt, failure } => {
+            let l = &rt.tick_lateness;
+            println!(
+                "realtime N = {n:>3} at {:.3} ms: {:5.1} % of ticks within 200 us, lateness p50 {:.0} us, p99 {:.0} us, max {:.0} us, {} of {} ticks overran a period{}",
+                period * 1e3,
+                within_200us * 100.0,
+                l.p50.unwrap_or(f64::NAN) * 1e6,
+                l.p99.unwrap_or(f64::NAN) * 1e6,
+                l.max.unwrap_or(f64::NAN) * 1e6,
+                rt.ticks_overrun,
+                rt.ticks,
+                failure.map_or_else(String::new, |f| format!(" (the run failed: {f})"))
+            );
+        }
     }
-    let _ = std::fs::remove_dir_all(&dir);
-    if let Some(path) = json {
-        let doc = serde_json::json!({ "realtime": results });
-        std::fs::write(path, serde_json::to_string_pretty(&doc)? + "\n")
-            .with_context(|| format!("{}: cannot write", path.display()))?;
-    }
-    Ok(())
-}
-
-/// A modelled `[network]` is for `formation sim` and `sweep`, and for the
-/// real-time runtime, which injects it on the real links; lockstep would
-/// ignore it, so it is refused there rather than silently ignored. A
-/// real-time run waits for no one, so it takes no restarts.
-fn check_clock(scenario: &Scenario, path: &Path, choice: &ClockArgs, waits_for_loss: bool) -> Result<()> {
-    let clock = choice.clock();
-    if clock == Clock::Lockstep && choice.overrun_limit.is_some() {
-        anyhow::bail!(
-            "--overrun-limit applies to --clock realtime: a lockstep run waits for every message and has no \
-             schedule to overrun"
-        );
-    }
-    if clock == Clock::Lockstep && scenario.network.is_some() {
-        anyhow::bail!(
-            "{}: network: lockstep runs over the real links as they are; the [network] model runs in \
-             `formation sim`, `formation sweep --latency/--loss` and on real links with --clock realtime \
-             (remove [network], or give --clock realtime)",
-            path.display()
-        );
-    }
-    if clock == Clock::Realtime && waits_for_loss {
-        anyhow::bail!("--clock realtime with --restart or --on-loss wait: a real-time run waits for no one");
-    }
+    })?;
     Ok(())
 }
 
@@ -761,7 +372,7 @@ pub(crate) fn plant(a: &PlantArgs) -> Result<()> {
     a.child.arm(Role::Plant);
     let s = load(&a.run.scenario, a.run.horizon, &a.run.set.set)?;
     let wait = a.on_loss == OnLoss::Wait;
-    check_clock(&s, &a.run.scenario, &a.clock, wait)?;
+    formation_runtime::launch::check_clock(&s, &a.run.scenario, a.clock.clock(), a.clock.overrun_limit, wait)?;
     anyhow::ensure!(
         wait || a.rejoin_timeout.is_none(),
         "--rejoin-timeout applies with --on-loss wait: with --on-loss fail a death ends the run at once"
