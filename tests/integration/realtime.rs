@@ -339,3 +339,36 @@ fn the_paper_run_at_1_ms_says_what_happened_whatever_the_machine() {
     }
     eprintln!("the paper at 1 ms: {} ({ticks} ticks, {} overrun)", summary["failure"], rt["ticks_overrun"]);
 }
+
+#[test]
+fn the_delay_robust_variant_holds_the_paper_formation_over_20_ms_links_in_real_time() {
+    // scenarios/paper-robust-realtime.toml: Example 2 at Δ = 5 ms with
+    // [controller.robust] and 20 ms, 2 ms jitter, 5 % loss injected on every
+    // real link. Measured: max ADE after the transient 1.8e-2 m (4 s runs;
+    // the model 1.3e-2), five times inside the 0.1 m a run must hold to.
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-robust-realtime");
+    let out = dir.path().join("robust");
+    let o = launch_realtime(&scen, &out, "3", "rt-robust", ANY_OVERRUN);
+    o.assert_success("launch --clock realtime of the robust scenario");
+    let summary = support::read_json(&out.join("summary.json"));
+    assert_account_adds_up(&out, &summary);
+    assert_eq!(summary["controller"]["robust"], "predict", "{}", summary["controller"]);
+    let m = &summary["metrics"];
+    let worst = f(&m["max_ade_after_transient"]);
+    assert!(worst <= 0.1, "the formation must hold over 20 ms links: max ADE after the transient {worst} m: {m}");
+    // The injected latency is really there: the inputs are that old.
+    let ages = &summary["realtime"]["input_age"];
+    assert!(f(&ages["states"]["p50"]) >= 0.02, "{ages}");
+    // The same run with the paper's law loses the formation (at Δ = 5 ms it
+    // diverges even without latency): the variant is what holds it.
+    let paper_out = dir.path().join("paper");
+    let mut extra = ANY_OVERRUN.to_vec();
+    extra.extend(["--set", "controller.robust.enabled=false"]);
+    let o = launch_realtime(&scen, &paper_out, "3", "rt-paper", &extra);
+    let held = o.status.success()
+        && support::read_json(&paper_out.join("summary.json"))["metrics"]["max_ade_after_transient"]
+            .as_f64()
+            .is_some_and(|m| m <= 0.1);
+    assert!(!held, "the paper's law was expected to lose this formation: {}", o.stderr);
+}

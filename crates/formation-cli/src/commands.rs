@@ -169,6 +169,34 @@ pub(crate) fn check(path: &Path, set: &[String]) -> Result<()> {
         s.horizon(),
         s.run.as_str()
     );
+    let max_degree = (0..s.agent_count()).map(|i| s.graph.neighbors(i).len()).max().unwrap_or(0);
+    let gains = s.gains();
+    let m = formation_core::delay_robust::predict_margin(&gains, s.control_period(), max_degree);
+    let ms = |x: f64| format!("{:.3} ms", x * 1e3);
+    println!(
+        "{}: delay margin (linearised, g up to {}): the paper's law holds a loop delay below {} (fastest loop \
+         {:.0} s^-1), about {} per link (state and control hops, one period of hold)",
+        path.display(),
+        m.g_upper,
+        ms(m.paper_loop_delay),
+        m.paper_gain,
+        ms(m.paper_link_latency)
+    );
+    if let (Some(r), Some(d), Some(link)) = (&gains.robust, m.robust_full_gain_delay, m.robust_full_gain_link) {
+        let design = match r.design {
+            formation_core::delay_robust::RobustDesign::Predict => "predict",
+            formation_core::delay_robust::RobustDesign::Bound => "bound",
+        };
+        println!(
+            "{}: [controller.robust] {design}: the gains are bounded by the measured loop delay for a margin of {} \
+             times it; the paper's gains are kept below a loop delay of {} (about {} per link), lowered as \
+             1/delay above (docs/realtime.md: measured margins)",
+            path.display(),
+            r.safety,
+            ms(d),
+            ms(link)
+        );
+    }
     if let Some(network) = &s.network {
         use formation_core::network::Link;
         let links: Vec<String> = Link::ALL

@@ -152,13 +152,20 @@ impl DelayRobust {
         Self { settings, state, control_period, g_lower }
     }
 
+    /// The first instant of the plant's grid at or after `t`: a control that
+    /// arrives at t acts from there (the plant holds each control over a
+    /// period; in real time it takes a control at its next tick).
+    fn on_grid(&self, t: f64) -> f64 {
+        let dt = self.control_period;
+        (t / dt - 1e-9).ceil() * dt
+    }
+
     /// The control the plant holds at plant time `tau`, when a control sent at
-    /// t reaches it at t + `latency` (zero before the first).
+    /// t acts from the grid instant after t + `latency` (zero before the first).
     fn applied(&self, tau: f64, latency: f64) -> Option<&[f64]> {
-        // The newest sent at or before tau − latency; a hair of slack so that
-        // a control sent at an instant counts at that instant.
-        let cut = tau - latency + 1e-9 * self.control_period;
-        let i = self.state.sent.partition_point(|c| c.t <= cut);
+        // A hair of slack, so that a control acting from an instant counts there.
+        let cut = tau + 1e-9 * self.control_period;
+        let i = self.state.sent.partition_point(|c| self.on_grid(c.t + latency) <= cut);
         i.checked_sub(1).map(|i| self.state.sent[i].u.as_slice())
     }
 
@@ -189,8 +196,10 @@ impl DelayRobust {
         let degree = neighbors.len().max(1) as f64;
         let own_age = (now - own.t).max(0.0);
         let latency = self.settings.control_latency.unwrap_or(own_age);
-        // Loop delay: the own state's age, the way back, and one period of hold.
-        let measured = own_age + latency + self.control_period;
+        // The control computed now acts from `acts`; the loop delay runs from
+        // the own state's sampling to the end of that period of hold.
+        let acts = self.on_grid(now + latency).max(own.t);
+        let measured = acts - own.t + self.control_period;
         let delay = match self.state.delay {
             // Back down by the share of a hold time since the last step: an
             // exponential return, time constant DELAY_HOLD.
@@ -209,7 +218,7 @@ impl DelayRobust {
         };
         let predicted = match self.settings.design {
             RobustDesign::Bound => None,
-            RobustDesign::Predict => Some(self.predict(now + latency, latency, own, neighbors, broadcast)),
+            RobustDesign::Predict => Some(self.predict(acts, latency, omega, own, neighbors, broadcast)),
         };
         (caps, predicted)
     }
@@ -218,19 +227,22 @@ impl DelayRobust {
         &mut self,
         end: f64,
         latency: f64,
+        omega: f64,
         own: &AgentState,
         neighbors: &[&AgentState],
         broadcast: &LeaderBroadcast,
     ) -> Predicted {
         let d = own.p.len();
         let g_hat = self.settings.nominal_gain(self.g_lower);
-        // Observer: d̂ ← d̂ + α (Δv/δ − ĝ ū − d̂) on every new own state.
+        // Observer: d̂ ← d̂ + α (Δv/δ − ĝ ū − d̂) on every new own state. It
+        // is a loop through the delay too: its rate is bounded by ω.
+        let time_constant = self.settings.observer.max(1.0 / omega);
         if let Some((t_prev, v_prev)) = &self.state.own_prev {
             let delta = own.t - t_prev;
             if delta > 0.0 {
                 let mut mean_u = vec![0.0; d];
                 self.integrate_applied(*t_prev, own.t, latency, 1.0 / delta, &mut mean_u);
-                let alpha = (delta / self.settings.observer).min(1.0);
+                let alpha = (delta / time_constant).min(1.0);
                 for l in 0..d {
                     let raw = (own.v[l] - v_prev[l]) / delta - g_hat * mean_u[l];
                     self.state.disturbance[l] += alpha * (raw - self.state.disturbance[l]);
@@ -313,6 +325,57 @@ impl DelayRobust {
     }
 }
 
+/// What the linearised analysis predicts for a scenario's law (`formation
+/// check`; docs/realtime.md): the loops closed through the messages, each an
+/// integrator loop ω e^{−sD}/s with a phase margin while ωD < π/2.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MarginPrediction {
+    /// ḡ the analysis assumed (the robust table's, else Example 2's bound 2).
+    pub g_upper: f64,
+    /// The fastest loop of the paper's law (s⁻¹): the larger of the loop of
+    /// s_i, ḡ c_min with c_min of eq. (C) at ∫Υ² = 0, and the relative
+    /// velocity loop through σ̇_i, ḡ k_v |N_i| / g̲.
+    pub paper_gain: f64,
+    /// The paper law's loop delay margin π/(2ω) (s).
+    pub paper_loop_delay: f64,
+    /// The same per link, two hops and one period of hold: (D − Δ)/2 (s).
+    pub paper_link_latency: f64,
+    /// With the variant: the loop delay up to which it keeps the paper's gains
+    /// (above it they fall as 1/delay, holding the margin at κ × the delay).
+    pub robust_full_gain_delay: Option<f64>,
+    /// The same per link (s).
+    pub robust_full_gain_link: Option<f64>,
+}
+
+/// The prediction for `gains` at control period `control_period`, on a graph
+/// whose largest neighbourhood is `max_degree`.
+pub fn predict_margin(
+    gains: &crate::controller::ControlGains,
+    control_period: f64,
+    max_degree: usize,
+) -> MarginPrediction {
+    let g_upper = gains.robust.as_ref().map_or(2.0, |r| r.g_upper);
+    let degree = max_degree.max(1) as f64;
+    let c_min = gains.gamma / gains.g_lower * (1.0 + gains.k_c / (2.0 * gains.gamma));
+    let paper_gain = (g_upper * c_min).max(g_upper * gains.k_v * degree / gains.g_lower);
+    let paper_loop_delay = std::f64::consts::FRAC_PI_2 / paper_gain;
+    let per_link = |d: f64| ((d - control_period) / 2.0).max(0.0);
+    let full = gains.robust.as_ref().map(|r| {
+        let rho = r.residual_gain(gains.g_lower);
+        // The caps bind once ω(D)/ρ < c_min, or ω(D) g̲/(ρ|N_i|) < k_v.
+        let need = (rho * c_min).max(rho * gains.k_v * degree / gains.g_lower);
+        std::f64::consts::FRAC_PI_2 / (r.safety * need)
+    });
+    MarginPrediction {
+        g_upper,
+        paper_gain,
+        paper_loop_delay,
+        paper_link_latency: per_link(paper_loop_delay),
+        robust_full_gain_delay: full,
+        robust_full_gain_link: full.map(per_link),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -350,12 +413,40 @@ mod tests {
         let (t_own, p_own, v_own) = history[70].clone();
         let own = AgentState { step: 70, t: t_own, agent: 1, p: p_own, v: v_own };
         let b = LeaderBroadcast { step: 70, t: t_own, e_r: vec![0.0; 2], e_r_dot: vec![0.0; 2], v_r: vec![0.0; 2] };
-        let predicted = r.predict(0.75 + latency, latency, &own, &[], &b);
+        let predicted = r.predict(0.75 + latency, latency, 1.0, &own, &[], &b);
         let (_, p_true, v_true) = &history[78];
         for l in 0..2 {
             assert!((predicted.own.p[l] - p_true[l]).abs() < 1e-12, "{:?} vs {p_true:?}", predicted.own.p);
             assert!((predicted.own.v[l] - v_true[l]).abs() < 1e-12, "{:?} vs {v_true:?}", predicted.own.v);
         }
+    }
+
+    #[test]
+    fn the_papers_law_is_predicted_to_hold_a_few_milliseconds() {
+        let gains = crate::controller::ControlGains {
+            k_v: 15.0,
+            k_r: 3.0,
+            b: 3.0,
+            gamma: 2.0,
+            k_c: 200.0,
+            g_lower: 0.5,
+            dead_zone: 0.01,
+            sign_eps: 0.0,
+            law: crate::controller::ControlLaw::Proof,
+            delay_compensation: true,
+            robust: None,
+        };
+        // c_min = (2/0.5)(1 + 50) = 204, ḡ c_min = 408 s⁻¹ > ḡ k_v 3/g̲ = 180.
+        let m = predict_margin(&gains, 0.001, 3);
+        assert!((m.paper_gain - 408.0).abs() < 1e-9);
+        assert!((m.paper_loop_delay - std::f64::consts::FRAC_PI_2 / 408.0).abs() < 1e-15);
+        assert!((m.paper_link_latency - (m.paper_loop_delay - 0.001) / 2.0).abs() < 1e-15);
+        assert_eq!(m.robust_full_gain_delay, None);
+        let robust = crate::controller::ControlGains { robust: Some(settings(None)), ..gains };
+        let m = predict_margin(&robust, 0.001, 3);
+        // The fixture has ḡ = 1 over g̲ = 0.5: ρ = (1 − 0.5)/2 = 0.25, κ = 2.
+        let want = std::f64::consts::FRAC_PI_2 / (2.0 * (0.25 * 204.0f64).max(0.25 * 15.0 * 3.0 / 0.5));
+        assert!((m.robust_full_gain_delay.unwrap() - want).abs() < 1e-15);
     }
 
     #[test]

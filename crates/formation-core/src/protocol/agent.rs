@@ -149,6 +149,10 @@ struct RealtimeInputs {
     idle: u64,
     /// The steps of the inputs last answered: own, the neighbours', the broadcast.
     used: Vec<u64>,
+    /// Real time: how old the newest own state was when it arrived (s, the
+    /// driver's measurement), so that the delay-robust variant knows the
+    /// plant time it answers at.
+    own_age: f64,
 }
 
 /// What a real-time agent answers.
@@ -211,8 +215,21 @@ impl AgentMachine {
             broadcast: LeaderBroadcast { step: 0, t: 0.0, e_r: Vec::new(), e_r_dot: Vec::new(), v_r: Vec::new() },
             idle: 0,
             used: Vec::with_capacity(self.sources.len() + 1),
+            own_age: 0.0,
         }));
         self
+    }
+
+    /// Real time: the newest own state taken was `age` seconds old on
+    /// arrival (from its publication stamp); the answer to it is for plant
+    /// time t + `age`, which the delay-robust variant predicts from (the
+    /// paper's law does not use it). Ignored in lockstep and when sampled.
+    pub fn handle_own_age(&mut self, age: f64) {
+        if let Schedule::Realtime(rt) = &mut self.schedule {
+            if matches!(rt.trigger, Trigger::Fresh(_)) && age.is_finite() {
+                rt.own_age = age.max(0.0);
+            }
+        }
     }
 
     /// Sampling instant k of the shared clock came (sampled schedule only).
@@ -613,7 +630,7 @@ impl RealtimeInputs {
         // (the inputs keep their own sampling times `t`).
         let now = match instant {
             Some(k) => k as f64 * controller.config().control_period,
-            None => self.own.t,
+            None => self.own.t + self.own_age,
         };
         controller.step_at(now, &self.own, &self.neighbors, &self.broadcast, out)?;
         Ok(Some(k))

@@ -424,6 +424,9 @@ fn took(node: &Wire, a: &mut Agent, key: &str, taken: Taken, stamp: Option<Syste
     if let Some(st) = &mut a.stamps {
         if taken.own_state {
             st.states = stamp;
+            if let Some(s) = stamp {
+                a.machine.handle_own_age(age(SystemTime::now(), s));
+            }
         }
         if let Some(tag) = taken.broadcast {
             st.broadcast = stamp_of(tag);
