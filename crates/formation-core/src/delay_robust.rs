@@ -315,10 +315,10 @@ impl DelayRobust {
     /// The control sent at `now`, kept for the prediction.
     pub(crate) fn sent(&mut self, now: f64, u: &[f64]) {
         let sent = &mut self.state.sent;
-        if sent.back().is_some_and(|c| c.t >= now) {
-            sent.pop_back();
-        }
-        sent.push_back(SentControl { t: now, u: u.to_vec() });
+        // Kept in sending order: a real-time `now` (a state's time plus its
+        // measured age) can come out a hair earlier than the last one.
+        let t = sent.back().map_or(now, |c| c.t.max(now));
+        sent.push_back(SentControl { t, u: u.to_vec() });
         while sent.len() > MAX_SENT || (sent.len() > 1 && sent[1].t <= now - HISTORY) {
             sent.pop_front();
         }
