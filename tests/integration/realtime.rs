@@ -344,8 +344,9 @@ fn the_paper_run_at_1_ms_says_what_happened_whatever_the_machine() {
 fn the_delay_robust_variant_holds_the_paper_formation_over_20_ms_links_in_real_time() {
     // scenarios/paper-robust-realtime.toml: Example 2 at Δ = 5 ms with
     // [controller.robust] and 20 ms, 2 ms jitter, 5 % loss injected on every
-    // real link. Measured: max ADE after the transient 1.8e-2 m (4 s runs;
-    // the model 1.3e-2), five times inside the 0.1 m a run must hold to.
+    // real link. Measured on 3 s runs: max ADE after the transient
+    // 0.011–0.024 m idle, up to 0.037 m with two CPU hogs beside it; the run
+    // must hold to 0.1 m.
     let dir = support::tempdir();
     let scen = support::scenario("paper-robust-realtime");
     let out = dir.path().join("robust");

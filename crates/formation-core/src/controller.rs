@@ -461,7 +461,6 @@ impl AgentController {
             }
         });
         if result.is_ok() {
-            robust.compensate(&mut out.u);
             robust.sent(now, &out.u);
             out.step = own.step;
         }

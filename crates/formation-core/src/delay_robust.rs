@@ -18,7 +18,10 @@
 //!   observed acceleration; neighbours and the target are extrapolated from
 //!   their last state and rate. What the prediction gets wrong is only
 //!   (g − ĝ)·u, so the cap applies to the residual gain ρ = (ḡ − g̲)/2
-//!   instead of ḡ.
+//!   instead of ḡ. The observed acceleration enters the prediction only:
+//!   cancelling it in the control too was more accurate in the model, but
+//!   fed the error of a control's real application instant (up to a tick)
+//!   back into u on real processes (docs/realtime.md).
 //!
 //! Everything is a function of the message timestamps (`t`) and the time
 //! `now` the driver gives: no clock is read here.
@@ -301,15 +304,6 @@ impl DelayRobust {
             v_r: (0..d).map(|l| broadcast.v_r[l] + h * v_dot[l]).collect(),
         };
         Predicted { own: own_pred, neighbors, broadcast: bc }
-    }
-
-    /// Cancels the observed acceleration: u ← u − d̂/ĝ (`Predict` only).
-    pub(crate) fn compensate(&self, u: &mut [f64]) {
-        if self.settings.design != RobustDesign::Predict {
-            return;
-        }
-        let g_hat = self.settings.nominal_gain(self.g_lower);
-        u.iter_mut().zip(&self.state.disturbance).for_each(|(u, d)| *u -= d / g_hat);
     }
 
     /// The control sent at `now`, kept for the prediction.
