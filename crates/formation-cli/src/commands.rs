@@ -183,15 +183,12 @@ pub(crate) fn check(path: &Path, set: &[String]) -> Result<()> {
         ms(m.paper_link_latency)
     );
     if let (Some(r), Some(d), Some(link)) = (&gains.robust, m.robust_full_gain_delay, m.robust_full_gain_link) {
-        let design = match r.design {
-            formation_core::delay_robust::RobustDesign::Predict => "predict",
-            formation_core::delay_robust::RobustDesign::Bound => "bound",
-        };
         println!(
-            "{}: [controller.robust] {design}: the gains are bounded by the measured loop delay for a margin of {} \
+            "{}: [controller.robust] {}: the gains are bounded by the measured loop delay for a margin of {} \
              times it; the paper's gains are kept below a loop delay of {} (about {} per link), lowered as \
              1/delay above (docs/realtime.md: measured margins)",
             path.display(),
+            r.design.name(),
             r.safety,
             ms(d),
             ms(link)

@@ -42,8 +42,9 @@ const HISTORY: f64 = 2.0;
 /// And at most this many of them, whatever the control period.
 const MAX_SENT: usize = 8192;
 
-/// Which design of the variant runs.
+/// Which design of the variant runs (`controller.robust.design`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
 pub enum RobustDesign {
     /// Prediction over the measured ages, with the gains bounded by the
     /// delay for the residual (g − ĝ).
@@ -68,6 +69,16 @@ pub struct RobustSettings {
     /// The latency of the control on its way back to the plant (s); `None`:
     /// taken equal to the own state's measured age (symmetric links).
     pub control_latency: Option<f64>,
+}
+
+impl RobustDesign {
+    /// The design's name as the scenario and `summary.json` spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            RobustDesign::Predict => "predict",
+            RobustDesign::Bound => "bound",
+        }
+    }
 }
 
 impl RobustSettings {

@@ -95,10 +95,7 @@ impl RunSettings {
             sign_eps: c.sign_eps,
             delay_compensation: c.delay_compensation,
             nn_enabled: scenario.raw.nn.enabled,
-            robust: scenario.gains().robust.map(|r| match r.design {
-                formation_core::delay_robust::RobustDesign::Predict => "predict",
-                formation_core::delay_robust::RobustDesign::Bound => "bound",
-            }),
+            robust: scenario.gains().robust.map(|r| r.design.name()),
         }
     }
 }

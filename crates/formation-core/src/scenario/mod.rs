@@ -21,7 +21,7 @@ mod fixtures;
 
 pub use raw::{
     ModelSpec, NnSettingsRaw, OutputSettings, RawAgent, RawController, RawFormation, RawLink, RawNetwork, RawRobust,
-    RawRobustDesign, RawScenario, RawTarget, RawTime, ShapeSpec,
+    RawScenario, RawTarget, RawTime, ShapeSpec,
 };
 pub use validate::{MAX_AGENTS, MAX_NEURONS, MAX_STEPS, MAX_UPSILON_WINDOW};
 

@@ -3,6 +3,7 @@
 
 use crate::controller::{ControlLaw, ControllerKind};
 use crate::dde::Method;
+use crate::delay_robust::RobustDesign;
 use crate::leader::Target;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -171,7 +172,7 @@ pub struct RawRobust {
     pub enabled: bool,
     /// `predict` (default) or `bound`.
     #[serde(default)]
-    pub design: RawRobustDesign,
+    pub design: RobustDesign,
     /// κ ≥ 1: the designed delay margin over the measured loop delay.
     #[serde(default = "two")]
     pub safety: f64,
@@ -184,17 +185,6 @@ pub struct RawRobust {
     /// Latency of the control back to the plant, s; default: the own state's measured age.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub control_latency: Option<f64>,
-}
-
-/// `controller.robust.design`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum RawRobustDesign {
-    /// Prediction over the measured ages, gains bounded for the residual.
-    #[default]
-    Predict,
-    /// Gains bounded by the delay alone.
-    Bound,
 }
 
 fn observer_default() -> f64 {

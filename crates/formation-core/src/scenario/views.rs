@@ -3,9 +3,9 @@
 //! τ_M; nothing of the plant's model or true delay), the leader's logic, and
 //! small accessors.
 
-use super::{ModelSpec, RawRobustDesign, Scenario};
+use super::{ModelSpec, Scenario};
 use crate::controller::{AgentConfig, ControlGains, Neighbor, NnSettings};
-use crate::delay_robust::{RobustDesign, RobustSettings};
+use crate::delay_robust::RobustSettings;
 use crate::dynamics::{AgentModel, DoubleIntegrator, PaperExample2Model};
 use crate::leader::Leader;
 use crate::messages::{AgentSetup, LeaderSetup};
@@ -77,10 +77,7 @@ impl Scenario {
             law: c.law,
             delay_compensation: c.delay_compensation,
             robust: c.robust.as_ref().filter(|r| r.enabled).map(|r| RobustSettings {
-                design: match r.design {
-                    RawRobustDesign::Predict => RobustDesign::Predict,
-                    RawRobustDesign::Bound => RobustDesign::Bound,
-                },
+                design: r.design,
                 safety: r.safety,
                 g_upper: r.g_upper,
                 observer: r.observer,
