@@ -21,6 +21,7 @@
 
 use crate::error::{invalid, io, ReportError, Result};
 use crate::plot::{plot_network, NetworkPoint, PlotOptions};
+use formation_core::delay_robust::RobustDesign;
 use formation_core::metrics::Summary;
 use formation_core::network::{AsyncEngine, NetworkStats};
 use formation_core::scenario::{RawNetwork, Scenario};
@@ -35,6 +36,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 pub const NETWORK_CSV: &str = "network.csv";
 /// File name of the figure.
 pub const NETWORK_PNG: &str = "network.png";
+/// The paper's law's cells when the scenario runs the delay-robust variant.
+pub const NETWORK_PAPER_CSV: &str = "network-paper.csv";
 /// Default `hold_ade` (m): a run holds when its max ADE after the transient is at most this.
 pub const DEFAULT_HOLD_ADE: f64 = 0.1;
 
@@ -287,6 +290,19 @@ pub struct NetworkSweepReport {
     pub csv: PathBuf,
     /// `network.png`.
     pub png: PathBuf,
+    /// With the delay-robust variant: the same grid under the paper's law.
+    pub paper: Option<PaperLaw>,
+}
+
+/// The paper's law on the grid of a sweep of the delay-robust variant.
+#[derive(Debug, Clone)]
+pub struct PaperLaw {
+    /// As [`NetworkSweepReport::cells`].
+    pub cells: Vec<NetworkCell>,
+    /// As [`NetworkSweepReport::margins`].
+    pub margins: Vec<DelayMargin>,
+    /// `network-paper.csv`.
+    pub csv: PathBuf,
 }
 
 fn fmt_opt(v: Option<f64>) -> String {
@@ -348,6 +364,12 @@ impl NetworkSweepReport {
         s.push('\n');
         for m in &self.margins {
             let _ = writeln!(s, "- {}", margin_sentence(m));
+        }
+        if let Some(paper) = &self.paper {
+            let _ = writeln!(s, "\nThe paper's law on the same grid ({}):", paper.csv.display());
+            for m in &paper.margins {
+                let _ = writeln!(s, "- {}", margin_sentence(m));
+            }
         }
         s
     }
@@ -442,7 +464,35 @@ fn margins(cells: &[NetworkCell], losses: &[f64]) -> Vec<DelayMargin> {
         .collect()
 }
 
+/// The figure's name of the variant's curves.
+fn robust_label(design: RobustDesign) -> &'static str {
+    match design {
+        RobustDesign::Predict => "robust (predict)",
+        RobustDesign::Bound => "robust (bound)",
+    }
+}
+
+/// The figure's points of `cells`, labelled `law` (`None`: the only law).
+fn points_of<'a>(cells: &'a [NetworkCell], law: Option<&'static str>) -> impl Iterator<Item = NetworkPoint> + 'a {
+    cells.iter().map(move |c| {
+        let n = c.runs.len().max(1) as f64;
+        NetworkPoint {
+            law,
+            latency: c.latency,
+            loss: c.loss,
+            mean_ade: c.mean_ade().unwrap_or(f64::NAN),
+            spread: c.mean_ade_spread().unwrap_or((f64::NAN, f64::NAN)),
+            max_ade: c.max_ade().unwrap_or(f64::NAN),
+            holding: c.held() as f64 / n,
+            bounded: c.bounded() as f64 / n,
+        }
+    })
+}
+
 /// Runs the grid and writes `out_dir/network.csv` and `out_dir/network.png`.
+/// With the delay-robust variant enabled the same grid also runs the
+/// paper's law (the scenario without `[controller.robust]`), into
+/// `network-paper.csv` and beside the variant in the figure.
 /// `progress(done, total)` is called from worker threads as runs finish.
 pub fn network_sweep(
     scenario: &Scenario,
@@ -453,26 +503,34 @@ pub fn network_sweep(
     opts.validate(scenario)?;
     let (latencies, losses) = (NetworkSweepOptions::axis(&opts.latencies), NetworkSweepOptions::axis(&opts.losses));
     let grid: Vec<(f64, f64)> = losses.iter().flat_map(|&p| latencies.iter().map(move |&l| (l, p))).collect();
-    let cells = run_cells(scenario, opts, &grid, progress)?;
+    let robust = scenario.gains().robust.map(|r| r.design);
+    let runs = grid.len() * opts.runs * if robust.is_some() { 2 } else { 1 };
+    let cells = run_cells(scenario, opts, &grid, &|done, _| progress(done, runs))?;
     std::fs::create_dir_all(out_dir).map_err(io(out_dir))?;
     let csv = out_dir.join(NETWORK_CSV);
     std::fs::write(&csv, to_csv(&cells)).map_err(io(&csv))?;
+    let paper = match robust {
+        None => None,
+        Some(_) => {
+            let mut raw = scenario.raw.clone();
+            raw.controller.robust = None;
+            let file = format!("{} (the paper's law)", scenario.raw.name);
+            let s = Scenario::from_raw(raw, &file).map_err(|cause| ReportError::Scenario { context: file, cause })?;
+            let done = cells.iter().map(|c| c.runs.len()).sum::<usize>();
+            let cells = run_cells(&s, opts, &grid, &|d, _| progress(done + d, runs))?;
+            let csv = out_dir.join(NETWORK_PAPER_CSV);
+            std::fs::write(&csv, to_csv(&cells)).map_err(io(&csv))?;
+            let margins = margins(&cells, &losses);
+            Some(PaperLaw { cells, margins, csv })
+        }
+    };
     let png = out_dir.join(NETWORK_PNG);
-    let points: Vec<NetworkPoint> = cells
-        .iter()
-        .map(|c| {
-            let n = c.runs.len().max(1) as f64;
-            NetworkPoint {
-                latency: c.latency,
-                loss: c.loss,
-                mean_ade: c.mean_ade().unwrap_or(f64::NAN),
-                spread: c.mean_ade_spread().unwrap_or((f64::NAN, f64::NAN)),
-                max_ade: c.max_ade().unwrap_or(f64::NAN),
-                holding: c.held() as f64 / n,
-                bounded: c.bounded() as f64 / n,
-            }
-        })
-        .collect();
+    let points: Vec<NetworkPoint> = match (&paper, robust) {
+        (Some(paper), Some(design)) => {
+            points_of(&paper.cells, Some("paper's law")).chain(points_of(&cells, Some(robust_label(design)))).collect()
+        }
+        _ => points_of(&cells, None).collect(),
+    };
     let title = format!("{}; jitter {} ms", criterion(opts.hold_ade, true), 1e3 * opts.jitter);
     plot_network(
         &points,
@@ -483,7 +541,7 @@ pub fn network_sweep(
         &PlotOptions { width: 1600, height: 800, max_points: 4000 },
     )?;
     let margins = margins(&cells, &losses);
-    Ok(NetworkSweepReport { cells, margins, hold_ade: opts.hold_ade, runs: opts.runs, csv, png })
+    Ok(NetworkSweepReport { cells, margins, hold_ade: opts.hold_ade, runs: opts.runs, csv, png, paper })
 }
 
 /// Narrows the delay margin at `loss` by bisection on the latency: starting

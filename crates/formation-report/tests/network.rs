@@ -5,7 +5,7 @@ use formation_core::engine::Engine;
 use formation_core::network::AsyncEngine;
 use formation_core::scenario::{RawNetwork, Scenario};
 use formation_output::{RunRecorder, TIMESERIES_FILE};
-use formation_report::network_sweep::{refine_margin, NETWORK_COLUMNS, NETWORK_CSV, NETWORK_PNG};
+use formation_report::network_sweep::{refine_margin, NETWORK_COLUMNS, NETWORK_CSV, NETWORK_PAPER_CSV, NETWORK_PNG};
 use formation_report::{network_sweep, NetworkSweepOptions, ReportError};
 use std::path::Path;
 
@@ -141,6 +141,27 @@ fn the_delay_margin_is_bracketed_and_refined() {
     assert!((0.002..0.0021).contains(&lo) && hi - lo <= 1e-4, "({lo}, {hi})");
     let e = refine_margin(&s, &opts, 0.0, (0.005, 0.01), 1e-4).unwrap_err();
     assert!(e.to_string().contains("not every run holds there"), "{e}");
+}
+
+#[test]
+fn a_sweep_of_the_robust_variant_runs_the_papers_law_on_the_same_grid() {
+    let tmp = tempfile::tempdir().unwrap();
+    let text = PAPER.replacen("[nn]", "[controller.robust]\nenabled = true\n\n[nn]", 1);
+    let mut raw = Scenario::from_toml(&text, "robust.toml").unwrap().raw;
+    (raw.time.horizon, raw.output.transient) = (2.0, 1.0);
+    let robust = Scenario::from_raw(raw, "robust.toml").unwrap();
+    let opts = NetworkSweepOptions::new(vec![0.0, 0.01], vec![0.0], 1, 0);
+    let report = network_sweep(&robust, &opts, &tmp.path().join("robust"), &|_, _| {}).unwrap();
+    let paper_law = report.paper.as_ref().expect("the paper's law beside the variant");
+    // network-paper.csv is the sweep of the scenario without the table, byte for byte.
+    let plain = network_sweep(&paper(2.0), &opts, &tmp.path().join("plain"), &|_, _| {}).unwrap();
+    assert!(plain.paper.is_none());
+    assert_eq!(paper_law.csv, tmp.path().join("robust").join(NETWORK_PAPER_CSV));
+    assert_eq!(std::fs::read(&paper_law.csv).unwrap(), std::fs::read(&plain.csv).unwrap());
+    // At 10 ms the variant holds and the paper's law does not.
+    assert_eq!((report.margins[0].holds_up_to, report.margins[0].fails_at), (Some(0.01), None));
+    assert_eq!((paper_law.margins[0].holds_up_to, paper_law.margins[0].fails_at), (Some(0.0), Some(0.01)));
+    assert!(report.to_markdown().contains("The paper's law on the same grid"));
 }
 
 fn option_of(e: ReportError) -> String {

@@ -9,6 +9,8 @@ use std::path::Path;
 /// One cell of the latency × loss grid as the figure needs it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NetworkPoint {
+    /// The law the point ran, when the figure compares two (`None`: one law).
+    pub law: Option<&'static str>,
     /// Link latency, s.
     pub latency: f64,
     /// Loss probability.
@@ -50,10 +52,27 @@ pub fn plot_network(
     let mut latencies: Vec<f64> = points.iter().map(|p| p.latency).collect();
     latencies.sort_by(f64::total_cmp);
     latencies.dedup();
-    let mut losses: Vec<f64> = points.iter().map(|p| p.loss).collect();
-    losses.sort_by(f64::total_cmp);
-    losses.dedup();
-    let nl = losses.len().max(1) as f64;
+    // One curve per (law, loss): the laws in the order given, losses ascending.
+    let mut series: Vec<(Option<&'static str>, f64)> = Vec::new();
+    for p in points {
+        if !series.contains(&(p.law, p.loss)) {
+            series.push((p.law, p.loss));
+        }
+    }
+    series.sort_by(|a, b| {
+        let law = |l: Option<&str>| points.iter().position(|p| p.law == l);
+        law(a.0).cmp(&law(b.0)).then(a.1.total_cmp(&b.1))
+    });
+    let label = |(law, loss): (Option<&str>, f64)| match law {
+        Some(law) => format!("{law}, loss {} %", 100.0 * loss),
+        None => format!("loss {} %", 100.0 * loss),
+    };
+    let in_series = |(law, loss): (Option<&'static str>, f64)| {
+        let mut cell: Vec<&NetworkPoint> = points.iter().filter(|p| p.law == law && p.loss == loss).collect();
+        cell.sort_by(|a, b| a.latency.total_cmp(&b.latency));
+        cell
+    };
+    let nl = series.len().max(1) as f64;
     let x_of = |latency: f64, loss_index: usize| {
         let i = latencies.iter().position(|&l| l == latency).unwrap_or(0) as f64;
         i + (loss_index as f64 - (nl - 1.0) / 2.0) * 0.08
@@ -104,17 +123,15 @@ pub fn plot_network(
             .draw()
             .map_err(de)?;
         let r = st.px(5.0, 3.0);
-        for (j, &loss) in losses.iter().enumerate() {
+        for (j, &key) in series.iter().enumerate() {
             let col = color(j);
-            let mut cell: Vec<&NetworkPoint> = points.iter().filter(|p| p.loss == loss).collect();
-            cell.sort_by(|a, b| a.latency.total_cmp(&b.latency));
+            let cell = in_series(key);
             let ok = |v: f64| v.is_finite() && v > 0.0;
             let pts: Vec<(f64, f64)> = cell
                 .iter()
                 .map(|p| (x_of(p.latency, j), if ok(p.mean_ade) { p.mean_ade.log10() } else { f64::NAN }))
                 .collect();
-            let label = format!("loss {} %", 100.0 * loss);
-            draw_curve(&mut c, &Curve::new(label, col, st.line(), pts.clone()), st)?;
+            draw_curve(&mut c, &Curve::new(label(key), col, st.line(), pts.clone()), st)?;
             let worst: Vec<(f64, f64)> = cell
                 .iter()
                 .map(|p| (x_of(p.latency, j), if ok(p.max_ade) { p.max_ade.log10() } else { f64::NAN }))
@@ -172,13 +189,12 @@ pub fn plot_network(
             .x_label_formatter(&label_x)
             .draw()
             .map_err(de)?;
-        for (j, &loss) in losses.iter().enumerate() {
+        for (j, &key) in series.iter().enumerate() {
             let col = color(j);
-            let mut cell: Vec<&NetworkPoint> = points.iter().filter(|p| p.loss == loss).collect();
-            cell.sort_by(|a, b| a.latency.total_cmp(&b.latency));
+            let cell = in_series(key);
             let held: Vec<(f64, f64)> = cell.iter().map(|p| (x_of(p.latency, j), p.holding)).collect();
             let bounded: Vec<(f64, f64)> = cell.iter().map(|p| (x_of(p.latency, j), p.bounded)).collect();
-            draw_curve(&mut c, &Curve::new(format!("loss {} %", 100.0 * loss), col, st.line(), held.clone()), st)?;
+            draw_curve(&mut c, &Curve::new(label(key), col, st.line(), held.clone()), st)?;
             draw_curve(&mut c, &Curve::new("", col, st.line(), bounded).dashed().labelled(None), st)?;
             c.draw_series(held.iter().map(|&q| Circle::new(q, r, col.filled()))).map_err(de)?;
         }
