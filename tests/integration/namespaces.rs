@@ -109,12 +109,24 @@ fn realtime_run_across_sites(
     horizon: &str,
     ticks: usize,
 ) -> serde_json::Value {
-    let scen = realtime::scenario();
+    realtime_scenario_across_sites(&realtime::scenario(), &[], sites, tag, dir, horizon, ticks)
+}
+
+/// [`realtime_run_across_sites`] of scenario `scen`, with plant flags `extra`.
+fn realtime_scenario_across_sites(
+    scen: &Path,
+    extra: &[&str],
+    sites: &TwoSites,
+    tag: &str,
+    dir: &Path,
+    horizon: &str,
+    ticks: usize,
+) -> serde_json::Value {
     let run = support::unique_run(tag);
     let out = dir.join("sites");
-    let args = args![
+    let mut args = args![
         "plant",
-        &scen,
+        scen,
         "--out",
         &out,
         "--horizon",
@@ -126,6 +138,7 @@ fn realtime_run_across_sites(
         "--overrun-limit",
         "1"
     ];
+    args.extend(extra.iter().map(Into::into));
     let plant = sites.formation(Site::A, args, dir);
     // Started by hand, the leader and agents do not know the clock before
     // Zenoh starts: Zenoh's own pools, as a real-time launch gives them.
@@ -219,4 +232,34 @@ fn realtime_across_namespaces_with_packet_loss_counts_what_came_late() {
     assert_eq!(summary["integrity"]["status"], "clean", "{summary}");
     let missed: u64 = missed.iter().sum();
     eprintln!("real time, {dropped} packets dropped: {missed} ticks without a new control; ages {}", rt["input_age"]);
+}
+
+/// The delay-robust variant across the sites through a 20 ms delay proxy
+/// (every chunk between the routers held 20 ms each way): the paper's
+/// Example 2 at Δ = 5 ms (`scenarios/paper-robust-realtime.toml`, its own
+/// injected `[network]` set to ideal links: the delay here is the proxy's)
+/// goes to the end and holds its formation. Measured: max ADE after the
+/// transient 0.014–0.027 m in 5 runs, a quarter of the bound. With 1 % of
+/// B's packets dropped as well it is not a test: 11 of 13 runs stayed below
+/// 0.05 m, one reached 0.09 m and one diverged (docs/realtime.md).
+#[test]
+fn realtime_with_the_delay_robust_variant_holds_across_namespaces_through_a_20_ms_proxy() {
+    const DELAY: f64 = 0.02;
+    let dir = support::tempdir();
+    let options =
+        SiteOptions { delay: Some(DelayOptions { delay: DELAY, jitter: 0.0, seed: 1 }), ..SiteOptions::default() };
+    let Some(mut sites) = TwoSites::start(&options, dir.path()) else { return };
+    let ideal = ["--set", "network.latency=0", "--set", "network.jitter=0", "--set", "network.loss=0"];
+    let scen = support::scenario("paper-robust-realtime");
+    let summary = realtime_scenario_across_sites(&scen, &ideal, &sites, "netns-robust", dir.path(), "3", 601);
+    let (_, report) = sites.stop_proxy();
+    assert!(report.up_bytes > 0 && report.down_bytes > 0, "the proxy carried no traffic: {report:?}");
+    assert!(p50(&summary, "states") >= DELAY, "{}", summary["realtime"]);
+    let m = &summary["metrics"];
+    let worst = m["max_ade_after_transient"].as_f64().unwrap_or(f64::INFINITY);
+    eprintln!(
+        "robust across the sites: max ADE after the transient {worst} m; ages {}",
+        summary["realtime"]["input_age"]
+    );
+    assert!(worst <= 0.1, "the formation must hold through the 20 ms proxy: {m}");
 }
