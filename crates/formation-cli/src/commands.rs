@@ -142,7 +142,7 @@ pub(crate) fn sim(
         summary.final_ade,
         summary.final_e_r,
         summary.final_sigma_min,
-        scenario.sigma_star.map_or("n/a".into(), |s| format!("{s:.4}")),
+        summary.sigma_star.map_or("n/a".into(), |s| format!("{s:.4}")),
         summary.transient,
         summary.mean_ade_after_transient,
         summary.max_ade_after_transient

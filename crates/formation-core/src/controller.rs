@@ -96,6 +96,16 @@ pub struct Neighbor {
     pub offset: Vec<f64>,
 }
 
+/// From step `step` on, agent i's neighbours and their desired distances
+/// (a scenario event changed them: [`crate::events`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NeighborChange {
+    /// The first step computed with them.
+    pub step: u64,
+    /// N_i from then on, in the order the states are taken.
+    pub neighbors: Vec<Neighbor>,
+}
+
 /// Everything agent i may know, and nothing about the plant it controls.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AgentConfig {
@@ -314,6 +324,13 @@ impl AgentController {
     /// The configuration this controller runs.
     pub fn config(&self) -> &AgentConfig {
         &self.config
+    }
+
+    /// Agent i's neighbours change (a scenario event: [`crate::events`]):
+    /// the law sums over `neighbors` from the next step on; the RBF weights,
+    /// c_i and the Υ window are the agent's own and carry over.
+    pub fn set_neighbors(&mut self, neighbors: Vec<Neighbor>) {
+        self.config.neighbors = neighbors;
     }
 
     /// Current RBF weights Ŵ_i.

@@ -151,13 +151,18 @@ impl Engine {
         let n = scenario.agent_count() as u32;
         let mut plant = scenario.plant()?;
         plant.set_pool(pool.clone());
-        let mut plant = PlantMachine::new(plant, scenario.steps, None);
+        let mut plant = PlantMachine::new(plant, scenario.steps, None)
+            .with_events(scenario.removals(), scenario.leader_handovers());
         let mut leader =
-            LeaderMachine::new(scenario.leader(), scenario.leader_agent(), n, scenario.dim(), scenario.steps, None);
+            LeaderMachine::new(scenario.leader(), scenario.leader_agent(), n, scenario.dim(), scenario.steps, None)
+                .with_handovers(scenario.leader_handovers());
         let mut agents: Vec<AgentMachine> = scenario
             .agent_configs()
             .into_iter()
-            .map(|config| AgentMachine::new(config, scenario.steps, None))
+            .map(|config| {
+                let (steps, changes) = scenario.agent_schedule(config.id);
+                AgentMachine::new(config, steps, None).with_changes(changes)
+            })
             .collect();
         // Everyone is present from the start: agents listen, then the leader
         // joins, then the plant starts.
@@ -288,6 +293,11 @@ fn agent_step(
     broadcast: Option<&LeaderBroadcast>,
     out: &mut AgentControl,
 ) -> Result<(), EngineError> {
+    if agent.finished() {
+        // Removed by a scenario event: the plant gives its control.
+        out.agent = 0;
+        return Ok(());
+    }
     for k in 0..agent.state_sources().len() {
         let j = agent.state_sources()[k];
         let st = &states[j as usize - 1];
@@ -369,10 +379,7 @@ mod tests {
     }
 
     fn run(scenario: &Scenario) -> Vec<(f64, StepMetrics, bool)> {
-        let mut sink = Collect {
-            calc: MetricsCalculator::new(scenario.graph.clone(), scenario.distances.clone(), scenario.dim(), true),
-            rows: Vec::new(),
-        };
+        let mut sink = Collect { calc: MetricsCalculator::for_scenario(scenario, true), rows: Vec::new() };
         Engine::new(scenario).unwrap().run(&mut sink, &mut |_, _| {}).unwrap();
         sink.rows
     }
@@ -438,7 +445,7 @@ mod tests {
     }
 
     fn bits(scenario: &Scenario, threads: usize) -> Vec<Vec<u64>> {
-        let calc = MetricsCalculator::new(scenario.graph.clone(), scenario.distances.clone(), scenario.dim(), true);
+        let calc = MetricsCalculator::for_scenario(scenario, true);
         let mut sink = Bits { calc, rows: Vec::new() };
         let mut engine = Engine::with_threads(scenario, threads).unwrap();
         assert_eq!(engine.threads(), threads);

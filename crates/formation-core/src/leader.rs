@@ -148,6 +148,12 @@ impl Leader {
         Self { target, dim, leader_agent }
     }
 
+    /// Tracks through agent `agent` from now on (a scenario event removed
+    /// the one before: [`crate::events`]).
+    pub fn track(&mut self, agent: u32) {
+        self.leader_agent = agent;
+    }
+
     /// The target trajectory.
     pub fn target(&self) -> &Target {
         &self.target

@@ -11,6 +11,7 @@ pub mod dde;
 pub mod delay_robust;
 pub mod dynamics;
 pub mod engine;
+pub mod events;
 pub mod leader;
 pub mod messages;
 pub mod metrics;

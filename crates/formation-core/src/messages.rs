@@ -313,6 +313,10 @@ pub struct AgentSetup {
     pub steps: u64,
     /// Everything the agent may know.
     pub config: AgentConfig,
+    /// Scenario events: from which step its neighbours change (empty
+    /// without events). A removed agent's `steps` is the last step before
+    /// its removal.
+    pub changes: Vec<crate::controller::NeighborChange>,
 }
 
 /// What the leader is sent: the target and whom it tracks through.
@@ -328,6 +332,9 @@ pub struct LeaderSetup {
     pub agents: u32,
     /// The target trajectory.
     pub target: Target,
+    /// Scenario events: from step `.0` on the leader reads agent `.1`
+    /// (empty without events).
+    pub handovers: Vec<(u64, u32)>,
 }
 
 impl LeaderSetup {

@@ -107,13 +107,63 @@ pub struct MetricsCalculator {
     positions: Vec<f64>,
     /// The closest-approach sweep's order, kept from step to step.
     order: Vec<usize>,
+    /// Scenario events: the epochs, and the one in use.
+    timeline: Option<(crate::events::Timeline, usize)>,
+    /// With events: the states of the agents present (scratch).
+    present_states: Vec<AgentState>,
 }
 
 impl MetricsCalculator {
     /// `sigma_min = false` skips the SVD (large N).
     pub fn new(graph: Graph, distances: Vec<f64>, dim: usize, sigma_min: bool) -> Self {
         let positions = vec![0.0; graph.n() * dim];
-        Self { graph, distances, dim, sigma_min, positions, order: Vec::new() }
+        Self {
+            graph,
+            distances,
+            dim,
+            sigma_min,
+            positions,
+            order: Vec::new(),
+            timeline: None,
+            present_states: Vec::new(),
+        }
+    }
+
+    /// The metrics of a scenario: its graph and distances, or with
+    /// `[[events]]` each epoch's from its first step on ([`crate::events`]):
+    /// e_ij and ADE over the epoch's edges, σ_min over the agents present,
+    /// the closest approach among them.
+    pub fn for_scenario(scenario: &crate::scenario::Scenario, sigma_min: bool) -> Self {
+        let mut calc = Self::new(scenario.graph.clone(), scenario.distances.clone(), scenario.dim(), sigma_min);
+        calc.timeline = scenario.timeline.clone().map(|t| (t, 0));
+        calc
+    }
+
+    /// With events, the epoch of the last sample evaluated.
+    pub fn epoch(&self) -> Option<&crate::events::Epoch> {
+        self.timeline.as_ref().map(|(t, e)| &t.epochs[*e])
+    }
+
+    /// With events, every edge of the run (the CSV's `e_i_j` columns).
+    pub fn timeline(&self) -> Option<&crate::events::Timeline> {
+        self.timeline.as_ref().map(|(t, _)| t)
+    }
+
+    /// Moves to the epoch of step `k`.
+    fn follow(&mut self, k: u64) {
+        let Some((timeline, at)) = &mut self.timeline else {
+            return;
+        };
+        let mut moved = false;
+        while timeline.epochs.get(*at + 1).is_some_and(|e| e.from_step <= k) {
+            *at += 1;
+            moved = true;
+        }
+        if moved {
+            let e = &timeline.epochs[*at];
+            self.graph = e.graph.clone();
+            self.distances = e.distances.clone();
+        }
     }
 
     /// The formation graph.
@@ -140,6 +190,7 @@ impl MetricsCalculator {
     /// allocation per step (but the SVD's when `sigma_min` is on, which
     /// nalgebra allocates).
     pub fn eval_into(&mut self, sample: &Sample<'_>, out: &mut StepMetrics) {
+        self.follow(sample.step);
         let d = self.dim;
         for (i, st) in sample.states.iter().enumerate() {
             self.positions[i * d..(i + 1) * d].copy_from_slice(&st.p);
@@ -157,10 +208,13 @@ impl MetricsCalculator {
             dist - dij
         }));
         let ade = edge_errors.iter().map(|e| e.abs()).sum::<f64>() / edge_errors.len().max(1) as f64;
-        let sigma_min = if self.sigma_min {
-            rigidity::sigma_min_max(&self.graph, &self.positions, d).map(|(lo, _)| lo).unwrap_or(f64::NAN)
-        } else {
-            f64::NAN
+        let present = self.timeline.as_ref().map(|(t, e)| t.epochs[*e].present.as_slice());
+        let sigma_min = match (self.sigma_min, present) {
+            (false, _) => f64::NAN,
+            (true, None) => {
+                rigidity::sigma_min_max(&self.graph, &self.positions, d).map(|(lo, _)| lo).unwrap_or(f64::NAN)
+            }
+            (true, Some(present)) => crate::events::present_sigma_min(&self.graph, present, &self.positions, d),
         };
         let e_r_norm = sample.broadcast.e_r.iter().map(|x| x * x).sum::<f64>().sqrt();
         let mut effort = 0.0;
@@ -170,7 +224,15 @@ impl MetricsCalculator {
             effort += sq;
             peak_u = peak_u.max(sq.sqrt());
         }
-        let min_separation = min_separation_with(sample.states, &mut self.order);
+        let min_separation = match present {
+            None => min_separation_with(sample.states, &mut self.order),
+            Some(present) => {
+                self.present_states.clear();
+                let here = sample.states.iter().zip(present).filter(|(_, &p)| p);
+                self.present_states.extend(here.map(|(s, _)| s.clone()));
+                min_separation_with(&self.present_states, &mut self.order)
+            }
+        };
         *out = StepMetrics { edge_errors, ade, sigma_min, e_r_norm, effort, peak_u, min_separation };
     }
 }
@@ -335,6 +397,13 @@ impl SummaryBuilder {
             peak_u: 0.0,
             all_finite: true,
         }
+    }
+
+    /// The desired σ* from now on (a scenario event changed the formation:
+    /// σ_min is compared with the current epoch's, and `sigma_star` in the
+    /// summary is the last one's).
+    pub fn set_sigma_star(&mut self, sigma_star: Option<f64>) {
+        self.sigma_star = sigma_star;
     }
 
     /// Adds one step.

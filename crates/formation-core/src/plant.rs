@@ -176,6 +176,8 @@ struct AgentSim {
     tau: f64,
     solver: DdeSolver<ConstantHistory>,
     cache: Vec<f64>,
+    /// Removed from the formation ([`Plant::freeze`]): no longer integrated.
+    frozen: bool,
 }
 
 /// Agents per parallel task of [`Plant::advance`], at most (each task
@@ -262,9 +264,19 @@ impl Plant {
             let solver = DdeSolver::new(2 * d, h, a.tau, method, ConstantHistory::new(x0))
                 .map_err(|cause| PlantError::Delay { agent, cause })?;
             let cache = vec![0.0; a.model.stage_cache_len()];
-            sims.push(AgentSim { model: a.model, tau: a.tau, solver, cache });
+            sims.push(AgentSim { model: a.model, tau: a.tau, solver, cache, frozen: false });
         }
         Ok(Self { agents: sims, dim, control_period, substeps, method, step: 0, slot: vec![usize::MAX; n], pool: None })
+    }
+
+    /// Agent `i` (0-based) left the formation (a scenario event,
+    /// [`crate::events`]): from now on it is not integrated, and its state
+    /// stays where it left. Its control is still due at each step (any
+    /// value; the plant machine sends zero) so that every step has N.
+    pub fn freeze(&mut self, i: usize) {
+        if let Some(a) = self.agents.get_mut(i) {
+            a.frozen = true;
+        }
     }
 
     /// Integrates the agents on `pool`'s threads from now on (`None`: on the
@@ -477,10 +489,10 @@ fn integrate_period<const D: usize>(
     for _ in 0..substeps {
         // Read every agent's delayed values first: independent loads from
         // the history rings, so their cache misses overlap.
-        for a in agents.iter_mut() {
+        for a in agents.iter_mut().filter(|a| !a.frozen) {
             a.solver.prepare_delayed();
         }
-        for (a, &ci) in agents.iter_mut().zip(slot) {
+        for (a, &ci) in agents.iter_mut().zip(slot).filter(|(a, _)| !a.frozen) {
             let mut rhs = Rhs::<D> { model: &*a.model, u: &controls[ci].u[..d], cache: &mut a.cache, dim: d };
             a.solver.step_staged(&mut rhs);
         }

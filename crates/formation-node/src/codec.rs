@@ -44,11 +44,11 @@ pub const PLANT_STATUS_ENCODING: &str = "formation/PlantStatus;v1";
 /// Encoding string of [`JoinRequest`] (a setup query's payload).
 pub const JOIN_REQUEST_ENCODING: &str = "formation/JoinRequest;v1";
 /// Encoding string of [`SetupReply`] (the plant's answer to a setup query).
-pub const SETUP_REPLY_ENCODING: &str = "formation/SetupReply;v3";
+pub const SETUP_REPLY_ENCODING: &str = "formation/SetupReply;v4";
 /// Encoding string of [`CatchUp`] (the plant → a restarted process).
 pub const CATCH_UP_ENCODING: &str = "formation/CatchUp;v1";
 /// Encoding string of [`AgentCheckpoint`] (an agent's checkpoint file; also its first bytes' meaning).
-pub const AGENT_CHECKPOINT_ENCODING: &str = "formation/AgentCheckpoint;v2";
+pub const AGENT_CHECKPOINT_ENCODING: &str = "formation/AgentCheckpoint;v3";
 
 /// Configuration for encoding: legacy layout (see the module docs).
 const ENCODE_CONFIG: bincode::config::Configuration<
@@ -392,7 +392,8 @@ mod tests {
         "0200000000000000",
         "01000000",
         "04000000",
-        "00000000"
+        "00000000",
+        "0000000000000000" // handovers: none (v4)
     );
 
     #[test]
@@ -406,7 +407,8 @@ mod tests {
             concat!("0200000000000000", "6162", "01", "fa00000000000000"),
         );
         check_golden(SetupReply::Refused("no".into()), concat!("02000000", "0200000000000000", "6e6f"));
-        let leader = LeaderSetup { steps: 10, dim: 2, leader_agent: 1, agents: 4, target: Target::Paper {} };
+        let leader =
+            LeaderSetup { steps: 10, dim: 2, leader_agent: 1, agents: 4, target: Target::Paper {}, handovers: vec![] };
         check_golden(
             SetupReply::Leader { plant: "p".into(), setup: leader.clone(), timing: Timing::default() },
             &[LEADER_SETUP_HEX, "00000000", "00"].concat(), // timing: Lockstep, no network
@@ -434,7 +436,8 @@ mod tests {
         check_golden(SetupReply::Leader { plant: "p".into(), setup: leader, timing: realtime }, &golden);
         check_golden(
             SetupReply::Agent { plant: "p".into(), setup: golden_agent_setup(), timing: Timing::default() },
-            &[GOLDEN_AGENT_SETUP_GAINS, GOLDEN_NO_ROBUST, GOLDEN_AGENT_SETUP_NN, "00000000", "00"].concat(),
+            &[GOLDEN_AGENT_SETUP_GAINS, GOLDEN_NO_ROBUST, GOLDEN_AGENT_SETUP_NN, GOLDEN_NO_CHANGES, "00000000", "00"]
+                .concat(),
         );
     }
 
@@ -469,6 +472,7 @@ mod tests {
                     enabled: false,
                 },
             },
+            changes: vec![],
         }
     }
     const GOLDEN_AGENT_SETUP_GAINS: &str = concat!(
@@ -501,6 +505,8 @@ mod tests {
         "01000000",         // law: Printed
         "01",               // delay_compensation
     );
+    /// `changes`: none (v4), after the NN settings.
+    const GOLDEN_NO_CHANGES: &str = "0000000000000000";
     /// `robust: None` (the paper's law) between the gains and the NN settings.
     const GOLDEN_NO_ROBUST: &str = "00";
     const GOLDEN_AGENT_SETUP_NN: &str = concat!(
@@ -512,6 +518,50 @@ mod tests {
         "0000000000002440", // gain
         "00",               // enabled
     );
+
+    #[test]
+    fn golden_event_schedules() {
+        use formation_core::controller::NeighborChange;
+        let mut setup = golden_agent_setup();
+        setup.changes =
+            vec![NeighborChange { step: 7, neighbors: vec![Neighbor { id: 3, distance: 0.5, offset: vec![] }] }];
+        let changes = concat!(
+            "0100000000000000", // changes: len 1
+            "0700000000000000", //   step
+            "0100000000000000", //   neighbors: len 1
+            "03000000",         //     id
+            "000000000000e03f", //     distance
+            "0000000000000000", //     offset: len 0
+        );
+        check_golden(
+            SetupReply::Agent { plant: "p".into(), setup, timing: Timing::default() },
+            &[GOLDEN_AGENT_SETUP_GAINS, GOLDEN_NO_ROBUST, GOLDEN_AGENT_SETUP_NN, changes, "00000000", "00"].concat(),
+        );
+        let leader = LeaderSetup {
+            steps: 10,
+            dim: 2,
+            leader_agent: 1,
+            agents: 4,
+            target: Target::Paper {},
+            handovers: vec![(7, 2)],
+        };
+        let golden = concat!(
+            "01000000",
+            "0100000000000000",
+            "70",
+            "0a00000000000000",
+            "0200000000000000",
+            "01000000",
+            "04000000",
+            "00000000",
+            "0100000000000000", // handovers: len 1
+            "0700000000000000", //   from step 7
+            "02000000",         //   agent 2
+            "00000000",         // timing: Lockstep
+            "00",               //   no network
+        );
+        check_golden(SetupReply::Leader { plant: "p".into(), setup: leader, timing: Timing::default() }, golden);
+    }
 
     #[test]
     fn golden_robust_settings() {
@@ -535,7 +585,7 @@ mod tests {
         );
         check_golden(
             SetupReply::Agent { plant: "p".into(), setup, timing: Timing::default() },
-            &[GOLDEN_AGENT_SETUP_GAINS, robust, GOLDEN_AGENT_SETUP_NN, "00000000", "00"].concat(),
+            &[GOLDEN_AGENT_SETUP_GAINS, robust, GOLDEN_AGENT_SETUP_NN, GOLDEN_NO_CHANGES, "00000000", "00"].concat(),
         );
     }
 
@@ -569,7 +619,7 @@ mod tests {
             step(&mut c, k);
         }
         let file = AgentCheckpoint {
-            setup: AgentSetup { steps: s.steps, config: config.clone() },
+            setup: AgentSetup { steps: s.steps, config: config.clone(), changes: vec![] },
             step: 300,
             controller: c.state(),
         };
@@ -594,7 +644,7 @@ mod tests {
                 let config = s.agent_config(id).unwrap();
                 let reply = SetupReply::Agent {
                     plant: "zid".into(),
-                    setup: AgentSetup { steps: s.steps, config: config.clone() },
+                    setup: AgentSetup { steps: s.steps, config: config.clone(), changes: vec![] },
                     timing: Timing::default(),
                 };
                 let SetupReply::Agent { setup: back, .. } = decode::<SetupReply>(&encode(&reply)).unwrap() else {

@@ -87,12 +87,7 @@ impl RunRecorder {
     pub fn summary_only(scenario: &Scenario) -> Self {
         let o = &scenario.raw.output;
         Self {
-            calc: MetricsCalculator::new(
-                scenario.graph.clone(),
-                scenario.distances.clone(),
-                scenario.dim(),
-                o.sigma_min,
-            ),
+            calc: MetricsCalculator::for_scenario(scenario, o.sigma_min),
             summary: SummaryBuilder::new(scenario.control_period(), o.transient, scenario.sigma_star),
             csv: None,
             record_every: o.record_every,
@@ -183,6 +178,9 @@ impl RunRecorder {
         sample: &Sample<'_>,
         m: &formation_core::metrics::StepMetrics,
     ) -> Result<(), SinkError> {
+        if let Some(epoch) = self.calc.epoch() {
+            self.summary.set_sigma_star(Some(epoch.sigma_star));
+        }
         self.summary.add(sample, m);
         self.last = Some((m.ade, m.sigma_min));
         if let Some(rec) = &mut self.mcap {
@@ -195,7 +193,8 @@ impl RunRecorder {
         if !table::is_recorded(sample.step, self.record_every, self.last_step) {
             return Ok(());
         }
-        table::format_row(&mut c.line, sample, m);
+        let events = self.calc.epoch().zip(self.calc.timeline());
+        table::format_row(&mut c.line, sample, m, events);
         c.out.write_all(c.line.as_bytes()).map_err(|e| SinkError(format!("{}: {e}", c.path.display())))?;
         c.rows += 1;
         Ok(())

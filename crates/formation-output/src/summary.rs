@@ -141,6 +141,11 @@ pub struct SummaryFile<'a> {
     /// How a `--clock realtime` run kept time and how old its inputs were.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub realtime: Option<Realtime>,
+    /// The scenario's `[[events]]` the run applied, in order, with what the
+    /// plant derived (`edges_added`, `edges_removed`, a `tracking`
+    /// handover); absent without events.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub events: Option<Vec<formation_core::events::AppliedEvent>>,
 }
 
 /// `summary.json`'s `realtime` object: how a `--clock realtime` run kept
@@ -323,6 +328,11 @@ impl<'a> SummaryFile<'a> {
             integrity: None,
             restarts: None,
             realtime: None,
+            // Applied: at the start of a step that was recorded.
+            events: scenario
+                .timeline
+                .as_ref()
+                .map(|t| t.applied().into_iter().filter(|e| e.step < metrics.steps).collect()),
         }
     }
 }

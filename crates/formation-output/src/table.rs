@@ -7,6 +7,7 @@
 //! the step's values.
 
 use crate::decimal::push_f64;
+use formation_core::events::{Epoch, Timeline};
 use formation_core::metrics::{Sample, StepMetrics};
 use formation_core::scenario::Scenario;
 use std::fmt::Write as _;
@@ -27,7 +28,8 @@ pub fn csv_header(scenario: &Scenario) -> String {
             }
         }
     }
-    for &(i, j) in scenario.graph.edges() {
+    let edges = scenario.timeline.as_ref().map_or(scenario.graph.edges(), |t| t.edges.as_slice());
+    for &(i, j) in edges {
         let _ = write!(h, ",e_{}_{}", i + 1, j + 1);
     }
     for prefix in ["e_r", "e_r_dot"] {
@@ -52,7 +54,12 @@ pub fn is_recorded(step: u64, record_every: u64, last_step: u64) -> bool {
 }
 
 /// Replaces `line` with the row (with `\n`) of one step, in [`csv_header`]'s column order.
-pub fn format_row(line: &mut String, sample: &Sample<'_>, m: &StepMetrics) {
+/// With scenario events, `events` gives the step's epoch and every edge of
+/// the run: an agent absent and an edge not in the epoch get empty cells.
+pub fn format_row(line: &mut String, sample: &Sample<'_>, m: &StepMetrics, events: Option<(&Epoch, &Timeline)>) {
+    if let Some((epoch, timeline)) = events {
+        return format_event_row(line, sample, m, epoch, timeline);
+    }
     line.clear();
     let _ = write!(line, "{}", sample.step);
     let mut col = |x: f64| {
@@ -82,6 +89,45 @@ pub fn format_row(line: &mut String, sample: &Sample<'_>, m: &StepMetrics) {
     }
     for c in sample.controls {
         col(c.w_norm);
+    }
+    line.push('\n');
+}
+
+/// [`format_row`] of a run with events: the same columns, empty where the
+/// agent is absent or the edge not in the formation at this step.
+fn format_event_row(line: &mut String, sample: &Sample<'_>, m: &StepMetrics, epoch: &Epoch, timeline: &Timeline) {
+    line.clear();
+    let _ = write!(line, "{}", sample.step);
+    let mut col = |x: Option<f64>| {
+        line.push(',');
+        if let Some(x) = x {
+            push_f64(line, x);
+        }
+    };
+    col(Some(sample.t));
+    let here = |i: usize| epoch.present.get(i).copied().unwrap_or(false);
+    for (i, s) in sample.states.iter().enumerate() {
+        s.p.iter().for_each(|&x| col(here(i).then_some(x)));
+    }
+    for (i, s) in sample.states.iter().enumerate() {
+        s.v.iter().for_each(|&x| col(here(i).then_some(x)));
+    }
+    for (i, c) in sample.controls.iter().enumerate() {
+        c.u.iter().for_each(|&x| col(here(i).then_some(x)));
+    }
+    for &(i, j) in &timeline.edges {
+        col(epoch.graph.edge_index(i, j).and_then(|k| m.edge_errors.get(k).copied()));
+    }
+    for &x in sample.broadcast.e_r.iter().chain(&sample.broadcast.e_r_dot) {
+        col(Some(x));
+    }
+    col(Some(m.ade));
+    col(Some(m.sigma_min));
+    for (i, c) in sample.controls.iter().enumerate() {
+        col(here(i).then_some(c.c));
+    }
+    for (i, c) in sample.controls.iter().enumerate() {
+        col(here(i).then_some(c.w_norm));
     }
     line.push('\n');
 }

@@ -68,7 +68,8 @@ impl TimeSeries {
     }
 
     /// Reads a `timeseries.csv` file. Every value must parse as a float
-    /// (`NaN` and `inf` included); rows must have as many fields as the header.
+    /// (`NaN` and `inf` included) or be empty (read as NaN: absent); rows
+    /// must have as many fields as the header.
     pub fn read(path: &Path) -> Result<Self> {
         let file = std::fs::File::open(path).map_err(io(path))?;
         let mut reader =
@@ -92,7 +93,14 @@ impl TimeSeries {
         while reader.read_record(&mut record).map_err(csv_err)? {
             let line = record.position().map_or(0, |p| p.line());
             for (k, field) in record.iter().enumerate() {
-                let v: f64 = field.trim().parse().map_err(|_| ReportError::Csv {
+                // Empty: no value at this step (with scenario events, an
+                // agent or an edge not in the formation), drawn as a gap.
+                let field = field.trim();
+                if field.is_empty() {
+                    columns[k].push(f64::NAN);
+                    continue;
+                }
+                let v: f64 = field.parse().map_err(|_| ReportError::Csv {
                     path: path.to_path_buf(),
                     message: format!("line {line}, column {}: {field:?} is not a number", names[k]),
                 })?;

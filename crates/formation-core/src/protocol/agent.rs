@@ -16,7 +16,7 @@
 
 use super::slot::{same_id, Slots};
 use super::{Failure, FollowsPlant, Ledger, Machine, Process, Timeouts, Verdict, CHECKPOINT_EVERY};
-use crate::controller::{AgentConfig, AgentController, ControllerError, ControllerState};
+use crate::controller::{AgentConfig, AgentController, ControllerError, ControllerState, NeighborChange};
 use crate::messages::{AgentControl, AgentState, CatchUp, CatchUpStep, LeaderBroadcast, StepStates};
 use std::collections::VecDeque;
 use std::time::Duration;
@@ -126,6 +126,8 @@ pub struct AgentMachine {
     ledger: Ledger,
     schedule: Schedule,
     intake: Intake,
+    /// Scenario events: the neighbour lists still to come, in step order.
+    changes: VecDeque<NeighborChange>,
 }
 
 /// The agent's schedule.
@@ -183,6 +185,33 @@ impl AgentMachine {
             ledger: Ledger::new(timeouts),
             schedule: Schedule::Lockstep,
             intake: Intake::default(),
+            changes: VecDeque::new(),
+        }
+    }
+
+    /// The neighbour changes the scenario's events make ([`AgentSetup`]'s
+    /// `changes`): from each one's step on, the agent takes and uses those
+    /// neighbours' states. Lockstep only (the scenario refuses events
+    /// elsewhere). A machine resumed at a later step applies those due.
+    ///
+    /// [`AgentSetup`]: crate::messages::AgentSetup
+    pub fn with_changes(mut self, changes: Vec<NeighborChange>) -> Self {
+        self.changes = changes.into();
+        self.apply_changes();
+        self
+    }
+
+    /// Switches to the last neighbour list due at the current step.
+    fn apply_changes(&mut self) {
+        let mut due = None;
+        while self.changes.front().is_some_and(|c| c.step <= self.k) {
+            due = self.changes.pop_front();
+        }
+        if let Some(change) = due {
+            let id = self.id();
+            self.sources = std::iter::once(id).chain(change.neighbors.iter().map(|n| n.id)).collect();
+            self.neighbors = Slots::new(change.neighbors.len());
+            self.controller.set_neighbors(change.neighbors);
         }
     }
 
@@ -459,6 +488,7 @@ impl AgentMachine {
             }
         };
         self.k = answered + 1;
+        self.apply_changes();
         if self.finished() {
             self.ledger.deadline.clear();
         } else {

@@ -43,6 +43,8 @@ pub struct LeaderMachine {
     out: LeaderBroadcast,
     ledger: Ledger,
     schedule: Schedule,
+    /// Scenario events: from step `.0` on, agent `.1` is tracked.
+    handovers: std::collections::VecDeque<(u64, u32)>,
 }
 
 /// The leader's schedule.
@@ -87,6 +89,28 @@ impl LeaderMachine {
             out: LeaderBroadcast { step: 0, t: 0.0, e_r: Vec::new(), e_r_dot: Vec::new(), v_r: Vec::new() },
             ledger: Ledger::new(timeouts),
             schedule: Schedule::Lockstep,
+            handovers: Default::default(),
+        }
+    }
+
+    /// The scenario's changes of tracking agent ([`LeaderSetup`]'s
+    /// `handovers`): from step k on, the broadcast is computed from agent
+    /// j's state. Lockstep only, as every event.
+    ///
+    /// [`LeaderSetup`]: crate::messages::LeaderSetup
+    pub fn with_handovers(mut self, handovers: Vec<(u64, u32)>) -> Self {
+        self.handovers = handovers.into();
+        self.apply_handovers();
+        self
+    }
+
+    /// Tracks the agent due at the next step.
+    fn apply_handovers(&mut self) {
+        while let Some(&(step, agent)) = self.handovers.front().filter(|h| h.0 <= self.next) {
+            let _ = step;
+            self.handovers.pop_front();
+            self.leader_agent = agent;
+            self.leader.track(agent);
         }
     }
 
@@ -121,6 +145,7 @@ impl LeaderMachine {
             return v;
         }
         self.next = c.at;
+        self.apply_handovers();
         self.input.clear();
         let mut verdict = Verdict::Accepted;
         for st in c.steps.iter().flat_map(|s| &s.states) {
@@ -278,6 +303,7 @@ impl LeaderMachine {
                 self.out = self.leader.broadcast(&self.input.values()[0])?;
                 self.input.clear();
                 self.next += 1;
+                self.apply_handovers();
             }
         }
         self.broadcast_once = true;

@@ -120,6 +120,22 @@ pub struct PlantMachine {
     history: VecDeque<(Vec<AgentState>, LeaderBroadcast)>,
     /// Real-time mode's state (`None`: lockstep).
     realtime: Option<Box<RealtimePlant>>,
+    /// Scenario events ([`PlantMachine::with_events`]).
+    events: PlantEvents,
+}
+
+/// What the plant does for a scenario's events: from step R an agent
+/// removed is frozen, its control is the plant's zero, and its process may
+/// leave; from a handover's step the leader's agent is another one.
+#[derive(Debug, Default)]
+struct PlantEvents {
+    /// Agent (1-based) → the step it leaves at.
+    removals: BTreeMap<u32, u64>,
+    /// From step `.0` on, the leader tracks agent `.1`.
+    handovers: VecDeque<(u64, u32)>,
+    /// Neighbour lists change during the run: a catch-up carries every
+    /// agent's state, the resumed machine takes those it needs at each step.
+    any: bool,
 }
 
 /// In real time, tick 0 is due this long after the startup barrier: the
@@ -270,10 +286,57 @@ impl PlantMachine {
             advance_due: false,
             history: VecDeque::new(),
             realtime: None,
+            events: PlantEvents::default(),
             steps,
             dim,
             plant,
         }
+    }
+
+    /// The scenario's events, lockstep only (the scenario refuses them
+    /// elsewhere): agent `a` of `removals` leaves at the start of step R
+    /// (frozen, its control the plant's own zero, its process free to go),
+    /// and from each handover's step the leader tracks another agent.
+    pub fn with_events(mut self, removals: Vec<(u64, u32)>, handovers: Vec<(u64, u32)>) -> Self {
+        self.events.any = !removals.is_empty() || !handovers.is_empty();
+        self.events.removals = removals.into_iter().map(|(step, agent)| (agent, step)).collect();
+        self.events.handovers = handovers.into();
+        self
+    }
+
+    /// Applies the events of the step just reached: freezes the agents that
+    /// leave, gives every removed agent its zero control, switches the
+    /// leader's agent.
+    fn apply_events(&mut self) {
+        if !self.events.any {
+            return;
+        }
+        let k = self.plant.step();
+        while let Some(&(_, agent)) = self.events.handovers.front().filter(|h| h.0 <= k) {
+            self.events.handovers.pop_front();
+            self.leader_agent = agent;
+        }
+        for (&agent, &from) in self.events.removals.iter().filter(|(_, &from)| from <= k) {
+            let i = agent as usize - 1;
+            if from == k {
+                self.plant.freeze(i);
+            }
+            let zero = AgentControl {
+                step: k,
+                agent,
+                u: vec![0.0; self.dim],
+                s: vec![0.0; self.dim],
+                c: 0.0,
+                w_norm: 0.0,
+                ages: None,
+            };
+            self.controls.offer(i, &zero, k, self.dim);
+        }
+    }
+
+    /// Whether agent `agent` has left the formation by step `k`.
+    fn removed_by(&self, agent: u32, k: u64) -> bool {
+        self.events.removals.get(&agent).is_some_and(|&from| from <= k)
     }
 
     /// Switches to real-time mode (see the module docs); `truth` gives the
@@ -365,6 +428,9 @@ impl PlantMachine {
             .map(|step| {
                 let (states, broadcast) = inputs(step);
                 match process {
+                    Process::Agent(_) if self.events.any => {
+                        CatchUpStep { step, states: states.to_vec(), broadcast: broadcast.cloned() }
+                    }
                     Process::Agent(i) => CatchUpStep {
                         step,
                         states: std::iter::once(i)
@@ -561,6 +627,13 @@ impl PlantMachine {
                         self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.step));
                     }
                 }
+                Ok(())
+            }
+            Phase::Running
+                if !present && matches!(process, Process::Agent(a) if self.removed_by(a, self.plant.step())) =>
+            {
+                // A removed agent's process goes once its part is done.
+                self.present.remove(&process);
                 Ok(())
             }
             Phase::Running if !present => match self.rejoin {
@@ -776,6 +849,7 @@ impl PlantMachine {
             }
             self.controls.clear();
             self.broadcast.clear();
+            self.apply_events();
             // While a process is away, its rejoin deadline stands.
             if self.absent.is_empty() {
                 self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.step));

@@ -20,8 +20,8 @@ mod views;
 mod fixtures;
 
 pub use raw::{
-    ModelSpec, NnSettingsRaw, OutputSettings, RawAgent, RawController, RawFormation, RawLink, RawNetwork, RawRobust,
-    RawScenario, RawTarget, RawTime, ShapeSpec,
+    ModelSpec, NnSettingsRaw, OutputSettings, RawAgent, RawController, RawEvent, RawFormation, RawLink, RawNetwork,
+    RawRobust, RawScenario, RawTarget, RawTime, ShapeSpec,
 };
 pub use validate::{MAX_AGENTS, MAX_NEURONS, MAX_STEPS, MAX_UPSILON_WINDOW};
 
@@ -62,6 +62,9 @@ pub struct Scenario {
     /// ([`crate::engine::Engine`]), `Some` the asynchronous engine
     /// ([`crate::network::AsyncEngine`]).
     pub network: Option<crate::network::NetworkSpec>,
+    /// The resolved `[[events]]` (`None` without events: the formation,
+    /// its graph and distances are fixed for the whole run).
+    pub timeline: Option<crate::events::Timeline>,
 }
 
 fn err(file: &str, field: impl Into<String>, message: impl Into<String>) -> ScenarioError {
@@ -114,7 +117,7 @@ impl Scenario {
     ///
     /// Sections are checked in a fixed order and the first problem is
     /// returned: top level (`dim`, run id), `[time]`, `[controller]`, `[nn]`,
-    /// `[output]`, `[target]`, `[[agents]]`, `[formation]`, `[network]`.
+    /// `[output]`, `[target]`, `[[agents]]`, `[formation]`, `[network]`, `[[events]]`.
     pub fn from_raw(raw: RawScenario, file: &str) -> Result<Self, ScenarioError> {
         let f = file;
         let run = validate::top_level(f, &raw)?;
@@ -125,9 +128,11 @@ impl Scenario {
         let target = crate::leader::Target::from(&raw.target);
         validate::target(f, &target, raw.dim)?;
         validate::agents(f, &raw.agents, &raw.controller, time.plant_step, raw.dim)?;
-        let validate::Formation { graph, distances, shape, sigma_star } = validate::formation(f, &raw)?;
+        let formation = validate::formation(f, &raw)?;
         let network = validate::network(f, raw.network.as_ref(), raw.seed)?;
-        Ok(Scenario { raw, run, target, graph, distances, shape, sigma_star, steps: time.steps, network })
+        let timeline = validate::events(f, &raw, &formation, time.steps)?;
+        let validate::Formation { graph, distances, shape, sigma_star } = formation;
+        Ok(Scenario { raw, run, target, graph, distances, shape, sigma_star, steps: time.steps, network, timeline })
     }
 }
 

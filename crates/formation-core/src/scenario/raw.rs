@@ -44,6 +44,33 @@ pub struct RawScenario {
     /// ([`crate::network`]); absent, the run is lockstep.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub network: Option<RawNetwork>,
+    /// `[[events]]`: agents removed and the shape changed at given steps
+    /// ([`crate::events`]); none, the formation is fixed.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub events: Vec<RawEvent>,
+}
+
+/// One `[[events]]` table: at the start of step `step`, `kind` with its keys.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawEvent {
+    /// The step at whose start the event applies (1..=K).
+    pub step: u64,
+    /// `remove`, `scale` or `shape`.
+    pub kind: crate::events::EventKind,
+    /// `remove`: the agent that leaves (1-based).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub agent: Option<u32>,
+    /// `remove` of the tracking agent: who tracks the target afterwards
+    /// (default: the lowest id left).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tracking: Option<u32>,
+    /// `scale`: the factor on every desired distance.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub factor: Option<f64>,
+    /// `shape`: the new desired shape, for every agent of the scenario.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shape: Option<ShapeSpec>,
 }
 
 /// `[time]`: READING-NOTES item 12.

@@ -508,6 +508,12 @@ impl Scenario {
                  the convergence guarantee does not cover this target"
             ));
         }
+        for (i, e) in self.raw.events.iter().enumerate().filter(|(_, e)| e.step > self.steps) {
+            out.push(format!(
+                "events[{i}].step = {} is after the horizon's last step {}: the event does not apply in this run",
+                e.step, self.steps
+            ));
+        }
         if self.raw.controller.delay_compensation {
             for (i, a) in self.raw.agents.iter().enumerate() {
                 if a.upsilon.is_none() && matches!(a.model, ModelSpec::Paper { .. }) {
@@ -520,6 +526,130 @@ impl Scenario {
             }
         }
         out
+    }
+}
+
+/// `[[events]]`: each event's keys, then the whole sequence resolved into a
+/// [`crate::events::Timeline`] (every epoch rigid, enough agents, the
+/// tracking agent present). `None` without events.
+pub(super) fn events(
+    f: &str,
+    raw: &RawScenario,
+    formation: &Formation,
+    steps: u64,
+) -> Result<Option<crate::events::Timeline>, ScenarioError> {
+    use crate::events::{EventKind, EventSpec};
+    if raw.events.is_empty() {
+        return Ok(None);
+    }
+    let d = raw.dim;
+    let n = raw.agents.len();
+    let Some(shape) = formation.shape.as_deref() else {
+        return Err(err(
+            f,
+            "formation.shape",
+            "[[events]] need a desired shape: a repair's new distances and every epoch's rigidity are taken on it",
+        ));
+    };
+    if raw.network.is_some() {
+        return Err(err(
+            f,
+            "events",
+            "[[events]] run in lockstep only for now; this scenario has [network] (the asynchronous engine)",
+        ));
+    }
+    if raw.controller.robust.as_ref().is_some_and(|r| r.enabled) {
+        return Err(err(
+            f,
+            "events",
+            "[[events]] and [controller.robust] do not run together yet: the variant's predictor keeps \
+             per-neighbour histories that a change of neighbours would invalidate",
+        ));
+    }
+    let mut specs = Vec::with_capacity(raw.events.len());
+    let mut last = 0;
+    for (k, ev) in raw.events.iter().enumerate() {
+        let at = |key: &str| format!("events[{k}].{key}");
+        if ev.step == 0 {
+            return Err(err(
+                f,
+                at("step"),
+                "an event applies at the start of a step from 1 on (step 0 is the initial formation)",
+            ));
+        }
+        if ev.step < last {
+            return Err(err(f, at("step"), format!("{} comes before the previous event's step {last}", ev.step)));
+        }
+        last = ev.step;
+        let only = |given: bool, key: &str, owner: &str| {
+            if given {
+                Err(err(f, at(key), format!("`{key}` is a key of {owner} events, not of {}", ev.kind.name())))
+            } else {
+                Ok(())
+            }
+        };
+        let need = |given: bool, key: &str| {
+            if given {
+                Ok(())
+            } else {
+                Err(err(f, at(key), format!("a {} event needs `{key}`", ev.kind.name())))
+            }
+        };
+        let mut spec = EventSpec {
+            step: ev.step,
+            kind: ev.kind,
+            agent: ev.agent,
+            tracking: ev.tracking,
+            factor: ev.factor,
+            shape: None,
+        };
+        match ev.kind {
+            EventKind::Remove => {
+                need(ev.agent.is_some(), "agent")?;
+                only(ev.factor.is_some(), "factor", "scale")?;
+                only(ev.shape.is_some(), "shape", "shape")?;
+            }
+            EventKind::Scale => {
+                need(ev.factor.is_some(), "factor")?;
+                only(ev.agent.is_some(), "agent", "remove")?;
+                only(ev.tracking.is_some(), "tracking", "remove")?;
+                only(ev.shape.is_some(), "shape", "shape")?;
+                positive(f, &at("factor"), ev.factor.unwrap_or(0.0))?;
+            }
+            EventKind::Shape => {
+                need(ev.shape.is_some(), "shape")?;
+                only(ev.agent.is_some(), "agent", "remove")?;
+                only(ev.tracking.is_some(), "tracking", "remove")?;
+                only(ev.factor.is_some(), "factor", "scale")?;
+                let spec_shape = ev.shape.as_ref().expect("checked");
+                let built = build_shape(f, spec_shape, d, n).map_err(|mut e| {
+                    e.field = e.field.replacen("formation.shape", &at("shape"), 1);
+                    e
+                })?;
+                spec.shape = Some(built);
+            }
+        }
+        specs.push(spec);
+    }
+    let resolve = |specs: &[EventSpec]| {
+        crate::events::resolve(&formation.graph, &formation.distances, shape, d, raw.formation.leader, specs).map_err(
+            |e| {
+                let field = match e.field {
+                    "" => format!("events[{}]", e.index),
+                    key => format!("events[{}].{key}", e.index),
+                };
+                err(f, field, e.message)
+            },
+        )
+    };
+    // The whole sequence is checked; the run applies the events up to its
+    // horizon (a shortened horizon, `--set time.horizon=…`, runs the start).
+    let all = resolve(&specs)?;
+    let within = specs.iter().take_while(|e| e.step <= steps).count();
+    match within {
+        0 => Ok(None),
+        k if k == specs.len() => Ok(Some(all)),
+        k => resolve(&specs[..k]).map(Some),
     }
 }
 

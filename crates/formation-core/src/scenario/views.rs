@@ -4,13 +4,14 @@
 //! small accessors.
 
 use super::{ModelSpec, Scenario};
-use crate::controller::{AgentConfig, ControlGains, Neighbor, NnSettings};
+use crate::controller::{AgentConfig, ControlGains, Neighbor, NeighborChange, NnSettings};
 use crate::delay_robust::RobustSettings;
 use crate::dynamics::{AgentModel, DoubleIntegrator, PaperExample2Model};
 use crate::leader::Leader;
 use crate::messages::{AgentSetup, LeaderSetup};
 use crate::plant::{Plant, PlantAgent, PlantError};
 use crate::rbf::RbfSpec;
+use crate::rigidity::Graph;
 
 impl Scenario {
     /// Number of agents N.
@@ -98,19 +99,7 @@ impl Scenario {
         let agent = &self.raw.agents[i];
         let id = i as u32 + 1;
         let d = self.dim();
-        let neighbors = self
-            .graph
-            .neighbors(i)
-            .iter()
-            .map(|&j| {
-                let k = self.graph.edge_index(i, j).expect("neighbour lists come from the edge list");
-                let offset = match &self.shape {
-                    Some(pos) => (0..d).map(|l| pos[i * d + l] - pos[j * d + l]).collect(),
-                    None => vec![0.0; d],
-                };
-                Neighbor { id: j as u32 + 1, distance: self.distances[k], offset }
-            })
-            .collect();
+        let neighbors = neighbors_of(&self.graph, &self.distances, self.shape.as_deref(), d, i);
         let nn = &self.raw.nn;
         AgentConfig {
             id,
@@ -133,6 +122,54 @@ impl Scenario {
                 enabled: nn.enabled,
             },
         }
+    }
+
+    /// Agent `id`'s last step and the changes of its neighbours that the
+    /// scenario's events make (`(K, [])` without events): an agent removed at
+    /// step R runs to R − 1; a change at step k is one whose epoch starts
+    /// there and gives it other neighbours or distances.
+    pub fn agent_schedule(&self, id: u32) -> (u64, Vec<NeighborChange>) {
+        let Some(timeline) = &self.timeline else {
+            return (self.steps, Vec::new());
+        };
+        let i = id as usize - 1;
+        let d = self.dim();
+        let mut last = self.steps;
+        let mut changes = Vec::new();
+        let mut current = neighbors_of(&self.graph, &self.distances, self.shape.as_deref(), d, i);
+        for e in &timeline.epochs[1..] {
+            if !e.present[i] {
+                last = e.from_step - 1;
+                break;
+            }
+            let next = neighbors_of(&e.graph, &e.distances, Some(&e.shape), d, i);
+            if next != current {
+                changes.push(NeighborChange { step: e.from_step, neighbors: next.clone() });
+                current = next;
+            }
+        }
+        (last, changes)
+    }
+
+    /// The agents the scenario's events remove: (step, agent), in step order.
+    pub fn removals(&self) -> Vec<(u64, u32)> {
+        let Some(timeline) = &self.timeline else {
+            return Vec::new();
+        };
+        timeline.applied().iter().filter_map(|e| e.agent.map(|a| (e.step, a))).collect()
+    }
+
+    /// The leader's changes of tracking agent: from step k on, agent j.
+    pub fn leader_handovers(&self) -> Vec<(u64, u32)> {
+        let Some(timeline) = &self.timeline else {
+            return Vec::new();
+        };
+        timeline
+            .epochs
+            .windows(2)
+            .filter(|w| w[1].tracking != w[0].tracking)
+            .map(|w| (w[1].from_step, w[1].tracking))
+            .collect()
     }
 
     /// Index of edge {i, j} in the edge list.
@@ -160,7 +197,9 @@ impl Scenario {
     /// What the plant sends agent `id` (1-based) at its join: its
     /// configuration and the horizon.
     pub fn agent_setup(&self, id: u32) -> Option<AgentSetup> {
-        Some(AgentSetup { steps: self.steps, config: self.agent_config(id)? })
+        let config = self.agent_config(id)?;
+        let (steps, changes) = self.agent_schedule(id);
+        Some(AgentSetup { steps, config, changes })
     }
 
     /// What the plant sends the leader at its join.
@@ -171,6 +210,7 @@ impl Scenario {
             leader_agent: self.leader_agent(),
             agents: self.agent_count() as u32,
             target: self.target.clone(),
+            handovers: self.leader_handovers(),
         }
     }
 
@@ -178,4 +218,21 @@ impl Scenario {
     pub fn leader(&self) -> Leader {
         Leader::new(self.target.clone(), self.dim(), self.leader_agent())
     }
+}
+
+/// Agent `i`'s neighbours in `graph` (edge order), with their desired
+/// distances and, when a shape is given, desired displacements p*_i − p*_j.
+fn neighbors_of(graph: &Graph, distances: &[f64], shape: Option<&[f64]>, d: usize, i: usize) -> Vec<Neighbor> {
+    graph
+        .neighbors(i)
+        .iter()
+        .map(|&j| {
+            let k = graph.edge_index(i, j).expect("neighbour lists come from the edge list");
+            let offset = match shape {
+                Some(pos) => (0..d).map(|l| pos[i * d + l] - pos[j * d + l]).collect(),
+                None => vec![0.0; d],
+            };
+            Neighbor { id: j as u32 + 1, distance: distances[k], offset }
+        })
+        .collect()
 }

@@ -174,8 +174,9 @@ fn join_agent(node: &Node, id: u32, source: &SetupSource<AgentSetup>, opts: &Nod
             tracing::info!(step = c.step, "agent: resuming from its checkpoint, with its learned weights");
             AgentMachine::resume(setup.config.clone(), setup.steps, &c.controller, c.step, timeouts)
                 .ok_or(NodeError::Checkpoint { path, reason: "does not fit the configuration".into() })?
+                .with_changes(setup.changes.clone())
         }
-        None => AgentMachine::new(setup.config.clone(), setup.steps, timeouts),
+        None => AgentMachine::new(setup.config.clone(), setup.steps, timeouts).with_changes(setup.changes.clone()),
     };
     if timing.clock == Clock::Realtime {
         if opts.restart.resume {

@@ -48,7 +48,8 @@ fn leader_session(
         setup.dim as usize,
         setup.steps,
         Some(opts.timeouts()),
-    );
+    )
+    .with_handovers(setup.handovers.clone());
     if realtime {
         if opts.restart.resume {
             return Err(NodeError::BadSetup {

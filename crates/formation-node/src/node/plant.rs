@@ -46,8 +46,15 @@ pub fn run_plant(
     record: Option<&Path>,
 ) -> Result<PlantOutcome, NodeError> {
     let plant = scenario.plant().map_err(EngineError::from)?;
-    let mut machine = PlantMachine::new(plant, scenario.steps, Some(opts.timeouts()));
+    let mut machine = PlantMachine::new(plant, scenario.steps, Some(opts.timeouts()))
+        .with_events(scenario.removals(), scenario.leader_handovers());
     let realtime = opts.clock == Clock::Realtime;
+    if realtime && scenario.timeline.is_some() {
+        return Err(NodeError::BadSetup {
+            process: Process::Plant,
+            reason: "[[events]] run in lockstep only for now: --clock realtime refuses a scenario with events".into(),
+        });
+    }
     if realtime {
         if opts.restart.rejoin.is_some() {
             return Err(NodeError::BadSetup {

@@ -172,20 +172,21 @@ fn fig2(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
             let last = |s: &[f64]| s.last().copied().unwrap_or(f64::NAN);
             let edge_style =
                 ShapeStyle { color: RGBColor(60, 60, 60).to_rgba(), filled: false, stroke_width: st.line() + 1 };
+            // An edge with an end absent at the end (removed by an event) is not drawn.
+            let segs: Vec<Vec<(f64, f64)>> = edges
+                .iter()
+                .map(|&(i, j)| (i as usize, j as usize))
+                .filter(|&(i, j)| i != 0 && j != 0 && i <= n && j <= n)
+                .map(|(i, j)| vec![(last(p[i - 1][0]), last(p[i - 1][1])), (last(p[j - 1][0]), last(p[j - 1][1]))])
+                .filter(|seg| seg.iter().all(|q| q.0.is_finite() && q.1.is_finite()))
+                .collect();
+            let drawn = segs.len();
             let mut first = true;
-            for &(i, j) in &edges {
-                let (i, j) = (i as usize, j as usize);
-                if i == 0 || j == 0 || i > n || j > n {
-                    continue;
-                }
-                let seg = vec![(last(p[i - 1][0]), last(p[i - 1][1])), (last(p[j - 1][0]), last(p[j - 1][1]))];
-                if seg.iter().any(|q| !(q.0.is_finite() && q.1.is_finite())) {
-                    continue;
-                }
+            for seg in segs {
                 let anno = c.draw_series(LineSeries::new(seg, edge_style)).map_err(de)?;
                 if first {
                     let len = st.px(26.0, 18.0) as i32;
-                    anno.label(format!("final formation at t = {t_end:.3} s ({} edges)", edges.len()))
+                    anno.label(format!("final formation at t = {t_end:.3} s ({drawn} edges)"))
                         .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + len, y)], edge_style));
                     first = false;
                 }
