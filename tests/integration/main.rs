@@ -9,6 +9,7 @@ mod support;
 
 mod cli;
 mod distributed;
+mod events;
 mod integrity;
 mod namespaces;
 mod realtime;

@@ -194,6 +194,11 @@ pub(crate) fn check(path: &Path, set: &[String]) -> Result<()> {
             ms(link)
         );
     }
+    if let Some(timeline) = &s.timeline {
+        for e in &timeline.epochs[1..] {
+            println!("{}: {}", path.display(), event_line(e, s.control_period()));
+        }
+    }
     if let Some(network) = &s.network {
         use formation_core::network::Link;
         let links: Vec<String> = Link::ALL
@@ -211,6 +216,41 @@ pub(crate) fn check(path: &Path, set: &[String]) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// `check`'s line for the event that began epoch `e`: what it does, what
+/// the repair adds, and the epoch's formation.
+fn event_line(e: &formation_core::events::Epoch, dt: f64) -> String {
+    use formation_core::events::EventKind;
+    let Some(ev) = &e.event else {
+        return String::new();
+    };
+    let pairs = |p: &[[u32; 2]]| {
+        if p.is_empty() {
+            "none".to_string()
+        } else {
+            p.iter().map(|[i, j]| format!("({i}, {j})")).collect::<Vec<_>>().join(" ")
+        }
+    };
+    let what = match ev.kind {
+        EventKind::Remove => format!(
+            "remove agent {}: edges removed {}, repair adds {}{}",
+            ev.agent.unwrap_or(0),
+            pairs(&ev.edges_removed),
+            pairs(&ev.edges_added),
+            ev.tracking.map_or(String::new(), |t| format!(", agent {t} tracks the target"))
+        ),
+        EventKind::Scale => format!("scale every desired distance by {}", ev.factor.unwrap_or(1.0)),
+        EventKind::Shape => "new desired shape on the same edges".to_string(),
+    };
+    format!(
+        "event at step {} (t = {:.3} s): {what}; then {} agents, {} edges, sigma* {:.4}",
+        ev.step,
+        ev.step as f64 * dt,
+        e.present_count(),
+        e.graph.edge_count(),
+        e.sigma_star
+    )
 }
 
 pub(crate) fn rigidity_cmd(path: &Path, json: bool, set: &[String]) -> Result<()> {

@@ -160,8 +160,8 @@ impl Engine {
             .agent_configs()
             .into_iter()
             .map(|config| {
-                let (steps, changes) = scenario.agent_schedule(config.id);
-                AgentMachine::new(config, steps, None).with_changes(changes)
+                let (changes, removed_at) = scenario.agent_schedule(config.id);
+                AgentMachine::new(config, scenario.steps, None).with_changes(changes, removed_at)
             })
             .collect();
         // Everyone is present from the start: agents listen, then the leader

@@ -314,9 +314,11 @@ pub struct AgentSetup {
     /// Everything the agent may know.
     pub config: AgentConfig,
     /// Scenario events: from which step its neighbours change (empty
-    /// without events). A removed agent's `steps` is the last step before
-    /// its removal.
+    /// without events).
     pub changes: Vec<crate::controller::NeighborChange>,
+    /// Scenario events: the step the agent leaves the formation at (its last
+    /// control is of the step before).
+    pub removed_at: Option<u64>,
 }
 
 /// What the leader is sent: the target and whom it tracks through.

@@ -473,6 +473,7 @@ mod tests {
                 },
             },
             changes: vec![],
+            removed_at: None,
         }
     }
     const GOLDEN_AGENT_SETUP_GAINS: &str = concat!(
@@ -505,8 +506,8 @@ mod tests {
         "01000000",         // law: Printed
         "01",               // delay_compensation
     );
-    /// `changes`: none (v4), after the NN settings.
-    const GOLDEN_NO_CHANGES: &str = "0000000000000000";
+    /// `changes`: none, `removed_at`: None (v4), after the NN settings.
+    const GOLDEN_NO_CHANGES: &str = "000000000000000000";
     /// `robust: None` (the paper's law) between the gains and the NN settings.
     const GOLDEN_NO_ROBUST: &str = "00";
     const GOLDEN_AGENT_SETUP_NN: &str = concat!(
@@ -525,6 +526,7 @@ mod tests {
         let mut setup = golden_agent_setup();
         setup.changes =
             vec![NeighborChange { step: 7, neighbors: vec![Neighbor { id: 3, distance: 0.5, offset: vec![] }] }];
+        setup.removed_at = Some(9);
         let changes = concat!(
             "0100000000000000", // changes: len 1
             "0700000000000000", //   step
@@ -532,6 +534,8 @@ mod tests {
             "03000000",         //     id
             "000000000000e03f", //     distance
             "0000000000000000", //     offset: len 0
+            "01",               // removed_at: Some
+            "0900000000000000", //   step 9
         );
         check_golden(
             SetupReply::Agent { plant: "p".into(), setup, timing: Timing::default() },
@@ -619,7 +623,7 @@ mod tests {
             step(&mut c, k);
         }
         let file = AgentCheckpoint {
-            setup: AgentSetup { steps: s.steps, config: config.clone(), changes: vec![] },
+            setup: AgentSetup { steps: s.steps, config: config.clone(), changes: vec![], removed_at: None },
             step: 300,
             controller: c.state(),
         };
@@ -644,7 +648,7 @@ mod tests {
                 let config = s.agent_config(id).unwrap();
                 let reply = SetupReply::Agent {
                     plant: "zid".into(),
-                    setup: AgentSetup { steps: s.steps, config: config.clone(), changes: vec![] },
+                    setup: AgentSetup { steps: s.steps, config: config.clone(), changes: vec![], removed_at: None },
                     timing: Timing::default(),
                 };
                 let SetupReply::Agent { setup: back, .. } = decode::<SetupReply>(&encode(&reply)).unwrap() else {

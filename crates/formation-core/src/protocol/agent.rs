@@ -128,6 +128,8 @@ pub struct AgentMachine {
     intake: Intake,
     /// Scenario events: the neighbour lists still to come, in step order.
     changes: VecDeque<NeighborChange>,
+    /// Scenario events: the step this agent leaves the formation at.
+    removed_at: Option<u64>,
 }
 
 /// The agent's schedule.
@@ -186,17 +188,21 @@ impl AgentMachine {
             schedule: Schedule::Lockstep,
             intake: Intake::default(),
             changes: VecDeque::new(),
+            removed_at: None,
         }
     }
 
     /// The neighbour changes the scenario's events make ([`AgentSetup`]'s
     /// `changes`): from each one's step on, the agent takes and uses those
-    /// neighbours' states. Lockstep only (the scenario refuses events
-    /// elsewhere). A machine resumed at a later step applies those due.
+    /// neighbours' states; from `removed_at` on it has left the formation
+    /// (it computes nothing more, and ignores what the run goes on sending).
+    /// Lockstep only (the scenario refuses events elsewhere). A machine
+    /// resumed at a later step applies those due.
     ///
     /// [`AgentSetup`]: crate::messages::AgentSetup
-    pub fn with_changes(mut self, changes: Vec<NeighborChange>) -> Self {
+    pub fn with_changes(mut self, changes: Vec<NeighborChange>, removed_at: Option<u64>) -> Self {
         self.changes = changes.into();
+        self.removed_at = removed_at;
         self.apply_changes();
         self
     }
@@ -338,9 +344,15 @@ impl AgentMachine {
         self.k
     }
 
-    /// Sent the control of step K: nothing more to do.
+    /// Sent the control of step K, or of the step before its removal by a
+    /// scenario event: nothing more to do.
     pub fn finished(&self) -> bool {
-        self.k > self.steps
+        self.k > self.steps || self.removed()
+    }
+
+    /// Removed from the formation by a scenario event (from its step on).
+    pub fn removed(&self) -> bool {
+        self.removed_at.is_some_and(|r| self.k >= r)
     }
 
     /// The plant, or nothing once finished.
@@ -467,6 +479,10 @@ impl AgentMachine {
 
     /// Computes the control into `out` when its inputs are in; whether it did.
     fn compute(&mut self, now: Duration) -> Result<bool, ControllerError> {
+        if self.finished() {
+            // Done, or removed by a scenario event: the plant gives its control.
+            return Ok(false);
+        }
         let answered = match &mut self.schedule {
             Schedule::Realtime(rt) => {
                 let inputs = (&self.own, &self.neighbors, &self.broadcast);
@@ -527,6 +543,10 @@ impl AgentMachine {
             }
             self.intake.last_batch = Some(batch.step);
         }
+        if self.removed() {
+            // Removed by a scenario event: the run goes on without this agent.
+            return taken;
+        }
         let own = self.id();
         for st in &batch.states {
             if self.sources.contains(&st.agent) {
@@ -544,6 +564,11 @@ impl AgentMachine {
     /// next batch names) held until that batch, then checked against the
     /// leader it names: a broadcast is never taken unchecked.
     pub fn receive_broadcast(&mut self, sender: Option<&str>, b: &LeaderBroadcast, tag: Option<u64>) -> Taken {
+        if self.removed() {
+            // Removed by a scenario event: what the run goes on sending to
+            // the other hosted agents is genuine and not for this one.
+            return Taken::of(Verdict::Accepted);
+        }
         if let Some(kept) = &mut self.intake.kept {
             if kept.len() < KEPT_BEFORE_CATCH_UP {
                 kept.push(Kept::Broadcast(sender.map(str::to_owned), b.clone(), tag));

@@ -762,6 +762,36 @@ mod tests {
     use super::*;
 
     #[test]
+    fn bad_events_are_named_with_their_index_and_key() {
+        let with = |events: &str| format!("{PAPER}\n{events}");
+        let remove = |step: u64, agent: u32| format!("[[events]]\nstep = {step}\nkind = \"remove\"\nagent = {agent}\n");
+        assert_names(&with(&remove(0, 3)), "events[0].step", "step 0 is the initial formation");
+        assert_names(&with(&remove(10, 9)), "events[0].agent", "does not exist");
+        assert_names(&with(&format!("{}{}", remove(10, 3), remove(5, 2))), "events[1].step", "before");
+        assert_names(&with(&format!("{}{}", remove(10, 2), remove(20, 3))), "events[1].agent", "leaves 2 agents");
+        assert_names(&with("[[events]]\nstep = 5\nkind = \"scale\"\n"), "events[0].factor", "needs `factor`");
+        assert_names(
+            &with("[[events]]\nstep = 5\nkind = \"remove\"\nagent = 2\nfactor = 2.0\n"),
+            "events[0].factor",
+            "scale events",
+        );
+        assert_names(&with("[[events]]\nstep = 5\nkind = \"scale\"\nfactor = -1.0\n"), "events[0].factor", "positive");
+        let e = error(&with("[[events]]\nstep = 5\nkind = \"split\"\n"));
+        assert!(e.field.starts_with("events[0]") && e.message.contains("remove"), "{e}");
+        let square = "[[events]]\nstep = 5\nkind = \"shape\"\nshape = { kind = \"square\", side = -1.0 }\n";
+        assert_names(&with(square), "events[0].shape.side", "positive");
+        let no_shape =
+            edit("shape = { kind = \"square\", side = 1.0 }", "distances = [1.0, 1.0, 1.0, 1.0, 1.4142135623730951]");
+        assert_names(&format!("{no_shape}\n{}", remove(10, 3)), "formation.shape", "need a desired shape");
+        let net = format!("{PAPER}\n[network]\nlatency = 0.001\n\n{}", remove(10, 3));
+        assert_names(&net, "events", "lockstep only");
+        // After the horizon: checked, warned about, not applied.
+        let late = Scenario::from_toml(&with(&remove(20000, 3)), "late.toml").unwrap();
+        assert!(late.timeline.is_none());
+        assert!(late.warnings().iter().any(|w| w.contains("events[0].step = 20000")), "{:?}", late.warnings());
+    }
+
+    #[test]
     fn non_positive_gains_are_named() {
         assert_names(&edit("k_v = 15.0", "k_v = -1.0"), "controller.k_v", "positive");
         assert_names(&edit("g_lower = 0.5", "g_lower = 0.0"), "controller.g_lower", "positive");

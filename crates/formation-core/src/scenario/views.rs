@@ -124,22 +124,22 @@ impl Scenario {
         }
     }
 
-    /// Agent `id`'s last step and the changes of its neighbours that the
-    /// scenario's events make (`(K, [])` without events): an agent removed at
-    /// step R runs to R − 1; a change at step k is one whose epoch starts
-    /// there and gives it other neighbours or distances.
-    pub fn agent_schedule(&self, id: u32) -> (u64, Vec<NeighborChange>) {
+    /// The changes of agent `id`'s neighbours that the scenario's events
+    /// make, and the step it is removed at (`([], None)` without events): a
+    /// change at step k is one whose epoch starts there and gives it other
+    /// neighbours or distances.
+    pub fn agent_schedule(&self, id: u32) -> (Vec<NeighborChange>, Option<u64>) {
         let Some(timeline) = &self.timeline else {
-            return (self.steps, Vec::new());
+            return (Vec::new(), None);
         };
         let i = id as usize - 1;
         let d = self.dim();
-        let mut last = self.steps;
+        let mut removed_at = None;
         let mut changes = Vec::new();
         let mut current = neighbors_of(&self.graph, &self.distances, self.shape.as_deref(), d, i);
         for e in &timeline.epochs[1..] {
             if !e.present[i] {
-                last = e.from_step - 1;
+                removed_at = Some(e.from_step);
                 break;
             }
             let next = neighbors_of(&e.graph, &e.distances, Some(&e.shape), d, i);
@@ -148,7 +148,7 @@ impl Scenario {
                 current = next;
             }
         }
-        (last, changes)
+        (changes, removed_at)
     }
 
     /// The agents the scenario's events remove: (step, agent), in step order.
@@ -198,8 +198,8 @@ impl Scenario {
     /// configuration and the horizon.
     pub fn agent_setup(&self, id: u32) -> Option<AgentSetup> {
         let config = self.agent_config(id)?;
-        let (steps, changes) = self.agent_schedule(id);
-        Some(AgentSetup { steps, config, changes })
+        let (changes, removed_at) = self.agent_schedule(id);
+        Some(AgentSetup { steps: self.steps, config, changes, removed_at })
     }
 
     /// What the plant sends the leader at its join.

@@ -174,9 +174,10 @@ fn join_agent(node: &Node, id: u32, source: &SetupSource<AgentSetup>, opts: &Nod
             tracing::info!(step = c.step, "agent: resuming from its checkpoint, with its learned weights");
             AgentMachine::resume(setup.config.clone(), setup.steps, &c.controller, c.step, timeouts)
                 .ok_or(NodeError::Checkpoint { path, reason: "does not fit the configuration".into() })?
-                .with_changes(setup.changes.clone())
+                .with_changes(setup.changes.clone(), setup.removed_at)
         }
-        None => AgentMachine::new(setup.config.clone(), setup.steps, timeouts).with_changes(setup.changes.clone()),
+        None => AgentMachine::new(setup.config.clone(), setup.steps, timeouts)
+            .with_changes(setup.changes.clone(), setup.removed_at),
     };
     if timing.clock == Clock::Realtime {
         if opts.restart.resume {
@@ -367,7 +368,12 @@ impl Hosted {
                         let controls: Vec<AgentControl> = pending.drain(..cut).collect();
                         self.wire.put(publisher, &StepControls { step, controls })?;
                     }
-                } else if pending.len() == self.agents.len() {
+                } else if !pending.is_empty()
+                    && self.agents.iter().all(|a| {
+                        // A machine done (removed by a scenario event) sends no more.
+                        a.machine.finished() || pending.iter().any(|c| c.agent == a.machine.id())
+                    })
+                {
                     let step = pending[0].step;
                     debug_assert!(pending.iter().all(|c| c.step == step), "hosted agents out of step");
                     self.wire.put(publisher, &StepControls { step, controls: std::mem::take(pending) })?;

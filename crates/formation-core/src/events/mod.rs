@@ -446,6 +446,9 @@ fn repair(
 }
 
 #[cfg(test)]
+mod runs;
+
+#[cfg(test)]
 mod tests {
     use super::*;
 

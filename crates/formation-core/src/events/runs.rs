@@ -1,0 +1,134 @@
+//! Runs with `[[events]]` in the in-process engine: the formation re-forms
+//! after each event, against the epoch's desired distances.
+
+use crate::engine::{Engine, Sink, SinkError};
+use crate::metrics::{MetricsCalculator, Sample, StepMetrics};
+use crate::scenario::Scenario;
+
+const PAPER: &str = include_str!("../../../../scenarios/paper-example2.toml");
+const POLYGON: &str = include_str!("../../../../scenarios/polygon-16-double-integrator.toml");
+
+/// One step: its index, metrics, every agent's position and ‖e_r‖.
+type Row = (u64, StepMetrics, Vec<Vec<f64>>, f64);
+
+/// Every step's row (positions too: a frozen agent must not move).
+struct Rows {
+    calc: MetricsCalculator,
+    rows: Vec<Row>,
+}
+
+impl Sink for Rows {
+    fn record(&mut self, s: &Sample<'_>) -> Result<(), SinkError> {
+        let m = self.calc.eval(s);
+        let p = s.states.iter().map(|st| st.p.clone()).collect();
+        let e_r = s.broadcast.e_r.iter().map(|x| x * x).sum::<f64>().sqrt();
+        self.rows.push((s.step, m, p, e_r));
+        Ok(())
+    }
+}
+
+fn run(text: &str) -> (Scenario, Vec<Row>) {
+    let s = Scenario::from_toml(text, "events.toml").unwrap();
+    let mut sink = Rows { calc: MetricsCalculator::for_scenario(&s, true), rows: Vec::new() };
+    Engine::new(&s).unwrap().run(&mut sink, &mut |_, _| {}).unwrap();
+    (s, sink.rows)
+}
+
+fn with_events(base: &str, events: &str) -> String {
+    format!("{base}\n{events}")
+}
+
+fn max_ade(rows: &[Row], from: u64, to: u64) -> f64 {
+    rows.iter().filter(|r| r.0 >= from && r.0 <= to).map(|r| r.1.ade).fold(0.0, f64::max)
+}
+
+#[test]
+fn the_paper_square_re_forms_as_a_triangle_after_agent_3_leaves_and_agent_3_stays_put() {
+    let text = with_events(PAPER, "[[events]]\nstep = 4000\nkind = \"remove\"\nagent = 3\n");
+    let (s, rows) = run(&text);
+    let last = rows.last().unwrap();
+    assert!(last.1.ade <= 0.01, "final ADE {}", last.1.ade);
+    assert_eq!(last.1.edge_errors.len(), 3, "edges (1,2) (4,1) (2,4)");
+    let e = s.timeline.as_ref().unwrap().at(4000);
+    assert!((e.sigma_star - 1.0).abs() < 1e-9, "the right isosceles triangle of legs 1: σ* = {}", e.sigma_star);
+    assert!((last.1.sigma_min - e.sigma_star).abs() < 0.05, "σ_min {} against σ* {}", last.1.sigma_min, e.sigma_star);
+    assert_eq!(rows[4000].2[2], rows[10000].2[2], "a removed agent is frozen where it left");
+    assert_ne!(rows[3999].2[2], rows[4000].2[2], "and moved until then");
+    assert!(last.3 <= 0.05, "agent 1 still tracks: |e_r| = {}", last.3);
+}
+
+#[test]
+fn removing_the_tracking_agent_hands_tracking_over_and_the_new_tracker_reaches_the_target() {
+    let text = with_events(PAPER, "[[events]]\nstep = 3000\nkind = \"remove\"\nagent = 1\n");
+    let (s, rows) = run(&text);
+    assert_eq!(s.timeline.as_ref().unwrap().at(3000).tracking, 2);
+    let last = rows.last().unwrap();
+    assert!(last.1.ade <= 0.01, "final ADE {}", last.1.ade);
+    assert!(last.3 <= 0.05, "agent 2 tracks the target: |e_r| = {}", last.3);
+    assert!(rows[3000].3 > 0.3, "e_r is agent 2's from step 3000 on: {}", rows[3000].3);
+}
+
+#[test]
+fn the_square_scaled_by_one_and_a_half_and_back_re_forms_each_time() {
+    let events = "[[events]]\nstep = 3000\nkind = \"scale\"\nfactor = 1.5\n\n\
+                  [[events]]\nstep = 6500\nkind = \"scale\"\nfactor = 0.6666666666666666\n";
+    let (_, rows) = run(&with_events(PAPER, events));
+    assert!(rows[3000].1.ade > 0.2, "at the scale the errors jump to the new distances: {}", rows[3000].1.ade);
+    assert!(max_ade(&rows, 6000, 6499) <= 0.02, "re-formed at 1.5: {}", max_ade(&rows, 6000, 6499));
+    assert!(rows[6500].1.ade > 0.2);
+    // Over the last second, as the paper run itself (whose mean there is 4.0e-3).
+    let tail = &rows[9000..];
+    let mean = tail.iter().map(|r| r.1.ade).sum::<f64>() / tail.len() as f64;
+    assert!(mean <= 0.01, "re-formed at 1.0: mean ADE over the last second {mean}");
+}
+
+#[test]
+fn a_16_agent_polygon_closes_ranks_and_re_forms() {
+    let text = with_events(POLYGON, "[[events]]\nstep = 4000\nkind = \"remove\"\nagent = 9\n");
+    let (s, rows) = run(&text);
+    let ev = s.timeline.as_ref().unwrap().epochs[1].event.clone().unwrap();
+    assert_eq!(ev.edges_added.len() + 2, ev.edges_removed.len(), "degree − 2 new edges: {ev:?}");
+    let last = rows.last().unwrap();
+    assert_eq!(last.1.edge_errors.len(), 2 * 15 - 3, "minimally rigid on 15 agents");
+    assert!(last.1.ade <= 0.01, "final ADE {}", last.1.ade);
+}
+
+#[test]
+fn a_3d_octahedron_loses_a_vertex_and_re_forms_as_a_square_pyramid() {
+    let agents: String = [
+        [1.2, 0.1, 0.0],
+        [-0.9, 0.2, 0.1],
+        [0.1, 1.1, -0.2],
+        [0.0, -1.2, 0.1],
+        [0.2, 0.1, 0.9],
+        [-0.1, -0.2, -1.1],
+    ]
+    .iter()
+    .enumerate()
+    .map(|(i, p)| {
+        format!(
+            "[[agents]]\np0 = [{}, {}, {}]\nv0 = [0.0, 0.0, 0.0]\ndelay = {}\nmodel = {{ kind = \"double_integrator\" }}\n\n",
+            p[0],
+            p[1],
+            p[2],
+            0.02 * i as f64
+        )
+    })
+    .collect();
+    let text = format!(
+        "name = \"octahedron\"\ndim = 3\n\n[time]\ncontrol_period = 0.001\nhorizon = 8.0\n\n\
+         [formation]\nshape = {{ kind = \"positions\", positions = [[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], \
+         [0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0]] }}\n\n\
+         [controller]\nk_v = 15.0\nk_r = 3.0\nb = 3.0\ngamma = 2.0\nk_c = 200.0\ng_lower = 0.5\n\
+         dead_zone = 0.01\ntau_max = 0.2\n\n\
+         [nn]\nneurons = 9\ncenter_min = -2.0\ncenter_max = 2.0\nwidth = 2.0\nkappa = 2.5\ngain = 10.0\n\n\
+         [target]\nkind = \"fixed\"\nposition = [1.0, 0.0, 0.0]\n\n{agents}\
+         [[events]]\nstep = 3000\nkind = \"remove\"\nagent = 6\n"
+    );
+    let (s, rows) = run(&text);
+    let e = s.timeline.as_ref().unwrap().at(3000);
+    assert_eq!(e.graph.edge_count(), 3 * 5 - 6, "minimally rigid in 3-D on 5 agents");
+    let last = rows.last().unwrap();
+    assert!(last.1.ade <= 0.01, "final ADE {}", last.1.ade);
+    assert!(last.1.sigma_min > 0.1, "infinitesimally rigid: σ_min {}", last.1.sigma_min);
+}
