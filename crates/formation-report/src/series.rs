@@ -32,6 +32,8 @@ pub struct RunMeta {
     pub transient: Option<f64>,
     /// Scenario name.
     pub scenario: Option<String>,
+    /// Scenario events applied: their time t = step · Δ and a label.
+    pub events: Vec<(f64, String)>,
 }
 
 impl RunMeta {
@@ -57,6 +59,13 @@ impl From<&RunSummary> for RunMeta {
             // `null` in the file reads as NaN: no transient given.
             transient: Some(s.metrics.transient).filter(|t| t.is_finite()),
             scenario: Some(s.scenario.clone()),
+            events: s
+                .events
+                .iter()
+                .flatten()
+                .map(|e| (e.step as f64 * s.control_period, e.label()))
+                .filter(|(t, _)| t.is_finite())
+                .collect(),
         }
     }
 }

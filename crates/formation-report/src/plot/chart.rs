@@ -156,6 +156,8 @@ pub(super) struct Panel {
     pub(super) y_label: String,
     pub(super) curves: Vec<Curve>,
     pub(super) hlines: Vec<HLine>,
+    /// Vertical marks (scenario events): at x, labelled.
+    pub(super) vlines: Vec<(f64, String)>,
     pub(super) log_y: bool,
     pub(super) legend: Option<SeriesLabelPosition>,
     pub(super) x_range: Option<(f64, f64)>,
@@ -169,6 +171,7 @@ impl Panel {
             y_label: y_label.into(),
             curves: Vec::new(),
             hlines: Vec::new(),
+            vlines: Vec::new(),
             log_y: false,
             legend: Some(SeriesLabelPosition::UpperRight),
             x_range: None,
@@ -377,6 +380,12 @@ pub(super) fn draw_panel(area: &Area<'_>, st: Style, panel: &Panel) -> Result<()
     // σ*) does not hide it.
     for h in &panel.hlines {
         let curve = Curve::new(h.label.clone(), h.color, st.line(), vec![(x.0, to_y(h.y)), (x.1, to_y(h.y))]).dashed();
+        draw_curve(&mut c, &curve, st)?;
+    }
+    for (k, (vx, label)) in panel.vlines.iter().filter(|(vx, _)| in_x(*vx)).enumerate() {
+        let shade = RGBColor(150, 60, 150);
+        let name = if k == 0 { format!("event: {label}") } else { label.clone() };
+        let curve = Curve::new(name, shade, st.line(), vec![(*vx, y.0), (*vx, y.1)]).dashed();
         draw_curve(&mut c, &curve, st)?;
     }
     if let Some(pos) = panel.legend.clone() {

@@ -316,6 +316,7 @@ fn fig3(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
                 format!("(a) distance errors e_ij = ‖p_ij‖ − d_ij ({} edges)", edges.len())
             };
             let mut panel = Panel::new(title, "t (s)", "e_ij (m)");
+            panel.vlines.clone_from(&run.meta.events);
             if zoom {
                 panel.x_range = Some((transient, t_end));
             }
@@ -335,6 +336,7 @@ fn fig3(run: &Run, path: &Path, opts: &PlotOptions) -> Result<()> {
                 _ => (format!("(b) its derivative ė_r = v_r − v_{leader}"), "ė_r (m/s)"),
             };
             let mut panel = Panel::new(title, "t (s)", y_label);
+            panel.vlines.clone_from(&run.meta.events);
             if k == 1 {
                 panel.x_range = Some((transient, t_end));
             }
@@ -417,6 +419,7 @@ fn fig4(run: &Run, other: Option<&Run>, path: &Path, opts: &PlotOptions) -> Resu
             None => a.curves.push(Curve::new(missing, color(3), st.line(), Vec::new())),
         }
         a.hlines.push(HLine { y: 0.01, label: "ζ = 0.01 m".into(), color: RGBColor(120, 120, 120) });
+        a.vlines.clone_from(&run.meta.events);
         draw_panel(&top, st, &a)?;
         let (full, zoomed) = match zoom {
             Some(_) => {
@@ -436,6 +439,7 @@ fn fig4(run: &Run, other: Option<&Run>, path: &Path, opts: &PlotOptions) -> Resu
         }
         let star = HLine { y: sigma_star, label: star_label.clone(), color: RGBColor(44, 160, 44) };
         b.hlines.push(star.clone());
+        b.vlines.clone_from(&run.meta.events);
         b.hlines.push(HLine { y: 2f64.sqrt(), label: "Theorem 1 bound √2".into(), color: RGBColor(120, 120, 120) });
         draw_panel(&full, st, &b)?;
         if let (Some(from), Some(cell)) = (zoom, zoomed) {
