@@ -326,6 +326,44 @@ fn a_set_key_runs_as_the_edited_file_would() {
     assert!(o.stderr.contains("with --set") && o.stderr.contains("controller.k_c"), "{}", o.stderr);
 }
 
+/// `sweep --param KEY=V1,V2`: one row per value and run, the value in a
+/// first column named by the key, and the figure; a bad key or value is
+/// refused, naming the key and what it expected, before anything is written.
+#[test]
+fn sweep_param_runs_each_value_and_refuses_bad_ones() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let out = dir.path().join("sweep");
+    let o = run(
+        args!["sweep", &scen, "--param", "controller.k_c=80,20", "--runs", "2", "--horizon", "0.3", "-o", &out],
+        dir.path(),
+        T,
+    );
+    o.assert_success("sweep --param");
+    assert!(o.stdout.contains("controller.k_c = 20: ") && o.stdout.contains("controller.k_c = 80: "), "{}", o.stdout);
+    let csv = support::read_csv(&out.join("sweep.csv"));
+    assert_eq!(&csv.header[..2], ["controller.k_c", "run"]);
+    let keys: Vec<(&str, &str)> = csv.rows.iter().map(|r| (r[0].as_str(), r[1].as_str())).collect();
+    assert_eq!(keys, [("20", "0"), ("20", "1"), ("80", "0"), ("80", "1")]);
+    assert!(std::fs::read(out.join("sweep.png")).unwrap().starts_with(b"\x89PNG"));
+    let bad = dir.path().join("bad");
+    for (param, want) in [
+        ("controller.k_cc=1,2", &["--param controller.k_cc=1", "unknown field `k_cc`"][..]),
+        ("controller.k_c=1,fast", &["controller.k_c", "\"fast\" is not a number"]),
+        ("name=1,2", &["--param name=1", "expected a string"]),
+        ("controller.k_c=-1,2", &["--param controller.k_c=-1", "must be positive"]),
+        ("agents.1.delay=0,0.1", &["agents.1.delay", "--keep-delays"]),
+    ] {
+        let o = run(args!["sweep", &scen, "--param", param, "--runs", "1", "--out", &bad], dir.path(), T);
+        o.assert_failure(param);
+        assert!(want.iter().all(|w| o.stderr.contains(w)), "{param}: {}", o.stderr);
+        assert!(!bad.exists(), "{param}: wrote {}", bad.display());
+    }
+    let o = run(args!["sweep", &scen, "--param", "controller.k_c=1,2", "--latency", "0", "--runs", "1"], dir.path(), T);
+    o.assert_failure("--param with the network grid");
+    assert!(o.stderr.contains("not the network grid"), "{}", o.stderr);
+}
+
 /// `launch` refuses more processes than one host can run, naming the way out.
 #[test]
 fn launch_refuses_too_many_processes() {

@@ -35,7 +35,7 @@ pub(crate) enum Command {
         #[arg(long, default_value_t = 1)]
         threads: usize,
         /// Output directory.
-        #[arg(long, default_value = "results")]
+        #[arg(short, long, default_value = "results")]
         out: PathBuf,
         /// Override the horizon in seconds.
         #[arg(long, allow_negative_numbers = true)]
@@ -106,7 +106,7 @@ pub(crate) enum Command {
     /// deploy/README.md).
     Certs {
         /// Directory to write into (configurations name the files under it as given).
-        #[arg(long)]
+        #[arg(short, long)]
         out: PathBuf,
         /// Number of agents (identities agent-1 … agent-N).
         #[arg(long)]
@@ -180,7 +180,7 @@ pub(crate) struct RunArgs {
     /// Scenario file (TOML).
     pub(crate) scenario: PathBuf,
     /// Output directory.
-    #[arg(long, default_value = "results")]
+    #[arg(short, long, default_value = "results")]
     pub(crate) out: PathBuf,
     /// Override the horizon in seconds.
     #[arg(long, allow_negative_numbers = true)]
@@ -334,12 +334,12 @@ pub(crate) struct BenchArgs {
     /// Lockstep: a Zenoh configuration file for every session of the
     /// benchmark (e.g. transport tuning); its endpoints are replaced by
     /// loopback ones.
-    #[arg(long, value_name = "FILE")]
+    #[arg(short = 'c', long, value_name = "FILE")]
     pub(crate) zenoh_config: Option<PathBuf>,
     /// Lockstep: peer (default), every process a peer on loopback (full
     /// mesh); client, every process, the ping-pong pair included, a client
     /// of the router at --connect.
-    #[arg(long, value_name = "peer|client")]
+    #[arg(short, long, value_name = "peer|client")]
     pub(crate) mode: Option<Mode>,
     /// The router (zenohd) for --mode client, e.g. tcp/127.0.0.1:7447.
     #[arg(long, required_if_eq("mode", "client"))]
@@ -361,7 +361,7 @@ pub(crate) struct BenchArgs {
 #[derive(clap::Args, Debug, Clone)]
 pub(crate) struct RecordArgs {
     /// The MCAP file to write (created, with its directory; replaced if it exists).
-    #[arg(long)]
+    #[arg(short, long)]
     pub(crate) out: PathBuf,
     /// Listen here, so that the run's processes can connect to the recorder
     /// (`launch --connect` this endpoint): then it hears step 0 for sure.
@@ -382,8 +382,8 @@ pub(crate) struct RecordArgs {
 pub(crate) struct ReplayArgs {
     /// A file written by `formation record`.
     pub(crate) file: PathBuf,
-    /// Pacing: 1 as recorded, 2 twice as fast, 0 as fast as possible.
-    #[arg(long, default_value_t = 1.0, value_parser = speed, allow_negative_numbers = true)]
+    /// Pacing (the rate, `-r` as `ros2 bag play -r`): 1 as recorded, 2 twice as fast, 0 as fast as possible.
+    #[arg(short = 'r', long, default_value_t = 1.0, value_parser = speed, allow_negative_numbers = true)]
     pub(crate) speed: f64,
     /// Seconds to wait for a subscriber before the first message (0: start at once).
     #[arg(long, default_value_t = 10.0, value_parser = seconds, allow_negative_numbers = true)]
@@ -465,7 +465,7 @@ pub(crate) struct NetArgs {
     pub(crate) run: Option<String>,
     /// The run's rendezvous endpoint: the plant listens here, the others connect
     /// here (peer mode). `launch` picks a free loopback port when not given.
-    #[arg(long)]
+    #[arg(short, long)]
     pub(crate) endpoint: Option<String>,
     /// Further endpoints to connect to (a zenohd router in client mode).
     #[arg(long)]
@@ -475,12 +475,12 @@ pub(crate) struct NetArgs {
     pub(crate) listen: Vec<String>,
     /// Zenoh mode: peer (no router) or client (through zenohd); default
     /// the --zenoh-config file's, else peer.
-    #[arg(long, value_name = "peer|client")]
+    #[arg(short, long, value_name = "peer|client")]
     pub(crate) mode: Option<Mode>,
     /// A Zenoh configuration file (Zenoh's JSON5 format: TLS, user/password,
     /// transport tuning). The flags win over it; its mode and endpoints apply
     /// when no flag names any (docs/deploy: deploy/README.md).
-    #[arg(long, value_name = "FILE")]
+    #[arg(short = 'c', long, value_name = "FILE")]
     pub(crate) zenoh_config: Option<PathBuf>,
 }
 
@@ -535,17 +535,17 @@ pub(crate) struct TapNetArgs {
     pub(crate) run: Option<String>,
     /// The run's endpoint (what `launch` printed, or the plant's --endpoint);
     /// default tcp/127.0.0.1:7447 when neither this nor --connect is given.
-    #[arg(long)]
+    #[arg(short, long)]
     pub(crate) endpoint: Option<String>,
     /// Further endpoints to connect to (e.g. a zenohd router).
     #[arg(long)]
     pub(crate) connect: Vec<String>,
     /// Zenoh mode (default the --zenoh-config file's, else peer).
-    #[arg(long, value_name = "peer|client")]
+    #[arg(short, long, value_name = "peer|client")]
     pub(crate) mode: Option<Mode>,
     /// A Zenoh configuration file (JSON5), e.g. deploy/secure/observer.json5;
     /// the flags win over it.
-    #[arg(long, value_name = "FILE")]
+    #[arg(short = 'c', long, value_name = "FILE")]
     pub(crate) zenoh_config: Option<PathBuf>,
     /// Seconds to wait for the endpoint to answer before giving up (exit 1).
     #[arg(long, default_value_t = 10.0, value_parser = positive_seconds, allow_negative_numbers = true)]
@@ -743,8 +743,8 @@ mod tests {
         ("compare", "ablate horizon no-plot out set"),
         (
             "sweep",
-            "delay-max hold-ade horizon jitter keep-delays latency loss out param-range pos-range runs seed \
-             set success-ade success-sigma threads vel-range",
+            "delay-max hold-ade horizon jitter keep-delays latency loss out param param-range pos-range runs \
+             seed set success-ade success-sigma threads vel-range",
         ),
         ("bench", "agents agents-per-process clock connect iterations json mode periods steps zenoh-config"),
         ("certs", "agents force out router"),
@@ -797,6 +797,34 @@ mod tests {
                 assert!(parsed.is_ok(), "{argv:?}: {}", parsed.unwrap_err());
             }
         }
+    }
+
+    /// Short flags where the ecosystem has them: Zenoh's tools' `-c` (config),
+    /// `-e` (endpoint), `-m` (mode), ROS's `-o` (output) and `ros2 bag play
+    /// -r` (rate). Every command with one of these long flags has its short
+    /// one, and no short flag means anything else.
+    const SHORT: &[(char, &str)] = &[('c', "zenoh-config"), ('e', "endpoint"), ('m', "mode"), ('o', "out")];
+
+    #[test]
+    fn short_flags_are_the_ecosystems_and_mean_one_thing() {
+        let mut seen = 0;
+        for sub in Cli::command().get_subcommands() {
+            let name = sub.get_name();
+            for a in sub.get_arguments() {
+                let (Some(long), short) = (a.get_long(), a.get_short()) else { continue };
+                if long == "help" || long == "version" {
+                    continue;
+                }
+                let want = SHORT
+                    .iter()
+                    .find(|(_, l)| *l == long)
+                    .map(|(s, _)| *s)
+                    .or((name == "replay" && long == "speed").then_some('r'));
+                assert_eq!(short, want, "`{name} --{long}`");
+                seen += usize::from(short.is_some());
+            }
+        }
+        assert!(seen >= 30, "only {seen} short flags");
     }
 
     #[test]

@@ -23,7 +23,7 @@ pub struct PlotArgs {
     pub compare: Option<PathBuf>,
     /// With an MCAP file: the directory to rebuild timeseries.csv and summary.json into and
     /// draw the figures in (default: beside the file, `NAME-rebuilt` for `NAME.mcap`).
-    #[arg(long)]
+    #[arg(short, long)]
     pub out: Option<PathBuf>,
     /// Figure width in pixels.
     #[arg(long, default_value_t = 1600)]
@@ -42,7 +42,7 @@ pub struct CompareArgs {
     /// Scenario file (TOML).
     pub scenario: PathBuf,
     /// Output directory: comparison.csv, comparison.md and one run directory per row.
-    #[arg(long)]
+    #[arg(short, long)]
     pub out: PathBuf,
     /// Ablations of Method 1, comma-separated: all (= no-nn,no-delay-comp,printed-sign,tanh), no-nn,
     /// no-delay-comp, printed-sign, tanh[=EPS] (default EPS 0.01); each at most once.
@@ -75,7 +75,7 @@ pub struct SweepArgs {
     #[arg(long, allow_negative_numbers = true)]
     pub threads: Option<usize>,
     /// Output directory: sweep.csv and sweep.png.
-    #[arg(long, default_value = "sweep")]
+    #[arg(short, long, default_value = "sweep")]
     pub out: PathBuf,
     /// Offset of each initial position component, uniform in [-R, R] (m; default 0.2).
     #[arg(long, allow_negative_numbers = true)]
@@ -121,6 +121,12 @@ pub struct SweepArgs {
     /// is at most this (m; default 0.1).
     #[arg(long, allow_negative_numbers = true)]
     pub hold_ade: Option<f64>,
+    /// The robustness sweep at each value of one numeric scenario key, a dotted path as for --set:
+    /// `--param controller.k_c=10,30,100`; --runs runs per value, each value's runs drawing the same
+    /// perturbations; sweep.csv gets a first column named by the key, sweep.png shows final ADE and
+    /// success rate against the value.
+    #[arg(long, value_name = "KEY=V1,V2,...", allow_negative_numbers = true)]
+    pub param: Option<String>,
 }
 
 /// `formation plot`.
@@ -200,6 +206,12 @@ fn compare_to(args: &CompareArgs, out: &mut dyn Write) -> Result<()> {
 /// `formation sweep`.
 pub fn sweep(args: &SweepArgs) -> Result<()> {
     if !args.latency.is_empty() || !args.loss.is_empty() {
+        if let Some(p) = &args.param {
+            anyhow::bail!(
+                "--param {p}: --param runs the robustness sweep at each value, not the network grid \
+                 (--latency, --loss); sweep a key of the grid with one `sweep --latency … --set KEY=V` per value"
+            );
+        }
         return sweep_network(args);
     }
     let grid_only =
@@ -207,6 +219,7 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
     if let Some(flag) = grid_only {
         anyhow::bail!("{flag} belongs to the network grid (give --latency or --loss), not to the robustness sweep");
     }
+    let axis = args.param.as_deref().map(formation_report::ParamAxis::parse).transpose()?;
     let scenario = load(&args.scenario, args.horizon, &args.set.set)?;
     let defaults = SweepRanges::default();
     let opts = SweepOptions {
@@ -223,6 +236,9 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         success_ade: args.success_ade.unwrap_or(DEFAULT_SUCCESS_ADE),
         success_sigma: args.success_sigma.unwrap_or(DEFAULT_SUCCESS_SIGMA),
     };
+    if let Some(axis) = axis {
+        return sweep_param(args, &axis, &opts);
+    }
     let delay_max = opts.validate(&scenario)?;
     println!(
         "sweep: {} runs of {} ({} s), seed {}: p0 ± {} m, v0 ± {} m/s, {}, parameters ± {} %",
@@ -252,6 +268,65 @@ pub fn sweep(args: &SweepArgs) -> Result<()> {
         report.criterion(),
         if failed.is_empty() { String::new() } else { format!("; failed runs: {}", failed.join(" ")) }
     );
+    println!("-> {}, {}", report.csv.display(), report.png.display());
+    Ok(())
+}
+
+/// `formation sweep --param KEY=V1,V2,...`: the robustness sweep of `opts`
+/// at each value, every value's scenario loaded as with `--set KEY=V`.
+fn sweep_param(args: &SweepArgs, axis: &formation_report::ParamAxis, opts: &SweepOptions) -> Result<()> {
+    use anyhow::Context;
+    axis.check(opts)?;
+    let scenarios = (0..axis.values.len())
+        .map(|i| {
+            let mut set = args.set.set.clone();
+            set.push(axis.setting(i));
+            load(&args.scenario, args.horizon, &set).with_context(|| format!("--param {}", axis.setting(i)))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let values: Vec<&str> = axis.values.iter().map(|v| v.0.as_str()).collect();
+    println!(
+        "sweep: {} = {} on {} ({} s), {} runs per value, seed {}: p0 ± {} m, v0 ± {} m/s, {}, parameters ± {} %",
+        axis.key,
+        values.join(", "),
+        scenarios[0].raw.name,
+        scenarios[0].horizon(),
+        opts.runs,
+        opts.seed,
+        opts.ranges.pos_range,
+        opts.ranges.vel_range,
+        if opts.ranges.keep_delays {
+            "the scenario's delays".to_string()
+        } else {
+            format!("tau_i in [0, {}] s", opts.ranges.delay_max.map_or_else(|| "tau_max".into(), |d| d.to_string()))
+        },
+        100.0 * opts.ranges.param_range
+    );
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} runs (eta {eta})")
+            .expect("static template"),
+    );
+    let report = formation_report::param_sweep(axis, &scenarios, opts, &args.out, &|done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    });
+    bar.finish_and_clear();
+    let report = report?;
+    for (i, (text, _)) in axis.values.iter().enumerate() {
+        let rows = &report.rows[i];
+        let mut ade: Vec<f64> =
+            rows.iter().filter_map(|r| r.summary.as_ref().map(|s| s.final_ade)).filter(|a| a.is_finite()).collect();
+        ade.sort_by(f64::total_cmp);
+        let median = ade.get(ade.len() / 2).map_or_else(|| "n/a".to_string(), |m| format!("{m:.3e}"));
+        println!(
+            "sweep: {} = {text}: {} of {} runs succeeded, median final ADE {median} m",
+            axis.key,
+            report.successes(i),
+            rows.len()
+        );
+    }
+    println!("({})", report.criterion());
     println!("-> {}, {}", report.csv.display(), report.png.display());
     Ok(())
 }

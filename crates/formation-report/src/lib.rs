@@ -6,7 +6,8 @@
 //!   in-process in parallel; `comparison.csv`, `comparison.md`, a run directory per row.
 //! - [`sweep()`]: a seeded robustness sweep over initial conditions, delays and
 //!   model parameters; `sweep.csv`, `sweep.png`; deterministic for a seed,
-//!   whatever the thread count.
+//!   whatever the thread count; [`param_sweep()`] runs it at each value of
+//!   one numeric scenario key (`--param KEY=V1,V2,…`).
 //! - [`network_sweep()`]: the formation over a modelled network, a latency ×
 //!   loss grid of the core's asynchronous engine; `network.csv`,
 //!   `network.png` and the delay margin.
@@ -17,6 +18,7 @@
 pub mod compare;
 pub mod error;
 pub mod network_sweep;
+pub mod param_sweep;
 pub mod plot;
 pub mod record;
 pub mod series;
@@ -25,6 +27,7 @@ pub mod sweep;
 pub use compare::{compare, Ablation, ComparisonRow, ComparisonTable};
 pub use error::{ReportError, Result};
 pub use network_sweep::{network_sweep, NetworkSweepOptions, NetworkSweepReport};
+pub use param_sweep::{param_sweep, ParamAxis, ParamSweepReport};
 pub use plot::{plot_run, plot_run_with, PlotOptions};
 pub use series::{RunMeta, TimeSeries};
 pub use sweep::{sweep, SweepOptions, SweepRanges, SweepReport, SweepRow};

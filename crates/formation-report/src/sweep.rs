@@ -249,11 +249,11 @@ impl SweepReport {
 }
 
 /// Whether a sweep of `scenario` with `opts` checks σ_min for success.
-fn sigma_checked(scenario: &Scenario, opts: &SweepOptions) -> bool {
+pub(crate) fn sigma_checked(scenario: &Scenario, opts: &SweepOptions) -> bool {
     scenario.sigma_star.is_some() && scenario.raw.output.sigma_min && opts.success_sigma.is_finite()
 }
 
-fn criterion(ade: f64, sigma: Option<f64>, unicode: bool) -> String {
+pub(crate) fn criterion(ade: f64, sigma: Option<f64>, unicode: bool) -> String {
     let (le, sig) = if unicode { ("≤", "|σ_min − σ*|") } else { ("<=", "|sigma_min - sigma*|") };
     let mut s = format!("all finite, to the horizon, final ADE {le} {ade} m");
     if let Some(x) = sigma {
@@ -324,7 +324,7 @@ fn perturb(
     (raw, row)
 }
 
-fn run_one(scenario: &Scenario, opts: &SweepOptions, delay_max: f64, k: usize) -> Result<SweepRow> {
+pub(crate) fn run_one(scenario: &Scenario, opts: &SweepOptions, delay_max: f64, k: usize) -> Result<SweepRow> {
     let (raw, mut row) = perturb(&scenario.raw, opts.seed, k, &opts.ranges, delay_max, plant_step(scenario));
     let check_sigma = sigma_checked(scenario, opts);
     let file = format!("{} (sweep run {k})", scenario.raw.name);
@@ -411,7 +411,7 @@ pub fn sweep(
     })
 }
 
-fn to_csv(scenario: &Scenario, rows: &[SweepRow]) -> String {
+pub(crate) fn to_csv(scenario: &Scenario, rows: &[SweepRow]) -> String {
     let n = scenario.agent_count();
     let axes = &AXES[..scenario.dim()];
     let mut s = String::from("run");

@@ -478,3 +478,48 @@ fn a_flipped_realization_is_not_a_success() {
     assert!(report.rows[1].success);
     assert!(!report.criterion().contains("sigma"), "{}", report.criterion());
 }
+
+/// `--param KEY=V1,V2`: value v's rows are the plain sweep of the scenario
+/// with `--set KEY=V`, line for line, after a first column holding v; and
+/// the same files for any thread count.
+#[test]
+fn a_param_sweep_is_the_plain_sweep_at_each_value() {
+    use formation_report::{param_sweep, ParamAxis};
+    let tmp = tempfile::tempdir().unwrap();
+    let axis = ParamAxis::parse("controller.k_c=80,5").unwrap();
+    let at = |i: usize| {
+        let sets = vec!["time.horizon=0.5".to_string(), axis.setting(i)];
+        Scenario::from_toml_with(PAPER, "paper-example2.toml", &sets).unwrap()
+    };
+    let scenarios = [at(0), at(1)];
+    let mut o = SweepOptions::new(3, 11);
+    o.threads = Some(2);
+    let report = param_sweep(&axis, &scenarios, &o, &tmp.path().join("p"), &|_, _| {}).unwrap();
+    assert_eq!(report.rows.iter().map(Vec::len).collect::<Vec<_>>(), [3, 3]);
+    let text = std::fs::read_to_string(tmp.path().join("p").join(SWEEP_CSV)).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 1 + 6);
+    let mut expected = Vec::new();
+    for (i, value) in ["5", "80"].into_iter().enumerate() {
+        let plain = tmp.path().join(format!("plain-{i}"));
+        sweep(&scenarios[i], &o, &plain, &|_, _| {}).unwrap();
+        let plain = std::fs::read_to_string(plain.join(SWEEP_CSV)).unwrap();
+        if i == 0 {
+            expected.push(format!("controller.k_c,{}", plain.lines().next().unwrap()));
+        }
+        expected.extend(plain.lines().skip(1).map(|l| format!("{value},{l}")));
+    }
+    assert_eq!(lines, expected.iter().map(String::as_str).collect::<Vec<_>>());
+    // The values differ in outcome, not in what was drawn (same seed, same streams).
+    let cols = |l: &str| l.split(',').skip(2).take(10).collect::<Vec<_>>().join(",");
+    assert_eq!(cols(lines[1]), cols(lines[4]));
+    let ade = lines[0].split(',').position(|c| c == "final_ade").unwrap();
+    assert_ne!(lines[1].split(',').nth(ade), lines[4].split(',').nth(ade));
+    assert_eq!(png_size(&tmp.path().join("p").join(SWEEP_PNG)), (1600, 700));
+    o.threads = Some(1);
+    param_sweep(&axis, &scenarios, &o, &tmp.path().join("q"), &|_, _| {}).unwrap();
+    for f in [SWEEP_CSV, SWEEP_PNG] {
+        let (a, b) = (tmp.path().join("p").join(f), tmp.path().join("q").join(f));
+        assert!(std::fs::read(a).unwrap() == std::fs::read(b).unwrap(), "{f} depends on the thread count");
+    }
+}

@@ -19,7 +19,7 @@ pub use chart::ensure_font;
 pub use decimate::decimate;
 pub use figures::{plot_run, plot_run_with, sigma_star_label, FIG2_FILE, FIG3_FILE, FIG4_FILE};
 pub use network_figure::{plot_network, NetworkPoint};
-pub use sweep_figure::{plot_sweep, SweepPoint};
+pub use sweep_figure::{plot_param_sweep, plot_sweep, ParamPoint, SweepPoint};
 
 use crate::error::{invalid, Result};
 
