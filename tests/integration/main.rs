@@ -8,6 +8,7 @@
 mod support;
 
 mod cli;
+mod discovery;
 mod distributed;
 mod integrity;
 mod namespaces;

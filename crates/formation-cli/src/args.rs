@@ -6,7 +6,7 @@ use clap::{Parser, Subcommand};
 use formation_core::scenario::Scenario;
 use formation_runtime::keys::RunId;
 pub(crate) use formation_runtime::net::Role;
-use formation_runtime::net::{zenoh_base, NetFlags, DEFAULT_ENDPOINT};
+use formation_runtime::net::{zenoh_base, NetFlags};
 use formation_runtime::node::{NodeOptions, RestartOptions};
 use formation_runtime::session::{ConfigFile, Mode, ZenohOptions};
 use std::path::PathBuf;
@@ -534,7 +534,8 @@ pub(crate) struct TapNetArgs {
     #[arg(long)]
     pub(crate) run: Option<String>,
     /// The run's endpoint (what `launch` printed, or the plant's --endpoint);
-    /// default tcp/127.0.0.1:7447 when neither this nor --connect is given.
+    /// when neither this nor --connect is given: the endpoint of the
+    /// `launch` of --run on this host (its registry entry), else tcp/127.0.0.1:7447.
     #[arg(short, long)]
     pub(crate) endpoint: Option<String>,
     /// Further endpoints to connect to (e.g. a zenohd router).
@@ -671,7 +672,9 @@ impl NetArgs {
 }
 
 impl TapNetArgs {
-    /// The observer's Zenoh options: the flags over the --zenoh-config file.
+    /// The observer's Zenoh options: the flags over the --zenoh-config file;
+    /// with neither naming an endpoint, the endpoint of the launch of `--run`
+    /// registered on this host, else tcp/127.0.0.1:7447.
     pub(crate) fn zenoh(&self) -> Result<ZenohOptions> {
         let (base, mode) = zenoh_base(self.zenoh_config.as_deref(), self.mode)?;
         let mut connect: Vec<String> = self.endpoint.iter().cloned().chain(self.connect.iter().cloned()).collect();
@@ -681,7 +684,7 @@ impl TapNetArgs {
             }
             _ => {
                 if connect.is_empty() {
-                    connect.push(DEFAULT_ENDPOINT.to_string());
+                    connect.push(formation_runtime::discovery::observer_endpoint(self.run.as_deref()));
                 }
                 match mode {
                     Mode::Client => ZenohOptions::client(connect),
@@ -786,6 +789,7 @@ mod tests {
                 zenoh_config: configs,
                 clock,
                 overrun_limit: (clock == formation_core::messages::Clock::Realtime).then_some(0.5),
+                endpoint_claim: None,
             };
             let mut argvs = vec![plan.plant_argv(), plan.leader_argv(), plan.agent_argv(3), plan.agents_argv(1, 2)];
             argvs.extend([plan.agent_argv(3), plan.leader_argv()].map(|mut v| {

@@ -267,7 +267,19 @@ pub(crate) fn launch(a: &LaunchArgs) -> Result<()> {
     let plan = request.plan(&scenario)?;
     let place = plan.endpoint.clone().unwrap_or_else(|| "the endpoints of its Zenoh configuration".into());
     println!("launch: run {:?} on {place}: plant, leader and {} agents", plan.run.as_str(), plan.agents);
-    let wall = formation_runtime::launch::run(&plan, &scenario)?;
+    // What to watch it with, once started (again if a restart moved the run).
+    let mut shown: Option<Option<String>> = None;
+    let wall = formation_runtime::launch::run(&plan, &scenario, &mut |info| {
+        if shown.as_ref() == Some(&info.endpoint) {
+            return;
+        }
+        shown = Some(info.endpoint.clone());
+        let c = &info.commands;
+        println!("launch: {} (watch it with:)", info.out.join(formation_runtime::discovery::RUN_FILE).display());
+        println!("  {}\n  {}\n  {}", c.tap, c.view, c.record);
+        use std::io::Write;
+        let _ = std::io::stdout().flush();
+    })?;
     println!(
         "launch: {} done in {:.2} s -> {}",
         scenario.raw.name,

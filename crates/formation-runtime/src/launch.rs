@@ -65,6 +65,10 @@ pub struct LaunchPlan {
     pub clock: formation_core::messages::Clock,
     /// The plant's `--overrun-limit` (real time only; `None`: its default).
     pub overrun_limit: Option<f64>,
+    /// This launch's hold on the well-known endpoint, when `endpoint` is it
+    /// by launch's choice (not by `--endpoint`): no other launch plans to
+    /// listen there meanwhile (`crate::discovery`).
+    pub endpoint_claim: Option<crate::discovery::EndpointClaim>,
 }
 
 /// Where the children's Zenoh configuration files are.
@@ -362,7 +366,13 @@ fn join_forwarders(kids: &mut [Kid]) {
 
 /// Runs the plan to completion. `plant_failure` reads the plant's own account
 /// of a failure (from its summary.json) to name the culprit and the step.
-pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> Result<(), LaunchError> {
+/// `started` gets the children (name, role, pid) once they are all started,
+/// and again after each restart.
+pub fn launch(
+    plan: &LaunchPlan,
+    plant_failure: &dyn Fn() -> Option<String>,
+    started: &mut dyn FnMut(&[crate::discovery::ProcessEntry]),
+) -> Result<(), LaunchError> {
     let interrupted = Arc::new(AtomicBool::new(false));
     {
         let flag = interrupted.clone();
@@ -388,6 +398,16 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
     for (name, first, last) in plan.agent_groups() {
         start(&mut kids, &name, plan.agents_argv(first, last))?;
     }
+    let entries = |kids: &[Kid]| -> Vec<crate::discovery::ProcessEntry> {
+        kids.iter()
+            .map(|k| crate::discovery::ProcessEntry {
+                name: k.name.clone(),
+                role: k.name.split(' ').next().unwrap_or_default().trim_end_matches('s').to_string(),
+                pid: k.child.id(),
+            })
+            .collect()
+    };
+    started(&entries(&kids));
 
     // Children to start again (index, command line), under --restart.
     let mut restart_due: Vec<(usize, Vec<String>)> = Vec::new();
@@ -429,6 +449,7 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
                 }
             }
         }
+        let restarted = !restart_due.is_empty();
         for (idx, argv) in restart_due.drain(..) {
             let name = kids[idx].name.clone();
             let mut kid = match spawn(plan, &name, &argv) {
@@ -443,6 +464,9 @@ pub fn launch(plan: &LaunchPlan, plant_failure: &dyn Fn() -> Option<String>) -> 
             for f in old.forwarders {
                 let _ = f.join();
             }
+        }
+        if restarted {
+            started(&entries(&kids));
         }
         if kids.iter().all(|k| k.status.is_some()) {
             break;

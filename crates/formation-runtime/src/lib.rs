@@ -7,6 +7,7 @@
 #![warn(missing_docs)]
 
 pub mod bench;
+pub mod discovery;
 pub use formation_node::{codec, keys, node, session};
 pub mod inspect;
 pub mod launch;

@@ -3,6 +3,7 @@
 //! a plant that died without one, and reads the plant's account back.
 
 use super::{LaunchError, LaunchPlan, ZenohConfigs};
+use crate::discovery::{self, ProcessEntry, Registration, RunInfo, WatchCommands};
 use crate::keys::Process;
 use crate::net::{self, NetFlags, Role, DEFAULT_ENDPOINT};
 use crate::output::{self, RunRecorder, SummaryFile};
@@ -145,10 +146,18 @@ impl LaunchRequest {
             })?;
         }
         let file_endpoints = file_endpoints.is_some();
+        // In peer mode without --endpoint: the well-known endpoint when no
+        // other launch holds it and it is free (observers find it without
+        // one), else a free loopback port.
+        let mut endpoint_claim = None;
         let endpoint = match (&net.endpoint, mode) {
             (Some(e), _) => Some(e.clone()),
             (None, _) if file_endpoints && net.connect.is_empty() => None,
-            (None, Mode::Peer) => Some(net::free_loopback_endpoint()?),
+            (None, Mode::Peer) => {
+                let (e, claim) = crate::discovery::launch_endpoint()?;
+                endpoint_claim = claim;
+                Some(e)
+            }
             (None, Mode::Client) => Some(DEFAULT_ENDPOINT.to_string()),
         };
         ensure(net.listen.is_empty(), || {
@@ -194,6 +203,7 @@ impl LaunchRequest {
             zenoh_config: configs,
             clock: self.clock,
             overrun_limit: self.overrun_limit,
+            endpoint_claim,
         })
     }
 }
@@ -212,8 +222,13 @@ fn remove_old(path: &Path, dir: bool, what: &'static str) -> Result<(), LaunchEr
 /// Runs `plan` of `scenario` to its end and returns how long it took: the
 /// files of an earlier run go first; a plant that wrote no account gets one
 /// written here; forgeries the plant saw fail the launch, conflicting
-/// messages are logged.
-pub fn run(plan: &LaunchPlan, scenario: &Scenario) -> Result<Duration, LaunchError> {
+/// messages are logged. Once the children are started (and again after a
+/// restart), `run.json` is written into the output directory and the run
+/// registered for observers (`crate::discovery`) until it ends, and
+/// `started` gets what they hold. Should the well-known endpoint launch chose
+/// be taken between its check and the plant's bind, the run starts again on
+/// a free loopback port.
+pub fn run(plan: &LaunchPlan, scenario: &Scenario, started: &mut dyn FnMut(&RunInfo)) -> Result<Duration, LaunchError> {
     let start = Instant::now();
     let out = &plan.out;
     // Checkpoints of an earlier run must not be resumed into this one.
@@ -225,7 +240,40 @@ pub fn run(plan: &LaunchPlan, scenario: &Scenario) -> Result<Duration, LaunchErr
     // The plant's summary.json, if it wrote one (leniently: the plant may be
     // half-way through writing it).
     let summary = || output::read_summary(out).ok().flatten();
-    if let Err(e) = super::launch(plan, &|| summary()?.failure) {
+    let mut plan = std::borrow::Cow::Borrowed(plan);
+    let mut registration = None;
+    let result = loop {
+        let mut on_start = |processes: &[ProcessEntry]| {
+            let info = run_info(&plan, processes);
+            if let Err(e) = discovery::write_run_file(&info) {
+                tracing::warn!("launch: {e}");
+            }
+            match Registration::write(&info) {
+                Ok(r) => registration = Some(r),
+                Err(e) => tracing::warn!("launch: the run is not registered for observers: {e}"),
+            }
+            started(&info);
+        };
+        let result = super::launch(&plan, &|| summary()?.failure, &mut on_start);
+        match &result {
+            Err(LaunchError::Failed(why)) if plan.endpoint_claim.is_some() && bind_lost(why) => {
+                let endpoint = net::free_loopback_endpoint()?;
+                tracing::warn!(
+                    "launch: {} was taken before the plant could listen there; starting again on {endpoint}",
+                    DEFAULT_ENDPOINT
+                );
+                remove_old(&out.join(output::SUMMARY_FILE), false, "cannot remove the old summary")?;
+                plan = std::borrow::Cow::Owned(LaunchPlan {
+                    endpoint: Some(endpoint),
+                    endpoint_claim: None,
+                    ..plan.into_owned()
+                });
+            }
+            _ => break result,
+        }
+    };
+    drop(registration);
+    if let Err(e) = result {
         // A plant killed outright (kill -9) wrote no account: write it here.
         if summary().is_none() {
             write_launch_summary(scenario, out, &e.to_string(), start.elapsed().as_secs_f64());
@@ -244,6 +292,43 @@ pub fn run(plan: &LaunchPlan, scenario: &Scenario) -> Result<Duration, LaunchErr
         );
     }
     Ok(start.elapsed())
+}
+
+/// The plant could not listen on its endpoint: it was taken (the failure
+/// names the plant first, with Zenoh's "Address already in use").
+fn bind_lost(failure: &str) -> bool {
+    failure.starts_with("plant ") && failure.contains("Address already in use")
+}
+
+/// What `run.json` and the registry hold of `plan` and its processes.
+fn run_info(plan: &LaunchPlan, processes: &[ProcessEntry]) -> RunInfo {
+    let mode = plan.mode.as_str();
+    let exe = plan.exe.display().to_string();
+    // An observer of a run on configuration files needs one too: the run's
+    // own, or the observer's of a `formation certs` directory.
+    let observer_config = plan.zenoh_config.as_ref().map(|c| match c {
+        ZenohConfigs::One(file) => file.clone(),
+        ZenohConfigs::PerProcess(dir) => dir.join("observer.json5"),
+    });
+    RunInfo {
+        run: plan.run.to_string(),
+        endpoint: plan.endpoint.clone(),
+        mode: mode.to_string(),
+        connect: plan.connect.clone(),
+        launcher_pid: std::process::id(),
+        scenario: plan.scenario.clone(),
+        out: plan.out.clone(),
+        processes: processes.to_vec(),
+        commands: WatchCommands::new(
+            &exe,
+            plan.run.as_str(),
+            plan.endpoint.as_deref().or(plan.connect.first().map(String::as_str)),
+            mode,
+            observer_config.as_deref(),
+            &plan.scenario,
+            &plan.set,
+        ),
+    }
 }
 
 /// `summary.json` for a run whose plant died without writing one: the
@@ -308,6 +393,15 @@ mod tests {
             Err(LaunchError::Refused(m)) => m,
             other => panic!("not refused: {other:?}"),
         }
+    }
+
+    #[test]
+    fn a_plant_that_could_not_listen_is_told_from_other_failures() {
+        let lost = "plant exited with status 1: opening the zenoh session failed: Can not create a new TCP \
+                    listener bound to tcp/127.0.0.1:7447: [127.0.0.1:7447: Address already in use (os error 98)]";
+        assert!(bind_lost(lost));
+        assert!(!bind_lost("agent 3 exited with status 1: Address already in use"));
+        assert!(!bind_lost("plant exited with status 1: agent 2 is silent at step 14"));
     }
 
     #[test]
