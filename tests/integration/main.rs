@@ -10,6 +10,7 @@ mod support;
 mod cli;
 mod discovery;
 mod distributed;
+mod gallery;
 mod integrity;
 mod namespaces;
 mod realtime;
