@@ -1,6 +1,6 @@
 //! Runs found without an endpoint: `launch` writes `run.json`, prints the
-//! command lines that watch the run and registers it on this host; `tap`
-//! and `topics` given only `--run` find it, whichever port it got (7447 when
+//! command lines that watch the run and registers it on this host; `tap`,
+//! `topics` and `record` given only `--run` find it, whichever port it got (7447 when
 //! free; with tests in parallel another launch often holds it).
 
 use crate::support::{self, Proc};
@@ -52,17 +52,34 @@ fn a_launched_run_is_found_by_its_id_alone() {
     let o = support::run(args!["topics", "--run", &run, "--duration", "1"], dir.path(), T);
     o.assert_success("topics --run alone");
     assert!(o.stdout.contains("plant") && o.stdout.contains("agent/4"), "{}", o.stdout);
+    let file = dir.path().join("rec.mcap");
+    let record = Proc::spawn(args!["record", "--run", &run, "-o", &file, "--connect-timeout", "30"], dir.path());
+    std::thread::sleep(Duration::from_secs(2));
     // The entry lasts as long as the launch.
     assert!(support::signal(launch.pid() as i32, "INT"), "Ctrl-C to the launch");
     let o = launch.finish(T);
     assert!(!entry.exists(), "{} left after the launch: {}", entry.display(), o.stderr);
-    // A run nobody launched here: the well-known endpoint, as before.
+    // The recorder found the run too, and stopped when it ended.
+    let o = record.finish(T);
+    o.assert_success("record --run alone");
+    let messages: u64 = o
+        .stdout
+        .split(&format!("record: run {run:?}: "))
+        .nth(1)
+        .and_then(|r| r.split(' ').next()?.parse().ok())
+        .unwrap_or_else(|| panic!("{}", o.stdout));
+    assert!(messages > 100, "{}", o.stdout);
+    // A run nobody launched here: the well-known endpoint, as before (which
+    // another test's launch may hold: then it connects and hears nothing).
+    let nobody = support::unique_run("nobody");
     let o = support::run(
-        args!["tap", "--run", &support::unique_run("nobody"), "--count", "1", "--connect-timeout", "1"],
+        args!["tap", "--run", &nobody, "--count", "1", "--duration", "2", "--connect-timeout", "1"],
         dir.path(),
         T,
     );
-    if !o.status.success() {
-        assert!(o.stderr.contains("tcp/127.0.0.1:7447"), "{}", o.stderr);
+    if o.status.success() {
+        assert!(!o.stdout.contains(&nobody), "{}", o.stdout);
+    } else {
+        assert!(o.stderr.contains("could not reach any of [\"tcp/127.0.0.1:7447\"]"), "{}", o.stderr);
     }
 }

@@ -373,13 +373,19 @@ pub fn launch(
     plant_failure: &dyn Fn() -> Option<String>,
     started: &mut dyn FnMut(&[crate::discovery::ProcessEntry]),
 ) -> Result<(), LaunchError> {
-    let interrupted = Arc::new(AtomicBool::new(false));
-    {
-        let flag = interrupted.clone();
-        if let Err(e) = ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)) {
-            tracing::warn!("cannot install the Ctrl-C handler: {e}");
-        }
-    }
+    // One handler per process (a second `set_handler` fails): a launch
+    // started again on another endpoint keeps the first one's flag.
+    static INTERRUPTED: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
+    let interrupted = INTERRUPTED
+        .get_or_init(|| {
+            let flag = Arc::new(AtomicBool::new(false));
+            let set = flag.clone();
+            if let Err(e) = ctrlc::set_handler(move || set.store(true, Ordering::SeqCst)) {
+                tracing::warn!("cannot install the Ctrl-C handler: {e}");
+            }
+            flag
+        })
+        .clone();
     let mut kids = Vec::new();
     let start = |kids: &mut Vec<Kid>, name: &str, argv: Vec<String>| -> Result<(), LaunchError> {
         match spawn(plan, name, &argv) {
