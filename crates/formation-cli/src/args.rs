@@ -464,7 +464,8 @@ pub(crate) struct NetArgs {
     #[arg(long)]
     pub(crate) run: Option<String>,
     /// The run's rendezvous endpoint: the plant listens here, the others connect
-    /// here (peer mode). `launch` picks a free loopback port when not given.
+    /// here (peer mode). `launch` without it takes tcp/127.0.0.1:7447 when
+    /// free, else a free loopback port, and prints it.
     #[arg(short, long)]
     pub(crate) endpoint: Option<String>,
     /// Further endpoints to connect to (a zenohd router in client mode).
