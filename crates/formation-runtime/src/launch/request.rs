@@ -409,6 +409,18 @@ mod tests {
         let s = scenario(4, &[]);
         let plan = request().plan(&s).unwrap();
         assert!(plan.endpoint.as_deref().is_some_and(|e| e.starts_with("tcp/127.0.0.1:")));
+        // The well-known endpoint exactly when this launch holds it; a second
+        // plan meanwhile (another launch) gets a port of its own.
+        assert_eq!(plan.endpoint_claim.is_some(), plan.endpoint.as_deref() == Some(DEFAULT_ENDPOINT));
+        let second = request().plan(&s).unwrap();
+        assert!(second.endpoint_claim.is_none() && second.endpoint.as_deref() != Some(DEFAULT_ENDPOINT));
+        // An explicit endpoint is used as given, unclaimed.
+        let given = LaunchRequest {
+            net: NetFlags { endpoint: Some(DEFAULT_ENDPOINT.into()), ..NetFlags::default() },
+            ..request()
+        };
+        let given = given.plan(&s).unwrap();
+        assert_eq!((given.endpoint.as_deref(), given.endpoint_claim.is_none()), (Some(DEFAULT_ENDPOINT), true));
         assert_eq!((plan.mode, plan.agents, plan.run.as_str()), (Mode::Peer, 4, s.run.as_str()));
         assert_eq!((plan.grace, plan.restart), (GRACE, None));
         let client = LaunchRequest {
