@@ -8,8 +8,10 @@
 mod support;
 
 mod cli;
+mod discovery;
 mod distributed;
 mod events;
+mod gallery;
 mod integrity;
 mod namespaces;
 mod realtime;
