@@ -4,19 +4,14 @@ use crate::args::{
     AgentArgs, BenchArgs, ChildArgs, LaunchArgs, LeaderArgs, NetArgs, OnLoss, PlantArgs, Role, DEFAULT_REJOIN_TIMEOUT,
 };
 use anyhow::{Context, Result};
-use formation_core::engine::Engine;
-use formation_core::network::AsyncEngine;
 use formation_core::rigidity;
 use formation_core::scenario::Scenario;
 use formation_runtime::keys::RunId;
 use formation_runtime::node::{self, NodeOptions, RestartOptions, SetupSource};
-use formation_runtime::output::{self, RunRecorder, SummaryFile};
+use formation_runtime::output;
 use formation_runtime::session::ConfigFile;
 use std::path::Path;
-use std::time::{Duration, Instant};
-
-/// The link counters and input ages of a `sim` over a modelled network.
-pub(crate) const NETWORK_FILE: &str = "network.json";
+use std::time::Duration;
 
 /// Reads and validates a scenario with its `--set` settings, optionally
 /// overriding its horizon, and logs its warnings.
@@ -31,19 +26,7 @@ pub(crate) fn load(path: &Path, horizon: Option<f64>, set: &[String]) -> Result<
 fn load_quiet(path: &Path, horizon: Option<f64>, set: &[String]) -> Result<Scenario> {
     let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read scenario", path.display()))?;
     let file = path.display().to_string();
-    let mut raw = Scenario::from_toml_with(&text, &file, set)?.raw;
-    let Some(h) = horizon else { return Ok(Scenario::from_raw(raw, &file)?) };
-    if !(h.is_finite() && h > 0.0) {
-        anyhow::bail!("--horizon {h}: must be a positive number of seconds");
-    }
-    raw.time.horizon = h;
-    Scenario::from_raw(raw, &file).map_err(|e| {
-        if e.field == "time.horizon" {
-            anyhow::anyhow!("--horizon {h}: {}", e.message)
-        } else {
-            e.into()
-        }
-    })
+    Ok(formation_report::sim::load_scenario(&text, &file, horizon, set, "--horizon")?)
 }
 
 fn progress_bar(total: u64) -> indicatif::ProgressBar {
@@ -82,52 +65,18 @@ pub(crate) fn sim(
     set: &[String],
 ) -> Result<()> {
     let scenario = load(path, horizon, set)?;
-    anyhow::ensure!(threads >= 1, "--threads 0: at least one thread");
-    anyhow::ensure!(
-        threads == 1 || scenario.network.is_none(),
-        "--threads {threads}: the [network] model runs on one thread"
-    );
     tracing::info!(scenario = %scenario.raw.name, agents = scenario.agent_count(), steps = scenario.steps, threads, "sim: starting in-process run");
-    let mut recorder = RunRecorder::create(&scenario, out)?;
-    if let Some(file) = record {
-        recorder.record_mcap(file, scenario.run.as_str(), scenario.agent_count())?;
-    }
     let bar = progress_bar(scenario.steps);
-    let start = Instant::now();
-    let mut progress = |k: u64, _| {
+    let mut progress = |k: u64| {
         if k % 256 == 0 {
             bar.set_position(k);
         }
     };
-    // Lockstep, unless the scenario models its links ([network]).
-    let (result, network) = match &scenario.network {
-        None => {
-            let run = Engine::with_threads(&scenario, threads).and_then(|mut e| e.run(&mut recorder, &mut progress));
-            (run, None)
-        }
-        Some(spec) => match AsyncEngine::new(&scenario, spec) {
-            Err(e) => (Err(e), None),
-            Ok(mut e) => {
-                let r = e.run(&mut recorder, &mut progress);
-                (r, Some(e.stats()))
-            }
-        },
-    };
-    let wall = start.elapsed().as_secs_f64();
+    let opts = formation_report::sim::SimOptions { record, threads };
+    let outcome = formation_report::sim::run_sim(&scenario, out, &opts, &mut progress);
     bar.finish_and_clear();
-    if let Some(stats) = &network {
-        let path = out.join(NETWORK_FILE);
-        let text = serde_json::to_string_pretty(stats).context("network.json")? + "\n";
-        std::fs::write(&path, text).with_context(|| format!("{}: cannot write", path.display()))?;
-    }
-    let failure = result.as_ref().err().map(|e| e.to_string());
-    let rows = recorder.rows();
-    let summary = recorder.finish()?;
+    let formation_report::sim::SimOutcome { summary, rows, wall_seconds: wall, failure } = outcome?;
     let steps = summary.steps;
-    output::write_summary(
-        out,
-        &SummaryFile { failure: failure.clone(), ..SummaryFile::new(&scenario, &summary, "sim", wall) },
-    )?;
     println!(
         "{}: {} steps in {:.3} s ({:.0} steps/s), {} rows -> {}",
         scenario.raw.name,

@@ -45,6 +45,9 @@ pub enum ReportError {
         /// What is wrong.
         message: String,
     },
+    /// A scenario (with its `--set` settings) failed validation.
+    #[error("{0}")]
+    Invalid(formation_core::scenario::ScenarioError),
     /// A (modified) scenario failed validation.
     #[error("{context}: {cause}")]
     Scenario {

@@ -7,6 +7,8 @@
 //! - [`sweep()`]: a seeded robustness sweep over initial conditions, delays and
 //!   model parameters; `sweep.csv`, `sweep.png`; deterministic for a seed,
 //!   whatever the thread count.
+//! - [`sim::run_sim`]: `formation sim`, a scenario run in-process into a run
+//!   directory, and [`sim::load_scenario`], the scenario with `--set` and a horizon.
 //! - [`network_sweep()`]: the formation over a modelled network, a latency ×
 //!   loss grid of the core's asynchronous engine; `network.csv`,
 //!   `network.png` and the delay margin.
@@ -20,6 +22,7 @@ pub mod network_sweep;
 pub mod plot;
 pub mod record;
 pub mod series;
+pub mod sim;
 pub mod sweep;
 
 pub use compare::{compare, Ablation, ComparisonRow, ComparisonTable};
