@@ -8,6 +8,7 @@
 //! [`crate::plant`]. Each step takes the agent's own state, its neighbours'
 //! states and the leader's broadcast, and nothing else.
 
+use crate::control_hook::{ControlHook, ControlInputs, HookSlot};
 use crate::delay_robust::{DelayRobust, GainCaps, RobustSettings, RobustState};
 use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
 use crate::rbf::{RbfBasis, RbfSpec, RbfWeights};
@@ -164,6 +165,16 @@ pub enum ControllerError {
         /// Expected length.
         want: usize,
     },
+    /// A plugged-in control law ([`crate::control_hook`]) failed.
+    #[error("agent {agent}: step {step}: {message}")]
+    Hook {
+        /// This agent.
+        agent: u32,
+        /// The step of the control.
+        step: u64,
+        /// What the hook said.
+        message: String,
+    },
     /// Two neighbours coincide, so p_ij/‖p_ij‖ is undefined.
     #[error("agent {agent}: coincides with neighbour {neighbor} at step {step}")]
     Coincident {
@@ -273,6 +284,8 @@ pub struct AgentController {
     sigma: Vec<f64>,
     sigma_dot: Vec<f64>,
     robust: Option<DelayRobust>,
+    /// A law plugged in after this one ([`AgentController::set_hook`]).
+    hook: Option<HookSlot>,
 }
 
 /// Exact sign (ε = 0) or boundary layer tanh(x/ε).
@@ -299,6 +312,7 @@ impl AgentController {
             config.gains.robust.clone().map(|r| DelayRobust::new(r, config.control_period, config.gains.g_lower, d));
         Self {
             robust,
+            hook: None,
             basis,
             weights,
             window,
@@ -353,6 +367,35 @@ impl AgentController {
             _ => return None,
         }
         Some(c)
+    }
+
+    /// Plugs `hook` in after the law: from now on it may change every u_i
+    /// this controller computes ([`crate::control_hook`]). Replaces any hook before.
+    pub fn set_hook(&mut self, hook: Box<dyn ControlHook>) {
+        self.hook = Some(HookSlot(std::sync::Arc::new(std::sync::Mutex::new(hook))));
+    }
+
+    /// Runs the hook, if any, on the control the law just wrote into `out`.
+    fn hooked<N: Borrow<AgentState>>(
+        &self,
+        own: &AgentState,
+        neighbors: &[N],
+        broadcast: &LeaderBroadcast,
+        out: &mut AgentControl,
+    ) -> Result<(), ControllerError> {
+        let Some(HookSlot(hook)) = &self.hook else { return Ok(()) };
+        let nbrs: Vec<&AgentState> = neighbors.iter().map(Borrow::borrow).collect();
+        let AgentControl { u, s, c, w_norm, step, .. } = out;
+        let inputs =
+            ControlInputs { config: &self.config, own, neighbors: &nbrs, broadcast, s, c: *c, w_norm: *w_norm };
+        let agent = self.config.id;
+        let fail = |message: String| ControllerError::Hook { agent, step: *step, message };
+        let mut hook = hook.lock().map_err(|_| fail("the control hook panicked before".into()))?;
+        hook.control(&inputs, u).map_err(fail)?;
+        if let Some(x) = u.iter().find(|x| !x.is_finite()) {
+            return Err(fail(format!("the control hook returned a non-finite control value {x}")));
+        }
+        Ok(())
     }
 
     fn check_len(&self, what: &'static str, v: &[f64]) -> Result<(), ControllerError> {
@@ -431,7 +474,8 @@ impl AgentController {
             return self.step_at(own.t, own, neighbors, broadcast, out);
         }
         self.check_inputs(own, neighbors, broadcast, true)?;
-        self.law(own, neighbors, broadcast, None, out)
+        self.law(own, neighbors, broadcast, None, out)?;
+        self.hooked(own, neighbors, broadcast, out)
     }
 
     /// The delay-robust variant's step at `now`, the plant time as the
@@ -450,7 +494,8 @@ impl AgentController {
     ) -> Result<(), ControllerError> {
         let Some(mut robust) = self.robust.take() else {
             self.check_inputs(own, neighbors, broadcast, true)?;
-            return self.law(own, neighbors, broadcast, None, out);
+            self.law(own, neighbors, broadcast, None, out)?;
+            return self.hooked(own, neighbors, broadcast, out);
         };
         let result = self.check_inputs(own, neighbors, broadcast, false).and_then(|()| {
             let nbrs: Vec<&AgentState> = neighbors.iter().map(Borrow::borrow).collect();
@@ -459,6 +504,7 @@ impl AgentController {
                 Some(p) => self.law(&p.own, &p.neighbors, &p.broadcast, Some(caps), out),
                 None => self.law(own, &nbrs, broadcast, Some(caps), out),
             }
+            .and_then(|()| self.hooked(own, &nbrs, broadcast, out))
         });
         if result.is_ok() {
             robust.sent(now, &out.u);
@@ -943,5 +989,66 @@ mod tests {
             assert!(z.c > x.c, "step {k}: {} vs {}", z.c, x.c);
             assert!(x.u.iter().zip(&z.u).all(|(p, q)| p != q), "step {k}");
         }
+    }
+
+    // ---- a control law plugged in (crate::control_hook) ------------------
+
+    /// Agent 2 of a square with neighbours 1 and 3, ten steps of one trajectory.
+    fn hooked_steps(hook: Option<Box<dyn ControlHook>>) -> Result<Vec<AgentControl>, ControllerError> {
+        let cfg = test_config(ControllerKind::Distance, 2, &[(1, 1.0, &[0.0, 0.0]), (3, 1.0, &[0.0, 0.0])]);
+        let mut ctrl = AgentController::new(cfg);
+        if let Some(h) = hook {
+            ctrl.set_hook(h);
+        }
+        (0..10u64)
+            .map(|k| {
+                let x = k as f64 * 0.01;
+                let own = agent(k, 2, &[1.2 + x, 0.1], &[0.3, -0.2]);
+                let nbrs = [agent(k, 1, &[0.0, 0.0], &[0.1, 0.0]), agent(k, 3, &[1.0, 1.1 - x], &[0.0, 0.2])];
+                let refs: Vec<&AgentState> = nbrs.iter().collect();
+                ctrl.step(&own, &refs, &leader(k, &[0.5, -0.5], &[0.1, 0.0], &[1.0, 0.0]))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_hook_that_keeps_u_changes_nothing_and_one_that_adds_is_sent() {
+        let plain = hooked_steps(None).unwrap();
+        let mut seen = Vec::new();
+        let same = hooked_steps(Some(Box::new(move |i: &ControlInputs<'_>, _: &mut [f64]| {
+            seen.push((i.own.step, i.neighbors.iter().map(|n| n.agent).collect::<Vec<_>>()));
+            assert_eq!(seen.last().unwrap().1, [1, 3], "neighbours in configuration order");
+            Ok(())
+        })))
+        .unwrap();
+        assert_eq!(plain, same);
+        let added = hooked_steps(Some(Box::new(|i: &ControlInputs<'_>, u: &mut [f64]| {
+            u[0] += 1.0 + i.own.step as f64;
+            Ok(())
+        })))
+        .unwrap();
+        for (k, (a, b)) in plain.iter().zip(&added).enumerate() {
+            assert_eq!(b.u[0], a.u[0] + 1.0 + k as f64);
+            assert_eq!((b.u[1], &b.s, b.c, b.w_norm), (a.u[1], &a.s, a.c, a.w_norm), "only u changes");
+        }
+    }
+
+    #[test]
+    fn a_failing_or_non_finite_hook_stops_the_agent_with_its_reason() {
+        let failing = |i: &ControlInputs<'_>, _: &mut [f64]| {
+            if i.own.step == 3 {
+                Err("my law broke".to_string())
+            } else {
+                Ok(())
+            }
+        };
+        let e = hooked_steps(Some(Box::new(failing))).unwrap_err();
+        assert_eq!(e.to_string(), "agent 2: step 3: my law broke");
+        let nan = |_: &ControlInputs<'_>, u: &mut [f64]| {
+            u[1] = f64::NAN;
+            Ok(())
+        };
+        let e = hooked_steps(Some(Box::new(nan))).unwrap_err();
+        assert_eq!(e.to_string(), "agent 2: step 0: the control hook returned a non-finite control value NaN");
     }
 }

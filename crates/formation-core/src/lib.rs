@@ -6,6 +6,7 @@
 //! same bytes.
 #![warn(missing_docs)]
 
+pub mod control_hook;
 pub mod controller;
 pub mod dde;
 pub mod delay_robust;

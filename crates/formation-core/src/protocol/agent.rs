@@ -294,6 +294,13 @@ impl AgentMachine {
         self.controller.config().id
     }
 
+    /// Plugs a control law in after the project's ([`crate::control_hook`]):
+    /// every control this machine sends goes through `hook` first.
+    pub fn with_control_hook(mut self, hook: Box<dyn crate::control_hook::ControlHook>) -> Self {
+        self.controller.set_hook(hook);
+        self
+    }
+
     /// The controller (read-only: its weights, its configuration).
     pub fn controller(&self) -> &AgentController {
         &self.controller

@@ -7,6 +7,7 @@ use super::{
 use crate::codec;
 use crate::keys::{self, Process, Topic};
 use crate::output::DropCounters;
+use formation_core::control_hook::ControlHook;
 use formation_core::engine::EngineError;
 use formation_core::messages::{
     AgentCheckpoint, AgentControl, AgentSetup, CatchUp, Clock, InputAgesAtUse, LeaderBroadcast, PlantStatus,
@@ -53,12 +54,34 @@ pub fn run_agent(id: u32, source: &SetupSource<AgentSetup>, opts: &NodeOptions) 
     run_agents(&[(id, source.clone())], opts)
 }
 
+/// [`run_agent`] with a control law of your own after the project's
+/// ([`formation_core::control_hook`]): the same join, barrier and wire, and
+/// every control goes through `hook` before it is sent. A hook that leaves
+/// u_i as it is gives the run `formation agent` gives.
+pub fn run_agent_with(
+    id: u32,
+    source: &SetupSource<AgentSetup>,
+    opts: &NodeOptions,
+    hook: Box<dyn ControlHook>,
+) -> Result<DropCounters, NodeError> {
+    hosted_agents(&[(id, source.clone())], vec![Some(hook)], opts)
+}
+
 /// A process hosting several agents on one Zenoh session (`agent --ids`):
 /// each is still its own machine with its own keys, its own liveliness token
 /// and its own join; the process subscribes once to every state key any of
 /// them takes and hands each message to exactly the agents that take it.
 /// Returns the counters summed over the agents.
 pub fn run_agents(agents: &[(u32, SetupSource<AgentSetup>)], opts: &NodeOptions) -> Result<DropCounters, NodeError> {
+    hosted_agents(agents, agents.iter().map(|_| None).collect(), opts)
+}
+
+/// [`run_agents`], each agent with its hook, if any.
+fn hosted_agents(
+    agents: &[(u32, SetupSource<AgentSetup>)],
+    hooks: Vec<Option<Box<dyn ControlHook>>>,
+    opts: &NodeOptions,
+) -> Result<DropCounters, NodeError> {
     if agents.len() > 1 && opts.restart.resume {
         return Err(NodeError::BadSetup {
             process: Process::Agent(agents[0].0),
@@ -66,7 +89,7 @@ pub fn run_agents(agents: &[(u32, SetupSource<AgentSetup>)], opts: &NodeOptions)
         });
     }
     let mut node = Node::open(opts)?;
-    let result = agents_session(&mut node, agents, opts);
+    let result = agents_session(&mut node, agents, hooks, opts);
     let overflow = node.events.overflow();
     node.close();
     let mut drops = result?;
@@ -151,7 +174,13 @@ impl Agent {
 }
 
 /// Joins as agent `id` and builds its machine (from its checkpoint when resuming).
-fn join_agent(node: &Node, id: u32, source: &SetupSource<AgentSetup>, opts: &NodeOptions) -> Result<Joined, NodeError> {
+fn join_agent(
+    node: &Node,
+    id: u32,
+    source: &SetupSource<AgentSetup>,
+    opts: &NodeOptions,
+    hook: Option<Box<dyn ControlHook>>,
+) -> Result<Joined, NodeError> {
     let process = Process::Agent(id);
     let checkpoint = opts.restart.checkpoint_dir.as_deref().map(|d| checkpoint_path(d, id));
     let saved = match (&checkpoint, opts.restart.resume) {
@@ -186,6 +215,9 @@ fn join_agent(node: &Node, id: u32, source: &SetupSource<AgentSetup>, opts: &Nod
     if checkpoint.is_some() {
         machine = machine.with_checkpoints();
     }
+    if let Some(hook) = hook {
+        machine = machine.with_control_hook(hook);
+    }
     machine.expect_sender(Process::Plant, &plant);
     let realtime = timing.clock == Clock::Realtime;
     let publisher = node.data_publisher::<AgentControl>(keys::agent_control(&node.run, id), realtime)?;
@@ -204,12 +236,13 @@ struct Joined {
 fn agents_session(
     node: &mut Node,
     hosted: &[(u32, SetupSource<AgentSetup>)],
+    hooks: Vec<Option<Box<dyn ControlHook>>>,
     opts: &NodeOptions,
 ) -> Result<DropCounters, NodeError> {
     // Every agent joins first; then one subscription per key any of them takes.
     let mut joined_agents = Vec::new();
-    for (id, source) in hosted {
-        joined_agents.push(join_agent(node, *id, source, opts)?);
+    for ((id, source), hook) in hosted.iter().zip(hooks) {
+        joined_agents.push(join_agent(node, *id, source, opts, hook)?);
     }
     let first = hosted[0].0;
     let timing = joined_agents[0].timing;

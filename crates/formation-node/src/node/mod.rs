@@ -53,7 +53,7 @@ mod inbox;
 mod leader;
 mod plant;
 
-pub use agent::{checkpoint_path, run_agent, run_agents};
+pub use agent::{checkpoint_path, run_agent, run_agent_with, run_agents};
 pub use leader::run_leader;
 pub use plant::{run_plant, PlantOutcome};
 
