@@ -11,6 +11,7 @@ mod cli;
 mod distributed;
 mod integrity;
 mod namespaces;
+mod python;
 mod realtime;
 mod record;
 mod restart;
