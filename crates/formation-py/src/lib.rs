@@ -17,7 +17,7 @@ use std::path::PathBuf;
 
 mod agent;
 
-pyo3::create_exception!(_native, FormationError, PyException, "An error of the formation project, with its message.");
+pyo3::create_exception!(formation, FormationError, PyException, "An error of the formation project, with its message.");
 
 /// Any displayable error as a `FormationError` carrying its message.
 pub(crate) fn error(e: impl std::fmt::Display) -> PyErr {
