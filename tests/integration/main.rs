@@ -14,6 +14,7 @@ mod events;
 mod gallery;
 mod integrity;
 mod namespaces;
+mod python;
 mod realtime;
 mod record;
 mod restart;

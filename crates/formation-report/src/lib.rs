@@ -8,6 +8,8 @@
 //!   model parameters; `sweep.csv`, `sweep.png`; deterministic for a seed,
 //!   whatever the thread count; [`param_sweep()`] runs it at each value of
 //!   one numeric scenario key (`--param KEY=V1,V2,…`).
+//! - [`sim::run_sim`]: `formation sim`, a scenario run in-process into a run
+//!   directory, and [`sim::load_scenario`], the scenario with `--set` and a horizon.
 //! - [`network_sweep()`]: the formation over a modelled network, a latency ×
 //!   loss grid of the core's asynchronous engine; `network.csv`,
 //!   `network.png` and the delay margin.
@@ -22,6 +24,7 @@ pub mod param_sweep;
 pub mod plot;
 pub mod record;
 pub mod series;
+pub mod sim;
 pub mod sweep;
 
 pub use compare::{compare, Ablation, ComparisonRow, ComparisonTable};
