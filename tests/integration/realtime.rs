@@ -287,6 +287,18 @@ fn clock_combinations_that_cannot_work_are_refused_up_front() {
     );
     o.assert_failure("--overrun-limit above 1");
     assert!(o.stderr.contains("is not a share"), "{}", o.stderr);
+    // The tick thread's scheduling is real time's too.
+    let o =
+        support::run(args!["launch", &scen, "--out", &out, "--rt-priority", "10"], dir.path(), Duration::from_secs(60));
+    o.assert_failure("lockstep launch with --rt-priority");
+    assert!(o.stderr.contains("--rt-priority and --cpu apply to --clock realtime"), "{}", o.stderr);
+    let o = support::run(
+        args!["plant", &scen, "--out", &out, "--clock", "realtime", "--rt-priority", "100"],
+        dir.path(),
+        Duration::from_secs(60),
+    );
+    o.assert_failure("--rt-priority above 99");
+    assert!(o.stderr.contains("--rt-priority") && o.stderr.contains("1..=99"), "{}", o.stderr);
     assert!(!out.join("timeseries.csv").exists(), "refused before anything ran");
 }
 
@@ -372,4 +384,66 @@ fn the_delay_robust_variant_holds_the_paper_formation_over_20_ms_links_in_real_t
             .as_f64()
             .is_some_and(|m| m <= 0.1);
     assert!(!held, "the paper's law was expected to lose this formation: {}", o.stderr);
+}
+
+/// Whether this process runs as root; without root (and without
+/// `FORMATION_REQUIRE_NETNS`, which CI sets as root) prints `SKIPPED`.
+fn root_or_skip(what: &str) -> bool {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let uid = status.lines().find_map(|l| l.strip_prefix("Uid:")).and_then(|l| l.split_whitespace().next());
+    if uid == Some("0") {
+        return true;
+    }
+    assert!(std::env::var_os("FORMATION_REQUIRE_NETNS").is_none(), "{what} needs root, and CI runs as root");
+    eprintln!("SKIPPED: {what} needs root");
+    false
+}
+
+/// `--rt-priority` and `--cpu` put the plant's tick thread under SCHED_FIFO,
+/// lock its memory and pin it, and the run goes on as without them; a plant
+/// that lacks CAP_SYS_NICE (root with it dropped from its bounding set, by
+/// util-linux's `setpriv`) is refused before it starts, saying what it needs.
+#[test]
+fn the_tick_thread_runs_under_sched_fifo_where_allowed_and_is_refused_clearly_where_not() {
+    if !root_or_skip("SCHED_FIFO for the tick thread") {
+        return;
+    }
+    let dir = support::tempdir();
+    let out = dir.path().join("fifo");
+    let o = launch_realtime(&scenario(), &out, "0.5", "fifo", &["--rt-priority", "10", "--cpu", "0"]);
+    o.assert_success("a real-time launch with --rt-priority 10 --cpu 0");
+    assert!(
+        o.stderr.contains("plant: tick thread pinned to CPU 0, SCHED_FIFO priority 10, memory locked"),
+        "{}",
+        support::tail(&o.stderr, 4000)
+    );
+    let summary = support::read_json(&out.join("summary.json"));
+    assert_eq!(u(&summary["realtime"]["ticks"]), 101, "every tick of 0.5 s at 5 ms: {summary:#}");
+    let refused = dir.path().join("refused");
+    let o = Proc::spawn_program(
+        "setpriv",
+        args![
+            "--bounding-set=-sys_nice",
+            support::bin(),
+            "plant",
+            scenario(),
+            "--out",
+            &refused,
+            "--clock",
+            "realtime",
+            "--rt-priority",
+            "10",
+            "--endpoint",
+            support::free_endpoint()
+        ],
+        dir.path(),
+    )
+    .finish(Duration::from_secs(30));
+    o.assert_failure("a plant without CAP_SYS_NICE asking for SCHED_FIFO");
+    assert!(
+        o.stderr.contains("--rt-priority 10: this process may not use SCHED_FIFO") && o.stderr.contains("CAP_SYS_NICE"),
+        "{}",
+        o.stderr
+    );
+    assert!(!refused.join("timeseries.csv").exists(), "refused before the run");
 }

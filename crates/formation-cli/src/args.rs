@@ -408,12 +408,26 @@ pub(crate) struct ClockArgs {
     /// in summary.json either way.
     #[arg(long, value_name = "SHARE", value_parser = share)]
     pub(crate) overrun_limit: Option<f64>,
+    /// With --clock realtime: run the plant's tick thread under SCHED_FIFO
+    /// at this priority (1 to 99) and lock the process's memory; refused
+    /// with the reason where the process lacks the capability
+    /// (docs/realtime.md).
+    #[arg(long, value_name = "P", value_parser = clap::value_parser!(u8).range(1..=99))]
+    pub(crate) rt_priority: Option<u8>,
+    /// With --clock realtime: pin the plant's tick thread to this CPU (0-based).
+    #[arg(long, value_name = "N")]
+    pub(crate) cpu: Option<usize>,
 }
 
 impl ClockArgs {
     /// The run's clock.
     pub(crate) fn clock(&self) -> formation_core::messages::Clock {
         self.clock.into()
+    }
+
+    /// The plant's tick thread settings.
+    pub(crate) fn tick(&self) -> formation_runtime::node::TickThread {
+        formation_runtime::node::TickThread { rt_priority: self.rt_priority, cpu: self.cpu }
     }
 }
 
@@ -668,6 +682,7 @@ impl NetArgs {
             restart,
             clock: formation_core::messages::Clock::Lockstep,
             overrun_limit: formation_runtime::output::DEFAULT_OVERRUN_LIMIT,
+            tick: Default::default(),
         })
     }
 }
@@ -724,13 +739,13 @@ mod tests {
         ("rigidity", "json set"),
         (
             "launch",
-            "agents-per-process clock connect endpoint horizon listen mode no-plot out overrun-limit record \
-             rejoin-timeout restart run set startup-timeout step-timeout zenoh-config zenoh-config-dir",
+            "agents-per-process clock connect cpu endpoint horizon listen mode no-plot out overrun-limit record \
+             rejoin-timeout restart rt-priority run set startup-timeout step-timeout zenoh-config zenoh-config-dir",
         ),
         (
             "plant",
-            "clock connect endpoint exit-with-parent horizon listen mode on-loss out overrun-limit record \
-             rejoin-timeout run set startup-timeout step-timeout zenoh-config",
+            "clock connect cpu endpoint exit-with-parent horizon listen mode on-loss out overrun-limit record \
+             rejoin-timeout rt-priority run set startup-timeout step-timeout zenoh-config",
         ),
         (
             "leader",
@@ -790,6 +805,10 @@ mod tests {
                 zenoh_config: configs,
                 clock,
                 overrun_limit: (clock == formation_core::messages::Clock::Realtime).then_some(0.5),
+                tick: formation_runtime::node::TickThread {
+                    rt_priority: (clock == formation_core::messages::Clock::Realtime).then_some(20),
+                    cpu: (clock == formation_core::messages::Clock::Realtime).then_some(1),
+                },
                 endpoint_claim: None,
             };
             let mut argvs = vec![plan.plant_argv(), plan.leader_argv(), plan.agent_argv(3), plan.agents_argv(1, 2)];

@@ -246,6 +246,7 @@ pub(crate) fn launch(a: &LaunchArgs) -> Result<()> {
         record: a.run.record.clone(),
         clock: a.clock.clock(),
         overrun_limit: a.clock.overrun_limit,
+        tick: a.clock.tick(),
         net: a.net.flags(),
         zenoh_config_dir: a.zenoh_config_dir.clone(),
         startup_timeout: a.timeouts.startup_timeout,
@@ -399,6 +400,7 @@ pub(crate) fn plant(a: &PlantArgs) -> Result<()> {
     let s = load(&a.run.scenario, a.run.horizon, &a.run.set.set)?;
     let wait = a.on_loss == OnLoss::Wait;
     formation_runtime::launch::check_clock(&s, &a.run.scenario, a.clock.clock(), a.clock.overrun_limit, wait)?;
+    formation_runtime::launch::check_tick(a.clock.clock(), &a.clock.tick())?;
     anyhow::ensure!(
         wait || a.rejoin_timeout.is_none(),
         "--rejoin-timeout applies with --on-loss wait: with --on-loss fail a death ends the run at once"
@@ -408,6 +410,7 @@ pub(crate) fn plant(a: &PlantArgs) -> Result<()> {
     let opts = NodeOptions {
         clock: a.clock.clock(),
         overrun_limit: a.clock.overrun_limit.unwrap_or(output::DEFAULT_OVERRUN_LIMIT),
+        tick: a.clock.tick(),
         ..a.net.node(Some(&s), Role::Plant, &a.timeouts, restart)?
     };
     node::run_plant(&s, &opts, &a.run.out, a.run.record.as_deref())?;

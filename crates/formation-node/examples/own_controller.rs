@@ -58,6 +58,7 @@ fn main() {
         restart: RestartOptions::default(),
         clock: Clock::Lockstep,
         overrun_limit: 0.01,
+        tick: Default::default(),
     };
     match node::run_agent_with(id, &SetupSource::Plant, &opts, Box::new(Damping { k })) {
         Ok(drops) => println!("agent {id}: done, {} messages dropped", drops.total()),

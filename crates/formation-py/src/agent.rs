@@ -126,6 +126,7 @@ pub(crate) fn run_agent<'py>(
         restart: RestartOptions::default(),
         clock: Clock::Lockstep,
         overrun_limit: DEFAULT_OVERRUN_LIMIT,
+        tick: Default::default(),
     };
     let raised = Arc::new(Mutex::new(None));
     let hook = match control {

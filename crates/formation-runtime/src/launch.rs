@@ -17,7 +17,7 @@ use crate::keys::{Process, RunId};
 use crate::session::Mode;
 
 mod request;
-pub use request::{check_clock, run, LaunchRequest, MAX_PROCESSES};
+pub use request::{check_clock, check_tick, run, LaunchRequest, MAX_PROCESSES};
 
 /// What to launch. The children's command lines are built here, from
 /// these fields, so that the launcher and the processes agree on one flag
@@ -65,6 +65,8 @@ pub struct LaunchPlan {
     pub clock: formation_core::messages::Clock,
     /// The plant's `--overrun-limit` (real time only; `None`: its default).
     pub overrun_limit: Option<f64>,
+    /// The plant's tick thread (`--rt-priority`, `--cpu`).
+    pub tick: crate::node::TickThread,
     /// This launch's hold on the well-known endpoint, when `endpoint` is it
     /// by launch's choice (not by `--endpoint`): no other launch plans to
     /// listen there meanwhile (`crate::discovery`).
@@ -144,6 +146,7 @@ impl LaunchPlan {
         if let Some(limit) = self.overrun_limit {
             v.extend(["--overrun-limit".into(), limit.to_string()]);
         }
+        v.extend(self.tick.args());
         v.extend(self.net_args(Process::Plant));
         v
     }

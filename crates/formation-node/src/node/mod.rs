@@ -78,6 +78,88 @@ pub struct NodeOptions {
     /// The plant in real time: the share of ticks that may start more than a
     /// period late before the run counts as not held (`--overrun-limit`).
     pub overrun_limit: f64,
+    /// The plant in real time: how its tick thread is scheduled
+    /// (`--rt-priority`, `--cpu`).
+    pub tick: TickThread,
+}
+
+/// How the real-time plant's tick thread runs: under SCHED_FIFO at
+/// `rt_priority` with the process's memory locked (no page fault inside a
+/// tick), and pinned to CPU `cpu`. The defaults change nothing.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct TickThread {
+    /// SCHED_FIFO priority, 1 to 99.
+    pub rt_priority: Option<u8>,
+    /// The CPU (0-based) the thread runs on.
+    pub cpu: Option<usize>,
+}
+
+impl TickThread {
+    /// Whether anything is asked.
+    pub fn any(&self) -> bool {
+        self.rt_priority.is_some() || self.cpu.is_some()
+    }
+
+    /// The flags that ask for it again (a launch's plant command line).
+    pub fn args(&self) -> Vec<String> {
+        let mut v = Vec::new();
+        if let Some(p) = self.rt_priority {
+            v.extend(["--rt-priority".to_string(), p.to_string()]);
+        }
+        if let Some(c) = self.cpu {
+            v.extend(["--cpu".to_string(), c.to_string()]);
+        }
+        v
+    }
+
+    /// Applies it to the calling thread; what was done (for the log), or
+    /// why it cannot be, naming the flag and what the process lacks.
+    pub fn apply(&self) -> Result<Vec<String>, String> {
+        let mut done = Vec::new();
+        #[cfg(target_os = "linux")]
+        {
+            use nix::sys::mman::{mlockall, MlockAllFlags};
+            use thread_priority::unix::{
+                set_thread_priority_and_policy, thread_native_id, RealtimeThreadSchedulePolicy, ThreadSchedulePolicy,
+            };
+            use thread_priority::{ThreadPriority, ThreadPriorityValue};
+            if let Some(cpu) = self.cpu {
+                let mut set = nix::sched::CpuSet::new();
+                set.set(cpu).map_err(|e| format!("--cpu {cpu}: {e}"))?;
+                nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(0), &set)
+                    .map_err(|e| format!("--cpu {cpu}: this machine does not let the thread run there ({e})"))?;
+                done.push(format!("pinned to CPU {cpu}"));
+            }
+            if let Some(p) = self.rt_priority {
+                let value = ThreadPriorityValue::try_from(p).map_err(|e| format!("--rt-priority {p}: {e}"))?;
+                let policy = ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo);
+                set_thread_priority_and_policy(thread_native_id(), ThreadPriority::Crossplatform(value), policy)
+                    .map_err(|e| {
+                        let e = match e {
+                            thread_priority::Error::OS(code) => nix::errno::Errno::from_raw(code).desc().to_string(),
+                            other => other.to_string(),
+                        };
+                        format!(
+                            "--rt-priority {p}: this process may not use SCHED_FIFO ({e}): it needs CAP_SYS_NICE \
+                             (root, or `setcap cap_sys_nice+ep` on the binary) or an RLIMIT_RTPRIO of at least {p} \
+                             (`ulimit -r`, /etc/security/limits.conf); docs/realtime.md"
+                        )
+                    })?;
+                mlockall(MlockAllFlags::MCL_CURRENT | MlockAllFlags::MCL_FUTURE).map_err(|e| {
+                    format!(
+                        "--rt-priority {p}: the process's memory cannot be locked ({e}): it needs CAP_IPC_LOCK or \
+                         an RLIMIT_MEMLOCK above its size (`ulimit -l`)"
+                    )
+                })?;
+                done.push(format!("SCHED_FIFO priority {p}, memory locked"));
+            }
+        }
+        #[cfg(not(target_os = "linux"))]
+        if self.any() {
+            return Err("--rt-priority and --cpu are for Linux".into());
+        }
+        Ok(done)
+    }
 }
 
 /// What a process does about restarts.
@@ -192,6 +274,9 @@ pub enum NodeError {
         /// What is wrong.
         reason: String,
     },
+    /// `--rt-priority` or `--cpu` cannot be served (the reason names the flag).
+    #[error("plant: {0}")]
+    TickThread(String),
     /// Handling a message panicked on Zenoh's thread (a bug): the process
     /// stops rather than go on with a state it cannot trust.
     #[error("{process}: a message handler panicked (a bug; see the log above)")]

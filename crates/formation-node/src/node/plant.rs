@@ -63,6 +63,13 @@ pub fn run_plant(
             });
         }
         machine = machine.realtime(scenario.leader());
+        // This thread ticks: scheduled as asked before anything else runs,
+        // so a refusal comes before the run starts.
+        match opts.tick.apply() {
+            Ok(done) if !done.is_empty() => tracing::info!("plant: tick thread {}", done.join(", ")),
+            Ok(_) => {}
+            Err(reason) => return Err(NodeError::TickThread(reason)),
+        }
     }
     let timing = Timing {
         clock: opts.clock,

@@ -41,6 +41,8 @@ pub struct LaunchRequest {
     pub clock: Clock,
     /// `--overrun-limit` (real time only).
     pub overrun_limit: Option<f64>,
+    /// The plant's tick thread (`--rt-priority`, `--cpu`; real time only).
+    pub tick: crate::node::TickThread,
     /// The connection settings, the plant's endpoint among them.
     pub net: NetFlags,
     /// One Zenoh configuration per process in this directory.
@@ -54,6 +56,19 @@ pub struct LaunchRequest {
     /// Restart a leader or agent that dies, the plant holding the step this
     /// many seconds for it (`None`: no `--restart`).
     pub restart: Option<f64>,
+}
+
+/// `--rt-priority` and `--cpu` shape the real-time plant's tick; a lockstep
+/// run has no tick, so they are refused there rather than ignored.
+pub fn check_tick(clock: Clock, tick: &crate::node::TickThread) -> Result<(), LaunchError> {
+    if clock == Clock::Lockstep && tick.any() {
+        return Err(LaunchError::Refused(
+            "--rt-priority and --cpu apply to --clock realtime: a lockstep run waits for every message and has no \
+             tick to schedule"
+                .into(),
+        ));
+    }
+    Ok(())
 }
 
 /// A modelled `[network]` is for `formation sim` and `sweep`, and for the
@@ -106,6 +121,7 @@ impl LaunchRequest {
     pub fn plan(&self, scenario: &Scenario) -> Result<LaunchPlan, LaunchError> {
         let (path, net, per) = (&self.scenario, &self.net, self.agents_per_process);
         check_clock(scenario, path, self.clock, self.overrun_limit, self.restart.is_some())?;
+        check_tick(self.clock, &self.tick)?;
         ensure(per >= 1, || "--agents-per-process 0: at least one agent per process".into())?;
         let processes = (scenario.agent_count() as u32).div_ceil(per) + 2;
         ensure(processes <= MAX_PROCESSES, || {
@@ -203,6 +219,7 @@ impl LaunchRequest {
             zenoh_config: configs,
             clock: self.clock,
             overrun_limit: self.overrun_limit,
+            tick: self.tick,
             endpoint_claim,
         })
     }
@@ -379,6 +396,7 @@ mod tests {
             record: None,
             clock: Clock::Lockstep,
             overrun_limit: None,
+            tick: Default::default(),
             net: NetFlags::default(),
             zenoh_config_dir: None,
             startup_timeout: 30.0,
