@@ -62,6 +62,15 @@ pub struct AgentControl {
     pub ages: Option<InputAgesAtUse>,
 }
 
+impl AgentControl {
+    /// u = 0 for agent `agent` at step `step` in dimension `dim`: what the
+    /// plant holds before an agent's first control (real time) and for an
+    /// agent a scenario event removed.
+    pub fn zero(step: u64, agent: u32, dim: usize) -> Self {
+        Self { step, agent, u: vec![0.0; dim], s: vec![0.0; dim], c: 0.0, w_norm: 0.0, ages: None }
+    }
+}
+
 /// How old an agent's inputs were when it computed a control (real-time
 /// mode): from the moment each was published to the moment it was used, on
 /// the sender's and the agent's wall clocks (synchronised clocks across

@@ -321,16 +321,7 @@ impl PlantMachine {
             if from == k {
                 self.plant.freeze(i);
             }
-            let zero = AgentControl {
-                step: k,
-                agent,
-                u: vec![0.0; self.dim],
-                s: vec![0.0; self.dim],
-                c: 0.0,
-                w_norm: 0.0,
-                ages: None,
-            };
-            self.controls.offer(i, &zero, k, self.dim);
+            self.controls.offer(i, &AgentControl::zero(k, agent, self.dim), k, self.dim);
         }
     }
 
@@ -343,15 +334,7 @@ impl PlantMachine {
     /// recorded broadcast. Restarts (`hold_on_loss`) are lockstep's only.
     pub fn realtime(mut self, truth: Leader) -> Self {
         let n = self.plant.n_agents();
-        let zero = |agent: u32| AgentControl {
-            step: 0,
-            agent,
-            u: vec![0.0; self.dim],
-            s: vec![0.0; self.dim],
-            c: 0.0,
-            w_norm: 0.0,
-            ages: None,
-        };
+        let zero = |agent: u32| AgentControl::zero(0, agent, self.dim);
         let period = Duration::from_secs_f64(self.plant.control_period());
         self.realtime = Some(Box::new(RealtimePlant {
             period,
