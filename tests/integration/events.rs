@@ -87,3 +87,17 @@ fn check_prints_the_repair_and_a_short_run_skips_a_later_event() {
     .assert_success("sim");
     assert_same_bytes(&out.join("timeseries.csv"), &base.join("timeseries.csv"));
 }
+
+/// Events run in lockstep only for now: a real-time launch of a scenario
+/// with events is refused before anything starts, naming the file.
+#[test]
+fn a_real_time_launch_with_events_is_refused_up_front() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-dropout");
+    let out = dir.path().join("rt");
+    let o =
+        support::run(args!["launch", &scen, "--out", &out, "--clock", "realtime"], dir.path(), Duration::from_secs(30));
+    o.assert_failure("a real-time launch with events");
+    assert!(o.stderr.contains("paper-dropout.toml: events: [[events]] run in lockstep only"), "{}", o.stderr);
+    assert!(!out.join("timeseries.csv").exists(), "refused before anything ran");
+}

@@ -102,6 +102,12 @@ pub fn check_clock(
             "--clock realtime with --restart or --on-loss wait: a real-time run waits for no one".into(),
         ));
     }
+    if clock == Clock::Realtime && scenario.timeline.is_some() {
+        return Err(LaunchError::Refused(format!(
+            "{}: events: [[events]] run in lockstep only for now (sim, launch without --clock realtime)",
+            path.display()
+        )));
+    }
     Ok(())
 }
 
