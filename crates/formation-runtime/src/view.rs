@@ -32,16 +32,49 @@ pub struct ViewGraph {
     pub leader_agent: u32,
     /// Edges as (i, j, desired distance), 1-based.
     pub edges: Vec<(u32, u32, f64)>,
+    /// Scenario events: from each epoch's first step, its edges, the
+    /// agents absent and the tracking agent (empty without events).
+    pub epochs: Vec<ViewEpoch>,
+}
+
+/// The formation from step `from` on (a scenario event began it).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ViewEpoch {
+    /// Its first step.
+    pub from: u64,
+    /// Edges as (i, j, desired distance), 1-based.
+    pub edges: Vec<(u32, u32, f64)>,
+    /// Agents that have left (1-based).
+    pub absent: Vec<u32>,
+    /// The agent the leader's `e_r` is relative to.
+    pub leader_agent: u32,
+}
+
+/// A graph's edges as (i, j, desired distance), 1-based.
+fn edges_of(graph: &formation_core::rigidity::Graph, distances: &[f64]) -> Vec<(u32, u32, f64)> {
+    graph.edges().iter().zip(distances).map(|(&(i, j), &d)| (i as u32 + 1, j as u32 + 1, d)).collect()
 }
 
 impl ViewGraph {
-    /// The graph of `scenario`: its tracking agent, its edges and their desired distances.
+    /// The graph of `scenario`: its tracking agent, its edges and their
+    /// desired distances, and with `[[events]]` those of every epoch.
     pub fn of(scenario: &formation_core::scenario::Scenario) -> Self {
-        let edges = scenario.graph.edges().iter().zip(&scenario.distances);
+        let epochs = scenario.timeline.iter().flat_map(|t| &t.epochs).map(|e| ViewEpoch {
+            from: e.from_step,
+            edges: edges_of(&e.graph, &e.distances),
+            absent: e.present.iter().enumerate().filter(|(_, &p)| !p).map(|(i, _)| i as u32 + 1).collect(),
+            leader_agent: e.tracking,
+        });
         Self {
             leader_agent: scenario.leader_agent(),
-            edges: edges.map(|(&(i, j), &d)| (i as u32 + 1, j as u32 + 1, d)).collect(),
+            edges: edges_of(&scenario.graph, &scenario.distances),
+            epochs: epochs.collect(),
         }
+    }
+
+    /// The tracking agent at step `k`.
+    fn leader_at(&self, k: u64) -> u32 {
+        self.epochs.iter().rev().find(|e| e.from <= k).map_or(self.leader_agent, |e| e.leader_agent)
     }
 }
 
@@ -129,8 +162,8 @@ pub fn serve(
     let address = listener.local_addr().map_err(|cause| ViewError::Bind { port, cause })?;
     let session = opts.open()?;
     let live = Arc::new(Mutex::new(Live::default()));
-    let leader_agent = graph.leader_agent.max(1) as usize;
     let subscriber = {
+        let graph = graph.clone();
         let live = live.clone();
         let run = run.clone();
         session
@@ -161,6 +194,7 @@ pub fn serve(
                     Topic::Broadcast => match codec::decode_checked::<LeaderBroadcast>(&encoding, &bytes) {
                         // e_r = p_l - p_r (Assumption 5): the target is p_l - e_r.
                         Ok(b) => {
+                            let leader_agent = graph.leader_at(b.step).max(1) as usize;
                             if let (Some(p), Some(x), Some(y)) =
                                 (live.p.get(leader_agent - 1).copied(), b.e_r.first(), b.e_r.get(1))
                             {
@@ -192,6 +226,7 @@ pub fn serve(
         "type": "hello",
         "run": run.as_str(),
         "edges": graph.edges,
+        "epochs": graph.epochs,
     })
     .to_string();
     let stop = crate::record::interrupted().clone();
@@ -300,6 +335,26 @@ fn client(mut stream: TcpStream, live: &Mutex<Live>, hello: &str, stop: &AtomicB
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_scenario_with_events_gives_the_view_every_epoch() {
+        let text = include_str!("../../../scenarios/paper-dropout.toml");
+        let s = formation_core::scenario::Scenario::from_toml(text, "d.toml").unwrap();
+        let g = ViewGraph::of(&s);
+        assert_eq!(g.epochs.len(), 2);
+        assert_eq!((g.epochs[1].from, g.epochs[1].absent.clone()), (4000, vec![3]));
+        assert_eq!(g.epochs[1].edges.iter().map(|e| (e.0, e.1)).collect::<Vec<_>>(), vec![(1, 2), (4, 1), (2, 4)]);
+        assert_eq!((g.leader_at(3999), g.leader_at(4000)), (1, 1));
+        let text = text.replace("agent = 3\n", "agent = 1\n");
+        let s = formation_core::scenario::Scenario::from_toml(&text, "d.toml").unwrap();
+        assert_eq!((ViewGraph::of(&s).leader_at(3999), ViewGraph::of(&s).leader_at(4000)), (1, 2));
+        let paper = formation_core::scenario::Scenario::from_toml(
+            include_str!("../../../scenarios/paper-example2.toml"),
+            "p.toml",
+        )
+        .unwrap();
+        assert!(ViewGraph::of(&paper).epochs.is_empty(), "no events, no epochs");
+    }
 
     #[test]
     fn the_graph_of_a_scenario_is_one_based_with_its_distances() {
