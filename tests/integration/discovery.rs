@@ -17,10 +17,14 @@ fn a_launched_run_is_found_by_its_id_alone() {
     // Long enough to be watched; stopped with Ctrl-C once it has been.
     let launch =
         Proc::spawn(args!["launch", &scen, "-o", &out, "--horizon", "60", "--no-plot", "--run", &run], dir.path());
-    let tap_line = launch
-        .wait_stdout(T, |l| l.contains(" tap --run "))
-        .unwrap_or_else(|| panic!("no tap command printed: {}\n{}", launch.stdout(), launch.stderr()));
+    // The three command lines come in one write, `record` last; the lines
+    // reach the test one by one, so wait for the last.
+    launch
+        .wait_stdout(T, |l| l.contains(" record --run "))
+        .unwrap_or_else(|| panic!("no record command printed: {}\n{}", launch.stdout(), launch.stderr()));
     let stdout = launch.stdout();
+    let tap_line =
+        stdout.lines().find(|l| l.contains(" tap --run ")).unwrap_or_else(|| panic!("no tap line: {stdout}"));
     let endpoint = stdout
         .lines()
         .find_map(|l| Some(l.strip_prefix(&format!("launch: run {run:?} on "))?.split_once(": ")?.0.to_string()))
