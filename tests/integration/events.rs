@@ -101,3 +101,26 @@ fn a_real_time_launch_with_events_is_refused_up_front() {
     assert!(o.stderr.contains("paper-dropout.toml: events: [[events]] run in lockstep only"), "{}", o.stderr);
     assert!(!out.join("timeseries.csv").exists(), "refused before anything ran");
 }
+
+/// The 16-agent polygon and the 3-D octahedron of the gallery lose an agent
+/// on real processes (the repair closes ranks with degree − d edges, as
+/// the engine tests check): byte-identical to `sim`.
+#[test]
+fn a_polygon_and_an_octahedron_losing_an_agent_launch_as_they_simulate() {
+    for (name, agent) in [("polygon-16-double-integrator", 9), ("octahedron-3d", 6)] {
+        let dir = support::tempdir();
+        let scen = support::edited_copy(&support::scenario(name), dir.path(), "lose.toml", |t| {
+            format!("{t}\n[[events]]\nstep = 400\nkind = \"remove\"\nagent = {agent}\n")
+        });
+        let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
+        let run = support::unique_run(&format!("lose-{agent}"));
+        let launch = spawn_launch_with(&scen, &d1, "0.8", &support::free_endpoint(), &run, dir.path(), &["--no-plot"]);
+        sim(&scen, &d2, "0.8", dir.path());
+        launch.finish(Duration::from_secs(120)).assert_success(&format!("launch of {name} losing agent {agent}"));
+        assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
+        let summary = support::read_json(&d1.join("summary.json"));
+        let ev = &summary["events"][0];
+        assert_eq!((ev["step"].as_u64(), ev["agent"].as_u64()), (Some(400), Some(agent)), "{summary:#}");
+        assert!(!ev["edges_removed"].as_array().unwrap().is_empty(), "{summary:#}");
+    }
+}
