@@ -384,7 +384,9 @@ mod tests {
     }
 
     /// `Leader { plant: "p", steps 10, dim 2, agent 1, 4 agents, Paper }`, before its timing.
-    const LEADER_SETUP_HEX: &str = concat!(
+    /// A `Leader` reply up to its handovers: plant "p", steps 10, dim 2,
+    /// agent 1, 4 agents, the paper's target.
+    const LEADER_SETUP_HEAD: &str = concat!(
         "01000000",
         "0100000000000000",
         "70",
@@ -393,8 +395,9 @@ mod tests {
         "01000000",
         "04000000",
         "00000000",
-        "0000000000000000" // handovers: none (v4)
     );
+    /// `handovers`: none (v4).
+    const GOLDEN_NO_HANDOVERS: &str = "0000000000000000";
 
     #[test]
     fn golden_join_request_and_setup_replies() {
@@ -411,7 +414,7 @@ mod tests {
             LeaderSetup { steps: 10, dim: 2, leader_agent: 1, agents: 4, target: Target::Paper {}, handovers: vec![] };
         check_golden(
             SetupReply::Leader { plant: "p".into(), setup: leader.clone(), timing: Timing::default() },
-            &[LEADER_SETUP_HEX, "00000000", "00"].concat(), // timing: Lockstep, no network
+            &[LEADER_SETUP_HEAD, GOLDEN_NO_HANDOVERS, "00000000", "00"].concat(), // timing: Lockstep, no network
         );
         let link = |latency: f64, seed: u64| LinkSetup { latency, jitter: 0.0, loss: 0.25, seed };
         let network = NetworkSetup {
@@ -423,7 +426,8 @@ mod tests {
         let realtime = Timing { clock: Clock::Realtime, network: Some(network) };
         let link_hex = |latency: &str, seed: &str| [latency, "0000000000000000", "000000000000d03f", seed].concat();
         let golden = [
-            LEADER_SETUP_HEX,
+            LEADER_SETUP_HEAD,
+            GOLDEN_NO_HANDOVERS,
             // Timing: Realtime, Some(network): four links of latency, jitter, loss, seed.
             "01000000",
             "01",
@@ -549,22 +553,17 @@ mod tests {
             target: Target::Paper {},
             handovers: vec![(7, 2)],
         };
-        let golden = concat!(
-            "01000000",
-            "0100000000000000",
-            "70",
-            "0a00000000000000",
-            "0200000000000000",
-            "01000000",
-            "04000000",
-            "00000000",
+        let handovers = concat!(
             "0100000000000000", // handovers: len 1
             "0700000000000000", //   from step 7
             "02000000",         //   agent 2
             "00000000",         // timing: Lockstep
             "00",               //   no network
         );
-        check_golden(SetupReply::Leader { plant: "p".into(), setup: leader, timing: Timing::default() }, golden);
+        check_golden(
+            SetupReply::Leader { plant: "p".into(), setup: leader, timing: Timing::default() },
+            &[LEADER_SETUP_HEAD, handovers].concat(),
+        );
     }
 
     #[test]

@@ -415,36 +415,9 @@ pub struct RunSummary {
     /// A real-time run's clock and input ages.
     #[serde(default)]
     pub realtime: Option<Realtime>,
-    /// The scenario events applied (their step and kind; the rest is read
-    /// by whoever needs it from the JSON).
+    /// The scenario events applied.
     #[serde(default)]
-    pub events: Option<Vec<EventRecord>>,
-}
-
-/// An applied event as `summary.json` lists it, as far as the figures need it.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-pub struct EventRecord {
-    /// The step at whose start it applied.
-    pub step: u64,
-    /// `remove`, `scale` or `shape`.
-    pub kind: String,
-    /// `remove`: the agent.
-    #[serde(default)]
-    pub agent: Option<u32>,
-    /// `scale`: the factor.
-    #[serde(default)]
-    pub factor: Option<f64>,
-}
-
-impl EventRecord {
-    /// A short label: `remove agent 3`, `scale ×1.5`, `shape`.
-    pub fn label(&self) -> String {
-        match (self.kind.as_str(), self.agent, self.factor) {
-            ("remove", Some(a), _) => format!("remove agent {a}"),
-            ("scale", _, Some(f)) => format!("scale ×{f}"),
-            (kind, _, _) => kind.to_string(),
-        }
-    }
+    pub events: Option<Vec<formation_core::events::AppliedEvent>>,
 }
 
 /// Reads `dir/summary.json`: `Ok(None)` when the file does not exist; an error

@@ -21,6 +21,7 @@
 
 use crate::error::{invalid, io, ReportError, Result};
 use crate::plot::{plot_network, NetworkPoint, PlotOptions};
+use crate::sweep::on_threads;
 use formation_core::delay_robust::RobustDesign;
 use formation_core::metrics::Summary;
 use formation_core::network::{AsyncEngine, NetworkStats};
@@ -428,14 +429,7 @@ fn run_cells(
             })
             .collect()
     };
-    let results = match opts.threads {
-        None => work(),
-        Some(t) => rayon::ThreadPoolBuilder::new()
-            .num_threads(t)
-            .build()
-            .map_err(|e| ReportError::ThreadPool { threads: t, message: e.to_string() })?
-            .install(work),
-    };
+    let results = on_threads(opts.threads, work)?;
     let mut runs = results.into_iter();
     grid.iter()
         .map(|&(latency, loss)| {

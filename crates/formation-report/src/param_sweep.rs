@@ -8,8 +8,9 @@
 //! value-major, runs in index order: the files are a function of the
 //! scenarios, the options and the seed, whatever the thread count.
 
-use crate::error::{invalid, io, ReportError, Result};
+use crate::error::{invalid, io, Result};
 use crate::plot::{plot_param_sweep, ParamPoint, PlotOptions};
+use crate::sweep::on_threads;
 use crate::sweep::{criterion, run_one, sigma_checked, to_csv, SweepOptions, SweepRow, SWEEP_CSV, SWEEP_PNG};
 use formation_core::scenario::Scenario;
 use rayon::prelude::*;
@@ -154,14 +155,7 @@ pub fn param_sweep(
             })
             .collect()
     };
-    let results = match opts.threads {
-        None => work(),
-        Some(t) => rayon::ThreadPoolBuilder::new()
-            .num_threads(t)
-            .build()
-            .map_err(|e| ReportError::ThreadPool { threads: t, message: e.to_string() })?
-            .install(work),
-    };
+    let results = on_threads(opts.threads, work)?;
     let flat = results.into_iter().collect::<Result<Vec<_>>>()?;
     let rows: Vec<Vec<SweepRow>> = flat.chunks(r).map(<[SweepRow]>::to_vec).collect();
     std::fs::create_dir_all(out_dir).map_err(io(out_dir))?;

@@ -167,6 +167,20 @@ impl SweepOptions {
 }
 
 /// The plant's integration step h = control period / substeps.
+/// Runs `work` on `threads` threads (`None`: rayon's global pool); a pool
+/// that cannot be started is an error naming the count. Every sweep's runs
+/// are independent, so the rows are the same for any count.
+pub(crate) fn on_threads<T: Send>(threads: Option<usize>, work: impl FnOnce() -> T + Send) -> Result<T> {
+    match threads {
+        None => Ok(work()),
+        Some(t) => Ok(rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build()
+            .map_err(|e| ReportError::ThreadPool { threads: t, message: e.to_string() })?
+            .install(work)),
+    }
+}
+
 fn plant_step(scenario: &Scenario) -> f64 {
     scenario.control_period() / f64::from(scenario.substeps())
 }
@@ -370,14 +384,7 @@ pub fn sweep(
             })
             .collect()
     };
-    let results = match opts.threads {
-        None => work(),
-        Some(t) => rayon::ThreadPoolBuilder::new()
-            .num_threads(t)
-            .build()
-            .map_err(|e| ReportError::ThreadPool { threads: t, message: e.to_string() })?
-            .install(work),
-    };
+    let results = on_threads(opts.threads, work)?;
     let rows = results.into_iter().collect::<Result<Vec<_>>>()?;
     std::fs::create_dir_all(out_dir).map_err(io(out_dir))?;
     let csv = out_dir.join(SWEEP_CSV);

@@ -56,29 +56,40 @@ impl EventKind {
 /// One applied event, as `summary.json`'s `events` lists it: the
 /// `[[events]]` keys that were given, plus what the plant derived. Pasting
 /// `step`, `kind` and the keys back into a scenario reproduces the run.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AppliedEvent {
     /// The step at whose start it applied.
     pub step: u64,
     /// What it did.
     pub kind: EventKind,
     /// `remove`: the agent (1-based).
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub agent: Option<u32>,
     /// `scale`: the factor.
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub factor: Option<f64>,
     /// `shape`: the new desired positions, one per agent of the scenario.
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub positions: Option<Vec<Vec<f64>>>,
     /// `remove`: the agent that tracks the target from this step (given as
     /// `tracking`, or handed over: see [`resolve`]); absent when unchanged.
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tracking: Option<u32>,
     /// Edges the repair added (1-based pairs, lower id first).
     pub edges_added: Vec<[u32; 2]>,
     /// Edges the event removed (1-based pairs, lower id first).
     pub edges_removed: Vec<[u32; 2]>,
+}
+
+impl AppliedEvent {
+    /// A short label: `remove agent 3`, `scale ×1.5`, `shape`.
+    pub fn label(&self) -> String {
+        match (self.kind, self.agent, self.factor) {
+            (EventKind::Remove, Some(a), _) => format!("remove agent {a}"),
+            (EventKind::Scale, _, Some(f)) => format!("scale ×{f}"),
+            (kind, _, _) => kind.name().to_string(),
+        }
+    }
 }
 
 /// A stretch of steps with one set of agents, edges and distances.
