@@ -149,7 +149,7 @@ pub(crate) fn targets(run: &RunId, agents: u32) -> Vec<Target> {
     v.push(target(keys::leader_broadcast(run), broadcast(1), broadcast(FAR)));
     // The batches: the plant's states of a step, a multi-agent process's controls.
     let state = |step| AgentState { step, t: 0.0, agent: 1, p: vec![0.5, -0.5], v: vec![0.0, 0.0] };
-    let states = |step| StepStates { step, leader: String::new(), states: vec![state(step)] };
+    let states = |step| StepStates { step, leader: String::new(), states: vec![state(step)], reschedule: None };
     v.push(target(keys::step_states(run), states(1), states(FAR)));
     let control =
         |step| AgentControl { step, agent: 1, u: vec![1.0, 2.0], s: vec![0.0, 0.0], c: 200.0, w_norm: 0.0, ages: None };

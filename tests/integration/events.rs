@@ -124,3 +124,113 @@ fn a_polygon_and_an_octahedron_losing_an_agent_launch_as_they_simulate() {
         assert!(!ev["edges_removed"].as_array().unwrap().is_empty(), "{summary:#}");
     }
 }
+
+/// `launch --on-loss continue` of `name` over `horizon` s with `extra`
+/// flags; `victim` (a launcher's child name: `agent 3`, `agents 3-4`) is
+/// killed with SIGKILL after the plant's progress line of step 1000 (plus a
+/// jitter: the step differs from run to run). Returns the run's directory,
+/// its scenario and output, and the launch's outcome.
+fn kill_under_continue(
+    name: &str,
+    horizon: &str,
+    victim: &str,
+    extra: &[&str],
+) -> (support::TempDir, std::path::PathBuf, std::path::PathBuf, support::Output) {
+    let support::LaunchRun { dir, scenario: scen, launch_out: d1, endpoint, run, .. } =
+        support::LaunchRun::new(name, &format!("continue-{}", victim.replace(' ', "-")));
+    let mut flags = vec!["--no-plot", "--on-loss", "continue"];
+    flags.extend_from_slice(extra);
+    let launch = spawn_launch_with(&scen, &d1, horizon, &endpoint, &run, dir.path(), &flags);
+    launch
+        .wait_stderr(Duration::from_secs(60), |l| l.contains("plant: progress step=1000 "))
+        .unwrap_or_else(|| panic!("no step 1000:\n{}", support::tail(&launch.stderr(), 6000)));
+    std::thread::sleep(Duration::from_millis(u64::from(std::process::id() % 100)));
+    let pid = crate::restart::newest_pid(&launch, victim).expect("the victim's pid");
+    assert!(support::signal(pid as i32, "KILL"), "kill -9 {victim}");
+    let o = launch.finish(Duration::from_secs(120));
+    (dir, scen, d1, o)
+}
+
+/// The events of a `summary.json` as the `[[events]]` tables a user pastes
+/// into the scenario: the keys a scenario takes (not the derived edges).
+fn pasted_events(summary: &serde_json::Value) -> String {
+    let mut toml = String::new();
+    for ev in summary["events"].as_array().expect("events") {
+        toml.push_str(&format!("\n[[events]]\nstep = {}\nkind = {}\n", ev["step"], ev["kind"]));
+        for key in ["agent", "tracking", "died"] {
+            if let Some(v) = ev.get(key) {
+                toml.push_str(&format!("{key} = {v}\n"));
+            }
+        }
+    }
+    toml
+}
+
+/// `sim` of the scenario with the launch's events pasted in writes the
+/// launch's bytes: the crash is a replayable experiment.
+fn replay_matches(dir: &std::path::Path, scen: &std::path::Path, launched: &std::path::Path, horizon: &str) {
+    let summary = support::read_json(&launched.join("summary.json"));
+    let replay = support::edited_copy(scen, dir, "replay.toml", |t| format!("{t}{}", pasted_events(&summary)));
+    let out = dir.join("replay");
+    sim(&replay, &out, horizon, dir);
+    assert_same_bytes(&launched.join("timeseries.csv"), &out.join("timeseries.csv"));
+    assert_eq!(support::read_json(&out.join("summary.json"))["events"], summary["events"], "sim lists the same");
+}
+
+/// Agent 3 killed mid-run: the plant removes it at the next step, closes
+/// ranks with edge (2, 4), the triangle re-forms, the run exits 0, and
+/// `sim` with the summary's event is byte-identical to it.
+#[test]
+fn a_killed_agent_is_left_behind_and_sim_replays_the_run_byte_for_byte() {
+    let (dir, scen, d1, o) = kill_under_continue("paper-example2", "8", "agent 3", &[]);
+    o.assert_success("launch --on-loss continue with agent 3 killed");
+    assert!(o.stderr.contains("the run goes on without it (--on-loss continue)"), "{}", o.stderr);
+    let summary = support::read_json(&d1.join("summary.json"));
+    let ev = &summary["events"][0];
+    assert_eq!(summary["events"].as_array().map(Vec::len), Some(1), "{summary:#}");
+    assert_eq!((ev["kind"].as_str(), ev["agent"].as_u64()), (Some("remove"), Some(3)), "{summary:#}");
+    assert_eq!(ev["edges_added"], serde_json::json!([[2, 4]]), "{summary:#}");
+    assert!(ev["step"].as_u64().is_some_and(|k| k > 1000 && k <= 8000), "{summary:#}");
+    assert_eq!(summary["integrity"]["status"], "clean", "{summary:#}");
+    let csv = support::read_csv(&d1.join("timeseries.csv"));
+    assert_eq!(csv.rows.len(), 8001);
+    let ade: f64 = csv.rows[8000][csv.header.iter().position(|h| h == "ade").unwrap()].parse().unwrap();
+    assert!(ade <= 0.01, "the triangle holds: final ADE {ade}");
+    replay_matches(dir.path(), &scen, &d1, "8");
+}
+
+/// A process hosting the tracking agent and another dies: both leave at
+/// the same step in id order, agent 3 takes over tracking, and the replay
+/// is byte-identical.
+#[test]
+fn losing_the_tracking_agent_and_its_process_mate_hands_tracking_over() {
+    let (dir, scen, d1, o) = kill_under_continue("octahedron-3d", "4", "agents 1-2", &["--agents-per-process", "2"]);
+    o.assert_success("launch --on-loss continue with agents 1-2 killed");
+    let summary = support::read_json(&d1.join("summary.json"));
+    let events = summary["events"].as_array().expect("events");
+    let agents: Vec<_> = events.iter().map(|e| e["agent"].as_u64()).collect();
+    assert_eq!(agents, [Some(1), Some(2)], "{summary:#}");
+    assert_eq!(events[0]["step"], events[1]["step"], "one step for the process: {summary:#}");
+    assert_eq!(events[0]["tracking"].as_u64(), Some(2), "{summary:#}");
+    assert_eq!(events[1]["tracking"].as_u64(), Some(3), "{summary:#}");
+    replay_matches(dir.path(), &scen, &d1, "4");
+}
+
+/// Two of the square's four agents lost at once leave two: no 2-D
+/// formation. The run stops with the reason and every row it recorded.
+#[test]
+fn a_loss_that_leaves_too_few_agents_stops_the_run_with_its_rows() {
+    let (_dir, _scen, d1, o) = kill_under_continue("paper-example2", "8", "agents 3-4", &["--agents-per-process", "2"]);
+    assert!(!o.status.success(), "{}", o.stderr);
+    let summary = support::read_json(&d1.join("summary.json"));
+    let failure = summary["failure"].as_str().unwrap_or_default();
+    assert!(
+        failure.contains("went away at step") && failure.contains("leaves 2 agents; a 2-D formation needs at least 3"),
+        "{summary:#}"
+    );
+    let csv = support::read_csv(&d1.join("timeseries.csv"));
+    assert!(csv.rows.len() > 1000, "{} rows", csv.rows.len());
+    for (k, row) in csv.rows.iter().enumerate() {
+        assert_eq!(row[0], k.to_string(), "rows in order, none lost");
+    }
+}

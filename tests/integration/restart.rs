@@ -8,7 +8,7 @@ use crate::support::{self, assert_same_bytes, Proc};
 use std::time::{Duration, Instant};
 
 /// The pid of the newest `name` the launcher started (`launch: started agent 3 pid=…`).
-fn newest_pid(launch: &Proc, name: &str) -> Option<u32> {
+pub(crate) fn newest_pid(launch: &Proc, name: &str) -> Option<u32> {
     let tag = format!("started {name} pid=");
     launch.stderr_lines().iter().rev().find_map(|l| l.split(&tag).nth(1)?.trim().parse().ok())
 }

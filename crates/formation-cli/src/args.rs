@@ -223,6 +223,12 @@ pub(crate) struct LaunchArgs {
     /// dead agent's neighbours wait that long for the plant.
     #[arg(long, requires = "restart", value_parser = positive_seconds, allow_negative_numbers = true)]
     pub(crate) rejoin_timeout: Option<f64>,
+    /// When an agent process dies: fail the run (the default), or
+    /// `continue` without the agent (the plant removes it at the next step
+    /// and repairs the graph; summary.json lists the event, for `sim`).
+    /// Waiting for a restart is --restart.
+    #[arg(long, value_enum, default_value = "fail")]
+    pub(crate) on_loss: OnLoss,
 }
 
 /// `formation plant SCENARIO`: the plant process.
@@ -238,8 +244,9 @@ pub(crate) struct PlantArgs {
     pub(crate) timeouts: TimeoutArgs,
     #[command(flatten)]
     pub(crate) child: ChildArgs,
-    /// Fail the run when a process dies, or wait for it to rejoin
-    /// (`agent --resume`, `leader --resume`).
+    /// Fail the run when a process dies, wait for it to rejoin
+    /// (`agent --resume`, `leader --resume`), or go on without a dead agent
+    /// (`continue`: removed at the next step, the graph repaired).
     #[arg(long, value_enum, default_value = "fail")]
     pub(crate) on_loss: OnLoss,
     /// With --on-loss wait: seconds to hold the step for a process that
@@ -536,6 +543,10 @@ pub(crate) enum OnLoss {
     Fail,
     /// The plant holds the step for the process to be restarted (`agent --resume`).
     Wait,
+    /// A dead agent leaves the formation at the next step (a `remove`
+    /// event, with the rigidity repair), and the run goes on; a dead plant
+    /// or leader still ends it. Lockstep only.
+    Continue,
 }
 
 /// Seconds the plant holds the step for a process that died, unless
@@ -800,6 +811,7 @@ mod tests {
                 agents: 4,
                 grace: std::time::Duration::from_secs(3),
                 restart,
+                continue_on_loss: restart.is_none(),
                 agents_per_process: 1,
                 record: Some("run.mcap".into()),
                 zenoh_config: configs,

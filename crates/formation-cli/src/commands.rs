@@ -253,6 +253,13 @@ pub(crate) fn launch(a: &LaunchArgs) -> Result<()> {
         step_timeout: a.timeouts.step_timeout,
         agents_per_process: a.agents_per_process,
         restart: a.restart.then_some(a.rejoin_timeout.unwrap_or(DEFAULT_REJOIN_TIMEOUT)),
+        continue_on_loss: match a.on_loss {
+            OnLoss::Fail => false,
+            OnLoss::Continue => true,
+            OnLoss::Wait => anyhow::bail!(
+                "--on-loss wait: a launch waits for a lost process with --restart, which also starts it again"
+            ),
+        },
     };
     let plan = request.plan(&scenario)?;
     let place = plan.endpoint.clone().unwrap_or_else(|| "the endpoints of its Zenoh configuration".into());
@@ -406,7 +413,13 @@ pub(crate) fn plant(a: &PlantArgs) -> Result<()> {
         "--rejoin-timeout applies with --on-loss wait: with --on-loss fail a death ends the run at once"
     );
     let rejoin = a.rejoin_timeout.unwrap_or(DEFAULT_REJOIN_TIMEOUT);
-    let restart = RestartOptions { rejoin: wait.then(|| Duration::from_secs_f64(rejoin)), ..RestartOptions::default() };
+    let continue_on_loss = a.on_loss == OnLoss::Continue;
+    formation_runtime::launch::check_continue(&s, &a.run.scenario, a.clock.clock(), continue_on_loss)?;
+    let restart = RestartOptions {
+        rejoin: wait.then(|| Duration::from_secs_f64(rejoin)),
+        continue_on_loss,
+        ..RestartOptions::default()
+    };
     let opts = NodeOptions {
         clock: a.clock.clock(),
         overrun_limit: a.clock.overrun_limit.unwrap_or(output::DEFAULT_OVERRUN_LIMIT),
@@ -449,7 +462,8 @@ pub(crate) fn agent(a: &AgentArgs) -> Result<()> {
         };
         hosted.push((id, source));
     }
-    let restart = RestartOptions { checkpoint_dir: a.checkpoint_dir.clone(), resume: a.resume, rejoin: None };
+    let restart =
+        RestartOptions { checkpoint_dir: a.checkpoint_dir.clone(), resume: a.resume, ..RestartOptions::default() };
     node::run_agents(&hosted, &a.net.node(s.as_ref(), Role::Other, &a.timeouts, restart)?)?;
     Ok(())
 }

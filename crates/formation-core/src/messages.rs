@@ -39,6 +39,34 @@ pub struct StepStates {
     pub leader: String,
     /// The states of agents 1..=N, in id order.
     pub states: Vec<AgentState>,
+    /// A change the plant made during the run (`launch --on-loss continue`
+    /// removing a dead agent), from this step on; `None` on every other batch.
+    pub reschedule: Option<Reschedule>,
+}
+
+/// In a batch: what changes from its step on, for the processes it concerns.
+/// It replaces what they were told before about the steps from then on (at
+/// their join, or in an earlier reschedule).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Reschedule {
+    /// The batch's step, the first one the change applies to.
+    pub step: u64,
+    /// Every agent whose neighbours, distances or removal change.
+    pub agents: Vec<AgentReschedule>,
+    /// The leader's tracking agent: at `step`, then each later handover.
+    pub handovers: Vec<(u64, u32)>,
+}
+
+/// One agent's schedule from a [`Reschedule`]'s step on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentReschedule {
+    /// The agent (1-based).
+    pub agent: u32,
+    /// Its neighbour lists from then on (the first at the reschedule's step
+    /// when that one changes), as [`AgentSetup::changes`].
+    pub changes: Vec<crate::controller::NeighborChange>,
+    /// The step from which it computes nothing, as [`AgentSetup::removed_at`].
+    pub removed_at: Option<u64>,
 }
 
 /// Agent `agent` → plant: the control held over `[t_k, t_{k+1})`, with diagnostics.
@@ -346,6 +374,10 @@ pub struct LeaderSetup {
     /// Scenario events: from step `.0` on the leader reads agent `.1`
     /// (empty without events).
     pub handovers: Vec<(u64, u32)>,
+    /// The tracking agent can change during the run (handovers, or
+    /// `--on-loss continue`): the leader reads its state from the plant's
+    /// batch, which names every change, instead of from one agent's key.
+    pub from_batch: bool,
 }
 
 impl LeaderSetup {

@@ -139,6 +139,13 @@ impl MetricsCalculator {
         calc
     }
 
+    /// Follows `timeline` from now on (the run changed its scenario:
+    /// `launch --on-loss continue`); its epochs up to the current step are
+    /// the old ones.
+    pub fn set_timeline(&mut self, timeline: Option<crate::events::Timeline>) {
+        self.timeline = timeline.map(|t| (t, 0));
+    }
+
     /// With events, the epoch of the last sample evaluated.
     pub fn epoch(&self) -> Option<&crate::events::Epoch> {
         self.timeline.as_ref().map(|(t, e)| &t.epochs[*e])

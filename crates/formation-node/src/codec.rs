@@ -32,7 +32,7 @@ pub const MAX_PAYLOAD: usize = 1 << 20;
 /// Encoding string of [`AgentState`].
 pub const AGENT_STATE_ENCODING: &str = "formation/AgentState;v1";
 /// Encoding string of [`StepStates`] (every agent's state of one step, in one message).
-pub const STEP_STATES_ENCODING: &str = "formation/StepStates;v1";
+pub const STEP_STATES_ENCODING: &str = "formation/StepStates;v2";
 /// Encoding string of [`StepControls`] (the controls of the agents one process hosts, in one message).
 pub const STEP_CONTROLS_ENCODING: &str = "formation/StepControls;v2";
 /// Encoding string of [`AgentControl`].
@@ -44,7 +44,7 @@ pub const PLANT_STATUS_ENCODING: &str = "formation/PlantStatus;v1";
 /// Encoding string of [`JoinRequest`] (a setup query's payload).
 pub const JOIN_REQUEST_ENCODING: &str = "formation/JoinRequest;v1";
 /// Encoding string of [`SetupReply`] (the plant's answer to a setup query).
-pub const SETUP_REPLY_ENCODING: &str = "formation/SetupReply;v4";
+pub const SETUP_REPLY_ENCODING: &str = "formation/SetupReply;v5";
 /// Encoding string of [`CatchUp`] (the plant → a restarted process).
 pub const CATCH_UP_ENCODING: &str = "formation/CatchUp;v1";
 /// Encoding string of [`AgentCheckpoint`] (an agent's checkpoint file; also its first bytes' meaning).
@@ -180,16 +180,22 @@ pub fn encode<M: WireMessage>(msg: &M) -> Vec<u8> {
         .expect("wire messages always encode (fixed structs of ints, floats, Vec<f64>, enums)")
 }
 
-/// The bytes of `StepStates { step, states }` without copying the states
-/// (the plant's batch, every step).
-pub fn encode_step_states(step: u64, leader: &str, states: &[AgentState]) -> Vec<u8> {
+/// The bytes of `StepStates { step, leader, states, reschedule }` without
+/// copying the states (the plant's batch, every step).
+pub fn encode_step_states(
+    step: u64,
+    leader: &str,
+    states: &[AgentState],
+    reschedule: Option<&formation_core::messages::Reschedule>,
+) -> Vec<u8> {
     #[derive(Serialize)]
     struct Borrowed<'a> {
         step: u64,
         leader: &'a str,
         states: &'a [AgentState],
+        reschedule: Option<&'a formation_core::messages::Reschedule>,
     }
-    bincode::serde::encode_to_vec(Borrowed { step, leader, states }, ENCODE_CONFIG)
+    bincode::serde::encode_to_vec(Borrowed { step, leader, states, reschedule }, ENCODE_CONFIG)
         .expect("wire messages always encode (fixed structs of ints, floats, Vec<f64>, enums)")
 }
 
@@ -396,8 +402,8 @@ mod tests {
         "04000000",
         "00000000",
     );
-    /// `handovers`: none (v4).
-    const GOLDEN_NO_HANDOVERS: &str = "0000000000000000";
+    /// `handovers`: none (v4); `from_batch`: false (v5).
+    const GOLDEN_NO_HANDOVERS: &str = "000000000000000000";
 
     #[test]
     fn golden_join_request_and_setup_replies() {
@@ -410,8 +416,15 @@ mod tests {
             concat!("0200000000000000", "6162", "01", "fa00000000000000"),
         );
         check_golden(SetupReply::Refused("no".into()), concat!("02000000", "0200000000000000", "6e6f"));
-        let leader =
-            LeaderSetup { steps: 10, dim: 2, leader_agent: 1, agents: 4, target: Target::Paper {}, handovers: vec![] };
+        let leader = LeaderSetup {
+            steps: 10,
+            dim: 2,
+            leader_agent: 1,
+            agents: 4,
+            target: Target::Paper {},
+            handovers: vec![],
+            from_batch: false,
+        };
         check_golden(
             SetupReply::Leader { plant: "p".into(), setup: leader.clone(), timing: Timing::default() },
             &[LEADER_SETUP_HEAD, GOLDEN_NO_HANDOVERS, "00000000", "00"].concat(), // timing: Lockstep, no network
@@ -552,11 +565,13 @@ mod tests {
             agents: 4,
             target: Target::Paper {},
             handovers: vec![(7, 2)],
+            from_batch: true,
         };
         let handovers = concat!(
             "0100000000000000", // handovers: len 1
             "0700000000000000", //   from step 7
             "02000000",         //   agent 2
+            "01",               // from_batch
             "00000000",         // timing: Lockstep
             "00",               //   no network
         );
@@ -671,7 +686,8 @@ mod tests {
     #[test]
     fn golden_step_states() {
         let second = AgentState { step: 42, t: 0.5, agent: 4, p: vec![0.0, 1.0], v: vec![0.0, 0.0] };
-        let batch = StepStates { step: 42, leader: "ab".into(), states: vec![golden_state(), second] };
+        let batch =
+            StepStates { step: 42, leader: "ab".into(), states: vec![golden_state(), second], reschedule: None };
         let golden = [
             "2a00000000000000",
             "0200000000000000",
@@ -687,10 +703,55 @@ mod tests {
             "0200000000000000",
             "0000000000000000",
             "0000000000000000",
+            "00",
         ]
         .concat();
-        assert_eq!(hex(&encode_step_states(42, "ab", &batch.states)), golden);
+        assert_eq!(hex(&encode_step_states(42, "ab", &batch.states, None)), golden);
         check_golden(batch, &golden);
+    }
+
+    /// A reschedule after the states: Some (01), its step, the agents (a
+    /// u64 count; each its id, its changes as the setup's, its removal),
+    /// the handovers (a u64 count of (u64, u32) pairs).
+    #[test]
+    fn golden_reschedule() {
+        use formation_core::controller::{Neighbor, NeighborChange};
+        use formation_core::messages::{AgentReschedule, Reschedule};
+        let r = Reschedule {
+            step: 7,
+            agents: vec![AgentReschedule {
+                agent: 2,
+                changes: vec![NeighborChange {
+                    step: 7,
+                    neighbors: vec![Neighbor { id: 4, distance: 2.0, offset: vec![0.5, -0.5] }],
+                }],
+                removed_at: None,
+            }],
+            handovers: vec![(7, 1)],
+        };
+        let golden = [
+            "01",
+            "0700000000000000",
+            "0100000000000000",
+            "02000000",
+            "0100000000000000",
+            "0700000000000000",
+            "0100000000000000",
+            "04000000",
+            "0000000000000040",
+            "0200000000000000",
+            "000000000000e03f",
+            "000000000000e0bf",
+            "00",
+            "0100000000000000",
+            "0700000000000000",
+            "01000000",
+        ]
+        .concat();
+        let batch = StepStates { step: 7, leader: String::new(), states: Vec::new(), reschedule: Some(r) };
+        let head = ["0700000000000000", "0000000000000000", "0000000000000000"].concat();
+        assert_eq!(hex(&encode_step_states(7, "", &[], batch.reschedule.as_ref())), format!("{head}{golden}"));
+        check_golden(batch, &format!("{head}{golden}"));
     }
 
     /// A process's controls: its step, then the AgentControls as a Vec.

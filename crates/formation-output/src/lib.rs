@@ -64,6 +64,10 @@ struct CsvFile {
     path: PathBuf,
     line: String,
     rows: u64,
+    /// The edges of its `e_i_j` columns.
+    edges: Vec<(usize, usize)>,
+    /// Columns before the first `e_i_j`.
+    edges_at: usize,
 }
 
 /// Records every step: metrics and summary always; with a directory, a CSV
@@ -108,9 +112,59 @@ impl RunRecorder {
         out.write_all(table::csv_header(scenario).as_bytes())
             .map_err(|cause| OutputError::Io { path: path.clone(), cause })?;
         let mut rec = Self::summary_only(scenario);
-        rec.csv = Some(CsvFile { out, path, line: String::with_capacity(4096), rows: 0 });
+        let edges = scenario.timeline.as_ref().map_or(scenario.graph.edges(), |t| t.edges.as_slice()).to_vec();
+        let edges_at = 2 + 3 * scenario.agent_count() * scenario.dim();
+        rec.csv = Some(CsvFile { out, path, line: String::with_capacity(4096), rows: 0, edges, edges_at });
         rec.scenario_json = serde_json::to_string(&scenario.raw).ok();
         Ok(rec)
+    }
+
+    /// The run changed its scenario from the next step on (`launch
+    /// --on-loss continue` removed a dead agent): the metrics follow its
+    /// epochs, and when it has edges that are no column yet, timeseries.csv
+    /// is rewritten with their columns (empty in the rows so far), so the
+    /// file is the one `sim` of the changed scenario writes.
+    pub fn reschedule(&mut self, scenario: &Scenario) -> Result<(), OutputError> {
+        self.calc.set_timeline(scenario.timeline.clone());
+        let Some(c) = &mut self.csv else {
+            return Ok(());
+        };
+        let edges = scenario.timeline.as_ref().map_or(scenario.graph.edges(), |t| t.edges.as_slice());
+        if edges == c.edges.as_slice() {
+            return Ok(());
+        }
+        fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {
+            move |cause| OutputError::Io { path: path.to_path_buf(), cause }
+        }
+        if !edges.starts_with(&c.edges) {
+            let cause = std::io::Error::other("the new edge columns do not extend the old ones");
+            return Err(OutputError::Io { path: c.path.clone(), cause });
+        }
+        c.out.flush().map_err(io(&c.path))?;
+        let text = std::fs::read_to_string(&c.path).map_err(io(&c.path))?;
+        let old_cells = text.lines().next().map_or(0, |h| h.split(',').count());
+        let at = c.edges_at + c.edges.len();
+        let pad = ",".repeat(edges.len() - c.edges.len());
+        let mut new = table::csv_header(scenario);
+        for line in text.lines().skip(1) {
+            if line.split(',').count() == old_cells {
+                // The cell boundary before column `at`: after its `at`-th comma.
+                let cut = line.match_indices(',').nth(at - 1).map_or(line.len(), |(i, _)| i);
+                new.push_str(&line[..cut]);
+                new.push_str(&pad);
+                new.push_str(&line[cut..]);
+            } else {
+                new.push_str(line);
+            }
+            new.push('\n');
+        }
+        let tmp = c.path.with_extension("csv.tmp");
+        std::fs::write(&tmp, new).map_err(io(&tmp))?;
+        std::fs::rename(&tmp, &c.path).map_err(io(&c.path))?;
+        let file = std::fs::OpenOptions::new().append(true).open(&c.path).map_err(io(&c.path))?;
+        c.out = BufWriter::with_capacity(1 << 16, file);
+        c.edges = edges.to_vec();
+        Ok(())
     }
 
     /// ADE and σ_min of the last recorded step (for progress reports).

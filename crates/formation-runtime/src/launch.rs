@@ -17,7 +17,7 @@ use crate::keys::{Process, RunId};
 use crate::session::Mode;
 
 mod request;
-pub use request::{check_clock, check_tick, run, LaunchRequest, MAX_PROCESSES};
+pub use request::{check_clock, check_continue, check_tick, run, LaunchRequest, MAX_PROCESSES};
 
 /// What to launch. The children's command lines are built here, from
 /// these fields, so that the launcher and the processes agree on one flag
@@ -55,6 +55,8 @@ pub struct LaunchPlan {
     /// Restart a leader or agent that dies, the plant holding the step this
     /// many seconds for it (`None`: a death ends the run).
     pub restart: Option<f64>,
+    /// `--on-loss continue`: a killed agent process is left behind, the plant goes on.
+    pub continue_on_loss: bool,
     /// Agents per agent process (1: one process per agent).
     pub agents_per_process: u32,
     /// The plant records the run's messages into this MCAP file.
@@ -136,6 +138,9 @@ impl LaunchPlan {
         }
         if let Some(wait) = self.restart {
             v.extend(["--on-loss".into(), "wait".into(), "--rejoin-timeout".into(), wait.to_string()]);
+        }
+        if self.continue_on_loss {
+            v.extend(["--on-loss".into(), "continue".into()]);
         }
         if let Some(file) = &self.record {
             v.extend(["--record".into(), file.display().to_string()]);
@@ -441,8 +446,18 @@ pub fn launch(
                     (plan.restart.is_some() && plant_done_at.is_none() && killed(&status) && k.restarts < MAX_RESTARTS)
                         .then(|| plan.restart_argv(&k.name))
                         .flatten();
+                let left_behind =
+                    plan.continue_on_loss && plant_done_at.is_none() && killed(&status) && k.name.starts_with("agent");
                 if status.success() {
                     tracing::info!("launch: {} finished", k.name);
+                } else if left_behind {
+                    // The plant removes its agents and goes on; if it cannot,
+                    // it fails and says why.
+                    tracing::warn!(
+                        "launch: {} {}; the run goes on without it (--on-loss continue)",
+                        k.name,
+                        describe(&status)
+                    );
                 } else if let Some(argv) = restart {
                     tracing::warn!("launch: {} {}; restarting it", k.name, describe(&status));
                     restart_due.push((idx, argv));

@@ -79,6 +79,12 @@ pub struct AppliedEvent {
     pub edges_added: Vec<[u32; 2]>,
     /// Edges the event removed (1-based pairs, lower id first).
     pub edges_removed: Vec<[u32; 2]>,
+    /// `remove`: the agent died without notice during step K − 1 (its process
+    /// ended before its control of that step reached the plant, as under
+    /// `launch --on-loss continue`): that control is zero, and its neighbours
+    /// learn of the loss from step K on.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub died: bool,
 }
 
 impl AppliedEvent {
@@ -147,6 +153,19 @@ impl Timeline {
     pub fn applied(&self) -> Vec<AppliedEvent> {
         self.epochs.iter().filter_map(|e| e.event.clone()).collect()
     }
+
+    /// The agents the events remove, in step order.
+    pub fn departures(&self) -> Vec<Departure> {
+        self.epochs
+            .iter()
+            .filter_map(|e| e.event.as_ref())
+            .filter_map(|e| {
+                let agent = e.agent?;
+                let silent_from = if e.died { e.step - 1 } else { e.step };
+                Some(Departure { agent, silent_from, frozen_from: e.step })
+            })
+            .collect()
+    }
 }
 
 /// One event as the scenario gives it (validated field by field by the
@@ -166,6 +185,21 @@ pub struct EventSpec {
     pub factor: Option<f64>,
     /// `shape`: the new desired shape, flat (N · d).
     pub shape: Option<Vec<f64>>,
+    /// `remove`: without notice ([`AppliedEvent::died`]).
+    pub died: bool,
+}
+
+/// When a removed agent stops: from `silent_from` on its control is the
+/// plant's zero (the event's step K, or K − 1 when it died), from
+/// `frozen_from` (K) it is frozen and out of the graph.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Departure {
+    /// The agent (1-based).
+    pub agent: u32,
+    /// The first step whose control is zero.
+    pub silent_from: u64,
+    /// The event's step: the first one without the agent.
+    pub frozen_from: u64,
 }
 
 /// Why an event sequence cannot run: the index of the event and what is wrong.
@@ -269,6 +303,7 @@ pub fn resolve(
             tracking: None,
             edges_added: Vec::new(),
             edges_removed: Vec::new(),
+            died: ev.died,
         };
         match ev.kind {
             EventKind::Remove => {
@@ -471,7 +506,15 @@ mod tests {
     }
 
     fn remove(step: u64, agent: u32) -> EventSpec {
-        EventSpec { step, kind: EventKind::Remove, agent: Some(agent), tracking: None, factor: None, shape: None }
+        EventSpec {
+            step,
+            kind: EventKind::Remove,
+            agent: Some(agent),
+            tracking: None,
+            factor: None,
+            shape: None,
+            died: false,
+        }
     }
 
     #[test]
@@ -545,6 +588,7 @@ mod tests {
             tracking: None,
             factor: Some(f),
             shape: None,
+            died: false,
         };
         let t = resolve(&g, &dist, &shape, 2, 1, &[scale(10, 1.5), scale(20, 1.0 / 1.5)]).unwrap();
         assert!((t.epochs[1].distances[0] - 1.5).abs() < 1e-12);
@@ -555,8 +599,15 @@ mod tests {
         let e = resolve(&g, &dist, &shape, 2, 1, &[remove(10, 2), remove(20, 2)]).unwrap_err();
         assert!(e.message.contains("removed already"), "{e}");
         let flat = vec![0.0, 0.0, 1.0, 0.0, 2.0, 0.0, 3.0, 0.0];
-        let line =
-            EventSpec { step: 5, kind: EventKind::Shape, agent: None, tracking: None, factor: None, shape: Some(flat) };
+        let line = EventSpec {
+            step: 5,
+            kind: EventKind::Shape,
+            agent: None,
+            tracking: None,
+            factor: None,
+            shape: Some(flat),
+            died: false,
+        };
         let e = resolve(&g, &dist, &shape, 2, 1, &[line]).unwrap_err();
         assert_eq!(e.field, "shape");
         assert!(e.message.contains("not infinitesimally rigid"), "{e}");

@@ -132,3 +132,34 @@ fn a_3d_octahedron_loses_a_vertex_and_re_forms_as_a_square_pyramid() {
     assert!(last.1.ade <= 0.01, "final ADE {}", last.1.ade);
     assert!(last.1.sigma_min > 0.1, "infinitesimally rigid: σ_min {}", last.1.sigma_min);
 }
+
+/// Agent 3's control of every step (`None` where the agent is absent).
+struct Controls3(Vec<(u64, Vec<f64>, Vec<f64>)>);
+
+impl Sink for Controls3 {
+    fn record(&mut self, s: &Sample<'_>) -> Result<(), SinkError> {
+        self.0.push((s.step, s.controls[2].u.clone(), s.states[2].p.clone()));
+        Ok(())
+    }
+}
+
+/// A removal that `died` (`launch --on-loss continue` writes it): the
+/// agent's control of the step before is the plant's zero, then it leaves
+/// as a planned removal does; the run is the planned one up to that step.
+#[test]
+fn an_agent_that_died_gives_no_control_for_the_step_before_its_removal() {
+    let run3 = |died: &str| {
+        let text = with_events(PAPER, &format!("[[events]]\nstep = 4000\nkind = \"remove\"\nagent = 3\n{died}"));
+        let s = Scenario::from_toml(&text, "died.toml").unwrap();
+        let mut sink = Controls3(Vec::new());
+        Engine::new(&s).unwrap().run(&mut sink, &mut |_, _| {}).unwrap();
+        sink.0
+    };
+    let (planned, died) = (run3(""), run3("died = true\n"));
+    assert_eq!(planned[..3999], died[..3999], "the same run up to step 3998");
+    assert!(died[3999].1.iter().all(|&u| u == 0.0), "zero at step 3999: {:?}", died[3999].1);
+    assert!(planned[3999].1.iter().any(|&u| u != 0.0), "its own control there when planned");
+    assert_eq!(planned[3999].2, died[3999].2, "the state of step 3999 is still the same");
+    assert_ne!(planned[4000].2, died[4000].2, "it drifted uncontrolled over that step");
+    assert_eq!(died[4000].2, died[10000].2, "then frozen where it stopped");
+}

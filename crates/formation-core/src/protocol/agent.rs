@@ -207,6 +207,16 @@ impl AgentMachine {
         self
     }
 
+    /// The plant changed the run from the current step on (`--on-loss
+    /// continue`): this agent's part replaces what it was told before.
+    fn reschedule(&mut self, r: &crate::messages::Reschedule) {
+        if let Some(mine) = r.agents.iter().find(|a| a.agent == self.id()) {
+            self.changes = mine.changes.clone().into();
+            self.removed_at = mine.removed_at;
+            self.apply_changes();
+        }
+    }
+
     /// Switches to the last neighbour list due at the current step.
     fn apply_changes(&mut self) {
         let mut due = None;
@@ -549,6 +559,9 @@ impl AgentMachine {
                 return taken;
             }
             self.intake.last_batch = Some(batch.step);
+            if let Some(r) = batch.reschedule.as_ref().filter(|r| r.step == batch.step && batch.step == self.k) {
+                self.reschedule(r);
+            }
         }
         if self.removed() {
             // Removed by a scenario event: the run goes on without this agent.

@@ -104,6 +104,16 @@ impl LeaderMachine {
         self
     }
 
+    /// The plant changed the run from step `r.step` on (`--on-loss
+    /// continue`, in its batch of that step): its handovers replace those
+    /// the leader was told before. Lockstep, before the state of that step.
+    pub fn reschedule(&mut self, sender: Option<&str>, r: &crate::messages::Reschedule) {
+        if r.step == self.next && self.ledger.check_sender(Process::Plant, sender).is_ok() {
+            self.handovers = r.handovers.iter().copied().collect();
+            self.apply_handovers();
+        }
+    }
+
     /// Tracks the agent due at the next step.
     fn apply_handovers(&mut self) {
         while let Some(&(step, agent)) = self.handovers.front().filter(|h| h.0 <= self.next) {

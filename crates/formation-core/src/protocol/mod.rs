@@ -298,6 +298,17 @@ pub enum Failure {
         /// The step being assembled.
         step: u64,
     },
+    /// An agent's process died under `--on-loss continue`, and the formation
+    /// cannot go on without it (too few agents left, no rigid repair).
+    #[error("{process} went away at step {step}, and the run cannot go on without it: {reason}")]
+    CannotContinue {
+        /// Which.
+        process: Process,
+        /// The step being assembled.
+        step: u64,
+        /// Why the removal fails (the scenario check's message).
+        reason: String,
+    },
     /// Processes stayed silent past the plant's step timeout.
     #[error("step {step}: no message from {} within {waited:?}", names(missing))]
     StepTimeout {

@@ -22,11 +22,15 @@
 
 use super::slot::{same_id, Slots};
 use super::{names, peers_of_plant, Failure, Ledger, Machine, Process, Timeouts, Verdict};
+use crate::controller::NeighborChange;
+use crate::events::Departure;
 use crate::leader::{Leader, LeaderError};
 use crate::messages::{AgentControl, AgentState, LeaderBroadcast, Phase};
+use crate::messages::{AgentReschedule, Reschedule};
 use crate::messages::{CatchUp, CatchUpStep};
 use crate::metrics::Sample;
 use crate::plant::{Plant, PlantError};
+use crate::scenario::{RawEvent, Scenario};
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::time::Duration;
 
@@ -54,6 +58,8 @@ pub enum PlantOutput<'a> {
         states: &'a [AgentState],
         /// The leader's session.
         leader: &'a str,
+        /// What changes from this step on (`--on-loss continue`), for the batch.
+        reschedule: Option<&'a Reschedule>,
     },
     /// Publish the current step's batch again (not the single states): a
     /// rejoined process learns the leader's session from it. Its
@@ -125,17 +131,84 @@ pub struct PlantMachine {
 }
 
 /// What the plant does for a scenario's events: from step R an agent
-/// removed is frozen, its control is the plant's zero, and its process may
-/// leave; from a handover's step the leader's agent is another one.
+/// removed is frozen, its control is the plant's zero (from R − 1 when it
+/// died), and its process may leave; from a handover's step the leader's
+/// agent is another one.
 #[derive(Debug, Default)]
 struct PlantEvents {
-    /// Agent (1-based) → the step it leaves at.
-    removals: BTreeMap<u32, u64>,
+    /// Agent (1-based) → when it leaves.
+    removals: BTreeMap<u32, Departure>,
     /// From step `.0` on, the leader tracks agent `.1`.
     handovers: VecDeque<(u64, u32)>,
     /// Neighbour lists change during the run: a catch-up carries every
     /// agent's state, the resumed machine takes those it needs at each step.
     any: bool,
+    /// `--on-loss continue` ([`PlantMachine::continue_on_loss`]).
+    live: Option<Box<LiveEvents>>,
+}
+
+/// `--on-loss continue`: the scenario as the run has changed it, to remove
+/// an agent whose process dies.
+#[derive(Debug)]
+struct LiveEvents {
+    /// The scenario with every event applied so far.
+    scenario: Scenario,
+    /// The scenario as of the last batch published: a reschedule is the
+    /// difference between the two.
+    published: Scenario,
+    /// The scenario file's name, for errors.
+    file: String,
+    /// The scenario changed since the driver last asked.
+    changed: bool,
+    /// The reschedule the next batch carries.
+    due: Option<Reschedule>,
+    /// The last one a batch carried.
+    sent: Option<Reschedule>,
+}
+
+/// Agent `id`'s neighbours at step `k` of `s`'s schedule.
+fn neighbors_at(s: &Scenario, id: u32, k: u64) -> Option<Vec<crate::controller::Neighbor>> {
+    let (changes, _) = s.agent_schedule(id);
+    match changes.iter().rev().find(|c| c.step <= k) {
+        Some(c) => Some(c.neighbors.clone()),
+        None => s.agent_config(id).map(|c| c.neighbors),
+    }
+}
+
+/// Agent `id`'s schedule of `s` after step `k`, and its removal.
+fn schedule_after(s: &Scenario, id: u32, k: u64) -> (Vec<NeighborChange>, Option<u64>) {
+    let (mut changes, removed_at) = s.agent_schedule(id);
+    changes.retain(|c| c.step > k);
+    (changes, removed_at)
+}
+
+/// The tracking agent of `s` at step `k`.
+fn tracking_at(s: &Scenario, k: u64) -> u32 {
+    s.leader_handovers().iter().rev().find(|h| h.0 <= k).map_or(s.leader_agent(), |h| h.1)
+}
+
+/// What changes from step `k` on between `old` and `new`: the agents whose
+/// schedule differs (the first change at `k` when their neighbours there
+/// do), and the leader's tracking at `k` and after.
+fn reschedule(old: &Scenario, new: &Scenario, k: u64) -> Reschedule {
+    let agents = (1..=new.agent_count() as u32)
+        .filter_map(|id| {
+            let (now_old, now_new) = (neighbors_at(old, id, k), neighbors_at(new, id, k));
+            let (after_old, after_new) = (schedule_after(old, id, k), schedule_after(new, id, k));
+            if now_old == now_new && after_old == after_new {
+                return None;
+            }
+            let mut changes = Vec::new();
+            if now_old != now_new {
+                changes.push(NeighborChange { step: k, neighbors: now_new.unwrap_or_default() });
+            }
+            changes.extend(after_new.0);
+            Some(AgentReschedule { agent: id, changes, removed_at: after_new.1 })
+        })
+        .collect();
+    let mut handovers = vec![(k, tracking_at(new, k))];
+    handovers.extend(new.leader_handovers().into_iter().filter(|h| h.0 > k));
+    Reschedule { step: k, agents, handovers }
 }
 
 /// In real time, tick 0 is due this long after the startup barrier: the
@@ -297,11 +370,89 @@ impl PlantMachine {
     /// elsewhere): agent `a` of `removals` leaves at the start of step R
     /// (frozen, its control the plant's own zero, its process free to go),
     /// and from each handover's step the leader tracks another agent.
-    pub fn with_events(mut self, removals: Vec<(u64, u32)>, handovers: Vec<(u64, u32)>) -> Self {
-        self.events.any = !removals.is_empty() || !handovers.is_empty();
-        self.events.removals = removals.into_iter().map(|(step, agent)| (agent, step)).collect();
-        self.events.handovers = handovers.into();
+    pub fn with_events(mut self, removals: Vec<Departure>, handovers: Vec<(u64, u32)>) -> Self {
+        self.set_events(removals, handovers);
+        // A death during step 0 (an event at step 1 that `died`).
+        self.apply_events();
         self
+    }
+
+    fn set_events(&mut self, removals: Vec<Departure>, handovers: Vec<(u64, u32)>) {
+        self.events.any = !removals.is_empty() || !handovers.is_empty() || self.events.live.is_some();
+        self.events.removals = removals.into_iter().map(|d| (d.agent, d)).collect();
+        let k = self.plant.step();
+        self.events.handovers = handovers.into_iter().filter(|h| h.0 > k).collect();
+    }
+
+    /// `launch --on-loss continue`: when an agent's process dies, the run
+    /// goes on without it. Dying while the plant assembles step k, it is
+    /// removed at step k + 1 as a scenario event of `scenario` would
+    /// (`file` names it in errors): its control of step k is its own if it
+    /// reached the plant, else zero (the event `died`); the repair and any
+    /// handover go to the others in the batch of step k + 1
+    /// ([`Reschedule`]). A removal that leaves no rigid formation fails
+    /// the run ([`Failure::CannotContinue`]). Lockstep only.
+    pub fn continue_on_loss(mut self, scenario: Scenario, file: &str) -> Self {
+        self.events.live = Some(Box::new(LiveEvents {
+            published: scenario.clone(),
+            scenario,
+            file: file.to_string(),
+            changed: false,
+            due: None,
+            sent: None,
+        }));
+        self.events.any = true;
+        self
+    }
+
+    /// The scenario as the run changed it, when it did since the last call
+    /// (`--on-loss continue`): the driver records with it from now on.
+    pub fn take_rescheduled(&mut self) -> Option<&Scenario> {
+        let live = self.events.live.as_deref_mut()?;
+        std::mem::take(&mut live.changed).then_some(&live.scenario)
+    }
+
+    /// The scenario with the events the run applied (`None`: not
+    /// `--on-loss continue`); `summary.json` lists its events.
+    pub fn live_scenario(&self) -> Option<&Scenario> {
+        self.events.live.as_deref().map(|l| &l.scenario)
+    }
+
+    /// Agent `agent`'s process died while the plant assembles step k: it
+    /// leaves at k + 1 (see [`PlantMachine::continue_on_loss`]).
+    fn remove_lost(&mut self, agent: u32) -> Result<(), Failure> {
+        let k = self.plant.step();
+        let i = agent as usize - 1;
+        let died = self.controls.step_of(i) != Some(k);
+        let live = self.events.live.as_deref_mut().expect("continue_on_loss");
+        let event = RawEvent {
+            step: k + 1,
+            kind: crate::events::EventKind::Remove,
+            agent: Some(agent),
+            tracking: None,
+            factor: None,
+            shape: None,
+            died,
+        };
+        let process = Process::Agent(agent);
+        let next = match live.scenario.with_event(event, &live.file) {
+            Ok(next) => next,
+            Err(e) => {
+                let reason = format!("{}: {}", e.field, e.message);
+                return self.fail(Failure::CannotContinue { process, step: k, reason });
+            }
+        };
+        live.due = Some(reschedule(&live.published, &next, k + 1));
+        live.scenario = next;
+        live.changed = true;
+        let (removals, handovers) = (live.scenario.removals(), live.scenario.leader_handovers());
+        self.set_events(removals, handovers);
+        if died {
+            self.controls.offer(i, &AgentControl::zero(k, agent, self.dim), k, self.dim);
+        }
+        self.present.remove(&process);
+        self.claims.remove(&process);
+        Ok(())
     }
 
     /// Applies the events of the step just reached: freezes the agents that
@@ -316,18 +467,19 @@ impl PlantMachine {
             self.events.handovers.pop_front();
             self.leader_agent = agent;
         }
-        for (&agent, &from) in self.events.removals.iter().filter(|(_, &from)| from <= k) {
+        for (&agent, d) in self.events.removals.iter().filter(|(_, d)| d.silent_from <= k) {
             let i = agent as usize - 1;
-            if from == k {
+            if d.frozen_from == k {
                 self.plant.freeze(i);
             }
             self.controls.offer(i, &AgentControl::zero(k, agent, self.dim), k, self.dim);
         }
     }
 
-    /// Whether agent `agent` has left the formation by step `k`.
+    /// Whether agent `agent` has stopped computing by step `k` (removed by
+    /// an event, or dead).
     fn removed_by(&self, agent: u32, k: u64) -> bool {
-        self.events.removals.get(&agent).is_some_and(|&from| from <= k)
+        self.events.removals.get(&agent).is_some_and(|d| d.silent_from <= k)
     }
 
     /// Switches to real-time mode (see the module docs); `truth` gives the
@@ -619,6 +771,10 @@ impl PlantMachine {
                 self.present.remove(&process);
                 Ok(())
             }
+            Phase::Running if !present && self.events.live.is_some() => match process {
+                Process::Agent(agent) => self.remove_lost(agent),
+                _ => self.fail(Failure::ProcessDied { process, step: self.plant.step() }),
+            },
             Phase::Running if !present => match self.rejoin {
                 Some(wait) => {
                     // Hold the step: its new session will join again.
@@ -671,6 +827,10 @@ impl PlantMachine {
         }
         if let Err(v) = same_id(key_agent, c.agent) {
             return v;
+        }
+        if self.removed_by(key_agent, self.plant.step()) {
+            // Sent before its process died, after the plant gave it up: late.
+            return Verdict::Stale;
         }
         if let Some(rt) = &self.realtime {
             // An answer to a state not published yet cannot be genuine.
@@ -766,7 +926,16 @@ impl PlantMachine {
                 rt.published = self.states.first().map(|s| s.step);
             }
             let leader = self.ledger.senders.get(&Process::Leader).map_or("", String::as_str);
-            return Ok(Some(PlantOutput::States { states: &self.states, leader }));
+            let k = self.plant.step();
+            let reschedule = match self.events.live.as_deref_mut() {
+                Some(live) if live.due.as_ref().is_some_and(|r| r.step == k) => {
+                    live.published = live.scenario.clone();
+                    live.sent = live.due.take();
+                    live.sent.as_ref()
+                }
+                _ => None,
+            };
+            return Ok(Some(PlantOutput::States { states: &self.states, leader, reschedule }));
         }
         if let Some(&process) = self.catch_up_due.iter().next() {
             let leader = self.ledger.senders.get(&Process::Leader).map_or("", String::as_str);

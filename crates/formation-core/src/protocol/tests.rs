@@ -661,7 +661,7 @@ fn an_agent_takes_broadcasts_only_from_the_leader_the_plant_names() {
     assert_eq!(agent.counters().total(), 0);
     // The plant's batch names the leader: the forger's is an impostor's,
     // the leader's taken (with its tag), the agent's states taken.
-    let batch = StepStates { step: 0, leader: "leader".into(), states: states.clone() };
+    let batch = StepStates { step: 0, leader: "leader".into(), states: states.clone(), reschedule: None };
     let t = agent.receive_batch(Some("plant"), &batch);
     assert_eq!(t.verdict, Verdict::Accepted);
     assert_eq!(t.held, Some(Verdict::Impostor));
@@ -726,7 +726,8 @@ fn a_resumed_agent_replays_its_catch_up_then_what_came_meanwhile() {
     agent.expect_sender(Process::Plant, "plant");
     agent.expect_sender(Process::Leader, "leader");
     // The live batch and broadcast of step `every`, before the catch-up: kept.
-    let live = StepStates { step: every, leader: "leader".into(), states: steps[every as usize].0.clone() };
+    let live =
+        StepStates { step: every, leader: "leader".into(), states: steps[every as usize].0.clone(), reschedule: None };
     assert_eq!(agent.receive_batch(Some("plant"), &live).verdict, Verdict::Held);
     assert_eq!(agent.receive_broadcast(Some("leader"), &steps[every as usize].1, None).verdict, Verdict::Held);
     assert!(agent.poll(SEC).unwrap().is_none(), "nothing before the catch-up");

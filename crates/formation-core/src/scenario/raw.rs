@@ -71,6 +71,10 @@ pub struct RawEvent {
     /// `shape`: the new desired shape, for every agent of the scenario.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shape: Option<ShapeSpec>,
+    /// `remove`: the agent died without notice during step K − 1 (its
+    /// control of that step is zero; `launch --on-loss continue` writes it).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub died: bool,
 }
 
 /// `[time]`: READING-NOTES item 12.

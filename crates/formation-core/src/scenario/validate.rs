@@ -602,6 +602,7 @@ pub(super) fn events(
             tracking: ev.tracking,
             factor: ev.factor,
             shape: None,
+            died: ev.died,
         };
         match ev.kind {
             EventKind::Remove => {
@@ -612,6 +613,7 @@ pub(super) fn events(
             EventKind::Scale => {
                 need(ev.factor.is_some(), "factor")?;
                 only(ev.agent.is_some(), "agent", "remove")?;
+                only(ev.died, "died", "remove")?;
                 only(ev.tracking.is_some(), "tracking", "remove")?;
                 only(ev.shape.is_some(), "shape", "shape")?;
                 positive(f, &at("factor"), ev.factor.unwrap_or(0.0))?;
@@ -619,6 +621,7 @@ pub(super) fn events(
             EventKind::Shape => {
                 need(ev.shape.is_some(), "shape")?;
                 only(ev.agent.is_some(), "agent", "remove")?;
+                only(ev.died, "died", "remove")?;
                 only(ev.tracking.is_some(), "tracking", "remove")?;
                 only(ev.factor.is_some(), "factor", "scale")?;
                 let spec_shape = ev.shape.as_ref().expect("checked");
@@ -645,7 +648,9 @@ pub(super) fn events(
     // The whole sequence is checked; the run applies the events up to its
     // horizon (a shortened horizon, `--set time.horizon=…`, runs the start).
     let all = resolve(&specs)?;
-    let within = specs.iter().take_while(|e| e.step <= steps).count();
+    // A death during the last step K is written as a removal at K + 1: its
+    // zero control of step K is part of the run.
+    let within = specs.iter().take_while(|e| e.step <= steps || (e.died && e.step == steps + 1)).count();
     match within {
         0 => Ok(None),
         k if k == specs.len() => Ok(Some(all)),
@@ -776,6 +781,11 @@ mod tests {
             "scale events",
         );
         assert_names(&with("[[events]]\nstep = 5\nkind = \"scale\"\nfactor = -1.0\n"), "events[0].factor", "positive");
+        assert_names(
+            &with("[[events]]\nstep = 5\nkind = \"scale\"\nfactor = 2.0\ndied = true\n"),
+            "events[0].died",
+            "remove events",
+        );
         let e = error(&with("[[events]]\nstep = 5\nkind = \"split\"\n"));
         assert!(e.field.starts_with("events[0]") && e.message.contains("remove"), "{e}");
         let square = "[[events]]\nstep = 5\nkind = \"shape\"\nshape = { kind = \"square\", side = -1.0 }\n";
@@ -789,6 +799,10 @@ mod tests {
         let late = Scenario::from_toml(&with(&remove(20000, 3)), "late.toml").unwrap();
         assert!(late.timeline.is_none());
         assert!(late.warnings().iter().any(|w| w.contains("events[0].step = 20000")), "{:?}", late.warnings());
+        // A death during the last step is an event one step after it: its
+        // zero control is part of the run.
+        let last = Scenario::from_toml(&with(&format!("{}died = true\n", remove(10001, 3))), "last.toml").unwrap();
+        assert_eq!(last.removals()[0].silent_from, 10000);
     }
 
     #[test]

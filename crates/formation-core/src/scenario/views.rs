@@ -125,7 +125,9 @@ impl Scenario {
     }
 
     /// The changes of agent `id`'s neighbours that the scenario's events
-    /// make, and the step it is removed at (`([], None)` without events): a
+    /// make, and the step it is removed at, from which it computes nothing
+    /// (its event's step, or the one before when it died; `([], None)`
+    /// without events): a
     /// change at step k is one whose epoch starts there and gives it other
     /// neighbours or distances.
     pub fn agent_schedule(&self, id: u32) -> (Vec<NeighborChange>, Option<u64>) {
@@ -139,7 +141,9 @@ impl Scenario {
         let mut current = neighbors_of(&self.graph, &self.distances, self.shape.as_deref(), d, i);
         for e in &timeline.epochs[1..] {
             if !e.present[i] {
-                removed_at = Some(e.from_step);
+                // Dead without notice: it computed nothing from the step before.
+                let died = e.event.as_ref().is_some_and(|ev| ev.died);
+                removed_at = Some(if died { e.from_step - 1 } else { e.from_step });
                 break;
             }
             let next = neighbors_of(&e.graph, &e.distances, Some(&e.shape), d, i);
@@ -151,12 +155,26 @@ impl Scenario {
         (changes, removed_at)
     }
 
-    /// The agents the scenario's events remove: (step, agent), in step order.
-    pub fn removals(&self) -> Vec<(u64, u32)> {
-        let Some(timeline) = &self.timeline else {
-            return Vec::new();
+    /// The agents the scenario's events remove, in step order.
+    pub fn removals(&self) -> Vec<crate::events::Departure> {
+        self.timeline.as_ref().map(|t| t.departures()).unwrap_or_default()
+    }
+
+    /// This scenario with one more event, `event`, validated like the file's
+    /// own (a live change: `launch --on-loss continue` removing a dead
+    /// agent); `file` names it in errors. It goes after the events of its
+    /// step, but before the removals of higher-numbered agents there: the
+    /// agents of one process die in one step, and are removed in id order
+    /// whatever order their losses arrive in.
+    pub fn with_event(&self, event: super::RawEvent, file: &str) -> Result<Self, super::ScenarioError> {
+        let mut raw = self.raw.clone();
+        let later = |e: &super::RawEvent| {
+            e.step > event.step
+                || (e.step == event.step && e.kind == crate::events::EventKind::Remove && e.agent > event.agent)
         };
-        timeline.applied().iter().filter_map(|e| e.agent.map(|a| (e.step, a))).collect()
+        let at = raw.events.iter().position(later).unwrap_or(raw.events.len());
+        raw.events.insert(at, event);
+        Self::from_raw(raw, file)
     }
 
     /// The leader's changes of tracking agent: from step k on, agent j.
@@ -211,6 +229,7 @@ impl Scenario {
             agents: self.agent_count() as u32,
             target: self.target.clone(),
             handovers: self.leader_handovers(),
+            from_batch: !self.leader_handovers().is_empty(),
         }
     }
 

@@ -7,9 +7,11 @@ use super::{
 use crate::keys::{self, Process, Topic};
 use crate::output::DropCounters;
 use formation_core::engine::EngineError;
-use formation_core::messages::{AgentState, CatchUp, Clock, LeaderBroadcast, LeaderSetup, PlantStatus, SetupReply};
+use formation_core::messages::{
+    AgentState, CatchUp, Clock, LeaderBroadcast, LeaderSetup, PlantStatus, SetupReply, StepStates,
+};
 use formation_core::network::Link;
-use formation_core::protocol::{FollowsPlant, LeaderMachine, LeaderOutput, Machine};
+use formation_core::protocol::{FollowsPlant, LeaderMachine, LeaderOutput, Machine, Verdict};
 use std::time::Duration;
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::Publisher;
@@ -63,7 +65,11 @@ fn leader_session(
         super::set_timer_slack(super::TICK_TIMER_SLACK);
     }
     machine.expect_sender(Process::Plant, &plant);
-    node.subscribe(&keys::agent_state(&node.run, setup.leader_agent))?;
+    if setup.from_batch {
+        node.subscribe(&keys::step_states(&node.run))?;
+    } else {
+        node.subscribe(&keys::agent_state(&node.run, setup.leader_agent))?;
+    }
     // A restarted leader learns from the plant which step the run is at.
     node.subscribe(&keys::catch_up(&node.run, Process::Leader))?;
     node.watch_alive()?;
@@ -138,6 +144,18 @@ impl Leader {
             Event::Data { topic: Topic::State(j), msg, .. } => {
                 feed(wire, machine, &msg, |m, from, st: &AgentState| m.handle_state(j, from, st))
             }
+            // The tracking agent can change (`from_batch`): its state, from
+            // the batch that names every change first.
+            Event::Data { topic: Topic::States, msg, .. } => feed(wire, machine, &msg, |m, from, b: &StepStates| {
+                if let Some(r) = &b.reschedule {
+                    m.reschedule(from, r);
+                }
+                let j = m.leader_agent();
+                match b.states.get(j as usize - 1) {
+                    Some(st) => m.handle_state(j, from, st),
+                    None => Verdict::Malformed,
+                }
+            }),
             Event::Data { topic: Topic::CatchUp(_), msg, .. } => feed(wire, machine, &msg, |m, from, c: &CatchUp| {
                 let v = m.handle_catch_up(from, c);
                 if v.accepted() {

@@ -171,6 +171,9 @@ pub struct RestartOptions {
     pub checkpoint_dir: Option<std::path::PathBuf>,
     /// Agent or leader: this is a restart into a running run.
     pub resume: bool,
+    /// Plant: an agent whose process dies is removed at the next step, and
+    /// the run goes on without it (`--on-loss continue`).
+    pub continue_on_loss: bool,
 }
 
 impl NodeOptions {

@@ -6,8 +6,9 @@ use crate::codec;
 use crate::keys::{self, Process, Topic};
 use crate::output::{self, DropCounters, RunRecorder, SummaryFile};
 use formation_core::engine::{EngineError, Sink, SinkError};
+use formation_core::events::EventKind;
 use formation_core::messages::{
-    AgentControl, AgentState, CatchUp, Clock, JoinRequest, LeaderBroadcast, Phase, PlantStatus, SetupReply,
+    AgentControl, AgentState, CatchUp, Clock, JoinRequest, LeaderBroadcast, Phase, PlantStatus, Reschedule, SetupReply,
     StepControls, StepStates, Timing,
 };
 use formation_core::metrics::Sample;
@@ -75,6 +76,15 @@ pub fn run_plant(
         clock: opts.clock,
         network: if realtime { scenario.network.as_ref().map(|n| n.to_setup()) } else { None },
     };
+    if opts.restart.continue_on_loss {
+        if realtime {
+            return Err(NodeError::BadSetup {
+                process: Process::Plant,
+                reason: "--on-loss continue runs in lockstep only for now (a removal is a scenario event)".into(),
+            });
+        }
+        machine = machine.continue_on_loss(scenario.clone(), "the run's scenario");
+    }
     if let Some(wait) = opts.restart.rejoin {
         machine.hold_on_loss(wait);
         let neighbors =
@@ -160,6 +170,8 @@ pub fn run_plant(
         }
     };
     let summary = recorder.finish().inspect_err(|_| log_failure("flushing timeseries.csv"))?;
+    // `--on-loss continue`: the events the run applied, as a scenario would give them.
+    let scenario = machine.live_scenario().unwrap_or(scenario);
     output::write_summary(
         out,
         &SummaryFile {
@@ -221,7 +233,9 @@ impl PlantConnection {
             setups
                 .insert(Process::Agent(id), codec::encode(&SetupReply::Agent { plant: plant.clone(), setup, timing }));
         }
-        let setup = scenario.leader_setup();
+        let mut setup = scenario.leader_setup();
+        // `--on-loss continue`: the tracking agent may die.
+        setup.from_batch |= opts.restart.continue_on_loss;
         setups.insert(Process::Leader, codec::encode(&SetupReply::Leader { plant: plant.clone(), setup, timing }));
         node.trust(&plant);
         node.refuse_if_running(Process::Plant)?;
@@ -256,9 +270,9 @@ impl PlantConnection {
     /// for a restarted agent, which knows no leader yet, to learn it.
     fn carry_out(&self, out: &PlantOutput<'_>) -> Result<(), NodeError> {
         match out {
-            PlantOutput::States { states, leader } => self.publish_states(leader, states),
+            PlantOutput::States { states, leader, reschedule } => self.publish_states(leader, states, *reschedule),
             PlantOutput::NameLeader { states, leader } => {
-                if let Err(e) = self.put_batch(leader, states) {
+                if let Err(e) = self.put_batch(leader, states, None) {
                     tracing::warn!("plant: naming the leader again: {e}");
                 }
                 Ok(())
@@ -276,10 +290,15 @@ impl PlantConnection {
     /// the longest path of a step: plant → leader → agents), then the batch
     /// for the agent processes, then every other state on its own key (for
     /// observers; a key nobody subscribes to costs no delivery).
-    fn publish_states(&self, leader: &str, states: &[AgentState]) -> Result<(), NodeError> {
+    fn publish_states(
+        &self,
+        leader: &str,
+        states: &[AgentState],
+        reschedule: Option<&Reschedule>,
+    ) -> Result<(), NodeError> {
         let first = self.leader_agent;
         self.node.put(&self.state_pubs[first], &states[first])?;
-        self.put_batch(leader, states)?;
+        self.put_batch(leader, states, reschedule)?;
         for (i, (publisher, st)) in self.state_pubs.iter().zip(states).enumerate() {
             if i != first {
                 self.node.put(publisher, st)?;
@@ -289,9 +308,9 @@ impl PlantConnection {
     }
 
     /// `plant/states`: the step's states in one message, naming the leader's session.
-    fn put_batch(&self, leader: &str, states: &[AgentState]) -> Result<(), NodeError> {
+    fn put_batch(&self, leader: &str, states: &[AgentState], reschedule: Option<&Reschedule>) -> Result<(), NodeError> {
         let step = states.first().map_or(0, |s| s.step);
-        self.node.put_encoded(&self.batch_pub, codec::encode_step_states(step, leader, states))
+        self.node.put_encoded(&self.batch_pub, codec::encode_step_states(step, leader, states, reschedule))
     }
 
     /// The end of a real-time run: the others may never see the last
@@ -381,6 +400,23 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
         match node.wait([machine.poll_timeout(), pace.flush_at()].into_iter().flatten().min()) {
             Wake::Deadline => machine.handle_timeout(node.clock.now()).map_err(|f| failure(f, node))?,
             Wake::Event(e) => handle_event(machine, c, e, &mut |_, _, _| {})?,
+        }
+        let next = machine.step() + 1;
+        if let Some(scenario) = machine.take_rescheduled() {
+            // `--on-loss continue` removed a dead agent: the rows from here
+            // on follow the new epoch (the earlier ones get its new columns).
+            let applied = scenario.timeline.as_ref().map(|t| t.applied()).unwrap_or_default();
+            for ev in applied.iter().filter(|e| e.step == next && e.kind == EventKind::Remove) {
+                let added: Vec<String> = ev.edges_added.iter().map(|[i, j]| format!("({i}, {j})")).collect();
+                tracing::warn!(
+                    step = ev.step,
+                    died = ev.died,
+                    "plant: agent {} is out of the run from step {next} on{}",
+                    ev.agent.unwrap_or_default(),
+                    if added.is_empty() { String::new() } else { format!("; the repair adds {}", added.join(" ")) }
+                );
+            }
+            recorder.reschedule(scenario)?;
         }
     }
 }

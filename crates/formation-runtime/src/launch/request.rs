@@ -56,6 +56,39 @@ pub struct LaunchRequest {
     /// Restart a leader or agent that dies, the plant holding the step this
     /// many seconds for it (`None`: no `--restart`).
     pub restart: Option<f64>,
+    /// `--on-loss continue`: a dead agent is removed and the run goes on.
+    pub continue_on_loss: bool,
+}
+
+/// `--on-loss continue` removes a dead agent as a scenario event would:
+/// lockstep only, with a desired shape to repair on, and not together with
+/// a restart (which waits for the agent instead).
+pub fn check_continue(scenario: &Scenario, path: &Path, clock: Clock, on: bool) -> Result<(), LaunchError> {
+    if !on {
+        return Ok(());
+    }
+    if clock == Clock::Realtime {
+        return Err(LaunchError::Refused(
+            "--on-loss continue runs in lockstep only for now: a removal is a scenario event, and events run in \
+             lockstep"
+                .into(),
+        ));
+    }
+    if scenario.raw.formation.shape.is_none() {
+        return Err(LaunchError::Refused(format!(
+            "{}: formation.shape: --on-loss continue needs the desired shape: the repair after a loss takes its \
+             new distances, and checks rigidity, on it",
+            path.display()
+        )));
+    }
+    if scenario.raw.controller.robust.as_ref().is_some_and(|r| r.enabled) {
+        return Err(LaunchError::Refused(format!(
+            "{}: controller.robust: --on-loss continue removes an agent as an event does, and [[events]] and \
+             [controller.robust] do not run together yet",
+            path.display()
+        )));
+    }
+    Ok(())
 }
 
 /// `--rt-priority` and `--cpu` shape the real-time plant's tick; a lockstep
@@ -139,6 +172,10 @@ impl LaunchRequest {
                 (scenario.agent_count() as u32).div_ceil(MAX_PROCESSES - 2)
             )
         })?;
+        check_continue(scenario, path, self.clock, self.continue_on_loss)?;
+        ensure(!(self.restart.is_some() && self.continue_on_loss), || {
+            "--restart with --on-loss continue: a dead agent is either restarted or left behind, not both".into()
+        })?;
         ensure(!(self.restart.is_some() && per > 1), || {
             format!("--restart with --agents-per-process {per}: a restart resumes one agent per process")
         })?;
@@ -220,6 +257,7 @@ impl LaunchRequest {
             agents,
             grace: GRACE,
             restart: self.restart,
+            continue_on_loss: self.continue_on_loss,
             agents_per_process: per,
             record: self.record.clone(),
             zenoh_config: configs,
@@ -409,6 +447,7 @@ mod tests {
             step_timeout: 10.0,
             agents_per_process: 1,
             restart: None,
+            continue_on_loss: false,
         }
     }
 
@@ -480,6 +519,14 @@ mod tests {
         assert!(m.starts_with("s.toml: network: lockstep runs over the real links"), "{m}");
         let realtime = LaunchRequest { clock: Clock::Realtime, restart: Some(15.0), ..r.clone() };
         assert!(refusal(&realtime, &s).starts_with("--clock realtime with --restart"));
+        let go_on = LaunchRequest { continue_on_loss: true, ..r.clone() };
+        assert!(go_on.plan(&s).is_ok_and(|p| p.plant_argv().join(" ").contains("--on-loss continue")));
+        let m = refusal(&LaunchRequest { restart: Some(15.0), ..go_on.clone() }, &s);
+        assert!(m.starts_with("--restart with --on-loss continue:"), "{m}");
+        let m = refusal(&LaunchRequest { clock: Clock::Realtime, ..go_on.clone() }, &s);
+        assert!(m.starts_with("--on-loss continue runs in lockstep only"), "{m}");
+        let m = refusal(&go_on, &scenario(4, &["controller.robust.enabled=true"]));
+        assert!(m.starts_with("s.toml: controller.robust: --on-loss continue"), "{m}");
         let bad = LaunchRequest { net: NetFlags { endpoint: Some("udp/x".into()), ..NetFlags::default() }, ..r };
         let e = bad.plan(&s).unwrap_err();
         assert!(matches!(e, LaunchError::Endpoints(_)), "{e:?}");
