@@ -199,21 +199,23 @@ fn a_killed_agent_is_left_behind_and_sim_replays_the_run_byte_for_byte() {
     replay_matches(dir.path(), &scen, &d1, "8");
 }
 
-/// A process hosting the tracking agent and another dies: both leave at
-/// the same step in id order, agent 3 takes over tracking, and the replay
-/// is byte-identical.
+/// A process hosting the tracking agent and three others dies (the
+/// 16-agent polygon, four agents per process): all four leave at the same
+/// step in id order, tracking passes down to agent 5, and the replay is
+/// byte-identical.
 #[test]
-fn losing_the_tracking_agent_and_its_process_mate_hands_tracking_over() {
-    let (dir, scen, d1, o) = kill_under_continue("octahedron-3d", "4", "agents 1-2", &["--agents-per-process", "2"]);
-    o.assert_success("launch --on-loss continue with agents 1-2 killed");
+fn losing_the_tracking_agent_and_its_process_mates_hands_tracking_over() {
+    let (dir, scen, d1, o) =
+        kill_under_continue("polygon-16-double-integrator", "3", "agents 1-4", &["--agents-per-process", "4"]);
+    o.assert_success("launch --on-loss continue with agents 1-4 killed");
     let summary = support::read_json(&d1.join("summary.json"));
     let events = summary["events"].as_array().expect("events");
     let agents: Vec<_> = events.iter().map(|e| e["agent"].as_u64()).collect();
-    assert_eq!(agents, [Some(1), Some(2)], "{summary:#}");
-    assert_eq!(events[0]["step"], events[1]["step"], "one step for the process: {summary:#}");
-    assert_eq!(events[0]["tracking"].as_u64(), Some(2), "{summary:#}");
-    assert_eq!(events[1]["tracking"].as_u64(), Some(3), "{summary:#}");
-    replay_matches(dir.path(), &scen, &d1, "4");
+    assert_eq!(agents, [Some(1), Some(2), Some(3), Some(4)], "{summary:#}");
+    assert!(events.iter().all(|e| e["step"] == events[0]["step"]), "one step for the process: {summary:#}");
+    let tracking: Vec<_> = events.iter().map(|e| e["tracking"].as_u64()).collect();
+    assert_eq!(tracking, [Some(2), Some(3), Some(4), Some(5)], "{summary:#}");
+    replay_matches(dir.path(), &scen, &d1, "3");
 }
 
 /// Two of the square's four agents lost at once leave two: no 2-D
@@ -233,4 +235,38 @@ fn a_loss_that_leaves_too_few_agents_stops_the_run_with_its_rows() {
     for (k, row) in csv.rows.iter().enumerate() {
         assert_eq!(row[0], k.to_string(), "rows in order, none lost");
     }
+}
+
+/// The octahedron losing ±x (agents 1 and 2, one process) leaves four
+/// coplanar agents, which no set of edges makes rigid in 3-D: the run stops
+/// with that reason.
+#[test]
+fn a_loss_that_no_repair_can_make_rigid_stops_the_run() {
+    let (_dir, _scen, d1, o) = kill_under_continue("octahedron-3d", "4", "agents 1-2", &["--agents-per-process", "2"]);
+    assert!(!o.status.success(), "{}", o.stderr);
+    let failure = support::read_json(&d1.join("summary.json"))["failure"].as_str().unwrap_or_default().to_string();
+    assert!(
+        failure.contains("went away at step")
+            && failure.contains("no set of new edges makes the 4 agents left infinitesimally rigid"),
+        "{failure}"
+    );
+}
+
+/// A planned removal of the tracking agent through `launch`: the leader
+/// reads the batch (`from_batch`), follows the handover to agent 2 at the
+/// event's step, and the run is byte-identical to `sim`.
+#[test]
+fn a_planned_handover_launches_as_it_simulates() {
+    let dir = support::tempdir();
+    let scen = support::edited_copy(&support::scenario("paper-dropout"), dir.path(), "handover.toml", |t| {
+        t.replace("step = 4000", "step = 300").replace("agent = 3", "agent = 1")
+    });
+    let (d1, d2) = (dir.path().join("launch"), dir.path().join("sim"));
+    let run = support::unique_run("handover");
+    let launch = spawn_launch_with(&scen, &d1, "0.6", &support::free_endpoint(), &run, dir.path(), &["--no-plot"]);
+    sim(&scen, &d2, "0.6", dir.path());
+    launch.finish(Duration::from_secs(120)).assert_success("launch handing tracking over");
+    assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
+    let summary = support::read_json(&d1.join("summary.json"));
+    assert_eq!(summary["events"][0]["tracking"].as_u64(), Some(2), "{summary:#}");
 }

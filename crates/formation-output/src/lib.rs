@@ -121,10 +121,15 @@ impl RunRecorder {
 
     /// The run changed its scenario from the next step on (`launch
     /// --on-loss continue` removed a dead agent): the metrics follow its
-    /// epochs, and when it has edges that are no column yet, timeseries.csv
-    /// is rewritten with their columns (empty in the rows so far), so the
-    /// file is the one `sim` of the changed scenario writes.
+    /// epochs, and when its edges differ from the CSV's `e_i_j` columns
+    /// (a repair added some; a re-resolved later event moved some), the rows
+    /// so far are rewritten in the new columns, so the file is the one `sim`
+    /// of the changed scenario writes. The rows so far are all of steps
+    /// before the change, where a column the new scenario lacks is empty.
     pub fn reschedule(&mut self, scenario: &Scenario) -> Result<(), OutputError> {
+        fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {
+            move |cause| OutputError::Io { path: path.to_path_buf(), cause }
+        }
         self.calc.set_timeline(scenario.timeline.clone());
         let Some(c) = &mut self.csv else {
             return Ok(());
@@ -133,29 +138,25 @@ impl RunRecorder {
         if edges == c.edges.as_slice() {
             return Ok(());
         }
-        fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {
-            move |cause| OutputError::Io { path: path.to_path_buf(), cause }
-        }
-        if !edges.starts_with(&c.edges) {
-            let cause = std::io::Error::other("the new edge columns do not extend the old ones");
-            return Err(OutputError::Io { path: c.path.clone(), cause });
-        }
         c.out.flush().map_err(io(&c.path))?;
         let text = std::fs::read_to_string(&c.path).map_err(io(&c.path))?;
-        let old_cells = text.lines().next().map_or(0, |h| h.split(',').count());
-        let at = c.edges_at + c.edges.len();
-        let pad = ",".repeat(edges.len() - c.edges.len());
+        let (at, old) = (c.edges_at, c.edges.len());
+        let from: Vec<Option<usize>> = edges.iter().map(|e| c.edges.iter().position(|o| o == e)).collect();
         let mut new = table::csv_header(scenario);
-        for line in text.lines().skip(1) {
-            if line.split(',').count() == old_cells {
-                // The cell boundary before column `at`: after its `at`-th comma.
-                let cut = line.match_indices(',').nth(at - 1).map_or(line.len(), |(i, _)| i);
-                new.push_str(&line[..cut]);
-                new.push_str(&pad);
-                new.push_str(&line[cut..]);
-            } else {
-                new.push_str(line);
+        for (n, line) in text.lines().enumerate().skip(1) {
+            let cells: Vec<&str> = line.split(',').collect();
+            let dropped = (0..old).filter(|o| !from.contains(&Some(*o)));
+            if cells.len() < at + old || dropped.clone().any(|o| !cells[at + o].is_empty()) {
+                let cause = std::io::Error::other(format!(
+                    "line {}: the run's new edges do not fit the rows written so far",
+                    n + 1
+                ));
+                return Err(OutputError::Io { path: c.path.clone(), cause });
             }
+            let moved = from.iter().map(|o| o.map_or("", |o| cells[at + o]));
+            let row: Vec<&str> =
+                cells[..at].iter().copied().chain(moved).chain(cells[at + old..].iter().copied()).collect();
+            new.push_str(&row.join(","));
             new.push('\n');
         }
         let tmp = c.path.with_extension("csv.tmp");

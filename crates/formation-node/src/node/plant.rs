@@ -378,6 +378,8 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
     // Step k's row is written after step k + 1's states are out: the others
     // compute while the plant formats (a row at N = 1 000 is ~10⁴ floats).
     let mut row = DeferredRow::default();
+    // `--on-loss continue`: the agents whose loss was logged.
+    let mut logged = Vec::new();
     loop {
         pace.tend(node, recorder)?;
         while let Some(out) = machine.poll(node.clock.now()).map_err(EngineError::from)? {
@@ -406,7 +408,10 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
             // `--on-loss continue` removed a dead agent: the rows from here
             // on follow the new epoch (the earlier ones get its new columns).
             let applied = scenario.timeline.as_ref().map(|t| t.applied()).unwrap_or_default();
-            for ev in applied.iter().filter(|e| e.step == next && e.kind == EventKind::Remove) {
+            let new =
+                applied.iter().filter(|e| e.step == next && e.kind == EventKind::Remove && !logged.contains(&e.agent));
+            for ev in new.collect::<Vec<_>>() {
+                logged.push(ev.agent);
                 let added: Vec<String> = ev.edges_added.iter().map(|[i, j]| format!("({i}, {j})")).collect();
                 tracing::warn!(
                     step = ev.step,
