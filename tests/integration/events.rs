@@ -157,7 +157,7 @@ fn pasted_events(summary: &serde_json::Value) -> String {
     let mut toml = String::new();
     for ev in summary["events"].as_array().expect("events") {
         toml.push_str(&format!("\n[[events]]\nstep = {}\nkind = {}\n", ev["step"], ev["kind"]));
-        for key in ["agent", "tracking", "died"] {
+        for key in ["agent", "tracking", "factor", "died"] {
             if let Some(v) = ev.get(key) {
                 toml.push_str(&format!("{key} = {v}\n"));
             }
@@ -269,4 +269,38 @@ fn a_planned_handover_launches_as_it_simulates() {
     assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
     let summary = support::read_json(&d1.join("summary.json"));
     assert_eq!(summary["events"][0]["tracking"].as_u64(), Some(2), "{summary:#}");
+}
+
+/// `formation event` on a running launch: a scale and a removal apply at
+/// the plant's next step, a removal of an agent the run lacks and one of
+/// the tracking agent (whose key this leader reads) are refused with the
+/// reason while the run goes on; `sim` with the summary's events pasted is
+/// byte-identical.
+#[test]
+fn live_events_from_formation_event_apply_at_the_next_step_and_replay() {
+    let support::LaunchRun { dir, scenario: scen, launch_out: d1, endpoint, run, .. } =
+        support::LaunchRun::new("paper-example2", "live-events");
+    let launch = spawn_launch_with(&scen, &d1, "8", &endpoint, &run, dir.path(), &["--no-plot"]);
+    launch
+        .wait_stderr(Duration::from_secs(60), |l| l.contains("plant: progress step=1000 "))
+        .unwrap_or_else(|| panic!("no step 1000:\n{}", support::tail(&launch.stderr(), 6000)));
+    let event = |change: &[&str]| {
+        let mut a = args!["event", "--run", &run, "--endpoint", &endpoint];
+        a.extend(change.iter().map(std::ffi::OsString::from));
+        support::run(a, dir.path(), Duration::from_secs(30))
+    };
+    let scaled = event(&["--scale", "1.5"]);
+    scaled.assert_success("formation event --scale 1.5");
+    assert!(scaled.stdout.starts_with("event applied from step "), "{}", scaled.stdout);
+    let missing = event(&["--remove", "9"]);
+    assert!(!missing.status.success() && missing.stderr.contains("agent 9 does not exist"), "{}", missing.stderr);
+    let tracker = event(&["--remove", "1"]);
+    assert!(!tracker.status.success() && tracker.stderr.contains("a live handover needs"), "{}", tracker.stderr);
+    event(&["--remove", "3"]).assert_success("formation event --remove 3");
+    launch.finish(Duration::from_secs(120)).assert_success("the launch changed live");
+    let summary = support::read_json(&d1.join("summary.json"));
+    let kinds: Vec<_> = summary["events"].as_array().expect("events").iter().map(|e| e["kind"].clone()).collect();
+    assert_eq!(kinds, [serde_json::json!("scale"), serde_json::json!("remove")], "{summary:#}");
+    assert_eq!(summary["events"][1]["edges_added"], serde_json::json!([[2, 4]]), "{summary:#}");
+    replay_matches(dir.path(), &scen, &d1, "8");
 }

@@ -155,6 +155,26 @@ pub(crate) enum Command {
     /// for a Zenoh TCP link; docs/realtime.md). Runs until Ctrl-C or SIGTERM.
     DelayProxy(DelayProxyArgs),
     /// List live processes (liveliness tokens) and the keys seen for a while.
+    /// Change a running lockstep run at its plant's next step: remove an
+    /// agent, scale the desired distances, or give a new desired shape (as a
+    /// scenario's `[[events]]` would; summary.json lists it, for `sim`).
+    #[command(group(clap::ArgGroup::new("change").required(true).args(["remove", "scale", "shape"])))]
+    Event {
+        /// Remove agent I (its process leaves; the plant repairs the graph).
+        #[arg(long, value_name = "I")]
+        remove: Option<u32>,
+        /// With --remove of the tracking agent: who tracks the target afterwards.
+        #[arg(long, value_name = "J", requires = "remove")]
+        tracking: Option<u32>,
+        /// Multiply every desired distance (and the desired shape) by F.
+        #[arg(long, value_name = "F", allow_negative_numbers = true)]
+        scale: Option<f64>,
+        /// A new desired shape, as `formation.shape` in TOML: `--shape '{ kind = "square", side = 2.0 }'`.
+        #[arg(long, value_name = "TOML")]
+        shape: Option<String>,
+        #[command(flatten)]
+        net: TapNetArgs,
+    },
     Topics {
         /// How long to listen, seconds.
         #[arg(long, default_value_t = 1.0, value_parser = seconds, allow_negative_numbers = true)]

@@ -65,6 +65,22 @@ fn main() -> std::process::ExitCode {
         Command::Record(a) => commands::record(a),
         Command::DelayProxy(a) => commands::delay_proxy(a),
         Command::Replay(a) => commands::replay(a),
+        Command::Event { remove, tracking, scale, shape, net } => net.run().and_then(|run| {
+            let run = run.ok_or_else(|| anyhow::anyhow!("--run: which run to change (its id is in run.json)"))?;
+            let event = match (remove, scale, shape) {
+                (Some(agent), _, _) => format!(
+                    "kind = \"remove\"\nagent = {agent}\n{}",
+                    tracking.map_or_else(String::new, |t| format!("tracking = {t}\n"))
+                ),
+                (_, Some(f), _) => format!("kind = \"scale\"\nfactor = {f:?}\n"),
+                (_, _, Some(shape)) => format!("kind = \"shape\"\nshape = {shape}\n"),
+                _ => anyhow::bail!("one of --remove, --scale, --shape"),
+            };
+            let (step, applied) =
+                formation_runtime::inspect::send_event(&net.zenoh()?, &run, &event, net.connect_wait())?;
+            println!("event applied from step {step}: {applied}");
+            Ok(())
+        }),
         Command::Topics { duration, net } => net.run().and_then(|run| {
             formation_runtime::inspect::topics(&net.zenoh()?, run.as_ref(), *duration, net.connect_wait())
                 .map_err(Into::into)

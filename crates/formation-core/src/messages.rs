@@ -57,6 +57,30 @@ pub struct Reschedule {
     pub handovers: Vec<(u64, u32)>,
 }
 
+/// An operator → the plant (`formation event`): apply an event at the
+/// plant's next step. `event` is one `[[events]]` table in the scenario's
+/// TOML, without `step` (`kind = "scale"`, `factor = 1.5`): the scenario's
+/// own syntax, checked as the file's is.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EventRequest {
+    /// The event's keys, TOML.
+    pub event: String,
+}
+
+/// The plant's answer to an [`EventRequest`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum EventReply {
+    /// Applied from this step on; the event as `summary.json` lists it (JSON).
+    Applied {
+        /// The first step with the change.
+        step: u64,
+        /// The applied event, JSON.
+        event: String,
+    },
+    /// Not applied, and why.
+    Refused(String),
+}
+
 /// One agent's schedule from a [`Reschedule`]'s step on.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AgentReschedule {

@@ -18,8 +18,8 @@
 //! dimensions or that the agent id in a payload matches its key: callers do.
 
 use formation_core::messages::{
-    AgentCheckpoint, AgentControl, AgentState, CatchUp, JoinRequest, LeaderBroadcast, PlantStatus, SetupReply,
-    StepControls, StepStates,
+    AgentCheckpoint, AgentControl, AgentState, CatchUp, EventReply, EventRequest, JoinRequest, LeaderBroadcast,
+    PlantStatus, SetupReply, StepControls, StepStates,
 };
 use serde::de::DeserializeOwned;
 use serde::Serialize;
@@ -121,6 +121,21 @@ impl WireMessage for CatchUp {
 impl WireMessage for AgentCheckpoint {
     const ENCODING: &'static str = AGENT_CHECKPOINT_ENCODING;
     const TYPE_NAME: &'static str = "AgentCheckpoint";
+}
+
+/// Encoding string of [`EventRequest`] (`formation event`'s query payload).
+pub const EVENT_REQUEST_ENCODING: &str = "formation/EventRequest;v1";
+/// Encoding string of [`EventReply`] (the plant's answer to it).
+pub const EVENT_REPLY_ENCODING: &str = "formation/EventReply;v1";
+
+impl WireMessage for EventRequest {
+    const ENCODING: &'static str = EVENT_REQUEST_ENCODING;
+    const TYPE_NAME: &'static str = "EventRequest";
+}
+
+impl WireMessage for EventReply {
+    const ENCODING: &'static str = EVENT_REPLY_ENCODING;
+    const TYPE_NAME: &'static str = "EventReply";
 }
 
 /// Why a payload could not be decoded.
@@ -797,6 +812,18 @@ mod tests {
         let back = decode::<PlantStatus>(&bytes).unwrap();
         assert!(back.sigma_min.is_nan());
         assert_eq!(back.phase, Phase::Done);
+    }
+
+    /// An event request is its TOML as a string; the reply a u32 variant
+    /// (0 `Applied` with the step and the event's JSON, 1 `Refused`).
+    #[test]
+    fn golden_event_request_and_replies() {
+        check_golden(EventRequest { event: "kind".into() }, concat!("0400000000000000", "6b696e64"));
+        check_golden(
+            EventReply::Applied { step: 7, event: "{}".into() },
+            concat!("00000000", "0700000000000000", "0200000000000000", "7b7d"),
+        );
+        check_golden(EventReply::Refused("no".into()), concat!("01000000", "0200000000000000", "6e6f"));
     }
 
     #[test]

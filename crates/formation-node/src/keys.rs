@@ -125,6 +125,13 @@ impl Topic {
     }
 }
 
+/// `formation/<run>/plant/event`: the plant's queryable for an operator's
+/// live event (`formation event`; query [`formation_core::messages::EventRequest`],
+/// reply [`formation_core::messages::EventReply`]).
+pub fn plant_event(run: &RunId) -> String {
+    format!("{ROOT}/{run}/plant/event")
+}
+
 /// `formation/<run>/bench/ping`: ping direction of `formation bench`'s round trip.
 pub fn bench_ping(run: &RunId) -> String {
     format!("{ROOT}/{run}/bench/ping")

@@ -32,6 +32,49 @@ pub enum InspectError {
     /// stdout closed.
     #[error("writing to stdout")]
     Io(#[from] std::io::Error),
+    /// `formation event`: the plant did not apply the event.
+    #[error("the plant refused the event: {0}")]
+    EventRefused(String),
+    /// `formation event`: no plant of the run answered.
+    #[error("no plant of run {run} answered within {waited:?} (is the run in lockstep and still running?)")]
+    NoPlant {
+        /// The run.
+        run: String,
+        /// How long.
+        waited: Duration,
+    },
+}
+
+/// `formation event`: asks run `run`'s plant to apply `event` (one
+/// `[[events]]` table without `step`, TOML) at its next step; the step and
+/// the applied event (JSON, as `summary.json` lists it).
+pub fn send_event(
+    opts: &ZenohOptions,
+    run: &RunId,
+    event: &str,
+    connect_timeout: Duration,
+) -> Result<(u64, String), InspectError> {
+    use formation_core::messages::{EventReply, EventRequest};
+    let session = open_observer(opts, connect_timeout)?;
+    let waited = Duration::from_secs(10);
+    let payload = codec::encode(&EventRequest { event: event.to_string() });
+    let replies = session
+        .get(keys::plant_event(run))
+        .payload(payload)
+        .encoding(codec::zenoh_encoding::<EventRequest>())
+        .timeout(waited)
+        .wait()
+        .map_err(zerr)?;
+    while let Ok(reply) = replies.recv() {
+        let Ok(sample) = reply.result() else { continue };
+        let bytes = sample.payload().to_bytes();
+        match codec::decode_checked::<EventReply>(&sample.encoding().to_string(), &bytes) {
+            Ok(EventReply::Applied { step, event }) => return Ok((step, event)),
+            Ok(EventReply::Refused(reason)) => return Err(InspectError::EventRefused(reason)),
+            Err(e) => tracing::warn!("event: a reply that does not decode: {e}"),
+        }
+    }
+    Err(InspectError::NoPlant { run: run.as_str().to_string(), waited })
 }
 
 use crate::session::zerr;

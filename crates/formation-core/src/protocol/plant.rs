@@ -143,8 +143,12 @@ struct PlantEvents {
     /// Neighbour lists change during the run: a catch-up carries every
     /// agent's state, the resumed machine takes those it needs at each step.
     any: bool,
-    /// `--on-loss continue` ([`PlantMachine::continue_on_loss`]).
+    /// Live events ([`PlantMachine::live_events`]).
     live: Option<Box<LiveEvents>>,
+    /// `--on-loss continue` ([`PlantMachine::continue_on_loss`]).
+    lost_agents_leave: bool,
+    /// The leader reads the batch: the tracking agent may change live.
+    leader_follows: bool,
 }
 
 /// `--on-loss continue`: the scenario as the run has changed it, to remove
@@ -393,6 +397,20 @@ impl PlantMachine {
     /// ([`Reschedule`]). A removal that leaves no rigid formation fails
     /// the run ([`Failure::CannotContinue`]). Lockstep only.
     pub fn continue_on_loss(mut self, scenario: Scenario, file: &str) -> Self {
+        self = self.live_events(scenario, file, true);
+        self.events.lost_agents_leave = true;
+        self
+    }
+
+    /// Takes operators' events during the run
+    /// ([`PlantMachine::handle_event_request`]), against `scenario` (`file`
+    /// names it in errors); what changes reaches the others in the batch of
+    /// the step it applies at ([`Reschedule`]). `leader_follows` says that
+    /// the leader reads the batch (`LeaderSetup::from_batch`), so the
+    /// tracking agent may be removed; else such a request is refused.
+    /// Lockstep only.
+    pub fn live_events(mut self, scenario: Scenario, file: &str, leader_follows: bool) -> Self {
+        self.events.leader_follows = leader_follows;
         self.events.live = Some(Box::new(LiveEvents {
             published: scenario.clone(),
             scenario,
@@ -424,7 +442,6 @@ impl PlantMachine {
         let k = self.plant.step();
         let i = agent as usize - 1;
         let died = self.controls.step_of(i) != Some(k);
-        let live = self.events.live.as_deref_mut().expect("continue_on_loss");
         let event = RawEvent {
             step: k + 1,
             kind: crate::events::EventKind::Remove,
@@ -435,23 +452,58 @@ impl PlantMachine {
             died,
         };
         let process = Process::Agent(agent);
-        let next = match live.scenario.with_event(event, &live.file) {
-            Ok(next) => next,
-            Err(e) => {
-                let reason = format!("{}: {}", e.field, e.message);
-                return self.fail(Failure::CannotContinue { process, step: k, reason });
-            }
-        };
-        live.due = Some(reschedule(&live.published, &next, k + 1));
-        live.scenario = next;
-        live.changed = true;
-        let (removals, handovers) = (live.scenario.removals(), live.scenario.leader_handovers());
-        self.set_events(removals, handovers);
+        if let Err(e) = self.apply_live(event) {
+            let reason = format!("{}: {}", e.field, e.message);
+            return self.fail(Failure::CannotContinue { process, step: k, reason });
+        }
         if died {
             self.controls.offer(i, &AgentControl::zero(k, agent, self.dim), k, self.dim);
         }
         self.present.remove(&process);
         self.claims.remove(&process);
+        Ok(())
+    }
+
+    /// An operator's event (`formation event`), at the next step: the
+    /// step it applies at, or why not (the run goes on either way).
+    /// `event`'s own `step` is ignored. Refused before and after the run,
+    /// at its last step, and in a plant without live events.
+    pub fn handle_event_request(&mut self, mut event: RawEvent) -> Result<u64, String> {
+        let k = self.plant.step();
+        if self.events.live.is_none() || self.realtime.is_some() {
+            return Err("this plant takes no live events: they run in lockstep".into());
+        }
+        if self.phase != Phase::Running {
+            return Err(format!("the run is not running (it is {:?})", self.phase).to_lowercase());
+        }
+        if k >= self.steps {
+            return Err(format!("the run is at its last step, {k}: there is no next step to change"));
+        }
+        event.step = k + 1;
+        event.died = false;
+        if let (Some(live), Some(agent)) = (self.events.live.as_deref(), event.agent) {
+            if !self.events.leader_follows && tracking_at(&live.scenario, k + 1) == agent {
+                return Err(format!(
+                    "agent {agent} tracks the target, and this run's leader reads agent {agent}'s state key: a live \
+                     handover needs a run started with --on-loss continue (its leader follows the plant's batch)"
+                ));
+            }
+        }
+        self.apply_live(event).map_err(|e| format!("{}: {}", e.field, e.message))?;
+        Ok(k + 1)
+    }
+
+    /// Re-resolves the live scenario with `event` (at the next step) and
+    /// schedules what changes for the next batch.
+    fn apply_live(&mut self, event: RawEvent) -> Result<(), crate::scenario::ScenarioError> {
+        let k = self.plant.step();
+        let live = self.events.live.as_deref_mut().expect("live events");
+        let next = live.scenario.with_event(event, &live.file)?;
+        live.due = Some(reschedule(&live.published, &next, k + 1));
+        live.scenario = next;
+        live.changed = true;
+        let (removals, handovers) = (live.scenario.removals(), live.scenario.leader_handovers());
+        self.set_events(removals, handovers);
         Ok(())
     }
 
@@ -771,7 +823,7 @@ impl PlantMachine {
                 self.present.remove(&process);
                 Ok(())
             }
-            Phase::Running if !present && self.events.live.is_some() => match process {
+            Phase::Running if !present && self.events.lost_agents_leave => match process {
                 Process::Agent(agent) => self.remove_lost(agent),
                 _ => self.fail(Failure::ProcessDied { process, step: self.plant.step() }),
             },

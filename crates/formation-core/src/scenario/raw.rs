@@ -77,6 +77,17 @@ pub struct RawEvent {
     pub died: bool,
 }
 
+impl RawEvent {
+    /// One `[[events]]` table without `step` (an operator's live event,
+    /// `formation event`: the plant's next step is its step), or what is
+    /// wrong with it.
+    pub fn parse_live(text: &str) -> Result<Self, String> {
+        let mut table: toml::Table = toml::from_str(text).map_err(|e| format!("the event: {}", e.message().trim()))?;
+        table.insert("step".into(), toml::Value::Integer(1));
+        table.try_into().map_err(|e: toml::de::Error| format!("the event: {}", e.message().trim()))
+    }
+}
+
 /// `[time]`: READING-NOTES item 12.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

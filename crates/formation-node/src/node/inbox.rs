@@ -25,6 +25,10 @@ pub(super) enum Event {
         process: Process,
         query: Query,
     },
+    /// An operator's live event request (`plant/event`), for the plant.
+    Operator {
+        query: Query,
+    },
     /// An [`Inline`] handler finished or failed: the process's thread has
     /// something to look at.
     Wake,
@@ -96,7 +100,7 @@ impl InboxSender {
     pub(super) fn deliver(&self, mut event: Event) {
         let lane = match &mut event {
             Event::Alive { .. } | Event::Wake => None,
-            Event::Join { .. } => Some(false),
+            Event::Join { .. } | Event::Operator { .. } => Some(false),
             Event::Data { msg, trusted, .. } => {
                 let known = msg.sender.as_ref().is_some_and(|s| self.trusted.read().is_ok_and(|t| t.contains(s)));
                 *trusted = known;

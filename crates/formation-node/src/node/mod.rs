@@ -541,6 +541,20 @@ impl Node {
         Ok(())
     }
 
+    /// Serves `plant/event` of our run: an operator's event request goes
+    /// to the plant's thread.
+    fn serve_events(&mut self) -> Result<(), NodeError> {
+        let tx = self.tx.clone();
+        let queryable = self
+            .session
+            .declare_queryable(keys::plant_event(&self.run))
+            .callback(move |query| tx.deliver(Event::Operator { query }))
+            .wait()
+            .map_err(zerr)?;
+        self.queryables.push(queryable);
+        Ok(())
+    }
+
     fn publisher<M: WireMessage>(&self, key: String) -> Result<Publisher<'static>, NodeError> {
         publisher::<M>(&self.session, key)
     }

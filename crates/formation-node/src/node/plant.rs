@@ -8,8 +8,8 @@ use crate::output::{self, DropCounters, RunRecorder, SummaryFile};
 use formation_core::engine::{EngineError, Sink, SinkError};
 use formation_core::events::EventKind;
 use formation_core::messages::{
-    AgentControl, AgentState, CatchUp, Clock, JoinRequest, LeaderBroadcast, Phase, PlantStatus, Reschedule, SetupReply,
-    StepControls, StepStates, Timing,
+    AgentControl, AgentState, CatchUp, Clock, EventReply, EventRequest, JoinRequest, LeaderBroadcast, Phase,
+    PlantStatus, Reschedule, SetupReply, StepControls, StepStates, Timing,
 };
 use formation_core::metrics::Sample;
 use formation_core::network::Link;
@@ -84,6 +84,9 @@ pub fn run_plant(
             });
         }
         machine = machine.continue_on_loss(scenario.clone(), "the run's scenario");
+    } else if !realtime {
+        let leader_follows = !scenario.leader_handovers().is_empty();
+        machine = machine.live_events(scenario.clone(), "the run's scenario", leader_follows);
     }
     if let Some(wait) = opts.restart.rejoin {
         machine.hold_on_loss(wait);
@@ -234,7 +237,9 @@ impl PlantConnection {
                 .insert(Process::Agent(id), codec::encode(&SetupReply::Agent { plant: plant.clone(), setup, timing }));
         }
         let mut setup = scenario.leader_setup();
-        // `--on-loss continue`: the tracking agent may die.
+        // `--on-loss continue`: the tracking agent may die. (Its own
+        // key is faster to read: the plant puts it first, and it is one
+        // state, so a run that cannot change the tracking agent keeps it.)
         setup.from_batch |= opts.restart.continue_on_loss;
         setups.insert(Process::Leader, codec::encode(&SetupReply::Leader { plant: plant.clone(), setup, timing }));
         node.trust(&plant);
@@ -251,6 +256,9 @@ impl PlantConnection {
             tracing::info!(period = scenario.control_period(), network = timing.network.is_some(), "plant: real time");
         }
         node.serve_setup()?;
+        if timing.clock == Clock::Lockstep {
+            node.serve_events()?;
+        }
         let state_pubs: Vec<Publisher<'static>> = (1..=n)
             .map(|i| node.data_publisher::<AgentState>(keys::agent_state(&node.run, i), node.stamped))
             .collect::<Result<_, _>>()?;
@@ -333,6 +341,43 @@ impl PlantConnection {
                 }
                 Wake::Event(_) => {}
             }
+        }
+    }
+
+    /// Answers an operator's event request (`formation event`): applied at
+    /// the next step, or refused with the reason; the run goes on either way.
+    fn answer_event(&self, machine: &mut PlantMachine, query: Query) {
+        let request = query.payload().map(|p| p.to_bytes().into_owned()).and_then(|bytes| {
+            let encoding = query.encoding().map(|e| e.to_string()).unwrap_or_default();
+            codec::decode_checked::<EventRequest>(&encoding, &bytes).ok()
+        });
+        let reply = match request {
+            None => {
+                machine.handle_malformed();
+                EventReply::Refused("malformed event request".into())
+            }
+            Some(r) => match formation_core::scenario::RawEvent::parse_live(&r.event)
+                .and_then(|raw| machine.handle_event_request(raw))
+            {
+                Ok(step) => {
+                    let applied = machine.live_scenario().and_then(|s| s.timeline.as_ref()).map(|t| t.applied());
+                    let event = applied.and_then(|a| a.into_iter().rev().find(|e| e.step == step));
+                    let json = event.as_ref().and_then(|e| serde_json::to_string(e).ok()).unwrap_or_default();
+                    tracing::warn!(step, event = %json, "plant: an operator's event applies from step {step}");
+                    EventReply::Applied { step, event: json }
+                }
+                Err(reason) => {
+                    tracing::warn!("plant: an operator's event refused: {reason}");
+                    EventReply::Refused(reason)
+                }
+            },
+        };
+        let sent = query
+            .reply(query.key_expr().clone(), codec::encode(&reply))
+            .encoding(codec::zenoh_encoding::<EventReply>())
+            .wait();
+        if let Err(e) = sent {
+            tracing::warn!("plant: replying to an event request: {e}");
         }
     }
 
@@ -524,6 +569,7 @@ fn handle_event(
             }
         }
         Event::Join { process, query } => c.answer_join(machine, process, query),
+        Event::Operator { query } => c.answer_event(machine, query),
         Event::Wake => {}
         Event::Data { topic: Topic::Control(id), msg, .. } => {
             feed(node, &mut *machine, &msg, |m, from, control: &AgentControl| {
