@@ -225,8 +225,31 @@ fn sim_and_launch_recordings_hold_the_same_messages() {
     .assert_success("launch --record");
     let (ra, rb) = (recorded(&a), recorded(&b));
     assert_eq!(ra, rb, "the same messages in the same order");
-    // 501 steps × (4 states + 4 controls + broadcast + metrics).
-    assert_eq!(ra.len(), 501 * 10);
+    // 501 steps × (4 states + 4 controls + broadcast + metrics), and the
+    // scene at steps 0, 40, …, 480 (every 40 ms) and the last, 500.
+    let scene_topic = "formation/paper-example2/scene";
+    let scenes: Vec<_> = ra.iter().filter(|m| m.0 == scene_topic).collect();
+    assert_eq!(ra.len() - scenes.len(), 501 * 10);
+    let times: Vec<u64> = scenes.iter().map(|m| m.1).collect();
+    let want: Vec<u64> = (0..=12).map(|k| k * 40_000_000).chain([500_000_000]).collect();
+    assert_eq!(times, want, "the scene every 40 ms of simulated time and at the end");
+    for (_, _, scene) in &scenes {
+        let entities = scene["entities"].as_array().expect("entities");
+        for i in 1..=4 {
+            let agent = entities.iter().find(|e| e["id"] == format!("agent/{i}")).expect("each agent");
+            assert_eq!(agent["spheres"].as_array().map(Vec::len), Some(1), "{agent}");
+        }
+        let edges = entities.iter().find(|e| e["id"] == "edges").expect("the edges");
+        assert_eq!(edges["lines"][0]["points"].as_array().map(Vec::len), Some(10), "5 edges");
+        assert!(entities.iter().any(|e| e["id"] == "target"), "the target");
+    }
+    let bytes = std::fs::read(&a).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary");
+    let channel = summary.channels.values().find(|c| c.topic == scene_topic).expect("the scene channel");
+    let schema = channel.schema.as_ref().expect("its schema");
+    assert_eq!((schema.name.as_str(), schema.encoding.as_str()), ("foxglove.SceneUpdate", "jsonschema"));
+    let foxglove: serde_json::Value = serde_json::from_slice(&schema.data).expect("Foxglove's JSON Schema");
+    assert_eq!(foxglove["title"], "foxglove.SceneUpdate");
     let state_1: Vec<_> = ra.iter().filter(|m| m.0 == "formation/paper-example2/agent/1/state").collect();
     assert_eq!(state_1.len(), 501);
     assert_eq!(state_1[500].1, 500_000_000, "log time is the simulated time in ns");

@@ -11,6 +11,7 @@ mod cli;
 mod discovery;
 mod distributed;
 mod events;
+mod foxglove;
 mod gallery;
 mod integrity;
 mod namespaces;

@@ -94,6 +94,26 @@ pub(crate) fn record_a_launch(dir: &Path) -> (PathBuf, String) {
     (file, run)
 }
 
+/// Every message of `path` is in a chunk, and every chunk is zstd-compressed
+/// (read from the chunk records themselves); returns the number of chunks.
+pub(crate) fn assert_zstd_chunks(path: &Path) -> usize {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut chunks = 0;
+    // The linear reader yields the chunks whole, as the file holds them.
+    for record in mcap::read::LinearReader::new(&bytes).expect("a whole MCAP file") {
+        match record.expect("a whole record") {
+            mcap::records::Record::Chunk { header, .. } => {
+                assert_eq!(header.compression, "zstd", "{}: chunk {chunks}", path.display());
+                chunks += 1;
+            }
+            mcap::records::Record::Message { .. } => panic!("{}: a message outside any chunk", path.display()),
+            _ => {}
+        }
+    }
+    assert!(chunks > 0, "{}: no chunk", path.display());
+    chunks
+}
+
 /// (encoding, attachment hex, payload) of each message of a key, in order, by key.
 type PerKey = BTreeMap<String, Vec<(String, Option<String>, Vec<u8>)>>;
 
@@ -329,6 +349,8 @@ fn plot_rebuilds_the_time_series_of_a_sim_recording() {
     let (out, file) = (dir.path().join("sim"), dir.path().join("rec").join("run.mcap"));
     support::run(args!["sim", &scen, "--out", &out, "--horizon", "0.5", "--no-plot", "--record", &file], dir.path(), T)
         .assert_success("sim --record");
+    // zstd chunks, read back below to the run's own bytes.
+    assert_zstd_chunks(&file);
     let o = support::run(args!["plot", &file, "--compare", &file], dir.path(), T);
     o.assert_success("plot FILE.mcap");
     let rebuilt = dir.path().join("rec").join("run-rebuilt");
@@ -346,6 +368,7 @@ fn plot_rebuilds_the_time_series_of_a_sim_recording() {
     assert_eq!(support::read_json(&out.join("summary.json")), sim);
 
     let (wire, _) = record_a_launch(dir.path());
+    assert_zstd_chunks(&wire);
     let o = support::run(args!["plot", &wire], dir.path(), T);
     o.assert_failure("plot of a formation record file");
     assert!(o.stderr.contains(&wire.display().to_string()) && o.stderr.contains("no scenario"), "{}", o.stderr);

@@ -131,7 +131,8 @@ pub(crate) enum Command {
     /// Republish a `formation record` file onto Zenoh with its keys, encodings, bytes and pacing.
     Replay(ReplayArgs),
     /// A live view of a run in the browser: agents, edges coloured by |e_ij|,
-    /// the target and its path, ADE and σ_min (serves 127.0.0.1 only).
+    /// the target and its path, ADE and σ_min (serves 127.0.0.1 only); with
+    /// --foxglove, the run over Foxglove's WebSocket protocol instead.
     View {
         /// A `formation record` file to play (replayed onto a private loopback
         /// endpoint) instead of a live run.
@@ -145,9 +146,15 @@ pub(crate) enum Command {
         /// With --scenario: set a key as the file would (as the run's `--set`; repeatable).
         #[arg(long = "set", value_name = "KEY=VALUE", requires = "scenario")]
         set: Vec<String>,
+        /// Serve the run over Foxglove's WebSocket protocol (foxglove.websocket.v1)
+        /// for the Foxglove app, instead of the browser page: the scene
+        /// (foxglove.SceneUpdate) and every key of the run as a JSON channel.
+        #[arg(long)]
+        foxglove: bool,
         /// Port on 127.0.0.1 (0: any free one; the address is printed).
-        #[arg(long, default_value_t = 8090)]
-        port: u16,
+        /// Default 8090, with --foxglove 8765 (Foxglove's).
+        #[arg(long)]
+        port: Option<u16>,
         #[command(flatten)]
         net: TapNetArgs,
     },
@@ -770,7 +777,7 @@ mod tests {
         ("bench-pong", "connect endpoint exit-with-parent listen mode run zenoh-config"),
         ("record", "connect connect-timeout endpoint listen mode out run zenoh-config"),
         ("replay", "connect endpoint listen mode run speed wait-subscriber zenoh-config"),
-        ("view", "connect connect-timeout endpoint mode port run scenario set speed zenoh-config"),
+        ("view", "connect connect-timeout endpoint foxglove mode port run scenario set speed zenoh-config"),
         ("delay-proxy", "connect delay jitter listen seed"),
         ("topics", "connect connect-timeout duration endpoint mode run zenoh-config"),
     ];

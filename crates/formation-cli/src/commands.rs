@@ -279,13 +279,15 @@ pub(crate) fn launch(a: &LaunchArgs) -> Result<()> {
     Ok(())
 }
 
-/// `formation view`: the live view of a run in the browser, or of a recording.
+/// `formation view`: the live view of a run (or of a recording) in the
+/// browser, or with `foxglove` over Foxglove's WebSocket protocol.
 pub(crate) fn view(
     recording: Option<&Path>,
     speed: f64,
     scenario: Option<&Path>,
     set: &[String],
-    port: u16,
+    foxglove: bool,
+    port: Option<u16>,
     net: &crate::args::TapNetArgs,
 ) -> Result<()> {
     use formation_runtime::view::ViewGraph;
@@ -303,11 +305,21 @@ pub(crate) fn view(
         Some(file) => formation_runtime::view::play_recording(file, speed, &run)?,
         None => net.zenoh()?,
     };
-    formation_runtime::view::serve(&zenoh, &run, graph, port, |url| {
-        println!("view: run {:?} at {url}", run.as_str());
+    let ready = |url: &str| {
+        if foxglove {
+            println!("view: run {:?} for Foxglove (Open connection, Foxglove WebSocket) at {url}", run.as_str());
+        } else {
+            println!("view: run {:?} at {url}", run.as_str());
+        }
         use std::io::Write;
         let _ = std::io::stdout().flush();
-    })?;
+    };
+    if foxglove {
+        let port = port.unwrap_or(formation_runtime::foxglove::DEFAULT_PORT);
+        formation_runtime::foxglove::serve(&zenoh, &run, graph, port, ready)?;
+    } else {
+        formation_runtime::view::serve(&zenoh, &run, graph, port.unwrap_or(8090), ready)?;
+    }
     Ok(())
 }
 

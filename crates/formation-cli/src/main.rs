@@ -59,8 +59,8 @@ fn main() -> std::process::ExitCode {
         Command::Bench(a) => commands::bench_cmd(a),
         Command::Certs { out, agents, router, force } => commands::certs(out, *agents, router, *force),
         Command::BenchPong { net, child } => commands::bench_pong(net, child),
-        Command::View { recording, speed, scenario, set, port, net } => {
-            commands::view(recording.as_deref(), *speed, scenario.as_deref(), set, *port, net)
+        Command::View { recording, speed, scenario, set, foxglove, port, net } => {
+            commands::view(recording.as_deref(), *speed, scenario.as_deref(), set, *foxglove, *port, net)
         }
         Command::Record(a) => commands::record(a),
         Command::DelayProxy(a) => commands::delay_proxy(a),

@@ -13,6 +13,7 @@
 
 mod decimal;
 pub mod mcap;
+pub mod scene;
 pub mod summary;
 pub mod table;
 
@@ -133,9 +134,11 @@ impl RunRecorder {
     }
 
     /// Records every step's messages into the MCAP file `path` too (see
-    /// [`mcap::McapRecorder`]), on the keys of run `run`.
-    pub fn record_mcap(&mut self, path: &Path, run: &str, agents: usize) -> Result<(), OutputError> {
-        let mut rec = mcap::McapRecorder::create(path, run, agents)?;
+    /// [`mcap::McapRecorder`]), on the keys of run `run`, with the scene of
+    /// `scenario` for Foxglove's 3-D panel.
+    pub fn record_mcap(&mut self, path: &Path, run: &str, scenario: &Scenario) -> Result<(), OutputError> {
+        let scene = mcap::SceneChannel::of(scenario);
+        let mut rec = mcap::McapRecorder::create(path, run, scenario.agent_count(), Some(scene))?;
         if let Some(json) = &self.scenario_json {
             rec.write_scenario(json)?;
         }

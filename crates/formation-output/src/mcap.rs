@@ -7,8 +7,16 @@
 //! broadcast and the plant's step metrics (`plant/metrics`: ADE, σ_min,
 //! ‖e_r‖). `log_time` is the simulated time t_k in nanoseconds (the timeline
 //! Foxglove shows); `publish_time` the wall clock when the step was recorded
-//! (nanoseconds since the Unix epoch). Uncompressed: the crate's compressors
-//! wrap C libraries.
+//! (nanoseconds since the Unix epoch). With the run's scenario, a
+//! `formation/<run>/scene` channel (`foxglove.SceneUpdate`, see
+//! [`crate::scene`]) draws the formation in Foxglove's 3-D panel every
+//! [`SCENE_PERIOD`] of simulated time.
+//!
+//! Messages go in zstd-compressed chunks (the `mcap` crate's `zstd`
+//! feature: the `zstd` crate builds the vendored C library, no system one),
+//! level 1 (on this JSON both faster and smaller than the default 3), in
+//! chunks of 256 KiB compressed on the writing thread (no worker threads
+//! next to a plant's tick). Every reader here reads them through the same crate.
 
 use crate::OutputError;
 use formation_core::messages::{AgentControl, AgentState, LeaderBroadcast};
@@ -20,8 +28,9 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 /// JSON Schemas of the recorded message types (draft 2020-12, the subset
-/// Foxglove reads: object properties with number/integer/array types).
-fn schema(name: &str) -> String {
+/// Foxglove reads: object properties with number/integer/array types), by
+/// type name (`AgentState`, …; any other name: the step metrics).
+pub fn schema(name: &str) -> String {
     let vec = r#"{"type":"array","items":{"type":"number"}}"#;
     let (fields, required): (Vec<(&str, String)>, &[&str]) = match name {
         "AgentState" => (
@@ -115,13 +124,40 @@ fn schema(name: &str) -> String {
     )
 }
 
-/// Channel ids of one run: states and controls per agent, broadcast, metrics.
+/// Channel ids of one run: states and controls per agent, broadcast, metrics, scene.
 #[derive(Debug)]
 struct Channels {
     states: Vec<u16>,
     controls: Vec<u16>,
     broadcast: u16,
     metrics: u16,
+    scene: Option<u16>,
+}
+
+/// The scene is recorded every this much simulated time (25 Hz: smooth in
+/// Foxglove, 1 message in 40 steps of the paper run).
+pub const SCENE_PERIOD: f64 = 0.04;
+
+/// The scene channel of a recording: the graph drawn and how often.
+#[derive(Debug, Clone)]
+pub struct SceneChannel {
+    scene: crate::scene::Scene,
+    /// A scene every this many steps …
+    every: u64,
+    /// … and at the run's last step.
+    last_step: u64,
+}
+
+impl SceneChannel {
+    /// The scene of `scenario`, every [`SCENE_PERIOD`] and at its last step.
+    pub fn of(scenario: &formation_core::scenario::Scenario) -> Self {
+        let every = (SCENE_PERIOD / scenario.control_period()).round().max(1.0) as u64;
+        Self {
+            scene: crate::scene::Scene::new(crate::scene::SceneGraph::of(scenario)),
+            every,
+            last_step: scenario.steps,
+        }
+    }
 }
 
 /// Writes the messages of every recorded step into an MCAP file.
@@ -129,6 +165,8 @@ pub struct McapRecorder {
     writer: mcap::Writer<BufWriter<File>>,
     path: PathBuf,
     channels: Channels,
+    scene: Option<SceneChannel>,
+    positions: Vec<[f64; 3]>,
     sequence: u32,
     json: Vec<u8>,
     messages: u64,
@@ -144,14 +182,21 @@ fn err(path: &Path, e: impl std::fmt::Display) -> OutputError {
     OutputError::Parse { path: path.to_path_buf(), message: format!("MCAP: {e}") }
 }
 
-/// Creates `path` (and its directory) as an uncompressed MCAP file.
+/// Uncompressed bytes of a chunk: small, so that compressing one (zstd
+/// level 1, about a millisecond) stalls a plant's loop only briefly.
+const CHUNK_BYTES: u64 = 256 * 1024;
+
+/// Creates `path` (and its directory) as an MCAP file of zstd chunks.
 fn open_writer(path: &Path) -> Result<mcap::Writer<BufWriter<File>>, OutputError> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|cause| OutputError::Io { path: dir.to_path_buf(), cause })?;
     }
     let file = File::create(path).map_err(|cause| OutputError::Io { path: path.to_path_buf(), cause })?;
     mcap::WriteOptions::new()
-        .compression(None)
+        .compression(Some(mcap::Compression::Zstd))
+        .compression_level(1)
+        .compression_threads(0)
+        .chunk_size(Some(CHUNK_BYTES))
         .profile("")
         .create(BufWriter::with_capacity(1 << 16, file))
         .map_err(|e| err(path, e))
@@ -170,8 +215,8 @@ pub fn wall_clock_ns() -> u64 {
 
 impl McapRecorder {
     /// Creates `path` for a run `run` of `agents` agents (its channels are
-    /// the run's keys, `formation/<run>/…`).
-    pub fn create(path: &Path, run: &str, agents: usize) -> Result<Self, OutputError> {
+    /// the run's keys, `formation/<run>/…`), with a scene channel when given one.
+    pub fn create(path: &Path, run: &str, agents: usize, scene: Option<SceneChannel>) -> Result<Self, OutputError> {
         let mut writer = open_writer(path)?;
         let mut channel = |ty: &str, topic: String| -> Result<u16, OutputError> {
             let id = writer.add_schema(&format!("formation.{ty}"), "jsonschema", schema(ty).as_bytes());
@@ -188,8 +233,30 @@ impl McapRecorder {
             controls: controls?,
             broadcast: channel("LeaderBroadcast", format!("{root}/leader/broadcast"))?,
             metrics: channel("StepMetrics", format!("{root}/plant/metrics"))?,
+            scene: match scene {
+                Some(_) => {
+                    let id =
+                        writer.add_schema(crate::scene::SCHEMA_NAME, "jsonschema", crate::scene::SCHEMA.as_bytes());
+                    let id = id.map_err(|e| err(path, e))?;
+                    Some(
+                        writer
+                            .add_channel(id, &crate::scene::topic(run), "json", &BTreeMap::new())
+                            .map_err(|e| err(path, e))?,
+                    )
+                }
+                None => None,
+            },
         };
-        Ok(Self { writer, path: path.to_path_buf(), channels, sequence: 0, json: Vec::new(), messages: 0 })
+        Ok(Self {
+            writer,
+            path: path.to_path_buf(),
+            channels,
+            scene,
+            positions: Vec::with_capacity(agents),
+            sequence: 0,
+            json: Vec::new(),
+            messages: 0,
+        })
     }
 
     fn put<T: serde::Serialize>(&mut self, channel: u16, value: &T, t: f64, wall: u64) -> Result<(), OutputError> {
@@ -222,7 +289,25 @@ impl McapRecorder {
             "sigma_min": finite(m.sigma_min),
             "e_r_norm": finite(m.e_r_norm),
         });
-        self.put(self.channels.metrics, &metrics, s.t, wall)
+        self.put(self.channels.metrics, &metrics, s.t, wall)?;
+        if let (Some(ch), Some(sc)) = (self.channels.scene, self.scene.as_mut()) {
+            if s.step % sc.every == 0 || s.step == sc.last_step {
+                // By agent id (1-based), whatever the order of the states.
+                let n = s.states.iter().map(|st| st.agent as usize).max().unwrap_or(0);
+                self.positions.clear();
+                self.positions.resize(n, [f64::NAN; 3]);
+                for st in s.states {
+                    if let Some(slot) = (st.agent as usize).checked_sub(1).and_then(|i| self.positions.get_mut(i)) {
+                        *slot = crate::scene::point(&st.p);
+                    }
+                }
+                let leader = sc.scene.graph().leader_at(s.step);
+                let target = crate::scene::target(&self.positions, &s.broadcast.e_r, leader);
+                let update = sc.scene.update(s.step, s.t, &self.positions, target);
+                self.put(ch, &update, s.t, wall)?;
+            }
+        }
+        Ok(())
     }
 
     fn channel(&self, ids: &[u16], agent: u32) -> Result<u16, OutputError> {
@@ -634,7 +719,7 @@ mod tests {
         );
         // A JSON-only file (what `sim --record` writes) is refused, by name.
         let sim = dir.join("sim.mcap");
-        let mut r = McapRecorder::create(&sim, "r", 1).unwrap();
+        let mut r = McapRecorder::create(&sim, "r", 1, None).unwrap();
         r.put(r.channels.broadcast, &serde_json::json!({}), 0.0, 0).unwrap();
         r.finish().unwrap();
         let e = read_wire_recording(&sim).unwrap_err().to_string();

@@ -96,7 +96,7 @@ pub fn run_sim(
     let output = |e: formation_output::OutputError| ReportError::Output(e.to_string());
     let mut recorder = RunRecorder::create(scenario, out).map_err(output)?;
     if let Some(file) = opts.record {
-        recorder.record_mcap(file, scenario.run.as_str(), scenario.agent_count()).map_err(output)?;
+        recorder.record_mcap(file, scenario.run.as_str(), scenario).map_err(output)?;
     }
     let start = Instant::now();
     let mut step = |k: u64, _| progress(k);

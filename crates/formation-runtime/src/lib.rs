@@ -8,6 +8,7 @@
 
 pub mod bench;
 pub mod discovery;
+pub mod foxglove;
 pub use formation_node::{codec, keys, node, session};
 pub mod inspect;
 pub mod launch;

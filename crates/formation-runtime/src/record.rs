@@ -166,7 +166,7 @@ impl RecordStats {
 }
 
 /// A decoded data message of the run.
-enum Decoded {
+pub(crate) enum Decoded {
     State(AgentState),
     Control(AgentControl),
     Broadcast(LeaderBroadcast),
@@ -176,7 +176,24 @@ enum Decoded {
     Controls(StepControls),
 }
 
-fn decode(topic: &Topic, encoding: &str, payload: &[u8]) -> Option<Result<Decoded, CodecError>> {
+impl Decoded {
+    /// Its type name (the JSON channels' schema) and its JSON.
+    pub(crate) fn json(&self) -> (&'static str, serde_json::Result<Vec<u8>>) {
+        match self {
+            Decoded::State(m) => (AgentState::TYPE_NAME, serde_json::to_vec(m)),
+            Decoded::Control(m) => (AgentControl::TYPE_NAME, serde_json::to_vec(m)),
+            Decoded::Broadcast(m) => (LeaderBroadcast::TYPE_NAME, serde_json::to_vec(m)),
+            Decoded::Status(m) => (PlantStatus::TYPE_NAME, serde_json::to_vec(m)),
+            Decoded::CatchUp(m) => (CatchUp::TYPE_NAME, serde_json::to_vec(m)),
+            Decoded::States(m) => (StepStates::TYPE_NAME, serde_json::to_vec(m)),
+            Decoded::Controls(m) => (StepControls::TYPE_NAME, serde_json::to_vec(m)),
+        }
+    }
+}
+
+/// The message of a sample on `topic`: `None` for what carries no data
+/// (setup queries, tokens), an error for a payload that does not decode.
+pub(crate) fn decode(topic: &Topic, encoding: &str, payload: &[u8]) -> Option<Result<Decoded, CodecError>> {
     Some(match topic {
         Topic::State(_) => codec::decode_checked(encoding, payload).map(Decoded::State),
         Topic::Control(_) => codec::decode_checked(encoding, payload).map(Decoded::Control),

@@ -25,58 +25,9 @@ const PAGE: &str = include_str!("view.html");
 /// How often a WebSocket client gets the newest frame.
 const FRAME_EVERY: Duration = Duration::from_millis(33);
 
-/// What the view knows of the run's graph (from the scenario, when given).
-#[derive(Debug, Clone, Default)]
-pub struct ViewGraph {
-    /// The agent whose state the leader's `e_r` is relative to (1-based).
-    pub leader_agent: u32,
-    /// Edges as (i, j, desired distance), 1-based.
-    pub edges: Vec<(u32, u32, f64)>,
-    /// Scenario events: from each epoch's first step, its edges, the
-    /// agents absent and the tracking agent (empty without events).
-    pub epochs: Vec<ViewEpoch>,
-}
-
-/// The formation from step `from` on (a scenario event began it).
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct ViewEpoch {
-    /// Its first step.
-    pub from: u64,
-    /// Edges as (i, j, desired distance), 1-based.
-    pub edges: Vec<(u32, u32, f64)>,
-    /// Agents that have left (1-based).
-    pub absent: Vec<u32>,
-    /// The agent the leader's `e_r` is relative to.
-    pub leader_agent: u32,
-}
-
-/// A graph's edges as (i, j, desired distance), 1-based.
-fn edges_of(graph: &formation_core::rigidity::Graph, distances: &[f64]) -> Vec<(u32, u32, f64)> {
-    graph.edges().iter().zip(distances).map(|(&(i, j), &d)| (i as u32 + 1, j as u32 + 1, d)).collect()
-}
-
-impl ViewGraph {
-    /// The graph of `scenario`: its tracking agent, its edges and their
-    /// desired distances, and with `[[events]]` those of every epoch.
-    pub fn of(scenario: &formation_core::scenario::Scenario) -> Self {
-        let epochs = scenario.timeline.iter().flat_map(|t| &t.epochs).map(|e| ViewEpoch {
-            from: e.from_step,
-            edges: edges_of(&e.graph, &e.distances),
-            absent: e.present.iter().enumerate().filter(|(_, &p)| !p).map(|(i, _)| i as u32 + 1).collect(),
-            leader_agent: e.tracking,
-        });
-        Self {
-            leader_agent: scenario.leader_agent(),
-            edges: edges_of(&scenario.graph, &scenario.distances),
-            epochs: epochs.collect(),
-        }
-    }
-
-    /// The tracking agent at step `k`.
-    fn leader_at(&self, k: u64) -> u32 {
-        self.epochs.iter().rev().find(|e| e.from <= k).map_or(self.leader_agent, |e| e.leader_agent)
-    }
-}
+/// What the view knows of the run's graph (from the scenario, when given):
+/// the scene's, shared with `--record` and `--foxglove`.
+pub use formation_output::scene::{SceneEpoch as ViewEpoch, SceneGraph as ViewGraph};
 
 /// Plays the recording `file` as run `run` at `speed` onto a private
 /// loopback endpoint, in a thread, and returns the options of a view
@@ -194,7 +145,7 @@ pub fn serve(
                     Topic::Broadcast => match codec::decode_checked::<LeaderBroadcast>(&encoding, &bytes) {
                         // e_r = p_l - p_r (Assumption 5): the target is p_l - e_r.
                         Ok(b) => {
-                            let leader_agent = graph.leader_at(b.step).max(1) as usize;
+                            let leader_agent = graph.leader_at(b.step) as usize;
                             if let (Some(p), Some(x), Some(y)) =
                                 (live.p.get(leader_agent - 1).copied(), b.e_r.first(), b.e_r.get(1))
                             {

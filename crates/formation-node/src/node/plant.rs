@@ -86,7 +86,7 @@ pub fn run_plant(
     let mut recorder = RunRecorder::create(scenario, out)?;
     if let Some(file) = record {
         // The run id in use, so the channels are the keys of this run.
-        recorder.record_mcap(file, opts.run.as_str(), scenario.agent_count())?;
+        recorder.record_mcap(file, opts.run.as_str(), scenario)?;
     }
     let mut wall = 0.0;
     let mut trace = RealtimeTrace::new(scenario.agent_count());
