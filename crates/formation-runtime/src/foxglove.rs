@@ -54,6 +54,9 @@ fn origin_allowed(origin: &str) -> bool {
     }
 }
 
+/// A message kept for a new subscriber: its log time and payload.
+type Kept = (u64, Arc<[u8]>);
+
 /// One advertised channel: JSON messages with a JSON Schema.
 #[derive(Debug)]
 struct Channel {
@@ -62,7 +65,7 @@ struct Channel {
     schema_name: String,
     schema: String,
     /// Its newest message (log time, payload), for a new subscriber.
-    last: Option<(u64, Arc<[u8]>)>,
+    last: Option<Kept>,
 }
 
 impl Channel {
@@ -152,7 +155,7 @@ impl Hub {
     }
 
     /// The newest message of channel `id`, if it exists and has one.
-    fn last(&self, id: u32) -> Result<Option<(u64, Arc<[u8]>)>, ()> {
+    fn last(&self, id: u32) -> Result<Option<Kept>, ()> {
         let state = self.state.lock().map_err(drop)?;
         state.channels.get(&id).map(|c| c.last.clone()).ok_or(())
     }
