@@ -162,3 +162,43 @@ fn a_live_run_is_served_over_the_foxglove_websocket_protocol() {
     // Not JSON and a binary frame are malformed; a subscribe to no channel is only warned of.
     assert!(o.stderr.contains("malformed_client_messages=2"), "{}", support::tail(&o.stderr, 4000));
 }
+
+/// A `formation record` file played through `view FILE --foxglove` (replayed
+/// onto a private endpoint at 1/50 of its pace): a subscriber to the scene
+/// gets the 4 agents' spheres and the paper graph's 5 edges.
+#[test]
+fn a_recording_plays_in_foxglove() {
+    let dir = support::tempdir();
+    let (file, _run) = crate::record::record_a_launch(dir.path());
+    let scen = support::scenario("paper-example2");
+    let view = Proc::spawn(
+        args!["view", &file, "--foxglove", "--speed", "0.02", "--scenario", &scen, "--port", "0"],
+        dir.path(),
+    );
+    let line = view
+        .wait_stdout(Duration::from_secs(30), |l| l.starts_with("view: run"))
+        .unwrap_or_else(|| panic!("the Foxglove server did not start:\n{}", view.stderr()));
+    let url = line.rsplit(' ').next().unwrap().to_owned();
+    let (mut ws, _) = connect(&url, Some(SUBPROTOCOL)).expect("the handshake");
+    assert_eq!(next_text(&mut ws)["op"], "serverInfo");
+    let ad = next_text(&mut ws);
+    let scene = ad["channels"].as_array().unwrap().iter().find(|c| c["schemaName"] == "foxglove.SceneUpdate");
+    let id = scene.unwrap_or_else(|| panic!("no scene channel: {ad}"))["id"].clone();
+    let subscribe = serde_json::json!({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": id}]});
+    ws.send(Message::text(subscribe.to_string())).unwrap();
+    let deadline = Instant::now() + T;
+    let scene = loop {
+        assert!(Instant::now() < deadline, "no scene in {T:?}:\n{}", view.stderr());
+        if let Message::Binary(b) = ws.read().expect("a message from the server") {
+            assert_eq!(u32::from_le_bytes(b[1..5].try_into().unwrap()), 7);
+            break serde_json::from_slice::<serde_json::Value>(&b[13..]).expect("JSON");
+        }
+    };
+    let entities = scene["entities"].as_array().unwrap();
+    let spheres = entities.iter().filter(|e| e["spheres"].as_array().is_some_and(|s| s.len() == 1)).count();
+    assert_eq!(spheres, 4, "{scene}");
+    let edges = entities.iter().find(|e| e["id"] == "edges").expect("the edges");
+    assert_eq!(edges["lines"][0]["points"].as_array().unwrap().len(), 10, "{scene}");
+    assert!(support::signal(view.pid() as i32, "TERM"), "kill -TERM the server");
+    view.finish(Duration::from_secs(20)).assert_success("the Foxglove view of a recording, stopped by SIGTERM");
+}
