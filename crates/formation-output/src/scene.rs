@@ -215,7 +215,8 @@ impl Scene {
         }
         let (mut points, mut colours) = (Vec::new(), Vec::new());
         for &(i, j, d) in edges {
-            let (Some(a), Some(b)) = (positions.get(i as usize - 1), positions.get(j as usize - 1)) else { continue };
+            let at = |k: u32| (k as usize).checked_sub(1).and_then(|k| positions.get(k));
+            let (Some(a), Some(b)) = (at(i), at(j)) else { continue };
             if !(finite(a) && finite(b)) {
                 continue;
             }
@@ -351,5 +352,9 @@ mod tests {
         let u = s.update(0, 0.0, &[[f64::NAN, 0.0, 0.0], [1.0, 0.0, 0.0]], Some([f64::INFINITY, 0.0, 0.0]));
         let ids: Vec<&str> = u["entities"].as_array().unwrap().iter().map(|e| e["id"].as_str().unwrap()).collect();
         assert_eq!(ids, ["agent/2", "edges", "target/path"]);
+        // Edges naming no agent (0, or past the positions) are left out, never a panic.
+        let odd = SceneGraph { leader_agent: 1, edges: vec![(0, 1, 1.0), (1, 9, 1.0)], epochs: vec![] };
+        let u = Scene::new(odd).update(0, 0.0, &[[0.0; 3]], None);
+        assert_eq!(entity(&u, "edges")["lines"][0]["points"], json!([]));
     }
 }
