@@ -132,6 +132,9 @@ impl RunRecorder {
             move |cause| OutputError::Io { path: path.to_path_buf(), cause }
         }
         self.calc.set_timeline(scenario.timeline.clone());
+        if let Some(rec) = &mut self.mcap {
+            rec.reschedule(scenario);
+        }
         let Some(c) = &mut self.csv else {
             return Ok(());
         };

@@ -214,6 +214,14 @@ pub fn wall_clock_ns() -> u64 {
 }
 
 impl McapRecorder {
+    /// The run changed its scenario (a live event): the scene draws its
+    /// epochs from now on.
+    pub fn reschedule(&mut self, scenario: &formation_core::scenario::Scenario) {
+        if let Some(sc) = self.scene.as_mut() {
+            sc.scene.set_graph(crate::scene::SceneGraph::of(scenario));
+        }
+    }
+
     /// Creates `path` for a run `run` of `agents` agents (its channels are
     /// the run's keys, `formation/<run>/…`), with a scene channel when given one.
     pub fn create(path: &Path, run: &str, agents: usize, scene: Option<SceneChannel>) -> Result<Self, OutputError> {

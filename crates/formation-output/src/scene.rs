@@ -164,6 +164,12 @@ impl Scene {
         Self { graph, size, path: Vec::new(), stride: 1, updates: 0 }
     }
 
+    /// Draws `graph` from now on, the path kept (a live event changed the
+    /// run's scenario); the sphere size stays.
+    pub fn set_graph(&mut self, graph: SceneGraph) {
+        self.graph = graph;
+    }
+
     /// The graph drawn.
     pub fn graph(&self) -> &SceneGraph {
         &self.graph
