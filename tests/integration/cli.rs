@@ -531,7 +531,6 @@ fn flags_a_command_cannot_use_are_refused_not_ignored() {
     unknown(args!["plant", &scen, "--resume"], "--resume");
     unknown(args!["launch", &scen, "--resume"], "--resume");
     unknown(args!["launch", &scen, "--checkpoint-dir", "ck"], "--checkpoint-dir");
-    unknown(args!["launch", &scen, "--on-loss", "wait"], "--on-loss");
     unknown(args!["replay", "x.mcap", "--step-timeout", "3"], "--step-timeout");
     unknown(args!["bench-pong", "--startup-timeout", "3"], "--startup-timeout");
     let refused = |argv: Vec<std::ffi::OsString>, what: &str, says: &str| {
@@ -540,6 +539,16 @@ fn flags_a_command_cannot_use_are_refused_not_ignored() {
         assert!(o.stderr.contains(says), "{what}: {}", o.stderr);
     };
     refused(args!["launch", &scen, "--out", &out, "--rejoin-timeout", "3"], "launch --rejoin-timeout", "--restart");
+    refused(
+        args!["launch", &scen, "--out", &out, "--on-loss", "wait"],
+        "launch --on-loss wait",
+        "a launch waits for a lost process with --restart",
+    );
+    refused(
+        args!["launch", &scen, "--out", &out, "--on-loss", "continue", "--restart"],
+        "launch --on-loss continue --restart",
+        "--restart with --on-loss continue",
+    );
     refused(
         args!["plant", &scen, "--out", &out, "--rejoin-timeout", "3"],
         "plant --rejoin-timeout with --on-loss fail",
