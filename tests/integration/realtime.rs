@@ -291,7 +291,7 @@ fn clock_combinations_that_cannot_work_are_refused_up_front() {
     let o =
         support::run(args!["launch", &scen, "--out", &out, "--rt-priority", "10"], dir.path(), Duration::from_secs(60));
     o.assert_failure("lockstep launch with --rt-priority");
-    assert!(o.stderr.contains("--rt-priority and --cpu apply to --clock realtime"), "{}", o.stderr);
+    assert!(o.stderr.contains("--rt-priority, --cpu and --spin apply to --clock realtime"), "{}", o.stderr);
     let o = support::run(
         args!["plant", &scen, "--out", &out, "--clock", "realtime", "--rt-priority", "100"],
         dir.path(),

@@ -417,6 +417,12 @@ pub(crate) struct ClockArgs {
     /// With --clock realtime: pin the plant's tick thread to this CPU (0-based).
     #[arg(long, value_name = "N")]
     pub(crate) cpu: Option<usize>,
+    /// With --clock realtime: the plant's tick thread sleeps until this
+    /// many microseconds before each tick and spins the rest, which costs
+    /// CPU (up to 1000) the agents may need on a small machine
+    /// (docs/realtime.md).
+    #[arg(long, value_name = "US", value_parser = clap::value_parser!(u64).range(1..=1000))]
+    pub(crate) spin: Option<u64>,
 }
 
 impl ClockArgs {
@@ -427,7 +433,11 @@ impl ClockArgs {
 
     /// The plant's tick thread settings.
     pub(crate) fn tick(&self) -> formation_runtime::node::TickThread {
-        formation_runtime::node::TickThread { rt_priority: self.rt_priority, cpu: self.cpu }
+        formation_runtime::node::TickThread {
+            rt_priority: self.rt_priority,
+            cpu: self.cpu,
+            spin: self.spin.map(std::time::Duration::from_micros),
+        }
     }
 }
 
@@ -740,12 +750,12 @@ mod tests {
         (
             "launch",
             "agents-per-process clock connect cpu endpoint horizon listen mode no-plot out overrun-limit record \
-             rejoin-timeout restart rt-priority run set startup-timeout step-timeout zenoh-config zenoh-config-dir",
+             rejoin-timeout restart rt-priority run set spin startup-timeout step-timeout zenoh-config zenoh-config-dir",
         ),
         (
             "plant",
             "clock connect cpu endpoint exit-with-parent horizon listen mode on-loss out overrun-limit record \
-             rejoin-timeout rt-priority run set startup-timeout step-timeout zenoh-config",
+             rejoin-timeout rt-priority run set spin startup-timeout step-timeout zenoh-config",
         ),
         (
             "leader",
@@ -808,6 +818,8 @@ mod tests {
                 tick: formation_runtime::node::TickThread {
                     rt_priority: (clock == formation_core::messages::Clock::Realtime).then_some(20),
                     cpu: (clock == formation_core::messages::Clock::Realtime).then_some(1),
+                    spin: (clock == formation_core::messages::Clock::Realtime)
+                        .then_some(std::time::Duration::from_micros(100)),
                 },
                 endpoint_claim: None,
             };

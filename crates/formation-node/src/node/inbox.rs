@@ -159,6 +159,14 @@ impl Inbox {
         Ok(event)
     }
 
+    /// The next event if one waits, without blocking (the spinning end of
+    /// a real-time tick's wait).
+    pub(super) fn try_recv(&self) -> Option<Event> {
+        let event = self.rx.try_recv().ok()?;
+        self.release(&event);
+        Some(event)
+    }
+
     /// The next event, still holding its place in its lane: with an
     /// [`Inline`] handler, [`Inbox::release`] it once handled (under the
     /// handler's lock), so no later event overtakes it inline.

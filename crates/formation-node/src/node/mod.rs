@@ -85,19 +85,28 @@ pub struct NodeOptions {
 
 /// How the real-time plant's tick thread runs: under SCHED_FIFO at
 /// `rt_priority` with the process's memory locked (no page fault inside a
-/// tick), and pinned to CPU `cpu`. The defaults change nothing.
+/// tick), pinned to CPU `cpu`, and spinning the last `spin` before each
+/// tick instead of sleeping. The defaults change nothing.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct TickThread {
     /// SCHED_FIFO priority, 1 to 99.
     pub rt_priority: Option<u8>,
     /// The CPU (0-based) the thread runs on.
     pub cpu: Option<usize>,
+    /// Sleep until this long before each tick, spin the rest (`--spin`;
+    /// docs/realtime.md measures what it buys and costs).
+    pub spin: Option<Duration>,
 }
 
 impl TickThread {
     /// Whether anything is asked.
     pub fn any(&self) -> bool {
-        self.rt_priority.is_some() || self.cpu.is_some()
+        self.rt_priority.is_some() || self.cpu.is_some() || self.spin.is_some()
+    }
+
+    /// How long before each tick the thread stops sleeping (zero: it sleeps to the tick).
+    pub fn spin(&self) -> Duration {
+        self.spin.unwrap_or(Duration::ZERO)
     }
 
     /// The flags that ask for it again (a launch's plant command line).
@@ -108,6 +117,9 @@ impl TickThread {
         }
         if let Some(c) = self.cpu {
             v.extend(["--cpu".to_string(), c.to_string()]);
+        }
+        if let Some(s) = self.spin {
+            v.extend(["--spin".to_string(), s.as_micros().to_string()]);
         }
         v
     }
@@ -155,7 +167,7 @@ impl TickThread {
             }
         }
         #[cfg(not(target_os = "linux"))]
-        if self.any() {
+        if self.rt_priority.is_some() || self.cpu.is_some() {
             return Err("--rt-priority and --cpu are for Linux".into());
         }
         Ok(done)
@@ -581,23 +593,51 @@ impl Node {
         }
     }
 
-    /// [`Node::wait`] through the `[network]` injection of a real-time run:
-    /// the data messages `link_of` names a link instance for are dropped or
-    /// held back by `injector`'s draws, and come out when due.
+    /// [`Node::wait`] that sleeps only until `spin` before `deadline` and
+    /// spins the rest, looking at the inbox without blocking: a timed
+    /// wake-up comes as late as the scheduler makes it, a thread already
+    /// running sees its instant at once. `spin` zero: [`Node::wait`].
+    fn wait_spinning(&self, deadline: Option<Duration>, spin: Duration) -> Wake {
+        let Some(until) = deadline.filter(|_| !spin.is_zero()) else { return self.wait(deadline) };
+        let left = until.saturating_sub(self.clock.now());
+        if left > spin {
+            if let Ok(e) = self.events.recv_timeout(left - spin) {
+                return Wake::Event(e);
+            }
+        }
+        loop {
+            if let Some(e) = self.events.try_recv() {
+                return Wake::Event(e);
+            }
+            if self.clock.now() >= until {
+                return Wake::Deadline;
+            }
+            std::hint::spin_loop();
+        }
+    }
+
+    /// [`Node::wait_spinning`] through the `[network]` injection of a
+    /// real-time run: the data messages `link_of` names a link instance for
+    /// are dropped or held back by `injector`'s draws, and come out when
+    /// due. `spin` applies to `deadline` only (a held message's release is
+    /// not a tick).
     fn wait_through(
         &self,
         deadline: Option<Duration>,
+        spin: Duration,
         injector: Option<&mut Injector>,
         link_of: impl Fn(&Topic) -> Option<(Link, u64)>,
     ) -> Wake {
-        let Some(injector) = injector else { return self.wait(deadline) };
+        let Some(injector) = injector else { return self.wait_spinning(deadline, spin) };
         loop {
             let now = self.clock.now();
             if let Some(e) = injector.pop_due(now) {
                 return Wake::Event(e);
             }
-            let until = [deadline, injector.next_due()].into_iter().flatten().min();
-            match self.wait(until) {
+            let next = injector.next_due();
+            let until = [deadline, next].into_iter().flatten().min();
+            let spin = if next.is_some_and(|n| deadline.is_none_or(|d| n < d)) { Duration::ZERO } else { spin };
+            match self.wait_spinning(until, spin) {
                 Wake::Deadline if deadline.is_some_and(|d| self.clock.now() >= d) => return Wake::Deadline,
                 Wake::Deadline => {}
                 Wake::Event(e) => {

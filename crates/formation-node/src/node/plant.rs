@@ -1,7 +1,7 @@
 //! The plant process.
 
 use super::impair::Injector;
-use super::{age, decode, failure, feed, Event, Inbound, Node, NodeError, NodeOptions, Wake};
+use super::{age, decode, failure, feed, Event, Inbound, Node, NodeError, NodeOptions, Wake, Wire};
 use crate::codec;
 use crate::keys::{self, Process, Topic};
 use crate::output::{self, DropCounters, RunRecorder, SummaryFile};
@@ -16,6 +16,7 @@ use formation_core::protocol::{JoinVerdict, Machine, PlantMachine, PlantOutput, 
 use formation_core::scenario::Scenario;
 use std::collections::BTreeMap;
 use std::path::Path;
+use std::sync::mpsc;
 use std::time::{Duration, Instant, SystemTime};
 use zenoh::pubsub::Publisher;
 use zenoh::query::Query;
@@ -30,7 +31,7 @@ pub struct PlantOutcome {
     pub drops: DropCounters,
 }
 
-fn status(node: &Node, publisher: &Publisher<'_>, step: u64, t: f64, ade: f64, sigma_min: f64, phase: Phase) {
+fn status(node: &Wire, publisher: &Publisher<'_>, step: u64, t: f64, ade: f64, sigma_min: f64, phase: Phase) {
     if let Err(e) = node.put(publisher, &PlantStatus { step, t, ade, sigma_min, phase }) {
         tracing::warn!("status: {e}");
     }
@@ -102,7 +103,8 @@ pub fn run_plant(
                 super::set_timer_slack(super::TICK_TIMER_SLACK);
                 let mut injector = scenario.network.map(Injector::new);
                 let period = Duration::from_secs_f64(scenario.control_period());
-                let r = realtime_loop(&mut machine, &c, &mut recorder, period, injector.as_mut(), &mut trace);
+                let tick = Tick { period, spin: opts.tick.spin() };
+                let r = realtime_loop(&mut machine, &c, &mut recorder, tick, injector.as_mut(), &mut trace);
                 trace.injected = injector.map(|i| i.counts().clone());
                 if r.is_ok() {
                     c.see_off(&machine);
@@ -376,7 +378,7 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
             if machine.finished() {
                 return Ok(());
             }
-            pace.recorded(c, recorder, k, t, steps);
+            pace.recorded((&c.node, &c.status_pub), recorder, k, t, steps);
         }
         match node.wait([machine.poll_timeout(), pace.flush_at()].into_iter().flatten().min()) {
             Wake::Deadline => machine.handle_timeout(node.clock.now()).map_err(|f| failure(f, node))?,
@@ -432,12 +434,12 @@ struct Pace {
 }
 
 impl Pace {
-    fn new(node: &Node) -> Self {
+    fn new(node: &Wire) -> Self {
         Self { flushed: node.clock.now(), dirty: false }
     }
 
     /// Flushes the rows when due.
-    fn tend(&mut self, node: &Node, recorder: &mut RunRecorder) -> Result<(), NodeError> {
+    fn tend(&mut self, node: &Wire, recorder: &mut RunRecorder) -> Result<(), NodeError> {
         if self.dirty && node.clock.now().saturating_sub(self.flushed) >= FLUSH_EVERY {
             recorder.flush()?;
             self.flushed = node.clock.now();
@@ -453,11 +455,11 @@ impl Pace {
 
     /// Step `k` (at time `t`, of `steps`) was recorded: a status every 100
     /// steps, a progress line every 1000.
-    fn recorded(&mut self, c: &PlantConnection, recorder: &RunRecorder, k: u64, t: f64, steps: u64) {
+    fn recorded(&mut self, c: (&Wire, &Publisher<'_>), recorder: &RunRecorder, k: u64, t: f64, steps: u64) {
         self.dirty = true;
         if k % 100 == 0 {
             let (ade, sigma) = recorder.last_ade_sigma().unwrap_or((f64::NAN, f64::NAN));
-            status(&c.node, &c.status_pub, k, t, ade, sigma, Phase::Running);
+            status(c.0, c.1, k, t, ade, sigma, Phase::Running);
         }
         if k % 1000 == 0 && k > 0 {
             tracing::info!(step = k, of = steps, "plant: progress");
@@ -668,50 +670,181 @@ impl RealtimeTrace {
     }
 }
 
+/// The real-time plant's schedule: the control period, and how long
+/// before each tick its thread stops sleeping and spins (`--spin`).
+#[derive(Debug, Clone, Copy)]
+struct Tick {
+    period: Duration,
+    spin: Duration,
+}
+
+/// How the tick thread spent a real-time run: what tells a late tick whose
+/// thread was still at work from one the OS woke late, and what the
+/// thread's CPU time was (the cost of `--spin`).
+#[derive(Debug, Default)]
+struct TickAccount {
+    /// Late ticks whose thread was waiting at their instant (asleep or
+    /// spinning): the OS ran it late.
+    late_waiting: u64,
+    /// Late ticks whose thread was still handling something at their instant.
+    late_busy: u64,
+}
+
+/// User + system CPU time of the calling thread, s (Linux; elsewhere `None`).
+fn thread_cpu() -> Option<f64> {
+    #[cfg(target_os = "linux")]
+    {
+        use nix::sys::resource::{getrusage, UsageWho};
+        let u = getrusage(UsageWho::RUSAGE_THREAD).ok()?;
+        let s = |t: nix::sys::time::TimeVal| t.tv_sec() as f64 + t.tv_usec() as f64 * 1e-6;
+        Some(s(u.user_time()) + s(u.system_time()))
+    }
+    #[cfg(not(target_os = "linux"))]
+    None
+}
+
+/// The real-time plant's recording thread: the metrics (σ_min among
+/// them), the CSV row, the MCAP record, the flush and the status every 100
+/// steps decide no control, so the tick thread only hands each step over
+/// (`rows`) and gets the buffers back (`spare`, no allocation per tick).
+/// It runs as the tick thread was made to (Zenoh's threads do too): at an
+/// equal SCHED_FIFO priority it never preempts a tick. Ends when `rows`
+/// closes, or on the first error (the tick thread then stops on its next
+/// step).
+fn record_rows(
+    rows: mpsc::Receiver<DeferredRow>,
+    spare: mpsc::Sender<DeferredRow>,
+    recorder: &mut RunRecorder,
+    status: (&Wire, &Publisher<'_>),
+    steps: u64,
+) -> Result<(), NodeError> {
+    let node = status.0;
+    let mut pace = Pace::new(node);
+    loop {
+        let left = pace.flush_at().map_or(Duration::from_secs(3600), |at| at.saturating_sub(node.clock.now()));
+        match rows.recv_timeout(left) {
+            Ok(mut row) => {
+                if let Some((k, t)) = row.record_into(recorder)? {
+                    pace.recorded(status, recorder, k, t, steps);
+                }
+                let _ = spare.send(row);
+            }
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+            Err(mpsc::RecvTimeoutError::Disconnected) => return Ok(()),
+        }
+        pace.tend(node, recorder)?;
+    }
+}
+
 /// The plant on the wall clock: when the machine's tick is due
 /// ([`PlantMachine::tick_due`], t0 + k·Δ, in its `poll_timeout`) its poll
 /// gives the states of step k to publish and the step to record (then
-/// integrates with the controls held); between ticks it takes what arrives. It never waits for anyone,
-/// and a tick that comes late is done at once (the run catches up, and the
-/// lateness is counted).
+/// integrates with the controls held); between ticks it takes what
+/// arrives. It never waits for anyone, and a tick that comes late is done
+/// at once (the run catches up, and the lateness is counted). Recording
+/// runs on a thread of its own ([`record_rows`]); this one publishes,
+/// integrates and takes controls.
 fn realtime_loop(
     machine: &mut PlantMachine,
     c: &PlantConnection,
     recorder: &mut RunRecorder,
-    period: Duration,
+    tick: Tick,
+    injector: Option<&mut Injector>,
+    trace: &mut RealtimeTrace,
+) -> Result<(), NodeError> {
+    let (rows_tx, rows) = mpsc::channel();
+    let (spare, spare_rx) = mpsc::channel();
+    let steps = machine.steps();
+    let cpu_before = thread_cpu();
+    let start = Instant::now();
+    let mut account = TickAccount::default();
+    let status: (&Wire, &Publisher<'_>) = (&c.node, &c.status_pub);
+    let result = std::thread::scope(|scope| {
+        let writer = std::thread::Builder::new()
+            .name("plant-record".into())
+            .spawn_scoped(scope, move || record_rows(rows, spare, recorder, status, steps))
+            .map_err(|e| NodeError::TickThread(format!("the recording thread did not start: {e}")))?;
+        let ticked = tick_loop(machine, c, tick, injector, trace, (rows_tx, spare_rx), &mut account);
+        // The rows' channel closed: the writer records what it holds and ends.
+        let recorded = writer.join().unwrap_or(Err(NodeError::HandlerPanicked { process: Process::Plant }));
+        // A writer that failed stopped the ticks: its error is the run's.
+        ticked.and(recorded)
+    });
+    let wall = start.elapsed().as_secs_f64();
+    if let (Some(a), Some(b)) = (cpu_before, thread_cpu()) {
+        tracing::info!(
+            cpu_s = b - a,
+            share = (b - a) / wall.max(1e-9),
+            spin_us = tick.spin.as_micros() as u64,
+            late_waiting = account.late_waiting,
+            late_busy = account.late_busy,
+            "plant: tick thread CPU time over the run; late ticks whose thread was waiting at their instant \
+             (the OS ran it late) and whose thread was still busy"
+        );
+    }
+    result
+}
+
+/// [`realtime_loop`]'s ticks, on the calling thread; each step's sample
+/// goes to the recording thread through `rows` (with its buffers back on
+/// the second channel).
+fn tick_loop(
+    machine: &mut PlantMachine,
+    c: &PlantConnection,
+    tick: Tick,
     mut injector: Option<&mut Injector>,
     trace: &mut RealtimeTrace,
+    (rows, spare): (mpsc::Sender<DeferredRow>, mpsc::Receiver<DeferredRow>),
+    account: &mut TickAccount,
 ) -> Result<(), NodeError> {
     let node = &c.node;
     let steps = machine.steps();
     let mut announced = false;
-    let mut pace = Pace::new(node);
     // [network] on real links: each agent's control is its instance of agent_control.
     let link_of = |topic: &Topic| match topic {
         Topic::Control(i) | Topic::Controls(i) => Some((Link::AgentControl, u64::from(*i).saturating_sub(1))),
         _ => None,
     };
+    // When the thread last went to wait: a late tick whose instant came
+    // after it was waiting; one whose instant came before, busy.
+    let mut waiting_since = Duration::ZERO;
     loop {
-        pace.tend(node, recorder)?;
         let now = node.clock.now();
         let due = machine.tick_due();
         if !announced && due.is_some() {
             announced = true;
             tracing::info!(
                 steps,
-                period_ms = period.as_secs_f64() * 1e3,
+                period_ms = tick.period.as_secs_f64() * 1e3,
+                spin_us = tick.spin.as_micros() as u64,
                 "plant: everyone is here, ticking on the wall clock"
             );
         }
-        let mut recorded = None;
+        let mut recorded = false;
         while let Some(out) = machine.poll(now).map_err(EngineError::from)? {
             match &out {
                 PlantOutput::Record(sample) => {
-                    recorder.record(sample).map_err(EngineError::from)?;
-                    recorded = Some((sample.step, sample.t));
+                    let mut row = spare.try_recv().unwrap_or_default();
+                    row.record(sample).map_err(EngineError::from)?;
+                    if rows.send(row).is_err() {
+                        // The writer failed: its error ends the run.
+                        return Ok(());
+                    }
+                    recorded = true;
                 }
                 // A tick starts with its states.
-                PlantOutput::States { .. } => trace.tick(now.saturating_sub(due.unwrap_or(now)), period),
+                PlantOutput::States { .. } => {
+                    let due = due.unwrap_or(now);
+                    let late = now.saturating_sub(due);
+                    if late > LATE_LIMIT {
+                        if waiting_since <= due {
+                            account.late_waiting += 1;
+                        } else {
+                            account.late_busy += 1;
+                        }
+                    }
+                    trace.tick(late, tick.period)
+                }
                 _ => {}
             }
             c.carry_out(&out)?;
@@ -719,13 +852,14 @@ fn realtime_loop(
         if machine.finished() {
             return Ok(());
         }
-        if let Some((k, t)) = recorded {
-            pace.recorded(c, recorder, k, t, steps);
+        if recorded {
             continue;
         }
-        // The machine's deadline includes its next tick.
-        let deadline = [machine.poll_timeout(), pace.flush_at()].into_iter().flatten().min();
-        match node.wait_through(deadline, injector.as_deref_mut(), link_of) {
+        // The machine's deadline includes its next tick; only the tick is spun for.
+        let deadline = machine.poll_timeout();
+        let spin = if deadline.is_some() && deadline == machine.tick_due() { tick.spin } else { Duration::ZERO };
+        waiting_since = node.clock.now();
+        match node.wait_through(deadline, spin, injector.as_deref_mut(), link_of) {
             Wake::Deadline => machine.handle_timeout(node.clock.now()).map_err(|f| failure(f, node))?,
             Wake::Event(e) => handle_event(machine, c, e, &mut |control, v, msg| trace.control(control, v, msg))?,
         }

@@ -41,7 +41,7 @@ pub struct LaunchRequest {
     pub clock: Clock,
     /// `--overrun-limit` (real time only).
     pub overrun_limit: Option<f64>,
-    /// The plant's tick thread (`--rt-priority`, `--cpu`; real time only).
+    /// The plant's tick thread (`--rt-priority`, `--cpu`, `--spin`; real time only).
     pub tick: crate::node::TickThread,
     /// The connection settings, the plant's endpoint among them.
     pub net: NetFlags,
@@ -58,13 +58,13 @@ pub struct LaunchRequest {
     pub restart: Option<f64>,
 }
 
-/// `--rt-priority` and `--cpu` shape the real-time plant's tick; a lockstep
+/// `--rt-priority`, `--cpu` and `--spin` shape the real-time plant's tick; a lockstep
 /// run has no tick, so they are refused there rather than ignored.
 pub fn check_tick(clock: Clock, tick: &crate::node::TickThread) -> Result<(), LaunchError> {
     if clock == Clock::Lockstep && tick.any() {
         return Err(LaunchError::Refused(
-            "--rt-priority and --cpu apply to --clock realtime: a lockstep run waits for every message and has no \
-             tick to schedule"
+            "--rt-priority, --cpu and --spin apply to --clock realtime: a lockstep run waits for every message and \
+             has no tick to schedule"
                 .into(),
         ));
     }
