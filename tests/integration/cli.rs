@@ -539,6 +539,9 @@ fn flags_a_command_cannot_use_are_refused_not_ignored() {
         "lockstep bench --periods",
         "--periods applies to `bench --clock realtime`",
     );
+    for (flag, value) in [("--spin", "100"), ("--repeat", "3"), ("--scenario", "s.toml")] {
+        refused(args!["bench", flag, value], flag, &format!("{flag} applies to `bench --clock realtime`"));
+    }
     refused(
         args!["bench", "--connect", "tcp/127.0.0.1:9"],
         "bench --connect in peer mode",

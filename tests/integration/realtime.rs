@@ -399,6 +399,38 @@ fn root_or_skip(what: &str) -> bool {
     false
 }
 
+/// `--spin` (the tick thread spins the last microseconds before each tick
+/// instead of sleeping) runs the same run: every tick, every row written
+/// by the recording thread, the plant saying what it did; lockstep and a
+/// margin outside 1 to 1000 µs are refused.
+#[test]
+fn a_spinning_tick_thread_runs_every_tick_and_spin_is_refused_where_it_means_nothing() {
+    let dir = support::tempdir();
+    let out = dir.path().join("spin");
+    let mut extra = vec!["--spin", "200"];
+    extra.extend(ANY_OVERRUN);
+    let o = launch_realtime(&scenario(), &out, "0.5", "spin", &extra);
+    o.assert_success("a real-time launch with --spin 200");
+    assert!(o.stderr.contains("spin_us=200"), "{}", support::tail(&o.stderr, 4000));
+    let summary = support::read_json(&out.join("summary.json"));
+    assert_eq!(u(&summary["realtime"]["ticks"]), 101, "every tick of 0.5 s at 5 ms: {summary:#}");
+    let rows = std::fs::read_to_string(out.join("timeseries.csv")).unwrap().lines().count();
+    assert_eq!(rows, 1 + 101, "a header and every tick's row");
+    let scen = scenario();
+    let o = support::run(args!["launch", &scen, "--out", &out, "--spin", "100"], dir.path(), Duration::from_secs(60));
+    o.assert_failure("lockstep launch with --spin");
+    assert!(o.stderr.contains("--rt-priority, --cpu and --spin apply to --clock realtime"), "{}", o.stderr);
+    for bad in ["0", "1001"] {
+        let o = support::run(
+            args!["plant", &scen, "--out", &out, "--clock", "realtime", "--spin", bad],
+            dir.path(),
+            Duration::from_secs(60),
+        );
+        o.assert_failure("--spin outside 1..=1000");
+        assert!(o.stderr.contains("--spin") && o.stderr.contains("1..=1000"), "{}", o.stderr);
+    }
+}
+
 /// `--rt-priority` and `--cpu` put the plant's tick thread under SCHED_FIFO,
 /// lock its memory and pin it, and the run goes on as without them; a plant
 /// that lacks CAP_SYS_NICE (root with it dropped from its bounding set, by

@@ -354,6 +354,17 @@ pub(crate) struct BenchArgs {
     /// the same for all; default 0.001,0.005).
     #[arg(long, value_delimiter = ',')]
     pub(crate) periods: Option<Vec<f64>>,
+    /// Realtime: launch this scenario, at its own period and horizon,
+    /// instead of the polygon workloads (e.g. scenarios/paper-example2.toml).
+    #[arg(long, value_name = "FILE")]
+    pub(crate) scenario: Option<PathBuf>,
+    /// Realtime: launch each workload this many times, each after its own
+    /// timer anchor (default 1).
+    #[arg(long, value_name = "N")]
+    pub(crate) repeat: Option<u32>,
+    /// Realtime: the launches' --spin, µs (see `launch --spin`).
+    #[arg(long, value_name = "US", value_parser = clap::value_parser!(u64).range(1..=1000))]
+    pub(crate) spin: Option<u64>,
 }
 
 /// `formation record --run ID --out FILE.mcap`: an observer that records one
@@ -775,7 +786,7 @@ mod tests {
             "delay-max hold-ade horizon jitter keep-delays latency loss out param param-range pos-range runs \
              seed set success-ade success-sigma threads vel-range",
         ),
-        ("bench", "agents agents-per-process clock connect iterations json mode periods steps zenoh-config"),
+        ("bench", "agents agents-per-process clock connect iterations json mode periods repeat scenario spin steps zenoh-config"),
         ("certs", "agents force out router"),
         ("bench-pong", "connect endpoint exit-with-parent listen mode run zenoh-config"),
         ("record", "connect connect-timeout endpoint listen mode out run zenoh-config"),

@@ -353,7 +353,12 @@ pub(crate) fn bench_cmd(a: &BenchArgs) -> Result<()> {
         mode: a.mode,
         connect: a.connect.clone(),
         periods: a.periods.clone(),
+        scenario: a.scenario.clone(),
+        repeat: a.repeat,
+        spin: a.spin,
     };
+    // Real time: how many launches exited 0, and how many next to a timer that held 98 %.
+    let mut runs = (0u32, 0u32, 0u32, 0u32);
     bench::run(&request, &mut |measured| {
         match measured {
         Measured::PingPong { round_trip: rtt, router } => {
@@ -375,12 +380,20 @@ pub(crate) fn bench_cmd(a: &BenchArgs) -> Result<()> {
             q.p99.unwrap_or(f64::NAN) * 1e6,
             q.max.unwrap_or(f64::NAN) * 1e6
         ),
-        Measured::Realtime { agents: n, period, within_200us, realtime: rt, failure } => {
+        Measured::Realtime { workload, agents: n, period, within_200us, timer_within_200us: anchor, realtime: rt, failure } => {
             let l = &rt.tick_lateness;
+            runs.0 += 1;
+            runs.1 += u32::from(failure.is_none());
+            if anchor >= 0.98 {
+                runs.2 += 1;
+                runs.3 += u32::from(failure.is_none());
+            }
             println!(
-                "realtime N = {n:>3} at {:.3} ms: {:5.1} % of ticks within 200 us, lateness p50 {:.0} us, p99 {:.0} us, max {:.0} us, {} of {} ticks overran a period{}",
+                "realtime {workload} N = {n:>3} at {:.3} ms: {:5.1} % of ticks within 200 us ({:+.2} points against the plant timer's {:.1} %), lateness p50 {:.0} us, p99 {:.0} us, max {:.0} us, {} of {} ticks overran a period{}",
                 period * 1e3,
                 within_200us * 100.0,
+                (within_200us - anchor) * 100.0,
+                anchor * 100.0,
                 l.p50.unwrap_or(f64::NAN) * 1e6,
                 l.p99.unwrap_or(f64::NAN) * 1e6,
                 l.max.unwrap_or(f64::NAN) * 1e6,
@@ -391,6 +404,12 @@ pub(crate) fn bench_cmd(a: &BenchArgs) -> Result<()> {
         }
     }
     })?;
+    if runs.0 > 1 {
+        println!(
+            "realtime: {} of {} launches exited 0; next to a plant timer holding 98 % within 200 us: {} of {}",
+            runs.1, runs.0, runs.3, runs.2
+        );
+    }
     Ok(())
 }
 

@@ -703,14 +703,20 @@ fn thread_cpu() -> Option<f64> {
     None
 }
 
+/// How often the real-time plant's recording thread takes the rows
+/// waiting for it: woken per row it would add a thousand wake-ups a second
+/// at Δ = 1 ms to the cores the tick shares; the status it publishes every
+/// 100 steps comes up to this much later.
+const RECORD_EVERY: Duration = Duration::from_millis(10);
+
 /// The real-time plant's recording thread: the metrics (σ_min among
 /// them), the CSV row, the MCAP record, the flush and the status every 100
 /// steps decide no control, so the tick thread only hands each step over
 /// (`rows`) and gets the buffers back (`spare`, no allocation per tick).
 /// It runs as the tick thread was made to (Zenoh's threads do too): at an
-/// equal SCHED_FIFO priority it never preempts a tick. Ends when `rows`
-/// closes, or on the first error (the tick thread then stops on its next
-/// step).
+/// equal SCHED_FIFO priority it never preempts a tick. Ends once `rows`
+/// closed and is drained, or on the first error (the tick thread then
+/// stops on its next step).
 fn record_rows(
     rows: mpsc::Receiver<DeferredRow>,
     spare: mpsc::Sender<DeferredRow>,
@@ -721,18 +727,19 @@ fn record_rows(
     let node = status.0;
     let mut pace = Pace::new(node);
     loop {
-        let left = pace.flush_at().map_or(Duration::from_secs(3600), |at| at.saturating_sub(node.clock.now()));
-        match rows.recv_timeout(left) {
-            Ok(mut row) => {
-                if let Some((k, t)) = row.record_into(recorder)? {
-                    pace.recorded(status, recorder, k, t, steps);
-                }
-                let _ = spare.send(row);
+        let mut row = match rows.try_recv() {
+            Ok(row) => row,
+            Err(mpsc::TryRecvError::Empty) => {
+                pace.tend(node, recorder)?;
+                std::thread::sleep(RECORD_EVERY);
+                continue;
             }
-            Err(mpsc::RecvTimeoutError::Timeout) => {}
-            Err(mpsc::RecvTimeoutError::Disconnected) => return Ok(()),
+            Err(mpsc::TryRecvError::Disconnected) => return Ok(()),
+        };
+        if let Some((k, t)) = row.record_into(recorder)? {
+            pace.recorded(status, recorder, k, t, steps);
         }
-        pace.tend(node, recorder)?;
+        let _ = spare.send(row);
     }
 }
 

@@ -42,6 +42,13 @@ pub struct BenchRequest {
     pub connect: Option<String>,
     /// Realtime: the control period of each agent count, s (default 1 ms, 5 ms).
     pub periods: Option<Vec<f64>>,
+    /// Realtime: launch this scenario (at its own period and horizon)
+    /// instead of the polygon workloads.
+    pub scenario: Option<PathBuf>,
+    /// Realtime: launches of each workload, each after its own timer anchor (default 1).
+    pub repeat: Option<u32>,
+    /// Realtime: the launches' `--spin`, µs.
+    pub spin: Option<u64>,
 }
 
 /// One lockstep launch, measured.
@@ -86,12 +93,17 @@ pub enum Measured<'a> {
     },
     /// One real-time launch.
     Realtime {
+        /// The workload: `polygon` or the scenario's name.
+        workload: &'a str,
         /// Agents.
         agents: usize,
         /// The control period, s.
         period: f64,
         /// The share of ticks started within 200 µs.
         within_200us: f64,
+        /// The anchor: the share of the bare timer thread with the plant's
+        /// timer slack, measured just before this launch.
+        timer_within_200us: f64,
         /// The plant's account.
         realtime: &'a Realtime,
         /// Why the run failed, if it did.
@@ -118,6 +130,11 @@ pub fn run(request: &BenchRequest, report: &mut dyn FnMut(Measured<'_>)) -> Resu
             ("--mode", request.mode.is_some()),
             ("--connect", request.connect.is_some()),
         ];
+        if request.scenario.is_some() && request.periods.is_some() {
+            return Err(refused(
+                "--periods applies to the polygon workloads: --scenario runs at its own control period".into(),
+            ));
+        }
         if let Some((flag, _)) = lockstep_only.iter().find(|(_, given)| *given) {
             return Err(refused(format!(
                 "{flag} applies to the lockstep bench: `bench --clock realtime` launches its runs on loopback \
@@ -126,6 +143,14 @@ pub fn run(request: &BenchRequest, report: &mut dyn FnMut(Measured<'_>)) -> Resu
         }
         let periods = request.periods.clone().unwrap_or_else(|| vec![0.001, 0.005]);
         return realtime(request, &periods, report);
+    }
+    let realtime_only = [
+        ("--scenario", request.scenario.is_some()),
+        ("--repeat", request.repeat.is_some()),
+        ("--spin", request.spin.is_some()),
+    ];
+    if let Some((flag, _)) = realtime_only.iter().find(|(_, given)| *given) {
+        return Err(refused(format!("{flag} applies to `bench --clock realtime`: a lockstep step has no tick")));
     }
     if request.periods.is_some() {
         return Err(refused(
@@ -263,13 +288,23 @@ fn lockstep(
     Ok(())
 }
 
+/// A real-time benchmark's workload: a scenario file to launch.
+struct Workload {
+    name: String,
+    agents: usize,
+    period: f64,
+    path: PathBuf,
+}
+
 /// For each (N, Δ), a real-time launch of the polygon workload for `steps`
-/// ticks, read back from its summary.json; first, as the anchor of the same
-/// run, the lateness of a bare thread timer (what the plant's loop waits
-/// with) and of a tokio timer at Δ.
+/// ticks (or of `--scenario` at its own period and horizon), read back
+/// from its summary.json, `--repeat` times; before each launch, as its
+/// anchor in the same minutes, the lateness of a bare thread timer with
+/// the default slack and with the plant's (what the plant's loop waits
+/// with), and before the first a tokio timer at Δ.
 fn realtime(request: &BenchRequest, periods: &[f64], report: &mut dyn FnMut(Measured<'_>)) -> Result<(), BenchError> {
     let (agents, ticks) = (&request.agents, request.steps);
-    if !(periods.len() == 1 || periods.len() == agents.len()) {
+    if request.scenario.is_none() && !(periods.len() == 1 || periods.len() == agents.len()) {
         return Err(refused(format!(
             "--periods: give one period, or one per --agents entry ({} given for {} agent counts)",
             periods.len(),
@@ -279,53 +314,103 @@ fn realtime(request: &BenchRequest, periods: &[f64], report: &mut dyn FnMut(Meas
     if let Some(p) = periods.iter().find(|p| !(p.is_finite() && **p > 0.0)) {
         return Err(refused(format!("--periods: {p} is not a positive number of seconds")));
     }
+    let repeat = request.repeat.unwrap_or(1);
+    if repeat == 0 {
+        return Err(refused("--repeat: at least 1".into()));
+    }
     let ticks32 = u32::try_from(ticks).map_err(|e| refused(format!("--steps: too many ticks: {e}")))?;
     let dir = std::env::temp_dir().join(format!("formation-bench-rt-{}", std::process::id()));
     std::fs::create_dir_all(&dir).map_err(io(format!("{}: cannot create", dir.display())))?;
+    let workloads = match &request.scenario {
+        Some(path) => {
+            let text =
+                std::fs::read_to_string(path).map_err(io(format!("--scenario {}: cannot read", path.display())))?;
+            let s = formation_core::scenario::Scenario::from_toml(&text, &path.display().to_string())
+                .map_err(|e| refused(format!("--scenario: {e}")))?;
+            vec![Workload {
+                name: s.raw.name.clone(),
+                agents: s.agent_count(),
+                period: s.control_period(),
+                path: path.clone(),
+            }]
+        }
+        None => {
+            let mut w = Vec::new();
+            for (i, &n) in agents.iter().enumerate() {
+                let period = periods[if periods.len() == 1 { 0 } else { i }];
+                let path = dir.join(format!("polygon-{n}.toml"));
+                std::fs::write(&path, polygon_scenario_at(n, ticks as f64 * period, period))
+                    .map_err(io(format!("{}: cannot write", path.display())))?;
+                w.push(Workload { name: "polygon".into(), agents: n, period, path });
+            }
+            w
+        }
+    };
     let on_time = |rt: &Realtime| 1.0 - rt.ticks_late as f64 / rt.ticks.max(1) as f64;
     let mut results = Vec::new();
-    for (i, &n) in agents.iter().enumerate() {
-        let period = periods[if periods.len() == 1 { 0 } else { i }];
-        let dt = Duration::from_secs_f64(period);
-        let mut anchors = serde_json::Map::new();
-        let timers = [("thread", TickTimer::Thread), ("plant", TickTimer::ThreadLowSlack), ("tokio", TickTimer::Tokio)];
-        for (name, timer) in timers {
-            let mut late = tick_lateness(timer, dt, ticks32.min(2000))?;
-            let within = late.iter().filter(|&&l| l <= 200e-6).count() as f64 / late.len().max(1) as f64;
-            let q = Quantiles::of(&mut late);
-            report(Measured::Timer { name, period, within_200us: within, lateness: &q });
-            anchors.insert(name.into(), serde_json::json!({ "within_200us": within, "lateness": q }));
+    for w in &workloads {
+        let dt = Duration::from_secs_f64(w.period);
+        for r in 0..repeat {
+            let mut anchors = serde_json::Map::new();
+            let mut timers = vec![("thread", TickTimer::Thread), ("plant", TickTimer::ThreadLowSlack)];
+            if r == 0 {
+                timers.push(("tokio", TickTimer::Tokio));
+            }
+            let mut anchor = f64::NAN;
+            for (name, timer) in timers {
+                let mut late = tick_lateness(timer, dt, ticks32.min(2000))?;
+                let within = late.iter().filter(|&&l| l <= 200e-6).count() as f64 / late.len().max(1) as f64;
+                if timer == TickTimer::ThreadLowSlack {
+                    anchor = within;
+                }
+                let q = Quantiles::of(&mut late);
+                report(Measured::Timer { name, period: w.period, within_200us: within, lateness: &q });
+                anchors.insert(name.into(), serde_json::json!({ "within_200us": within, "lateness": q }));
+            }
+            let out = dir.join(format!("run-{}-{r}", w.agents));
+            let mut launch = Command::new(&request.exe);
+            launch
+                .args(["launch", &w.path.display().to_string(), "--out", &out.display().to_string()])
+                .args(["--run", &format!("bench-rt-{}-{}-{r}", std::process::id(), w.agents), "--clock", "realtime"])
+                .args(["--endpoint", &free_loopback_endpoint()?, "--no-plot"]);
+            if let Some(us) = request.spin {
+                launch.args(["--spin", &us.to_string()]);
+            }
+            let status = launch.stdout(Stdio::null()).stderr(Stdio::null()).status().map_err(io("running launch"))?;
+            let summary = output::read_summary(&out)?
+                .ok_or_else(|| BenchError::Failed(format!("{}: no summary.json", out.display())))?;
+            let rt = summary
+                .realtime
+                .ok_or_else(|| BenchError::Failed(format!("{}: no realtime account", out.display())))?;
+            let failure = match (summary.failure, status.success()) {
+                (_, true) => None,
+                (Some(f), false) => Some(f),
+                (None, false) => Some(status.to_string()),
+            };
+            let within = on_time(&rt);
+            report(Measured::Realtime {
+                workload: &w.name,
+                agents: w.agents,
+                period: w.period,
+                within_200us: within,
+                timer_within_200us: anchor,
+                realtime: &rt,
+                failure,
+            });
+            results.push(serde_json::json!({
+                "workload": w.name,
+                "agents": w.agents,
+                "period": w.period,
+                "spin_us": request.spin,
+                "within_200us": within,
+                "timer_within_200us": anchor,
+                "points_behind_timer": (anchor - within) * 100.0,
+                "realtime": rt,
+                "anchors": anchors,
+                "run_succeeded": status.success(),
+            }));
+            let _ = std::fs::remove_dir_all(&out);
         }
-        let path = dir.join(format!("polygon-{n}.toml"));
-        std::fs::write(&path, polygon_scenario_at(n, ticks as f64 * period, period))
-            .map_err(io(format!("{}: cannot write", path.display())))?;
-        let out = dir.join(format!("run-{n}"));
-        let status = Command::new(&request.exe)
-            .args(["launch", &path.display().to_string(), "--out", &out.display().to_string()])
-            .args(["--run", &format!("bench-rt-{}-{n}", std::process::id()), "--clock", "realtime"])
-            .args(["--endpoint", &free_loopback_endpoint()?, "--no-plot"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .status()
-            .map_err(io("running launch"))?;
-        let summary = output::read_summary(&out)?
-            .ok_or_else(|| BenchError::Failed(format!("{}: no summary.json", out.display())))?;
-        let rt =
-            summary.realtime.ok_or_else(|| BenchError::Failed(format!("{}: no realtime account", out.display())))?;
-        let failure = match (summary.failure, status.success()) {
-            (_, true) => None,
-            (Some(f), false) => Some(f),
-            (None, false) => Some(status.to_string()),
-        };
-        report(Measured::Realtime { agents: n, period, within_200us: on_time(&rt), realtime: &rt, failure });
-        results.push(serde_json::json!({
-            "agents": n,
-            "period": period,
-            "within_200us": on_time(&rt),
-            "realtime": rt,
-            "anchors": anchors,
-            "run_succeeded": status.success(),
-        }));
     }
     let _ = std::fs::remove_dir_all(&dir);
     if let Some(path) = &request.json {
@@ -351,6 +436,9 @@ mod tests {
             mode: None,
             connect: None,
             periods: None,
+            scenario: None,
+            repeat: None,
+            spin: None,
         }
     }
 
@@ -375,6 +463,16 @@ mod tests {
         assert_eq!(m, "--periods: give one period, or one per --agents entry (3 given for 2 agent counts)");
         let m = refusal(&BenchRequest { periods: Some(vec![0.001, -1.0]), ..rt });
         assert_eq!(m, "--periods: -1 is not a positive number of seconds");
+        let m = refusal(&BenchRequest { spin: Some(100), ..request(Clock::Lockstep) });
+        assert!(m.starts_with("--spin applies to `bench --clock realtime`"), "{m}");
+        let m = refusal(&BenchRequest { repeat: Some(0), ..request(Clock::Realtime) });
+        assert_eq!(m, "--repeat: at least 1");
+        let m = refusal(&BenchRequest {
+            scenario: Some("s.toml".into()),
+            periods: Some(vec![0.001]),
+            ..request(Clock::Realtime)
+        });
+        assert!(m.starts_with("--periods applies to the polygon workloads"), "{m}");
         let m = refusal(&BenchRequest { agents: vec![4, 101], ..request(Clock::Lockstep) });
         assert!(m.starts_with("--agents 101: above 100 agents"), "{m}");
     }
