@@ -432,7 +432,8 @@ fn a_spinning_tick_thread_runs_every_tick_and_spin_is_refused_where_it_means_not
 }
 
 /// `--rt-priority` and `--cpu` put the plant's tick thread under SCHED_FIFO,
-/// lock its memory and pin it, and the run goes on as without them; a plant
+/// lock its memory and pin it, and the run goes on as without them (spinning
+/// too); a plant
 /// that lacks CAP_SYS_NICE (root with it dropped from its bounding set, by
 /// util-linux's `setpriv`) is refused before it starts, saying what it needs.
 #[test]
@@ -442,8 +443,9 @@ fn the_tick_thread_runs_under_sched_fifo_where_allowed_and_is_refused_clearly_wh
     }
     let dir = support::tempdir();
     let out = dir.path().join("fifo");
-    let o = launch_realtime(&scenario(), &out, "0.5", "fifo", &["--rt-priority", "10", "--cpu", "0"]);
-    o.assert_success("a real-time launch with --rt-priority 10 --cpu 0");
+    // Spinning under SCHED_FIFO yields to Zenoh's threads of the same priority on that CPU.
+    let o = launch_realtime(&scenario(), &out, "0.5", "fifo", &["--rt-priority", "10", "--cpu", "0", "--spin", "100"]);
+    o.assert_success("a real-time launch with --rt-priority 10 --cpu 0 --spin 100");
     assert!(
         o.stderr.contains("plant: tick thread pinned to CPU 0, SCHED_FIFO priority 10, memory locked"),
         "{}",

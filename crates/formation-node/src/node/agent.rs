@@ -320,7 +320,7 @@ fn agents_session(
             Topic::Broadcast => Some((Link::LeaderBroadcast, u64::from(first) - 1)),
             _ => None,
         };
-        let event = match node.wait_through(deadline, Duration::ZERO, injector.as_mut(), link_of) {
+        let event = match node.wait_through(deadline, super::Spin::NONE, injector.as_mut(), link_of) {
             Wake::Deadline => {
                 hosted.handle_timeouts(now).map_err(|f| failure(f, node))?;
                 continue;

@@ -93,7 +93,7 @@ fn leader_session(
         // [network] on real links: the tracking agent's state is instance N of plant_state.
         let link_of =
             |topic: &Topic| matches!(topic, Topic::State(_)).then_some((Link::PlantState, u64::from(setup.agents)));
-        match node.wait_through(leader.machine.poll_timeout(), Duration::ZERO, injector.as_mut(), link_of) {
+        match node.wait_through(leader.machine.poll_timeout(), super::Spin::NONE, injector.as_mut(), link_of) {
             Wake::Deadline => {
                 if let Err(f) = leader.machine.handle_timeout(now) {
                     break Err(failure(f, node));

@@ -345,6 +345,24 @@ impl ProcessClock {
     }
 }
 
+/// How the end of a real-time tick's wait is spent ([`Node::wait_spinning`]).
+#[derive(Debug, Clone, Copy, Default)]
+struct Spin {
+    /// Awake and spinning this long before the deadline (zero: asleep to it).
+    margin: Duration,
+    /// Spin with `sched_yield`: under SCHED_FIFO a busy loop would keep
+    /// Zenoh's threads of the same priority (they inherit the tick
+    /// thread's) off its CPU, so a control arriving in the margin would
+    /// wait for the tick; a normal thread only spins (a yield would hand
+    /// the CPU to another process for its slice).
+    yields: bool,
+}
+
+impl Spin {
+    /// Asleep to the deadline.
+    const NONE: Spin = Spin { margin: Duration::ZERO, yields: false };
+}
+
 /// What waiting for the next event gave.
 enum Wake {
     Event(Event),
@@ -593,15 +611,16 @@ impl Node {
         }
     }
 
-    /// [`Node::wait`] that sleeps only until `spin` before `deadline` and
-    /// spins the rest, looking at the inbox without blocking: a timed
-    /// wake-up comes as late as the scheduler makes it, a thread already
-    /// running sees its instant at once. `spin` zero: [`Node::wait`].
-    fn wait_spinning(&self, deadline: Option<Duration>, spin: Duration) -> Wake {
-        let Some(until) = deadline.filter(|_| !spin.is_zero()) else { return self.wait(deadline) };
+    /// [`Node::wait`] that sleeps only until `spin.margin` before
+    /// `deadline` and spins the rest, looking at the inbox without
+    /// blocking: a timed wake-up comes as late as the scheduler makes it, a
+    /// thread already running sees its instant at once. A zero margin:
+    /// [`Node::wait`].
+    fn wait_spinning(&self, deadline: Option<Duration>, spin: Spin) -> Wake {
+        let Some(until) = deadline.filter(|_| !spin.margin.is_zero()) else { return self.wait(deadline) };
         let left = until.saturating_sub(self.clock.now());
-        if left > spin {
-            if let Ok(e) = self.events.recv_timeout(left - spin) {
+        if left > spin.margin {
+            if let Ok(e) = self.events.recv_timeout(left - spin.margin) {
                 return Wake::Event(e);
             }
         }
@@ -612,7 +631,11 @@ impl Node {
             if self.clock.now() >= until {
                 return Wake::Deadline;
             }
-            std::hint::spin_loop();
+            if spin.yields {
+                std::thread::yield_now();
+            } else {
+                std::hint::spin_loop();
+            }
         }
     }
 
@@ -624,7 +647,7 @@ impl Node {
     fn wait_through(
         &self,
         deadline: Option<Duration>,
-        spin: Duration,
+        spin: Spin,
         injector: Option<&mut Injector>,
         link_of: impl Fn(&Topic) -> Option<(Link, u64)>,
     ) -> Wake {
@@ -636,7 +659,7 @@ impl Node {
             }
             let next = injector.next_due();
             let until = [deadline, next].into_iter().flatten().min();
-            let spin = if next.is_some_and(|n| deadline.is_none_or(|d| n < d)) { Duration::ZERO } else { spin };
+            let spin = if next.is_some_and(|n| deadline.is_none_or(|d| n < d)) { Spin::NONE } else { spin };
             match self.wait_spinning(until, spin) {
                 Wake::Deadline if deadline.is_some_and(|d| self.clock.now() >= d) => return Wake::Deadline,
                 Wake::Deadline => {}

@@ -103,7 +103,8 @@ pub fn run_plant(
                 super::set_timer_slack(super::TICK_TIMER_SLACK);
                 let mut injector = scenario.network.map(Injector::new);
                 let period = Duration::from_secs_f64(scenario.control_period());
-                let tick = Tick { period, spin: opts.tick.spin() };
+                let spin = super::Spin { margin: opts.tick.spin(), yields: opts.tick.rt_priority.is_some() };
+                let tick = Tick { period, spin };
                 let r = realtime_loop(&mut machine, &c, &mut recorder, tick, injector.as_mut(), &mut trace);
                 trace.injected = injector.map(|i| i.counts().clone());
                 if r.is_ok() {
@@ -675,7 +676,7 @@ impl RealtimeTrace {
 #[derive(Debug, Clone, Copy)]
 struct Tick {
     period: Duration,
-    spin: Duration,
+    spin: super::Spin,
 }
 
 /// How the tick thread spent a real-time run: what tells a late tick whose
@@ -782,7 +783,7 @@ fn realtime_loop(
         tracing::info!(
             cpu_s = b - a,
             share = (b - a) / wall.max(1e-9),
-            spin_us = tick.spin.as_micros() as u64,
+            spin_us = tick.spin.margin.as_micros() as u64,
             late_waiting = account.late_waiting,
             late_busy = account.late_busy,
             "plant: tick thread CPU time over the run; late ticks whose thread was waiting at their instant \
@@ -823,7 +824,7 @@ fn tick_loop(
             tracing::info!(
                 steps,
                 period_ms = tick.period.as_secs_f64() * 1e3,
-                spin_us = tick.spin.as_micros() as u64,
+                spin_us = tick.spin.margin.as_micros() as u64,
                 "plant: everyone is here, ticking on the wall clock"
             );
         }
@@ -864,7 +865,7 @@ fn tick_loop(
         }
         // The machine's deadline includes its next tick; only the tick is spun for.
         let deadline = machine.poll_timeout();
-        let spin = if deadline.is_some() && deadline == machine.tick_due() { tick.spin } else { Duration::ZERO };
+        let spin = if deadline.is_some() && deadline == machine.tick_due() { tick.spin } else { super::Spin::NONE };
         waiting_since = node.clock.now();
         match node.wait_through(deadline, spin, injector.as_deref_mut(), link_of) {
             Wake::Deadline => machine.handle_timeout(node.clock.now()).map_err(|f| failure(f, node))?,
