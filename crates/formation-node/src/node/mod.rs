@@ -124,6 +124,16 @@ impl TickThread {
         v
     }
 
+    /// The calling thread's scheduling before [`TickThread::apply`], for
+    /// the threads the tick thread starts to go back to.
+    pub fn unticked(&self) -> Unticked {
+        Unticked {
+            tick: *self,
+            #[cfg(target_os = "linux")]
+            cpus: nix::sched::sched_getaffinity(nix::unistd::Pid::from_raw(0)).ok(),
+        }
+    }
+
     /// Applies it to the calling thread; what was done (for the log), or
     /// why it cannot be, naming the flag and what the process lacks.
     pub fn apply(&self) -> Result<Vec<String>, String> {
@@ -171,6 +181,44 @@ impl TickThread {
             return Err("--rt-priority and --cpu are for Linux".into());
         }
         Ok(done)
+    }
+}
+
+/// A thread's scheduling before [`TickThread::apply`]. Threads inherit
+/// their creator's policy and CPUs (Zenoh's, started after it, run as the
+/// tick thread does); a helper of the tick's that does not decide a
+/// control (the plant's recording) goes back to this with
+/// [`Unticked::restore`], so that it is neither on the tick's CPU nor at
+/// its SCHED_FIFO priority, where it would hold a tick up until it blocks.
+#[derive(Debug, Clone)]
+pub struct Unticked {
+    tick: TickThread,
+    #[cfg(target_os = "linux")]
+    cpus: Option<nix::sched::CpuSet>,
+}
+
+impl Unticked {
+    /// Puts the calling thread back (normal policy at nice 0, the CPUs
+    /// from before); what cannot be is logged, and the thread runs on.
+    pub fn restore(&self) {
+        #[cfg(target_os = "linux")]
+        {
+            use thread_priority::unix::{
+                set_thread_priority_and_policy, thread_native_id, NormalThreadSchedulePolicy, ThreadSchedulePolicy,
+            };
+            if let (Some(_), Some(cpus)) = (self.tick.cpu, &self.cpus) {
+                if let Err(e) = nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(0), cpus) {
+                    tracing::warn!("a helper of the tick thread stays on its CPU: {e}");
+                }
+            }
+            if self.tick.rt_priority.is_some() {
+                let normal = ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Other);
+                let nice_0 = thread_priority::ThreadPriority::Os(Default::default());
+                if let Err(e) = set_thread_priority_and_policy(thread_native_id(), nice_0, normal) {
+                    tracing::warn!("a helper of the tick thread stays under SCHED_FIFO: {e}");
+                }
+            }
+        }
     }
 }
 

@@ -50,6 +50,8 @@ pub fn run_plant(
     let mut machine = PlantMachine::new(plant, scenario.steps, Some(opts.timeouts()))
         .with_events(scenario.removals(), scenario.leader_handovers());
     let realtime = opts.clock == Clock::Realtime;
+    // How this thread runs before the tick's scheduling: the recording thread's.
+    let unticked = opts.tick.unticked();
     if realtime && scenario.timeline.is_some() {
         return Err(NodeError::BadSetup {
             process: Process::Plant,
@@ -104,7 +106,7 @@ pub fn run_plant(
                 let mut injector = scenario.network.map(Injector::new);
                 let period = Duration::from_secs_f64(scenario.control_period());
                 let spin = super::Spin { margin: opts.tick.spin(), yields: opts.tick.rt_priority.is_some() };
-                let tick = Tick { period, spin };
+                let tick = Tick { period, spin, unticked: &unticked };
                 let r = realtime_loop(&mut machine, &c, &mut recorder, tick, injector.as_mut(), &mut trace);
                 trace.injected = injector.map(|i| i.counts().clone());
                 if r.is_ok() {
@@ -674,9 +676,11 @@ impl RealtimeTrace {
 /// The real-time plant's schedule: the control period, and how long
 /// before each tick its thread stops sleeping and spins (`--spin`).
 #[derive(Debug, Clone, Copy)]
-struct Tick {
+struct Tick<'a> {
     period: Duration,
     spin: super::Spin,
+    /// What the recording thread goes back to.
+    unticked: &'a super::Unticked,
 }
 
 /// How the tick thread spent a real-time run: what tells a late tick whose
@@ -714,8 +718,8 @@ const RECORD_EVERY: Duration = Duration::from_millis(10);
 /// them), the CSV row, the MCAP record, the flush and the status every 100
 /// steps decide no control, so the tick thread only hands each step over
 /// (`rows`) and gets the buffers back (`spare`, no allocation per tick).
-/// It runs as the tick thread was made to (Zenoh's threads do too): at an
-/// equal SCHED_FIFO priority it never preempts a tick. Ends once `rows`
+/// It runs as the process did before `--rt-priority` and `--cpu` (see
+/// [`super::Unticked`]). Ends once `rows`
 /// closed and is drained, or on the first error (the tick thread then
 /// stops on its next step).
 fn record_rows(
@@ -756,7 +760,7 @@ fn realtime_loop(
     machine: &mut PlantMachine,
     c: &PlantConnection,
     recorder: &mut RunRecorder,
-    tick: Tick,
+    tick: Tick<'_>,
     injector: Option<&mut Injector>,
     trace: &mut RealtimeTrace,
 ) -> Result<(), NodeError> {
@@ -770,7 +774,10 @@ fn realtime_loop(
     let result = std::thread::scope(|scope| {
         let writer = std::thread::Builder::new()
             .name("plant-record".into())
-            .spawn_scoped(scope, move || record_rows(rows, spare, recorder, status, steps))
+            .spawn_scoped(scope, move || {
+                tick.unticked.restore();
+                record_rows(rows, spare, recorder, status, steps)
+            })
             .map_err(|e| NodeError::TickThread(format!("the recording thread did not start: {e}")))?;
         let ticked = tick_loop(machine, c, tick, injector, trace, (rows_tx, spare_rx), &mut account);
         // The rows' channel closed: the writer records what it holds and ends.
@@ -799,7 +806,7 @@ fn realtime_loop(
 fn tick_loop(
     machine: &mut PlantMachine,
     c: &PlantConnection,
-    tick: Tick,
+    tick: Tick<'_>,
     mut injector: Option<&mut Injector>,
     trace: &mut RealtimeTrace,
     (rows, spare): (mpsc::Sender<DeferredRow>, mpsc::Receiver<DeferredRow>),
