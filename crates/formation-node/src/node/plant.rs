@@ -684,15 +684,18 @@ struct Tick<'a> {
 }
 
 /// How the tick thread spent a real-time run: what tells a late tick whose
-/// thread was still at work from one the OS woke late, and what the
+/// thread was in its wait at the instant from one whose thread had woken
+/// before it (for a message) and was not back in time, and what the
 /// thread's CPU time was (the cost of `--spin`).
 #[derive(Debug, Default)]
 struct TickAccount {
-    /// Late ticks whose thread was waiting at their instant (asleep or
-    /// spinning): the OS ran it late.
-    late_waiting: u64,
-    /// Late ticks whose thread was still handling something at their instant.
-    late_busy: u64,
+    /// Late ticks whose thread was in its wait (asleep or spinning) at
+    /// their instant: the OS ran it late.
+    late_asleep: u64,
+    /// Late ticks whose thread had woken before their instant and was not
+    /// back in its wait by then: handling a message takes microseconds, so
+    /// it was mostly preempted meanwhile.
+    late_awake: u64,
 }
 
 /// User + system CPU time of the calling thread, s (Linux; elsewhere `None`).
@@ -791,10 +794,10 @@ fn realtime_loop(
             cpu_s = b - a,
             share = (b - a) / wall.max(1e-9),
             spin_us = tick.spin.margin.as_micros() as u64,
-            late_waiting = account.late_waiting,
-            late_busy = account.late_busy,
-            "plant: tick thread CPU time over the run; late ticks whose thread was waiting at their instant \
-             (the OS ran it late) and whose thread was still busy"
+            late_asleep = account.late_asleep,
+            late_awake = account.late_awake,
+            "plant: tick thread CPU time over the run; late ticks whose thread was in its wait at their instant \
+             (the OS woke it late) and whose thread had woken before it, for a message, and was not back"
         );
     }
     result
@@ -820,9 +823,9 @@ fn tick_loop(
         Topic::Control(i) | Topic::Controls(i) => Some((Link::AgentControl, u64::from(*i).saturating_sub(1))),
         _ => None,
     };
-    // When the thread last went to wait: a late tick whose instant came
-    // after it was waiting; one whose instant came before, busy.
-    let mut waiting_since = Duration::ZERO;
+    // When the thread last went to wait and came back from it: a late tick
+    // whose instant fell in between found it waiting; any other, busy.
+    let (mut waiting_since, mut woke) = (Duration::ZERO, Duration::ZERO);
     loop {
         let now = node.clock.now();
         let due = machine.tick_due();
@@ -852,10 +855,10 @@ fn tick_loop(
                     let due = due.unwrap_or(now);
                     let late = now.saturating_sub(due);
                     if late > LATE_LIMIT {
-                        if waiting_since <= due {
-                            account.late_waiting += 1;
+                        if waiting_since <= due && due <= woke {
+                            account.late_asleep += 1;
                         } else {
-                            account.late_busy += 1;
+                            account.late_awake += 1;
                         }
                     }
                     trace.tick(late, tick.period)
@@ -874,7 +877,9 @@ fn tick_loop(
         let deadline = machine.poll_timeout();
         let spin = if deadline.is_some() && deadline == machine.tick_due() { tick.spin } else { super::Spin::NONE };
         waiting_since = node.clock.now();
-        match node.wait_through(deadline, spin, injector.as_deref_mut(), link_of) {
+        let wake = node.wait_through(deadline, spin, injector.as_deref_mut(), link_of);
+        woke = node.clock.now();
+        match wake {
             Wake::Deadline => machine.handle_timeout(node.clock.now()).map_err(|f| failure(f, node))?,
             Wake::Event(e) => handle_event(machine, c, e, &mut |control, v, msg| trace.control(control, v, msg))?,
         }
