@@ -388,6 +388,17 @@ pub(crate) struct BenchArgs {
     /// the same for all; default 0.001,0.005).
     #[arg(long, value_delimiter = ',')]
     pub(crate) periods: Option<Vec<f64>>,
+    /// Realtime: launch this scenario, at its own period and horizon,
+    /// instead of the polygon workloads (e.g. scenarios/paper-example2.toml).
+    #[arg(long, value_name = "FILE")]
+    pub(crate) scenario: Option<PathBuf>,
+    /// Realtime: launch each workload this many times, each after its own
+    /// timer anchor (default 1).
+    #[arg(long, value_name = "N")]
+    pub(crate) repeat: Option<u32>,
+    /// Realtime: the launches' --spin, µs (see `launch --spin`).
+    #[arg(long, value_name = "US", value_parser = clap::value_parser!(u64).range(1..=1000))]
+    pub(crate) spin: Option<u64>,
 }
 
 /// `formation record --run ID --out FILE.mcap`: an observer that records one
@@ -451,6 +462,12 @@ pub(crate) struct ClockArgs {
     /// With --clock realtime: pin the plant's tick thread to this CPU (0-based).
     #[arg(long, value_name = "N")]
     pub(crate) cpu: Option<usize>,
+    /// With --clock realtime: the plant's tick thread sleeps until this
+    /// many microseconds before each tick and spins the rest, which costs
+    /// CPU (up to 1000) the agents may need on a small machine
+    /// (docs/realtime.md).
+    #[arg(long, value_name = "US", value_parser = clap::value_parser!(u64).range(1..=1000))]
+    pub(crate) spin: Option<u64>,
 }
 
 impl ClockArgs {
@@ -461,7 +478,11 @@ impl ClockArgs {
 
     /// The plant's tick thread settings.
     pub(crate) fn tick(&self) -> formation_runtime::node::TickThread {
-        formation_runtime::node::TickThread { rt_priority: self.rt_priority, cpu: self.cpu }
+        formation_runtime::node::TickThread {
+            rt_priority: self.rt_priority,
+            cpu: self.cpu,
+            spin: self.spin.map(std::time::Duration::from_micros),
+        }
     }
 }
 
@@ -778,12 +799,12 @@ mod tests {
         (
             "launch",
             "agents-per-process clock connect cpu endpoint horizon listen mode no-plot out overrun-limit record \
-             rejoin-timeout restart rt-priority run set startup-timeout step-timeout zenoh-config zenoh-config-dir",
+             rejoin-timeout restart rt-priority run set spin startup-timeout step-timeout zenoh-config zenoh-config-dir",
         ),
         (
             "plant",
             "clock connect cpu endpoint exit-with-parent horizon listen mode on-loss out overrun-limit record \
-             rejoin-timeout rt-priority run set startup-timeout step-timeout zenoh-config",
+             rejoin-timeout rt-priority run set spin startup-timeout step-timeout zenoh-config",
         ),
         (
             "leader",
@@ -803,7 +824,7 @@ mod tests {
             "delay-max hold-ade horizon jitter keep-delays latency loss out param param-range pos-range runs \
              seed set success-ade success-sigma threads vel-range",
         ),
-        ("bench", "agents agents-per-process clock connect iterations json mode periods steps zenoh-config"),
+        ("bench", "agents agents-per-process clock connect iterations json mode periods repeat scenario spin steps zenoh-config"),
         ("certs", "agents force out router"),
         ("bench-pong", "connect endpoint exit-with-parent listen mode run zenoh-config"),
         ("record", "connect connect-timeout endpoint listen mode out run zenoh-config"),
@@ -847,6 +868,8 @@ mod tests {
                 tick: formation_runtime::node::TickThread {
                     rt_priority: (clock == formation_core::messages::Clock::Realtime).then_some(20),
                     cpu: (clock == formation_core::messages::Clock::Realtime).then_some(1),
+                    spin: (clock == formation_core::messages::Clock::Realtime)
+                        .then_some(std::time::Duration::from_micros(100)),
                 },
                 endpoint_claim: None,
             };

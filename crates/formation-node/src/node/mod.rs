@@ -85,19 +85,28 @@ pub struct NodeOptions {
 
 /// How the real-time plant's tick thread runs: under SCHED_FIFO at
 /// `rt_priority` with the process's memory locked (no page fault inside a
-/// tick), and pinned to CPU `cpu`. The defaults change nothing.
+/// tick), pinned to CPU `cpu`, and spinning the last `spin` before each
+/// tick instead of sleeping. The defaults change nothing.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct TickThread {
     /// SCHED_FIFO priority, 1 to 99.
     pub rt_priority: Option<u8>,
     /// The CPU (0-based) the thread runs on.
     pub cpu: Option<usize>,
+    /// Sleep until this long before each tick, spin the rest (`--spin`;
+    /// docs/realtime.md measures what it buys and costs).
+    pub spin: Option<Duration>,
 }
 
 impl TickThread {
     /// Whether anything is asked.
     pub fn any(&self) -> bool {
-        self.rt_priority.is_some() || self.cpu.is_some()
+        self.rt_priority.is_some() || self.cpu.is_some() || self.spin.is_some()
+    }
+
+    /// How long before each tick the thread stops sleeping (zero: it sleeps to the tick).
+    pub fn spin(&self) -> Duration {
+        self.spin.unwrap_or(Duration::ZERO)
     }
 
     /// The flags that ask for it again (a launch's plant command line).
@@ -109,7 +118,20 @@ impl TickThread {
         if let Some(c) = self.cpu {
             v.extend(["--cpu".to_string(), c.to_string()]);
         }
+        if let Some(s) = self.spin {
+            v.extend(["--spin".to_string(), s.as_micros().to_string()]);
+        }
         v
+    }
+
+    /// The calling thread's scheduling before [`TickThread::apply`], for
+    /// the threads the tick thread starts to go back to.
+    pub fn unticked(&self) -> Unticked {
+        Unticked {
+            tick: *self,
+            #[cfg(target_os = "linux")]
+            cpus: nix::sched::sched_getaffinity(nix::unistd::Pid::from_raw(0)).ok(),
+        }
     }
 
     /// Applies it to the calling thread; what was done (for the log), or
@@ -155,10 +177,48 @@ impl TickThread {
             }
         }
         #[cfg(not(target_os = "linux"))]
-        if self.any() {
+        if self.rt_priority.is_some() || self.cpu.is_some() {
             return Err("--rt-priority and --cpu are for Linux".into());
         }
         Ok(done)
+    }
+}
+
+/// A thread's scheduling before [`TickThread::apply`]. Threads inherit
+/// their creator's policy and CPUs (Zenoh's, started after it, run as the
+/// tick thread does); a helper of the tick's that does not decide a
+/// control (the plant's recording) goes back to this with
+/// [`Unticked::restore`], so that it is neither on the tick's CPU nor at
+/// its SCHED_FIFO priority, where it would hold a tick up until it blocks.
+#[derive(Debug, Clone)]
+pub struct Unticked {
+    tick: TickThread,
+    #[cfg(target_os = "linux")]
+    cpus: Option<nix::sched::CpuSet>,
+}
+
+impl Unticked {
+    /// Puts the calling thread back (normal policy at nice 0, the CPUs
+    /// from before); what cannot be is logged, and the thread runs on.
+    pub fn restore(&self) {
+        #[cfg(target_os = "linux")]
+        {
+            use thread_priority::unix::{
+                set_thread_priority_and_policy, thread_native_id, NormalThreadSchedulePolicy, ThreadSchedulePolicy,
+            };
+            if let (Some(_), Some(cpus)) = (self.tick.cpu, &self.cpus) {
+                if let Err(e) = nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(0), cpus) {
+                    tracing::warn!("a helper of the tick thread stays on its CPU: {e}");
+                }
+            }
+            if self.tick.rt_priority.is_some() {
+                let normal = ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Other);
+                let nice_0 = thread_priority::ThreadPriority::Os(Default::default());
+                if let Err(e) = set_thread_priority_and_policy(thread_native_id(), nice_0, normal) {
+                    tracing::warn!("a helper of the tick thread stays under SCHED_FIFO: {e}");
+                }
+            }
+        }
     }
 }
 
@@ -334,6 +394,24 @@ impl ProcessClock {
     fn now(&self) -> Duration {
         self.0.elapsed()
     }
+}
+
+/// How the end of a real-time tick's wait is spent ([`Node::wait_spinning`]).
+#[derive(Debug, Clone, Copy, Default)]
+struct Spin {
+    /// Awake and spinning this long before the deadline (zero: asleep to it).
+    margin: Duration,
+    /// Spin with `sched_yield`: under SCHED_FIFO a busy loop would keep
+    /// Zenoh's threads of the same priority (they inherit the tick
+    /// thread's) off its CPU, so a control arriving in the margin would
+    /// wait for the tick; a normal thread only spins (a yield would hand
+    /// the CPU to another process for its slice).
+    yields: bool,
+}
+
+impl Spin {
+    /// Asleep to the deadline.
+    const NONE: Spin = Spin { margin: Duration::ZERO, yields: false };
 }
 
 /// What waiting for the next event gave.
@@ -598,23 +676,56 @@ impl Node {
         }
     }
 
-    /// [`Node::wait`] through the `[network]` injection of a real-time run:
-    /// the data messages `link_of` names a link instance for are dropped or
-    /// held back by `injector`'s draws, and come out when due.
+    /// [`Node::wait`] that sleeps only until `spin.margin` before
+    /// `deadline` and spins the rest, looking at the inbox without
+    /// blocking: a timed wake-up comes as late as the scheduler makes it, a
+    /// thread already running sees its instant at once. A zero margin:
+    /// [`Node::wait`].
+    fn wait_spinning(&self, deadline: Option<Duration>, spin: Spin) -> Wake {
+        let Some(until) = deadline.filter(|_| !spin.margin.is_zero()) else { return self.wait(deadline) };
+        let left = until.saturating_sub(self.clock.now());
+        if left > spin.margin {
+            if let Ok(e) = self.events.recv_timeout(left - spin.margin) {
+                return Wake::Event(e);
+            }
+        }
+        loop {
+            if let Some(e) = self.events.try_recv() {
+                return Wake::Event(e);
+            }
+            if self.clock.now() >= until {
+                return Wake::Deadline;
+            }
+            if spin.yields {
+                std::thread::yield_now();
+            } else {
+                std::hint::spin_loop();
+            }
+        }
+    }
+
+    /// [`Node::wait_spinning`] through the `[network]` injection of a
+    /// real-time run: the data messages `link_of` names a link instance for
+    /// are dropped or held back by `injector`'s draws, and come out when
+    /// due. `spin` applies to `deadline` only (a held message's release is
+    /// not a tick).
     fn wait_through(
         &self,
         deadline: Option<Duration>,
+        spin: Spin,
         injector: Option<&mut Injector>,
         link_of: impl Fn(&Topic) -> Option<(Link, u64)>,
     ) -> Wake {
-        let Some(injector) = injector else { return self.wait(deadline) };
+        let Some(injector) = injector else { return self.wait_spinning(deadline, spin) };
         loop {
             let now = self.clock.now();
             if let Some(e) = injector.pop_due(now) {
                 return Wake::Event(e);
             }
-            let until = [deadline, injector.next_due()].into_iter().flatten().min();
-            match self.wait(until) {
+            let next = injector.next_due();
+            let until = [deadline, next].into_iter().flatten().min();
+            let spin = if next.is_some_and(|n| deadline.is_none_or(|d| n < d)) { Spin::NONE } else { spin };
+            match self.wait_spinning(until, spin) {
                 Wake::Deadline if deadline.is_some_and(|d| self.clock.now() >= d) => return Wake::Deadline,
                 Wake::Deadline => {}
                 Wake::Event(e) => {

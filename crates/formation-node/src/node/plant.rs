@@ -1,7 +1,7 @@
 //! The plant process.
 
 use super::impair::Injector;
-use super::{age, decode, failure, feed, Event, Inbound, Node, NodeError, NodeOptions, Wake};
+use super::{age, decode, failure, feed, Event, Inbound, Node, NodeError, NodeOptions, Wake, Wire};
 use crate::codec;
 use crate::keys::{self, Process, Topic};
 use crate::output::{self, DropCounters, RunRecorder, SummaryFile};
@@ -17,6 +17,7 @@ use formation_core::protocol::{JoinVerdict, Machine, PlantMachine, PlantOutput, 
 use formation_core::scenario::Scenario;
 use std::collections::BTreeMap;
 use std::path::Path;
+use std::sync::mpsc;
 use std::time::{Duration, Instant, SystemTime};
 use zenoh::pubsub::Publisher;
 use zenoh::query::Query;
@@ -31,7 +32,7 @@ pub struct PlantOutcome {
     pub drops: DropCounters,
 }
 
-fn status(node: &Node, publisher: &Publisher<'_>, step: u64, t: f64, ade: f64, sigma_min: f64, phase: Phase) {
+fn status(node: &Wire, publisher: &Publisher<'_>, step: u64, t: f64, ade: f64, sigma_min: f64, phase: Phase) {
     if let Err(e) = node.put(publisher, &PlantStatus { step, t, ade, sigma_min, phase }) {
         tracing::warn!("status: {e}");
     }
@@ -50,6 +51,8 @@ pub fn run_plant(
     let mut machine = PlantMachine::new(plant, scenario.steps, Some(opts.timeouts()))
         .with_events(scenario.removals(), scenario.leader_handovers());
     let realtime = opts.clock == Clock::Realtime;
+    // How this thread runs before the tick's scheduling: the recording thread's.
+    let unticked = opts.tick.unticked();
     if realtime && scenario.timeline.is_some() {
         return Err(NodeError::BadSetup {
             process: Process::Plant,
@@ -115,7 +118,9 @@ pub fn run_plant(
                 super::set_timer_slack(super::TICK_TIMER_SLACK);
                 let mut injector = scenario.network.map(Injector::new);
                 let period = Duration::from_secs_f64(scenario.control_period());
-                let r = realtime_loop(&mut machine, &c, &mut recorder, period, injector.as_mut(), &mut trace);
+                let spin = super::Spin { margin: opts.tick.spin(), yields: opts.tick.rt_priority.is_some() };
+                let tick = Tick { period, spin, unticked: &unticked };
+                let r = realtime_loop(&mut machine, &c, &mut recorder, tick, injector.as_mut(), &mut trace);
                 trace.injected = injector.map(|i| i.counts().clone());
                 if r.is_ok() {
                     c.see_off(&machine);
@@ -442,7 +447,7 @@ fn plant_loop(machine: &mut PlantMachine, c: &PlantConnection, recorder: &mut Ru
             if machine.finished() {
                 return Ok(());
             }
-            pace.recorded(c, recorder, k, t, steps);
+            pace.recorded((&c.node, &c.status_pub), recorder, k, t, steps);
         }
         match node.wait([machine.poll_timeout(), pace.flush_at()].into_iter().flatten().min()) {
             Wake::Deadline => machine.handle_timeout(node.clock.now()).map_err(|f| failure(f, node))?,
@@ -518,12 +523,12 @@ struct Pace {
 }
 
 impl Pace {
-    fn new(node: &Node) -> Self {
+    fn new(node: &Wire) -> Self {
         Self { flushed: node.clock.now(), dirty: false }
     }
 
     /// Flushes the rows when due.
-    fn tend(&mut self, node: &Node, recorder: &mut RunRecorder) -> Result<(), NodeError> {
+    fn tend(&mut self, node: &Wire, recorder: &mut RunRecorder) -> Result<(), NodeError> {
         if self.dirty && node.clock.now().saturating_sub(self.flushed) >= FLUSH_EVERY {
             recorder.flush()?;
             self.flushed = node.clock.now();
@@ -539,11 +544,11 @@ impl Pace {
 
     /// Step `k` (at time `t`, of `steps`) was recorded: a status every 100
     /// steps, a progress line every 1000.
-    fn recorded(&mut self, c: &PlantConnection, recorder: &RunRecorder, k: u64, t: f64, steps: u64) {
+    fn recorded(&mut self, c: (&Wire, &Publisher<'_>), recorder: &RunRecorder, k: u64, t: f64, steps: u64) {
         self.dirty = true;
         if k % 100 == 0 {
             let (ade, sigma) = recorder.last_ade_sigma().unwrap_or((f64::NAN, f64::NAN));
-            status(&c.node, &c.status_pub, k, t, ade, sigma, Phase::Running);
+            status(c.0, c.1, k, t, ade, sigma, Phase::Running);
         }
         if k % 1000 == 0 && k > 0 {
             tracing::info!(step = k, of = steps, "plant: progress");
@@ -755,50 +760,196 @@ impl RealtimeTrace {
     }
 }
 
+/// The real-time plant's schedule: the control period, and how long
+/// before each tick its thread stops sleeping and spins (`--spin`).
+#[derive(Debug, Clone, Copy)]
+struct Tick<'a> {
+    period: Duration,
+    spin: super::Spin,
+    /// What the recording thread goes back to.
+    unticked: &'a super::Unticked,
+}
+
+/// How the tick thread spent a real-time run: what tells a late tick whose
+/// thread was in its wait at the instant from one whose thread had woken
+/// before it (for a message) and was not back in time, and what the
+/// thread's CPU time was (the cost of `--spin`).
+#[derive(Debug, Default)]
+struct TickAccount {
+    /// Late ticks whose thread was in its wait (asleep or spinning) at
+    /// their instant: the OS ran it late.
+    late_asleep: u64,
+    /// Late ticks whose thread had woken before their instant and was not
+    /// back in its wait by then: handling a message takes microseconds, so
+    /// it was mostly preempted meanwhile.
+    late_awake: u64,
+}
+
+/// User + system CPU time of the calling thread, s (Linux; elsewhere `None`).
+fn thread_cpu() -> Option<f64> {
+    #[cfg(target_os = "linux")]
+    {
+        use nix::sys::resource::{getrusage, UsageWho};
+        let u = getrusage(UsageWho::RUSAGE_THREAD).ok()?;
+        let s = |t: nix::sys::time::TimeVal| t.tv_sec() as f64 + t.tv_usec() as f64 * 1e-6;
+        Some(s(u.user_time()) + s(u.system_time()))
+    }
+    #[cfg(not(target_os = "linux"))]
+    None
+}
+
+/// How often the real-time plant's recording thread takes the rows
+/// waiting for it: woken per row it would add a thousand wake-ups a second
+/// at Δ = 1 ms to the cores the tick shares; the status it publishes every
+/// 100 steps comes up to this much later.
+const RECORD_EVERY: Duration = Duration::from_millis(10);
+
+/// The real-time plant's recording thread: the metrics (σ_min among
+/// them), the CSV row, the MCAP record, the flush and the status every 100
+/// steps decide no control, so the tick thread only hands each step over
+/// (`rows`) and gets the buffers back (`spare`, no allocation per tick).
+/// It runs as the process did before `--rt-priority` and `--cpu` (see
+/// [`super::Unticked`]). Ends once `rows`
+/// closed and is drained, or on the first error (the tick thread then
+/// stops on its next step).
+fn record_rows(
+    rows: mpsc::Receiver<DeferredRow>,
+    spare: mpsc::Sender<DeferredRow>,
+    recorder: &mut RunRecorder,
+    status: (&Wire, &Publisher<'_>),
+    steps: u64,
+) -> Result<(), NodeError> {
+    let node = status.0;
+    let mut pace = Pace::new(node);
+    loop {
+        let mut row = match rows.try_recv() {
+            Ok(row) => row,
+            Err(mpsc::TryRecvError::Empty) => {
+                pace.tend(node, recorder)?;
+                std::thread::sleep(RECORD_EVERY);
+                continue;
+            }
+            Err(mpsc::TryRecvError::Disconnected) => return Ok(()),
+        };
+        if let Some((k, t)) = row.record_into(recorder)? {
+            pace.recorded(status, recorder, k, t, steps);
+        }
+        let _ = spare.send(row);
+    }
+}
+
 /// The plant on the wall clock: when the machine's tick is due
 /// ([`PlantMachine::tick_due`], t0 + k·Δ, in its `poll_timeout`) its poll
 /// gives the states of step k to publish and the step to record (then
-/// integrates with the controls held); between ticks it takes what arrives. It never waits for anyone,
-/// and a tick that comes late is done at once (the run catches up, and the
-/// lateness is counted).
+/// integrates with the controls held); between ticks it takes what
+/// arrives. It never waits for anyone, and a tick that comes late is done
+/// at once (the run catches up, and the lateness is counted). Recording
+/// runs on a thread of its own ([`record_rows`]); this one publishes,
+/// integrates and takes controls.
 fn realtime_loop(
     machine: &mut PlantMachine,
     c: &PlantConnection,
     recorder: &mut RunRecorder,
-    period: Duration,
+    tick: Tick<'_>,
+    injector: Option<&mut Injector>,
+    trace: &mut RealtimeTrace,
+) -> Result<(), NodeError> {
+    let (rows_tx, rows) = mpsc::channel();
+    let (spare, spare_rx) = mpsc::channel();
+    let steps = machine.steps();
+    let cpu_before = thread_cpu();
+    let start = Instant::now();
+    let mut account = TickAccount::default();
+    let status: (&Wire, &Publisher<'_>) = (&c.node, &c.status_pub);
+    let result = std::thread::scope(|scope| {
+        let writer = std::thread::Builder::new()
+            .name("plant-record".into())
+            .spawn_scoped(scope, move || {
+                tick.unticked.restore();
+                record_rows(rows, spare, recorder, status, steps)
+            })
+            .map_err(|e| NodeError::TickThread(format!("the recording thread did not start: {e}")))?;
+        let ticked = tick_loop(machine, c, tick, injector, trace, (rows_tx, spare_rx), &mut account);
+        // The rows' channel closed: the writer records what it holds and ends.
+        let recorded = writer.join().unwrap_or(Err(NodeError::HandlerPanicked { process: Process::Plant }));
+        // A writer that failed stopped the ticks: its error is the run's.
+        ticked.and(recorded)
+    });
+    let wall = start.elapsed().as_secs_f64();
+    if let (Some(a), Some(b)) = (cpu_before, thread_cpu()) {
+        tracing::info!(
+            cpu_s = b - a,
+            share = (b - a) / wall.max(1e-9),
+            spin_us = tick.spin.margin.as_micros() as u64,
+            late_asleep = account.late_asleep,
+            late_awake = account.late_awake,
+            "plant: tick thread CPU time over the run; late ticks whose thread was in its wait at their instant \
+             (the OS woke it late) and whose thread had woken before it, for a message, and was not back"
+        );
+    }
+    result
+}
+
+/// [`realtime_loop`]'s ticks, on the calling thread; each step's sample
+/// goes to the recording thread through `rows` (with its buffers back on
+/// the second channel).
+fn tick_loop(
+    machine: &mut PlantMachine,
+    c: &PlantConnection,
+    tick: Tick<'_>,
     mut injector: Option<&mut Injector>,
     trace: &mut RealtimeTrace,
+    (rows, spare): (mpsc::Sender<DeferredRow>, mpsc::Receiver<DeferredRow>),
+    account: &mut TickAccount,
 ) -> Result<(), NodeError> {
     let node = &c.node;
     let steps = machine.steps();
     let mut announced = false;
-    let mut pace = Pace::new(node);
     // [network] on real links: each agent's control is its instance of agent_control.
     let link_of = |topic: &Topic| match topic {
         Topic::Control(i) | Topic::Controls(i) => Some((Link::AgentControl, u64::from(*i).saturating_sub(1))),
         _ => None,
     };
+    // When the thread last went to wait and came back from it: a late tick
+    // whose instant fell in between found it waiting; any other, busy.
+    let (mut waiting_since, mut woke) = (Duration::ZERO, Duration::ZERO);
     loop {
-        pace.tend(node, recorder)?;
         let now = node.clock.now();
         let due = machine.tick_due();
         if !announced && due.is_some() {
             announced = true;
             tracing::info!(
                 steps,
-                period_ms = period.as_secs_f64() * 1e3,
+                period_ms = tick.period.as_secs_f64() * 1e3,
+                spin_us = tick.spin.margin.as_micros() as u64,
                 "plant: everyone is here, ticking on the wall clock"
             );
         }
-        let mut recorded = None;
+        let mut recorded = false;
         while let Some(out) = machine.poll(now).map_err(EngineError::from)? {
             match &out {
                 PlantOutput::Record(sample) => {
-                    recorder.record(sample).map_err(EngineError::from)?;
-                    recorded = Some((sample.step, sample.t));
+                    let mut row = spare.try_recv().unwrap_or_default();
+                    row.record(sample).map_err(EngineError::from)?;
+                    if rows.send(row).is_err() {
+                        // The writer failed: its error ends the run.
+                        return Ok(());
+                    }
+                    recorded = true;
                 }
                 // A tick starts with its states.
-                PlantOutput::States { .. } => trace.tick(now.saturating_sub(due.unwrap_or(now)), period),
+                PlantOutput::States { .. } => {
+                    let due = due.unwrap_or(now);
+                    let late = now.saturating_sub(due);
+                    if late > LATE_LIMIT {
+                        if waiting_since <= due && due <= woke {
+                            account.late_asleep += 1;
+                        } else {
+                            account.late_awake += 1;
+                        }
+                    }
+                    trace.tick(late, tick.period)
+                }
                 _ => {}
             }
             c.carry_out(&out)?;
@@ -806,13 +957,16 @@ fn realtime_loop(
         if machine.finished() {
             return Ok(());
         }
-        if let Some((k, t)) = recorded {
-            pace.recorded(c, recorder, k, t, steps);
+        if recorded {
             continue;
         }
-        // The machine's deadline includes its next tick.
-        let deadline = [machine.poll_timeout(), pace.flush_at()].into_iter().flatten().min();
-        match node.wait_through(deadline, injector.as_deref_mut(), link_of) {
+        // The machine's deadline includes its next tick; only the tick is spun for.
+        let deadline = machine.poll_timeout();
+        let spin = if deadline.is_some() && deadline == machine.tick_due() { tick.spin } else { super::Spin::NONE };
+        waiting_since = node.clock.now();
+        let wake = node.wait_through(deadline, spin, injector.as_deref_mut(), link_of);
+        woke = node.clock.now();
+        match wake {
             Wake::Deadline => machine.handle_timeout(node.clock.now()).map_err(|f| failure(f, node))?,
             Wake::Event(e) => handle_event(machine, c, e, &mut |control, v, msg| trace.control(control, v, msg))?,
         }
