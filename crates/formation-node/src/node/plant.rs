@@ -352,10 +352,7 @@ impl PlantConnection {
     /// Answers an operator's event request (`formation event`): applied at
     /// the next step, or refused with the reason; the run goes on either way.
     fn answer_event(&self, machine: &mut PlantMachine, query: Query) {
-        let request = query.payload().map(|p| p.to_bytes().into_owned()).and_then(|bytes| {
-            let encoding = query.encoding().map(|e| e.to_string()).unwrap_or_default();
-            codec::decode_checked::<EventRequest>(&encoding, &bytes).ok()
-        });
+        let request = query_payload::<EventRequest>(&query);
         let reply = match request {
             None => {
                 machine.handle_malformed();
@@ -388,10 +385,7 @@ impl PlantConnection {
 
     /// Answers a join request with the machine's verdict.
     fn answer_join(&self, machine: &mut PlantMachine, process: Process, query: Query) {
-        let request = query.payload().map(|p| p.to_bytes().into_owned()).and_then(|bytes| {
-            let encoding = query.encoding().map(|e| e.to_string()).unwrap_or_default();
-            codec::decode_checked::<JoinRequest>(&encoding, &bytes).ok()
-        });
+        let request = query_payload::<JoinRequest>(&query);
         let reply = match request {
             None => {
                 machine.handle_malformed();
@@ -414,6 +408,13 @@ impl PlantConnection {
             tracing::warn!("plant: replying to {process}'s setup query: {e}");
         }
     }
+}
+
+/// A query's payload as an `M` (`None`: absent, or not an `M`).
+fn query_payload<M: codec::WireMessage>(query: &Query) -> Option<M> {
+    let bytes = query.payload()?.to_bytes().into_owned();
+    let encoding = query.encoding().map(|e| e.to_string()).unwrap_or_default();
+    codec::decode_checked::<M>(&encoding, &bytes).ok()
 }
 
 /// How often the plant flushes its rows to disk: a `kill -9` loses at most
