@@ -220,3 +220,67 @@ fn a_secure_run_through_zenohd_admits_no_intruder() {
     let states = t.stdout.lines().filter(|l| l.contains("/state\"")).count();
     assert!(states > 0, "the observer saw no states:\n{}", support::tail(&t.stdout, 2000));
 }
+
+/// Under the secure deployment only the `operator` identity may change a
+/// running run: the observer's `formation event` gets no answer (the
+/// router's rules drop the query), the operator's is applied. The run goes
+/// on through `--on-loss continue` too (its leader reads `plant/states`,
+/// which the rules allow it), and replays byte for byte.
+#[test]
+fn only_the_operator_may_change_a_secure_run() {
+    let Some(zenohd) = zenohd() else { return };
+    let dir = support::tempdir();
+    let certs = dir.path().join("certs");
+    let port = support::free_port();
+    let router_endpoint = format!("tls/127.0.0.1:{port}");
+    support::run(
+        args!["certs", "--out", &certs, "--agents", "4", "--router", &router_endpoint],
+        dir.path(),
+        Duration::from_secs(30),
+    )
+    .assert_success("formation certs");
+    let _router = Router::start(&zenohd, &certs.join("router.json5"), port, &dir.path().join("zenohd.log"));
+    let scen = support::scenario("paper-example2");
+    let d1 = dir.path().join("secure");
+    let run = support::unique_run("operator");
+    let launch = Proc::spawn(
+        args![
+            "launch",
+            &scen,
+            "--out",
+            &d1,
+            "--horizon",
+            "8",
+            "--run",
+            &run,
+            "--zenoh-config-dir",
+            &certs,
+            "--on-loss",
+            "continue",
+            "--no-plot"
+        ],
+        dir.path(),
+    );
+    launch
+        .wait_stderr(Duration::from_secs(60), |l| l.contains("plant: progress step=1000 "))
+        .unwrap_or_else(|| panic!("no step 1000:\n{}", support::tail(&launch.stderr(), 6000)));
+    let event = |who: &str| {
+        let config = certs.join(format!("{who}.json5"));
+        support::run(
+            args!["event", "--run", &run, "--zenoh-config", config, "--scale", "1.5", "--timeout", "2"],
+            dir.path(),
+            Duration::from_secs(30),
+        )
+    };
+    let refused = event("observer");
+    assert!(!refused.status.success() && refused.stderr.contains("no plant of run"), "{}", refused.stderr);
+    event("operator").assert_success("formation event with the operator's certificate");
+    let pid = crate::restart::newest_pid(&launch, "agent 3").expect("agent 3's pid");
+    assert!(support::signal(pid as i32, "KILL"), "kill -9 agent 3");
+    let o = launch.finish(Duration::from_secs(120));
+    o.assert_success("a secure launch changed by its operator and losing agent 3");
+    let summary = support::read_json(&d1.join("summary.json"));
+    let kinds: Vec<_> = summary["events"].as_array().expect("events").iter().map(|e| e["kind"].clone()).collect();
+    assert_eq!(kinds, [serde_json::json!("scale"), serde_json::json!("remove")], "{summary:#}");
+    assert_eq!(summary["integrity"]["status"], "clean", "{summary:#}");
+}

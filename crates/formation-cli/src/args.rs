@@ -179,6 +179,10 @@ pub(crate) enum Command {
         /// A new desired shape, as `formation.shape` in TOML: `--shape '{ kind = "square", side = 2.0 }'`.
         #[arg(long, value_name = "TOML")]
         shape: Option<String>,
+        /// Seconds to wait for the plant's answer (a plant that cannot be
+        /// reached, or a router whose access rules drop the request, gives none).
+        #[arg(long, default_value_t = 10.0, value_parser = positive_seconds, allow_negative_numbers = true)]
+        timeout: f64,
         #[command(flatten)]
         net: TapNetArgs,
     },

@@ -65,7 +65,7 @@ fn main() -> std::process::ExitCode {
         Command::Record(a) => commands::record(a),
         Command::DelayProxy(a) => commands::delay_proxy(a),
         Command::Replay(a) => commands::replay(a),
-        Command::Event { remove, tracking, scale, shape, net } => net.run().and_then(|run| {
+        Command::Event { remove, tracking, scale, shape, timeout, net } => net.run().and_then(|run| {
             let run = run.ok_or_else(|| anyhow::anyhow!("--run: which run to change (its id is in run.json)"))?;
             let event = match (remove, scale, shape) {
                 (Some(agent), _, _) => format!(
@@ -76,8 +76,13 @@ fn main() -> std::process::ExitCode {
                 (_, _, Some(shape)) => format!("kind = \"shape\"\nshape = {shape}\n"),
                 _ => anyhow::bail!("one of --remove, --scale, --shape"),
             };
-            let (step, applied) =
-                formation_runtime::inspect::send_event(&net.zenoh()?, &run, &event, net.connect_wait())?;
+            let (step, applied) = formation_runtime::inspect::send_event(
+                &net.zenoh()?,
+                &run,
+                &event,
+                net.connect_wait(),
+                std::time::Duration::from_secs_f64(*timeout),
+            )?;
             println!("event applied from step {step}: {applied}");
             Ok(())
         }),

@@ -234,6 +234,11 @@ pub fn everything() -> String {
 pub mod any_run {
     use super::{Process, Topic, ROOT};
 
+    /// `formation/*/plant/event`: the plant's live-event queryable in every run.
+    pub fn plant_event() -> String {
+        format!("{ROOT}/*/plant/event")
+    }
+
     /// `formation/*/…`: `topic`'s key in every run.
     pub fn key(topic: Topic) -> String {
         topic.key_in("*")

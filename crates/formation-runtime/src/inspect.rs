@@ -46,17 +46,18 @@ pub enum InspectError {
 }
 
 /// `formation event`: asks run `run`'s plant to apply `event` (one
-/// `[[events]]` table without `step`, TOML) at its next step; the step and
-/// the applied event (JSON, as `summary.json` lists it).
+/// `[[events]]` table without `step`, TOML) at its next step, waiting up to
+/// `waited` for its answer; the step and the applied event (JSON, as
+/// `summary.json` lists it).
 pub fn send_event(
     opts: &ZenohOptions,
     run: &RunId,
     event: &str,
     connect_timeout: Duration,
+    waited: Duration,
 ) -> Result<(u64, String), InspectError> {
     use formation_core::messages::{EventReply, EventRequest};
     let session = open_observer(opts, connect_timeout)?;
-    let waited = Duration::from_secs(10);
     let payload = codec::encode(&EventRequest { event: event.to_string() });
     let replies = session
         .get(keys::plant_event(run))

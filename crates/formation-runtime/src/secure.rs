@@ -4,16 +4,17 @@
 //! configuration per process.
 //!
 //! Identity is the certificate's common name: `router`, `plant`, `leader`,
-//! `agent-<i>`, `observer`. The router admits only certificates signed by
+//! `agent-<i>`, `observer`, `operator`. The router admits only certificates signed by
 //! the CA (mTLS) and allows each identity only its own part of the key space
 //! (`default_permission: "deny"`; rules built from [`crate::keys::any_run`]):
 //!
 //! | identity   | may put                                  | may subscribe to                                   |
 //! |------------|------------------------------------------|----------------------------------------------------|
 //! | `plant`    | states, status, catch-ups                | controls, states, broadcast                        |
-//! | `leader`   | the broadcast                            | agents' states, its catch-up                       |
+//! | `leader`   | the broadcast                            | agents' states, `plant/states`, its catch-up       |
 //! | `agent-i`  | `agent/i/control`                        | `plant/states`, broadcast, its catch-up            |
 //! | `observer` | nothing                                  | everything                                         |
+//! | `operator` | nothing (but it may query `plant/event`: `formation event`) | everything                |
 //!
 //! plus each process's own liveliness token, the plant's setup queryable and
 //! each process's own setup query. Every process is a client of the router:
@@ -69,6 +70,9 @@ pub fn identity(process: Process) -> String {
 
 /// The identity of a process that only watches (`tap`, `topics`, recorders).
 pub const OBSERVER: &str = "observer";
+/// The identity that may change a running run (`formation event`): an
+/// observer that may also query the plant's `plant/event`.
+pub const OPERATOR: &str = "operator";
 /// The identity of the router.
 pub const ROUTER: &str = "router";
 
@@ -95,11 +99,12 @@ impl Layout {
         Ok(Self { dir, router, agents })
     }
 
-    /// Every process identity, in a fixed order: plant, leader, agents, observer.
+    /// Every process identity, in a fixed order: plant, leader, agents, observer, operator.
     pub fn identities(&self) -> Vec<String> {
         let mut v = vec![identity(Process::Plant), identity(Process::Leader)];
         v.extend((1..=self.agents).map(|i| identity(Process::Agent(i))));
         v.push(OBSERVER.into());
+        v.push(OPERATOR.into());
         v
     }
 
@@ -188,7 +193,7 @@ impl Layout {
             let process = match name.as_str() {
                 "plant" => Some(Process::Plant),
                 "leader" => Some(Process::Leader),
-                OBSERVER => None,
+                OBSERVER | OPERATOR => None,
                 agent => agent.strip_prefix("agent-").and_then(|i| i.parse().ok()).map(Process::Agent),
             };
             match process {
@@ -221,7 +226,7 @@ impl Layout {
                         "plant-serve",
                         "ingress",
                         &["declare_queryable", "reply"],
-                        vec![any_run::setup_all()],
+                        vec![any_run::setup_all(), any_run::plant_event()],
                     ));
                 }
                 Some(Process::Leader) => {
@@ -230,7 +235,11 @@ impl Layout {
                         "leader-subscribe",
                         "ingress",
                         &["declare_subscriber"],
-                        vec![any_run::all_states(), any_run::key(Topic::CatchUp(Process::Leader))],
+                        vec![
+                            any_run::all_states(),
+                            any_run::key(Topic::States),
+                            any_run::key(Topic::CatchUp(Process::Leader)),
+                        ],
                     ));
                     own.push(rule(
                         "leader-join",
@@ -261,11 +270,14 @@ impl Layout {
                 }
                 None => {
                     own.push(rule(
-                        "observer-subscribe",
+                        &format!("{name}-subscribe"),
                         "ingress",
                         &["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
                         vec![format!("{}/**", crate::keys::ROOT)],
                     ));
+                    if name == OPERATOR {
+                        own.push(rule("operator-event", "ingress", &["query"], vec![any_run::plant_event()]));
+                    }
                 }
             }
             if let Some(p) = process {
@@ -513,9 +525,9 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
         let layout = Layout::new(dir.clone(), "tls/127.0.0.1:7447".into(), 2).unwrap();
         let files = layout.write(&dir, false).unwrap();
-        // ca.pem, then router/plant/leader/agent-1/agent-2/observer .pem+.key, then 6 configs.
-        assert_eq!(files.len(), 1 + 2 * 6 + 6);
-        for name in ["ca.pem", "agent-2.pem", "agent-2.key", "router.json5", "observer.json5"] {
+        // ca.pem, then router/plant/leader/agent-1/agent-2/observer/operator .pem+.key, then 7 configs.
+        assert_eq!(files.len(), 1 + 2 * 7 + 7);
+        for name in ["ca.pem", "agent-2.pem", "agent-2.key", "router.json5", "observer.json5", "operator.json5"] {
             assert!(dir.join(name).is_file(), "{name}");
         }
         #[cfg(unix)]
