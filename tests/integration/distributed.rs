@@ -339,7 +339,7 @@ fn kill_9_of_an_agent_stops_the_run_cleanly() {
 fn documented_fields(ty: &str) -> &'static [&'static str] {
     match ty {
         "AgentState" => &["agent", "p", "step", "t", "type", "v"],
-        "StepStates" => &["leader", "states", "step", "type"],
+        "StepStates" => &["leader", "reschedule", "states", "step", "type"],
         "AgentControl" => &["agent", "ages", "c", "s", "step", "type", "u", "w_norm"],
         "LeaderBroadcast" => &["e_r", "e_r_dot", "step", "t", "type", "v_r"],
         "PlantStatus" => &["ade", "phase", "sigma_min", "step", "t", "type"],
