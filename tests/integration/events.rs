@@ -284,7 +284,9 @@ fn a_planned_handover_launches_as_it_simulates() {
 fn live_events_from_formation_event_apply_at_the_next_step_and_replay() {
     let support::LaunchRun { dir, scenario: scen, launch_out: d1, endpoint, run, .. } =
         support::LaunchRun::new("paper-example2", "live-events");
-    let launch = spawn_launch_with(&scen, &d1, "8", &endpoint, &run, dir.path(), &["--no-plot"]);
+    let mcap = dir.path().join("run.mcap");
+    let record = mcap.to_str().expect("a UTF-8 temp path");
+    let launch = spawn_launch_with(&scen, &d1, "8", &endpoint, &run, dir.path(), &["--no-plot", "--record", record]);
     launch
         .wait_stderr(Duration::from_secs(60), |l| l.contains("plant: progress step=1000 "))
         .unwrap_or_else(|| panic!("no step 1000:\n{}", support::tail(&launch.stderr(), 6000)));
@@ -307,4 +309,9 @@ fn live_events_from_formation_event_apply_at_the_next_step_and_replay() {
     assert_eq!(kinds, [serde_json::json!("scale"), serde_json::json!("remove")], "{summary:#}");
     assert_eq!(summary["events"][1]["edges_added"], serde_json::json!([[2, 4]]), "{summary:#}");
     replay_matches(dir.path(), &scen, &d1, "8");
+    // The recording carries the changed scenario: rebuilt from it, the run's bytes.
+    let rebuilt = dir.path().join("rebuilt");
+    support::run(args!["plot", &mcap, "--out", &rebuilt], dir.path(), Duration::from_secs(60))
+        .assert_success("plot FILE.mcap of a run changed live");
+    assert_same_bytes(&d1.join("timeseries.csv"), &rebuilt.join("timeseries.csv"));
 }

@@ -133,7 +133,7 @@ impl RunRecorder {
         }
         self.calc.set_timeline(scenario.timeline.clone());
         if let Some(rec) = &mut self.mcap {
-            rec.reschedule(scenario);
+            rec.reschedule(scenario)?;
         }
         let Some(c) = &mut self.csv else {
             return Ok(());

@@ -215,11 +215,14 @@ pub fn wall_clock_ns() -> u64 {
 
 impl McapRecorder {
     /// The run changed its scenario (a live event): the scene draws its
-    /// epochs from now on.
-    pub fn reschedule(&mut self, scenario: &formation_core::scenario::Scenario) {
+    /// epochs from now on, and the file carries the changed scenario too
+    /// (a reader takes the last one), so a rebuild from it is the run's.
+    pub fn reschedule(&mut self, scenario: &formation_core::scenario::Scenario) -> Result<(), OutputError> {
         if let Some(sc) = self.scene.as_mut() {
             sc.scene.set_graph(crate::scene::SceneGraph::of(scenario));
         }
+        let json = serde_json::to_string(&scenario.raw).map_err(|e| err(&self.path, e))?;
+        self.write_scenario(&json)
     }
 
     /// Creates `path` for a run `run` of `agents` agents (its channels are
@@ -376,6 +379,7 @@ pub fn read_run(path: &Path) -> Result<(formation_core::scenario::Scenario, Vec<
             record.map_err(|e| err(path, format!("corrupt or truncated: {e}")))?
         {
             if m.name == SCENARIO_METADATA {
+                // The last one: a run changed by a live event writes it again.
                 scenario = m.metadata.get(SCENARIO_KEY).cloned();
             }
         }
