@@ -802,8 +802,9 @@ mod tests {
         ("rigidity", "json set"),
         (
             "launch",
-            "agents-per-process clock connect cpu endpoint horizon listen mode no-plot out overrun-limit record \
-             rejoin-timeout restart rt-priority run set spin startup-timeout step-timeout zenoh-config zenoh-config-dir",
+            "agents-per-process clock connect cpu endpoint horizon listen mode no-plot on-loss out overrun-limit \
+             record rejoin-timeout restart rt-priority run set spin startup-timeout step-timeout zenoh-config \
+             zenoh-config-dir",
         ),
         (
             "plant",
@@ -836,6 +837,7 @@ mod tests {
         ("view", "connect connect-timeout endpoint foxglove mode port run scenario set speed zenoh-config"),
         ("delay-proxy", "connect delay jitter listen seed"),
         ("topics", "connect connect-timeout duration endpoint mode run zenoh-config"),
+        ("event", "connect connect-timeout endpoint mode remove run scale shape timeout tracking zenoh-config"),
     ];
 
     /// What `launch` writes on its children's command lines, this binary
