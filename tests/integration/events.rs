@@ -315,3 +315,16 @@ fn live_events_from_formation_event_apply_at_the_next_step_and_replay() {
         .assert_success("plot FILE.mcap of a run changed live");
     assert_same_bytes(&d1.join("timeseries.csv"), &rebuilt.join("timeseries.csv"));
 }
+
+/// The 3-D octahedron losing agent 6 (−z) on real processes: the square
+/// pyramid left is repaired as the engine repairs it, and the replay is
+/// byte-identical.
+#[test]
+fn an_octahedron_losing_an_agent_at_run_time_replays_byte_for_byte() {
+    let (dir, scen, d1, o) = kill_under_continue("octahedron-3d", "4", "agent 6", &[]);
+    o.assert_success("launch --on-loss continue with agent 6 killed");
+    let summary = support::read_json(&d1.join("summary.json"));
+    assert_eq!(summary["events"][0]["agent"].as_u64(), Some(6), "{summary:#}");
+    assert!(!summary["events"][0]["edges_removed"].as_array().unwrap().is_empty(), "{summary:#}");
+    replay_matches(dir.path(), &scen, &d1, "4");
+}
