@@ -39,8 +39,9 @@ pub struct StepStates {
     pub leader: String,
     /// The states of agents 1..=N, in id order.
     pub states: Vec<AgentState>,
-    /// A change the plant made during the run (`launch --on-loss continue`
-    /// removing a dead agent), from this step on; `None` on every other batch.
+    /// A change the plant made during the run (`--on-loss continue`
+    /// removing a dead agent, an operator's `formation event`), from this
+    /// step on; `None` on every other batch.
     pub reschedule: Option<Reschedule>,
 }
 

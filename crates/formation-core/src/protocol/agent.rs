@@ -207,8 +207,9 @@ impl AgentMachine {
         self
     }
 
-    /// The plant changed the run from the current step on (`--on-loss
-    /// continue`): this agent's part replaces what it was told before.
+    /// The plant changed the run from the current step on (a loss under
+    /// `--on-loss continue`, an operator's `formation event`): this agent's
+    /// part replaces what it was told before.
     fn reschedule(&mut self, r: &crate::messages::Reschedule) {
         if let Some(mine) = r.agents.iter().find(|a| a.agent == self.id()) {
             self.changes = mine.changes.clone().into();

@@ -104,9 +104,10 @@ impl LeaderMachine {
         self
     }
 
-    /// The plant changed the run from step `r.step` on (`--on-loss
-    /// continue`, in its batch of that step): its handovers replace those
-    /// the leader was told before. Lockstep, before the state of that step.
+    /// The plant changed the run from step `r.step` on (a loss under
+    /// `--on-loss continue`, an operator's event; in its batch of that
+    /// step): its handovers replace those the leader was told before.
+    /// Lockstep, before the state of that step.
     pub fn reschedule(&mut self, sender: Option<&str>, r: &crate::messages::Reschedule) {
         if r.step == self.next && self.ledger.check_sender(Process::Plant, sender).is_ok() {
             self.handovers = r.handovers.iter().copied().collect();
