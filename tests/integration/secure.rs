@@ -84,6 +84,24 @@ fn with_identity(config: &Path, cert: Option<&Path>, key: Option<&Path>, out: &P
 }
 
 /// The generated configurations are JSON after a `//` comment line.
+/// A certificate set for four agents in a temporary directory and a zenohd
+/// serving it over mutual TLS (`None` without zenohd: the test is skipped).
+fn secure_router() -> Option<(support::TempDir, PathBuf, Router)> {
+    let zenohd = zenohd()?;
+    let dir = support::tempdir();
+    let certs = dir.path().join("certs");
+    let port = support::free_port();
+    let router_endpoint = format!("tls/127.0.0.1:{port}");
+    support::run(
+        args!["certs", "--out", &certs, "--agents", "4", "--router", &router_endpoint],
+        dir.path(),
+        Duration::from_secs(30),
+    )
+    .assert_success("formation certs");
+    let router = Router::start(&zenohd, &certs.join("router.json5"), port, &dir.path().join("zenohd.log"));
+    Some((dir, certs, router))
+}
+
 fn json5_value(text: &str) -> serde_json::Value {
     let body: String = text.lines().filter(|l| !l.trim_start().starts_with("//")).collect::<Vec<_>>().join("\n");
     serde_json::from_str(&body).expect("generated configurations are JSON after their comment")
@@ -108,18 +126,7 @@ fn wait_for_plant(session: &zenoh::Session, run: &RunId, launch: &Proc) {
 /// certificate may watch (tap sees the run) and put nothing.
 #[test]
 fn a_secure_run_through_zenohd_admits_no_intruder() {
-    let Some(zenohd) = zenohd() else { return };
-    let dir = support::tempdir();
-    let certs = dir.path().join("certs");
-    let port = support::free_port();
-    let router_endpoint = format!("tls/127.0.0.1:{port}");
-    support::run(
-        args!["certs", "--out", &certs, "--agents", "4", "--router", &router_endpoint],
-        dir.path(),
-        Duration::from_secs(30),
-    )
-    .assert_success("formation certs");
-    let _router = Router::start(&zenohd, &certs.join("router.json5"), port, &dir.path().join("zenohd.log"));
+    let Some((dir, certs, _router)) = secure_router() else { return };
 
     // Intruders that cannot connect: no certificate, a self-signed one.
     let agent3 = certs.join("agent-3.json5");
@@ -228,18 +235,7 @@ fn a_secure_run_through_zenohd_admits_no_intruder() {
 /// which the rules allow it), and replays byte for byte.
 #[test]
 fn only_the_operator_may_change_a_secure_run() {
-    let Some(zenohd) = zenohd() else { return };
-    let dir = support::tempdir();
-    let certs = dir.path().join("certs");
-    let port = support::free_port();
-    let router_endpoint = format!("tls/127.0.0.1:{port}");
-    support::run(
-        args!["certs", "--out", &certs, "--agents", "4", "--router", &router_endpoint],
-        dir.path(),
-        Duration::from_secs(30),
-    )
-    .assert_success("formation certs");
-    let _router = Router::start(&zenohd, &certs.join("router.json5"), port, &dir.path().join("zenohd.log"));
+    let Some((dir, certs, _router)) = secure_router() else { return };
     let scen = support::scenario("paper-example2");
     let d1 = dir.path().join("secure");
     let run = support::unique_run("operator");

@@ -24,7 +24,7 @@ use crate::view::{ViewError, ViewGraph};
 use formation_core::messages::{LeaderBroadcast, StepStates};
 use formation_output::scene::{self, Scene};
 use std::collections::{BTreeMap, HashMap};
-use std::net::{TcpListener, TcpStream};
+use std::net::TcpStream;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
@@ -181,8 +181,7 @@ pub fn serve(
     port: u16,
     ready: impl FnOnce(&str),
 ) -> Result<(), ViewError> {
-    let listener = TcpListener::bind(("127.0.0.1", port)).map_err(|cause| ViewError::Bind { port, cause })?;
-    let address = listener.local_addr().map_err(|cause| ViewError::Bind { port, cause })?;
+    let (listener, address) = crate::view::bind_loopback(port)?;
     let session = opts.open()?;
     let hub = Arc::new(Hub::default());
     let scene_topic = scene::topic(run.as_str());
@@ -241,7 +240,6 @@ pub fn serve(
     })
     .to_string();
     let stop = crate::record::interrupted().clone();
-    listener.set_nonblocking(true).map_err(|cause| ViewError::Bind { port, cause })?;
     let mut scene = Scene::new(graph);
     let (mut drawn, mut last_scene) = (0, Instant::now());
     while !stop.load(Ordering::Relaxed) {

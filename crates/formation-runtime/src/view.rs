@@ -100,6 +100,16 @@ fn finite(x: f64) -> Option<f64> {
     x.is_finite().then_some(x)
 }
 
+/// A listener on 127.0.0.1:`port` (0: any free port) that does not block
+/// its accept (the serving loop polls it and its Ctrl-C flag), and its address.
+pub(crate) fn bind_loopback(port: u16) -> Result<(TcpListener, std::net::SocketAddr), ViewError> {
+    let bind = |cause| ViewError::Bind { port, cause };
+    let listener = TcpListener::bind(("127.0.0.1", port)).map_err(bind)?;
+    let address = listener.local_addr().map_err(bind)?;
+    listener.set_nonblocking(true).map_err(bind)?;
+    Ok((listener, address))
+}
+
 /// Serves the view of run `run` on 127.0.0.1:`port` (0: any free port)
 /// until Ctrl-C; calls `ready` with the page's address once it listens.
 pub fn serve(
@@ -109,8 +119,7 @@ pub fn serve(
     port: u16,
     ready: impl FnOnce(&str),
 ) -> Result<(), ViewError> {
-    let listener = TcpListener::bind(("127.0.0.1", port)).map_err(|cause| ViewError::Bind { port, cause })?;
-    let address = listener.local_addr().map_err(|cause| ViewError::Bind { port, cause })?;
+    let (listener, address) = bind_loopback(port)?;
     let session = opts.open()?;
     let live = Arc::new(Mutex::new(Live::default()));
     let subscriber = {
@@ -181,7 +190,6 @@ pub fn serve(
     })
     .to_string();
     let stop = crate::record::interrupted().clone();
-    listener.set_nonblocking(true).map_err(|cause| ViewError::Bind { port, cause })?;
     while !stop.load(Ordering::Relaxed) {
         match listener.accept() {
             Ok((stream, _)) => {

@@ -160,8 +160,6 @@ struct LiveEvents {
     /// The scenario as of the last batch published: a reschedule is the
     /// difference between the two.
     published: Scenario,
-    /// The scenario file's name, for errors.
-    file: String,
     /// The scenario changed since the driver last asked.
     changed: bool,
     /// The reschedule the next batch carries.
@@ -390,35 +388,27 @@ impl PlantMachine {
 
     /// `launch --on-loss continue`: when an agent's process dies, the run
     /// goes on without it. Dying while the plant assembles step k, it is
-    /// removed at step k + 1 as a scenario event of `scenario` would
-    /// (`file` names it in errors): its control of step k is its own if it
+    /// removed at step k + 1 as a scenario event of `scenario` would: its control of step k is its own if it
     /// reached the plant, else zero (the event `died`); the repair and any
     /// handover go to the others in the batch of step k + 1
     /// ([`Reschedule`]). A removal that leaves no rigid formation fails
     /// the run ([`Failure::CannotContinue`]). Lockstep only.
-    pub fn continue_on_loss(mut self, scenario: Scenario, file: &str) -> Self {
-        self = self.live_events(scenario, file, true);
+    pub fn continue_on_loss(mut self, scenario: Scenario) -> Self {
+        self = self.live_events(scenario, true);
         self.events.lost_agents_leave = true;
         self
     }
 
     /// Takes operators' events during the run
-    /// ([`PlantMachine::handle_event_request`]), against `scenario` (`file`
-    /// names it in errors); what changes reaches the others in the batch of
+    /// ([`PlantMachine::handle_event_request`]), against `scenario`; what changes reaches the others in the batch of
     /// the step it applies at ([`Reschedule`]). `leader_follows` says that
     /// the leader reads the batch (`LeaderSetup::from_batch`), so the
     /// tracking agent may be removed; else such a request is refused.
     /// Lockstep only.
-    pub fn live_events(mut self, scenario: Scenario, file: &str, leader_follows: bool) -> Self {
+    pub fn live_events(mut self, scenario: Scenario, leader_follows: bool) -> Self {
         self.events.leader_follows = leader_follows;
-        self.events.live = Some(Box::new(LiveEvents {
-            published: scenario.clone(),
-            scenario,
-            file: file.to_string(),
-            changed: false,
-            due: None,
-            sent: None,
-        }));
+        self.events.live =
+            Some(Box::new(LiveEvents { published: scenario.clone(), scenario, changed: false, due: None, sent: None }));
         self.events.any = true;
         self
     }
@@ -498,7 +488,8 @@ impl PlantMachine {
     fn apply_live(&mut self, event: RawEvent) -> Result<(), crate::scenario::ScenarioError> {
         let k = self.plant.step();
         let live = self.events.live.as_deref_mut().expect("live events");
-        let next = live.scenario.with_event(event, &live.file)?;
+        // Its errors are told by field and message: the file is the run's own.
+        let next = live.scenario.with_event(event, "the run's scenario")?;
         live.due = Some(reschedule(&live.published, &next, k + 1));
         live.scenario = next;
         live.changed = true;

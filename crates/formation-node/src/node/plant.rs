@@ -86,10 +86,10 @@ pub fn run_plant(
                 reason: "--on-loss continue runs in lockstep only for now (a removal is a scenario event)".into(),
             });
         }
-        machine = machine.continue_on_loss(scenario.clone(), "the run's scenario");
+        machine = machine.continue_on_loss(scenario.clone());
     } else if !realtime {
         let leader_follows = !scenario.leader_handovers().is_empty();
-        machine = machine.live_events(scenario.clone(), "the run's scenario", leader_follows);
+        machine = machine.live_events(scenario.clone(), leader_follows);
     }
     if let Some(wait) = opts.restart.rejoin {
         machine.hold_on_loss(wait);
