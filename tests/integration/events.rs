@@ -157,10 +157,16 @@ fn pasted_events(summary: &serde_json::Value) -> String {
     let mut toml = String::new();
     for ev in summary["events"].as_array().expect("events") {
         toml.push_str(&format!("\n[[events]]\nstep = {}\nkind = {}\n", ev["step"], ev["kind"]));
-        for key in ["agent", "tracking", "factor", "died"] {
+        let keys = ["agent", "tracking", "factor", "died", "p0", "v0", "delay", "upsilon", "position"];
+        for key in keys {
             if let Some(v) = ev.get(key) {
                 toml.push_str(&format!("{key} = {v}\n"));
             }
+        }
+        // A join's model: the JSON object as a TOML inline table.
+        if let Some(model) = ev.get("model").and_then(|m| m.as_object()) {
+            let fields: Vec<String> = model.iter().map(|(k, v)| format!("{k} = {v}")).collect();
+            toml.push_str(&format!("model = {{ {} }}\n", fields.join(", ")));
         }
     }
     toml
@@ -327,4 +333,63 @@ fn an_octahedron_losing_an_agent_at_run_time_replays_byte_for_byte() {
     assert_eq!(summary["events"][0]["agent"].as_u64(), Some(6), "{summary:#}");
     assert!(!summary["events"][0]["edges_removed"].as_array().unwrap().is_empty(), "{summary:#}");
     replay_matches(dir.path(), &scen, &d1, "4");
+}
+
+/// `scenarios/paper-join.toml` over 5 s: agent 5's process idles until
+/// step 3000, then the plant integrates it from its p0 and it computes
+/// with its two new neighbours; byte-identical to `sim`, its columns empty
+/// before the join, and `sim` with the summary's event pasted in
+/// reproduces the run.
+#[test]
+fn an_agent_that_joins_launches_as_it_simulates_and_replays_from_the_summary() {
+    let support::LaunchRun { dir, scenario: scen, launch_out: d1, sim_out: d2, endpoint, run } =
+        support::LaunchRun::new("paper-join", "join");
+    let launch = spawn_launch_with(&scen, &d1, "5", &endpoint, &run, dir.path(), &["--no-plot"]);
+    sim(&scen, &d2, "5", dir.path());
+    launch.finish(Duration::from_secs(120)).assert_success("formation launch of the join");
+    assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
+    let csv = support::read_csv(&d1.join("timeseries.csv"));
+    let col = |name: &str| csv.header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name}"));
+    let (p5, u5, e35, e45) = (col("p5_x"), col("u5_x"), col("e_3_5"), col("e_4_5"));
+    for row in &csv.rows[..3000] {
+        assert!(row[p5].is_empty() && row[u5].is_empty() && row[e35].is_empty(), "absent before: {row:?}");
+    }
+    assert_eq!(csv.rows[3000][p5], "1.2", "it enters at its p0");
+    for row in &csv.rows[3000..] {
+        assert!(!row[p5].is_empty() && !row[e35].is_empty() && !row[e45].is_empty(), "there from the join: {row:?}");
+    }
+    let ade: f64 = csv.rows[5000][col("ade")].parse().unwrap();
+    assert!(ade <= 0.02, "the house forms within 2 s of the join: ADE {ade}");
+    let summary = support::read_json(&d1.join("summary.json"));
+    let ev = &summary["events"][0];
+    assert_eq!((ev["kind"].as_str(), ev["agent"].as_u64()), (Some("join"), Some(5)), "{summary:#}");
+    assert_eq!(ev["edges_added"], serde_json::json!([[3, 5], [4, 5]]), "{summary:#}");
+    assert!(summary.get("failure").is_none(), "{summary:#}");
+    // Pasted back with everything it lists: the same run.
+    let bare = support::edited_copy(&support::scenario("paper-example2"), dir.path(), "bare.toml", |t| {
+        t.replace("name = \"paper-example2\"", "name = \"paper-join\"")
+    });
+    replay_matches(dir.path(), &bare, &d1, "5");
+}
+
+/// `check` prints the join with the edges its vertex addition adds, and
+/// `rigidity` reports the formation the run starts with.
+#[test]
+fn check_prints_a_join_and_rigidity_reports_the_starting_formation() {
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-join");
+    let o = support::run(args!["check", &scen], dir.path(), Duration::from_secs(30));
+    o.assert_success("check");
+    assert!(
+        o.stdout.contains(
+            "event at step 3000 (t = 3.000 s): agent 5 joins at desired point [0.5, 1.5]: edges added (3, 5) (4, 5); \
+             then 5 agents, 7 edges"
+        ),
+        "{}",
+        o.stdout
+    );
+    let o = support::run(args!["rigidity", &scen], dir.path(), Duration::from_secs(30));
+    o.assert_success("rigidity");
+    assert!(o.stdout.contains("graph: 4 agents, 5 edges"), "{}", o.stdout);
+    assert!(o.stdout.contains("infinitesimally rigid at the shape: true"), "{}", o.stdout);
 }

@@ -189,6 +189,12 @@ fn event_line(e: &formation_core::events::Epoch, dt: f64) -> String {
             pairs(&ev.edges_added),
             ev.tracking.map_or(String::new(), |t| format!(", agent {t} tracks the target"))
         ),
+        EventKind::Join => format!(
+            "agent {} joins at desired point {:?}: edges added {}",
+            ev.agent.unwrap_or(0),
+            ev.position.as_deref().unwrap_or_default(),
+            pairs(&ev.edges_added)
+        ),
         EventKind::Scale => format!("scale every desired distance by {}", ev.factor.unwrap_or(1.0)),
         EventKind::Shape => "new desired shape on the same edges".to_string(),
     };
@@ -207,12 +213,19 @@ pub(crate) fn rigidity_cmd(path: &Path, json: bool, set: &[String]) -> Result<()
     let Some(shape) = &s.shape else {
         anyhow::bail!("{}: formation.shape: a rigidity report needs the desired shape", path.display());
     };
-    let report = rigidity::rigidity_report(&s.graph, shape, s.dim())?;
+    // The formation at step 0: the agents a `join` event adds come later.
+    let (graph, shape) = match &s.timeline {
+        Some(t) if s.agent_count() > s.raw.agents.len() => {
+            formation_core::events::present_framework(&s.graph, &t.epochs[0].present, shape, s.dim())?
+        }
+        _ => (s.graph.clone(), shape.clone()),
+    };
+    let report = rigidity::rigidity_report(&graph, &shape, s.dim())?;
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(());
     }
-    let edges: Vec<String> = s.graph.edges().iter().map(|&(i, j)| format!("({},{})", i + 1, j + 1)).collect();
+    let edges: Vec<String> = graph.edges().iter().map(|&(i, j)| format!("({},{})", i + 1, j + 1)).collect();
     println!("graph: {} agents, {} edges {}", report.n, report.edge_count, edges.join(" "));
     if let Some(r) = report.generically_rigid {
         println!("rigid (pebble game, generic 2-D):   {r}");

@@ -238,8 +238,10 @@ pub struct DdeSolver<H: InitialHistory = ConstantHistory> {
     r: f64,
     method: Method,
     history: H,
-    /// Step index n of the current state (t = n h).
+    /// Step index n of the current state (t = (n0 + n) h).
     n: u64,
+    /// Grid steps before the solver's own start ([`DdeSolver::starting_at`]).
+    n0: u64,
     /// `[x | tmp | k1 | k2 | k3 | k4 | xd0 | xd_mid | xd1 | hist_dx]`, each
     /// `dim` long: one allocation, so one agent's working set is contiguous.
     buf: Vec<f64>,
@@ -422,6 +424,7 @@ impl<H: InitialHistory> DdeSolver<H> {
             method,
             history,
             n: 0,
+            n0: 0,
             buf,
             ring: vec![0.0; cap * 4 * dim],
             cap,
@@ -469,9 +472,18 @@ impl<H: InitialHistory> DdeSolver<H> {
         self.n
     }
 
-    /// Current time `t_n = n · h`.
+    /// Current time `t_n = (n0 + n) · h`.
     pub fn time(&self) -> f64 {
-        self.n as f64 * self.h
+        (self.n0 + self.n) as f64 * self.h
+    }
+
+    /// The same solver started `n0` grid steps into the run (an agent that
+    /// joins at t = n0 · h): its right-hand side sees that time, its
+    /// history is the initial one up to its start. Time only: the delayed
+    /// values and [`DdeSolver::interpolate`] count from its own start.
+    pub fn starting_at(mut self, n0: u64) -> Self {
+        self.n0 = n0;
+        self
     }
 
     /// Current state `x(t_n)`.
@@ -588,7 +600,8 @@ impl<H: InitialHistory> DdeSolver<H> {
         let d = if D == 0 { self.dim } else { D };
         let n = self.n;
         let h = self.h;
-        let nf = n as f64;
+        // Time runs from the solver's start; the history's grid from its own n.
+        let nf = (self.n0 + n) as f64;
         let t0 = nf * h;
         let t1 = (nf + 1.0) * h;
         let delayed = self.tau > 0.0;
@@ -667,7 +680,7 @@ impl<H: InitialHistory> DdeSolver<H> {
             self.history.eval(t, x, dx);
             return Ok(());
         }
-        let newest = self.time();
+        let newest = self.n as f64 * self.h;
         let stored = self.n.min(self.cap as u64);
         let oldest_idx = self.n - stored;
         let oldest = oldest_idx as f64 * self.h;
@@ -1107,5 +1120,27 @@ mod tests {
         assert!(toml::from_str::<W>("m = \"RK4\"").is_err());
         assert_eq!(toml::to_string(&W { m: Method::Rk4 }).unwrap().trim(), "m = \"rk4\"");
         assert_eq!(Method::default(), Method::Rk4);
+    }
+
+    /// A solver started n0 steps into the run (an agent that joins) sees
+    /// the run's time, and its delayed values are its constant history
+    /// until τ after its own start: x' = t + x(t − τ) from x = 1 at t = 2.
+    #[test]
+    fn a_solver_started_later_sees_the_run_time_and_its_own_history() {
+        let h = 0.01;
+        let mut late = DdeSolver::with_constant_history(&[1.0], h, 0.05, Method::Rk4).unwrap().starting_at(200);
+        let mut times = Vec::new();
+        for _ in 0..3 {
+            late.step(&mut |t, _x: &[f64], xd: &[f64], dx: &mut [f64]| {
+                times.push(t);
+                assert_eq!(xd[0], 1.0, "the constant history for 5 steps");
+                dx[0] = t + xd[0];
+            });
+        }
+        assert_eq!(times[0], 2.0, "its first stage at t = 200 h");
+        assert!((late.time() - 2.03).abs() < 1e-12, "{}", late.time());
+        // x(2 + s) = 1 + 3 s + s^2 / 2 while the history is constant (RK4 exact on a quadratic).
+        assert!((late.state()[0] - (1.0 + 0.09 + 0.00045)).abs() < 1e-12, "{}", late.state()[0]);
+        assert_eq!(late.step_index(), 3);
     }
 }

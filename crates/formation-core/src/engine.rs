@@ -151,8 +151,7 @@ impl Engine {
         let n = scenario.agent_count() as u32;
         let mut plant = scenario.plant()?;
         plant.set_pool(pool.clone());
-        let mut plant = PlantMachine::new(plant, scenario.steps, None)
-            .with_events(scenario.removals(), scenario.leader_handovers());
+        let mut plant = PlantMachine::new(plant, scenario.steps, None).with_events(scenario);
         let mut leader =
             LeaderMachine::new(scenario.leader(), scenario.leader_agent(), n, scenario.dim(), scenario.steps, None)
                 .with_handovers(scenario.leader_handovers());
@@ -161,7 +160,8 @@ impl Engine {
             .into_iter()
             .map(|config| {
                 let (changes, removed_at) = scenario.agent_schedule(config.id);
-                AgentMachine::new(config, scenario.steps, None).with_changes(changes, removed_at)
+                let joins_at = scenario.joins_at(config.id);
+                AgentMachine::new(config, scenario.steps, None).with_changes(changes, removed_at).joining_at(joins_at)
             })
             .collect();
         // Everyone is present from the start: agents listen, then the leader
@@ -293,8 +293,9 @@ fn agent_step(
     broadcast: Option<&LeaderBroadcast>,
     out: &mut AgentControl,
 ) -> Result<(), EngineError> {
-    if agent.finished() {
-        // Removed by a scenario event: the plant gives its control.
+    if agent.finished() || states.first().is_some_and(|s| agent.waiting_to_join(s.step)) {
+        // Removed by a scenario event, or joining later: the plant gives
+        // its control.
         out.agent = 0;
         return Ok(());
     }

@@ -342,6 +342,9 @@ pub struct AgentCheckpoint {
 }
 
 /// The plant → a process that asked to join: its configuration, or why not.
+// Built and sent once per process, at its join: the variants' sizes are
+// not on any hot path, and boxing would only move the bytes.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum SetupReply {
     /// Agent i's configuration: everything it may know and nothing of the plant.
@@ -381,6 +384,9 @@ pub struct AgentSetup {
     /// Scenario events: the step the agent leaves the formation at (its last
     /// control is of the step before).
     pub removed_at: Option<u64>,
+    /// Scenario events: the step the agent joins the formation at (its
+    /// first control is of that step; it takes nothing before).
+    pub joins_at: Option<u64>,
 }
 
 /// What the leader is sent: the target and whom it tracks through.

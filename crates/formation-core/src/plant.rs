@@ -158,12 +158,16 @@ pub struct PlantAgent {
     pub p0: Vec<f64>,
     /// Initial velocity `v_i(0)`.
     pub v0: Vec<f64>,
+    /// An agent that joins later (a scenario's `join` event): the step K
+    /// it joins at. Until then it is frozen at `(p0, v0)`; from K it is
+    /// integrated from `(p0, v0)` at t_K, with that constant history.
+    pub joins_at: Option<u64>,
 }
 
 impl PlantAgent {
     /// Convenience constructor boxing `model`.
     pub fn new(model: impl AgentModel + 'static, tau: f64, p0: Vec<f64>, v0: Vec<f64>) -> Self {
-        Self { model: Box::new(model), tau, p0, v0 }
+        Self { model: Box::new(model), tau, p0, v0, joins_at: None }
     }
 }
 
@@ -262,9 +266,11 @@ impl Plant {
             let mut x0 = a.p0;
             x0.extend_from_slice(&a.v0);
             let solver = DdeSolver::new(2 * d, h, a.tau, method, ConstantHistory::new(x0))
-                .map_err(|cause| PlantError::Delay { agent, cause })?;
+                .map_err(|cause| PlantError::Delay { agent, cause })?
+                .starting_at(a.joins_at.unwrap_or(0) * u64::from(substeps));
             let cache = vec![0.0; a.model.stage_cache_len()];
-            sims.push(AgentSim { model: a.model, tau: a.tau, solver, cache, frozen: false });
+            let frozen = a.joins_at.is_some();
+            sims.push(AgentSim { model: a.model, tau: a.tau, solver, cache, frozen });
         }
         Ok(Self { agents: sims, dim, control_period, substeps, method, step: 0, slot: vec![usize::MAX; n], pool: None })
     }
@@ -276,6 +282,14 @@ impl Plant {
     pub fn freeze(&mut self, i: usize) {
         if let Some(a) = self.agents.get_mut(i) {
             a.frozen = true;
+        }
+    }
+
+    /// Agent `i` (0-based), built to join at the current step
+    /// ([`PlantAgent::joins_at`]), is integrated from now on.
+    pub fn admit(&mut self, i: usize) {
+        if let Some(a) = self.agents.get_mut(i) {
+            a.frozen = false;
         }
     }
 

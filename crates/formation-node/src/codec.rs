@@ -44,7 +44,7 @@ pub const PLANT_STATUS_ENCODING: &str = "formation/PlantStatus;v1";
 /// Encoding string of [`JoinRequest`] (a setup query's payload).
 pub const JOIN_REQUEST_ENCODING: &str = "formation/JoinRequest;v1";
 /// Encoding string of [`SetupReply`] (the plant's answer to a setup query).
-pub const SETUP_REPLY_ENCODING: &str = "formation/SetupReply;v5";
+pub const SETUP_REPLY_ENCODING: &str = "formation/SetupReply;v6";
 /// Encoding string of [`CatchUp`] (the plant → a restarted process).
 pub const CATCH_UP_ENCODING: &str = "formation/CatchUp;v1";
 /// Encoding string of [`AgentCheckpoint`] (an agent's checkpoint file; also its first bytes' meaning).
@@ -506,6 +506,7 @@ mod tests {
             },
             changes: vec![],
             removed_at: None,
+            joins_at: None,
         }
     }
     const GOLDEN_AGENT_SETUP_GAINS: &str = concat!(
@@ -538,8 +539,9 @@ mod tests {
         "01000000",         // law: Printed
         "01",               // delay_compensation
     );
-    /// `changes`: none, `removed_at`: None (v4), after the NN settings.
-    const GOLDEN_NO_CHANGES: &str = "000000000000000000";
+    /// `changes`: none, `removed_at`: None (v4), `joins_at`: None (v6),
+    /// after the NN settings.
+    const GOLDEN_NO_CHANGES: &str = "00000000000000000000";
     /// `robust: None` (the paper's law) between the gains and the NN settings.
     const GOLDEN_NO_ROBUST: &str = "00";
     const GOLDEN_AGENT_SETUP_NN: &str = concat!(
@@ -559,6 +561,7 @@ mod tests {
         setup.changes =
             vec![NeighborChange { step: 7, neighbors: vec![Neighbor { id: 3, distance: 0.5, offset: vec![] }] }];
         setup.removed_at = Some(9);
+        setup.joins_at = Some(4);
         let changes = concat!(
             "0100000000000000", // changes: len 1
             "0700000000000000", //   step
@@ -568,6 +571,8 @@ mod tests {
             "0000000000000000", //     offset: len 0
             "01",               // removed_at: Some
             "0900000000000000", //   step 9
+            "01",               // joins_at: Some (v6)
+            "0400000000000000", //   step 4
         );
         check_golden(
             SetupReply::Agent { plant: "p".into(), setup, timing: Timing::default() },
@@ -652,7 +657,13 @@ mod tests {
             step(&mut c, k);
         }
         let file = AgentCheckpoint {
-            setup: AgentSetup { steps: s.steps, config: config.clone(), changes: vec![], removed_at: None },
+            setup: AgentSetup {
+                steps: s.steps,
+                config: config.clone(),
+                changes: vec![],
+                removed_at: None,
+                joins_at: None,
+            },
             step: 300,
             controller: c.state(),
         };
@@ -677,7 +688,13 @@ mod tests {
                 let config = s.agent_config(id).unwrap();
                 let reply = SetupReply::Agent {
                     plant: "zid".into(),
-                    setup: AgentSetup { steps: s.steps, config: config.clone(), changes: vec![], removed_at: None },
+                    setup: AgentSetup {
+                        steps: s.steps,
+                        config: config.clone(),
+                        changes: vec![],
+                        removed_at: None,
+                        joins_at: None,
+                    },
                     timing: Timing::default(),
                 };
                 let SetupReply::Agent { setup: back, .. } = decode::<SetupReply>(&encode(&reply)).unwrap() else {

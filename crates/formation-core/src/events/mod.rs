@@ -36,6 +36,9 @@ use serde::{Deserialize, Serialize};
 pub enum EventKind {
     /// An agent leaves the formation (`agent = I`).
     Remove,
+    /// A new agent enters it (`p0`, `v0`, `model`, `position`, …), attached
+    /// by a Henneberg vertex addition.
+    Join,
     /// Every desired distance multiplied by `factor`.
     Scale,
     /// A new desired shape for the same agents and edges (`shape = {…}`).
@@ -47,6 +50,7 @@ impl EventKind {
     pub fn name(self) -> &'static str {
         match self {
             EventKind::Remove => "remove",
+            EventKind::Join => "join",
             EventKind::Scale => "scale",
             EventKind::Shape => "shape",
         }
@@ -62,9 +66,27 @@ pub struct AppliedEvent {
     pub step: u64,
     /// What it did.
     pub kind: EventKind,
-    /// `remove`: the agent (1-based).
+    /// `remove`: the agent (1-based); `join`: the new agent's id.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub agent: Option<u32>,
+    /// `join`: p_i at its first step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub p0: Option<Vec<f64>>,
+    /// `join`: v_i at its first step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub v0: Option<Vec<f64>>,
+    /// `join`: its plant model.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<crate::scenario::ModelSpec>,
+    /// `join`: its true state delay τ_i, s, when not 0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub delay: Option<f64>,
+    /// `join`: the weights of its Υ_i, when given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub upsilon: Option<Vec<f64>>,
+    /// `join`: its point in the desired shape.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub position: Option<Vec<f64>>,
     /// `scale`: the factor.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub factor: Option<f64>,
@@ -92,6 +114,7 @@ impl AppliedEvent {
     pub fn label(&self) -> String {
         match (self.kind, self.agent, self.factor) {
             (EventKind::Remove, Some(a), _) => format!("remove agent {a}"),
+            (EventKind::Join, Some(a), _) => format!("agent {a} joins"),
             (EventKind::Scale, _, Some(f)) => format!("scale ×{f}"),
             (kind, _, _) => kind.name().to_string(),
         }
@@ -154,11 +177,29 @@ impl Timeline {
         self.epochs.iter().filter_map(|e| e.event.clone()).collect()
     }
 
+    /// The agents the events add: (agent, the first step it is in the
+    /// formation), in step order.
+    pub fn arrivals(&self) -> Vec<(u32, u64)> {
+        self.epochs
+            .iter()
+            .filter_map(|e| e.event.as_ref())
+            .filter(|e| e.kind == EventKind::Join)
+            .filter_map(|e| Some((e.agent?, e.step)))
+            .collect()
+    }
+
+    /// The step agent `i` (0-based) joins at, when an event adds it.
+    pub fn joins_at(&self, i: usize) -> Option<u64> {
+        let id = i as u32 + 1;
+        self.arrivals().into_iter().find(|&(a, _)| a == id).map(|(_, k)| k)
+    }
+
     /// The agents the events remove, in step order.
     pub fn departures(&self) -> Vec<Departure> {
         self.epochs
             .iter()
             .filter_map(|e| e.event.as_ref())
+            .filter(|e| e.kind == EventKind::Remove)
             .filter_map(|e| {
                 let agent = e.agent?;
                 let silent_from = if e.died { e.step - 1 } else { e.step };
@@ -187,6 +228,31 @@ pub struct EventSpec {
     pub shape: Option<Vec<f64>>,
     /// `remove`: without notice ([`AppliedEvent::died`]).
     pub died: bool,
+    /// `join`: the new agent.
+    pub join: Option<JoinSpec>,
+}
+
+/// A `join` event's agent (validated by the caller: dimensions, a model
+/// for the scenario's d, its edges' ids). Agents join with the ids after
+/// the scenario's own, in event order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JoinSpec {
+    /// p_i at its first step.
+    pub p0: Vec<f64>,
+    /// v_i at its first step.
+    pub v0: Vec<f64>,
+    /// Its plant model.
+    pub model: crate::scenario::ModelSpec,
+    /// Its true state delay, when given.
+    pub delay: Option<f64>,
+    /// Its Υ_i weights, when given.
+    pub upsilon: Option<Vec<f64>>,
+    /// Its point in the desired shape (d values).
+    pub position: Vec<f64>,
+    /// Its edges (0-based, each with the new agent), or `None`: the d
+    /// agents present nearest to `position` in the desired shape (the
+    /// lower id first among equals).
+    pub edges: Option<Vec<(usize, usize)>>,
 }
 
 /// When a removed agent stops: from `silent_from` on its control is the
@@ -258,8 +324,10 @@ pub fn present_sigma_min(graph: &Graph, present: &[bool], positions: &[f64], d: 
 
 /// Resolves `events` (in step order; ties keep their order) against the
 /// first epoch: `graph`, `distances`, the desired `shape` and the tracking
-/// agent `tracking`. Each epoch after one is checked: at least d + 1 agents,
-/// the tracking agent present, the framework infinitesimally rigid at its
+/// agent `tracking`. The agents from index `initial` on are those the
+/// `join` events add, in order (absent, isolated in `graph`, until their
+/// event). Each epoch after one is checked: at least d + 1 agents, the
+/// tracking agent present, the framework infinitesimally rigid at its
 /// desired shape.
 ///
 /// Removing the tracking agent hands tracking to the event's `tracking`, or
@@ -271,19 +339,22 @@ pub fn resolve(
     shape: &[f64],
     d: usize,
     tracking: u32,
+    initial: usize,
     events: &[EventSpec],
 ) -> Result<Timeline, EventError> {
     let n = graph.n();
+    let present0: Vec<bool> = (0..n).map(|i| i < initial).collect();
     let first = Epoch {
         from_step: 0,
-        present: vec![true; n],
+        sigma_star: present_sigma_min(graph, &present0, shape, d),
+        present: present0,
         graph: graph.clone(),
         distances: distances.to_vec(),
         shape: shape.to_vec(),
-        sigma_star: present_sigma_min(graph, &vec![true; n], shape, d),
         tracking,
         event: None,
     };
+    let mut next_joiner = initial;
     let mut all_edges = graph.edges().to_vec();
     let mut epochs = vec![first];
     for (index, ev) in events.iter().enumerate() {
@@ -304,6 +375,12 @@ pub fn resolve(
             edges_added: Vec::new(),
             edges_removed: Vec::new(),
             died: ev.died,
+            p0: None,
+            v0: None,
+            model: None,
+            delay: None,
+            upsilon: None,
+            position: None,
         };
         match ev.kind {
             EventKind::Remove => {
@@ -313,7 +390,8 @@ pub fn resolve(
                     .filter(|&v| v < n)
                     .ok_or_else(|| fail("agent", format!("agent {agent} does not exist (agents are 1..={n})")))?;
                 if !present[v] {
-                    return Err(fail("agent", format!("agent {agent} was removed already")));
+                    let why = if v >= next_joiner { "has not joined yet" } else { "was removed already" };
+                    return Err(fail("agent", format!("agent {agent} {why}")));
                 }
                 present[v] = false;
                 applied.agent = Some(agent);
@@ -375,6 +453,54 @@ pub fn resolve(
                     }
                 }
             }
+            EventKind::Join => {
+                let join = ev.join.as_ref().ok_or_else(|| fail("", "a join event needs its agent".into()))?;
+                let v = next_joiner;
+                if v >= n {
+                    return Err(fail("", format!("no agent {} to join: the formation has {n}", v + 1)));
+                }
+                next_joiner += 1;
+                present[v] = true;
+                applied.agent = Some(v as u32 + 1);
+                shape[v * d..(v + 1) * d].copy_from_slice(&join.position);
+                let attach = match &join.edges {
+                    Some(given) => given.clone(),
+                    None => {
+                        let mut near: Vec<usize> = (0..n).filter(|&i| i != v && present[i]).collect();
+                        near.sort_by(|&a, &b| distance(&shape, d, v, a).total_cmp(&distance(&shape, d, v, b)));
+                        near.into_iter().take(d).map(|i| (i, v)).collect()
+                    }
+                };
+                for &(i, j) in &attach {
+                    let other = if i == v { j } else { i };
+                    if !present[other] {
+                        return Err(fail("edges", format!("agent {} is not in the formation at this step", other + 1)));
+                    }
+                    if distance(&shape, d, i, j) <= 0.0 {
+                        return Err(fail(
+                            "position",
+                            format!(
+                                "it is agent {}'s point in the desired shape, but edge ({}, {}) joins them",
+                                other + 1,
+                                i.min(j) + 1,
+                                i.max(j) + 1
+                            ),
+                        ));
+                    }
+                    edges.push((i, j));
+                    dists.push(distance(&shape, d, i, j));
+                    applied.edges_added.push(pair(i, j));
+                    if !all_edges.iter().any(|&(a, b)| (a, b) == (i, j) || (b, a) == (i, j)) {
+                        all_edges.push((i, j));
+                    }
+                }
+                applied.p0 = Some(join.p0.clone());
+                applied.v0 = Some(join.v0.clone());
+                applied.model = Some(join.model.clone());
+                applied.delay = join.delay;
+                applied.upsilon = join.upsilon.clone();
+                applied.position = Some(join.position.clone());
+            }
             EventKind::Scale => {
                 let factor = ev.factor.ok_or_else(|| fail("factor", "a scale event needs `factor`".into()))?;
                 applied.factor = Some(factor);
@@ -409,7 +535,11 @@ pub fn resolve(
         let want = rigidity::expected_rank(left, d);
         if have < want {
             return Err(fail(
-                if ev.kind == EventKind::Shape { "shape" } else { "" },
+                match ev.kind {
+                    EventKind::Shape => "shape",
+                    EventKind::Join => "position",
+                    _ => "",
+                },
                 format!(
                     "after this event the formation is not infinitesimally rigid at its desired shape: \
                      rank R(p*) = {have}, needs {want} for {left} agents"
@@ -514,13 +644,14 @@ mod tests {
             factor: None,
             shape: None,
             died: false,
+            join: None,
         }
     }
 
     #[test]
     fn removing_agent_3_of_the_paper_square_closes_ranks_with_edge_2_4() {
         let (g, dist, shape) = square();
-        let t = resolve(&g, &dist, &shape, 2, 1, &[remove(100, 3)]).unwrap();
+        let t = resolve(&g, &dist, &shape, 2, 1, 4, &[remove(100, 3)]).unwrap();
         let ev = t.epochs[1].event.as_ref().unwrap();
         assert_eq!(ev.edges_removed, vec![[2, 3], [3, 4], [1, 3]]);
         assert_eq!(ev.edges_added, vec![[2, 4]]);
@@ -534,17 +665,17 @@ mod tests {
     #[test]
     fn removing_agent_2_needs_no_new_edge_and_removing_agent_1_hands_tracking_over() {
         let (g, dist, shape) = square();
-        let t = resolve(&g, &dist, &shape, 2, 1, &[remove(10, 2)]).unwrap();
+        let t = resolve(&g, &dist, &shape, 2, 1, 4, &[remove(10, 2)]).unwrap();
         let ev = t.epochs[1].event.as_ref().unwrap();
         assert!(ev.edges_added.is_empty(), "{ev:?}");
         assert_eq!(ev.tracking, None);
-        let t = resolve(&g, &dist, &shape, 2, 1, &[remove(10, 1)]).unwrap();
+        let t = resolve(&g, &dist, &shape, 2, 1, 4, &[remove(10, 1)]).unwrap();
         let ev = t.epochs[1].event.as_ref().unwrap();
         assert_eq!(ev.edges_added, vec![[2, 4]]);
         assert_eq!((ev.tracking, t.epochs[1].tracking), (Some(2), 2), "the lowest id left");
         let mut chosen = remove(10, 1);
         chosen.tracking = Some(4);
-        let t = resolve(&g, &dist, &shape, 2, 1, &[chosen]).unwrap();
+        let t = resolve(&g, &dist, &shape, 2, 1, 4, &[chosen]).unwrap();
         assert_eq!(t.epochs[1].tracking, 4);
     }
 
@@ -559,7 +690,7 @@ mod tests {
             let g = rigidity::henneberg_minimally_rigid(&shape, d).unwrap();
             let dist = crate::shapes::distances_for(&g, &shape, d).unwrap();
             for v in 0..n {
-                let t = resolve(&g, &dist, &shape, d, 1, &[remove(5, v as u32 + 1)]).unwrap();
+                let t = resolve(&g, &dist, &shape, d, 1, n, &[remove(5, v as u32 + 1)]).unwrap();
                 let e = &t.epochs[1];
                 let ev = e.event.as_ref().unwrap();
                 let degree = g.neighbors(v).len();
@@ -589,14 +720,15 @@ mod tests {
             factor: Some(f),
             shape: None,
             died: false,
+            join: None,
         };
-        let t = resolve(&g, &dist, &shape, 2, 1, &[scale(10, 1.5), scale(20, 1.0 / 1.5)]).unwrap();
+        let t = resolve(&g, &dist, &shape, 2, 1, 4, &[scale(10, 1.5), scale(20, 1.0 / 1.5)]).unwrap();
         assert!((t.epochs[1].distances[0] - 1.5).abs() < 1e-12);
         assert!((t.epochs[2].distances[0] - 1.0).abs() < 1e-12);
-        let e = resolve(&g, &dist, &shape, 2, 1, &[remove(10, 2), remove(20, 3)]).unwrap_err();
+        let e = resolve(&g, &dist, &shape, 2, 1, 4, &[remove(10, 2), remove(20, 3)]).unwrap_err();
         assert_eq!(e.index, 1);
         assert!(e.message.contains("leaves 2 agents"), "{e}");
-        let e = resolve(&g, &dist, &shape, 2, 1, &[remove(10, 2), remove(20, 2)]).unwrap_err();
+        let e = resolve(&g, &dist, &shape, 2, 1, 4, &[remove(10, 2), remove(20, 2)]).unwrap_err();
         assert!(e.message.contains("removed already"), "{e}");
         let flat = vec![0.0, 0.0, 1.0, 0.0, 2.0, 0.0, 3.0, 0.0];
         let line = EventSpec {
@@ -607,8 +739,9 @@ mod tests {
             factor: None,
             shape: Some(flat),
             died: false,
+            join: None,
         };
-        let e = resolve(&g, &dist, &shape, 2, 1, &[line]).unwrap_err();
+        let e = resolve(&g, &dist, &shape, 2, 1, 4, &[line]).unwrap_err();
         assert_eq!(e.field, "shape");
         assert!(e.message.contains("not infinitesimally rigid"), "{e}");
     }

@@ -163,3 +163,76 @@ fn an_agent_that_died_gives_no_control_for_the_step_before_its_removal() {
     assert_ne!(planned[4000].2, died[4000].2, "it drifted uncontrolled over that step");
     assert_eq!(died[4000].2, died[10000].2, "then frozen where it stopped");
 }
+
+/// Agent 5 of the paper's model joins the square at t = 3 s as the roof of
+/// a house (its point (0.5, 1.5) is nearest to agents 3 and 4).
+const JOIN5: &str = "[[events]]\nstep = 3000\nkind = \"join\"\np0 = [1.2, 1.6]\nv0 = [0.2, 0.0]\ndelay = 0.1\n\
+                     upsilon = [0.6, 0.8]\nposition = [0.5, 1.5]\n\
+                     model = { kind = \"paper\", a1 = -0.6, b1 = -0.5, c1 = 0.6, c2 = 0.8, d1 = 0.4, d2 = -0.7 }\n";
+
+#[test]
+fn a_fifth_agent_joins_the_square_by_a_vertex_addition_and_the_house_forms() {
+    let (s, rows) = run(&with_events(PAPER, JOIN5));
+    assert_eq!(s.agent_count(), 5);
+    let t = s.timeline.as_ref().unwrap();
+    assert_eq!(t.epochs[0].present, vec![true, true, true, true, false]);
+    let ev = t.epochs[1].event.as_ref().unwrap();
+    assert_eq!((ev.agent, ev.edges_added.clone()), (Some(5), vec![[3, 5], [4, 5]]), "its two nearest: {ev:?}");
+    assert!((t.epochs[1].distances[5] - 0.5f64.sqrt()).abs() < 1e-12);
+    assert_eq!(rows[0].2[4], vec![1.2, 1.6], "frozen at p0 before the join");
+    assert_eq!(rows[2999].2[4], vec![1.2, 1.6]);
+    assert_eq!(rows[3000].2[4], vec![1.2, 1.6], "its first step starts at p0");
+    assert_ne!(rows[3001].2[4], rows[3000].2[4], "then it moves");
+    assert_eq!(rows[2999].1.edge_errors.len(), 5, "the square's edges before");
+    assert_eq!(rows[3000].1.edge_errors.len(), 7, "and the two new ones from the join");
+    let last = rows.last().unwrap();
+    assert!(last.1.ade <= 0.01, "final ADE {}", last.1.ade);
+    assert!(last.1.sigma_min > 0.1, "infinitesimally rigid: σ_min {}", last.1.sigma_min);
+}
+
+/// Before its join an agent is absent; the rest of the run up to there is
+/// the run without it, bit for bit.
+#[test]
+fn the_run_before_a_join_is_the_run_without_the_agent() {
+    let (_, with) = run(&with_events(PAPER, JOIN5));
+    let (_, without) = run(PAPER);
+    for k in [0, 1500, 2999] {
+        assert_eq!(with[k].2[..4], without[k].2[..], "positions at step {k}");
+        assert_eq!(with[k].1.ade.to_bits(), without[k].1.ade.to_bits(), "ADE at step {k}");
+    }
+}
+
+#[test]
+fn join_events_are_checked_key_by_key() {
+    let bad = |extra: &str, field: &str, says: &str| {
+        let e = Scenario::from_toml(&with_events(PAPER, extra), "j.toml").unwrap_err();
+        assert_eq!(e.field, field, "{e}");
+        assert!(e.message.contains(says), "{e}");
+    };
+    let base = "[[events]]\nstep = 10\nkind = \"join\"\np0 = [0.0, 2.0]\nv0 = [0.0, 0.0]\n\
+                model = { kind = \"double_integrator\" }\n";
+    bad(base, "events[0].position", "needs `position`");
+    bad(&format!("{base}position = [0.5, 1.5]\nagent = 7\n"), "events[0].agent", "is agent 5");
+    bad(&format!("{base}position = [0.5, 1.5]\nfactor = 2.0\n"), "events[0].factor", "scale");
+    bad(&format!("{base}position = [1.0, 1.0]\n"), "events[0].position", "agent 3's point");
+    bad(&format!("{base}position = [0.5, 1.5]\nedges = [[1, 2]]\n"), "events[0].edges[0]", "the new agent, 5");
+    bad(&format!("{base}position = [0.5, 1.5]\nedges = [[3, 5]]\n"), "events[0].position", "not infinitesimally rigid");
+    bad(&format!("{base}position = [0.5, 1.5]\ndelay = -1.0\n"), "events[0].delay", "negative");
+    bad("[[events]]\nstep = 10\nkind = \"remove\"\nagent = 1\np0 = [0.0, 0.0]\n", "events[0].p0", "join");
+    bad(
+        &format!("{base}position = [0.5, 1.5]\n[[events]]\nstep = 5\nkind = \"remove\"\nagent = 5\n"),
+        "events[1].step",
+        "before",
+    );
+    // Removing it before it joined.
+    let early = "[[events]]\nstep = 5\nkind = \"remove\"\nagent = 5\n";
+    bad(&format!("{early}{base}position = [0.5, 1.5]\n"), "events[0].agent", "has not joined yet");
+    // Given edges: three, to agents 1, 3 and 4.
+    let s = Scenario::from_toml(
+        &with_events(PAPER, &format!("{base}position = [0.5, 1.5]\nedges = [[1, 5], [5, 3], [4, 5]]\n")),
+        "j.toml",
+    )
+    .unwrap();
+    let ev = s.timeline.as_ref().unwrap().epochs[1].event.clone().unwrap();
+    assert_eq!(ev.edges_added, vec![[1, 5], [3, 5], [4, 5]]);
+}

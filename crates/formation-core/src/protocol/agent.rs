@@ -130,6 +130,12 @@ pub struct AgentMachine {
     changes: VecDeque<NeighborChange>,
     /// Scenario events: the step this agent leaves the formation at.
     removed_at: Option<u64>,
+    /// Scenario events: the step this agent joins the formation at; it
+    /// takes nothing of the steps before.
+    joins_at: Option<u64>,
+    /// A batch came while waiting to join: the next poll moves the
+    /// plant-silence deadline (the agent computes nothing to do it).
+    heard_while_waiting: bool,
 }
 
 /// The agent's schedule.
@@ -189,7 +195,28 @@ impl AgentMachine {
             intake: Intake::default(),
             changes: VecDeque::new(),
             removed_at: None,
+            joins_at: None,
+            heard_while_waiting: false,
         }
+    }
+
+    /// An agent that joins the formation at step `joins_at` (a scenario's
+    /// `join` event, [`AgentSetup`]'s `joins_at`): its first control is of
+    /// that step, and what the run sends before is not for it.
+    ///
+    /// [`AgentSetup`]: crate::messages::AgentSetup
+    pub fn joining_at(mut self, joins_at: Option<u64>) -> Self {
+        if let Some(k) = joins_at {
+            self.joins_at = Some(k);
+            self.k = self.k.max(k);
+            self.apply_changes();
+        }
+        self
+    }
+
+    /// Whether step `step` of the run comes before this agent joins.
+    pub fn waiting_to_join(&self, step: u64) -> bool {
+        self.joins_at.is_some_and(|j| step < j)
     }
 
     /// The neighbour changes the scenario's events make ([`AgentSetup`]'s
@@ -464,6 +491,9 @@ impl AgentMachine {
     /// yet come out), then the live inputs kept until it. Only progress
     /// moves the deadline.
     pub fn poll(&mut self, now: Duration) -> Result<Option<AgentOutput<'_>>, ControllerError> {
+        if std::mem::take(&mut self.heard_while_waiting) && self.plant_seen {
+            self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.plant_silence(self.k)));
+        }
         loop {
             if std::mem::take(&mut self.intake.checkpoint_now) {
                 return Ok(Some(AgentOutput::Checkpoint));
@@ -568,6 +598,11 @@ impl AgentMachine {
             // Removed by a scenario event: the run goes on without this agent.
             return taken;
         }
+        if self.waiting_to_join(batch.step) {
+            // Joins later: the plant is alive, the run not yet this agent's.
+            self.heard_while_waiting = true;
+            return taken;
+        }
         let own = self.id();
         for st in &batch.states {
             if self.sources.contains(&st.agent) {
@@ -585,9 +620,9 @@ impl AgentMachine {
     /// next batch names) held until that batch, then checked against the
     /// leader it names: a broadcast is never taken unchecked.
     pub fn receive_broadcast(&mut self, sender: Option<&str>, b: &LeaderBroadcast, tag: Option<u64>) -> Taken {
-        if self.removed() {
-            // Removed by a scenario event: what the run goes on sending to
-            // the other hosted agents is genuine and not for this one.
+        if self.removed() || self.waiting_to_join(b.step) {
+            // Removed by a scenario event, or joining later: what the run
+            // sends the other hosted agents is genuine and not for this one.
             return Taken::of(Verdict::Accepted);
         }
         if let Some(kept) = &mut self.intake.kept {

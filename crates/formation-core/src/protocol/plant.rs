@@ -138,6 +138,8 @@ pub struct PlantMachine {
 struct PlantEvents {
     /// Agent (1-based) → when it leaves.
     removals: BTreeMap<u32, Departure>,
+    /// Agent (1-based) → the step it joins at.
+    arrivals: BTreeMap<u32, u64>,
     /// From step `.0` on, the leader tracks agent `.1`.
     handovers: VecDeque<(u64, u32)>,
     /// Neighbour lists change during the run: a catch-up carries every
@@ -369,19 +371,23 @@ impl PlantMachine {
     }
 
     /// The scenario's events, lockstep only (the scenario refuses them
-    /// elsewhere): agent `a` of `removals` leaves at the start of step R
-    /// (frozen, its control the plant's own zero, its process free to go),
-    /// and from each handover's step the leader tracks another agent.
-    pub fn with_events(mut self, removals: Vec<Departure>, handovers: Vec<(u64, u32)>) -> Self {
-        self.set_events(removals, handovers);
+    /// elsewhere): an agent removed leaves at the start of its event's step
+    /// R (frozen, its control the plant's own zero, its process free to
+    /// go); an agent that joins at step J is frozen at its initial state
+    /// with a zero control until J, and integrated from J on; from each
+    /// handover's step the leader tracks another agent.
+    pub fn with_events(mut self, scenario: &Scenario) -> Self {
+        self.set_events(scenario.removals(), scenario.leader_handovers(), scenario.arrivals());
         // A death during step 0 (an event at step 1 that `died`).
         self.apply_events();
         self
     }
 
-    fn set_events(&mut self, removals: Vec<Departure>, handovers: Vec<(u64, u32)>) {
-        self.events.any = !removals.is_empty() || !handovers.is_empty() || self.events.live.is_some();
+    fn set_events(&mut self, removals: Vec<Departure>, handovers: Vec<(u64, u32)>, arrivals: Vec<(u32, u64)>) {
+        self.events.any =
+            !removals.is_empty() || !handovers.is_empty() || !arrivals.is_empty() || self.events.live.is_some();
         self.events.removals = removals.into_iter().map(|d| (d.agent, d)).collect();
+        self.events.arrivals = arrivals.into_iter().collect();
         let k = self.plant.step();
         self.events.handovers = handovers.into_iter().filter(|h| h.0 > k).collect();
     }
@@ -432,15 +438,7 @@ impl PlantMachine {
         let k = self.plant.step();
         let i = agent as usize - 1;
         let died = self.controls.step_of(i) != Some(k);
-        let event = RawEvent {
-            step: k + 1,
-            kind: crate::events::EventKind::Remove,
-            agent: Some(agent),
-            tracking: None,
-            factor: None,
-            shape: None,
-            died,
-        };
+        let event = RawEvent { agent: Some(agent), died, ..RawEvent::new(k + 1, crate::events::EventKind::Remove) };
         let process = Process::Agent(agent);
         if let Err(e) = self.apply_live(event) {
             let reason = format!("{}: {}", e.field, e.message);
@@ -494,7 +492,8 @@ impl PlantMachine {
         live.scenario = next;
         live.changed = true;
         let (removals, handovers) = (live.scenario.removals(), live.scenario.leader_handovers());
-        self.set_events(removals, handovers);
+        let arrivals = live.scenario.arrivals();
+        self.set_events(removals, handovers, arrivals);
         Ok(())
     }
 
@@ -517,12 +516,21 @@ impl PlantMachine {
             }
             self.controls.offer(i, &AgentControl::zero(k, agent, self.dim), k, self.dim);
         }
+        for (&agent, &j) in &self.events.arrivals {
+            let i = agent as usize - 1;
+            if j == k {
+                self.plant.admit(i);
+            } else if j > k {
+                self.controls.offer(i, &AgentControl::zero(k, agent, self.dim), k, self.dim);
+            }
+        }
     }
 
-    /// Whether agent `agent` has stopped computing by step `k` (removed by
-    /// an event, or dead).
+    /// Whether agent `agent` computes nothing at step `k`: removed by an
+    /// event, dead, or joining later.
     fn removed_by(&self, agent: u32, k: u64) -> bool {
         self.events.removals.get(&agent).is_some_and(|d| d.silent_from <= k)
+            || self.events.arrivals.get(&agent).is_some_and(|&j| k < j)
     }
 
     /// Switches to real-time mode (see the module docs); `truth` gives the

@@ -48,7 +48,11 @@ pub struct Scenario {
     pub run: crate::run_id::RunId,
     /// The target trajectory.
     pub target: crate::leader::Target,
-    /// Formation graph (0-based vertices).
+    /// Every agent: the file's `[[agents]]`, then those its `join` events
+    /// add (absent until their event), in id order.
+    pub agents: Vec<RawAgent>,
+    /// Formation graph at step 0 (0-based vertices; the agents who join
+    /// later are isolated).
     pub graph: Graph,
     /// Desired distance per edge.
     pub distances: Vec<f64>,
@@ -130,9 +134,28 @@ impl Scenario {
         validate::agents(f, &raw.agents, &raw.controller, time.plant_step, raw.dim)?;
         let formation = validate::formation(f, &raw)?;
         let network = validate::network(f, raw.network.as_ref(), raw.seed)?;
-        let timeline = validate::events(f, &raw, &formation, time.steps)?;
-        let validate::Formation { graph, distances, shape, sigma_star } = formation;
-        Ok(Scenario { raw, run, target, graph, distances, shape, sigma_star, steps: time.steps, network, timeline })
+        let events = validate::events(f, &raw, &formation, time.steps, time.plant_step)?;
+        let validate::Formation { mut graph, distances, mut shape, sigma_star } = formation;
+        let mut agents = raw.agents.clone();
+        let timeline = events.map(|e| {
+            agents.extend(e.joiners);
+            graph = e.graph;
+            shape = Some(e.shape);
+            e.timeline
+        });
+        Ok(Scenario {
+            raw,
+            run,
+            target,
+            agents,
+            graph,
+            distances,
+            shape,
+            sigma_star,
+            steps: time.steps,
+            network,
+            timeline,
+        })
     }
 }
 

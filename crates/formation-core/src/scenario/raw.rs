@@ -56,9 +56,10 @@ pub struct RawScenario {
 pub struct RawEvent {
     /// The step at whose start the event applies (1..=K).
     pub step: u64,
-    /// `remove`, `scale` or `shape`.
+    /// `remove`, `join`, `scale` or `shape`.
     pub kind: crate::events::EventKind,
-    /// `remove`: the agent that leaves (1-based).
+    /// `remove`: the agent that leaves (1-based); `join`: the new agent's
+    /// id, optional (it is always the next one: N + 1, N + 2, …).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub agent: Option<u32>,
     /// `remove` of the tracking agent: who tracks the target afterwards
@@ -75,9 +76,52 @@ pub struct RawEvent {
     /// control of that step is zero; `launch --on-loss continue` writes it).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub died: bool,
+    /// `join`: the new agent's p_i at its first step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub p0: Option<Vec<f64>>,
+    /// `join`: the new agent's v_i at its first step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub v0: Option<Vec<f64>>,
+    /// `join`: its plant model, as `agents[].model`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<ModelSpec>,
+    /// `join`: its true state delay τ_i, s (default 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub delay: Option<f64>,
+    /// `join`: the weights of its bound Υ_i, as `agents[].upsilon`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub upsilon: Option<Vec<f64>>,
+    /// `join`: its point in the desired shape (the coordinates of
+    /// `formation.shape`'s points).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub position: Option<Vec<f64>>,
+    /// `join`: its edges (1-based pairs, each with the new agent); default:
+    /// to the d agents nearest to `position` in the desired shape.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub edges: Option<Vec<[u32; 2]>>,
 }
 
 impl RawEvent {
+    /// An event of `kind` at `step` without its keys.
+    pub fn new(step: u64, kind: crate::events::EventKind) -> Self {
+        Self {
+            step,
+            kind,
+            agent: None,
+            tracking: None,
+            factor: None,
+            shape: None,
+            died: false,
+            p0: None,
+            v0: None,
+            model: None,
+            delay: None,
+            upsilon: None,
+            position: None,
+            edges: None,
+        }
+    }
+
     /// One `[[events]]` table without `step` (an operator's live event,
     /// `formation event`: the plant's next step is its step), or what is
     /// wrong with it.

@@ -216,61 +216,66 @@ pub(super) fn agents(
         return Err(err(f, "agents", format!("{n} agents is more than the limit of {MAX_AGENTS}")));
     }
     for (i, a) in agents.iter().enumerate() {
-        let at = |field: &str| format!("agents[{i}].{field}");
-        vector(f, &at("p0"), &a.p0, d)?;
-        vector(f, &at("v0"), &a.v0, d)?;
-        non_negative(f, &at("delay"), a.delay)?;
-        if a.delay > c.tau_max {
-            return Err(err(
-                f,
-                at("delay"),
-                format!("delay {} s exceeds controller.tau_max = {} s (Assumption 4)", a.delay, c.tau_max),
-            ));
-        }
-        if a.delay > 0.0 && a.delay < plant_step * (1.0 - 1e-12) {
+        agent(f, &|field: &str| format!("agents[{i}].{field}"), a, c, plant_step, d)?;
+    }
+    Ok(())
+}
+
+/// One agent (of `[[agents]]`, or a `join` event's): `at` names its fields.
+fn agent(
+    f: &str,
+    at: &dyn Fn(&str) -> String,
+    a: &RawAgent,
+    c: &RawController,
+    plant_step: f64,
+    d: usize,
+) -> Result<(), ScenarioError> {
+    vector(f, &at("p0"), &a.p0, d)?;
+    vector(f, &at("v0"), &a.v0, d)?;
+    non_negative(f, &at("delay"), a.delay)?;
+    if a.delay > c.tau_max {
+        return Err(err(
+            f,
+            at("delay"),
+            format!("delay {} s exceeds controller.tau_max = {} s (Assumption 4)", a.delay, c.tau_max),
+        ));
+    }
+    if a.delay > 0.0 && a.delay < plant_step * (1.0 - 1e-12) {
+        return Err(err(
+            f,
+            at("delay"),
+            format!("delay {} s is shorter than the plant step {} s; use 0 or at least one step", a.delay, plant_step),
+        ));
+    }
+    if a.delay > 0.0 {
+        let values = dde::history_values(a.delay, plant_step, 2 * d);
+        if values.is_nan() || values > dde::MAX_HISTORY_VALUES as f64 {
             return Err(err(
                 f,
                 at("delay"),
                 format!(
-                    "delay {} s is shorter than the plant step {} s; use 0 or at least one step",
-                    a.delay, plant_step
+                    "delay {} s at the plant step {} s needs {values:e} history values, more than the \
+                     limit of {:e}; use a longer time.control_period or fewer time.substeps",
+                    a.delay,
+                    plant_step,
+                    dde::MAX_HISTORY_VALUES as f64
                 ),
             ));
         }
-        if a.delay > 0.0 {
-            let values = dde::history_values(a.delay, plant_step, 2 * d);
-            if values.is_nan() || values > dde::MAX_HISTORY_VALUES as f64 {
-                return Err(err(
-                    f,
-                    at("delay"),
-                    format!(
-                        "delay {} s at the plant step {} s needs {values:e} history values, more than the \
-                         limit of {:e}; use a longer time.control_period or fewer time.substeps",
-                        a.delay,
-                        plant_step,
-                        dde::MAX_HISTORY_VALUES as f64
-                    ),
-                ));
+    }
+    if let Some(w) = &a.upsilon {
+        vector(f, &at("upsilon"), w, d)?;
+    }
+    match &a.model {
+        ModelSpec::Paper { a1, b1, c1, c2, d1, d2 } => {
+            if d != 2 {
+                return Err(err(f, at("model.kind"), "the paper model is 2-D; set dim = 2 or use double_integrator"));
+            }
+            for (name, v) in [("a1", a1), ("b1", b1), ("c1", c1), ("c2", c2), ("d1", d1), ("d2", d2)] {
+                finite(f, &at(&format!("model.{name}")), *v)?;
             }
         }
-        if let Some(w) = &a.upsilon {
-            vector(f, &at("upsilon"), w, d)?;
-        }
-        match &a.model {
-            ModelSpec::Paper { a1, b1, c1, c2, d1, d2 } => {
-                if d != 2 {
-                    return Err(err(
-                        f,
-                        at("model.kind"),
-                        "the paper model is 2-D; set dim = 2 or use double_integrator",
-                    ));
-                }
-                for (name, v) in [("a1", a1), ("b1", b1), ("c1", c1), ("c2", c2), ("d1", d1), ("d2", d2)] {
-                    finite(f, &at(&format!("model.{name}")), *v)?;
-                }
-            }
-            ModelSpec::DoubleIntegrator {} => {}
-        }
+        ModelSpec::DoubleIntegrator {} => {}
     }
     Ok(())
 }
@@ -537,13 +542,19 @@ pub(super) fn events(
     raw: &RawScenario,
     formation: &Formation,
     steps: u64,
-) -> Result<Option<crate::events::Timeline>, ScenarioError> {
-    use crate::events::{EventKind, EventSpec};
+    plant_step: f64,
+) -> Result<Option<Events>, ScenarioError> {
+    use crate::events::{EventKind, EventSpec, JoinSpec};
     if raw.events.is_empty() {
         return Ok(None);
     }
     let d = raw.dim;
-    let n = raw.agents.len();
+    let initial = raw.agents.len();
+    let joins = raw.events.iter().filter(|e| e.kind == EventKind::Join).count();
+    let n = initial + joins;
+    if n > MAX_AGENTS {
+        return Err(err(f, "events", format!("{n} agents with those who join is more than the limit of {MAX_AGENTS}")));
+    }
     let Some(shape) = formation.shape.as_deref() else {
         return Err(err(
             f,
@@ -567,6 +578,7 @@ pub(super) fn events(
         ));
     }
     let mut specs = Vec::with_capacity(raw.events.len());
+    let mut joiners: Vec<(u64, RawAgent)> = Vec::new();
     let mut last = 0;
     for (k, ev) in raw.events.iter().enumerate() {
         let at = |key: &str| format!("events[{k}].{key}");
@@ -603,8 +615,90 @@ pub(super) fn events(
             factor: ev.factor,
             shape: None,
             died: ev.died,
+            join: None,
         };
+        if ev.kind != EventKind::Join {
+            for (given, key) in [
+                (ev.p0.is_some(), "p0"),
+                (ev.v0.is_some(), "v0"),
+                (ev.model.is_some(), "model"),
+                (ev.delay.is_some(), "delay"),
+                (ev.upsilon.is_some(), "upsilon"),
+                (ev.position.is_some(), "position"),
+                (ev.edges.is_some(), "edges"),
+            ] {
+                only(given, key, "join")?;
+            }
+        }
         match ev.kind {
+            EventKind::Join => {
+                only(ev.died, "died", "remove")?;
+                only(ev.tracking.is_some(), "tracking", "remove")?;
+                only(ev.factor.is_some(), "factor", "scale")?;
+                only(ev.shape.is_some(), "shape", "shape")?;
+                for (given, key) in [
+                    (ev.p0.is_some(), "p0"),
+                    (ev.v0.is_some(), "v0"),
+                    (ev.model.is_some(), "model"),
+                    (ev.position.is_some(), "position"),
+                ] {
+                    need(given, key)?;
+                }
+                let id = (initial + joiners.len() + 1) as u32;
+                if let Some(a) = ev.agent.filter(|&a| a != id) {
+                    return Err(err(
+                        f,
+                        at("agent"),
+                        format!("the agent that joins here is agent {id} (agents join with the ids after the scenario's {initial}, in event order), not {a}"),
+                    ));
+                }
+                let joiner = RawAgent {
+                    p0: ev.p0.clone().expect("checked"),
+                    v0: ev.v0.clone().expect("checked"),
+                    delay: ev.delay.unwrap_or(0.0),
+                    upsilon: ev.upsilon.clone(),
+                    model: ev.model.clone().expect("checked"),
+                };
+                agent(f, &at, &joiner, &raw.controller, plant_step, d)?;
+                let position = ev.position.clone().expect("checked");
+                vector(f, &at("position"), &position, d)?;
+                let edges = match &ev.edges {
+                    None => None,
+                    Some(given) => {
+                        let mut out = Vec::with_capacity(given.len());
+                        for (e, &[i, j]) in given.iter().enumerate() {
+                            let field = at(&format!("edges[{e}]"));
+                            if i != id && j != id {
+                                return Err(err(f, field, format!("each edge of a join has the new agent, {id}")));
+                            }
+                            let other = if i == id { j } else { i };
+                            if other == 0 || other >= id || other == id {
+                                return Err(err(
+                                    f,
+                                    field,
+                                    format!("agent {other} is not one to attach agent {id} to (agents 1..={})", id - 1),
+                                ));
+                            }
+                            if given[..e].iter().any(|&[a, b]| a.min(b) == other.min(id) && a.max(b) == other.max(id)) {
+                                return Err(err(f, field, format!("edge ({}, {id}) is given twice", other)));
+                            }
+                            out.push((other as usize - 1, id as usize - 1));
+                        }
+                        Some(out)
+                    }
+                };
+                spec.agent = Some(id);
+                spec.join = Some(JoinSpec {
+                    p0: joiner.p0.clone(),
+                    v0: joiner.v0.clone(),
+                    model: joiner.model.clone(),
+                    delay: ev.delay,
+                    upsilon: ev.upsilon.clone(),
+                    position,
+                    edges,
+                });
+                joiners.push((ev.step, joiner));
+            }
             EventKind::Remove => {
                 need(ev.agent.is_some(), "agent")?;
                 only(ev.factor.is_some(), "factor", "scale")?;
@@ -634,8 +728,21 @@ pub(super) fn events(
         }
         specs.push(spec);
     }
+    // The agents who join are in the graph from the start, isolated and
+    // absent until their event; their point in the shape is their join's.
+    let graph = if joiners.is_empty() {
+        formation.graph.clone()
+    } else {
+        Graph::new(n, formation.graph.edges().to_vec()).map_err(|e| err(f, "events", e.to_string()))?
+    };
+    let mut shape = shape.to_vec();
+    for spec in &specs {
+        if let Some(j) = &spec.join {
+            shape.extend_from_slice(&j.position);
+        }
+    }
     let resolve = |specs: &[EventSpec]| {
-        crate::events::resolve(&formation.graph, &formation.distances, shape, d, raw.formation.leader, specs).map_err(
+        crate::events::resolve(&graph, &formation.distances, &shape, d, raw.formation.leader, initial, specs).map_err(
             |e| {
                 let field = match e.field {
                     "" => format!("events[{}]", e.index),
@@ -650,12 +757,27 @@ pub(super) fn events(
     let all = resolve(&specs)?;
     // A death during the last step K is written as a removal at K + 1: its
     // zero control of step K is part of the run.
+    // An agent whose join comes after the horizon stays in the scenario,
+    // absent for the whole run (a shortened run keeps the full run's ids
+    // and columns).
     let within = specs.iter().take_while(|e| e.step <= steps || (e.died && e.step == steps + 1)).count();
-    match within {
-        0 => Ok(None),
-        k if k == specs.len() => Ok(Some(all)),
-        k => resolve(&specs[..k]).map(Some),
-    }
+    let timeline = match within {
+        0 if joiners.is_empty() => return Ok(None),
+        k if k == specs.len() => all,
+        k => resolve(&specs[..k])?,
+    };
+    Ok(Some(Events { timeline, joiners: joiners.into_iter().map(|(_, a)| a).collect(), graph, shape }))
+}
+
+/// What `[[events]]` resolve to.
+pub(super) struct Events {
+    pub(super) timeline: crate::events::Timeline,
+    /// The agents the `join` events add, in id order (after the file's).
+    pub(super) joiners: Vec<RawAgent>,
+    /// The formation graph over every agent, those who join isolated.
+    pub(super) graph: Graph,
+    /// The desired shape over every agent, those who join at their point.
+    pub(super) shape: Vec<f64>,
 }
 
 fn finite(file: &str, field: &str, v: f64) -> Result<(), ScenarioError> {

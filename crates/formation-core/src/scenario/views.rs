@@ -16,7 +16,7 @@ use crate::rigidity::Graph;
 impl Scenario {
     /// Number of agents N.
     pub fn agent_count(&self) -> usize {
-        self.raw.agents.len()
+        self.agents.len()
     }
 
     /// Space dimension d.
@@ -96,7 +96,7 @@ impl Scenario {
 
     /// Agent index `i`'s configuration (`i` < N, validated).
     fn config_at(&self, i: usize) -> AgentConfig {
-        let agent = &self.raw.agents[i];
+        let agent = &self.agents[i];
         let id = i as u32 + 1;
         let d = self.dim();
         let neighbors = neighbors_of(&self.graph, &self.distances, self.shape.as_deref(), d, i);
@@ -139,8 +139,15 @@ impl Scenario {
         let mut removed_at = None;
         let mut changes = Vec::new();
         let mut current = neighbors_of(&self.graph, &self.distances, self.shape.as_deref(), d, i);
+        let mut joined = timeline.epochs[0].present.get(i).copied().unwrap_or(false);
         for e in &timeline.epochs[1..] {
-            if !e.present[i] {
+            if !joined {
+                // Joins later: its neighbours from its join on.
+                joined = e.present[i];
+                if !joined {
+                    continue;
+                }
+            } else if !e.present[i] {
                 // Dead without notice: it computed nothing from the step before.
                 let died = e.event.as_ref().is_some_and(|ev| ev.died);
                 removed_at = Some(if died { e.from_step - 1 } else { e.from_step });
@@ -153,6 +160,18 @@ impl Scenario {
             }
         }
         (changes, removed_at)
+    }
+
+    /// The step agent `id` joins at, when a `join` event adds it (it
+    /// computes nothing before).
+    pub fn joins_at(&self, id: u32) -> Option<u64> {
+        self.timeline.as_ref()?.joins_at((id as usize).checked_sub(1)?)
+    }
+
+    /// The agents the scenario's events add: (agent, its first step), in
+    /// step order.
+    pub fn arrivals(&self) -> Vec<(u32, u64)> {
+        self.timeline.as_ref().map(|t| t.arrivals()).unwrap_or_default()
     }
 
     /// The agents the scenario's events remove, in step order.
@@ -197,17 +216,18 @@ impl Scenario {
 
     /// The plant's view of every agent: model, true delay, initial state.
     pub fn plant_agents(&self) -> Vec<PlantAgent> {
-        self.raw
-            .agents
+        self.agents
             .iter()
-            .map(|a| {
+            .enumerate()
+            .map(|(i, a)| {
                 let model: Box<dyn AgentModel> = match &a.model {
                     ModelSpec::Paper { a1, b1, c1, c2, d1, d2 } => {
                         Box::new(PaperExample2Model { a1: *a1, b1: *b1, c1: *c1, c2: *c2, d1: *d1, d2: *d2 })
                     }
                     ModelSpec::DoubleIntegrator {} => Box::new(DoubleIntegrator { dim: self.dim() }),
                 };
-                PlantAgent { model, tau: a.delay, p0: a.p0.clone(), v0: a.v0.clone() }
+                let joins_at = self.timeline.as_ref().and_then(|t| t.joins_at(i));
+                PlantAgent { model, tau: a.delay, p0: a.p0.clone(), v0: a.v0.clone(), joins_at }
             })
             .collect()
     }
@@ -217,7 +237,7 @@ impl Scenario {
     pub fn agent_setup(&self, id: u32) -> Option<AgentSetup> {
         let config = self.agent_config(id)?;
         let (changes, removed_at) = self.agent_schedule(id);
-        Some(AgentSetup { steps: self.steps, config, changes, removed_at })
+        Some(AgentSetup { steps: self.steps, config, changes, removed_at, joins_at: self.joins_at(id) })
     }
 
     /// What the plant sends the leader at its join.

@@ -204,9 +204,11 @@ fn join_agent(
             AgentMachine::resume(setup.config.clone(), setup.steps, &c.controller, c.step, timeouts)
                 .ok_or(NodeError::Checkpoint { path, reason: "does not fit the configuration".into() })?
                 .with_changes(setup.changes.clone(), setup.removed_at)
+                .joining_at(setup.joins_at)
         }
         None => AgentMachine::new(setup.config.clone(), setup.steps, timeouts)
-            .with_changes(setup.changes.clone(), setup.removed_at),
+            .with_changes(setup.changes.clone(), setup.removed_at)
+            .joining_at(setup.joins_at),
     };
     if timing.clock == Clock::Realtime {
         if opts.restart.resume {

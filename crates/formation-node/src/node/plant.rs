@@ -48,8 +48,7 @@ pub fn run_plant(
     record: Option<&Path>,
 ) -> Result<PlantOutcome, NodeError> {
     let plant = scenario.plant().map_err(EngineError::from)?;
-    let mut machine = PlantMachine::new(plant, scenario.steps, Some(opts.timeouts()))
-        .with_events(scenario.removals(), scenario.leader_handovers());
+    let mut machine = PlantMachine::new(plant, scenario.steps, Some(opts.timeouts())).with_events(scenario);
     let realtime = opts.clock == Clock::Realtime;
     // How this thread runs before the tick's scheduling: the recording thread's.
     let unticked = opts.tick.unticked();
