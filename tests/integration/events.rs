@@ -354,7 +354,7 @@ fn an_agent_that_joins_launches_as_it_simulates_and_replays_from_the_summary() {
     for row in &csv.rows[..3000] {
         assert!(row[p5].is_empty() && row[u5].is_empty() && row[e35].is_empty(), "absent before: {row:?}");
     }
-    assert_eq!(csv.rows[3000][p5], "1.2", "it enters at its p0");
+    assert_eq!(csv.rows[3000][p5], "1.8", "it enters at its p0");
     for row in &csv.rows[3000..] {
         assert!(!row[p5].is_empty() && !row[e35].is_empty() && !row[e45].is_empty(), "there from the join: {row:?}");
     }
@@ -366,8 +366,8 @@ fn an_agent_that_joins_launches_as_it_simulates_and_replays_from_the_summary() {
     assert_eq!(ev["edges_added"], serde_json::json!([[3, 5], [4, 5]]), "{summary:#}");
     assert!(summary.get("failure").is_none(), "{summary:#}");
     // Pasted back with everything it lists: the same run.
-    let bare = support::edited_copy(&support::scenario("paper-example2"), dir.path(), "bare.toml", |t| {
-        t.replace("name = \"paper-example2\"", "name = \"paper-join\"")
+    let bare = support::edited_copy(&scen, dir.path(), "bare.toml", |t| {
+        t.split("\n[[events]]").next().expect("the text before the event").to_string()
     });
     replay_matches(dir.path(), &bare, &d1, "5");
 }

@@ -166,7 +166,7 @@ fn an_agent_that_died_gives_no_control_for_the_step_before_its_removal() {
 
 /// Agent 5 of the paper's model joins the square at t = 3 s as the roof of
 /// a house (its point (0.5, 1.5) is nearest to agents 3 and 4).
-const JOIN5: &str = "[[events]]\nstep = 3000\nkind = \"join\"\np0 = [1.2, 1.6]\nv0 = [0.2, 0.0]\ndelay = 0.1\n\
+const JOIN5: &str = "[[events]]\nstep = 3000\nkind = \"join\"\np0 = [1.8, -1.2]\nv0 = [0.2, 0.0]\ndelay = 0.1\n\
                      upsilon = [0.6, 0.8]\nposition = [0.5, 1.5]\n\
                      model = { kind = \"paper\", a1 = -0.6, b1 = -0.5, c1 = 0.6, c2 = 0.8, d1 = 0.4, d2 = -0.7 }\n";
 
@@ -179,15 +179,20 @@ fn a_fifth_agent_joins_the_square_by_a_vertex_addition_and_the_house_forms() {
     let ev = t.epochs[1].event.as_ref().unwrap();
     assert_eq!((ev.agent, ev.edges_added.clone()), (Some(5), vec![[3, 5], [4, 5]]), "its two nearest: {ev:?}");
     assert!((t.epochs[1].distances[5] - 0.5f64.sqrt()).abs() < 1e-12);
-    assert_eq!(rows[0].2[4], vec![1.2, 1.6], "frozen at p0 before the join");
-    assert_eq!(rows[2999].2[4], vec![1.2, 1.6]);
-    assert_eq!(rows[3000].2[4], vec![1.2, 1.6], "its first step starts at p0");
+    assert_eq!(rows[0].2[4], vec![1.8, -1.2], "frozen at p0 before the join");
+    assert_eq!(rows[2999].2[4], vec![1.8, -1.2]);
+    assert_eq!(rows[3000].2[4], vec![1.8, -1.2], "its first step starts at p0");
     assert_ne!(rows[3001].2[4], rows[3000].2[4], "then it moves");
     assert_eq!(rows[2999].1.edge_errors.len(), 5, "the square's edges before");
     assert_eq!(rows[3000].1.edge_errors.len(), 7, "and the two new ones from the join");
     let last = rows.last().unwrap();
     assert!(last.1.ade <= 0.01, "final ADE {}", last.1.ade);
-    assert!(last.1.sigma_min > 0.1, "infinitesimally rigid: σ_min {}", last.1.sigma_min);
+    // The house, not its flip (agent 5 in the square's centre has the same
+    // two distances): σ_min as at the desired shape, the roof 1.58 from agent 1.
+    let sigma_star = t.epochs[1].sigma_star;
+    assert!((last.1.sigma_min - sigma_star).abs() < 0.05, "σ_min {} against σ* {sigma_star}", last.1.sigma_min);
+    let roof = ((last.2[4][0] - last.2[0][0]).powi(2) + (last.2[4][1] - last.2[0][1]).powi(2)).sqrt();
+    assert!((roof - 2.5f64.sqrt()).abs() < 0.05, "|p5 − p1| = {roof}");
 }
 
 /// Before its join an agent is absent; the rest of the run up to there is
