@@ -393,3 +393,42 @@ fn check_prints_a_join_and_rigidity_reports_the_starting_formation() {
     assert!(o.stdout.contains("graph: 4 agents, 5 edges"), "{}", o.stdout);
     assert!(o.stdout.contains("infinitesimally rigid at the shape: true"), "{}", o.stdout);
 }
+
+/// `formation agent --run ID --join '{…}'` during a lockstep launch of the
+/// paper square: the plant admits it at its next step as agent 5, attached
+/// to agents 3 and 4; the launch and the joiner exit 0, the rows before
+/// have empty agent-5 columns, and `sim` with the summary's event pasted
+/// in is byte-identical (the `--record` MCAP rebuilds it too).
+#[test]
+fn a_live_join_is_admitted_at_the_next_step_and_replays_from_the_summary() {
+    let support::LaunchRun { dir, scenario: scen, launch_out: d1, endpoint, run, .. } =
+        support::LaunchRun::new("paper-example2", "live-join");
+    let mcap = dir.path().join("run.mcap");
+    let record = mcap.to_str().expect("a UTF-8 temp path");
+    let launch = spawn_launch_with(&scen, &d1, "20", &endpoint, &run, dir.path(), &["--no-plot", "--record", record]);
+    launch
+        .wait_stderr(Duration::from_secs(60), |l| l.contains("plant: progress step=1000 "))
+        .unwrap_or_else(|| panic!("no step 1000:\n{}", support::tail(&launch.stderr(), 6000)));
+    let join = "{ p0 = [1.8, -1.2], v0 = [0.2, 0.0], model = { kind = \"double_integrator\" }, position = [0.5, 1.5] }";
+    let joiner =
+        support::Proc::spawn(args!["agent", "--run", &run, "--endpoint", &endpoint, "--join", join], dir.path());
+    let joined = joiner.finish(Duration::from_secs(120));
+    joined.assert_success("formation agent --join");
+    assert!(joined.stderr.contains("the plant adds this agent as agent 5"), "{}", support::tail(&joined.stderr, 3000));
+    launch.finish(Duration::from_secs(120)).assert_success("the launch an agent joined");
+    let summary = support::read_json(&d1.join("summary.json"));
+    let ev = &summary["events"][0];
+    assert_eq!((ev["kind"].as_str(), ev["agent"].as_u64()), (Some("join"), Some(5)), "{summary:#}");
+    assert_eq!(ev["edges_added"], serde_json::json!([[3, 5], [4, 5]]), "{summary:#}");
+    let k = ev["step"].as_u64().expect("its step") as usize;
+    let csv = support::read_csv(&d1.join("timeseries.csv"));
+    let col = |name: &str| csv.header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name}"));
+    let p5 = col("p5_x");
+    assert!(csv.rows[..k].iter().all(|r| r[p5].is_empty()), "absent before step {k}");
+    assert_eq!(csv.rows[k][p5], "1.8", "it enters at its p0 at step {k}");
+    replay_matches(dir.path(), &scen, &d1, "20");
+    let rebuilt = dir.path().join("rebuilt");
+    support::run(args!["plot", &mcap, "--out", &rebuilt], dir.path(), Duration::from_secs(60))
+        .assert_success("plot FILE.mcap of a run an agent joined live");
+    assert_same_bytes(&d1.join("timeseries.csv"), &rebuilt.join("timeseries.csv"));
+}

@@ -321,7 +321,7 @@ pub(crate) struct AgentArgs {
     /// nothing of the plant's model or delays reaches this host.
     pub(crate) scenario: Option<PathBuf>,
     /// Agent id, 1-based.
-    #[arg(long, required_unless_present = "ids", conflicts_with = "ids")]
+    #[arg(long, required_unless_present_any = ["ids", "join"], conflicts_with_all = ["ids", "join"])]
     pub(crate) id: Option<u32>,
     /// Several agents in this one process (one Zenoh session, each agent
     /// its own keys and token): ranges and lists, e.g. `1-16` or `1-4,9`.
@@ -348,6 +348,13 @@ pub(crate) struct AgentArgs {
     /// there is one, with its learned weights.
     #[arg(long)]
     pub(crate) resume: bool,
+    /// Join a running lockstep run as a new agent (the plant admits it at
+    /// its next step as agent N + 1, as a `join` event would): its `join`
+    /// keys as a TOML table, `--join '{ p0 = [1.8, -1.2], v0 = [0.2, 0.0],
+    /// model = { kind = "double_integrator" }, position = [0.5, 1.5] }'`
+    /// (also `delay`, `upsilon`, `edges`). Needs --run.
+    #[arg(long, value_name = "TOML", conflicts_with_all = ["ids", "scenario", "resume", "checkpoint_dir"])]
+    pub(crate) join: Option<String>,
 }
 
 /// `formation bench`: lockstep step time, or real-time tick quality.
@@ -818,7 +825,7 @@ mod tests {
         ),
         (
             "agent",
-            "checkpoint-dir connect endpoint exit-with-parent horizon id ids listen mode resume run set \
+            "checkpoint-dir connect endpoint exit-with-parent horizon id ids join listen mode resume run set \
              startup-timeout step-timeout zenoh-config",
         ),
         ("tap", "connect connect-timeout count duration endpoint hz mode run zenoh-config"),

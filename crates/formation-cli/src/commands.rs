@@ -490,6 +490,14 @@ pub(crate) fn leader(a: &LeaderArgs) -> Result<()> {
 /// `formation agent [SCENARIO] --id I` or `--ids 1-16`.
 pub(crate) fn agent(a: &AgentArgs) -> Result<()> {
     a.child.arm(Role::Other);
+    if let Some(join) = &a.join {
+        anyhow::ensure!(a.net.run.is_some(), "--join: which run to join (--run ID; its id is in run.json)");
+        let event = formation_core::scenario::RawEvent::live_join(join).map_err(|e| anyhow::anyhow!("--join: {e}"))?;
+        let opts = a.net.node(None, Role::Other, &a.timeouts, RestartOptions::default())?;
+        let (id, _) = node::run_joining_agent(&event, &opts)?;
+        tracing::info!(agent = id, "agent: done");
+        return Ok(());
+    }
     let ids: Vec<u32> = a.ids.clone().map_or_else(|| a.id.iter().copied().collect(), |l| l.0);
     let s = a.scenario.as_deref().map(|p| load(p, a.horizon, &a.set)).transpose()?;
     let mut hosted = Vec::new();

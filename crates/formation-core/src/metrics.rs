@@ -199,6 +199,8 @@ impl MetricsCalculator {
     pub fn eval_into(&mut self, sample: &Sample<'_>, out: &mut StepMetrics) {
         self.follow(sample.step);
         let d = self.dim;
+        // An agent a live join added (the run's agents grew).
+        self.positions.resize(self.positions.len().max(sample.states.len() * d), 0.0);
         for (i, st) in sample.states.iter().enumerate() {
             self.positions[i * d..(i + 1) * d].copy_from_slice(&st.p);
         }

@@ -239,40 +239,54 @@ impl Plant {
         if substeps == 0 {
             return Err(PlantError::ZeroSubsteps);
         }
-        let h = control_period / substeps as f64;
         let dim = agents[0].model.dim();
         let n = agents.len();
-        let mut sims = Vec::with_capacity(n);
-        for (i, a) in agents.into_iter().enumerate() {
-            let agent = i as u32 + 1;
-            let d = a.model.dim();
-            if d == 0 {
-                return Err(PlantError::ZeroDimension { agent });
-            }
-            if d != dim {
-                return Err(PlantError::MixedDimensions { agent, dim: d, expected: dim });
-            }
-            if a.p0.len() != d || a.v0.len() != d {
-                return Err(PlantError::InitialStateDimension {
-                    agent,
-                    expected: d,
-                    p_len: a.p0.len(),
-                    v_len: a.v0.len(),
-                });
-            }
-            if !a.p0.iter().chain(&a.v0).all(|x| x.is_finite()) {
-                return Err(PlantError::NonFiniteInitialState { agent });
-            }
-            let mut x0 = a.p0;
-            x0.extend_from_slice(&a.v0);
-            let solver = DdeSolver::new(2 * d, h, a.tau, method, ConstantHistory::new(x0))
-                .map_err(|cause| PlantError::Delay { agent, cause })?
-                .starting_at(a.joins_at.unwrap_or(0) * u64::from(substeps));
-            let cache = vec![0.0; a.model.stage_cache_len()];
-            let frozen = a.joins_at.is_some();
-            sims.push(AgentSim { model: a.model, tau: a.tau, solver, cache, frozen });
+        let mut plant = Self {
+            agents: Vec::with_capacity(n),
+            dim,
+            control_period,
+            substeps,
+            method,
+            step: 0,
+            slot: Vec::with_capacity(n),
+            pool: None,
+        };
+        for a in agents {
+            plant.add_agent(a)?;
         }
-        Ok(Self { agents: sims, dim, control_period, substeps, method, step: 0, slot: vec![usize::MAX; n], pool: None })
+        Ok(plant)
+    }
+
+    /// Adds agent N + 1 (an operator's live `join`): it joins at its
+    /// [`PlantAgent::joins_at`], frozen at its initial state until then.
+    /// Errors as [`Plant::new`]'s for that agent.
+    pub fn add_agent(&mut self, a: PlantAgent) -> Result<(), PlantError> {
+        let agent = self.agents.len() as u32 + 1;
+        let (dim, substeps) = (self.dim, self.substeps);
+        let h = self.control_period / substeps as f64;
+        let d = a.model.dim();
+        if d == 0 {
+            return Err(PlantError::ZeroDimension { agent });
+        }
+        if d != dim {
+            return Err(PlantError::MixedDimensions { agent, dim: d, expected: dim });
+        }
+        if a.p0.len() != d || a.v0.len() != d {
+            return Err(PlantError::InitialStateDimension { agent, expected: d, p_len: a.p0.len(), v_len: a.v0.len() });
+        }
+        if !a.p0.iter().chain(&a.v0).all(|x| x.is_finite()) {
+            return Err(PlantError::NonFiniteInitialState { agent });
+        }
+        let mut x0 = a.p0;
+        x0.extend_from_slice(&a.v0);
+        let solver = DdeSolver::new(2 * d, h, a.tau, self.method, ConstantHistory::new(x0))
+            .map_err(|cause| PlantError::Delay { agent, cause })?
+            .starting_at(a.joins_at.unwrap_or(0) * u64::from(substeps));
+        let cache = vec![0.0; a.model.stage_cache_len()];
+        let frozen = a.joins_at.is_some();
+        self.agents.push(AgentSim { model: a.model, tau: a.tau, solver, cache, frozen });
+        self.slot.push(usize::MAX);
+        Ok(())
     }
 
     /// Agent `i` (0-based) left the formation (a scenario event,

@@ -18,6 +18,7 @@ pub mod summary;
 pub mod table;
 
 use formation_core::engine::{Sink, SinkError};
+use formation_core::messages::{AgentControl, AgentState};
 use formation_core::metrics::{MetricsCalculator, Sample, Summary, SummaryBuilder};
 use formation_core::scenario::Scenario;
 use std::fs::File;
@@ -121,10 +122,10 @@ impl RunRecorder {
     }
 
     /// The run changed its scenario from the next step on (`launch
-    /// --on-loss continue` removed a dead agent): the metrics follow its
-    /// epochs, and when its edges differ from the CSV's `e_i_j` columns
-    /// (a repair added some; a re-resolved later event moved some), the rows
-    /// so far are rewritten in the new columns, so the file is the one `sim`
+    /// --on-loss continue` removed a dead agent, an operator's event): the
+    /// metrics follow its epochs, and when its columns differ from the
+    /// CSV's (a join added an agent, a repair an edge, a re-resolved later
+    /// event moved some), the rows so far are rewritten in the new columns, so the file is the one `sim`
     /// of the changed scenario writes. The rows so far are all of steps
     /// before the change, where a column the new scenario lacks is empty.
     pub fn reschedule(&mut self, scenario: &Scenario) -> Result<(), OutputError> {
@@ -139,27 +140,30 @@ impl RunRecorder {
             return Ok(());
         };
         let edges = scenario.timeline.as_ref().map_or(scenario.graph.edges(), |t| t.edges.as_slice());
-        if edges == c.edges.as_slice() {
+        let edges_at = 2 + 3 * scenario.agent_count() * scenario.dim();
+        if edges == c.edges.as_slice() && edges_at == c.edges_at {
             return Ok(());
         }
         c.out.flush().map_err(io(&c.path))?;
         let text = std::fs::read_to_string(&c.path).map_err(io(&c.path))?;
-        let (at, old) = (c.edges_at, c.edges.len());
-        let from: Vec<Option<usize>> = edges.iter().map(|e| c.edges.iter().position(|o| o == e)).collect();
+        // Column by column name: an agent a join added, an edge a repair
+        // added, a later repair's edges in another order.
         let mut new = table::csv_header(scenario);
-        for (n, line) in text.lines().enumerate().skip(1) {
+        let mut lines = text.lines();
+        let old_cols: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+        let from: Vec<Option<usize>> =
+            new.trim_end().split(',').map(|name| old_cols.iter().position(|o| *o == name)).collect();
+        let dropped: Vec<usize> = (0..old_cols.len()).filter(|o| !from.contains(&Some(*o))).collect();
+        for (n, line) in lines.enumerate() {
             let cells: Vec<&str> = line.split(',').collect();
-            let dropped = (0..old).filter(|o| !from.contains(&Some(*o)));
-            if cells.len() < at + old || dropped.clone().any(|o| !cells[at + o].is_empty()) {
+            if cells.len() != old_cols.len() || dropped.iter().any(|&o| !cells[o].is_empty()) {
                 let cause = std::io::Error::other(format!(
-                    "line {}: the run's new edges do not fit the rows written so far",
-                    n + 1
+                    "line {}: the run's new columns do not fit the rows written so far",
+                    n + 2
                 ));
                 return Err(OutputError::Io { path: c.path.clone(), cause });
             }
-            let moved = from.iter().map(|o| o.map_or("", |o| cells[at + o]));
-            let row: Vec<&str> =
-                cells[..at].iter().copied().chain(moved).chain(cells[at + old..].iter().copied()).collect();
+            let row: Vec<&str> = from.iter().map(|o| o.map_or("", |o| cells[o])).collect();
             new.push_str(&row.join(","));
             new.push('\n');
         }
@@ -169,6 +173,7 @@ impl RunRecorder {
         let file = std::fs::OpenOptions::new().append(true).open(&c.path).map_err(io(&c.path))?;
         c.out = BufWriter::with_capacity(1 << 16, file);
         c.edges = edges.to_vec();
+        c.edges_at = edges_at;
         Ok(())
     }
 
@@ -274,8 +279,18 @@ pub fn rebuild_from_mcap(file: &Path, out: &Path) -> Result<Summary, OutputError
     let (scenario, steps) = mcap::read_run(file)?;
     let n = scenario.agent_count();
     let mut rec = RunRecorder::create(&scenario, out)?;
-    for (k, step) in steps.into_iter().enumerate() {
+    let arrivals = scenario.arrivals();
+    for (k, mut step) in steps.into_iter().enumerate() {
         let k = k as u64;
+        // An agent a live join added was not on the wire before: it was at
+        // its p0 with the plant's zero control, as the run recorded it.
+        let t = step.states.values().next().map_or(0.0, |s| s.t);
+        for &(agent, _) in arrivals.iter().filter(|&&(_, j)| k < j) {
+            let a = &scenario.agents[agent as usize - 1];
+            let frozen = || AgentState { step: k, t, agent, p: a.p0.clone(), v: a.v0.clone() };
+            step.states.entry(agent).or_insert_with(frozen);
+            step.controls.entry(agent).or_insert_with(|| AgentControl::zero(k, agent, scenario.dim()));
+        }
         let (Some(broadcast), true, true) = (&step.broadcast, step.states.len() == n, step.controls.len() == n) else {
             return Err(parse(format!(
                 "step {k}: {} of {n} states, {} of {n} controls, {} broadcast: the recording is incomplete",

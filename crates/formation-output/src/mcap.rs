@@ -164,6 +164,8 @@ impl SceneChannel {
 pub struct McapRecorder {
     writer: mcap::Writer<BufWriter<File>>,
     path: PathBuf,
+    /// `formation/<run>`: the channels' topics start with it.
+    root: String,
     channels: Channels,
     scene: Option<SceneChannel>,
     positions: Vec<[f64; 3]>,
@@ -218,6 +220,20 @@ impl McapRecorder {
     /// epochs from now on, and the file carries the changed scenario too
     /// (a reader takes the last one), so a rebuild from it is the run's.
     pub fn reschedule(&mut self, scenario: &formation_core::scenario::Scenario) -> Result<(), OutputError> {
+        // An agent a live join added: its keys' channels.
+        while self.channels.states.len() < scenario.agent_count() {
+            let i = self.channels.states.len() + 1;
+            let (path, root) = (&self.path, &self.root);
+            let mut channel = |ty: &str, topic: String| -> Result<u16, OutputError> {
+                let id = self.writer.add_schema(&format!("formation.{ty}"), "jsonschema", schema(ty).as_bytes());
+                let id = id.map_err(|e| err(path, e))?;
+                self.writer.add_channel(id, &topic, "json", &BTreeMap::new()).map_err(|e| err(path, e))
+            };
+            let state = channel("AgentState", format!("{root}/agent/{i}/state"))?;
+            let control = channel("AgentControl", format!("{root}/agent/{i}/control"))?;
+            self.channels.states.push(state);
+            self.channels.controls.push(control);
+        }
         if let Some(sc) = self.scene.as_mut() {
             sc.scene.set_graph(crate::scene::SceneGraph::of(scenario));
         }
@@ -261,6 +277,7 @@ impl McapRecorder {
         Ok(Self {
             writer,
             path: path.to_path_buf(),
+            root,
             channels,
             scene,
             positions: Vec::with_capacity(agents),

@@ -140,6 +140,9 @@ struct PlantEvents {
     removals: BTreeMap<u32, Departure>,
     /// Agent (1-based) → the step it joins at.
     arrivals: BTreeMap<u32, u64>,
+    /// Agents a live `join` added whose process has not asked for its
+    /// setup yet (its first [`PlantMachine::handle_join`] is granted).
+    joining: BTreeSet<u32>,
     /// From step `.0` on, the leader tracks agent `.1`.
     handovers: VecDeque<(u64, u32)>,
     /// Neighbour lists change during the run: a catch-up carries every
@@ -469,6 +472,15 @@ impl PlantMachine {
         }
         event.step = k + 1;
         event.died = false;
+        if event.kind == crate::events::EventKind::Join {
+            let later = self.events.arrivals.values().any(|&j| j > k + 1);
+            if later {
+                return Err("the scenario has a planned join after the next step: a live join now would take \
+                            its agent's id"
+                    .into());
+            }
+            // Its id is the next one; what the operator wrote is checked against it.
+        }
         if let (Some(live), Some(agent)) = (self.events.live.as_deref(), event.agent) {
             if !self.events.leader_follows && tracking_at(&live.scenario, k + 1) == agent {
                 return Err(format!(
@@ -488,6 +500,27 @@ impl PlantMachine {
         let live = self.events.live.as_deref_mut().expect("live events");
         // Its errors are told by field and message: the file is the run's own.
         let next = live.scenario.with_event(event, "the run's scenario")?;
+        // A join: the plant, its control slots and the run's processes grow
+        // by the agent, absent (its control zero) until the next step.
+        let had = self.plant.n_agents();
+        for a in next.plant_agents().into_iter().skip(had) {
+            let id = self.plant.n_agents() as u32 + 1;
+            self.plant.add_agent(a).map_err(|e| crate::scenario::ScenarioError {
+                file: "the run's scenario".into(),
+                field: "events".into(),
+                message: e.to_string(),
+            })?;
+            self.controls.push();
+            self.controls.offer(id as usize - 1, &AgentControl::zero(k, id, self.dim), k, self.dim);
+            self.peers.insert(Process::Agent(id));
+            self.events.joining.insert(id);
+        }
+        if self.plant.n_agents() > had {
+            // The step's record has every agent, the new one at its p0, as
+            // `sim` of the scenario with the join has (the others' states
+            // are those already sent).
+            self.plant.write_states(&mut self.states);
+        }
         live.due = Some(reschedule(&live.published, &next, k + 1));
         live.scenario = next;
         live.changed = true;
@@ -727,6 +760,15 @@ impl PlantMachine {
         resume_from: Option<u64>,
         now: Duration,
     ) -> JoinVerdict {
+        if let Process::Agent(a) = process {
+            if resume_from.is_none() && self.phase == Phase::Running && self.events.joining.remove(&a) {
+                // An agent an operator's live `join` added: its first setup.
+                self.claims.insert(process, (claimant.to_string(), now));
+                self.expect_sender(process, claimant);
+                self.present.insert(process);
+                return JoinVerdict::Granted;
+            }
+        }
         if self.phase == Phase::Waiting && resume_from.is_some() {
             // A process restarted before the run started: nothing to catch up
             // on, but a checkpoint past step 0 belongs to another run.

@@ -84,6 +84,15 @@ impl<M: StepMessage> Slots<M> {
         }
     }
 
+    /// One more sender, its slot empty (an agent that joins during the run).
+    pub(crate) fn push(&mut self) {
+        self.values.push(M::blank());
+        self.full.push(false);
+        self.missing += 1;
+        self.prev.push(M::blank());
+        self.prev_full.push(false);
+    }
+
     /// The ladder: a late copy of the previous step's message (duplicate
     /// or conflicting), another wrong step, then wrong dimension, then a
     /// repeat (duplicate or conflicting), else accepted into slot `i`.

@@ -122,6 +122,25 @@ impl RawEvent {
         }
     }
 
+    /// A live join's keys (`formation agent --join`: a TOML inline table,
+    /// `{ p0 = [...], v0 = [...], model = {...}, position = [...] }`) as the
+    /// `join` event's table text the plant takes, or what is wrong with it
+    /// (the plant checks the keys as a scenario's).
+    pub fn live_join(inline: &str) -> Result<String, String> {
+        let doc: toml::Table =
+            toml::from_str(&format!("join = {inline}")).map_err(|e| e.message().trim().to_string())?;
+        let Some(toml::Value::Table(mut table)) = doc.get("join").cloned() else {
+            return Err("give the new agent's keys as a TOML table: { p0 = [...], v0 = [...], ... }".into());
+        };
+        for key in ["step", "kind"] {
+            if table.contains_key(key) {
+                return Err(format!("`{key}` is the plant's to set (its next step, a join)"));
+            }
+        }
+        table.insert("kind".into(), toml::Value::String("join".into()));
+        toml::to_string(&table).map_err(|e| e.to_string())
+    }
+
     /// One `[[events]]` table without `step` (an operator's live event,
     /// `formation event`: the plant's next step is its step), or what is
     /// wrong with it.

@@ -76,6 +76,34 @@ pub fn run_agents(agents: &[(u32, SetupSource<AgentSetup>)], opts: &NodeOptions)
     hosted_agents(agents, agents.iter().map(|_| None).collect(), opts)
 }
 
+/// A new agent for a running lockstep run (`formation agent --run ID
+/// --join TOML`): asks the plant to add it with `join` (a `join` event's
+/// keys without `step`, TOML), which it applies at its next step, then runs
+/// as that agent (its id, N + 1, is the plant's). It subscribes before it
+/// asks, so the first batch it computes from cannot pass it by.
+pub fn run_joining_agent(join: &str, opts: &NodeOptions) -> Result<(u32, DropCounters), NodeError> {
+    let mut node = Node::open(opts)?;
+    let result = (|| {
+        node.subscribe(&keys::step_states(&node.run))?;
+        node.subscribe(&keys::leader_broadcast(&node.run))?;
+        let (step, event) = node.request_join(join, opts.timeouts().startup)?;
+        let applied: serde_json::Value = serde_json::from_str(&event).unwrap_or_default();
+        let Some(id) = applied["agent"].as_u64().and_then(|a| u32::try_from(a).ok()) else {
+            return Err(NodeError::BadSetup {
+                process: Process::Plant,
+                reason: format!("the plant applied the join without naming its agent: {event}"),
+            });
+        };
+        tracing::info!(agent = id, step, "agent: the plant adds this agent as agent {id} from step {step}");
+        agents_session(&mut node, &[(id, SetupSource::Plant)], vec![None], opts, true).map(|d| (id, d))
+    })();
+    let overflow = node.events.overflow();
+    node.close();
+    let (id, mut drops) = result?;
+    drops.inbox_overflow = overflow;
+    Ok((id, drops))
+}
+
 /// [`run_agents`], each agent with its hook, if any.
 fn hosted_agents(
     agents: &[(u32, SetupSource<AgentSetup>)],
@@ -89,7 +117,7 @@ fn hosted_agents(
         });
     }
     let mut node = Node::open(opts)?;
-    let result = agents_session(&mut node, agents, hooks, opts);
+    let result = agents_session(&mut node, agents, hooks, opts, false);
     let overflow = node.events.overflow();
     node.close();
     let mut drops = result?;
@@ -242,8 +270,10 @@ fn agents_session(
     hosted: &[(u32, SetupSource<AgentSetup>)],
     hooks: Vec<Option<Box<dyn ControlHook>>>,
     opts: &NodeOptions,
+    subscribed: bool,
 ) -> Result<DropCounters, NodeError> {
-    // Every agent joins first; then one subscription per key any of them takes.
+    // Every agent joins first; then one subscription per key any of them
+    // takes (`subscribed`: the batch and the broadcast already are).
     let mut joined_agents = Vec::new();
     for ((id, source), hook) in hosted.iter().zip(hooks) {
         joined_agents.push(join_agent(node, *id, source, opts, hook)?);
@@ -261,8 +291,10 @@ fn agents_session(
         super::set_timer_slack(super::TICK_TIMER_SLACK);
     }
     // Every state we take comes in the plant's one batch per step.
-    node.subscribe(&keys::step_states(&node.run))?;
-    node.subscribe(&keys::leader_broadcast(&node.run))?;
+    if !subscribed {
+        node.subscribe(&keys::step_states(&node.run))?;
+        node.subscribe(&keys::leader_broadcast(&node.run))?;
+    }
     if opts.restart.resume {
         node.subscribe(&keys::catch_up(&node.run, Process::Agent(hosted[0].0)))?;
     }

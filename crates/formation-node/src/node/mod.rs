@@ -53,7 +53,7 @@ mod inbox;
 mod leader;
 mod plant;
 
-pub use agent::{checkpoint_path, run_agent, run_agent_with, run_agents};
+pub use agent::{checkpoint_path, run_agent, run_agent_with, run_agents, run_joining_agent};
 pub use leader::run_leader;
 pub use plant::{run_plant, PlantOutcome};
 
@@ -267,6 +267,14 @@ pub enum NodeError {
     Refused {
         /// The process we tried to be.
         process: Process,
+        /// The run.
+        run: String,
+        /// The plant's reason.
+        reason: String,
+    },
+    /// The running plant refused to add this agent (`agent --join`).
+    #[error("a new agent of run {run:?}: the plant refused the join: {reason}")]
+    JoinRefused {
         /// The run.
         run: String,
         /// The plant's reason.
@@ -743,6 +751,42 @@ impl Node {
                     }
                 }
             }
+        }
+    }
+
+    /// Asks the running plant to add an agent (`event`: a `join` event's
+    /// table, TOML) at its next step, until it answers or `startup` passes:
+    /// the step and the event as applied (JSON, as `summary.json` lists it).
+    fn request_join(&self, event: &str, startup: Duration) -> Result<(u64, String), NodeError> {
+        use formation_core::messages::{EventReply, EventRequest};
+        let request = codec::encode(&EventRequest { event: event.to_string() });
+        let key = keys::plant_event(&self.run);
+        let until = self.clock.now() + startup;
+        tracing::info!(key, "agent: asking the plant to join its run");
+        loop {
+            let replies = self
+                .session
+                .get(&key)
+                .payload(request.clone())
+                .encoding(codec::zenoh_encoding::<EventRequest>())
+                .timeout(Duration::from_secs(2))
+                .wait()
+                .map_err(zerr)?;
+            while let Ok(reply) = replies.recv() {
+                let Ok(sample) = reply.result() else { continue };
+                let payload = sample.payload().to_bytes();
+                match codec::decode_checked::<EventReply>(&sample.encoding().to_string(), &payload) {
+                    Ok(EventReply::Applied { step, event }) => return Ok((step, event)),
+                    Ok(EventReply::Refused(reason)) => {
+                        return Err(NodeError::JoinRefused { run: self.run.as_str().to_string(), reason })
+                    }
+                    Err(e) => tracing::warn!(key, "join: a reply that does not decode: {e}"),
+                }
+            }
+            if self.clock.now() >= until {
+                return Err(Failure::Startup { missing: vec![Process::Plant], waited: startup }.into());
+            }
+            std::thread::sleep(Duration::from_millis(100));
         }
     }
 

@@ -216,7 +216,11 @@ pub fn run_plant(
 /// declared last, its token.
 struct PlantConnection {
     node: Node,
-    state_pubs: Vec<Publisher<'static>>,
+    /// `agent/<i>/state`, one per agent (an agent a live join adds gets
+    /// its own at its first state).
+    state_pubs: std::cell::RefCell<Vec<Publisher<'static>>>,
+    /// How the run keeps time (a live joiner's setup carries it).
+    timing: Timing,
     /// `plant/states`: the step's states in one message.
     batch_pub: Publisher<'static>,
     status_pub: Publisher<'static>,
@@ -272,7 +276,8 @@ impl PlantConnection {
         status(&node, &status_pub, 0, 0.0, f64::NAN, f64::NAN, Phase::Waiting);
         tracing::info!(run = %node.run, agents = n, "plant: waiting for leader and {n} agents");
         let leader_agent = scenario.leader_agent() as usize - 1;
-        Ok(Self { node, state_pubs, batch_pub, status_pub, token, setups, leader_agent })
+        let state_pubs = std::cell::RefCell::new(state_pubs);
+        Ok(Self { node, state_pubs, timing, batch_pub, status_pub, token, setups, leader_agent })
     }
 
     /// Carries out what the machine says, but a record (each loop records
@@ -309,9 +314,16 @@ impl PlantConnection {
         reschedule: Option<&Reschedule>,
     ) -> Result<(), NodeError> {
         let first = self.leader_agent;
-        self.node.put(&self.state_pubs[first], &states[first])?;
+        let mut pubs = self.state_pubs.borrow_mut();
+        while pubs.len() < states.len() {
+            let id = pubs.len() as u32 + 1;
+            pubs.push(
+                self.node.data_publisher::<AgentState>(keys::agent_state(&self.node.run, id), self.node.stamped)?,
+            );
+        }
+        self.node.put(&pubs[first], &states[first])?;
         self.put_batch(leader, states, reschedule)?;
-        for (i, (publisher, st)) in self.state_pubs.iter().zip(states).enumerate() {
+        for (i, (publisher, st)) in pubs.iter().zip(states).enumerate() {
             if i != first {
                 self.node.put(publisher, st)?;
             }
@@ -394,7 +406,25 @@ impl PlantConnection {
                 JoinVerdict::Granted => {
                     tracing::info!(claimant = r.claimant, "plant: {process} joins");
                     self.node.trust(&r.claimant);
-                    self.setups[&process].clone()
+                    match self.setups.get(&process) {
+                        Some(setup) => setup.clone(),
+                        // An agent an operator's live join added.
+                        None => {
+                            let id = match process {
+                                Process::Agent(id) => id,
+                                _ => 0,
+                            };
+                            let setup = machine.live_scenario().and_then(|s| s.agent_setup(id));
+                            match setup {
+                                Some(setup) => codec::encode(&SetupReply::Agent {
+                                    plant: self.node.zid.clone(),
+                                    setup,
+                                    timing: self.timing,
+                                }),
+                                None => codec::encode(&SetupReply::Refused(format!("the run has no {process}"))),
+                            }
+                        }
+                    }
                 }
                 JoinVerdict::Refused(reason) => {
                     tracing::warn!(claimant = r.claimant, "plant: {process} refused: {reason}");
