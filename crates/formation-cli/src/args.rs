@@ -158,8 +158,9 @@ pub(crate) enum Command {
         #[command(flatten)]
         net: TapNetArgs,
     },
-    /// A TCP proxy that delays every byte it forwards (user-space `netem`
-    /// for a Zenoh TCP link; docs/realtime.md). Runs until Ctrl-C or SIGTERM.
+    /// A TCP (or, with --udp, UDP) proxy that delays every byte it forwards
+    /// (user-space `netem` for a Zenoh link; docs/realtime.md). Runs until
+    /// Ctrl-C or SIGTERM.
     DelayProxy(DelayProxyArgs),
     /// List live processes (liveliness tokens) and the keys seen for a while.
     /// Change a running lockstep run at its plant's next step: remove an
@@ -527,6 +528,11 @@ pub(crate) struct DelayProxyArgs {
     /// Seed of the jitter.
     #[arg(long, default_value_t = 0)]
     pub(crate) seed: u64,
+    /// Forward UDP datagrams instead of TCP connections (for Zenoh's `udp/`
+    /// links): each datagram held like a chunk, one upstream socket per
+    /// client address, nothing resent.
+    #[arg(long)]
+    pub(crate) udp: bool,
 }
 
 /// How a process reaches the others: every process command, `replay` and
@@ -835,7 +841,7 @@ mod tests {
         ("record", "connect connect-timeout endpoint listen mode out run zenoh-config"),
         ("replay", "connect endpoint listen mode run speed wait-subscriber zenoh-config"),
         ("view", "connect connect-timeout endpoint foxglove mode port run scenario set speed zenoh-config"),
-        ("delay-proxy", "connect delay jitter listen seed"),
+        ("delay-proxy", "connect delay jitter listen seed udp"),
         ("topics", "connect connect-timeout duration endpoint mode run zenoh-config"),
         ("event", "connect connect-timeout endpoint mode remove run scale shape timeout tracking zenoh-config"),
     ];

@@ -531,30 +531,47 @@ pub(crate) fn record(a: &crate::args::RecordArgs) -> Result<()> {
 /// `formation delay-proxy --listen A --connect B --delay S`: runs until
 /// Ctrl-C or SIGTERM; prints its address first (one line), its counters last.
 pub(crate) fn delay_proxy(a: &crate::args::DelayProxyArgs) -> Result<()> {
+    use formation_runtime::proxy::Transport;
     use std::io::Write;
+    let transport = if a.udp { Transport::Udp } else { Transport::Tcp };
     let config = formation_runtime::proxy::ProxyConfig {
+        transport,
         listen: a.listen.clone(),
         connect: a.connect.clone(),
         delay: a.delay,
         jitter: a.jitter,
         seed: a.seed,
     };
+    let udp = if a.udp { " (udp)" } else { "" };
     let stats = formation_runtime::proxy::run_until_interrupted(&config, |addr| {
         println!(
-            "delay-proxy: listening on {addr}, forwarding to {} with delay {} s, jitter {} s",
+            "delay-proxy: listening on {addr}{udp}, forwarding to {} with delay {} s, jitter {} s",
             a.connect, a.delay, a.jitter
         );
         let _ = std::io::stdout().flush();
     })?;
-    println!(
-        "delay-proxy: {} connections ({} upstream failures); up {} bytes in {} chunks, down {} bytes in {} chunks",
-        stats.connections,
-        stats.upstream_failures,
-        stats.up.bytes,
-        stats.up.chunks,
-        stats.down.bytes,
-        stats.down.chunks
-    );
+    match transport {
+        Transport::Tcp => println!(
+            "delay-proxy: {} connections ({} upstream failures); up {} bytes in {} chunks, down {} bytes in {} chunks",
+            stats.connections,
+            stats.upstream_failures,
+            stats.up.bytes,
+            stats.up.chunks,
+            stats.down.bytes,
+            stats.down.chunks
+        ),
+        Transport::Udp => println!(
+            "delay-proxy: {} connections ({} upstream failures); up {} bytes in {} datagrams, down {} bytes in {} \
+             datagrams; {} datagrams dropped",
+            stats.connections,
+            stats.upstream_failures,
+            stats.up.bytes,
+            stats.up.chunks,
+            stats.down.bytes,
+            stats.down.chunks,
+            stats.dropped
+        ),
+    }
     Ok(())
 }
 

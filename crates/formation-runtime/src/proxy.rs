@@ -1,6 +1,14 @@
-//! `formation delay-proxy`: a user-space TCP proxy that delays every byte it
-//! forwards, for links where the kernel has no `netem` (docs/realtime.md,
-//! "Real links: delay and loss across network namespaces").
+//! `formation delay-proxy`: a user-space TCP (or UDP) proxy that delays
+//! every byte it forwards, for links where the kernel has no `netem`
+//! (docs/realtime.md, "Real links: delay and loss across network namespaces").
+//!
+//! **UDP** (`--udp`, [`Transport::Udp`]): each datagram is held like a TCP
+//! chunk (same schedule, kept in order per client and direction) and sent
+//! on as one datagram; nothing is resent, merged or split. Each client
+//! address gets an upstream socket of its own (connected to `--connect`),
+//! whose replies go back to that client from the listening socket; a client
+//! silent both ways for [`UDP_IDLE`] is forgotten. A datagram that cannot be
+//! queued or sent is dropped and counted ([`ProxyStats::dropped`]).
 //!
 //! It listens on one address; for each accepted connection it opens one to
 //! the upstream address and forwards both directions. Each chunk it reads is
@@ -40,12 +48,19 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::tcp::{OwnedReadHalf, OwnedWriteHalf};
-use tokio::net::{TcpListener, TcpStream};
+use tokio::net::{TcpListener, TcpStream, UdpSocket};
 
 /// Bytes read at most per chunk.
 const CHUNK: usize = 64 * 1024;
-/// Chunks in flight per direction before the reader waits for the writer.
+/// Chunks in flight per direction before the reader waits for the writer
+/// (UDP: datagrams held per client and direction; more are dropped).
 const IN_FLIGHT: usize = 4096;
+/// The largest datagram the UDP mode forwards (a UDP payload's maximum).
+const DATAGRAM: usize = 65_535;
+/// UDP: a client address silent both ways this long loses its upstream socket.
+pub const UDP_IDLE: Duration = Duration::from_secs(60);
+/// UDP: client addresses served at once; datagrams from more are dropped.
+pub const UDP_CLIENTS: usize = 1024;
 
 /// What went wrong starting the proxy. The messages name the flags of
 /// `formation delay-proxy` the fields come from.
@@ -82,9 +97,21 @@ pub enum ProxyError {
     Runtime(std::io::Error),
 }
 
+/// What the proxy forwards.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Transport {
+    /// TCP connections (the default): a byte stream, chunk by chunk.
+    #[default]
+    Tcp,
+    /// UDP datagrams (`--udp`), one by one.
+    Udp,
+}
+
 /// How the proxy runs (the flags of `formation delay-proxy`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ProxyConfig {
+    /// TCP, or UDP with `--udp`.
+    pub transport: Transport,
     /// `--listen HOST:PORT` (port 0: any free one; [`DelayProxy::local_addr`] says which).
     pub listen: String,
     /// `--connect HOST:PORT`: the upstream, resolved again for every connection.
@@ -102,19 +129,24 @@ pub struct ProxyConfig {
 pub struct DirectionStats {
     /// Bytes written out.
     pub bytes: u64,
-    /// Chunks (reads) written out.
+    /// Chunks (reads; UDP: datagrams) written out.
     pub chunks: u64,
 }
 
 /// What the proxy has done so far.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
 pub struct ProxyStats {
-    /// Connections accepted.
+    /// Connections accepted (UDP: client addresses given an upstream socket).
     pub connections: u64,
-    /// Accepted connections whose upstream connection failed (closed at once).
+    /// Accepted connections whose upstream connection failed (closed at
+    /// once; UDP: datagrams dropped because no upstream socket could be made).
     pub upstream_failures: u64,
-    /// Connections ended (both directions done, or an error).
+    /// Connections ended (both directions done, or an error; UDP: clients
+    /// forgotten after [`UDP_IDLE`]).
     pub closed: u64,
+    /// UDP: datagrams dropped by the proxy (queue full, too many clients, a
+    /// send that failed). Always 0 for TCP, which drops nothing.
+    pub dropped: u64,
     /// Client → upstream.
     pub up: DirectionStats,
     /// Upstream → client.
@@ -143,6 +175,7 @@ struct Counters {
     connections: AtomicU64,
     upstream_failures: AtomicU64,
     closed: AtomicU64,
+    dropped: AtomicU64,
     up: Arc<DirCounters>,
     down: Arc<DirCounters>,
 }
@@ -153,6 +186,7 @@ impl Counters {
             connections: self.connections.load(Ordering::Relaxed),
             upstream_failures: self.upstream_failures.load(Ordering::Relaxed),
             closed: self.closed.load(Ordering::Relaxed),
+            dropped: self.dropped.load(Ordering::Relaxed),
             up: self.up.get(),
             down: self.down.get(),
         }
@@ -233,14 +267,32 @@ impl DelayProxy {
             .enable_all()
             .build()
             .map_err(ProxyError::Runtime)?;
-        let listener = runtime
-            .block_on(TcpListener::bind(listen))
-            .map_err(|source| ProxyError::Listen { addr: listen, source })?;
-        let local = listener.local_addr().map_err(|source| ProxyError::Listen { addr: listen, source })?;
         let counters = Arc::new(Counters::default());
         let link = Link { upstream: config.connect.clone(), delay, jitter, seed: config.seed };
-        runtime.spawn(accept_loop(listener, link, counters.clone()));
-        tracing::info!(%local, upstream = %config.connect, ?delay, ?jitter, seed = config.seed, "delay proxy listening");
+        let bind_error = |source| ProxyError::Listen { addr: listen, source };
+        let local = match config.transport {
+            Transport::Tcp => {
+                let listener = runtime.block_on(TcpListener::bind(listen)).map_err(bind_error)?;
+                let local = listener.local_addr().map_err(bind_error)?;
+                runtime.spawn(accept_loop(listener, link, counters.clone()));
+                local
+            }
+            Transport::Udp => {
+                let socket = runtime.block_on(UdpSocket::bind(listen)).map_err(bind_error)?;
+                let local = socket.local_addr().map_err(bind_error)?;
+                runtime.spawn(udp_loop(Arc::new(socket), link, counters.clone()));
+                local
+            }
+        };
+        tracing::info!(
+            %local,
+            transport = ?config.transport,
+            upstream = %config.connect,
+            ?delay,
+            ?jitter,
+            seed = config.seed,
+            "delay proxy listening"
+        );
         Ok(DelayProxy { local, counters, runtime: Some(runtime) })
     }
 
@@ -352,6 +404,196 @@ async fn serve(id: u64, client: TcpStream, peer: SocketAddr, link: Link, counter
     );
 }
 
+/// One UDP client address: its upstream socket and the tasks that forward
+/// for it (aborted when it is dropped).
+struct UdpClient {
+    /// Client → upstream: datagrams with their due times, to its writer.
+    up: tokio::sync::mpsc::Sender<(Instant, Vec<u8>)>,
+    up_schedule: DelaySchedule,
+    /// When a datagram last came from either side.
+    last: Arc<std::sync::Mutex<Instant>>,
+    counters: (Arc<DirCounters>, Arc<DirCounters>),
+    _tasks: [AbortOnDrop<()>; 3],
+}
+
+impl UdpClient {
+    fn touch(last: &std::sync::Mutex<Instant>) {
+        *last.lock().unwrap_or_else(|e| e.into_inner()) = Instant::now();
+    }
+
+    fn idle_since(&self) -> Instant {
+        *self.last.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+/// The upstream socket for one client: bound to any port of the upstream's
+/// address family, connected to it (so only its replies arrive there).
+async fn udp_upstream(upstream: &str) -> std::io::Result<UdpSocket> {
+    let to =
+        tokio::net::lookup_host(upstream).await?.next().ok_or_else(|| std::io::Error::other("resolves to nothing"))?;
+    let any: SocketAddr =
+        if to.is_ipv4() { ([0, 0, 0, 0], 0).into() } else { (std::net::Ipv6Addr::UNSPECIFIED, 0).into() };
+    let socket = UdpSocket::bind(any).await?;
+    socket.connect(to).await?;
+    Ok(socket)
+}
+
+/// Holds each datagram until its due time, then sends it with `send`; a
+/// failed send drops the datagram (counted), as the network would.
+async fn udp_writer<F, Fut>(
+    mut rx: tokio::sync::mpsc::Receiver<(Instant, Vec<u8>)>,
+    immediate: bool,
+    counters: [Arc<DirCounters>; 2],
+    all: Arc<Counters>,
+    what: &'static str,
+    send: F,
+) where
+    F: Fn(Vec<u8>) -> Fut,
+    Fut: std::future::Future<Output = std::io::Result<usize>>,
+{
+    while let Some((due, bytes)) = rx.recv().await {
+        if !immediate {
+            wait_until(due).await;
+        }
+        let n = bytes.len();
+        match send(bytes).await {
+            Ok(_) => {
+                for c in &counters {
+                    c.add(n);
+                }
+            }
+            Err(e) => {
+                all.dropped.fetch_add(1, Ordering::Relaxed);
+                tracing::debug!("delay proxy (udp): {what}: a datagram of {n} bytes not sent: {e}");
+            }
+        }
+    }
+}
+
+/// The UDP mode: one loop reads the listening socket; each new client
+/// address gets a [`UdpClient`]; idle ones are forgotten.
+async fn udp_loop(socket: Arc<UdpSocket>, link: Link, counters: Arc<Counters>) {
+    let immediate = link.delay.is_zero() && link.jitter.is_zero();
+    let mut clients: std::collections::HashMap<SocketAddr, UdpClient> = std::collections::HashMap::new();
+    let mut n: u64 = 0;
+    let mut buf = vec![0u8; DATAGRAM];
+    let mut sweep = tokio::time::interval(UDP_IDLE / 4);
+    sweep.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        let (len, peer) = tokio::select! {
+            r = socket.recv_from(&mut buf) => match r {
+                Ok(got) => got,
+                Err(e) => {
+                    // Not a datagram lost (Linux reports no ICMP errors on an
+                    // unconnected socket): log it and keep serving.
+                    tracing::debug!("delay proxy (udp): receive failed: {e}");
+                    tokio::time::sleep(Duration::from_millis(1)).await;
+                    continue;
+                }
+            },
+            _ = sweep.tick() => {
+                let now = Instant::now();
+                clients.retain(|peer, c| {
+                    let keep = now.duration_since(c.idle_since()) < UDP_IDLE;
+                    if !keep {
+                        counters.closed.fetch_add(1, Ordering::Relaxed);
+                        let (u, d) = (c.counters.0.get(), c.counters.1.get());
+                        tracing::info!(
+                            %peer,
+                            up_bytes = u.bytes,
+                            up_datagrams = u.chunks,
+                            down_bytes = d.bytes,
+                            down_datagrams = d.chunks,
+                            "delay proxy (udp): client idle for {UDP_IDLE:?}, forgotten"
+                        );
+                    }
+                    keep
+                });
+                continue;
+            }
+        };
+        let read_at = Instant::now();
+        if !clients.contains_key(&peer) {
+            if clients.len() >= UDP_CLIENTS {
+                counters.dropped.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(%peer, "delay proxy (udp): {UDP_CLIENTS} clients already; datagram dropped");
+                continue;
+            }
+            let upstream = match udp_upstream(&link.upstream).await {
+                Ok(s) => Arc::new(s),
+                Err(e) => {
+                    counters.upstream_failures.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!(%peer, "delay proxy (udp): no socket to {}: {e}; datagram dropped", link.upstream);
+                    continue;
+                }
+            };
+            counters.connections.fetch_add(1, Ordering::Relaxed);
+            let id = n;
+            n += 1;
+            tracing::info!(conn = id, %peer, upstream = %link.upstream, "delay proxy (udp): new client");
+            let mine = (Arc::new(DirCounters::default()), Arc::new(DirCounters::default()));
+            let last = Arc::new(std::sync::Mutex::new(read_at));
+            let (up_tx, up_rx) = tokio::sync::mpsc::channel::<(Instant, Vec<u8>)>(IN_FLIGHT);
+            let (down_tx, down_rx) = tokio::sync::mpsc::channel::<(Instant, Vec<u8>)>(IN_FLIGHT);
+            let up_writer = {
+                let upstream = upstream.clone();
+                let c = [counters.up.clone(), mine.0.clone()];
+                tokio::spawn(udp_writer(up_rx, immediate, c, counters.clone(), "to upstream", move |b| {
+                    let upstream = upstream.clone();
+                    async move { upstream.send(&b).await }
+                }))
+            };
+            let down_writer = {
+                let socket = socket.clone();
+                let c = [counters.down.clone(), mine.1.clone()];
+                tokio::spawn(udp_writer(down_rx, immediate, c, counters.clone(), "to client", move |b| {
+                    let socket = socket.clone();
+                    async move { socket.send_to(&b, peer).await }
+                }))
+            };
+            // Streams 2·id and 2·id + 1 of the seed, as for TCP connections.
+            let mut down_schedule = DelaySchedule::new(link.delay, link.jitter, link.seed, 2 * id + 1);
+            let down_reader = {
+                let (last, all) = (last.clone(), counters.clone());
+                tokio::spawn(async move {
+                    let mut buf = vec![0u8; DATAGRAM];
+                    loop {
+                        match upstream.recv(&mut buf).await {
+                            Ok(len) => {
+                                let due = down_schedule.due(Instant::now());
+                                UdpClient::touch(&last);
+                                if down_tx.try_send((due, buf[..len].to_vec())).is_err() {
+                                    all.dropped.fetch_add(1, Ordering::Relaxed);
+                                }
+                            }
+                            Err(e) => {
+                                // E.g. ECONNREFUSED: an earlier datagram, sent, found
+                                // the upstream port closed (ICMP). Nothing to forward.
+                                tracing::debug!(conn = id, "delay proxy (udp): from upstream: {e}");
+                                tokio::time::sleep(Duration::from_millis(1)).await;
+                            }
+                        }
+                    }
+                })
+            };
+            let client = UdpClient {
+                up: up_tx,
+                up_schedule: DelaySchedule::new(link.delay, link.jitter, link.seed, 2 * id),
+                last,
+                counters: mine,
+                _tasks: [AbortOnDrop(up_writer), AbortOnDrop(down_writer), AbortOnDrop(down_reader)],
+            };
+            clients.insert(peer, client);
+        }
+        let Some(client) = clients.get_mut(&peer) else { continue };
+        UdpClient::touch(&client.last);
+        let due = client.up_schedule.due(read_at);
+        if client.up.try_send((due, buf[..len].to_vec())).is_err() {
+            counters.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
 /// tokio's timer rounds a deadline up to its next 1 ms tick; a wait ends on
 /// it only up to this long before the due time, then sleeps the rest with
 /// the OS's (finer) sleep.
@@ -439,7 +681,121 @@ mod tests {
     use std::net::{Shutdown, TcpListener as StdListener, TcpStream as StdStream};
 
     fn config(upstream: SocketAddr, delay: f64, jitter: f64) -> ProxyConfig {
-        ProxyConfig { listen: "127.0.0.1:0".into(), connect: upstream.to_string(), delay, jitter, seed: 7 }
+        ProxyConfig {
+            transport: Transport::Tcp,
+            listen: "127.0.0.1:0".into(),
+            connect: upstream.to_string(),
+            delay,
+            jitter,
+            seed: 7,
+        }
+    }
+
+    fn udp_config(upstream: SocketAddr, delay: f64, jitter: f64) -> ProxyConfig {
+        ProxyConfig { transport: Transport::Udp, ..config(upstream, delay, jitter) }
+    }
+
+    /// A UDP echo server on loopback: every datagram goes back to its sender.
+    fn udp_echo_server() -> SocketAddr {
+        let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let addr = s.local_addr().unwrap();
+        std::thread::spawn(move || {
+            let mut buf = vec![0u8; DATAGRAM];
+            while let Ok((n, from)) = s.recv_from(&mut buf) {
+                let _ = s.send_to(&buf[..n], from);
+            }
+        });
+        addr
+    }
+
+    fn udp_client(proxy: &DelayProxy) -> std::net::UdpSocket {
+        let c = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        c.connect(proxy.local_addr()).unwrap();
+        c.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        c
+    }
+
+    /// Datagrams of every size up to UDP's largest (over IPv4) come back
+    /// whole, one for one, in order; the counters count them.
+    #[test]
+    fn udp_datagrams_arrive_whole_and_in_order_both_ways() {
+        let echo = udp_echo_server();
+        let proxy = DelayProxy::start(&udp_config(echo, 0.001, 0.002)).unwrap();
+        let c = udp_client(&proxy);
+        let sizes: Vec<usize> = (0..150usize).map(|i| (i * 7919) % 9000).chain([1, 65_507]).collect();
+        let mut buf = vec![0u8; DATAGRAM];
+        let mut total = 0u64;
+        for (i, &len) in sizes.iter().enumerate() {
+            let data: Vec<u8> = (0..len).map(|j| (i * 31 + j) as u8).collect();
+            c.send(&data).unwrap();
+            let n = c.recv(&mut buf).unwrap();
+            assert!(buf[..n] == data[..], "datagram {i} ({len} bytes) came back as {n} other bytes");
+            total += len as u64;
+        }
+        let st = proxy.stats();
+        assert_eq!(st.connections, 1, "{st:?}");
+        assert_eq!((st.up.chunks, st.down.chunks), (sizes.len() as u64, sizes.len() as u64), "{st:?}");
+        assert_eq!((st.up.bytes, st.down.bytes), (total, total), "{st:?}");
+        assert_eq!((st.dropped, st.upstream_failures), (0, 0), "{st:?}");
+    }
+
+    /// Two client addresses get upstream sockets of their own: each hears
+    /// only its own echoes.
+    #[test]
+    fn udp_clients_are_told_apart_by_address() {
+        let echo = udp_echo_server();
+        let proxy = DelayProxy::start(&udp_config(echo, 0.001, 0.0)).unwrap();
+        let (a, b) = (udp_client(&proxy), udp_client(&proxy));
+        let mut buf = [0u8; 64];
+        for i in 0..20u8 {
+            a.send(&[b'a', i]).unwrap();
+            b.send(&[b'b', i]).unwrap();
+            let n = b.recv(&mut buf).unwrap();
+            assert_eq!(&buf[..n], &[b'b', i]);
+            let n = a.recv(&mut buf).unwrap();
+            assert_eq!(&buf[..n], &[b'a', i]);
+        }
+        assert_eq!(proxy.stats().connections, 2);
+    }
+
+    #[test]
+    fn a_udp_round_trip_takes_at_least_twice_the_delay() {
+        let delay = 0.002;
+        let echo = udp_echo_server();
+        let proxy = DelayProxy::start(&udp_config(echo, delay, 0.0)).unwrap();
+        let c = udp_client(&proxy);
+        let mut buf = [0u8; 64];
+        for i in 0..50u8 {
+            let t = Instant::now();
+            c.send(&[i; 64]).unwrap();
+            c.recv(&mut buf).unwrap();
+            let rtt = t.elapsed();
+            assert!(rtt >= Duration::from_secs_f64(2.0 * delay), "a round trip took {rtt:?} through a {delay} s proxy");
+        }
+    }
+
+    /// An upstream that is not there: the datagrams are lost (as on a
+    /// network), the proxy keeps running, and serves an upstream that appears.
+    #[test]
+    fn a_udp_proxy_outlives_an_upstream_that_is_not_there() {
+        let gone = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let addr = gone.local_addr().unwrap();
+        drop(gone);
+        let proxy = DelayProxy::start(&udp_config(addr, 0.0, 0.0)).unwrap();
+        let c = udp_client(&proxy);
+        c.set_read_timeout(Some(Duration::from_millis(200))).unwrap();
+        let mut buf = [0u8; 16];
+        for _ in 0..5 {
+            c.send(b"lost").unwrap();
+            assert!(c.recv(&mut buf).is_err(), "an answer from nowhere");
+        }
+        // The port comes alive: the same client's datagrams get through again.
+        let Ok(back) = std::net::UdpSocket::bind(addr) else { return }; // Taken meanwhile: nothing to check.
+        c.send(b"hello").unwrap();
+        let mut got = [0u8; 16];
+        back.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        let (n, _) = back.recv_from(&mut got).unwrap();
+        assert_eq!(&got[..n], b"hello");
     }
 
     /// An echo server on loopback (one thread per connection) that echoes
@@ -605,7 +961,13 @@ mod tests {
         assert!(err(ProxyConfig { listen: "nonsense".into(), ..ok.clone() }).starts_with("--listen"));
         assert!(err(ProxyConfig { connect: "127.0.0.1:99999".into(), ..ok.clone() }).starts_with("--connect"));
         let taken = StdListener::bind("127.0.0.1:0").unwrap();
-        let e = err(ProxyConfig { listen: taken.local_addr().unwrap().to_string(), ..ok });
+        let e = err(ProxyConfig { listen: taken.local_addr().unwrap().to_string(), ..ok.clone() });
+        assert!(e.starts_with("--listen") && e.contains("cannot listen"), "{e}");
+        let udp = ProxyConfig { transport: Transport::Udp, ..ok };
+        assert!(err(ProxyConfig { delay: -1.0, ..udp.clone() }).starts_with("--delay"));
+        assert!(err(ProxyConfig { connect: "nonsense".into(), ..udp.clone() }).starts_with("--connect"));
+        let taken = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let e = err(ProxyConfig { listen: taken.local_addr().unwrap().to_string(), ..udp });
         assert!(e.starts_with("--listen") && e.contains("cannot listen"), "{e}");
     }
 
