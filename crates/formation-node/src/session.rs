@@ -17,7 +17,7 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use zenoh::pubsub::Publisher;
-use zenoh::qos::CongestionControl;
+use zenoh::qos::{CongestionControl, Reliability};
 use zenoh::Wait;
 
 /// A Zenoh call failed: the one error every process reports for it.
@@ -38,19 +38,25 @@ pub fn publisher(
     key: String,
     encoding: zenoh::bytes::Encoding,
 ) -> Result<Publisher<'static>, ZenohError> {
-    declare(session, key, encoding, CongestionControl::Block)
+    declare(session, key, encoding, CongestionControl::Block, Reliability::Reliable)
 }
 
 /// A real-time run's data publisher: as [`publisher`], but it drops on
 /// congestion instead of blocking, so a stalled link (TCP resending over a
 /// lossy one) cannot stop the plant's tick inside a put: a real-time process
-/// waits for nothing, and the newest message wins anyway.
+/// waits for nothing, and the newest message wins anyway. For the same
+/// reason it is best-effort: where a transport has a best-effort link as
+/// well as a reliable one (Zenoh picks a link by the message's reliability:
+/// e.g. routers joined by `tcp/` and `udp/` links with
+/// `transport/unicast/max_links` 2), its messages take the best-effort one,
+/// where a lost packet loses one message instead of stalling the stream
+/// behind it (docs/realtime.md). Over a single link nothing changes.
 pub fn realtime_publisher(
     session: &zenoh::Session,
     key: String,
     encoding: zenoh::bytes::Encoding,
 ) -> Result<Publisher<'static>, ZenohError> {
-    declare(session, key, encoding, CongestionControl::Drop)
+    declare(session, key, encoding, CongestionControl::Drop, Reliability::BestEffort)
 }
 
 fn declare(
@@ -58,8 +64,16 @@ fn declare(
     key: String,
     encoding: zenoh::bytes::Encoding,
     congestion: CongestionControl,
+    reliability: Reliability,
 ) -> Result<Publisher<'static>, ZenohError> {
-    session.declare_publisher(key).congestion_control(congestion).express(true).encoding(encoding).wait().map_err(zerr)
+    session
+        .declare_publisher(key)
+        .congestion_control(congestion)
+        .reliability(reliability)
+        .express(true)
+        .encoding(encoding)
+        .wait()
+        .map_err(zerr)
 }
 
 /// Zenoh's thread pools for a lockstep formation process unless
