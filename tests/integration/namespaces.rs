@@ -234,27 +234,37 @@ fn realtime_across_namespaces_with_packet_loss_counts_what_came_late() {
     eprintln!("real time, {dropped} packets dropped: {missed} ticks without a new control; ages {}", rt["input_age"]);
 }
 
-/// The delay-robust variant across the sites through a 20 ms delay proxy
-/// (every chunk between the routers held 20 ms each way): the paper's
-/// Example 2 at Δ = 5 ms (`scenarios/paper-robust-realtime.toml`, its own
-/// injected `[network]` set to ideal links: the delay here is the proxy's)
-/// goes to the end and holds its formation. Measured: max ADE after the
-/// transient 0.014–0.027 m in 5 runs, a quarter of the bound. With 1 % of
-/// B's packets dropped as well it is not a test: 11 of 13 runs stayed below
-/// 0.05 m, one reached 0.09 m and one diverged (docs/realtime.md).
-#[test]
-fn realtime_with_the_delay_robust_variant_holds_across_namespaces_through_a_20_ms_proxy() {
-    const DELAY: f64 = 0.02;
-    let dir = support::tempdir();
-    let options =
-        SiteOptions { delay: Some(DelayOptions { delay: DELAY, jitter: 0.0, seed: 1 }), ..SiteOptions::default() };
-    let Some(mut sites) = TwoSites::start(&options, dir.path()) else { return };
+/// The delay of the proxies in the robust variant's tests, each way.
+const ROBUST_DELAY: f64 = 0.02;
+
+/// The delay-robust variant's scenario (`scenarios/paper-robust-realtime.toml`,
+/// its own injected `[network]` set to ideal links: the delay is the
+/// proxy's) across the sites for 3 s (601 ticks); the plant's summary.
+fn robust_run_across_sites(sites: &TwoSites, tag: &str, dir: &Path) -> serde_json::Value {
     let ideal = ["--set", "network.latency=0", "--set", "network.jitter=0", "--set", "network.loss=0"];
     let scen = support::scenario("paper-robust-realtime");
-    let summary = realtime_scenario_across_sites(&scen, &ideal, &sites, "netns-robust", dir.path(), "3", 601);
+    realtime_scenario_across_sites(&scen, &ideal, sites, tag, dir, "3", 601)
+}
+
+/// The delay-robust variant across the sites through a 20 ms delay proxy
+/// (every chunk between the routers held 20 ms each way): the paper's
+/// Example 2 at Δ = 5 ms goes to the end and holds its formation. Measured:
+/// max ADE after the transient 0.014–0.027 m in 5 runs, a quarter of the
+/// bound. With 1 % of B's packets dropped as well it is not a test over
+/// TCP alone: 11 of 13 runs stayed below 0.05 m, one reached 0.09 m and one
+/// diverged (docs/realtime.md); see the next test for a UDP link.
+#[test]
+fn realtime_with_the_delay_robust_variant_holds_across_namespaces_through_a_20_ms_proxy() {
+    let dir = support::tempdir();
+    let options = SiteOptions {
+        delay: Some(DelayOptions { delay: ROBUST_DELAY, jitter: 0.0, seed: 1 }),
+        ..SiteOptions::default()
+    };
+    let Some(mut sites) = TwoSites::start(&options, dir.path()) else { return };
+    let summary = robust_run_across_sites(&sites, "netns-robust", dir.path());
     let (_, report) = sites.stop_proxy();
     assert!(report.up_bytes > 0 && report.down_bytes > 0, "the proxy carried no traffic: {report:?}");
-    assert!(p50(&summary, "states") >= DELAY, "{}", summary["realtime"]);
+    assert!(p50(&summary, "states") >= ROBUST_DELAY, "{}", summary["realtime"]);
     let m = &summary["metrics"];
     let worst = m["max_ade_after_transient"].as_f64().unwrap_or(f64::INFINITY);
     eprintln!(
@@ -262,4 +272,42 @@ fn realtime_with_the_delay_robust_variant_holds_across_namespaces_through_a_20_m
         summary["realtime"]["input_age"]
     );
     assert!(worst <= 0.1, "the formation must hold through the 20 ms proxy: {m}");
+}
+
+/// As the test before, with 1 % of the packets arriving in B dropped
+/// (iptables) and the routers joined by a UDP link besides the TCP one,
+/// each through its own 20 ms proxy: the real-time data is best-effort, so
+/// Zenoh sends it on the UDP link, where a dropped packet loses one batch
+/// of messages instead of stalling every message behind it as TCP does;
+/// declarations and queries stay on TCP, which resends them.
+#[test]
+fn realtime_with_the_delay_robust_variant_holds_across_namespaces_with_1_percent_loss_on_a_udp_link() {
+    const LOSS: f64 = 0.01;
+    let dir = support::tempdir();
+    let options = SiteOptions {
+        loss_b: Some(LOSS),
+        delay: Some(DelayOptions { delay: ROBUST_DELAY, jitter: 0.0, seed: 1 }),
+        udp: true,
+        ..SiteOptions::default()
+    };
+    let Some(mut sites) = TwoSites::start(&options, dir.path()) else { return };
+    let before = sites.dropped_packets(Site::B);
+    let summary = robust_run_across_sites(&sites, "netns-robust-udp", dir.path());
+    let dropped = sites.dropped_packets(Site::B) - before;
+    let (_, tcp) = sites.stop_proxy();
+    let (_, udp) = sites.stop_udp_proxy();
+    let rt = &summary["realtime"];
+    let m = &summary["metrics"];
+    let worst = m["max_ade_after_transient"].as_f64().unwrap_or(f64::INFINITY);
+    eprintln!(
+        "robust across the sites, UDP link, {dropped} packets dropped: max ADE after the transient {worst} m; \
+         tcp {tcp:?}, udp {udp:?}; ages {}",
+        rt["input_age"]
+    );
+    assert!(dropped > 0, "the 1% loss rule on B's veth dropped no packet of the run");
+    // The data took the UDP link: the agents' controls (B → A) and the
+    // states and broadcasts (A → B) are most of the bytes.
+    assert!(udp.up_bytes > tcp.up_bytes && udp.down_bytes > tcp.down_bytes, "tcp {tcp:?}, udp {udp:?}");
+    assert!(p50(&summary, "states") >= ROBUST_DELAY, "{rt}");
+    assert!(worst <= 0.1, "the formation must hold with 1 % loss on the UDP link: {m}");
 }

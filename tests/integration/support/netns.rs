@@ -273,6 +273,13 @@ pub struct SiteOptions {
     /// Router B reaches router A through a delay proxy running in B
     /// (listening on B's 127.0.0.1, upstream router A over the veth).
     pub delay: Option<DelayOptions>,
+    /// The routers are joined by a UDP link as well as the TCP one (one
+    /// Zenoh transport of two links, `transport/unicast/max_links` 2 on both
+    /// routers): Zenoh sends reliable messages on the TCP link and
+    /// best-effort ones (a real-time run's data) on the UDP link. With
+    /// `delay`, the UDP link goes through a delay proxy of its own
+    /// (`formation delay-proxy --udp`, same delay, port [`PROXY_PORT`] too).
+    pub udp: bool,
 }
 
 /// One of the two sites.
@@ -319,6 +326,8 @@ impl ProxyReport {
 pub struct TwoSites {
     /// The delay proxy, if [`SiteOptions::delay`].
     pub proxy: Option<Proc>,
+    /// The UDP delay proxy, if [`SiteOptions::delay`] and [`SiteOptions::udp`].
+    pub udp_proxy: Option<Proc>,
     router_b: Proc,
     router_a: Proc,
     /// `tcp/<A's address>:7447`.
@@ -346,43 +355,60 @@ impl TwoSites {
         }
         let endpoint = |ns: &Namespace| format!("tcp/{}:{ROUTER_PORT}", ns.addr);
         let (router_a_endpoint, router_b_endpoint) = (endpoint(&pair.a), endpoint(&pair.b));
-        let router = |ns: &Namespace, listen: &str, connect: Option<&str>| {
-            let mut args = vec!["-l", listen, "--no-multicast-scouting"];
-            if let Some(c) = connect {
+        // With a UDP link too, both routers admit two links per transport.
+        let links: &[&str] = if options.udp { &["--cfg", "transport/unicast/max_links:2"] } else { &[] };
+        let router = |ns: &Namespace, listen: &[String], connect: &[String]| {
+            let mut args: Vec<&str> = vec!["--no-multicast-scouting"];
+            args.extend_from_slice(links);
+            for l in listen {
+                args.extend(["-l", l]);
+            }
+            for c in connect {
                 args.extend(["-e", c]);
             }
             let p = ns.spawn(&zenohd, args, cwd);
             ns.wait_listening(&ns.addr, ROUTER_PORT, Duration::from_secs(30), &p);
             p
         };
-        let router_a = router(&pair.a, &router_a_endpoint, None);
-        let proxy = options.delay.map(|d| {
-            let p = pair.b.spawn_formation(
-                crate::args![
-                    "delay-proxy",
-                    "--listen",
-                    format!("127.0.0.1:{PROXY_PORT}"),
-                    "--connect",
-                    format!("{}:{ROUTER_PORT}", pair.a.addr),
-                    "--delay",
-                    d.delay.to_string(),
-                    "--jitter",
-                    d.jitter.to_string(),
-                    "--seed",
-                    d.seed.to_string()
-                ],
-                cwd,
-            );
+        let mut listen_a = vec![router_a_endpoint.clone()];
+        if options.udp {
+            listen_a.push(format!("udp/{}:{ROUTER_PORT}", pair.a.addr));
+        }
+        let router_a = router(&pair.a, &listen_a, &[]);
+        let delay_proxy = |d: DelayOptions, udp: bool| {
+            let mut args = crate::args![
+                "delay-proxy",
+                "--listen",
+                format!("127.0.0.1:{PROXY_PORT}"),
+                "--connect",
+                format!("{}:{ROUTER_PORT}", pair.a.addr),
+                "--delay",
+                d.delay.to_string(),
+                "--jitter",
+                d.jitter.to_string(),
+                "--seed",
+                d.seed.to_string()
+            ];
+            if udp {
+                args.extend(crate::args!["--udp"]);
+            }
+            let p = pair.b.spawn_formation(args, cwd);
             let ready = p.wait_stdout(Duration::from_secs(30), |l| l.starts_with("delay-proxy: listening on"));
             assert!(ready.is_some(), "the delay proxy did not start:\n{}", p.stderr());
             p
-        });
-        let upstream = match proxy {
-            Some(_) => format!("tcp/127.0.0.1:{PROXY_PORT}"),
-            None => router_a_endpoint.clone(),
         };
-        let router_b = router(&pair.b, &router_b_endpoint, Some(&upstream));
-        Some(TwoSites { proxy, router_b, router_a, router_a_endpoint, router_b_endpoint, pair })
+        let proxy = options.delay.map(|d| delay_proxy(d, false));
+        let udp_proxy = options.delay.filter(|_| options.udp).map(|d| delay_proxy(d, true));
+        let upstream = match proxy {
+            Some(_) => format!("127.0.0.1:{PROXY_PORT}"),
+            None => format!("{}:{ROUTER_PORT}", pair.a.addr),
+        };
+        let mut connect_b = vec![format!("tcp/{upstream}")];
+        if options.udp {
+            connect_b.push(format!("udp/{upstream}"));
+        }
+        let router_b = router(&pair.b, std::slice::from_ref(&router_b_endpoint), &connect_b);
+        Some(TwoSites { proxy, udp_proxy, router_b, router_a, router_a_endpoint, router_b_endpoint, pair })
     }
 
     /// A site's namespace.
@@ -435,6 +461,16 @@ impl TwoSites {
     /// Stops the delay proxy (SIGTERM) and returns its exit output and counters.
     pub fn stop_proxy(&mut self) -> (Output, ProxyReport) {
         let proxy = self.proxy.take().expect("these sites have no delay proxy");
+        Self::stop(proxy)
+    }
+
+    /// Stops the UDP delay proxy, as [`TwoSites::stop_proxy`] (chunks: datagrams).
+    pub fn stop_udp_proxy(&mut self) -> (Output, ProxyReport) {
+        let proxy = self.udp_proxy.take().expect("these sites have no UDP delay proxy");
+        Self::stop(proxy)
+    }
+
+    fn stop(proxy: Proc) -> (Output, ProxyReport) {
         assert!(super::signal(proxy.pid() as i32, "TERM"), "cannot signal the delay proxy");
         let out = proxy.finish(Duration::from_secs(10));
         out.assert_success("formation delay-proxy after SIGTERM");
