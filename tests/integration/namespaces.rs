@@ -301,8 +301,8 @@ fn realtime_with_the_delay_robust_variant_holds_across_namespaces_with_1_percent
     let worst = m["max_ade_after_transient"].as_f64().unwrap_or(f64::INFINITY);
     eprintln!(
         "robust across the sites, UDP link, {dropped} packets dropped: max ADE after the transient {worst} m; \
-         tcp {tcp:?}, udp {udp:?}; ages {}",
-        rt["input_age"]
+         tcp {tcp:?}, udp {udp:?}; ticks late {} overrun {}, controls missed {}; ages {}",
+        rt["ticks_late"], rt["ticks_overrun"], rt["controls_missed"], rt["input_age"]
     );
     assert!(dropped > 0, "the 1% loss rule on B's veth dropped no packet of the run");
     // The data took the UDP link: the agents' controls (B → A) and the

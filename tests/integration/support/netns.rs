@@ -276,9 +276,10 @@ pub struct SiteOptions {
     /// The routers are joined by a UDP link as well as the TCP one (one
     /// Zenoh transport of two links, `transport/unicast/max_links` 2 on both
     /// routers): Zenoh sends reliable messages on the TCP link and
-    /// best-effort ones (a real-time run's data) on the UDP link. With
-    /// `delay`, the UDP link goes through a delay proxy of its own
-    /// (`formation delay-proxy --udp`, same delay, port [`PROXY_PORT`] too).
+    /// best-effort ones (a real-time run's data) on the UDP link. Needs
+    /// `delay`: the UDP link goes through a delay proxy of its own
+    /// (`formation delay-proxy --udp`, same delay, port [`PROXY_PORT`] too),
+    /// started once the TCP link is up (see [`TwoSites::start`]).
     pub udp: bool,
 }
 
@@ -357,16 +358,24 @@ impl TwoSites {
         let (router_a_endpoint, router_b_endpoint) = (endpoint(&pair.a), endpoint(&pair.b));
         // With a UDP link too, both routers admit two links per transport.
         let links: &[&str] = if options.udp { &["--cfg", "transport/unicast/max_links:2"] } else { &[] };
+        assert!(options.delay.is_some() || !options.udp, "SiteOptions::udp needs a delay proxy (it orders the links)");
+        // Router B's log says when its UDP link is up (zenohd's debug line
+        // "New transport link opened … dst: udp/…"), which start waits for.
+        const LINK_LOG: &str = "RUST_LOG=info,zenoh_transport::unicast::establishment::open=debug";
         let router = |ns: &Namespace, listen: &[String], connect: &[String]| {
-            let mut args: Vec<&str> = vec!["--no-multicast-scouting"];
-            args.extend_from_slice(links);
+            let mut args: Vec<OsString> = Vec::new();
+            if options.udp {
+                args.extend([LINK_LOG.into(), zenohd.clone().into()]);
+            }
+            args.push("--no-multicast-scouting".into());
+            args.extend(links.iter().map(Into::into));
             for l in listen {
-                args.extend(["-l", l]);
+                args.extend(["-l".into(), l.into()]);
             }
             for c in connect {
-                args.extend(["-e", c]);
+                args.extend(["-e".into(), c.into()]);
             }
-            let p = ns.spawn(&zenohd, args, cwd);
+            let p = if options.udp { ns.spawn("env", args, cwd) } else { ns.spawn(&zenohd, args, cwd) };
             ns.wait_listening(&ns.addr, ROUTER_PORT, Duration::from_secs(30), &p);
             p
         };
@@ -398,7 +407,6 @@ impl TwoSites {
             p
         };
         let proxy = options.delay.map(|d| delay_proxy(d, false));
-        let udp_proxy = options.delay.filter(|_| options.udp).map(|d| delay_proxy(d, true));
         let upstream = match proxy {
             Some(_) => format!("127.0.0.1:{PROXY_PORT}"),
             None => format!("{}:{ROUTER_PORT}", pair.a.addr),
@@ -408,6 +416,28 @@ impl TwoSites {
             connect_b.push(format!("udp/{upstream}"));
         }
         let router_b = router(&pair.b, std::slice::from_ref(&router_b_endpoint), &connect_b);
+        let mut udp_proxy = None;
+        if let (true, Some(d)) = (options.udp, options.delay) {
+            // The TCP link must be the transport's first: while a link is
+            // alone, every message takes it, and Zenoh does not order
+            // messages across links. With the UDP link first, the routers'
+            // own messages sent on it were overtaken by later ones on TCP
+            // ("Received LinkState … with unknown link mapping 0", "Received
+            // router declaration with unknown routing context id 0" in
+            // router A's log) and the run never started (3 of 10 runs). So
+            // the UDP proxy starts only once the TCP link is up: router B's
+            // UDP connect fails until then and is retried (every 1-4 s).
+            let link_up = |proto: &str| {
+                let dst = format!("dst: {proto}/");
+                let up = router_b.wait_stdout(Duration::from_secs(60), |l| {
+                    l.contains("New transport link opened") && l.contains(&dst)
+                });
+                assert!(up.is_some(), "router B's {proto} link to router A did not open:\n{}", router_b.stdout());
+            };
+            link_up("tcp");
+            udp_proxy = Some(delay_proxy(d, true));
+            link_up("udp");
+        }
         Some(TwoSites { proxy, udp_proxy, router_b, router_a, router_a_endpoint, router_b_endpoint, pair })
     }
 
