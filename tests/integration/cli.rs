@@ -505,6 +505,43 @@ fn delay_proxy_checks_its_flags_forwards_and_stops_on_sigterm() {
     assert!(o.stdout.contains("down 23 bytes"), "{}", o.stdout);
 }
 
+/// `delay-proxy --udp`: a datagram goes to a UDP echo server and back, no
+/// sooner than the delay each way, and the counters on exit say so.
+#[test]
+fn delay_proxy_udp_forwards_datagrams_and_counts_them() {
+    let dir = support::tempdir();
+    let echo = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let upstream = echo.local_addr().unwrap().to_string();
+    std::thread::spawn(move || {
+        let mut buf = [0u8; 2048];
+        while let Ok((n, from)) = echo.recv_from(&mut buf) {
+            let _ = echo.send_to(&buf[..n], from);
+        }
+    });
+    let argv = args!["delay-proxy", "--udp", "--listen", "127.0.0.1:0", "--connect", &upstream, "--delay", "0.005"];
+    let proxy = support::Proc::spawn(argv, dir.path());
+    let line = proxy
+        .wait_stdout(Duration::from_secs(30), |l| l.starts_with("delay-proxy: listening on "))
+        .unwrap_or_else(|| panic!("no listening line:\n{}", proxy.stderr()));
+    assert!(line.contains("forwarding UDP datagrams to"), "{line}");
+    let addr = line.trim_start_matches("delay-proxy: listening on ").split(',').next().unwrap().to_string();
+    let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    s.connect(&addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let t = std::time::Instant::now();
+    s.send(b"hello through the proxy").unwrap();
+    let mut got = [0u8; 64];
+    let n = s.recv(&mut got).unwrap();
+    assert!(t.elapsed() >= Duration::from_millis(10), "a round trip through 5 ms each way took {:?}", t.elapsed());
+    assert_eq!(&got[..n], b"hello through the proxy");
+    assert!(support::signal(proxy.pid() as i32, "TERM"));
+    let o = proxy.finish(T);
+    o.assert_success("delay-proxy --udp after SIGTERM");
+    for want in ["1 connections", "up 23 bytes in 1 datagrams", "down 23 bytes in 1 datagrams", "0 datagrams dropped"] {
+        assert!(o.stdout.contains(want), "{want}: {}", o.stdout);
+    }
+}
+
 /// A flag a command cannot use is refused, never accepted and ignored: an
 /// `agent --zenoh-config-dir deploy/secure` that ran without TLS would be a
 /// trap for exactly the user who asked for security. Flags of another

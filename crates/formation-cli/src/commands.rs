@@ -542,10 +542,10 @@ pub(crate) fn delay_proxy(a: &crate::args::DelayProxyArgs) -> Result<()> {
         jitter: a.jitter,
         seed: a.seed,
     };
-    let udp = if a.udp { " (udp)" } else { "" };
+    let what = if a.udp { "UDP datagrams " } else { "" };
     let stats = formation_runtime::proxy::run_until_interrupted(&config, |addr| {
         println!(
-            "delay-proxy: listening on {addr}{udp}, forwarding to {} with delay {} s, jitter {} s",
+            "delay-proxy: listening on {addr}, forwarding {what}to {} with delay {} s, jitter {} s",
             a.connect, a.delay, a.jitter
         );
         let _ = std::io::stdout().flush();
