@@ -279,7 +279,10 @@ fn realtime_with_the_delay_robust_variant_holds_across_namespaces_through_a_20_m
 /// each through its own 20 ms proxy: the real-time data is best-effort, so
 /// Zenoh sends it on the UDP link, where a dropped packet loses one batch
 /// of messages instead of stalling every message behind it as TCP does;
-/// declarations and queries stay on TCP, which resends them.
+/// declarations and queries stay on TCP, which resends them. Measured: 14
+/// runs at max ADE after the transient 8.1e-3–1.07e-2 m (the model at
+/// 20 ms and 1 %: 8.1e-3–9.4e-3 m), own-state ages at most 31 ms
+/// (docs/realtime.md); the bound is nine times the worst.
 #[test]
 fn realtime_with_the_delay_robust_variant_holds_across_namespaces_with_1_percent_loss_on_a_udp_link() {
     const LOSS: f64 = 0.01;
