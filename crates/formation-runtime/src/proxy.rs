@@ -732,6 +732,8 @@ mod tests {
             assert!(buf[..n] == data[..], "datagram {i} ({len} bytes) came back as {n} other bytes");
             total += len as u64;
         }
+        // The last echo can arrive before its writer counts it.
+        wait_for("the last datagram to be counted", || proxy.stats().down.chunks == sizes.len() as u64);
         let st = proxy.stats();
         assert_eq!(st.connections, 1, "{st:?}");
         assert_eq!((st.up.chunks, st.down.chunks), (sizes.len() as u64, sizes.len() as u64), "{st:?}");
