@@ -754,33 +754,36 @@ impl Node {
         }
     }
 
-    /// Asks the running plant to add an agent (`event`: a `join` event's
-    /// table, TOML) at its next step, until it answers or `startup` passes:
-    /// the step and the event as applied (JSON, as `summary.json` lists it).
-    fn request_join(&self, event: &str, startup: Duration) -> Result<(u64, String), NodeError> {
-        use formation_core::messages::{EventReply, EventRequest};
-        let request = codec::encode(&EventRequest { event: event.to_string() });
-        let key = keys::plant_event(&self.run);
+    /// Queries the plant at `key` with `request` (a `Q`) until a reply
+    /// `answer` takes (`Some`: the result; `None`: a reply it cannot use,
+    /// logged) or `startup` passes (the plant may start after us).
+    fn ask_plant<Q: WireMessage, T>(
+        &self,
+        key: &str,
+        request: &Q,
+        startup: Duration,
+        mut answer: impl FnMut(&str, &[u8]) -> Option<Result<T, NodeError>>,
+    ) -> Result<T, NodeError> {
+        let payload = codec::encode(request);
         let until = self.clock.now() + startup;
-        tracing::info!(key, "agent: asking the plant to join its run");
         loop {
             let replies = self
                 .session
-                .get(&key)
-                .payload(request.clone())
-                .encoding(codec::zenoh_encoding::<EventRequest>())
+                .get(key)
+                .payload(payload.clone())
+                .encoding(codec::zenoh_encoding::<Q>())
                 .timeout(Duration::from_secs(2))
                 .wait()
                 .map_err(zerr)?;
             while let Ok(reply) = replies.recv() {
-                let Ok(sample) = reply.result() else { continue };
-                let payload = sample.payload().to_bytes();
-                match codec::decode_checked::<EventReply>(&sample.encoding().to_string(), &payload) {
-                    Ok(EventReply::Applied { step, event }) => return Ok((step, event)),
-                    Ok(EventReply::Refused(reason)) => {
-                        return Err(NodeError::JoinRefused { run: self.run.as_str().to_string(), reason })
+                match reply.result() {
+                    Ok(sample) => {
+                        let bytes = sample.payload().to_bytes();
+                        if let Some(result) = answer(&sample.encoding().to_string(), &bytes) {
+                            return result;
+                        }
                     }
-                    Err(e) => tracing::warn!(key, "join: a reply that does not decode: {e}"),
+                    Err(e) => tracing::warn!(key, "query: error reply: {e:?}"),
                 }
             }
             if self.clock.now() >= until {
@@ -790,38 +793,40 @@ impl Node {
         }
     }
 
+    /// Asks the running plant to add an agent (`event`: a `join` event's
+    /// table, TOML) at its next step, until it answers or `startup` passes:
+    /// the step and the event as applied (JSON, as `summary.json` lists it).
+    fn request_join(&self, event: &str, startup: Duration) -> Result<(u64, String), NodeError> {
+        use formation_core::messages::{EventReply, EventRequest};
+        let key = keys::plant_event(&self.run);
+        tracing::info!(key, "agent: asking the plant to join its run");
+        let request = EventRequest { event: event.to_string() };
+        self.ask_plant(&key, &request, startup, |encoding, payload| {
+            match codec::decode_checked::<EventReply>(encoding, payload) {
+                Ok(EventReply::Applied { step, event }) => Some(Ok((step, event))),
+                Ok(EventReply::Refused(reason)) => {
+                    Some(Err(NodeError::JoinRefused { run: self.run.as_str().to_string(), reason }))
+                }
+                Err(e) => {
+                    tracing::warn!("join: a reply that does not decode: {e}");
+                    None
+                }
+            }
+        })
+    }
+
     /// Asks the plant for `process`'s configuration until it answers or the
     /// startup timeout passes (the plant may start after us).
     fn join(&self, process: Process, startup: Duration, resume_from: Option<u64>) -> Result<SetupReply, NodeError> {
-        let request = codec::encode(&JoinRequest { claimant: self.zid.clone(), resume_from });
         let key = keys::setup(&self.run, process);
-        let until = self.clock.now() + startup;
         tracing::info!(key, "{process}: asking the plant for its configuration");
-        loop {
-            let replies = self
-                .session
-                .get(&key)
-                .payload(request.clone())
-                .encoding(codec::zenoh_encoding::<JoinRequest>())
-                .timeout(Duration::from_secs(2))
-                .wait()
-                .map_err(zerr)?;
-            while let Ok(reply) = replies.recv() {
-                match reply.result() {
-                    Ok(sample) => {
-                        let payload = sample.payload().to_bytes();
-                        let encoding = sample.encoding().to_string();
-                        return codec::decode_checked::<SetupReply>(&encoding, &payload)
-                            .map_err(|e| NodeError::BadSetup { process, reason: e.to_string() });
-                    }
-                    Err(e) => tracing::warn!(key, "setup query: error reply: {e:?}"),
-                }
-            }
-            if self.clock.now() >= until {
-                return Err(Failure::Startup { missing: vec![Process::Plant], waited: startup }.into());
-            }
-            std::thread::sleep(Duration::from_millis(100));
-        }
+        let request = JoinRequest { claimant: self.zid.clone(), resume_from };
+        self.ask_plant(&key, &request, startup, |encoding, payload| {
+            Some(
+                codec::decode_checked::<SetupReply>(encoding, payload)
+                    .map_err(|e| NodeError::BadSetup { process, reason: e.to_string() }),
+            )
+        })
     }
 
     fn close(self) {
