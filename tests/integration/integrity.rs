@@ -281,10 +281,10 @@ fn a_million_garbage_messages_cost_no_genuine_one() {
         assert_eq!(drops[key].as_u64(), Some(0), "{key}: {summary:#}");
     }
     // Every put reaching the plant is counted, but not every put reaches it:
-    // in about a third of idle runs since 268d27a (and once at 30baffd under
-    // heavy load, docs/performance.md) some 30 % of the flood never arrived
-    // although every flooder saw the plant's token throughout; why is still
-    // open, so the count is bounded, not exact.
+    // in 5 of 22 idle runs of the commits after fa2ba8d (and once at 30baffd
+    // under heavy load, docs/performance.md) some 30 to 60 % of the flood
+    // never arrived although every flooder saw the plant's token throughout;
+    // why is still open, so the count is bounded, not exact.
     assert!(seen > 0 && seen <= 3 * PER_FLOODER, "{seen} counted: {summary:#}");
     eprintln!(
         "flood: {seen} of {} counted; the plant had logged step {last_logged} when it ended; links held: {links_held}",
