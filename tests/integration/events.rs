@@ -141,14 +141,36 @@ fn kill_under_continue(
     let mut flags = vec!["--no-plot", "--on-loss", "continue"];
     flags.extend_from_slice(extra);
     let launch = spawn_launch_with(&scen, &d1, horizon, &endpoint, &run, dir.path(), &flags);
-    launch
-        .wait_stderr(Duration::from_secs(60), |l| l.contains("plant: progress step=1000 "))
-        .unwrap_or_else(|| panic!("no step 1000:\n{}", support::tail(&launch.stderr(), 6000)));
+    past_step_1000(&launch);
     std::thread::sleep(Duration::from_millis(u64::from(std::process::id() % 100)));
     let pid = crate::restart::newest_pid(&launch, victim).expect("the victim's pid");
     assert!(support::signal(pid as i32, "KILL"), "kill -9 {victim}");
     let o = launch.finish(Duration::from_secs(120));
     (dir, scen, d1, o)
+}
+
+/// Returns once the plant of `launch` has logged its progress at step 1000.
+fn past_step_1000(launch: &support::Proc) {
+    launch
+        .wait_stderr(Duration::from_secs(60), |l| l.contains("plant: progress step=1000 "))
+        .unwrap_or_else(|| panic!("no step 1000:\n{}", support::tail(&launch.stderr(), 6000)));
+}
+
+/// A launch of `scen` over `horizon` s recording `dir/run.mcap`, past its
+/// step 1000 (for live changes): the launch and the recording's path.
+fn recorded_launch(
+    scen: &std::path::Path,
+    out: &std::path::Path,
+    horizon: &str,
+    endpoint: &str,
+    run: &str,
+    dir: &std::path::Path,
+) -> (support::Proc, std::path::PathBuf) {
+    let mcap = dir.join("run.mcap");
+    let record = mcap.to_str().expect("a UTF-8 temp path");
+    let launch = spawn_launch_with(scen, out, horizon, endpoint, run, dir, &["--no-plot", "--record", record]);
+    past_step_1000(&launch);
+    (launch, mcap)
 }
 
 /// The events of a `summary.json` as the `[[events]]` tables a user pastes
@@ -290,12 +312,7 @@ fn a_planned_handover_launches_as_it_simulates() {
 fn live_events_from_formation_event_apply_at_the_next_step_and_replay() {
     let support::LaunchRun { dir, scenario: scen, launch_out: d1, endpoint, run, .. } =
         support::LaunchRun::new("paper-example2", "live-events");
-    let mcap = dir.path().join("run.mcap");
-    let record = mcap.to_str().expect("a UTF-8 temp path");
-    let launch = spawn_launch_with(&scen, &d1, "8", &endpoint, &run, dir.path(), &["--no-plot", "--record", record]);
-    launch
-        .wait_stderr(Duration::from_secs(60), |l| l.contains("plant: progress step=1000 "))
-        .unwrap_or_else(|| panic!("no step 1000:\n{}", support::tail(&launch.stderr(), 6000)));
+    let (launch, mcap) = recorded_launch(&scen, &d1, "8", &endpoint, &run, dir.path());
     let event = |change: &[&str]| {
         let mut a = args!["event", "--run", &run, "--endpoint", &endpoint];
         a.extend(change.iter().map(std::ffi::OsString::from));
@@ -403,12 +420,7 @@ fn check_prints_a_join_and_rigidity_reports_the_starting_formation() {
 fn a_live_join_is_admitted_at_the_next_step_and_replays_from_the_summary() {
     let support::LaunchRun { dir, scenario: scen, launch_out: d1, endpoint, run, .. } =
         support::LaunchRun::new("paper-example2", "live-join");
-    let mcap = dir.path().join("run.mcap");
-    let record = mcap.to_str().expect("a UTF-8 temp path");
-    let launch = spawn_launch_with(&scen, &d1, "20", &endpoint, &run, dir.path(), &["--no-plot", "--record", record]);
-    launch
-        .wait_stderr(Duration::from_secs(60), |l| l.contains("plant: progress step=1000 "))
-        .unwrap_or_else(|| panic!("no step 1000:\n{}", support::tail(&launch.stderr(), 6000)));
+    let (launch, mcap) = recorded_launch(&scen, &d1, "20", &endpoint, &run, dir.path());
     let join = "{ p0 = [1.8, -1.2], v0 = [0.2, 0.0], model = { kind = \"double_integrator\" }, position = [0.5, 1.5] }";
     let joiner =
         support::Proc::spawn(args!["agent", "--run", &run, "--endpoint", &endpoint, "--join", join], dir.path());

@@ -143,6 +143,9 @@ impl MetricsCalculator {
     /// `launch --on-loss continue`); its epochs up to the current step are
     /// the old ones.
     pub fn set_timeline(&mut self, timeline: Option<crate::events::Timeline>) {
+        // A live join adds an agent: room for its position.
+        let n = timeline.as_ref().map_or(0, |t| t.epochs[0].present.len());
+        self.positions.resize(self.positions.len().max(n * self.dim), 0.0);
         self.timeline = timeline.map(|t| (t, 0));
     }
 
@@ -199,8 +202,6 @@ impl MetricsCalculator {
     pub fn eval_into(&mut self, sample: &Sample<'_>, out: &mut StepMetrics) {
         self.follow(sample.step);
         let d = self.dim;
-        // An agent a live join added (the run's agents grew).
-        self.positions.resize(self.positions.len().max(sample.states.len() * d), 0.0);
         for (i, st) in sample.states.iter().enumerate() {
             self.positions[i * d..(i + 1) * d].copy_from_slice(&st.p);
         }

@@ -656,17 +656,7 @@ mod tests {
         for k in 0..300 {
             step(&mut c, k);
         }
-        let file = AgentCheckpoint {
-            setup: AgentSetup {
-                steps: s.steps,
-                config: config.clone(),
-                changes: vec![],
-                removed_at: None,
-                joins_at: None,
-            },
-            step: 300,
-            controller: c.state(),
-        };
+        let file = AgentCheckpoint { setup: s.agent_setup(3).unwrap(), step: 300, controller: c.state() };
         let back: AgentCheckpoint = decode(&encode(&file)).unwrap();
         assert_eq!(back, file);
         let m = AgentMachine::resume(config.clone(), s.steps, &back.controller, back.step, None).unwrap();
@@ -688,13 +678,7 @@ mod tests {
                 let config = s.agent_config(id).unwrap();
                 let reply = SetupReply::Agent {
                     plant: "zid".into(),
-                    setup: AgentSetup {
-                        steps: s.steps,
-                        config: config.clone(),
-                        changes: vec![],
-                        removed_at: None,
-                        joins_at: None,
-                    },
+                    setup: s.agent_setup(id).unwrap(),
                     timing: Timing::default(),
                 };
                 let SetupReply::Agent { setup: back, .. } = decode::<SetupReply>(&encode(&reply)).unwrap() else {

@@ -672,7 +672,7 @@ pub(super) fn events(
                                 return Err(err(f, field, format!("each edge of a join has the new agent, {id}")));
                             }
                             let other = if i == id { j } else { i };
-                            if other == 0 || other >= id || other == id {
+                            if other == 0 || other >= id {
                                 return Err(err(
                                     f,
                                     field,
