@@ -88,18 +88,64 @@ fn check_prints_the_repair_and_a_short_run_skips_a_later_event() {
     assert_same_bytes(&out.join("timeseries.csv"), &base.join("timeseries.csv"));
 }
 
-/// Events run in lockstep only for now: a real-time launch of a scenario
-/// with events is refused before anything starts, naming the file.
+/// In real time an event applies at its step's tick: the 5 ms square
+/// (tests/integration/realtime.rs) loses agent 1, the tracking agent, at
+/// t = 2 s. From that tick the plant holds agent 1 at zero and records no
+/// row of it (nor counts its missing controls), agent 2 tracks the target,
+/// the triangle forms, and agent 1's process leaves. Overruns are tolerated
+/// (`--overrun-limit 1`): this checks the events, not the machine's clock;
+/// the bounds are far from what the in-process run gives.
 #[test]
-fn a_real_time_launch_with_events_is_refused_up_front() {
+fn a_real_time_launch_closes_ranks_and_hands_tracking_over_at_the_tick() {
     let dir = support::tempdir();
-    let scen = support::scenario("paper-dropout");
+    let scen = support::edited_copy(&support::scenario("square-realtime"), dir.path(), "rt-drop.toml", |t| {
+        format!("{t}\n[[events]]\nstep = 400\nkind = \"remove\"\nagent = 1\n")
+    });
     let out = dir.path().join("rt");
-    let o =
-        support::run(args!["launch", &scen, "--out", &out, "--clock", "realtime"], dir.path(), Duration::from_secs(30));
-    o.assert_failure("a real-time launch with events");
-    assert!(o.stderr.contains("paper-dropout.toml: events: [[events]] run in lockstep only"), "{}", o.stderr);
-    assert!(!out.join("timeseries.csv").exists(), "refused before anything ran");
+    let run = support::unique_run("rt-events");
+    let argv = args![
+        "launch",
+        &scen,
+        "--out",
+        &out,
+        "--horizon",
+        "5",
+        "--clock",
+        "realtime",
+        "--overrun-limit",
+        "1",
+        "--no-plot",
+        "--run",
+        &run
+    ];
+    let o = support::run(argv, dir.path(), Duration::from_secs(120));
+    o.assert_success("a real-time launch with a remove event");
+    assert!(
+        !o.stderr.contains("still here after the run"),
+        "agent 1's process left: {}",
+        support::tail(&o.stderr, 3000)
+    );
+    let summary = support::read_json(&out.join("summary.json"));
+    let ev = &summary["events"][0];
+    assert_eq!((ev["step"].as_u64(), ev["agent"].as_u64(), ev["tracking"].as_u64()), (Some(400), Some(1), Some(2)));
+    let zero = summary["realtime"]["zero_control"][0].as_u64().unwrap();
+    assert!(zero <= 50, "the 601 ticks after its removal are not missed controls: {zero}");
+    let csv = support::read_csv(&out.join("timeseries.csv"));
+    assert_eq!(csv.rows.len(), 1001);
+    let col = |name: &str| csv.header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no column {name}"));
+    let (p1, e24, ade, sigma) = (col("p1_x"), col("e_2_4"), col("ade"), col("sigma_min"));
+    assert!(!csv.rows[399][p1].is_empty() && csv.rows[399][e24].is_empty(), "before the event");
+    assert!(csv.rows[400..].iter().all(|r| r[p1].is_empty() && !r[e24].is_empty()), "agent 1 absent, (2, 4) there");
+    let last = &csv.rows[1000];
+    let (ade, sigma): (f64, f64) = (last[ade].parse().unwrap(), last[sigma].parse().unwrap());
+    assert!(ade <= 0.01, "final ADE {ade} (in process 2.2e-4)");
+    assert!((sigma - 1.0).abs() <= 0.1, "the triangle's σ_min {sigma}, not the square's 0.77");
+    let e_r = |row: &Vec<String>| -> f64 {
+        let (x, y): (f64, f64) = (row[col("e_r_x")].parse().unwrap(), row[col("e_r_y")].parse().unwrap());
+        x.hypot(y)
+    };
+    assert!(e_r(&csv.rows[400]) > 0.5, "e_r is agent 2's from the event: {}", e_r(&csv.rows[400]));
+    assert!(e_r(last) < 0.3, "and agent 2 closes on the target: {}", e_r(last));
 }
 
 /// The 16-agent polygon and the 3-D octahedron of the gallery lose an agent

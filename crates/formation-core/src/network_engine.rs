@@ -56,6 +56,13 @@ pub struct AsyncEngine {
     agents: Vec<AgentMachine>,
     /// Per agent: who takes its state (agent index, `neighbor_state` instance).
     forward: Vec<Vec<(usize, usize)>>,
+    /// The `neighbor_state` instance of each (sender, receiver) pair any
+    /// step of the run has.
+    pair_index: std::collections::BTreeMap<(usize, usize), usize>,
+    /// The steps the scenario's events change the formation at, to come.
+    event_steps: std::collections::VecDeque<u64>,
+    /// From step `.0` on, the leader tracks agent index `.1`.
+    handovers: std::collections::VecDeque<(u64, usize)>,
     leader_agent: usize,
     substeps: u64,
     steps: u64,
@@ -75,10 +82,11 @@ impl AsyncEngine {
         let substeps = u64::from(scenario.substeps());
         let mut plant = PlantMachine::new(scenario.grid_plant()?, scenario.steps, None)
             .realtime(scenario.leader())
-            .on_grid(substeps, period);
+            .on_grid(substeps, period)
+            .with_events(scenario);
         let configs = scenario.agent_configs();
         // Who takes whose state: the `neighbor_state` instances, sender by
-        // sender, receivers in id order.
+        // sender, receivers in id order; then the pairs later epochs add.
         let mut takers: Vec<Vec<usize>> = vec![Vec::new(); n];
         for (i, c) in configs.iter().enumerate() {
             for nb in &c.neighbors {
@@ -94,12 +102,37 @@ impl AsyncEngine {
                 pairs.push((j, i));
             }
         }
+        let mut pair_index: std::collections::BTreeMap<_, _> =
+            pairs.iter().enumerate().map(|(index, &pair)| (pair, index)).collect();
+        let schedules: Vec<_> = (1..=n as u32).map(|id| scenario.agent_schedule(id)).collect();
+        for (i, (changes, _)) in schedules.iter().enumerate() {
+            for nb in changes.iter().flat_map(|c| &c.neighbors) {
+                let pair = (nb.id as usize - 1, i);
+                if let std::collections::btree_map::Entry::Vacant(e) = pair_index.entry(pair) {
+                    e.insert(pairs.len());
+                    pairs.push(pair);
+                }
+            }
+        }
+        let event_steps = scenario
+            .timeline
+            .as_ref()
+            .map(|t| t.epochs.iter().skip(1).map(|e| e.from_step).collect())
+            .unwrap_or_default();
+        let handovers = scenario.leader_handovers().into_iter().map(|(k, a)| (k, a as usize - 1)).collect();
         let steps = scenario.steps;
         let mut leader =
             LeaderMachine::new(scenario.leader(), scenario.leader_agent(), n as u32, scenario.dim(), steps, None)
+                .with_handovers(scenario.leader_handovers())
                 .sampled();
-        let mut agents: Vec<AgentMachine> =
-            configs.into_iter().map(|config| AgentMachine::new(config, steps, None).sampled()).collect();
+        let mut agents: Vec<AgentMachine> = configs
+            .into_iter()
+            .zip(schedules)
+            .map(|(config, (changes, removed_at))| {
+                let joins_at = scenario.joins_at(config.id);
+                AgentMachine::new(config, steps, None).sampled().with_changes(changes, removed_at).joining_at(joins_at)
+            })
+            .collect();
         // Everyone is present from the start.
         for p in peers_of_plant(n as u32) {
             leader.handle_presence(p, true, NOW).map_err(EngineError::Protocol)?;
@@ -118,6 +151,9 @@ impl AsyncEngine {
             leader,
             agents,
             forward,
+            pair_index,
+            event_steps,
+            handovers,
             leader_agent: scenario.leader_agent() as usize - 1,
             substeps,
             steps,
@@ -159,7 +195,7 @@ impl AsyncEngine {
     /// Delivers everything due by grid instant `tick` to the machines.
     fn drain(&mut self, tick: u64) -> Result<(), EngineError> {
         while let Some(ev) = self.wire.pop_due(tick) {
-            let Self { wire, agents, plant, leader, forward, leader_agent, .. } = self;
+            let Self { wire, agents, plant, leader, forward, .. } = self;
             match ev.payload {
                 Payload::Own { to, state } => {
                     let v = agents[to].handle_state(to as u32 + 1, None, &state);
@@ -172,10 +208,16 @@ impl AsyncEngine {
                     }
                 }
                 Payload::Leader { state } => {
-                    let v = leader.handle_state(*leader_agent as u32 + 1, None, &state);
+                    // On its agent's key: sent before a handover, it is still the old agent's.
+                    let v = leader.handle_state(state.agent, None, &state);
                     delivered(wire, Link::PlantState, v, "state", state.agent)?;
                 }
                 Payload::Neighbor { to, state } => {
+                    if !agents[to].state_sources().contains(&state.agent) {
+                        // Sent before an event took that neighbour away: outdated.
+                        delivered(wire, Link::NeighborState, Verdict::Stale, "state", state.agent)?;
+                        continue;
+                    }
                     let v = agents[to].handle_state(state.agent, None, &state);
                     delivered(wire, Link::NeighborState, v, "state", state.agent)?;
                 }
@@ -213,7 +255,13 @@ impl AsyncEngine {
         let stalled = |what: &str| EngineError::Stalled { step: k, waiting: what.into() };
         let now = self.plant.tick_due().ok_or_else(|| stalled("the plant's tick"))?;
 
-        // 1. The plant's states of t_k.
+        // 0. Instant k on every clock: the events due apply.
+        for agent in &mut self.agents {
+            agent.handle_sample(k);
+        }
+        self.apply_events(k);
+
+        // 1. The plant's states of t_k, to the agents present.
         match self.plant.poll(now)? {
             Some(PlantOutput::States { states, .. }) => {
                 for (j, st) in states.iter().enumerate() {
@@ -221,7 +269,9 @@ impl AsyncEngine {
                     if j == self.leader_agent {
                         self.wire.send(Link::PlantState, n, at, Payload::Leader { state: state.clone() });
                     }
-                    self.wire.send(Link::PlantState, j, at, Payload::Own { to: j, state });
+                    if present(&self.agents[j], k) {
+                        self.wire.send(Link::PlantState, j, at, Payload::Own { to: j, state });
+                    }
                 }
             }
             _ => return Err(stalled("the states of the step")),
@@ -233,7 +283,7 @@ impl AsyncEngine {
         if let Some(LeaderOutput::Broadcast(b)) = self.leader.poll(NOW)? {
             self.ages.leader_state.add(k - b.step);
             let broadcast = Arc::new(b.clone());
-            for i in 0..n {
+            for i in (0..n).filter(|&i| present(&self.agents[i], k)) {
                 let payload = Payload::Broadcast { to: i, broadcast: broadcast.clone() };
                 self.wire.send(Link::LeaderBroadcast, i, at, payload);
             }
@@ -243,7 +293,6 @@ impl AsyncEngine {
         // 3. Every agent that holds all its inputs.
         for i in 0..n {
             let agent = &mut self.agents[i];
-            agent.handle_sample(k);
             let Some(AgentOutput::Control(c)) = agent.poll(NOW)? else { continue };
             let control = Arc::new(c.clone());
             if let Some((&own, rest)) = agent.used_steps().split_first() {
@@ -289,6 +338,31 @@ impl AsyncEngine {
         Ok(true)
     }
 
+    /// The scenario's events at step `k` (the machines apply their own):
+    /// the leader's agent, and who takes whose state from now on.
+    fn apply_events(&mut self, k: u64) {
+        while let Some(&(_, agent)) = self.handovers.front().filter(|h| h.0 <= k) {
+            self.handovers.pop_front();
+            self.leader_agent = agent;
+        }
+        if self.event_steps.front().is_none_or(|&s| s > k) {
+            return;
+        }
+        while self.event_steps.front().is_some_and(|&s| s <= k) {
+            self.event_steps.pop_front();
+        }
+        // As at the start: sender by sender, receivers in id order.
+        for list in &mut self.forward {
+            list.clear();
+        }
+        for (i, agent) in self.agents.iter().enumerate().filter(|(_, a)| present(a, k)) {
+            for &id in &agent.state_sources()[1..] {
+                let j = id as usize - 1;
+                self.forward[j].push((i, self.pair_index[&(j, i)]));
+            }
+        }
+    }
+
     /// Runs to the horizon, calling `progress(k, K)` after each step.
     pub fn run(&mut self, sink: &mut dyn Sink, progress: &mut dyn FnMut(u64, u64)) -> Result<(), EngineError> {
         while self.step(sink)? {
@@ -297,6 +371,12 @@ impl AsyncEngine {
         progress(self.steps, self.steps);
         Ok(())
     }
+}
+
+/// Agent `agent` is in the formation at step `k` (not removed by an event,
+/// not joining later): its process is there to be sent to.
+fn present(agent: &AgentMachine, k: u64) -> bool {
+    !(agent.removed() || agent.waiting_to_join(k))
 }
 
 /// A delivery on `link` and its verdict: counted, and whether it was taken.

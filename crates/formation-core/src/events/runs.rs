@@ -241,3 +241,78 @@ fn join_events_are_checked_key_by_key() {
     let ev = s.timeline.as_ref().unwrap().epochs[1].event.clone().unwrap();
     assert_eq!(ev.edges_added, vec![[1, 5], [3, 5], [4, 5]]);
 }
+
+/// The paper's scenario over the network model: `latency` on every link,
+/// 5 % of messages lost.
+fn over_network(base: &str, latency: f64) -> String {
+    format!("{base}\n[network]\nlatency = {latency}\njitter = 0.0\nloss = 0.05\n")
+}
+
+fn run_async(text: &str) -> (Scenario, Vec<Row>, crate::network::NetworkStats) {
+    let s = Scenario::from_toml(text, "events.toml").unwrap();
+    let mut sink = Rows { calc: MetricsCalculator::for_scenario(&s, true), rows: Vec::new() };
+    let mut engine = crate::network::AsyncEngine::new(&s, s.network.as_ref().unwrap()).unwrap();
+    engine.run(&mut sink, &mut |_, _| {}).unwrap();
+    let stats = engine.stats();
+    (s, sink.rows, stats)
+}
+
+/// Over lossy 1 ms links the events apply at their step as in lockstep:
+/// agent 3 is frozen from step 4000, its neighbours take each other's
+/// states over the repair's new link, and the triangle re-forms; the plant
+/// holds the removed agent at zero without counting it as a missed control.
+#[test]
+fn over_the_network_model_the_square_closes_ranks_after_agent_3_leaves() {
+    let text = over_network(&with_events(PAPER, "[[events]]\nstep = 4000\nkind = \"remove\"\nagent = 3\n"), 0.001);
+    let (_, rows, stats) = run_async(&text);
+    let last = rows.last().unwrap();
+    assert_eq!(last.1.edge_errors.len(), 3, "edges (1,2) (4,1) (2,4)");
+    assert!(last.1.ade <= 0.01, "final ADE {}", last.1.ade);
+    assert!((last.1.sigma_min - 1.0).abs() < 0.05, "the triangle's σ_min {}", last.1.sigma_min);
+    assert_eq!(rows[4000].2[2], rows[10000].2[2], "a removed agent is frozen where it left");
+    assert_ne!(rows[3999].2[2], rows[4000].2[2]);
+    // Zero controls are counted only before each agent's first control, not for the 6000 steps agent 3 is gone.
+    assert!(stats.zero_control_steps.iter().all(|&z| z <= 10), "{:?}", stats.zero_control_steps);
+    let (_, again, _) = run_async(&text);
+    assert!(rows.iter().zip(&again).all(|(a, b)| a.2 == b.2), "the same scenario, the same run");
+}
+
+#[test]
+fn over_the_network_model_removing_the_tracking_agent_hands_tracking_over() {
+    let text = over_network(&with_events(PAPER, "[[events]]\nstep = 3000\nkind = \"remove\"\nagent = 1\n"), 0.001);
+    let (_, rows, _) = run_async(&text);
+    let last = rows.last().unwrap();
+    assert!(last.1.ade <= 0.01, "final ADE {}", last.1.ade);
+    assert!(last.3 <= 0.05, "agent 2 tracks the target: |e_r| = {}", last.3);
+    assert!(rows[3000].3 > 0.3, "e_r is agent 2's from step 3000 on: {}", rows[3000].3);
+}
+
+/// A join over 0.5 ms links (at 1 ms with jitter the five-agent house
+/// is past the paper's law's delay margin, as without events).
+#[test]
+fn over_the_network_model_a_fifth_agent_joins_and_the_house_forms() {
+    let (s, rows, stats) = run_async(&over_network(&with_events(PAPER, JOIN5), 0.0005));
+    assert_eq!(rows[2999].2[4], vec![1.8, -1.2], "frozen at p0 before the join");
+    assert_eq!(rows[3000].2[4], vec![1.8, -1.2], "its first step starts at p0");
+    assert_ne!(rows[3001].2[4], rows[3000].2[4], "then it moves");
+    let last = rows.last().unwrap();
+    assert!(last.1.ade <= 0.01, "final ADE {}", last.1.ade);
+    let sigma_star = s.timeline.as_ref().unwrap().epochs[1].sigma_star;
+    assert!((last.1.sigma_min - sigma_star).abs() < 0.05, "σ_min {} against σ* {sigma_star}", last.1.sigma_min);
+    assert!(stats.idle_samples[4] <= 10, "the joiner is not idle before its join: {:?}", stats.idle_samples);
+}
+
+/// The delay-robust variant (docs/realtime.md) takes events as the paper's
+/// law does: its predictor keeps no per-neighbour history, and its gain
+/// caps follow each step's neighbourhood. Over its scenario's 20 ms lossy
+/// links the square loses agent 3 at t = 7.5 s and the triangle forms.
+#[test]
+fn the_delay_robust_variant_closes_ranks_over_20_ms_links() {
+    const ROBUST: &str = include_str!("../../../../scenarios/paper-robust-realtime.toml");
+    let text = with_events(ROBUST, "[[events]]\nstep = 1500\nkind = \"remove\"\nagent = 3\n");
+    let (_, rows, _) = run_async(&text);
+    let last = rows.last().unwrap();
+    assert_eq!(last.1.edge_errors.len(), 3, "edges (1,2) (4,1) (2,4)");
+    assert!(last.1.ade <= 0.1, "final ADE {} (the run without the event ends at 2.1e-2)", last.1.ade);
+    assert!((last.1.sigma_min - 1.0).abs() < 0.1, "the triangle's σ_min {}, not the square's 0.77", last.1.sigma_min);
+}

@@ -14,7 +14,7 @@
 //! [`AgentOutput::Checkpoint`]). The engine and the tests feed the slots
 //! directly with `handle_state` and `handle_broadcast`.
 
-use super::slot::{same_id, Slots};
+use super::slot::{same_id, Slots, StepMessage};
 use super::{Failure, FollowsPlant, Ledger, Machine, Process, Timeouts, Verdict, CHECKPOINT_EVERY};
 use crate::controller::{AgentConfig, AgentController, ControllerError, ControllerState, NeighborChange};
 use crate::messages::{AgentControl, AgentState, CatchUp, CatchUpStep, LeaderBroadcast, StepStates};
@@ -223,8 +223,7 @@ impl AgentMachine {
     /// `changes`): from each one's step on, the agent takes and uses those
     /// neighbours' states; from `removed_at` on it has left the formation
     /// (it computes nothing more, and ignores what the run goes on sending).
-    /// Lockstep only (the scenario refuses events elsewhere). A machine
-    /// resumed at a later step applies those due.
+    /// A machine resumed at a later step applies those due.
     ///
     /// [`AgentSetup`]: crate::messages::AgentSetup
     pub fn with_changes(mut self, changes: Vec<NeighborChange>, removed_at: Option<u64>) -> Self {
@@ -245,7 +244,9 @@ impl AgentMachine {
         }
     }
 
-    /// Switches to the last neighbour list due at the current step.
+    /// Switches to the last neighbour list due at the current step. Newest
+    /// wins (real time, the network model): the states held of the
+    /// neighbours kept stay held, a new neighbour's is awaited.
     fn apply_changes(&mut self) {
         let mut due = None;
         while self.changes.front().is_some_and(|c| c.step <= self.k) {
@@ -253,10 +254,48 @@ impl AgentMachine {
         }
         if let Some(change) = due {
             let id = self.id();
-            self.sources = std::iter::once(id).chain(change.neighbors.iter().map(|n| n.id)).collect();
-            self.neighbors = Slots::new(change.neighbors.len());
+            let sources: Vec<u32> = std::iter::once(id).chain(change.neighbors.iter().map(|n| n.id)).collect();
+            let mut neighbors = Slots::new(change.neighbors.len());
+            if let Schedule::Realtime(rt) = &mut self.schedule {
+                let dim = self.controller.config().dim;
+                for (q, j) in sources[1..].iter().enumerate() {
+                    let old = self.sources[1..].iter().position(|o| o == j);
+                    if let Some(p) = old.filter(|&p| self.neighbors.step_of(p).is_some()) {
+                        neighbors.offer_newest(q, &self.neighbors.values()[p], dim);
+                    }
+                }
+                rt.neighbors.resize_with(change.neighbors.len(), AgentState::blank);
+            }
+            self.sources = sources;
+            self.neighbors = neighbors;
             self.controller.set_neighbors(change.neighbors);
         }
+    }
+
+    /// Newest wins: the step the pending trigger answers (a fresh own
+    /// state's, or the sampling instant's) is reached, and the events due
+    /// there apply. Whether the answer is to be given: not before this
+    /// agent joins (the trigger is spent), not once it has left.
+    fn reach_pending_step(&mut self) -> bool {
+        let Schedule::Realtime(rt) = &mut self.schedule else { return true };
+        let pending = match rt.trigger {
+            Trigger::Fresh(true) => self.own.step_of(0),
+            Trigger::Sample(due) => due,
+            Trigger::Fresh(false) => None,
+        };
+        let Some(at) = pending else { return true };
+        if self.joins_at.is_some_and(|j| at < j) {
+            rt.trigger = match rt.trigger {
+                Trigger::Fresh(_) => Trigger::Fresh(false),
+                Trigger::Sample(_) => Trigger::Sample(None),
+            };
+            return false;
+        }
+        if at > self.k {
+            self.k = at;
+            self.apply_changes();
+        }
+        !self.removed()
     }
 
     /// Checkpoints are written: [`AgentMachine::poll`] says when.
@@ -305,11 +344,17 @@ impl AgentMachine {
         }
     }
 
-    /// Sampling instant k of the shared clock came (sampled schedule only).
+    /// Sampling instant k of the shared clock came (sampled schedule only):
+    /// the events due at k apply now, before any input of k arrives (a new
+    /// neighbour's state is taken, a removed agent takes nothing more).
     pub fn handle_sample(&mut self, k: u64) {
         if let Schedule::Realtime(rt) = &mut self.schedule {
             if let Trigger::Sample(due) = &mut rt.trigger {
                 *due = Some(k);
+                if k > self.k && !self.waiting_to_join(k) {
+                    self.k = k;
+                    self.apply_changes();
+                }
             }
         }
     }
@@ -529,6 +574,9 @@ impl AgentMachine {
     fn compute(&mut self, now: Duration) -> Result<bool, ControllerError> {
         if self.finished() {
             // Done, or removed by a scenario event: the plant gives its control.
+            return Ok(false);
+        }
+        if !self.reach_pending_step() {
             return Ok(false);
         }
         let answered = match &mut self.schedule {

@@ -45,6 +45,8 @@ pub struct LeaderMachine {
     schedule: Schedule,
     /// Scenario events: from step `.0` on, agent `.1` is tracked.
     handovers: std::collections::VecDeque<(u64, u32)>,
+    /// The step the agent tracked now was handed over at (0: from the start).
+    tracking_since: u64,
 }
 
 /// The leader's schedule.
@@ -90,12 +92,13 @@ impl LeaderMachine {
             ledger: Ledger::new(timeouts),
             schedule: Schedule::Lockstep,
             handovers: Default::default(),
+            tracking_since: 0,
         }
     }
 
     /// The scenario's changes of tracking agent ([`LeaderSetup`]'s
     /// `handovers`): from step k on, the broadcast is computed from agent
-    /// j's state. Lockstep only, as every event.
+    /// j's state (newest wins: from the first state of step k or later).
     ///
     /// [`LeaderSetup`]: crate::messages::LeaderSetup
     pub fn with_handovers(mut self, handovers: Vec<(u64, u32)>) -> Self {
@@ -117,12 +120,20 @@ impl LeaderMachine {
 
     /// Tracks the agent due at the next step.
     fn apply_handovers(&mut self) {
-        while let Some(&(step, agent)) = self.handovers.front().filter(|h| h.0 <= self.next) {
-            let _ = step;
+        self.hand_over_by(self.next);
+    }
+
+    /// Tracks the agent due at step `step`; whether that is another one.
+    fn hand_over_by(&mut self, step: u64) -> bool {
+        let mut changed = false;
+        while let Some(&(from, agent)) = self.handovers.front().filter(|h| h.0 <= step) {
             self.handovers.pop_front();
+            changed |= agent != self.leader_agent;
             self.leader_agent = agent;
+            self.tracking_since = from;
             self.leader.track(agent);
         }
+        changed
     }
 
     /// Switches to real-time mode (see the module docs).
@@ -173,6 +184,12 @@ impl LeaderMachine {
     /// The agent whose state the leader reads.
     pub fn leader_agent(&self) -> u32 {
         self.leader_agent
+    }
+
+    /// The agent tracked at step `step` by the handovers known (the one
+    /// tracked now for a step before the next handover).
+    pub fn tracking_at(&self, step: u64) -> u32 {
+        self.handovers.iter().take_while(|h| h.0 <= step).last().map_or(self.leader_agent, |h| h.1)
     }
 
     /// The next step to broadcast.
@@ -248,6 +265,17 @@ impl LeaderMachine {
         }
         if !self.joined {
             return Verdict::Early;
+        }
+        if self.schedule != Schedule::Lockstep {
+            // Newest wins: a state of the handover's step or later is the
+            // new agent's (the one held, the old agent's, is not used again);
+            // one of the old agent's still in flight is outdated.
+            if self.hand_over_by(st.step) {
+                self.input = Slots::new(1);
+            }
+            if key_agent != self.leader_agent && st.step < self.tracking_since {
+                return Verdict::Stale;
+            }
         }
         if key_agent != self.leader_agent {
             return Verdict::WrongSender;

@@ -154,6 +154,9 @@ struct PlantEvents {
     lost_agents_leave: bool,
     /// The leader reads the batch: the tracking agent may change live.
     leader_follows: bool,
+    /// Per agent: computes nothing at the current step (removed, or
+    /// joining later); real time holds its control at zero.
+    silent: Vec<bool>,
 }
 
 /// `--on-loss continue`: the scenario as the run has changed it, to remove
@@ -254,13 +257,25 @@ struct RealtimePlant {
 
 impl RealtimePlant {
     /// Tick k: the true broadcast of the leader's agent's state `tracked`,
-    /// what step k records of the controls held (`held`: newest per agent),
-    /// and the account.
-    fn tick(&mut self, k: u64, tracked: &AgentState, held: &Slots<AgentControl>) -> Result<(), LeaderError> {
+    /// what step k records of the controls held (`held`: newest per agent;
+    /// the plant's zero for an agent `silent`, absent by an event, which
+    /// the account leaves out), and the account.
+    fn tick(
+        &mut self,
+        k: u64,
+        tracked: &AgentState,
+        held: &Slots<AgentControl>,
+        silent: &[bool],
+        dim: usize,
+    ) -> Result<(), LeaderError> {
         self.truth_out = self.truth.broadcast(tracked)?;
         let c = &mut self.counts;
         c.ticks += 1;
         for (i, (rec, control)) in self.recorded.iter_mut().zip(held.values()).enumerate() {
+            if silent.get(i) == Some(&true) {
+                rec.clone_from(&AgentControl::zero(k, i as u32 + 1, dim));
+                continue;
+            }
             match held.step_of(i) {
                 Some(step) => {
                     rec.clone_from(control);
@@ -373,12 +388,14 @@ impl PlantMachine {
         }
     }
 
-    /// The scenario's events, lockstep only (the scenario refuses them
-    /// elsewhere): an agent removed leaves at the start of its event's step
-    /// R (frozen, its control the plant's own zero, its process free to
-    /// go); an agent that joins at step J is frozen at its initial state
-    /// with a zero control until J, and integrated from J on; from each
-    /// handover's step the leader tracks another agent.
+    /// The scenario's events: an agent removed leaves at the start of its
+    /// event's step R (frozen, its control the plant's own zero, its
+    /// process free to go); an agent that joins at step J is frozen at its
+    /// initial state with a zero control until J, and integrated from J
+    /// on; from each handover's step the leader tracks another agent. In
+    /// real time (called after [`PlantMachine::realtime`] and
+    /// [`PlantMachine::on_grid`]) the same at the tick of each step: the
+    /// control held of an agent absent is zero whatever arrives.
     pub fn with_events(mut self, scenario: &Scenario) -> Self {
         self.set_events(scenario.removals(), scenario.leader_handovers(), scenario.arrivals());
         // A death during step 0 (an event at step 1 that `died`).
@@ -534,26 +551,36 @@ impl PlantMachine {
     /// leave, gives every removed agent its zero control, switches the
     /// leader's agent.
     fn apply_events(&mut self) {
-        if !self.events.any {
+        let grid = self.grid();
+        if !self.events.any || self.plant.step() % grid != 0 {
             return;
         }
-        let k = self.plant.step();
+        let k = self.plant.step() / grid;
         while let Some(&(_, agent)) = self.events.handovers.front().filter(|h| h.0 <= k) {
             self.events.handovers.pop_front();
             self.leader_agent = agent;
+            if let Some(rt) = self.realtime.as_deref_mut() {
+                rt.truth.track(agent);
+            }
         }
+        let silent: Vec<bool> = (1..=self.plant.n_agents() as u32).map(|a| self.removed_by(a, k)).collect();
+        self.events.silent = silent;
+        // Lockstep: the plant's own control of every agent absent.
+        let lockstep = self.realtime.is_none();
         for (&agent, d) in self.events.removals.iter().filter(|(_, d)| d.silent_from <= k) {
             let i = agent as usize - 1;
             if d.frozen_from == k {
                 self.plant.freeze(i);
             }
-            self.controls.offer(i, &AgentControl::zero(k, agent, self.dim), k, self.dim);
+            if lockstep {
+                self.controls.offer(i, &AgentControl::zero(k, agent, self.dim), k, self.dim);
+            }
         }
         for (&agent, &j) in &self.events.arrivals {
             let i = agent as usize - 1;
             if j == k {
                 self.plant.admit(i);
-            } else if j > k {
+            } else if j > k && lockstep {
                 self.controls.offer(i, &AgentControl::zero(k, agent, self.dim), k, self.dim);
             }
         }
@@ -710,6 +737,12 @@ impl PlantMachine {
         &self.peers
     }
 
+    /// The processes of the run present now (an agent an event removed
+    /// may have left already).
+    pub fn present(&self) -> &BTreeSet<Process> {
+        &self.present
+    }
+
     /// The current step's states.
     pub fn states(&self) -> &[AgentState] {
         &self.states
@@ -857,9 +890,7 @@ impl PlantMachine {
                 }
                 Ok(())
             }
-            Phase::Running
-                if !present && matches!(process, Process::Agent(a) if self.removed_by(a, self.plant.step())) =>
-            {
+            Phase::Running if !present && matches!(process, Process::Agent(a) if self.removed_by(a, self.step())) => {
                 // A removed agent's process goes once its part is done.
                 self.present.remove(&process);
                 Ok(())
@@ -1047,7 +1078,8 @@ impl PlantMachine {
             if !(tick_is_due && self.phase == Phase::Running) {
                 return Ok(None);
             }
-            if let Err(e) = rt.tick(k, &self.states[self.leader_agent as usize - 1], &self.controls) {
+            let tracked = &self.states[self.leader_agent as usize - 1];
+            if let Err(e) = rt.tick(k, tracked, &self.controls, &self.events.silent, self.dim) {
                 self.phase = Phase::Failed;
                 return Err(e.into());
             }
@@ -1073,7 +1105,9 @@ impl PlantMachine {
                 let g = self.plant.step();
                 for (i, ap) in rt.applied.iter_mut().enumerate() {
                     ap.step = g;
-                    if self.controls.step_of(i).is_some() {
+                    if self.events.silent.get(i) == Some(&true) {
+                        ap.u.fill(0.0);
+                    } else if self.controls.step_of(i).is_some() {
                         ap.u.clone_from(&self.controls.values()[i].u);
                     }
                 }
@@ -1094,7 +1128,10 @@ impl PlantMachine {
             }
             self.controls.clear();
             self.broadcast.clear();
-            self.apply_events();
+        }
+        // The events of the step reached (in real time, at its tick's grid step).
+        self.apply_events();
+        if self.realtime.is_none() {
             // While a process is away, its rejoin deadline stands.
             if self.absent.is_empty() {
                 self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.step));

@@ -562,21 +562,6 @@ pub(super) fn events(
             "[[events]] need a desired shape: a repair's new distances and every epoch's rigidity are taken on it",
         ));
     };
-    if raw.network.is_some() {
-        return Err(err(
-            f,
-            "events",
-            "[[events]] run in lockstep only for now; this scenario has [network] (the asynchronous engine)",
-        ));
-    }
-    if raw.controller.robust.as_ref().is_some_and(|r| r.enabled) {
-        return Err(err(
-            f,
-            "events",
-            "[[events]] and [controller.robust] do not run together yet: the variant's predictor keeps \
-             per-neighbour histories that a change of neighbours would invalidate",
-        ));
-    }
     let mut specs = Vec::with_capacity(raw.events.len());
     let mut joiners: Vec<(u64, RawAgent)> = Vec::new();
     let mut last = 0;
@@ -915,8 +900,6 @@ mod tests {
         let no_shape =
             edit("shape = { kind = \"square\", side = 1.0 }", "distances = [1.0, 1.0, 1.0, 1.0, 1.4142135623730951]");
         assert_names(&format!("{no_shape}\n{}", remove(10, 3)), "formation.shape", "need a desired shape");
-        let net = format!("{PAPER}\n[network]\nlatency = 0.001\n\n{}", remove(10, 3));
-        assert_names(&net, "events", "lockstep only");
         // After the horizon: checked, warned about, not applied.
         let late = Scenario::from_toml(&with(&remove(20000, 3)), "late.toml").unwrap();
         assert!(late.timeline.is_none());

@@ -48,9 +48,14 @@ impl Scenario {
 
     /// The same plant on the grid of one integration step per plant step
     /// (the network model's, where a control may switch at any of them).
+    /// A joining agent's first step is counted on that grid too.
     pub fn grid_plant(&self) -> Result<Plant, PlantError> {
         let t = &self.raw.time;
-        Plant::new(self.plant_agents(), t.control_period / f64::from(t.substeps), 1, t.method)
+        let mut agents = self.plant_agents();
+        for a in &mut agents {
+            a.joins_at = a.joins_at.map(|k| k * u64::from(t.substeps));
+        }
+        Plant::new(agents, t.control_period / f64::from(t.substeps), 1, t.method)
     }
 
     /// Every agent's configuration, agent 1 first (see [`Scenario::agent_config`]).

@@ -150,7 +150,7 @@ impl Leader {
                 if let Some(r) = &b.reschedule {
                     m.reschedule(from, r);
                 }
-                let j = m.leader_agent();
+                let j = m.tracking_at(b.step);
                 match b.states.get(j as usize - 1) {
                     Some(st) => m.handle_state(j, from, st),
                     None => Verdict::Malformed,

@@ -48,16 +48,10 @@ pub fn run_plant(
     record: Option<&Path>,
 ) -> Result<PlantOutcome, NodeError> {
     let plant = scenario.plant().map_err(EngineError::from)?;
-    let mut machine = PlantMachine::new(plant, scenario.steps, Some(opts.timeouts())).with_events(scenario);
+    let mut machine = PlantMachine::new(plant, scenario.steps, Some(opts.timeouts()));
     let realtime = opts.clock == Clock::Realtime;
     // How this thread runs before the tick's scheduling: the recording thread's.
     let unticked = opts.tick.unticked();
-    if realtime && scenario.timeline.is_some() {
-        return Err(NodeError::BadSetup {
-            process: Process::Plant,
-            reason: "[[events]] run in lockstep only for now: --clock realtime refuses a scenario with events".into(),
-        });
-    }
     if realtime {
         if opts.restart.rejoin.is_some() {
             return Err(NodeError::BadSetup {
@@ -74,6 +68,8 @@ pub fn run_plant(
             Err(reason) => return Err(NodeError::TickThread(reason)),
         }
     }
+    // After the mode: real time applies them at the ticks.
+    machine = machine.with_events(scenario);
     let timing = Timing {
         clock: opts.clock,
         network: if realtime { scenario.network.as_ref().map(|n| n.to_setup()) } else { None },
@@ -82,7 +78,10 @@ pub fn run_plant(
         if realtime {
             return Err(NodeError::BadSetup {
                 process: Process::Plant,
-                reason: "--on-loss continue runs in lockstep only for now (a removal is a scenario event)".into(),
+                reason:
+                    "--on-loss continue runs in lockstep only: `sim` with the summary's events reproduces the run byte \
+                         for byte only when every step waited for every control"
+                        .into(),
             });
         }
         machine = machine.continue_on_loss(scenario.clone());
@@ -344,7 +343,7 @@ impl PlantConnection {
     fn see_off(&self, machine: &PlantMachine) {
         let p = machine.plant();
         status(&self.node, &self.status_pub, p.step(), p.time(), f64::NAN, f64::NAN, Phase::Done);
-        let mut present = machine.peers().clone();
+        let mut present = machine.present().clone();
         let until = self.node.clock.now() + Duration::from_secs(5);
         while !present.is_empty() {
             match self.node.wait(Some(until)) {

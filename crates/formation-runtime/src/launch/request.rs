@@ -69,8 +69,8 @@ pub fn check_continue(scenario: &Scenario, path: &Path, clock: Clock, on: bool) 
     }
     if clock == Clock::Realtime {
         return Err(LaunchError::Refused(
-            "--on-loss continue runs in lockstep only for now: a removal is a scenario event, and events run in \
-             lockstep"
+            "--on-loss continue runs in lockstep only: `sim` with the summary's events reproduces the run byte for \
+             byte only when every step waited for every control"
                 .into(),
         ));
     }
@@ -78,13 +78,6 @@ pub fn check_continue(scenario: &Scenario, path: &Path, clock: Clock, on: bool) 
         return Err(LaunchError::Refused(format!(
             "{}: formation.shape: --on-loss continue needs the desired shape: the repair after a loss takes its \
              new distances, and checks rigidity, on it",
-            path.display()
-        )));
-    }
-    if scenario.raw.controller.robust.as_ref().is_some_and(|r| r.enabled) {
-        return Err(LaunchError::Refused(format!(
-            "{}: controller.robust: --on-loss continue removes an agent as an event does, and [[events]] and \
-             [controller.robust] do not run together yet",
             path.display()
         )));
     }
@@ -134,12 +127,6 @@ pub fn check_clock(
         return Err(LaunchError::Refused(
             "--clock realtime with --restart or --on-loss wait: a real-time run waits for no one".into(),
         ));
-    }
-    if clock == Clock::Realtime && scenario.timeline.is_some() {
-        return Err(LaunchError::Refused(format!(
-            "{}: events: [[events]] run in lockstep only for now (sim, launch without --clock realtime)",
-            path.display()
-        )));
     }
     Ok(())
 }
@@ -525,8 +512,8 @@ mod tests {
         assert!(m.starts_with("--restart with --on-loss continue:"), "{m}");
         let m = refusal(&LaunchRequest { clock: Clock::Realtime, ..go_on.clone() }, &s);
         assert!(m.starts_with("--on-loss continue runs in lockstep only"), "{m}");
-        let m = refusal(&go_on, &scenario(4, &["controller.robust.enabled=true"]));
-        assert!(m.starts_with("s.toml: controller.robust: --on-loss continue"), "{m}");
+        // The delay-robust variant takes events as the paper's law does.
+        assert!(go_on.plan(&scenario(4, &["controller.robust.enabled=true"])).is_ok());
         let bad = LaunchRequest { net: NetFlags { endpoint: Some("udp/x".into()), ..NetFlags::default() }, ..r };
         let e = bad.plan(&s).unwrap_err();
         assert!(matches!(e, LaunchError::Endpoints(_)), "{e:?}");
