@@ -17,6 +17,31 @@ use zenoh::Wait;
 /// Opens an intruder's session on the run's endpoint once the plant is up.
 fn intruder(endpoint: &str, run: &RunId, launch: &support::Proc) -> zenoh::Session {
     let session = ZenohOptions::peer(vec![], vec![endpoint.to_string()]).open().expect("intruder session");
+    await_plant(session, run, launch)
+}
+
+/// How long a flooder's blocked put waits for room on its link before Zenoh
+/// gives the link up, µs (Zenoh's `wait_before_close`, 5 s by default): far
+/// longer than a loaded plant takes to drain it.
+const FLOODER_WAIT_BEFORE_CLOSE_US: u64 = 120_000_000;
+
+/// [`intruder`] whose blocked puts wait [`FLOODER_WAIT_BEFORE_CLOSE_US`]:
+/// with Zenoh's 5 s, a flooder whose link to a busy plant stays full that
+/// long has its transport closed, and its further puts return `Ok` and go
+/// nowhere (dropped on the disabled link, then for want of a route).
+fn patient_intruder(endpoint: &str, run: &RunId, launch: &support::Proc) -> zenoh::Session {
+    let mut config = ZenohOptions::peer(vec![], vec![endpoint.to_string()]).to_config().expect("intruder config");
+    config
+        .insert_json5(
+            "transport/link/tx/queue/congestion_control/block/wait_before_close",
+            &FLOODER_WAIT_BEFORE_CLOSE_US.to_string(),
+        )
+        .expect("wait_before_close");
+    await_plant(zenoh::open(config).wait().expect("intruder session"), run, launch)
+}
+
+/// Returns `session` once it sees the plant's token (within 30 s).
+fn await_plant(session: zenoh::Session, run: &RunId, launch: &support::Proc) -> zenoh::Session {
     let plant = session
         .liveliness()
         .declare_subscriber(keys::alive(run, Process::Plant))
@@ -202,10 +227,16 @@ fn a_forged_broadcast_racing_the_leader_is_never_used() {
 /// during a launch: no genuine message is lost (the run completes,
 /// byte-identical to sim, integrity clean), and garbage is counted only as
 /// malformed or as dropped on the suspect lane, never more than was sent.
-/// The count is bounded, not exact: a put may never reach the plant (Zenoh
-/// takes a link down whose blocked queue does not drain in time; once the
-/// plant has left a put finds no subscriber; and some runs lose part of
-/// the flood with every link up, unexplained, see below).
+/// Every put is counted, exactly, unless one cannot have reached the plant:
+/// a flooder lost the plant's token before the plant wrote its results (a
+/// link went down: its puts meanwhile returned `Ok` and went nowhere), or
+/// the flood ended too late for the plant to drain it (it had logged step
+/// 8000 already). The flooders' blocked puts wait up to 120 s for room:
+/// with Zenoh's default of 5 s, 5 of 17 runs had one flooder's link to the
+/// busy plant taken down and that flooder's remaining puts lost (68-70 %
+/// counted), the token's removal coming 0.3-2.5 s after the link stopped
+/// taking puts, in 4 of the 5 after that flooder's last put: the counts
+/// once put down to no cause, "every link up".
 #[test]
 fn a_million_garbage_messages_cost_no_genuine_one() {
     const PER_FLOODER: u64 = 333_334;
@@ -215,16 +246,20 @@ fn a_million_garbage_messages_cost_no_genuine_one() {
     let launch = spawn_launch(&scen, &d1, "10", &endpoint, &run, dir.path());
     let mut flooders = Vec::new();
     let link_lost = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let summary_path = d1.join("summary.json");
     for f in 0..3u64 {
-        let session = intruder(&endpoint, &run_id, &launch);
-        // The plant's token going away, for this flooder: its link is down
-        // (taken down by Zenoh, or the plant left), and puts may go nowhere.
-        let lost = link_lost.clone();
+        let session = patient_intruder(&endpoint, &run_id, &launch);
+        // The plant's token going away for this flooder before the plant
+        // wrote summary.json (it drops its token only after): the link is
+        // down, and puts may have gone nowhere. Watched until the launch
+        // ends: the removal comes when Zenoh has torn the link down, which
+        // can be seconds after it stopped taking puts, after the flood.
+        let (lost, written) = (link_lost.clone(), summary_path.clone());
         let watch = session
             .liveliness()
             .declare_subscriber(keys::alive(&run_id, Process::Plant))
             .callback(move |sample| {
-                if sample.kind() == zenoh::sample::SampleKind::Delete {
+                if sample.kind() == zenoh::sample::SampleKind::Delete && !written.exists() {
                     lost.store(true, Ordering::Relaxed);
                 }
             })
@@ -249,14 +284,13 @@ fn a_million_garbage_messages_cost_no_genuine_one() {
                 publishers[(n % 4) as usize].put(rng.garbage()).wait().expect("flood put");
             }
             drop(publishers);
-            drop(watch);
-            session
+            (session, watch)
         }));
     }
-    let sessions: Vec<zenoh::Session> = flooders.into_iter().map(|t| t.join().expect("flooder")).collect();
+    let sessions: Vec<_> = flooders.into_iter().map(|t| t.join().expect("flooder")).collect();
     // The plant logs every 1000th step: one that had logged at most 7000 of
-    // 10 000 had at least 2000 steps to go, seconds in which what the
-    // flooders queued last is delivered and counted.
+    // 10 000 when the last put returned had at least 2000 steps to go,
+    // seconds in which what the flooders queued last is delivered and counted.
     let last_logged = launch
         .stderr_lines()
         .iter()
@@ -264,11 +298,12 @@ fn a_million_garbage_messages_cost_no_genuine_one() {
         .filter_map(|rest| rest.split(|c: char| !c.is_ascii_digit()).next()?.parse::<u64>().ok())
         .max()
         .unwrap_or(0);
-    let links_held = !link_lost.load(Ordering::Relaxed);
     let o = launch.finish(Duration::from_secs(180));
-    for s in sessions {
-        s.close().wait().expect("closing a flooder");
+    for (session, watch) in sessions {
+        drop(watch);
+        session.close().wait().expect("closing a flooder");
     }
+    let links_held = !link_lost.load(Ordering::Relaxed);
     o.assert_success("a launch under a flood of garbage");
     sim(&scen, &d2, "10", dir.path());
     assert_same_bytes(&d1.join("timeseries.csv"), &d2.join("timeseries.csv"));
@@ -280,14 +315,12 @@ fn a_million_garbage_messages_cost_no_genuine_one() {
     for key in ["conflicting", "duplicate", "impostor", "mismatched_id", "stale", "wrong_sender", "wrong_step"] {
         assert_eq!(drops[key].as_u64(), Some(0), "{key}: {summary:#}");
     }
-    // Every put reaching the plant is counted, but not every put reaches it:
-    // in 5 of 22 idle runs of the commits after fa2ba8d (and once at 30baffd
-    // under heavy load, docs/performance.md) some 30 to 60 % of the flood
-    // never arrived although every flooder saw the plant's token throughout;
-    // why is still open, so the count is bounded, not exact.
     assert!(seen > 0 && seen <= 3 * PER_FLOODER, "{seen} counted: {summary:#}");
+    if links_held && last_logged <= 7000 {
+        assert_eq!(seen, 3 * PER_FLOODER, "every put reached the plant, so every one is counted: {summary:#}");
+    }
     eprintln!(
-        "flood: {seen} of {} counted; the plant had logged step {last_logged} when it ended; links held: {links_held}",
+        "flood: {seen} of {} counted; the plant had logged step {last_logged} when the flood ended; links held: {links_held}",
         3 * PER_FLOODER
     );
 }
