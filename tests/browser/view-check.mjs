@@ -1,6 +1,7 @@
 // Opens the live view in headless Chromium and reports, from the page itself,
 // how many agents it draws and how the step counter moves.
-// Usage: node view-check.mjs URL SCREENSHOT.png  (CHROMIUM: the browser, default /usr/bin/chromium)
+// Usage: node view-check.mjs URL SCREENSHOT.png  (CHROMIUM: the browser, default /usr/bin/chromium;
+// VIEW_EPOCHS=N: report once the page knows N epochs, a live change's included, and has drawn a frame of the last)
 import { chromium } from "playwright-core";
 
 const [url, screenshot] = process.argv.slice(2);
@@ -14,6 +15,12 @@ try {
   await page.waitForFunction(() => window.formationView && window.formationView.step >= 0, null, { timeout: 30000 });
   const first = await page.evaluate(() => ({ ...window.formationView }));
   await page.waitForFunction((s) => window.formationView.step > s + 10, first.step, { timeout: 30000 });
+  const epochs = Number(process.env.VIEW_EPOCHS || 0);
+  if (epochs > 0) {
+    await page.waitForFunction((n) => window.formationView.epochs >= n, epochs, { timeout: 60000 });
+    const known = await page.evaluate(() => window.formationView.step);
+    await page.waitForFunction((s) => window.formationView.step > s + 10, known, { timeout: 30000 });
+  }
   await page.waitForTimeout(500);
   const later = await page.evaluate(() => ({ ...window.formationView }));
   const header = await page.textContent("header");

@@ -38,8 +38,12 @@ fn browser() -> Option<(PathBuf, PathBuf)> {
 
 /// Runs the page check in headless Chromium; returns what the page reported.
 fn check_page(chromium: &Path, script: &Path, url: &str, shot: &Path) -> serde_json::Value {
-    let out =
-        Command::new("node").arg(script).arg(url).arg(shot).env("CHROMIUM", chromium).output().expect("running node");
+    page_report(Command::new("node").arg(script).arg(url).arg(shot).env("CHROMIUM", chromium))
+}
+
+/// What the page check run by `command` reported.
+fn page_report(command: &mut Command) -> serde_json::Value {
+    let out = command.output().expect("running node");
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "view-check failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     serde_json::from_str(stdout.trim()).unwrap_or_else(|e| panic!("{e}: {stdout}"))
@@ -115,6 +119,62 @@ fn the_live_view_draws_the_formation_in_a_browser() {
     assert!(std::fs::metadata(&shot).is_ok_and(|m| m.len() > 10_000), "no screenshot");
     launch.finish(Duration::from_secs(90)).assert_success("the viewed launch");
     // Ctrl-C or SIGTERM stops the view cleanly.
+    assert!(support::signal(view.pid() as i32, "TERM"), "kill -TERM the view");
+    view.finish(Duration::from_secs(10)).assert_success("the view, stopped by SIGTERM");
+}
+
+/// An operator's live change redraws the view: `formation event --remove 3`
+/// during a launch reaches the view in the plant's batch of its step, the
+/// page gets the graph again with the new epoch, and from then on draws the
+/// triangle's 3 edges, not the square's 5.
+#[test]
+fn the_live_view_redraws_the_formation_after_a_live_event() {
+    let Some((chromium, script)) = browser() else { return };
+    let dir = support::tempdir();
+    let scen = support::scenario("paper-example2");
+    let endpoint = support::free_endpoint();
+    let run = support::unique_run("view-event");
+    let (view, url) = start_view(
+        dir.path(),
+        args!["view", "--run", &run, "--scenario", &scen, "--endpoint", &endpoint, "--port", "0"],
+    );
+    let launch = Proc::spawn(
+        args![
+            "launch",
+            &scen,
+            "--out",
+            dir.path().join("l"),
+            "--horizon",
+            "30",
+            "--endpoint",
+            &endpoint,
+            "--run",
+            &run,
+            "--no-plot"
+        ],
+        dir.path(),
+    );
+    let shot = dir.path().join("view-event.png");
+    let page = {
+        let mut command = Command::new("node");
+        command.arg(&script).arg(&url).arg(&shot).env("CHROMIUM", &chromium).env("VIEW_EPOCHS", "1");
+        std::thread::spawn(move || page_report(&mut command))
+    };
+    launch
+        .wait_stderr(Duration::from_secs(60), |l| l.contains("plant: progress step=1000"))
+        .expect("the run under way");
+    let event = support::run(
+        args!["event", "--run", &run, "--endpoint", &endpoint, "--remove", "3"],
+        dir.path(),
+        Duration::from_secs(30),
+    );
+    event.assert_success("formation event --remove 3");
+    let seen = page.join().expect("the page check");
+    let later = &seen["later"];
+    assert_eq!(later["epochs"], 1, "the live change's epoch: {seen}");
+    assert_eq!(later["drawnEdges"], 3, "the triangle (1,2) (1,4) (2,4): {seen}");
+    assert_eq!(later["drawnAgents"], 4, "agent 3 stays drawn, grey: {seen}");
+    launch.finish(Duration::from_secs(90)).assert_success("the viewed launch");
     assert!(support::signal(view.pid() as i32, "TERM"), "kill -TERM the view");
     view.finish(Duration::from_secs(10)).assert_success("the view, stopped by SIGTERM");
 }

@@ -89,6 +89,75 @@ impl SceneGraph {
         self.epoch_at(k).map_or((&self.edges[..], &[][..]), |e| (&e.edges[..], &e.absent[..]))
     }
 
+    /// A live change the plant announced in its batch of step `r.step`
+    /// (`StepStates.reschedule`: an operator's event, a live join, a loss
+    /// under `--on-loss continue`), taken into the epochs from that step on.
+    /// The reschedule names only the agents whose schedule changed, each
+    /// with its whole schedule from then on; every other agent keeps the
+    /// one known. The edges of a step are those the agents' neighbour lists
+    /// make then.
+    pub fn reschedule(&mut self, r: &formation_core::messages::Reschedule) {
+        use std::collections::{BTreeMap, BTreeSet};
+        let old = self.clone();
+        let neighbours_of = |id: u32, k: u64| -> Vec<(u32, f64)> {
+            let (edges, _) = old.at(k);
+            edges
+                .iter()
+                .filter_map(|&(i, j, d)| match (i == id, j == id) {
+                    (true, _) => Some((j, d)),
+                    (_, true) => Some((i, d)),
+                    _ => None,
+                })
+                .collect()
+        };
+        let mut steps: BTreeSet<u64> = old.epochs.iter().map(|e| e.from).filter(|&f| f > r.step).collect();
+        steps.insert(r.step);
+        for a in &r.agents {
+            steps.extend(a.changes.iter().map(|c| c.step).chain(a.removed_at).filter(|&k| k > r.step));
+        }
+        steps.extend(r.handovers.iter().map(|h| h.0).filter(|&k| k > r.step));
+        let mut ids: BTreeSet<u32> =
+            old.edges.iter().chain(old.epochs.iter().flat_map(|e| &e.edges)).flat_map(|e| [e.0, e.1]).collect();
+        ids.extend(r.agents.iter().map(|a| a.agent));
+        let mut epochs: Vec<SceneEpoch> = old.epochs.iter().filter(|e| e.from < r.step).cloned().collect();
+        for &k in &steps {
+            let mut edges = BTreeMap::new();
+            let mut absent = Vec::new();
+            for &id in &ids {
+                let neighbours = match r.agents.iter().find(|a| a.agent == id) {
+                    Some(a) => {
+                        if a.removed_at.is_some_and(|at| at <= k) {
+                            absent.push(id);
+                            continue;
+                        }
+                        a.changes.iter().rev().find(|c| c.step <= k).map_or_else(
+                            || neighbours_of(id, r.step),
+                            |c| c.neighbors.iter().map(|n| (n.id, n.distance)).collect(),
+                        )
+                    }
+                    None => {
+                        if old.at(k).1.contains(&id) {
+                            absent.push(id);
+                            continue;
+                        }
+                        neighbours_of(id, k)
+                    }
+                };
+                for (j, d) in neighbours {
+                    edges.entry((id.min(j), id.max(j))).or_insert(d);
+                }
+            }
+            let edges: Vec<_> = edges
+                .into_iter()
+                .filter(|((i, j), _)| !absent.contains(i) && !absent.contains(j))
+                .map(|((i, j), d)| (i, j, d))
+                .collect();
+            let leader_agent = r.handovers.iter().rev().find(|h| h.0 <= k).map_or_else(|| old.leader_at(k), |h| h.1);
+            epochs.push(SceneEpoch { from: k, edges, absent, leader_agent });
+        }
+        self.epochs = epochs;
+    }
+
     /// The smallest positive desired distance of any epoch (the scene's scale).
     fn scale(&self) -> Option<f64> {
         let all = self.edges.iter().chain(self.epochs.iter().flat_map(|e| &e.edges));
@@ -256,6 +325,63 @@ impl Scene {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The paper square losing agent 3 at step 100 by an operator's event:
+    /// the plant's reschedule names agents 1, 2 and 4 with their new lists
+    /// and agent 3 with its removal; the epoch from step 100 is the
+    /// triangle with the repair's edge (2, 4), and agent 2 tracks from a
+    /// later handover on.
+    #[test]
+    fn a_live_change_becomes_the_epochs_from_its_step() {
+        use formation_core::controller::{Neighbor, NeighborChange};
+        use formation_core::messages::{AgentReschedule, Reschedule};
+        let r2 = std::f64::consts::SQRT_2;
+        let mut g = SceneGraph {
+            leader_agent: 1,
+            edges: vec![(1, 2, 1.0), (2, 3, 1.0), (3, 4, 1.0), (4, 1, 1.0), (1, 3, r2)],
+            epochs: Vec::new(),
+        };
+        let to = |step: u64, list: &[(u32, f64)]| NeighborChange {
+            step,
+            neighbors: list.iter().map(|&(id, distance)| Neighbor { id, distance, offset: Vec::new() }).collect(),
+        };
+        let agent = |agent: u32, changes: Vec<NeighborChange>, removed_at: Option<u64>| AgentReschedule {
+            agent,
+            changes,
+            removed_at,
+        };
+        let r = Reschedule {
+            step: 100,
+            agents: vec![
+                agent(1, vec![to(100, &[(2, 1.0), (4, 1.0)])], None),
+                agent(2, vec![to(100, &[(1, 1.0), (4, r2)])], None),
+                agent(3, Vec::new(), Some(100)),
+                agent(4, vec![to(100, &[(1, 1.0), (2, r2)])], None),
+            ],
+            handovers: vec![(100, 1), (150, 2)],
+        };
+        g.reschedule(&r);
+        assert_eq!(g.at(99).0, &g.edges[..], "before the change: the square");
+        let e = g.epoch_at(100).unwrap();
+        assert_eq!(e.edges, vec![(1, 2, 1.0), (1, 4, 1.0), (2, 4, r2)]);
+        assert_eq!(e.absent, vec![3]);
+        assert_eq!((g.leader_at(120), g.leader_at(150)), (1, 2));
+        assert_eq!(g.epoch_at(200).unwrap().edges, e.edges, "the handover keeps the triangle");
+        // A later change names only the agents it touches: agent 5 joins onto 2 and 4.
+        let join = Reschedule {
+            step: 300,
+            agents: vec![
+                agent(2, vec![to(300, &[(1, 1.0), (4, r2), (5, 1.0)])], None),
+                agent(4, vec![to(300, &[(1, 1.0), (2, r2), (5, 1.0)])], None),
+                agent(5, vec![to(300, &[(2, 1.0), (4, 1.0)])], None),
+            ],
+            handovers: vec![(300, 2)],
+        };
+        g.reschedule(&join);
+        let e = g.epoch_at(300).unwrap();
+        assert_eq!(e.edges, vec![(1, 2, 1.0), (1, 4, 1.0), (2, 4, r2), (2, 5, 1.0), (4, 5, 1.0)]);
+        assert_eq!((e.absent.clone(), g.epochs.len()), (vec![3], 3), "epochs from 100, 150 and 300");
+    }
 
     fn graph() -> SceneGraph {
         SceneGraph {

@@ -169,6 +169,12 @@ struct Live {
     t: f64,
     positions: Vec<[f64; 3]>,
     target: Option<[f64; 3]>,
+    /// The run's graph with the live changes announced since (as `formation view`'s).
+    graph: ViewGraph,
+    /// The step of the last live change taken (a batch may come twice).
+    rescheduled: Option<u64>,
+    /// Bumped at each live change: the scene takes the graph again.
+    graph_version: u64,
 }
 
 /// Serves run `run` over `foxglove.websocket.v1` on 127.0.0.1:`port` (0:
@@ -189,9 +195,9 @@ pub fn serve(
     if let Ok(mut state) = hub.state.lock() {
         Hub::channel(&mut state, &scene_topic, scene::SCHEMA_NAME, || scene::SCHEMA.to_owned());
     }
-    let live = Arc::new(Mutex::new(Live::default()));
+    let live = Arc::new(Mutex::new(Live { graph: graph.clone(), ..Live::default() }));
     let subscriber = {
-        let (hub, live, run, graph) = (hub.clone(), live.clone(), run.clone(), graph.clone());
+        let (hub, live, run) = (hub.clone(), live.clone(), run.clone());
         session
             .declare_subscriber(keys::run_all(&run))
             .callback(move |sample| {
@@ -222,7 +228,7 @@ pub fn serve(
                         json,
                     );
                 }
-                follow(&live, &graph, &topic, &encoding, &bytes);
+                follow(&live, &topic, &encoding, &bytes);
             })
             .wait()
             .map_err(crate::session::zerr)?
@@ -241,7 +247,7 @@ pub fn serve(
     .to_string();
     let stop = crate::record::interrupted().clone();
     let mut scene = Scene::new(graph);
-    let (mut drawn, mut last_scene) = (0, Instant::now());
+    let (mut drawn, mut graph_drawn, mut last_scene) = (0, 0, Instant::now());
     while !stop.load(Ordering::Relaxed) {
         match listener.accept() {
             Ok((stream, peer)) => {
@@ -258,6 +264,10 @@ pub fn serve(
             last_scene = Instant::now();
             let update = live.lock().ok().filter(|l| l.version != drawn && !l.positions.is_empty()).map(|l| {
                 drawn = l.version;
+                if l.graph_version != graph_drawn {
+                    graph_drawn = l.graph_version;
+                    scene.set_graph(l.graph.clone());
+                }
                 scene.update(l.step, l.t, &l.positions, l.target)
             });
             if let Some(update) = update {
@@ -287,11 +297,19 @@ pub fn serve(
 
 /// Updates the newest formation from a sample of the plant's batch or the
 /// leader's broadcast.
-fn follow(live: &Mutex<Live>, graph: &ViewGraph, topic: &Topic, encoding: &str, bytes: &[u8]) {
+fn follow(live: &Mutex<Live>, topic: &Topic, encoding: &str, bytes: &[u8]) {
     let Ok(mut live) = live.lock() else { return };
     match topic {
         Topic::States => {
             if let Ok(batch) = codec::decode_checked::<StepStates>(encoding, bytes) {
+                // A live change, announced in the batch of its first step.
+                if let Some(r) = batch.reschedule.as_ref().filter(|r| r.step == batch.step) {
+                    if live.rescheduled.is_none_or(|k| k < r.step) {
+                        live.graph.reschedule(r);
+                        live.rescheduled = Some(r.step);
+                        live.graph_version += 1;
+                    }
+                }
                 live.step = batch.step;
                 live.t = batch.states.first().map_or(live.t, |s| s.t);
                 let n = batch.states.iter().map(|s| s.agent as usize).max().unwrap_or(0);
@@ -306,7 +324,7 @@ fn follow(live: &Mutex<Live>, graph: &ViewGraph, topic: &Topic, encoding: &str, 
         }
         Topic::Broadcast => {
             if let Ok(b) = codec::decode_checked::<LeaderBroadcast>(encoding, bytes) {
-                live.target = scene::target(&live.positions, &b.e_r, graph.leader_at(b.step));
+                live.target = scene::target(&live.positions, &b.e_r, live.graph.leader_at(b.step));
                 live.version += 1;
             }
         }

@@ -70,6 +70,13 @@ pub enum ViewError {
 #[derive(Debug, Default)]
 struct Live {
     version: u64,
+    /// The run's graph: the scenario's, with the live changes the plant's
+    /// batches announced since ([`ViewGraph::reschedule`]).
+    graph: ViewGraph,
+    /// The step of the last live change taken (a batch may come twice).
+    rescheduled: Option<u64>,
+    /// Bumped at each live change: the page gets the graph again.
+    graph_version: u64,
     step: Option<u64>,
     t: f64,
     p: Vec<[f64; 2]>,
@@ -81,6 +88,17 @@ struct Live {
 }
 
 impl Live {
+    /// The page's first message, and again after a live change.
+    fn hello(&self, run: &str) -> String {
+        serde_json::json!({
+            "type": "hello",
+            "run": run,
+            "edges": self.graph.edges,
+            "epochs": self.graph.epochs,
+        })
+        .to_string()
+    }
+
     fn frame(&self) -> String {
         serde_json::json!({
             "type": "frame",
@@ -121,9 +139,8 @@ pub fn serve(
 ) -> Result<(), ViewError> {
     let (listener, address) = bind_loopback(port)?;
     let session = opts.open()?;
-    let live = Arc::new(Mutex::new(Live::default()));
+    let live = Arc::new(Mutex::new(Live { graph, ..Live::default() }));
     let subscriber = {
-        let graph = graph.clone();
         let live = live.clone();
         let run = run.clone();
         session
@@ -140,6 +157,14 @@ pub fn serve(
                 match topic {
                     Topic::States => match codec::decode_checked::<StepStates>(&encoding, &bytes) {
                         Ok(batch) => {
+                            // A live change, announced in the batch of its first step.
+                            if let Some(r) = batch.reschedule.as_ref().filter(|r| r.step == batch.step) {
+                                if live.rescheduled.is_none_or(|k| k < r.step) {
+                                    live.graph.reschedule(r);
+                                    live.rescheduled = Some(r.step);
+                                    live.graph_version += 1;
+                                }
+                            }
                             live.step = Some(batch.step);
                             live.t = batch.states.first().map_or(live.t, |s| s.t);
                             live.p = batch
@@ -154,7 +179,7 @@ pub fn serve(
                     Topic::Broadcast => match codec::decode_checked::<LeaderBroadcast>(&encoding, &bytes) {
                         // e_r = p_l - p_r (Assumption 5): the target is p_l - e_r.
                         Ok(b) => {
-                            let leader_agent = graph.leader_at(b.step) as usize;
+                            let leader_agent = live.graph.leader_at(b.step) as usize;
                             if let (Some(p), Some(x), Some(y)) =
                                 (live.p.get(leader_agent - 1).copied(), b.e_r.first(), b.e_r.get(1))
                             {
@@ -182,20 +207,13 @@ pub fn serve(
     let url = format!("http://{address}/");
     tracing::info!(%url, run = %run, "view: serving");
     ready(&url);
-    let hello = serde_json::json!({
-        "type": "hello",
-        "run": run.as_str(),
-        "edges": graph.edges,
-        "epochs": graph.epochs,
-    })
-    .to_string();
     let stop = crate::record::interrupted().clone();
     while !stop.load(Ordering::Relaxed) {
         match listener.accept() {
             Ok((stream, _)) => {
-                let (live, hello, stop) = (live.clone(), hello.clone(), stop.clone());
+                let (live, run, stop) = (live.clone(), run.clone(), stop.clone());
                 std::thread::spawn(move || {
-                    if let Err(e) = client(stream, &live, &hello, &stop) {
+                    if let Err(e) = client(stream, &live, run.as_str(), &stop) {
                         tracing::debug!("view: a client left: {e}");
                     }
                 });
@@ -227,7 +245,7 @@ pub fn recorded_run(path: &std::path::Path) -> Result<RunId, crate::record::Reco
 }
 
 /// One HTTP connection: the page, or the WebSocket of frames.
-fn client(mut stream: TcpStream, live: &Mutex<Live>, hello: &str, stop: &AtomicBool) -> Result<(), String> {
+fn client(mut stream: TcpStream, live: &Mutex<Live>, run: &str, stop: &AtomicBool) -> Result<(), String> {
     stream.set_nonblocking(false).map_err(|e| e.to_string())?;
     stream.set_read_timeout(Some(Duration::from_secs(5))).map_err(|e| e.to_string())?;
     let mut head = [0u8; 16];
@@ -252,13 +270,17 @@ fn client(mut stream: TcpStream, live: &Mutex<Live>, hello: &str, stop: &AtomicB
             }
         };
         let mut ws = tungstenite::accept_hdr(stream, check).map_err(|e| e.to_string())?;
-        ws.send(tungstenite::Message::text(hello.to_string())).map_err(|e| e.to_string())?;
-        let mut sent = 0;
+        let (mut sent, mut graph_sent) = (0, None);
         while !stop.load(Ordering::Relaxed) {
-            let frame = {
+            let (hello, frame) = {
                 let live = live.lock().map_err(|e| e.to_string())?;
-                (live.version != sent).then(|| (live.version, live.frame()))
+                let hello = (graph_sent != Some(live.graph_version)).then(|| (live.graph_version, live.hello(run)));
+                (hello, (live.version != sent).then(|| (live.version, live.frame())))
             };
+            if let Some((version, text)) = hello {
+                ws.send(tungstenite::Message::text(text)).map_err(|e| e.to_string())?;
+                graph_sent = Some(version);
+            }
             if let Some((version, text)) = frame {
                 ws.send(tungstenite::Message::text(text)).map_err(|e| e.to_string())?;
                 sent = version;
@@ -337,6 +359,7 @@ mod tests {
             sigma_min: Some(0.25),
             phase: "Running".into(),
             malformed: 0,
+            ..Live::default()
         };
         let v: serde_json::Value = serde_json::from_str(&live.frame()).unwrap();
         assert_eq!(v["type"], "frame");
@@ -363,7 +386,7 @@ mod tests {
                 for _ in 0..2 {
                     let (stream, _) = listener.accept().unwrap();
                     let (live, stop) = (live.clone(), stop.clone());
-                    clients.push(std::thread::spawn(move || client(stream, &live, r#"{"type":"hello"}"#, &stop)));
+                    clients.push(std::thread::spawn(move || client(stream, &live, "r", &stop)));
                 }
                 clients.into_iter().map(|c| c.join().unwrap()).collect::<Vec<_>>()
             })
@@ -381,9 +404,19 @@ mod tests {
             other => panic!("another origin was let in: {:?}", other.map(|_| ())),
         }
         let (mut ws, _) = tungstenite::client(request(&format!("http://127.0.0.1:{port}")), tcp()).unwrap();
-        assert_eq!(ws.read().unwrap().into_text().unwrap().as_str(), r#"{"type":"hello"}"#);
-        let frame: serde_json::Value = serde_json::from_str(ws.read().unwrap().into_text().unwrap().as_str()).unwrap();
-        assert_eq!(frame["step"], 3);
+        let mut next =
+            || -> serde_json::Value { serde_json::from_str(ws.read().unwrap().into_text().unwrap().as_str()).unwrap() };
+        let hello = next();
+        assert_eq!((hello["type"].as_str(), hello["run"].as_str()), (Some("hello"), Some("r")));
+        assert_eq!(next()["step"], 3);
+        // A live change: the page gets the graph again, with its new epoch.
+        {
+            let mut l = live.lock().unwrap();
+            l.graph.epochs.push(ViewEpoch { from: 5, edges: vec![(1, 2, 1.0)], absent: vec![3], leader_agent: 1 });
+            l.graph_version += 1;
+        }
+        let again = next();
+        assert_eq!((again["type"].as_str(), again["epochs"][0]["from"].as_u64()), (Some("hello"), Some(5)), "{again}");
         stop.store(true, Ordering::Relaxed);
         let results = server.join().unwrap();
         assert!(results[0].is_err(), "the refused handshake is an error: {results:?}");
