@@ -79,35 +79,52 @@ fn a_recording_plays_in_the_view() {
     view.finish(Duration::from_secs(10)).assert_success("the view of a recording, stopped by SIGTERM");
 }
 
+/// A 30 s launch of the paper run with `formation view` watching it.
+struct ViewedLaunch {
+    dir: tempfile::TempDir,
+    run: String,
+    endpoint: String,
+    view: Proc,
+    url: String,
+    launch: Proc,
+}
+
+impl ViewedLaunch {
+    fn start(tag: &str) -> Self {
+        let dir = support::tempdir();
+        let scen = support::scenario("paper-example2");
+        let endpoint = support::free_endpoint();
+        let run = support::unique_run(tag);
+        let (view, url) = start_view(
+            dir.path(),
+            args!["view", "--run", &run, "--scenario", &scen, "--endpoint", &endpoint, "--port", "0"],
+        );
+        let launch = Proc::spawn(
+            args![
+                "launch",
+                &scen,
+                "--out",
+                dir.path().join("l"),
+                "--horizon",
+                "30",
+                "--endpoint",
+                &endpoint,
+                "--run",
+                &run,
+                "--no-plot"
+            ],
+            dir.path(),
+        );
+        Self { dir, run, endpoint, view, url, launch }
+    }
+}
+
 /// The view of a live paper run, in headless Chromium: the page draws the
 /// run's 4 agents and its 5 edges, and its step counter advances.
 #[test]
 fn the_live_view_draws_the_formation_in_a_browser() {
     let Some((chromium, script)) = browser() else { return };
-    let dir = support::tempdir();
-    let scen = support::scenario("paper-example2");
-    let endpoint = support::free_endpoint();
-    let run = support::unique_run("view");
-    let (view, url) = start_view(
-        dir.path(),
-        args!["view", "--run", &run, "--scenario", &scen, "--endpoint", &endpoint, "--port", "0"],
-    );
-    let launch = Proc::spawn(
-        args![
-            "launch",
-            &scen,
-            "--out",
-            dir.path().join("l"),
-            "--horizon",
-            "30",
-            "--endpoint",
-            &endpoint,
-            "--run",
-            &run,
-            "--no-plot"
-        ],
-        dir.path(),
-    );
+    let ViewedLaunch { dir, view, url, launch, .. } = ViewedLaunch::start("view");
     let shot = dir.path().join("view.png");
     let seen = check_page(&chromium, &script, &url, &shot);
     let (first, later) = (&seen["first"], &seen["later"]);
@@ -130,30 +147,7 @@ fn the_live_view_draws_the_formation_in_a_browser() {
 #[test]
 fn the_live_view_redraws_the_formation_after_a_live_event() {
     let Some((chromium, script)) = browser() else { return };
-    let dir = support::tempdir();
-    let scen = support::scenario("paper-example2");
-    let endpoint = support::free_endpoint();
-    let run = support::unique_run("view-event");
-    let (view, url) = start_view(
-        dir.path(),
-        args!["view", "--run", &run, "--scenario", &scen, "--endpoint", &endpoint, "--port", "0"],
-    );
-    let launch = Proc::spawn(
-        args![
-            "launch",
-            &scen,
-            "--out",
-            dir.path().join("l"),
-            "--horizon",
-            "30",
-            "--endpoint",
-            &endpoint,
-            "--run",
-            &run,
-            "--no-plot"
-        ],
-        dir.path(),
-    );
+    let ViewedLaunch { dir, run, endpoint, view, url, launch } = ViewedLaunch::start("view-event");
     let shot = dir.path().join("view-event.png");
     let page = {
         let mut command = Command::new("node");
