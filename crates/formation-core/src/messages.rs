@@ -82,6 +82,16 @@ pub enum EventReply {
     Refused(String),
 }
 
+impl EventReply {
+    /// The step and the applied event, or the plant's reason.
+    pub fn into_result(self) -> Result<(u64, String), String> {
+        match self {
+            EventReply::Applied { step, event } => Ok((step, event)),
+            EventReply::Refused(reason) => Err(reason),
+        }
+    }
+}
+
 /// One agent's schedule from a [`Reschedule`]'s step on.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AgentReschedule {

@@ -70,8 +70,7 @@ pub fn send_event(
         let Ok(sample) = reply.result() else { continue };
         let bytes = sample.payload().to_bytes();
         match codec::decode_checked::<EventReply>(&sample.encoding().to_string(), &bytes) {
-            Ok(EventReply::Applied { step, event }) => return Ok((step, event)),
-            Ok(EventReply::Refused(reason)) => return Err(InspectError::EventRefused(reason)),
+            Ok(reply) => return reply.into_result().map_err(InspectError::EventRefused),
             Err(e) => tracing::warn!("event: a reply that does not decode: {e}"),
         }
     }

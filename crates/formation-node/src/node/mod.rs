@@ -803,10 +803,11 @@ impl Node {
         let request = EventRequest { event: event.to_string() };
         self.ask_plant(&key, &request, startup, |encoding, payload| {
             match codec::decode_checked::<EventReply>(encoding, payload) {
-                Ok(EventReply::Applied { step, event }) => Some(Ok((step, event))),
-                Ok(EventReply::Refused(reason)) => {
-                    Some(Err(NodeError::JoinRefused { run: self.run.as_str().to_string(), reason }))
-                }
+                Ok(reply) => Some(
+                    reply
+                        .into_result()
+                        .map_err(|reason| NodeError::JoinRefused { run: self.run.as_str().to_string(), reason }),
+                ),
                 Err(e) => {
                     tracing::warn!("join: a reply that does not decode: {e}");
                     None
