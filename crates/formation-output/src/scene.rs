@@ -52,6 +52,39 @@ pub struct SceneGraph {
     pub epochs: Vec<SceneEpoch>,
 }
 
+/// A run's graph as an observer of the wire follows it (`formation view`,
+/// `view --foxglove`): [`SceneGraph::reschedule`] at each live change the
+/// plant's batches announce, once each.
+#[derive(Debug, Clone, Default)]
+pub struct FollowedGraph {
+    /// The graph as known now.
+    pub graph: SceneGraph,
+    /// Bumped at each live change taken: a client redraws from the graph.
+    pub version: u64,
+    /// The step of the last live change taken (a batch may come twice).
+    rescheduled: Option<u64>,
+}
+
+impl FollowedGraph {
+    /// Follows `graph` (the scenario's, when known).
+    pub fn new(graph: SceneGraph) -> Self {
+        Self { graph, version: 0, rescheduled: None }
+    }
+
+    /// The plant's batch of step `step` and the reschedule it carries: a
+    /// live change, announced in the batch of its first step, is taken
+    /// once. Whether the graph changed.
+    pub fn follow(&mut self, step: u64, reschedule: Option<&formation_core::messages::Reschedule>) -> bool {
+        let Some(r) = reschedule.filter(|r| r.step == step && self.rescheduled.is_none_or(|k| k < r.step)) else {
+            return false;
+        };
+        self.graph.reschedule(r);
+        self.rescheduled = Some(r.step);
+        self.version += 1;
+        true
+    }
+}
+
 /// A graph's edges as (i, j, desired distance), 1-based.
 fn edges_of(graph: &formation_core::rigidity::Graph, distances: &[f64]) -> Vec<(u32, u32, f64)> {
     graph.edges().iter().zip(distances).map(|(&(i, j), &d)| (i as u32 + 1, j as u32 + 1, d)).collect()

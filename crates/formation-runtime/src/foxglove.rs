@@ -22,7 +22,7 @@ use crate::keys::{self, RunId, Topic};
 use crate::session::ZenohOptions;
 use crate::view::{ViewError, ViewGraph};
 use formation_core::messages::{LeaderBroadcast, StepStates};
-use formation_output::scene::{self, Scene};
+use formation_output::scene::{self, FollowedGraph, Scene};
 use std::collections::{BTreeMap, HashMap};
 use std::net::TcpStream;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -170,11 +170,7 @@ struct Live {
     positions: Vec<[f64; 3]>,
     target: Option<[f64; 3]>,
     /// The run's graph with the live changes announced since (as `formation view`'s).
-    graph: ViewGraph,
-    /// The step of the last live change taken (a batch may come twice).
-    rescheduled: Option<u64>,
-    /// Bumped at each live change: the scene takes the graph again.
-    graph_version: u64,
+    graph: FollowedGraph,
 }
 
 /// Serves run `run` over `foxglove.websocket.v1` on 127.0.0.1:`port` (0:
@@ -195,7 +191,7 @@ pub fn serve(
     if let Ok(mut state) = hub.state.lock() {
         Hub::channel(&mut state, &scene_topic, scene::SCHEMA_NAME, || scene::SCHEMA.to_owned());
     }
-    let live = Arc::new(Mutex::new(Live { graph: graph.clone(), ..Live::default() }));
+    let live = Arc::new(Mutex::new(Live { graph: FollowedGraph::new(graph.clone()), ..Live::default() }));
     let subscriber = {
         let (hub, live, run) = (hub.clone(), live.clone(), run.clone());
         session
@@ -264,9 +260,9 @@ pub fn serve(
             last_scene = Instant::now();
             let update = live.lock().ok().filter(|l| l.version != drawn && !l.positions.is_empty()).map(|l| {
                 drawn = l.version;
-                if l.graph_version != graph_drawn {
-                    graph_drawn = l.graph_version;
-                    scene.set_graph(l.graph.clone());
+                if l.graph.version != graph_drawn {
+                    graph_drawn = l.graph.version;
+                    scene.set_graph(l.graph.graph.clone());
                 }
                 scene.update(l.step, l.t, &l.positions, l.target)
             });
@@ -302,14 +298,7 @@ fn follow(live: &Mutex<Live>, topic: &Topic, encoding: &str, bytes: &[u8]) {
     match topic {
         Topic::States => {
             if let Ok(batch) = codec::decode_checked::<StepStates>(encoding, bytes) {
-                // A live change, announced in the batch of its first step.
-                if let Some(r) = batch.reschedule.as_ref().filter(|r| r.step == batch.step) {
-                    if live.rescheduled.is_none_or(|k| k < r.step) {
-                        live.graph.reschedule(r);
-                        live.rescheduled = Some(r.step);
-                        live.graph_version += 1;
-                    }
-                }
+                live.graph.follow(batch.step, batch.reschedule.as_ref());
                 live.step = batch.step;
                 live.t = batch.states.first().map_or(live.t, |s| s.t);
                 let n = batch.states.iter().map(|s| s.agent as usize).max().unwrap_or(0);
@@ -324,7 +313,7 @@ fn follow(live: &Mutex<Live>, topic: &Topic, encoding: &str, bytes: &[u8]) {
         }
         Topic::Broadcast => {
             if let Ok(b) = codec::decode_checked::<LeaderBroadcast>(encoding, bytes) {
-                live.target = scene::target(&live.positions, &b.e_r, live.graph.leader_at(b.step));
+                live.target = scene::target(&live.positions, &b.e_r, live.graph.graph.leader_at(b.step));
                 live.version += 1;
             }
         }

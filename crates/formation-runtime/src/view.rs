@@ -25,6 +25,7 @@ const PAGE: &str = include_str!("view.html");
 /// How often a WebSocket client gets the newest frame.
 const FRAME_EVERY: Duration = Duration::from_millis(33);
 
+use formation_output::scene::FollowedGraph;
 /// What the view knows of the run's graph (from the scenario, when given):
 /// the scene's, shared with `--record` and `--foxglove`.
 pub use formation_output::scene::{SceneEpoch as ViewEpoch, SceneGraph as ViewGraph};
@@ -71,12 +72,8 @@ pub enum ViewError {
 struct Live {
     version: u64,
     /// The run's graph: the scenario's, with the live changes the plant's
-    /// batches announced since ([`ViewGraph::reschedule`]).
-    graph: ViewGraph,
-    /// The step of the last live change taken (a batch may come twice).
-    rescheduled: Option<u64>,
-    /// Bumped at each live change: the page gets the graph again.
-    graph_version: u64,
+    /// batches announced since (the page gets it again at each).
+    graph: FollowedGraph,
     step: Option<u64>,
     t: f64,
     p: Vec<[f64; 2]>,
@@ -93,8 +90,8 @@ impl Live {
         serde_json::json!({
             "type": "hello",
             "run": run,
-            "edges": self.graph.edges,
-            "epochs": self.graph.epochs,
+            "edges": self.graph.graph.edges,
+            "epochs": self.graph.graph.epochs,
         })
         .to_string()
     }
@@ -139,7 +136,7 @@ pub fn serve(
 ) -> Result<(), ViewError> {
     let (listener, address) = bind_loopback(port)?;
     let session = opts.open()?;
-    let live = Arc::new(Mutex::new(Live { graph, ..Live::default() }));
+    let live = Arc::new(Mutex::new(Live { graph: FollowedGraph::new(graph), ..Live::default() }));
     let subscriber = {
         let live = live.clone();
         let run = run.clone();
@@ -157,14 +154,7 @@ pub fn serve(
                 match topic {
                     Topic::States => match codec::decode_checked::<StepStates>(&encoding, &bytes) {
                         Ok(batch) => {
-                            // A live change, announced in the batch of its first step.
-                            if let Some(r) = batch.reschedule.as_ref().filter(|r| r.step == batch.step) {
-                                if live.rescheduled.is_none_or(|k| k < r.step) {
-                                    live.graph.reschedule(r);
-                                    live.rescheduled = Some(r.step);
-                                    live.graph_version += 1;
-                                }
-                            }
+                            live.graph.follow(batch.step, batch.reschedule.as_ref());
                             live.step = Some(batch.step);
                             live.t = batch.states.first().map_or(live.t, |s| s.t);
                             live.p = batch
@@ -179,7 +169,7 @@ pub fn serve(
                     Topic::Broadcast => match codec::decode_checked::<LeaderBroadcast>(&encoding, &bytes) {
                         // e_r = p_l - p_r (Assumption 5): the target is p_l - e_r.
                         Ok(b) => {
-                            let leader_agent = live.graph.leader_at(b.step) as usize;
+                            let leader_agent = live.graph.graph.leader_at(b.step) as usize;
                             if let (Some(p), Some(x), Some(y)) =
                                 (live.p.get(leader_agent - 1).copied(), b.e_r.first(), b.e_r.get(1))
                             {
@@ -274,7 +264,7 @@ fn client(mut stream: TcpStream, live: &Mutex<Live>, run: &str, stop: &AtomicBoo
         while !stop.load(Ordering::Relaxed) {
             let (hello, frame) = {
                 let live = live.lock().map_err(|e| e.to_string())?;
-                let hello = (graph_sent != Some(live.graph_version)).then(|| (live.graph_version, live.hello(run)));
+                let hello = (graph_sent != Some(live.graph.version)).then(|| (live.graph.version, live.hello(run)));
                 (hello, (live.version != sent).then(|| (live.version, live.frame())))
             };
             if let Some((version, text)) = hello {
@@ -412,8 +402,13 @@ mod tests {
         // A live change: the page gets the graph again, with its new epoch.
         {
             let mut l = live.lock().unwrap();
-            l.graph.epochs.push(ViewEpoch { from: 5, edges: vec![(1, 2, 1.0)], absent: vec![3], leader_agent: 1 });
-            l.graph_version += 1;
+            l.graph.graph.epochs.push(ViewEpoch {
+                from: 5,
+                edges: vec![(1, 2, 1.0)],
+                absent: vec![3],
+                leader_agent: 1,
+            });
+            l.graph.version += 1;
         }
         let again = next();
         assert_eq!((again["type"].as_str(), again["epochs"][0]["from"].as_u64()), (Some("hello"), Some(5)), "{again}");

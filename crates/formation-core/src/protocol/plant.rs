@@ -563,7 +563,10 @@ impl PlantMachine {
                 rt.truth.track(agent);
             }
         }
-        let silent: Vec<bool> = (1..=self.plant.n_agents() as u32).map(|a| self.removed_by(a, k)).collect();
+        // Refilled in place: this runs at every step of a run with events.
+        let mut silent = std::mem::take(&mut self.events.silent);
+        silent.clear();
+        silent.extend((1..=self.plant.n_agents() as u32).map(|a| self.removed_by(a, k)));
         self.events.silent = silent;
         // Lockstep: the plant's own control of every agent absent.
         let lockstep = self.realtime.is_none();
