@@ -532,7 +532,10 @@ impl AgentController {
     }
 
     /// Eqs. (10), (15-1), (15_26), (C), (15_27) on inputs of one instant; with
-    /// `caps`, the total gain on s_i and the boundary layer bounded.
+    /// `caps`, the total gain on s_i and the boundary layer bounded. The
+    /// plane and space are compiled for their dimension (loops unrolled, no
+    /// bounds checks in them); every dimension computes the same operations
+    /// in the same order, so the bits do not depend on the dispatch.
     fn law<N: Borrow<AgentState>>(
         &mut self,
         own: &AgentState,
@@ -541,23 +544,43 @@ impl AgentController {
         caps: Option<GainCaps>,
         out: &mut AgentControl,
     ) -> Result<(), ControllerError> {
-        let d = self.config.dim;
+        match self.config.dim {
+            2 => self.law_in::<N, 2>(own, neighbors, broadcast, caps, out),
+            3 => self.law_in::<N, 3>(own, neighbors, broadcast, caps, out),
+            _ => self.law_in::<N, 0>(own, neighbors, broadcast, caps, out),
+        }
+    }
+
+    /// [`AgentController::law`] in dimension `D` (`0`: the configuration's).
+    fn law_in<N: Borrow<AgentState>, const D: usize>(
+        &mut self,
+        own: &AgentState,
+        neighbors: &[N],
+        broadcast: &LeaderBroadcast,
+        caps: Option<GainCaps>,
+        out: &mut AgentControl,
+    ) -> Result<(), ControllerError> {
+        let d = if D == 0 { self.config.dim } else { D };
         let g = &self.config.gains;
-        let (p, v) = (&own.p, &own.v);
+        let (p, v) = (&own.p[..d], &own.v[..d]);
+        let (v_r, e_r, e_r_dot) = (&broadcast.v_r[..d], &broadcast.e_r[..d], &broadcast.e_r_dot[..d]);
+        let sigma = &mut self.sigma[..d];
+        let sigma_dot = &mut self.sigma_dot[..d];
 
         // σ_i and its derivative σ̇_i (the bracket of eq. 15-1).
-        self.sigma.iter_mut().for_each(|x| *x = 0.0);
-        self.sigma_dot.iter_mut().for_each(|x| *x = 0.0);
+        sigma.iter_mut().for_each(|x| *x = 0.0);
+        sigma_dot.iter_mut().for_each(|x| *x = 0.0);
         for (spec, nb) in self.config.neighbors.iter().zip(neighbors) {
             let nb = nb.borrow();
+            let (np, nv) = (&nb.p[..d], &nb.v[..d]);
             match self.config.kind {
                 ControllerKind::Distance => {
                     let mut norm_sq = 0.0;
                     let mut pv = 0.0;
                     for l in 0..d {
-                        let pij = p[l] - nb.p[l];
+                        let pij = p[l] - np[l];
                         norm_sq += pij * pij;
-                        pv += pij * (v[l] - nb.v[l]);
+                        pv += pij * (v[l] - nv[l]);
                     }
                     let norm = norm_sq.sqrt();
                     if norm == 0.0 {
@@ -571,16 +594,17 @@ impl AgentController {
                     let e_dot = pv / norm; // eq. (4)
                     let norm_cubed = norm_sq * norm;
                     for l in 0..d {
-                        let pij = p[l] - nb.p[l];
-                        let vij = v[l] - nb.v[l];
-                        self.sigma[l] += pij / norm * e;
-                        self.sigma_dot[l] += ((vij * e + e_dot * pij) * norm_sq - pv * pij * e) / norm_cubed;
+                        let pij = p[l] - np[l];
+                        let vij = v[l] - nv[l];
+                        sigma[l] += pij / norm * e;
+                        sigma_dot[l] += ((vij * e + e_dot * pij) * norm_sq - pv * pij * e) / norm_cubed;
                     }
                 }
                 ControllerKind::Displacement => {
+                    let offset = &spec.offset[..d];
                     for l in 0..d {
-                        self.sigma[l] += (p[l] - nb.p[l]) - spec.offset[l];
-                        self.sigma_dot[l] += v[l] - nb.v[l];
+                        sigma[l] += (p[l] - np[l]) - offset[l];
+                        sigma_dot[l] += v[l] - nv[l];
                     }
                 }
             }
@@ -589,12 +613,12 @@ impl AgentController {
         // s_i = v_i + k_v σ_i − (v_r + k_r e_r)  (eq. 10); k_v bounded by the
         // delay in the robust variant.
         let k_v = caps.map_or(g.k_v, |c| g.k_v.min(c.k_v));
-        let s = &mut out.s;
-        s.clear();
-        s.resize(d, 0.0);
+        out.s.clear();
+        out.s.resize(d, 0.0);
+        let s = &mut out.s[..d];
         let mut s_norm_sq = 0.0;
         for l in 0..d {
-            s[l] = v[l] + k_v * self.sigma[l] - (broadcast.v_r[l] + g.k_r * broadcast.e_r[l]);
+            s[l] = v[l] + k_v * sigma[l] - (v_r[l] + g.k_r * e_r[l]);
             s_norm_sq += s[l] * s[l];
         }
         let s_norm = s_norm_sq.sqrt();
@@ -609,10 +633,11 @@ impl AgentController {
         self.z[2 * d..].copy_from_slice(s);
         self.basis.eval(&self.z, &mut self.phi);
         self.weights.output(&self.phi, &mut self.nn_out);
+        let nn_out = &self.nn_out[..d];
 
-        let u = &mut out.u;
-        u.clear();
-        u.resize(d, 0.0);
+        out.u.clear();
+        out.u.resize(d, 0.0);
+        let u = &mut out.u[..d];
         let mut c = 0.0;
         if s_norm >= g.dead_zone && s_norm > 0.0 {
             let inv_g = 1.0 / g.g_lower;
@@ -633,13 +658,13 @@ impl AgentController {
             }
             for l in 0..d {
                 // γ_i (eq. 15-1), with v̇_r replaced by the robust term −b sgn(s_i).
-                let gamma_i = -k_v * self.sigma_dot[l] - g.b * sign(s[l], sign_eps) + g.k_r * broadcast.e_r_dot[l];
+                let gamma_i = -k_v * sigma_dot[l] - g.b * sign(s[l], sign_eps) + g.k_r * e_r_dot[l];
                 let formation = match g.law {
-                    ControlLaw::Proof => inv_g * (-self.sigma[l] + gamma_i),
-                    ControlLaw::Printed => -inv_g * (-self.sigma[l] + gamma_i),
+                    ControlLaw::Proof => inv_g * (-sigma[l] + gamma_i),
+                    ControlLaw::Printed => -inv_g * (-sigma[l] + gamma_i),
                 };
                 // eq. (15_26); s⁻¹ = s/‖s‖².
-                u[l] = -c * s[l] - inv_g * self.nn_out[l] + formation - upsilon_gain * s[l];
+                u[l] = -c * s[l] - inv_g * nn_out[l] + formation - upsilon_gain * s[l];
             }
         }
 

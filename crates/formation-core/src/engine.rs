@@ -240,11 +240,12 @@ impl Engine {
         };
         let states = plant.states();
         let first_error = match pool {
-            None => agents
-                .iter_mut()
-                .zip(controls.iter_mut())
-                .enumerate()
-                .find_map(|(k, (agent, out))| agent_step(agent, states, broadcast, out).err().map(|e| (k, e))),
+            None => {
+                let mut scratch = Vec::new();
+                agents.iter_mut().zip(controls.iter_mut()).enumerate().find_map(|(k, (agent, out))| {
+                    agent_step(agent, states, broadcast, &mut scratch, out).err().map(|e| (k, e))
+                })
+            }
             Some(pool) => {
                 let task = agents.len().div_ceil(4 * pool.current_num_threads()).clamp(1, AGENTS_PER_TASK);
                 // Each task: a run of agents, their first error with its agent index.
@@ -254,8 +255,9 @@ impl Engine {
                         .zip(controls.par_chunks_mut(task))
                         .enumerate()
                         .filter_map(|(t, (agents, controls))| {
+                            let mut scratch = Vec::new();
                             for (k, (agent, out)) in agents.iter_mut().zip(controls.iter_mut()).enumerate() {
-                                if let Err(e) = agent_step(agent, states, broadcast, out) {
+                                if let Err(e) = agent_step(agent, states, broadcast, &mut scratch, out) {
                                     return Some((t * task + k, e));
                                 }
                             }
@@ -286,17 +288,28 @@ impl Engine {
 }
 
 /// One agent's part of a step: its own and its neighbours' states, the
-/// broadcast, and its control copied into `out`.
-fn agent_step(
+/// broadcast, and its control copied into `out`. The inputs are read where
+/// they are ([`AgentMachine::step_in_place`]); only what that path does not
+/// take goes through the slots, where the machine tells what is wrong.
+fn agent_step<'s>(
     agent: &mut AgentMachine,
-    states: &[AgentState],
-    broadcast: Option<&LeaderBroadcast>,
+    states: &'s [AgentState],
+    broadcast: Option<&'s LeaderBroadcast>,
+    scratch: &mut Vec<&'s AgentState>,
     out: &mut AgentControl,
 ) -> Result<(), EngineError> {
     if agent.finished() || states.first().is_some_and(|s| agent.waiting_to_join(s.step)) {
         // Removed by a scenario event, or joining later: the plant gives
         // its control.
         out.agent = 0;
+        return Ok(());
+    }
+    let in_place = match broadcast {
+        Some(b) => agent.step_in_place(states, b, scratch, NOW)?,
+        None => None,
+    };
+    if let Some(c) = in_place {
+        copy_control(c, out);
         return Ok(());
     }
     for k in 0..agent.state_sources().len() {
@@ -309,21 +322,25 @@ fn agent_step(
         expect_accepted(agent.handle_broadcast(None, b), "broadcast", 0)?;
     }
     if let Some(AgentOutput::Control(c)) = agent.poll(NOW)? {
-        // Field by field, so that the vectors keep their allocations.
-        out.step = c.step;
-        out.agent = c.agent;
-        out.u.clear();
-        out.u.extend_from_slice(&c.u);
-        out.s.clear();
-        out.s.extend_from_slice(&c.s);
-        out.c = c.c;
-        out.w_norm = c.w_norm;
+        copy_control(c, out);
     } else {
         // No control: marked as agent 0, so the plant waits for it and the
         // step is reported as stalled, as on the sequential path.
         out.agent = 0;
     }
     Ok(())
+}
+
+/// `c` into `out` field by field, so that the vectors keep their allocations.
+fn copy_control(c: &AgentControl, out: &mut AgentControl) {
+    out.step = c.step;
+    out.agent = c.agent;
+    out.u.clear();
+    out.u.extend_from_slice(&c.u);
+    out.s.clear();
+    out.s.extend_from_slice(&c.s);
+    out.c = c.c;
+    out.w_norm = c.w_norm;
 }
 
 /// The end of a step: the plant records it and, unless it was step K,

@@ -94,9 +94,21 @@ impl RbfWeights {
 
     /// Writes Ŵᵀ φ into `out` (length d): the network's estimate T̂_i.
     pub fn output(&self, phi: &[f64], out: &mut [f64]) {
+        match self.outputs {
+            2 => self.output_in::<2>(phi, out),
+            3 => self.output_in::<3>(phi, out),
+            _ => self.output_in::<0>(phi, out),
+        }
+    }
+
+    /// [`RbfWeights::output`] for `D` outputs (`0`: any number), compiled
+    /// for it; the same operations in the same order for every `D`.
+    fn output_in<const D: usize>(&self, phi: &[f64], out: &mut [f64]) {
+        let d = if D == 0 { self.outputs } else { D };
+        let out = &mut out[..d];
         out.iter_mut().for_each(|o| *o = 0.0);
-        for (row, &p) in self.w.chunks_exact(self.outputs).zip(phi) {
-            for (o, &w) in out.iter_mut().zip(row) {
+        for (row, &p) in self.w.chunks_exact(d).zip(phi) {
+            for (o, &w) in out.iter_mut().zip(&row[..d]) {
                 *o += w * p;
             }
         }
@@ -105,8 +117,20 @@ impl RbfWeights {
     /// One forward-Euler step of the tuning law (eq. 15_27 with W̃ = W − Ŵ):
     /// `Ŵ' = F (φ sᵀ − κ Ŵ)`, `F = Π I`, over the control period `dt`.
     pub fn tune(&mut self, phi: &[f64], s: &[f64], gain: f64, kappa: f64, dt: f64) {
-        for (row, &p) in self.w.chunks_exact_mut(self.outputs).zip(phi) {
-            for (w, &sl) in row.iter_mut().zip(s) {
+        match self.outputs {
+            2 => self.tune_in::<2>(phi, s, gain, kappa, dt),
+            3 => self.tune_in::<3>(phi, s, gain, kappa, dt),
+            _ => self.tune_in::<0>(phi, s, gain, kappa, dt),
+        }
+    }
+
+    /// [`RbfWeights::tune`] for `D` outputs (`0`: any number), as
+    /// [`RbfWeights::output_in`].
+    fn tune_in<const D: usize>(&mut self, phi: &[f64], s: &[f64], gain: f64, kappa: f64, dt: f64) {
+        let d = if D == 0 { self.outputs } else { D };
+        let s = &s[..d];
+        for (row, &p) in self.w.chunks_exact_mut(d).zip(phi) {
+            for (w, &sl) in row[..d].iter_mut().zip(s) {
                 *w += dt * gain * (p * sl - kappa * *w);
             }
         }

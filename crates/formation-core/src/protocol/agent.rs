@@ -599,6 +599,13 @@ impl AgentMachine {
                 self.k
             }
         };
+        self.step_done(answered, now);
+        Ok(true)
+    }
+
+    /// The control of step `answered` is in `out`: on to the next step, the
+    /// events due there applied, the plant-silence deadline moved.
+    fn step_done(&mut self, answered: u64, now: Duration) {
         self.k = answered + 1;
         self.apply_changes();
         if self.finished() {
@@ -606,7 +613,65 @@ impl AgentMachine {
         } else {
             self.ledger.deadline.set(now, self.ledger.timeouts.map(|t| t.plant_silence(self.k)));
         }
-        Ok(true)
+    }
+
+    /// The in-process engine's delivery: step k's states of the whole run
+    /// (agent j's at index j − 1) and the broadcast, read where they are
+    /// instead of copied into the slots; `neighbors` is the driver's scratch
+    /// (emptied and refilled with this agent's neighbours, so that its
+    /// allocation serves every agent of a step). For inputs the slots would
+    /// all accept (the right ids, step k, the space dimension) the control
+    /// is the one `handle_state` of every source, `handle_broadcast` and
+    /// `poll` give, the same bits; anything else, or a machine that is not
+    /// plainly gathering a lockstep step (real time, a catch-up, a
+    /// checkpoint due, inputs already delivered, done, not joined yet),
+    /// gives `Ok(None)` and the driver delivers into the slots, where the
+    /// verdicts are told (a late copy of a step taken in place is a wrong
+    /// step there, not a duplicate: the slots never held it).
+    pub fn step_in_place<'s>(
+        &mut self,
+        states: &'s [AgentState],
+        broadcast: &'s LeaderBroadcast,
+        neighbors: &mut Vec<&'s AgentState>,
+        now: Duration,
+    ) -> Result<Option<&AgentControl>, ControllerError> {
+        let k = self.k;
+        let quiet = matches!(self.schedule, Schedule::Lockstep)
+            && !self.finished()
+            && !self.waiting_to_join(k)
+            && !self.heard_while_waiting
+            && self.intake.kept.is_none()
+            && self.intake.replay.is_empty()
+            && !self.intake.checkpoints
+            && !self.intake.checkpoint_now
+            && k >= self.intake.send_from
+            && self.own.untouched()
+            && self.neighbors.untouched()
+            && self.broadcast.untouched()
+            && self.ledger.check_sender(Process::Plant, None).is_ok()
+            && self.ledger.check_sender(Process::Leader, None).is_ok();
+        let dim = self.controller.config().dim;
+        let fits = |j: u32| {
+            states.get((j as usize).wrapping_sub(1)).filter(|st| st.agent == j && st.step == k && st.dims_ok(dim))
+        };
+        if !quiet || broadcast.step != k || !broadcast.dims_ok(dim) {
+            return Ok(None);
+        }
+        let Some(own) = fits(self.sources[0]) else { return Ok(None) };
+        neighbors.clear();
+        for &j in &self.sources[1..] {
+            match fits(j) {
+                Some(st) => neighbors.push(st),
+                None => return Ok(None),
+            }
+        }
+        self.controller.step_into(own, neighbors, broadcast, &mut self.out)?;
+        // As after the slots' step: their previous step holds nothing.
+        self.own.clear();
+        self.neighbors.clear();
+        self.broadcast.clear();
+        self.step_done(k, now);
+        Ok(Some(&self.out))
     }
 }
 

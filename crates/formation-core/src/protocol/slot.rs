@@ -144,6 +144,11 @@ impl<M: StepMessage> Slots<M> {
         self.full[i].then(|| self.values[i].step())
     }
 
+    /// No slot holds a message of this step.
+    pub(crate) fn untouched(&self) -> bool {
+        self.missing == self.full.len()
+    }
+
     /// Every slot holds this step's message.
     pub(crate) fn complete(&self) -> bool {
         self.missing == 0

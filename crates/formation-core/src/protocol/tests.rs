@@ -981,3 +981,64 @@ fn only_the_plants_own_status_ends_a_realtime_run() {
     assert!(lm.handle_status(Some("plant-zid"), &status(Phase::Done)).accepted());
     assert!(am.finished() && lm.finished());
 }
+
+/// The engine's in-place delivery gives the control the slots give, and
+/// declines (for the slots to judge) what they would not simply accept.
+#[test]
+fn in_place_delivery_is_the_slots_control_and_declines_the_rest() {
+    let s = short(PAPER, 0.05);
+    let (n, dim) = (s.agent_count() as u32, s.dim());
+    let states = |step: u64| -> Vec<AgentState> {
+        (1..=n)
+            .map(|j| {
+                let p = vec![f64::from(j), 0.5 * f64::from(j) * f64::from(j), 0.25][..dim].to_vec();
+                AgentState { step, t: step as f64 * 1e-3, agent: j, p, v: vec![0.1 * f64::from(j); dim] }
+            })
+            .collect()
+    };
+    let broadcast = |step: u64| LeaderBroadcast {
+        step,
+        t: step as f64 * 1e-3,
+        e_r: vec![0.2; dim],
+        e_r_dot: vec![-0.1; dim],
+        v_r: vec![0.3; dim],
+    };
+    let machine = || AgentMachine::new(s.agent_config(2).unwrap(), s.steps, None);
+    let (mut slots, mut direct) = (machine(), machine());
+    let now = Duration::ZERO;
+    for k in 0..5 {
+        let (st, b) = (states(k), broadcast(k));
+        for j in slots.state_sources().to_vec() {
+            assert!(slots.handle_state(j, None, &st[j as usize - 1]).accepted());
+        }
+        assert!(slots.handle_broadcast(None, &b).accepted());
+        let Some(AgentOutput::Control(want)) = slots.poll(now).unwrap() else { panic!("step {k}: no control") };
+        let want = want.clone();
+        let got = direct.step_in_place(&st, &b, &mut Vec::new(), now).unwrap().expect("taken in place").clone();
+        assert_eq!(got, want, "step {k}");
+        assert_ne!(got.u, vec![0.0; dim], "step {k}: a control that does something");
+        assert_eq!(direct.step(), k + 1);
+    }
+    // Declined, and the slots then tell what is wrong.
+    let neighbor = direct.state_sources()[1];
+    let (good, b) = (states(5), broadcast(5));
+    let mut late = good.clone();
+    late[neighbor as usize - 1].step = 4;
+    assert!(direct.step_in_place(&late, &b, &mut Vec::new(), now).unwrap().is_none());
+    let mut forged = good.clone();
+    forged[neighbor as usize - 1].agent = n + 1;
+    assert!(direct.step_in_place(&forged, &b, &mut Vec::new(), now).unwrap().is_none());
+    assert!(direct.step_in_place(&good, &broadcast(4), &mut Vec::new(), now).unwrap().is_none());
+    // A step taken in place left the slots nothing to tell a late copy by.
+    assert_eq!(
+        direct.handle_state(neighbor, None, &late[neighbor as usize - 1]),
+        Verdict::WrongStep { got: 4, want: 5 }
+    );
+    // Inputs already in the slots: the slots finish the step.
+    assert!(direct.handle_state(2, None, &good[1]).accepted());
+    assert!(direct.step_in_place(&good, &b, &mut Vec::new(), now).unwrap().is_none());
+    assert_eq!(direct.step(), 5, "nothing computed in place");
+    // Real time answers from the newest inputs held, never in place.
+    let mut rt = machine().realtime();
+    assert!(rt.step_in_place(&states(0), &broadcast(0), &mut Vec::new(), now).unwrap().is_none());
+}
