@@ -226,10 +226,12 @@ impl UpsilonWindow {
         Self { samples: vec![0.0; full + 2], head: 0, full, frac, dt, sum: 0.0, started: false }
     }
 
-    /// Sample `back` steps before the newest.
+    /// Sample `back` steps before the newest (`back` < the ring's length;
+    /// a compare instead of `%`, whose division is most of an update).
     fn back(&self, back: usize) -> f64 {
         let n = self.samples.len();
-        self.samples[(self.head + n - back) % n]
+        let i = self.head + n - back;
+        self.samples[if i >= n { i - n } else { i }]
     }
 
     fn push(&mut self, value: f64) -> f64 {
@@ -240,7 +242,7 @@ impl UpsilonWindow {
             self.started = true;
         } else {
             let leaving = self.back(self.full);
-            self.head = (self.head + 1) % n;
+            self.head = if self.head + 1 == n { 0 } else { self.head + 1 };
             self.samples[self.head] = value;
             self.sum += value - leaving;
         }

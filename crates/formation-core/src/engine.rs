@@ -8,7 +8,7 @@
 
 use crate::controller::ControllerError;
 use crate::leader::LeaderError;
-use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
+use crate::messages::{AgentState, LeaderBroadcast};
 use crate::metrics::Sample;
 use crate::plant::{Plant, PlantError};
 use crate::protocol::{
@@ -114,9 +114,10 @@ pub struct Engine {
     finished: bool,
     /// The worker threads, when more than one.
     pool: Option<Arc<rayon::ThreadPool>>,
-    /// Each agent's control of the step (computed agent by agent, possibly
-    /// in parallel, then handed to the plant in id order).
-    controls: Vec<AgentControl>,
+    /// Whether each agent computed a control this step (agent by agent,
+    /// possibly in parallel); the controls, in the agents' machines, then go
+    /// to the plant in id order.
+    computed: Vec<bool>,
 }
 
 /// Agents per parallel task of [`Engine::step`] with threads, at most (at
@@ -180,10 +181,7 @@ impl Engine {
         if !matches!(plant.poll(NOW)?, Some(PlantOutput::States { .. })) {
             return Err(EngineError::Stalled { step: 0, waiting: plant.waiting_for_names() });
         }
-        let controls = (0..n)
-            .map(|_| AgentControl { step: 0, agent: 0, u: Vec::new(), s: Vec::new(), c: 0.0, w_norm: 0.0, ages: None })
-            .collect();
-        Ok(Self { plant, leader, agents, finished: false, pool, controls })
+        Ok(Self { plant, leader, agents, finished: false, pool, computed: vec![false; n as usize] })
     }
 
     /// Number of threads the engine steps on.
@@ -224,7 +222,7 @@ impl Engine {
     /// state by state) is also what makes one thread faster at large N.
     fn step_agents(&mut self, sink: &mut dyn Sink) -> Result<bool, EngineError> {
         use rayon::prelude::*;
-        let Self { plant, leader, agents, finished, pool, controls, .. } = self;
+        let Self { plant, leader, agents, finished, pool, computed, .. } = self;
         // The step's states are out: step 0's since the start, later ones
         // since the poll after the previous record.
         let la = leader.leader_agent();
@@ -242,8 +240,8 @@ impl Engine {
         let first_error = match pool {
             None => {
                 let mut scratch = Vec::new();
-                agents.iter_mut().zip(controls.iter_mut()).enumerate().find_map(|(k, (agent, out))| {
-                    agent_step(agent, states, broadcast, &mut scratch, out).err().map(|e| (k, e))
+                agents.iter_mut().zip(computed.iter_mut()).enumerate().find_map(|(k, (agent, done))| {
+                    agent_step(agent, states, broadcast, &mut scratch, done).err().map(|e| (k, e))
                 })
             }
             Some(pool) => {
@@ -252,12 +250,12 @@ impl Engine {
                 pool.install(|| {
                     agents
                         .par_chunks_mut(task)
-                        .zip(controls.par_chunks_mut(task))
+                        .zip(computed.par_chunks_mut(task))
                         .enumerate()
-                        .filter_map(|(t, (agents, controls))| {
+                        .filter_map(|(t, (agents, computed))| {
                             let mut scratch = Vec::new();
-                            for (k, (agent, out)) in agents.iter_mut().zip(controls.iter_mut()).enumerate() {
-                                if let Err(e) = agent_step(agent, states, broadcast, &mut scratch, out) {
+                            for (k, (agent, done)) in agents.iter_mut().zip(computed.iter_mut()).enumerate() {
+                                if let Err(e) = agent_step(agent, states, broadcast, &mut scratch, done) {
                                     return Some((t * task + k, e));
                                 }
                             }
@@ -270,8 +268,9 @@ impl Engine {
         if let Some((_, e)) = first_error {
             return Err(e);
         }
-        // Agent 0: no control this step (the plant then reports the stall).
-        for c in controls.iter().filter(|c| c.agent != 0) {
+        // No control from an agent this step: the plant then reports the stall.
+        for (agent, _) in agents.iter().zip(computed.iter()).filter(|(_, done)| **done) {
+            let c = agent.last_control();
             expect_accepted(plant.handle_control(c.agent, None, c), "control", c.agent)?;
         }
         finish(plant, finished, sink)
@@ -288,7 +287,8 @@ impl Engine {
 }
 
 /// One agent's part of a step: its own and its neighbours' states, the
-/// broadcast, and its control copied into `out`. The inputs are read where
+/// broadcast, and its control (`done`: whether it computed one, left in its
+/// machine for the plant). The inputs are read where
 /// they are ([`AgentMachine::step_in_place`]); only what that path does not
 /// take goes through the slots, where the machine tells what is wrong.
 fn agent_step<'s>(
@@ -296,20 +296,20 @@ fn agent_step<'s>(
     states: &'s [AgentState],
     broadcast: Option<&'s LeaderBroadcast>,
     scratch: &mut Vec<&'s AgentState>,
-    out: &mut AgentControl,
+    done: &mut bool,
 ) -> Result<(), EngineError> {
+    *done = false;
     if agent.finished() || states.first().is_some_and(|s| agent.waiting_to_join(s.step)) {
         // Removed by a scenario event, or joining later: the plant gives
         // its control.
-        out.agent = 0;
         return Ok(());
     }
     let in_place = match broadcast {
         Some(b) => agent.step_in_place(states, b, scratch, NOW)?,
         None => None,
     };
-    if let Some(c) = in_place {
-        copy_control(c, out);
+    if in_place.is_some() {
+        *done = true;
         return Ok(());
     }
     for k in 0..agent.state_sources().len() {
@@ -321,26 +321,9 @@ fn agent_step<'s>(
     if let Some(b) = broadcast {
         expect_accepted(agent.handle_broadcast(None, b), "broadcast", 0)?;
     }
-    if let Some(AgentOutput::Control(c)) = agent.poll(NOW)? {
-        copy_control(c, out);
-    } else {
-        // No control: marked as agent 0, so the plant waits for it and the
-        // step is reported as stalled, as on the sequential path.
-        out.agent = 0;
-    }
+    // No control: the plant waits for it and the step is reported as stalled.
+    *done = matches!(agent.poll(NOW)?, Some(AgentOutput::Control(_)));
     Ok(())
-}
-
-/// `c` into `out` field by field, so that the vectors keep their allocations.
-fn copy_control(c: &AgentControl, out: &mut AgentControl) {
-    out.step = c.step;
-    out.agent = c.agent;
-    out.u.clear();
-    out.u.extend_from_slice(&c.u);
-    out.s.clear();
-    out.s.extend_from_slice(&c.s);
-    out.c = c.c;
-    out.w_norm = c.w_norm;
 }
 
 /// The end of a step: the plant records it and, unless it was step K,

@@ -429,6 +429,11 @@ impl AgentMachine {
         &self.sources
     }
 
+    /// The control computed last ([`AgentOutput::Control`] gave it too).
+    pub fn last_control(&self) -> &AgentControl {
+        &self.out
+    }
+
     /// The step whose inputs are being gathered.
     pub fn step(&self) -> u64 {
         self.k
