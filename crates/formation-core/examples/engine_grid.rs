@@ -1,43 +1,51 @@
 //! The engine on a `rows × cols` grid of double integrators, no output: the
-//! workload of the `engine_step_agents` bench, as a plain program for
-//! instruction counts (`valgrind --tool=callgrind
-//! --toggle-collect='formation_core::engine::Engine::run*'`).
+//! workload of the `engine_step_agents` and `engine_threads` benches as a
+//! plain program, for instruction counts (`valgrind --tool=callgrind
+//! --toggle-collect='formation_core::engine::Engine::run*'`) and profiles.
+//! Prints the time per agent-step of each of `repeats` runs (the engine is
+//! built before each, untimed; the scenario is validated once).
 //!
-//! `cargo run --release -p formation-core --example engine_grid -- 25 40 0.02 [threads]`
+//! `cargo run --release -p formation-core --example engine_grid -- [rows] [cols] [horizon_s] [threads] [repeats]`
+//! (defaults: 25 40 0.02 1 1).
 
 use formation_core::engine::{Engine, NullSink};
 use formation_core::scenario::Scenario;
 use formation_core::synthetic;
+use std::process::ExitCode;
 
-fn main() {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let arg = |i: usize, default: &str| args.get(i).cloned().unwrap_or_else(|| default.to_string());
-    let (Ok(rows), Ok(cols), Ok(horizon), Ok(threads)) = (
-        arg(0, "25").parse::<usize>(),
-        arg(1, "40").parse::<usize>(),
-        arg(2, "0.02").parse::<f64>(),
-        arg(3, "1").parse::<usize>(),
-    ) else {
-        eprintln!("usage: engine_grid [rows] [cols] [horizon_s] [threads]");
-        std::process::exit(2);
-    };
-    let scenario = match Scenario::from_toml(&synthetic::grid(rows, cols, horizon), "engine_grid") {
-        Ok(s) => s,
+fn main() -> ExitCode {
+    match run() {
+        Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("engine_grid: {e}");
-            std::process::exit(2);
+            ExitCode::FAILURE
         }
-    };
-    let mut engine = Engine::with_threads(&scenario, threads).expect("engine builds");
-    let start = std::time::Instant::now();
-    engine.run(&mut NullSink, &mut |_, _| {}).expect("engine runs");
+    }
+}
+
+fn run() -> Result<(), String> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let usage = "usage: engine_grid [rows] [cols] [horizon_s] [threads] [repeats]";
+    let arg = |i: usize, default: &str| args.get(i).map_or(default, String::as_str).to_string();
+    let rows: usize = arg(0, "25").parse().map_err(|_| usage)?;
+    let cols: usize = arg(1, "40").parse().map_err(|_| usage)?;
+    let horizon: f64 = arg(2, "0.02").parse().map_err(|_| usage)?;
+    let threads: usize = arg(3, "1").parse().map_err(|_| usage)?;
+    let repeats: usize = arg(4, "1").parse().map_err(|_| usage)?;
+    let scenario =
+        Scenario::from_toml(&synthetic::grid(rows, cols, horizon), "engine_grid").map_err(|e| e.to_string())?;
     let agent_steps = scenario.agent_count() as f64 * (scenario.steps + 1) as f64;
-    let secs = start.elapsed().as_secs_f64();
-    println!(
-        "{} agents, {} steps: {:.3} s, {:.3} µs per agent-step",
-        scenario.agent_count(),
-        scenario.steps + 1,
-        secs,
-        secs * 1e6 / agent_steps
-    );
+    for _ in 0..repeats {
+        let mut engine = Engine::with_threads(&scenario, threads).map_err(|e| e.to_string())?;
+        let start = std::time::Instant::now();
+        engine.run(&mut NullSink, &mut |_, _| {}).map_err(|e| e.to_string())?;
+        let secs = start.elapsed().as_secs_f64();
+        println!(
+            "{} agents, {} steps, {threads} thread(s): {secs:.3} s, {:.3} us per agent-step",
+            scenario.agent_count(),
+            scenario.steps + 1,
+            secs * 1e6 / agent_steps
+        );
+    }
+    Ok(())
 }

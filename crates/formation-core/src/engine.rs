@@ -8,7 +8,7 @@
 
 use crate::controller::ControllerError;
 use crate::leader::LeaderError;
-use crate::messages::{AgentState, LeaderBroadcast};
+use crate::messages::{AgentControl, AgentState, LeaderBroadcast};
 use crate::metrics::Sample;
 use crate::plant::{Plant, PlantError};
 use crate::protocol::{
@@ -114,9 +114,11 @@ pub struct Engine {
     finished: bool,
     /// The worker threads, when more than one.
     pool: Option<Arc<rayon::ThreadPool>>,
-    /// Whether each agent computed a control this step (agent by agent,
-    /// possibly in parallel); the controls, in the agents' machines, then go
-    /// to the plant in id order.
+    /// Each agent's control of the step, agent j's at index j − 1 (copied
+    /// out of its machine agent by agent, possibly in parallel), and whether
+    /// it computed one; then handed to the plant at once
+    /// ([`PlantMachine::take_controls`]), or in id order.
+    controls: Vec<AgentControl>,
     computed: Vec<bool>,
 }
 
@@ -181,7 +183,8 @@ impl Engine {
         if !matches!(plant.poll(NOW)?, Some(PlantOutput::States { .. })) {
             return Err(EngineError::Stalled { step: 0, waiting: plant.waiting_for_names() });
         }
-        Ok(Self { plant, leader, agents, finished: false, pool, computed: vec![false; n as usize] })
+        let controls = (1..=n).map(|j| AgentControl::zero(0, j, scenario.dim())).collect();
+        Ok(Self { plant, leader, agents, finished: false, pool, controls, computed: vec![false; n as usize] })
     }
 
     /// Number of threads the engine steps on.
@@ -222,7 +225,7 @@ impl Engine {
     /// state by state) is also what makes one thread faster at large N.
     fn step_agents(&mut self, sink: &mut dyn Sink) -> Result<bool, EngineError> {
         use rayon::prelude::*;
-        let Self { plant, leader, agents, finished, pool, computed, .. } = self;
+        let Self { plant, leader, agents, finished, pool, controls, computed, .. } = self;
         // The step's states are out: step 0's since the start, later ones
         // since the poll after the previous record.
         let la = leader.leader_agent();
@@ -240,8 +243,9 @@ impl Engine {
         let first_error = match pool {
             None => {
                 let mut scratch = Vec::new();
-                agents.iter_mut().zip(computed.iter_mut()).enumerate().find_map(|(k, (agent, done))| {
-                    agent_step(agent, states, broadcast, &mut scratch, done).err().map(|e| (k, e))
+                let outs = controls.iter_mut().zip(computed.iter_mut());
+                agents.iter_mut().zip(outs).enumerate().find_map(|(k, (agent, out))| {
+                    agent_step(agent, states, broadcast, &mut scratch, out).err().map(|e| (k, e))
                 })
             }
             Some(pool) => {
@@ -250,12 +254,13 @@ impl Engine {
                 pool.install(|| {
                     agents
                         .par_chunks_mut(task)
-                        .zip(computed.par_chunks_mut(task))
+                        .zip(controls.par_chunks_mut(task).zip(computed.par_chunks_mut(task)))
                         .enumerate()
-                        .filter_map(|(t, (agents, computed))| {
+                        .filter_map(|(t, (agents, (controls, computed)))| {
                             let mut scratch = Vec::new();
-                            for (k, (agent, done)) in agents.iter_mut().zip(computed.iter_mut()).enumerate() {
-                                if let Err(e) = agent_step(agent, states, broadcast, &mut scratch, done) {
+                            let outs = controls.iter_mut().zip(computed.iter_mut());
+                            for (k, (agent, out)) in agents.iter_mut().zip(outs).enumerate() {
+                                if let Err(e) = agent_step(agent, states, broadcast, &mut scratch, out) {
                                     return Some((t * task + k, e));
                                 }
                             }
@@ -268,10 +273,12 @@ impl Engine {
         if let Some((_, e)) = first_error {
             return Err(e);
         }
-        // No control from an agent this step: the plant then reports the stall.
-        for (agent, _) in agents.iter().zip(computed.iter()).filter(|(_, done)| **done) {
-            let c = agent.last_control();
-            expect_accepted(plant.handle_control(c.agent, None, c), "control", c.agent)?;
+        // No control from an agent this step (removed, not joined yet, a
+        // stall): one by one; the plant then gives it, or reports the stall.
+        if !(computed.iter().all(|&done| done) && plant.take_controls(controls)) {
+            for (c, _) in controls.iter().zip(computed.iter()).filter(|(_, done)| **done) {
+                expect_accepted(plant.handle_control(c.agent, None, c), "control", c.agent)?;
+            }
         }
         finish(plant, finished, sink)
     }
@@ -287,8 +294,8 @@ impl Engine {
 }
 
 /// One agent's part of a step: its own and its neighbours' states, the
-/// broadcast, and its control (`done`: whether it computed one, left in its
-/// machine for the plant). The inputs are read where
+/// broadcast, and its control copied into `out` (`.1`: whether it computed
+/// one). The inputs are read where
 /// they are ([`AgentMachine::step_in_place`]); only what that path does not
 /// take goes through the slots, where the machine tells what is wrong.
 fn agent_step<'s>(
@@ -296,7 +303,7 @@ fn agent_step<'s>(
     states: &'s [AgentState],
     broadcast: Option<&'s LeaderBroadcast>,
     scratch: &mut Vec<&'s AgentState>,
-    done: &mut bool,
+    (out, done): (&mut AgentControl, &mut bool),
 ) -> Result<(), EngineError> {
     *done = false;
     if agent.finished() || states.first().is_some_and(|s| agent.waiting_to_join(s.step)) {
@@ -308,7 +315,8 @@ fn agent_step<'s>(
         Some(b) => agent.step_in_place(states, b, scratch, NOW)?,
         None => None,
     };
-    if in_place.is_some() {
+    if let Some(c) = in_place {
+        copy_control(c, out);
         *done = true;
         return Ok(());
     }
@@ -322,8 +330,24 @@ fn agent_step<'s>(
         expect_accepted(agent.handle_broadcast(None, b), "broadcast", 0)?;
     }
     // No control: the plant waits for it and the step is reported as stalled.
-    *done = matches!(agent.poll(NOW)?, Some(AgentOutput::Control(_)));
+    if let Some(AgentOutput::Control(c)) = agent.poll(NOW)? {
+        copy_control(c, out);
+        *done = true;
+    }
     Ok(())
+}
+
+/// `c` into `out` field by field, so that the vectors keep their allocations.
+fn copy_control(c: &AgentControl, out: &mut AgentControl) {
+    out.step = c.step;
+    out.agent = c.agent;
+    out.u.clear();
+    out.u.extend_from_slice(&c.u);
+    out.s.clear();
+    out.s.extend_from_slice(&c.s);
+    out.c = c.c;
+    out.w_norm = c.w_norm;
+    out.ages = c.ages;
 }
 
 /// The end of a step: the plant records it and, unless it was step K,

@@ -20,7 +20,7 @@
 //! recorded broadcast is the true one (the plant's own [`Leader`] on the true
 //! state of t_k), as there.
 
-use super::slot::{same_id, Slots};
+use super::slot::{same_id, Slots, StepMessage};
 use super::{names, peers_of_plant, Failure, Ledger, Machine, Process, Timeouts, Verdict};
 use crate::controller::NeighborChange;
 use crate::events::Departure;
@@ -967,6 +967,35 @@ impl PlantMachine {
             };
         }
         self.controls.offer(key_agent as usize - 1, c, self.plant.step(), self.dim)
+    }
+
+    /// The in-process engine's intake of a whole step's controls, agent
+    /// j's at index j − 1: when every one is what [`PlantMachine::handle_control`]
+    /// would accept into an empty slot (no slot filled yet, lockstep, none
+    /// from an agent that has left or not joined), they are swapped in —
+    /// `controls` gets the slots' old values back, to refill — and this is
+    /// true; otherwise nothing changes, and the driver hands them over one by
+    /// one, where the verdicts are told. The same controls either way; this
+    /// way the engine's one serial part per agent is a few compares.
+    pub fn take_controls(&mut self, controls: &mut Vec<AgentControl>) -> bool {
+        let (n, step, dim) = (self.plant.n_agents(), self.plant.step(), self.dim);
+        let fits = |(i, c): (usize, &AgentControl)| {
+            c.agent as usize == i + 1
+                && c.step == step
+                && c.dims_ok(dim)
+                && self.ledger.check_sender(Process::Agent(c.agent), None).is_ok()
+                && !self.removed_by(c.agent, step)
+        };
+        if controls.len() != n
+            || self.realtime.is_some()
+            || !self.taking_inputs()
+            || !self.controls.untouched()
+            || !controls.iter().enumerate().all(fits)
+        {
+            return false;
+        }
+        self.controls.swap_in(controls);
+        true
     }
 
     /// Inputs are due: the run is running, or (real time) it has just

@@ -139,6 +139,16 @@ impl<M: StepMessage> Slots<M> {
         Verdict::Accepted
     }
 
+    /// Every slot at once, from `values` (one per slot, each already judged
+    /// acceptable; the slots must be [`Slots::untouched`]): swapped in, and
+    /// `values` gets the slots' old contents, whose allocations it can reuse.
+    pub(crate) fn swap_in(&mut self, values: &mut Vec<M>) {
+        debug_assert!(self.untouched() && values.len() == self.values.len());
+        std::mem::swap(&mut self.values, values);
+        self.full.fill(true);
+        self.missing = 0;
+    }
+
     /// The step of the message in slot `i`, if it holds one.
     pub(crate) fn step_of(&self, i: usize) -> Option<u64> {
         self.full[i].then(|| self.values[i].step())

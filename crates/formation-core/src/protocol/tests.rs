@@ -1042,3 +1042,45 @@ fn in_place_delivery_is_the_slots_control_and_declines_the_rest() {
     let mut rt = machine().realtime();
     assert!(rt.step_in_place(&states(0), &broadcast(0), &mut Vec::new(), now).unwrap().is_none());
 }
+
+/// The engine's batch intake takes a whole step's controls only when each
+/// is what the ladder would accept, and leaves the rest to it.
+#[test]
+fn the_plant_takes_a_steps_controls_at_once_only_when_each_fits() {
+    let s = short(PAPER, 0.01);
+    let timeouts = Timeouts { startup: 30 * SEC, step: 10 * SEC };
+    let (mut plant, _, _) = machines(&s, timeouts);
+    for p in peers_of_plant(4) {
+        plant.handle_presence(p, true, SEC).unwrap();
+    }
+    assert!(matches!(plant.poll(SEC).unwrap(), Some(PlantOutput::States { .. })));
+    let controls = |step: u64| -> Vec<AgentControl> {
+        (1..=4).map(|j| AgentControl { u: vec![0.1 * f64::from(j), -0.2], ..AgentControl::zero(step, j, 2) }).collect()
+    };
+    // Not in order of agents, of another step, of the wrong dimension: declined, nothing taken.
+    let mut swapped = controls(0);
+    swapped.swap(0, 1);
+    let mut late = controls(0);
+    late[2].step = 1;
+    let mut wide = controls(0);
+    wide[3].u.push(0.0);
+    for mut bad in [swapped, late, wide, controls(0)[..3].to_vec()] {
+        let before = bad.clone();
+        assert!(!plant.take_controls(&mut bad));
+        assert_eq!(bad, before);
+    }
+    // Nothing was taken; with one already in its slot the ladder takes the rest.
+    let mut all = controls(0);
+    assert!(plant.handle_control(1, None, &all[0]).accepted());
+    assert!(!plant.take_controls(&mut all));
+    assert_eq!(plant.handle_control(1, None, &all[0]), Verdict::Duplicate);
+    let (mut plant, _, _) = machines(&s, timeouts);
+    for p in peers_of_plant(4) {
+        plant.handle_presence(p, true, SEC).unwrap();
+    }
+    assert!(matches!(plant.poll(SEC).unwrap(), Some(PlantOutput::States { .. })));
+    let mut all = controls(0);
+    assert!(plant.take_controls(&mut all));
+    assert_eq!(plant.handle_control(2, None, &controls(0)[1]), Verdict::Duplicate);
+    assert_eq!(plant.handle_control(2, None, &controls(1)[1]), Verdict::WrongStep { got: 1, want: 0 });
+}
