@@ -656,16 +656,17 @@ impl AgentMachine {
             && self.ledger.check_sender(Process::Plant, None).is_ok()
             && self.ledger.check_sender(Process::Leader, None).is_ok();
         let dim = self.controller.config().dim;
-        let fits = |j: u32| {
+        #[inline(always)]
+        fn fits(states: &[AgentState], j: u32, k: u64, dim: usize) -> Option<&AgentState> {
             states.get((j as usize).wrapping_sub(1)).filter(|st| st.agent == j && st.step == k && st.dims_ok(dim))
-        };
+        }
         if !quiet || broadcast.step != k || !broadcast.dims_ok(dim) {
             return Ok(None);
         }
-        let Some(own) = fits(self.sources[0]) else { return Ok(None) };
+        let Some(own) = fits(states, self.sources[0], k, dim) else { return Ok(None) };
         neighbors.clear();
         for &j in &self.sources[1..] {
-            match fits(j) {
+            match fits(states, j, k, dim) {
                 Some(st) => neighbors.push(st),
                 None => return Ok(None),
             }

@@ -358,6 +358,7 @@ impl Ledger {
     }
 
     /// `Err(Impostor)` when `from`'s session is known and `sender` is not it.
+    #[inline]
     fn check_sender(&self, from: Process, sender: Option<&str>) -> Result<(), Verdict> {
         match self.senders.get(&from) {
             Some(want) if sender != Some(want.as_str()) => Err(Verdict::Impostor),

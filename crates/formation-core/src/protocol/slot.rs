@@ -71,6 +71,9 @@ pub(crate) struct Slots<M> {
     /// (duplicate) from a late forgery (conflicting).
     prev: Vec<M>,
     prev_full: Vec<bool>,
+    /// No `prev_full` is set (a [`Slots::clear`] of untouched slots then
+    /// has nothing to do).
+    prev_empty: bool,
 }
 
 impl<M: StepMessage> Slots<M> {
@@ -81,6 +84,7 @@ impl<M: StepMessage> Slots<M> {
             missing: n,
             prev: (0..n).map(|_| M::blank()).collect(),
             prev_full: vec![false; n],
+            prev_empty: true,
         }
     }
 
@@ -177,6 +181,11 @@ impl<M: StepMessage> Slots<M> {
     /// Empties every slot for the next step (keeping the allocations); the
     /// step's messages become the previous step's.
     pub(crate) fn clear(&mut self) {
+        let untouched = self.untouched();
+        if untouched && self.prev_empty {
+            return;
+        }
+        self.prev_empty = untouched;
         std::mem::swap(&mut self.values, &mut self.prev);
         std::mem::swap(&mut self.full, &mut self.prev_full);
         self.full.fill(false);
