@@ -291,8 +291,30 @@ pub fn parse(key: &str) -> Option<(RunId, Topic)> {
         return None;
     }
     let run = RunId::new(chunks.next()?).ok()?;
-    let rest: Vec<&str> = chunks.collect();
-    let topic = match rest.as_slice() {
+    Some((run, topic_of(chunks)?))
+}
+
+/// [`parse`] for a key that must be of run `run`: its topic, without
+/// allocating (a subscriber's callback, for every message it gets). `None`
+/// for a key of another run or one [`parse`] rejects.
+pub fn parse_in(key: &str, run: &RunId) -> Option<Topic> {
+    let mut chunks = key.split('/');
+    if chunks.next()? != ROOT || chunks.next()? != run.as_str() {
+        return None;
+    }
+    topic_of(chunks)
+}
+
+/// The topic of a key's chunks after `formation/<run>/`.
+fn topic_of<'a>(chunks: impl Iterator<Item = &'a str>) -> Option<Topic> {
+    // No key of ours has more than three chunks there.
+    let mut rest = [""; 3];
+    let mut n = 0;
+    for chunk in chunks {
+        *rest.get_mut(n)? = chunk;
+        n += 1;
+    }
+    let topic = match &rest[..n] {
         ["agent", i, "state"] => Topic::State(parse_agent(i)?),
         ["agent", i, "control"] => Topic::Control(parse_agent(i)?),
         ["leader", "broadcast"] => Topic::Broadcast,
@@ -308,7 +330,7 @@ pub fn parse(key: &str) -> Option<(RunId, Topic)> {
         ["setup", "agent", i] => Topic::Setup(Process::Agent(parse_agent(i)?)),
         _ => return None,
     };
-    Some((run, topic))
+    Some(topic)
 }
 
 /// `key` moved to run `run`: the same topic under `formation/<run>/…`
@@ -436,6 +458,12 @@ mod tests {
         }
         let other = RunId::new("other").unwrap();
         assert!(!all.intersects(&ke(agent_state(&other, 1))));
+        // `parse_in`: the topic of a key of that run, nothing for another run's.
+        for key in [agent_state(&other, 1), step_states(&other), alive(&other, Process::Leader)] {
+            let (_, topic) = parse(&key).unwrap();
+            assert_eq!(parse_in(&key, &other), Some(topic), "{key}");
+            assert_eq!(parse_in(&key, &RunId::new("othe").unwrap()), None, "{key}");
+        }
     }
 
     #[test]
@@ -476,6 +504,7 @@ mod tests {
             "demo/example/zenoh-rs-pub",
         ] {
             assert_eq!(parse(key), None, "{key:?}");
+            assert_eq!(parse_in(key, &RunId::new("r").unwrap()), None, "{key:?}");
         }
     }
 

@@ -187,7 +187,7 @@ impl Agent {
 
     /// The plant's catch-up: the machine replays it in its polls.
     fn catch_up(&mut self, msg: &Inbound) {
-        let v = match codec::decode_checked::<CatchUp>(&msg.encoding, &msg.payload) {
+        let v = match codec::decode_checked::<CatchUp>(&msg.encoding, &msg.bytes()) {
             Ok(c) => {
                 let v = self.machine.handle_catch_up(msg.sender.as_deref(), &c);
                 if v.accepted() {
@@ -519,7 +519,7 @@ fn handle(agents: &mut [Agent], node: &Wire, event: Event) -> Result<(), NodeErr
         }
         Event::Data { topic: Topic::States, msg, .. } => {
             // A batch whose states are not all of its step does not decode.
-            let batch = decode::<StepStates>(&msg.key, &msg.encoding, &msg.payload)
+            let batch = decode::<StepStates>(&msg.key, &msg.encoding, &msg.bytes())
                 .filter(|b| b.states.iter().all(|st| st.step == b.step));
             let Some(batch) = batch else {
                 let v = agents[0].machine.handle_malformed();
@@ -533,7 +533,7 @@ fn handle(agents: &mut [Agent], node: &Wire, event: Event) -> Result<(), NodeErr
         }
         Event::Data { topic: Topic::Status, msg, .. } => {
             // Real time: the plant's last tick is done (the machines take its own status only).
-            let Some(status) = decode::<PlantStatus>(&msg.key, &msg.encoding, &msg.payload) else {
+            let Some(status) = decode::<PlantStatus>(&msg.key, &msg.encoding, &msg.bytes()) else {
                 let v = agents[0].machine.handle_malformed();
                 node.note(agents[0].machine.counters(), &msg.key, v);
                 return Ok(());
@@ -544,7 +544,7 @@ fn handle(agents: &mut [Agent], node: &Wire, event: Event) -> Result<(), NodeErr
             }
         }
         Event::Data { topic: Topic::Broadcast, msg, .. } => {
-            let Some(b) = decode::<LeaderBroadcast>(&msg.key, &msg.encoding, &msg.payload) else {
+            let Some(b) = decode::<LeaderBroadcast>(&msg.key, &msg.encoding, &msg.bytes()) else {
                 for a in agents.iter_mut() {
                     let v = a.machine.handle_malformed();
                     node.note(a.machine.counters(), &msg.key, v);

@@ -51,12 +51,29 @@ type InlineSlot = Arc<RwLock<Option<Arc<dyn Inline>>>>;
 pub(super) struct Inbound {
     pub(super) key: String,
     pub(super) encoding: String,
-    pub(super) payload: Vec<u8>,
+    pub(super) payload: zenoh::bytes::ZBytes,
     /// The sending session's id, from the sample's attachment.
     pub(super) sender: Option<String>,
     /// When it was published (real-time runs stamp every put), on the
     /// sender's wall clock.
     pub(super) stamp: Option<std::time::SystemTime>,
+}
+
+impl Inbound {
+    /// The payload's bytes: borrowed from Zenoh's receive buffer where the
+    /// message arrived in one piece (always, below the fragment size).
+    pub(super) fn bytes(&self) -> std::borrow::Cow<'_, [u8]> {
+        self.payload.to_bytes()
+    }
+
+    /// Copies the payload out of Zenoh's receive buffer: a message that
+    /// waits in the inbox must not hold that buffer (the link would
+    /// allocate a new one for its next read).
+    fn detach(&mut self) {
+        if let std::borrow::Cow::Borrowed(b) = self.payload.to_bytes() {
+            self.payload = zenoh::bytes::ZBytes::from(b.to_vec());
+        }
+    }
 }
 
 /// Room for messages from unknown senders (and join requests): far above
@@ -117,6 +134,9 @@ impl InboxSender {
                     Some(back) => event = back,
                 }
             }
+        }
+        if let Event::Data { msg, .. } = &mut event {
+            msg.detach();
         }
         if let Some(trusted) = lane {
             let (queued, overflow, cap) = if trusted {
@@ -226,7 +246,7 @@ mod tests {
             msg: Inbound {
                 key: "k".into(),
                 encoding: String::new(),
-                payload: vec![],
+                payload: zenoh::bytes::ZBytes::new(),
                 sender: Some(sender.into()),
                 stamp: None,
             },

@@ -565,16 +565,13 @@ impl Node {
             .declare_subscriber(key)
             .allowed_origin(origin)
             .callback(move |sample| {
+                let Some(topic) = keys::parse_in(sample.key_expr().as_str(), &run) else { return };
                 let key = sample.key_expr().as_str().to_string();
-                let Some((r, topic)) = keys::parse(&key) else { return };
-                if r != run {
-                    return;
-                }
                 let sender = sample.attachment().map(|a| String::from_utf8_lossy(&a.to_bytes()).into_owned());
                 let msg = Inbound {
                     key,
                     encoding: sample.encoding().to_string(),
-                    payload: sample.payload().to_bytes().into_owned(),
+                    payload: sample.payload().clone(),
                     sender,
                     stamp: sample.timestamp().map(|t| t.get_time().to_system_time()),
                 };
@@ -864,7 +861,7 @@ fn feed<X: Machine, M: WireMessage>(
     m: &Inbound,
     handle: impl FnOnce(&mut X, Option<&str>, &M) -> Verdict,
 ) {
-    let verdict = match decode::<M>(&m.key, &m.encoding, &m.payload) {
+    let verdict = match decode::<M>(&m.key, &m.encoding, &m.bytes()) {
         Some(msg) => handle(machine, m.sender.as_deref(), &msg),
         None => machine.handle_malformed(),
     };
@@ -1149,7 +1146,13 @@ mod tests {
     }
 
     fn data() -> Event {
-        let msg = Inbound { key: "k".into(), encoding: String::new(), payload: vec![], sender: None, stamp: None };
+        let msg = Inbound {
+            key: "k".into(),
+            encoding: String::new(),
+            payload: zenoh::bytes::ZBytes::new(),
+            sender: None,
+            stamp: None,
+        };
         Event::Data { topic: Topic::Broadcast, msg, trusted: false }
     }
 

@@ -614,7 +614,7 @@ fn handle_event(
         }
         Event::Data { topic: Topic::Controls(_), msg, .. } => {
             // A batch whose controls are not all of its step does not decode.
-            let batch = decode::<StepControls>(&msg.key, &msg.encoding, &msg.payload)
+            let batch = decode::<StepControls>(&msg.key, &msg.encoding, &msg.bytes())
                 .filter(|b| b.controls.iter().all(|c| c.step == b.step));
             match batch {
                 Some(batch) => {
