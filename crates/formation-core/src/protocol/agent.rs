@@ -11,8 +11,10 @@
 //! process (a broadcast is taken only from the session the plant's batch
 //! names; a resumed agent keeps live inputs until its catch-up, which
 //! [`AgentMachine::handle_catch_up`] replays; checkpoints are due as
-//! [`AgentOutput::Checkpoint`]). The engine and the tests feed the slots
-//! directly with `handle_state` and `handle_broadcast`.
+//! [`AgentOutput::Checkpoint`]). The tests feed the slots directly with
+//! `handle_state` and `handle_broadcast`; the in-process engine hands a
+//! step's states over where they are ([`AgentMachine::step_in_place`]), and
+//! through the slots only what that path declines.
 
 use super::slot::{same_id, Slots, StepMessage};
 use super::{Failure, FollowsPlant, Ledger, Machine, Process, Timeouts, Verdict, CHECKPOINT_EVERY};
