@@ -2,8 +2,9 @@
 //! workload of the `engine_step_agents` and `engine_threads` benches as a
 //! plain program, for instruction counts (`valgrind --tool=callgrind
 //! --toggle-collect='formation_core::engine::Engine::run*'`) and profiles.
-//! Prints the time per agent-step of each of `repeats` runs (the engine is
-//! built before each, untimed; the scenario is validated once).
+//! Prints the time per agent-step of each of `repeats` runs, and of its
+//! median step after the first five (the engine is built before each run,
+//! untimed; the scenario is validated once).
 //!
 //! `cargo run --release -p formation-core --example engine_grid -- [rows] [cols] [horizon_s] [threads] [repeats]`
 //! (defaults: 25 40 0.02 1 1).
@@ -38,13 +39,26 @@ fn run() -> Result<(), String> {
     for _ in 0..repeats {
         let mut engine = Engine::with_threads(&scenario, threads).map_err(|e| e.to_string())?;
         let start = std::time::Instant::now();
-        engine.run(&mut NullSink, &mut |_, _| {}).map_err(|e| e.to_string())?;
+        let mut steps = Vec::new();
+        loop {
+            let at = std::time::Instant::now();
+            let more = engine.step(&mut NullSink).map_err(|e| e.to_string())?;
+            steps.push(at.elapsed().as_secs_f64());
+            if !more {
+                break;
+            }
+        }
         let secs = start.elapsed().as_secs_f64();
+        // The median step after the first five (caches and pages warm).
+        let mut warm = steps.get(5..).unwrap_or_default().to_vec();
+        warm.sort_by(f64::total_cmp);
+        let median = warm.get(warm.len() / 2).copied().unwrap_or(f64::NAN);
         println!(
-            "{} agents, {} steps, {threads} thread(s): {secs:.3} s, {:.3} us per agent-step",
+            "{} agents, {} steps, {threads} thread(s): {secs:.3} s, {:.3} us per agent-step, median warm step {:.3} us per agent-step",
             scenario.agent_count(),
             scenario.steps + 1,
-            secs * 1e6 / agent_steps
+            secs * 1e6 / agent_steps,
+            median * 1e6 / scenario.agent_count() as f64
         );
     }
     Ok(())
