@@ -114,10 +114,11 @@ pub struct Engine {
     finished: bool,
     /// The worker threads, when more than one.
     pool: Option<Arc<rayon::ThreadPool>>,
-    /// Each agent's control of the step, agent j's at index j − 1 (copied
-    /// out of its machine agent by agent, possibly in parallel), and whether
-    /// it computed one; then handed to the plant at once
-    /// ([`PlantMachine::take_controls`]), or in id order.
+    /// Each agent's control of the step, agent j's at index j − 1 where
+    /// `computed` says it computed one (copied out of its machine agent by
+    /// agent, possibly in parallel; the other entries are stale); then
+    /// handed to the plant at once ([`PlantMachine::take_controls`]), or one
+    /// by one in id order.
     controls: Vec<AgentControl>,
     computed: Vec<bool>,
 }
@@ -219,8 +220,9 @@ impl Engine {
     /// [`Engine::step`]: the leader takes its agent's state and broadcasts;
     /// then every agent, one after the other or in parallel on the pool,
     /// takes its own and its neighbours' states and the broadcast and
-    /// computes its control; the controls go to the plant in id order, which
-    /// records the step and integrates (in parallel too). Gathering each
+    /// computes its control; the controls go to the plant at once (else one
+    /// by one in id order), which records the step and integrates (in
+    /// parallel too). Gathering each
     /// agent's inputs while its machine is in the cache (rather than routing
     /// state by state) is also what makes one thread faster at large N.
     fn step_agents(&mut self, sink: &mut dyn Sink) -> Result<bool, EngineError> {

@@ -92,8 +92,10 @@ impl RbfWeights {
         (w.len() == neurons * outputs).then_some(Self { w, outputs })
     }
 
-    /// Writes Ŵᵀ φ into `out` (length d): the network's estimate T̂_i.
+    /// Writes Ŵᵀ φ into `out` (length d; shorter panics): the network's
+    /// estimate T̂_i.
     pub fn output(&self, phi: &[f64], out: &mut [f64]) {
+        debug_assert_eq!(out.len(), self.outputs);
         match self.outputs {
             2 => self.output_in::<2>(phi, out),
             3 => self.output_in::<3>(phi, out),
@@ -115,8 +117,10 @@ impl RbfWeights {
     }
 
     /// One forward-Euler step of the tuning law (eq. 15_27 with W̃ = W − Ŵ):
-    /// `Ŵ' = F (φ sᵀ − κ Ŵ)`, `F = Π I`, over the control period `dt`.
+    /// `Ŵ' = F (φ sᵀ − κ Ŵ)`, `F = Π I`, over the control period `dt`
+    /// (`s` of length d; shorter panics).
     pub fn tune(&mut self, phi: &[f64], s: &[f64], gain: f64, kappa: f64, dt: f64) {
+        debug_assert_eq!(s.len(), self.outputs);
         match self.outputs {
             2 => self.tune_in::<2>(phi, s, gain, kappa, dt),
             3 => self.tune_in::<3>(phi, s, gain, kappa, dt),

@@ -431,11 +431,6 @@ impl AgentMachine {
         &self.sources
     }
 
-    /// The control computed last ([`AgentOutput::Control`] gave it too).
-    pub fn last_control(&self) -> &AgentControl {
-        &self.out
-    }
-
     /// The step whose inputs are being gathered.
     pub fn step(&self) -> u64 {
         self.k
@@ -633,7 +628,9 @@ impl AgentMachine {
     /// plainly gathering a lockstep step (real time, a catch-up, a
     /// checkpoint due, inputs already delivered, done, not joined yet),
     /// gives `Ok(None)` and the driver delivers into the slots, where the
-    /// verdicts are told (a late copy of a step taken in place is a wrong
+    /// verdicts are told. (Declined too: any machine that writes checkpoints
+    /// or has been told a session to take inputs from, the runtime's.) A late
+    /// copy of a step taken in place is a wrong
     /// step there, not a duplicate: the slots never held it).
     pub fn step_in_place<'s>(
         &mut self,

@@ -224,5 +224,18 @@ mod tests {
         assert!(!s.complete());
         assert_eq!(s.empty().count(), 2);
         assert_eq!(same_id(3, 4), Err(Verdict::MismatchedId { key: 3, got: 4 }));
+        // A step with nothing in it leaves nothing to tell late copies by
+        // (its clear forgets step 3's messages): a step-4 message now is a
+        // wrong step, not a forgery of step 3's slot.
+        s.clear();
+        assert!(s.untouched());
+        assert_eq!(s.offer(0, &st(4, 1.0), 5, 2), Verdict::WrongStep { got: 4, want: 5 });
+        s.clear();
+        assert_eq!(s.offer(0, &st(4, 1.0), 6, 2), Verdict::WrongStep { got: 4, want: 6 });
+        // And one that had is the previous step again.
+        assert_eq!(s.offer(0, &st(6, 1.0), 6, 2), Verdict::Accepted);
+        s.clear();
+        assert_eq!(s.offer(0, &st(6, 1.0), 7, 2), Verdict::Duplicate);
+        assert_eq!(s.offer(1, &st(6, 1.0), 7, 2), Verdict::WrongStep { got: 6, want: 7 });
     }
 }

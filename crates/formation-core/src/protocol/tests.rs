@@ -1084,3 +1084,22 @@ fn the_plant_takes_a_steps_controls_at_once_only_when_each_fits() {
     assert_eq!(plant.handle_control(2, None, &controls(0)[1]), Verdict::Duplicate);
     assert_eq!(plant.handle_control(2, None, &controls(1)[1]), Verdict::WrongStep { got: 1, want: 0 });
 }
+
+/// The engine's in-place paths (`step_in_place`, `take_controls`) give the
+/// rows the slots give: every message delivered one by one through the
+/// ladder, in a seeded order, for a 3-D shape, displacement-based control
+/// and the delay-robust variant, besides the paper's law in the plane.
+#[test]
+fn the_engines_in_place_rows_are_the_slots_rows() {
+    const OCTAHEDRON: &str = include_str!("../../../../scenarios/octahedron-3d.toml");
+    const METHOD2: &str = include_str!("../../../../scenarios/hexagon-method2.toml");
+    const ROBUST: &str = include_str!("../../../../scenarios/paper-robust-realtime.toml");
+    for (name, text) in [("octahedron", OCTAHEDRON), ("method 2", METHOD2), ("robust", ROBUST)] {
+        let s = short(text, 0.05);
+        let reference = engine_rows(&s);
+        assert_eq!(reference.len() as u64, s.steps + 1, "{name}");
+        assert_ne!(reference.first(), reference.last(), "{name}: the formation moves");
+        let rows = Net::new(&s, 7, 0.0).run();
+        assert_eq!(rows, reference, "{name}: the slots' rows, byte for byte");
+    }
+}

@@ -69,10 +69,10 @@ impl Inbound {
     /// Copies the payload out of Zenoh's receive buffer: a message that
     /// waits in the inbox must not hold that buffer (the link would
     /// allocate a new one for its next read).
+    /// A payload in fragments is joined once here too, not at each read.
     fn detach(&mut self) {
-        if let std::borrow::Cow::Borrowed(b) = self.payload.to_bytes() {
-            self.payload = zenoh::bytes::ZBytes::from(b.to_vec());
-        }
+        let owned = self.payload.to_bytes().into_owned();
+        self.payload = zenoh::bytes::ZBytes::from(owned);
     }
 }
 
@@ -135,9 +135,6 @@ impl InboxSender {
                 }
             }
         }
-        if let Event::Data { msg, .. } = &mut event {
-            msg.detach();
-        }
         if let Some(trusted) = lane {
             let (queued, overflow, cap) = if trusted {
                 (&self.lanes.trusted, &self.lanes.trusted_overflow, TRUSTED_QUEUE)
@@ -149,6 +146,9 @@ impl InboxSender {
                 return;
             }
             queued.fetch_add(1, Ordering::Relaxed);
+        }
+        if let Event::Data { msg, .. } = &mut event {
+            msg.detach();
         }
         let _ = self.tx.send(event);
     }
