@@ -945,6 +945,37 @@ mod tests {
         assert_eq!((proof.s.clone(), proof.c, proof.w_norm), (printed.s.clone(), printed.c, printed.w_norm));
     }
 
+    /// The law compiled for its dimension and the one for any dimension give
+    /// the same bits, step after step (weights and window carried along).
+    #[test]
+    fn the_law_is_the_same_bits_compiled_for_its_dimension_or_not() {
+        for (kind, dim) in
+            [(ControllerKind::Distance, 2), (ControllerKind::Distance, 3), (ControllerKind::Displacement, 2)]
+        {
+            let cfg = test_config(kind, dim, &[(1, 1.0, &[1.0, 0.5, 0.2][..dim]), (3, 1.4, &[-0.3, 1.0, 0.1][..dim])]);
+            let (mut fixed, mut any) = (AgentController::new(cfg.clone()), AgentController::new(cfg));
+            for step in 0..20u64 {
+                let k = step as f64;
+                let own = agent(step, 2, &[0.1 * k, 0.3, -0.2][..dim], &[0.5, -0.1 * k, 0.05][..dim]);
+                let nbrs = [
+                    agent(step, 1, &[1.2, 0.4 + 0.05 * k, 0.3][..dim], &[0.2, 0.1, -0.3][..dim]),
+                    agent(step, 3, &[-0.4, 1.1, 0.6 - 0.02 * k][..dim], &[-0.1, 0.3, 0.2][..dim]),
+                ];
+                let bc = leader(step, &[0.3, -0.2, 0.1][..dim], &[0.05, 0.1, 0.0][..dim], &[0.2, 0.5, -0.1][..dim]);
+                let mut a = AgentControl::zero(0, 0, 0);
+                let mut b = AgentControl::zero(0, 0, 0);
+                match dim {
+                    2 => fixed.law_in::<_, 2>(&own, &nbrs, &bc, None, &mut a).unwrap(),
+                    _ => fixed.law_in::<_, 3>(&own, &nbrs, &bc, None, &mut a).unwrap(),
+                }
+                any.law_in::<_, 0>(&own, &nbrs, &bc, None, &mut b).unwrap();
+                assert_eq!(a, b, "{kind:?} in {dim}-D, step {step}");
+                assert!(a.u.iter().any(|&x| x != 0.0), "{kind:?} in {dim}-D, step {step}: a control");
+            }
+            assert_eq!(fixed.weights(), any.weights(), "{kind:?} in {dim}-D");
+        }
+    }
+
     #[test]
     fn controller_dead_zone_zeroes_u_and_c_but_tunes_weights() {
         // Choose v so that s = v + k_v σ − (v_r + k_r e_r) = (0.003, −0.004), ‖s‖ = 0.005 < o = 0.01.
