@@ -1,7 +1,7 @@
 //! The engine on a `rows × cols` grid of double integrators, no output: the
 //! workload of the `engine_step_agents` and `engine_threads` benches as a
 //! plain program, for instruction counts (`valgrind --tool=callgrind
-//! --toggle-collect='formation_core::engine::Engine::run*'`) and profiles.
+//! --toggle-collect='formation_core::engine::Engine::step*'`) and profiles.
 //! Prints the time per agent-step of each of `repeats` runs, and of its
 //! median step after the first five (the engine is built before each run,
 //! untimed; the scenario is validated once).

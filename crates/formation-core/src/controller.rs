@@ -497,6 +497,26 @@ impl AgentController {
         self.hooked(own, neighbors, broadcast, out)
     }
 
+    /// [`AgentController::step_into`] on inputs the caller has already
+    /// checked as `step_into` checks them (ids, order, one step, the
+    /// dimension: the agent machine's in-place delivery does), so the law
+    /// runs without checking them again; the delay-robust variant checks
+    /// anyway (its inputs are of several steps).
+    pub(crate) fn step_into_checked<N: Borrow<AgentState>>(
+        &mut self,
+        own: &AgentState,
+        neighbors: &[N],
+        broadcast: &LeaderBroadcast,
+        out: &mut AgentControl,
+    ) -> Result<(), ControllerError> {
+        if self.robust.is_some() {
+            return self.step_at(own.t, own, neighbors, broadcast, out);
+        }
+        debug_assert!(self.check_inputs(own, neighbors, broadcast, true).is_ok());
+        self.law(own, neighbors, broadcast, None, out)?;
+        self.hooked(own, neighbors, broadcast, out)
+    }
+
     /// The delay-robust variant's step at `now`, the plant time as the
     /// driver knows it: each input is used at its own sampling time (its `t`,
     /// any step), predicted to the instant the control acts, with the gains

@@ -670,7 +670,9 @@ impl AgentMachine {
                 None => return Ok(None),
             }
         }
-        self.controller.step_into(own, neighbors, broadcast, &mut self.out)?;
+        // `fits` checked what the controller would: ids in the order of the
+        // neighbours (the sources are), step k, the dimension.
+        self.controller.step_into_checked(own, neighbors, broadcast, &mut self.out)?;
         // As after the slots' step: their previous step holds nothing.
         self.own.clear();
         self.neighbors.clear();
