@@ -222,9 +222,9 @@ impl Engine {
     /// takes its own and its neighbours' states and the broadcast and
     /// computes its control; the controls go to the plant at once (else one
     /// by one in id order), which records the step and integrates (in
-    /// parallel too). Gathering each
-    /// agent's inputs while its machine is in the cache (rather than routing
-    /// state by state) is also what makes one thread faster at large N.
+    /// parallel too). Gathering each agent's inputs while its machine is in
+    /// the cache (rather than routing state by state) is also what makes one
+    /// thread faster at large N.
     fn step_agents(&mut self, sink: &mut dyn Sink) -> Result<bool, EngineError> {
         use rayon::prelude::*;
         let Self { plant, leader, agents, finished, pool, controls, computed, .. } = self;
@@ -296,10 +296,10 @@ impl Engine {
 }
 
 /// One agent's part of a step: its own and its neighbours' states, the
-/// broadcast, and its control copied into `out` (`.1`: whether it computed
-/// one). The inputs are read where
-/// they are ([`AgentMachine::step_in_place`]); only what that path does not
-/// take goes through the slots, where the machine tells what is wrong.
+/// broadcast, and its control copied into `out` (`done`: whether it
+/// computed one). The inputs are read where they are
+/// ([`AgentMachine::step_in_place`]); only what that path does not take
+/// goes through the slots, where the machine tells what is wrong.
 fn agent_step<'s>(
     agent: &mut AgentMachine,
     states: &'s [AgentState],
