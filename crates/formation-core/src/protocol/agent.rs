@@ -625,13 +625,12 @@ impl AgentMachine {
     /// all accept (the right ids, step k, the space dimension) the control
     /// is the one `handle_state` of every source, `handle_broadcast` and
     /// `poll` give, the same bits; anything else, or a machine that is not
-    /// plainly gathering a lockstep step (real time, a catch-up, a
-    /// checkpoint due, inputs already delivered, done, not joined yet),
+    /// plainly gathering a lockstep step (real time, a catch-up, one that
+    /// writes checkpoints or has been told a session to take inputs from —
+    /// the runtime's —, inputs already delivered, done, not joined yet),
     /// gives `Ok(None)` and the driver delivers into the slots, where the
-    /// verdicts are told. (Declined too: any machine that writes checkpoints
-    /// or has been told a session to take inputs from, the runtime's.) A late
-    /// copy of a step taken in place is a wrong
-    /// step there, not a duplicate: the slots never held it).
+    /// verdicts are told. A late copy of a step taken in place is a wrong
+    /// step there, not a duplicate: the slots never held it.
     pub fn step_in_place<'s>(
         &mut self,
         states: &'s [AgentState],
