@@ -1038,6 +1038,17 @@ fn in_place_delivery_is_the_slots_control_and_declines_the_rest() {
     assert!(direct.handle_state(2, None, &good[1]).accepted());
     assert!(direct.step_in_place(&good, &b, &mut Vec::new(), now).unwrap().is_none());
     assert_eq!(direct.step(), 5, "nothing computed in place");
+    // ... and give the control a machine fed only through them gives.
+    for j in direct.state_sources().to_vec() {
+        let v = direct.handle_state(j, None, &good[j as usize - 1]);
+        assert!(v.accepted() || (j == 2 && v == Verdict::Duplicate), "agent {j}: {v:?}");
+        assert!(slots.handle_state(j, None, &good[j as usize - 1]).accepted());
+    }
+    assert!(direct.handle_broadcast(None, &b).accepted() && slots.handle_broadcast(None, &b).accepted());
+    let Some(AgentOutput::Control(got)) = direct.poll(now).unwrap() else { panic!("no control of step 5") };
+    let got = got.clone();
+    let Some(AgentOutput::Control(want)) = slots.poll(now).unwrap() else { panic!("no control of step 5") };
+    assert_eq!(&got, want, "step 5 through the slots after five in place");
     // Real time answers from the newest inputs held, never in place.
     let mut rt = machine().realtime();
     assert!(rt.step_in_place(&states(0), &broadcast(0), &mut Vec::new(), now).unwrap().is_none());
