@@ -489,12 +489,10 @@ impl AgentController {
         broadcast: &LeaderBroadcast,
         out: &mut AgentControl,
     ) -> Result<(), ControllerError> {
-        if self.robust.is_some() {
-            return self.step_at(own.t, own, neighbors, broadcast, out);
+        if self.robust.is_none() {
+            self.check_inputs(own, neighbors, broadcast, true)?;
         }
-        self.check_inputs(own, neighbors, broadcast, true)?;
-        self.law(own, neighbors, broadcast, None, out)?;
-        self.hooked(own, neighbors, broadcast, out)
+        self.step_into_checked(own, neighbors, broadcast, out)
     }
 
     /// [`AgentController::step_into`] on inputs the caller has already
@@ -532,9 +530,7 @@ impl AgentController {
         out: &mut AgentControl,
     ) -> Result<(), ControllerError> {
         let Some(mut robust) = self.robust.take() else {
-            self.check_inputs(own, neighbors, broadcast, true)?;
-            self.law(own, neighbors, broadcast, None, out)?;
-            return self.hooked(own, neighbors, broadcast, out);
+            return self.step_into(own, neighbors, broadcast, out);
         };
         let result = self.check_inputs(own, neighbors, broadcast, false).and_then(|()| {
             let nbrs: Vec<&AgentState> = neighbors.iter().map(Borrow::borrow).collect();

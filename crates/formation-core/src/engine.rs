@@ -318,7 +318,7 @@ fn agent_step<'s>(
         None => None,
     };
     if let Some(c) = in_place {
-        copy_control(c, out);
+        out.clone_from(c);
         *done = true;
         return Ok(());
     }
@@ -333,23 +333,10 @@ fn agent_step<'s>(
     }
     // No control: the plant waits for it and the step is reported as stalled.
     if let Some(AgentOutput::Control(c)) = agent.poll(NOW)? {
-        copy_control(c, out);
+        out.clone_from(c);
         *done = true;
     }
     Ok(())
-}
-
-/// `c` into `out` field by field, so that the vectors keep their allocations.
-fn copy_control(c: &AgentControl, out: &mut AgentControl) {
-    out.step = c.step;
-    out.agent = c.agent;
-    out.u.clear();
-    out.u.extend_from_slice(&c.u);
-    out.s.clear();
-    out.s.extend_from_slice(&c.s);
-    out.c = c.c;
-    out.w_norm = c.w_norm;
-    out.ages = c.ages;
 }
 
 /// The end of a step: the plant records it and, unless it was step K,
