@@ -66,9 +66,11 @@ fn plane_sine(a: &[f64; 3], b: &[f64; 3], c: &[f64; 3]) -> f64 {
 /// then independent, so `R(p)` keeps full rank `expected_rank(N, d)` and
 /// `|E|` equals it. An agent that cannot be attached yet (it lies on the line
 /// — in 3-D, the plane — of everything placed so far, as the first row of a
-/// grid does) is deferred and retried, in index order, as soon as another
-/// agent has been placed. Edges of an agent `k` are `(a, k)` with its anchors
-/// `a` ascending, agents in the order they were attached.
+/// grid does) is deferred; it is attached as soon as anchors no farther than
+/// [`DEFERRED_STRETCH`] times its nearest other agent are there, and at the
+/// end of the pass to whatever anchors there are, in index order. Edges of
+/// an agent `k` are `(a, k)` with its anchors `a` ascending, agents in the
+/// order they were attached.
 ///
 /// Errors: coincident agents, or all agents on one line (in 3-D, one plane),
 /// naming the first agent that could not be attached, 1-based.
@@ -111,36 +113,63 @@ pub fn henneberg_minimally_rigid(positions: &[f64], dim: usize) -> Result<Graph,
 
     let mut edges: Vec<(usize, usize)> = Vec::with_capacity(expected_rank(n, dim));
     let mut placed: Vec<usize> = Vec::with_capacity(n);
-    let mut deferred: Vec<usize> = Vec::new();
     let mut cand: Vec<(f64, usize)> = Vec::with_capacity(n);
-    let mut place = |k: usize, placed: &mut Vec<usize>, edges: &mut Vec<(usize, usize)>| match henneberg_anchors(
-        positions, dim, k, placed, &mut cand,
-    ) {
-        Ok(anchors) => {
-            edges.extend(anchors.iter().map(|&a| (a, k)));
-            placed.push(k);
-            true
+    let dist = |i: usize, j: usize| norm(&sub(point(positions, dim, i), point(positions, dim, j)));
+    // Attaches `k` unless it has no anchors, or its farthest anchor lies
+    // beyond `reach`.
+    let mut place = |k: usize, reach: f64, placed: &mut Vec<usize>, edges: &mut Vec<(usize, usize)>| {
+        let Ok(anchors) = henneberg_anchors(positions, dim, k, placed, &mut cand) else { return false };
+        if anchors.iter().any(|&a| dist(a, k) > reach) {
+            return false;
         }
-        Err(_) => false,
+        edges.extend(anchors.iter().map(|&a| (a, k)));
+        placed.push(k);
+        true
     };
+    // Deferred agents, each with how far its anchors may lie while others
+    // are still to come: DEFERRED_STRETCH times its nearest other agent.
+    let mut deferred: Vec<(usize, f64)> = Vec::new();
+    let mut just_placed: Vec<usize> = Vec::new();
     for k in 0..n {
-        if !place(k, &mut placed, &mut edges) {
-            deferred.push(k);
+        if !place(k, f64::INFINITY, &mut placed, &mut edges) {
+            let nearest = (0..n).filter(|&i| i != k).map(|i| dist(i, k)).fold(f64::INFINITY, f64::min);
+            deferred.push((k, DEFERRED_STRETCH * nearest));
             continue;
         }
         // The agent just placed may have left the line/plane that blocked
-        // the deferred ones; retry them until nothing more can be attached.
-        let mut progress = !deferred.is_empty();
-        while progress {
-            progress = false;
+        // the deferred ones within their reach. Attached at once whatever
+        // the distance, the first row of a wide grid hung on the first agent
+        // off its line by edges as long as the row, an agent of degree about
+        // the row's length (a 100-column grid: a loop of 6 000 s⁻¹, unstable
+        // at a 1 ms period). Attaching one may be what another waited for,
+        // so the newly attached are scanned in turn.
+        just_placed.push(k);
+        while let Some(p) = just_placed.pop() {
             let mut idx = 0;
             while idx < deferred.len() {
-                if place(deferred[idx], &mut placed, &mut edges) {
+                let (j, reach) = deferred[idx];
+                if dist(p, j) <= reach && place(j, reach, &mut placed, &mut edges) {
                     deferred.remove(idx);
-                    progress = true;
+                    just_placed.push(j);
                 } else {
                     idx += 1;
                 }
+            }
+        }
+    }
+    // What still waits takes the anchors there are, in index order, until
+    // nothing more can be attached.
+    let mut deferred: Vec<usize> = deferred.into_iter().map(|(j, _)| j).collect();
+    let mut progress = !deferred.is_empty();
+    while progress {
+        progress = false;
+        let mut idx = 0;
+        while idx < deferred.len() {
+            if place(deferred[idx], f64::INFINITY, &mut placed, &mut edges) {
+                deferred.remove(idx);
+                progress = true;
+            } else {
+                idx += 1;
             }
         }
     }
@@ -153,6 +182,12 @@ pub fn henneberg_minimally_rigid(positions: &[f64], dim: usize) -> Result<Graph,
     }
     Ok(Graph::new(n, edges)?)
 }
+
+/// How much farther than its nearest other agent a deferred agent's anchors
+/// may lie while other agents are still to come (see
+/// [`henneberg_minimally_rigid`]): a grid's deferred first row then hangs on
+/// its neighbours, edges of at most √2 times the spacing.
+pub const DEFERRED_STRETCH: f64 = 2.0;
 
 /// Candidates [`henneberg_anchors`] orders first (by partial selection, so a
 /// step costs O(placed) instead of a sort of every placed agent).
@@ -308,6 +343,29 @@ mod tests {
         // Two agents: one edge.
         let g = henneberg_minimally_rigid(&[0.0, 0.0, 1.0, 1.0], 2).unwrap();
         assert_eq!(g.edges(), &[(0, 1)]);
+    }
+
+    #[test]
+    fn rigidity_henneberg_wide_grids_keep_edges_short_and_no_hub() {
+        // The first row is collinear and waits for the second; retried as
+        // soon as any agent left its line, it hung on that one agent by
+        // edges as long as the row (a hub of degree ≈ cols: a 100-column
+        // grid then diverged within 60 ms at the paper's gains).
+        for (rows, cols, spacing) in [(2, 100, 1.0), (3, 40, 0.5), (5, 60, 2.0)] {
+            let p = grid(rows, cols, spacing).unwrap();
+            let g = henneberg_minimally_rigid(&p, 2).unwrap();
+            assert_minimal_and_infinitesimal(&g, &p, 2);
+            let longest =
+                g.edges().iter().map(|&(i, j)| norm(&sub(point(&p, 2, i), point(&p, 2, j)))).fold(0.0, f64::max);
+            assert!(longest <= 2f64.sqrt() * spacing * (1.0 + 1e-12), "{rows}x{cols}: an edge of {longest}");
+            let mut degree = vec![0usize; g.n()];
+            for &(i, j) in g.edges() {
+                degree[i] += 1;
+                degree[j] += 1;
+            }
+            let hub = degree.iter().max().copied().unwrap();
+            assert!(hub <= 6, "{rows}x{cols}: an agent of degree {hub}");
+        }
     }
 
     #[test]
