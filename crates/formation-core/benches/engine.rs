@@ -52,7 +52,11 @@ fn scaling(c: &mut Criterion) {
 }
 
 /// `Engine::with_threads`: the same runs on 1 and 2 threads (same bytes;
-/// the ratio is the speed-up), N = 1000 and N = 10⁴.
+/// the ratio is the speed-up), N = 1000 and N = 10⁴; and the anchor for
+/// that ratio, `copies/2`: two independent one-thread engines of half the
+/// grid at once, each on its own thread, the same work with nothing shared
+/// (the machine's ceiling for two threads: at N = 10⁴ its memory, not its
+/// cores, sets it).
 fn threads(c: &mut Criterion) {
     let mut group = c.benchmark_group("engine_threads");
     group.sample_size(10);
@@ -69,6 +73,20 @@ fn threads(c: &mut Criterion) {
                 )
             });
         }
+        let half = grid_scenario(rows, cols / 2, horizon);
+        group.bench_with_input(BenchmarkId::new(format!("N{n}"), "copies/2"), &half, |b, s| {
+            b.iter_batched(
+                || [Engine::new(s).unwrap(), Engine::new(s).unwrap()],
+                |mut engines| {
+                    std::thread::scope(|scope| {
+                        for engine in &mut engines {
+                            scope.spawn(move || engine.run(&mut NullSink, &mut |_, _| {}).unwrap());
+                        }
+                    })
+                },
+                BatchSize::PerIteration,
+            )
+        });
     }
     group.finish();
 }
