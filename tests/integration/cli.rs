@@ -160,14 +160,23 @@ fn rigidity_reports_paper_square() {
         .find(|l| l.starts_with("infinitesimally rigid"))
         .unwrap_or_else(|| panic!("no infinitesimal line:\n{}", o.stdout));
     assert!(inf.contains(": true"), "{inf}");
+    // Agents 1 and 3 carry the diagonal: three neighbours each, the first named.
+    let hub = o
+        .stdout
+        .lines()
+        .find(|l| l.starts_with("neighbours per agent"))
+        .unwrap_or_else(|| panic!("no neighbours line:\n{}", o.stdout));
+    assert!(hub.starts_with("neighbours per agent: at most 3 (agent 1), mean 2.50"), "{hub}");
 
-    // The JSON report carries the same number.
+    // The JSON report carries the same numbers.
     let o = run(args!["rigidity", &support::scenario("paper-example2"), "--json"], dir.path(), T);
     o.assert_success("formation rigidity --json");
     let v: serde_json::Value = serde_json::from_str(&o.stdout).unwrap_or_else(|e| panic!("{e}: {}", o.stdout));
     let sigma = v["sigma_min"].as_f64().expect("sigma_min");
     assert!((sigma - expected).abs() < 1e-9, "sigma_min {sigma} vs {expected}");
     assert_eq!(v["infinitesimally_rigid"], true);
+    assert_eq!((v["max_neighbours"].as_u64(), v["max_neighbours_agent"].as_u64()), (Some(3), Some(1)), "{v:#}");
+    assert_eq!(v["mean_neighbours"].as_f64(), Some(2.5));
 }
 
 /// A scenario with a modelled `[network]`: `sim` runs the asynchronous

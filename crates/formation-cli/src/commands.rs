@@ -221,12 +221,28 @@ pub(crate) fn rigidity_cmd(path: &Path, json: bool, set: &[String]) -> Result<()
         _ => (s.graph.clone(), shape.clone()),
     };
     let report = rigidity::rigidity_report(&graph, &shape, s.dim())?;
+    // The largest neighbourhood sets the law's fastest loop (`check`'s
+    // delay margin): a hub is what a sampled law cannot hold.
+    let degree = |i: usize| graph.neighbors(i).len();
+    let hub = (0..graph.n()).max_by_key(|&i| (degree(i), std::cmp::Reverse(i))).unwrap_or(0);
+    let mean = 2.0 * graph.edge_count() as f64 / graph.n().max(1) as f64;
     if json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        let mut v = serde_json::to_value(&report)?;
+        if let Some(map) = v.as_object_mut() {
+            map.insert("max_neighbours".into(), degree(hub).into());
+            map.insert("max_neighbours_agent".into(), (hub + 1).into());
+            map.insert("mean_neighbours".into(), mean.into());
+        }
+        println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }
     let edges: Vec<String> = graph.edges().iter().map(|&(i, j)| format!("({},{})", i + 1, j + 1)).collect();
     println!("graph: {} agents, {} edges {}", report.n, report.edge_count, edges.join(" "));
+    println!(
+        "neighbours per agent: at most {} (agent {}), mean {mean:.2} (the fastest loop `check` names grows with the most)",
+        degree(hub),
+        hub + 1
+    );
     if let Some(r) = report.generically_rigid {
         println!("rigid (pebble game, generic 2-D):   {r}");
     }
