@@ -118,7 +118,7 @@ pub(crate) fn check(path: &Path, set: &[String]) -> Result<()> {
         s.horizon(),
         s.run.as_str()
     );
-    let max_degree = (0..s.agent_count()).map(|i| s.graph.neighbors(i).len()).max().unwrap_or(0);
+    let (_, max_degree) = s.graph.max_degree();
     let gains = s.gains();
     let m = formation_core::delay_robust::predict_margin(&gains, s.control_period(), max_degree);
     let ms = |x: f64| format!("{:.3} ms", x * 1e3);
@@ -223,13 +223,12 @@ pub(crate) fn rigidity_cmd(path: &Path, json: bool, set: &[String]) -> Result<()
     let report = rigidity::rigidity_report(&graph, &shape, s.dim())?;
     // The largest neighbourhood sets the law's fastest loop (`check`'s
     // delay margin): a hub is what a sampled law cannot hold.
-    let degree = |i: usize| graph.neighbors(i).len();
-    let hub = (0..graph.n()).max_by_key(|&i| (degree(i), std::cmp::Reverse(i))).unwrap_or(0);
+    let (hub, most) = graph.max_degree();
     let mean = 2.0 * graph.edge_count() as f64 / graph.n().max(1) as f64;
     if json {
         let mut v = serde_json::to_value(&report)?;
         if let Some(map) = v.as_object_mut() {
-            map.insert("max_neighbours".into(), degree(hub).into());
+            map.insert("max_neighbours".into(), most.into());
             map.insert("max_neighbours_agent".into(), (hub + 1).into());
             map.insert("mean_neighbours".into(), mean.into());
         }
@@ -239,8 +238,7 @@ pub(crate) fn rigidity_cmd(path: &Path, json: bool, set: &[String]) -> Result<()
     let edges: Vec<String> = graph.edges().iter().map(|&(i, j)| format!("({},{})", i + 1, j + 1)).collect();
     println!("graph: {} agents, {} edges {}", report.n, report.edge_count, edges.join(" "));
     println!(
-        "neighbours per agent: at most {} (agent {}), mean {mean:.2} (the fastest loop `check` names grows with the most)",
-        degree(hub),
+        "neighbours per agent: at most {most} (agent {}), mean {mean:.2} (the fastest loop `check` names grows with the most)",
         hub + 1
     );
     if let Some(r) = report.generically_rigid {

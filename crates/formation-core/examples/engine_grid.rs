@@ -7,9 +7,10 @@
 //! untimed; the scenario is validated once).
 //!
 //! With `copies` C > 1 it instead runs C independent one-thread engines of
-//! the grid at once, each on its own thread: perfectly parallel work of the
-//! same kind, the machine's ceiling for what `threads` = C could give (the
-//! `engine_threads/…/copies` bench).
+//! the grid at once, each on its own thread: parallel work of the same
+//! kind with nothing shared, what `threads` = C could give at most (the
+//! `engine_threads/…/copies/2` bench). It prints only the whole runs' time
+//! then (no warm median): compare it with whole runs.
 //!
 //! `cargo run --release -p formation-core --example engine_grid -- [rows] [cols] [horizon_s] [threads] [repeats] [copies]`
 //! (defaults: 25 40 0.02 1 1 1).

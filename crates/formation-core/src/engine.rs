@@ -432,11 +432,9 @@ mod tests {
 
     #[test]
     fn a_wide_grid_holds_its_shape() {
-        // 2 × 100: with a hub of degree ≈ 100 in its default graph (its
-        // first row hung on one agent) the loop was too fast for the 1 ms
-        // period and every value diverged within 61 steps. The strip is
-        // barely rigid (σ* ≈ 0.001), so it holds its start error rather
-        // than closing it within the second.
+        // 2 × 100 (docs/scenario.md: with its first row hung on one agent
+        // it diverged). The strip is barely rigid (σ* ≈ 0.001): it holds its
+        // start error (ADE ≈ 0.035) rather than closing it within the second.
         let text = crate::synthetic::grid(2, 100, 1.0);
         let scenario = Scenario::from_toml(&text, "grid-2x100").unwrap();
         let mut sink = Collect { calc: MetricsCalculator::for_scenario(&scenario, false), rows: Vec::new() };
@@ -444,7 +442,7 @@ mod tests {
         assert_eq!(sink.rows.len(), 1001);
         assert!(sink.rows.iter().all(|r| r.2), "every value finite");
         let ade = worst(&sink.rows, 0.0, 1.0, |m| m.ade);
-        assert!(ade <= 0.1, "ADE over the second: {ade}");
+        assert!(ade <= 0.07, "ADE over the second, at most twice its start: {ade}");
     }
 
     /// Every value of every step, as bits: the states, the broadcast, the

@@ -208,6 +208,19 @@ impl Graph {
         self.neighbors.get(i).map_or(&[], Vec::as_slice)
     }
 
+    /// The vertex with the most neighbours (the first of them) and how many
+    /// it has; `(0, 0)` without vertices. Its loop is a distance law's
+    /// fastest ([`crate::delay_robust::predict_margin`]).
+    pub fn max_degree(&self) -> (usize, usize) {
+        let mut best = (0, 0);
+        for (i, nbrs) in self.neighbors.iter().enumerate() {
+            if nbrs.len() > best.1 {
+                best = (i, nbrs.len());
+            }
+        }
+        best
+    }
+
     /// Indices into [`Graph::edges`] of the edges at vertex `i`, parallel to
     /// [`Graph::neighbors`] (`neighbors(i)[k]` is joined to `i` by edge
     /// `incident_edges(i)[k]`), so a controller can find `d_ij`; empty for an

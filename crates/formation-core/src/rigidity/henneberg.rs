@@ -67,8 +67,9 @@ fn plane_sine(a: &[f64; 3], b: &[f64; 3], c: &[f64; 3]) -> f64 {
 /// `|E|` equals it. An agent that cannot be attached yet (it lies on the line
 /// — in 3-D, the plane — of everything placed so far, as the first row of a
 /// grid does) is deferred; it is attached as soon as anchors no farther than
-/// [`DEFERRED_STRETCH`] times its nearest other agent are there, and at the
-/// end of the pass to whatever anchors there are, in index order. Edges of
+/// twice its distance to its nearest other agent are there, and at the end
+/// of the pass to whatever anchors there are, in index order (docs/scenario.md
+/// says why: a grid's first row no longer hangs on one agent). Edges of
 /// an agent `k` are `(a, k)` with its anchors `a` ascending, agents in the
 /// order they were attached.
 ///
@@ -137,12 +138,9 @@ pub fn henneberg_minimally_rigid(positions: &[f64], dim: usize) -> Result<Graph,
             continue;
         }
         // The agent just placed may have left the line/plane that blocked
-        // the deferred ones within their reach. Attached at once whatever
-        // the distance, the first row of a wide grid hung on the first agent
-        // off its line by edges as long as the row, an agent of degree about
-        // the row's length (a 100-column grid: a loop of 6 000 s⁻¹, unstable
-        // at a 1 ms period). Attaching one may be what another waited for,
-        // so the newly attached are scanned in turn.
+        // the deferred ones within their reach (attached at once whatever
+        // the distance, a wide grid's first row hung on one agent). One
+        // attached may be what another waited for: they are scanned in turn.
         just_placed.push(k);
         while let Some(p) = just_placed.pop() {
             let mut idx = 0;
@@ -187,7 +185,7 @@ pub fn henneberg_minimally_rigid(positions: &[f64], dim: usize) -> Result<Graph,
 /// may lie while other agents are still to come (see
 /// [`henneberg_minimally_rigid`]): a grid's deferred first row then hangs on
 /// its neighbours, edges of at most √2 times the spacing.
-pub const DEFERRED_STRETCH: f64 = 2.0;
+const DEFERRED_STRETCH: f64 = 2.0;
 
 /// Candidates [`henneberg_anchors`] orders first (by partial selection, so a
 /// step costs O(placed) instead of a sort of every placed agent).
@@ -332,10 +330,14 @@ mod tests {
             assert_minimal_and_infinitesimal(&g, &p, 2);
         }
         // A grid has many collinear triples: the nearest anchors must be skipped,
-        // and agents 3, 4 of the first row wait for agent 5 of the second.
+        // and agents 3, 4 of the first row wait for anchors within reach in
+        // the second.
         let p = grid(3, 4, 0.5).unwrap();
         let g = henneberg_minimally_rigid(&p, 2).unwrap();
-        assert_eq!(&g.edges()[..3], &[(0, 1), (0, 4), (1, 4)]);
+        #[rustfmt::skip]
+        let want = [(0, 1), (0, 4), (1, 4), (1, 5), (4, 5), (1, 2), (5, 2), (2, 6), (5, 6), (2, 3), (6, 3),
+            (3, 7), (6, 7), (4, 8), (5, 8), (5, 9), (8, 9), (6, 10), (9, 10), (7, 11), (10, 11)];
+        assert_eq!(g.edges(), &want);
         assert_minimal_and_infinitesimal(&g, &p, 2);
         assert_eq!(g.edge_count(), 21);
         let p = grid(5, 5, 1.0).unwrap();
@@ -347,10 +349,9 @@ mod tests {
 
     #[test]
     fn rigidity_henneberg_wide_grids_keep_edges_short_and_no_hub() {
-        // The first row is collinear and waits for the second; retried as
-        // soon as any agent left its line, it hung on that one agent by
-        // edges as long as the row (a hub of degree ≈ cols: a 100-column
-        // grid then diverged within 60 ms at the paper's gains).
+        // The first row is collinear and waits for the second (retried as
+        // soon as any agent left its line, it hung on that one agent: a hub
+        // of degree ≈ cols, edges as long as the row).
         for (rows, cols, spacing) in [(2, 100, 1.0), (3, 40, 0.5), (5, 60, 2.0)] {
             let p = grid(rows, cols, spacing).unwrap();
             let g = henneberg_minimally_rigid(&p, 2).unwrap();
@@ -366,6 +367,26 @@ mod tests {
             let hub = degree.iter().max().copied().unwrap();
             assert!(hub <= 6, "{rows}x{cols}: an agent of degree {hub}");
         }
+    }
+
+    #[test]
+    fn rigidity_henneberg_deferred_agents_cascade_then_fall_back() {
+        // Agents 1–4 on a line (0-based 0–3), 2 and 3 deferred. Agent 4
+        // comes within 3's reach but 3's other anchor, 1, is out of it;
+        // agent 5 releases 2, out of 3's reach itself; 2 then releases 3,
+        // before agent 6 comes (which takes 3 as an anchor).
+        let p = [-2.0, 0.0, 0.0, 0.0, 2.0, 0.0, 3.0, 0.0, 4.5, 0.5, 1.0, 1.2, 3.0, -1.0];
+        let g = henneberg_minimally_rigid(&p, 2).unwrap();
+        #[rustfmt::skip]
+        let want = [(0, 1), (0, 4), (1, 4), (0, 5), (1, 5), (1, 2), (5, 2), (2, 3), (4, 3), (2, 6), (3, 6)];
+        assert_eq!(g.edges(), &want);
+        assert_minimal_and_infinitesimal(&g, &p, 2);
+        // Nothing ever comes within reach of 2 and 3: they take the
+        // anchors there are at the end.
+        let p = [0.0, 0.0, 1.0, 0.0, 2.0, 0.0, 3.0, 0.0, 0.0, 10.0];
+        let g = henneberg_minimally_rigid(&p, 2).unwrap();
+        assert_eq!(g.edges(), &[(0, 1), (0, 4), (1, 4), (1, 2), (4, 2), (2, 3), (4, 3)]);
+        assert_minimal_and_infinitesimal(&g, &p, 2);
     }
 
     #[test]
