@@ -54,9 +54,9 @@ fn scaling(c: &mut Criterion) {
 /// `Engine::with_threads`: the same runs on 1 and 2 threads (same bytes;
 /// the ratio is the speed-up), N = 1000 and N = 10⁴; and the anchor for
 /// that ratio, `copies/2`: two independent one-thread engines of half the
-/// grid at once, each on its own thread, the same work with nothing shared
-/// (the machine's ceiling for two threads: at N = 10⁴ its memory, not its
-/// cores, sets it).
+/// grid at once, each on its own thread, work of the same kind and size
+/// with nothing shared (about what two threads can give at most on the
+/// machine measured).
 fn threads(c: &mut Criterion) {
     let mut group = c.benchmark_group("engine_threads");
     group.sample_size(10);
