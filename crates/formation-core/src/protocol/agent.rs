@@ -45,9 +45,16 @@ pub struct Taken {
     pub held: Option<Verdict>,
     /// The agent's own state was taken.
     pub own_state: bool,
-    /// A broadcast was taken: the tag it came with (the driver's, e.g. its
-    /// publication instant; `None` for none).
-    pub broadcast: Option<Option<u64>>,
+    /// A broadcast was taken, with the tag it came with.
+    pub broadcast: Option<TakenBroadcast>,
+}
+
+/// A broadcast an input made the agent take.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TakenBroadcast {
+    /// The driver's tag given with it (e.g. its publication instant; `None`
+    /// for none).
+    pub tag: Option<u64>,
 }
 
 impl Taken {
@@ -753,7 +760,7 @@ impl AgentMachine {
         if sender.is_some() && self.sender_of(Process::Leader) == sender {
             let v = self.handle_broadcast(sender, b);
             let mut taken = Taken::of(v);
-            taken.broadcast = v.accepted().then_some(tag);
+            taken.broadcast = v.accepted().then_some(TakenBroadcast { tag });
             return taken;
         }
         if self.intake.held.len() < HELD_BROADCASTS {
@@ -764,12 +771,12 @@ impl AgentMachine {
 
     /// Decides the held broadcasts against the leader now named; the most
     /// severe verdict, and into `taken` the tag of the last one taken.
-    fn decide_held(&mut self, taken: &mut Option<Option<u64>>) -> Option<Verdict> {
+    fn decide_held(&mut self, taken: &mut Option<TakenBroadcast>) -> Option<Verdict> {
         let mut worst: Option<Taken> = None;
         for h in std::mem::take(&mut self.intake.held) {
             let v = self.handle_broadcast(h.sender.as_deref(), &h.broadcast);
             if v.accepted() {
-                *taken = Some(h.tag);
+                *taken = Some(TakenBroadcast { tag: h.tag });
             }
             match &mut worst {
                 Some(w) => w.note(v),

@@ -30,7 +30,7 @@ mod leader;
 mod plant;
 mod slot;
 
-pub use agent::{AgentMachine, AgentOutput, Taken};
+pub use agent::{AgentMachine, AgentOutput, Taken, TakenBroadcast};
 pub use leader::{LeaderMachine, LeaderOutput};
 pub use plant::{JoinVerdict, PlantMachine, PlantOutput, RealtimeCounts, StepError, HISTORY, REALTIME_SETTLE};
 

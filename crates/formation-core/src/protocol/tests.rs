@@ -665,7 +665,7 @@ fn an_agent_takes_broadcasts_only_from_the_leader_the_plant_names() {
     let t = agent.receive_batch(Some("plant"), &batch);
     assert_eq!(t.verdict, Verdict::Accepted);
     assert_eq!(t.held, Some(Verdict::Impostor));
-    assert_eq!(t.broadcast, Some(Some(2)));
+    assert_eq!(t.broadcast, Some(TakenBroadcast { tag: Some(2) }));
     assert!(t.own_state);
     assert_eq!(agent.counters().impostor, 1);
     assert_eq!(agent.sender_of(Process::Leader), Some("leader"));

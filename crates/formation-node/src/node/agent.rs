@@ -14,7 +14,7 @@ use formation_core::messages::{
     SetupReply, StepControls, StepStates, Timing,
 };
 use formation_core::network::Link;
-use formation_core::protocol::{AgentMachine, AgentOutput, FollowsPlant, Machine, Taken};
+use formation_core::protocol::{AgentMachine, AgentOutput, FollowsPlant, Machine, Taken, TakenBroadcast};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use zenoh::pubsub::Publisher;
@@ -502,7 +502,7 @@ fn took(node: &Wire, a: &mut Agent, key: &str, taken: Taken, stamp: Option<Syste
                 a.machine.handle_own_age(age(SystemTime::now(), s));
             }
         }
-        if let Some(tag) = taken.broadcast {
+        if let Some(TakenBroadcast { tag }) = taken.broadcast {
             st.broadcast = stamp_of(tag);
         }
     }
