@@ -617,7 +617,9 @@ fn flags_a_command_cannot_use_are_refused_not_ignored() {
         "lockstep bench --periods",
         "--periods applies to `bench --clock realtime`",
     );
-    for (flag, value) in [("--spin", "100"), ("--repeat", "3"), ("--scenario", "s.toml")] {
+    for (flag, value) in
+        [("--spin", "100"), ("--rt-priority", "10"), ("--cpu", "0"), ("--repeat", "3"), ("--scenario", "s.toml")]
+    {
         refused(args!["bench", flag, value], flag, &format!("{flag} applies to `bench --clock realtime`"));
     }
     refused(

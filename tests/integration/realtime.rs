@@ -481,3 +481,66 @@ fn the_tick_thread_runs_under_sched_fifo_where_allowed_and_is_refused_clearly_wh
     );
     assert!(!refused.join("timeseries.csv").exists(), "refused before the run");
 }
+
+/// `bench --clock realtime` runs its anchors and a real launch and writes
+/// what it measured, with how the plant's tick thread was scheduled; with
+/// `--rt-priority` and `--cpu` the launch's plant and the plant timer's
+/// thread run under SCHED_FIFO, and a process that may not use it is
+/// refused before anything is measured. Shares of ticks on time are the
+/// bench's to report, not asserted here.
+#[test]
+fn the_real_time_bench_measures_a_launch_next_to_its_anchors_scheduled_as_asked() {
+    let dir = support::tempdir();
+    let bench = |json: &Path, extra: &[&str]| {
+        let mut argv: Vec<std::ffi::OsString> = args![
+            "bench",
+            "--clock",
+            "realtime",
+            "--agents",
+            "4",
+            "--periods",
+            "0.005",
+            "--steps",
+            "200",
+            "--json",
+            json
+        ];
+        argv.extend(extra.iter().map(Into::into));
+        support::run(argv, dir.path(), Duration::from_secs(120))
+    };
+    let result = |json: &Path| {
+        let doc = support::read_json(json);
+        let runs = doc["realtime"].as_array().unwrap_or_else(|| panic!("no realtime results: {doc:#}")).clone();
+        assert_eq!(runs.len(), 1, "one (N, period), launched once: {doc:#}");
+        let run = runs[0].clone();
+        assert_eq!((u(&run["agents"]), run["period"].as_f64()), (4, Some(0.005)), "{run:#}");
+        assert_eq!(u(&run["realtime"]["ticks"]), 201, "the launch ran its 200 ticks and the first: {run:#}");
+        for anchor in ["thread", "plant", "tokio"] {
+            let within = run["anchors"][anchor]["within_200us"].as_f64();
+            assert!(within.is_some_and(|w| (0.0..=1.0).contains(&w)), "the {anchor} anchor: {run:#}");
+        }
+        run
+    };
+    let plain = dir.path().join("plain.json");
+    let o = bench(&plain, &[]);
+    o.assert_success("bench --clock realtime");
+    assert!(o.stdout.contains("realtime polygon N =   4 at 5.000 ms:"), "{}", o.stdout);
+    let run = result(&plain);
+    assert!(run["rt_priority"].is_null() && run["cpu"].is_null() && run["spin_us"].is_null(), "{run:#}");
+    if !root_or_skip("the bench under SCHED_FIFO") {
+        return;
+    }
+    let fifo = dir.path().join("fifo.json");
+    bench(&fifo, &["--rt-priority", "10", "--cpu", "0"])
+        .assert_success("bench --clock realtime --rt-priority 10 --cpu 0");
+    let run = result(&fifo);
+    assert_eq!((u(&run["rt_priority"]), u(&run["cpu"])), (10, 0), "{run:#}");
+    let refused = dir.path().join("refused.json");
+    let mut argv = args!["--bounding-set=-sys_nice", support::bin(), "bench", "--clock", "realtime", "--agents", "4"];
+    argv.extend(args!["--periods", "0.005", "--steps", "200", "--rt-priority", "10", "--json", &refused]);
+    let o = Proc::spawn_program("setpriv", argv, dir.path()).finish(Duration::from_secs(30));
+    o.assert_failure("a bench without CAP_SYS_NICE asking for SCHED_FIFO");
+    assert!(o.stderr.contains("--rt-priority 10: this process may not use SCHED_FIFO"), "{}", o.stderr);
+    assert!(!o.stdout.contains("timer"), "refused before any timer ran: {}", o.stdout);
+    assert!(!refused.exists(), "and before any result was written");
+}

@@ -408,6 +408,13 @@ pub(crate) struct BenchArgs {
     /// timer anchor (default 1).
     #[arg(long, value_name = "N")]
     pub(crate) repeat: Option<u32>,
+    /// Realtime: the launches' --rt-priority (see `launch --rt-priority`);
+    /// the plant timer's thread runs at it too.
+    #[arg(long, value_name = "P", value_parser = clap::value_parser!(u8).range(1..=99))]
+    pub(crate) rt_priority: Option<u8>,
+    /// Realtime: the launches' --cpu; the plant timer's thread runs there too.
+    #[arg(long, value_name = "N")]
+    pub(crate) cpu: Option<usize>,
     /// Realtime: the launches' --spin, µs (see `launch --spin`).
     #[arg(long, value_name = "US", value_parser = clap::value_parser!(u64).range(1..=1000))]
     pub(crate) spin: Option<u64>,
@@ -842,7 +849,11 @@ mod tests {
             "delay-max hold-ade horizon jitter keep-delays latency loss out param param-range pos-range runs \
              seed set success-ade success-sigma threads vel-range",
         ),
-        ("bench", "agents agents-per-process clock connect iterations json mode periods repeat scenario spin steps zenoh-config"),
+        (
+            "bench",
+            "agents agents-per-process clock connect cpu iterations json mode periods repeat rt-priority scenario spin \
+             steps zenoh-config",
+        ),
         ("certs", "agents force out router"),
         ("bench-pong", "connect endpoint exit-with-parent listen mode run zenoh-config"),
         ("record", "connect connect-timeout endpoint listen mode out run zenoh-config"),

@@ -401,7 +401,11 @@ pub(crate) fn bench_cmd(a: &BenchArgs) -> Result<()> {
         periods: a.periods.clone(),
         scenario: a.scenario.clone(),
         repeat: a.repeat,
-        spin: a.spin,
+        tick: formation_runtime::node::TickThread {
+            rt_priority: a.rt_priority,
+            cpu: a.cpu,
+            spin: a.spin.map(std::time::Duration::from_micros),
+        },
     };
     // Real time: how many launches exited 0, and how many next to a timer that held 98 %.
     let mut runs = (0u32, 0u32, 0u32, 0u32);

@@ -215,20 +215,29 @@ pub enum TickTimer {
 }
 
 /// How late each of `ticks` ticks of `period` woke under `timer`, s: the
-/// anchor of `bench --clock realtime`, measured in the same run.
-pub fn tick_lateness(timer: TickTimer, period: Duration, ticks: u32) -> Result<Vec<f64>, BenchError> {
+/// anchor of `bench --clock realtime`, measured in the same run. The
+/// [`TickTimer::ThreadLowSlack`] thread is scheduled as `sched` says (the
+/// plant's `--rt-priority` and `--cpu`; refused as the plant would be).
+pub fn tick_lateness(
+    timer: TickTimer,
+    period: Duration,
+    ticks: u32,
+    sched: crate::node::TickThread,
+) -> Result<Vec<f64>, BenchError> {
     let late = match timer {
         TickTimer::Thread | TickTimer::ThreadLowSlack => {
             let slack = if timer == TickTimer::Thread { 50_000 } else { crate::node::TICK_TIMER_SLACK };
+            let sched = if timer == TickTimer::Thread { Default::default() } else { sched };
             std::thread::scope(|scope| {
                 scope
                     .spawn(|| {
+                        sched.apply().map_err(BenchError::Refused)?;
                         crate::node::set_timer_slack(slack);
-                        thread_ticks(period, ticks)
+                        Ok::<_, BenchError>(thread_ticks(period, ticks))
                     })
                     .join()
                     .expect("the timer thread does not panic")
-            })
+            })?
         }
         TickTimer::Tokio => {
             let rt = tokio::runtime::Builder::new_multi_thread()

@@ -8,6 +8,7 @@ use super::{lockstep_scenario, ping, polygon_scenario_at, tick_lateness};
 use super::{BenchError, RoundTrip, TickTimer, POLYGON_MAX_AGENTS};
 use crate::keys::RunId;
 use crate::net::free_loopback_endpoint;
+use crate::node::TickThread;
 use crate::output::{self, Quantiles, Realtime};
 use crate::session::{ConfigFile, Mode, ZenohOptions};
 use formation_core::messages::Clock;
@@ -47,8 +48,11 @@ pub struct BenchRequest {
     pub scenario: Option<PathBuf>,
     /// Realtime: launches of each workload, each after its own timer anchor (default 1).
     pub repeat: Option<u32>,
-    /// Realtime: the launches' `--spin`, µs.
-    pub spin: Option<u64>,
+    /// Realtime: how the launches' plant runs its tick thread (`--rt-priority`,
+    /// `--cpu`, `--spin`); the plant-timer anchor's thread is scheduled the
+    /// same way (it does not spin), so that the run is compared with what
+    /// its own tick thread could do.
+    pub tick: TickThread,
 }
 
 /// One lockstep launch, measured.
@@ -147,7 +151,9 @@ pub fn run(request: &BenchRequest, report: &mut dyn FnMut(Measured<'_>)) -> Resu
     let realtime_only = [
         ("--scenario", request.scenario.is_some()),
         ("--repeat", request.repeat.is_some()),
-        ("--spin", request.spin.is_some()),
+        ("--rt-priority", request.tick.rt_priority.is_some()),
+        ("--cpu", request.tick.cpu.is_some()),
+        ("--spin", request.tick.spin.is_some()),
     ];
     if let Some((flag, _)) = realtime_only.iter().find(|(_, given)| *given) {
         return Err(refused(format!("{flag} applies to `bench --clock realtime`: a lockstep step has no tick")));
@@ -318,6 +324,13 @@ fn realtime(request: &BenchRequest, periods: &[f64], report: &mut dyn FnMut(Meas
     if repeat == 0 {
         return Err(refused("--repeat: at least 1".into()));
     }
+    // The plant timer's thread as the plant's tick thread, without the spin;
+    // one the process may not schedule so is refused before anything runs.
+    let anchor_sched = TickThread { spin: None, ..request.tick };
+    if anchor_sched.any() {
+        std::thread::scope(|s| s.spawn(|| anchor_sched.apply()).join().expect("apply does not panic"))
+            .map_err(refused)?;
+    }
     let ticks32 = u32::try_from(ticks).map_err(|e| refused(format!("--steps: too many ticks: {e}")))?;
     let dir = std::env::temp_dir().join(format!("formation-bench-rt-{}", std::process::id()));
     std::fs::create_dir_all(&dir).map_err(io(format!("{}: cannot create", dir.display())))?;
@@ -358,7 +371,7 @@ fn realtime(request: &BenchRequest, periods: &[f64], report: &mut dyn FnMut(Meas
             }
             let mut anchor = f64::NAN;
             for (name, timer) in timers {
-                let mut late = tick_lateness(timer, dt, ticks32.min(2000))?;
+                let mut late = tick_lateness(timer, dt, ticks32.min(2000), anchor_sched)?;
                 let within = late.iter().filter(|&&l| l <= 200e-6).count() as f64 / late.len().max(1) as f64;
                 if timer == TickTimer::ThreadLowSlack {
                     anchor = within;
@@ -373,9 +386,7 @@ fn realtime(request: &BenchRequest, periods: &[f64], report: &mut dyn FnMut(Meas
                 .args(["launch", &w.path.display().to_string(), "--out", &out.display().to_string()])
                 .args(["--run", &format!("bench-rt-{}-{}-{r}", std::process::id(), w.agents), "--clock", "realtime"])
                 .args(["--endpoint", &free_loopback_endpoint()?, "--no-plot"]);
-            if let Some(us) = request.spin {
-                launch.args(["--spin", &us.to_string()]);
-            }
+            launch.args(request.tick.args());
             let status = launch.stdout(Stdio::null()).stderr(Stdio::null()).status().map_err(io("running launch"))?;
             let summary = output::read_summary(&out)?
                 .ok_or_else(|| BenchError::Failed(format!("{}: no summary.json", out.display())))?;
@@ -401,7 +412,9 @@ fn realtime(request: &BenchRequest, periods: &[f64], report: &mut dyn FnMut(Meas
                 "workload": w.name,
                 "agents": w.agents,
                 "period": w.period,
-                "spin_us": request.spin,
+                "rt_priority": request.tick.rt_priority,
+                "cpu": request.tick.cpu,
+                "spin_us": request.tick.spin.map(|s| s.as_micros() as u64),
                 "within_200us": within,
                 "timer_within_200us": anchor,
                 "points_behind_timer": (anchor - within) * 100.0,
@@ -438,7 +451,7 @@ mod tests {
             periods: None,
             scenario: None,
             repeat: None,
-            spin: None,
+            tick: TickThread::default(),
         }
     }
 
@@ -463,8 +476,14 @@ mod tests {
         assert_eq!(m, "--periods: give one period, or one per --agents entry (3 given for 2 agent counts)");
         let m = refusal(&BenchRequest { periods: Some(vec![0.001, -1.0]), ..rt });
         assert_eq!(m, "--periods: -1 is not a positive number of seconds");
-        let m = refusal(&BenchRequest { spin: Some(100), ..request(Clock::Lockstep) });
-        assert!(m.starts_with("--spin applies to `bench --clock realtime`"), "{m}");
+        for (tick, flag) in [
+            (TickThread { rt_priority: Some(10), ..Default::default() }, "--rt-priority"),
+            (TickThread { cpu: Some(0), ..Default::default() }, "--cpu"),
+            (TickThread { spin: Some(Duration::from_micros(100)), ..Default::default() }, "--spin"),
+        ] {
+            let m = refusal(&BenchRequest { tick, ..request(Clock::Lockstep) });
+            assert!(m.starts_with(&format!("{flag} applies to `bench --clock realtime`")), "{m}");
+        }
         let m = refusal(&BenchRequest { repeat: Some(0), ..request(Clock::Realtime) });
         assert_eq!(m, "--repeat: at least 1");
         let m = refusal(&BenchRequest {
