@@ -110,6 +110,8 @@ fn assert_account_adds_up(out: &Path, summary: &Value) {
     assert_eq!(rt["schedule_held"].as_bool(), Some(held), "{rt}");
     let lateness = &rt["tick_lateness"];
     assert!(f(&lateness["p50"]) >= 0.0 && f(&lateness["p50"]) <= f(&lateness["max"]), "{lateness}");
+    // The host's part: Linux reports its CPU steal, a share of the run's CPU time.
+    assert!(rt["cpu_steal"].as_f64().is_some_and(|s| (0.0..=1.0).contains(&s)), "{rt}");
     // Who was late: the slowest input is the largest p99 of any agent's.
     let by_agent = rt["input_age_by_agent"].as_array().unwrap();
     assert_eq!(by_agent.len(), rt["zero_control"].as_array().unwrap().len(), "one entry per agent: {rt}");
@@ -516,8 +518,10 @@ fn the_real_time_bench_measures_a_launch_next_to_its_anchors_scheduled_as_asked(
         assert_eq!((u(&run["agents"]), run["period"].as_f64()), (4, Some(0.005)), "{run:#}");
         assert_eq!(u(&run["realtime"]["ticks"]), 201, "the launch ran its 200 ticks and the first: {run:#}");
         for anchor in ["thread", "plant", "tokio"] {
-            let within = run["anchors"][anchor]["within_200us"].as_f64();
-            assert!(within.is_some_and(|w| (0.0..=1.0).contains(&w)), "the {anchor} anchor: {run:#}");
+            for share in ["within_200us", "cpu_steal"] {
+                let v = run["anchors"][anchor][share].as_f64();
+                assert!(v.is_some_and(|v| (0.0..=1.0).contains(&v)), "the {anchor} anchor's {share}: {run:#}");
+            }
         }
         run
     };

@@ -383,6 +383,11 @@ pub(crate) fn bench_pong(net: &NetArgs, child: &ChildArgs) -> Result<()> {
     Ok(())
 }
 
+/// A bench line's CPU steal, where the machine reports it.
+fn steal_said(steal: Option<f64>) -> String {
+    steal.map_or_else(String::new, |s| format!(", CPU steal {:.1} %", s * 100.0))
+}
+
 /// `formation bench`: the lockstep or the real-time benchmark
 /// (`formation_runtime::bench::run`), each result printed as it comes.
 pub(crate) fn bench_cmd(a: &BenchArgs) -> Result<()> {
@@ -422,13 +427,14 @@ pub(crate) fn bench_cmd(a: &BenchArgs) -> Result<()> {
             "lockstep N = {:>3}, {} per process: {:8.1} us per step = {:.2} round trips = {:.0} steps/s ({} steps)",
             r.agents, r.agents_per_process, r.step_us, r.round_trips, r.steps_per_second, r.steps,
         ),
-        Measured::Timer { name, period, within_200us, lateness: q } => println!(
-            "timer {name:>6} at {:.3} ms: {:5.1} % of ticks within 200 us, lateness p50 {:.0} us, p99 {:.0} us, max {:.0} us",
+        Measured::Timer { name, period, within_200us, lateness: q, steal } => println!(
+            "timer {name:>6} at {:.3} ms: {:5.1} % of ticks within 200 us, lateness p50 {:.0} us, p99 {:.0} us, max {:.0} us{}",
             period * 1e3,
             within_200us * 100.0,
             q.p50.unwrap_or(f64::NAN) * 1e6,
             q.p99.unwrap_or(f64::NAN) * 1e6,
-            q.max.unwrap_or(f64::NAN) * 1e6
+            q.max.unwrap_or(f64::NAN) * 1e6,
+            steal_said(steal)
         ),
         Measured::Realtime { workload, agents: n, period, within_200us, timer_within_200us: anchor, realtime: rt, failure } => {
             let l = &rt.tick_lateness;
@@ -439,7 +445,7 @@ pub(crate) fn bench_cmd(a: &BenchArgs) -> Result<()> {
                 runs.3 += u32::from(failure.is_none());
             }
             println!(
-                "realtime {workload} N = {n:>3} at {:.3} ms: {:5.1} % of ticks within 200 us ({:+.2} points against the plant timer's {:.1} %), lateness p50 {:.0} us, p99 {:.0} us, max {:.0} us, {} of {} ticks overran a period{}",
+                "realtime {workload} N = {n:>3} at {:.3} ms: {:5.1} % of ticks within 200 us ({:+.2} points against the plant timer's {:.1} %), lateness p50 {:.0} us, p99 {:.0} us, max {:.0} us, {} of {} ticks overran a period{}{}",
                 period * 1e3,
                 within_200us * 100.0,
                 (within_200us - anchor) * 100.0,
@@ -449,6 +455,7 @@ pub(crate) fn bench_cmd(a: &BenchArgs) -> Result<()> {
                 l.max.unwrap_or(f64::NAN) * 1e6,
                 rt.ticks_overrun,
                 rt.ticks,
+                steal_said(rt.cpu_steal),
                 failure.map_or_else(String::new, |f| format!(" (the run failed: {f})"))
             );
         }

@@ -199,6 +199,12 @@ pub struct Realtime {
     /// plant's own ticks were not (`None` before any input was used).
     #[serde(default)]
     pub slowest_input: Option<SlowestInput>,
+    /// The share of the machine's CPU time, over the ticking, that the
+    /// hypervisor ran something else while its CPUs were ready (Linux's
+    /// steal, /proc/stat): a late tick on a virtual machine with steal is
+    /// the host's. `None` where unknown.
+    #[serde(default)]
+    pub cpu_steal: Option<f64>,
 }
 
 /// The slowest input of a real-time run: which agent, which link, how old.
@@ -615,6 +621,7 @@ mod tests {
             injected: Some(Injected { arrived: 10, dropped: 1, delayed: 9 }),
             input_age_by_agent: vec![],
             slowest_input: Some(SlowestInput { agent: 2, input: "control".into(), p99: 3e-4 }),
+            cpu_steal: Some(0.02),
         };
         let file = SummaryFile {
             realtime: Some(realtime.clone()),

@@ -316,8 +316,11 @@ pub enum NodeError {
         keys: Vec<String>,
     },
     /// A real-time run whose plant could not keep to the wall clock.
-    #[error("real time not held: the plant's own ticks were late: {overrun} of {ticks} ticks started more than one control period late, more than --overrun-limit {limit} allows (tick lateness p99 {:.3} ms; the slowest input: {slowest}); use a longer control period or a less loaded machine", p99 * 1e3)]
+    #[error("real time not held: the plant's own ticks were late: {overrun} of {ticks} ticks started more than one control period late, more than --overrun-limit {limit} allows (tick lateness p99 {:.3} ms; the slowest input: {slowest}{}); use a longer control period or a less loaded machine", p99 * 1e3, steal.map_or_else(String::new, |s| format!("; CPU steal {:.1} %: the host ran something else while this machine's CPUs were ready for that share of the run", s * 100.0)))]
     ScheduleNotHeld {
+        /// The share of the machine's CPU time the hypervisor took over the
+        /// ticking, where known.
+        steal: Option<f64>,
         /// The input with the largest p99 age, said.
         slowest: String,
         /// Ticks more than a period late.
@@ -1091,12 +1094,74 @@ pub fn set_timer_slack(ns: u64) {
     let _ = ns;
 }
 
+/// The machine's CPU time so far, in ticks, from `/proc/stat`'s `cpu` line:
+/// all of it and the part the hypervisor ran something else while this
+/// machine's CPUs were ready to run (steal). Two readings give the share
+/// stolen between them, which says whether a late tick was the host's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CpuTicks {
+    steal: u64,
+    total: u64,
+}
+
+impl CpuTicks {
+    /// Now; `None` where there is no `/proc/stat` or it has no steal field
+    /// (not Linux, or a kernel before 2.6.11).
+    pub fn read() -> Option<Self> {
+        std::fs::File::open("/proc/stat").ok().and_then(Self::parse)
+    }
+
+    /// From a `/proc/stat`'s text.
+    fn parse(r: impl std::io::Read) -> Option<Self> {
+        use procfs_core::FromReadSI;
+        // The share is a ratio of ticks: the tick rate, boot time and page
+        // size the parser asks for are not used.
+        let info = procfs_core::ExplicitSystemInfo {
+            boot_time_secs: 0,
+            ticks_per_second: 100,
+            page_size: 4096,
+            is_little_endian: cfg!(target_endian = "little"),
+        };
+        let t = procfs_core::KernelStats::from_read(r, &info).ok()?.total;
+        let steal = t.steal?;
+        // guest and guest_nice are counted in user and nice already.
+        let rest = [t.iowait, t.irq, t.softirq].iter().map(|v| v.unwrap_or(0)).sum::<u64>();
+        Some(Self { steal, total: t.user + t.nice + t.system + t.idle + rest + steal })
+    }
+
+    /// The share of the CPU time from `self` to `later` that was stolen
+    /// (`None` when no tick passed).
+    pub fn steal_share_until(&self, later: &Self) -> Option<f64> {
+        let total = later.total.checked_sub(self.total).filter(|&t| t > 0)?;
+        Some(later.steal.saturating_sub(self.steal) as f64 / total as f64)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::inbox::Inbox;
     use super::*;
     use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
     use std::thread::ThreadId;
+
+    #[test]
+    fn cpu_steal_is_the_stolen_share_of_all_ticks_between_two_readings() {
+        let stat = |user: u64, idle: u64, steal: u64| {
+            format!(
+                "cpu  {user} 5 20 {idle} 3 0 2 {steal} 7 0\ncpu0 1 0 0 1 0 0 0 0 0 0\nctxt 10\nbtime 1\nprocesses 2\n"
+            )
+        };
+        let a = CpuTicks::parse(stat(100, 800, 10).as_bytes()).expect("a /proc/stat with steal");
+        assert_eq!(a, CpuTicks { steal: 10, total: 100 + 5 + 20 + 800 + 3 + 2 + 10 });
+        let b = CpuTicks::parse(stat(130, 860, 20).as_bytes()).unwrap();
+        assert_eq!(a.steal_share_until(&b), Some(0.1), "10 of 100 ticks stolen");
+        assert_eq!(a.steal_share_until(&a), None, "no tick passed");
+        assert_eq!(CpuTicks::parse("cpu  1 2 3 4\nctxt 1\nbtime 1\nprocesses 1\n".as_bytes()), None, "no steal field");
+        assert_eq!(CpuTicks::parse("garbage".as_bytes()), None);
+        if std::path::Path::new("/proc/stat").exists() {
+            assert!(CpuTicks::read().is_some(), "this Linux has a steal field");
+        }
+    }
 
     /// What the test sees of the state the driver runs.
     #[derive(Default)]

@@ -141,6 +141,7 @@ pub fn run_plant(
             limit: rt.overrun_limit,
             slowest: rt.slowest_input.as_ref().map_or_else(|| "no input was used".into(), |s| s.to_string()),
             p99: rt.tick_lateness.p99.unwrap_or(f64::NAN),
+            steal: rt.cpu_steal,
         }),
         // An agent none of whose controls ever reached the plant was not in
         // the loop at all: the run is not the run it claims to be.
@@ -661,6 +662,8 @@ struct RealtimeTrace {
     /// Per agent: its input ages (the run's are all agents' together).
     by_agent: Vec<AgentAges>,
     injected: Option<crate::output::Injected>,
+    /// The machine's CPU steal over the ticking, where known.
+    steal: Option<f64>,
 }
 
 /// One agent's input ages of a real-time run, s.
@@ -694,6 +697,7 @@ impl RealtimeTrace {
             pending: vec![None; agents],
             by_agent: vec![AgentAges::default(); agents],
             injected: None,
+            steal: None,
         }
     }
 
@@ -785,6 +789,7 @@ impl RealtimeTrace {
             injected: self.injected.clone(),
             slowest_input: output::SlowestInput::of(&by_agent),
             input_age_by_agent: by_agent,
+            cpu_steal: self.steal,
         }
     }
 }
@@ -887,6 +892,7 @@ fn realtime_loop(
     let (spare, spare_rx) = mpsc::channel();
     let steps = machine.steps();
     let cpu_before = thread_cpu();
+    let machine_before = super::CpuTicks::read();
     let start = Instant::now();
     let mut account = TickAccount::default();
     let status: (&Wire, &Publisher<'_>) = (&c.node, &c.status_pub);
@@ -905,6 +911,10 @@ fn realtime_loop(
         ticked.and(recorded)
     });
     let wall = start.elapsed().as_secs_f64();
+    trace.steal = machine_before.zip(super::CpuTicks::read()).and_then(|(a, b)| a.steal_share_until(&b));
+    if let Some(steal) = trace.steal {
+        tracing::info!(steal, "plant: the machine's CPU steal over the ticks (the host's, not this run's)");
+    }
     if let (Some(a), Some(b)) = (cpu_before, thread_cpu()) {
         tracing::info!(
             cpu_s = b - a,

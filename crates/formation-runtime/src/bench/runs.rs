@@ -8,7 +8,7 @@ use super::{lockstep_scenario, ping, polygon_scenario_at, tick_lateness};
 use super::{BenchError, RoundTrip, TickTimer, POLYGON_MAX_AGENTS};
 use crate::keys::RunId;
 use crate::net::free_loopback_endpoint;
-use crate::node::TickThread;
+use crate::node::{CpuTicks, TickThread};
 use crate::output::{self, Quantiles, Realtime};
 use crate::session::{ConfigFile, Mode, ZenohOptions};
 use formation_core::messages::Clock;
@@ -94,6 +94,8 @@ pub enum Measured<'a> {
         within_200us: f64,
         /// How late the ticks woke, s.
         lateness: &'a Quantiles,
+        /// The machine's CPU steal meanwhile, where known.
+        steal: Option<f64>,
     },
     /// One real-time launch.
     Realtime {
@@ -371,14 +373,19 @@ fn realtime(request: &BenchRequest, periods: &[f64], report: &mut dyn FnMut(Meas
             }
             let mut anchor = f64::NAN;
             for (name, timer) in timers {
+                let before = CpuTicks::read();
                 let mut late = tick_lateness(timer, dt, ticks32.min(2000), anchor_sched)?;
+                let steal = before.zip(CpuTicks::read()).and_then(|(a, b)| a.steal_share_until(&b));
                 let within = late.iter().filter(|&&l| l <= 200e-6).count() as f64 / late.len().max(1) as f64;
                 if timer == TickTimer::ThreadLowSlack {
                     anchor = within;
                 }
                 let q = Quantiles::of(&mut late);
-                report(Measured::Timer { name, period: w.period, within_200us: within, lateness: &q });
-                anchors.insert(name.into(), serde_json::json!({ "within_200us": within, "lateness": q }));
+                report(Measured::Timer { name, period: w.period, within_200us: within, lateness: &q, steal });
+                anchors.insert(
+                    name.into(),
+                    serde_json::json!({ "within_200us": within, "lateness": q, "cpu_steal": steal }),
+                );
             }
             let out = dir.join(format!("run-{}-{r}", w.agents));
             let mut launch = Command::new(&request.exe);
