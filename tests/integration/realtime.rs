@@ -233,7 +233,10 @@ fn a_control_period_the_machine_cannot_hold_fails_the_run_and_says_so() {
     assert!(!rt["schedule_held"].as_bool().unwrap(), "{rt}");
     assert_eq!(f(&rt["overrun_limit"]), 0.01, "the default limit: {rt}");
     assert!(u(&rt["ticks_overrun"]) * 100 > u(&rt["ticks"]), "{rt}");
-    assert!(summary["failure"].as_str().unwrap().contains("real time not held"), "{summary}");
+    let failure = summary["failure"].as_str().unwrap();
+    assert!(failure.contains("real time not held"), "{summary}");
+    // And whether the host took its part, which Linux counts.
+    assert!(failure.contains("CPU steal"), "{failure}");
     // Nothing recorded is lost: every tick's row is there.
     assert_account_adds_up(&out, &summary);
 }
@@ -455,6 +458,8 @@ fn the_tick_thread_runs_under_sched_fifo_where_allowed_and_is_refused_clearly_wh
     );
     let summary = support::read_json(&out.join("summary.json"));
     assert_eq!(u(&summary["realtime"]["ticks"]), 101, "every tick of 0.5 s at 5 ms: {summary:#}");
+    let tick = &summary["realtime"]["tick_thread"];
+    assert_eq!((u(&tick["rt_priority"]), u(&tick["cpu"]), u(&tick["spin_us"])), (10, 0, 100), "{summary:#}");
     let refused = dir.path().join("refused");
     let o = Proc::spawn_program(
         "setpriv",
@@ -485,7 +490,7 @@ fn the_tick_thread_runs_under_sched_fifo_where_allowed_and_is_refused_clearly_wh
 }
 
 /// `bench --clock realtime` runs its anchors and a real launch and writes
-/// what it measured, with how the plant's tick thread was scheduled; with
+/// what it measured, with how the plant said its tick thread ran; with
 /// `--rt-priority` and `--cpu` the launch's plant and the plant timer's
 /// thread run under SCHED_FIFO, and a process that may not use it is
 /// refused before anything is measured. Shares of ticks on time are the
@@ -530,7 +535,8 @@ fn the_real_time_bench_measures_a_launch_next_to_its_anchors_scheduled_as_asked(
     o.assert_success("bench --clock realtime");
     assert!(o.stdout.contains("realtime polygon N =   4 at 5.000 ms:"), "{}", o.stdout);
     let run = result(&plain);
-    assert!(run["rt_priority"].is_null() && run["cpu"].is_null() && run["spin_us"].is_null(), "{run:#}");
+    let tick = &run["realtime"]["tick_thread"];
+    assert!(tick["rt_priority"].is_null() && tick["cpu"].is_null() && tick["spin_us"].is_null(), "{run:#}");
     if !root_or_skip("the bench under SCHED_FIFO") {
         return;
     }
@@ -538,7 +544,8 @@ fn the_real_time_bench_measures_a_launch_next_to_its_anchors_scheduled_as_asked(
     bench(&fifo, &["--rt-priority", "10", "--cpu", "0"])
         .assert_success("bench --clock realtime --rt-priority 10 --cpu 0");
     let run = result(&fifo);
-    assert_eq!((u(&run["rt_priority"]), u(&run["cpu"])), (10, 0), "{run:#}");
+    let tick = &run["realtime"]["tick_thread"];
+    assert_eq!((u(&tick["rt_priority"]), u(&tick["cpu"])), (10, 0), "the launch's plant ran so: {run:#}");
     let refused = dir.path().join("refused.json");
     let mut argv = args!["--bounding-set=-sys_nice", support::bin(), "bench", "--clock", "realtime", "--agents", "4"];
     argv.extend(args!["--periods", "0.005", "--steps", "200", "--rt-priority", "10", "--json", &refused]);

@@ -56,7 +56,7 @@ pub use table::csv_header;
 
 pub use summary::{
     read_summary, write_summary, ControllerSettings, DropCounters, Injected, InputAges, Integrity, Performance,
-    Quantiles, Realtime, RunSettings, RunSummary, SlowestInput, SummaryFile, DEFAULT_OVERRUN_LIMIT,
+    Quantiles, Realtime, RunSettings, RunSummary, SlowestInput, SummaryFile, TickScheduling, DEFAULT_OVERRUN_LIMIT,
 };
 
 /// The open `timeseries.csv` of a recorder.

@@ -205,6 +205,22 @@ pub struct Realtime {
     /// the host's. `None` where unknown.
     #[serde(default)]
     pub cpu_steal: Option<f64>,
+    /// How the plant's tick thread ran (`--rt-priority`, `--cpu`, `--spin`,
+    /// as applied: a plant that cannot apply them refuses to start).
+    #[serde(default)]
+    pub tick_thread: TickScheduling,
+}
+
+/// How a real-time plant's tick thread was scheduled; `None`: as the OS
+/// schedules any thread.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TickScheduling {
+    /// Its SCHED_FIFO priority.
+    pub rt_priority: Option<u8>,
+    /// The CPU it was pinned to.
+    pub cpu: Option<usize>,
+    /// How long before each tick it spun instead of sleeping, µs.
+    pub spin_us: Option<u64>,
 }
 
 /// The slowest input of a real-time run: which agent, which link, how old.
@@ -622,6 +638,7 @@ mod tests {
             input_age_by_agent: vec![],
             slowest_input: Some(SlowestInput { agent: 2, input: "control".into(), p99: 3e-4 }),
             cpu_steal: Some(0.02),
+            tick_thread: TickScheduling { rt_priority: Some(50), cpu: Some(1), spin_us: None },
         };
         let file = SummaryFile {
             realtime: Some(realtime.clone()),

@@ -217,7 +217,7 @@ pub enum TickTimer {
 /// How late each of `ticks` ticks of `period` woke under `timer`, s: the
 /// anchor of `bench --clock realtime`, measured in the same run. The
 /// [`TickTimer::ThreadLowSlack`] thread is scheduled as `sched` says (the
-/// plant's `--rt-priority` and `--cpu`; refused as the plant would be).
+/// plant's `--rt-priority` and `--cpu`, the memory left unlocked).
 pub fn tick_lateness(
     timer: TickTimer,
     period: Duration,
@@ -231,7 +231,7 @@ pub fn tick_lateness(
             std::thread::scope(|scope| {
                 scope
                     .spawn(|| {
-                        sched.apply().map_err(BenchError::Refused)?;
+                        sched.apply_to_thread().map_err(BenchError::Refused)?;
                         crate::node::set_timer_slack(slack);
                         Ok::<_, BenchError>(thread_ticks(period, ticks))
                     })

@@ -104,6 +104,29 @@ impl TickThread {
         self.rt_priority.is_some() || self.cpu.is_some() || self.spin.is_some()
     }
 
+    /// What it asks, as `summary.json` says it.
+    pub fn scheduling(&self) -> formation_output::TickScheduling {
+        formation_output::TickScheduling {
+            rt_priority: self.rt_priority,
+            cpu: self.cpu,
+            spin_us: self.spin.map(|s| s.as_micros() as u64),
+        }
+    }
+
+    /// Whether this process may run a thread so, or why not: applies it to a
+    /// scratch thread, then unlocks the process's memory again (the lock is
+    /// the process's, not the thread's).
+    pub fn check(&self) -> Result<(), String> {
+        std::thread::scope(|s| s.spawn(|| self.apply()).join()).map_err(|_| "the check panicked".to_string())??;
+        #[cfg(target_os = "linux")]
+        if self.rt_priority.is_some() {
+            if let Err(e) = nix::sys::mman::munlockall() {
+                tracing::warn!("the process's memory stays locked: {e}");
+            }
+        }
+        Ok(())
+    }
+
     /// How long before each tick the thread stops sleeping (zero: it sleeps to the tick).
     pub fn spin(&self) -> Duration {
         self.spin.unwrap_or(Duration::ZERO)
@@ -134,20 +157,40 @@ impl TickThread {
         }
     }
 
-    /// Applies it to the calling thread; what was done (for the log), or
-    /// why it cannot be, naming the flag and what the process lacks.
+    /// Applies it to the calling thread and locks the process's memory;
+    /// what was done (for the log), or why it cannot be, naming the flag
+    /// and what the process lacks.
     pub fn apply(&self) -> Result<Vec<String>, String> {
+        let mut done = self.apply_to_thread()?;
+        #[cfg(target_os = "linux")]
+        if let Some(p) = self.rt_priority {
+            use nix::sys::mman::{mlockall, MlockAllFlags};
+            mlockall(MlockAllFlags::MCL_CURRENT | MlockAllFlags::MCL_FUTURE).map_err(|e| {
+                format!(
+                    "--rt-priority {p}: the process's memory cannot be locked ({e}): it needs CAP_IPC_LOCK or an \
+                     RLIMIT_MEMLOCK above its size (`ulimit -l`)"
+                )
+            })?;
+            if let Some(last) = done.last_mut() {
+                last.push_str(", memory locked");
+            }
+        }
+        Ok(done)
+    }
+
+    /// [`TickThread::apply`] without the memory lock: the calling thread's
+    /// CPU and policy only.
+    pub fn apply_to_thread(&self) -> Result<Vec<String>, String> {
         let mut done = Vec::new();
         #[cfg(target_os = "linux")]
         {
-            use nix::sys::mman::{mlockall, MlockAllFlags};
             use thread_priority::unix::{
                 set_thread_priority_and_policy, thread_native_id, RealtimeThreadSchedulePolicy, ThreadSchedulePolicy,
             };
             use thread_priority::{ThreadPriority, ThreadPriorityValue};
             if let Some(cpu) = self.cpu {
                 let mut set = nix::sched::CpuSet::new();
-                set.set(cpu).map_err(|e| format!("--cpu {cpu}: {e}"))?;
+                set.set(cpu).map_err(|e| format!("--cpu {cpu}: no such CPU ({e})"))?;
                 nix::sched::sched_setaffinity(nix::unistd::Pid::from_raw(0), &set)
                     .map_err(|e| format!("--cpu {cpu}: this machine does not let the thread run there ({e})"))?;
                 done.push(format!("pinned to CPU {cpu}"));
@@ -167,13 +210,7 @@ impl TickThread {
                              (`ulimit -r`, /etc/security/limits.conf); docs/realtime.md"
                         )
                     })?;
-                mlockall(MlockAllFlags::MCL_CURRENT | MlockAllFlags::MCL_FUTURE).map_err(|e| {
-                    format!(
-                        "--rt-priority {p}: the process's memory cannot be locked ({e}): it needs CAP_IPC_LOCK or \
-                         an RLIMIT_MEMLOCK above its size (`ulimit -l`)"
-                    )
-                })?;
-                done.push(format!("SCHED_FIFO priority {p}, memory locked"));
+                done.push(format!("SCHED_FIFO priority {p}"));
             }
         }
         #[cfg(not(target_os = "linux"))]
@@ -316,7 +353,7 @@ pub enum NodeError {
         keys: Vec<String>,
     },
     /// A real-time run whose plant could not keep to the wall clock.
-    #[error("real time not held: the plant's own ticks were late: {overrun} of {ticks} ticks started more than one control period late, more than --overrun-limit {limit} allows (tick lateness p99 {:.3} ms; the slowest input: {slowest}{}); use a longer control period or a less loaded machine", p99 * 1e3, steal.map_or_else(String::new, |s| format!("; CPU steal {:.1} %: the host ran something else while this machine's CPUs were ready for that share of the run", s * 100.0)))]
+    #[error("real time not held: the plant's own ticks were late: {overrun} of {ticks} ticks started more than one control period late, more than --overrun-limit {limit} allows (tick lateness p99 {:.3} ms; the slowest input: {slowest}{}); use a longer control period or a less loaded machine", p99 * 1e3, steal.map_or_else(String::new, steal_said))]
     ScheduleNotHeld {
         /// The share of the machine's CPU time the hypervisor took over the
         /// ticking, where known.
@@ -1092,6 +1129,19 @@ pub fn set_timer_slack(ns: u64) {
     }
     #[cfg(not(target_os = "linux"))]
     let _ = ns;
+}
+
+/// The "not held" message's word on the host's part.
+fn steal_said(steal: f64) -> String {
+    if steal < 0.0005 {
+        "; no CPU steal: the host took none of this machine's CPU time, the late ticks were the machine's own".into()
+    } else {
+        format!(
+            "; CPU steal {:.1} %: for that share of the run the host ran something else while this machine's CPUs \
+             were ready (an average over all of them)",
+            steal * 100.0
+        )
+    }
 }
 
 /// The machine's CPU time so far, in ticks, from `/proc/stat`'s `cpu` line:

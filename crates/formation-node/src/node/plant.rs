@@ -131,8 +131,10 @@ pub fn run_plant(
             (Some(c), r)
         }
     };
-    let realtime_summary =
-        machine.realtime_counts().map(|counts| trace.summary(counts, scenario.control_period(), opts.overrun_limit));
+    let realtime_summary = machine.realtime_counts().map(|counts| output::Realtime {
+        tick_thread: opts.tick.scheduling(),
+        ..trace.summary(counts, scenario.control_period(), opts.overrun_limit)
+    });
     // A run that did not keep to the wall clock is not a real-time run.
     let result = match (result, &realtime_summary) {
         (Ok(()), Some(rt)) if !rt.schedule_held => Err(NodeError::ScheduleNotHeld {
@@ -790,6 +792,7 @@ impl RealtimeTrace {
             slowest_input: output::SlowestInput::of(&by_agent),
             input_age_by_agent: by_agent,
             cpu_steal: self.steal,
+            tick_thread: Default::default(),
         }
     }
 }

@@ -326,12 +326,12 @@ fn realtime(request: &BenchRequest, periods: &[f64], report: &mut dyn FnMut(Meas
     if repeat == 0 {
         return Err(refused("--repeat: at least 1".into()));
     }
-    // The plant timer's thread as the plant's tick thread, without the spin;
-    // one the process may not schedule so is refused before anything runs.
+    // The plant timer's thread as the plant's tick thread, without the spin
+    // and without locking this process's memory; a scheduling this process
+    // may not use (nor, then, the plant) is refused before anything runs.
     let anchor_sched = TickThread { spin: None, ..request.tick };
     if anchor_sched.any() {
-        std::thread::scope(|s| s.spawn(|| anchor_sched.apply()).join().expect("apply does not panic"))
-            .map_err(refused)?;
+        anchor_sched.check().map_err(refused)?;
     }
     let ticks32 = u32::try_from(ticks).map_err(|e| refused(format!("--steps: too many ticks: {e}")))?;
     let dir = std::env::temp_dir().join(format!("formation-bench-rt-{}", std::process::id()));
@@ -419,9 +419,6 @@ fn realtime(request: &BenchRequest, periods: &[f64], report: &mut dyn FnMut(Meas
                 "workload": w.name,
                 "agents": w.agents,
                 "period": w.period,
-                "rt_priority": request.tick.rt_priority,
-                "cpu": request.tick.cpu,
-                "spin_us": request.tick.spin.map(|s| s.as_micros() as u64),
                 "within_200us": within,
                 "timer_within_200us": anchor,
                 "points_behind_timer": (anchor - within) * 100.0,
