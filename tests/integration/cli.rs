@@ -145,27 +145,17 @@ fn rigidity_reports_paper_square() {
     o.assert_success("formation rigidity");
     let expected = (2.0 - 2f64.sqrt()).sqrt();
     assert_eq!(format!("{expected:.6}"), "0.765367");
-    let line = o
-        .stdout
-        .lines()
-        .find(|l| l.starts_with("sigma_min"))
-        .unwrap_or_else(|| panic!("no sigma_min line:\n{}", o.stdout));
+    let line_of = |start: &str| {
+        o.stdout.lines().find(|l| l.starts_with(start)).unwrap_or_else(|| panic!("no {start} line:\n{}", o.stdout))
+    };
+    let line = line_of("sigma_min");
     assert!(line.contains("0.765367"), "{line}");
-    let rigid =
-        o.stdout.lines().find(|l| l.starts_with("rigid")).unwrap_or_else(|| panic!("no rigid line:\n{}", o.stdout));
+    let rigid = line_of("rigid");
     assert!(rigid.trim_end().ends_with("true"), "{rigid}");
-    let inf = o
-        .stdout
-        .lines()
-        .find(|l| l.starts_with("infinitesimally rigid"))
-        .unwrap_or_else(|| panic!("no infinitesimal line:\n{}", o.stdout));
+    let inf = line_of("infinitesimally rigid");
     assert!(inf.contains(": true"), "{inf}");
     // Agents 1 and 3 carry the diagonal: three neighbours each, the first named.
-    let hub = o
-        .stdout
-        .lines()
-        .find(|l| l.starts_with("neighbours per agent"))
-        .unwrap_or_else(|| panic!("no neighbours line:\n{}", o.stdout));
+    let hub = line_of("neighbours per agent");
     assert!(hub.starts_with("neighbours per agent: at most 3 (agent 1), mean 2.50"), "{hub}");
 
     // The JSON report carries the same numbers.

@@ -359,12 +359,7 @@ mod tests {
             let longest =
                 g.edges().iter().map(|&(i, j)| norm(&sub(point(&p, 2, i), point(&p, 2, j)))).fold(0.0, f64::max);
             assert!(longest <= 2f64.sqrt() * spacing * (1.0 + 1e-12), "{rows}x{cols}: an edge of {longest}");
-            let mut degree = vec![0usize; g.n()];
-            for &(i, j) in g.edges() {
-                degree[i] += 1;
-                degree[j] += 1;
-            }
-            let hub = degree.iter().max().copied().unwrap();
+            let (_, hub) = g.max_degree();
             assert!(hub <= 6, "{rows}x{cols}: an agent of degree {hub}");
         }
     }
